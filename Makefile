@@ -1,0 +1,28 @@
+# The two commands of the README: `make demo` (the main job on data_samples/) and `make test`.
+# Each creates the virtual environment .venv/ and installs what it needs on first use.
+PYTHON ?= python3
+VENV ?= .venv
+# The CPU wheel of torch; a bare `torch` requirement would pull a multi-GB CUDA build.
+TORCH ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test install data-samples clean
+
+demo: $(STAMP)
+	$(BIN)/cmmi-bench demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet "$(TORCH)"
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,89 @@
+"""Drive an :class:`~cmmi_bench.adapters.base.Adapter` into a dataset folder.
+
+Scenes are converted in worker processes (``workers > 1``) and written by this process
+in completion order through one :class:`~cmmi_bench.store.DatasetWriter`; the manifest
+sorts them, so the result does not depend on scheduling. Scenes finished by an earlier
+interrupted run of the same conversion are not converted again. A scene whose input is
+bad (:class:`~cmmi_bench.errors.InputError`) stops the conversion under ``strict``;
+otherwise it is skipped, counted and listed in the manifest with the reason.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.errors import InputError
+from cmmi_bench.store import DatasetWriter, Manifest
+
+
+def _convert_one(adapter: Adapter, scene_id: str) -> tuple[str, SceneData | InputError]:
+    try:
+        return scene_id, adapter.convert_scene(scene_id)
+    except InputError as exc:
+        return scene_id, exc
+
+
+def _results(adapter: Adapter, todo: list[str], workers: int) -> Iterator[tuple[str, SceneData | InputError]]:
+    if workers <= 1:
+        for scene_id in todo:
+            yield _convert_one(adapter, scene_id)
+        return
+    # keep at most 2 scenes per worker in flight so memory stays bounded by a few scenes
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        pending: set[Future[tuple[str, SceneData | InputError]]] = set()
+        queue = iter(todo)
+        for scene_id in queue:
+            pending.add(pool.submit(_convert_one, adapter, scene_id))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for future in finished:
+                yield future.result()
+                next_id = next(queue, None)
+                if next_id is not None:
+                    pending.add(pool.submit(_convert_one, adapter, next_id))
+
+
+def convert(adapter: Adapter, out: str | Path, *, workers: int = 1, strict: bool = False, progress: bool = True) -> Manifest:
+    """Convert every scene of ``adapter`` into the dataset folder ``out``; returns its manifest.
+
+    Parameters
+    ----------
+    adapter
+        The source to convert.
+    out
+        Dataset folder; an interrupted conversion of the same source there is resumed.
+    workers
+        Worker processes converting scenes in parallel (1: in this process).
+    strict
+        Raise on the first bad scene instead of skipping it.
+    progress
+        Show a rich progress bar on stderr.
+    """
+    writer = DatasetWriter(out, adapter.source_info(), sensor_root=adapter.sensor_root)
+    done = writer.done()
+    todo = [s for s in adapter.scenes() if s not in done]
+    columns = (TextColumn(f"convert {adapter.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), disable=not progress, transient=True) as bar:
+        task = bar.add_task("scenes", total=len(todo))
+        for scene_id, result in _results(adapter, todo, workers):
+            if isinstance(result, InputError):
+                if strict:
+                    raise result
+                writer.skip(scene_id, result.record if result.record is None else str(result.record), str(result))
+            else:
+                for map_id, elements in result.maps.items():
+                    if not writer.has_map(map_id):
+                        writer.write_map(map_id, elements)
+                for rel, data in result.payloads.items():
+                    writer.add_payload(rel, data)
+                writer.write_scene(scene_id, result.samples)
+            bar.advance(task)
+    return writer.commit()

@@ -1,0 +1,392 @@
+"""Pictures of a sample: a bird's-eye view of the map and boxes, and the frame beside its camera image.
+
+Frames and conventions
+----------------------
+* Inputs are in the sample's **ego frame** (rear axle, x forward, y left, z up, metres), as
+  :meth:`cmmi_bench.store.Dataset.local_map` returns the map and as boxes and trajectories
+  are stored.
+* **BEV image**: the ego at the image centre, ego +x (forward) pointing **up**, ego +y
+  (left) pointing **left**; an ego point ``(x, y)`` lands at pixel
+  ``u = W / 2 - y * px_per_m``, ``v = H / 2 - x * px_per_m`` (u column, v row; integer
+  coordinates at pixel centres, as OpenCV draws).
+* Images are **RGB** ``(H, W, 3) uint8``; colours come from :mod:`cmmi_bench.palette`.
+
+What the BEV shows, back to front: walkways, car parks, drivable area, intersections,
+the route's lanes and lane connectors (tinted), zebra crossings, stop lines, road
+boundaries, lane dividers (dashed), road dividers, lane connectors that have a traffic
+light (centreline in the light's colour), boxes (oriented rectangles in their category's
+colour with a heading tick), the ego footprint, the ego's past (dots) and expert future
+(line), and optionally a model's candidates and chosen trajectory and its boxes.
+
+Examples
+--------
+>>> import numpy as np
+>>> from cmmi_bench.schema import EgoState, Pose, Sample
+>>> s = Sample("t0", "synthetic", "train", "sc", "log", "town", 0, 0,
+...            EgoState(Pose.identity(), (5.0, 0.0), (0.0, 0.0), 0.0))
+>>> render_bev(s, [], extent_m=10.0, px_per_m=4.0).shape
+(80, 80, 3)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+import shapely
+from numpy.typing import ArrayLike, NDArray
+
+from cmmi_bench.errors import InputError
+from cmmi_bench.geometry import box_corners_2d
+from cmmi_bench.palette import (
+    BEV_BACKGROUND_RGB,
+    BEV_CANDIDATE_RGB,
+    BEV_EGO_FUTURE_RGB,
+    BEV_EGO_PAST_RGB,
+    BEV_EGO_RGB,
+    BEV_LAYER_RGB,
+    BEV_PREDICTION_RGB,
+    BEV_ROUTE_RGB,
+    CAPTION_BACKGROUND_RGB,
+    CAPTION_TEXT_RGB,
+    CATEGORY_RGB,
+    RGB,
+    TRAFFIC_LIGHT_RGB,
+)
+from cmmi_bench.predictions import Prediction
+from cmmi_bench.schema import MapElement, MapLayer, Sample, SensorModality, SensorRef, TrafficLightState
+from cmmi_bench.store import Dataset
+from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, PinholeCamera, decode_image, project_points
+from cmmi_bench.synth.markings import GROUND_AREA_LAYERS, PAINTED_LINE_LAYERS, marking_quads, zebra_stripes
+
+#: The ego footprint drawn in the BEV: nuPlan's Chrysler Pacifica (the NAVSIM ego), metres.
+EGO_LENGTH_M = 5.176
+EGO_WIDTH_M = 2.297
+EGO_REAR_AXLE_TO_CENTER_M = 1.461
+
+_SHIFT = 4  # sub-pixel bits for OpenCV drawing
+_MIN_LINE_PX = 1.5  # painted lines are drawn at least this wide, so they survive zooming out
+_MIN_OUTLINED_PX = 6.0  # smaller boxes get no outline or heading tick: those would hide the fill
+_CAPTION_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_CAPTION_SCALE = 0.45
+_CAPTION_LINE_PX = 18
+
+
+class _BevCanvas:
+    """An RGB canvas with the ego-frame -> pixel mapping of the BEV (ego up, left is left)."""
+
+    def __init__(self, extent_m: float, px_per_m: float) -> None:
+        size = int(round(2.0 * extent_m * px_per_m))
+        self.px_per_m = px_per_m
+        self.img = np.empty((size, size, 3), dtype=np.uint8)
+        self.img[:] = BEV_BACKGROUND_RGB
+        self.center = size / 2.0
+
+    def pixels(self, xy: ArrayLike) -> NDArray[np.int32]:
+        """``(..., 2)`` ego x, y (metres) to fixed-point pixel (u, v) with ``_SHIFT`` bits."""
+        p = np.asarray(xy, dtype=np.float64)
+        u = self.center - p[..., 1] * self.px_per_m
+        v = self.center - p[..., 0] * self.px_per_m
+        return np.round(np.stack([u, v], axis=-1) * (1 << _SHIFT)).astype(np.int32)
+
+    def fill_polygons(self, polygons: Sequence[shapely.Polygon], rgb: RGB) -> None:
+        for poly in polygons:
+            rings = [self.pixels(shapely.get_coordinates(r)[:-1]) for r in (poly.exterior, *poly.interiors)]
+            cv2.fillPoly(self.img, [r for r in rings if len(r) >= 3], rgb, cv2.LINE_AA, _SHIFT)
+
+    def fill_quads(self, quads: NDArray[np.float64], rgb: RGB) -> None:
+        for q in self.pixels(quads):
+            cv2.fillConvexPoly(self.img, q, rgb, cv2.LINE_AA, _SHIFT)
+
+    def polyline(self, xy: ArrayLike, rgb: RGB, thickness: int = 1, closed: bool = False) -> None:
+        cv2.polylines(self.img, [self.pixels(xy)], closed, rgb, thickness, cv2.LINE_AA, _SHIFT)
+
+    def dots(self, xy: ArrayLike, rgb: RGB, radius_px: int) -> None:
+        for c in self.pixels(np.reshape(xy, (-1, 2))):
+            cv2.circle(self.img, (int(c[0]), int(c[1])), radius_px << _SHIFT, rgb, -1, cv2.LINE_AA, _SHIFT)
+
+
+def render_bev(
+    sample: Sample,
+    map_elements_ego: Sequence[MapElement],
+    *,
+    extent_m: float = 32.0,
+    px_per_m: float = 8.0,
+    predictions: Prediction | None = None,
+) -> NDArray[np.uint8]:
+    """Bird's-eye view of one sample: map layers, boxes, ego footprint, past and future.
+
+    Parameters
+    ----------
+    sample
+        The sample (its boxes, ego past/future, route lane ids and traffic lights are drawn).
+    map_elements_ego
+        Map elements in the sample's **ego frame** (``Dataset.local_map(sample, radius)``).
+    extent_m
+        Half the side of the square view, metres; the ego sits at the centre.
+    px_per_m
+        Resolution; the image is ``round(2 * extent_m * px_per_m)`` pixels square.
+    predictions
+        A model's output for this sample (ego frame): its candidates are drawn thin, its
+        chosen trajectory thick, its boxes as outlines.
+
+    Returns
+    -------
+    ``(S, S, 3)`` uint8 RGB image, ego +x up (see the module docstring for the mapping).
+
+    Examples
+    --------
+    >>> import numpy as np, shapely
+    >>> from cmmi_bench.schema import EgoState, Pose, Sample, MapElement
+    >>> s = Sample("t0", "synthetic", "train", "sc", "log", "town", 0, 0,
+    ...            EgoState(Pose.identity(), (5.0, 0.0), (0.0, 0.0), 0.0))
+    >>> road = MapElement("m", "r", "drivable_area", shapely.box(-40, -4, 40, 4))
+    >>> img = render_bev(s, [road], extent_m=16.0, px_per_m=4.0)
+    >>> img.shape, len(np.unique(img.reshape(-1, 3), axis=0)) > 2
+    ((128, 128, 3), True)
+    """
+    canvas = _BevCanvas(extent_m, px_per_m)
+    by_layer: dict[MapLayer, list[MapElement]] = {}
+    for element in map_elements_ego:
+        by_layer.setdefault(element.layer, []).append(element)
+
+    def polygons(layer: MapLayer, keep: set[str] | None = None) -> list[shapely.Polygon]:
+        return [
+            p
+            for e in by_layer.get(layer, [])
+            if keep is None or e.element_id in keep
+            for p in shapely.get_parts(e.geometry)
+            if isinstance(p, shapely.Polygon) and not p.is_empty
+        ]
+
+    for layer in GROUND_AREA_LAYERS:
+        canvas.fill_polygons(polygons(layer), BEV_LAYER_RGB[layer])
+    route = set(sample.route_lane_ids)
+    canvas.fill_polygons(polygons(MapLayer.lane, route) + polygons(MapLayer.lane_connector, route), BEV_ROUTE_RGB)
+    canvas.fill_polygons([s for c in polygons(MapLayer.ped_crossing) for s in zebra_stripes(c)], BEV_LAYER_RGB[MapLayer.ped_crossing])
+    canvas.fill_polygons(polygons(MapLayer.stop_line), BEV_LAYER_RGB[MapLayer.stop_line])
+    for layer, width_m, dash_m, gap_m in PAINTED_LINE_LAYERS:
+        lines = [p for e in by_layer.get(layer, []) for p in shapely.get_parts(e.geometry) if isinstance(p, shapely.LineString)]
+        quads = marking_quads(lines, max(width_m, _MIN_LINE_PX / px_per_m), dash_m=dash_m, gap_m=gap_m)
+        canvas.fill_quads(quads, BEV_LAYER_RGB[layer])
+    _draw_traffic_lights(canvas, sample, by_layer.get(MapLayer.lane_connector, []))
+    _draw_boxes(canvas, sample)
+    _draw_ego(canvas, sample)
+    if predictions is not None:
+        _draw_prediction(canvas, predictions)
+    _draw_scale_bar(canvas)
+    return canvas.img
+
+
+def render_frame(
+    dataset: Dataset,
+    sample: Sample,
+    *,
+    predictions: Prediction | None = None,
+    extent_m: float = 32.0,
+    px_per_m: float = 8.0,
+) -> NDArray[np.uint8]:
+    """The BEV of ``sample`` beside its front camera image, with a caption below.
+
+    The camera panel is the sample's ``CAM_FRONT`` payload (read from
+    ``dataset.sensor_root / ref.path``) scaled to the BEV's height, with the expert's
+    future (and the predicted trajectory, if given) projected onto the road through the
+    sensor's intrinsics and extrinsics; a sample without a front camera gets a blank
+    panel saying so. The caption holds the token, the driving command, the ego speed and
+    the navigation prompt (wrapped).
+
+    Parameters
+    ----------
+    dataset
+        The dataset the sample belongs to (map and sensor payloads are read from it).
+    sample
+        The sample to draw.
+    predictions, extent_m, px_per_m
+        As for :func:`render_bev`.
+
+    Returns
+    -------
+    ``(H, W, 3)`` uint8 RGB image.
+
+    Raises
+    ------
+    InputError
+        The camera payload the sample references is missing or not a decodable image.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from cmmi_bench.schema import EgoState, Pose
+    >>> from cmmi_bench.store import DatasetWriter, SourceInfo
+    >>> root = tempfile.mkdtemp()
+    >>> s = Sample("t0", "synthetic", "train", "sc", "log", "town", 0, 0,
+    ...            EgoState(Pose.identity(), (5.0, 0.0), (0.0, 0.0), 0.0), prompt="go straight")
+    >>> with DatasetWriter(root, SourceInfo("synthetic", "1")) as w:
+    ...     w.write_scene("sc", [s])
+    >>> render_frame(Dataset(root), s, extent_m=8.0, px_per_m=8.0).shape[:2]
+    (174, 260)
+    """
+    local_map = dataset.local_map(sample, radius=extent_m * np.sqrt(2.0))  # the whole square view
+    bev = render_bev(sample, local_map, extent_m=extent_m, px_per_m=px_per_m, predictions=predictions)
+    size = bev.shape[0]
+    ref = _front_camera(sample)
+    if ref is None:
+        camera = _blank_panel(size, f"no {FRONT_CAMERA_CHANNEL} image")
+    else:
+        camera = _camera_panel(dataset, sample, ref, predictions, size)
+    gap = np.full((size, 4, 3), CAPTION_BACKGROUND_RGB, dtype=np.uint8)
+    top = np.concatenate([bev, gap, camera], axis=1)
+    speed = float(np.hypot(*sample.ego.velocity))
+    header = f"{sample.token}   command: {sample.command.value}   speed: {speed:.1f} m/s"
+    return np.concatenate([top, _caption([header, *_wrap(sample.prompt, top.shape[1] - 16)], top.shape[1])], axis=0)
+
+
+# --------------------------------------------------------------------------------------
+# BEV pieces
+# --------------------------------------------------------------------------------------
+
+
+def _draw_traffic_lights(canvas: _BevCanvas, sample: Sample, connectors: Sequence[MapElement]) -> None:
+    """Centrelines of the lane connectors a light governs, in the light's colour."""
+    state = {light.lane_connector_id: light.state for light in sample.traffic_lights}
+    for element in connectors:
+        light = state.get(element.element_id)
+        if light is None or light is TrafficLightState.unknown or element.centerline is None:
+            continue
+        canvas.polyline(shapely.get_coordinates(element.centerline), TRAFFIC_LIGHT_RGB[light], thickness=2)
+
+
+def _box_outline(center_xy: ArrayLike, length: float, width: float, yaw: float) -> NDArray[np.float64]:
+    return box_corners_2d(center_xy, length, width, yaw)[0]
+
+
+def _heading_tick(center_xy: NDArray[np.float64], length: float, yaw: float) -> NDArray[np.float64]:
+    """From the box centre to the middle of its front edge."""
+    front = center_xy + 0.5 * length * np.array([np.cos(yaw), np.sin(yaw)])
+    return np.stack([center_xy, front])
+
+
+def _draw_boxes(canvas: _BevCanvas, sample: Sample) -> None:
+    for box in sample.boxes:
+        rgb = CATEGORY_RGB[box.category]
+        corners = _box_outline(box.center[:2], box.size[0], box.size[1], box.yaw)
+        cv2.fillConvexPoly(canvas.img, canvas.pixels(corners), rgb, cv2.LINE_AA, _SHIFT)
+        if min(box.size[0], box.size[1]) * canvas.px_per_m >= _MIN_OUTLINED_PX:
+            dark = _darken(rgb)
+            canvas.polyline(corners, dark, closed=True)
+            canvas.polyline(_heading_tick(box.center[:2], box.size[0], box.yaw), dark)
+
+
+def _darken(rgb: RGB, factor: float = 0.55) -> RGB:
+    """The outline colour of a filled shape: the fill, darker."""
+    return (int(rgb[0] * factor), int(rgb[1] * factor), int(rgb[2] * factor))
+
+
+def _draw_ego(canvas: _BevCanvas, sample: Sample) -> None:
+    past = sample.ego_past.poses[sample.ego_past.valid, :2]
+    if len(past):
+        canvas.dots(past, BEV_EGO_PAST_RGB, 2)
+    future = sample.ego_future.poses[sample.ego_future.valid, :2]
+    if len(future):
+        canvas.polyline(np.concatenate([[[0.0, 0.0]], future]), BEV_EGO_FUTURE_RGB, thickness=2)
+        canvas.dots(future, BEV_EGO_FUTURE_RGB, 2)
+    corners = _box_outline([EGO_REAR_AXLE_TO_CENTER_M, 0.0], EGO_LENGTH_M, EGO_WIDTH_M, 0.0)
+    cv2.fillConvexPoly(canvas.img, canvas.pixels(corners), BEV_EGO_RGB, cv2.LINE_AA, _SHIFT)
+    tick = _heading_tick(np.array([EGO_REAR_AXLE_TO_CENTER_M, 0.0]), EGO_LENGTH_M, 0.0)
+    canvas.polyline(tick, BEV_BACKGROUND_RGB, thickness=2)
+
+
+def _draw_prediction(canvas: _BevCanvas, prediction: Prediction) -> None:
+    if prediction.candidates is not None:
+        for candidate in np.asarray(prediction.candidates):
+            canvas.polyline(np.concatenate([[[0.0, 0.0]], candidate[:, :2]]), BEV_CANDIDATE_RGB)
+    trajectory = np.asarray(prediction.trajectory)[:, :2]
+    canvas.polyline(np.concatenate([[[0.0, 0.0]], trajectory]), BEV_PREDICTION_RGB, thickness=2)
+    canvas.dots(trajectory, BEV_PREDICTION_RGB, 2)
+    for box in prediction.boxes:
+        corners = _box_outline(box.center[:2], box.size[0], box.size[1], box.yaw)
+        canvas.polyline(corners, CATEGORY_RGB[box.category], thickness=1, closed=True)
+
+
+def _draw_scale_bar(canvas: _BevCanvas) -> None:
+    """A 10 m bar in the bottom-left corner (5 m when the view is small)."""
+    size = canvas.img.shape[0]
+    metres = 10 if 10 * canvas.px_per_m <= 0.4 * size else 5
+    x0, y = 8, size - 10
+    x1 = x0 + int(round(metres * canvas.px_per_m))
+    cv2.line(canvas.img, (x0, y), (x1, y), BEV_EGO_RGB, 2, cv2.LINE_AA)
+    cv2.putText(canvas.img, f"{metres} m", (x0, y - 5), _CAPTION_FONT, 0.35, BEV_EGO_RGB, 1, cv2.LINE_AA)
+
+
+# --------------------------------------------------------------------------------------
+# camera panel and caption
+# --------------------------------------------------------------------------------------
+
+
+def _front_camera(sample: Sample) -> SensorRef | None:
+    cameras = [s for s in sample.sensors if s.modality is SensorModality.camera]
+    front = [s for s in cameras if s.channel == FRONT_CAMERA_CHANNEL]
+    return (front or cameras or [None])[0]
+
+
+def _camera_panel(dataset: Dataset, sample: Sample, ref: SensorRef, prediction: Prediction | None, size: int) -> NDArray[np.uint8]:
+    path = dataset.sensor_root / ref.path
+    try:
+        img = decode_image(path.read_bytes())
+    except FileNotFoundError:
+        raise InputError(path, None, f"the {ref.channel} image that sample {sample.token} references") from None
+    except ValueError as exc:
+        raise InputError(path, None, "a JPEG or PNG image", record=sample.token, got=str(exc)) from None
+    if ref.intrinsics is not None:
+        camera = PinholeCamera(img.shape[1], img.shape[0], ref.intrinsics, ref.sensor_to_ego)
+        future = sample.ego_future.poses[sample.ego_future.valid, :2]
+        _draw_ground_path(img, camera, future, BEV_EGO_FUTURE_RGB)
+        if prediction is not None:
+            _draw_ground_path(img, camera, np.asarray(prediction.trajectory)[:, :2], BEV_PREDICTION_RGB)
+    width = max(1, int(round(img.shape[1] * size / img.shape[0])))
+    interpolation = cv2.INTER_AREA if size < img.shape[0] else cv2.INTER_LINEAR
+    return cv2.resize(img, (width, size), interpolation=interpolation)
+
+
+def _draw_ground_path(img: NDArray[np.uint8], camera: PinholeCamera, path_xy: NDArray[np.float64], rgb: RGB) -> None:
+    """Draw an ego-frame ground path (from the rear axle on) into the camera image, where it is in front."""
+    if not len(path_xy):
+        return
+    xy = np.concatenate([[[0.0, 0.0]], path_xy])
+    uv, _, in_front = project_points(camera, np.column_stack([xy, np.zeros(len(xy))]))
+    both = in_front[:-1] & in_front[1:]
+    thickness = max(1, camera.width // 128)
+    for a, b in zip(uv[:-1][both], uv[1:][both]):
+        p0 = tuple(np.round(a * (1 << _SHIFT)).astype(int).tolist())
+        p1 = tuple(np.round(b * (1 << _SHIFT)).astype(int).tolist())
+        cv2.line(img, p0, p1, rgb, thickness, cv2.LINE_AA, _SHIFT)
+
+
+def _blank_panel(size: int, message: str) -> NDArray[np.uint8]:
+    panel = np.full((size, size, 3), CAPTION_BACKGROUND_RGB, dtype=np.uint8)
+    cv2.putText(panel, message, (8, size // 2), _CAPTION_FONT, _CAPTION_SCALE, CAPTION_TEXT_RGB, 1, cv2.LINE_AA)
+    return panel
+
+
+def _wrap(text: str, width_px: int) -> list[str]:
+    """Greedy word wrap of ``text`` to lines at most ``width_px`` wide in the caption font."""
+    lines: list[str] = []
+    current = ""
+    for word in text.split():
+        trial = f"{current} {word}".strip()
+        if current and cv2.getTextSize(trial, _CAPTION_FONT, _CAPTION_SCALE, 1)[0][0] > width_px:
+            lines.append(current)
+            current = word
+        else:
+            current = trial
+    if current:
+        lines.append(current)
+    return lines
+
+
+def _caption(lines: Sequence[str], width: int) -> NDArray[np.uint8]:
+    strip = np.full((_CAPTION_LINE_PX * len(lines) + 10, width, 3), CAPTION_BACKGROUND_RGB, dtype=np.uint8)
+    for i, line in enumerate(lines):
+        cv2.putText(strip, line, (8, 18 + i * _CAPTION_LINE_PX), _CAPTION_FONT, _CAPTION_SCALE, CAPTION_TEXT_RGB, 1, cv2.LINE_AA)
+    return strip

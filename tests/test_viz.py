@@ -1,0 +1,169 @@
+"""BEV and frame pictures (cmmi_bench.viz) and the `cmmi-bench viz` command."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+from typer.testing import CliRunner
+
+from cmmi_bench.cli.app import app
+from cmmi_bench.errors import InputError
+from cmmi_bench.geometry import quaternion_from_yaw, se2_from_frame
+from cmmi_bench.palette import BEV_EGO_RGB, BEV_LAYER_RGB, BEV_PREDICTION_RGB, BEV_ROUTE_RGB, CATEGORY_RGB, TRAFFIC_LIGHT_RGB
+from cmmi_bench.predictions import PredictedBox, Prediction, RunInfo, write_run
+from cmmi_bench.schema import (
+    Box3D,
+    EgoState,
+    MapElement,
+    MapLayer,
+    Pose,
+    Sample,
+    TrafficLight,
+    TrafficLightState,
+    Trajectory,
+)
+from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
+from cmmi_bench.synth.camera import decode_image, default_front_camera, encode_jpeg, render_camera
+from cmmi_bench.taxonomy import Category
+from cmmi_bench.viz import render_bev, render_frame
+
+EGO_GLOBAL = np.array([100.0, 50.0, 0.6])  # x, y, heading of the ego in the map frame
+
+
+def _map_ego() -> list[MapElement]:
+    return [
+        MapElement("m", "da", MapLayer.drivable_area, shapely.box(-40, -7, 80, 7)),
+        MapElement("m", "wk", MapLayer.walkway, shapely.box(-40, 7, 80, 10)),
+        MapElement("m", "lane0", MapLayer.lane, shapely.box(-40, -3.5, 20, 0), centerline=shapely.LineString([(-40, -1.75), (20, -1.75)])),
+        MapElement("m", "lc0", MapLayer.lane_connector, shapely.box(20, -3.5, 40, 0), centerline=shapely.LineString([(20, -1.75), (40, -1.75)])),
+        MapElement("m", "pc", MapLayer.ped_crossing, shapely.box(22, -7, 26, 7)),
+        MapElement("m", "sl", MapLayer.stop_line, shapely.box(20, -3.5, 20.5, 0)),
+        MapElement("m", "ld", MapLayer.lane_divider, shapely.LineString([(-40, 3.5), (20, 3.5)])),
+        MapElement("m", "rd", MapLayer.road_divider, shapely.LineString([(-40, 0), (20, 0)])),
+        MapElement("m", "rb", MapLayer.road_boundary, shapely.LineString([(-40, -7), (80, -7)])),
+    ]
+
+
+def _boxes() -> tuple[Box3D, ...]:
+    return (
+        Box3D("b0", "t0", Category.car, "car", (10.0, 5.25, 0.8), (4.5, 1.9, 1.6), 0.0, (5.0, 0.0)),
+        Box3D("b1", "t1", Category.pedestrian, "pedestrian", (24.0, -8.0, 0.9), (0.6, 0.6, 1.8), 1.5, (0.0, 1.0)),
+        Box3D("b2", "t2", Category.truck, "truck", (-15.0, -1.75, 1.6), (8.0, 2.5, 3.2), 0.0, (5.0, 0.0)),
+    )
+
+
+def _sample(sensors: tuple = ()) -> Sample:
+    future = np.column_stack([np.arange(1, 9) * 2.0, np.full(8, -1.75) * np.linspace(0, 1, 8), np.zeros(8)])
+    past = np.column_stack([np.arange(-4, 0) * 2.0, np.zeros(4), np.zeros(4)])
+    return Sample(
+        "tok0", "synthetic", "train", "scene0", "log0", "town", 0, 0,
+        EgoState(Pose([EGO_GLOBAL[0], EGO_GLOBAL[1], 0.0], quaternion_from_yaw(EGO_GLOBAL[2])), (4.0, 0.0), (0.5, 0.0), 0.0),
+        map_id="m", command="straight", prompt="Go straight through the next intersection at 4.0 m/s.",
+        ego_past=Trajectory(past, np.ones(4, bool)), ego_future=Trajectory(future, np.ones(8, bool)),
+        route_lane_ids=("lane0", "lc0"), traffic_lights=(TrafficLight("lc0", "red"),), boxes=_boxes(), sensors=sensors,
+    )  # fmt: skip
+
+
+def _prediction() -> Prediction:
+    trajectory = np.column_stack([np.arange(1, 9) * 1.8, np.full(8, 1.0), np.zeros(8)])
+    candidates = np.stack([trajectory + [0.0, dy, 0.0] for dy in (-2.0, 0.0, 2.0)])
+    box = PredictedBox((10.2, 5.0, 0.8), (4.4, 1.9, 1.6), 0.05, (5.0, 0.0), Category.car, 0.9)
+    return Prediction("tok0", trajectory, candidates, np.array([0.2, 0.6, 0.2]), (box,))
+
+
+def _to_global(geometry: shapely.Geometry) -> shapely.Geometry:
+    return shapely.transform(geometry, lambda xy: se2_from_frame(np.column_stack([xy, np.zeros(len(xy))]), EGO_GLOBAL)[:, :2])
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    root = tmp_path_factory.mktemp("viz_ds")
+    camera = default_front_camera(128, 128)
+    image = render_camera(camera, _map_ego(), _boxes())
+    with DatasetWriter(root, SourceInfo("synthetic", "test")) as writer:
+        writer.write_map("m", [MapElement(e.map_id, e.element_id, e.layer, _to_global(e.geometry),
+                                          None if e.centerline is None else _to_global(e.centerline)) for e in _map_ego()])  # fmt: skip
+        ref = camera.to_sensor_ref(writer.add_payload("scene0/cam_front_0.jpg", encode_jpeg(image)), 0)
+        writer.write_scene("scene0", [_sample((ref,))])
+    write_run(root / "run", RunInfo(model="test"), [_prediction()])
+    return Dataset(root)
+
+
+def _pixel(img: np.ndarray, xy: tuple[float, float], extent_m: float, px_per_m: float) -> np.ndarray:
+    """The BEV pixel of ego point (x, y): u = W/2 - y * ppm, v = H/2 - x * ppm."""
+    half = extent_m * px_per_m
+    return img[int(half - xy[0] * px_per_m), int(half - xy[1] * px_per_m)]
+
+
+def _has(img: np.ndarray, rgb: tuple[int, int, int]) -> bool:
+    return bool((img == np.asarray(rgb, dtype=np.uint8)).all(axis=-1).any())
+
+
+def test_bev_size_content_and_conventions() -> None:
+    img = render_bev(_sample(), _map_ego(), extent_m=30.0, px_per_m=6.0)
+    assert img.shape == (360, 360, 3) and img.dtype == np.uint8
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20
+    # Ahead-left car lands up and to the left; the truck behind lands below; the ego sits at the centre.
+    assert tuple(_pixel(img, (9.0, 5.6), 30.0, 6.0)) == CATEGORY_RGB[Category.car]  # beside the heading tick
+    assert tuple(_pixel(img, (-15.0, -1.0), 30.0, 6.0)) == CATEGORY_RGB[Category.truck]
+    assert tuple(_pixel(img, (1.0, 0.5), 30.0, 6.0)) == BEV_EGO_RGB
+    assert tuple(_pixel(img, (-5.0, -2.5), 30.0, 6.0)) == BEV_ROUTE_RGB  # route lane behind the ego, right of it
+    assert tuple(_pixel(img, (-5.0, 5.0), 30.0, 6.0)) == BEV_LAYER_RGB[MapLayer.drivable_area]
+    assert tuple(_pixel(img, (-5.0, 8.5), 30.0, 6.0)) == BEV_LAYER_RGB[MapLayer.walkway]
+    assert _has(img, TRAFFIC_LIGHT_RGB[TrafficLightState.red]) and _has(img, CATEGORY_RGB[Category.pedestrian])
+
+
+def test_bev_is_deterministic_and_draws_predictions() -> None:
+    plain = render_bev(_sample(), _map_ego())
+    assert np.array_equal(plain, render_bev(_sample(), _map_ego()))
+    with_pred = render_bev(_sample(), _map_ego(), predictions=_prediction())
+    assert plain.shape == with_pred.shape == (512, 512, 3)
+    assert _has(with_pred, BEV_PREDICTION_RGB) and not _has(plain, BEV_PREDICTION_RGB)
+
+
+def test_frame_puts_bev_beside_the_camera_image(dataset: Dataset) -> None:
+    sample = next(dataset.iter_samples())
+    img = render_frame(dataset, sample, extent_m=16.0, px_per_m=8.0)
+    bev = render_bev(sample, dataset.local_map(sample, radius=30.0), extent_m=16.0, px_per_m=8.0)
+    assert img.shape[1] == 256 + 4 + 256 and img.shape[0] > 256  # BEV, gap, camera scaled to 256, caption below
+    assert np.array_equal(img[:256, :256], bev)
+    camera_panel = img[:256, 260:]
+    assert (camera_panel[:40, :, 2] > camera_panel[:40, :, 0]).mean() > 0.95  # sky on top
+    caption = img[256:]
+    assert (caption > 200).any()  # text
+
+
+def test_frame_without_camera_has_a_placeholder(dataset: Dataset) -> None:
+    img = render_frame(dataset, _sample(), extent_m=8.0, px_per_m=8.0)
+    assert img.shape[1] == 128 + 4 + 128
+
+
+def test_frame_with_missing_payload_names_the_file(dataset: Dataset) -> None:
+    sample = next(dataset.iter_samples())
+    ref = sample.sensors[0]
+    broken = _sample((type(ref)(ref.channel, ref.modality, "nowhere.jpg", ref.format, 0, ref.sensor_to_ego, ref.width, ref.height, ref.intrinsics),))
+    with pytest.raises(InputError, match="nowhere.jpg"):
+        render_frame(dataset, broken)
+
+
+def test_cli_viz_writes_a_png(dataset: Dataset, tmp_path: Path) -> None:
+    out = tmp_path / "frame.png"
+    result = CliRunner().invoke(app, ["viz", str(dataset.root), "--index", "0", "--out", str(out), "--pred", str(dataset.root / "run")])
+    assert result.exit_code == 0, result.output
+    img = decode_image(out.read_bytes())
+    assert img.shape[1] == 512 + 4 + 512
+    assert _has(img[:512, :512], BEV_PREDICTION_RGB)
+    by_token = tmp_path / "by_token.png"
+    assert CliRunner().invoke(app, ["viz", str(dataset.root), "--token", "tok0", "--out", str(by_token)]).exit_code == 0
+    assert by_token.stat().st_size > 1000
+
+
+def test_cli_viz_rejects_unknown_samples(dataset: Dataset, tmp_path: Path) -> None:
+    for args in (["--token", "nope"], ["--index", "3"]):
+        result = CliRunner().invoke(app, ["viz", str(dataset.root), *args, "--out", str(tmp_path / "x.png")])
+        assert isinstance(result.exception, InputError)
+        assert result.exception.exit_code == 2
+    assert not (tmp_path / "x.png").exists()

@@ -147,6 +147,27 @@ def predictions_frame(predictions: Sequence[Prediction]) -> pl.DataFrame:
     return pl.DataFrame(rows, schema=PREDICTIONS_SCHEMA)
 
 
+def frame_to_predictions(frame: pl.DataFrame) -> list[Prediction]:
+    """Inverse of :func:`predictions_frame`: the rows of a predictions table as :class:`Prediction`."""
+    out = []
+    for row in frame.iter_rows(named=True):
+        boxes = tuple(
+            PredictedBox(tuple(b["center"]), tuple(b["size"]), b["yaw"], tuple(b["velocity"]), Category(b["category"]), b["score"])
+            for b in row["boxes"]
+        )
+        out.append(
+            Prediction(
+                token=row["token"],
+                trajectory=np.asarray(row["trajectory"], dtype=np.float64),
+                candidates=np.asarray(row["candidates"], dtype=np.float64).reshape(-1, FUTURE_STEPS, 3),
+                candidate_scores=np.asarray(row["candidate_scores"], dtype=np.float64),
+                boxes=boxes,
+                bev_seg_path=row["bev_seg_path"],
+            )
+        )
+    return out
+
+
 def write_run(run_dir: str | Path, info: RunInfo, predictions: Sequence[Prediction] | pl.DataFrame) -> Path:
     """Write ``predictions.parquet`` then ``run.json`` (both atomically) into ``run_dir``."""
     run_dir = Path(run_dir)

@@ -5,7 +5,6 @@ from __future__ import annotations
 from itertools import islice
 from pathlib import Path
 
-import numpy as np
 import polars as pl
 import typer
 
@@ -13,11 +12,10 @@ from cmmi_bench import atomic
 from cmmi_bench.cli.common import stderr, stdout
 from cmmi_bench.cli.dataset import DatasetArg
 from cmmi_bench.errors import InputError
-from cmmi_bench.predictions import PredictedBox, Prediction, read_predictions
+from cmmi_bench.predictions import frame_to_predictions, read_predictions
 from cmmi_bench.schema import Sample
 from cmmi_bench.store import Dataset
 from cmmi_bench.synth.camera import encode_png
-from cmmi_bench.taxonomy import Category
 from cmmi_bench.viz import render_frame
 
 
@@ -42,7 +40,8 @@ def viz(
     sample = _pick(ds, token, 0 if index is None else index)
     prediction = None
     if pred is not None:
-        prediction = _prediction_for(read_predictions(pred), sample.token)
+        rows = frame_to_predictions(read_predictions(pred).filter(pl.col("token") == sample.token))
+        prediction = rows[0] if rows else None
         if prediction is None:
             stderr.print(f"[yellow]warning:[/] {pred} has no prediction for {sample.token}; drawing without one")
     img = render_frame(ds, sample, predictions=prediction, extent_m=extent_m, px_per_m=px_per_m)
@@ -60,23 +59,3 @@ def _pick(ds: Dataset, token: str | None, index: int) -> Sample:
     if not 0 <= index < len(ds):
         raise InputError(ds.root, "index", f"0 <= index < {len(ds)} (the number of samples)", got=str(index))
     return next(islice(ds.iter_samples(), index, None))
-
-
-def _prediction_for(frame: pl.DataFrame, token: str) -> Prediction | None:
-    """The row of ``predictions.parquet`` for ``token`` as a :class:`Prediction`, or None."""
-    rows = frame.filter(pl.col("token") == token).to_dicts()
-    if not rows:
-        return None
-    row = rows[0]
-    boxes = tuple(
-        PredictedBox(tuple(b["center"]), tuple(b["size"]), b["yaw"], tuple(b["velocity"]), Category(b["category"]), b["score"])
-        for b in row["boxes"]
-    )
-    return Prediction(
-        token=token,
-        trajectory=np.asarray(row["trajectory"], dtype=np.float64),
-        candidates=np.asarray(row["candidates"], dtype=np.float64).reshape(-1, *np.shape(row["trajectory"])),
-        candidate_scores=np.asarray(row["candidate_scores"], dtype=np.float64),
-        boxes=boxes,
-        bev_seg_path=row["bev_seg_path"],
-    )

@@ -1,0 +1,167 @@
+"""Parity of ``cmmi_bench.metrics.av2_detection`` with the official av2-api ``evaluate``.
+
+av2 0.3.6 runs in its own venv, built on first use by ``tests/tools/devkit_venvs.py``;
+``tests/tools/av2_detection_runner.py`` scores each case with ``evaluate`` (ROI filter off, and
+once on with the real log's map and poses); ``tests/tools/av2_raster_runner.py`` draws polygons
+and the log's ROI raster with av2's own (Pillow) code, which ours must equal cell for cell.
+Ground truth is the real Argoverse 2 val log in ``../shared/real/argoverse2/``; detections are
+deterministic perturbations of it (centre noise across all four thresholds, size and heading
+noise, drops, duplicates, confused categories, false positives, boxes out of range, one sweep
+over the 100-detections cap, quantised scores so that many scores tie). Every rounded number of
+av2's table must be equal, and every unrounded one equal to 1e-12.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from cmmi_bench.cli.eval import app as eval_app
+from cmmi_bench.metric_report import read_report
+from cmmi_bench.metrics import av2_detection as av2
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+sys.path.insert(0, str(TOOLS))
+from av2_detection_cases import LOG_ID, perturbed_detections, real_ground_truth  # noqa: E402
+from devkit_venvs import AV2_API, ensure_venv  # noqa: E402
+
+TOLERANCE = 1e-12
+
+
+def official(case: Path, dts: pl.DataFrame, gts: pl.DataFrame, dataset_dir: Path | None = None) -> dict:
+    case.mkdir(parents=True, exist_ok=True)
+    dts.write_ipc(case / "dts.feather", compression="uncompressed")
+    gts.write_ipc(case / "gts.feather", compression="uncompressed")
+    python = ensure_venv(AV2_API)
+    args = [str(python), str(TOOLS / "av2_detection_runner.py"), str(case), "2", *([str(dataset_dir)] if dataset_dir else [])]
+    proc = subprocess.run(args, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return json.loads((case / "official.json").read_text())
+
+
+def assert_same_numbers(result: av2.AV2DetectionResult, expected: dict) -> None:
+    assert result.table() == expected["rounded"]
+    rows = [c.value for c in result.config.categories] + [av2.AVERAGE_ROW]
+    theirs = np.array([[expected["unrounded"][row][m.value] for m in av2.AV2Metric] for row in rows])
+    np.testing.assert_allclose(result.unrounded_table(), theirs, rtol=0, atol=TOLERANCE)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_parity_with_official_av2_on_real_log(real_data: Path, tmp_path: Path, seed: int) -> None:
+    gts = real_ground_truth(real_data)
+    if seed == 2:
+        # A second log (the same boxes under another id) checks that logs are kept apart.
+        gts = pl.concat([gts, gts.filter(pl.col("timestamp_ns") % 3 == 0).with_columns(pl.lit("0-second-log").alias("log_id"))])
+    dts = perturbed_detections(gts.filter(pl.col("log_id") == LOG_ID), seed)
+    if seed == 2:
+        dts = pl.concat([dts, perturbed_detections(gts.filter(pl.col("log_id") != LOG_ID), 10).with_columns(pl.lit("0-second-log").alias("log_id"))])
+    expected = official(tmp_path, dts, gts)
+
+    result = av2.evaluate(dts, gts)
+    assert_same_numbers(result, expected)
+    assert result.table()[av2.AVERAGE_ROW]["AP"] > 0.05  # the case is not degenerate
+
+
+def test_parity_with_official_av2_roi_filter_on_real_log(real_data: Path, tmp_path: Path) -> None:
+    split = real_data / "argoverse2" / "sensor" / "val"
+    gts = real_ground_truth(real_data)
+    dts = perturbed_detections(gts, 3)
+    expected = official(tmp_path / "case", dts, gts, dataset_dir=split)
+    result = av2.evaluate(dts, gts, rois=av2.load_rois(split, [LOG_ID]))
+    assert_same_numbers(result, expected)
+    without_roi = av2.evaluate(dts, gts)
+    assert result.num_gts.sum() < without_roi.num_gts.sum() and result.num_dts.sum() < without_roi.num_dts.sum()
+
+    gts.write_ipc(tmp_path / "gts.feather")
+    dts.write_ipc(tmp_path / "dts.feather")
+    res = CliRunner().invoke(eval_app, ["av2-det", "--gt", str(tmp_path / "gts.feather"), "--pred", str(tmp_path / "dts.feather"),
+                                        "--out", str(tmp_path / "out"), "--dataset-dir", str(split)])
+    assert res.exit_code == 0, res.output
+    report = read_report(tmp_path / "out")
+    assert report.extra["av2_table"] == expected["rounded"] and report.inputs["roi"] is True
+
+
+def test_pillow_fill_and_roi_raster_match_av2(real_data: Path, tmp_path: Path) -> None:
+    # Random polygons, some with many horizontal edges (few distinct y) and vertices off the
+    # canvas, some closed; each filled alone by av2's Pillow rasteriser and by ours.
+    rng = np.random.default_rng(0)
+    polygons = {}
+    for i in range(600):
+        n = int(rng.integers(3, 14))
+        xy = rng.integers(-6, 70, (n, 2))
+        if i % 3 == 1:
+            xy[:, 1] = rng.choice(rng.integers(-3, 67, 3), n)
+        if i % 4 == 0:
+            xy = np.vstack([xy, xy[:1]])
+        polygons[f"vertices_{i}"] = xy.astype(np.int32)
+    np.savez(tmp_path / "polygons.npz", size=np.array([64, 64]), **polygons)
+    python = ensure_venv(AV2_API)
+    log_dir = real_data / "argoverse2" / "sensor" / "val" / LOG_ID
+    proc = subprocess.run([str(python), str(TOOLS / "av2_raster_runner.py"), str(tmp_path), str(log_dir)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    pillow = np.load(tmp_path / "pillow_masks.npz")
+    for name, xy in polygons.items():
+        ours = np.zeros((64, 64), np.uint8)
+        av2.fill_polygon_like_pillow(ours, xy)
+        np.testing.assert_array_equal(ours, pillow["mask_" + name.removeprefix("vertices_")], err_msg=f"{name}: {xy.tolist()}")
+
+    official_roi = np.load(tmp_path / "roi.npz")
+    ours = av2.RegionOfInterest.from_map_json(next((log_dir / "map").glob("log_map_archive_*.json")))
+    assert official_roi["s"] == 1 / av2.ROI_RESOLUTION_M and tuple(-official_roi["t"]) == ours.origin_m
+    np.testing.assert_array_equal(ours.mask, official_roi["array"].astype(bool))
+
+
+def test_ties_inside_a_sweep_follow_argsort_and_no_fallback() -> None:
+    box = dict(log_id="a", timestamp_ns=1, category="PEDESTRIAN", ty_m=0.0, tz_m=0.0, length_m=1.0, width_m=1.0,
+               height_m=1.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    gts = pl.DataFrame([box | {"tx_m": 10.0, "num_interior_pts": 5}, box | {"tx_m": 11.0, "num_interior_pts": 5}])
+    # Both detections are nearest to the box at 10 m; only the first-ranked keeps it and the
+    # second does not fall back to the box at 11 m, although it is within 1 m of it.
+    dts = pl.DataFrame([box | {"tx_m": 10.1, "score": 0.9}, box | {"tx_m": 10.4, "score": 0.8}])
+    result = av2.evaluate(dts, gts)
+    i = list(av2.AV2Category).index(av2.AV2Category.PEDESTRIAN)
+    assert result.per_sweep["tp_1m"].to_list() == [1]
+    assert result.ap[i, 1] == pytest.approx(av2.average_precision(np.array([True, False]), 2))
+
+
+def test_range_cap_and_interior_point_filters() -> None:
+    box = dict(log_id="a", timestamp_ns=1, category="BOLLARD", ty_m=0.0, tz_m=0.0, length_m=0.3, width_m=0.3,
+               height_m=1.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    gts = pl.DataFrame([box | {"tx_m": 149.9, "num_interior_pts": 1}, box | {"tx_m": 150.0, "num_interior_pts": 9},
+                        box | {"tx_m": 20.0, "num_interior_pts": 0}])
+    dts = pl.DataFrame([box | {"tx_m": 5.0 + i, "score": 1.0 - i / 200} for i in range(101)] + [box | {"tx_m": 149.9, "score": 0.01}])
+    result = av2.evaluate(dts, gts)
+    i = list(av2.AV2Category).index(av2.AV2Category.BOLLARD)
+    assert result.num_gts[i] == 1  # 150.0 m is out of range; no interior points is out
+    assert result.num_dts[i] == 100  # the cap drops the 101st and the matching box
+    assert result.ap[i].tolist() == [0.0] * 4
+
+
+def test_cli_writes_report(tmp_path: Path) -> None:
+    box = dict(log_id="a", timestamp_ns=1, category="BUS", tx_m=10.0, ty_m=0.0, tz_m=0.0, length_m=12.0, width_m=2.5,
+               height_m=3.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    pl.DataFrame([box | {"num_interior_pts": 100}]).write_ipc(tmp_path / "gts.feather")
+    pl.DataFrame([box | {"tx_m": 10.5, "score": 0.7}]).write_parquet(tmp_path / "dts.parquet")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(eval_app, ["av2-det", "--gt", str(tmp_path / "gts.feather"), "--pred", str(tmp_path / "dts.parquet"),
+                                        "--out", str(out), "--no-roi"])
+    assert res.exit_code == 0, res.output
+    report = read_report(out)
+    assert report.protocol == "av2-detection"
+    # 0.5 m off: a true positive at 1, 2 and 4 m but not at 0.5 m; mAP over 26 categories.
+    assert report.extra["av2_table"]["BUS"]["AP"] == 0.75
+    assert report.summary["map"] == 2.9
+    assert report.per_class["bus"]["ate"] == 0.5
+    assert pl.read_parquet(out / "per_sample.parquet").height == 1
+
+
+def test_cli_requires_either_a_dataset_dir_or_no_roi(tmp_path: Path) -> None:
+    res = CliRunner().invoke(eval_app, ["av2-det", "--gt", "x.feather", "--pred", "y.feather", "--out", str(tmp_path)])
+    assert res.exit_code != 0 and "--no-roi" in res.output

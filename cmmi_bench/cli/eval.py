@@ -1,0 +1,271 @@
+"""``cmmi-bench eval ...``: one subcommand per evaluation protocol."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import polars as pl
+import typer
+from rich.table import Table
+
+from cmmi_bench import atomic
+from cmmi_bench.cli.common import not_available, register_pending, stderr, stdout
+from cmmi_bench.errors import InputError
+from cmmi_bench.metric_report import MetricReport, write_report
+from cmmi_bench.predictions import read_predictions
+from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, navsim_scores, nuscenes_detection
+from cmmi_bench.metrics.navsim import dataset as navsim_dataset
+
+app = typer.Typer(
+    name="eval",
+    help="Score predictions with a devkit-exact evaluator and write DIR/metrics.json.",
+    no_args_is_help=True,
+)
+
+register_pending(
+    app, "nuscenes-plan", "nuScenes open-loop L2 / collision / intersection (UniAD, ST-P3/VAD, BEV-Planner, OmniDrive)", 5
+)
+
+
+def _print_summary(title: str, summary: dict[str, float | int | None]) -> None:
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in summary.items():
+        table.add_row(name, "-" if value is None else f"{value:.4f}" if isinstance(value, float) else str(value))
+    stdout.print(table)
+
+
+@app.command("bench2drive")
+def bench2drive_command(
+    path: Annotated[Path, typer.Argument(help="A merged result JSON, one leaderboard checkpoint JSON, or a folder of per-route checkpoints.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per route record).")],
+    present_only: Annotated[bool, typer.Option("--present-only", help="Average over the routes present instead of all 220.")] = False,
+    routes_xml: Annotated[
+        Path | None, typer.Option("--routes-xml", help="Route definitions (bench2drive220.xml): enables the multi-ability rates.")
+    ] = None,
+) -> None:
+    """Bench2Drive closed-loop DS / RC / IS / SR, per-km infractions and multi-ability rates."""
+    results = bench2drive.read_leaderboard_results(path)
+    evaluation = bench2drive.evaluate_bench2drive(results, routes_xml=routes_xml, present_only=present_only)
+    report = MetricReport(
+        protocol="bench2drive",
+        protocol_version="v0.0.3",
+        inputs={"path": str(path), "layout": results.layout.value, "routes_xml": evaluation.routes_xml, "present_only": present_only},
+        summary=evaluation.summary(),
+        per_class=evaluation.per_ability(),
+        extra=evaluation.extra(),
+    )
+    target = write_report(out, report, results.records)
+    _print_summary(f"Bench2Drive ({evaluation.scores.routes} routes, / {evaluation.scores.denominator})", report.summary)
+    stderr.print(f"infractions: {bench2drive.INFRACTION_NORMALISATION}", highlight=False)
+    stderr.print(f"wrote {target}", highlight=False)
+
+
+@app.command("navsim-scores")
+def navsim_scores_command(
+    csv: Annotated[Path, typer.Argument(help="A per-token score CSV written by NAVSIM's run_pdm_score*.py.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per token).")],
+    version: Annotated[
+        navsim_scores.NavsimVersion | None, typer.Option("--version", help="v1 (v1.1 PDMS) or v2 (EPDMS); detected from the columns if omitted.")
+    ] = None,
+) -> None:
+    """Re-check and aggregate an official NAVSIM per-token score CSV."""
+    check = navsim_scores.check_score_csv(csv, version=version)
+    report = MetricReport(
+        protocol="navsim",
+        protocol_version="v1.1" if check.version is navsim_scores.NavsimVersion.V1 else "v2",
+        inputs={"csv": str(csv), "version": check.version.value},
+        summary=check.summary(),
+        extra={
+            "valid_rows": check.valid_rows,
+            "tolerance": check.tolerance,
+            "file_score_mean": check.file_score_mean,
+            "sub_score_means": dict(check.sub_score_means),
+            "summary_rows": {token: dict(row) for token, row in check.summary_rows.items()},
+            "summary_row_deviation": check.summary_row_deviation,
+        },
+    )
+    target = write_report(out, report, check.per_token)
+    _print_summary(f"NAVSIM {report.protocol_version} score CSV ({check.rows} rows)", report.summary)
+    if check.mismatched_rows:
+        tokens = check.per_token.filter("mismatch")["token"].head(5).to_list()
+        stderr.print(f"[yellow]warning:[/] {check.mismatched_rows} rows disagree with the file's score, e.g. {tokens}", highlight=False)
+    stderr.print(f"wrote {target}", highlight=False)
+
+
+def _trajectories(path: Path) -> dict[str, np.ndarray]:
+    frame = read_predictions(path)
+    return dict(zip(frame["token"].to_list(), frame["trajectory"].to_numpy().reshape(-1, 8, 3)))
+
+
+@app.command("navsim")
+def navsim_command(
+    data: Annotated[Path, typer.Option("--data", help="A converted dataset (with map, routes and 2 Hz samples).")],
+    pred: Annotated[str, typer.Option("--pred", help="RUN/predictions.parquet (or the RUN folder), or `expert` for the logged trajectory.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per token, fractions).")],
+    reference: Annotated[
+        Path | None,
+        typer.Option("--reference", help="The reference planner's predictions (e.g. a PDM-Closed run) that EP is normalised by. Required."),
+    ] = None,
+    version: Annotated[navsim_scores.NavsimVersion, typer.Option("--version", help="v1 (NAVSIM v1.1 PDMS) or v2 (EPDMS).")] = navsim_scores.NavsimVersion.V1,
+) -> None:
+    """NAVSIM PDMS (v1.1) from a converted dataset: LQR + bicycle roll-out and the PDM scorer."""
+    if reference is None:
+        raise InputError(
+            None, "--reference", "the reference planner's trajectories (a PDM-Closed run's predictions.parquet): EP is "
+            "normalised by them, and PDM-Closed is not re-planned here"
+        )  # fmt: skip
+    trajectories = None if pred == "expert" else _trajectories(Path(pred))
+    accumulator = navsim_dataset.evaluate(data, trajectories, _trajectories(reference), version)
+    protocol_version = "v1.1" if version is navsim_scores.NavsimVersion.V1 else "v2"
+    report = MetricReport(
+        protocol="navsim",
+        protocol_version=protocol_version,
+        inputs={"data": str(data), "pred": pred, "reference": str(reference), "version": version.value, "scenes": accumulator.summary()["scenes"]},
+        summary=accumulator.summary(),
+        extra={"ep_reference": "2 Hz reference trajectories from --reference, interpolated like the agent's"},
+    )
+    target = write_report(out, report, accumulator.per_scene())
+    _print_summary(f"NAVSIM {protocol_version} ({report.summary['scenes']} scenes)", report.summary)
+    stderr.print(f"wrote {target}", highlight=False)
+
+
+@app.command("nuscenes-det")
+def nuscenes_det_command(
+    gt: Annotated[
+        Path,
+        typer.Option("--gt", help="Ground truth: an EvalBoxes-style JSON (results + ego_positions + bike_racks; see the metric's docs)."),
+    ],
+    pred: Annotated[Path, typer.Option("--pred", help="An official nuScenes detection results JSON ({'meta', 'results'}).")],
+    out: Annotated[
+        Path,
+        typer.Option("--out", help="Folder for metrics.json, metrics_summary.json, metrics_details.json and per_sample.parquet."),
+    ],
+    config: Annotated[str, typer.Option("--config", help="detection_cvpr_2019, or a devkit detection config JSON.")] = "detection_cvpr_2019",
+) -> None:
+    """nuScenes detection mAP / NDS, exactly as nuscenes-devkit computes them."""
+    if gt.is_dir():
+        not_available("`--gt DATASET` (ground truth from a converted dataset)", 6)
+    cfg = nuscenes_detection.load_config(config)
+    result = nuscenes_detection.evaluate(
+        nuscenes_detection.load_ground_truth(gt), nuscenes_detection.load_predictions(pred, cfg), cfg
+    )
+    metrics_summary = result.metrics_summary()
+    report = MetricReport(
+        protocol="nuscenes-detection",
+        protocol_version=config if config == "detection_cvpr_2019" else f"custom:{Path(config).name}",
+        inputs={
+            "gt": str(gt),
+            "pred": str(pred),
+            "config": config,
+            "samples": len(result.sample_tokens),
+            "gt_boxes_evaluated": int(result.num_gt.sum()),
+            "pred_boxes_evaluated": int(result.num_pred.sum()),
+        },
+        summary=result.summary(),
+        per_class=result.per_class(),
+        extra={"metrics_summary": metrics_summary},
+    )
+    target = write_report(out, report, pl.DataFrame(result.per_sample()))
+    # The devkit's own files, NaN written as NaN as the devkit does, for tools that read them.
+    atomic.write_text(out / "metrics_summary.json", json.dumps(metrics_summary, indent=2))
+    atomic.write_text(out / "metrics_details.json", json.dumps(result.metrics_details()))
+
+    _print_summary(f"nuScenes detection, {report.protocol_version} ({len(result.sample_tokens)} samples)", report.summary)
+    per_class = Table(title="per class")
+    for column in ("class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"):
+        per_class.add_column(column, justify="left" if column == "class" else "right")
+    for name, row in report.per_class.items():
+        values = [row["ap"], row["ate"], row["ase"], row["aoe"], row["ave"], row["aae"]]
+        per_class.add_row(name, *("nan" if v != v else f"{v:.3f}" for v in values))
+    stdout.print(per_class)
+    stderr.print(f"eval time {result.eval_time:.2f}s; wrote {target}", highlight=False)
+
+
+@app.command("av2-det")
+def av2_det_command(
+    gt: Annotated[Path, typer.Option("--gt", help="Ground-truth cuboids (feather or parquet, av2 columns with num_interior_pts).")],
+    pred: Annotated[Path, typer.Option("--pred", help="Detections (feather or parquet, av2 columns with score).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per sweep).")],
+    no_roi: Annotated[
+        bool, typer.Option("--no-roi", help="Score without av2's drivable-area ROI filter (av2's eval_only_roi_instances=False).")
+    ] = False,
+    dataset_dir: Annotated[
+        Path | None,
+        typer.Option("--dataset-dir", help="av2 split folder (e.g. av2/sensor/val) with each log's map/ and city_SE3_egovehicle.feather: "
+                     "enables av2's ROI filter."),
+    ] = None,
+) -> None:
+    """Argoverse 2 detection AP / ATE / ASE / AOE / CDS, exactly as av2-api computes them."""
+    if (dataset_dir is None) == (not no_roi):
+        raise typer.BadParameter("pass --dataset-dir (av2's default ROI filter) or --no-roi, exactly one of them.")
+    gts = av2_detection.read_boxes(gt, detections=False)
+    rois = None if dataset_dir is None else av2_detection.load_rois(dataset_dir, gts["log_id"].unique().sort().to_list())
+    result = av2_detection.evaluate(av2_detection.read_boxes(pred, detections=True), gts, rois=rois)
+    roi = "roi on" if rois is not None else "roi off"
+    table = result.table()
+    report = MetricReport(
+        protocol="av2-detection",
+        protocol_version=f"av2-api {av2_detection.AV2_API_VERSION}, {roi}",
+        inputs={
+            "gt": str(gt),
+            "pred": str(pred),
+            "roi": rois is not None,
+            "dataset_dir": None if dataset_dir is None else str(dataset_dir),
+            "sweeps": result.per_sweep.height,
+            "gt_boxes_evaluated": int(result.num_gts.sum()),
+            "pred_boxes_evaluated": int(result.num_dts.sum()),
+        },
+        summary=result.summary(),
+        per_class=result.per_class(),
+        extra={"av2_table": table, "units": "av2_table: fractions rounded to 3 decimals; summary/per_class ap and cds in percent"},
+    )
+    target = write_report(out, report, result.per_sweep)
+    _print_summary(f"Argoverse 2 detection ({result.per_sweep.height} sweeps, {roi})", report.summary)
+    per_class = Table(title="per category (av2 table)")
+    for column in ("category", "AP", "ATE", "ASE", "AOE", "CDS"):
+        per_class.add_column(column, justify="left" if column == "category" else "right")
+    for name, row in table.items():
+        per_class.add_row(name, *(f"{row[m.value]:.3f}" for m in av2_detection.AV2Metric))
+    stdout.print(per_class)
+    stderr.print(f"wrote {target}", highlight=False)
+
+
+@app.command("bev-seg")
+def bev_seg_command(
+    pred: Annotated[Path, typer.Option("--pred", help="PRED.npz holding `pred` (N, C, H, W) float probabilities.")],
+    gt: Annotated[Path, typer.Option("--gt", help="GT.npz holding `gt` (N, C, H, W) bool, classes in the same order.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per sample).")],
+    classes: Annotated[
+        bev_segmentation.ClassSet,
+        typer.Option("--classes", help="nuscenes: drivable_area, ped_crossing, walkway, stop_line, carpark_area, divider; "
+                     "av2: drivable, bicycle, vehicle, stop_sign, pedestrian, bollard."),
+    ] = bev_segmentation.ClassSet.nuscenes,
+) -> None:
+    """BEV map segmentation IoU per class and mIoU, exactly as BEVFusion's evaluate_map computes them."""
+    names = bev_segmentation.CLASS_NAMES[classes]
+    result, per_sample_counts = bev_segmentation.evaluate_npz(pred, gt, names)
+    per_sample_iou = per_sample_counts[..., 0] / (per_sample_counts.sum(axis=-1) + bev_segmentation.IOU_EPSILON)
+    best = result.ious.argmax(axis=1)
+    per_sample = pl.DataFrame(
+        {"sample_index": np.arange(len(per_sample_counts))}
+        | {f"iou_{name}": per_sample_iou[:, c, best[c]] for c, name in enumerate(names)}
+    )
+    report = MetricReport(
+        protocol="bev-segmentation",
+        protocol_version="bevfusion-evaluate_map",
+        inputs={"pred": str(pred), "gt": str(gt), "classes": classes.value, "samples": result.counts.num_samples},
+        summary=result.summary(),
+        per_class=result.per_class(),
+        extra={
+            "thresholds": [float(t) for t in result.counts.thresholds],
+            "per_sample": "iou of each sample at its class's dataset-wide best threshold (exact counts)",
+        },
+    )
+    target = write_report(out, report, per_sample)
+    _print_summary(f"BEV segmentation, {classes.value} classes ({result.counts.num_samples} samples)", report.summary)
+    stderr.print(f"wrote {target}", highlight=False)

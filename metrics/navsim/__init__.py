@@ -1,0 +1,57 @@
+"""NAVSIM PDMS (v1.1) and EPDMS (v2) without navsim or nuplan-devkit.
+
+One concept per module:
+
+* :mod:`.state` -- the 11-column ego state array;
+* :mod:`.footprint` -- the Pacifica footprint and its corner order;
+* :mod:`.interpolation` -- an 8-pose 2 Hz trajectory as 41 reference poses at 10 Hz;
+* :mod:`.simulation` -- the batched LQR tracker and kinematic bicycle model;
+* :mod:`.observation` -- object boxes at 10 Hz from 2 Hz keyframes;
+* :mod:`.drivable` -- drivable-area polygons and the ego-area flags;
+* :mod:`.geometry` -- vectorised box predicates with shapely's semantics;
+* :mod:`.comfort` -- C, HC and EC;
+* :mod:`.scorer` -- every sub-metric and the per-proposal aggregate;
+* :mod:`.pipeline` -- trajectories in, per-scene scores out;
+* :mod:`.accumulator` -- per-scene collection and the summary;
+* :mod:`.dataset` -- scorer inputs from a converted dataset.
+
+Versions are :class:`cmmi_bench.metrics.navsim_scores.NavsimVersion` (``v1`` = NAVSIM v1.1
+PDMS, ``v2`` = EPDMS), shared with the score-CSV checker.
+"""
+
+from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
+from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap, EgoAreas, ego_areas
+from cmmi_bench.metrics.navsim.footprint import PACIFICA, Corner, VehicleParameters, ego_corners
+from cmmi_bench.metrics.navsim.interpolation import reference_poses
+from cmmi_bench.metrics.navsim.observation import Observation, interpolate_keyframes
+from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, score_trajectories
+from cmmi_bench.metrics.navsim.scorer import ProposalScores, RedLights, SceneBatch, aggregate, score_proposals
+from cmmi_bench.metrics.navsim.simulation import simulate
+from cmmi_bench.metrics.navsim.state import StateIndex, initial_state_array
+from cmmi_bench.metrics.navsim_scores import NavsimVersion
+
+__all__ = [
+    "PACIFICA",
+    "Corner",
+    "DrivableLayer",
+    "DrivableMap",
+    "EgoAreas",
+    "NavsimAccumulator",
+    "NavsimVersion",
+    "Observation",
+    "ProposalScores",
+    "RedLights",
+    "SceneBatch",
+    "StateIndex",
+    "TrajectoryScores",
+    "VehicleParameters",
+    "aggregate",
+    "ego_areas",
+    "ego_corners",
+    "initial_state_array",
+    "interpolate_keyframes",
+    "reference_poses",
+    "score_proposals",
+    "score_trajectories",
+    "simulate",
+]

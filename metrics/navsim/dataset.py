@@ -1,0 +1,411 @@
+"""Scorer inputs from a converted dataset (:class:`cmmi_bench.store.Dataset`).
+
+What NAVSIM's metric cache holds, rebuilt from our schema:
+
+* **initial state**: the sample's rear-axle pose (global), ``ego.velocity`` and
+  ``ego.acceleration`` (ego frame), steering / yaw rate / yaw acceleration 0, as the cache's
+  ``EgoState`` from ``ego_dynamic_state``;
+* **observation**: the annotated boxes of the sample and of the following 2 Hz samples
+  (``next_token`` chain, 0 ... 5 s for v1.1, 0 ... 4 s for v2), matched by ``track_id`` and moved
+  to the global frame, then :func:`~cmmi_bench.metrics.navsim.observation.interpolate_keyframes`.
+  Objects of the nuPlan ``Agent`` types (vehicles, pedestrians, bicycles; motorcycles count as
+  vehicles) are agents, everything else static. A chain that ends early leaves the later
+  keyframes empty;
+* **drivable map**: roadblock, lane, lane connector, intersection and carpark elements within
+  100 m of the ego centre (``_map_radius = 100``); lanes and connectors whose id is in
+  ``route_lane_ids`` are on route;
+* **centreline**: the route lanes' centrelines chained from the route lane under the ego
+  (smallest heading error, else the closest) along ``successors`` within the route, up to 30
+  lanes. NAVSIM's PDM-Closed runs a Dijkstra search over route roadblocks; on a dataset whose
+  route lanes form a chain the two agree;
+* **expert**: ``ego_future`` (8 poses, ego frame).
+
+EP needs the reference planner's trajectory of every scene (PDM-Closed in NAVSIM). It is not
+re-planned here: :func:`evaluate` takes it as a second set of 8-pose trajectories (for
+example a PDM-Closed run's ``predictions.parquet``), interpolated from 2 Hz like the agent's;
+NAVSIM samples its cached 10 Hz PDM-Closed trajectory directly, so a 2 Hz reference is an
+approximation of the official one.
+
+v2 extras: red-light polygons (on-route lane connectors whose ``traffic_lights`` state is red,
+held from 2 Hz), the logged history (the 3 previous samples, see :func:`_history`) and the
+previous frame (``prev_token``, for EC when its trajectory is known and at most 0.55 s older).
+The v2 human filter uses ``ego_future`` as the human trajectory.
+
+Examples
+--------
+>>> is_agent_category("car"), is_agent_category("traffic_cone")
+(True, False)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import shapely
+from numpy.typing import NDArray
+
+from cmmi_bench.errors import InputError
+from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
+from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
+from cmmi_bench.metrics.navsim.footprint import PACIFICA
+from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, reference_poses
+from cmmi_bench.metrics.navsim.observation import HORIZON_V1_S, HORIZON_V2_S, KEYFRAME_INTERVAL_S, interpolate_keyframes
+from cmmi_bench.metrics.navsim.pipeline import score_trajectories
+from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch
+from cmmi_bench.metrics.navsim.simulation import simulate
+from cmmi_bench.metrics.navsim.state import NUM_STATES, initial_state_array
+from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.schema import MapElement, MapLayer, Sample, TrafficLightState
+from cmmi_bench.store import Dataset
+from cmmi_bench.taxonomy import Category
+
+MAP_RADIUS_M = 100.0
+MAX_ROUTE_LANES = 30
+#: Logged history for v2 HC: the samples at -1.5, -1.0 and -0.5 s (``get_ego_past_trajectory(0, 1.5)``).
+HISTORY_KEYFRAMES = 3
+#: v2 EC compares with the previous frame only if it is at most 0.55 s older (``run_pdm_score_one_stage.py``).
+EC_MAX_GAP_US = 550_000
+_LAYERS = {
+    MapLayer.roadblock: DrivableLayer.roadblock,
+    MapLayer.lane: DrivableLayer.lane,
+    MapLayer.lane_connector: DrivableLayer.lane_connector,
+    MapLayer.intersection: DrivableLayer.intersection,
+    MapLayer.carpark: DrivableLayer.carpark,
+}
+_AGENT_CATEGORIES = frozenset({Category.pedestrian, Category.bicycle, Category.motorcycle})
+
+
+def is_agent_category(category: Category | str) -> bool:
+    """Whether a unified category is one of nuPlan's ``AGENT_TYPES`` (vehicle, pedestrian, bicycle)."""
+    category = Category(category)
+    return category.is_vehicle or category in _AGENT_CATEGORIES
+
+
+@dataclass(frozen=True, slots=True)
+class NavsimInputs:
+    """Everything :func:`~cmmi_bench.metrics.navsim.pipeline.score_trajectories` needs for B samples.
+
+    Attributes
+    ----------
+    tokens : the B sample tokens, in row order.
+    initial_states : (B, 11) ego states at t0 (rear axle, global frame).
+    timestamp_us : (B,) t0 in µs.
+    expert : (B, 8, 3) the logged future (``ego_future``), ego frame; ``expert_valid`` (B,) all 8 poses valid.
+    scenes : observation, drivable map and centrelines (v2: red lights and history too).
+    previous_tokens, previous_initial_states, previous_timestamp_us, previous_expert : the
+        sample 0.5 s earlier (``prev_token``; ``None`` / NaN / -1 where there is none), for v2 EC.
+    """
+
+    tokens: tuple[str, ...]
+    initial_states: NDArray[np.float64]
+    timestamp_us: NDArray[np.int64]
+    expert: NDArray[np.float64]
+    expert_valid: NDArray[np.bool_]
+    scenes: SceneBatch
+    previous_tokens: tuple[str | None, ...]
+    previous_initial_states: NDArray[np.float64]
+    previous_timestamp_us: NDArray[np.int64]
+    previous_expert: NDArray[np.float64]
+
+
+def _ego_pose(sample: Sample) -> NDArray[np.float64]:
+    return np.array([*sample.ego.pose.translation[:2], sample.ego.pose.yaw])
+
+
+def _chains(dataset: Dataset, tokens: Sequence[str], steps: int, link: str) -> list[list[str | None]]:
+    """For each token, itself and the ``steps`` tokens along ``link`` (``next_token`` / ``prev_token``), ``None`` past the end."""
+    links = dataset.scan("samples").select("token", link).collect()
+    following = dict(zip(links["token"].to_list(), links[link].to_list()))
+    missing = [t for t in tokens if t not in following]
+    if missing:
+        raise InputError(dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown")
+    out = []
+    for token in tokens:
+        chain: list[str | None] = [token]
+        for _ in range(steps):
+            chain.append(following.get(chain[-1]) if chain[-1] is not None else None)
+        out.append(chain)
+    return out
+
+
+def _keyframe_boxes(chains: list[list[Sample | None]]) -> tuple[NDArray[np.float64], ...]:
+    """(B, K, N, 5) boxes, (B, K, N, 2) velocities, (B, K, N) presence and (B, N) agent flags, global frame."""
+    tracks: list[dict[str, int]] = []
+    for chain in chains:
+        ids: dict[str, int] = {}
+        for sample in chain:
+            for box in sample.boxes if sample is not None else ():
+                ids.setdefault(box.track_id, len(ids))
+        tracks.append(ids)
+    b, k, n = len(chains), len(chains[0]), max((len(t) for t in tracks), default=0)
+    boxes = np.zeros((b, k, n, 5))
+    velocity = np.zeros((b, k, n, 2))
+    present = np.zeros((b, k, n), dtype=bool)
+    is_agent = np.zeros((b, n), dtype=bool)
+    for i, (chain, ids) in enumerate(zip(chains, tracks)):
+        seen: set[str] = set()
+        for j, sample in enumerate(chain):
+            if sample is None or not sample.boxes:
+                continue
+            x, y, yaw = _ego_pose(sample)
+            c, s = np.cos(yaw), np.sin(yaw)
+            index = np.array([ids[box.track_id] for box in sample.boxes])
+            centre = np.array([box.center[:2] for box in sample.boxes])
+            vel = np.nan_to_num(np.array([box.velocity for box in sample.boxes]))
+            boxes[i, j, index, 0] = x + c * centre[:, 0] - s * centre[:, 1]
+            boxes[i, j, index, 1] = y + s * centre[:, 0] + c * centre[:, 1]
+            boxes[i, j, index, 2] = yaw + np.array([box.yaw for box in sample.boxes])
+            boxes[i, j, index, 3:] = np.array([box.size[:2] for box in sample.boxes])
+            velocity[i, j, index, 0] = c * vel[:, 0] - s * vel[:, 1]
+            velocity[i, j, index, 1] = s * vel[:, 0] + c * vel[:, 1]
+            present[i, j, index] = True
+            for box in sample.boxes:
+                if box.track_id not in seen:
+                    seen.add(box.track_id)
+                    is_agent[i, ids[box.track_id]] = is_agent_category(box.category)
+    return boxes, velocity, present, is_agent
+
+
+def _heading_at(line: shapely.LineString, point: shapely.Point) -> float:
+    coords = np.asarray(line.coords)
+    distance = line.project(point)
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(coords, axis=0).T))])
+    segment = int(np.clip(np.searchsorted(along, distance, side="right") - 1, 0, len(coords) - 2))
+    dx, dy = coords[segment + 1] - coords[segment]
+    return float(np.arctan2(dy, dx))
+
+
+def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> shapely.LineString | None:
+    """The route's centreline from the lane under the ego (see the module notes); ``None`` without route lanes."""
+    route = set(route_lane_ids)
+    lanes = {e.element_id: e for e in elements if e.element_id in route and e.centerline is not None and e.layer in (MapLayer.lane, MapLayer.lane_connector)}
+    if not lanes:
+        return None
+    point = shapely.Point(pose[0], pose[1])
+    under = [e for e in lanes.values() if e.geometry.intersects(point)]
+    if under:
+        start = min(under, key=lambda e: abs(np.angle(np.exp(1j * (_heading_at(e.centerline, point) - pose[2])))))
+    else:
+        start = min(lanes.values(), key=lambda e: e.geometry.distance(point))
+    coords = [np.asarray(start.centerline.coords)]
+    visited = {start.element_id}
+    current = start
+    for _ in range(MAX_ROUTE_LANES - 1):
+        nxt = next((lanes[s] for s in current.successors if s in lanes and s not in visited), None)
+        if nxt is None:
+            break
+        visited.add(nxt.element_id)
+        part = np.asarray(nxt.centerline.coords)
+        coords.append(part[1:] if np.allclose(part[0], coords[-1][-1]) else part)
+        current = nxt
+    return shapely.LineString(np.concatenate(coords)[:, :2])
+
+
+def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]]]:
+    """Drivable polygons within 100 m of each ego centre, each sample's route centreline and nearby elements by id."""
+    centre = pose[:, :2] + PACIFICA.rear_axle_to_center * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
+    polygons: list[shapely.Geometry] = []
+    layers: list[DrivableLayer] = []
+    scenes: list[int] = []
+    on_route: list[bool] = []
+    centerlines = np.empty(len(samples), dtype=object)
+    nearby: list[dict[str, MapElement]] = [{} for _ in samples]
+    by_map: dict[str | None, list[int]] = {}
+    for i, sample in enumerate(samples):
+        by_map.setdefault(sample.map_id, []).append(i)
+    for map_id, rows in by_map.items():
+        if map_id is None:
+            raise InputError(dataset.root, "map_id", "samples with a map (NAVSIM scores against the drivable area)", record=samples[rows[0]].token)
+        elements = dataset.map_elements(map_id, layers=list(_LAYERS))
+        if not elements:
+            raise InputError(dataset.root, "map", f"roadblock / lane / lane_connector / intersection / carpark elements of map {map_id!r}")
+        geometries = np.array([e.geometry for e in elements], dtype=object)
+        near_idx, element_idx = shapely.STRtree(geometries).query(shapely.points(centre[rows]), predicate="dwithin", distance=MAP_RADIUS_M)
+        for row in rows:
+            local = [elements[j] for j in element_idx[near_idx == rows.index(row)]]
+            nearby[row] = {e.element_id: e for e in local}
+            route = set(samples[row].route_lane_ids)
+            for e in local:
+                polygons.append(e.geometry)
+                layers.append(_LAYERS[e.layer])
+                scenes.append(row)
+                on_route.append(e.layer in (MapLayer.lane, MapLayer.lane_connector) and e.element_id in route)
+            line = route_centerline(local, samples[row].route_lane_ids, pose[row])
+            if line is None:
+                raise InputError(dataset.root, "route_lane_ids", "route lanes with centrelines in the map near the ego", record=samples[row].token)
+            centerlines[row] = line
+    return DrivableMap.from_polygons(polygons, layers, scenes, on_route), centerlines, nearby
+
+
+def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapElement]]) -> RedLights:
+    """v2 red-light polygons: on-route lane connectors whose light is red, per 10 Hz frame.
+
+    The 2 Hz statuses are held until the next keyframe (``_interpolate_traffic_light_status``).
+    """
+    polygons, scenes, red = [], [], []
+    frames = np.arange(NUM_STATES)
+    for row, chain in enumerate(chains):
+        route = set(chain[0].route_lane_ids)
+        status: dict[str, NDArray[np.bool_]] = {}
+        for k, sample in enumerate(chain[: len(frames) // 5 + 1]):
+            for light in sample.traffic_lights if sample is not None else ():
+                element = nearby[row].get(light.lane_connector_id)
+                if light.lane_connector_id in route and element is not None and element.layer is MapLayer.lane_connector:
+                    status.setdefault(light.lane_connector_id, np.zeros(len(chain), dtype=bool))[k] = light.state is TrafficLightState.red
+        for connector, keyframes in status.items():
+            polygons.append(nearby[row][connector].geometry)
+            scenes.append(row)
+            red.append(keyframes[frames // 5])
+    return RedLights(np.array(polygons, dtype=object), np.array(scenes, dtype=np.int64), np.array(red, dtype=bool).reshape(-1, NUM_STATES))
+
+
+def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
+    """v2 history: the logged ego states of the last 1.5 s at 10 Hz before t0, (B, H, 11), right-aligned.
+
+    As ``get_ego_past_trajectory(0, 1.5)`` -> ``InterpolatedTrajectory`` sampled at
+    ``arange(start_us, end_us, 100000)[:-1]``: pose, velocity and acceleration interpolated
+    linearly (heading through unwrap), steering angle, steering rate, yaw rate and yaw
+    acceleration 0 (nuPlan's ``EgoState`` split state does not carry them).
+    """
+    histories = []
+    for chain in chains:
+        if any(sample is None for sample in chain):
+            raise InputError(None, "prev_token", f"{HISTORY_KEYFRAMES} previous samples (1.5 s of logged history) for v2 history comfort", record=chain[0].token)
+        past = chain[::-1]  # oldest first
+        knots = np.array([s.timestamp_us for s in past], dtype=np.float64)
+        times = np.arange(int(knots[0]), int(knots[-1]), 100_000, dtype=np.int64)[:-1].astype(np.float64)
+        values = np.array([[*_ego_pose(s), *s.ego.velocity, *s.ego.acceleration] for s in past]).T  # (7, K)
+        values[2] = np.unwrap(values[2])
+        sampled = interp1d_linear(knots[None], values[None], times[None])[0]  # (7, H)
+        states = np.zeros((len(times), 11))
+        states[:, :7] = sampled.T
+        states[:, 2] = principal_value(states[:, 2])
+        histories.append(states)
+    length = max(len(h) for h in histories)
+    out = np.full((len(histories), length, 11), np.nan)
+    for row, states in enumerate(histories):
+        out[row, length - len(states) :] = states
+    return out
+
+
+def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: NavsimVersion) -> NavsimInputs:
+    """Build the scorer inputs of ``tokens`` from a converted dataset.
+
+    Raises :class:`~cmmi_bench.errors.InputError` for unknown tokens, samples without a map or
+    route, and (v2) samples without 1.5 s of logged history.
+    """
+    dataset = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    version = NavsimVersion(version)
+    horizon = HORIZON_V1_S if version is NavsimVersion.V1 else HORIZON_V2_S
+    forward = _chains(dataset, tokens, int(round(horizon / KEYFRAME_INTERVAL_S)), "next_token")
+    backward = _chains(dataset, tokens, HISTORY_KEYFRAMES, "prev_token")
+    needed = sorted({t for chain in forward + backward for t in chain if t is not None})
+    loaded = dict(zip(needed, dataset.samples(needed)))
+    chains = [[loaded[t] if t is not None else None for t in chain] for chain in forward]
+    past = [[loaded[t] if t is not None else None for t in chain] for chain in backward]
+    samples = [chain[0] for chain in chains]
+
+    pose = np.array([_ego_pose(s) for s in samples]).reshape(-1, 3)
+    observation = interpolate_keyframes(*_keyframe_boxes(chains), horizon_s=horizon)
+    drivable, centerlines, nearby = _maps(dataset, samples, pose)
+    scenes = SceneBatch(observation, drivable, centerlines)
+    if version is NavsimVersion.V2:
+        scenes = SceneBatch(observation, drivable, centerlines, _red_lights(chains, nearby), _history(past))
+    previous = [chain[1] for chain in past]
+    return NavsimInputs(
+        tokens=tuple(tokens),
+        initial_states=_initial_states(samples),
+        timestamp_us=np.array([s.timestamp_us for s in samples], dtype=np.int64),
+        expert=_expert(samples),
+        expert_valid=np.array([bool(s.ego_future.valid.all()) for s in samples], dtype=bool),
+        scenes=scenes,
+        previous_tokens=tuple(None if s is None else s.token for s in previous),
+        previous_initial_states=np.array([np.full(11, np.nan) if s is None else _initial_states([s])[0] for s in previous]).reshape(-1, 11),
+        previous_timestamp_us=np.array([-1 if s is None else s.timestamp_us for s in previous], dtype=np.int64),
+        previous_expert=np.array([np.full((8, 3), np.nan) if s is None or not s.ego_future.valid.all() else s.ego_future.poses for s in previous]).reshape(-1, 8, 3),
+    )
+
+
+def _initial_states(samples: Sequence[Sample]) -> NDArray[np.float64]:
+    pose = np.array([_ego_pose(s) for s in samples]).reshape(-1, 3)
+    velocity = np.array([s.ego.velocity for s in samples]).reshape(-1, 2)
+    acceleration = np.array([s.ego.acceleration for s in samples]).reshape(-1, 2)
+    return initial_state_array(pose, velocity, acceleration)
+
+
+def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
+    return np.array([s.ego_future.poses for s in samples]).reshape(-1, 8, 3)
+
+
+#: Scenes scored per batch by :func:`evaluate` (bounds memory; results do not depend on it).
+BATCH_SCENES = 512
+
+
+def evaluate(
+    dataset: Dataset | str | Path,
+    trajectories: dict[str, NDArray[np.float64]] | None,
+    reference: dict[str, NDArray[np.float64]],
+    version: NavsimVersion,
+) -> NavsimAccumulator:
+    """Score trajectories of a converted dataset's samples against a reference planner.
+
+    Parameters
+    ----------
+    trajectories : token -> (8, 3) agent poses (ego frame, 0.5 ... 4.0 s); ``None`` scores
+        the logged expert (``ego_future``) of every token in ``reference``.
+    reference : token -> (8, 3) the reference planner's poses (PDM-Closed in NAVSIM), same
+        frame, interpolated like the agent's; EP is normalised by it.
+
+    Returns
+    -------
+    The accumulator holding one row per token (agent rows of the two-proposal scoring).
+    """
+    dataset = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
+    tokens = sorted(reference) if trajectories is None else sorted(trajectories)
+    missing = [t for t in tokens if t not in reference]
+    if missing:
+        raise InputError(None, "--reference", "a reference trajectory for every scored token", record=missing[0], got=f"{len(missing)} missing")
+    accumulator = NavsimAccumulator(version)
+    for start in range(0, len(tokens), BATCH_SCENES):
+        batch = tokens[start : start + BATCH_SCENES]
+        inputs = load_inputs(dataset, batch, version)
+        if trajectories is None:
+            invalid = [t for t, ok in zip(batch, inputs.expert_valid) if not ok]
+            if invalid:
+                raise InputError(dataset.root, "ego_future_valid", "8 valid expert poses", record=invalid[0])
+            agent = inputs.expert
+        else:
+            agent = np.stack([trajectories[t] for t in batch])
+        ref = reference_poses(inputs.initial_states[:, :3], np.stack([reference[t] for t in batch])[:, None], inputs.timestamp_us)[:, 0]
+        if version is NavsimVersion.V1:
+            scores = score_trajectories(inputs.initial_states, inputs.timestamp_us, agent, ref, inputs.scenes, version)
+        else:
+            previous = _previous_states(inputs, trajectories)
+            scores = score_trajectories(inputs.initial_states, inputs.timestamp_us, agent, ref, inputs.scenes, version,
+                                        human_trajectories=inputs.expert, previous_states=previous)  # fmt: skip
+        accumulator.update(batch, scores)
+    return accumulator
+
+
+def _previous_states(inputs: NavsimInputs, trajectories: dict[str, NDArray[np.float64]] | None) -> NDArray[np.float64]:
+    """(B, 41, 11) simulated states of the agent's trajectory of the previous frame; NaN rows where unknown."""
+    b = len(inputs.tokens)
+    poses = np.full((b, 8, 3), np.nan)
+    for row, token in enumerate(inputs.previous_tokens):
+        close = 0 < inputs.timestamp_us[row] - inputs.previous_timestamp_us[row] <= EC_MAX_GAP_US
+        if token is None or not close:
+            continue
+        if trajectories is None:
+            poses[row] = inputs.previous_expert[row]
+        elif token in trajectories:
+            poses[row] = trajectories[token]
+    out = np.full((b, NUM_STATES, 11), np.nan)
+    known = np.isfinite(poses).all(axis=(1, 2))
+    if known.any():
+        start = inputs.previous_initial_states[known]
+        reference = reference_poses(start[:, :3], poses[known][:, None], inputs.previous_timestamp_us[known])
+        out[known] = simulate(start, reference)[:, 0]
+    return out

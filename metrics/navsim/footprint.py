@@ -1,0 +1,118 @@
+"""The ego footprint: nuPlan's Chrysler Pacifica and its box corners.
+
+Corner order follows ``pdm_enums.BBCoordsIndex`` (FRONT_LEFT, REAR_LEFT, REAR_RIGHT,
+FRONT_RIGHT, CENTER) and the arithmetic follows ``pdm_array_representation.
+state_array_to_coords_array`` and ``pdm_geometry_utils.translate_lon_and_lat``: the centre is
+the rear axle moved ``rear_axle_to_center`` along the heading, each corner the centre moved
+``±half_length`` along the heading and ``±half_width`` along heading + pi/2.
+
+Examples
+--------
+>>> import numpy as np
+>>> c = ego_corners(np.zeros((1, 11)))
+>>> c.shape, c[0, Corner.FRONT_LEFT].round(4).tolist(), c[0, Corner.CENTER].round(4).tolist()
+((1, 5, 2), [4.049, 1.1485], [1.461, 0.0])
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cmmi_bench.metrics.navsim.state import StateIndex
+
+
+class Corner(IntEnum):
+    """Rows of a corner array (``pdm_enums.BBCoordsIndex``)."""
+
+    FRONT_LEFT = 0
+    REAR_LEFT = 1
+    REAR_RIGHT = 2
+    FRONT_RIGHT = 3
+    CENTER = 4
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParameters:
+    """A vehicle's box relative to its rear axle, metres (nuPlan ``VehicleParameters``)."""
+
+    width: float
+    front_length: float
+    rear_length: float
+    wheel_base: float
+    cog_position_from_rear_axle: float
+    height: float
+
+    @property
+    def length(self) -> float:
+        return self.front_length + self.rear_length
+
+    @property
+    def half_length(self) -> float:
+        return self.length / 2.0
+
+    @property
+    def half_width(self) -> float:
+        return self.width / 2.0
+
+    @property
+    def rear_axle_to_center(self) -> float:
+        """Rear axle to box centre along the heading (1.461 m for the Pacifica)."""
+        return self.half_length - self.rear_length
+
+
+#: nuPlan ``get_pacifica_parameters()`` (nuplan/common/actor_state/vehicle_parameters.py).
+PACIFICA = VehicleParameters(
+    width=1.1485 * 2.0, front_length=4.049, rear_length=1.127, wheel_base=3.089, cog_position_from_rear_axle=1.67, height=1.777
+)
+
+
+def ego_corners(states: NDArray[np.float64], vehicle: VehicleParameters = PACIFICA) -> NDArray[np.float64]:
+    """Box corners and centre of ego states.
+
+    Parameters
+    ----------
+    states : (..., 11) state arrays (rear axle, global frame).
+
+    Returns
+    -------
+    (..., 5, 2) x, y in metres, rows in :class:`Corner` order.
+    """
+    heading = states[..., StateIndex.HEADING]
+    cos, sin = np.cos(heading), np.sin(heading)
+    center = states[..., : StateIndex.Y + 1] + np.stack([vehicle.rear_axle_to_center * cos, vehicle.rear_axle_to_center * sin], axis=-1)
+    lon_unit = np.stack([cos, sin], axis=-1)
+    lat_unit = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], axis=-1)
+    out = np.empty(states.shape[:-1] + (5, 2), dtype=np.float64)
+    for corner, lon, lat in (
+        (Corner.FRONT_LEFT, vehicle.half_length, vehicle.half_width),
+        (Corner.REAR_LEFT, -vehicle.half_length, vehicle.half_width),
+        (Corner.REAR_RIGHT, -vehicle.half_length, -vehicle.half_width),
+        (Corner.FRONT_RIGHT, vehicle.half_length, -vehicle.half_width),
+    ):
+        # the translation is summed first, lateral term first, as translate_lon_and_lat does
+        out[..., corner, :] = center + (lat * lat_unit + lon * lon_unit)
+    out[..., Corner.CENTER, :] = center
+    return out
+
+
+def box_corners(boxes: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Corners of oriented boxes, counter-clockwise from front-left (FL, RL, RR, FR).
+
+    Parameters
+    ----------
+    boxes : (..., 5) centre x, y (m), heading (rad), length, width (m).
+
+    Returns
+    -------
+    (..., 4, 2) corner x, y in metres.
+    """
+    x, y, heading, length, width = (boxes[..., i] for i in range(5))
+    cos, sin = np.cos(heading), np.sin(heading)
+    lon = np.stack([cos, sin], axis=-1) * (length / 2)[..., None]
+    lat = np.stack([-sin, cos], axis=-1) * (width / 2)[..., None]
+    center = np.stack([x, y], axis=-1)
+    return np.stack([center + lon + lat, center - lon + lat, center - lon - lat, center + lon - lat], axis=-2)

@@ -1,0 +1,75 @@
+"""Vectorised planar predicates used by the scorer, with shapely's semantics.
+
+* :func:`convex_intersects` (convex polygons and segments) and :func:`rectangles_intersect`
+  (oriented boxes) are shapely/GEOS ``intersects``: touching counts as intersecting. Both
+  are the separating-axis test: two convex sets are disjoint exactly when their projections
+  onto some edge normal of either are disjoint.
+* :func:`relative_angle` is nuPlan ``get_agent_relative_angle``
+  (``nuplan/planning/simulation/observation/idm/utils.py``): ``arccos`` of the dot product of
+  the ego heading and the unit vector to the agent, *unclipped*, so a coincident point gives
+  NaN and is then neither ahead nor behind, as in the original.
+
+Examples
+--------
+>>> import numpy as np
+>>> square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=float)
+>>> convex_intersects(np.stack([square, square]), np.stack([square + [1.0, 0.0], square + [1.5, 0.0]])).tolist()
+[True, False]
+>>> round(float(np.degrees(relative_angle(np.array([0.0, 0.0, 0.0]), np.array([0.0, 1.0])))), 6)
+90.0
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+def _edge_normals(polygon: NDArray[np.float64]) -> NDArray[np.float64]:
+    edges = np.roll(polygon, -1, axis=-2) - polygon
+    return np.stack([-edges[..., 1], edges[..., 0]], axis=-1)
+
+
+def convex_intersects(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether convex polygons (or segments) ``a`` (K, Na, 2) and ``b`` (K, Nb, 2) meet, pairwise.
+
+    Vertices in either orientation, rings not closed; a 2-vertex "polygon" is a segment.
+    Returns (K,) bool.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    axes = np.concatenate([_edge_normals(a), _edge_normals(b)], axis=-2)  # (K, Na + Nb, 2)
+    axes_t = np.swapaxes(axes, -1, -2)
+    proj_a = a @ axes_t  # (K, Na, axes)
+    proj_b = b @ axes_t
+    separated = (proj_a.max(axis=-2) < proj_b.min(axis=-2)) | (proj_b.max(axis=-2) < proj_a.min(axis=-2))
+    return ~separated.any(axis=-1)
+
+
+def rectangles_intersect(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether oriented rectangles ``a`` and ``b`` (K, 5: centre x, y, heading, length, width) meet, pairwise.
+
+    The separating-axis test with each rectangle's two axes; touching counts as meeting.
+    Returns (K,) bool.
+    """
+    dx, dy = b[:, 0] - a[:, 0], b[:, 1] - a[:, 1]
+    ca, sa, cb, sb = np.cos(a[:, 2]), np.sin(a[:, 2]), np.cos(b[:, 2]), np.sin(b[:, 2])
+    la, wa, lb, wb = a[:, 3] / 2, a[:, 4] / 2, b[:, 3] / 2, b[:, 4] / 2
+    cos_d = np.abs(ca * cb + sa * sb)
+    sin_d = np.abs(sa * cb - ca * sb)
+    separated = (
+        (np.abs(dx * ca + dy * sa) > la + lb * cos_d + wb * sin_d)
+        | (np.abs(dy * ca - dx * sa) > wa + lb * sin_d + wb * cos_d)
+        | (np.abs(dx * cb + dy * sb) > lb + la * cos_d + wa * sin_d)
+        | (np.abs(dy * cb - dx * sb) > wb + la * sin_d + wa * cos_d)
+    )
+    return ~separated
+
+
+def relative_angle(pose: NDArray[np.float64], point: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Angle (rad, [0, pi] or NaN) between ``pose`` (..., 3) heading and the direction to ``point`` (..., 2)."""
+    vector = point - pose[..., :2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = vector / np.linalg.norm(vector, axis=-1, keepdims=True)
+        dot = np.cos(pose[..., 2]) * unit[..., 0] + np.sin(pose[..., 2]) * unit[..., 1]
+        return np.arccos(dot)

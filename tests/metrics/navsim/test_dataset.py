@@ -1,0 +1,154 @@
+"""Scorer inputs from a converted dataset, and `cmmi-bench eval navsim` on it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+import shapely
+from typer.testing import CliRunner
+
+from cmmi_bench.cli.app import app
+from cmmi_bench.errors import InputError
+from cmmi_bench.geometry import quaternion_from_yaw
+from cmmi_bench.metrics.navsim import NavsimVersion, reference_poses, score_trajectories
+from cmmi_bench.metrics.navsim.dataset import load_inputs
+from cmmi_bench.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.schema import Box3D, EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
+from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
+
+SPEED = 5.0
+
+
+def _road(map_id: str = "m") -> list[MapElement]:
+    lanes = []
+    for i, (x0, x1) in enumerate([(-100, 0), (0, 100), (100, 200)]):
+        lanes.append(MapElement(map_id, f"lane-{i}", "lane", shapely.box(x0, -2, x1, 2), centerline=shapely.LineString([(x0, 0), (x1, 0)]),
+                                successors=(f"lane-{i + 1}",) if i < 2 else (), parent_id="rb"))  # fmt: skip
+    lanes.append(MapElement(map_id, "left", "lane", shapely.box(-100, 2, 200, 6), centerline=shapely.LineString([(-100, 4), (200, 4)])))
+    connector = MapElement(map_id, "conn", "lane_connector", shapely.box(30, -2, 35, 2), centerline=shapely.LineString([(30, 0), (35, 0)]))
+    far = MapElement(map_id, "far", "roadblock", shapely.box(900, 0, 950, 10))
+    return [MapElement(map_id, "rb", "roadblock", shapely.box(-100, -6, 200, 6)), *lanes, connector, far]
+
+
+def _scene(n: int = 14, car_at: float | None = None, red: bool = False) -> list[Sample]:
+    tokens = [f"s{i}" for i in range(n)]
+    samples = []
+    for i, token in enumerate(tokens):
+        x = SPEED * 0.5 * i
+        future = np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
+        boxes = ()
+        if car_at is not None:  # a parked car, in the ego frame of each sample
+            boxes = (Box3D(f"{token}-car", "car-1", "car", "vehicle", [car_at - x, 0.0, 0.8], [4.5, 2.0, 1.6], 0.0, [0.0, 0.0]),)
+        samples.append(Sample(
+            token=token, dataset="synthetic", split="test", scene_token="scene", log_name="log", map_location="town",
+            timestamp_us=1_630_000_000_700_000 + 500_000 * i, frame_index=i,
+            ego=EgoState(Pose([x, 0.0, 0.0], quaternion_from_yaw(0.0)), [SPEED, 0.0], [0.0, 0.0], 0.0),
+            prev_token=tokens[i - 1] if i else None, next_token=tokens[i + 1] if i + 1 < n else None, map_id="m",
+            ego_future=Trajectory(future, np.ones(8, bool)), route_lane_ids=("lane-0", "lane-1", "lane-2", "conn"), boxes=boxes,
+            traffic_lights=(TrafficLight("conn", "red" if red else "green"),),
+        ))  # fmt: skip
+    return samples
+
+
+def _dataset(tmp_path, **kwargs) -> Dataset:
+    with DatasetWriter(tmp_path / "ds", SourceInfo("synthetic", "navsim-test")) as writer:
+        writer.write_map("m", _road())
+        scene = _scene(**kwargs)
+        writer.write_scene("scene", scene)
+    return Dataset(tmp_path / "ds")
+
+
+def test_inputs_from_the_store(tmp_path):
+    inputs = load_inputs(_dataset(tmp_path, car_at=60.0), ["s2"], NavsimVersion.V1)
+    assert inputs.initial_states[0, :4].tolist() == [5.0, 0.0, 0.0, 5.0]
+    obs = inputs.scenes.observation
+    assert obs.boxes.shape == (1, 51, 1, 5)  # 0-5 s from the next 10 samples
+    np.testing.assert_allclose(obs.boxes[0, :, 0, 0], 60.0, atol=1e-9)  # parked, global frame
+    assert obs.present[0].all() and obs.is_agent[0, 0]
+    assert inputs.scenes.drivable.scene.tolist() == [0] * 6  # the far roadblock is beyond 100 m
+    assert inputs.scenes.drivable.on_route.sum() == 4
+    # from the route lane under the ego (x = 5: lane-1) along its successors
+    assert shapely.get_coordinates(inputs.scenes.centerlines[0]).tolist() == [[0, 0], [100, 0], [200, 0]]
+
+
+def test_expert_scores_on_the_store(tmp_path):
+    inputs = load_inputs(_dataset(tmp_path, car_at=60.0), ["s0", "s2"], NavsimVersion.V1)
+    reference = reference_poses(inputs.initial_states[:, :3], inputs.expert[:, None], inputs.timestamp_us)[:, 0]
+    out = score_trajectories(inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V1)
+    # s0: the car's rear (57.75 m) stays ahead of the front at 4 s (24.05 m): all 1
+    assert out.score[0] == 1.0
+    # s2 starts at x = 5: the front reaches 29.05 m, no collision; TTC stays clear (gap > 9 m * ...)
+    assert out.sub_scores["no_at_fault_collisions"].tolist() == [1.0, 1.0]
+    assert out.sub_scores["drivable_area_compliance"].tolist() == [1.0, 1.0]
+
+
+def test_unknown_tokens_and_missing_history_are_refused(tmp_path):
+    ds = _dataset(tmp_path)
+    with pytest.raises(InputError, match="nope"):
+        load_inputs(ds, ["nope"], NavsimVersion.V1)
+    with pytest.raises(InputError, match="history"):
+        load_inputs(ds, ["s2"], NavsimVersion.V2)  # only 1 s of history before s2
+
+
+def test_v2_inputs_history_and_red_lights(tmp_path):
+    inputs = load_inputs(_dataset(tmp_path, red=True), ["s4"], NavsimVersion.V2)
+    history = inputs.scenes.history[0]
+    # samples 0.5 s apart: arange(t0 - 1.5 s, t0, 0.1 s)[:-1] -> 14 states, -1.5 ... -0.2 s
+    assert history.shape == (14, 11)
+    np.testing.assert_allclose(history[:, 0], 10.0 - SPEED * (1.5 - 0.1 * np.arange(14)), atol=1e-6)
+    np.testing.assert_allclose(history[:, 3], SPEED)
+    red = inputs.scenes.red_lights
+    assert red.scene.tolist() == [0] and red.red.shape == (1, 41) and red.red.all()
+    assert inputs.scenes.observation.boxes.shape[1] == 41
+    assert inputs.previous_tokens == ("s3",)
+    reference = reference_poses(inputs.initial_states[:, :3], inputs.expert[:, None], inputs.timestamp_us)[:, 0]
+    out = score_trajectories(inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V2)
+    # the ego's front reaches the red connector at x = 30 after 3.2 s; the human does too, but the
+    # human filter is not applied here
+    assert out.sub_scores["traffic_light_compliance"][0] == 0.0
+    assert out.sub_scores["history_comfort"][0] == 1.0
+
+
+def test_cli_eval_navsim(tmp_path):
+    ds = _dataset(tmp_path, car_at=60.0)
+    stop = Prediction("s2", np.zeros((8, 3)))  # standing still
+    write_run(tmp_path / "run", RunInfo(model="stop"), [stop])
+    reference = Prediction("s2", np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1))
+    write_run(tmp_path / "ref", RunInfo(model="pdm-closed"), [reference])
+    runner = CliRunner()
+    args = ["eval", "navsim", "--data", str(ds.root), "--pred", str(tmp_path / "run"), "--version", "v1", "--out", str(tmp_path / "out")]
+    refused = runner.invoke(app, args)
+    # no reference planner: EP cannot be computed, so the command refuses (exit 2 via main())
+    assert isinstance(refused.exception, InputError) and "--reference" in str(refused.exception)
+    done = runner.invoke(app, [*args, "--reference", str(tmp_path / "ref")])
+    assert done.exit_code == 0, done.output
+    report = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert report["protocol"] == "navsim" and report["protocol_version"] == "v1.1"
+    # told to stand still at 5 m/s, the tracked ego brakes over a few metres; the reference drives 20 m
+    assert 0.0 < report["summary"]["ep"] < 40.0
+    assert report["summary"]["nc"] == 100.0
+    table = pl.read_parquet(tmp_path / "out" / "per_sample.parquet")
+    assert table["token"].to_list() == ["s2"] and "score" in table.columns
+    expert = runner.invoke(app, [*args[:4], "--pred", "expert", *args[6:], "--reference", str(tmp_path / "ref")])
+    assert expert.exit_code == 0, expert.output
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]["pdms"] == 100.0
+
+
+def test_cli_eval_navsim_v2_with_extended_comfort(tmp_path):
+    ds = _dataset(tmp_path)
+    straight = np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
+    write_run(tmp_path / "run", RunInfo(model="cv"), [Prediction(t, straight) for t in ("s3", "s4", "s5")])
+    write_run(tmp_path / "ref", RunInfo(model="pdm-closed"), [Prediction(t, straight) for t in ("s3", "s4", "s5")])
+    args = ["eval", "navsim", "--data", str(ds.root), "--pred", str(tmp_path / "run"), "--reference", str(tmp_path / "ref"),
+            "--version", "v2", "--out", str(tmp_path / "out")]  # fmt: skip
+    done = CliRunner().invoke(app, args)
+    assert done.exit_code == 0, done.output
+    report = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert report["protocol_version"] == "v2" and report["summary"]["epdms"] == 100.0
+    table = pl.read_parquet(tmp_path / "out" / "per_sample.parquet")
+    # s3's predecessor s2 has no prediction: EC NaN and its weight dropped; s4, s5 compare with s3, s4
+    assert table["two_frame_extended_comfort"].to_list()[1:] == [1.0, 1.0]
+    assert np.isnan(table["two_frame_extended_comfort"][0])

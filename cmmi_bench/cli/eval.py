@@ -12,21 +12,17 @@ import typer
 from rich.table import Table
 
 from cmmi_bench import atomic
-from cmmi_bench.cli.common import not_available, register_pending, stderr, stdout
+from cmmi_bench.cli.common import not_available, stderr, stdout
 from cmmi_bench.errors import InputError
 from cmmi_bench.metric_report import MetricReport, write_report
 from cmmi_bench.predictions import read_predictions
-from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, navsim_scores, nuscenes_detection
+from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, navsim_scores, nuscenes_detection, open_loop
 from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 
 app = typer.Typer(
     name="eval",
     help="Score predictions with a devkit-exact evaluator and write DIR/metrics.json.",
     no_args_is_help=True,
-)
-
-register_pending(
-    app, "nuscenes-plan", "nuScenes open-loop L2 / collision / intersection (UniAD, ST-P3/VAD, BEV-Planner, OmniDrive)", 5
 )
 
 
@@ -37,6 +33,83 @@ def _print_summary(title: str, summary: dict[str, float | int | None]) -> None:
     for name, value in summary.items():
         table.add_row(name, "-" if value is None else f"{value:.4f}" if isinstance(value, float) else str(value))
     stdout.print(table)
+
+
+_OPEN_LOOP_ROAD_KEY = {open_loop.RoadTest.BOUNDARY_BOX_HIT: "boundary", open_loop.RoadTest.OFF_DRIVABLE: "drivable"}
+
+
+def _npz_array(arrays: np.lib.npyio.NpzFile, key: str, dtype: type | None = None) -> np.ndarray | None:
+    if key not in arrays.files:
+        return None
+    return arrays[key] if dtype is None else arrays[key].astype(dtype)
+
+
+@app.command("nuscenes-plan")
+def nuscenes_plan_command(
+    convention: Annotated[
+        open_loop.Convention,
+        typer.Option("--convention", help="uniad (value at the step), stp3 / vad (mean up to the horizon), "
+                     "bev-planner / omnidrive (any hit within the horizon, yawed box, 0.1 m grid)."),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per sample).")],
+    arrays: Annotated[
+        Path | None,
+        typer.Option("--arrays", help="FILE.npz: pred, gt (N, 6, 2) x forward / y left (m); optional gt_valid (N, 6), occupancy "
+                     "(N, 6, H, W) bool in the convention's layout, boundary (bev-planner) or drivable (omnidrive) (N, H, W)."),
+    ] = None,
+    data: Annotated[Path | None, typer.Option("--data", help="A converted dataset (boxes and map rasterised here).")] = None,
+    pred: Annotated[Path | None, typer.Option("--pred", help="RUN/predictions.parquet, with --data.")] = None,
+) -> None:
+    """nuScenes open-loop L2 / collision / intersection (UniAD, ST-P3, VAD, BEV-Planner, OmniDrive conventions)."""
+    if data is not None or pred is not None:
+        not_available("`--data DATASET --pred RUN` (occupancy and road masks rasterised from a converted dataset)", 5)
+    if arrays is None:
+        raise typer.BadParameter("pass --arrays FILE.npz (or --data with --pred).")
+    spec = open_loop.convention_spec(convention)
+    try:
+        npz = np.load(arrays)
+    except (OSError, ValueError) as exc:
+        raise InputError(arrays, None, "an .npz archive", got=str(exc)) from None
+    with npz:
+        for key in ("pred", "gt"):
+            if key not in npz.files:
+                raise InputError(arrays, key, "an (N, 6, 2) array")
+        road_key = _OPEN_LOOP_ROAD_KEY.get(spec.road_test)
+        inputs = {
+            "pred": npz["pred"].astype(np.float64),
+            "gt": npz["gt"].astype(np.float64),
+            "valid": _npz_array(npz, "gt_valid", bool),
+            "occupancy": _npz_array(npz, "occupancy", bool),
+            "road": None if road_key is None else _npz_array(npz, road_key, bool),
+        }
+    try:
+        result = open_loop.evaluate_open_loop(
+            inputs["pred"], inputs["gt"], inputs["valid"], occupancy=inputs["occupancy"], road=inputs["road"], convention=convention
+        )
+    except ValueError as exc:
+        raise InputError(arrays, None, "arrays shaped as `cmmi-bench eval nuscenes-plan --help` describes", got=str(exc)) from None
+    report = MetricReport(
+        protocol="nuscenes-open-loop",
+        protocol_version=convention.value,
+        inputs={
+            "arrays": str(arrays),
+            "samples": len(result.counted),
+            "samples_counted": int(result.counted.sum()),
+            "gt_valid": inputs["valid"] is not None,
+            "occupancy": inputs["occupancy"] is not None,
+            "road_mask": road_key if inputs["road"] is not None else None,
+        },
+        summary=result.summary(),
+        extra={
+            "units": "l2 in metres; collision and intersection in percent",
+            "grid": {"size": spec.grid_size, "resolution_m": spec.resolution_m, "layout": spec.layout.value},
+            "aggregation": spec.aggregation.value,
+            "ego_box_m": {"length": spec.ego_length_m, "width": spec.ego_width_m, "offset": spec.ego_offset_m, "yawed": spec.yawed},
+        },
+    )
+    target = write_report(out, report, pl.DataFrame(result.per_sample()))
+    _print_summary(f"nuScenes open-loop, {convention.value} ({report.inputs['samples_counted']} samples counted)", report.summary)
+    stderr.print(f"wrote {target}", highlight=False)
 
 
 @app.command("bench2drive")
@@ -109,25 +182,23 @@ def navsim_command(
     out: Annotated[Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per token, fractions).")],
     reference: Annotated[
         Path | None,
-        typer.Option("--reference", help="The reference planner's predictions (e.g. a PDM-Closed run) that EP is normalised by. Required."),
+        typer.Option("--reference", help="Reference trajectories EP is normalised by (stored with the data or another run's predictions); "
+                     "default: PDM-Closed planned here."),
     ] = None,
     version: Annotated[navsim_scores.NavsimVersion, typer.Option("--version", help="v1 (NAVSIM v1.1 PDMS) or v2 (EPDMS).")] = navsim_scores.NavsimVersion.V1,
 ) -> None:
-    """NAVSIM PDMS (v1.1) from a converted dataset: LQR + bicycle roll-out and the PDM scorer."""
-    if reference is None:
-        raise InputError(
-            None, "--reference", "the reference planner's trajectories (a PDM-Closed run's predictions.parquet): EP is "
-            "normalised by them, and PDM-Closed is not re-planned here"
-        )  # fmt: skip
+    """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset: LQR + bicycle roll-out and the PDM scorer."""
     trajectories = None if pred == "expert" else _trajectories(Path(pred))
-    accumulator = navsim_dataset.evaluate(data, trajectories, _trajectories(reference), version)
+    accumulator = navsim_dataset.evaluate(data, trajectories, None if reference is None else _trajectories(reference), version)
     protocol_version = "v1.1" if version is navsim_scores.NavsimVersion.V1 else "v2"
     report = MetricReport(
         protocol="navsim",
         protocol_version=protocol_version,
-        inputs={"data": str(data), "pred": pred, "reference": str(reference), "version": version.value, "scenes": accumulator.summary()["scenes"]},
+        inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
+                "scenes": accumulator.summary()["scenes"]},  # fmt: skip
         summary=accumulator.summary(),
-        extra={"ep_reference": "2 Hz reference trajectories from --reference, interpolated like the agent's"},
+        extra={"ep_reference": "PDM-Closed planned per scene (10 Hz)" if reference is None
+               else "2 Hz reference trajectories from --reference, interpolated like the agent's"},  # fmt: skip
     )
     target = write_report(out, report, accumulator.per_scene())
     _print_summary(f"NAVSIM {protocol_version} ({report.summary['scenes']} scenes)", report.summary)

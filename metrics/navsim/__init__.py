@@ -12,6 +12,7 @@ One concept per module:
 * :mod:`.comfort` -- C, HC and EC;
 * :mod:`.scorer` -- every sub-metric and the per-proposal aggregate;
 * :mod:`.pipeline` -- trajectories in, per-scene scores out;
+* :mod:`.pdm_closed` -- the PDM-Closed reference planner that normalises EP;
 * :mod:`.accumulator` -- per-scene collection and the summary;
 * :mod:`.dataset` -- scorer inputs from a converted dataset.
 

@@ -20,11 +20,13 @@ What NAVSIM's metric cache holds, rebuilt from our schema:
   route lanes form a chain the two agree;
 * **expert**: ``ego_future`` (8 poses, ego frame).
 
-EP needs the reference planner's trajectory of every scene (PDM-Closed in NAVSIM). It is not
-re-planned here: :func:`evaluate` takes it as a second set of 8-pose trajectories (for
-example a PDM-Closed run's ``predictions.parquet``), interpolated from 2 Hz like the agent's;
-NAVSIM samples its cached 10 Hz PDM-Closed trajectory directly, so a 2 Hz reference is an
-approximation of the official one.
+EP needs the reference planner's trajectory of every scene (PDM-Closed in NAVSIM). By default
+:func:`evaluate` plans it with :func:`~cmmi_bench.metrics.navsim.pdm_closed.plan_pdm_closed`
+(10 Hz poses, used as they are, as NAVSIM samples its cached trajectory); it may instead take
+a second set of 8-pose trajectories (for example a PDM-Closed run's ``predictions.parquet``),
+interpolated from 2 Hz like the agent's, an approximation of the official reference.
+PDM-Closed also needs the objects' t0 velocities, the starting lane's ``speed_limit_mps`` and
+the red lights at t0 (in v1.1 too).
 
 v2 extras: red-light polygons (on-route lane connectors whose ``traffic_lights`` state is red,
 held from 2 Hz), the logged history (the 3 previous samples, see :func:`_history`) and the
@@ -53,6 +55,7 @@ from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, reference_poses
 from cmmi_bench.metrics.navsim.observation import HORIZON_V1_S, HORIZON_V2_S, KEYFRAME_INTERVAL_S, interpolate_keyframes
+from cmmi_bench.metrics.navsim.pdm_closed import PlannerInputs, plan_pdm_closed
 from cmmi_bench.metrics.navsim.pipeline import score_trajectories
 from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.simulation import simulate
@@ -97,6 +100,9 @@ class NavsimInputs:
     scenes : observation, drivable map and centrelines (v2: red lights and history too).
     previous_tokens, previous_initial_states, previous_timestamp_us, previous_expert : the
         sample 0.5 s earlier (``prev_token``; ``None`` / NaN / -1 where there is none), for v2 EC.
+    object_velocity : (B, N, 2) vx, vy (m/s, global frame) of the observation's objects at t0 (PDM-Closed).
+    speed_limit_mps : (B,) speed limit of the route lane the centreline starts on, NaN if unknown (PDM-Closed).
+    red_lights : red on-route lane connectors, both versions (PDM-Closed's obstacles; v2 also scores TLC).
     """
 
     tokens: tuple[str, ...]
@@ -109,6 +115,9 @@ class NavsimInputs:
     previous_initial_states: NDArray[np.float64]
     previous_timestamp_us: NDArray[np.int64]
     previous_expert: NDArray[np.float64]
+    object_velocity: NDArray[np.float64]
+    speed_limit_mps: NDArray[np.float64]
+    red_lights: RedLights
 
 
 def _ego_pose(sample: Sample) -> NDArray[np.float64]:
@@ -178,18 +187,29 @@ def _heading_at(line: shapely.LineString, point: shapely.Point) -> float:
     return float(np.arctan2(dy, dx))
 
 
-def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> shapely.LineString | None:
-    """The route's centreline from the lane under the ego (see the module notes); ``None`` without route lanes."""
+def _route_lanes(elements: Sequence[MapElement], route_lane_ids: Sequence[str]) -> dict[str, MapElement]:
     route = set(route_lane_ids)
-    lanes = {e.element_id: e for e in elements if e.element_id in route and e.centerline is not None and e.layer in (MapLayer.lane, MapLayer.lane_connector)}
+    return {e.element_id: e for e in elements if e.element_id in route and e.centerline is not None and e.layer in (MapLayer.lane, MapLayer.lane_connector)}
+
+
+def starting_lane(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> MapElement | None:
+    """The route lane under the ego with the smallest heading error, else the closest; ``None`` without route lanes."""
+    lanes = _route_lanes(elements, route_lane_ids)
     if not lanes:
         return None
     point = shapely.Point(pose[0], pose[1])
     under = [e for e in lanes.values() if e.geometry.intersects(point)]
     if under:
-        start = min(under, key=lambda e: abs(np.angle(np.exp(1j * (_heading_at(e.centerline, point) - pose[2])))))
-    else:
-        start = min(lanes.values(), key=lambda e: e.geometry.distance(point))
+        return min(under, key=lambda e: abs(np.angle(np.exp(1j * (_heading_at(e.centerline, point) - pose[2])))))
+    return min(lanes.values(), key=lambda e: e.geometry.distance(point))
+
+
+def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> shapely.LineString | None:
+    """The route's centreline from :func:`starting_lane` (see the module notes); ``None`` without route lanes."""
+    lanes = _route_lanes(elements, route_lane_ids)
+    start = starting_lane(elements, route_lane_ids, pose)
+    if start is None:
+        return None
     coords = [np.asarray(start.centerline.coords)]
     visited = {start.element_id}
     current = start
@@ -204,8 +224,8 @@ def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[st
     return shapely.LineString(np.concatenate(coords)[:, :2])
 
 
-def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]]]:
-    """Drivable polygons within 100 m of each ego centre, each sample's route centreline and nearby elements by id."""
+def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]], NDArray[np.float64]]:
+    """Drivable polygons within 100 m of each ego centre, each sample's route centreline, nearby elements by id and starting-lane speed limit."""
     centre = pose[:, :2] + PACIFICA.rear_axle_to_center * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
     polygons: list[shapely.Geometry] = []
     layers: list[DrivableLayer] = []
@@ -213,6 +233,7 @@ def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
     on_route: list[bool] = []
     centerlines = np.empty(len(samples), dtype=object)
     nearby: list[dict[str, MapElement]] = [{} for _ in samples]
+    speed_limit = np.full(len(samples), np.nan)
     by_map: dict[str | None, list[int]] = {}
     for i, sample in enumerate(samples):
         by_map.setdefault(sample.map_id, []).append(i)
@@ -237,7 +258,8 @@ def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
             if line is None:
                 raise InputError(dataset.root, "route_lane_ids", "route lanes with centrelines in the map near the ego", record=samples[row].token)
             centerlines[row] = line
-    return DrivableMap.from_polygons(polygons, layers, scenes, on_route), centerlines, nearby
+            speed_limit[row] = starting_lane(local, samples[row].route_lane_ids, pose[row]).speed_limit_mps
+    return DrivableMap.from_polygons(polygons, layers, scenes, on_route), centerlines, nearby, speed_limit
 
 
 def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapElement]]) -> RedLights:
@@ -309,11 +331,13 @@ def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: N
     samples = [chain[0] for chain in chains]
 
     pose = np.array([_ego_pose(s) for s in samples]).reshape(-1, 3)
-    observation = interpolate_keyframes(*_keyframe_boxes(chains), horizon_s=horizon)
-    drivable, centerlines, nearby = _maps(dataset, samples, pose)
+    boxes, velocity, present, is_agent = _keyframe_boxes(chains)
+    observation = interpolate_keyframes(boxes, velocity, present, is_agent, horizon_s=horizon)
+    drivable, centerlines, nearby, speed_limit = _maps(dataset, samples, pose)
+    red_lights = _red_lights(chains, nearby)
     scenes = SceneBatch(observation, drivable, centerlines)
     if version is NavsimVersion.V2:
-        scenes = SceneBatch(observation, drivable, centerlines, _red_lights(chains, nearby), _history(past))
+        scenes = SceneBatch(observation, drivable, centerlines, red_lights, _history(past))
     previous = [chain[1] for chain in past]
     return NavsimInputs(
         tokens=tuple(tokens),
@@ -326,6 +350,9 @@ def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: N
         previous_initial_states=np.array([np.full(11, np.nan) if s is None else _initial_states([s])[0] for s in previous]).reshape(-1, 11),
         previous_timestamp_us=np.array([-1 if s is None else s.timestamp_us for s in previous], dtype=np.int64),
         previous_expert=np.array([np.full((8, 3), np.nan) if s is None or not s.ego_future.valid.all() else s.ego_future.poses for s in previous]).reshape(-1, 8, 3),
+        object_velocity=velocity[:, 0],
+        speed_limit_mps=speed_limit,
+        red_lights=red_lights,
     )
 
 
@@ -347,7 +374,7 @@ BATCH_SCENES = 512
 def evaluate(
     dataset: Dataset | str | Path,
     trajectories: dict[str, NDArray[np.float64]] | None,
-    reference: dict[str, NDArray[np.float64]],
+    reference: dict[str, NDArray[np.float64]] | None,
     version: NavsimVersion,
 ) -> NavsimAccumulator:
     """Score trajectories of a converted dataset's samples against a reference planner.
@@ -355,17 +382,26 @@ def evaluate(
     Parameters
     ----------
     trajectories : token -> (8, 3) agent poses (ego frame, 0.5 ... 4.0 s); ``None`` scores
-        the logged expert (``ego_future``) of every token in ``reference``.
-    reference : token -> (8, 3) the reference planner's poses (PDM-Closed in NAVSIM), same
-        frame, interpolated like the agent's; EP is normalised by it.
+        the logged expert (``ego_future``) of every token in ``reference`` (of every sample
+        with 8 valid future poses when ``reference`` is ``None`` too).
+    reference : token -> (8, 3) the reference planner's poses, same frame, interpolated like
+        the agent's; ``None`` plans PDM-Closed per scene
+        (:func:`~cmmi_bench.metrics.navsim.pdm_closed.plan_pdm_closed`). EP is normalised by it.
 
     Returns
     -------
     The accumulator holding one row per token (agent rows of the two-proposal scoring).
     """
     dataset = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
-    tokens = sorted(reference) if trajectories is None else sorted(trajectories)
-    missing = [t for t in tokens if t not in reference]
+    if trajectories is not None:
+        tokens = sorted(trajectories)
+    elif reference is not None:
+        tokens = sorted(reference)
+    else:
+        samples = dataset.scan("samples").select("token", "ego_future_valid").collect()
+        complete = samples["ego_future_valid"].to_numpy().reshape(len(samples), -1).all(axis=1)
+        tokens = sorted(t for t, ok in zip(samples["token"].to_list(), complete) if ok)
+    missing = [] if reference is None else [t for t in tokens if t not in reference]
     if missing:
         raise InputError(None, "--reference", "a reference trajectory for every scored token", record=missing[0], got=f"{len(missing)} missing")
     accumulator = NavsimAccumulator(version)
@@ -379,7 +415,11 @@ def evaluate(
             agent = inputs.expert
         else:
             agent = np.stack([trajectories[t] for t in batch])
-        ref = reference_poses(inputs.initial_states[:, :3], np.stack([reference[t] for t in batch])[:, None], inputs.timestamp_us)[:, 0]
+        if reference is None:
+            planner = PlannerInputs(inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights)
+            ref = plan_pdm_closed(planner, version).poses
+        else:
+            ref = reference_poses(inputs.initial_states[:, :3], np.stack([reference[t] for t in batch])[:, None], inputs.timestamp_us)[:, 0]
         if version is NavsimVersion.V1:
             scores = score_trajectories(inputs.initial_states, inputs.timestamp_us, agent, ref, inputs.scenes, version)
         else:

@@ -120,9 +120,10 @@ def test_cli_eval_navsim(tmp_path):
     write_run(tmp_path / "ref", RunInfo(model="pdm-closed"), [reference])
     runner = CliRunner()
     args = ["eval", "navsim", "--data", str(ds.root), "--pred", str(tmp_path / "run"), "--version", "v1", "--out", str(tmp_path / "out")]
-    refused = runner.invoke(app, args)
-    # no reference planner: EP cannot be computed, so the command refuses (exit 2 via main())
-    assert isinstance(refused.exception, InputError) and "--reference" in str(refused.exception)
+    planned = runner.invoke(app, args)
+    # without --reference, EP is normalised by the PDM-Closed planner run on the same data
+    assert planned.exit_code == 0, planned.output
+    assert json.loads((tmp_path / "out" / "metrics.json").read_text())["inputs"]["reference"] == "pdm-closed"
     done = runner.invoke(app, [*args, "--reference", str(tmp_path / "ref")])
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())

@@ -69,6 +69,6 @@ def test_bad_input_is_exit_2_on_stderr_without_traceback(tmp_path):
 
 
 def test_pending_commands_say_not_available(tmp_path):
-    proc = cli("eval", "nuscenes-plan", check_rc=3)
+    proc = cli("eval", "nuscenes-plan", "--data", tmp_path, "--pred", tmp_path, "--convention", "uniad", "--out", tmp_path / "o", check_rc=3)
     assert "not available yet" in proc.stderr and "issue #5" in proc.stderr
     assert proc.stdout == ""

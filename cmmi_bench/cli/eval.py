@@ -9,10 +9,10 @@ from typing import Annotated
 import numpy as np
 import polars as pl
 import typer
-from rich.table import Table
 
 from cmmi_bench import atomic
-from cmmi_bench.cli.common import not_available, stderr, stdout
+from cmmi_bench.cli.common import OutputFormat, not_available, stderr
+from cmmi_bench.cli.render import render_table
 from cmmi_bench.errors import InputError
 from cmmi_bench.metric_report import MetricReport, write_report
 from cmmi_bench.predictions import read_predictions
@@ -27,12 +27,7 @@ app = typer.Typer(
 
 
 def _print_summary(title: str, summary: dict[str, float | int | None]) -> None:
-    table = Table(title=title)
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for name, value in summary.items():
-        table.add_row(name, "-" if value is None else f"{value:.4f}" if isinstance(value, float) else str(value))
-    stdout.print(table)
+    render_table(title, ["metric", "value"], list(summary.items()), OutputFormat.rich)
 
 
 _OPEN_LOOP_ROAD_KEY = {open_loop.RoadTest.BOUNDARY_BOX_HIT: "boundary", open_loop.RoadTest.OFF_DRIVABLE: "drivable"}
@@ -247,13 +242,9 @@ def nuscenes_det_command(
     atomic.write_text(out / "metrics_details.json", json.dumps(result.metrics_details()))
 
     _print_summary(f"nuScenes detection, {report.protocol_version} ({len(result.sample_tokens)} samples)", report.summary)
-    per_class = Table(title="per class")
-    for column in ("class", "AP", "ATE", "ASE", "AOE", "AVE", "AAE"):
-        per_class.add_column(column, justify="left" if column == "class" else "right")
-    for name, row in report.per_class.items():
-        values = [row["ap"], row["ate"], row["ase"], row["aoe"], row["ave"], row["aae"]]
-        per_class.add_row(name, *("nan" if v != v else f"{v:.3f}" for v in values))
-    stdout.print(per_class)
+    metrics = ("ap", "ate", "ase", "aoe", "ave", "aae")
+    rows = [(name, *(row[m] for m in metrics)) for name, row in report.per_class.items()]
+    render_table("per class", ["class", *(m.upper() for m in metrics)], rows, OutputFormat.rich)
     stderr.print(f"eval time {result.eval_time:.2f}s; wrote {target}", highlight=False)
 
 
@@ -297,12 +288,8 @@ def av2_det_command(
     )
     target = write_report(out, report, result.per_sweep)
     _print_summary(f"Argoverse 2 detection ({result.per_sweep.height} sweeps, {roi})", report.summary)
-    per_class = Table(title="per category (av2 table)")
-    for column in ("category", "AP", "ATE", "ASE", "AOE", "CDS"):
-        per_class.add_column(column, justify="left" if column == "category" else "right")
-    for name, row in table.items():
-        per_class.add_row(name, *(f"{row[m.value]:.3f}" for m in av2_detection.AV2Metric))
-    stdout.print(per_class)
+    rows = [(name, *(row[m.value] for m in av2_detection.AV2Metric)) for name, row in table.items()]
+    render_table("per category (av2 table)", ["category", *(m.value.upper() for m in av2_detection.AV2Metric)], rows, OutputFormat.rich)
     stderr.print(f"wrote {target}", highlight=False)
 
 

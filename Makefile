@@ -24,5 +24,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
+# Regenerate the embedded synthetic dataset (byte-identical tables for the same options).
+data-samples: $(STAMP)
+	rm -rf data_samples/synthetic
+	$(BIN)/cmmi-bench convert synthetic data_samples/synthetic --scenes 5 --seed 0 --duration 6 --event-share 0.8
+	$(BIN)/cmmi-bench validate data_samples/synthetic
+
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -184,20 +184,31 @@ def navsim_command(
 ) -> None:
     """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset: LQR + bicycle roll-out and the PDM scorer."""
     trajectories = None if pred == "expert" else _trajectories(Path(pred))
+    report, per_scene = navsim_report(data, pred, trajectories, reference, version)
+    target = write_report(out, report, per_scene)
+    _print_summary(f"NAVSIM {report.protocol_version} ({report.summary['scenes']} scenes)", report.summary)
+    stderr.print(f"wrote {target}", highlight=False)
+
+
+def navsim_report(
+    data: Path,
+    pred: str,
+    trajectories: dict[str, np.ndarray] | None,
+    reference: Path | None,
+    version: navsim_scores.NavsimVersion,
+) -> tuple[MetricReport, pl.DataFrame]:
+    """Score ``trajectories`` (None: the logged expert) on ``data``; the report and per-scene table."""
     accumulator = navsim_dataset.evaluate(data, trajectories, None if reference is None else _trajectories(reference), version)
-    protocol_version = "v1.1" if version is navsim_scores.NavsimVersion.V1 else "v2"
     report = MetricReport(
         protocol="navsim",
-        protocol_version=protocol_version,
+        protocol_version="v1.1" if version is navsim_scores.NavsimVersion.V1 else "v2",
         inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
                 "scenes": accumulator.summary()["scenes"]},  # fmt: skip
         summary=accumulator.summary(),
         extra={"ep_reference": "PDM-Closed planned per scene (10 Hz)" if reference is None
                else "2 Hz reference trajectories from --reference, interpolated like the agent's"},  # fmt: skip
     )
-    target = write_report(out, report, accumulator.per_scene())
-    _print_summary(f"NAVSIM {protocol_version} ({report.summary['scenes']} scenes)", report.summary)
-    stderr.print(f"wrote {target}", highlight=False)
+    return report, accumulator.per_scene()
 
 
 @app.command("nuscenes-det")

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import shapely
 from numpy.typing import NDArray
 
@@ -371,6 +372,27 @@ def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
 BATCH_SCENES = 512
 
 
+def navtest_tokens(dataset: Dataset) -> list[str]:
+    """Tokens that form NAVSIM scenes, sorted: 1.5 s of logged history and 4 s of logged future.
+
+    The navtest scene filter keeps frames with 4 history frames (the current one and the
+    ``HISTORY_KEYFRAMES`` before it, linked by ``prev_token``) and the future the agent is
+    scored over (every ``ego_future_valid``). The same filter serves v1 and v2, so both
+    versions score the same scenes.
+    """
+    samples = dataset.scan("samples").select("token", "prev_token", "ego_future_valid").collect()
+    links = samples.select("token", "prev_token")
+    chain = samples.select("token", pl.col("prev_token").alias("back"))
+    for _ in range(HISTORY_KEYFRAMES - 1):
+        # follow one more prev_token link; a missing sample ends the chain (null)
+        chain = chain.join(links.rename({"token": "back", "prev_token": "next_back"}), on="back", how="left")
+        chain = chain.select("token", pl.col("next_back").alias("back"))
+    deep = chain.join(links.select(pl.col("token").alias("back")), on="back", how="semi")["token"]
+    future = samples["ego_future_valid"].to_numpy().reshape(len(samples), -1).all(axis=1)
+    complete = set(samples["token"].filter(pl.Series(future)).to_list())
+    return sorted(t for t in deep.to_list() if t in complete)
+
+
 def evaluate(
     dataset: Dataset | str | Path,
     trajectories: dict[str, NDArray[np.float64]] | None,
@@ -382,8 +404,8 @@ def evaluate(
     Parameters
     ----------
     trajectories : token -> (8, 3) agent poses (ego frame, 0.5 ... 4.0 s); ``None`` scores
-        the logged expert (``ego_future``) of every token in ``reference`` (of every sample
-        with 8 valid future poses when ``reference`` is ``None`` too).
+        the logged expert (``ego_future``) of every token in ``reference`` (of every
+        :func:`navtest_tokens` sample when ``reference`` is ``None`` too).
     reference : token -> (8, 3) the reference planner's poses, same frame, interpolated like
         the agent's; ``None`` plans PDM-Closed per scene
         (:func:`~cmmi_bench.metrics.navsim.pdm_closed.plan_pdm_closed`). EP is normalised by it.
@@ -398,9 +420,7 @@ def evaluate(
     elif reference is not None:
         tokens = sorted(reference)
     else:
-        samples = dataset.scan("samples").select("token", "ego_future_valid").collect()
-        complete = samples["ego_future_valid"].to_numpy().reshape(len(samples), -1).all(axis=1)
-        tokens = sorted(t for t, ok in zip(samples["token"].to_list(), complete) if ok)
+        tokens = navtest_tokens(dataset)
     missing = [] if reference is None else [t for t in tokens if t not in reference]
     if missing:
         raise InputError(None, "--reference", "a reference trajectory for every scored token", record=missing[0], got=f"{len(missing)} missing")

@@ -153,3 +153,18 @@ def test_cli_eval_navsim_v2_with_extended_comfort(tmp_path):
     # s3's predecessor s2 has no prediction: EC NaN and its weight dropped; s4, s5 compare with s3, s4
     assert table["two_frame_extended_comfort"].to_list()[1:] == [1.0, 1.0]
     assert np.isnan(table["two_frame_extended_comfort"][0])
+
+
+def test_navtest_tokens_need_three_previous_samples_and_a_full_future(tmp_path, scene_factory):
+    import dataclasses
+
+    from cmmi_bench.metrics.navsim.dataset import navtest_tokens
+    from cmmi_bench.schema import FUTURE_STEPS, Trajectory
+    from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
+
+    scene = scene_factory("scene-n", n=7)
+    # frame 5 lacks its last future pose; frames 0-2 lack history
+    scene[5] = dataclasses.replace(scene[5], ego_future=Trajectory(scene[5].ego_future.poses, np.arange(FUTURE_STEPS) < 7))
+    with DatasetWriter(tmp_path, SourceInfo("synthetic", "t")) as w:
+        w.write_scene("scene-n", scene)
+    assert navtest_tokens(Dataset(tmp_path)) == ["scene-n-t3", "scene-n-t4", "scene-n-t6"]

@@ -10,6 +10,7 @@ otherwise it is skipped, counted and listed in the manifest with the reason.
 
 from __future__ import annotations
 
+import multiprocessing
 from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -35,7 +36,8 @@ def _results(adapter: Adapter, todo: list[str], workers: int) -> Iterator[tuple[
             yield _convert_one(adapter, scene_id)
         return
     # keep at most 2 scenes per worker in flight so memory stays bounded by a few scenes
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    # spawn, not fork: polars and torch start thread pools, and a forked child can deadlock on their locks
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         pending: set[Future[tuple[str, SceneData | InputError]]] = set()
         queue = iter(todo)
         for scene_id in queue:

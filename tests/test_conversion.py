@@ -1,6 +1,7 @@
 """The conversion driver: workers, resume, skip accounting and strict mode, for any adapter."""
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -50,7 +51,9 @@ def _bytes(root):
     return [p.read_bytes() for t in ("samples", "boxes", "sensors", "map") for p in ds.part_paths(t)]
 
 
-def test_workers_give_the_same_dataset(tmp_path):
+def test_workers_give_the_same_dataset(tmp_path, monkeypatch):
+    # spawned workers unpickle CountingAdapter by importing this module as tests.test_conversion
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1]))
     one = convert(CountingAdapter(9), tmp_path / "one", workers=1, progress=False)
     two = convert(CountingAdapter(9), tmp_path / "two", workers=2, progress=False)
     assert one.counts == two.counts and one.counts["samples"] == sum(i % 3 + 1 for i in range(9))

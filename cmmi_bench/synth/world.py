@@ -1,0 +1,641 @@
+"""The synthetic world end to end: a scene's map, traffic, ego expert and sensors, as samples.
+
+A scene is fully determined by ``(seed, index, config)``: its random generator comes from
+``numpy.random.SeedSequence(seed, spawn_key=(index,))``, so scenes can be generated in any
+order, by any number of worker processes, and still come out byte-identical.
+
+Timeline of a scene (seconds, scene clock): the simulation runs at 10 Hz from -2.0 s (the
+history of the first keyframe) to 4.0 s after the last keyframe (its future); keyframes are
+at 0.0, 0.5, ... (2 Hz), ``config.keyframes`` of them.
+
+Each keyframe becomes a :class:`Sample`: ego pose (global), velocity and acceleration (ego
+frame), past and future poses (ego frame), the boxes of every road user within
+``config.box_range_m`` with their futures (ego frame of the keyframe), the light of every
+lane connector, route lanes, the driving command and the navigation prompt, and a front
+camera image and a LiDAR sweep stored inside the dataset (``payloads/<scene>/...``).
+
+Examples
+--------
+>>> cfg = SynthConfig(duration_s=2.0, sensors=False)
+>>> scene = generate_scene(0, 0, cfg)
+>>> len(scene.samples), scene.samples[0].next_token == scene.samples[1].token
+(4, True)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import shapely
+import shapely.ops
+from numpy.typing import NDArray
+
+from cmmi_bench.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
+from cmmi_bench.schema import (
+    FUTURE_STEPS,
+    LINE_LAYERS,
+    PAST_STEPS,
+    TRAJECTORY_HZ,
+    Box3D,
+    EgoState,
+    MapElement,
+    MapLayer,
+    Pose,
+    Sample,
+    SensorModality,
+    SensorRef,
+    SourceDataset,
+    TrafficLight,
+    TrafficLightState,
+    Trajectory,
+)
+from cmmi_bench.store import PAYLOAD_DIR
+from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, default_front_camera, encode_jpeg, render_camera
+from cmmi_bench.synth.events import EVENT_REACH_M, EVENTS, EventKind, EventPlan, KeepClear, lane_stretches, plan_event
+from cmmi_bench.synth.expert import (
+    EGO_FRONT_M,
+    EGO_LENGTH_M,
+    EGO_WIDTH_M,
+    PREDICTION_S,
+    EgoExpert,
+    EgoRoute,
+    build_ego_route,
+    driving_command,
+    navigation_instruction,
+    navigation_prompt,
+)
+from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, encode_pcd_bin, raycast_lidar
+from cmmi_bench.synth.roads import SPEED_LIMITS_MPS, RoadNetwork, Topology, Turn, build_road_network
+from cmmi_bench.synth.traffic import SIM_DT_S, SignalPlan, Traffic, TrafficDensity, plan_signals, populate_traffic
+from cmmi_bench.taxonomy import Category
+
+#: Version of the generator: part of every dataset's ``SourceInfo``; bump it when the same
+#: seed and config would give different scenes.
+GENERATOR_VERSION = "1.0.0"
+#: Seconds of simulated history before the first keyframe, and of future after the last.
+HISTORY_S = PAST_STEPS / TRAJECTORY_HZ
+FUTURE_S = FUTURE_STEPS / TRAJECTORY_HZ
+#: Keyframe timestamps start at this epoch (microseconds); scene ``i`` starts ``i`` hours later.
+EPOCH_US = 1_600_000_000_000_000
+_SCENE_SPACING_US = 3_600_000_000
+_STEPS_PER_KEYFRAME = round(1.0 / (TRAJECTORY_HZ * SIM_DT_S))
+#: Light of a connector by signal code (0 green, 1 yellow, 2 red).
+_LIGHTS = (TrafficLightState.green, TrafficLightState.yellow, TrafficLightState.red)
+#: The part of the ground (ego frame x0, y0, x1, y1, metres) handed to the camera renderer:
+#: what the 70 deg front camera can see, out to where markings shrink below a pixel or two.
+_CAMERA_VIEW_M = (-2.0, -55.0, 80.0, 55.0)
+_MARKINGS_VIEW_M = 55.0
+#: Painted lines are cut into pieces this long (four 9 m dash periods) for the camera.
+_LINE_PIECE_M = 36.0
+_CAMERA_LAYERS = frozenset(
+    {MapLayer.walkway, MapLayer.carpark, MapLayer.drivable_area, MapLayer.intersection, MapLayer.ped_crossing, MapLayer.stop_line, *LINE_LAYERS}
+)
+#: Every way out of the map centre is at least this long (metres): room for the ego's start
+#: before a junction when an event is staged there, and for its history.
+_MIN_ROAD_M = EVENT_REACH_M + 130.0
+#: Road users farther than this from the ego (metres) are not watched by the expert.
+_WATCH_RADIUS_M = 100.0
+#: When the ego's signal group turns green (scene clock, seconds): soon enough that the ego
+#: usually crosses the junction within a scene, late enough that it often meets a red light.
+_EGO_GREEN_WITHIN_S = (-6.0, 12.0)
+#: Share of scenes where the ego starts from standstill; the others start at 50-100 % of the
+#: speed limit, but never faster than a stop at ``_START_STOP_DECEL_MPS2`` before the stop line.
+_STANDSTILL_START_SHARE = 0.1
+_START_STOP_DECEL_MPS2 = 1.2
+#: Distance (metres) from the ego's path within which background traffic is placed.
+_TRAFFIC_RADIUS_M = 90.0
+
+
+@dataclass(frozen=True, slots=True)
+class SynthConfig:
+    """Everything that shapes a synthetic dataset besides the seed and the scene count.
+
+    Attributes
+    ----------
+    duration_s : keyframe span of a scene, seconds (keyframes every 0.5 s).
+    event_share : share of scenes with a long-tail event, in [0, 1]; event scenes are
+        spread evenly over the scene indices and take the kinds in ``events`` in turn.
+    events : the event kinds to draw.
+    topologies : the road layouts to draw from (uniformly).
+    density : how much background traffic.
+    sensors : render the front camera and (with ``lidar``) the LiDAR sweep.
+    lidar : include the LiDAR sweep (with ``sensors``).
+    image_width, image_height : camera image size, pixels.
+    lidar_azimuth_resolution_deg : angle between LiDAR firings (must divide 360); coarser
+        than the real sensor by default to keep sweeps small.
+    jpeg_quality : camera JPEG quality.
+    box_range_m : road users farther than this from the ego (metres) get no box.
+    val_fraction : share of scenes in the ``val`` split (spread evenly), the rest ``train``.
+
+    Examples
+    --------
+    >>> SynthConfig(duration_s=20.0).keyframes
+    40
+    """
+
+    duration_s: float = 20.0
+    event_share: float = 0.3
+    events: tuple[EventKind, ...] = EVENTS
+    topologies: tuple[Topology, ...] = tuple(Topology)
+    density: TrafficDensity = field(default_factory=TrafficDensity)
+    sensors: bool = True
+    lidar: bool = True
+    image_width: int = 256
+    image_height: int = 256
+    lidar_azimuth_resolution_deg: float = 1.5
+    jpeg_quality: int = 85
+    box_range_m: float = 60.0
+    val_fraction: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.duration_s < 1.0 / TRAJECTORY_HZ:
+            raise ValueError(f"duration_s must be at least one keyframe interval ({1.0 / TRAJECTORY_HZ} s), got {self.duration_s}")
+        if not 0.0 <= self.event_share <= 1.0 or not 0.0 <= self.val_fraction <= 1.0:
+            raise ValueError("event_share and val_fraction must lie in [0, 1]")
+        if self.event_share > 0.0 and not self.events:
+            raise ValueError("event_share > 0 needs at least one event kind")
+        if not self.topologies:
+            raise ValueError("topologies must not be empty")
+        object.__setattr__(self, "events", tuple(EventKind(e) for e in self.events))
+        object.__setattr__(self, "topologies", tuple(Topology(t) for t in self.topologies))
+
+    @property
+    def keyframes(self) -> int:
+        """Keyframes per scene."""
+        return max(int(round(self.duration_s * TRAJECTORY_HZ)), 1)
+
+    def to_options(self) -> dict[str, Any]:
+        """JSON-ready options for the dataset's ``SourceInfo`` (everything that changes the output)."""
+        out = asdict(self)
+        out["events"] = [e.value for e in self.events]
+        out["topologies"] = [t.value for t in self.topologies]
+        return out
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class SceneRun:
+    """A simulated scene at 10 Hz, before it is cut into keyframes (global frame).
+
+    Attributes
+    ----------
+    scene_id, index, split, event : identity of the scene and its long-tail event.
+    network, route, signals : the map, the ego's route and the light program.
+    times_s : (T,) simulation times, seconds (keyframes at multiples of 0.5 from 0).
+    ego_pose : (T, 3) rear-axle x, y, heading; ``ego_speed``, ``ego_accel``, ``ego_yaw_rate``,
+        ``ego_lat_accel``, ``ego_s`` (T,) along the path.
+    track_ids, categories, sizes, attributes : the other road users, (N,) / (N, 3);
+        ``attributes`` is the fixed nuScenes attribute of static objects ("" otherwise).
+    actor_pose : (T, N, 3) box centre x, y and yaw; ``actor_velocity`` (T, N, 2); ``actor_active`` (T, N).
+    signal_codes : (T, G) light of every signal group: 0 green, 1 yellow, 2 red.
+    event_actor_ids : track ids of the road users that make the event.
+    """
+
+    scene_id: str
+    index: int
+    split: str
+    event: EventKind
+    network: RoadNetwork
+    route: EgoRoute
+    signals: SignalPlan
+    times_s: NDArray[np.float64]
+    ego_pose: NDArray[np.float64]
+    ego_speed: NDArray[np.float64]
+    ego_accel: NDArray[np.float64]
+    ego_yaw_rate: NDArray[np.float64]
+    ego_lat_accel: NDArray[np.float64]
+    ego_s: NDArray[np.float64]
+    track_ids: tuple[str, ...]
+    categories: tuple[Category, ...]
+    sizes: NDArray[np.float64]
+    attributes: tuple[str, ...]
+    actor_pose: NDArray[np.float64]
+    actor_velocity: NDArray[np.float64]
+    actor_active: NDArray[np.bool_]
+    signal_codes: NDArray[np.int8]
+    event_actor_ids: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class GeneratedScene:
+    """One scene ready for the store: its map, its samples and the sensor files they refer to.
+
+    ``payloads`` maps a path below the dataset's ``payloads/`` folder to the file's bytes.
+    """
+
+    scene_id: str
+    map_id: str
+    event: EventKind
+    map_elements: tuple[MapElement, ...]
+    samples: tuple[Sample, ...]
+    payloads: tuple[tuple[str, bytes], ...]
+
+
+def scene_id(seed: int, index: int) -> str:
+    """The id of scene ``index`` of a dataset generated with ``seed``.
+
+    Examples
+    --------
+    >>> scene_id(7, 12)
+    'synthetic-7-00012'
+    """
+    return f"synthetic-{seed}-{index:05d}"
+
+
+def _evenly(index: int, share: float) -> bool:
+    """Whether ``index`` is one of the ``share`` of indices picked evenly (exact for every prefix)."""
+    return int(np.floor((index + 1) * share + 1e-9)) > int(np.floor(index * share + 1e-9))
+
+
+def scene_event(index: int, config: SynthConfig) -> EventKind:
+    """The event of scene ``index``: event scenes are spread evenly and cycle through ``config.events``.
+
+    Examples
+    --------
+    >>> [scene_event(i, SynthConfig(event_share=0.5)).value for i in range(4)]
+    ['none', 'cut_in', 'none', 'pedestrian_step_out']
+    """
+    if not _evenly(index, config.event_share):
+        return EventKind.none
+    previous = int(np.floor(index * config.event_share + 1e-9))
+    return config.events[previous % len(config.events)]
+
+
+def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
+    """Build scene ``index`` of a dataset with ``seed`` and simulate it at 10 Hz.
+
+    Examples
+    --------
+    >>> run = simulate_scene(0, 1, SynthConfig(duration_s=2.0, sensors=False))
+    >>> run.ego_pose.shape, bool(np.isclose(run.times_s[0], -HISTORY_S))
+    ((76, 3), True)
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+    event = scene_event(index, config)
+    sid = scene_id(seed, index)
+    last_keyframe_s = (config.keyframes - 1) / TRAJECTORY_HZ
+    times = np.round(np.arange(-HISTORY_S, last_keyframe_s + FUTURE_S + 1e-9, SIM_DT_S), 6)
+    reach = max(SPEED_LIMITS_MPS) * (times[-1] - times[0]) + 40.0
+    network, lanes, start_s, speed = _layout(rng, f"map-{sid}", config, event, reach)
+    plan = plan_event(event, network, lanes, start_s, speed, rng)
+    route = build_ego_route(network, plan.route, plan.lane_change)
+    start_path_s = route.to_path_s(start_s)
+    signals = plan_signals(network, rng, group=route.signal_group, green_within_s=_EGO_GREEN_WITHIN_S)
+
+    front = start_s + EGO_FRONT_M
+    keep: list[KeepClear] = [*plan.keep_clear]
+    for lanes_of in ([plan.route] if plan.lane_change is None else [plan.route, list(plan.lane_change.from_lanes)]):
+        keep += lane_stretches(network, lanes_of, front - EGO_LENGTH_M - 20.0 - 1.5 * speed, front + 12.0 + 2.0 * speed)
+    # traffic goes where the ego can see it: around the stretch of its path it can drive
+    limit = network.lanes[plan.route[0]].speed_limit_mps
+    ahead = min(reach, 1.1 * limit * (times[-1] - times[0]) + 30.0)
+    seen = route.path[int(max(start_path_s - 60.0, 0.0) / route.step) : int((start_path_s + ahead) / route.step) + 2]
+    region = shapely.LineString(seen).buffer(_TRAFFIC_RADIUS_M)
+    vehicles, pedestrians, statics = populate_traffic(
+        network, rng, config.density, region=region, keep_clear=[(k.lane_id, k.s_from, k.s_to) for k in keep], signals=signals, t0=float(times[0]), reach_m=reach
+    )
+    traffic = Traffic(
+        network, signals, [*vehicles, *plan.vehicles], [*pedestrians, *plan.pedestrians], [*statics, *plan.statics], dict(route.lane_offsets), route.path
+    )
+    expert = EgoExpert(route, start_path_s, speed)
+    return _run(sid, index, config, event, network, route, signals, traffic, expert, times, plan)
+
+
+def _layout(rng: np.random.Generator, map_id: str, config: SynthConfig, event: EventKind, reach: float) -> tuple[RoadNetwork, tuple[str, ...], float, float]:
+    """A road network and the ego's route, start (rear-axle arc length) and speed."""
+    for _ in range(50):
+        topology = config.topologies[int(rng.integers(len(config.topologies)))]
+        network = build_road_network(map_id, topology, rng, min_arm_length_m=max(reach, _MIN_ROAD_M))
+        lanes, start_s = _ego_route(network, rng, event)
+        first = network.lanes[lanes[0]]
+        if event.needs_second_lane and first.left_id is None and first.right_id is None:
+            continue
+        limit = first.speed_limit_mps
+        speed = 0.0 if rng.random() < _STANDSTILL_START_SHARE else limit * float(rng.uniform(0.5, 1.0))
+        stop = _stop_line_s(network, lanes)
+        if stop is not None:  # slow enough to stop gently should the light be red
+            to_line = stop - start_s - EGO_FRONT_M
+            speed = min(speed, float(np.sqrt(2.0 * _START_STOP_DECEL_MPS2 * max(to_line - 3.0, 0.0))))
+        return network, lanes, start_s, speed
+    raise RuntimeError("no road layout with a second lane for the event after 50 tries")
+
+
+def _stop_line_s(network: RoadNetwork, lanes: Sequence[str]) -> float | None:
+    at = 0.0
+    for lane_id in lanes:
+        lane = network.lanes[lane_id]
+        if lane.stop_line_s is not None:
+            return at + lane.stop_line_s
+        at += lane.length_m
+    return None
+
+
+def _ego_route(network: RoadNetwork, rng: np.random.Generator, event: EventKind) -> tuple[tuple[str, ...], float]:
+    """The ego's route (map edge to map edge) and its start arc length (rear axle)."""
+    lanes = network.lanes
+    if network.signal_groups:
+        connectors = [lane for lane in lanes.values() if lane.is_connector]
+        arm = int(rng.integers(network.signal_groups))
+        mine = [c for c in connectors if c.signal_group == arm]
+        turns = sorted({c.turn for c in mine if c.turn is not None}, key=lambda t: list(Turn).index(t))
+        weights = np.array([{Turn.left: 0.25, Turn.straight: 0.5, Turn.right: 0.25}[t] for t in turns])
+        turn = turns[int(rng.choice(len(turns), p=weights / weights.sum()))]
+        options = [c for c in mine if c.turn is turn]
+        if event.needs_second_lane:
+            options = [c for c in options if lanes[c.predecessors[0]].left_id or lanes[c.predecessors[0]].right_id] or options
+        connector = options[int(rng.integers(len(options)))]
+        back = [connector.predecessors[0]]
+        while lanes[back[-1]].predecessors:
+            back.append(lanes[back[-1]].predecessors[0])
+        route = [*reversed(back), connector.lane_id]
+        while lanes[route[-1]].successors:
+            route.append(lanes[route[-1]].successors[0])
+        to_line_m = float(rng.uniform(EVENT_REACH_M + 30.0, EVENT_REACH_M + 70.0)) if event is not EventKind.none else float(rng.uniform(15.0, 100.0))
+        stop = _stop_line_s(network, route)
+        assert stop is not None
+        return tuple(route), stop - to_line_m - EGO_FRONT_M
+    starts = [lane for lane in lanes.values() if not lane.predecessors and not lane.is_connector]
+    first = starts[int(rng.integers(len(starts)))]
+    route = [first.lane_id]
+    while lanes[route[-1]].successors:
+        route.append(lanes[route[-1]].successors[0])
+    return tuple(route), float(rng.uniform(30.0, 80.0))
+
+
+def _run(
+    sid: str,
+    index: int,
+    config: SynthConfig,
+    event: EventKind,
+    network: RoadNetwork,
+    route: EgoRoute,
+    signals: SignalPlan,
+    traffic: Traffic,
+    expert: EgoExpert,
+    times: NDArray[np.float64],
+    plan: EventPlan,
+) -> SceneRun:
+    """Step the ego and the traffic together and record both."""
+    n, m = len(times), len(traffic.track_ids)
+    ego = np.zeros((n, 8))
+    pose = np.zeros((n, m, 3))
+    velocity = np.zeros((n, m, 2))
+    active = np.zeros((n, m), dtype=bool)
+    codes = np.zeros((n, signals.groups), dtype=np.int8)
+    sizes = traffic.sizes[:, :2]
+    near_route = traffic.near_path(route.path, 2.0 * EGO_WIDTH_M)
+    for k, t in enumerate(times):
+        state = expert.state()
+        snap = traffic.snapshot()
+        ego[k] = [*state.pose, state.speed, state.accel, state.yaw_rate, state.lat_accel, state.s]
+        pose[k], velocity[k], active[k] = snap.pose, snap.velocity, snap.active
+        codes[k] = signals.codes(float(t))
+        x, y, _ = state.pose
+        watch = np.flatnonzero(near_route & snap.active & (np.hypot(snap.pose[:, 0] - x, snap.pose[:, 1] - y) < _WATCH_RADIUS_M))
+        accel = expert.control(codes[k], snap.pose[watch], traffic.predict(PREDICTION_S, watch), sizes[watch], snap.velocity[watch])
+        traffic.step(float(t), expert.as_road_user())
+        expert.advance(accel)
+    static_attr = {s.track_id: s.attribute for s in traffic.statics}
+    return SceneRun(
+        scene_id=sid,
+        index=index,
+        split="val" if _evenly(index, config.val_fraction) else "train",
+        event=event,
+        network=network,
+        route=route,
+        signals=signals,
+        times_s=times,
+        ego_pose=ego[:, :3],
+        ego_speed=ego[:, 3],
+        ego_accel=ego[:, 4],
+        ego_yaw_rate=ego[:, 5],
+        ego_lat_accel=ego[:, 6],
+        ego_s=ego[:, 7],
+        track_ids=traffic.track_ids,
+        categories=traffic.categories,
+        sizes=traffic.sizes,
+        attributes=tuple(static_attr.get(t, "") for t in traffic.track_ids),
+        actor_pose=pose,
+        actor_velocity=velocity,
+        actor_active=active,
+        signal_codes=codes,
+        event_actor_ids=plan.actor_ids,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# keyframes
+# --------------------------------------------------------------------------------------
+
+
+def generate_scene(seed: int, index: int, config: SynthConfig) -> GeneratedScene:
+    """Generate scene ``index`` of a dataset with ``seed``: its map elements, samples and sensor payloads.
+
+    Examples
+    --------
+    >>> scene = generate_scene(3, 0, SynthConfig(duration_s=1.0, image_width=64, image_height=64))
+    >>> [ref.channel for ref in scene.samples[0].sensors], len(scene.payloads)
+    (['CAM_FRONT', 'LIDAR_TOP'], 4)
+    """
+    run = simulate_scene(seed, index, config)
+    sensor_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, 1)))
+    samples, payloads = _keyframes(run, config, sensor_rng)
+    return GeneratedScene(run.scene_id, run.network.map_id, run.event, run.network.elements, tuple(samples), tuple(payloads))
+
+
+def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> tuple[list[Sample], list[tuple[str, bytes]]]:
+    """The samples of a run's keyframes and their sensor files (path below ``payloads/``, bytes).
+
+    ``rng`` drives the LiDAR's dropout and noise only, so the tables do not depend on
+    whether sensors are rendered.
+    """
+    first = int(round(HISTORY_S / SIM_DT_S))
+    steps = [first + k * _STEPS_PER_KEYFRAME for k in range(config.keyframes)]
+    tokens = [f"{run.scene_id}-{k:03d}" for k in range(len(steps))]
+    connectors = [lane for lane in run.network.lanes.values() if lane.is_connector]
+    camera = default_front_camera(config.image_width, config.image_height)
+    camera_map = _CameraMap(run.network) if config.sensors else None
+    lidar = LidarConfig(azimuth_resolution_deg=config.lidar_azimuth_resolution_deg) if config.sensors and config.lidar else None
+    samples, payloads = [], []
+    for k, (i, token) in enumerate(zip(steps, tokens)):
+        origin = run.ego_pose[i]
+        timestamp = EPOCH_US + run.index * _SCENE_SPACING_US + int(round(run.times_s[i] * 1e6))
+        boxes = _boxes(run, i, token, origin, config.box_range_m)
+        sensors: list[SensorRef] = []
+        if camera_map is not None:
+            rel = f"{run.scene_id}/{FRONT_CAMERA_CHANNEL}/{token}.jpg"
+            image = render_camera(camera, camera_map.around(origin), boxes)
+            payloads.append((rel, encode_jpeg(image, config.jpeg_quality)))
+            sensors.append(camera.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
+        if lidar is not None:
+            points = raycast_lidar(lidar, boxes, rng)
+            ego_points = points[:, :3].astype(np.float64) @ lidar.sensor_to_ego.matrix[:3, :3].T + lidar.sensor_to_ego.translation
+            boxes = [_with_points(b, n) for b, n in zip(boxes, _points_per_box(ego_points, boxes))]
+            rel = f"{run.scene_id}/{LIDAR_CHANNEL}/{token}.pcd.bin"
+            payloads.append((rel, encode_pcd_bin(points)))
+            sensors.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, f"{PAYLOAD_DIR}/{rel}", "pcd.bin", timestamp, lidar.sensor_to_ego))
+        speed, accel, lat = run.ego_speed[i], run.ego_accel[i], run.ego_lat_accel[i]
+        instruction = navigation_instruction(run.route, float(run.ego_s[i]))
+        samples.append(
+            Sample(
+                token=token,
+                dataset=SourceDataset.synthetic,
+                split=run.split,
+                scene_token=run.scene_id,
+                log_name=f"{run.scene_id}.{run.network.topology.value}.{run.event.value}",
+                map_location=f"synthetic-{run.network.topology.value}",
+                timestamp_us=timestamp,
+                frame_index=k,
+                ego=EgoState(Pose(np.array([origin[0], origin[1], 0.0]), quaternion_from_yaw(origin[2])), (speed, 0.0), (accel, lat), run.ego_yaw_rate[i]),
+                prev_token=tokens[k - 1] if k > 0 else None,
+                next_token=tokens[k + 1] if k + 1 < len(tokens) else None,
+                map_id=run.network.map_id,
+                command=driving_command(run.route, float(run.ego_s[i])),
+                prompt=navigation_prompt(instruction, (speed, 0.0), (accel, lat)),
+                ego_past=_ego_trajectory(run, i, range(-PAST_STEPS, 0)),
+                ego_future=_ego_trajectory(run, i, range(1, FUTURE_STEPS + 1)),
+                route_lane_ids=run.route.lanes_from(float(run.ego_s[i])),
+                traffic_lights=tuple(
+                    TrafficLight(c.lane_id, _LIGHTS[int(run.signal_codes[i, c.signal_group])] if c.signal_group is not None else TrafficLightState.unknown)
+                    for c in connectors
+                ),
+                boxes=tuple(boxes),
+                sensors=tuple(sensors),
+            )
+        )
+    return samples, payloads
+
+
+def _ego_trajectory(run: SceneRun, i: int, offsets: range) -> Trajectory:
+    idx = [i + o * _STEPS_PER_KEYFRAME for o in offsets]
+    return Trajectory(se2_to_frame(run.ego_pose[idx], run.ego_pose[i]), np.ones(len(idx), dtype=bool))
+
+
+def _boxes(run: SceneRun, i: int, token: str, origin: NDArray[np.float64], box_range_m: float) -> list[Box3D]:
+    """Boxes (ego frame of step ``i``) of every active road user within range, with futures."""
+    pose, active = run.actor_pose[i], run.actor_active[i]
+    local = se2_to_frame(pose, origin)
+    near = active & (np.hypot(local[:, 0], local[:, 1]) <= box_range_m)
+    future_idx = [i + o * _STEPS_PER_KEYFRAME for o in range(1, FUTURE_STEPS + 1)]
+    future = se2_to_frame(run.actor_pose[future_idx], origin)  # (F, N, 3)
+    future_valid = run.actor_active[future_idx]  # (F, N)
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    velocity = run.actor_velocity[i] @ np.array([[c, -s], [s, c]])  # rotate into the ego frame
+    out = []
+    for j in np.flatnonzero(near):
+        category = run.categories[j]
+        speed = float(np.hypot(*run.actor_velocity[i, j]))
+        size = run.sizes[j]
+        out.append(
+            Box3D(
+                token=f"{token}-{run.track_ids[j]}",
+                track_id=run.track_ids[j],
+                category=category,
+                source_label=category.value,
+                center=(local[j, 0], local[j, 1], 0.5 * size[2]),
+                size=size,
+                yaw=float(local[j, 2]),
+                velocity=velocity[j],
+                attribute=run.attributes[j] or _attribute(category, speed),
+                future=Trajectory(np.where(future_valid[:, j, None], future[:, j], 0.0), future_valid[:, j]),
+            )
+        )
+    return out
+
+
+def _attribute(category: Category, speed: float) -> str:
+    """The nuScenes attribute of a road user moving at ``speed`` m/s ("" for objects without one)."""
+    if category is Category.pedestrian:
+        return "pedestrian.moving" if speed > 0.1 else "pedestrian.standing"
+    if category is Category.bicycle:
+        return "cycle.with_rider"
+    if category.is_vehicle:
+        return "vehicle.moving" if speed > 0.3 else "vehicle.stopped"
+    return ""
+
+
+def _points_per_box(points: NDArray[np.float64], boxes: Sequence[Box3D]) -> list[int]:
+    """How many of the ``(N, 3)`` ego-frame points lie inside each box (all boxes at once)."""
+    if not boxes:
+        return []
+    centre = np.array([b.center for b in boxes])
+    half = 0.5 * np.array([b.size for b in boxes])
+    yaw = np.array([b.yaw for b in boxes])
+    above = points[points[:, 2] > 0.1]  # boxes stand on the ground; ground returns are never inside one
+    rel = above[None, :, :] - centre[:, None, :]  # (B, N, 3)
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    inside = (np.abs(c * rel[..., 0] + s * rel[..., 1]) <= half[:, 0:1]) & (np.abs(-s * rel[..., 0] + c * rel[..., 1]) <= half[:, 1:2])
+    inside &= np.abs(rel[..., 2]) <= half[:, 2:3]
+    return inside.sum(axis=1).tolist()
+
+
+def _with_points(box: Box3D, count: int) -> Box3D:
+    return Box3D(
+        box.token, box.track_id, box.category, box.source_label, box.center, box.size, box.yaw, box.velocity, count, box.num_radar_points, box.attribute, box.visibility, box.future
+    )
+
+
+class _CameraMap:
+    """The map layers the camera draws, selected around the ego and moved into its frame.
+
+    Painted lines are cut once into pieces of ``_LINE_PIECE_M`` (a whole number of dash
+    periods) at fixed places along each line, and handed over whole: a dashed line's pattern
+    starts at its first vertex, so cutting lines where the view ends would make the dashes
+    crawl from frame to frame. Areas are cut to the view, which only changes what is hidden.
+    """
+
+    def __init__(self, network: RoadNetwork) -> None:
+        self.elements: list[MapElement] = []
+        for e in network.elements:
+            if e.layer not in _CAMERA_LAYERS:
+                continue
+            if e.layer in LINE_LAYERS:
+                for k, piece in enumerate(_line_pieces(e.geometry, _LINE_PIECE_M)):
+                    self.elements.append(MapElement(e.map_id, f"{e.element_id}#{k}", e.layer, piece))
+            else:
+                self.elements.append(e)
+        self.geometries = np.array([e.geometry for e in self.elements], dtype=object)
+        self.is_area = np.array([e.layer not in LINE_LAYERS and e.layer not in (MapLayer.ped_crossing, MapLayer.stop_line) for e in self.elements], dtype=bool)
+        self.tree = shapely.STRtree(self.geometries)
+
+    def around(self, origin: NDArray[np.float64]) -> list[MapElement]:
+        """Elements within the camera's view of a keyframe at ``origin`` (x, y, yaw), in its ego frame.
+
+        Areas are taken out to ``_CAMERA_VIEW_M``; markings (lines, crossings, stop lines)
+        only out to ``_MARKINGS_VIEW_M`` ahead, beyond which they shrink below a pixel or two.
+        """
+        x0, y0, x1, y1 = _CAMERA_VIEW_M
+
+        def view(depth: float) -> shapely.Polygon:
+            corners = np.array([[x0, y0, 0.0], [depth, y0, 0.0], [depth, y1, 0.0], [x0, y1, 0.0]])
+            return shapely.Polygon(se2_from_frame(corners, origin)[:, :2])
+
+        far = self.tree.query(view(x1), predicate="intersects")
+        near = self.tree.query(view(_MARKINGS_VIEW_M), predicate="intersects")
+        idx = np.union1d(far[self.is_area[far]], near)
+
+        def to_ego(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+            return se2_to_frame(np.column_stack([xy, np.zeros(len(xy))]), origin)[:, :2]
+
+        moved = shapely.transform(self.geometries[idx], to_ego)
+        areas = self.is_area[idx]
+        moved[areas] = shapely.clip_by_rect(moved[areas], x0, y0, x1, y1)
+        out = []
+        for j, geometry in zip(idx, moved):
+            if not geometry.is_empty:
+                e = self.elements[j]
+                out.append(MapElement(e.map_id, e.element_id, e.layer, geometry))
+        return out
+
+
+def _line_pieces(line: shapely.Geometry, length: float) -> list[shapely.LineString]:
+    """``line`` cut at every multiple of ``length`` metres of arc length from its start."""
+    pieces = []
+    for part in shapely.get_parts(line):
+        cuts = np.append(np.arange(0.0, part.length, length), part.length)
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b - a > 1e-6:
+                pieces.append(shapely.ops.substring(part, a, b))
+    return pieces

@@ -170,11 +170,11 @@ def test_cli_eval_navsim_plans_pdm_closed_without_reference(tmp_path):
     # told to stand still at 5 m/s, the ego brakes over a few metres; PDM-Closed drives on (> 5 m)
     assert np.isfinite(report["summary"]["ep"]) and 0.0 < report["summary"]["ep"] < 50.0
     # v2 plans with the v2 scorer (red lights at t0, history); the expert without a reference
-    # scores every sample with a full logged future
+    # scores the navtest scenes: a full logged future and 3 previous samples (14 - the first 3)
     v2 = CliRunner().invoke(app, [*args[:6], "--version", "v2", "--out", str(tmp_path / "v2")])
     assert v2.exit_code == 0, v2.output
     assert np.isfinite(json.loads((tmp_path / "v2" / "metrics.json").read_text())["summary"]["epdms"])
     expert = CliRunner().invoke(app, [*args[:4], "--pred", "expert", *args[6:]])
     assert expert.exit_code == 0, expert.output
     summary = json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]
-    assert summary["scenes"] == 14 and np.isfinite(summary["pdms"])
+    assert summary["scenes"] == 11 and np.isfinite(summary["pdms"])

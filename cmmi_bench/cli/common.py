@@ -10,9 +10,10 @@ from rich.console import Console
 
 from cmmi_bench.errors import NotAvailableYet
 
-#: Tables and results go to stdout; progress, warnings and errors to stderr.
-stdout = Console()
-stderr = Console(stderr=True)
+#: Tables and results go to stdout; progress, warnings and errors to stderr. Messages are
+#: not hard-wrapped (soft_wrap), so a long path stays on one line for scripts that grep it.
+stdout = Console(soft_wrap=True)
+stderr = Console(stderr=True, soft_wrap=True)
 
 
 class OutputFormat(str, Enum):

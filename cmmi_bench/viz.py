@@ -59,11 +59,12 @@ from cmmi_bench.schema import MapElement, MapLayer, Sample, SensorModality, Sens
 from cmmi_bench.store import Dataset
 from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, PinholeCamera, decode_image, project_points
 from cmmi_bench.synth.markings import GROUND_AREA_LAYERS, PAINTED_LINE_LAYERS, marking_quads, zebra_stripes
+from cmmi_bench.vehicle import PACIFICA
 
 #: The ego footprint drawn in the BEV: nuPlan's Chrysler Pacifica (the NAVSIM ego), metres.
-EGO_LENGTH_M = 5.176
-EGO_WIDTH_M = 2.297
-EGO_REAR_AXLE_TO_CENTER_M = 1.461
+EGO_LENGTH_M = PACIFICA.length
+EGO_WIDTH_M = PACIFICA.width
+EGO_REAR_AXLE_TO_CENTER_M = PACIFICA.rear_axle_to_center
 
 _SHIFT = 4  # sub-pixel bits for OpenCV drawing
 _MIN_LINE_PX = 1.5  # painted lines are drawn at least this wide, so they survive zooming out

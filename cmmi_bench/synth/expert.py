@@ -37,13 +37,14 @@ from cmmi_bench.schema import DrivingCommand
 from cmmi_bench.synth import polyline
 from cmmi_bench.synth.roads import RoadNetwork, Turn
 from cmmi_bench.synth.traffic import SIM_DT_S, EgoState2D, SignalPlan, acc_acceleration, anticipated_speed, route_path
+from cmmi_bench.vehicle import PACIFICA
 
 FloatArray = NDArray[np.float64]
 
 #: NAVSIM's ego vehicle (Chrysler Pacifica) dimensions, metres.
-EGO_LENGTH_M = 5.176
-EGO_WIDTH_M = 2.297
-EGO_REAR_AXLE_TO_CENTER_M = 1.461
+EGO_LENGTH_M = PACIFICA.length
+EGO_WIDTH_M = PACIFICA.width
+EGO_REAR_AXLE_TO_CENTER_M = PACIFICA.rear_axle_to_center
 #: Rear axle to front bumper, metres.
 EGO_FRONT_M = EGO_REAR_AXLE_TO_CENTER_M + 0.5 * EGO_LENGTH_M
 #: Clearance (metres) on each side of the ego's body within which a road user blocks its way.

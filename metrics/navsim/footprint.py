@@ -16,13 +16,15 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
 
 from cmmi_bench.metrics.navsim.state import StateIndex
+from cmmi_bench.vehicle import PACIFICA, VehicleParameters
+
+__all__ = ["PACIFICA", "Corner", "VehicleParameters", "ego_corners"]
 
 
 class Corner(IntEnum):
@@ -33,41 +35,6 @@ class Corner(IntEnum):
     REAR_RIGHT = 2
     FRONT_RIGHT = 3
     CENTER = 4
-
-
-@dataclass(frozen=True, slots=True)
-class VehicleParameters:
-    """A vehicle's box relative to its rear axle, metres (nuPlan ``VehicleParameters``)."""
-
-    width: float
-    front_length: float
-    rear_length: float
-    wheel_base: float
-    cog_position_from_rear_axle: float
-    height: float
-
-    @property
-    def length(self) -> float:
-        return self.front_length + self.rear_length
-
-    @property
-    def half_length(self) -> float:
-        return self.length / 2.0
-
-    @property
-    def half_width(self) -> float:
-        return self.width / 2.0
-
-    @property
-    def rear_axle_to_center(self) -> float:
-        """Rear axle to box centre along the heading (1.461 m for the Pacifica)."""
-        return self.half_length - self.rear_length
-
-
-#: nuPlan ``get_pacifica_parameters()`` (nuplan/common/actor_state/vehicle_parameters.py).
-PACIFICA = VehicleParameters(
-    width=1.1485 * 2.0, front_length=4.049, rear_length=1.127, wheel_base=3.089, cog_position_from_rear_axle=1.67, height=1.777
-)
 
 
 def ego_corners(states: NDArray[np.float64], vehicle: VehicleParameters = PACIFICA) -> NDArray[np.float64]:

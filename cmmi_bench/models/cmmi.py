@@ -7,10 +7,13 @@ built, so it cannot be called.
 
 Data flow (B batch, D = config.dim, all tokens batch-first)::
 
-    image (B,3,S,S) --CameraEncoder--> V (B,Nv,D)
+    image (B,3,S,S) --CameraEncoder--> image feature map (B,D,S/p,S/p), V (B,Nv,D)   (one pass)
     points (B,P,4) --LidarEncoder----> BEV map (B,C,F,F), B (B,Nb,D)
     AGOT(V, B)                      -> V~ = V (+) P* B,  B~ = B (+) P*^T V        (fusion = agot)
-    DCMT(V~, B~, T)                 -> V^ = V~ (+) P_VT T, B^ = B~ (+) P_BT T     (prompts = dcmt)
+    ConvFuser(BEV map, LSS(image map, K, T_cam->ego))
+                                    -> fused BEV map, B~ its pooled tokens        (fusion = bevfusion)
+    DCMT(V~, B~, T)                 -> V^ = V~ (+) P_VT T, B^ = B~ (+) P_BT T     (prompts = dcmt;
+                                       without a camera: DCMT(B~, T) -> B^)
     BEV map + lift(B^)              -> fused BEV map -> detection and segmentation heads
     [V^, B^, T, E]                  -> DFM planner -> K candidates (B,K,8,2)
     POTR(candidates, seg, boxes)    -> refined candidates, scores exp(-Gamma), best
@@ -112,7 +115,7 @@ class CMMIModel(nn.Module):
         self.lidar = LidarEncoder(config) if config.use_lidar else None
         self.text = TextEncoder(config)
         self.ego = EgoEncoder(config)
-        self.agot = self.fuser = self.dcmt = self.prompt_visual = self.prompt_bev = None
+        self.agot = self.camera_bev = self.fuser = self.dcmt = self.prompt_visual = self.prompt_bev = None
         if config.fusion is not CameraLidarFusion.none and not (config.use_camera and config.use_lidar):
             raise ValueError(f"fusion {config.fusion.value!r} needs both camera and LiDAR")
         if config.fusion is CameraLidarFusion.agot:
@@ -120,13 +123,22 @@ class CMMIModel(nn.Module):
 
             self.agot = AffinityGuidedOT(d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations)
         elif config.fusion is CameraLidarFusion.bevfusion:
-            self.fuser = nn.Sequential(nn.Conv2d(2 * d, d, 3, padding=1, bias=False), nn.BatchNorm2d(d), nn.ReLU(inplace=True))
+            from cmmi_bench.models.camera_lift import LiftSplat
+
+            # BEVFusion: LSS camera-to-BEV, then its ConvFuser (concatenate, 3x3 conv-BN-ReLU)
+            self.camera_bev = LiftSplat(config, d)
+            c = config.bev_channels
+            self.fuser = nn.Sequential(
+                nn.Conv2d(c + config.camera_bev_channels, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)
+            )
         if config.prompts is PromptInteraction.dcmt:
-            if not (config.use_camera and config.use_lidar):
-                raise ValueError("DCMT transfers camera, LiDAR and text tokens: it needs both sensors (use prompts=direct)")
+            if not config.use_lidar:
+                raise ValueError("DCMT transfers the BEV tokens (and camera tokens if any) with the text: it needs LiDAR")
             from cmmi_bench.models.dcmt import ModalityTransfer
 
-            self.dcmt = ModalityTransfer(d, flow_layers=config.flow_layers, epsilon=config.ot_epsilon, iterations=config.ot_iterations)
+            self.dcmt = ModalityTransfer(
+                d, with_visual=config.use_camera, flow_layers=config.flow_layers, epsilon=config.ot_epsilon, iterations=config.ot_iterations
+            )
         elif config.prompts is PromptInteraction.direct:
             from cmmi_bench.models.agot import AffinityGuidedOT
 
@@ -150,20 +162,20 @@ class CMMIModel(nn.Module):
         losses: dict[str, Tensor] = {}
         text, text_mask = self.text(batch["text"]), batch["text_mask"]
         ego = self.ego(batch["ego"])
-        visual = self.camera(batch["image"]) if self.camera is not None else None
-        fmap = bev = None
+        image_map = visual = fmap = bev = None
+        if self.camera is not None:
+            image_map, visual = self.camera(batch["image"])
         if self.lidar is not None:
-            fmap, bev = self.lidar(batch["points"], batch["point_mask"])
+            fmap = self.lidar.feature_map(batch["points"], batch["point_mask"])
+            if self.fuser is not None:  # BEVFusion fuses the BEV maps; B~ is then pooled from the fused map
+                camera_bev = self.camera_bev(image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"])
+                fmap = self.fuser(torch.cat([fmap, camera_bev], 1))
+            bev = self.lidar.tokens(fmap)
         if self.agot is not None:
             out = self.agot(visual, bev)
             visual, bev = out.query, out.key
             self._add(losses, "reg", lambda: self.agot.regularization_loss())
             self._add(losses, "ot", lambda: self.agot.transport_loss(out))
-        elif self.fuser is not None:
-            g = cfg.bev_pool
-            cam = F.adaptive_avg_pool2d(self.camera.feature_map(batch["image"]), g)
-            grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
-            bev = self.fuser(torch.cat([grid, cam], 1)).flatten(2).transpose(1, 2)
         if self.dcmt is not None:
             from cmmi_bench.models.dcmt import DCMT_LOSSES
 

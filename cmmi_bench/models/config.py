@@ -30,7 +30,7 @@ class CameraLidarFusion(str, Enum):
     """How camera and LiDAR tokens interact (the first stage of the multi-modality interaction)."""
 
     agot = "agot"  # Affinity-Guided OT two-way fusion (the paper)
-    bevfusion = "bevfusion"  # concatenate-and-convolve on the BEV token grid (BEVFusion's ConvFuser)
+    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift, then its ConvFuser with the LiDAR BEV map
     none = "none"  # no camera: LiDAR-only counterpart
 
 
@@ -98,6 +98,13 @@ class ModelConfig:
     bev_stride: int = 2
     bev_channels: int = 32
     bev_pool: int = 4
+    #: The ``bevfusion`` fusion's LSS camera-to-BEV lift (:mod:`cmmi_bench.models.camera_lift`):
+    #: depth bins ``(min, max, step)`` in metres along the optical axis, the channels of the
+    #: camera BEV map, and the ego-frame height range ``(z_min, z_max)`` (metres) of the frustum
+    #: points that are splatted (BEVFusion's ``zbound``; the others are dropped).
+    camera_depth: tuple[float, float, float] = (1.0, 41.0, 2.5)
+    camera_bev_channels: int = 16
+    camera_height_range: tuple[float, float] = (-10.0, 10.0)
     text_len: int = 32
     text_vocab: int = 2048
     detection_classes: tuple[Category, ...] = DEFAULT_DETECTION_CLASSES
@@ -165,6 +172,11 @@ class ModelConfig:
             raise ValueError(f"{len(self.seg_class_weights)} seg_class_weights for {len(self.seg_classes)} seg_classes")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        object.__setattr__(self, "camera_depth", tuple(float(v) for v in self.camera_depth))
+        object.__setattr__(self, "camera_height_range", tuple(float(v) for v in self.camera_height_range))
+        low, high, step = self.camera_depth
+        if not (0 < low < high and step > 0):
+            raise ValueError(f"camera_depth must be (min, max, step) with 0 < min < max and step > 0, got {self.camera_depth}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         if self.backbone_dtype not in ("float32", "bfloat16", "float16"):
@@ -173,6 +185,12 @@ class ModelConfig:
     @property
     def visual_tokens(self) -> int:
         return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def depth_bins(self) -> int:
+        """Depth bins of the LSS camera lift: ``(max - min) / step``, rounded."""
+        low, high, step = self.camera_depth
+        return int(round((high - low) / step))
 
     @property
     def bev_tokens(self) -> int:
@@ -215,7 +233,8 @@ def preset(name: str) -> ModelConfig:
     ``paper``: 384x384 images in 16-px patches (576 visual tokens), a 14x14 pooled BEV grid
     (196 tokens) over +-54 m (180x180 feature map at 0.6 m, as the CMMI code's BEV), K = 5,
     20,001 waypoint tokens (0.01 m), the Janus-1.5B backbone in bfloat16 (its weights from a
-    local folder: ``backbone_path``, ``--backbone-path``).
+    local folder: ``backbone_path``, ``--backbone-path``); the ``bevfusion`` lift with
+    BEVFusion's depth bins (1-60 m every 0.5 m: 118) and 80 camera-BEV channels.
     """
     if name == "tiny":
         return ModelConfig()
@@ -234,6 +253,8 @@ def preset(name: str) -> ModelConfig:
             bev_stride=2,
             bev_channels=128,
             bev_pool=14,
+            camera_depth=(1.0, 60.0, 0.5),
+            camera_bev_channels=80,
             text_len=128,
             text_vocab=32768,
             flow_layers=4,

@@ -77,6 +77,25 @@ def world_to_cell(xy: np.ndarray, x_min: float, y_min: float, resolution: float)
     return np.column_stack([(xy[:, 0] - x_min) / resolution, (xy[:, 1] - y_min) / resolution])
 
 
+def resized_intrinsics(intrinsics: np.ndarray, source_size: tuple[int, int], target_size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) float32 pinhole ``K`` of an image resized from ``source_size`` to ``target_size`` (width, height).
+
+    Pixel coordinates are integer at pixel centres (as :class:`~cmmi_bench.schema.SensorRef`'s),
+    and the resize maps pixel edges to pixel edges (``cv2.resize``), so
+    ``u' = (u + 1/2) s_x - 1/2`` and ``v' = (v + 1/2) s_y - 1/2`` with ``s = target / source``:
+    ``K' = A K``, ``A = [[s_x, 0, (s_x - 1) / 2], [0, s_y, (s_y - 1) / 2], [0, 0, 1]]``.
+
+    Examples
+    --------
+    >>> k = np.array([[200.0, 0, 127.5], [0, 200.0, 127.5], [0, 0, 1]])
+    >>> resized_intrinsics(k, (256, 256), (64, 64)).tolist()
+    [[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]]
+    """
+    sx, sy = target_size[0] / source_size[0], target_size[1] / source_size[1]
+    scale = np.array([[sx, 0.0, (sx - 1.0) / 2.0], [0.0, sy, (sy - 1.0) / 2.0], [0.0, 0.0, 1.0]])
+    return (scale @ np.asarray(intrinsics, dtype=np.float64)).astype(np.float32)
+
+
 def hash_words(text: str, vocab: int, length: int) -> tuple[np.ndarray, np.ndarray]:
     """Word-hash token ids of ``text``: (length,) int64 ids in 1..vocab-1 (0 = padding) and a mask.
 
@@ -197,6 +216,10 @@ class DrivingDataset(TorchDataset):
         """One sample's tensors.
 
         ``image`` (3, S, S) float32 RGB in [0, 1] (zeros when there is no camera; ``has_image``);
+        ``intrinsics`` (3, 3) float32 ``K`` of the front camera scaled to that S x S image (the
+        image is resized without keeping its aspect ratio), ``camera_to_ego`` (4, 4) float32
+        camera (OpenCV: x right, y down, z forward) to ego transform, ``has_calibration`` bool
+        (identity placeholders when False);
         ``points`` (P, 4) float32 x, y, z, intensity (ego frame, inside the grid) and
         ``point_mask`` (P,) bool; ``text`` (L,) int64 and ``text_mask`` (L,) bool; ``ego``
         (8,) float32 (:func:`ego_status`); ``target`` (8, 3) float32 future x, y, heading (ego
@@ -213,7 +236,8 @@ class DrivingDataset(TorchDataset):
 
     def _build(self, sample: Sample) -> dict[str, Any]:
         cfg = self.config
-        image, has_image = self._image(sample)
+        image, source_size = self._image(sample)
+        intrinsics, camera_to_ego, has_calibration = self._camera_calibration(sample, source_size)
         points, point_mask = self._points(sample)
         text, text_mask = hash_words(sample.prompt, cfg.text_vocab, cfg.text_len)
         seg = self._segmentation(sample)
@@ -229,7 +253,10 @@ class DrivingDataset(TorchDataset):
         return {
             "token": sample.token,
             "image": torch.from_numpy(image),
-            "has_image": torch.tensor(has_image),
+            "has_image": torch.tensor(source_size is not None),
+            "intrinsics": torch.from_numpy(intrinsics),
+            "camera_to_ego": torch.from_numpy(camera_to_ego),
+            "has_calibration": torch.tensor(has_calibration),
             "points": torch.from_numpy(points),
             "point_mask": torch.from_numpy(point_mask),
             "text": torch.from_numpy(text),
@@ -249,17 +276,29 @@ class DrivingDataset(TorchDataset):
                 return self.dataset.sensor_root / ref.path, ref
         return None, None
 
-    def _image(self, sample: Sample) -> tuple[np.ndarray, bool]:
+    def _image(self, sample: Sample) -> tuple[np.ndarray, tuple[int, int] | None]:
+        """(3, S, S) float32 RGB in [0, 1] resized to ``image_size`` and the decoded (width, height), or zeros and None."""
         size = self.config.image_size
         path, _ = self._sensor_path(sample, SensorModality.camera)
         if path is None:
-            return np.zeros((3, size, size), dtype=np.float32), False
+            return np.zeros((3, size, size), dtype=np.float32), None
         try:
             rgb = decode_image(path.read_bytes())
         except (OSError, ValueError) as exc:
             raise InputError(path, "image", "a readable JPEG/PNG front camera image", record=sample.token, got=str(exc)) from None
+        source_size = (int(rgb.shape[1]), int(rgb.shape[0]))
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-        return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0, True
+        return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0, source_size
+
+    def _camera_calibration(self, sample: Sample, source_size: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, bool]:
+        """The front camera's (3, 3) ``K`` scaled to the resized image (:func:`resized_intrinsics`
+        from the decoded size ``source_size``), its (4, 4) camera-to-ego transform, and whether both
+        exist; identity placeholders and False without an image or intrinsics."""
+        _, ref = self._sensor_path(sample, SensorModality.camera)
+        if source_size is None or ref is None or ref.intrinsics is None:
+            return np.eye(3, dtype=np.float32), np.eye(4, dtype=np.float32), False
+        size = self.config.image_size
+        return resized_intrinsics(ref.intrinsics, source_size, (size, size)), ref.sensor_to_ego.matrix.astype(np.float32), True
 
     def _points(self, sample: Sample) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.config

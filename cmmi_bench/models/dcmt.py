@@ -19,6 +19,10 @@ two-way AGOT (``V~``, ``B~``) and the navigation text tokens ``T``:
    ``V^ = V~ (+) P_VT T`` and ``B^ = B~ (+) P_BT T`` (one-way: text is not updated). Padded text
    tokens (``text_mask`` False) get zero mass everywhere and cannot change any output.
 
+Without a camera (``with_visual=False``, the ``lidar-only`` ablation) the same steps run on the
+two modalities left: the shared flow over the BEV and text tokens, ``L_unf`` summed over both,
+``L_consist = D(P_t, P_b)``, and the BEV-text AGOT; no visual-text AGOT is built.
+
 Why our own coupling flow rather than zuko: it adds no dependency to the toolkit; an affine
 coupling flow has an exact log-determinant that costs one sum (no trace estimator, no Jacobian);
 and it applies token-wise over any leading shape ``(..., D)``, which is how DCMT uses it on
@@ -123,6 +127,11 @@ def gaussian_nll(z: Tensor, logdet: Tensor, mask: Tensor | None = None) -> Tenso
     return per_token.sum() / mask.sum().clamp_min(1)
 
 
+def _sum(terms: list[Tensor]) -> Tensor:
+    """Left-to-right sum of a non-empty list of tensors (no ``0 +`` start, so dtypes and devices are the terms')."""
+    return sum(terms[1:], terms[0])
+
+
 class TokenFlow(nn.Module):
     """An invertible normalizing flow applied token-wise: ``(..., D) -> (..., D)``.
 
@@ -183,7 +192,7 @@ class DCMTOutput:
     Attributes
     ----------
     visual
-        ``(B, N, D)`` ``V^ = V~ (+) P_VT T``.
+        ``(B, N, D)`` ``V^ = V~ (+) P_VT T`` (``None`` without a camera).
     bev
         ``(B, M, D)`` ``B^ = B~ (+) P_BT T``.
     unf_loss
@@ -198,17 +207,18 @@ class DCMTOutput:
     reg_loss
         Scalar, the ``L_reg`` part of ``ot_loss`` (``None`` when not asked for: ``no-reg``).
     visual_text, bev_text
-        The two latent AGOT outputs (plans ``P_VT`` (B, N, L), ``P_BT`` (B, M, L), costs, ...).
+        The two latent AGOT outputs (plans ``P_VT`` (B, N, L), ``P_BT`` (B, M, L), costs, ...);
+        ``visual_text`` is ``None`` without a camera.
     """
 
-    visual: Tensor
+    visual: Tensor | None
     bev: Tensor
     unf_loss: Tensor | None
     consist_loss: Tensor | None
     ot_loss: Tensor | None
     transport_loss: Tensor | None
     reg_loss: Tensor | None
-    visual_text: AGOTOutput
+    visual_text: AGOTOutput | None
     bev_text: AGOTOutput
 
 
@@ -218,7 +228,9 @@ class ModalityTransfer(nn.Module):
     Parameters
     ----------
     dim
-        Token width ``D`` of all three modalities.
+        Token width ``D`` of all the modalities.
+    with_visual
+        Whether there are camera tokens (False: BEV and text only; no visual-text AGOT).
     flow_layers, flow_hidden
         Depth and conditioner width of the shared :class:`TokenFlow`.
     epsilon, iterations
@@ -237,12 +249,17 @@ class ModalityTransfer(nn.Module):
     ...            torch.tensor([[True, True, False], [True, True, True]]))
     >>> out.visual.shape, out.bev.shape
     (torch.Size([2, 6, 8]), torch.Size([2, 4, 8]))
+    >>> lidar_only = ModalityTransfer(8, with_visual=False, heads=2, flow_layers=2)
+    >>> out = lidar_only(None, torch.randn(2, 4, 8), torch.randn(2, 3, 8))
+    >>> out.visual is None, out.bev.shape, out.consist_loss.shape
+    (True, torch.Size([2, 4, 8]), torch.Size([]))
     """
 
     def __init__(
         self,
         dim: int,
         *,
+        with_visual: bool = True,
         flow_layers: int = 4,
         epsilon: float = 0.05,
         iterations: int = 20,
@@ -255,17 +272,18 @@ class ModalityTransfer(nn.Module):
         self.iterations = iterations
         self.flow = TokenFlow(dim, layers=flow_layers, hidden=flow_hidden)
         options: dict = dict(heads=heads, epsilon=epsilon, iterations=iterations, fuse_key=False, **agot_options)
-        self.visual_text = AffinityGuidedOT(dim, **options)
+        self.visual_text = AffinityGuidedOT(dim, **options) if with_visual else None
         self.bev_text = AffinityGuidedOT(dim, **options)
 
-    def forward(self, visual: Tensor, bev: Tensor, text: Tensor, text_mask: Tensor | None = None, *,
+    def forward(self, visual: Tensor | None, bev: Tensor, text: Tensor, text_mask: Tensor | None = None, *,
                 losses: Collection[str] = DCMT_LOSSES) -> DCMTOutput:  # fmt: skip
         """Transfer the text semantics into the visual and BEV tokens.
 
         Parameters
         ----------
         visual
-            ``(B, N, D)`` visual tokens ``V~`` (after the two-way AGOT).
+            ``(B, N, D)`` visual tokens ``V~`` (after the two-way AGOT); ``None`` exactly when
+            the module was built ``with_visual=False``.
         bev
             ``(B, M, D)`` BEV tokens ``B~``.
         text
@@ -280,39 +298,46 @@ class ModalityTransfer(nn.Module):
         wanted = frozenset(losses)
         if not wanted <= set(DCMT_LOSSES):
             raise ValueError(f"unknown DCMT losses {sorted(wanted - set(DCMT_LOSSES))} ({', '.join(DCMT_LOSSES)})")
+        if (visual is None) != (self.visual_text is None):
+            built = "with" if self.visual_text is not None else "without"
+            raise ValueError(f"this DCMT was built {built} visual tokens, got visual={'None' if visual is None else 'tokens'}")
         if text_mask is not None:
             text = torch.where(text_mask[:, :, None], text, torch.zeros_like(text))
         # the flow's log-determinants are a by-product of the couplings (sums of their log-scales)
-        z_visual, logdet_visual = self.flow(visual)
+        z_visual, logdet_visual = self.flow(visual) if visual is not None else (None, None)
         z_bev, logdet_bev = self.flow(bev)
         z_text, logdet_text = self.flow(text)
         unf = consist = transport = reg = None
         if "unf" in wanted:
-            unf = (
-                gaussian_nll(z_visual, logdet_visual)
-                + gaussian_nll(z_bev, logdet_bev)
-                + gaussian_nll(z_text, logdet_text, text_mask)
-            )
+            nll = [gaussian_nll(z_bev, logdet_bev), gaussian_nll(z_text, logdet_text, text_mask)]
+            if z_visual is not None:
+                nll.insert(0, gaussian_nll(z_visual, logdet_visual))
+            unf = _sum(nll)
         if "consist" in wanted:
             distance = dict(epsilon=self.epsilon, iterations=self.iterations)
-            consist = (
-                sinkhorn_distance(z_text, z_visual, x_mask=text_mask, **distance)
-                + sinkhorn_distance(z_text, z_bev, x_mask=text_mask, **distance)
-                + sinkhorn_distance(z_bev, z_visual, **distance)
-            ).mean()
-        visual_text = self.visual_text(z_visual, z_text, key_mask=text_mask, query_values=visual, key_values=text)
+            pairs = [sinkhorn_distance(z_text, z_bev, x_mask=text_mask, **distance)]
+            if z_visual is not None:
+                text_visual = sinkhorn_distance(z_text, z_visual, x_mask=text_mask, **distance)
+                pairs = [text_visual, *pairs, sinkhorn_distance(z_bev, z_visual, **distance)]
+            consist = _sum(pairs).mean()
+        stages: list[tuple[AffinityGuidedOT, AGOTOutput]] = []
+        visual_text = None
+        if z_visual is not None:
+            visual_text = self.visual_text(z_visual, z_text, key_mask=text_mask, query_values=visual, key_values=text)
+            stages.append((self.visual_text, visual_text))
         bev_text = self.bev_text(z_bev, z_text, key_mask=text_mask, query_values=bev, key_values=text)
+        stages.append((self.bev_text, bev_text))
         if "ot" in wanted:
-            transport = self.visual_text.transport_loss(visual_text) + self.bev_text.transport_loss(bev_text)
+            transport = _sum([module.transport_loss(out) for module, out in stages])
         if "reg" in wanted:
-            reg = self.visual_text.regularization_loss() + self.bev_text.regularization_loss()
+            reg = _sum([module.regularization_loss() for module, _ in stages])
         parts = [t for t in (transport, reg) if t is not None]
         return DCMTOutput(
-            visual=visual_text.query,
+            visual=visual_text.query if visual_text is not None else None,
             bev=bev_text.query,
             unf_loss=unf,
             consist_loss=consist,
-            ot_loss=sum(parts[1:], parts[0]) if parts else None,
+            ot_loss=_sum(parts) if parts else None,
             transport_loss=transport,
             reg_loss=reg,
             visual_text=visual_text,

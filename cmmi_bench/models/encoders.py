@@ -6,8 +6,9 @@ Examples
 >>> import torch
 >>> from cmmi_bench.models.config import preset
 >>> cfg = preset("tiny")
->>> CameraEncoder(cfg)(torch.zeros(2, 3, 64, 64)).shape
-torch.Size([2, 16, 32])
+>>> feature_map, tokens = CameraEncoder(cfg)(torch.zeros(2, 3, 64, 64))
+>>> feature_map.shape, tokens.shape
+(torch.Size([2, 32, 4, 4]), torch.Size([2, 16, 32]))
 """
 
 from __future__ import annotations
@@ -24,8 +25,12 @@ def _conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class CameraEncoder(nn.Module):
-    """(B, 3, S, S) RGB in [0, 1] -> (B, (S/p)^2, D) visual tokens (a stride-2 conv stem and a patch embedding,
-    with learned position embeddings); :meth:`feature_map` gives the (B, D, S/p, S/p) grid."""
+    """(B, 3, S, S) RGB in [0, 1] -> (B, D, S/p, S/p) feature map and (B, (S/p)^2, D) visual tokens.
+
+    A stride-2 conv stem and a patch embedding give the feature map; the tokens are its pixels,
+    row-major, plus learned position embeddings. One pass gives both (the ``bevfusion`` fusion
+    lifts the map to BEV while the tokens go on to DCMT and the planner).
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -37,11 +42,10 @@ class CameraEncoder(nn.Module):
         self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1), persistent=False)
 
-    def feature_map(self, image: Tensor) -> Tensor:
-        return self.patch(self.stem((image - self.mean) / self.std))
-
-    def forward(self, image: Tensor) -> Tensor:
-        return self.feature_map(image).flatten(2).transpose(1, 2) + self.pos
+    def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """Returns ``(feature_map (B, D, S/p, S/p), tokens (B, (S/p)^2, D))``."""
+        fmap = self.patch(self.stem((image - self.mean) / self.std))
+        return fmap, fmap.flatten(2).transpose(1, 2) + self.pos
 
 
 class PillarScatter(nn.Module):
@@ -80,7 +84,11 @@ class PillarScatter(nn.Module):
 
 class LidarEncoder(nn.Module):
     """LiDAR -> BEV feature map (B, C, F, F) (F = pillar cells / stride) and pooled BEV tokens
-    (B, bev_pool^2, D), row-major over the pooled grid (rows along +x, columns along +y)."""
+    (B, bev_pool^2, D), row-major over the pooled grid (rows along +x, columns along +y).
+
+    :meth:`feature_map` and :meth:`tokens` are the two halves of :meth:`forward`, so that a
+    fused map (camera BEV + LiDAR BEV, the ``bevfusion`` fusion) can be tokenised instead.
+    """
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -97,11 +105,18 @@ class LidarEncoder(nn.Module):
         self.pos = nn.Parameter(torch.zeros(1, config.bev_tokens, config.dim))
         nn.init.normal_(self.pos, std=0.02)
 
+    def feature_map(self, points: Tensor, mask: Tensor) -> Tensor:
+        """(B, P, 4) ego-frame points and (B, P) mask -> (B, C, F, F) BEV feature map."""
+        return self.backbone(self.scatter(points, mask))
+
+    def tokens(self, fmap: Tensor) -> Tensor:
+        """(B, C, F, F) BEV feature map -> (B, bev_pool^2, D) pooled BEV tokens."""
+        return self.project(self.pool(fmap).flatten(2).transpose(1, 2)) + self.pos
+
     def forward(self, points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Returns ``(feature_map (B, C, F, F), tokens (B, M, D))``."""
-        fmap = self.backbone(self.scatter(points, mask))
-        tokens = self.project(self.pool(fmap).flatten(2).transpose(1, 2)) + self.pos
-        return fmap, tokens
+        fmap = self.feature_map(points, mask)
+        return fmap, self.tokens(fmap)
 
 
 class TextEncoder(nn.Module):

@@ -52,10 +52,10 @@ ABLATIONS: dict[str, Ablation] = {
     a.name: a
     for a in (
         Ablation("bevfusion", {"fusion": CameraLidarFusion.bevfusion}, (TableRow("abl-manner", "BEVFusion"),),
-                 "concatenate-and-convolve camera/LiDAR fusion instead of AGOT"),
-        Ablation("lidar-only", {"use_camera": False, "fusion": CameraLidarFusion.none, "prompts": PromptInteraction.direct},
+                 "BEVFusion's fusion instead of AGOT: LSS camera-to-BEV lift splatted on the LiDAR BEV grid, then its ConvFuser"),
+        Ablation("lidar-only", {"use_camera": False, "fusion": CameraLidarFusion.none},
                  (TableRow("abl-manner", "LiDAR-only counterpart"),),
-                 "no camera (so no camera-LiDAR AGOT, and prompt AGOT on the BEV tokens: DCMT needs all three modalities)"),
+                 "no camera (so no camera-LiDAR AGOT); DCMT on the BEV and text tokens"),
         Ablation("no-dcmt", {"prompts": PromptInteraction.direct}, (TableRow("abl-manner", "w/o DCMT"),),
                  "prompt AGOT on the untransformed tokens (no shared flow, no L_unf, no L_consist)"),
         Ablation("no-prompts", {"prompts": PromptInteraction.none}, (TableRow("abl-manner", "w/o prompts interaction"),),

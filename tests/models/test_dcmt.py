@@ -125,3 +125,43 @@ def test_consistency_loss_is_the_sum_of_pot_sinkhorn_distances_between_latents()
                                            numItermax=15, stopThr=0.0, warn=False)
             expected += (plan * cost).sum() / 2
     assert float(out.consist_loss) == pytest.approx(expected, rel=1e-10)
+
+
+def test_lidar_only_dcmt_runs_the_same_steps_on_bev_and_text():
+    """Without a camera: L_unf over BEV and text (scipy's Gaussian log-density), L_consist the one
+    text-BEV Sinkhorn distance (POT on the same latents), and B^ identical to the three-modality
+    DCMT's with the same weights (the BEV path never reads the camera tokens)."""
+    torch.manual_seed(5)
+    full = ModalityTransfer(DIM * 2, flow_layers=2, heads=2, epsilon=0.2, iterations=15).double()
+    with torch.no_grad():
+        for parameter in full.flow.parameters():
+            parameter.copy_(0.3 * torch.randn_like(parameter))  # away from the identity start
+    lidar_only = ModalityTransfer(DIM * 2, with_visual=False, flow_layers=2, heads=2, epsilon=0.2, iterations=15).double()
+    assert lidar_only.visual_text is None
+    missing, unexpected = lidar_only.load_state_dict(full.state_dict(), strict=False)
+    assert not missing and unexpected and all(k.startswith("visual_text.") for k in unexpected)
+    visual, bev, text, text_mask = (t.double() if t.is_floating_point() else t for t in inputs(5))
+    with torch.no_grad():
+        out = lidar_only(None, bev, text, text_mask)
+        reference = full(visual, bev, text, text_mask)
+        (z_bev, logdet_bev), (z_text, logdet_text) = full.flow(bev), full.flow(torch.where(text_mask[:, :, None], text, 0.0))
+    assert out.visual is None and out.visual_text is None
+    assert torch.equal(out.bev, reference.bev) and torch.equal(out.bev_text.plan, reference.bev_text.plan)
+    gauss = multivariate_normal(np.zeros(DIM * 2), np.eye(DIM * 2))
+    nll_bev = np.mean(-gauss.logpdf(z_bev.reshape(-1, DIM * 2).numpy()) - logdet_bev.reshape(-1).numpy())
+    nll_text = np.mean(-gauss.logpdf(z_text[text_mask].numpy()) - logdet_text[text_mask].numpy())
+    assert float(out.unf_loss) == pytest.approx(nll_bev + nll_text, rel=1e-10)
+    expected = 0.0
+    for i in range(2):
+        x, y = z_text[i][text_mask[i]].numpy(), z_bev[i].numpy()
+        cost = ot.dist(x, y) / x.shape[1]
+        plan = ot.bregman.sinkhorn_log(np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost, 0.2,
+                                       numItermax=15, stopThr=0.0, warn=False)
+        expected += (plan * cost).sum() / 2
+    assert float(out.consist_loss) == pytest.approx(expected, rel=1e-10)
+    assert float(out.transport_loss) == pytest.approx(float(full.bev_text.transport_loss(reference.bev_text)), rel=1e-12)
+    assert float(out.reg_loss) == pytest.approx(float(full.bev_text.regularization_loss().detach()), rel=1e-12)
+    with pytest.raises(ValueError, match="without visual"):
+        lidar_only(visual, bev, text, text_mask)
+    with pytest.raises(ValueError, match="with visual"):
+        full(None, bev, text, text_mask)

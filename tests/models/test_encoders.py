@@ -23,7 +23,8 @@ CFG = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_poi
 
 def test_token_shapes():
     torch.manual_seed(0)
-    assert CameraEncoder(CFG)(torch.rand(2, 3, 64, 64)).shape == (2, CFG.visual_tokens, 16)
+    image_map, visual = CameraEncoder(CFG)(torch.rand(2, 3, 64, 64))
+    assert image_map.shape == (2, 16, 4, 4) and visual.shape == (2, CFG.visual_tokens, 16)
     fmap, tokens = LidarEncoder(CFG)(torch.rand(2, 64, 4) * 10, torch.ones(2, 64, dtype=torch.bool))
     assert fmap.shape == (2, 8, CFG.feature_cells, CFG.feature_cells) and tokens.shape == (2, CFG.bev_tokens, 16)
     assert TextEncoder(CFG)(torch.randint(0, 100, (2, CFG.text_len))).shape == (2, CFG.text_len, 16)

@@ -23,7 +23,7 @@ BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_po
 #: What each ablation's name says it changes, written out here independently of the registry.
 EXPECTED_FIELDS = {
     "bevfusion": {"fusion"},
-    "lidar-only": {"use_camera", "fusion", "prompts"},
+    "lidar-only": {"use_camera", "fusion"},
     "no-dcmt": {"prompts"},
     "no-prompts": {"prompts"},
     "no-reg": {"reg_weight"},
@@ -138,9 +138,9 @@ def test_loss_ablation_skips_its_computation_and_changes_nothing_else(name, batc
 
 
 def _called(model: CMMIModel, batch) -> set[str]:
-    """Names of the top-level submodules that run during training losses and prediction."""
+    """Names of the top-level submodules any part of which runs during training losses and prediction."""
     seen: set[str] = set()
-    hooks = [m.register_forward_hook(lambda *_, n=n: seen.add(n)) for n, m in model.named_children()]
+    hooks = [m.register_forward_hook(lambda *_, n=n.split(".")[0]: seen.add(n)) for n, m in model.named_modules() if n]
     with torch.no_grad():
         model.eval()
         model.losses(batch, PERCEPTION)
@@ -155,8 +155,8 @@ def test_interaction_ablations_build_and_call_the_modules_their_names_say(batch)
     full = _called(CMMIModel(resolve("cmmi").config(base=BASE)), batch)
     assert {"camera", "lidar", "agot", "dcmt", "detection", "segmentation"} <= full
     expectations = {
-        "bevfusion": ({"fuser"}, {"agot"}),
-        "lidar-only": ({"prompt_bev"}, {"camera", "agot", "dcmt"}),
+        "bevfusion": ({"camera_bev", "fuser"}, {"agot"}),
+        "lidar-only": (set(), {"camera", "agot"}),
         "no-dcmt": ({"prompt_visual", "prompt_bev"}, {"dcmt"}),
         "no-prompts": (set(), {"dcmt"}),
     }

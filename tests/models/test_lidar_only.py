@@ -1,0 +1,57 @@
+"""The ``lidar-only`` ablation removes exactly the camera and keeps DCMT (on the BEV and text tokens)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
+from cmmi_bench.models.config import preset
+from cmmi_bench.models.data import DrivingDataset, collate
+from cmmi_bench.models.registry import resolve
+
+SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
+BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=512, steps=2, refine_iterations=2, flow_layers=1)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    ds = DrivingDataset(SAMPLES, BASE, limit=2)
+    return collate([ds[0], ds[1]])
+
+
+def test_lidar_only_drops_the_camera_parameters_and_nothing_else():
+    full = {name for name, _ in CMMIModel(resolve("cmmi").config(base=BASE)).named_parameters()}
+    lidar_only = {name for name, _ in CMMIModel(resolve("cmmi", "lidar-only").config(base=BASE)).named_parameters()}
+    assert lidar_only < full
+    # the camera encoder, the camera-LiDAR AGOT and DCMT's visual-text AGOT: the modules that read camera tokens
+    assert {name.split(".")[0] if not name.startswith("dcmt.") else ".".join(name.split(".")[:2]) for name in full - lidar_only} == {
+        "camera", "agot", "dcmt.visual_text"}  # fmt: skip
+    assert not any(name.startswith("camera") for name in lidar_only)
+
+
+def test_lidar_only_calls_dcmt_and_trains_its_losses(batch):
+    torch.manual_seed(0)
+    model = CMMIModel(resolve("cmmi", "lidar-only").config(base=BASE)).train()
+    assert model.camera is None and model.agot is None and model.prompt_bev is None and model.dcmt.visual_text is None
+    calls = []
+    model.dcmt.register_forward_hook(lambda *_: calls.append(1))
+    for stage in (PERCEPTION, PLANNING):
+        model.zero_grad()
+        losses = model.losses(batch, stage, generator=torch.Generator().manual_seed(0))
+        assert {"unf", "consist", "ot", "reg"} <= set(losses), (stage, set(losses))
+        total = model.total_loss(losses)
+        assert torch.isfinite(total)
+        total.backward()
+        for name, module in (("flow", model.dcmt.flow), ("bev_text", model.dcmt.bev_text), ("lidar", model.lidar)):
+            grads = [p.grad for p in module.parameters() if p.grad is not None]
+            assert grads and sum(float(g.abs().sum()) for g in grads) > 0, (stage, name)
+    assert len(calls) == 2
+    with torch.no_grad():
+        enc = model.eval().encode(batch)
+        out = model.predict(batch, generator=torch.Generator().manual_seed(0))
+    assert enc.visual is None and enc.bev.shape == (2, BASE.bev_tokens, BASE.dim)
+    assert out.trajectory.shape == (2, 8, 3) and torch.isfinite(out.trajectory).all()

@@ -4,7 +4,8 @@ Each problem ``p`` minimises ``cost_p = 1/2 ||r_p(x_p)||^2`` over ``x_p`` (n var
 residuals). One iteration, for every problem still running:
 
 1. the Jacobian ``J`` (P, m, n) at the current point (reverse- or forward-mode autograd,
-   central finite differences, or a user callable);
+   central finite differences, or a user callable), or straight away the products ``J^T J``
+   and ``J^T r`` from a user callable;
 2. the damped normal equations ``(J^T J + lambda D) delta = -J^T r``, one batched solve, with
    ``D = I`` (the public CMMI refiner) or ``D = diag(J^T J)`` (Marquardt's scaling);
 3. accept the step if it lowers the cost (``lambda *= 0.1``, not below ``damping_min``), reject
@@ -27,6 +28,7 @@ three times as many.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 from dataclasses import dataclass
 from enum import Enum
 
@@ -125,6 +127,8 @@ def levenberg_marquardt(
     gtol: float = 1e-10,
     fd_step: float = 1e-4,
     indexed: bool = False,
+    normal_equations: Callable[..., tuple[Tensor, Tensor, Tensor]] | None = None,
+    bounds: tuple[float, float] | None = None,
 ) -> LMResult:
     """Minimise ``1/2 ||r_p(x_p)||^2`` for P problems at once.
 
@@ -153,8 +157,19 @@ def levenberg_marquardt(
     fd_step
         Absolute step of the central differences (the public code: 1e-4).
     indexed
-        ``residuals`` (and a callable ``jacobian``) take ``(x (A, n), index (A,) long)``, the
-        problems still running, instead of the whole ``(P, n)`` batch.
+        ``residuals`` (and a callable ``jacobian`` or ``normal_equations``) take
+        ``(x (A, n), index (A,) long)``, the problems still running, instead of the whole
+        ``(P, n)`` batch.
+    normal_equations
+        Instead of ``jacobian`` (and of ``residuals``, which is then not called): a callable
+        ``x -> (r (P, m), J^T J (P, n, n), J^T r (P, n))`` at ``x``, for problems whose
+        Jacobian is structured enough that the products are cheaper than the matrix (POTR's is
+        block-diagonal but for its smoothness rows). The solver then evaluates every trial
+        point once, products included, and keeps those of the accepted ones.
+    bounds
+        ``(lower, upper)`` for every variable: every trial point (and ``x0``) is projected onto
+        this box, and a step is judged by the point it lands on. For problems whose
+        minimiser may run off to infinity along a flat direction; inside the box, plain LM.
 
     Returns
     -------
@@ -171,34 +186,48 @@ def levenberg_marquardt(
     if x0.dim() != 2:
         raise ValueError(f"x0 must be (P, n), got shape {tuple(x0.shape)}")
     x = x0.detach().clone()
-    residuals_of: Callable[[Tensor, Tensor], Tensor]
-    user_jacobian = callable(jacobian) and not isinstance(jacobian, str)
-    if indexed:
-        residuals_of = residuals  # type: ignore[assignment]
-        given: Callable[[Tensor, Tensor], Tensor] | None = jacobian if user_jacobian else None  # type: ignore[assignment]
-    else:
-        # the whole batch with the running problems' rows replaced; x is the solver's current point
-        def residuals_of(z: Tensor, index: Tensor) -> Tensor:
-            return residuals(x.index_copy(0, index, z))[index]  # type: ignore[call-arg]
+    if bounds is not None:
+        x = x.clamp(*bounds)
 
-        given = (lambda z, index: jacobian(x.index_copy(0, index, z))[index]) if user_jacobian else None  # type: ignore[misc, operator]
-    jacobian_of: Callable[[Tensor, Tensor], Tensor]
-    if given is not None:
-        jacobian_of = given
+    def running(fn: Callable[..., Any]) -> Callable[..., Any]:
+        """``fn`` as a function of the running problems, ``(z (A, n), index (A,)) -> rows index``."""
+        if indexed:
+            return fn
+
+        def on_running(z: Tensor, index: Tensor) -> Any:
+            out = fn(x.index_copy(0, index, z))  # the whole batch with the running problems' rows replaced
+            return tuple(part[index] for part in out) if isinstance(out, tuple) else out[index]
+
+        return on_running
+
+    residuals_of = running(residuals)
+    evaluate: Callable[[Tensor, Tensor], tuple[Tensor, Tensor | None, Tensor | None]]
+    normal_of: Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
+    if normal_equations is not None:
+        evaluate = running(normal_equations)
     else:
-        method = JacobianMethod(jacobian)  # type: ignore[arg-type]
-        jacobian_of = lambda z, index: batched_jacobian(lambda w: residuals_of(w, index), z, method, fd_step=fd_step)  # noqa: E731
+        evaluate = lambda z, index: (residuals_of(z, index), None, None)  # noqa: E731
+        if callable(jacobian) and not isinstance(jacobian, str):
+            jacobian_of = running(jacobian)
+        else:
+            method = JacobianMethod(jacobian)
+            jacobian_of = lambda z, index: batched_jacobian(lambda w: residuals_of(w, index), z, method, fd_step=fd_step)  # noqa: E731
+
+        def normal_of(z: Tensor, index: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
+            jac = jacobian_of(z, index)
+            return jac.transpose(-1, -2) @ jac, (jac.transpose(-1, -2) @ r.unsqueeze(-1)).squeeze(-1)
+
     if ftol is None:
         ftol = max(1e-10, 10.0 * torch.finfo(x0.dtype).eps)
 
     with torch.no_grad():  # the solver itself is not differentiated; torch.func ignores this for the Jacobians
-        return _solve(residuals_of, x, jacobian_of, DampingMode(damping_mode), max_iterations, float(damping),
-                      damping_min, damping_max, damping_decrease, damping_increase, ftol, gtol)
+        return _solve(evaluate, normal_of, x, DampingMode(damping_mode), max_iterations, float(damping),
+                      damping_min, damping_max, damping_decrease, damping_increase, ftol, gtol, bounds)
 
 def _solve(
-    residuals: Callable[[Tensor, Tensor], Tensor],
+    evaluate: Callable[[Tensor, Tensor], tuple[Tensor, Tensor | None, Tensor | None]],
+    normal_of: Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]] | None,
     x: Tensor,
-    jacobian_of: Callable[[Tensor, Tensor], Tensor],
     mode: DampingMode,
     max_iterations: int,
     damping: float,
@@ -208,12 +237,17 @@ def _solve(
     damping_increase: float,
     ftol: float,
     gtol: float,
+    bounds: tuple[float, float] | None,
 ) -> LMResult:
-    """The LM loop on the running problems; ``x`` (P, n) is updated in place."""
+    """The LM loop on the running problems; ``x`` (P, n) is updated in place.
+
+    ``evaluate`` gives the residuals at a point, with ``J^T J`` and ``J^T r`` there or Nones;
+    then ``normal_of(x, index, r)`` forms them at the current point of each iteration.
+    """
     problems, n = x.shape
     everyone = torch.arange(problems, device=x.device)
     lam = torch.full((problems,), damping, dtype=x.dtype, device=x.device)
-    r = residuals(x.clone(), everyone)
+    r, jtj_at_x, grad_at_x = evaluate(x.clone(), everyone)
     cost = 0.5 * (r * r).sum(-1)
     active = torch.ones(problems, dtype=torch.bool, device=x.device)
     converged = torch.zeros_like(active)
@@ -224,17 +258,22 @@ def _solve(
         if index.numel() == 0:
             break
         x_a, r_a, cost_a, lam_a = x[index], r[index], cost[index], lam[index]
-        jac = jacobian_of(x_a, index)
-        grad = (jac.transpose(-1, -2) @ r_a.unsqueeze(-1)).squeeze(-1)
+        if normal_of is None:
+            assert jtj_at_x is not None and grad_at_x is not None
+            jtj, grad = jtj_at_x[index], grad_at_x[index]
+        else:
+            jtj, grad = normal_of(x_a, index, r_a)
         flat = grad.abs().amax(-1) <= gtol
         going = ~flat
-        jtj = jac.transpose(-1, -2) @ jac
         scale = eye if mode is DampingMode.identity else torch.diag_embed(jtj.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
         delta, info = torch.linalg.solve_ex(jtj + lam_a.view(-1, 1, 1) * scale, -grad)
         solved = (info == 0) & torch.isfinite(delta).all(-1)
         delta = torch.where((going & solved).unsqueeze(-1), delta, torch.zeros_like(delta))
         x_trial = x_a + delta
-        r_trial = residuals(x_trial, index)
+        if bounds is not None:
+            x_trial = x_trial.clamp(*bounds)
+            delta = x_trial - x_a
+        r_trial, jtj_trial, grad_trial = evaluate(x_trial, index)
         cost_trial = 0.5 * (r_trial * r_trial).sum(-1)
         accept = going & solved & torch.isfinite(cost_trial) & (cost_trial < cost_a)
         # MINPACK's rule: the actual and the predicted (linear model) reductions are both small,
@@ -245,6 +284,9 @@ def _solve(
         x[index] = torch.where(accept.unsqueeze(-1), x_trial, x_a)
         r[index] = torch.where(accept.unsqueeze(-1), r_trial, r_a)
         cost[index] = torch.where(accept, cost_trial, cost_a)
+        if jtj_at_x is not None and grad_at_x is not None and jtj_trial is not None and grad_trial is not None:
+            jtj_at_x[index] = torch.where(accept.view(-1, 1, 1), jtj_trial, jtj)
+            grad_at_x[index] = torch.where(accept.unsqueeze(-1), grad_trial, grad)
         lam[index] = lam_a
         iterations[index] += going.long()
         done = flat | small | (going & (lam_a > damping_max))

@@ -125,14 +125,18 @@ class BevGridSpec:
         )
 
 
-def sample_bev(maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "border", map_index: Tensor | None = None) -> Tensor:
+def sample_bev(
+    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "border", map_index: Tensor | None = None, weights: Tensor | None = None
+) -> Tensor:
     """Bilinear values of (B, C, H, W) maps at (A, N, 2) ego points (metres): (A, N, C).
 
     Row ``a`` of ``xy`` reads map ``map_index[a]`` ((A,) long; default ``A = B`` and row ``a``
     reads map ``a``), so points of any subset of problems sample their own sample's map. The
     values are ``grid_sample(mode="bilinear", align_corners=True)``'s over the pixel centres:
     with ``padding="border"`` a point outside the grid takes the value at the nearest edge
-    (its coordinates are clamped), with ``"zeros"`` pixels outside the grid read 0.
+    (its coordinates are clamped), with ``"zeros"`` pixels outside the grid read 0. With
+    ``weights`` (C,) the result is the weighted sum of the channels, (A, N, 1), and only the
+    channels of non-zero weight are read (POTR's semantic risk, without combining whole maps).
 
     Examples
     --------
@@ -142,28 +146,86 @@ def sample_bev(maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "borde
     [[[4.0]]]
     >>> sample_bev(maps, torch.tensor([[[1.0, 2.5]], [[9.0, 2.5]]]), grid, map_index=torch.tensor([0, 0])).tolist()
     [[[4.0]], [[14.0]]]
+    >>> sample_bev(torch.cat([maps, 10 * maps, maps]), torch.tensor([[[1.0, 2.5]]]), grid, weights=torch.tensor([0.5, 0.0, 2.0])).tolist()
+    [[[10.0]]]
     """
-    batch, channels, rows, cols = maps.shape
+    return _bilinear_corners(maps, xy, bev, padding, map_index, weights).values()
+
+
+def sample_bev_gradient(
+    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "border", map_index: Tensor | None = None, weights: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """:func:`sample_bev`'s (A, N, C) values and their (A, N, C, 2) gradient in ``(x, y)``, per metre.
+
+    The gradient is the bilinear interpolant's within the pixel cell the point lies in (on a
+    cell boundary, the cell above it); along a coordinate that ``padding="border"`` clamps it
+    is 0, as the clamped value does not change there.
+
+    Examples
+    --------
+    >>> grid = BevGridSpec(0.0, 4.0, 0.0, 4.0, 1.0)
+    >>> maps = torch.arange(16.0).view(1, 1, 4, 4)  # value = 4 * row + col: 4 per metre in x, 1 in y
+    >>> value, gradient = sample_bev_gradient(maps, torch.tensor([[[1.0, 2.5], [9.0, 2.5]]]), grid)
+    >>> value.tolist(), (gradient + 0.0).tolist()  # x of the second point is clamped
+    ([[[4.0], [14.0]]], [[[[4.0, 1.0]], [[0.0, 1.0]]]])
+    """
+    corners = _bilinear_corners(maps, xy, bev, padding, map_index, weights)
+    return corners.values(), corners.gradient()
+
+
+@dataclass(frozen=True)
+class _BilinearCorners:
+    """The four pixel values around each point and the point's place between them."""
+
+    corner: Tensor  # (4, A, N, C): (row0, col0), (row0, col0 + 1), (row0 + 1, col0), (row0 + 1, col0 + 1); 0 outside the grid
+    row_frac: Tensor  # (A, N, 1)
+    col_frac: Tensor  # (A, N, 1)
+    row_free: Tensor  # (A, N, 1) 1.0 where the row coordinate was not clamped, else 0.0
+    col_free: Tensor  # (A, N, 1)
+    resolution: float
+
+    def values(self) -> Tensor:
+        v00, v01, v10, v11 = self.corner
+        rf, cf = self.row_frac, self.col_frac
+        return (1 - rf) * ((1 - cf) * v00 + cf * v01) + rf * ((1 - cf) * v10 + cf * v11)
+
+    def gradient(self) -> Tensor:
+        v00, v01, v10, v11 = self.corner
+        rf, cf = self.row_frac, self.col_frac
+        d_row = ((1 - cf) * (v10 - v00) + cf * (v11 - v01)) * self.row_free
+        d_col = ((1 - rf) * (v01 - v00) + rf * (v11 - v10)) * self.col_free
+        return torch.stack([d_row, d_col], dim=-1) / self.resolution  # rows run along x, columns along y
+
+
+def _bilinear_corners(
+    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str, map_index: Tensor | None, weights: Tensor | None = None
+) -> _BilinearCorners:
+    _, channels, rows, cols = maps.shape
     if map_index is None:
         map_index = torch.arange(xy.shape[0], device=xy.device)
     rc = bev.metres_to_pixels(xy.to(maps.dtype))
     row, col = rc[..., 0], rc[..., 1]
     if padding == "border":
+        row_free = ((row >= 0) & (row <= rows - 1)).to(maps.dtype)
+        col_free = ((col >= 0) & (col <= cols - 1)).to(maps.dtype)
         row, col = row.clamp(0.0, rows - 1.0), col.clamp(0.0, cols - 1.0)
-    elif padding != "zeros":
+    elif padding == "zeros":
+        row_free = col_free = torch.ones_like(row)
+    else:
         raise ValueError(f'padding must be "border" or "zeros", got {padding!r}')
     row0, col0 = torch.floor(row), torch.floor(col)
-    row_frac, col_frac = row - row0, col - col0
-    # the four neighbours (row0 + dr, col0 + dc), stacked on a leading axis in the order
-    # (0, 0), (0, 1), (1, 0), (1, 1); a neighbour outside the grid has weight 0
     r = torch.stack([row0, row0, row0 + 1, row0 + 1])
     c = torch.stack([col0, col0 + 1, col0, col0 + 1])
-    weight = torch.stack([(1 - row_frac) * (1 - col_frac), (1 - row_frac) * col_frac, row_frac * (1 - col_frac), row_frac * col_frac])
     inside = (r >= 0) & (r <= rows - 1) & (c >= 0) & (c <= cols - 1)
-    weight = torch.where(inside, weight, torch.zeros_like(weight))
-    pixel = (map_index[:, None] * (rows * cols) + r.clamp(0, rows - 1).long() * cols + c.clamp(0, cols - 1).long())  # (4, A, N)
-    values = maps.permute(0, 2, 3, 1).reshape(batch * rows * cols, channels)  # a view when C = 1 (the risk maps)
-    return (weight.unsqueeze(-1) * values.index_select(0, pixel.flatten()).view(*pixel.shape, channels)).sum(0)
+    read = torch.arange(channels, device=maps.device) if weights is None else weights.nonzero().squeeze(1)
+    # flat indices into the (B, C, H, W) layout as it is: no copy of the maps
+    pixel = map_index[:, None] * (channels * rows * cols) + r.clamp(0, rows - 1).long() * cols + c.clamp(0, cols - 1).long()  # (4, A, N)
+    index = pixel.unsqueeze(-1) + read * (rows * cols)  # (4, A, N, C_read)
+    corner = maps.reshape(-1).index_select(0, index.flatten()).view(index.shape) * inside.unsqueeze(-1)
+    if weights is not None:
+        corner = corner @ weights[read].to(corner.dtype).unsqueeze(-1)  # (4, A, N, 1)
+    return _BilinearCorners(corner, (row - row0).unsqueeze(-1), (col - col0).unsqueeze(-1),
+                            row_free.unsqueeze(-1), col_free.unsqueeze(-1), bev.resolution)  # fmt: skip
 
 
 class BoxDistance(str, Enum):
@@ -186,17 +248,53 @@ def box_distance(points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDis
     >>> box_distance(torch.tensor([[[5.0, 0.0], [0.0, 0.5], [5.0, 5.0]]]), box).squeeze(-1).tolist()
     [[3.0, -0.5, 5.0]]
     """
-    cos, sin = torch.cos(boxes[..., 6]), torch.sin(boxes[..., 6])  # (B, J)
+    return _box_distance(points, boxes, BoxDistance(kind), gradient=False)[0]
+
+
+def box_distance_gradient(points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDistance.signed) -> tuple[Tensor, Tensor]:
+    """:func:`box_distance` (B, N, J) and its (B, N, J, 2) gradient in the points' ``(x, y)``.
+
+    Outside a box the gradient is the unit vector from the nearest footprint point; inside a
+    signed distance moves with the nearer pair of sides (the length's on a tie), an unsigned
+    one not at all.
+
+    Examples
+    --------
+    >>> box = torch.tensor([[[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]]])
+    >>> _, gradient = box_distance_gradient(torch.tensor([[[5.0, 0.0], [0.0, 0.5], [5.0, 5.0]]]), box)
+    >>> (gradient.squeeze(2).double().round(decimals=6) + 0.0).tolist()  # away from the box ahead, towards the left side inside, diagonal
+    [[[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]]]
+    """
+    distance, gradient = _box_distance(points, boxes, BoxDistance(kind), gradient=True)
+    assert gradient is not None
+    return distance, gradient
+
+
+def _box_distance(points: Tensor, boxes: Tensor, kind: BoxDistance, gradient: bool) -> tuple[Tensor, Tensor | None]:
+    cos, sin = torch.cos(boxes[..., 6]).unsqueeze(1), torch.sin(boxes[..., 6]).unsqueeze(1)  # (B, 1, J)
     dx = points[..., 0:1] - boxes[..., 0].unsqueeze(1)  # (B, N, J)
     dy = points[..., 1:2] - boxes[..., 1].unsqueeze(1)
-    along = (cos.unsqueeze(1) * dx + sin.unsqueeze(1) * dy).abs() - 0.5 * boxes[..., 3].unsqueeze(1)
-    across = (-sin.unsqueeze(1) * dx + cos.unsqueeze(1) * dy).abs() - 0.5 * boxes[..., 4].unsqueeze(1)
-    outside_sq = along.clamp_min(0.0) ** 2 + across.clamp_min(0.0) ** 2
+    along_signed, across_signed = cos * dx + sin * dy, -sin * dx + cos * dy  # coordinates in the box frame
+    along = along_signed.abs() - 0.5 * boxes[..., 3].unsqueeze(1)
+    across = across_signed.abs() - 0.5 * boxes[..., 4].unsqueeze(1)
+    along_out, across_out = along.clamp_min(0.0), across.clamp_min(0.0)
+    outside_sq = along_out**2 + across_out**2
     outside = torch.sqrt(outside_sq.clamp_min(1e-18))  # finite gradient on the boundary
     outside = torch.where(outside_sq > 0, outside, torch.zeros_like(outside))
-    if BoxDistance(kind) is BoxDistance.unsigned:
-        return outside
-    return outside + torch.maximum(along, across).clamp_max(0.0)
+    distance = outside if kind is BoxDistance.unsigned else outside + torch.maximum(along, across).clamp_max(0.0)
+    if not gradient:
+        return distance, None
+    # the gradient is alpha (cos, sin) + beta (-sin, cos): d along / d p = sign(along_signed) (cos, sin),
+    # d across / d p = sign(across_signed) (-sin, cos)
+    along_sign, across_sign = torch.sign(along_signed), torch.sign(across_signed)
+    inverse = torch.where(outside_sq > 0, 1.0 / outside, torch.zeros_like(outside))
+    alpha, beta = along_out * along_sign * inverse, across_out * across_sign * inverse
+    if kind is BoxDistance.signed:
+        inside = outside_sq == 0
+        nearer_end = inside & (along >= across)
+        alpha = torch.where(nearer_end, along_sign, alpha)
+        beta = torch.where(inside & ~nearer_end, across_sign, beta)
+    return distance, torch.stack([alpha * cos - beta * sin, alpha * sin + beta * cos], dim=-1)
 
 
 class DetectionSource(str, Enum):
@@ -211,6 +309,16 @@ class PriorSource(str, Enum):
 
     candidate = "candidate"  # the candidate itself, before refinement (the paper)
     given = "given"  # the ``prior`` argument, for every candidate (public code's scoring: the final DFM state)
+
+
+class RefinementJacobian(str, Enum):
+    """How POTR's LM forms the residual Jacobian."""
+
+    analytic = "analytic"  # the closed-form derivatives of every term (_potr_blocks), one pass per Jacobian
+    banded_finite_difference = "banded-finite-difference"  # central differences exploiting the sparsity (_banded_fd_jacobian)
+    finite_difference = "finite-difference"  # plain central differences, 4 T residual calls (the public code)
+    autograd = "autograd"  # reverse mode through the residuals
+    forward = "forward"  # forward mode through the residuals
 
 
 @dataclass(frozen=True)
@@ -247,15 +355,20 @@ class RefinementConfig:
     refine_prior, score_prior
         The ``tau~`` of the prior during refinement and when scoring (paper: the candidate
         itself for both; public code: ``score_prior="given"`` with the final DFM state).
-    iterations, damping, damping_mode, jacobian, fd_step
+    iterations, damping, damping_mode, fd_step
         Levenberg–Marquardt settings (public code: 50 iterations, 1e-2, lambda I, central
         differences with step 1e-4).
-    banded_jacobian
-        With ``jacobian="finite-difference"``: exploit that the prior, SRCM and DRCM residuals
-        each depend on one waypoint and the smoothness residuals on three consecutive ones
-        (:func:`_banded_fd_jacobian`): 4 calls of the local terms and 12 of the smoothness terms
-        per Jacobian instead of ``4 T`` calls of everything; the result equals the plain central
-        differences up to rounding.
+    jacobian
+        How the residual Jacobian is formed (:class:`RefinementJacobian`): closed form by
+        default; the public code's central differences with ``"finite-difference"`` (or
+        ``"banded-finite-difference"``, the same numbers up to rounding in far fewer calls).
+    waypoint_range
+        ``(low, high)`` metres: LM's iterates are projected onto this square in both
+        coordinates (default: the planner tokenizer's -100..100 m, what a planned waypoint can
+        be); ``None``: unbounded, as the public code. With the prior on it does not bind in
+        practice. Without it (``no-prior``) the smoothness terms are flat along constant-
+        velocity lines from the origin and the risk terms stop changing off the BEV grid, so
+        unbounded LM carries a candidate hundreds of metres away.
     """
 
     prior: bool = True
@@ -280,9 +393,9 @@ class RefinementConfig:
     iterations: int = 50
     damping: float = 1e-2
     damping_mode: DampingMode = DampingMode.identity
-    jacobian: JacobianMethod = JacobianMethod.finite_difference
+    jacobian: RefinementJacobian = RefinementJacobian.analytic
     fd_step: float = 1e-4
-    banded_jacobian: bool = True
+    waypoint_range: tuple[float, float] | None = (-100.0, 100.0)
 
     def __post_init__(self) -> None:
         if len(self.class_weights) != len(self.seg_classes):
@@ -293,18 +406,25 @@ class RefinementConfig:
         object.__setattr__(self, "refine_prior", PriorSource(self.refine_prior))
         object.__setattr__(self, "score_prior", PriorSource(self.score_prior))
         object.__setattr__(self, "damping_mode", DampingMode(self.damping_mode))
-        object.__setattr__(self, "jacobian", JacobianMethod(self.jacobian))
+        object.__setattr__(self, "jacobian", RefinementJacobian(self.jacobian))
         if not self.drcm_decay > 0:
             raise ValueError(f"drcm_decay must be > 0, got {self.drcm_decay!r}")
+        if self.waypoint_range is not None:
+            low, high = (float(v) for v in self.waypoint_range)
+            if not low < high:
+                raise ValueError(f"waypoint_range must be (low, high) with low < high, got {self.waypoint_range!r}")
+            object.__setattr__(self, "waypoint_range", (low, high))
 
 
 
 def model_refinement_config(config: ModelConfig) -> RefinementConfig:
     """POTR's settings from a model config: its term switches (the refinement ablations), class
-    weights and channels, scoring prior and iteration budget; the rest at the public code's values."""
+    weights and channels, scoring prior, iteration budget and the tokenizer's waypoint range;
+    the rest at the defaults."""
     return RefinementConfig(prior=config.refine_prior, drcm=config.refine_drcm, srcm=config.refine_srcm, smooth=config.refine_smooth,
                             class_weights=config.seg_class_weights, seg_classes=config.seg_classes,
-                            score_prior=config.refine_score_prior, iterations=config.refine_iterations)  # fmt: skip
+                            score_prior=config.refine_score_prior, iterations=config.refine_iterations,
+                            waypoint_range=(config.token_low, config.token_high))  # fmt: skip
 
 @dataclass(frozen=True)
 class PotrCost:
@@ -359,7 +479,8 @@ class _Scene:
     """
 
     bev: BevGridSpec
-    risk_map: Tensor | None  # (B, 1, H, W): sum_c omega_c P_c
+    seg_probs: Tensor | None  # (B, C, H, W) class probabilities; the risk is sum_c omega_c P_c
+    class_weights: Tensor | None  # (C,) omega_c
     det_map: Tensor | None  # (B, 1, H, W) heatmap (drcm_source="heatmap")
     boxes: Tensor | None  # (B | A, J, 7)
     box_sigma: Tensor | None  # (B | A, J) sigma_j, 0 for masked boxes
@@ -388,7 +509,7 @@ def _prepare_scene(
     det_heatmap: Tensor | None,
     box_weights: Tensor | None,
 ) -> _Scene:
-    risk_map = det_map = sigma = factor = None
+    class_weights = det_map = sigma = factor = None
     if config.srcm:
         if seg_probs is None:
             raise ValueError("RefinementConfig.srcm needs seg_probs (B, C, H, W)")
@@ -396,11 +517,8 @@ def _prepare_scene(
             raise ValueError(f"seg_probs must be ({batch}, {len(config.class_weights)}, H, W), got {tuple(seg_probs.shape)}")
         if tuple(seg_probs.shape[-2:]) != bev.shape:
             raise ValueError(f"seg_probs is {tuple(seg_probs.shape[-2:])} pixels but the BEV grid is {bev.shape}")
-        # sampling is linear: combine the channels first, reading only those with a weight
-        risk_map = seg_probs.new_zeros(batch, 1, *seg_probs.shape[-2:], dtype=like.dtype)
-        for channel, weight in enumerate(config.class_weights):
-            if weight != 0.0:
-                risk_map.add_(seg_probs[:, channel : channel + 1].to(like.dtype), alpha=weight)
+        seg_probs = seg_probs.to(like.dtype)  # sampled as it is: the risk is combined per sampled point
+        class_weights = torch.tensor(config.class_weights, dtype=like.dtype, device=like.device)
     if config.drcm and config.drcm_source is DetectionSource.heatmap:
         if det_heatmap is None or det_heatmap.dim() != 4 or det_heatmap.shape[:2] != (batch, 1):
             raise ValueError(f'drcm_source="heatmap" needs det_heatmap ({batch}, 1, H, W)')
@@ -419,42 +537,117 @@ def _prepare_scene(
     if config.prior and prior_covariance is not None:
         cov = prior_covariance.to(like.dtype)
         factor = torch.linalg.cholesky(torch.linalg.inv(cov)).expand(batch, *like.shape[-2:], 2)
-    return _Scene(bev, risk_map, det_map, boxes if config.drcm else None, sigma, factor)
+    return _Scene(bev, seg_probs if config.srcm else None, class_weights, det_map, boxes if config.drcm else None, sigma, factor)
 
 
 def _residual_blocks(traj: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:
     """The residual blocks of (A, T, 2) trajectories against (A, T, 2) priors, each (A, m_term);
     ``scene`` is aligned with the A problems (:meth:`_Scene.for_problems`)."""
+    return _potr_blocks(traj, prior, scene, config, jacobian=False)[0]
+
+
+def _potr_blocks(
+    traj: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig, jacobian: bool
+) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """:func:`_residual_blocks` and, with ``jacobian``, each block's closed-form derivatives in
+    the waypoints' ``(x, y)`` (else an empty dict).
+
+    Every term but the smoothness has q residuals per waypoint that depend on that waypoint
+    only: its entry is their (A, T, q, 2) derivative in it. The smoothness entry is the whole
+    (A, 4 (T - 1), T, 2) Jacobian of its block. :func:`_normal_equations` turns them into
+    ``J^T J`` and ``J^T r``.
+    """
     blocks: dict[str, Tensor] = {}
+    jacobians: dict[str, Tensor] = {}
+    a, t = traj.shape[:2]
     if config.prior:
         delta = traj - prior
-        if scene.precision_factor is not None:  # ||L^T delta||^2 = delta^T Sigma^-1 delta
-            delta = (scene.precision_factor.transpose(-1, -2) @ delta.unsqueeze(-1)).squeeze(-1)
+        factor = None if scene.precision_factor is None else scene.precision_factor.transpose(-1, -2)  # ||L^T delta||^2 = delta^T Sigma^-1 delta
+        if factor is not None:
+            delta = (factor @ delta.unsqueeze(-1)).squeeze(-1)
         blocks["prior"] = (config.prior_weight**0.5) * delta.flatten(1)
+        if jacobian:
+            eye = torch.eye(2, dtype=traj.dtype, device=traj.device).expand(a, t, 2, 2)
+            jacobians["prior"] = (config.prior_weight**0.5) * (eye if factor is None else factor)
+    maps = []
     if config.srcm:
-        assert scene.risk_map is not None
-        risk = sample_bev(scene.risk_map, traj, scene.bev, config.seg_padding, scene.map_index).squeeze(-1)
-        blocks["srcm"] = torch.sqrt((config.srcm_weight * risk).clamp_min(0.0) + config.srcm_epsilon)
-    if config.drcm:
-        if config.drcm_source is DetectionSource.heatmap:
-            assert scene.det_map is not None
-            heat = sample_bev(scene.det_map, traj, scene.bev, config.seg_padding, scene.map_index).squeeze(-1)
-            blocks["drcm"] = torch.sqrt((config.drcm_weight * heat).clamp_min(0.0) + config.srcm_epsilon)
+        assert scene.seg_probs is not None
+        maps.append(("srcm", scene.seg_probs, scene.class_weights, config.srcm_weight))
+    if config.drcm and config.drcm_source is DetectionSource.heatmap:
+        assert scene.det_map is not None
+        maps.append(("drcm", scene.det_map, None, config.drcm_weight))
+    for name, risk_map, channel_weights, weight in maps:  # r = sqrt(w max(risk, 0) + eps)
+        if jacobian:
+            risk, gradient = sample_bev_gradient(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
         else:
-            assert scene.boxes is not None and scene.box_sigma is not None
-            dist = box_distance(traj, scene.boxes, config.box_distance)  # (A, T, J)
-            r = scene.box_sigma.sqrt().unsqueeze(1) * torch.exp(-dist / (2.0 * config.drcm_decay))
-            blocks["drcm"] = r.flatten(1)
+            risk = sample_bev(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
+        r = torch.sqrt((weight * risk).clamp_min(0.0) + config.srcm_epsilon)  # (A, T, 1)
+        blocks[name] = r.squeeze(-1)
+        if jacobian:
+            slope = torch.where(risk > 0, weight / (2.0 * r), torch.zeros_like(r))
+            jacobians[name] = slope.unsqueeze(-1) * gradient
+    if config.drcm and config.drcm_source is DetectionSource.boxes:
+        assert scene.boxes is not None and scene.box_sigma is not None
+        dist, gradient = _box_distance(traj, scene.boxes, config.box_distance, gradient=jacobian)  # (A, T, J)
+        r = scene.box_sigma.sqrt().unsqueeze(1) * torch.exp(-dist / (2.0 * config.drcm_decay))
+        blocks["drcm"] = r.flatten(1)
+        if gradient is not None:
+            jacobians["drcm"] = (-r / (2.0 * config.drcm_decay)).unsqueeze(-1) * gradient
     if config.smooth:
-        path = torch.cat([traj.new_zeros(traj.shape[0], 1, 2), traj], dim=1)  # the ego origin as tau_0
+        path = torch.cat([traj.new_zeros(a, 1, 2), traj], dim=1)  # the ego origin as tau_0
         second = path[:, 2:] - 2.0 * path[:, 1:-1] + path[:, :-2]
-        seg = path[:, 1:] - path[:, :-1]
-        unit = seg / torch.sqrt((seg * seg).sum(-1, keepdim=True) + config.tangent_epsilon**2)
+        seg = path[:, 1:] - path[:, :-1]  # seg[s] = traj[s] - traj[s - 1]
+        norm = torch.sqrt((seg * seg).sum(-1, keepdim=True) + config.tangent_epsilon**2)
+        unit = seg / norm
         kappa = unit[:, 1:] - unit[:, :-1]
-        blocks["smooth"] = torch.cat(
-            [(config.curvature_weight**0.5) * kappa.flatten(1), (config.second_difference_weight**0.5) * second.flatten(1)], dim=-1
-        )
-    return blocks
+        curvature_scale, second_scale = config.curvature_weight**0.5, config.second_difference_weight**0.5
+        blocks["smooth"] = torch.cat([curvature_scale * kappa.flatten(1), second_scale * second.flatten(1)], dim=-1)
+        if jacobian:
+            jacobians["smooth"] = _smoothness_jacobian(seg, norm, curvature_scale, second_scale)
+    return blocks, jacobians
+
+
+def _normal_equations(blocks: dict[str, Tensor], derivatives: dict[str, Tensor], like: Tensor) -> tuple[Tensor, Tensor]:
+    """``J^T J`` (A, 2T, 2T) and ``J^T r`` (A, 2T) at (A, T, 2) trajectories ``like`` from
+    :func:`_potr_blocks`' residuals and derivatives there, without forming ``J``: the
+    waypoint-local rows add a 2 x 2 block per waypoint on the diagonal, the smoothness rows
+    their dense product."""
+    local = [name for name in derivatives if name != "smooth"]
+    a, t = like.shape[:2]
+    jtj = like.new_zeros(a, t, 2, t, 2)
+    jtr = like.new_zeros(a, t, 2)
+    if local:
+        d = torch.cat([derivatives[name] for name in local], dim=2)  # (A, T, Q, 2)
+        r = torch.cat([blocks[name].view(a, t, -1) for name in local], dim=2)  # (A, T, Q), waypoint-major in each block
+        jtj.diagonal(dim1=1, dim2=3).copy_(torch.einsum("atqc,atqd->acdt", d, d))
+        jtr = torch.einsum("atqc,atq->atc", d, r)
+    jtj, jtr = jtj.view(a, 2 * t, 2 * t), jtr.reshape(a, 2 * t)
+    if "smooth" in derivatives:
+        js = derivatives["smooth"].flatten(2)  # (A, 4 (T - 1), 2T)
+        jtj = jtj + js.transpose(1, 2) @ js
+        jtr = jtr + (js.transpose(1, 2) @ blocks["smooth"].unsqueeze(-1)).squeeze(-1)
+    return jtj, jtr
+
+
+def _smoothness_jacobian(seg: Tensor, norm: Tensor, curvature_scale: float, second_scale: float) -> Tensor:
+    """(A, 4 (T - 1), T, 2) Jacobian of the smoothness block from its (A, T, 2) segments and
+    (A, T, 1) softened lengths.
+
+    ``unit_s = seg_s / n_s`` with ``n_s = sqrt(|seg_s|^2 + eps^2)`` has ``d unit_s / d seg_s =
+    M_s = I / n_s - seg_s seg_s^T / n_s^3``, and ``seg_s = tau_s - tau_{s-1}``, so
+    ``kappa_i = unit_{i+1} - unit_i`` moves with ``tau_{i+1}`` by ``M_{i+1}``, with ``tau_i``
+    by ``-(M_{i+1} + M_i)`` and with ``tau_{i-1}`` by ``M_i``; the second difference
+    ``tau_{i+1} - 2 tau_i + tau_{i-1}`` is linear.
+    """
+    a, t, _ = seg.shape
+    eye2 = torch.eye(2, dtype=seg.dtype, device=seg.device)
+    m = eye2 / norm.unsqueeze(-1) - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3  # (A, T, 2, 2)
+    ones = torch.ones(t - 1, dtype=seg.dtype, device=seg.device)
+    ahead, here, behind = torch.diag(ones, 1)[: t - 1], torch.eye(t, dtype=seg.dtype, device=seg.device)[: t - 1], torch.diag(ones, -1)[: t - 1]
+    curvature = (torch.einsum("aicd,is->aicsd", m[:, 1:], ahead) - torch.einsum("aicd,is->aicsd", m[:, 1:] + m[:, :-1], here)
+                 + torch.einsum("aicd,is->aicsd", m[:, :-1], behind))  # fmt: skip
+    second = torch.einsum("is,cd->icsd", ahead - 2.0 * here + behind, eye2).expand(a, t - 1, 2, t, 2)
+    return torch.cat([curvature_scale * curvature.reshape(a, 2 * (t - 1), t, 2), second_scale * second.reshape(a, 2 * (t - 1), t, 2)], dim=1)
 
 
 def _candidate_blocks(trajectories: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:
@@ -676,8 +869,19 @@ def refine_candidates(
 
         return fn
 
-    jacobian: Any = config.jacobian
-    if config.jacobian is JacobianMethod.finite_difference and config.banded_jacobian:
+    jacobian: Any = JacobianMethod.autograd  # unused when the analytic normal equations are given
+    normal_equations: Any = None
+    if config.jacobian is RefinementJacobian.analytic:
+        cache: dict[str, Any] = {}
+
+        def normal_equations(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            if cache.get("index") is not index:
+                cache["index"], cache["scene"] = index, scene.for_problems(index // k)
+            traj = x.view(-1, t, 2)
+            blocks, derivatives = _potr_blocks(traj, anchors[index], cache["scene"], config, jacobian=True)
+            return (torch.cat(list(blocks.values()), dim=-1), *_normal_equations(blocks, derivatives, traj))
+
+    elif config.jacobian is RefinementJacobian.banded_finite_difference:
         local_config = dataclasses.replace(config, smooth=False)
         smooth_config = dataclasses.replace(config, prior=False, srcm=False, drcm=False)
         has_local = config.prior or config.srcm or config.drcm
@@ -685,6 +889,8 @@ def refine_candidates(
         jacobian = _banded_fd_jacobian(
             residuals_for(local_config) if has_local else None, residuals_for(smooth_config) if config.smooth else None, owner, t, config.fd_step
         )
+    else:
+        jacobian = JacobianMethod(config.jacobian.value)
     solution = levenberg_marquardt(
         residuals_for(config),
         candidates.detach().reshape(b * k, t * 2),
@@ -694,6 +900,8 @@ def refine_candidates(
         damping_mode=config.damping_mode,
         fd_step=config.fd_step,
         indexed=True,
+        normal_equations=normal_equations,
+        bounds=config.waypoint_range,
     )
     refined = solution.x.view(b, k, t, 2)
     with torch.no_grad():

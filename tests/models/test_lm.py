@@ -82,6 +82,28 @@ def test_iteration_cap_and_user_jacobian() -> None:
     reference = levenberg_marquardt(rosenbrock_plus, x0, max_iterations=300)
     _close(out.cost, reference.cost, rtol=1e-9, atol=0)
 
+    def normal_equations(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        r, jac = rosenbrock_plus(x), analytic(x)
+        return r, jac.transpose(1, 2) @ jac, (jac.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1)
+
+    fused = levenberg_marquardt(rosenbrock_plus, x0, normal_equations=normal_equations, max_iterations=300)
+    _close(fused.x, out.x, rtol=1e-12, atol=1e-12)  # the same iterates, each point evaluated once
+    assert torch.equal(fused.iterations, out.iterations)
+
+
+
+def test_bounds_project_the_iterates_onto_the_box() -> None:
+    def pull(x: torch.Tensor) -> torch.Tensor:  # minimum at (5, 0.5): outside the box in x only
+        return torch.stack([x[:, 0] - 5.0, 2.0 * (x[:, 1] - 0.5)], -1)
+
+    x0 = torch.tensor([[0.0, 0.0], [3.0, 0.9]], dtype=torch.float64)
+    out = levenberg_marquardt(pull, x0, bounds=(-1.0, 1.0), max_iterations=100)
+    _close(out.x, torch.tensor([[1.0, 0.5], [1.0, 0.5]], dtype=torch.float64), rtol=0, atol=1e-6)  # x0[1] starts projected
+    assert bool(out.converged.all())
+    free = levenberg_marquardt(pull, x0, max_iterations=100)
+    _close(free.x, torch.tensor([[5.0, 0.5], [5.0, 0.5]], dtype=torch.float64), rtol=0, atol=1e-6)
+    inside = levenberg_marquardt(rosenbrock_plus, x0, bounds=(-10.0, 10.0), max_iterations=300)
+    _close(inside.x, levenberg_marquardt(rosenbrock_plus, x0, max_iterations=300).x, rtol=0, atol=0)
 
 
 def test_indexed_residuals_see_only_the_running_problems_and_give_the_same_result() -> None:

@@ -11,13 +11,20 @@ import torch
 from scipy.ndimage import map_coordinates
 
 from cmmi_bench.metrics.bev_segmentation import BevGrid
+from cmmi_bench.models.lm import batched_jacobian
 from cmmi_bench.models.refine import (
     BevGridSpec,
     RefinementConfig,
+    _normal_equations,
+    _potr_blocks,
+    _prepare_scene,
+    _residual_blocks,
     box_distance,
+    box_distance_gradient,
     potr_cost,
     refine_candidates,
     sample_bev,
+    sample_bev_gradient,
 )
 
 BEV = BevGridSpec(-10.0, 30.0, -12.0, 12.0, 0.5)  # 80 x 48
@@ -187,7 +194,7 @@ def test_common_prior_scoring_and_jacobian_choices() -> None:
     public = RefinementConfig(score_prior="given", drcm_decay=1.5)
     out = refine_candidates(cands, final, seg, boxes, mask, BEV, public)
     _close(out.cost, potr_cost(out.refined, final[:, None].expand_as(cands), seg, boxes, mask, BEV, public).total)
-    dense = refine_candidates(cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, banded_jacobian=False))
+    dense = refine_candidates(cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, jacobian="finite-difference"))
     autograd = refine_candidates(cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, jacobian="autograd"))
     _close(dense.refined, out.refined, rtol=0, atol=1e-9)
     _close(autograd.cost, out.cost, rtol=1e-5, atol=0)
@@ -197,3 +204,93 @@ def test_common_prior_scoring_and_jacobian_choices() -> None:
         refine_candidates(cands, None, None, boxes, mask, BEV, RefinementConfig())  # srcm without seg_probs
     with pytest.raises(ValueError):
         refine_candidates(cands, None, seg, boxes, mask, BEV, public)  # a given prior that is missing
+
+
+@pytest.mark.parametrize("padding", ["border", "zeros"])
+def test_sample_bev_gradient_equals_central_differences(padding: str) -> None:
+    gen = torch.Generator().manual_seed(4)
+    maps = torch.rand(2, 3, *BEV.shape, generator=gen, dtype=torch.float64)
+    # inside the grid, and beyond each edge (clamped coordinates with "border")
+    xy = torch.rand(2, 40, 2, generator=gen, dtype=torch.float64) * torch.tensor([50.0, 34.0], dtype=torch.float64) - torch.tensor([15.0, 17.0], dtype=torch.float64)
+    weights = torch.tensor([0.5, 0.0, 2.0], dtype=torch.float64)
+    for w in (None, weights):
+        value, gradient = sample_bev_gradient(maps, xy, BEV, padding, weights=w)
+        _close(value, sample_bev(maps, xy, BEV, padding, weights=w), rtol=0, atol=0)
+        step = 1e-6
+        for axis in range(2):
+            e = torch.zeros(2, dtype=torch.float64)
+            e[axis] = step
+            central = (sample_bev(maps, xy + e, BEV, padding, weights=w) - sample_bev(maps, xy - e, BEV, padding, weights=w)) / (2 * step)
+            _close(gradient[..., axis], central, rtol=1e-6, atol=1e-7)
+    _close(sample_bev(maps, xy, BEV, padding, weights=weights), torch.einsum("anc,c->an", sample_bev(maps, xy, BEV, padding), weights)[..., None])
+
+
+@pytest.mark.parametrize("kind", ["signed", "unsigned"])
+def test_box_distance_gradient_equals_central_differences(kind: str) -> None:
+    gen = torch.Generator().manual_seed(5)
+    boxes = torch.zeros(1, 4, 7, dtype=torch.float64)
+    boxes[0, :, :2] = torch.rand(4, 2, generator=gen, dtype=torch.float64) * 10
+    boxes[0, :, 3:6] = torch.tensor([4.5, 1.9, 1.6], dtype=torch.float64)
+    boxes[0, :, 6] = torch.rand(4, generator=gen, dtype=torch.float64) * 6 - 3
+    points = torch.rand(1, 300, 2, generator=gen, dtype=torch.float64) * 14 - 2  # many inside the boxes
+    distance, gradient = box_distance_gradient(points, boxes, kind)
+    assert bool((distance < 0).any()) if kind == "signed" else bool((distance == 0).any())
+    step = 1e-7
+    for axis in range(2):
+        e = torch.zeros(2, dtype=torch.float64)
+        e[axis] = step
+        central = (box_distance(points + e, boxes, kind) - box_distance(points - e, boxes, kind)) / (2 * step)
+        _close(gradient[..., axis], central, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [{}, {"box_distance": "unsigned"}, {"drcm_source": "heatmap"}, {"seg_padding": "zeros"}, {"covariance": True}, {"drcm": False, "prior": False}],
+)
+def test_analytic_normal_equations_equal_those_of_central_differences(variant: dict) -> None:
+    """``J^T J`` and ``J^T r`` of POTR's closed-form derivatives against those of a
+    central-difference Jacobian of the residual vector, candidates partly off the grid and inside boxes."""
+    variant = dict(variant)
+    covariance = variant.pop("covariance", False)
+    config = RefinementConfig(drcm_decay=1.5, **variant)
+    seg, boxes, mask, cands = _scene(seed=6)
+    cands = cands.clone()
+    cands[0, 0, -3:, 0] += 20.0  # past the grid's far edge (x_max = 30 m)
+    cands[1, 1, 2] = boxes[1, 0, :2]  # on a box centre
+    b, k, t, _ = cands.shape
+    cov = None
+    if covariance:
+        a = torch.rand(t, 2, 2, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+        cov = a @ a.transpose(-1, -2) + 0.5 * torch.eye(2, dtype=torch.float64)
+    heat = seg[:, 4:5]
+    scene = _prepare_scene(seg, boxes, mask, BEV, config, b, cands, cov, heat, None)
+    problems = scene.for_problems(torch.arange(b).repeat_interleave(k))
+    x, prior = cands.reshape(b * k, t, 2), (cands + 0.3).reshape(b * k, t, 2)
+
+    def residuals(z: torch.Tensor) -> torch.Tensor:
+        return torch.cat(list(_residual_blocks(z.view(-1, t, 2), prior, problems, config).values()), -1)
+
+    jac = batched_jacobian(residuals, x.reshape(b * k, -1), "finite-difference", fd_step=1e-6)
+    r = residuals(x.reshape(b * k, -1))
+    blocks, derivatives = _potr_blocks(x, prior, problems, config, jacobian=True)
+    _close(torch.cat(list(blocks.values()), -1), r, rtol=0, atol=0)
+    jtj, jtr = _normal_equations(blocks, derivatives, x)
+    _close(jtj, jac.transpose(1, 2) @ jac, rtol=1e-6, atol=1e-6)
+    _close(jtr, (jac.transpose(1, 2) @ r.unsqueeze(-1)).squeeze(-1), rtol=1e-6, atol=1e-6)
+
+
+def test_without_the_prior_the_waypoint_range_keeps_candidates_where_a_planner_can_put_them() -> None:
+    """No prior: the smoothness terms are flat along constant-velocity lines and the risk stops
+    changing off the grid, so a risk that falls towards the far edge draws LM away for ever."""
+    x, _ = BEV.pixel_centres()
+    seg = torch.zeros(1, 6, *BEV.shape, dtype=torch.float64)
+    seg[0, 4] = torch.from_numpy(np.clip(1.0 - x / 30.0, 0.0, 1.0))[:, None]  # "vehicle" probability: 1 behind, 0 at the far edge
+    seg[0, 5] = 1.0 - seg[0, 4]
+    cands = torch.stack([torch.linspace(1.0, 8.0, 8), torch.zeros(8)], -1).to(torch.float64)[None, None]
+    config = RefinementConfig(prior=False, drcm=False)
+    bounded = refine_candidates(cands, None, seg, None, None, BEV, config)
+    free = refine_candidates(cands, None, seg, None, None, BEV, dataclasses.replace(config, waypoint_range=None))
+    assert float(free.refined.abs().max()) > 150.0  # unbounded: far beyond the 30 m grid and the tokenizer's 100 m
+    assert float(bounded.refined.abs().max()) <= 100.0 and float(bounded.refined[0, 0, -1, 0]) > 30.0  # still off the grid ahead
+    with_prior = refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False))
+    _close(with_prior.refined, refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False, waypoint_range=None)).refined, rtol=0, atol=0)

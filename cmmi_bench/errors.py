@@ -7,6 +7,7 @@ any :class:`CmmiBenchError` into one line on stderr and the error's ``exit_code`
 
 from __future__ import annotations
 
+import functools
 from os import PathLike
 
 
@@ -64,6 +65,10 @@ class InputError(CmmiBenchError, ValueError):
             message += f", got {got}"
         super().__init__(message)
 
+    def __reduce__(self) -> tuple[object, ...]:
+        # by its fields, not its message: worker processes and Ray tasks hand it back to the driver
+        return functools.partial(type(self), record=self.record, got=self.got), (self.path, self.field, self.expected)
+
 
 class MissingExtra(CmmiBenchError):
     """An optional dependency group (``pip install 'cmmi-bench[EXTRA]'``) is not installed."""
@@ -74,3 +79,7 @@ class MissingExtra(CmmiBenchError):
         super().__init__(f"{what} needs the optional extra {extra!r}: pip install 'cmmi-bench[{extra}]' ({package} is not installed)")
         self.extra = extra
         self.package = package
+        self.what = what
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return type(self), (self.extra, self.package, self.what)

@@ -38,7 +38,10 @@ intensity, ring float32, sensor frame), images as their JPEG/PNG bytes (raw imag
 
 Scenes: one per ``.mcap`` file, one per rosbag2 folder (a folder with ``metadata.yaml``:
 its split files together), and one per ``scene_token`` of the sample-info messages of a
-file that ``export-mcap`` wrote with several scenes.
+file that ``export-mcap`` wrote with several scenes. A scene is the unit of work of
+``--workers`` and ``--executor ray``: a task reads its recording's files, or, for an exported
+scene, only the chunks of the file that the chunk index places in the scene's time window
+(the windows are found once, by the driver, when it lists the scenes).
 
 Examples
 --------

@@ -12,7 +12,8 @@ object store; ``item`` is the task's own argument (a scene id, a chunk of tokens
   the cluster ``RAY_ADDRESS`` names, else a local instance started for the call and shut
   down after it). An instance this process has already started (``ray.init``) is reused and
   left running. Every node must have ``cmmi-bench`` installed and see the input and output
-  paths (a shared file system).
+  paths (a shared file system). A ``HOST:PORT`` address with nothing listening is a
+  :class:`RayClusterUnreachable` at once (Ray itself would retry for minutes).
 
 Both keep a bounded number of tasks in flight (two per worker, or per CPU of the Ray
 cluster), so memory stays bounded by a few results. ``fn`` must be importable by the
@@ -34,12 +35,14 @@ from __future__ import annotations
 import enum
 import logging
 import multiprocessing
+import os
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
 
-from cmmi_bench.errors import MissingExtra
+from cmmi_bench.errors import CmmiBenchError, MissingExtra
 
 S = TypeVar("S")
 T = TypeVar("T")
@@ -47,6 +50,8 @@ R = TypeVar("R")
 
 #: Tasks kept in flight per worker (per Ray CPU): enough to hide scheduling gaps, few enough for memory.
 IN_FLIGHT_PER_WORKER = 2
+#: Seconds a Ray cluster's address may take to accept a TCP connection before it counts as unreachable.
+CONNECT_TIMEOUT_S = 5.0
 _END = object()  # the end of a queue of items (an item may be None)
 
 
@@ -125,6 +130,45 @@ def _ray() -> Any:
     return ray
 
 
+class RayClusterUnreachable(CmmiBenchError, ConnectionError):
+    """No Ray cluster answers at the address asked for (``--address``, ``RAY_ADDRESS``): a usage error."""
+
+    exit_code = 2
+
+    def __init__(self, address: str, reason: str) -> None:
+        super().__init__(f"no Ray cluster answers at {address!r} ({reason}): start one there (ray start --head) or fix --address / RAY_ADDRESS")
+        self.address = address
+        self.reason = reason
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return type(self), (self.address, self.reason)  # by its fields: the default pickles the message alone
+
+
+def check_reachable(address: str | None) -> None:
+    """Raise :class:`RayClusterUnreachable` when the Ray address asked for has nothing listening.
+
+    ``address`` (``None``: ``RAY_ADDRESS``) of the form ``HOST:PORT`` or ``ray://HOST:PORT`` is
+    probed with one TCP connection (:data:`CONNECT_TIMEOUT_S`); ``auto``, ``local`` and no
+    address are left to Ray. Only the port is checked, not that a Ray GCS serves it.
+
+    Examples
+    --------
+    >>> check_reachable("auto")  # Ray resolves it
+    >>> check_reachable("127.0.0.1:1")  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    cmmi_bench.executors.RayClusterUnreachable: no Ray cluster answers at '127.0.0.1:1' (...
+    """
+    address = os.environ.get("RAY_ADDRESS") if address is None else address
+    host, sep, port = (address or "").removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        raise RayClusterUnreachable(str(address), exc.strerror or type(exc).__name__) from None
+
+
 def _call(fn: Callable[[S, T], R], shared: S, item: T) -> R:
     """The body of every Ray task (a module-level function, so workers import it by name)."""
     return fn(shared, item)
@@ -142,7 +186,11 @@ class RayExecutor:
         ray = _ray()
         started = not ray.is_initialized()
         if started:
-            ray.init(address=self.address, include_dashboard=False, logging_level=logging.WARNING)
+            check_reachable(self.address)
+            try:
+                ray.init(address=self.address, include_dashboard=False, logging_level=logging.WARNING)
+            except ConnectionError as exc:  # "auto" with no cluster running
+                raise RayClusterUnreachable(str(self.address or os.environ.get("RAY_ADDRESS")), str(exc)) from None
         pending: list[Any] = []
         try:
             task = ray.remote(_call)
@@ -183,5 +231,6 @@ def executor_for(kind: ExecutorKind | str, *, workers: int = 1, address: str | N
         return LocalExecutor(workers)
     if workers != 1:
         raise ValueError("--workers sizes the local process pool; Ray runs as many tasks as the cluster has CPUs")
-    _ray()  # a missing extra fails here, before any output is written
+    _ray()  # a missing extra or an unreachable cluster fails here, before any output is written
+    check_reachable(address)
     return RayExecutor(address)

@@ -15,8 +15,8 @@ ExecutorOption = Annotated[
 ]
 AddressOption = Annotated[
     str | None,
-    typer.Option("--address", help="With --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379); "
-                 "default: RAY_ADDRESS, else a local Ray instance for this command."),
+    typer.Option("--address", help="With --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379; a HOST:PORT where "
+                 "nothing listens fails at once, exit 2); default: RAY_ADDRESS, else a local Ray instance for this command."),
 ]
 
 

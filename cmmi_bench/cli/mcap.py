@@ -8,6 +8,8 @@ import typer
 from rich.table import Table
 
 from cmmi_bench.cli.common import stderr, stdout
+from cmmi_bench.cli.executor_options import AddressOption, ExecutorOption, executor_option
+from cmmi_bench.executors import ExecutorKind
 
 
 def convert_mcap(
@@ -19,6 +21,8 @@ def convert_mcap(
     ego_frame: str = typer.Option("base_link", "--ego-frame", help="TF frame of the ego rear axle (x forward, y left, z up)."),
     split: str = typer.Option("train", "--split", help="Split of the samples (exported files keep their own)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes."),
+    executor: ExecutorOption = ExecutorKind.local,
+    address: AddressOption = None,
     strict: bool = typer.Option(False, "--strict", help="Stop at the first bad recording instead of skipping it."),
 ) -> None:
     """Convert MCAP recordings (ROS 2 CDR, Foxglove protobuf/JSON) into the sample schema: point
@@ -31,6 +35,7 @@ def convert_mcap(
         mapping = parse_topic_mapping(topic)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--topic") from None
+    runner = executor_option(executor, address, workers)  # before the listing: a bad --address fails at once
     adapter = McapAdapter(src, ReadOptions(mapping, rate, map_frame, ego_frame, split))
     for rid, files in adapter.recordings().items():
         table = Table(title=f"{rid} ({len(files)} file{'s' if len(files) > 1 else ''})", title_justify="left")
@@ -45,7 +50,7 @@ def convert_mcap(
             used = f"{t.role.value} {t.channel}".strip() if t.role is not None else f"[dim]skipped: {t.reason}[/]"
             table.add_row(t.topic, t.schema_name, t.message_encoding, "?" if t.message_count is None else str(t.message_count), used)
         stderr.print(table)
-    manifest = convert(adapter, out, workers=workers, strict=strict)
+    manifest = convert(adapter, out, strict=strict, executor=runner)
     c = manifest.counts
     stdout.print(f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} sensor files, {c['skipped']} skipped")
 

@@ -3,8 +3,8 @@ scipy's ``least_squares`` per candidate, on the same objective.
 
 256 samples x 5 candidates of 8 waypoints (32 x 5 with ``--quick``), refined on a 180 x 180
 BEV risk map (0.6 m, the public CMMI grid) with 20 predicted boxes per sample and the public
-code's weights. Ours: :func:`cmmi_bench.models.refine.refine_candidates` (banded central
-differences, all candidates in one batch, finished ones dropped from it). Anchor:
+code's weights. Ours: :func:`cmmi_bench.models.refine.refine_candidates` (closed-form
+derivatives as ``J^T J`` and ``J^T r``, all candidates in one batch, finished ones dropped from it). Anchor:
 ``scipy.optimize.least_squares`` (MINPACK ``lm``) on each candidate in a loop, with the same
 residual vector written in NumPy (``map_coordinates`` bilinear sampling, the same box distance
 and smoothness terms). Both run in float64: the objective is only piecewise smooth (bilinear

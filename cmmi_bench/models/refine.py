@@ -358,6 +358,12 @@ class RefinementConfig:
     iterations, damping, damping_mode, fd_step
         Levenberg–Marquardt settings (public code: 50 iterations, 1e-2, lambda I, central
         differences with step 1e-4).
+    ftol
+        A candidate is done when an accepted step lowers its cost, actually and as predicted,
+        by at most ``ftol`` times the cost (:func:`cmmi_bench.models.lm.levenberg_marquardt`;
+        1e-8 is ``scipy.optimize.least_squares``' default; the public code has no such test
+        and runs until ``lambda > 1e6`` or the iteration cap). Raised to 10 eps of the
+        candidates' dtype (1.2e-6 in float32), below which no decrease is resolved.
     jacobian
         How the residual Jacobian is formed (:class:`RefinementJacobian`): closed form by
         default; the public code's central differences with ``"finite-difference"`` (or
@@ -391,6 +397,7 @@ class RefinementConfig:
     refine_prior: PriorSource = PriorSource.candidate
     score_prior: PriorSource = PriorSource.candidate
     iterations: int = 50
+    ftol: float = 1e-8
     damping: float = 1e-2
     damping_mode: DampingMode = DampingMode.identity
     jacobian: RefinementJacobian = RefinementJacobian.analytic
@@ -896,6 +903,7 @@ def refine_candidates(
         candidates.detach().reshape(b * k, t * 2),
         jacobian=jacobian,
         max_iterations=config.iterations,
+        ftol=max(config.ftol, 10.0 * torch.finfo(candidates.dtype).eps),
         damping=config.damping,
         damping_mode=config.damping_mode,
         fd_step=config.fd_step,

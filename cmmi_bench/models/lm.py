@@ -245,22 +245,27 @@ def _solve(
     then ``normal_of(x, index, r)`` forms them at the current point of each iteration.
     """
     problems, n = x.shape
-    everyone = torch.arange(problems, device=x.device)
-    lam = torch.full((problems,), damping, dtype=x.dtype, device=x.device)
-    r, jtj_at_x, grad_at_x = evaluate(x.clone(), everyone)
-    cost = 0.5 * (r * r).sum(-1)
-    active = torch.ones(problems, dtype=torch.bool, device=x.device)
-    converged = torch.zeros_like(active)
-    iterations = torch.zeros(problems, dtype=torch.long, device=x.device)
+    # the running problems' state lives in a compact working set (rows aligned with ``index``);
+    # a problem's row is written back to the full arrays when it stops
+    index = torch.arange(problems, device=x.device)
+    x_a = x.clone()
+    r_a, jtj_a, grad_a = evaluate(x_a.clone(), index)
+    cost_a = 0.5 * (r_a * r_a).sum(-1)
+    lam_a = torch.full((problems,), damping, dtype=x.dtype, device=x.device)
+    iterations_a = torch.zeros(problems, dtype=torch.long, device=x.device)
+    cost, lam, iterations = cost_a.clone(), lam_a.clone(), iterations_a.clone()
+    converged = torch.zeros(problems, dtype=torch.bool, device=x.device)
     eye = torch.eye(n, dtype=x.dtype, device=x.device)
+
+    def write_back(rows: Tensor, done: bool) -> None:
+        where = index[rows]
+        x[where], cost[where], lam[where], iterations[where] = x_a[rows], cost_a[rows], lam_a[rows], iterations_a[rows]
+        converged[where] = done
+
     for _ in range(max_iterations):
-        index = active.nonzero().squeeze(1)
-        if index.numel() == 0:
-            break
-        x_a, r_a, cost_a, lam_a = x[index], r[index], cost[index], lam[index]
         if normal_of is None:
-            assert jtj_at_x is not None and grad_at_x is not None
-            jtj, grad = jtj_at_x[index], grad_at_x[index]
+            assert jtj_a is not None and grad_a is not None
+            jtj, grad = jtj_a, grad_a
         else:
             jtj, grad = normal_of(x_a, index, r_a)
         flat = grad.abs().amax(-1) <= gtol
@@ -281,15 +286,22 @@ def _solve(
         predicted = -((grad * delta).sum(-1) + 0.5 * (delta.unsqueeze(-2) @ jtj @ delta.unsqueeze(-1)).view(-1))
         small = accept & (cost_a - cost_trial <= ftol * cost_a) & (predicted <= ftol * cost_a)
         lam_a = torch.where(accept, (lam_a * damping_decrease).clamp_min(damping_min), torch.where(going, lam_a * damping_increase, lam_a))
-        x[index] = torch.where(accept.unsqueeze(-1), x_trial, x_a)
-        r[index] = torch.where(accept.unsqueeze(-1), r_trial, r_a)
-        cost[index] = torch.where(accept, cost_trial, cost_a)
-        if jtj_at_x is not None and grad_at_x is not None and jtj_trial is not None and grad_trial is not None:
-            jtj_at_x[index] = torch.where(accept.view(-1, 1, 1), jtj_trial, jtj)
-            grad_at_x[index] = torch.where(accept.unsqueeze(-1), grad_trial, grad)
-        lam[index] = lam_a
-        iterations[index] += going.long()
+        x_a = torch.where(accept.unsqueeze(-1), x_trial, x_a)
+        r_a = torch.where(accept.unsqueeze(-1), r_trial, r_a)
+        cost_a = torch.where(accept, cost_trial, cost_a)
+        if jtj_trial is not None and grad_trial is not None:
+            jtj_a = torch.where(accept.view(-1, 1, 1), jtj_trial, jtj)
+            grad_a = torch.where(accept.unsqueeze(-1), grad_trial, grad)
+        iterations_a = iterations_a + going.long()
         done = flat | small | (going & (lam_a > damping_max))
-        converged[index] = done
-        active[index] = ~done
+        if bool(done.any()):
+            write_back(done, True)
+            keep = ~done
+            index, x_a, r_a, cost_a, lam_a, iterations_a = index[keep], x_a[keep], r_a[keep], cost_a[keep], lam_a[keep], iterations_a[keep]
+            if jtj_a is not None and grad_a is not None:
+                jtj_a, grad_a = jtj_a[keep], grad_a[keep]
+            if index.numel() == 0:
+                break
+    if index.numel():
+        write_back(torch.ones_like(index, dtype=torch.bool), False)  # stopped by the iteration cap
     return LMResult(x=x, cost=cost, iterations=iterations, converged=converged, damping=lam)

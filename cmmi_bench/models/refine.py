@@ -29,6 +29,7 @@ Jacobians, and scoring every refined candidate against one common prior (the fin
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -560,9 +561,11 @@ def _potr_blocks(
     the waypoints' ``(x, y)`` (else an empty dict).
 
     Every term but the smoothness has q residuals per waypoint that depend on that waypoint
-    only: its entry is their (A, T, q, 2) derivative in it. The smoothness entry is the whole
-    (A, 4 (T - 1), T, 2) Jacobian of its block. :func:`_normal_equations` turns them into
-    ``J^T J`` and ``J^T r``.
+    only: its entry is their (A, T, q, 2) derivative in it. The smoothness block has two
+    entries: ``"curvature"``, the (A, 2 (T - 1), T, 2) Jacobian of its first half, and
+    ``"second"``, the constant (2 (T - 1), T, 2) matrix of the second differences (its second
+    half is linear in the waypoints). :func:`_normal_equations` turns them into ``J^T J`` and
+    ``J^T r``.
     """
     blocks: dict[str, Tensor] = {}
     jacobians: dict[str, Tensor] = {}
@@ -610,7 +613,8 @@ def _potr_blocks(
         curvature_scale, second_scale = config.curvature_weight**0.5, config.second_difference_weight**0.5
         blocks["smooth"] = torch.cat([curvature_scale * kappa.flatten(1), second_scale * second.flatten(1)], dim=-1)
         if jacobian:
-            jacobians["smooth"] = _smoothness_jacobian(seg, norm, curvature_scale, second_scale)
+            jacobians["curvature"] = curvature_scale * _curvature_jacobian(seg, norm)
+            jacobians["second"] = second_scale * _second_difference_matrix(t, traj.dtype, traj.device)
     return blocks, jacobians
 
 
@@ -618,43 +622,52 @@ def _normal_equations(blocks: dict[str, Tensor], derivatives: dict[str, Tensor],
     """``J^T J`` (A, 2T, 2T) and ``J^T r`` (A, 2T) at (A, T, 2) trajectories ``like`` from
     :func:`_potr_blocks`' residuals and derivatives there, without forming ``J``: the
     waypoint-local rows add a 2 x 2 block per waypoint on the diagonal, the smoothness rows
-    their dense product."""
-    local = [name for name in derivatives if name != "smooth"]
+    their products (the second differences' ``S^T S`` is a constant)."""
     a, t = like.shape[:2]
-    jtj = like.new_zeros(a, t, 2, t, 2)
-    jtr = like.new_zeros(a, t, 2)
+    n = 2 * t
+    if "curvature" in derivatives:
+        curvature, second = derivatives["curvature"].flatten(2), derivatives["second"].flatten(1)  # (A, 2(T-1), 2T), (2(T-1), 2T)
+        r_curvature, r_second = blocks["smooth"].split([curvature.shape[1], second.shape[0]], dim=-1)
+        jtj = torch.baddbmm(second.T @ second, curvature.transpose(1, 2), curvature)
+        jtr = (curvature.transpose(1, 2) @ r_curvature.unsqueeze(-1)).squeeze(-1) + r_second @ second
+    else:
+        jtj, jtr = like.new_zeros(a, n, n), like.new_zeros(a, n)
+    local = [name for name in derivatives if name not in ("curvature", "second")]
     if local:
         d = torch.cat([derivatives[name] for name in local], dim=2)  # (A, T, Q, 2)
         r = torch.cat([blocks[name].view(a, t, -1) for name in local], dim=2)  # (A, T, Q), waypoint-major in each block
-        jtj.diagonal(dim1=1, dim2=3).copy_(torch.einsum("atqc,atqd->acdt", d, d))
-        jtr = torch.einsum("atqc,atq->atc", d, r)
-    jtj, jtr = jtj.view(a, 2 * t, 2 * t), jtr.reshape(a, 2 * t)
-    if "smooth" in derivatives:
-        js = derivatives["smooth"].flatten(2)  # (A, 4 (T - 1), 2T)
-        jtj = jtj + js.transpose(1, 2) @ js
-        jtr = jtr + (js.transpose(1, 2) @ blocks["smooth"].unsqueeze(-1)).squeeze(-1)
+        jtj.view(a, t, 2, t, 2).diagonal(dim1=1, dim2=3).add_(torch.einsum("atqc,atqd->acdt", d, d))
+        jtr = jtr + torch.einsum("atqc,atq->atc", d, r).reshape(a, n)
     return jtj, jtr
 
 
-def _smoothness_jacobian(seg: Tensor, norm: Tensor, curvature_scale: float, second_scale: float) -> Tensor:
-    """(A, 4 (T - 1), T, 2) Jacobian of the smoothness block from its (A, T, 2) segments and
-    (A, T, 1) softened lengths.
+def _curvature_jacobian(seg: Tensor, norm: Tensor) -> Tensor:
+    """(A, 2 (T - 1), T, 2) Jacobian of the curvature residuals ``kappa`` from their (A, T, 2)
+    segments and (A, T, 1) softened lengths.
 
     ``unit_s = seg_s / n_s`` with ``n_s = sqrt(|seg_s|^2 + eps^2)`` has ``d unit_s / d seg_s =
     M_s = I / n_s - seg_s seg_s^T / n_s^3``, and ``seg_s = tau_s - tau_{s-1}``, so
     ``kappa_i = unit_{i+1} - unit_i`` moves with ``tau_{i+1}`` by ``M_{i+1}``, with ``tau_i``
-    by ``-(M_{i+1} + M_i)`` and with ``tau_{i-1}`` by ``M_i``; the second difference
-    ``tau_{i+1} - 2 tau_i + tau_{i-1}`` is linear.
+    by ``-(M_{i+1} + M_i)`` and with ``tau_{i-1}`` by ``M_i``.
     """
     a, t, _ = seg.shape
-    eye2 = torch.eye(2, dtype=seg.dtype, device=seg.device)
-    m = eye2 / norm.unsqueeze(-1) - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3  # (A, T, 2, 2)
-    ones = torch.ones(t - 1, dtype=seg.dtype, device=seg.device)
-    ahead, here, behind = torch.diag(ones, 1)[: t - 1], torch.eye(t, dtype=seg.dtype, device=seg.device)[: t - 1], torch.diag(ones, -1)[: t - 1]
-    curvature = (torch.einsum("aicd,is->aicsd", m[:, 1:], ahead) - torch.einsum("aicd,is->aicsd", m[:, 1:] + m[:, :-1], here)
-                 + torch.einsum("aicd,is->aicsd", m[:, :-1], behind))  # fmt: skip
-    second = torch.einsum("is,cd->icsd", ahead - 2.0 * here + behind, eye2).expand(a, t - 1, 2, t, 2)
-    return torch.cat([curvature_scale * curvature.reshape(a, 2 * (t - 1), t, 2), second_scale * second.reshape(a, 2 * (t - 1), t, 2)], dim=1)
+    m = torch.eye(2, dtype=seg.dtype, device=seg.device) / norm.unsqueeze(-1) - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3
+    m = m.transpose(0, 1)  # (T, A, 2, 2): indexing below puts the waypoint axis first
+    jac = seg.new_zeros(a, t - 1, 2, t, 2)
+    i = torch.arange(t - 1, device=seg.device)
+    jac[:, i, :, i + 1] = m[1:]
+    jac[:, i, :, i] = -(m[1:] + m[:-1])
+    jac[:, i[1:], :, i[1:] - 1] = m[1:-1]
+    return jac.view(a, 2 * (t - 1), t, 2)
+
+
+@functools.lru_cache(maxsize=8)
+def _second_difference_matrix(t: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """(2 (T - 1), T, 2) the linear map from T waypoints to the second differences
+    ``tau_{i+1} - 2 tau_i + tau_{i-1}`` (``tau_0`` the fixed origin), per coordinate."""
+    ones = torch.ones(t - 1, dtype=dtype, device=device)
+    band = torch.diag(ones, 1)[: t - 1] - 2.0 * torch.eye(t, dtype=dtype, device=device)[: t - 1] + torch.diag(ones, -1)[: t - 1]
+    return torch.einsum("is,cd->icsd", band, torch.eye(2, dtype=dtype, device=device)).reshape(2 * (t - 1), t, 2)
 
 
 def _candidate_blocks(trajectories: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:

@@ -2,25 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
+import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
-from cmmi_bench.models.config import preset
-from cmmi_bench.models.data import DrivingDataset, collate
 from cmmi_bench.models.registry import resolve
 
-SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
-BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=512, steps=2, refine_iterations=2, flow_layers=1)
-
-
-@pytest.fixture(scope="module")
-def batch():
-    ds = DrivingDataset(SAMPLES, BASE, limit=2)
-    return collate([ds[0], ds[1]])
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_stage_losses import BASE, batch  # noqa: E402, F401 (the small config and its two-sample batch fixture)
 
 
 def test_lidar_only_drops_the_camera_parameters_and_nothing_else():

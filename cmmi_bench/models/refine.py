@@ -17,13 +17,17 @@ the paper minimises
 
 written as a residual vector ``r`` with ``||r||^2 = Gamma`` (plus ``srcm_epsilon`` per waypoint
 under the square roots of the SRCM residuals, which the reported costs leave out), solved for all
-``B * K`` candidates at once by :func:`cmmi_bench.models.lm.levenberg_marquardt`. Then
-``score = exp(-Gamma)`` of every refined candidate and the best is the argmax.
+``B * K`` candidates at once by :func:`cmmi_bench.models.lm.levenberg_marquardt`, which gets
+``J^T J`` and ``J^T r`` from the closed-form derivatives of every term (:func:`_potr_blocks`,
+:func:`_normal_equations`: the prior, SRCM and DRCM rows are local to one waypoint, so most of
+``J^T J`` is 2 x 2 blocks on the diagonal). Then ``score = exp(-Gamma)`` of every refined
+candidate and the best is the argmax.
 
 Where the public CMMI code departs from the paper, :class:`RefinementConfig` has the option:
-the heatmap form of the detection term (``drcm_source="heatmap"``), finite-difference
-Jacobians, and scoring every refined candidate against one common prior (the final DFM state,
-``score_prior="given"``). Defaults of the weights are the public code's; the paper gives none.
+the heatmap form of the detection term (``drcm_source="heatmap"``), its central-difference
+Jacobians (``jacobian="finite-difference"``), and scoring every refined candidate against one
+common prior (the final DFM state, ``score_prior="given"``). Defaults of the weights are the
+public code's; the paper gives none.
 """
 
 from __future__ import annotations

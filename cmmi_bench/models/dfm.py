@@ -15,8 +15,10 @@ planning section) and the FUDOKI/WAM-Flow code it builds on (Shaul et al., ICLR 
   ``x_t = x1_hat`` on the last step; every intermediate state is returned (CMMI's K candidates).
 * **Losses.** :func:`dfm_loss` (the posterior cross-entropy WAM-Flow trains with),
   :func:`planning_loss` (the paper's ``L_plan`` = match - diversity + monotone consistency over
-  decoded candidates) and :func:`planning_proxy_loss` (the public CMMI code's differentiable
-  stand-in: K corruptions at sorted random times, soft decoding, capped mean diversity).
+  decoded candidates), :func:`posterior_planning_loss` (the same made differentiable through
+  the candidates' posteriors: the expected distance to the target; what the planner trains
+  with) and :func:`planning_proxy_loss` (the public CMMI code's differentiable stand-in: K
+  corruptions at sorted random times, soft decoding, capped mean diversity).
 
 Memory: nothing here builds a (B, L, V, V) tensor; the largest are (B, L, V) (82 M floats for
 B = 256, L = 16, V = 20,001).
@@ -405,6 +407,102 @@ def planning_loss(
     dist = _distances_to_target(candidates, target, weight, PlanDistance(distance))
     match = dist.min(-1).values.mean()
     div = _diversity_term(candidates, valid, DiversityReduction(diversity), diversity_cap).mean()
+    cons = _consistency_term(dist).mean()
+    return PlanLoss(match + diversity_weight * div + consistency_weight * cons, match, div, cons)
+
+
+def expected_waypoint_distance(
+    probs: Tensor, target: Tensor, tokenizer: WaypointTokenizer, valid: Tensor | None = None, distance: PlanDistance | str = PlanDistance.l1
+) -> Tensor:
+    """The posterior's expected dissimilarity to the target, per candidate: (B, K, L, V), (B, T, 2) -> (B, K).
+
+    The tokens of a candidate are independent under the posterior, so the expectation is exact
+    per coordinate: ``l1`` = ``E|dx| + E|dy|``; ``l2`` = ``sqrt(E[dx^2] + E[dy^2])``, the root
+    mean square displacement (>= ``E||d||`` by Jensen). Either is averaged over the valid
+    waypoints. Unlike the distance of the soft-decoded (expected) trajectory, which a posterior
+    spread over the whole token range can make zero (mass at -100 m and +100 m averaging to the
+    target), it is zero only for a delta on the target's tokens, and it bounds that distance
+    from above (Jensen).
+
+    Parameters
+    ----------
+    probs
+        (B, K, L, V) posteriors of K candidates over the ``L = 2T`` interleaved waypoint tokens.
+    target
+        (B, T, 2) ground-truth waypoints, metres.
+    tokenizer
+        The number tokens (``V`` values).
+    valid
+        (B, T) bool valid waypoints (None = all).
+    distance
+        ``"l1"`` or ``"l2"`` (see above).
+
+    Examples
+    --------
+    >>> tok = WaypointTokenizer(-2.0, 2.0, 1.0)  # values -2, -1, 0, 1, 2
+    >>> split = torch.tensor([0.5, 0.0, 0.0, 0.0, 0.5])  # mean 0 m, but never near it
+    >>> probs = torch.stack([split, F.one_hot(torch.tensor(2), 5).float()])[None, None]  # (1, 1, 2, 5)
+    >>> expected_waypoint_distance(probs, torch.zeros(1, 1, 2), tok).tolist()
+    [[2.0]]
+    """
+    values = tokenizer.values(probs.device, probs.dtype)
+    delta = values - waypoints_to_sequence(target).to(probs.dtype).unsqueeze(-1).unsqueeze(1)  # (B, 1, L, V)
+    if PlanDistance(distance) is PlanDistance.l1:
+        per_point = sequence_to_waypoints((probs * delta.abs()).sum(-1)).sum(-1)  # (B, K, T)
+    else:
+        per_point = sequence_to_waypoints((probs * delta.square()).sum(-1)).sum(-1).clamp_min(1e-12).sqrt()
+    return (per_point * _waypoint_weights(valid, target).unsqueeze(1)).sum(-1)
+
+
+def posterior_planning_loss(
+    logits: Tensor,
+    target: Tensor,
+    tokenizer: WaypointTokenizer,
+    valid: Tensor | None = None,
+    *,
+    diversity_weight: float,
+    consistency_weight: float,
+    distance: PlanDistance | str = PlanDistance.l1,
+    diversity: DiversityReduction | str = DiversityReduction.mean,
+    diversity_cap: float | None = 1.0,
+) -> PlanLoss:
+    """The paper's ``L_plan`` made differentiable through the K candidates' posteriors.
+
+    ``d(tau_k, gt)`` of the match and consistency terms is the posterior's expected distance
+    (:func:`expected_waypoint_distance`); the diversity term reads the soft-decoded candidates
+    (the expected trajectories, as in the public code). Why not ``d`` of the soft-decoded
+    trajectory: over a -100..100 m token range a posterior can put its mean on the target while
+    its mass sits tens of metres away, and that minimiser is what training then finds (measured:
+    overfitting 16 samples, the match went to ~2 m while the sampled plans stayed ~74 m off).
+
+    Parameters
+    ----------
+    logits
+        (B, K, L, V) posterior logits of the K candidates (ascending time); ``L = 2T``.
+    target
+        (B, T, 2) ground-truth waypoints, metres, ego frame.
+    tokenizer
+        Decodes tokens to metres.
+    valid
+        (B, T) bool valid waypoints (None = all).
+    diversity_weight, consistency_weight, distance, diversity, diversity_cap
+        As in :func:`planning_loss`.
+
+    Examples
+    --------
+    >>> tok = WaypointTokenizer(-2.0, 2.0, 1.0)
+    >>> logits = torch.full((1, 2, 2, 5), -1e4)
+    >>> logits[0, 0, :, 2] = 0.0  # candidate 1 sure of (0, 0) m, the target
+    >>> logits[0, 1, :, 3] = 0.0  # candidate 2 sure of (1, 1) m: 2 m off, and worse than candidate 1
+    >>> loss = posterior_planning_loss(logits, torch.zeros(1, 1, 2), tok, diversity_weight=0.0, consistency_weight=1.0)
+    >>> float(loss.match), float(loss.consistency)
+    (0.0, 2.0)
+    """
+    probs = logits.softmax(-1)
+    dist = expected_waypoint_distance(probs, target, tokenizer, valid, distance)
+    soft = sequence_to_waypoints(tokenizer.soft_decode(probs))  # (B, K, T, 2)
+    match = dist.min(-1).values.mean()
+    div = _diversity_term(soft, valid, DiversityReduction(diversity), diversity_cap).mean()
     cons = _consistency_term(dist).mean()
     return PlanLoss(match + diversity_weight * div + consistency_weight * cons, match, div, cons)
 

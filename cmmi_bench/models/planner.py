@@ -6,16 +6,20 @@ The backbone reads the context tokens [V^, B^, T, E] and the current waypoint to
 p_{1|t}(. | x_t, Z) over the numeric tokens (20,001 in the paper preset) at each of the 16 positions.
 
 Token embeddings are a function of the token's **value** (Fourier features of the metres
-through an MLP), tied between input and output (logits = h . e(v) / sqrt(D)): neighbouring
-values get neighbouring embeddings, which is what the metric-induced path assumes and what
-lets a small model learn a 20,001-way output from a few hundred samples.
+through an MLP), tied between input and output (logits = h . e(v), like a tied language-model
+head): neighbouring values get neighbouring embeddings, which is what the metric-induced path
+assumes and what lets a small model learn a 20,001-way output from a few hundred samples. (No
+1/sqrt(D) on the logits: with it, overfitting 16 synthetic samples with the tiny preset, 150
+steps left the posterior cross-entropy at 3.3 instead of 2.7 and the sampled plans 6.3 m off
+(ADE) instead of 4.4 m.)
 
 Training (:meth:`DFMPlanner.losses`) follows the CMMI code's differentiable proxy of K
 sequential CTMC steps: K sorted times t_1 < ... < t_K, x_t^k ~ p_t(. | x1) for each, the
 posterior cross-entropy at every k (the DFM objective), and L_plan (match - diversity +
-monotone consistency, M2's :func:`~cmmi_bench.models.dfm.planning_loss`) on the K
-soft-decoded candidates. Inference (:meth:`DFMPlanner.sample`) runs M2's CTMC Euler sampler
-and keeps every intermediate state as a candidate (K = steps).
+monotone consistency, :func:`~cmmi_bench.models.dfm.posterior_planning_loss`) on the K
+candidates' posteriors: match and consistency on each posterior's expected distance to the
+target, diversity on the soft-decoded candidates. Inference (:meth:`DFMPlanner.sample`) runs
+M2's CTMC Euler sampler and keeps every intermediate state as a candidate (K = steps).
 
 Examples
 --------
@@ -38,7 +42,7 @@ from cmmi_bench.models.dfm import (
     MetricPath,
     ctmc_euler_sample,
     dfm_loss,
-    planning_loss,
+    posterior_planning_loss,
     sequence_to_waypoints,
     sorted_training_times,
     waypoints_to_sequence,
@@ -119,7 +123,7 @@ class DFMPlanner(nn.Module):
         table = self.value(values)  # (V, D)
         queries = table[x_t] + self.slot + self.time(t[:, None, None].expand(-1, 1, 1))
         h = self.out(self.backbone(context, context_mask, queries))
-        return h @ table.T / math.sqrt(h.shape[-1])
+        return h @ table.T
 
     def losses(self, context: Tensor, context_mask: Tensor, target_xy: Tensor, valid: Tensor, generator: torch.Generator | None = None) -> PlannerLosses:
         """DFM cross-entropy and L_plan on K = ``config.steps`` candidates at sorted times.
@@ -132,14 +136,13 @@ class DFMPlanner(nn.Module):
         x1 = self.tokenizer.encode(waypoints_to_sequence(target_xy))
         token_mask = valid.repeat_interleave(2, dim=1)
         times = sorted_training_times(b, k, generator=generator, device=_gen_device(generator, context), t_max=T_MAX).to(context.device)
-        ce, candidates = [], []
+        ce, logits = [], []
         for i in range(k):
             t = times[:, i]
-            logits = self.logits(context, context_mask, self.path.sample_xt(x1, t, generator=generator), t)
-            ce.append(dfm_loss(logits, x1, token_mask))
-            candidates.append(sequence_to_waypoints(self.tokenizer.soft_decode(torch.softmax(logits, -1))))
-        plan = planning_loss(torch.stack(candidates, 1), target_xy, valid, diversity_weight=cfg.diversity_weight, consistency_weight=cfg.consistency_weight,
-                             diversity=cfg.diversity_reduction, diversity_cap=cfg.diversity_cap)  # fmt: skip
+            logits.append(self.logits(context, context_mask, self.path.sample_xt(x1, t, generator=generator), t))
+            ce.append(dfm_loss(logits[-1], x1, token_mask))
+        plan = posterior_planning_loss(torch.stack(logits, 1), target_xy, self.tokenizer, valid, diversity_weight=cfg.diversity_weight,
+                                       consistency_weight=cfg.consistency_weight, diversity=cfg.diversity_reduction, diversity_cap=cfg.diversity_cap)  # fmt: skip
         return PlannerLosses(torch.stack(ce).mean(), plan.total, plan.match, plan.diversity, plan.consistency)
 
     @torch.no_grad()

@@ -245,7 +245,7 @@ def test_box_distance_gradient_equals_central_differences(kind: str) -> None:
 
 @pytest.mark.parametrize(
     "variant",
-    [{}, {"box_distance": "unsigned"}, {"drcm_source": "heatmap"}, {"seg_padding": "zeros"}, {"covariance": True}, {"drcm": False, "prior": False}],
+    [{}, {"box_distance": "unsigned"}, {"drcm_source": "heatmap"}, {"seg_padding": "zeros"}, {"covariance": True}, {"drcm": False, "prior": False}, {"smooth": False}],
 )
 def test_analytic_normal_equations_equal_those_of_central_differences(variant: dict) -> None:
     """``J^T J`` and ``J^T r`` of POTR's closed-form derivatives against those of a

@@ -1,0 +1,91 @@
+"""The DFM planner's training signal: L_plan on the candidates' posteriors, and that the planner
+can fit a handful of plans at all (decoded through its CTMC sampler, as ``cmmi-bench run`` does)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from cmmi_bench.models.config import preset
+from cmmi_bench.models.dfm import expected_waypoint_distance, posterior_planning_loss
+from cmmi_bench.models.planner import DFMPlanner
+from cmmi_bench.models.tokenizer import WaypointTokenizer
+
+CONFIG = replace(preset("tiny"), layers=1, steps=5)
+
+
+def test_expected_distance_is_the_expectation_over_the_token_values() -> None:
+    gen = torch.Generator().manual_seed(0)
+    tok = WaypointTokenizer(-3.0, 3.0, 0.5)
+    probs = torch.rand(2, 3, 4, tok.num_tokens, generator=gen).softmax(-1).double()  # (B, K, L = 2T, V)
+    target = torch.randn(2, 2, 2, generator=gen).double()
+    valid = torch.tensor([[True, True], [True, False]])
+    got = expected_waypoint_distance(probs, target, tok, valid).numpy()
+    got_l2 = expected_waypoint_distance(probs, target, tok, valid, distance="l2").numpy()
+    values = np.linspace(-3.0, 3.0, 13)  # the 13 token values, independently of the tokenizer
+    p, g = probs.numpy(), target.numpy()
+    for b in range(2):
+        for k in range(3):
+            l1, l2 = [], []
+            for w in range(2 if b == 0 else 1):
+                ex = sum(p[b, k, 2 * w, i] * abs(values[i] - g[b, w, 0]) for i in range(13))
+                ey = sum(p[b, k, 2 * w + 1, i] * abs(values[i] - g[b, w, 1]) for i in range(13))
+                l1.append(ex + ey)
+                sq = sum(p[b, k, 2 * w, i] * (values[i] - g[b, w, 0]) ** 2 + p[b, k, 2 * w + 1, i] * (values[i] - g[b, w, 1]) ** 2 for i in range(13))
+                l2.append(np.sqrt(sq))
+            assert got[b, k] == pytest.approx(np.mean(l1), rel=1e-12)
+            assert got_l2[b, k] == pytest.approx(np.mean(l2), rel=1e-12)
+
+
+def test_planner_match_is_not_fooled_by_a_posterior_whose_mean_is_the_target() -> None:
+    # Regression: L_plan's match read the soft-decoded (expected) candidate, so a posterior with
+    # half its mass at -100 m and half at +100 m had match 0 m for a (0, 0) target, and training
+    # found such posteriors (plans sampled ~74 m off after 100 overfitting steps on 16 samples).
+    planner = DFMPlanner(CONFIG)
+    tok = planner.tokenizer
+    split = torch.full((tok.num_tokens,), -1e4)
+    split[[0, tok.num_tokens - 1]] = 0.0  # the range ends, -100 m and +100 m
+    planner.logits = lambda context, mask, x_t, t: split.expand(x_t.shape[0], x_t.shape[1], -1)
+    target = torch.zeros(1, 8, 2)
+    losses = planner.losses(torch.zeros(1, 1, CONFIG.dim), torch.ones(1, 1, dtype=torch.bool), target, torch.ones(1, 8, dtype=torch.bool))
+    assert float(losses.match) == pytest.approx(200.0, rel=1e-6)  # E|dx| + E|dy| = 100 + 100 m per waypoint
+
+
+def test_posterior_loss_pulls_mass_onto_the_target() -> None:
+    tok = WaypointTokenizer(-2.0, 2.0, 1.0)
+    logits = torch.zeros(1, 1, 2, 5, requires_grad=True)  # uniform over -2..2 for x and y: mean on the (0, 0) target
+    loss = posterior_planning_loss(logits, torch.zeros(1, 1, 2), tok, diversity_weight=0.0, consistency_weight=0.0)
+    assert float(loss.match.detach()) == pytest.approx(2 * 1.2)  # E|v| = (2 + 1 + 0 + 1 + 2) / 5 per coordinate
+    loss.total.backward()
+    assert bool((logits.grad[..., 2] < 0).all()) and bool((logits.grad[..., [0, 4]] > 0).all())
+
+
+def test_planner_overfits_a_few_plans_through_its_sampler() -> None:
+    # Regression (issue #7): with the soft-decoded match (and logits / sqrt(D)) the planner could
+    # not fit 4 plans: after 200 steps the sampled plans were 79 m off (ADE) and the posterior
+    # cross-entropy 7.35, near log(2001) = 7.60; now 3.1 m and 1.96. Each context token names its plan.
+    torch.manual_seed(0)
+    planner = DFMPlanner(CONFIG)
+    gen = torch.Generator().manual_seed(0)
+    speeds = torch.tensor([4.0, 8.0, 12.0, 6.0])
+    bends = torch.tensor([0.0, 0.5, -0.5, 0.2])
+    t = torch.arange(1, 9) * 0.5
+    target = torch.stack([speeds[:, None] * t, bends[:, None] * t**2], -1)  # (4, 8, 2) metres
+    context = torch.nn.functional.one_hot(torch.arange(4), CONFIG.dim).float()[:, None] * 3.0  # (4, 1, D)
+    mask = torch.ones(4, 1, dtype=torch.bool)
+    valid = torch.ones(4, 8, dtype=torch.bool)
+    optimizer = torch.optim.AdamW(planner.parameters(), lr=CONFIG.lr, weight_decay=CONFIG.weight_decay)
+    for _ in range(200):
+        losses = planner.losses(context, mask, target, valid, generator=gen)
+        optimizer.zero_grad()
+        (losses.dfm + losses.plan).backward()
+        torch.nn.utils.clip_grad_norm_(planner.parameters(), 1.0)
+        optimizer.step()
+    planner.eval()
+    plans = planner.sample(context, mask, CONFIG.steps, generator=torch.Generator().manual_seed(1))[:, -1]
+    ade = float((plans - target).norm(dim=-1).mean())
+    assert float(losses.dfm.detach()) < 3.0
+    assert ade < 6.0, ade

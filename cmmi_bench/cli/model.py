@@ -10,6 +10,7 @@ import typer
 from cmmi_bench.cli.common import OutputFormat, stderr
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.errors import InputError
+from cmmi_bench.models.config import PriorSource
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
 _ABLATION_HELP = "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, match-only, " \
@@ -107,6 +108,8 @@ def run(
     navtest: Annotated[bool, typer.Option("--navtest", help="Predict only NAVSIM scenes (1.5 s history, 4 s future): what eval navsim v2 scores.")] = False,
     backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Where the Hugging Face backbone's weights are now "
                                                        "(default: the folder recorded in the checkpoint).")] = None,
+    score_prior: Annotated[PriorSource | None, typer.Option("--score-prior", help="POTR's prior when scoring the refined candidates: the final "
+                                                           "DFM state for all (given) or each its own (candidate); default: the checkpoint's.")] = None,
 ) -> None:
     """Run a trained model on a dataset and write RUN/predictions.parquet."""
     from cmmi_bench.models.cmmi import CMMIModel
@@ -129,7 +132,9 @@ def run(
         if trained.ablation != spec.ablation and not (trained.ablation is None and spec.ablation in INFERENCE_ONLY):
             raise InputError(checkpoint, "ablation", f"a checkpoint of variant {spec.variant} (or of the full model for "
                              f"{', '.join(INFERENCE_ONLY)})", got=trained.variant)  # fmt: skip
-        inference_changes = ABLATIONS[spec.ablation].changes if spec.ablation in INFERENCE_ONLY else {}
+        inference_changes = dict(ABLATIONS[spec.ablation].changes) if spec.ablation in INFERENCE_ONLY else {}
+        if score_prior is not None:
+            inference_changes["refine_score_prior"] = score_prior.value
         _, config, net, _ = load_model(checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes)
     path = run_model(spec, config, net, data, out, checkpoint=checkpoint, seed=seed, device=dev, split=None if split == "all" else split,
                      batch_size=batch_size, limit=limit, navtest=navtest, options={"steps": steps, "split": split, "paper_rows": _paper_rows(spec, config.steps)})  # fmt: skip

@@ -42,6 +42,13 @@ class PromptInteraction(str, Enum):
     none = "none"  # no prompt interaction (text tokens only reach the planner)
 
 
+class PriorSource(str, Enum):
+    """Which trajectory ``tau~`` POTR's prior term pulls a candidate towards (:mod:`cmmi_bench.models.refine`)."""
+
+    candidate = "candidate"  # the candidate itself, before refinement
+    given = "given"  # one given trajectory for every candidate (the public code scores against the final DFM state)
+
+
 class Planner(str, Enum):
     """What produces the trajectory."""
 
@@ -133,9 +140,12 @@ class ModelConfig:
     refine_drcm: bool = True
     refine_srcm: bool = True
     refine_smooth: bool = True
-    #: POTR's tau~ when scoring the refined candidates: "candidate" (the paper: each its own) or
-    #: "given" (the public code: the final DFM state for all).
-    refine_score_prior: str = "candidate"
+    #: POTR's tau~ when scoring the refined candidates: "given" (the public code: the final DFM
+    #: state for all) or "candidate" (each its own; the paper does not say which). With its own
+    #: prior the first denoising state, near noise, scores Gamma ~ risk alone and wins whenever
+    #: the smoothness term is off: measured, w/o smooth then picked it in 80 of 80 samples and
+    #: scored PDMS 0, where the paper reports 91.5.
+    refine_score_prior: str = PriorSource.given.value
     refine_iterations: int = 50
     det_weight: float = 1.0
     seg_weight: float = 1.0

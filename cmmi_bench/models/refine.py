@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cmmi_bench.models.config import ModelConfig
+from cmmi_bench.models.config import ModelConfig, PriorSource
 from cmmi_bench.models.lm import DampingMode, JacobianMethod, levenberg_marquardt
 
 #: The public CMMI code's BEV segmentation classes, in channel order.
@@ -307,13 +307,6 @@ class DetectionSource(str, Enum):
 
     boxes = "boxes"  # the paper: sum_j sigma_j exp(-D_j / sigma) over the predicted boxes
     heatmap = "heatmap"  # the public code: drcm_weight * (predicted obstacle heatmap at the waypoint)
-
-
-class PriorSource(str, Enum):
-    """Which trajectory ``tau~`` the prior term pulls a candidate towards."""
-
-    candidate = "candidate"  # the candidate itself, before refinement (the paper)
-    given = "given"  # the ``prior`` argument, for every candidate (public code's scoring: the final DFM state)
 
 
 class RefinementJacobian(str, Enum):

@@ -135,6 +135,10 @@ class ModelConfig:
     token_low: float = -100.0
     token_high: float = 100.0
     token_resolution: float = 0.1
+    #: The CTMC sampler draws x1_hat from p_{1|t} sharpened to p**(1 / T) (the public CMMI
+    #: solver's ``temperature``; 1: WAM-Flow's sampler and the paper). Each waypoint token is
+    #: drawn independently, so T < 1 trades diversity for smoother plans.
+    sample_temperature: float = 1.0
     refine: bool = True
     refine_prior: bool = True
     refine_drcm: bool = True
@@ -189,6 +193,8 @@ class ModelConfig:
             raise ValueError(f"camera_depth must be (min, max, step) with 0 < min < max and step > 0, got {self.camera_depth}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
+        if not self.sample_temperature > 0:
+            raise ValueError(f"sample_temperature must be > 0, got {self.sample_temperature}")
         if self.backbone_dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"backbone_dtype must be float32, bfloat16 or float16, got {self.backbone_dtype!r}")
 

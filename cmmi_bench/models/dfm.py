@@ -242,8 +242,8 @@ def ctmc_euler_sample(
     for k in range(steps):
         t = torch.full((x_t.shape[0],), k * h, device=x_t.device)
         p1 = posterior(x_t, t)
-        if temperature != 1.0:
-            p1 = p1.clamp_min(0.0) ** (1.0 / temperature)
+        if temperature != 1.0:  # p**(1/T) up to normalisation, as ratios to the mode: no row underflows to all zeros
+            p1 = (p1.clamp_min(0.0) / p1.amax(-1, keepdim=True)) ** (1.0 / temperature)
         x1_hat = _categorical(p1, generator)
         if k == steps - 1:
             x_t = x1_hat

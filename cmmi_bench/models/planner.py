@@ -154,7 +154,7 @@ class DFMPlanner(nn.Module):
         def posterior(x_t: Tensor, t: Tensor) -> Tensor:
             return torch.softmax(self.logits(context, context_mask, x_t, t), -1)
 
-        states = ctmc_euler_sample(posterior, x0, self.path, steps, generator=generator)
+        states = ctmc_euler_sample(posterior, x0, self.path, steps, generator=generator, temperature=self.config.sample_temperature)
         return torch.stack([sequence_to_waypoints(self.tokenizer.decode(s)) for s in states], 1)
 
 

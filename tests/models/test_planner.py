@@ -89,3 +89,29 @@ def test_planner_overfits_a_few_plans_through_its_sampler() -> None:
     ade = float((plans - target).norm(dim=-1).mean())
     assert float(losses.dfm.detach()) < 3.0
     assert ade < 6.0, ade
+
+
+def test_sample_temperature_sharpens_the_sampler_posterior() -> None:
+    """``sample_temperature`` reaches the CTMC sampler: the planner's candidates equal the
+    sampler's run by hand at that temperature, and a cold sampler ends at the posterior's mode."""
+    from cmmi_bench.models.dfm import ctmc_euler_sample, sequence_to_waypoints
+
+    torch.manual_seed(0)
+    cold = DFMPlanner(replace(CONFIG, sample_temperature=1e-3)).eval()
+    context, mask = torch.randn(2, 6, CONFIG.dim), torch.ones(2, 6, dtype=torch.bool)
+    with torch.no_grad():
+        got = cold.sample(context, mask, 3, generator=torch.Generator().manual_seed(1))
+        gen = torch.Generator().manual_seed(1)
+        x0 = torch.randint(0, cold.tokenizer.num_tokens, (2, 16), generator=gen)
+
+        def posterior(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return torch.softmax(cold.logits(context, mask, x_t, t), -1)
+
+        states = ctmc_euler_sample(posterior, x0, cold.path, 3, generator=gen, temperature=1e-3)
+        expected = torch.stack([sequence_to_waypoints(cold.tokenizer.decode(s)) for s in states], 1)
+        assert torch.equal(got, expected)
+        t_last = torch.full((2,), 1.0 - 1.0 / 3)  # the last step's posterior decides the final state
+        mode = sequence_to_waypoints(cold.tokenizer.decode(posterior(states[-2], t_last).argmax(-1)))
+    assert torch.equal(got[:, -1], mode)
+    with pytest.raises(ValueError, match="sample_temperature"):
+        replace(CONFIG, sample_temperature=0.0)

@@ -108,7 +108,7 @@ def run(
     navtest: Annotated[bool, typer.Option("--navtest", help="Predict only NAVSIM scenes (1.5 s history, 4 s future): what eval navsim v2 scores.")] = False,
     backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Where the Hugging Face backbone's weights are now "
                                                        "(default: the folder recorded in the checkpoint).")] = None,
-    temperature: Annotated[float | None, typer.Option("--temperature", min=0.0, min_open=True, help="Sharpen the DFM sampler's posterior to p**(1/T) "
+    temperature: Annotated[float | None, typer.Option("--temperature", min=1e-3, help="Sharpen the DFM sampler's posterior to p**(1/T), T >= 0.001 "
                                                         "(the public CMMI solver's option; default: the checkpoint's, 1).")] = None,
     score_prior: Annotated[PriorSource | None, typer.Option("--score-prior", help="POTR's prior when scoring the refined candidates: the final "
                                                            "DFM state for all (given) or each its own (candidate); default: the checkpoint's.")] = None,
@@ -141,7 +141,8 @@ def run(
             inference_changes["sample_temperature"] = temperature
         _, config, net, _ = load_model(checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes)
     path = run_model(spec, config, net, data, out, checkpoint=checkpoint, seed=seed, device=dev, split=None if split == "all" else split,
-                     batch_size=batch_size, limit=limit, navtest=navtest, options={"steps": steps, "split": split, "paper_rows": _paper_rows(spec, config.steps)})  # fmt: skip
+                     batch_size=batch_size, limit=limit, navtest=navtest, options={"steps": steps, "split": split, "paper_rows": _paper_rows(spec, config.steps),
+                              "sample_temperature": config.sample_temperature, "refine_score_prior": config.refine_score_prior})  # fmt: skip
     stderr.print(f"wrote {path}", highlight=False)
 
 

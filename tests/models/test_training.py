@@ -98,6 +98,13 @@ def test_inference_only_ablation_runs_a_full_checkpoint(trained, tmp_path):
     scores = np.asarray(read_predictions(tmp_path / "r")["candidate_scores"].to_list())
     assert (scores[:, -1] == 1).all() and (scores[:, :-1] == 0).all()
     assert read_run(tmp_path / "r")["variant"] == "no-refine"
+    assert read_run(tmp_path / "r")["options"]["refine_score_prior"] == "given"  # the default the checkpoint was trained with
+    ok("run", "--data", SAMPLES, "--checkpoint", trained / "checkpoints" / "last.pt", "--out", tmp_path / "t", "--limit", "2",
+       "--temperature", "0.5", "--score-prior", "candidate")  # fmt: skip
+    options = read_run(tmp_path / "t")["options"]
+    assert (options["sample_temperature"], options["refine_score_prior"]) == (0.5, "candidate")
+    assert invoke("run", "--data", SAMPLES, "--checkpoint", trained / "checkpoints" / "last.pt", "--out", tmp_path / "z",
+                  "--temperature", "0").exit_code == 2  # fmt: skip
     trained_only = invoke("run", "--data", SAMPLES, "--ablation", "no-dcmt", "--checkpoint", trained / "checkpoints" / "last.pt",
                           "--out", tmp_path / "x", "--limit", "2")  # fmt: skip
     assert isinstance(trained_only.exception, InputError)  # no-dcmt changes the weights: needs its own checkpoint

@@ -10,7 +10,7 @@ import typer
 from cmmi_bench.cli.common import OutputFormat, stderr
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.errors import InputError
-from cmmi_bench.models.config import PriorSource
+from cmmi_bench.models.config import PlanLossForm, PriorSource
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
 _ABLATION_HELP = "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, match-only, " \
@@ -69,6 +69,8 @@ def train(
     backbone: Annotated[str | None, typer.Option("--backbone", help="Planner backbone: tiny, janus-1.5b, qwen2.5-3b or llava-7b (default: the preset's).")] = None,
     backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Local folder of the Hugging Face backbone's weights "
                                                        "(save_pretrained format; never downloaded). Needs the extra hf.")] = None,
+    plan_loss: Annotated[PlanLossForm | None, typer.Option("--plan-loss", help="How L_plan is made differentiable: each candidate posterior's "
+                                                           "expected distance (posterior, default) or the CMMI code's form (public).")] = None,
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
     from cmmi_bench.models.distributed import DistributedRun
@@ -78,7 +80,7 @@ def train(
     hf = {"backbone": _backbone(backbone), "backbone_path": _local_path(backbone_path)}
     try:
         stage_order(stage)
-        config = spec.config(preset, steps=steps, batch_size=batch_size, lr=lr, **hf)
+        config = spec.config(preset, steps=steps, batch_size=batch_size, lr=lr, plan_loss=None if plan_loss is None else plan_loss.value, **hf)
     except ValueError as exc:
         raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None
     result = train_model(spec, config, data, out, stage=stage, epochs=epochs, seed=seed, device=_device(device),

@@ -42,6 +42,13 @@ class PromptInteraction(str, Enum):
     none = "none"  # no prompt interaction (text tokens only reach the planner)
 
 
+class PlanLossForm(str, Enum):
+    """How training makes the paper's ``L_plan`` (match - diversity + consistency) differentiable."""
+
+    posterior = "posterior"  # match and consistency on each candidate posterior's expected distance to the target
+    public = "public"  # the CMMI code: match = the smallest posterior cross-entropy, consistency on soft-decoded L2 distances
+
+
 class PriorSource(str, Enum):
     """Which trajectory ``tau~`` POTR's prior term pulls a candidate towards (:mod:`cmmi_bench.models.refine`)."""
 
@@ -171,6 +178,9 @@ class ModelConfig:
     #: rose above that of a uniform posterior.
     diversity_reduction: str = "mean"
     diversity_cap: float | None = 1.0
+    #: :class:`PlanLossForm`: ``"posterior"`` (:func:`cmmi_bench.models.dfm.posterior_planning_loss`)
+    #: or the public code's ``"public"`` (:func:`cmmi_bench.models.dfm.planning_proxy_loss`).
+    plan_loss: str = PlanLossForm.posterior.value
     lr: float = 1e-3
     weight_decay: float = 0.01
     batch_size: int = 8
@@ -193,6 +203,7 @@ class ModelConfig:
             raise ValueError(f"camera_depth must be (min, max, step) with 0 < min < max and step > 0, got {self.camera_depth}")
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
+        PlanLossForm(self.plan_loss)  # a clear error for an unknown form
         if not self.sample_temperature > 0:
             raise ValueError(f"sample_temperature must be > 0, got {self.sample_temperature}")
         if self.backbone_dtype not in ("float32", "bfloat16", "float16"):

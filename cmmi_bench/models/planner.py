@@ -18,8 +18,10 @@ sequential CTMC steps: K sorted times t_1 < ... < t_K, x_t^k ~ p_t(. | x1) for e
 posterior cross-entropy at every k (the DFM objective), and L_plan (match - diversity +
 monotone consistency, :func:`~cmmi_bench.models.dfm.posterior_planning_loss`) on the K
 candidates' posteriors: match and consistency on each posterior's expected distance to the
-target, diversity on the soft-decoded candidates. Inference (:meth:`DFMPlanner.sample`) runs
-M2's CTMC Euler sampler and keeps every intermediate state as a candidate (K = steps).
+target, diversity on the soft-decoded candidates (``plan_loss="public"``: the CMMI code's own
+form, :func:`~cmmi_bench.models.dfm.planning_proxy_loss`, whose match is the smallest of the K
+posterior cross-entropies). Inference (:meth:`DFMPlanner.sample`) runs M2's CTMC Euler sampler
+and keeps every intermediate state as a candidate (K = steps).
 
 Examples
 --------
@@ -37,11 +39,12 @@ import torch
 from torch import Tensor, nn
 
 from cmmi_bench.models.backbone import build_backbone
-from cmmi_bench.models.config import ModelConfig
+from cmmi_bench.models.config import ModelConfig, PlanLossForm
 from cmmi_bench.models.dfm import (
     MetricPath,
     ctmc_euler_sample,
     dfm_loss,
+    planning_proxy_loss,
     posterior_planning_loss,
     sequence_to_waypoints,
     sorted_training_times,
@@ -141,8 +144,12 @@ class DFMPlanner(nn.Module):
             t = times[:, i]
             logits.append(self.logits(context, context_mask, self.path.sample_xt(x1, t, generator=generator), t))
             ce.append(dfm_loss(logits[-1], x1, token_mask))
-        plan = posterior_planning_loss(torch.stack(logits, 1), target_xy, self.tokenizer, valid, diversity_weight=cfg.diversity_weight,
-                                       consistency_weight=cfg.consistency_weight, diversity=cfg.diversity_reduction, diversity_cap=cfg.diversity_cap)  # fmt: skip
+        terms = {"diversity_weight": cfg.diversity_weight, "consistency_weight": cfg.consistency_weight, "diversity": cfg.diversity_reduction,
+                 "diversity_cap": cfg.diversity_cap}  # fmt: skip
+        if PlanLossForm(cfg.plan_loss) is PlanLossForm.public:
+            plan = planning_proxy_loss(torch.stack(logits, 1), x1, self.tokenizer, valid, **terms)
+        else:
+            plan = posterior_planning_loss(torch.stack(logits, 1), target_xy, self.tokenizer, valid, **terms)
         return PlannerLosses(torch.stack(ce).mean(), plan.total, plan.match, plan.diversity, plan.consistency)
 
     @torch.no_grad()

@@ -10,8 +10,16 @@ import pytest
 import torch
 
 from cmmi_bench.models.config import preset
-from cmmi_bench.models.dfm import expected_waypoint_distance, posterior_planning_loss
-from cmmi_bench.models.planner import DFMPlanner
+from cmmi_bench.models.dfm import (
+    ctmc_euler_sample,
+    expected_waypoint_distance,
+    planning_proxy_loss,
+    posterior_planning_loss,
+    sequence_to_waypoints,
+    sorted_training_times,
+    waypoints_to_sequence,
+)
+from cmmi_bench.models.planner import T_MAX, DFMPlanner
 from cmmi_bench.models.tokenizer import WaypointTokenizer
 
 CONFIG = replace(preset("tiny"), layers=1, steps=5)
@@ -94,8 +102,6 @@ def test_planner_overfits_a_few_plans_through_its_sampler() -> None:
 def test_sample_temperature_sharpens_the_sampler_posterior() -> None:
     """``sample_temperature`` reaches the CTMC sampler: the planner's candidates equal the
     sampler's run by hand at that temperature, and a cold sampler ends at the posterior's mode."""
-    from cmmi_bench.models.dfm import ctmc_euler_sample, sequence_to_waypoints
-
     torch.manual_seed(0)
     cold = DFMPlanner(replace(CONFIG, sample_temperature=1e-3)).eval()
     context, mask = torch.randn(2, 6, CONFIG.dim), torch.ones(2, 6, dtype=torch.bool)
@@ -115,3 +121,31 @@ def test_sample_temperature_sharpens_the_sampler_posterior() -> None:
     assert torch.equal(got[:, -1], mode)
     with pytest.raises(ValueError, match="sample_temperature"):
         replace(CONFIG, sample_temperature=0.0)
+
+
+def test_plan_loss_public_is_the_cmmi_code_form() -> None:
+    """``plan_loss="public"`` trains on :func:`planning_proxy_loss` (match: the smallest posterior
+    cross-entropy), the default on the posterior expected distances; the DFM term is the same."""
+    target = torch.stack([torch.linspace(1.0, 8.0, 8), torch.zeros(8)], -1)[None].repeat(2, 1, 1)
+    valid = torch.ones(2, 8, dtype=torch.bool)
+    context, mask = torch.randn(2, 6, CONFIG.dim), torch.ones(2, 6, dtype=torch.bool)
+    out = {}
+    for form in ("posterior", "public"):
+        torch.manual_seed(0)
+        planner = DFMPlanner(replace(CONFIG, plan_loss=form, steps=3))
+        out[form] = planner.losses(context, mask, target, valid, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(out["posterior"].dfm, out["public"].dfm)  # same weights, same corruptions
+    # the public match is a cross-entropy: at least the smallest of the K mean posterior CEs, which the DFM term averages
+    assert float(out["public"].match.detach()) <= float(out["public"].dfm.detach()) + 1e-6
+    assert float(out["posterior"].match.detach()) > 1.0  # metres: an untrained posterior is spread over +-100 m
+    torch.manual_seed(0)
+    planner = DFMPlanner(replace(CONFIG, plan_loss="public", steps=3))
+    gen = torch.Generator().manual_seed(3)
+    x1 = planner.tokenizer.encode(waypoints_to_sequence(target))
+    times = sorted_training_times(2, 3, generator=gen, t_max=T_MAX)
+    logits = torch.stack([planner.logits(context, mask, planner.path.sample_xt(x1, times[:, i], generator=gen), times[:, i]) for i in range(3)], 1)
+    expected = planning_proxy_loss(logits, x1, planner.tokenizer, valid, diversity_weight=CONFIG.diversity_weight,
+                                   consistency_weight=CONFIG.consistency_weight, diversity=CONFIG.diversity_reduction, diversity_cap=CONFIG.diversity_cap)
+    assert torch.allclose(out["public"].plan, expected.total, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError):
+        replace(CONFIG, plan_loss="mean")

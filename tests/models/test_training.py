@@ -129,3 +129,10 @@ def test_models_lists_every_model_and_ablation_with_its_row():
     for name in ["cmmi", "dfm", "ego-mlp", "constant-velocity", *ABLATIONS]:
         assert name in out
     assert "abl-manner: w/o DCMT" in out and "abl-refine: w/o Prior" in out
+
+
+def test_plan_loss_option_reaches_the_checkpoint(tmp_path):
+    ok("train", "--model", "dfm", "--data", SAMPLES, "--out", tmp_path / "public", "--plan-loss", "public", "--stage", "planning", *SMALL)
+    config = torch.load(tmp_path / "public" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["config"]
+    assert config["plan_loss"] == "public"
+    assert invoke("train", "--model", "dfm", "--data", SAMPLES, "--out", tmp_path / "x", "--plan-loss", "mean").exit_code == 2

@@ -871,17 +871,21 @@ def refine_candidates(
     anchor = _prior_for(config.refine_prior, candidates, prior)
 
     anchors = anchor.reshape(b * k, t, 2)
+    taken: dict[str, Any] = {}
+
+    def scene_of(index: Tensor) -> _Scene:
+        """The scene of problems ``index`` (candidate ``index % K`` of sample ``index // K``): LM
+        keeps one index tensor while its working set is unchanged, and the finite differences call
+        the residuals several times on it, so the scene is taken once per index set."""
+        if taken.get("index") is not index:
+            taken["index"], taken["scene"] = index, scene.for_problems(index // k)
+        return taken["scene"]
 
     def residuals_for(part: RefinementConfig) -> Any:
-        """``(x (A, 2T), index (A,)) -> (A, m)``: the residuals of problems ``index`` (candidate
-        ``index % K`` of sample ``index // K``) with ``part``'s terms."""
-        cache: dict[str, Tensor] = {}
+        """``(x (A, 2T), index (A,)) -> (A, m)``: the residuals of problems ``index`` with ``part``'s terms."""
 
         def fn(x: Tensor, index: Tensor) -> Tensor:
-            # the finite differences call this several times on one index set: take the scene once
-            if cache.get("index") is not index:
-                cache["index"], cache["scene"] = index, scene.for_problems(index // k)  # type: ignore[assignment]
-            blocks = _residual_blocks(x.view(-1, t, 2), anchors[index], cache["scene"], part)  # type: ignore[arg-type]
+            blocks = _residual_blocks(x.view(-1, t, 2), anchors[index], scene_of(index), part)
             return torch.cat(list(blocks.values()), dim=-1)
 
         return fn
@@ -889,13 +893,10 @@ def refine_candidates(
     jacobian: Any = JacobianMethod.autograd  # unused when the analytic normal equations are given
     normal_equations: Any = None
     if config.jacobian is RefinementJacobian.analytic:
-        cache: dict[str, Any] = {}
 
         def normal_equations(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            if cache.get("index") is not index:
-                cache["index"], cache["scene"] = index, scene.for_problems(index // k)
             traj = x.view(-1, t, 2)
-            blocks, derivatives = _potr_blocks(traj, anchors[index], cache["scene"], config, jacobian=True)
+            blocks, derivatives = _potr_blocks(traj, anchors[index], scene_of(index), config, jacobian=True)
             return (torch.cat(list(blocks.values()), dim=-1), *_normal_equations(blocks, derivatives, traj))
 
     elif config.jacobian is RefinementJacobian.banded_finite_difference:

@@ -7,13 +7,18 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench-quick install data-samples clean
+.PHONY: demo test lint bench-quick install data-samples clean
 
 demo: $(STAMP)
 	$(BIN)/cmmi-bench demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# Lint (ruff) and the package's import contracts (pyproject.toml [tool.importlinter]).
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python tests/tools/import_layers.py
 
 # The benchmark suite on small inputs (CI runs it after the tests): exits 1 when any case's
 # outputs disagree with its anchor.

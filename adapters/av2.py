@@ -35,7 +35,7 @@ What is mapped, and how
 * **Boxes** are the keyframe's rows of ``annotations.feather`` in file order, already in the
   ego frame: centre ``(tx_m, ty_m, tz_m)``, size ``(length_m, width_m, height_m)``, yaw of the
   ``(qw, qx, qy, qz)`` rotation, ``category`` as ``source_label`` (unified with
-  :func:`cmmi_bench.taxonomy.unify`), ``track_uuid`` as track id, ``num_interior_pts`` as lidar
+  :func:`cmmi_bench.core.taxonomy.unify`), ``track_uuid`` as track id, ``num_interior_pts`` as lidar
   point count.
 * **Box velocity**: AV2 stores none. It is the nuScenes devkit's ``box_velocity`` rule on the
   track's neighbouring annotations: the difference of the city-frame centres of the previous
@@ -75,10 +75,16 @@ import polars as pl
 from numpy.typing import ArrayLike, NDArray
 
 from cmmi_bench.adapters.av2_map import city_of, map_archive_path, read_map_archive
-from cmmi_bench.adapters.base import Adapter, SceneData
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_multiply, quaternion_to_matrix, se2_to_frame, wrap_angle, yaw_from_quaternion
-from cmmi_bench.schema import (
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import (
+    quaternion_multiply,
+    quaternion_to_matrix,
+    se2_to_frame,
+    wrap_angle,
+    yaw_from_quaternion,
+)
+from cmmi_bench.core.schema import (
     FUTURE_TIMES_S,
     PAST_TIMES_S,
     Box3D,
@@ -90,9 +96,10 @@ from cmmi_bench.schema import (
     SourceDataset,
     Trajectory,
 )
-from cmmi_bench.store import SourceInfo
-from cmmi_bench.taxonomy import UnknownLabel, unify
-from cmmi_bench.validate import MAX_BOX_SIZE_M
+from cmmi_bench.core.store import SourceInfo
+from cmmi_bench.core.taxonomy import UnknownLabel, unify
+from cmmi_bench.core.validate import MAX_BOX_SIZE_M
+from cmmi_bench.sensors.image import check_jpeg_whole
 
 #: The AV2 sensor-dataset release whose layout this adapter reads.
 AV2_SENSOR_VERSION = "2.0"
@@ -138,7 +145,7 @@ def slerp(q0: ArrayLike, q1: ArrayLike, alpha: ArrayLike) -> NDArray[np.float64]
 
     Examples
     --------
-    >>> from cmmi_bench.geometry import quaternion_from_yaw
+    >>> from cmmi_bench.core.geometry import quaternion_from_yaw
     >>> q = slerp(quaternion_from_yaw(0.0), quaternion_from_yaw(1.0), 0.25)
     >>> round(float(yaw_from_quaternion(q)), 12)
     0.25
@@ -168,7 +175,7 @@ def interpolate_poses(table: PoseTable, query_ns: ArrayLike) -> tuple[NDArray[np
 
     Examples
     --------
-    >>> from cmmi_bench.geometry import quaternion_from_yaw
+    >>> from cmmi_bench.core.geometry import quaternion_from_yaw
     >>> table = PoseTable(np.array([0, 100]), np.array([[0.0, 0, 0], [10.0, 0, 0]]),
     ...                   quaternion_from_yaw(np.array([0.0, 0.5])))
     >>> t, q, valid = interpolate_poses(table, np.array([0, 25, 100, 101]))
@@ -213,7 +220,7 @@ def ego_dynamics(table: PoseTable, timestamp_ns: int, half_window_s: float = EGO
 
     Examples
     --------
-    >>> from cmmi_bench.geometry import quaternion_from_yaw
+    >>> from cmmi_bench.core.geometry import quaternion_from_yaw
     >>> ts = np.arange(0, 1_000_000_001, 50_000_000)           # 20 Hz for 1 s
     >>> x = 2.0 * (ts / 1e9) ** 2                                # a = 4 m/s^2 along x
     >>> table = PoseTable(ts, np.column_stack([x, 0 * x, 0 * x]), quaternion_from_yaw(0.0 * x))
@@ -346,16 +353,6 @@ def _check_feather_whole(path: Path, record: str) -> None:
         pl.read_ipc_schema(path)  # the schema sits in the footer: a truncated file has none
     except Exception as exc:  # polars raises several error types for bad Arrow files
         raise InputError(path, None, "a whole feather file (a truncated file lacks its footer)", record=record, got=f"{type(exc).__name__}: {exc}"[:160]) from None
-
-
-def check_jpeg_whole(path: Path, record: str) -> None:
-    """Raise :class:`InputError` unless ``path`` starts and ends with the JPEG markers (a cheap truncation check)."""
-    with open(path, "rb") as fh:
-        head = fh.read(2)
-        fh.seek(max(path.stat().st_size - 2, 0))
-        tail = fh.read(2)
-    if head != b"\xff\xd8" or tail != b"\xff\xd9":
-        raise InputError(path, None, "a whole JPEG file (start and end markers)", record=record, got=f"first bytes {head.hex()}, last bytes {tail.hex()}")
 
 
 # --------------------------------------------------------------------------------------

@@ -44,8 +44,8 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.schema import MapElement, MapLayer
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import MapElement, MapLayer
 
 #: The glob of a log's vector map inside ``<log>/map/``.
 MAP_ARCHIVE_GLOB = "log_map_archive_*.json"

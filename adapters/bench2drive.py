@@ -8,7 +8,7 @@
   per-route leaderboard-2.0 ``checkpoint_endpoint.json`` files), turned by
   :func:`write_routes_table` into ``OUT/routes.parquet`` (one row per route record) and
   ``OUT/routes.json`` (what was read). Records are parsed by
-  :func:`cmmi_bench.metrics.bench2drive.read_leaderboard_results`, the parser the closed-loop
+  :func:`cmmi_bench.core.leaderboard.read_leaderboard_results`, the parser the closed-loop
   metrics use; this module only adds the scenario type and writes the table.
 
 Clip layout and frames
@@ -41,7 +41,7 @@ Fields mapped (per frame JSON; others are ignored)
 * Every other ``bounding_boxes`` entry is a box: ``center`` (world, box centre) moved into the
   ego frame, ``2 * extent`` as size (CARLA extents are half sizes), heading ``-radians(rotation[2])``
   relative to the ego heading, ``id`` as track id, ``type_id`` as source label (unified by
-  :func:`cmmi_bench.taxonomy.unify_carla`; parked "static" vehicles, whose ``type_id`` is a mesh
+  :func:`cmmi_bench.core.taxonomy.unify_carla`; parked "static" vehicles, whose ``type_id`` is a mesh
   path, by the vehicle kind named in that path), ``num_points`` as lidar point count, the
   vehicle ``state`` (``dynamic``/``static``) or the traffic-light state as attribute.
   Velocity: vehicles their recorded forward ``speed`` along the box heading; walkers the
@@ -82,13 +82,12 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
-from cmmi_bench import atomic
-from cmmi_bench.adapters.av2 import check_jpeg_whole
-from cmmi_bench.adapters.base import Adapter, SceneData
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import matrix_to_quaternion, se2_to_frame, wrap_angle
-from cmmi_bench.metrics.bench2drive import LeaderboardResults, read_leaderboard_results
-from cmmi_bench.schema import (
+from cmmi_bench.core import atomic
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import matrix_to_quaternion, se2_to_frame, wrap_angle
+from cmmi_bench.core.leaderboard import LeaderboardResults, read_leaderboard_results
+from cmmi_bench.core.schema import (
     FUTURE_TIMES_S,
     PAST_TIMES_S,
     Box3D,
@@ -103,8 +102,9 @@ from cmmi_bench.schema import (
     TrafficLightState,
     Trajectory,
 )
-from cmmi_bench.store import SourceInfo
-from cmmi_bench.taxonomy import Category, UnknownLabel, unify_carla
+from cmmi_bench.core.store import SourceInfo
+from cmmi_bench.core.taxonomy import Category, UnknownLabel, unify_carla
+from cmmi_bench.sensors.image import check_jpeg_whole
 
 #: The clip layout version this adapter reads (Bench2Drive ``tools/data_collect.py``).
 BENCH2DRIVE_CLIP_VERSION = "base-v0"
@@ -521,13 +521,13 @@ _SCENARIO_SUFFIX = re.compile(r"_\d+$")
 def routes_table(results: LeaderboardResults) -> pl.DataFrame:
     """The route records of ``results`` plus ``scenario_type`` (``scenario_name`` without its ``_<n>`` suffix).
 
-    Columns: :data:`cmmi_bench.metrics.bench2drive.ROUTE_RECORDS_SCHEMA` (route id, town,
+    Columns: :data:`cmmi_bench.core.leaderboard.ROUTE_RECORDS_SCHEMA` (route id, town,
     scenario name, weather, status, each infraction list with its messages and its count,
     scores, route length, durations, success) and ``scenario_type``; one row per record.
 
     Examples
     --------
-    >>> from cmmi_bench.metrics.bench2drive import InfractionKind, ResultLayout, route_records_from_dicts
+    >>> from cmmi_bench.core.leaderboard import InfractionKind, ResultLayout, route_records_from_dicts
     >>> rec = {"route_id": "RouteScenario_3_rep0", "scenario_name": "Accident_1", "status": "Perfect",
     ...        "infractions": {k.value: [] for k in InfractionKind},
     ...        "scores": {"score_route": 100.0, "score_penalty": 1.0, "score_composed": 100.0},
@@ -554,7 +554,7 @@ def write_routes_table(results_path: str | Path, out: str | Path) -> pl.DataFram
     Raises
     ------
     InputError
-        Anything :func:`cmmi_bench.metrics.bench2drive.read_leaderboard_results` rejects.
+        Anything :func:`cmmi_bench.core.leaderboard.read_leaderboard_results` rejects.
     """
     results = read_leaderboard_results(results_path)
     table = routes_table(results)

@@ -73,11 +73,17 @@ from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import Channel, Schema
 from numpy.typing import NDArray
 
-from cmmi_bench.adapters.base import Adapter, SceneData
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_multiply, quaternion_to_matrix, se2_to_frame, wrap_angle, yaw_from_quaternion
-from cmmi_bench.mcap_export import MAP_ATTACHMENT_MEDIA_TYPE, SAMPLE_INFO_SCHEMA
-from cmmi_bench.schema import (
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import (
+    quaternion_multiply,
+    quaternion_to_matrix,
+    se2_to_frame,
+    wrap_angle,
+    yaw_from_quaternion,
+)
+from cmmi_bench.core.mcap_layout import MAP_ATTACHMENT_MEDIA_TYPE, SAMPLE_INFO_SCHEMA
+from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     FUTURE_TIMES_S,
     PAST_TIMES_S,
@@ -92,11 +98,11 @@ from cmmi_bench.schema import (
     TrafficLight,
     Trajectory,
 )
-from cmmi_bench.store import SourceInfo, payload_path
-from cmmi_bench.synth.camera import encode_png
-from cmmi_bench.synth.lidar import LIDAR_CHANNEL, PCD_BIN_FORMAT, encode_pcd_bin
-from cmmi_bench.tables import frame_to_map
-from cmmi_bench.taxonomy import Category
+from cmmi_bench.core.store import SourceInfo, payload_path
+from cmmi_bench.core.tables import frame_to_map
+from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.image import encode_png
+from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT, encode_pcd_bin
 
 ADAPTER_VERSION = "1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -104,6 +110,8 @@ MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_POSE_GAP_S = 1.0
 #: How far (seconds) past the ends of the pose stream a keyframe's own ego pose may be held.
 POSE_HOLD_S = 0.1
+#: The store channel of the LiDAR topic (nuScenes naming, as the synthetic world uses).
+LIDAR_CHANNEL = "LIDAR_TOP"
 _NS = 1_000_000_000
 
 

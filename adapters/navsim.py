@@ -13,7 +13,7 @@ reads them: ``token``, ``timestamp`` (µs), ``log_name``, ``scene_token``, ``map
 ``instance_tokens``; ``track_tokens``), ``lidar2ego_translation`` / ``_rotation``,
 ``lidar_path`` and ``cams`` (``CAM_F0`` ... ``CAM_B0``: ``data_path``,
 ``sensor2lidar_rotation`` (3, 3), ``sensor2lidar_translation``, ``cam_intrinsic``,
-``distortion``). Pickles are read with :func:`cmmi_bench.safe_pickle.load_pickle` (no code runs).
+``distortion``). Pickles are read with :func:`cmmi_bench.core.safe_pickle.load_pickle` (no code runs).
 ``MAPS``: the nuPlan maps root (:mod:`cmmi_bench.adapters.nuplan_map`).
 
 Frames
@@ -75,13 +75,20 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.adapters.base import Adapter, SceneData
 from cmmi_bench.adapters.nuplan_map import LOCATION_ALIASES, MAPS_VERSION, load_nuplan_map, resolve_map
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import matrix_to_quaternion, quaternion_to_matrix, se2_from_frame, se2_to_frame, wrap_angle, yaw_from_quaternion
-from cmmi_bench.safe_pickle import load_pickle
-from cmmi_bench.schema import (
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import (
+    matrix_to_quaternion,
+    quaternion_to_matrix,
+    se2_from_frame,
+    se2_to_frame,
+    wrap_angle,
+    yaw_from_quaternion,
+)
+from cmmi_bench.core.safe_pickle import load_pickle
+from cmmi_bench.core.schema import (
     CONTEXT_SPLIT_SUFFIX,
     FUTURE_STEPS,
     PAST_STEPS,
@@ -99,8 +106,8 @@ from cmmi_bench.schema import (
     TrafficLightState,
     Trajectory,
 )
-from cmmi_bench.store import Manifest, SourceInfo
-from cmmi_bench.taxonomy import UnknownLabel, unify
+from cmmi_bench.core.store import Manifest, SourceInfo
+from cmmi_bench.core.taxonomy import UnknownLabel, unify
 
 #: Frame spacing of the OpenScene logs, µs, and the tolerance a neighbouring frame may deviate by.
 FRAME_INTERVAL_US = 500_000

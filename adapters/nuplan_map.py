@@ -9,7 +9,7 @@ names the geometry column of each table and ``gpkg_spatial_ref_sys`` its coordin
 nuPlan's map API (``nuplan/common/maps/nuplan_map/nuplan_map.py``) reads these tables:
 
 ============================================  =====================  ==================================
-table                                         nuPlan layer           here (:class:`~cmmi_bench.schema.MapLayer`)
+table                                         nuPlan layer           here (:class:`~cmmi_bench.core.schema.MapLayer`)
 ============================================  =====================  ==================================
 ``lanes_polygons``                            LANE                   ``lane``
 ``lane_connectors`` + polygons of              LANE_CONNECTOR         ``lane_connector``
@@ -42,7 +42,7 @@ Frame: nuPlan maps are in the UTM zone of their city (metres; the ``meta`` table
 ``projectedCoordSystem``), the frame the logs' ego poses are in. nuPlan's devkit reprojects
 every layer to that system with GDAL (``to_crs``); this reader has no projection library and
 instead checks that the layer already is in that UTM zone (or in an undefined Cartesian
-system) and raises :class:`~cmmi_bench.errors.InputError` otherwise.
+system) and raises :class:`~cmmi_bench.core.errors.InputError` otherwise.
 
 Examples
 --------
@@ -67,8 +67,8 @@ from typing import Any
 import numpy as np
 import shapely
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.schema import MapElement, MapLayer
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import MapElement, MapLayer
 
 #: nuPlan maps release folder name and its version index file.
 MAPS_VERSION = "nuplan-maps-v1.0"

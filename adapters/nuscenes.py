@@ -35,7 +35,7 @@ tables take a peak of 4.5 GiB per process, against 8.4 GiB for ``json.load`` of 
 
 Tables cut down to a subset (as in the devkit test fixtures) keep ``prev``/``next`` links
 that point outside them; such a link is treated as the end of its chain. Every other
-reference that does not resolve is an :class:`~cmmi_bench.errors.InputError` naming the
+reference that does not resolve is an :class:`~cmmi_bench.core.errors.InputError` naming the
 table file, the record and the field.
 """
 
@@ -52,7 +52,6 @@ from typing import Any
 
 import numpy as np
 
-from cmmi_bench.adapters.base import Adapter, SceneData
 from cmmi_bench.adapters.nuscenes_common import (
     Flavour,
     TrackFutures,
@@ -65,10 +64,11 @@ from cmmi_bench.adapters.nuscenes_common import (
     unify_label,
 )
 from cmmi_bench.adapters.nuscenes_map import expansion_path, load_expansion
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import points_to_frame, rotate_2d, wrap_angle, yaw_from_quaternion
-from cmmi_bench.schema import Box3D, EgoState, MapElement, Pose, Sample, SensorModality, SensorRef, SourceDataset
-from cmmi_bench.store import SourceInfo
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import points_to_frame, rotate_2d, wrap_angle, yaw_from_quaternion
+from cmmi_bench.core.schema import Box3D, EgoState, MapElement, Pose, Sample, SensorModality, SensorRef, SourceDataset
+from cmmi_bench.core.store import SourceInfo
 
 #: The tables this adapter reads (``map.json`` is not needed: maps are found by location).
 TABLES = (

@@ -1,8 +1,8 @@
 """Pieces shared by the nuScenes-family adapters (devkit tables and mmdetection3d info pickles).
 
 Both sources give poses at discrete times (ego poses, 2 Hz annotations); the schema wants
-them at fixed offsets from each keyframe (:data:`~cmmi_bench.schema.PAST_TIMES_S`,
-:data:`~cmmi_bench.schema.FUTURE_TIMES_S`) in that keyframe's ego frame. The functions here
+them at fixed offsets from each keyframe (:data:`~cmmi_bench.core.schema.PAST_TIMES_S`,
+:data:`~cmmi_bench.core.schema.FUTURE_TIMES_S`) in that keyframe's ego frame. The functions here
 resample a track, turn it into trajectories and ego dynamics, and map the labels of either
 source onto the unified taxonomy.
 
@@ -22,9 +22,15 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmmi_bench.geometry import matrix_to_quaternion, points_to_frame, quaternion_to_matrix, wrap_angle, yaw_from_quaternion
-from cmmi_bench.schema import FUTURE_TIMES_S, PAST_TIMES_S, Pose, Trajectory
-from cmmi_bench.taxonomy import LYFT, NUSCENES, Category
+from cmmi_bench.core.geometry import (
+    matrix_to_quaternion,
+    points_to_frame,
+    quaternion_to_matrix,
+    wrap_angle,
+    yaw_from_quaternion,
+)
+from cmmi_bench.core.schema import FUTURE_TIMES_S, PAST_TIMES_S, Pose, Trajectory
+from cmmi_bench.core.taxonomy import LYFT, NUSCENES, Category
 
 #: Two consecutive poses further apart than this (seconds) are not interpolated between
 #: (a track that disappears behind an occluder and comes back is not bridged).

@@ -18,7 +18,7 @@ Boxes are stored in the keyframe's LiDAR frame, centred on the box centre, as
 ``(x, y, z, l, w, h, yaw)`` (mmdetection3d >= 1.0 and every 1.1 file). Legacy files written
 by mmdetection3d 0.x (and the BEVFusion/UniAD/VAD converters derived from it) store
 ``(x, y, z, w, l, h, -yaw - pi/2)``: pass ``legacy_boxes="v0"`` for those. The pickles are
-loaded with :func:`cmmi_bench.safe_pickle.load_pickle`, which never runs code from the file.
+loaded with :func:`cmmi_bench.core.safe_pickle.load_pickle`, which never runs code from the file.
 
 Sensors: ``LIDAR_TOP`` with ``lidar2ego``; each camera with its intrinsics and, as
 ``sensor_to_ego``, its pose at its own exposure in the keyframe's ego frame,
@@ -57,25 +57,34 @@ from typing import Any
 
 import numpy as np
 
-from cmmi_bench.adapters.base import Adapter, SceneData
 from cmmi_bench.adapters.nuscenes import LIDAR_POINT_BYTES, SWEEP_SUFFIX, sensor_format
 from cmmi_bench.adapters.nuscenes_common import (
     MAX_GAP_S,
     Flavour,
     ego_motion,
     file_signature,
+    futures_in_ego,
     jpeg_size,
     pose_from_matrix,
     pose_matrix,
-    track_point,
-    futures_in_ego,
     track_futures,
+    track_point,
     unify_label,
 )
-from cmmi_bench.errors import InputError
-from cmmi_bench.safe_pickle import load_pickle
-from cmmi_bench.schema import Box3D, Category, EgoState, Sample, SensorModality, SensorRef, SourceDataset, Trajectory
-from cmmi_bench.store import SourceInfo
+from cmmi_bench.core.adapter import Adapter, SceneData
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.safe_pickle import load_pickle
+from cmmi_bench.core.schema import (
+    Box3D,
+    Category,
+    EgoState,
+    Sample,
+    SensorModality,
+    SensorRef,
+    SourceDataset,
+    Trajectory,
+)
+from cmmi_bench.core.store import SourceInfo
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 #: mmdetection3d's ``nus_attributes`` (``mmdet3d/datasets/convert_utils.py``): what ``attr_label`` indexes.

@@ -24,8 +24,8 @@ import numpy as np
 import shapely
 
 from cmmi_bench.adapters.nuscenes_common import file_signature
-from cmmi_bench.errors import InputError
-from cmmi_bench.schema import MapElement, MapLayer
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import MapElement, MapLayer
 
 #: Spacing of the discretised lane centrelines, metres.
 CENTERLINE_RESOLUTION_M = 0.5

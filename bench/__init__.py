@@ -1,11 +1,12 @@
 """The benchmark suite: each case runs ours and its anchor on the same input and compares them.
 
-Run from a source checkout (the suite generates its inputs and builds the anchors' virtual
-environments with the same tooling as the parity tests)::
+The repository's ``bench/`` folder is installed as ``cmmi_bench.bench``. It runs from a source
+checkout (an editable install): the suite generates its inputs and builds the anchors' virtual
+environments with the parity tests' tooling under ``tests/tools``::
 
     cmmi-bench bench --quick               # every case, small inputs
     cmmi-bench bench nuscenes-det av2-det  # named cases, full size
-    python -m bench --list
+    cmmi-bench bench --list
 
 Results go to stdout as a table and, with ``--out``, to a JSON file; ``--markdown`` rewrites
 ``docs/benchmarks.md``-style tables from such JSON files.

@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cmmi_bench.provenance import cpu_model
+from cmmi_bench.core.provenance import cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -132,10 +132,9 @@ def machine() -> dict[str, Any]:
 
 
 def run_isolated(name: str, quick: bool, timeout_s: float | None = None) -> CaseResult:
-    """Run one case in a fresh interpreter (``python -m bench.run_case NAME``) and read its result."""
-    cmd = [sys.executable, "-m", "bench.run_case", name] + (["--quick"] if quick else [])
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env, timeout=timeout_s)
+    """Run one case in a fresh interpreter (``python -m cmmi_bench.bench.run_case NAME``) and read its result."""
+    cmd = [sys.executable, "-m", "cmmi_bench.bench.run_case", name] + (["--quick"] if quick else [])
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=timeout_s)
     if proc.returncode != 0:
         raise RuntimeError(f"benchmark case {name!r} failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
     payload = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -144,7 +143,7 @@ def run_isolated(name: str, quick: bool, timeout_s: float | None = None) -> Case
 
 def write_json(path: Path, results: list[CaseResult], quick: bool) -> None:
     """``{"machine": ..., "quick": ..., "cases": [...]}``, written atomically."""
-    from cmmi_bench import atomic
+    from cmmi_bench.core import atomic
 
     atomic.write_text(path, json.dumps({"machine": machine(), "quick": quick, "cases": [r.to_json() for r in results]}, indent=2))
 

@@ -1,4 +1,4 @@
-"""``python -m bench.run_case NAME [--quick]``: run one case and print its result as one JSON line."""
+"""``python -m cmmi_bench.bench.run_case NAME [--quick]``: run one case and print its result as one JSON line."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import argparse
 import json
 from dataclasses import replace
 
-from bench.cases import load_case
-from bench.harness import peak_mb
+from cmmi_bench.bench.cases import load_case
+from cmmi_bench.bench.harness import peak_mb
 
 
 def main() -> None:

@@ -1,8 +1,20 @@
 """cmmi-bench: run, measure and compare VLA-based end-to-end driving systems.
 
-The core package holds the sample schema (:mod:`cmmi_bench.schema`), the dataset store
-(:mod:`cmmi_bench.store`), geometry helpers, the result formats and the CLI. Dataset
-adapters live in :mod:`cmmi_bench.adapters` and metrics in :mod:`cmmi_bench.metrics`.
+The package is layered; each subpackage imports only the ones below it (the import-linter
+contracts in ``pyproject.toml`` enforce it):
+
+- :mod:`cmmi_bench.cli`: the ``cmmi-bench`` command, on top of everything.
+- :mod:`cmmi_bench.bench`: the benchmark suite (from the repository's ``bench/``).
+- :mod:`cmmi_bench.evaluation`: one function per evaluation protocol, inputs in, a metric report out.
+- :mod:`cmmi_bench.paper`: the paper's tables and figures, published next to measured.
+- :mod:`cmmi_bench.render`: scene pictures, charts and MCAP export.
+- :mod:`cmmi_bench.models`: CMMI, its ablations and the baselines; training and inference.
+- :mod:`cmmi_bench.synth`: the synthetic driving world and its adapter.
+- :mod:`cmmi_bench.adapters` (the repository's ``adapters/``) and :mod:`cmmi_bench.metrics`
+  (``metrics/``): dataset adapters and the devkit-exact metrics, independent of each other.
+- :mod:`cmmi_bench.sensors`: image and point-cloud codecs.
+- :mod:`cmmi_bench.core`: the sample schema, the dataset store, geometry, run formats and the
+  infrastructure everything else stands on.
 """
 
 from importlib.metadata import PackageNotFoundError, version

@@ -74,8 +74,8 @@ import cv2
 import numpy as np
 import polars as pl
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_to_matrix
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import quaternion_to_matrix
 
 #: av2-api release whose ``evaluate`` this module reproduces.
 AV2_API_VERSION = "0.3.6"
@@ -258,7 +258,7 @@ def read_boxes(path: str | PathLike[str], *, detections: bool) -> pl.DataFrame:
     --------
     >>> read_boxes("missing.feather", detections=True)  # doctest: +IGNORE_EXCEPTION_DETAIL
     Traceback (most recent call last):
-    cmmi_bench.errors.InputError: missing.feather: expected an existing feather or parquet file
+    cmmi_bench.core.errors.InputError: missing.feather: expected an existing feather or parquet file
     """
     path = Path(path)
     if not path.is_file():

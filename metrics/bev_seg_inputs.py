@@ -1,11 +1,11 @@
 """BEV segmentation inputs from a converted dataset and a run's BEV probability arrays.
 
 Ground truth follows BEVFusion's protocol on the dataset's own vector map:
-:func:`~cmmi_bench.metrics.bev_segmentation.rasterize_map` of the sample's local map on the
+:func:`~cmmi_bench.core.rasterize.rasterize_map` of the sample's local map on the
 200 x 200, 0.5 m grid in the sample's lidar frame (its LiDAR sensor's pose in the ego frame,
 as BEVFusion's lidar-aligned patch; the ego frame when there is no such sensor). With the
 Argoverse 2 classes (``ClassSet.av2``, an AV2 dataset only) it is
-:func:`~cmmi_bench.metrics.bev_segmentation.rasterize_av2` of the local map's drivable area and
+:func:`~cmmi_bench.core.rasterize.rasterize_av2` of the local map's drivable area and
 the sample's boxes on that same grid (AV2 sweeps are in the egovehicle frame, so the grid is the
 ego frame there); the definition and its sources are in
 :mod:`cmmi_bench.metrics.bev_segmentation`.
@@ -20,7 +20,7 @@ The run must predict every class of the evaluated set (by name, in any order).
 
 Examples
 --------
->>> from cmmi_bench.store import Dataset
+>>> from cmmi_bench.core.store import Dataset
 >>> pairs = iter_run_batches(Dataset("data_samples/synthetic"), "runs/demo/synthetic/runs/cmmi")  # doctest: +SKIP
 >>> probs, gt = next(pairs)                                                                        # doctest: +SKIP
 >>> probs.shape, gt.shape                                                                          # doctest: +SKIP
@@ -35,12 +35,12 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import yaw_from_quaternion
-from cmmi_bench.metrics.bev_segmentation import CLASS_NAMES, BevGrid, ClassSet, rasterize_av2, rasterize_map
-from cmmi_bench.predictions import read_predictions, read_run
-from cmmi_bench.schema import Sample, SourceDataset
-from cmmi_bench.store import Dataset
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import yaw_from_quaternion
+from cmmi_bench.core.predictions import read_predictions, read_run
+from cmmi_bench.core.rasterize import CLASS_NAMES, BevGrid, ClassSet, rasterize_av2, rasterize_map
+from cmmi_bench.core.schema import Sample, SourceDataset
+from cmmi_bench.core.store import Dataset
 
 
 def grid_pose(sample: Sample) -> tuple[float, float, float]:

@@ -10,7 +10,7 @@ Frames
 ------
 A dataset stores boxes in each keyframe's ego frame (rear axle, yaw counter-clockwise);
 nuScenes evaluates in the global frame. Centres go back through the full ego pose
-(the inverse of :func:`cmmi_bench.geometry.points_to_frame`). Headings and velocities go back through
+(the inverse of :func:`cmmi_bench.core.geometry.points_to_frame`). Headings and velocities go back through
 the ego *yaw* only, the inverse of how the adapters bring them into the ego frame: nuScenes
 annotations rotate about +z only, so a global box quaternion is rebuilt as
 ``quaternion_from_yaw(ego_yaw + box_yaw)`` exactly, and a global (vx, vy) as the ego-frame
@@ -19,13 +19,13 @@ one turned by ``ego_yaw``. AV2 boxes are natively in the ego frame and are passe
 Classes
 -------
 nuScenes ground truth takes its detection class from the source label as the devkit's
-``category_to_detection_name`` does (:data:`cmmi_bench.taxonomy.NUSCENES_DETECTION_CLASSES`);
+``category_to_detection_name`` does (:data:`cmmi_bench.core.taxonomy.NUSCENES_DETECTION_CLASSES`);
 for other sources and for predictions, whose labels are unified categories, the ten
 detection classes are the unified categories of the same name.
 
 Examples
 --------
->>> from cmmi_bench.store import Dataset
+>>> from cmmi_bench.core.store import Dataset
 >>> gt = nuscenes_ground_truth(Dataset("data_samples/synthetic"))   # doctest: +SKIP
 >>> sorted(gt)                                                      # doctest: +SKIP
 ['bike_racks', 'ego_positions', 'results']
@@ -39,12 +39,12 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_from_yaw, quaternion_to_matrix, rotate_2d, yaw_from_quaternion
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import quaternion_from_yaw, quaternion_to_matrix, rotate_2d, yaw_from_quaternion
+from cmmi_bench.core.schema import SourceDataset
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.taxonomy import NUSCENES_DETECTION_CLASSES
 from cmmi_bench.metrics.nuscenes_detection import DetectionClass
-from cmmi_bench.schema import SourceDataset
-from cmmi_bench.store import Dataset
-from cmmi_bench.taxonomy import NUSCENES_DETECTION_CLASSES
 
 _UNIFIED_DETECTION_CLASSES = {c.value: c.value for c in DetectionClass}
 #: nuScenes' bicycle racks: the devkit drops bicycle boxes inside them.

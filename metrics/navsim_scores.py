@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 
 #: Largest |recomputed - file| a per-token score may differ by. The official CSVs carry
 #: round-trip (17-digit) floats and the recomputation follows the official operation order, so

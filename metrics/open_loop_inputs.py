@@ -26,7 +26,7 @@ repository's cached labels.
 
 Examples
 --------
->>> from cmmi_bench.store import Dataset
+>>> from cmmi_bench.core.store import Dataset
 >>> chunks = iter_open_loop_arrays(Dataset("data_samples/synthetic"), None, "uniad")   # doctest: +SKIP
 >>> next(chunks).gt.shape                                                              # doctest: +SKIP
 (60, 6, 2)
@@ -42,11 +42,11 @@ import numpy as np
 import polars as pl
 import shapely
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import LINE_LAYERS, MapLayer, Sample
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.metrics.open_loop import NUM_STEPS, Convention, ConventionSpec, GridLayout, RoadTest, convention_spec
-from cmmi_bench.schema import LINE_LAYERS, MapLayer, Sample
-from cmmi_bench.store import Dataset
-from cmmi_bench.taxonomy import Category
 
 _VEHICLES = frozenset({Category.car, Category.truck, Category.bus, Category.trailer, Category.construction_vehicle,
                        Category.motorcycle, Category.bicycle})

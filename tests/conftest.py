@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import shapely
 
-from cmmi_bench.geometry import quaternion_from_yaw
-from cmmi_bench.schema import (
+from cmmi_bench.core.geometry import quaternion_from_yaw
+from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     PAST_STEPS,
     Box3D,

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from cmmi_bench.store import DatasetWriter, SourceInfo
+from cmmi_bench.core.store import DatasetWriter, SourceInfo
 
 COMMANDS = ["convert", "validate", "info", "train", "run", "eval", "table", "plot", "models", "viz", "export-mcap", "demo", "bench"]
 

@@ -3,7 +3,7 @@
 The README's recipe: glob ``DATASET/<table>/part-g<G>-*.parquet`` with ``G`` the manifest's
 ``generation`` (the files a committed manifest points at; an in-place rewrite writes the
 next generation beside them). Read here with plain polars and DuckDB, without the store,
-and compared with what :class:`cmmi_bench.store.Dataset` returns for the same files.
+and compared with what :class:`cmmi_bench.core.store.Dataset` returns for the same files.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import duckdb
 import polars as pl
 import pytest
 
-from cmmi_bench.schema import TABLE_SCHEMAS
-from cmmi_bench.store import Dataset
+from cmmi_bench.core.schema import TABLE_SCHEMAS
+from cmmi_bench.core.store import Dataset
 
 DATA = Path(__file__).resolve().parents[1] / "data_samples" / "synthetic"
 KEYS = {"samples": ["token"], "boxes": ["sample_token", "box_index"], "sensors": ["sample_token", "sensor_index"], "map": ["map_id", "element_id"]}

@@ -5,7 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from cmmi_bench.synth.camera import decode_image
+from cmmi_bench.sensors.image import decode_image
 
 DATA = Path(__file__).resolve().parents[1] / "data_samples"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -1,4 +1,4 @@
-"""SIGKILL ``cmmi-bench eval`` at random points (issue #10): whatever is on disk after a kill is
+"""SIGKILL ``cmmi-bench eval`` at random points: whatever is on disk after a kill is
 either nothing a reader would take for a result, or a complete one (metrics.json names every
 file beside it with its sha256, and they match); rerunning gives byte-identical outputs to an
 uninterrupted run."""
@@ -92,8 +92,8 @@ def test_a_failure_while_rewriting_leaves_no_metrics_json(tmp_path: Path, monkey
     """The window a random kill rarely hits: the new table is in place, metrics.json not yet."""
     import polars as pl
 
-    from cmmi_bench import metric_report
-    from cmmi_bench.metric_report import MetricReport, write_report
+    from cmmi_bench.core import metric_report
+    from cmmi_bench.core.metric_report import MetricReport, write_report
 
     write_report(tmp_path, MetricReport("demo", "1", {}, {"score": 1.0}), pl.DataFrame({"token": ["a"], "score": [1.0]}))
     _assert_consistent(tmp_path)

@@ -1,4 +1,4 @@
-"""SIGKILL at random points, then rerun: the result equals an uninterrupted run (issue #10)."""
+"""SIGKILL at random points, then rerun: the result equals an uninterrupted run."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Packaging: adapters/ and metrics/ install inside the cmmi_bench namespace, never bare."""
+"""Packaging: adapters/, metrics/ and bench/ install inside the cmmi_bench namespace, never bare."""
 
 import subprocess
 import sys
@@ -7,6 +7,7 @@ import zipfile
 from pathlib import Path
 
 import cmmi_bench.adapters
+import cmmi_bench.bench
 import cmmi_bench.metrics
 
 REPO = Path(__file__).resolve().parents[1]
@@ -27,7 +28,7 @@ def test_every_package_folder_is_declared():
     declared = {path.resolve() for path in _declared_packages().values()}
     on_disk = {
         init.parent.resolve()
-        for top in ("cmmi_bench", "adapters", "metrics")
+        for top in ("cmmi_bench", "adapters", "metrics", "bench")
         for init in (REPO / top).rglob("__init__.py")
         if "__pycache__" not in init.parts
     }
@@ -37,6 +38,7 @@ def test_every_package_folder_is_declared():
 def test_editable_install_maps_the_namespaces():
     assert Path(cmmi_bench.metrics.__file__).resolve() == REPO / "metrics" / "__init__.py"
     assert Path(cmmi_bench.adapters.__file__).resolve() == REPO / "adapters" / "__init__.py"
+    assert Path(cmmi_bench.bench.__file__).resolve() == REPO / "bench" / "__init__.py"
 
 
 def test_wheel_has_no_top_level_adapters_or_metrics(tmp_path):
@@ -47,13 +49,13 @@ def test_wheel_has_no_top_level_adapters_or_metrics(tmp_path):
     (wheel,) = (tmp_path / "dist").glob("cmmi_bench-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
-    assert "adapters" not in tops and "metrics" not in tops
+    assert not tops & {"adapters", "metrics", "bench"}
     assert "cmmi_bench/metrics/__init__.py" in names and "cmmi_bench/adapters/__init__.py" in names
 
     # a normal (non-editable) install of that wheel imports from where it was installed
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)], check=True, timeout=300)
-    assert not (target / "metrics").exists() and not (target / "adapters").exists()
+    assert not any((target / top).exists() for top in ("adapters", "metrics", "bench"))
     probe = "import sys; sys.path.insert(0, sys.argv[1]); import cmmi_bench.metrics, cmmi_bench.adapters; print(cmmi_bench.metrics.__file__)"
     out = subprocess.run([sys.executable, "-c", probe, str(target)], check=True, capture_output=True, text=True, cwd=tmp_path).stdout
     assert Path(out.strip()).resolve() == (target / "cmmi_bench" / "metrics" / "__init__.py").resolve()

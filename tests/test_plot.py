@@ -18,12 +18,12 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
-from cmmi_bench.figures import FRAME_RGB, Axis, Chart, Marker, Series, draw_chart
-from cmmi_bench.metric_report import MetricReport, write_report
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.metric_report import MetricReport, write_report
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
 from cmmi_bench.paper.speed_figure import MODEL_RGB, data_path, load_published_points
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.synth.camera import decode_image
+from cmmi_bench.render.figures import FRAME_RGB, Axis, Chart, Marker, Series, draw_chart
+from cmmi_bench.sensors.image import decode_image
 
 PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper" / "cmmi_paper.tex"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -31,20 +31,20 @@ import pytest
 import ray
 from typer.testing import CliRunner
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "core"))
 sys.path.insert(0, str(Path(__file__).resolve().parent / "adapters"))
 from test_executors import CONFIG, DURATION, IMAGE, SCENES, SEED, _files  # noqa: E402
 from test_mcap import write_drive  # noqa: E402
 
 from cmmi_bench.adapters.mcap import McapAdapter  # noqa: E402
-from cmmi_bench.adapters.synthetic import SyntheticAdapter  # noqa: E402
 from cmmi_bench.cli.app import app  # noqa: E402
-from cmmi_bench.conversion import convert  # noqa: E402
-from cmmi_bench.executors import ExecutorKind, LocalExecutor, RayClusterUnreachable, RayExecutor, executor_for  # noqa: E402
-from cmmi_bench.mcap_export import export_mcap  # noqa: E402
+from cmmi_bench.core.conversion import convert  # noqa: E402
+from cmmi_bench.core.executors import ExecutorKind, LocalExecutor, RayClusterUnreachable, RayExecutor, executor_for  # noqa: E402
+from cmmi_bench.core.store import MANIFEST_FILE  # noqa: E402
 from cmmi_bench.metrics.navsim.dataset import evaluate  # noqa: E402
 from cmmi_bench.metrics.navsim_scores import NavsimVersion  # noqa: E402
-from cmmi_bench.store import MANIFEST_FILE  # noqa: E402
+from cmmi_bench.render.mcap_export import export_mcap  # noqa: E402
+from cmmi_bench.synth.adapter import SyntheticAdapter  # noqa: E402
 
 pytestmark = pytest.mark.slow  # a cluster of two nodes and three commands as subprocesses: about 30 s
 

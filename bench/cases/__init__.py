@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import importlib
 
-from bench.harness import Case
+from cmmi_bench.bench.harness import Case
 
-#: case name -> module under ``bench.cases`` (each defines ``CASE``), in the report's order.
+#: case name -> module under ``cmmi_bench.bench.cases`` (each defines ``CASE``), in the report's order.
 CASE_MODULES: dict[str, str] = {
     "nuscenes-det": "nuscenes_detection",
     "av2-det": "av2_detection",
@@ -26,4 +26,4 @@ def load_case(name: str) -> Case:
     """The :class:`Case` called ``name``; an unknown name lists the known ones."""
     if name not in CASE_MODULES:
         raise KeyError(f"unknown benchmark case {name!r}; known: {', '.join(CASE_MODULES)}")
-    return importlib.import_module(f"bench.cases.{CASE_MODULES[name]}").CASE
+    return importlib.import_module(f"cmmi_bench.bench.cases.{CASE_MODULES[name]}").CASE

@@ -17,14 +17,14 @@ import tracemalloc
 from collections.abc import Callable
 from pathlib import Path
 
-from bench.harness import REPO, Case, CaseResult
 from cmmi_bench.adapters.av2 import AV2Adapter
-from cmmi_bench.adapters.base import Adapter
 from cmmi_bench.adapters.mcap import McapAdapter
 from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter
-from cmmi_bench.conversion import convert
-from cmmi_bench.mcap_export import export_mcap
+from cmmi_bench.bench.harness import REPO, Case, CaseResult
+from cmmi_bench.core.adapter import Adapter
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.render.mcap_export import export_mcap
 
 REAL = REPO.parent / "shared" / "real"
 AV2_LOG = REAL / "argoverse2" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"

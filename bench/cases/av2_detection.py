@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from bench.harness import REPO, Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
+from cmmi_bench.bench.harness import REPO, Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
 
 TARGET_SPEEDUP = 5.0
 REAL = REPO.parent / "shared" / "real"

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.harness import Case, CaseResult, best_of
+from cmmi_bench.bench.harness import Case, CaseResult, best_of
+from cmmi_bench.core.rasterize import NUSCENES_MAP_CLASSES
 from cmmi_bench.metrics import bev_segmentation as bev
 
-CLASSES = bev.CLASS_NAMES[bev.ClassSet.nuscenes]
+CLASSES = NUSCENES_MAP_CLASSES
 
 
 def write_split(folder: Path, n: int, seed: int = 0) -> tuple[Path, Path]:

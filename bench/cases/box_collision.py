@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 import shapely
 
-from bench.harness import Case, CaseResult, best_of
-from cmmi_bench.geometry import box_corners_2d
+from cmmi_bench.bench.harness import Case, CaseResult, best_of
+from cmmi_bench.core.geometry import box_corners_2d
 from cmmi_bench.metrics.navsim.geometry import rectangles_intersect
 
 TARGET_SPEEDUP = 5.0

@@ -1,4 +1,4 @@
-"""Bounded memory on a large input (issue #10): convert a 20,000-sample synthetic dataset and
+"""Bounded memory on a large input: convert a 20,000-sample synthetic dataset and
 evaluate it, each step in its own process, and report each step's peak resident memory.
 
 Conversion streams one scene at a time (per-scene part files) and the nuScenes open-loop
@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.harness import Case, CaseResult
+from cmmi_bench.bench.harness import Case, CaseResult
 
 #: peak resident memory allowed for each step (convert: the main process and its 2 workers together; eval), MB
 RSS_CEILING_MB = 1024.0
@@ -66,8 +66,8 @@ def run(quick: bool) -> CaseResult:
         convert_s, convert_main_mb, convert_mb = _measured([*cli, "convert", "synthetic", str(root / "ds"), "--scenes", str(scenes),
                                                             "--duration", str(DURATION_S), "--no-sensors", "--workers", "2"])  # fmt: skip
         eval_s, _, eval_mb = _measured([*cli, "eval", "nuscenes-plan", "--convention", "uniad", "--data", str(root / "ds"), "--out", str(root / "eval")])
-        from cmmi_bench.metric_report import read_report
-        from cmmi_bench.store import Dataset
+        from cmmi_bench.core.metric_report import read_report
+        from cmmi_bench.core.store import Dataset
 
         samples = len(Dataset(root / "ds"))
         scored = read_report(root / "eval").inputs["samples"]

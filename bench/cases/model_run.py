@@ -15,7 +15,7 @@ from dataclasses import replace
 
 import torch
 
-from bench.harness import REPO, Case, CaseResult
+from cmmi_bench.bench.harness import REPO, Case, CaseResult
 from cmmi_bench.models.cmmi import CMMIModel
 from cmmi_bench.models.data import DrivingDataset, collate
 from cmmi_bench.models.registry import resolve

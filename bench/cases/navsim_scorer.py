@@ -16,8 +16,15 @@ import time
 import numpy as np
 import shapely
 
-from bench.harness import Case, CaseResult
-from cmmi_bench.metrics.navsim import DrivableMap, NavsimVersion, SceneBatch, initial_state_array, interpolate_keyframes, score_proposals
+from cmmi_bench.bench.harness import Case, CaseResult
+from cmmi_bench.metrics.navsim import (
+    DrivableMap,
+    NavsimVersion,
+    SceneBatch,
+    initial_state_array,
+    interpolate_keyframes,
+    score_proposals,
+)
 from cmmi_bench.metrics.navsim.interpolation import reference_poses
 from cmmi_bench.metrics.navsim.simulation import simulate
 
@@ -89,7 +96,7 @@ def run(quick: bool) -> CaseResult:
             **{f"scenes_per_s_{v}": round(r, 1) for v, r in rates.items()},
             **{f"seconds_{v}": round(s, 2) for v, s in timings.items()},
             **{f"mean_score_{v}": round(float(np.concatenate(m).mean()), 6) for v, m in means.items()},
-            "official_reference_scenes_per_s": {"v1.1": 37, "v2": 14, "source": "issue #9 / reference notes, one core, not measured here"},
+            "official_reference_scenes_per_s": {"v1.1": 37, "v2": 14, "source": "the reference notes, one core, not measured here"},
         },
     )
 

@@ -13,7 +13,7 @@ import math
 import tempfile
 from pathlib import Path
 
-from bench.harness import Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
+from cmmi_bench.bench.harness import Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
 
 TARGET_SPEEDUP = 20.0
 

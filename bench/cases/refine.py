@@ -21,7 +21,7 @@ import torch
 from scipy.ndimage import map_coordinates
 from scipy.optimize import least_squares
 
-from bench.harness import Case, CaseResult, best_of
+from cmmi_bench.bench.harness import Case, CaseResult, best_of
 from cmmi_bench.models.refine import BevGridSpec, RefinementConfig, refine_candidates
 
 TARGET_SPEEDUP = 50.0

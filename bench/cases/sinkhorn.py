@@ -20,7 +20,7 @@ import ot
 import torch
 from ot.bregman import sinkhorn_log as pot_sinkhorn_log
 
-from bench.harness import Case, CaseResult, best_of
+from cmmi_bench.bench.harness import Case, CaseResult, best_of
 from cmmi_bench.models.sinkhorn import sinkhorn_log, squared_euclidean_cost
 
 TARGET_SPEEDUP = 2.0

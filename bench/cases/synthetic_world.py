@@ -1,4 +1,4 @@
-"""``convert synthetic`` throughput: 100 scenes of 20 s with sensors, 2 workers (issue #3's target).
+"""``convert synthetic`` throughput: 100 scenes of 20 s with sensors, 2 workers (the synthetic world's target).
 
 Reports samples/s and the dataset's size; the target is the whole 100-scene world in under
 a minute on 2 cores (10 scenes of 6 s with ``--quick``, where the target is scaled by the
@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.harness import Case, CaseResult
-from cmmi_bench.adapters.synthetic import generate_dataset
+from cmmi_bench.bench.harness import Case, CaseResult
+from cmmi_bench.synth.adapter import generate_dataset
 from cmmi_bench.synth.world import SynthConfig
 
 TARGET_S_FULL = 60.0

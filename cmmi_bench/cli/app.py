@@ -16,8 +16,8 @@ from cmmi_bench.cli import model as model_cli
 from cmmi_bench.cli import plot as plot_cli
 from cmmi_bench.cli import table as table_cli
 from cmmi_bench.cli import viz as viz_cli
-from cmmi_bench.cli.common import stderr
-from cmmi_bench.errors import CmmiBenchError
+from cmmi_bench.core.console import stderr
+from cmmi_bench.core.errors import CmmiBenchError
 
 app = typer.Typer(
     name="",

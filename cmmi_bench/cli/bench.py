@@ -4,22 +4,17 @@ from __future__ import annotations
 
 import contextlib
 import io
-import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import OutputFormat, stderr
+from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
-from cmmi_bench.errors import CmmiBenchError
-
-#: The suite lives beside the package in a source checkout (``bench/``): it generates inputs
-#: with the parity tests' tooling and builds the official devkits' venvs, which an installed
-#: wheel does not ship.
-CHECKOUT = Path(__file__).resolve().parents[2]
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr
+from cmmi_bench.core.errors import CmmiBenchError
 
 
 class BenchSuiteMissing(CmmiBenchError):
@@ -29,15 +24,15 @@ class BenchSuiteMissing(CmmiBenchError):
 
 
 def _suite():  # type: ignore[no-untyped-def]
-    if not (CHECKOUT / "bench" / "harness.py").is_file():
+    # The suite generates inputs with the parity tests' tooling (tests/tools) and builds the
+    # official devkits' venvs, which only a source checkout has, not an installed wheel.
+    from cmmi_bench.bench import cases, harness
+
+    if not (harness.REPO / "tests" / "tools").is_dir():
         raise BenchSuiteMissing(
-            f"the benchmark suite runs from a source checkout (no bench/ beside the package at {CHECKOUT}): "
+            f"the benchmark suite runs from a source checkout (no tests/tools at {harness.REPO}): "
             "clone the repository and install it with `pip install -e .`"
         )
-    if str(CHECKOUT) not in sys.path:
-        sys.path.insert(0, str(CHECKOUT))
-    from bench import cases, harness
-
     return cases, harness
 
 

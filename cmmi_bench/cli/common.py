@@ -1,15 +1,8 @@
-"""Shared CLI plumbing: output formats and the stdout/stderr consoles."""
+"""Shared CLI plumbing: output formats (the consoles are :mod:`cmmi_bench.core.console`)."""
 
 from __future__ import annotations
 
 from enum import Enum
-
-from rich.console import Console
-
-#: Tables and results go to stdout; progress, warnings and errors to stderr. Messages are
-#: not hard-wrapped (soft_wrap), so a long path stays on one line for scripts that grep it.
-stdout = Console(soft_wrap=True)
-stderr = Console(stderr=True, soft_wrap=True)
 
 
 class OutputFormat(str, Enum):

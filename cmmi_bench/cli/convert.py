@@ -8,12 +8,12 @@ from typing import TYPE_CHECKING
 import typer
 
 from cmmi_bench.cli import mcap as mcap_cli
-from cmmi_bench.cli.common import stdout
 from cmmi_bench.cli.executor_options import AddressOption, ExecutorOption, executor_option
-from cmmi_bench.executors import ExecutorKind
+from cmmi_bench.core.console import stdout
+from cmmi_bench.core.executors import ExecutorKind
 
 if TYPE_CHECKING:
-    from cmmi_bench.store import Manifest
+    from cmmi_bench.core.store import Manifest
 
 app = typer.Typer(
     name="convert",
@@ -60,10 +60,10 @@ def nuscenes(
     strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scene instead of skipping it."),
 ) -> None:
     """nuScenes / Lyft Level 5 devkit tables, read without the devkit: keyframes, boxes with
-    devkit velocities, ego and agent futures, sensor references, the map expansion (issue #4)."""
+    devkit velocities, ego and agent futures, sensor references, the map expansion."""
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
     from cmmi_bench.adapters.nuscenes_common import Flavour
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     if flavour not in {f.value for f in Flavour}:
         raise typer.BadParameter(f"expected one of {', '.join(f.value for f in Flavour)}, got {flavour!r}", param_hint="--flavour")
@@ -88,10 +88,10 @@ def nuscenes_infos(
     strict: bool = typer.Option(False, "--strict", help="Stop at the first bad scene instead of skipping it."),
 ) -> None:
     """mmdetection3d nuScenes / Lyft info pickles (v1.1 and legacy layouts), loaded without
-    running code from the file, with the camera and LiDAR files they reference (issue #4)."""
+    running code from the file, with the camera and LiDAR files they reference."""
     from cmmi_bench.adapters.nuscenes_common import Flavour
     from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     if flavour is not None and flavour not in {f.value for f in Flavour}:
         raise typer.BadParameter(f"expected one of {', '.join(f.value for f in Flavour)}, got {flavour!r}", param_hint="--flavour")
@@ -122,9 +122,9 @@ def navsim(
     strict: bool = typer.Option(False, "--strict", help="Stop at the first bad log instead of skipping it."),
 ) -> None:
     """NAVSIM / OpenScene log pickles with the nuPlan map GeoPackages (read with sqlite3, no GDAL),
-    NAVSIM scene filters, routes and traffic lights for the NAVSIM scorer (issue #4)."""
+    NAVSIM scene filters, routes and traffic lights for the NAVSIM scorer."""
     from cmmi_bench.adapters.navsim import NAVTEST, NavsimAdapter, SceneFilter
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     presets = {"all": None, "navtest": NAVTEST, "navsim": SceneFilter()}
     if scene_filter not in presets:
@@ -152,9 +152,9 @@ def av2(
 ) -> None:
     """Argoverse 2 sensor-dataset logs read with polars (no av2 package): keyframes at the
     annotation timestamps, interpolated ego poses, boxes with track velocities and futures,
-    lidar and camera references, the vector map (issue #4)."""
+    lidar and camera references, the vector map."""
     from cmmi_bench.adapters.av2 import AV2Adapter
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     adapter = AV2Adapter(root, split=split, camera_tolerance_ms=camera_tolerance_ms, require_sensors=require_sensors)
     _converted(out, convert(adapter, out, strict=strict, executor=executor_option(executor, address, workers)))
@@ -175,9 +175,9 @@ def bench2drive(
     strict: bool = typer.Option(False, "--strict", help="Clips: stop at the first bad clip instead of skipping it."),
 ) -> None:
     """Bench2Drive base-dataset clips into the sample schema (CARLA's left-handed frames made
-    right-handed), or CARLA leaderboard result files into a routes table (issue #4)."""
+    right-handed), or CARLA leaderboard result files into a routes table."""
     from cmmi_bench.adapters.bench2drive import ROUTES_FILE, Bench2DriveAdapter, looks_like_clips, write_routes_table
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     if kind not in ("auto", "clips", "results"):
         raise typer.BadParameter(f"expected auto, clips or results, got {kind!r}", param_hint="--kind")
@@ -203,9 +203,9 @@ def synthetic(
     no_sensors: bool = typer.Option(False, "--no-sensors", help="Skip the camera images and LiDAR sweeps."),
 ) -> None:
     """Generate a synthetic driving world straight into the schema: roads, junctions, traffic,
-    an expert ego, long-tail events, a front camera and a roof LiDAR (issue #3)."""
-    from cmmi_bench.adapters.synthetic import SyntheticAdapter
-    from cmmi_bench.conversion import convert
+    an expert ego, long-tail events, a front camera and a roof LiDAR."""
+    from cmmi_bench.core.conversion import convert
+    from cmmi_bench.synth.adapter import SyntheticAdapter
     from cmmi_bench.synth.world import SynthConfig
 
     width, height = _image_size(image_size)

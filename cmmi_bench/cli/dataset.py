@@ -7,11 +7,12 @@ from pathlib import Path
 
 import typer
 
-from cmmi_bench.cli.common import OutputFormat, stderr, stdout
+from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
-from cmmi_bench.store import Dataset
-from cmmi_bench.summary import dataset_summary
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.console import stderr, stdout
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.summary import dataset_summary
+from cmmi_bench.core.validate import validate_dataset
 
 DatasetArg = typer.Argument(..., help="A converted dataset folder (holds manifest.json).", exists=True, file_okay=False)
 FormatOpt = typer.Option(OutputFormat.rich, "--format", "-f", help="Output format.")

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from cmmi_bench.executors import ExecutorKind, LocalExecutor, RayExecutor, executor_for
+from cmmi_bench.core.executors import ExecutorKind, LocalExecutor, RayExecutor, executor_for
 
 ExecutorOption = Annotated[
     ExecutorKind,

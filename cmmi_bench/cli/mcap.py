@@ -7,9 +7,9 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from cmmi_bench.cli.common import stderr, stdout
 from cmmi_bench.cli.executor_options import AddressOption, ExecutorOption, executor_option
-from cmmi_bench.executors import ExecutorKind
+from cmmi_bench.core.console import stderr, stdout
+from cmmi_bench.core.executors import ExecutorKind
 
 
 def convert_mcap(
@@ -28,8 +28,8 @@ def convert_mcap(
     """Convert MCAP recordings (ROS 2 CDR, Foxglove protobuf/JSON) into the sample schema: point
     clouds, images, calibrations, TF/odometry poses and SceneUpdate boxes; other topics are listed and skipped."""
     from cmmi_bench.adapters.mcap import McapAdapter, ReadOptions, list_topics, parse_topic_mapping
-    from cmmi_bench.conversion import convert
-    from cmmi_bench.errors import InputError
+    from cmmi_bench.core.conversion import convert
+    from cmmi_bench.core.errors import InputError
 
     try:
         mapping = parse_topic_mapping(topic)
@@ -63,7 +63,7 @@ def export_mcap(
 ) -> None:
     """Write a dataset (and a run's predictions) as an MCAP file with Foxglove schemas: /tf, /lidar,
     /cam/<name>, /gt/boxes, /pred/boxes, /plan, /map; `convert mcap` reads it back."""
-    from cmmi_bench.mcap_export import export_mcap as write
+    from cmmi_bench.render.mcap_export import export_mcap as write
 
     summary = write(dataset, out, predictions=pred, scenes=scene or None)
     if summary.skipped_sensors:

@@ -7,9 +7,10 @@ from typing import Annotated
 
 import typer
 
-from cmmi_bench.cli.common import OutputFormat, stderr
+from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.console import stderr
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.models.config import PlanLossForm, PriorSource
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
@@ -74,7 +75,8 @@ def train(
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
     from cmmi_bench.models.distributed import DistributedRun
-    from cmmi_bench.models.training import stage_order, train as train_model
+    from cmmi_bench.models.training import stage_order
+    from cmmi_bench.models.training import train as train_model
 
     spec = _spec(model, ablation)
     hf = {"backbone": _backbone(backbone), "backbone_path": _local_path(backbone_path)}

@@ -7,11 +7,11 @@ from typing import Annotated
 
 import typer
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import stderr, stdout
-from cmmi_bench.figures import draw_chart
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr, stdout
 from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
-from cmmi_bench.synth.camera import encode_png
+from cmmi_bench.render.figures import draw_chart
+from cmmi_bench.sensors.image import encode_png
 
 app = typer.Typer(help="Plot the paper's figures from measured runs (PNG).", no_args_is_help=True)
 

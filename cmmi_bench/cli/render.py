@@ -29,7 +29,8 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from cmmi_bench.cli.common import OutputFormat, stdout
+from cmmi_bench.cli.common import OutputFormat
+from cmmi_bench.core.console import stdout
 
 
 class Emphasis(str, Enum):

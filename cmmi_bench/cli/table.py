@@ -12,8 +12,9 @@ from typing import Annotated, Any
 
 import typer
 
-from cmmi_bench.cli.common import OutputFormat, stderr
+from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import Cell, Emphasis, latex_escape, render_table
+from cmmi_bench.core.console import stderr
 from cmmi_bench.paper.assemble import MEASURED_MARK, PaperTable, assemble_table
 from cmmi_bench.paper.catalog import TABLES, Attribute, AttributeKind, Metric
 from cmmi_bench.paper.marking import Rank

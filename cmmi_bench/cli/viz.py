@@ -17,14 +17,14 @@ import numpy as np
 import polars as pl
 import typer
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import stderr, stdout
-from cmmi_bench.errors import InputError
-from cmmi_bench.predictions import RUN_FILE, Prediction, frame_to_predictions, read_predictions, read_run
-from cmmi_bench.schema import Sample
-from cmmi_bench.store import Dataset
-from cmmi_bench.synth.camera import encode_png
-from cmmi_bench.viz import HeatLayer, render_frame
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr, stdout
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import RUN_FILE, Prediction, frame_to_predictions, read_predictions, read_run
+from cmmi_bench.core.schema import Sample
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.render.viz import HeatLayer, render_frame
+from cmmi_bench.sensors.image import encode_png
 
 
 def viz(

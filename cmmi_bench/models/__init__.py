@@ -1,1 +1,1 @@
-"""The CMMI model, its components, ablation variants and baselines (issue #7)."""
+"""The CMMI model, its components, ablation variants and baselines."""

@@ -17,9 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cmmi_bench.core.schema import FUTURE_STEPS, FUTURE_TIMES_S
 from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.data import EGO_FEATURES
-from cmmi_bench.schema import FUTURE_STEPS, FUTURE_TIMES_S
 
 
 def constant_velocity(ego: Tensor) -> Tensor:

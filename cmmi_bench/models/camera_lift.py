@@ -15,7 +15,7 @@ Philion & Fidler's LSS as BEVFusion's ``LSSTransform`` uses it (Liu et al., ICRA
    height range ``(z_min, z_max)`` are dropped (BEVFusion's single ``zbound`` cell).
 
 Frames and layouts: the camera frame is OpenCV's (x right, y down, z forward; pixel
-coordinates integer at pixel centres, as :class:`cmmi_bench.schema.SensorRef` intrinsics). The
+coordinates integer at pixel centres, as :class:`cmmi_bench.core.schema.SensorRef` intrinsics). The
 ego frame: rear axle, x forward, y left, z up, metres. The BEV grid is the LiDAR BEV feature
 map's: ``cells`` per side over ``[-bev_range, bev_range)``, row along +x, column along +y
 (:mod:`cmmi_bench.models.data`).

@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from enum import Enum
 from typing import Any
 
-from cmmi_bench.taxonomy import Category
+from cmmi_bench.core.taxonomy import Category
 
 
 class CameraLidarFusion(str, Enum):

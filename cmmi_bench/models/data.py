@@ -5,14 +5,14 @@ Frames and units
 Everything is in the sample's **ego frame** (rear axle, x forward, y left, z up, metres,
 yaw CCW from +x): LiDAR points are moved from the sensor frame with the sensor's
 ``sensor_to_ego`` pose, boxes and the future trajectory already are in it, the map is
-cropped and moved by :meth:`cmmi_bench.store.Dataset.local_map`.
+cropped and moved by :meth:`cmmi_bench.core.store.Dataset.local_map`.
 
 BEV rasters (segmentation target and the detection heatmap) follow the
 :class:`cmmi_bench.models.refine.BevGridSpec` convention (:func:`bev_grid`, :func:`world_to_cell`):
 a square grid of ``2 * bev_range / resolution`` cells per side centred on the rear axle, row
 ``i`` along +x and column ``j`` along +y (both increasing with the index; ``[0, 0]`` is the
 rear-right corner), cell ``i`` covering ``[x_min + i res, x_min + (i + 1) res)``. That is
-:func:`~cmmi_bench.metrics.bev_segmentation.rasterize_map`'s layout, with its grid shifted by
+:func:`~cmmi_bench.core.rasterize.rasterize_map`'s layout, with its grid shifted by
 half a cell so that its pixel centres are the cell centres.
 
 One item (a dict of tensors, see :meth:`DrivingDataset.__getitem__`); :func:`collate` stacks
@@ -41,13 +41,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.metrics.bev_segmentation import BevGrid, rasterize_map
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.rasterize import BevGrid, rasterize_map
+from cmmi_bench.core.schema import DrivingCommand, Sample, SensorModality
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.models.config import ModelConfig
-from cmmi_bench.schema import DrivingCommand, Sample, SensorModality
-from cmmi_bench.store import Dataset
-from cmmi_bench.synth.camera import decode_image
-from cmmi_bench.synth.lidar import decode_pcd_bin
+from cmmi_bench.sensors.image import decode_image
+from cmmi_bench.sensors.point_cloud import decode_pcd_bin
 
 #: The driving command one-hot order (NAVSIM's: left, straight, right, unknown).
 COMMANDS = (DrivingCommand.left, DrivingCommand.straight, DrivingCommand.right, DrivingCommand.unknown)
@@ -80,7 +80,7 @@ def world_to_cell(xy: np.ndarray, x_min: float, y_min: float, resolution: float)
 def resized_intrinsics(intrinsics: np.ndarray, source_size: tuple[int, int], target_size: tuple[int, int]) -> np.ndarray:
     """(3, 3) float32 pinhole ``K`` of an image resized from ``source_size`` to ``target_size`` (width, height).
 
-    Pixel coordinates are integer at pixel centres (as :class:`~cmmi_bench.schema.SensorRef`'s),
+    Pixel coordinates are integer at pixel centres (as :class:`~cmmi_bench.core.schema.SensorRef`'s),
     and the resize maps pixel edges to pixel edges (``cv2.resize``), so
     ``u' = (u + 1/2) s_x - 1/2`` and ``v' = (v + 1/2) s_y - 1/2`` with ``s = target / source``:
     ``K' = A K``, ``A = [[s_x, 0, (s_x - 1) / 2], [0, s_y, (s_y - 1) / 2], [0, 0, 1]]``.
@@ -176,7 +176,7 @@ class DrivingDataset(TorchDataset):
     Parameters
     ----------
     root
-        A converted dataset folder (or an open :class:`~cmmi_bench.store.Dataset`).
+        A converted dataset folder (or an open :class:`~cmmi_bench.core.store.Dataset`).
     config
         Decides image size, point budget, grids, detection and segmentation classes.
     split

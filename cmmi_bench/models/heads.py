@@ -23,9 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cmmi_bench.core.predictions import PredictedBox
 from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.data import BOX_REGRESSION
-from cmmi_bench.predictions import PredictedBox
 
 
 @dataclass(frozen=True)

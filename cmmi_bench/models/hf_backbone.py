@@ -58,7 +58,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from cmmi_bench.errors import InputError, MissingExtra
+from cmmi_bench.core.errors import InputError, MissingExtra
 from cmmi_bench.models.config import ModelConfig
 
 #: ``ModelConfig.backbone_dtype`` values and the torch dtype each means.

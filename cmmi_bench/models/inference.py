@@ -1,6 +1,6 @@
 """Inference: run a (trained) model over a dataset and write ``RUN/`` in the run format.
 
-``RUN/predictions.parquet`` (through :func:`cmmi_bench.predictions.write_run`): per sample the
+``RUN/predictions.parquet`` (through :func:`cmmi_bench.core.predictions.write_run`): per sample the
 trajectory (8, 3), all K candidates (K, 8, 3) with their scores (POTR's exp(-Gamma), or 1 for
 the last denoising state when POTR is off), the detected boxes, and the path of a float16
 (C, H, W) ``.npy`` of BEV segmentation probabilities under ``RUN/bev_seg/``; ``run.json``
@@ -23,16 +23,16 @@ import torch
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from torch.utils.data import DataLoader
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import stderr
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.scenes import navtest_tokens
 from cmmi_bench.models.cmmi import CMMIModel
 from cmmi_bench.models.config import ModelConfig
-from cmmi_bench.metrics.navsim.dataset import navtest_tokens
 from cmmi_bench.models.data import DrivingDataset, collate, to_device
 from cmmi_bench.models.heads import to_predicted_boxes
 from cmmi_bench.models.registry import ModelSpec
 from cmmi_bench.models.training import derived_seed, set_determinism
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
 
 BEV_SEG_DIR = "bev_seg"
 

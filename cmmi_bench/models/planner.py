@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from cmmi_bench.core.schema import FUTURE_STEPS
 from cmmi_bench.models.backbone import build_backbone
 from cmmi_bench.models.config import ModelConfig, PlanLossForm
 from cmmi_bench.models.dfm import (
@@ -51,7 +52,6 @@ from cmmi_bench.models.dfm import (
     waypoints_to_sequence,
 )
 from cmmi_bench.models.tokenizer import WaypointTokenizer
-from cmmi_bench.schema import FUTURE_STEPS
 
 #: 8 waypoints x (x, y).
 WAYPOINT_TOKENS = 2 * FUTURE_STEPS

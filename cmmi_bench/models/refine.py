@@ -57,13 +57,13 @@ class BevGridSpec:
 
     Array layout ``(..., H, W)``: **row i runs along +x** (forward), **column j along +y**
     (left), both increasing with the index, so ``[..., 0, 0]`` is the rear-right corner. This is
-    the layout of :class:`cmmi_bench.metrics.bev_segmentation.BevGrid` (BEVFusion's), so a
+    the layout of :class:`cmmi_bench.core.rasterize.BevGrid` (BEVFusion's), so a
     predicted map in this convention is scored as it is.
 
     Pixel ``(i, j)`` is centred at ``x = x_min + (i + pixel_centre) * resolution``,
     ``y = y_min + (j + pixel_centre) * resolution``. The default ``pixel_centre = 0.5`` makes
     cell ``i`` cover ``[x_min + i res, x_min + (i + 1) res)``; the nuScenes devkit / BEVFusion
-    raster (``metrics.bev_segmentation.rasterize_map``) centres pixel ``i`` at ``x_min + i res``,
+    raster (``core.rasterize.rasterize_map``) centres pixel ``i`` at ``x_min + i res``,
     i.e. ``pixel_centre = 0.0`` (:meth:`from_bev_grid`).
 
     The default grid is the public CMMI code's: +-54 m at 0.6 m, 180 x 180.
@@ -95,7 +95,7 @@ class BevGridSpec:
 
     @classmethod
     def from_bev_grid(cls, grid: Any) -> BevGridSpec:
-        """The spec of a :class:`cmmi_bench.metrics.bev_segmentation.BevGrid` (devkit pixel centres)."""
+        """The spec of a :class:`cmmi_bench.core.rasterize.BevGrid` (devkit pixel centres)."""
         (x0, x1, dx), (y0, y1, dy) = grid.xbound, grid.ybound
         if dx != dy:
             raise ValueError(f"BevGridSpec needs square pixels, got steps {dx} and {dy}")

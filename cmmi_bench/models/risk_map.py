@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from cmmi_bench.core.predictions import PredictedBox
 from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.refine import BevGridSpec, RefinementConfig, model_refinement_config, potr_cost
-from cmmi_bench.predictions import PredictedBox
 
 
 @dataclass(frozen=True)

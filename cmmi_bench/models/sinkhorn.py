@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 
 #: The range the tolerance mode lets its scalings ``u``, ``v`` take before it folds them into
 #: the log scalings and recomputes the stored plan: 2**20 keeps the entries that underflowed

@@ -35,9 +35,9 @@ from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import stderr
-from cmmi_bench.errors import InputError
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
 from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.data import DrivingDataset, collate, to_device

@@ -1,1 +1,1 @@
-"""The paper's tables: published rows typed in from the paper, and measured rows from eval runs (issue #8)."""
+"""The paper's tables: published rows typed in from the paper, and measured rows from eval runs."""

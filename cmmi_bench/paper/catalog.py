@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.metrics.av2_detection import AV2_API_VERSION
 
 

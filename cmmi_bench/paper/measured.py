@@ -11,7 +11,7 @@ A report belongs to the run folder above it, or else to the run its ``inputs.pre
 Within a row, each evaluator the table uses must appear at most once. A report of an
 evaluator the table uses but under other rules (a NAVSIM v2 report for ``navsim-v1``, the
 UniAD open-loop convention for ``nuscenes-plan``, AV2 classes for ``nuscenes-seg``) is refused
-with an :class:`~cmmi_bench.errors.InputError` naming the file when it is named directly;
+with an :class:`~cmmi_bench.core.errors.InputError` naming the file when it is named directly;
 found in a folder it is left out with a note, and a path that yields no row at all is refused.
 With ``allow_other_rules`` (``cmmi-bench table --allow-other-rules``) such a report fills its
 evaluator's columns instead (columns its summary lacks stay empty), and its row is labelled
@@ -33,13 +33,13 @@ from typing import Any
 
 import polars as pl
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.metric_report import METRICS_FILE, MetricReport, read_report
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.metric_report import METRICS_FILE, MetricReport, read_report
+from cmmi_bench.core.predictions import RUN_FILE, read_run
+from cmmi_bench.core.store import MANIFEST_FILE
 from cmmi_bench.paper.catalog import Protocol, TableSpec, VariantKey
-from cmmi_bench.predictions import RUN_FILE, read_run
-from cmmi_bench.store import MANIFEST_FILE
 
-#: The backbone a run of the ``paper`` preset uses when ``run.json`` names none (issue #7).
+#: The backbone a run of the ``paper`` preset uses when ``run.json`` names none.
 PAPER_PRESET_BACKBONE = "janus-1.5b"
 SYNTHETIC_DATASET = "synthetic"
 

@@ -34,7 +34,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.paper.catalog import AttributeKind, TableSpec, table_spec
 
 _ROW_KEYS = ("method", "citation", "venue", "group", "variant", "attributes", "values")

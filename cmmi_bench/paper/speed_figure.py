@@ -27,14 +27,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.palette import RGB
+from cmmi_bench.core.predictions import RUN_FILE, read_run
 from cmmi_bench.models.registry import steps_row
-from cmmi_bench.figures import Chart, Marker, Series, VerticalLine, axis_for
 from cmmi_bench.paper.catalog import table_spec
 from cmmi_bench.paper.measured import measured_rows
 from cmmi_bench.paper.published import read_data_file
-from cmmi_bench.palette import RGB
-from cmmi_bench.predictions import RUN_FILE, read_run
+from cmmi_bench.render.figures import Chart, Marker, Series, VerticalLine, axis_for
 
 FIGURE = "fig-abl-speed"
 PAPER_LABEL = "FIG_abl_speed"
@@ -185,7 +185,7 @@ def _colour(model: str, others: dict[str, RGB]) -> RGB:
 
 
 def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Sequence[MeasuredSpeedPoint]) -> Chart:
-    """The figure as a :class:`~cmmi_bench.figures.Chart`: x samples/s (log scale), y PDMS.
+    """The figure as a :class:`~cmmi_bench.render.figures.Chart`: x samples/s (log scale), y PDMS.
 
     Paper points are squares (one series per method), measured runs circles (one series per
     model, variant and machine; a model's full variant in the colour of its paper points), each

@@ -2,7 +2,7 @@
 
 Frames and conventions
 ----------------------
-* **Ego frame** (:mod:`cmmi_bench.schema`): origin at the rear axle on the ground, x forward,
+* **Ego frame** (:mod:`cmmi_bench.core.schema`): origin at the rear axle on the ground, x forward,
   y left, z up, metres. Map geometry and boxes come in this frame; the ground is z = 0.
 * **Camera frame** (OpenCV): origin at the optical centre, **x right, y down, z forward**
   along the optical axis, metres. ``PinholeCamera.sensor_to_ego`` is the camera's pose in
@@ -26,7 +26,7 @@ same inputs give the same bytes.
 Examples
 --------
 >>> import numpy as np, shapely
->>> from cmmi_bench.schema import MapElement
+>>> from cmmi_bench.core.schema import MapElement
 >>> cam = default_front_camera(128, 128)
 >>> road = MapElement("m", "road", "drivable_area", shapely.box(-10, -4, 80, 4))
 >>> img = render_camera(cam, [road], [])
@@ -47,15 +47,15 @@ import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
-from cmmi_bench.geometry import matrix_to_quaternion
-from cmmi_bench.palette import (
+from cmmi_bench.core.geometry import matrix_to_quaternion
+from cmmi_bench.core.palette import (
     CAMERA_LAYER_RGB,
     CAMERA_SKY_HORIZON_RGB,
     CAMERA_SKY_TOP_RGB,
     CATEGORY_RGB,
     RGB,
 )
-from cmmi_bench.schema import Box3D, MapElement, MapLayer, Pose, SensorModality, SensorRef
+from cmmi_bench.core.schema import Box3D, MapElement, MapLayer, Pose, SensorModality, SensorRef
 from cmmi_bench.synth.markings import GROUND_AREA_LAYERS, PAINTED_LINE_LAYERS, marking_quads, zebra_stripes
 
 #: The channel name of the front camera (nuScenes naming).
@@ -267,7 +267,7 @@ def render_camera(camera: PinholeCamera, map_elements_ego: Sequence[MapElement],
         Ground beyond the given elements is off-road.
     boxes
         3-D boxes in the ego frame (centre, size ``(l, w, h)``, yaw), drawn solid in the
-        colour of their category (:data:`cmmi_bench.palette.CATEGORY_RGB`), each face
+        colour of their category (:data:`cmmi_bench.core.palette.CATEGORY_RGB`), each face
         multiplied by its shade.
 
     Returns
@@ -277,8 +277,8 @@ def render_camera(camera: PinholeCamera, map_elements_ego: Sequence[MapElement],
     Examples
     --------
     >>> import numpy as np
-    >>> from cmmi_bench.schema import Box3D
-    >>> from cmmi_bench.taxonomy import Category
+    >>> from cmmi_bench.core.schema import Box3D
+    >>> from cmmi_bench.core.taxonomy import Category
     >>> cam = default_front_camera(64, 64)
     >>> car = Box3D("b", "t", Category.car, "car", (12.0, 0.0, 0.8), (4.5, 1.9, 1.6), 0.0, (0.0, 0.0))
     >>> bool((render_camera(cam, [], [car]) == render_camera(cam, [], [car])).all())
@@ -305,54 +305,9 @@ def render_camera(camera: PinholeCamera, map_elements_ego: Sequence[MapElement],
     return img
 
 
-def encode_jpeg(img: NDArray[np.uint8], quality: int = 90) -> bytes:
-    """JPEG bytes of an ``(H, W, 3)`` uint8 RGB image (baseline, deterministic).
-
-    Examples
-    --------
-    >>> data = encode_jpeg(np.zeros((8, 8, 3), np.uint8))
-    >>> data[:2], decode_image(data).shape
-    (b'\\xff\\xd8', (8, 8, 3))
-    """
-    return _encode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-
-
-def encode_png(img: NDArray[np.uint8]) -> bytes:
-    """Lossless PNG bytes of an ``(H, W, 3)`` uint8 RGB image.
-
-    Examples
-    --------
-    >>> img = np.arange(48, dtype=np.uint8).reshape(4, 4, 3)
-    >>> bool((decode_image(encode_png(img)) == img).all())
-    True
-    """
-    return _encode(".png", img, [])
-
-
-def decode_image(data: bytes) -> NDArray[np.uint8]:
-    """Decode JPEG/PNG bytes into an ``(H, W, 3)`` uint8 **RGB** image (grey images become 3 channels).
-
-    Raises :class:`ValueError` when the bytes are not a decodable image.
-    """
-    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
-        raise ValueError(f"not a decodable image ({len(data)} bytes)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
 # --------------------------------------------------------------------------------------
 # internals
 # --------------------------------------------------------------------------------------
-
-
-def _encode(ext: str, img: NDArray[np.uint8], params: list[int]) -> bytes:
-    arr = np.asarray(img)
-    if arr.ndim != 3 or arr.shape[2] != 3 or arr.dtype != np.uint8:
-        raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {arr.shape} {arr.dtype}")
-    ok, buf = cv2.imencode(ext, cv2.cvtColor(arr, cv2.COLOR_RGB2BGR), params)
-    if not ok:
-        raise ValueError(f"OpenCV could not encode the image as {ext}")
-    return buf.tobytes()
 
 
 def _polygons(geometries: Sequence[shapely.Geometry]) -> list[shapely.Polygon]:

@@ -30,11 +30,11 @@ from enum import Enum
 import numpy as np
 import shapely
 
+from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.synth import polyline
 from cmmi_bench.synth.expert import EGO_FRONT_M, LaneChange
 from cmmi_bench.synth.roads import LANE_WIDTH_M, SIDEWALK_WIDTH_M, RoadNetwork
 from cmmi_bench.synth.traffic import COMFORT_DECEL_MPS2, CutIn, Pedestrian, Release, StaticObject, Vehicle, route_path
-from cmmi_bench.taxonomy import Category
 
 
 class EventKind(str, Enum):

@@ -33,11 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cmmi_bench.schema import DrivingCommand
+from cmmi_bench.core.schema import DrivingCommand
+from cmmi_bench.core.vehicle import PACIFICA
 from cmmi_bench.synth import polyline
 from cmmi_bench.synth.roads import RoadNetwork, Turn
 from cmmi_bench.synth.traffic import SIM_DT_S, EgoState2D, SignalPlan, acc_acceleration, anticipated_speed, route_path
-from cmmi_bench.vehicle import PACIFICA
 
 FloatArray = NDArray[np.float64]
 

@@ -2,7 +2,7 @@
 
 Frames and conventions
 ----------------------
-* **Ego frame** (:mod:`cmmi_bench.schema`): origin at the rear axle on the ground, x forward,
+* **Ego frame** (:mod:`cmmi_bench.core.schema`): origin at the rear axle on the ground, x forward,
   y left, z up, metres. Boxes come in this frame; the ground is the plane z = 0.
 * **LiDAR frame**: the sensor's own frame, origin at its optical centre, placed in the ego
   frame by ``LidarConfig.sensor_to_ego``. The default mount is rotation-free (x forward,
@@ -29,6 +29,7 @@ Examples
 >>> points = raycast_lidar(default_lidar(), [], np.random.default_rng(0))
 >>> points.dtype, points.shape[1]
 (dtype('float32'), 5)
+>>> from cmmi_bench.sensors.point_cloud import decode_pcd_bin, encode_pcd_bin
 >>> bool(np.array_equal(decode_pcd_bin(encode_pcd_bin(points)), points))
 True
 """
@@ -43,15 +44,12 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmmi_bench.schema import Box3D, Pose, SensorModality, SensorRef
-from cmmi_bench.taxonomy import Category
+from cmmi_bench.core.schema import Box3D, Pose, SensorModality, SensorRef
+from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT
 
 #: The channel name of the roof LiDAR (nuScenes naming).
 LIDAR_CHANNEL = "LIDAR_TOP"
-#: Columns of a point row, and the ``SensorRef.format`` of a sweep file.
-POINT_COLUMNS = ("x", "y", "z", "intensity", "ring")
-PCD_BIN_FORMAT = "pcd.bin"
-
 #: Reflectivity (0..255 intensity at normal incidence) of the ground and of each category.
 GROUND_REFLECTIVITY = 12.0
 CATEGORY_REFLECTIVITY: Mapping[Category, float] = MappingProxyType(
@@ -189,7 +187,7 @@ def raycast_lidar(config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Ge
     Examples
     --------
     >>> import numpy as np
-    >>> from cmmi_bench.schema import Box3D
+    >>> from cmmi_bench.core.schema import Box3D
     >>> cfg = LidarConfig(dropout_prob=0.0, range_noise_std_m=0.0)
     >>> wall = Box3D("b", "t", "bus", "bus", (10.94, 0.0, 1.6), (2.0, 12.0, 3.2), 0.0, (0.0, 0.0))
     >>> pts = raycast_lidar(cfg, [wall], np.random.default_rng(0))
@@ -226,40 +224,12 @@ def raycast_lidar(config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Ge
     return points
 
 
-def encode_pcd_bin(points: ArrayLike) -> bytes:
-    """nuScenes ``.pcd.bin`` bytes: ``(N, 5)`` float32 ``x, y, z, intensity, ring``, row-major, no header.
-
-    Examples
-    --------
-    >>> len(encode_pcd_bin(np.zeros((3, 5))))
-    60
-    """
-    arr = np.asarray(points)
-    if arr.ndim != 2 or arr.shape[1] != len(POINT_COLUMNS):
-        raise ValueError(f"expected (N, 5) points {POINT_COLUMNS}, got shape {arr.shape}")
-    return np.ascontiguousarray(arr, dtype="<f4").tobytes()
-
-
-def decode_pcd_bin(data: bytes) -> NDArray[np.float32]:
-    """Read nuScenes ``.pcd.bin`` bytes back into ``(N, 5)`` float32 points (a writable copy).
-
-    Examples
-    --------
-    >>> decode_pcd_bin(encode_pcd_bin([[1, 2, 3, 4, 5]])).tolist()
-    [[1.0, 2.0, 3.0, 4.0, 5.0]]
-    """
-    row = 4 * len(POINT_COLUMNS)
-    if len(data) % row:
-        raise ValueError(f"a .pcd.bin holds 20-byte rows (5 float32); got {len(data)} bytes")
-    return np.frombuffer(data, dtype="<f4").reshape(-1, len(POINT_COLUMNS)).astype(np.float32)
-
-
 def points_in_box(points_ego: ArrayLike, box: Box3D, margin_m: float = 0.0) -> NDArray[np.bool_]:
     """``(N,)`` mask of the ``(N, 3)`` ego-frame points inside ``box`` (grown by ``margin_m`` on every side).
 
     Examples
     --------
-    >>> from cmmi_bench.schema import Box3D
+    >>> from cmmi_bench.core.schema import Box3D
     >>> box = Box3D("b", "t", "car", "car", (5.0, 0.0, 0.8), (4.0, 2.0, 1.6), np.pi / 2, (0.0, 0.0))
     >>> points_in_box([[5.0, 1.5, 0.5], [6.5, 0.0, 0.5]], box).tolist()  # yawed 90 deg: long along y
     [True, False]

@@ -1,7 +1,7 @@
 """Road-marking geometry on the ground plane: painted lines as quads, zebra stripes.
 
 Both pictures of the world, the camera render (:mod:`cmmi_bench.synth.camera`) and the
-BEV frame (:mod:`cmmi_bench.viz`), paint markings from the same geometry, so a dash or a
+BEV frame (:mod:`cmmi_bench.render.viz`), paint markings from the same geometry, so a dash or a
 stripe sits at the same place in both. Everything here is 2-D, in whatever ground frame
 the input is in (the ego frame of a sample, in practice), metres.
 
@@ -23,7 +23,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.schema import MapLayer
+from cmmi_bench.core.schema import MapLayer
 
 #: Lane divider dash and gap lengths (metres): a short urban pattern.
 LANE_DASH_M = 3.0

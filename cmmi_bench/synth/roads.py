@@ -35,8 +35,8 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.geometry import wrap_angle
-from cmmi_bench.schema import MapElement, MapLayer
+from cmmi_bench.core.geometry import wrap_angle
+from cmmi_bench.core.schema import MapElement, MapLayer
 from cmmi_bench.synth import polyline
 from cmmi_bench.synth.polyline import STEP_M
 

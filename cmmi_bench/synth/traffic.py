@@ -39,11 +39,11 @@ import shapely
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from cmmi_bench.geometry import box_corners_2d
-from cmmi_bench.schema import TrafficLightState
+from cmmi_bench.core.geometry import box_corners_2d
+from cmmi_bench.core.schema import TrafficLightState
+from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.synth import polyline
 from cmmi_bench.synth.roads import Crossing, Lane, RoadNetwork, Turn
-from cmmi_bench.taxonomy import Category
 
 FloatArray = NDArray[np.float64]
 

@@ -34,8 +34,8 @@ import shapely
 import shapely.ops
 from numpy.typing import NDArray
 
-from cmmi_bench.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
-from cmmi_bench.schema import (
+from cmmi_bench.core.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
+from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     LINE_LAYERS,
     PAST_STEPS,
@@ -53,8 +53,11 @@ from cmmi_bench.schema import (
     TrafficLightState,
     Trajectory,
 )
-from cmmi_bench.store import PAYLOAD_DIR
-from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, default_front_camera, encode_jpeg, render_camera
+from cmmi_bench.core.store import PAYLOAD_DIR
+from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.image import encode_jpeg
+from cmmi_bench.sensors.point_cloud import encode_pcd_bin
+from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, default_front_camera, render_camera
 from cmmi_bench.synth.events import EVENT_REACH_M, EVENTS, EventKind, EventPlan, KeepClear, lane_stretches, plan_event
 from cmmi_bench.synth.expert import (
     EGO_FRONT_M,
@@ -68,10 +71,9 @@ from cmmi_bench.synth.expert import (
     navigation_instruction,
     navigation_prompt,
 )
-from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, encode_pcd_bin, raycast_lidar
+from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, raycast_lidar
 from cmmi_bench.synth.roads import SPEED_LIMITS_MPS, RoadNetwork, Topology, Turn, build_road_network
 from cmmi_bench.synth.traffic import SIM_DT_S, SignalPlan, Traffic, TrafficDensity, plan_signals, populate_traffic
-from cmmi_bench.taxonomy import Category
 
 #: Version of the generator: part of every dataset's ``SourceInfo``; bump it when the same
 #: seed and config would give different scenes.

@@ -1,4 +1,4 @@
-"""Scorer inputs from a converted dataset (:class:`cmmi_bench.store.Dataset`).
+"""Scorer inputs from a converted dataset (:class:`cmmi_bench.core.store.Dataset`).
 
 What NAVSIM's metric cache holds, rebuilt from our schema:
 
@@ -46,12 +46,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import polars as pl
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.executors import Executor, LocalExecutor
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.executors import Executor, LocalExecutor
+from cmmi_bench.core.scenes import HISTORY_KEYFRAMES, navtest_tokens
+from cmmi_bench.core.schema import MapElement, MapLayer, Sample, TrafficLightState
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
@@ -62,14 +65,9 @@ from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_
 from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.state import NUM_STATES, initial_state_array
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
-from cmmi_bench.schema import CONTEXT_SPLIT_SUFFIX, MapElement, MapLayer, Sample, TrafficLightState
-from cmmi_bench.store import Dataset
-from cmmi_bench.taxonomy import Category
 
 MAP_RADIUS_M = 100.0
 MAX_ROUTE_LANES = 30
-#: Logged history for v2 HC: the samples at -1.5, -1.0 and -0.5 s (``get_ego_past_trajectory(0, 1.5)``).
-HISTORY_KEYFRAMES = 3
 #: v2 EC compares with the previous frame only if it is at most 0.55 s older (``run_pdm_score_one_stage.py``).
 EC_MAX_GAP_US = 550_000
 _LAYERS = {
@@ -317,7 +315,7 @@ def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
 def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: NavsimVersion) -> NavsimInputs:
     """Build the scorer inputs of ``tokens`` from a converted dataset.
 
-    Raises :class:`~cmmi_bench.errors.InputError` for unknown tokens, samples without a map or
+    Raises :class:`~cmmi_bench.core.errors.InputError` for unknown tokens, samples without a map or
     route, and (v2) samples without 1.5 s of logged history.
     """
     dataset = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
@@ -372,34 +370,6 @@ def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
 BATCH_SCENES = 512
 
 
-def navtest_tokens(dataset: Dataset) -> list[str]:
-    """Tokens that form NAVSIM scenes, sorted: 1.5 s of logged history and 4 s of logged future.
-
-    The navtest scene filter keeps frames with 4 history frames (the current one and the
-    ``HISTORY_KEYFRAMES`` before it, linked by ``prev_token``) and the future the agent is
-    scored over (every ``ego_future_valid``). Context frames (``split`` ending in
-    :data:`~cmmi_bench.schema.CONTEXT_SPLIT_SUFFIX`: a converted NAVSIM log's frames around
-    its filtered scenes) are never scenes themselves. The same filter serves v1 and v2, so
-    both versions score the same scenes.
-    """
-    samples = (
-        dataset.scan("samples")
-        .select("token", "prev_token", "ego_future_valid", "split")
-        .collect()
-    )
-    links = samples.select("token", "prev_token")
-    samples = samples.filter(~pl.col("split").str.ends_with(CONTEXT_SPLIT_SUFFIX))
-    chain = samples.select("token", pl.col("prev_token").alias("back"))
-    for _ in range(HISTORY_KEYFRAMES - 1):
-        # follow one more prev_token link; a missing sample ends the chain (null)
-        chain = chain.join(links.rename({"token": "back", "prev_token": "next_back"}), on="back", how="left")
-        chain = chain.select("token", pl.col("next_back").alias("back"))
-    deep = chain.join(links.select(pl.col("token").alias("back")), on="back", how="semi")["token"]
-    future = samples["ego_future_valid"].to_numpy().reshape(len(samples), -1).all(axis=1)
-    complete = set(samples["token"].filter(pl.Series(future)).to_list())
-    return sorted(t for t in deep.to_list() if t in complete)
-
-
 def evaluate(
     dataset: Dataset | str | Path,
     trajectories: dict[str, NDArray[np.float64]] | None,
@@ -420,7 +390,7 @@ def evaluate(
         the agent's; ``None`` plans PDM-Closed per scene
         (:func:`~cmmi_bench.metrics.navsim.pdm_closed.plan_pdm_closed`). EP is normalised by it.
     executor : where the chunks of ``chunk_scenes`` scenes are scored (default: here, in order),
-        e.g. :class:`~cmmi_bench.executors.RayExecutor`; the scores do not depend on it.
+        e.g. :class:`~cmmi_bench.core.executors.RayExecutor`; the scores do not depend on it.
 
     Returns
     -------

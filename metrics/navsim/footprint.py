@@ -21,8 +21,8 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from cmmi_bench.core.vehicle import PACIFICA, VehicleParameters
 from cmmi_bench.metrics.navsim.state import StateIndex
-from cmmi_bench.vehicle import PACIFICA, VehicleParameters
 
 __all__ = ["PACIFICA", "Corner", "VehicleParameters", "ego_corners"]
 

@@ -42,7 +42,7 @@ Examples
 >>> metric_cache_index(Path("no-such-folder"))
 Traceback (most recent call last):
 ...
-cmmi_bench.errors.InputError: no-such-folder: expected a NAVSIM metric cache folder (metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl), got no such folder
+cmmi_bench.core.errors.InputError: no-such-folder: expected a NAVSIM metric cache folder (metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl), got no such folder
 """
 
 from __future__ import annotations
@@ -57,13 +57,13 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
+from cmmi_bench.metrics.navsim.dataset import BATCH_SCENES, EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
 from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, unpickle
 from cmmi_bench.metrics.navsim.observation import Observation
-from cmmi_bench.metrics.navsim.dataset import BATCH_SCENES, EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES, RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.state import NUM_STATES, STATE_SIZE, StateIndex

@@ -4,10 +4,10 @@ A metric cache (``navsim/planning/metric_caching/metric_cache.py``, ``MetricCach
 ``lzma.compress(pickle.dumps(cache, HIGHEST_PROTOCOL), preset=0)``; a submission
 (``navsim/planning/script/run_create_submission_pickle.py``) is a plain ``pickle.dump`` of a
 dict. Both name navsim and nuPlan classes. :class:`NavsimUnpickler` resolves exactly the
-globals in :data:`NAVSIM_CLASSES` (:data:`SUBMISSION_CLASSES` for submissions) (plus :data:`cmmi_bench.safe_pickle.ALLOWED_GLOBALS`, the
+globals in :data:`NAVSIM_CLASSES` (:data:`SUBMISSION_CLASSES` for submissions) (plus :data:`cmmi_bench.core.safe_pickle.ALLOWED_GLOBALS`, the
 builtin containers and NumPy arrays) to inert :class:`PickledObject` records that keep what
 the pickle stored, and refuses every other global with an
-:class:`~cmmi_bench.errors.InputError` before anything is imported or called.
+:class:`~cmmi_bench.core.errors.InputError` before anything is imported or called.
 
 How each class pickles, and so what its record holds
 ----------------------------------------------------
@@ -92,8 +92,8 @@ from typing import Any
 
 import shapely
 
-from cmmi_bench.errors import InputError
-from cmmi_bench.safe_pickle import ALLOWED_GLOBALS
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.safe_pickle import ALLOWED_GLOBALS
 
 _NUPLAN_ACTOR = "nuplan.common.actor_state"
 _PDM = "navsim.planning.simulation.planner.pdm_planner"

@@ -51,7 +51,6 @@ from cmmi_bench.metrics.navsim.footprint import PACIFICA, VehicleParameters
 from cmmi_bench.metrics.navsim.interpolation import principal_value
 from cmmi_bench.metrics.navsim.state import NUM_STEPS, STATE_SIZE, STEP_S, StateIndex
 
-
 #: The bicycle model integrates over ``TimeDuration.time_s`` of a 100 000 µs step, which is
 #: ``100000 * 1e-6 = 0.09999999999999999``, not 0.1 (``pdm_simulator.py`` passes the difference
 #: of two ``TimePoint``s); the tracker discretises with the plain 0.1 s interval.

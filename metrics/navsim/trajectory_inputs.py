@@ -1,6 +1,6 @@
 """Agent trajectories for NAVSIM scoring from the three file formats users hold.
 
-* ``predictions.parquet`` (or its run folder): :func:`cmmi_bench.predictions.read_predictions`;
+* ``predictions.parquet`` (or its run folder): :func:`cmmi_bench.core.predictions.read_predictions`;
 * JSON ``{token: [[x, y, heading] x 8]}``: poses at 0.5 ... 4.0 s in the ego rear-axle frame
   at t0 (x forward, y left, metres; heading radians, CCW);
 * a NAVSIM submission pickle (``navsim/planning/script/run_create_submission_pickle.py``):
@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import read_predictions
 from cmmi_bench.metrics.navsim.metric_cache_pickle import SUBMISSION_CLASSES, is_record, unpickle
-from cmmi_bench.predictions import read_predictions
 
 POSES = (8, 3)
 

@@ -20,10 +20,10 @@ from cmmi_bench.adapters import av2 as av2_module
 from cmmi_bench.adapters import av2_map
 from cmmi_bench.adapters.av2 import AV2Adapter, interpolate_poses, read_pose_table
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 
 LOG_ID = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 

@@ -20,9 +20,9 @@ from typer.testing import CliRunner
 from cmmi_bench.adapters import bench2drive as b2d
 from cmmi_bench.adapters.bench2drive import Bench2DriveAdapter, read_lidar_points
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 
 CLIP = "AccidentTwoWays_Town12_Route1444_Weather3"
 FRAMES = 12

@@ -17,13 +17,20 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from cmmi_bench.adapters.mcap import McapAdapter, ReadOptions, TopicRole, list_topics, parse_topic_mapping, read_recording
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_from_yaw, wrap_angle
-from cmmi_bench.synth.camera import encode_jpeg
-from cmmi_bench.synth.lidar import decode_pcd_bin
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.adapters.mcap import (
+    McapAdapter,
+    ReadOptions,
+    TopicRole,
+    list_topics,
+    parse_topic_mapping,
+    read_recording,
+)
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import quaternion_from_yaw, wrap_angle
+from cmmi_bench.core.validate import validate_dataset
+from cmmi_bench.sensors.image import encode_jpeg
+from cmmi_bench.sensors.point_cloud import decode_pcd_bin
 
 SEP = "\n" + "=" * 80 + "\n"
 TIME = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec"
@@ -339,7 +346,7 @@ def foxglove_protobuf_classes() -> dict:
 def test_foxglove_protobuf_recording_converts(tmp_path):
     from mcap_protobuf.writer import Writer as ProtobufWriter
 
-    from cmmi_bench.synth.camera import encode_png
+    from cmmi_bench.sensors.image import encode_png
 
     pb = foxglove_protobuf_classes()
 
@@ -411,7 +418,7 @@ IMAGE = SEP.join(["std_msgs/Header header\nuint32 height\nuint32 width\nstring e
 
 
 def test_raw_ros_images_are_stored_as_png_in_rgb_order(tmp_path):
-    from cmmi_bench.synth.camera import decode_image
+    from cmmi_bench.sensors.image import decode_image
 
     bgr = np.zeros((4, 5, 3), np.uint8)
     bgr[..., 0], bgr[..., 2] = 200, 10  # blue-ish in BGR order

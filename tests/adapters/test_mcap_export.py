@@ -18,14 +18,14 @@ from typer.testing import CliRunner
 
 from cmmi_bench.adapters.mcap import McapAdapter, TopicRole, list_topics
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.mcap_export import export_mcap
-from cmmi_bench.predictions import PredictedBox, Prediction, RunInfo, write_run
-from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
-from cmmi_bench.synth.camera import encode_jpeg
-from cmmi_bench.synth.lidar import encode_pcd_bin
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import PredictedBox, Prediction, RunInfo, write_run
+from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
+from cmmi_bench.core.validate import validate_dataset
+from cmmi_bench.render.mcap_export import export_mcap
+from cmmi_bench.sensors.image import encode_jpeg
+from cmmi_bench.sensors.point_cloud import encode_pcd_bin
 
 SYNTHETIC = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 TWO_SCENES = ["synthetic-0-00000", "synthetic-0-00003"]

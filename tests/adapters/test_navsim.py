@@ -21,15 +21,23 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from cmmi_bench.adapters.navsim import NAVTEST, NavsimAdapter, RoadblockGraph, SceneFilter, convert_navsim, correct_route, scene_windows
+from cmmi_bench.adapters.navsim import (
+    NAVTEST,
+    NavsimAdapter,
+    RoadblockGraph,
+    SceneFilter,
+    convert_navsim,
+    correct_route,
+    scene_windows,
+)
 from cmmi_bench.adapters.nuplan_map import load_nuplan_map, resolve_map
 from cmmi_bench.cli.convert import app as convert_app
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 from cmmi_bench.metrics.navsim.dataset import evaluate, load_inputs
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_nuplan_map import LOCATION, THETA, build_test_map, road_tables, to_map  # noqa: E402

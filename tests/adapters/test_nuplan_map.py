@@ -19,8 +19,8 @@ import pytest
 import shapely
 
 from cmmi_bench.adapters.nuplan_map import load_nuplan_map, parse_gpkg_geometry, resolve_map, utm_zone
-from cmmi_bench.errors import InputError
-from cmmi_bench.schema import MapLayer
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import MapLayer
 
 #: Map origin (UTM 11N, Las Vegas) and the rotation of the test road network about it.
 ORIGIN = np.array([664_000.0, 3_997_000.0])

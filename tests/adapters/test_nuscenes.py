@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 from cmmi_bench.adapters.nuscenes import NuScenesAdapter, iter_json_list, load_tables
 from cmmi_bench.adapters.nuscenes_map import arcline_points, load_expansion
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 
 LYFT = Path("lyft_nuscenes_schema") / "v1.01-train"
 

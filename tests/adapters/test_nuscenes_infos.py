@@ -20,12 +20,12 @@ from typer.testing import CliRunner
 from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter, log_name_of
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
-from cmmi_bench.errors import InputError
-from cmmi_bench.safe_pickle import load_pickle
-from cmmi_bench.schema import Sample
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.safe_pickle import load_pickle
+from cmmi_bench.core.schema import Sample
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 
 KEYFRAME = Path("nuscenes_keyframe")
 INFO = KEYFRAME / "n015-2018-07-24-11-22-45+0800.pkl"

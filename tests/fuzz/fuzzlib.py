@@ -1,4 +1,4 @@
-"""The fuzz harness: seeded mutants, a per-case timeout, and the verdict on each outcome (issue #10).
+"""The fuzz harness: seeded mutants, a per-case timeout, and the verdict on each outcome.
 
 A *mutant* is a change to a component's input made in a temporary folder, with a *kind* that
 says what a correct toolkit must do with it:
@@ -6,7 +6,7 @@ says what a correct toolkit must do with it:
 * ``NEUTRAL``: the change means nothing (keys reordered, trailing whitespace, records shuffled
   where order carries no meaning): the result must equal the unmutated result.
 * ``INVALID``: the input is broken (truncated file, NaN pose, dangling token, unknown category,
-  missing samples): the toolkit must raise :class:`~cmmi_bench.errors.InputError` naming the
+  missing samples): the toolkit must raise :class:`~cmmi_bench.core.errors.InputError` naming the
   file, or (adapters) skip the bad scene and count it in the manifest; a result is accepted
   only when it equals the unmutated one (the broken record is never read: ``unread``).
 * ``VALID``: the input is unusual but well formed (a 500-box sample): a result must come back
@@ -38,7 +38,7 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 
 PROFILE = os.environ.get("CMMI_FUZZ_PROFILE", "quick")
 LONG_MUTANTS = 200

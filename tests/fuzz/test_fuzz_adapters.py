@@ -1,6 +1,6 @@
-"""Fuzzing every adapter: seeded mutants of the real samples and of the adapter tests' generated sources (issue #10).
+"""Fuzzing every adapter: seeded mutants of the real samples and of the adapter tests' generated sources.
 
-Each mutant is converted with :func:`cmmi_bench.conversion.convert` (not strict, as the CLI
+Each mutant is converted with :func:`cmmi_bench.core.conversion.convert` (not strict, as the CLI
 defaults). The verdicts are those of :mod:`fuzzlib`; for an adapter, a *result* must pass
 ``cmmi-bench validate`` (finite poses and boxes, unit quaternions, resolving references ...),
 a *skip* must be counted in the manifest, a neutral mutation must give the same tables
@@ -20,12 +20,25 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-from fuzzlib import QUICK_MUTANTS, Kind, Mutant, Tally, file_bytes_mutant, fuzz, judge, json_mutant, mutant_count, random_structural, reorder_keys, run_with_timeout
+from fuzzlib import (
+    QUICK_MUTANTS,
+    Kind,
+    Mutant,
+    Tally,
+    file_bytes_mutant,
+    fuzz,
+    json_mutant,
+    judge,
+    mutant_count,
+    random_structural,
+    reorder_keys,
+    run_with_timeout,
+)
 
-from cmmi_bench.adapters.base import Adapter
-from cmmi_bench.conversion import convert
-from cmmi_bench.store import Dataset
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.core.adapter import Adapter
+from cmmi_bench.core.conversion import convert
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
 
 _SORT_KEYS = ("sample_token", "token", "channel", "map_id", "element_id")
 
@@ -579,7 +592,7 @@ def test_fuzz_synthetic(tmp_path: Path) -> None:
     """A config the world cannot honour is refused with a ValueError naming the field when the
     config is built; any config it accepts converts to a dataset that validates, and converting
     it again gives the same tables (the world is a pure function of seed and config)."""
-    from cmmi_bench.adapters.synthetic import SyntheticAdapter
+    from cmmi_bench.synth.adapter import SyntheticAdapter
     from cmmi_bench.synth.world import SynthConfig
 
     tally = Tally("synthetic")

@@ -1,5 +1,5 @@
 """Broken inputs through the command line: exit code 2, one clear line on stderr, no traceback,
-and no metrics.json left behind (issue #10). A sample of each evaluator's INVALID mutants runs
+and no metrics.json left behind. A sample of each evaluator's INVALID mutants runs
 through typer's CliRunner the way ``cmmi_bench.cli.app.main`` handles errors; two run as real
 ``python -m cmmi_bench`` processes."""
 
@@ -19,7 +19,7 @@ from fuzzlib import Kind, draw
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import CmmiBenchError
+from cmmi_bench.core.errors import CmmiBenchError
 
 
 def invoke(args: list[str]) -> tuple[int, str]:

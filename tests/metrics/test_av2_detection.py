@@ -24,7 +24,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.metric_report import read_report
+from cmmi_bench.core.metric_report import read_report
 from cmmi_bench.metrics import av2_detection as av2
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"

@@ -13,18 +13,16 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.leaderboard import InfractionKind, read_leaderboard_results, route_records_from_dicts
 from cmmi_bench.metrics.bench2drive import (
     ABILITY_SCENARIO_TYPES,
     Ability,
-    InfractionKind,
     closed_loop_scores,
     evaluate_bench2drive,
     infraction_rates,
     multi_ability_success_rates,
-    read_leaderboard_results,
     read_route_definitions,
-    route_records_from_dicts,
 )
 
 OUTSIDE = "Agent went outside its route lanes for about {m} meters (5.0% of the completed route)"

@@ -14,12 +14,12 @@ from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.rasterize import AV2_CLASSES, NUSCENES_MAP_CLASSES, BevGrid, ClassSet, rasterize_av2
+from cmmi_bench.core.schema import Box3D
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.metrics.bev_seg_inputs import grid_pose, ground_truth, resample
-from cmmi_bench.metrics.bev_segmentation import AV2_CLASSES, NUSCENES_MAP_CLASSES, BevGrid, ClassSet, rasterize_av2
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.schema import Box3D
-from cmmi_bench.store import Dataset
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 #: a run grid whose cell centres are BEVFusion's pixel centres (-50 + 0.5 i): resampling is the identity

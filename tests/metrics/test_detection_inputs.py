@@ -11,11 +11,11 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import PredictedBox, Prediction, RunInfo, write_run
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.metrics import av2_detection, detection_inputs
 from cmmi_bench.metrics import nuscenes_detection as nd
-from cmmi_bench.predictions import PredictedBox, Prediction, RunInfo, write_run
-from cmmi_bench.store import Dataset
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 DETECTION_CLASSES = {c.value for c in nd.DetectionClass}
@@ -139,7 +139,7 @@ def test_converted_lyft_tables_give_back_the_raw_global_annotations(real_data: P
     """Tables -> adapter (ego frame) -> ground truth (global frame) recovers the annotation JSON
     exactly: centres through the full ego pose, headings through the ego yaw."""
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.core.conversion import convert
 
     root = real_data / "lyft_nuscenes_schema"
     convert(NuScenesAdapter(root, flavour="lyft", check_files=False), tmp_path / "ds", progress=False)

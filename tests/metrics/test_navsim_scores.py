@@ -15,7 +15,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.metrics.navsim_scores import NavsimVersion, check_score_csv
 
 REAL_CSVS = ["human_replay_stock_reactive.csv", "pdm_closed_stock_reactive.csv"]

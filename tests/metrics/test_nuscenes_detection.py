@@ -22,7 +22,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.metrics import nuscenes_detection as nd
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"

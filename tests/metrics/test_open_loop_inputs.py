@@ -11,12 +11,12 @@ import shapely
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.eval import app as eval_app
-from cmmi_bench.geometry import quaternion_from_yaw
+from cmmi_bench.core.geometry import quaternion_from_yaw
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.schema import FUTURE_STEPS, Box3D, EgoState, MapElement, Pose, Sample, SensorRef, Trajectory
+from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
 from cmmi_bench.metrics import open_loop
 from cmmi_bench.metrics.open_loop_inputs import occupancy_grid, road_mask
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.schema import FUTURE_STEPS, Box3D, EgoState, MapElement, Pose, Sample, SensorRef, Trajectory
-from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
 
 STEP_S = 0.5
 T = np.arange(1, FUTURE_STEPS + 1) * STEP_S

@@ -15,13 +15,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from cmmi_bench.core.schema import SensorModality
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.models.camera_lift import LiftSplat
 from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.data import DrivingDataset, collate
 from cmmi_bench.models.registry import resolve
-from cmmi_bench.schema import SensorModality
-from cmmi_bench.store import Dataset
 from cmmi_bench.synth.camera import default_front_camera
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"

@@ -10,11 +10,11 @@ import shapely
 import torch
 from scipy.spatial.transform import Rotation
 
+from cmmi_bench.core.schema import MapLayer
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.data import DrivingDataset, collate, detection_targets, ego_status, hash_words
 from cmmi_bench.models.heads import DetectionOutput, decode_boxes
-from cmmi_bench.schema import MapLayer
-from cmmi_bench.store import Dataset
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 import torch
 
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import FUTURE_TIMES_S
 from cmmi_bench.models.backbone import TinyTransformer, build_backbone
 from cmmi_bench.models.baselines import EgoMLP, constant_velocity
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.encoders import CameraEncoder, EgoEncoder, LidarEncoder, PillarScatter, TextEncoder
 from cmmi_bench.models.heads import DetectionHead, SegmentationHead, focal_heatmap_loss, segmentation_loss
 from cmmi_bench.models.planner import DFMPlanner, headings_from_waypoints
-from cmmi_bench.errors import InputError
-from cmmi_bench.schema import FUTURE_TIMES_S
 
 CFG = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=64)
 

@@ -19,13 +19,15 @@ from typer.testing import CliRunner
 transformers = pytest.importorskip("transformers")
 
 from cmmi_bench.cli.app import app  # noqa: E402
-from cmmi_bench.errors import InputError  # noqa: E402
+from cmmi_bench.core.errors import (
+    InputError,  # noqa: E402
+    MissingExtra,  # noqa: E402
+)
+from cmmi_bench.core.predictions import read_predictions, read_run  # noqa: E402
 from cmmi_bench.models.backbone import build_backbone  # noqa: E402
 from cmmi_bench.models.config import preset  # noqa: E402
-from cmmi_bench.errors import MissingExtra  # noqa: E402
 from cmmi_bench.models.hf_backbone import HFBackbone  # noqa: E402
 from cmmi_bench.models.planner import DFMPlanner  # noqa: E402
-from cmmi_bench.predictions import read_predictions, read_run  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 HIDDEN = 48  # != the tiny preset's dim (32): the projections are exercised both ways

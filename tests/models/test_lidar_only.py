@@ -24,7 +24,7 @@ def test_lidar_only_drops_the_camera_parameters_and_nothing_else():
     assert not any(name.startswith("camera") for name in lidar_only)
 
 
-def test_lidar_only_calls_dcmt_and_trains_its_losses(batch):
+def test_lidar_only_calls_dcmt_and_trains_its_losses(batch):  # noqa: F811 (the imported fixture)
     torch.manual_seed(0)
     model = CMMIModel(resolve("cmmi", "lidar-only").config(base=BASE)).train()
     assert model.camera is None and model.agot is None and model.prompt_bev is None and model.dcmt.visual_text is None

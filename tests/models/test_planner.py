@@ -72,7 +72,7 @@ def test_posterior_loss_pulls_mass_onto_the_target() -> None:
 
 
 def test_planner_overfits_a_few_plans_through_its_sampler() -> None:
-    # Regression (issue #7): with the soft-decoded match (and logits / sqrt(D)) the planner could
+    # Regression: with the soft-decoded match (and logits / sqrt(D)) the planner could
     # not fit 4 plans: after 200 steps the sampled plans were 79 m off (ADE) and the posterior
     # cross-entropy 7.35, near log(2001) = 7.60; now 3.1 m and 1.96. Each context token names its plan.
     torch.manual_seed(0)

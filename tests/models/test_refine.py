@@ -10,7 +10,7 @@ import shapely
 import torch
 from scipy.ndimage import map_coordinates
 
-from cmmi_bench.metrics.bev_segmentation import BevGrid
+from cmmi_bench.core.rasterize import BevGrid
 from cmmi_bench.models.lm import batched_jacobian
 from cmmi_bench.models.refine import (
     BevGridSpec,

@@ -12,7 +12,7 @@ import pytest
 import torch
 from ot.bregman import sinkhorn_log as pot_sinkhorn_log
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.models import sinkhorn as sinkhorn_module
 from cmmi_bench.models.sinkhorn import plan_entropy, sinkhorn_distance, sinkhorn_log
 

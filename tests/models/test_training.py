@@ -13,11 +13,11 @@ import torch
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import read_predictions, read_run
+from cmmi_bench.core.schema import FUTURE_TIMES_S
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.models.registry import ABLATIONS
-from cmmi_bench.predictions import read_predictions, read_run
-from cmmi_bench.schema import FUTURE_TIMES_S
-from cmmi_bench.store import Dataset
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 SMALL = ["--limit", "4", "--max-steps", "1", "--steps", "2", "--batch-size", "4"]

@@ -18,10 +18,10 @@ from typer.testing import CliRunner
 
 from cmmi_bench.cli.eval import app as eval_app
 from cmmi_bench.cli.table import table as table_command
-from cmmi_bench.errors import InputError
-from cmmi_bench.metrics.navsim.dataset import navtest_tokens
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.store import Dataset
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.scenes import navtest_tokens
+from cmmi_bench.core.store import Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from av2_detection_cases import perturbed_detections, real_ground_truth  # noqa: E402

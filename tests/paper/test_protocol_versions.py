@@ -1,4 +1,4 @@
-"""``cmmi-bench table`` never mixes metric protocol versions silently (issue #10): a report
+"""``cmmi-bench table`` never mixes metric protocol versions silently: a report
 scored under other rules than the table's is refused (exit 2) unless ``--allow-other-rules``
 is passed, and then its row is labelled with its rules and the caption says so."""
 
@@ -12,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 
 runner = CliRunner()
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.paper.assemble import assemble_table
 from cmmi_bench.paper.catalog import TABLES, AttributeKind, TableSpec
 from cmmi_bench.paper.marking import Rank

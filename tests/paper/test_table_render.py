@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.table import table as table_command
-from cmmi_bench.errors import InputError
+from cmmi_bench.core.errors import InputError
 from cmmi_bench.paper.catalog import TABLES
 from cmmi_bench.paper.published import load_published
 

@@ -6,19 +6,12 @@ import numpy as np
 import pytest
 import shapely
 
-from cmmi_bench.geometry import quaternion_to_matrix
-from cmmi_bench.palette import CAMERA_LAYER_RGB, CATEGORY_RGB
-from cmmi_bench.schema import Box3D, MapElement, MapLayer
-from cmmi_bench.synth.camera import (
-    PinholeCamera,
-    decode_image,
-    default_front_camera,
-    encode_jpeg,
-    encode_png,
-    project_points,
-    render_camera,
-)
-from cmmi_bench.taxonomy import Category
+from cmmi_bench.core.geometry import quaternion_to_matrix
+from cmmi_bench.core.palette import CAMERA_LAYER_RGB, CATEGORY_RGB
+from cmmi_bench.core.schema import Box3D, MapElement, MapLayer
+from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.image import decode_image, encode_jpeg, encode_png
+from cmmi_bench.synth.camera import PinholeCamera, default_front_camera, project_points, render_camera
 
 
 def _box(category: Category, center: tuple[float, float], size: tuple[float, float, float], yaw: float = 0.0) -> Box3D:

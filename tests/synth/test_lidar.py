@@ -9,21 +9,20 @@ import numpy as np
 import pytest
 import shapely
 
-from cmmi_bench.geometry import points_from_frame
-from cmmi_bench.palette import CATEGORY_RGB
-from cmmi_bench.schema import Box3D, Pose
+from cmmi_bench.core.geometry import points_from_frame
+from cmmi_bench.core.palette import CATEGORY_RGB
+from cmmi_bench.core.schema import Box3D, Pose
+from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.point_cloud import decode_pcd_bin, encode_pcd_bin
 from cmmi_bench.synth.camera import default_front_camera, project_points, render_camera
 from cmmi_bench.synth.lidar import (
     CATEGORY_REFLECTIVITY,
     GROUND_REFLECTIVITY,
     LidarConfig,
-    decode_pcd_bin,
     default_lidar,
-    encode_pcd_bin,
     points_in_box,
     raycast_lidar,
 )
-from cmmi_bench.taxonomy import Category
 
 EXACT = LidarConfig(dropout_prob=0.0, range_noise_std_m=0.0)
 

@@ -1,4 +1,4 @@
-"""The synthetic world (issue #3): valid data, a safe, lawful and comfortable expert, every
+"""The synthetic world: valid data, a safe, lawful and comfortable expert, every
 connector lit at every keyframe, events that happen, and byte-identical, resumable output.
 
 Safety is checked here with shapely on boxes built in this file from the stored samples (and
@@ -14,16 +14,16 @@ import numpy as np
 import pytest
 import shapely
 
-from cmmi_bench.schema import FUTURE_STEPS, DrivingCommand, MapLayer, Sample, TrafficLightState
-from cmmi_bench.store import Dataset
+from cmmi_bench.core.schema import FUTURE_STEPS, DrivingCommand, MapLayer, Sample, TrafficLightState
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.validate import validate_dataset
+from cmmi_bench.sensors.image import decode_image
+from cmmi_bench.sensors.point_cloud import decode_pcd_bin
+from cmmi_bench.synth import adapter as synthetic_adapter
 from cmmi_bench.synth import world
+from cmmi_bench.synth.adapter import generate_dataset
 from cmmi_bench.synth.events import EventKind
-from cmmi_bench.synth.lidar import decode_pcd_bin
-from cmmi_bench.synth.camera import decode_image
-from cmmi_bench.adapters import synthetic as synthetic_adapter
-from cmmi_bench.adapters.synthetic import generate_dataset
 from cmmi_bench.synth.world import SynthConfig, simulate_scene
-from cmmi_bench.validate import validate_dataset
 
 # NAVSIM's Pacifica: rear axle (the ego frame's origin) 1.461 m behind the box centre.
 EGO_LENGTH, EGO_WIDTH, REAR_AXLE_TO_CENTRE = 5.176, 2.297, 1.461

@@ -11,13 +11,13 @@ import shapely
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
-from cmmi_bench.errors import InputError
-from cmmi_bench.geometry import quaternion_from_yaw
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import quaternion_from_yaw
+from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.schema import Box3D, EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
+from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
 from cmmi_bench.metrics.navsim import NavsimVersion, reference_poses, score_trajectories
 from cmmi_bench.metrics.navsim.dataset import load_inputs
-from cmmi_bench.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.schema import Box3D, EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
-from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
 
 SPEED = 5.0
 
@@ -160,9 +160,9 @@ def test_cli_eval_navsim_v2_with_extended_comfort(tmp_path):
 def test_navtest_tokens_need_three_previous_samples_and_a_full_future(tmp_path, scene_factory):
     import dataclasses
 
-    from cmmi_bench.metrics.navsim.dataset import navtest_tokens
-    from cmmi_bench.schema import FUTURE_STEPS, Trajectory
-    from cmmi_bench.store import Dataset, DatasetWriter, SourceInfo
+    from cmmi_bench.core.scenes import navtest_tokens
+    from cmmi_bench.core.schema import FUTURE_STEPS, Trajectory
+    from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
 
     scene = scene_factory("scene-n", n=7)
     # frame 5 lacks its last future pose; frames 0-2 lack history

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from cmmi_bench.metrics.navsim.interpolation import knot_times_us, reference_poses, relative_to_absolute, sample_times_us
+from cmmi_bench.metrics.navsim.interpolation import (
+    knot_times_us,
+    reference_poses,
+    relative_to_absolute,
+    sample_times_us,
+)
 
 
 def test_relative_to_absolute_pose():

@@ -1,0 +1,427 @@
+"""The dataset store: a converted dataset is a folder of Parquet tables and a manifest.
+
+Layout::
+
+    DATASET/
+      manifest.json                   # written last: the commit point of a conversion
+      samples/part-g<G>-<H>.parquet   # one file per scene (H: hash of the scene id)
+      boxes/part-g<G>-<H>.parquet
+      sensors/part-g<G>-<H>.parquet
+      map/part-g<G>-<H>.parquet       # one file per map (H: hash of the map id)
+      payloads/...                    # optional copies of sensor files (self-contained dataset)
+
+Why per-scene part files: conversion streams (memory bounded by one scene), workers
+write in parallel, and an interrupted conversion resumes from its journal
+(``.journal.json``) without redoing finished scenes. The manifest lists the parts sorted
+by scene id, so an interrupted-then-resumed conversion gives the same tables as an
+uninterrupted one. Why the generation ``G`` in the file name: rewriting a dataset in
+place never touches the files the current manifest points at, so a crash midway leaves
+the previous dataset whole and readable; the old generation is deleted only after the
+new manifest has been renamed into place.
+
+The map is normalised: elements are stored once per ``map_id`` in the global frame (a
+city map serves thousands of samples) and cropped around the ego on read
+(:meth:`Dataset.local_map`), with bounding-box columns that polars pushes down.
+
+Examples
+--------
+>>> import tempfile
+>>> from cmmi_bench.core.schema import Sample, EgoState, Pose
+>>> root = tempfile.mkdtemp()
+>>> s = Sample("t0", "synthetic", "train", "scene0", "log0", "town", 0, 0,
+...            EgoState(Pose.identity(), (1.0, 0.0), (0.0, 0.0), 0.0))
+>>> with DatasetWriter(root, SourceInfo("synthetic", "1")) as w:
+...     w.write_scene("scene0", [s])
+>>> ds = Dataset(root)
+>>> ds.manifest.counts["samples"], ds.sample("t0") == s
+(1, True)
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import shutil
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import shapely
+
+from cmmi_bench import __version__
+from cmmi_bench.core import atomic
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.geometry import se2_to_frame
+from cmmi_bench.core.schema import SCHEMA_VERSION, TABLE_SCHEMAS, MapElement, Sample
+from cmmi_bench.core.tables import frame_to_map, frames_to_samples, map_to_frame, samples_to_frames
+
+MANIFEST_FILE = "manifest.json"
+JOURNAL_FILE = ".journal.json"
+PAYLOAD_DIR = "payloads"
+DATASET_FORMAT = "cmmi-bench-dataset"
+PER_SCENE_TABLES = ("samples", "boxes", "sensors")
+
+
+def payload_path(rel_path: str) -> str:
+    """The ``SensorRef.path`` of a payload stored with :meth:`DatasetWriter.add_payload`."""
+    return f"{PAYLOAD_DIR}/{rel_path}"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _key_hash(key: str) -> str:
+    return hashlib.sha1(key.encode("utf-8")).hexdigest()[:16]
+
+
+@dataclass(frozen=True, slots=True)
+class SourceInfo:
+    """What a dataset was converted from: ``dataset`` name, its ``version``, the source path,
+    the adapter's options (anything that changes the output must be in here)."""
+
+    dataset: str
+    version: str
+    path: str | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"dataset": self.dataset, "version": self.version, "path": self.path, "options": dict(self.options)}
+
+
+@dataclass(frozen=True, slots=True)
+class PartFile:
+    """One Parquet part of a table: path relative to the dataset root, row count, sha256."""
+
+    path: str
+    rows: int
+    sha256: str
+    key: str  # the scene id or map id the part holds
+
+    def to_json(self) -> dict[str, Any]:
+        return {"path": self.path, "rows": self.rows, "sha256": self.sha256, "key": self.key}
+
+
+@dataclass(frozen=True, slots=True)
+class Manifest:
+    """The parsed ``manifest.json`` of a dataset."""
+
+    schema_version: str
+    source: dict[str, Any]
+    converter: dict[str, Any]
+    created_utc: str
+    generation: int
+    sensor_root: str | None
+    tables: dict[str, tuple[PartFile, ...]]
+    scenes: tuple[str, ...]
+    skipped: tuple[dict[str, Any], ...]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Row counts per table plus ``scenes`` and ``skipped``."""
+        counts = {name: sum(p.rows for p in parts) for name, parts in self.tables.items()}
+        counts["scenes"] = len(self.scenes)
+        counts["skipped"] = len(self.skipped)
+        return counts
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format": DATASET_FORMAT,
+            "schema_version": self.schema_version,
+            "source": self.source,
+            "converter": self.converter,
+            "created_utc": self.created_utc,
+            "generation": self.generation,
+            "sensor_root": self.sensor_root,
+            "counts": self.counts,
+            "tables": {name: [p.to_json() for p in parts] for name, parts in self.tables.items()},
+            "scenes": list(self.scenes),
+            "skipped": list(self.skipped),
+        }
+
+    @classmethod
+    def read(cls, path: Path) -> Manifest:
+        """Parse ``path`` (a manifest file), raising :class:`InputError` on anything malformed."""
+        try:
+            obj = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise InputError(path, None, "a converted dataset folder with a manifest.json (run `cmmi-bench convert` first)") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(path, None, "valid JSON", got=str(exc)) from None
+        if not isinstance(obj, dict) or obj.get("format") != DATASET_FORMAT:
+            raise InputError(path, "format", f"{DATASET_FORMAT!r}", got=repr(obj.get("format") if isinstance(obj, dict) else obj))
+        version = str(obj.get("schema_version", ""))
+        if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
+            raise InputError(path, "schema_version", f"major version {SCHEMA_VERSION.split('.')[0]} (this toolkit reads {SCHEMA_VERSION})", got=version)
+        try:
+            tables = {
+                name: tuple(PartFile(p["path"], int(p["rows"]), p["sha256"], p["key"]) for p in obj["tables"].get(name, []))
+                for name in TABLE_SCHEMAS
+            }
+            return cls(
+                schema_version=version,
+                source=obj["source"],
+                converter=obj["converter"],
+                created_utc=obj["created_utc"],
+                generation=int(obj["generation"]),
+                sensor_root=obj.get("sensor_root"),
+                tables=tables,
+                scenes=tuple(obj["scenes"]),
+                skipped=tuple(obj.get("skipped", [])),
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(path, str(exc).strip("'"), "a complete cmmi-bench manifest", got=type(exc).__name__) from None
+
+
+def _next_generation(root: Path) -> int:
+    """One more than any generation present in ``root`` (manifest or stray part files)."""
+    seen = [-1]
+    for part in root.glob("*/part-g*-*.parquet"):
+        head = part.name.removeprefix("part-g").split("-", 1)[0]
+        if head.isdigit():
+            seen.append(int(head))
+    try:
+        seen.append(Manifest.read(root / MANIFEST_FILE).generation)
+    except InputError:
+        pass  # no manifest, or a corrupt one: the part files still tell
+    return max(seen) + 1
+
+
+class DatasetWriter:
+    """Stream scenes into a dataset folder; :meth:`commit` writes the manifest.
+
+    Use as a context manager: leaving the block normally commits, an exception leaves the
+    journal so that the same conversion can resume. Scenes already finished by an earlier,
+    interrupted run with the same :class:`SourceInfo` are reported by :meth:`done` and
+    need not be written again.
+
+    Parameters
+    ----------
+    root
+        The dataset folder (created if missing).
+    source
+        What is being converted; a journal left by a conversion of something else is discarded.
+    sensor_root
+        Absolute folder that ``SensorRef.path`` is relative to, or ``None`` when the
+        payloads live in the dataset folder itself (see :meth:`add_payload`).
+    """
+
+    def __init__(self, root: str | Path, source: SourceInfo, *, sensor_root: str | Path | None = None) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.source = source
+        self.sensor_root = None if sensor_root is None else str(Path(sensor_root).resolve())
+        self._journal_path = self.root / JOURNAL_FILE
+        journal = self._load_journal()
+        if journal is None:
+            generation = _next_generation(self.root)
+            journal = {"source": source.to_json(), "sensor_root": self.sensor_root, "generation": generation, "parts": {}, "skipped": {}}
+        self._journal = journal
+        self.generation: int = journal["generation"]
+
+    def _load_journal(self) -> dict[str, Any] | None:
+        try:
+            journal = json.loads(self._journal_path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+        if journal.get("source") != self.source.to_json() or journal.get("sensor_root") != self.sensor_root:
+            return None  # a different conversion was interrupted here: start over
+        return journal
+
+    def __enter__(self) -> DatasetWriter:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        if exc_type is None:
+            self.commit()
+
+    def done(self) -> set[str]:
+        """Scene ids already written (by this run or a resumed earlier one)."""
+        return set(self._journal["parts"].get("samples", {}))
+
+    def _write_part(self, table: str, key: str, frame: pl.DataFrame) -> None:
+        rel = f"{table}/part-g{self.generation}-{_key_hash(key)}.parquet"
+        with atomic.atomic_path(self.root / rel) as tmp:
+            frame.write_parquet(tmp, compression="zstd", statistics=True)
+        part = PartFile(rel, frame.height, sha256_file(self.root / rel), key)
+        self._journal["parts"].setdefault(table, {})[key] = part.to_json()
+
+    def _save_journal(self) -> None:
+        atomic.write_json(self._journal_path, self._journal)
+
+    def write_scene(self, scene_id: str, samples: Sequence[Sample]) -> None:
+        """Write one scene's samples (with their boxes and sensors) as part files."""
+        frames = samples_to_frames(samples)
+        # samples last: a scene counts as done once its samples part is in the journal
+        for table in ("boxes", "sensors", "samples"):
+            self._write_part(table, scene_id, frames[table])
+        self._journal["skipped"].pop(scene_id, None)
+        self._save_journal()
+
+    def write_map(self, map_id: str, elements: Sequence[MapElement]) -> None:
+        """Write the map elements of ``map_id`` (global frame); once per map."""
+        self._write_part("map", map_id, map_to_frame(elements))
+        self._save_journal()
+
+    def has_map(self, map_id: str) -> bool:
+        return map_id in self._journal["parts"].get("map", {})
+
+    def skip(self, scene_id: str, record: str | None, reason: str) -> None:
+        """Record that a scene (or a record of it) was skipped; listed in the manifest."""
+        self._journal["skipped"][scene_id] = {"scene": scene_id, "record": record, "reason": reason}
+        self._save_journal()
+
+    def add_payload(self, rel_path: str, source: Path | bytes) -> str:
+        """Copy a sensor file into ``DATASET/payloads/`` atomically; returns its ``SensorRef.path``."""
+        if self.sensor_root is not None:
+            raise ValueError("payloads can be added only to a self-contained dataset (sensor_root=None)")
+        rel = payload_path(rel_path)
+        with atomic.atomic_path(self.root / rel) as tmp:
+            if isinstance(source, bytes):
+                tmp.write_bytes(source)
+            else:
+                shutil.copyfile(source, tmp)
+        return rel
+
+    def commit(self) -> Manifest:
+        """Write ``manifest.json`` (atomically, last), then delete superseded part files."""
+        parts = self._journal["parts"]
+        tables = {
+            name: tuple(PartFile(**p) for _, p in sorted(parts.get(name, {}).items()))
+            for name in TABLE_SCHEMAS
+        }
+        manifest = Manifest(
+            schema_version=SCHEMA_VERSION,
+            source=self.source.to_json(),
+            converter={"name": "cmmi-bench", "version": __version__},
+            created_utc=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+            generation=self.generation,
+            sensor_root=self.sensor_root,
+            tables=tables,
+            scenes=tuple(sorted(parts.get("samples", {}))),
+            skipped=tuple(v for _, v in sorted(self._journal["skipped"].items())),
+        )
+        atomic.write_json(self.root / MANIFEST_FILE, manifest.to_json())
+        self._journal_path.unlink(missing_ok=True)
+        live = {p.path for ps in tables.values() for p in ps}
+        for name in TABLE_SCHEMAS:
+            for stale in (self.root / name).glob("part-*.parquet"):
+                if f"{name}/{stale.name}" not in live:
+                    stale.unlink()
+        return manifest
+
+
+class Dataset:
+    """A converted dataset, read lazily.
+
+    ``scan(table)`` gives a polars ``LazyFrame`` over all part files (nothing is read until
+    collected), :meth:`iter_samples` streams :class:`Sample` objects one scene at a time.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.manifest = Manifest.read(self.root / MANIFEST_FILE)
+
+    def __repr__(self) -> str:
+        c = self.manifest.counts
+        return f"Dataset({str(self.root)!r}, {self.manifest.source.get('dataset')}, samples={c['samples']}, scenes={c['scenes']})"
+
+    def __len__(self) -> int:
+        return self.manifest.counts["samples"]
+
+    @property
+    def sensor_root(self) -> Path:
+        """Folder that ``SensorRef.path`` values are relative to."""
+        return Path(self.manifest.sensor_root) if self.manifest.sensor_root else self.root
+
+    def part_paths(self, table: str) -> list[Path]:
+        return [self.root / p.path for p in self.manifest.tables[table]]
+
+    def scan(self, table: str) -> pl.LazyFrame:
+        """Lazy frame over ``table`` (``samples``, ``boxes``, ``sensors`` or ``map``)."""
+        schema = TABLE_SCHEMAS[table]
+        paths = self.part_paths(table)
+        if not paths:
+            return pl.LazyFrame(schema=schema)
+        return pl.scan_parquet(paths, schema=schema)
+
+    def iter_samples(self) -> Iterator[Sample]:
+        """All samples, scene by scene (sorted by scene id), in stored order."""
+        by_key = {t: {p.key: self.root / p.path for p in self.manifest.tables[t]} for t in PER_SCENE_TABLES}
+        for scene in self.manifest.scenes:
+            frames = [
+                pl.read_parquet(by_key[t][scene], schema=TABLE_SCHEMAS[t]) if scene in by_key[t] else pl.DataFrame(schema=TABLE_SCHEMAS[t])
+                for t in PER_SCENE_TABLES
+            ]
+            yield from frames_to_samples(*frames)
+
+    def samples(self, tokens: Sequence[str]) -> list[Sample]:
+        """The samples with the given tokens, in that order (:class:`KeyError` for unknown tokens)."""
+        wanted = pl.Series("token", list(tokens), dtype=pl.String)
+        samples = self.scan("samples").filter(pl.col("token").is_in(wanted.implode())).collect()
+        boxes = self.scan("boxes").filter(pl.col("sample_token").is_in(wanted.implode())).collect()
+        sensors = self.scan("sensors").filter(pl.col("sample_token").is_in(wanted.implode())).collect()
+        found = {s.token: s for s in frames_to_samples(samples, boxes, sensors)}
+        missing = [t for t in tokens if t not in found]
+        if missing:
+            raise KeyError(f"{len(missing)} token(s) not in {self.root}: {missing[:5]}")
+        return [found[t] for t in tokens]
+
+    def sample(self, token: str) -> Sample:
+        """One sample by token."""
+        return self.samples([token])[0]
+
+    def map_elements(
+        self, map_id: str, bbox: tuple[float, float, float, float] | None = None, layers: Sequence[str] | None = None
+    ) -> list[MapElement]:
+        """Map elements of ``map_id`` (global frame) whose bounds meet ``bbox`` (min_x, min_y, max_x, max_y)."""
+        query = self.scan("map").filter(pl.col("map_id") == map_id)
+        if bbox is not None:
+            x0, y0, x1, y1 = bbox
+            query = query.filter((pl.col("max_x") >= x0) & (pl.col("min_x") <= x1) & (pl.col("max_y") >= y0) & (pl.col("min_y") <= y1))
+        if layers is not None:
+            query = query.filter(pl.col("layer").is_in([str(getattr(v, "value", v)) for v in layers]))
+        return frame_to_map(query.collect())
+
+    def local_map(self, sample: Sample, radius: float = 50.0, layers: Sequence[str] | None = None) -> list[MapElement]:
+        """The map around ``sample``'s ego, in that sample's **ego frame** (metres).
+
+        Elements whose bounding box meets the square of half-size ``radius`` around the ego
+        are kept whole (not clipped) and moved into the ego frame.
+        """
+        if sample.map_id is None:
+            return []
+        x, y = sample.ego.pose.translation[:2]
+        elements = self.map_elements(sample.map_id, (x - radius, y - radius, x + radius, y + radius), layers)
+        origin = np.array([x, y, sample.ego.pose.yaw])
+        return [_to_ego(e, origin) for e in elements]
+
+
+def _to_ego(element: MapElement, origin: np.ndarray) -> MapElement:
+    def move(geom: shapely.Geometry) -> shapely.Geometry:
+        def tf(xy: np.ndarray) -> np.ndarray:
+            poses = np.column_stack([xy, np.zeros(len(xy))])
+            return se2_to_frame(poses, origin)[:, :2]
+
+        return shapely.transform(geom, tf)
+
+    return MapElement(
+        map_id=element.map_id,
+        element_id=element.element_id,
+        layer=element.layer,
+        geometry=move(element.geometry),
+        centerline=None if element.centerline is None else move(element.centerline),
+        predecessors=element.predecessors,
+        successors=element.successors,
+        parent_id=element.parent_id,
+        speed_limit_mps=element.speed_limit_mps,
+    )

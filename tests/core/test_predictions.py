@@ -1,0 +1,74 @@
+"""The run format: predictions round-trip, malformed predictions are named errors."""
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import (
+    PredictedBox,
+    Prediction,
+    RunInfo,
+    frame_to_predictions,
+    predictions_frame,
+    read_predictions,
+    read_run,
+    write_run,
+)
+
+
+def _predictions():
+    rng = np.random.default_rng(0)
+    box = PredictedBox((1.0, 2.0, 0.5), (4.0, 2.0, 1.5), 0.3, (1.0, 0.0), "car", 0.9)
+    return [
+        Prediction("a", rng.normal(size=(8, 3)), rng.normal(size=(5, 8, 3)), rng.random(5), (box,), "bev/a.npy"),
+        Prediction("b", rng.normal(size=(8, 3))),
+    ]
+
+
+def test_round_trip(tmp_path):
+    preds = _predictions()
+    write_run(tmp_path, RunInfo(model="cmmi", seed=3, steps=5), preds)
+    back = frame_to_predictions(read_predictions(tmp_path))
+    assert [p.token for p in back] == ["a", "b"]
+    np.testing.assert_array_equal(back[0].candidates, preds[0].candidates)
+    np.testing.assert_array_equal(back[1].candidates, preds[1].trajectory[None])  # one candidate: the plan
+    assert back[0].boxes == preds[0].boxes and back[0].bev_seg_path == "bev/a.npy"
+    run = read_run(tmp_path)
+    assert run["model"] == "cmmi" and run["seed"] == 3 and run["prediction_format_version"]
+
+
+def test_non_finite_trajectory_names_token_and_field(tmp_path):
+    preds = _predictions()
+    bad = preds[1].trajectory.copy()
+    bad[3, 1] = np.nan
+    preds[1] = Prediction("b", bad)
+    with pytest.raises(InputError, match=r"record 'b'.*field 'trajectory'"):
+        write_run(tmp_path, RunInfo(model="x"), preds)
+    assert not (tmp_path / "predictions.parquet").exists()
+
+
+def test_duplicate_tokens_and_wrong_types(tmp_path):
+    frame = predictions_frame(_predictions())
+    with pytest.raises(InputError, match="unique tokens"):
+        write_run(tmp_path, RunInfo(model="x"), pl.concat([frame, frame]))
+    frame.with_columns(pl.col("trajectory").cast(pl.List(pl.List(pl.Float64)))).write_parquet(tmp_path / "predictions.parquet")
+    with pytest.raises(InputError, match="field 'trajectory'"):
+        read_predictions(tmp_path)
+    (tmp_path / "predictions.parquet").write_bytes(b"PAR1 truncated")
+    with pytest.raises(InputError, match="readable Parquet"):
+        read_predictions(tmp_path)
+
+
+def test_run_json_records_the_environment(tmp_path):
+    import subprocess
+    from importlib.metadata import version
+
+    write_run(tmp_path, RunInfo(model="constant-velocity", seed=3), [Prediction("t0", np.zeros((8, 3)))])
+    env = read_run(tmp_path)["environment"]
+    assert env["dependencies"]["numpy"] == version("numpy") and env["dependencies"]["torch"] == version("torch")
+    # the tests run from a git checkout (CI clones one): the commit is the checkout's HEAD
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
+    assert env["git_commit"] == head and isinstance(env["git_dirty"], bool)

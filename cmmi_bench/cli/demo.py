@@ -19,28 +19,28 @@ from pathlib import Path
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from cmmi_bench import atomic
-from cmmi_bench.cli.common import OutputFormat, stderr, stdout
-from cmmi_bench.cli.eval import navsim_report
+from cmmi_bench import evaluation
+from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.cli.table import print_table
-from cmmi_bench.errors import InputError
-from cmmi_bench.figures import draw_chart
-from cmmi_bench.metric_report import write_report
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr, stdout
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import read_predictions
+from cmmi_bench.core.store import MANIFEST_FILE, Dataset
+from cmmi_bench.core.summary import dataset_summary
+from cmmi_bench.core.validate import validate_dataset
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
 from cmmi_bench.paper.assemble import assemble_table
 from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
-from cmmi_bench.predictions import read_predictions
-from cmmi_bench.store import MANIFEST_FILE, Dataset
-from cmmi_bench.summary import dataset_summary
-from cmmi_bench.synth.camera import encode_png
-from cmmi_bench.validate import validate_dataset
+from cmmi_bench.render.figures import draw_chart
+from cmmi_bench.sensors.image import encode_png
 
 #: ``data_samples/`` beside the package in a source checkout (editable install).
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data_samples"
 
 #: The demo's schedule: one epoch per stage on the dataset's train split. It checks the whole
-#: pipeline on CPU in seconds; the models are not trained (see issue #7's notes).
+#: pipeline on CPU in seconds; the models are not trained.
 DEMO_EPOCHS = 1
 DEMO_SPLIT = "val"
 #: Denoising steps K of the speed figure's runs (the paper's 1..5).
@@ -128,23 +128,25 @@ def _evaluate(root: Path, out: Path, runs: dict[str, Path]) -> dict[tuple[str, N
     with Progress(*columns, console=stderr) as bar:
         task = bar.add_task("eval navsim", total=len(jobs))
         for (name, pred), plans, version in jobs:
-            report, per_scene = navsim_report(root, pred, plans, None, version)
-            reports[(name, version)] = write_report(out / "eval" / f"{name}-navsim-{version.value}", report, per_scene)
+            reports[(name, version)] = evaluation.navsim_dataset(root, pred, plans, version).write(out / "eval" / f"{name}-navsim-{version.value}")
             bar.update(task, advance=1)
     return reports
 
 
 def _other_protocols(root: Path, out: Path, runs: dict[str, Path]) -> None:
     """nuScenes open-loop (the paper's OmniDrive convention) for the main runs; CMMI's boxes (nuScenes
-    detection) and BEV maps (BEVFusion segmentation); through the commands a user runs."""
-    from cmmi_bench.cli import eval as eval_cli
-    from cmmi_bench.metrics.bev_segmentation import ClassSet
+    detection) and BEV maps (BEVFusion segmentation); through the evaluation library the CLI calls."""
+    from cmmi_bench.cli.eval import show_bev_segmentation, show_nuscenes_detection, show_open_loop
+    from cmmi_bench.core.rasterize import ClassSet
     from cmmi_bench.metrics.open_loop import Convention
 
     for name in MAIN_ROWS:
-        eval_cli.nuscenes_plan_command(convention=Convention.OMNIDRIVE, out=out / "eval" / f"{name}-nuscenes-plan", data=root, pred=runs[name])
-    eval_cli.nuscenes_det_command(gt=root, pred=runs["cmmi"], out=out / "eval" / "cmmi-nuscenes-det")
-    eval_cli.bev_seg_command(pred=runs["cmmi"], gt=root, out=out / "eval" / "cmmi-bev-seg", classes=ClassSet.nuscenes)
+        plan = evaluation.nuscenes_open_loop(Convention.OMNIDRIVE, data=root, pred=runs[name])
+        show_open_loop(plan, plan.write(out / "eval" / f"{name}-nuscenes-plan"))
+    detection = evaluation.nuscenes_detection(root, runs["cmmi"])
+    show_nuscenes_detection(detection, detection.write(out / "eval" / "cmmi-nuscenes-det"))
+    segmentation = evaluation.bev_segmentation(runs["cmmi"], root, ClassSet.nuscenes)
+    show_bev_segmentation(segmentation, segmentation.write(out / "eval" / "cmmi-bev-seg"))
 
 
 def _tables(reports: dict[tuple[str, NavsimVersion], Path]) -> None:

@@ -1,4 +1,4 @@
-"""Fuzzing every evaluator: seeded mutants of real result files and of small generated inputs (issue #10).
+"""Fuzzing every evaluator: seeded mutants of real result files and of small generated inputs.
 
 Each evaluator runs through the same API as its ``cmmi-bench eval`` command. The verdicts are
 those of :mod:`fuzzlib`: a broken input must raise an InputError naming the file, a neutral
@@ -14,12 +14,34 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-from fuzzlib import (QUICK_MUTANTS, Kind, Mutant, Tally, file_bytes_mutant, finite_or_null, fuzz, judge, json_mutant, mutant_count, random_structural,
-                     reorder_keys, run_with_timeout, set_at)
+from fuzzlib import (
+    QUICK_MUTANTS,
+    Kind,
+    Mutant,
+    Tally,
+    file_bytes_mutant,
+    finite_or_null,
+    fuzz,
+    json_mutant,
+    judge,
+    mutant_count,
+    random_structural,
+    reorder_keys,
+    run_with_timeout,
+    set_at,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, navsim_scores, nuscenes_detection, open_loop
+from cmmi_bench.core import leaderboard, rasterize
+from cmmi_bench.metrics import (
+    av2_detection,
+    bench2drive,
+    bev_segmentation,
+    navsim_scores,
+    nuscenes_detection,
+    open_loop,
+)
 
 # ----------------------------------------------------------------------------------------------
 # Bench2Drive: the real merged UniAD-Base results
@@ -27,7 +49,7 @@ from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, nav
 
 
 def _bench2drive(folder: Path) -> dict[str, Any]:
-    evaluation = bench2drive.evaluate_bench2drive(bench2drive.read_leaderboard_results(folder / "merged.json"))
+    evaluation = bench2drive.evaluate_bench2drive(leaderboard.read_leaderboard_results(folder / "merged.json"))
     return {"summary": evaluation.summary(), "per_ability": evaluation.per_ability()}
 
 
@@ -336,7 +358,7 @@ def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
 # BEV segmentation and nuScenes open-loop planning: generated arrays in .npz files
 # ----------------------------------------------------------------------------------------------
 
-NAMES = bev_segmentation.CLASS_NAMES[bev_segmentation.ClassSet.nuscenes]
+NAMES = rasterize.CLASS_NAMES[rasterize.ClassSet.nuscenes]
 
 
 def _bev_seg(folder: Path) -> dict[str, Any]:
@@ -418,11 +440,10 @@ def test_fuzz_bev_seg(tmp_path: Path) -> None:
 
 
 def _nuscenes_plan(folder: Path) -> dict[str, Any]:
-    """The arrays path of ``cmmi-bench eval nuscenes-plan`` (the CLI's reader and the metric)."""
-    from cmmi_bench.cli.eval import _open_loop_from_arrays
+    """The arrays path of ``cmmi-bench eval nuscenes-plan`` (the library's reader and the metric)."""
+    from cmmi_bench.evaluation import nuscenes_open_loop
 
-    result, _ = _open_loop_from_arrays(folder / "arrays.npz", open_loop.Convention.STP3, None)
-    return {"summary": result.summary()}
+    return {"summary": nuscenes_open_loop(open_loop.Convention.STP3, arrays=folder / "arrays.npz").report.summary}
 
 
 PLAN_MUTATORS = [
@@ -459,10 +480,10 @@ PRED = "predictions.parquet"
 
 def _navsim(data: Path):
     def evaluate(folder: Path) -> dict[str, Any]:
-        from cmmi_bench.cli.eval import _trajectories
+        from cmmi_bench.evaluation.navsim import read_trajectories
         from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 
-        accumulator = navsim_dataset.evaluate(data, _trajectories(folder / PRED), _trajectories(folder / "reference.parquet"),
+        accumulator = navsim_dataset.evaluate(data, read_trajectories(folder / PRED), read_trajectories(folder / "reference.parquet"),
                                               navsim_scores.NavsimVersion.V1)
         return {"summary": accumulator.summary()}
 
@@ -516,9 +537,9 @@ def test_fuzz_navsim(tmp_path: Path) -> None:
     from test_nuplan_map import build_test_map
 
     from cmmi_bench.adapters.navsim import convert_navsim
-    from cmmi_bench.metrics.navsim.dataset import navtest_tokens
-    from cmmi_bench.predictions import Prediction, RunInfo, write_run
-    from cmmi_bench.store import Dataset
+    from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+    from cmmi_bench.core.scenes import navtest_tokens
+    from cmmi_bench.core.store import Dataset
 
     maps = build_test_map(tmp_path / "maps")
     logs = write_log(tmp_path / "logs" / "navtest", [make_frame(i) for i in range(FRAMES)])
@@ -553,9 +574,9 @@ def test_fuzz_nuscenes_plan_arrays_drawn_by_hypothesis(tmp_path_factory: Any, n:
     pred = np.resize(np.asarray(values, dtype=np.float64), (n, steps, width))
     gt = np.cumsum(np.ones((n, steps, width)), axis=1)
     np.savez(folder / "arrays.npz", pred=pred, gt=gt)
-    from cmmi_bench.cli.eval import _open_loop_from_arrays
+    from cmmi_bench.evaluation import nuscenes_open_loop
 
-    outcome = run_with_timeout(lambda: _open_loop_from_arrays(folder / "arrays.npz", convention, None)[0].summary())
+    outcome = run_with_timeout(lambda: nuscenes_open_loop(convention, arrays=folder / "arrays.npz").report.summary)
     broken = (steps, width) != (6, 2) or not (np.abs(pred) <= open_loop.MAX_WAYPOINT_M).all()
     kind = Kind.INVALID if broken else Kind.ANY
     verdict, detail = judge(kind, outcome, baseline=object(), equal=lambda a, b: False, check=finite_or_null)

@@ -1,0 +1,142 @@
+"""NAVSIM protocols: PDMS (v1.1) and EPDMS (v2) from a converted dataset or official metric caches, and score CSVs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from cmmi_bench.core.executors import Executor
+from cmmi_bench.core.metric_report import MetricReport
+from cmmi_bench.core.store import Dataset
+from cmmi_bench.evaluation.result import Evaluation
+from cmmi_bench.metrics import navsim_scores
+from cmmi_bench.metrics.navsim import dataset as navsim_data
+from cmmi_bench.metrics.navsim import metric_cache as navsim_cache
+from cmmi_bench.metrics.navsim import trajectory_inputs
+from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
+from cmmi_bench.metrics.navsim_scores import NavsimVersion
+
+
+def _protocol_version(version: NavsimVersion) -> str:
+    return "v1.1" if version is NavsimVersion.V1 else "v2"
+
+
+def read_trajectories(path: Path) -> dict[str, np.ndarray]:
+    """Trajectories to score, ``{token: (8, 3) poses}`` in the ego rear-axle frame (x, y in metres,
+    heading in radians, at 0.5 ... 4.0 s): a run's ``predictions.parquet`` (or its folder), a JSON
+    ``{token: poses}`` or a NAVSIM submission pickle."""
+    return trajectory_inputs.read_trajectories(path)
+
+
+def navsim_dataset(
+    data: Path,
+    pred: str,
+    trajectories: dict[str, np.ndarray] | None,
+    version: NavsimVersion,
+    *,
+    reference: Path | None = None,
+    executor: Executor | None = None,
+    chunk_scenes: int = navsim_data.BATCH_SCENES,
+) -> Evaluation[NavsimAccumulator]:
+    """Score ``trajectories`` on the NAVSIM scenes of a converted dataset.
+
+    Parameters
+    ----------
+    data
+        A converted dataset with its map, routes and 2 Hz samples.
+    pred
+        What ``inputs.pred`` records: the run folder or file the trajectories came from, or
+        ``"expert"``.
+    trajectories
+        ``{token: (8, 3) poses}`` (:func:`read_trajectories`); ``None`` scores the logged expert.
+    version
+        v1 (NAVSIM v1.1 PDMS) or v2 (EPDMS).
+    reference
+        Trajectories EP is normalised by (a file :func:`read_trajectories` reads); ``None``
+        plans PDM-Closed per scene here.
+    executor, chunk_scenes
+        Where and in what chunks the scenes are scored; the scores do not depend on them.
+
+    Returns
+    -------
+    Evaluation
+        Report ``navsim`` (version ``v1.1`` or ``v2``), one row per scene; ``result`` is the
+        :class:`~cmmi_bench.metrics.navsim.accumulator.NavsimAccumulator`.
+    """
+    references = None if reference is None else read_trajectories(reference)
+    accumulator = navsim_data.evaluate(data, trajectories, references, version, executor=executor, chunk_scenes=chunk_scenes)
+    per_scene = accumulator.per_scene()
+    # the splits of the scenes scored (not of the whole dataset), for the tables' "measured on"
+    splits = (Dataset(data).scan("samples").filter(pl.col("token").is_in(per_scene["token"].implode()))
+              .select("split").unique().collect()["split"].sort().to_list())  # fmt: skip
+    report = MetricReport(
+        protocol="navsim",
+        protocol_version=_protocol_version(version),
+        inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
+                "scenes": accumulator.summary()["scenes"], "splits": splits},  # fmt: skip
+        summary=accumulator.summary(),
+        extra={"ep_reference": "PDM-Closed planned per scene (10 Hz)" if reference is None
+               else "2 Hz reference trajectories from --reference, interpolated like the agent's"},  # fmt: skip
+    )
+    return Evaluation(report, per_scene, accumulator)
+
+
+def navsim_metric_cache(
+    root: Path, pred: str, trajectories: dict[str, np.ndarray] | None, version: NavsimVersion
+) -> Evaluation[NavsimAccumulator]:
+    """Score ``trajectories`` against official NAVSIM metric caches, without navsim or nuplan-devkit.
+
+    Parameters
+    ----------
+    root
+        A metric cache folder (``metadata/*.csv``, ``<log>/<type>/<token>/metric_cache.pkl``):
+        v1.1 caches for v1, v2 caches for v2.
+    pred
+        What ``inputs.pred`` records (the trajectories' source, or ``"expert"``).
+    trajectories
+        ``{token: (8, 3) poses}``; ``None`` scores the cached human trajectories.
+    version
+        v1 (NAVSIM v1.1 PDMS) or v2 (EPDMS).
+
+    Returns
+    -------
+    Evaluation
+        Report ``navsim``, one row per scene; EP against each cache's own PDM-Closed trajectory.
+    """
+    accumulator = navsim_cache.evaluate_metric_cache(root, trajectories, version)
+    report = MetricReport(
+        protocol="navsim",
+        protocol_version=_protocol_version(version),
+        inputs={"metric_cache": str(root), "pred": pred, "reference": "metric cache (PDM-Closed)", "version": version.value,
+                "scenes": accumulator.summary()["scenes"]},  # fmt: skip
+        summary=accumulator.summary(),
+        extra={"ep_reference": "the PDM-Closed trajectory stored in each metric cache, sampled at 10 Hz"},
+    )
+    return Evaluation(report, accumulator.per_scene(), accumulator)
+
+
+def navsim_score_csv(csv: Path, version: NavsimVersion | None = None) -> Evaluation[navsim_scores.ScoreCsvCheck]:
+    """Re-check and aggregate an official NAVSIM per-token score CSV (``run_pdm_score*.py`` output).
+
+    Every row's score is recomputed from its sub-scores by the version's formula; ``version``
+    ``None`` detects it from the columns. The per-sample table has a ``mismatch`` column for rows
+    whose file score disagrees.
+    """
+    check = navsim_scores.check_score_csv(csv, version=version)
+    report = MetricReport(
+        protocol="navsim",
+        protocol_version=_protocol_version(check.version),
+        inputs={"csv": str(csv), "version": check.version.value},
+        summary=check.summary(),
+        extra={
+            "valid_rows": check.valid_rows,
+            "tolerance": check.tolerance,
+            "file_score_mean": check.file_score_mean,
+            "sub_score_means": dict(check.sub_score_means),
+            "summary_rows": {token: dict(row) for token, row in check.summary_rows.items()},
+            "summary_row_deviation": check.summary_row_deviation,
+        },
+    )
+    return Evaluation(report, check.per_token, check)

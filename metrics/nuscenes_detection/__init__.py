@@ -23,6 +23,11 @@ Rules reproduced (``detection_cvpr_2019``)
   reached, at ``dist_th_tp`` only. Traffic cones have no AOE, AVE, AAE and barriers no AVE, AAE
   (NaN), barrier AOE is taken modulo pi. NDS = (w * mAP + sum of max(0, 1 - mTP)) / (w + 5).
 
+Modules, as the devkit splits ``nuscenes.eval.detection``: :mod:`~.constants` (classes, TP
+metrics, attributes), :mod:`~.config` (``detection_cvpr_2019`` and config files),
+:mod:`~.data_classes` (boxes, ground truth, predictions and their loaders), :mod:`~.algo` (filters,
+matching, curves) and :mod:`~.evaluate` (the whole evaluation and its result).
+
 Input files
 -----------
 Predictions: the official results JSON, ``{"meta": {...}, "results": {sample_token: [box, ...]}}``

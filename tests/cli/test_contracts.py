@@ -1,0 +1,88 @@
+"""Every command's contract, walked from the command tree so that a new command is covered too.
+
+* ``--help`` exits 0 and prints its usage on stdout, nothing on stderr.
+* Called without a required argument or option, a command exits 2 with the usage error on
+  stderr, nothing on stdout and no traceback.
+* A command pointed at an input that does not exist exits 2 naming it on stderr and writes no
+  result (the other input errors of each command, and exit 1 for a check that fails, are tested
+  with the command's own tests).
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from cmmi_bench.cli.app import app
+
+ROOT = typer.main.get_command(app)
+
+
+def _leaves(command, path: tuple[str, ...] = ()) -> list:
+    # typer vendors its own click: groups are recognised by their sub-commands, not by class
+    if hasattr(command, "commands"):
+        return [leaf for name, sub in sorted(command.commands.items()) for leaf in _leaves(sub, (*path, name))]
+    return [(path, command)]
+
+
+LEAVES = _leaves(ROOT)
+IDS = [" ".join(path) for path, _ in LEAVES]
+
+
+def _invoke(args: list[str]):
+    return CliRunner().invoke(app, args, catch_exceptions=False)
+
+
+def test_the_tree_holds_every_command_group():
+    names = {path[0] for path, _ in LEAVES}
+    assert {"convert", "eval", "train", "run", "table", "validate", "info", "demo", "bench"} <= names
+    assert len([p for p, _ in LEAVES if p[0] == "eval"]) >= 7 and len([p for p, _ in LEAVES if p[0] == "convert"]) >= 6
+
+
+@pytest.mark.parametrize(("path", "command"), LEAVES, ids=IDS)
+def test_help_is_exit_0_on_stdout(path, command):
+    result = _invoke([*path, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage" in result.stdout and result.stderr == ""
+    assert (command.help or "").strip(), f"`{' '.join(path)}` has no help text"
+
+
+REQUIRED = [(path, command) for path, command in LEAVES if any(p.required for p in command.params)]
+
+
+@pytest.mark.parametrize(("path", "command"), REQUIRED, ids=[" ".join(p) for p, _ in REQUIRED])
+def test_a_missing_required_input_is_exit_2_on_stderr(path, command):
+    result = _invoke(list(path))
+    assert result.exit_code == 2, result.output
+    assert result.stdout == "" and "Traceback" not in result.stderr
+    assert "Missing" in result.stderr
+
+
+#: A command pointed at an input that does not exist, through the console script's error handling.
+MISSING_INPUT = [
+    ["validate", "{missing}"],
+    ["info", "{missing}"],
+    ["viz", "{missing}", "--out", "{tmp}/v.png"],
+    ["export-mcap", "{missing}", "{tmp}/out.mcap"],
+    ["convert", "nuscenes", "{missing}", "{tmp}/out"],
+    ["convert", "av2", "{missing}", "{tmp}/out"],
+    ["eval", "navsim-scores", "{missing}", "--out", "{tmp}/out"],
+    ["eval", "bench2drive", "{missing}", "--out", "{tmp}/out"],
+    ["eval", "nuscenes-det", "--gt", "{missing}", "--pred", "{missing}", "--out", "{tmp}/out"],
+    ["run", "--model", "constant-velocity", "--data", "{missing}", "--out", "{tmp}/out"],
+]
+
+
+@pytest.mark.parametrize("args", MISSING_INPUT, ids=[" ".join(a[:2]) for a in MISSING_INPUT])
+def test_an_input_that_does_not_exist_is_exit_2_naming_it(args, tmp_path):
+    missing = tmp_path / "no-such-input"
+    argv = [a.format(missing=missing, tmp=tmp_path) for a in args]
+    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *argv], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stdout == "" and "Traceback" not in proc.stderr
+    assert "no-such-input" in proc.stderr.replace("\n", "")
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("metrics.json"))

@@ -29,17 +29,54 @@ def random_orthogonal(dim: int, seed: int, dtype=torch.float64) -> torch.Tensor:
     return q
 
 
+def product_rounding_bound(left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+    """Entry-wise bound (M, N) on the rounding error of ``left @ right`` ((M, K) @ (K, N)).
+
+    The standard dot-product bound ``|fl(x . y) - x . y| <= gamma_K |x| . |y|`` with
+    ``gamma_K = K u / (1 - K u)`` and ``u = eps / 2`` of the dtype: whatever order or blocking
+    the BLAS sums in, no entry is farther off than this (Higham, Accuracy and Stability of
+    Numerical Algorithms, 2nd ed., eq. 3.5).
+    """
+    k = left.shape[-1]
+    u = torch.finfo(left.dtype).eps / 2
+    return k * u / (1 - k * u) * (left.abs() @ right.abs())
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_kernel_regularization_is_exactly_zero_for_symmetric_psd(dtype):
     g = torch.Generator().manual_seed(0)
     factor = torch.randn(6, 6, generator=g, dtype=dtype)
+    # A @ A.T is symmetric only up to the BLAS's rounding; (P + P^T) / 2 is bitwise symmetric on
+    # every machine (IEEE addition commutes), which is what "exactly 0" needs
     full_rank = factor @ factor.T
     low_rank = factor[:, :2] @ factor[:, :2].T  # PSD with four zero eigenvalues
     q = random_orthogonal(6, 1, dtype)
     spectral = q.T @ torch.diag(torch.tensor([3.0, 1.0, 0.5, 0.1, 0.0, 2.0], dtype=dtype)) @ q
-    spectral = 0.5 * (spectral + spectral.T)  # bitwise symmetric
-    for weight in (torch.eye(6, dtype=dtype), full_rank, 0.5 * (low_rank + low_rank.T), spectral):
-        assert float(kernel_regularization(weight)) == 0.0
+    for weight in (torch.eye(6, dtype=dtype), full_rank, low_rank, spectral):
+        symmetric = 0.5 * (weight + weight.T)
+        assert torch.equal(symmetric, symmetric.T)
+        assert float(kernel_regularization(symmetric)) == 0.0
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_kernel_regularization_of_a_raw_gram_matrix_is_within_its_rounding(dtype):
+    """``A @ A.T`` as the BLAS returns it: PSD, symmetric but for rounding, so L_reg is its
+    asymmetry alone, bounded by the product's rounding bound (derived from the dtype's eps and
+    the inner dimension, not from one machine's result)."""
+    g = torch.Generator().manual_seed(0)
+    factor = torch.randn(6, 6, generator=g, dtype=dtype)
+    weight = factor @ factor.T
+    loss = float(kernel_regularization(weight))
+    # |W_ij - W_ji| <= 2 gamma_K (|A| |A|^T)_ij: each of the two products is off by at most the bound
+    bound = float(2 * product_rounding_bound(factor, factor.T).sum())
+    assert 0.0 <= loss <= bound
+    assert bound < 1e-4 * float(weight.abs().sum())  # the bound is round-off, not a loose catch-all
+    # and the loss is still the formula's: a small negative eigenvalue (-0.05) costs 2 * 0.05, to
+    # within the eigenvalues' round-off (D^2 eps |lambda|_max for the rotated diagonal, D = 6)
+    q = random_orthogonal(6, 1, dtype)
+    indefinite = q.T @ torch.diag(torch.tensor([3.0, 1.0, 0.5, 0.1, -0.05, 2.0], dtype=dtype)) @ q
+    loss = float(kernel_regularization(0.5 * (indefinite + indefinite.T)))
+    assert loss == pytest.approx(0.1, abs=2 * 6**2 * torch.finfo(dtype).eps * 3.0)
 
 
 def test_kernel_regularization_is_positive_and_matches_numpy_otherwise():

@@ -10,7 +10,8 @@ Reads the AV2 on-disk layout directly with polars (no ``av2`` package)::
       sensors/cameras/<camera>/<timestamp_ns>.jpg
       map/log_map_archive_*.json     the log's vector map (see :mod:`cmmi_bench.adapters.av2_map`)
 
-One scene per log; ``SRC`` may be a split folder, a folder of splits or one log folder.
+One scene per log; ``SRC`` may be the dataset root (``sensor/<split>/<log id>``), a folder of
+splits, a split folder or one log folder.
 
 What is mapped, and how
 -----------------------
@@ -50,9 +51,9 @@ What is mapped, and how
   camera of ``intrinsics.feather`` the image nearest in time within ``camera_tolerance_ms``
   with its pinhole intrinsics (the radial distortion ``k1..k3`` has no field in the schema and
   is not kept) and its ``egovehicle_SE3_sensor`` pose (camera axes: x right, y down, z forward).
-  A sensor file that is absent is left out of the sample, unless ``require_sensors``, which
-  turns a keyframe without its lidar sweep, or a camera without an image in tolerance, into an
-  error. A present but truncated file (a feather without its footer, a JPEG without its end
+  A sensor file that is absent is left out of the sample and counted in the manifest
+  (:class:`~cmmi_bench.adapters.base.SensorFiles`), unless ``require_sensors``, which turns a
+  keyframe without its lidar sweep, or a camera without an image in tolerance, into an error. A present but truncated file (a feather without its footer, a JPEG without its end
   marker) is always an error.
 * **Map**: the log's vector map, once per log, as ``map_id`` :func:`~cmmi_bench.adapters.av2_map.map_id_of`.
 
@@ -75,7 +76,7 @@ import polars as pl
 from numpy.typing import ArrayLike, NDArray
 
 from cmmi_bench.adapters.av2_map import city_of, map_archive_path, read_map_archive
-from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
 from cmmi_bench.errors import InputError
 from cmmi_bench.geometry import quaternion_multiply, quaternion_to_matrix, se2_to_frame, wrap_angle, yaw_from_quaternion
 from cmmi_bench.schema import (
@@ -105,6 +106,8 @@ MAX_TRACK_GAP_S = 0.25
 #: Lidar channel name (AV2 merges its two 32-beam lidars into one sweep).
 LIDAR_CHANNEL = "lidar"
 SPLITS = ("train", "val", "test")
+#: The folder of the sensor dataset in an AV2 download (``av2/sensor/<split>/<log id>``).
+SENSOR_DATASET = "sensor"
 
 ANNOTATION_COLUMNS = (
     "timestamp_ns", "track_uuid", "category", "length_m", "width_m", "height_m",
@@ -449,8 +452,20 @@ def _is_log_dir(path: Path) -> bool:
     return any((path / name).exists() for name in ("city_SE3_egovehicle.feather", "annotations.feather", "calibration", "sensors"))
 
 
+def _find_logs(folder: Path) -> list[Path]:
+    """The log folders in ``folder``, looking inside the ``sensor`` and split folders on the way down."""
+    logs = []
+    for child in sorted(p for p in folder.iterdir() if p.is_dir()):
+        if _is_log_dir(child):
+            logs.append(child)
+        elif child.name in (*SPLITS, SENSOR_DATASET):
+            logs += _find_logs(child)
+    return logs
+
+
 class AV2Adapter(Adapter):
-    """Argoverse 2 sensor logs under ``root`` (a log, a split folder or a folder of splits).
+    """Argoverse 2 sensor logs under ``root`` (a log, a split folder, a folder of splits, or
+    the dataset root holding ``sensor/<split>/``).
 
     Parameters
     ----------
@@ -485,14 +500,12 @@ class AV2Adapter(Adapter):
         return self.base
 
     def scenes(self) -> list[str]:
-        """Log folders relative to the sensor root (``val/<log id>`` or ``<log id>``), sorted."""
+        """Log folders relative to the sensor root (``sensor/val/<log id>``, ``val/<log id>`` or ``<log id>``), sorted."""
         if _is_log_dir(self.root):
             return [self.root.name]
         if not self.root.is_dir():
             return []
-        candidates = [p for p in self.root.iterdir() if p.is_dir()]
-        candidates += [q for p in candidates if p.name in SPLITS for q in p.iterdir() if q.is_dir()]
-        return sorted(p.relative_to(self.base).as_posix() for p in candidates if _is_log_dir(p))
+        return sorted(p.relative_to(self.base).as_posix() for p in _find_logs(self.root))
 
     def convert_scene(self, scene_id: str) -> SceneData:
         log_dir = self.base / scene_id
@@ -517,7 +530,8 @@ class AV2Adapter(Adapter):
             ts = int(keyframes[np.argmin(covered)])
             raise InputError(log_dir / "city_SE3_egovehicle.feather", "timestamp_ns", "an ego pose span covering every keyframe", record=ts, got="keyframe outside the pose table")
         boxes = self._boxes(annotations, annotations_path, keyframes, ego_t, ego_q, log_id) if annotations is not None else [() for _ in keyframes]
-        sensors = self._sensors(log_dir, scene_id, keyframes, lidar_stamps, log_id)
+        files = SensorFiles(self.require_sensors)
+        sensors = self._sensors(log_dir, scene_id, keyframes, lidar_stamps, log_id, files)
         tokens = [f"{log_id}_{int(ts)}" for ts in keyframes]
         samples = []
         for i, ts in enumerate(keyframes):
@@ -542,7 +556,7 @@ class AV2Adapter(Adapter):
                     sensors=sensors[i],
                 )
             )
-        return SceneData(samples, {map_id: map_elements})
+        return SceneData(samples, {map_id: map_elements}, absent_sensors=tuple(files.absent))
 
     def _boxes(
         self, table: pl.DataFrame, path: Path, keyframes: NDArray[np.int64], ego_t: NDArray[np.float64], ego_q: NDArray[np.float64], log_id: str
@@ -601,7 +615,9 @@ class AV2Adapter(Adapter):
             )
         return [tuple(f) for f in per_frame]
 
-    def _sensors(self, log_dir: Path, scene_id: str, keyframes: NDArray[np.int64], lidar_stamps: NDArray[np.int64], log_id: str) -> list[tuple[SensorRef, ...]]:
+    def _sensors(
+        self, log_dir: Path, scene_id: str, keyframes: NDArray[np.int64], lidar_stamps: NDArray[np.int64], log_id: str, files: SensorFiles
+    ) -> list[tuple[SensorRef, ...]]:
         camera_root = log_dir / "sensors" / "cameras"
         cameras = read_cameras(log_dir) if (log_dir / "calibration").is_dir() else {}
         image_stamps = {name: _sensor_timestamps(camera_root / name, ".jpg") for name in cameras}
@@ -613,18 +629,18 @@ class AV2Adapter(Adapter):
         for ts in keyframes.tolist():
             record = f"{log_id}_{ts}"
             refs = []
+            rel = f"{scene_id}/sensors/lidar/{ts}.feather"
             if ts in lidar:
-                rel = f"{scene_id}/sensors/lidar/{ts}.feather"
                 _check_feather_whole(self.base / rel, record)
                 refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, "feather", ts // 1000, Pose.identity()))
-            elif self.require_sensors:
-                raise InputError(log_dir / "sensors" / "lidar" / f"{ts}.feather", None, "the keyframe's lidar sweep", record=record, got="no such file")
+            else:
+                files.missing(self.base / rel, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the keyframe's lidar sweep", record=record)
             for name, calibration in cameras.items():
                 stamps = image_stamps[name]
                 nearest = int(stamps[np.argmin(np.abs(stamps - ts))]) if len(stamps) else None
                 if nearest is None or abs(nearest - ts) > tolerance:
-                    if self.require_sensors:
-                        raise InputError(camera_root / name, None, f"an image within {self.camera_tolerance_ms:g} ms of the keyframe", record=record, got="none")
+                    files.missing(camera_root / name, sample_token=record, channel=name, rel=f"{scene_id}/sensors/cameras/{name}/",
+                                  expected=f"an image within {self.camera_tolerance_ms:g} ms of the keyframe", record=record, got="none")
                     continue
                 rel = f"{scene_id}/sensors/cameras/{name}/{nearest}.jpg"
                 check_jpeg_whole(self.base / rel, record)

@@ -19,7 +19,9 @@ from pathlib import Path
 
 from cmmi_bench.errors import InputError
 from cmmi_bench.schema import MapElement, Sample
-from cmmi_bench.store import SourceInfo
+from cmmi_bench.store import AbsentSensor, SourceInfo
+
+__all__ = ["AbsentSensor", "Adapter", "SceneData", "SensorFiles"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,11 +36,55 @@ class SceneData:
         :meth:`Adapter.load_map` instead.
     payloads : sensor files to store inside the dataset, keyed by their path relative to
         ``payloads/`` (the samples' ``SensorRef.path`` is :func:`cmmi_bench.store.payload_path` of it).
+    absent_sensors : sensors the keyframes were kept without because their files are not there
+        (:attr:`SensorFiles.absent`); the manifest counts them.
     """
 
     samples: Sequence[Sample]
     maps: Mapping[str, Sequence[MapElement]] = field(default_factory=dict)
     payloads: Mapping[str, bytes] = field(default_factory=dict)
+    absent_sensors: Sequence[AbsentSensor] = ()
+
+
+class SensorFiles:
+    """The missing-sensor rule of every adapter, for the keyframes of one scene.
+
+    A sensor file that is not there is bad input only when ``require`` (``--require-sensors``);
+    otherwise the keyframe is kept without it and the absence is collected in :attr:`absent`
+    (hand it to :class:`SceneData`). A file that is there but broken (truncated, not the format)
+    is always bad input: that check stays with the adapter, which knows the format.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> files = SensorFiles(require=False)
+    >>> files.present(Path(tempfile.mkdtemp()) / "x.jpg", sample_token="t0", channel="CAM_FRONT", rel="x.jpg")
+    False
+    >>> files.absent
+    [AbsentSensor(sample_token='t0', channel='CAM_FRONT', path='x.jpg')]
+    """
+
+    def __init__(self, require: bool) -> None:
+        self.require = require
+        self.absent: list[AbsentSensor] = []
+
+    def present(self, path: Path, *, sample_token: str, channel: str, rel: str, expected: str = "the sensor file", record: str | None = None) -> bool:
+        """Whether ``path`` is a file; when it is not, raise (``require``) or note it as absent.
+
+        ``rel`` is the path as the sample would store it, ``expected`` says in words what
+        should have been there, ``record`` names the source record (default ``TOKEN/CHANNEL``).
+        """
+        if path.is_file():
+            return True
+        self.missing(path, sample_token=sample_token, channel=channel, rel=rel, expected=expected, record=record)
+        return False
+
+    def missing(self, path: Path, *, sample_token: str, channel: str, rel: str, expected: str = "the sensor file", record: str | None = None,
+                got: str = "no such file") -> None:
+        """Apply the rule to a sensor already known to be missing (an image outside the time tolerance, say)."""
+        if self.require:
+            raise InputError(path, None, expected, record=record or f"{sample_token}/{channel}", got=got)
+        self.absent.append(AbsentSensor(sample_token, channel, rel))
 
 
 class Adapter(abc.ABC):

@@ -84,7 +84,7 @@ from numpy.typing import NDArray
 
 from cmmi_bench import atomic
 from cmmi_bench.adapters.av2 import check_jpeg_whole
-from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
 from cmmi_bench.errors import InputError
 from cmmi_bench.geometry import matrix_to_quaternion, se2_to_frame, wrap_angle
 from cmmi_bench.metrics.bench2drive import LeaderboardResults, read_leaderboard_results
@@ -328,7 +328,7 @@ class Bench2DriveAdapter(Adapter):
         Split name stored in the samples.
     require_sensors
         A keyframe without its six camera images and its LiDAR file is bad input instead of
-        being stored without them.
+        being stored without them (and the absence counted in the manifest).
     """
 
     name = SourceDataset.bench2drive.value
@@ -370,6 +370,7 @@ class Bench2DriveAdapter(Adapter):
         prefix = scene_id.replace("/", "__")
         tokens = [f"{prefix}_{i:05d}" for i in keyframes]
         samples = []
+        files = SensorFiles(self.require_sensors)
         for k, i in enumerate(keyframes):
             frame = frames[i]
             samples.append(
@@ -394,10 +395,10 @@ class Bench2DriveAdapter(Adapter):
                         if a.entry.get("class") == "traffic_light"
                     ),
                     boxes=self._boxes(frames, i, tokens[k]),
-                    sensors=self._sensors(clip, scene_id, frame, tokens[k]),
+                    sensors=self._sensors(clip, scene_id, frame, tokens[k], files),
                 )
             )
-        return SceneData(samples)
+        return SceneData(samples, absent_sensors=tuple(files.absent))
 
     def _ego_state(self, frame: _Frame, record: str) -> EgoState:
         speed = frame.ego_entry.get("speed")
@@ -478,7 +479,7 @@ class Bench2DriveAdapter(Adapter):
         dt = (last - first) / FRAME_RATE_HZ
         return (frames[last].actors[actor_id].center - frames[first].actors[actor_id].center) / dt
 
-    def _sensors(self, clip: Path, scene_id: str, frame: _Frame, record: str) -> tuple[SensorRef, ...]:
+    def _sensors(self, clip: Path, scene_id: str, frame: _Frame, record: str, files: SensorFiles) -> tuple[SensorRef, ...]:
         sensors = frame.data.get("sensors")
         if not isinstance(sensors, Mapping):
             raise InputError(frame.path, "sensors", "an object of sensor calibrations", record=record)
@@ -487,9 +488,11 @@ class Bench2DriveAdapter(Adapter):
         for channel, folder in CAMERA_FOLDERS.items():
             rel = f"{scene_id}/camera/{folder}/{frame.index:05d}.jpg"
             calibration = sensors.get(channel)
-            if not (self.base / rel).is_file() or not isinstance(calibration, Mapping):
-                if self.require_sensors:
-                    raise InputError(self.base / rel, None, f"the {channel} image and its calibration", record=record, got="missing")
+            if not files.present(self.base / rel, sample_token=record, channel=channel, rel=rel, expected=f"the {channel} image", record=record):
+                continue
+            if not isinstance(calibration, Mapping):  # an image nothing says how to project is as good as absent
+                files.missing(frame.path, sample_token=record, channel=channel, rel=rel, expected=f"the {channel} calibration (sensors.{channel})",
+                              record=record, got="missing")
                 continue
             check_jpeg_whole(self.base / rel, record)
             k = np.array(calibration.get("intrinsic"), dtype=np.float64)
@@ -501,13 +504,11 @@ class Bench2DriveAdapter(Adapter):
             refs.append(SensorRef(channel, SensorModality.camera, rel, "jpg", timestamp, pose, width, height, k))
         rel = f"{scene_id}/lidar/{frame.index:05d}.laz"
         lidar = self.base / rel
-        if lidar.is_file():
+        if files.present(lidar, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the frame's LiDAR sweep", record=record):
             with open(lidar, "rb") as fh:
                 if fh.read(4) != b"LASF":
                     raise InputError(lidar, None, "a LAS/LAZ file (signature LASF)", record=record)
             refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, LIDAR_FORMAT, timestamp, Pose.identity()))
-        elif self.require_sensors:
-            raise InputError(lidar, None, "the frame's LiDAR sweep", record=record, got="missing")
         return tuple(refs)
 
 

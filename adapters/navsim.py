@@ -75,7 +75,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
 from cmmi_bench.adapters.nuplan_map import LOCATION_ALIASES, MAPS_VERSION, load_nuplan_map, resolve_map
 from cmmi_bench.conversion import convert
 from cmmi_bench.errors import InputError
@@ -331,12 +331,14 @@ def _box_global(frame: _Frame) -> NDArray[np.float64]:
     return se2_from_frame(local, frame.pose)
 
 
-def _sensors(reader: _Reader, frame: _Frame) -> tuple[SensorRef, ...]:
+def _sensors(reader: _Reader, frame: _Frame, blobs: Path, files: SensorFiles) -> tuple[SensorRef, ...]:
+    """The frame's LiDAR and cameras whose files are under ``blobs`` (the others go to ``files``)."""
     raw = frame.raw
     lidar2ego = reader.pose(reader.get(raw, "lidar2ego_rotation", frame.token), reader.get(raw, "lidar2ego_translation", frame.token),
                             "lidar2ego", frame.token)  # fmt: skip
     sensors = []
-    if raw.get("lidar_path"):
+    if raw.get("lidar_path") and files.present(blobs / str(raw["lidar_path"]), sample_token=frame.token, channel="LIDAR_PC", rel=str(raw["lidar_path"]),
+                                               expected="the LiDAR file lidar_path names"):
         sensors.append(SensorRef("LIDAR_PC", SensorModality.lidar, str(raw["lidar_path"]), "pcd", frame.timestamp_us, lidar2ego))
     l2e_r = quaternion_to_matrix(lidar2ego.rotation)
     for channel, cam in sorted((raw.get("cams") or {}).items()):
@@ -348,6 +350,8 @@ def _sensors(reader: _Reader, frame: _Frame) -> tuple[SensorRef, ...]:
         to_ego = Pose(l2e_r @ s2l.translation + lidar2ego.translation, matrix_to_quaternion(l2e_r @ quaternion_to_matrix(s2l.rotation)))
         intrinsics = reader.floats(reader.get(cam, "cam_intrinsic", record), "cam_intrinsic", record, (3, 3))
         path = str(cam["data_path"])
+        if not files.present(blobs / path, sample_token=frame.token, channel=str(channel), rel=path, expected="the image data_path names", record=record):
+            continue
         sensors.append(SensorRef(str(channel), SensorModality.camera, path, Path(path).suffix.lstrip(".") or "jpg", frame.timestamp_us,
                                  to_ego, CAMERA_SIZE[0], CAMERA_SIZE[1], intrinsics))  # fmt: skip
     return tuple(sensors)
@@ -502,18 +506,21 @@ class NavsimAdapter(Adapter):
     maps_root : the nuPlan maps root (``LOCATION/VERSION/map.gpkg``).
     split : the ``split`` of the scene frames; default the name of ``logs`` (``navtest``, ``mini``...).
     scene_filter : keep only NAVSIM scenes (see the module notes); ``None`` converts every frame.
-    sensor_blobs : OpenScene's ``sensor_blobs/<split>`` root; with it, cameras and LiDAR are referenced.
+    sensor_blobs : OpenScene's ``sensor_blobs/<split>`` root; with it, cameras and LiDAR are referenced
+        (a file that is not there is left out of its frame and counted in the manifest).
+    require_sensors : a sensor file missing under ``sensor_blobs`` is bad input (the log is skipped).
     """
 
     name = "navsim"
 
     def __init__(self, logs: str | Path, maps_root: str | Path, split: str | None = None, scene_filter: SceneFilter | None = None,
-                 sensor_blobs: str | Path | None = None) -> None:  # fmt: skip
+                 sensor_blobs: str | Path | None = None, *, require_sensors: bool = False) -> None:  # fmt: skip
         self.logs = Path(logs)
         self.maps_root = Path(maps_root)
         self.split = split or self.logs.resolve().name
         self.scene_filter = scene_filter
         self.sensor_blobs = None if sensor_blobs is None else Path(sensor_blobs)
+        self.require_sensors = require_sensors
 
     def source_info(self) -> SourceInfo:
         return SourceInfo(
@@ -525,6 +532,7 @@ class NavsimAdapter(Adapter):
                 "split": self.split,
                 "scene_filter": None if self.scene_filter is None else self.scene_filter.to_options(),
                 "sensors": self.sensor_blobs is not None,
+                "require_sensors": self.require_sensors,
             },
         )
 
@@ -579,6 +587,7 @@ class NavsimAdapter(Adapter):
         global_boxes = [_box_global(f) for f in frames]
         track_rows = [{t: j for j, t in enumerate(f.track_tokens)} for f in frames]
         future_steps = list(range(1, FUTURE_STEPS + 1))
+        files = SensorFiles(self.require_sensors)
 
         samples = []
         for i in keep:
@@ -603,10 +612,10 @@ class NavsimAdapter(Adapter):
                     route_lane_ids=self._route_lanes(reader, frame, graph),
                     traffic_lights=frame.traffic_lights,
                     boxes=self._boxes(reader, frames, i, times, global_boxes, track_rows, future_steps),
-                    sensors=_sensors(reader, frame) if self.sensor_blobs is not None else (),
+                    sensors=_sensors(reader, frame, self.sensor_blobs, files) if self.sensor_blobs is not None else (),
                 )
             )
-        return SceneData(samples)  # the city map comes from load_map, once per dataset
+        return SceneData(samples, absent_sensors=tuple(files.absent))  # the city map comes from load_map, once per dataset
 
     @staticmethod
     def _route_lanes(reader: _Reader, frame: _Frame, graph: RoadblockGraph) -> tuple[str, ...]:
@@ -655,7 +664,7 @@ class NavsimAdapter(Adapter):
 
 def convert_navsim(logs: str | Path, maps_root: str | Path, out: str | Path, *, split: str | None = None,
                    scene_filter: SceneFilter | None = None, sensor_blobs: str | Path | None = None, workers: int = 1,
-                   strict: bool = False, progress: bool = True) -> Manifest:  # fmt: skip
+                   strict: bool = False, progress: bool = True, require_sensors: bool = False) -> Manifest:  # fmt: skip
     """Convert the NAVSIM/OpenScene logs in ``logs`` into the dataset folder ``out`` (resumable).
 
     Examples
@@ -664,5 +673,5 @@ def convert_navsim(logs: str | Path, maps_root: str | Path, out: str | Path, *, 
     >>> convert_navsim(tempfile.mkdtemp(), tempfile.mkdtemp(), tempfile.mkdtemp(), progress=False).counts["samples"]
     0
     """
-    adapter = NavsimAdapter(logs, maps_root, split, scene_filter, sensor_blobs)
+    adapter = NavsimAdapter(logs, maps_root, split, scene_filter, sensor_blobs, require_sensors=require_sensors)
     return convert(adapter, out, workers=workers, strict=strict, progress=progress)

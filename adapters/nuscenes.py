@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
 from cmmi_bench.adapters.nuscenes_common import (
     Flavour,
     TrackFutures,
@@ -366,7 +366,11 @@ class NuScenesAdapter(Adapter):
     scene_names
         Convert only these scenes (by ``scene.name``); all when ``None``.
     check_files
-        Require every referenced sensor file to exist (and LiDAR sweeps to be whole points).
+        Look the referenced sensor files up (a found LiDAR sweep must be whole points); ``False``
+        keeps every reference unchecked (tables only).
+    require_sensors
+        A referenced sensor file that is not there is bad input (the scene is skipped); by
+        default the keyframe is kept without it and the absence counted in the manifest.
     tables
         A table folder elsewhere than under ``root`` (Lyft ships them apart).
     sweeps
@@ -388,6 +392,7 @@ class NuScenesAdapter(Adapter):
         check_files: bool = True,
         tables: str | Path | None = None,
         sweeps: int = 0,
+        require_sensors: bool = False,
     ) -> None:
         self.root = Path(root).resolve()
         self.tables_dir = Path(tables).resolve() if tables is not None else find_tables(self.root, version)
@@ -395,6 +400,7 @@ class NuScenesAdapter(Adapter):
         self.split = split if split is not None else self.tables_dir.name
         self.scene_names = None if scene_names is None else tuple(sorted(set(scene_names)))
         self.check_files = check_files
+        self.require_sensors = require_sensors
         if sweeps < 0:
             raise ValueError(f"sweeps must be >= 0, got {sweeps}")
         self.sweeps = sweeps
@@ -408,7 +414,8 @@ class NuScenesAdapter(Adapter):
         return self.root
 
     def source_info(self) -> SourceInfo:
-        options = {"flavour": self.flavour.value, "split": self.split, "tables": str(self.tables_dir), "check_files": self.check_files, "sweeps": self.sweeps}
+        options = {"flavour": self.flavour.value, "split": self.split, "tables": str(self.tables_dir), "check_files": self.check_files, "sweeps": self.sweeps,
+                   "require_sensors": self.require_sensors}
         if self.scene_names is not None:
             options["scene_names"] = list(self.scene_names)
         return SourceInfo(self.dataset.value, self.tables_dir.name, str(self.root), options)
@@ -456,6 +463,7 @@ class NuScenesAdapter(Adapter):
         track_t, track = self._ego_track(tables, tokens)
         futures = track_futures(self._instance_tracks(tables, tokens))
         samples = []
+        files = SensorFiles(self.require_sensors)
         for index, (token, reference) in enumerate(zip(tokens, keyframes)):
             record = tables.rows["sample"][token]
             ego_record = tables.ref("sample_data", reference, "ego_pose_token", "ego_pose")
@@ -479,10 +487,10 @@ class NuScenesAdapter(Adapter):
                     ego_past=past,
                     ego_future=future,
                     boxes=self._boxes(tables, token, pose, t0, futures),
-                    sensors=self._sensors(tables, token, reference, ego_record),
+                    sensors=self._sensors(tables, token, reference, ego_record, files),
                 )
             )
-        return SceneData(samples)  # the location's map comes from load_map, once per dataset
+        return SceneData(samples, absent_sensors=tuple(files.absent))  # the location's map comes from load_map, once per dataset
 
     # -- pieces of a scene ---------------------------------------------------------------
 
@@ -583,15 +591,19 @@ class NuScenesAdapter(Adapter):
             )
         return tuple(boxes)
 
-    def _sensors(self, tables: Tables, sample_token: str, reference: Mapping[str, Any], keyframe_ego: Mapping[str, Any]) -> tuple[SensorRef, ...]:
-        """The keyframe ``sample_data`` of the sample, then ``sweeps`` earlier sweeps of the reference LiDAR."""
+    def _sensors(
+        self, tables: Tables, sample_token: str, reference: Mapping[str, Any], keyframe_ego: Mapping[str, Any], files: SensorFiles
+    ) -> tuple[SensorRef, ...]:
+        """The keyframe ``sample_data`` of the sample, then ``sweeps`` earlier sweeps of the reference LiDAR
+        (those whose files are absent left out, in ``files``)."""
         global_to_keyframe = np.linalg.inv(tables.pose("ego_pose", keyframe_ego).matrix)
         refs = []
         for data_token in tables.data_by_sample.get(sample_token, ()):
             data = tables.rows["sample_data"][data_token]
             if data.get("is_key_frame"):
                 channel, modality = self._channel(tables, data)
-                refs.append(self._sensor_ref(tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"]))
+                refs.append(self._sensor_ref(tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"], sample_token, files))
+        refs = [r for r in refs if r is not None]
         refs.sort(key=lambda r: r.channel)
         channel, modality = self._channel(tables, reference)
         data = reference
@@ -599,12 +611,16 @@ class NuScenesAdapter(Adapter):
             data = tables.link("sample_data", str(data.get("prev", "")))
             if data is None:
                 break
-            refs.append(self._sensor_ref(tables, data, f"{channel}{SWEEP_SUFFIX}{k}", modality, global_to_keyframe, keyframe_ego["token"]))
+            sweep = self._sensor_ref(tables, data, f"{channel}{SWEEP_SUFFIX}{k}", modality, global_to_keyframe, keyframe_ego["token"], sample_token, files)
+            if sweep is not None:
+                refs.append(sweep)
         return tuple(refs)
 
     def _sensor_ref(
-        self, tables: Tables, data: Mapping[str, Any], channel: str, modality: str, global_to_keyframe: np.ndarray, keyframe_ego_token: str
-    ) -> SensorRef:
+        self, tables: Tables, data: Mapping[str, Any], channel: str, modality: str, global_to_keyframe: np.ndarray, keyframe_ego_token: str,
+        sample_token: str, files: SensorFiles,
+    ) -> SensorRef | None:
+        """The reference of one ``sample_data`` record; ``None`` when its file is absent."""
         calibration = tables.ref("sample_data", data, "calibrated_sensor_token", "calibrated_sensor")
         rig = tables.pose("calibrated_sensor", calibration)
         ego = tables.ref("sample_data", data, "ego_pose_token", "ego_pose")
@@ -614,8 +630,8 @@ class NuScenesAdapter(Adapter):
             motion = global_to_keyframe @ tables.pose("ego_pose", ego).matrix
             sensor_to_ego = pose_from_matrix(motion @ rig.matrix)
         filename = str(tables.field("sample_data", data, "filename"))
-        if self.check_files:
-            self._check_file(data, filename, modality)
+        if self.check_files and not self._check_file(data, filename, channel, modality, sample_token, files):
+            return None
         camera = modality == SensorModality.camera.value
         intrinsic = calibration.get("camera_intrinsic") if camera else None
         return SensorRef(
@@ -630,11 +646,12 @@ class NuScenesAdapter(Adapter):
             intrinsics=np.asarray(intrinsic, dtype=np.float64) if intrinsic else None,
         )
 
-    def _check_file(self, data: Mapping[str, Any], filename: str, modality: str) -> None:
+    def _check_file(self, data: Mapping[str, Any], filename: str, channel: str, modality: str, sample_token: str, files: SensorFiles) -> bool:
+        """Whether the file is there (whole, else bad input); an absent one goes to ``files``."""
         path = self.root / filename
-        try:
-            size = path.stat().st_size
-        except OSError:
-            raise InputError(path, None, "the sensor file sample_data.json names", record=data["token"], got="no such file") from None
+        if not files.present(path, sample_token=sample_token, channel=channel, rel=filename, expected="the sensor file sample_data.json names", record=data["token"]):
+            return False
+        size = path.stat().st_size
         if size == 0 or (modality == SensorModality.lidar.value and filename.endswith(".bin") and size % LIDAR_POINT_BYTES):
             raise InputError(path, None, f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)", record=data["token"], got=f"{size} bytes")
+        return True

@@ -57,7 +57,7 @@ from typing import Any
 
 import numpy as np
 
-from cmmi_bench.adapters.base import Adapter, SceneData
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
 from cmmi_bench.adapters.nuscenes import LIDAR_POINT_BYTES, SWEEP_SUFFIX, sensor_format
 from cmmi_bench.adapters.nuscenes_common import (
     MAX_GAP_S,
@@ -420,7 +420,11 @@ class NuScenesInfosAdapter(Adapter):
     split
         ``Sample.split`` (default: the pickle's file name without extension).
     check_files
-        Require every sensor file to be found (and LiDAR files to hold whole points).
+        Look the sensor files up (a found LiDAR file must hold whole points); ``False`` keeps
+        every reference as stored, unchecked.
+    require_sensors
+        A sensor file that is not found is bad input (the scene is skipped); by default the
+        keyframe is kept without it and the absence counted in the manifest.
     sweeps
         Also reference up to this many earlier LiDAR sweeps of each entry (``lidar_sweeps`` /
         ``sweeps``, newest first) as ``LIDAR_TOP_SWEEP_1`` ..., each with its pose in the
@@ -439,6 +443,7 @@ class NuScenesInfosAdapter(Adapter):
         split: str | None = None,
         check_files: bool = True,
         sweeps: int = 0,
+        require_sensors: bool = False,
     ) -> None:
         if sweeps < 0:
             raise ValueError(f"sweeps must be >= 0, got {sweeps}")
@@ -451,6 +456,7 @@ class NuScenesInfosAdapter(Adapter):
         self._flavour = None if flavour is None else Flavour(flavour)
         self.split = split if split is not None else self.info_path.stem
         self.check_files = check_files
+        self.require_sensors = require_sensors
         self._resolved_rules: dict[tuple[int, str, str], int] = {}
 
     def _infos(self) -> InfoFile:
@@ -473,7 +479,8 @@ class NuScenesInfosAdapter(Adapter):
 
     def source_info(self) -> SourceInfo:
         infos = self._infos()
-        options = {"layout": infos.layout, "flavour": self.flavour.value, "split": self.split, "check_files": self.check_files, "sweeps": self.sweeps}
+        options = {"layout": infos.layout, "flavour": self.flavour.value, "split": self.split, "check_files": self.check_files, "sweeps": self.sweeps,
+                   "require_sensors": self.require_sensors}
         if infos.layout == "legacy":
             options["legacy_boxes"] = self.legacy_boxes
         return SourceInfo(self.dataset.value, infos.version, str(self.info_path), options)
@@ -503,12 +510,13 @@ class NuScenesInfosAdapter(Adapter):
     def scenes(self) -> list[str]:
         return sorted(self._scene_groups())
 
-    def _resolve(self, stored: str, channel: str, lidar: bool, record: str) -> str:
-        """The sensor file's path relative to ``data_root``.
+    def _resolve(self, stored: str, channel: str, lidar: bool, record: str) -> tuple[str, bool]:
+        """The sensor file's path relative to ``data_root``, and whether it was found there.
 
         Tried in order: the stored path, then with its leading folders dropped one by one,
         then the bare name under mmdetection3d's default prefixes (``samples/<CHANNEL>/``,
-        and Lyft's ``lidar/`` or ``images/``).
+        and Lyft's ``lidar/`` or ``images/``). A file found nowhere
+        gets the stored path from its ``samples``/``sweeps`` folder on.
         """
         parts = [p for p in PurePosixPath(stored.replace("\\", "/")).parts if p not in (".", "/")]
         if not parts:
@@ -522,13 +530,11 @@ class NuScenesInfosAdapter(Adapter):
         for index in ([hit] if hit is not None else []) + list(range(len(candidates))):
             if (self.data_root / candidates[index]).is_file():
                 self._resolved_rules[rule] = index
-                return candidates[index]
-        if self.check_files:
-            raise InputError(self.info_path, "path", f"a sensor file found under {self.data_root}", record=record, got=repr(stored))
+                return candidates[index], True
         for i, part in enumerate(parts):
             if part in ("samples", "sweeps"):
-                return "/".join(parts[i:])
-        return "/".join(parts) if len(parts) > 1 else default
+                return "/".join(parts[i:]), False
+        return ("/".join(parts) if len(parts) > 1 else default), False
 
     def _check(self, rel: str, lidar: bool, record: str) -> None:
         if not self.check_files:
@@ -537,13 +543,25 @@ class NuScenesInfosAdapter(Adapter):
         if size == 0 or (lidar and rel.endswith(".bin") and size % LIDAR_POINT_BYTES):
             raise InputError(self.data_root / rel, None, f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)", record=record, got=f"{size} bytes")
 
-    def _sensors(self, info: KeyframeInfo) -> tuple[SensorRef, ...]:
-        lidar_rel = self._resolve(info.lidar_path, LIDAR_CHANNEL, True, info.token)
-        self._check(lidar_rel, True, info.token)
-        refs = [SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego))]
+    def _located(self, stored: str, channel: str, lidar: bool, token: str, record: str, files: SensorFiles) -> str | None:
+        """The path of a sensor the keyframe stores, relative to ``data_root``; ``None`` when its file is absent."""
+        rel, found = self._resolve(stored, channel, lidar, record)
+        if self.check_files and not found:
+            files.missing(self.data_root / rel, sample_token=token, channel=channel, rel=rel, record=record,
+                          expected=f"the sensor file the info pickle names ({stored!r}, looked for under {self.data_root})")
+            return None
+        self._check(rel, lidar, record)
+        return rel
+
+    def _sensors(self, info: KeyframeInfo, files: SensorFiles) -> tuple[SensorRef, ...]:
+        refs = []
+        lidar_rel = self._located(info.lidar_path, LIDAR_CHANNEL, True, info.token, info.token, files)
+        if lidar_rel is not None:
+            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego)))
         for cam in info.cameras:
-            rel = self._resolve(cam.path, cam.channel, False, f"{info.token}/{cam.channel}")
-            self._check(rel, False, f"{info.token}/{cam.channel}")
+            rel = self._located(cam.path, cam.channel, False, info.token, f"{info.token}/{cam.channel}", files)
+            if rel is None:
+                continue
             file = self.data_root / rel
             size = jpeg_size(file) if file.is_file() else None
             width, height = size if size is not None else (0, 0)
@@ -554,8 +572,9 @@ class NuScenesInfosAdapter(Adapter):
             )
         refs.sort(key=lambda r: r.channel)
         for k, sweep in enumerate(info.sweeps[: self.sweeps], start=1):
-            rel = self._resolve(sweep.path, LIDAR_CHANNEL, True, f"{info.token}/sweep {k}")
-            self._check(rel, True, f"{info.token}/sweep {k}")
+            rel = self._located(sweep.path, f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}", True, info.token, f"{info.token}/sweep {k}", files)
+            if rel is None:
+                continue
             refs.append(SensorRef(f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}", SensorModality.lidar, rel, sensor_format(rel), sweep.timestamp_us, pose_from_matrix(sweep.lidar2keyframe_ego)))
         return tuple(refs)
 
@@ -581,6 +600,7 @@ class NuScenesInfosAdapter(Adapter):
                     tracks[track_id].append((1e-6 * e.timestamp_us, row))
         futures = track_futures({k: (np.array([t for t, _ in v]), np.array([p for _, p in v])) for k, v in tracks.items()})
         samples = []
+        files = SensorFiles(self.require_sensors)
         for index, info in enumerate(infos):
             pose = pose_from_matrix(info.ego2global)
             t0 = 1e-6 * info.timestamp_us
@@ -601,10 +621,10 @@ class NuScenesInfosAdapter(Adapter):
                     ego_past=past,
                     ego_future=future,
                     boxes=self._boxes(info, futures_in_ego(futures, info.track_ids, t0, pose)),
-                    sensors=self._sensors(info),
+                    sensors=self._sensors(info, files),
                 )
             )
-        return SceneData(samples)
+        return SceneData(samples, absent_sensors=tuple(files.absent))
 
     def _boxes(self, info: KeyframeInfo, futures: Sequence[Trajectory | None]) -> tuple[Box3D, ...]:
         flavour = self.flavour

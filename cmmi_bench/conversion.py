@@ -6,7 +6,10 @@ in completion order through one :class:`~cmmi_bench.store.DatasetWriter`; the ma
 sorts them, so the result does not depend on scheduling. Scenes finished by an earlier
 interrupted run of the same conversion are not converted again. A scene whose input is
 bad (:class:`~cmmi_bench.errors.InputError`) stops the conversion under ``strict``;
-otherwise it is skipped, counted and listed in the manifest with the reason.
+otherwise it is skipped, counted and listed in the manifest with the reason. A keyframe
+whose sensor file is not there is kept without it, and the absence counted in the manifest
+(:class:`~cmmi_bench.adapters.base.SensorFiles`). A conversion that wrote no sample at all
+is an error for the command line (:func:`require_samples`).
 """
 
 from __future__ import annotations
@@ -17,9 +20,45 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from cmmi_bench.adapters.base import Adapter, SceneData
-from cmmi_bench.errors import InputError
+from cmmi_bench.errors import CmmiBenchError, InputError
 from cmmi_bench.executors import Executor, LocalExecutor
 from cmmi_bench.store import DatasetWriter, Manifest
+
+
+#: How many skip reasons a :class:`NothingConverted` message quotes (the manifest has them all).
+QUOTED_REASONS = 3
+
+
+class NothingConverted(CmmiBenchError):
+    """A conversion that wrote no samples: no scenes found, every scene skipped, or scenes without keyframes.
+
+    The dataset's manifest is still written (it lists every skipped scene and why); the CLI
+    exits 2 with this message on stderr instead of reporting success.
+    """
+
+    exit_code = 2
+
+    def __init__(self, out: str | Path, manifest: Manifest) -> None:
+        counts = manifest.counts
+        source = manifest.source.get("path") or manifest.source.get("dataset")
+        if counts["scenes"] + counts["skipped"] == 0:
+            why = f"no scenes found in {source} (expected the {manifest.source.get('dataset')} layout there)"
+        else:
+            why = f"{counts['scenes'] + counts['skipped']} scenes found in {source}: {counts['skipped']} skipped as bad input, {counts['scenes']} without keyframes"
+        reasons = [f"  {s['scene']}: {s['reason']}" for s in manifest.skipped[:QUOTED_REASONS]]
+        more = len(manifest.skipped) - len(reasons)
+        if more:
+            reasons.append(f"  ... and {more} more")
+        super().__init__("\n".join([f"{out}: the conversion wrote 0 samples: {why} (see {Path(out) / 'manifest.json'})", *reasons]))
+        self.out = str(out)
+        self.manifest = manifest
+
+
+def require_samples(out: str | Path, manifest: Manifest) -> Manifest:
+    """``manifest`` when its conversion wrote at least one sample; else raise :class:`NothingConverted`."""
+    if manifest.counts["samples"] == 0:
+        raise NothingConverted(out, manifest)
+    return manifest
 
 
 def _convert_one(adapter: Adapter, scene_id: str) -> tuple[str, SceneData | InputError]:
@@ -83,6 +122,6 @@ def convert(
                         writer.write_map(map_id, elements)
                 for rel, data in result.payloads.items():
                     writer.add_payload(rel, data)
-                writer.write_scene(scene_id, result.samples)
+                writer.write_scene(scene_id, result.samples, result.absent_sensors)
             bar.advance(task)
     return writer.commit()

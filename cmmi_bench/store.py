@@ -98,6 +98,34 @@ class SourceInfo:
 
 
 @dataclass(frozen=True, slots=True)
+class AbsentSensor:
+    """A sensor a keyframe has in its source whose file is not there.
+
+    The keyframe is kept without that :class:`~cmmi_bench.schema.SensorRef`; the manifest
+    counts the absences per scene and channel (``absent_sensors``, see
+    :meth:`DatasetWriter.write_scene`). ``path`` is where the file was looked for, relative to
+    the dataset's sensor root when it has one.
+    """
+
+    sample_token: str
+    channel: str
+    path: str
+
+
+def _absence_summary(scene_id: str, absent: Sequence[AbsentSensor]) -> list[dict[str, Any]]:
+    """The manifest's entries for one scene: per channel, how many keyframes lack it and one path looked for.
+
+    Per channel rather than per keyframe: a split without camera images would otherwise list
+    every keyframe of every camera.
+    """
+    by_channel: dict[str, list[AbsentSensor]] = {}
+    for a in absent:
+        by_channel.setdefault(a.channel, []).append(a)
+    return [{"scene": scene_id, "channel": channel, "keyframes": len({a.sample_token for a in group}), "example": group[0].path}
+            for channel, group in sorted(by_channel.items())]
+
+
+@dataclass(frozen=True, slots=True)
 class PartFile:
     """One Parquet part of a table: path relative to the dataset root, row count, sha256."""
 
@@ -123,13 +151,16 @@ class Manifest:
     tables: dict[str, tuple[PartFile, ...]]
     scenes: tuple[str, ...]
     skipped: tuple[dict[str, Any], ...]
+    #: per scene and channel, the keyframes kept without that sensor because its file is not there
+    absent_sensors: tuple[dict[str, Any], ...] = ()
 
     @property
     def counts(self) -> dict[str, int]:
-        """Row counts per table plus ``scenes`` and ``skipped``."""
+        """Row counts per table plus ``scenes``, ``skipped`` and ``absent_sensors`` (keyframe-sensor pairs)."""
         counts = {name: sum(p.rows for p in parts) for name, parts in self.tables.items()}
         counts["scenes"] = len(self.scenes)
         counts["skipped"] = len(self.skipped)
+        counts["absent_sensors"] = sum(int(a["keyframes"]) for a in self.absent_sensors)
         return counts
 
     def to_json(self) -> dict[str, Any]:
@@ -145,6 +176,7 @@ class Manifest:
             "tables": {name: [p.to_json() for p in parts] for name, parts in self.tables.items()},
             "scenes": list(self.scenes),
             "skipped": list(self.skipped),
+            "absent_sensors": list(self.absent_sensors),
         }
 
     @classmethod
@@ -176,6 +208,7 @@ class Manifest:
                 tables=tables,
                 scenes=tuple(obj["scenes"]),
                 skipped=tuple(obj.get("skipped", [])),
+                absent_sensors=tuple(obj.get("absent_sensors", [])),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(path, str(exc).strip("'"), "a complete cmmi-bench manifest", got=type(exc).__name__) from None
@@ -257,13 +290,18 @@ class DatasetWriter:
     def _save_journal(self) -> None:
         atomic.write_json(self._journal_path, self._journal)
 
-    def write_scene(self, scene_id: str, samples: Sequence[Sample]) -> None:
-        """Write one scene's samples (with their boxes and sensors) as part files."""
+    def write_scene(self, scene_id: str, samples: Sequence[Sample], absent: Sequence[AbsentSensor] = ()) -> None:
+        """Write one scene's samples (with their boxes and sensors) as part files; ``absent``
+        lists the sensors its keyframes were kept without (counted in the manifest)."""
         frames = samples_to_frames(samples)
         # samples last: a scene counts as done once its samples part is in the journal
         for table in ("boxes", "sensors", "samples"):
             self._write_part(table, scene_id, frames[table])
         self._journal["skipped"].pop(scene_id, None)
+        absences = self._journal.setdefault("absent", {})
+        absences.pop(scene_id, None)
+        if absent:
+            absences[scene_id] = _absence_summary(scene_id, absent)
         self._save_journal()
 
     def write_map(self, map_id: str, elements: Sequence[MapElement]) -> None:
@@ -308,6 +346,7 @@ class DatasetWriter:
             tables=tables,
             scenes=tuple(sorted(parts.get("samples", {}))),
             skipped=tuple(v for _, v in sorted(self._journal["skipped"].items())),
+            absent_sensors=tuple(a for _, entries in sorted(self._journal.get("absent", {}).items()) for a in entries),
         )
         atomic.write_json(self.root / MANIFEST_FILE, manifest.to_json())
         self._journal_path.unlink(missing_ok=True)

@@ -37,10 +37,16 @@ def _image_size(text: str) -> tuple[int, int]:
 
 
 def _converted(out: Path, manifest: Manifest) -> None:
-    """One result line for a finished real-dataset conversion (skipped scenes are in the manifest)."""
-    counts = manifest.counts
-    skipped = f", [yellow]{counts['skipped']} scenes skipped[/] (see manifest.json)" if counts["skipped"] else ""
-    stdout.print(f"[green]ok[/]: {out}: {counts['scenes']} scenes, {counts['samples']} samples, {counts['boxes']} boxes, {counts['sensors']} sensor refs{skipped}")
+    """One result line for a finished conversion (skipped scenes and absent sensors are in the manifest);
+    exit 2 with the reasons on stderr when it wrote no samples."""
+    from cmmi_bench.conversion import require_samples
+
+    counts = require_samples(out, manifest).counts
+    notes = [f"[yellow]{counts['skipped']} scenes skipped[/]"] if counts["skipped"] else []
+    if counts["absent_sensors"]:
+        notes.append(f"[yellow]{counts['absent_sensors']} sensor files absent[/] (keyframes kept without them)")
+    noted = f", {', '.join(notes)} (see manifest.json)" if notes else ""
+    stdout.print(f"[green]ok[/]: {out}: {counts['scenes']} scenes, {counts['samples']} samples, {counts['boxes']} boxes, {counts['sensors']} sensor refs{noted}")
 
 
 @app.command("nuscenes")
@@ -54,6 +60,7 @@ def nuscenes(
     scene_list: Path | None = typer.Option(None, "--scenes", exists=True, dir_okay=False, help="Text file of scene names to convert, one a line."),
     no_check_files: bool = typer.Option(False, "--no-check-files", help="Do not require the sensor files to exist (tables only)."),
     sweeps: int = typer.Option(0, "--sweeps", min=0, help="Also reference this many LiDAR sweeps before each keyframe (LIDAR_TOP_SWEEP_1 ...)."),
+    require_sensors: bool = typer.Option(False, "--require-sensors", help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the manifest)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
     address: AddressOption = None,
@@ -68,7 +75,8 @@ def nuscenes(
     if flavour not in {f.value for f in Flavour}:
         raise typer.BadParameter(f"expected one of {', '.join(f.value for f in Flavour)}, got {flavour!r}", param_hint="--flavour")
     names = _lines(scene_list)
-    adapter = NuScenesAdapter(root, version, flavour=flavour, split=split, scene_names=names, check_files=not no_check_files, tables=tables, sweeps=sweeps)
+    adapter = NuScenesAdapter(root, version, flavour=flavour, split=split, scene_names=names, check_files=not no_check_files, tables=tables, sweeps=sweeps,
+                               require_sensors=require_sensors)
     _converted(out, convert(adapter, out, strict=strict, executor=executor_option(executor, address, workers)))
 
 
@@ -82,6 +90,7 @@ def nuscenes_infos(
     split: str | None = typer.Option(None, "--split", help="Split name written into the samples (default: the pickle's file name)."),
     no_check_files: bool = typer.Option(False, "--no-check-files", help="Do not require the sensor files to exist."),
     sweeps: int = typer.Option(0, "--sweeps", min=0, help="Also reference up to this many earlier LiDAR sweeps the pickle lists (LIDAR_TOP_SWEEP_1 ...)."),
+    require_sensors: bool = typer.Option(False, "--require-sensors", help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the manifest)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
     address: AddressOption = None,
@@ -97,7 +106,8 @@ def nuscenes_infos(
         raise typer.BadParameter(f"expected one of {', '.join(f.value for f in Flavour)}, got {flavour!r}", param_hint="--flavour")
     if legacy_boxes not in ("v0", "v1"):
         raise typer.BadParameter(f"expected v0 or v1, got {legacy_boxes!r}", param_hint="--legacy-boxes")
-    adapter = NuScenesInfosAdapter(info, data_root, flavour=flavour, legacy_boxes=legacy_boxes, split=split, check_files=not no_check_files, sweeps=sweeps)
+    adapter = NuScenesInfosAdapter(info, data_root, flavour=flavour, legacy_boxes=legacy_boxes, split=split, check_files=not no_check_files, sweeps=sweeps,
+                                   require_sensors=require_sensors)
     _converted(out, convert(adapter, out, strict=strict, executor=executor_option(executor, address, workers)))
 
 
@@ -115,6 +125,7 @@ def navsim(
     tokens: Path | None = typer.Option(None, "--tokens", exists=True, dir_okay=False, help="Scene tokens to keep, one a line (e.g. navtest's list)."),
     log_names: Path | None = typer.Option(None, "--log-names", exists=True, dir_okay=False, help="Log names to convert, one a line."),
     sensor_blobs: Path | None = typer.Option(None, "--sensor-blobs", exists=True, file_okay=False, help="sensor_blobs/<split> root: reference cameras and LiDAR."),
+    require_sensors: bool = typer.Option(False, "--require-sensors", help="With --sensor-blobs: a frame without one of its sensor files is bad input (default: kept without it, counted in the manifest)."),
     split: str | None = typer.Option(None, "--split", help="Split name of the scene frames (default: the LOGS folder's name)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
@@ -134,17 +145,17 @@ def navsim(
         raise typer.BadParameter("--tokens and --log-names select NAVSIM scenes: pass --scene-filter navtest or navsim too", param_hint="--scene-filter")
     if chosen is not None:
         chosen = SceneFilter(chosen.num_history_frames, chosen.num_future_frames, chosen.frame_interval, chosen.has_route, _lines(log_names), _lines(tokens))
-    adapter = NavsimAdapter(logs, maps, split=split, scene_filter=chosen, sensor_blobs=sensor_blobs)
+    adapter = NavsimAdapter(logs, maps, split=split, scene_filter=chosen, sensor_blobs=sensor_blobs, require_sensors=require_sensors)
     _converted(out, convert(adapter, out, strict=strict, executor=executor_option(executor, address, workers)))
 
 
 @app.command("av2")
 def av2(
-    root: Path = typer.Argument(..., exists=True, file_okay=False, help="An AV2 sensor split folder (val/), a folder of splits, or one log folder."),
+    root: Path = typer.Argument(..., exists=True, file_okay=False, help="The AV2 dataset root (sensor/<split>/), a folder of splits, a split folder (val/), or one log folder."),
     out: Path = typer.Argument(..., help="Dataset folder to write (an interrupted run with the same options resumes)."),
     split: str | None = typer.Option(None, "--split", help="Split name written into the samples (default: each log's parent folder, train/val/test)."),
     camera_tolerance_ms: float = typer.Option(50.0, "--camera-tolerance-ms", min=0.0, help="Attach a camera image only this close to the keyframe."),
-    require_sensors: bool = typer.Option(False, "--require-sensors", help="A keyframe without its lidar sweep or a camera image is bad input (default: left out)."),
+    require_sensors: bool = typer.Option(False, "--require-sensors", help="A keyframe without its lidar sweep or a camera image is bad input (default: kept without it, counted in the manifest)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
     address: AddressOption = None,
@@ -168,7 +179,7 @@ def bench2drive(
     kind: str = typer.Option("auto", "--kind", help="clips, results, or auto (clips when SRC holds an anno/ folder)."),
     stride: int = typer.Option(5, "--stride", min=1, help="Clips: a keyframe every STRIDE 10 Hz frames (5: 2 Hz)."),
     split: str = typer.Option("", "--split", help="Clips: split name written into the samples."),
-    require_sensors: bool = typer.Option(False, "--require-sensors", help="Clips: a keyframe without its six images and LiDAR is bad input."),
+    require_sensors: bool = typer.Option(False, "--require-sensors", help="Clips: a keyframe without its six images and LiDAR is bad input (default: kept without them, counted in the manifest)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Clips: worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
     address: AddressOption = None,
@@ -210,6 +221,4 @@ def synthetic(
 
     width, height = _image_size(image_size)
     config = SynthConfig(duration_s=duration, event_share=event_share, image_width=width, image_height=height, sensors=not no_sensors)
-    manifest = convert(SyntheticAdapter(scenes, seed, config), out, executor=executor_option(executor, address, workers))
-    counts = manifest.counts
-    stdout.print(f"[green]ok[/]: {out}: {counts['scenes']} scenes, {counts['samples']} samples, {counts['boxes']} boxes, {counts['sensors']} sensor files")
+    _converted(out, convert(SyntheticAdapter(scenes, seed, config), out, executor=executor_option(executor, address, workers)))

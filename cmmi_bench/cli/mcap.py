@@ -28,7 +28,7 @@ def convert_mcap(
     """Convert MCAP recordings (ROS 2 CDR, Foxglove protobuf/JSON) into the sample schema: point
     clouds, images, calibrations, TF/odometry poses and SceneUpdate boxes; other topics are listed and skipped."""
     from cmmi_bench.adapters.mcap import McapAdapter, ReadOptions, list_topics, parse_topic_mapping
-    from cmmi_bench.conversion import convert
+    from cmmi_bench.conversion import convert, require_samples
     from cmmi_bench.errors import InputError
 
     try:
@@ -50,7 +50,7 @@ def convert_mcap(
             used = f"{t.role.value} {t.channel}".strip() if t.role is not None else f"[dim]skipped: {t.reason}[/]"
             table.add_row(t.topic, t.schema_name, t.message_encoding, "?" if t.message_count is None else str(t.message_count), used)
         stderr.print(table)
-    manifest = convert(adapter, out, strict=strict, executor=runner)
+    manifest = require_samples(out, convert(adapter, out, strict=strict, executor=runner))
     c = manifest.counts
     stdout.print(f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} sensor files, {c['skipped']} skipped")
 

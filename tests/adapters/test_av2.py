@@ -7,6 +7,8 @@ from __future__ import annotations
 import doctest
 import json
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,7 @@ from cmmi_bench.adapters import av2 as av2_module
 from cmmi_bench.adapters import av2_map
 from cmmi_bench.adapters.av2 import AV2Adapter, interpolate_poses, read_pose_table
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
+from cmmi_bench.conversion import NothingConverted, convert
 from cmmi_bench.errors import InputError
 from cmmi_bench.store import Dataset
 from cmmi_bench.validate import validate_dataset
@@ -210,9 +212,48 @@ def test_require_sensors_names_the_missing_sweep(log_dir, tmp_path):
     with pytest.raises(InputError) as err:
         adapter.convert_scene(f"val/{LOG_ID}")
     assert err.value.path.endswith(f"sensors/lidar/{stamps[0]}.feather") and err.value.record == f"{LOG_ID}_{stamps[0]}"
-    # the default leaves the sweep out and keeps the keyframe
+    # the default leaves the sweep (and the cameras, which have no images here) out, keeps the keyframe and says so
     scene = AV2Adapter(tmp_path).convert_scene(f"val/{LOG_ID}")
     assert [len(s.sensors) for s in scene.samples] == [0, 0, 0]
+    cameras = pl.read_ipc(log_dir / "calibration" / "intrinsics.feather")["sensor_name"].to_list()
+    expected = {(f"{LOG_ID}_{ts}", channel) for ts in stamps for channel in ["lidar", *cameras]}
+    assert {(a.sample_token, a.channel) for a in scene.absent_sensors} == expected
+    assert f"val/{LOG_ID}/sensors/lidar/{stamps[0]}.feather" in {a.path for a in scene.absent_sensors}
+
+
+def test_absent_sensors_are_counted_in_the_manifest(converted, log_dir):
+    """Every keyframe without its sweep, and every calibrated camera without an image, per channel."""
+    keyframes = pl.read_ipc(log_dir / "annotations.feather")["timestamp_ns"].unique().to_list()
+    sweeps = {int(p.stem) for p in (log_dir / "sensors" / "lidar").glob("*.feather")}
+    cameras = pl.read_ipc(log_dir / "calibration" / "intrinsics.feather")["sensor_name"].to_list()
+    assert not (log_dir / "sensors" / "cameras").exists()  # the real sample ships no images
+    absent = {a["channel"]: a["keyframes"] for a in converted.manifest.absent_sensors}
+    assert absent == {"lidar": len(set(keyframes) - sweeps), **{c: len(keyframes) for c in cameras}}
+    assert converted.manifest.counts["absent_sensors"] == sum(absent.values())
+
+
+def test_the_dataset_root_holding_sensor_splits_is_accepted(log_dir, tmp_path):
+    log = _link_log(log_dir, tmp_path / "av2" / "sensor" / "val" / LOG_ID, skip=("annotations.feather",))
+    stamps = _few_keyframes(log_dir, log, 2)
+    adapter = AV2Adapter(tmp_path / "av2")
+    assert adapter.scenes() == [f"sensor/val/{LOG_ID}"]
+    manifest = convert(adapter, tmp_path / "ds", progress=False)
+    assert manifest.counts["samples"] == len(stamps) and manifest.counts["skipped"] == 0
+    assert set(Dataset(tmp_path / "ds").scan("samples").collect()["split"]) == {"val"}
+
+
+def test_a_conversion_that_writes_nothing_exits_2_with_the_reasons(log_dir, tmp_path):
+    (tmp_path / "empty").mkdir()
+    none_found = subprocess.run([sys.executable, "-m", "cmmi_bench", "convert", "av2", str(tmp_path / "empty"), str(tmp_path / "ds")],
+                                capture_output=True, text=True, timeout=120)
+    assert none_found.returncode == 2 and none_found.stdout == ""
+    assert "wrote 0 samples" in none_found.stderr and "no scenes found" in none_found.stderr
+    # every log skipped (--require-sensors on logs without their sweeps): the reason is quoted
+    log = _link_log(log_dir, tmp_path / "val" / LOG_ID, skip=("annotations.feather",))
+    stamps = _few_keyframes(log_dir, log, 2)
+    result = CliRunner().invoke(app, ["convert", "av2", str(tmp_path / "val"), str(tmp_path / "ds2"), "--require-sensors"])
+    assert isinstance(result.exception, NothingConverted) and result.exception.exit_code == 2, result.output
+    assert f"{stamps[0]}.feather" in str(result.exception) and "1 skipped as bad input" in str(result.exception)
 
 
 def test_log_without_annotations_takes_keyframes_at_its_sweeps(log_dir, tmp_path):

@@ -18,7 +18,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.adapters import bench2drive as b2d
-from cmmi_bench.adapters.bench2drive import Bench2DriveAdapter, read_lidar_points
+from cmmi_bench.adapters.bench2drive import CAMERA_FOLDERS, Bench2DriveAdapter, read_lidar_points
 from cmmi_bench.cli.app import app
 from cmmi_bench.errors import InputError
 from cmmi_bench.store import Dataset
@@ -225,6 +225,13 @@ def test_require_sensors_names_the_missing_file(tmp_path):
     with pytest.raises(InputError) as err:
         Bench2DriveAdapter(tmp_path, require_sensors=True).convert_scene(CLIP)
     assert err.value.path.endswith("rgb_front_left/00000.jpg") and err.value.record == f"{CLIP}_00000"
+
+
+def test_absent_sensors_are_counted_per_channel(clip_dataset):
+    """The clip has only CAM_FRONT images and sweeps at frames 0 and 5: the rest is counted, not lost."""
+    absent = {a["channel"]: a["keyframes"] for a in clip_dataset.manifest.absent_sensors}
+    assert absent == {**{c: 3 for c in CAMERA_FOLDERS if c != "CAM_FRONT"}, "LIDAR_TOP": 1}
+    assert clip_dataset.manifest.counts["samples"] == 3 and clip_dataset.manifest.counts["absent_sensors"] == 5 * 3 + 1
 
 
 def test_truncated_image_is_an_error(tmp_path):

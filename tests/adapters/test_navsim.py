@@ -279,14 +279,38 @@ def test_route_correction(world: dict[str, Path]) -> None:
     assert correct_route(graph, inside, ["400"]) == ["400"]
 
 
+def _sensor_blobs(blobs: Path, frames: list[dict]) -> Path:
+    """A sensor_blobs folder holding a (placeholder) file for every LiDAR and camera path of ``frames``."""
+    for frame in frames:
+        for rel in [frame["lidar_path"], *(cam["data_path"] for cam in frame["cams"].values())]:
+            (blobs / rel).parent.mkdir(parents=True, exist_ok=True)
+            (blobs / rel).write_bytes(b"\xff\xd8\xff\xd9")
+    return blobs
+
+
+def test_a_missing_sensor_file_is_counted_and_the_frame_kept_unless_required(world: dict[str, Path], tmp_path: Path) -> None:
+    frames = [make_frame(i) for i in range(3)]
+    logs = write_log(tmp_path / "logs", frames)
+    blobs = _sensor_blobs(tmp_path / "sensor_blobs", frames)
+    gone = frames[1]["cams"]["CAM_F0"]["data_path"]
+    (blobs / gone).unlink()
+    manifest = convert_navsim(logs, world["maps"], tmp_path / "ds", sensor_blobs=blobs, progress=False)
+    samples = _samples(tmp_path / "ds")
+    assert len(samples) == 3 and manifest.counts["absent_sensors"] == 1
+    assert {s.channel for s in samples[1].sensors} == {*CHANNELS, "LIDAR_PC"} - {"CAM_F0"}
+    assert {s.channel for s in samples[0].sensors} == {*CHANNELS, "LIDAR_PC"}
+    assert [(a["channel"], a["keyframes"], a["example"]) for a in manifest.absent_sensors] == [("CAM_F0", 1, gone)]
+    required = convert_navsim(logs, world["maps"], tmp_path / "req", sensor_blobs=blobs, progress=False, require_sensors=True)
+    assert required.counts["samples"] == 0 and required.counts["skipped"] == 1 and gone in required.skipped[0]["reason"]
+
+
 def test_sensor_poses(world: dict[str, Path], tmp_path: Path) -> None:
     frames = [make_frame(i) for i in range(3)]
     lidar_yaw = 0.3
     for f in frames:
         f["lidar2ego_rotation"] = _quat_yaw(lidar_yaw)
     logs = write_log(tmp_path / "logs", frames)
-    blobs = tmp_path / "sensor_blobs"
-    blobs.mkdir()
+    blobs = _sensor_blobs(tmp_path / "sensor_blobs", frames)
     convert_navsim(logs, world["maps"], tmp_path / "ds", sensor_blobs=blobs, progress=False)
     sample = _samples(tmp_path / "ds")[1]
     sensors = {s.channel: s for s in sample.sensors}

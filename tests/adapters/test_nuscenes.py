@@ -111,12 +111,23 @@ def test_lyft_sensor_poses_use_each_sample_datas_own_ego_pose(real_data: Path) -
     assert moved == 7  # the seven cameras fired while the ego drove up to 1.3 m; the three lidars share the keyframe's pose
 
 
-def test_lyft_tables_without_their_sensor_files_are_skipped_and_counted(real_data: Path, tmp_path: Path) -> None:
-    manifest = convert(NuScenesAdapter(real_data / LYFT, flavour="lyft"), tmp_path / "ds", progress=False)
-    assert manifest.counts["samples"] == 0 and manifest.counts["skipped"] == 1
-    assert "images/host-a101_cam" in manifest.skipped[0]["reason"] and "no such file" in manifest.skipped[0]["reason"]
+def test_lyft_tables_without_their_sensor_files_keep_the_keyframe_and_count_the_absent_files(real_data: Path, tmp_path: Path) -> None:
+    root = real_data / LYFT
+    records = json.loads((root / "v1.01-train" / "sample_data.json").read_text())
+    keyframe_files = [r["filename"] for r in records if r["is_key_frame"]]
+    absent = [f for f in keyframe_files if not (root / f).is_file()]
+    assert absent  # the real sample's images (and LiDAR cuts, kept elsewhere) are not under its table root
+    manifest = convert(NuScenesAdapter(root, flavour="lyft"), tmp_path / "ds", progress=False)
+    counts = manifest.counts
+    assert (counts["samples"], counts["skipped"], counts["absent_sensors"]) == (1, 0, len(absent))
+    assert counts["sensors"] == len(keyframe_files) - len(absent)
+    assert {a["example"] for a in manifest.absent_sensors} <= set(absent)
+    # --require-sensors: the same keyframe is bad input, skipped and counted, or the end of a strict run
+    required = convert(NuScenesAdapter(root, flavour="lyft", require_sensors=True), tmp_path / "req", progress=False)
+    assert required.counts["samples"] == 0 and required.counts["skipped"] == 1
+    assert "images/host-a101_cam" in required.skipped[0]["reason"] and "no such file" in required.skipped[0]["reason"]
     with pytest.raises(InputError, match="sensor file"):
-        convert(NuScenesAdapter(real_data / LYFT, flavour="lyft"), tmp_path / "strict", strict=True, progress=False)
+        convert(NuScenesAdapter(root, flavour="lyft", require_sensors=True), tmp_path / "strict", strict=True, progress=False)
 
 
 def test_cli_converts_the_lyft_tables(real_data: Path, tmp_path: Path) -> None:
@@ -309,13 +320,18 @@ def test_dangling_token_names_file_record_and_field(tables_root: Path, tmp_path:
 
 def test_missing_and_truncated_sensor_files(tables_root: Path) -> None:
     with pytest.raises(InputError, match="no such file"):
-        NuScenesAdapter(tables_root).convert_scene("scene0")
+        NuScenesAdapter(tables_root, require_sensors=True).convert_scene("scene0")
+    # by default each keyframe is kept without its two absent files (a camera and a LiDAR sweep)
+    scene = NuScenesAdapter(tables_root).convert_scene("scene0")
+    assert len(scene.samples) == 5 and all(s.sensors == () for s in scene.samples)
+    assert sorted((a.sample_token, a.channel) for a in scene.absent_sensors) == sorted((s.token, c) for s in scene.samples for c in ("CAM_FRONT", "LIDAR_TOP"))
     for i in range(5):
         (tables_root / "samples" / "CAM_FRONT").mkdir(parents=True, exist_ok=True)
         (tables_root / "samples" / "CAM_FRONT" / f"c{i}.jpg").write_bytes(b"\xff\xd8jpeg")
         (tables_root / "samples" / "LIDAR_TOP").mkdir(parents=True, exist_ok=True)
         (tables_root / "samples" / "LIDAR_TOP" / f"l{10 * i}.pcd.bin").write_bytes(bytes(20 * 3))
-    assert len(NuScenesAdapter(tables_root).convert_scene("scene0").samples) == 5
+    whole = NuScenesAdapter(tables_root, require_sensors=True).convert_scene("scene0")
+    assert len(whole.samples) == 5 and whole.absent_sensors == () and all(len(s.sensors) == 2 for s in whole.samples)
     (tables_root / "samples" / "LIDAR_TOP" / "l20.pcd.bin").write_bytes(bytes(20 * 3 + 7))
     with pytest.raises(InputError, match="67 bytes"):
         NuScenesAdapter(tables_root).convert_scene("scene0")

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter, log_name_of
 from cmmi_bench.cli.app import app
-from cmmi_bench.conversion import convert
+from cmmi_bench.conversion import NothingConverted, convert
 from cmmi_bench.errors import InputError
 from cmmi_bench.safe_pickle import load_pickle
 from cmmi_bench.schema import Sample
@@ -80,6 +80,21 @@ def test_cli_converts_the_keyframe_pickle(real_data: Path, tmp_path: Path) -> No
     assert "1 samples, 69 boxes, 7 sensor refs" in result.output
     bad = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(real_data / INFO), str(tmp_path / "ds2"), "--legacy-boxes", "v2"])
     assert bad.exit_code == 2 and "v0 or v1" in bad.output
+
+
+def test_cli_keeps_keyframes_whose_camera_files_are_absent_and_requires_them_on_request(real_data: Path, tmp_path: Path) -> None:
+    """The real Lyft info pickle lists six cameras whose images are not shipped: kept and counted by
+    default; with --require-sensors its one scene is skipped and the command exits 2 saying why."""
+    info = real_data / LYFT / "lyft_infos.pkl"
+    result = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(info), str(tmp_path / "ds")])
+    assert result.exit_code == 0, result.output
+    manifest = Dataset(tmp_path / "ds").manifest
+    cameras = {c["channel"] for c in manifest.absent_sensors}
+    assert manifest.counts["samples"] == 1 and len(cameras) == 6 and all(c.startswith("CAM_") for c in cameras)
+    assert f"{manifest.counts['absent_sensors']} sensor files absent" in result.stdout
+    required = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(info), str(tmp_path / "req"), "--require-sensors"])
+    assert isinstance(required.exception, NothingConverted) and required.exception.exit_code == 2
+    assert "1 skipped as bad input" in str(required.exception) and ".jpeg" in str(required.exception)
 
 
 def test_lidar_points_project_into_cam_front(real_data: Path) -> None:
@@ -334,9 +349,13 @@ def test_bad_pickles_give_clear_errors(real_data: Path, tmp_path: Path) -> None:
     with pytest.raises(InputError) as err:
         NuScenesInfosAdapter(broken, real_data / KEYFRAME).scenes()
     assert err.value.field == "lidar_path" and err.value.record == "ca9a282c9e77460f8360f564131a8af5" and err.value.path == str(broken)
-    # a sensor file that is not there: the scene is skipped and the reason names the record
+    # sensor files that are not there: the keyframe is kept without them, each absence counted
     (tmp_path / "copy.pkl").write_bytes((real_data / INFO).read_bytes())
     manifest = convert(NuScenesInfosAdapter(tmp_path / "copy.pkl"), tmp_path / "ds", progress=False)
+    assert (manifest.counts["samples"], manifest.counts["sensors"], manifest.counts["absent_sensors"]) == (1, 0, 1 + len(CAMERAS))
+    assert {a["channel"] for a in manifest.absent_sensors} == CAMERAS | {"LIDAR_TOP"}
+    # ... unless they are required: then the scene is skipped and the reason names the record
+    manifest = convert(NuScenesInfosAdapter(tmp_path / "copy.pkl", require_sensors=True), tmp_path / "req", progress=False)
     assert manifest.counts["skipped"] == 1 and "ca9a282c9e77460f8360f564131a8af5" in manifest.skipped[0]["reason"]
 
 

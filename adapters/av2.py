@@ -276,6 +276,25 @@ def _finite(table: pl.DataFrame, columns: Sequence[str], path: Path, record_colu
         raise InputError(path, columns[col], "a finite number", record=str(table[record_column][int(row)]), got=str(values[row, col]))
 
 
+#: The largest value of the schema's int32 columns (point counts, image sizes).
+INT32_MAX = int(np.iinfo(np.int32).max)
+
+
+def _integers_in(table: pl.DataFrame, column: str, low: int, high: int, path: Path, record_of: Sequence[str]) -> NDArray[np.int64]:
+    """``column`` as int64 (N,), after checking that it holds whole numbers in ``[low, high]``.
+
+    ``record_of`` are the columns that name a row in the error (``timestamp_ns``, ``track_uuid``).
+    A value the schema cannot hold must not reach the store, where polars would fail without
+    naming the file or the record.
+    """
+    values = table[column].cast(pl.Float64).to_numpy()
+    bad = np.flatnonzero(~((values >= low) & (values <= high) & (np.floor(values) == values)))
+    if bad.size:
+        row = table.row(int(bad[0]), named=True)
+        raise InputError(path, column, f"a whole number in [{low}, {high}]", record="/".join(str(row[c]) for c in record_of), got=str(row[column]))
+    return values.astype(np.int64)
+
+
 def read_pose_table(path: Path) -> PoseTable:
     """``city_SE3_egovehicle.feather`` as a :class:`PoseTable` (sorted; duplicate timestamps keep the first row).
 
@@ -320,6 +339,8 @@ def read_cameras(log_dir: Path) -> dict[str, CameraCalibration]:
     intrinsics = _read_feather(intrinsics_path, INTRINSICS_COLUMNS)
     extrinsics = _read_feather(extrinsics_path, EXTRINSICS_COLUMNS)
     _finite(intrinsics, INTRINSICS_COLUMNS[1:], intrinsics_path, "sensor_name")
+    for column in ("width_px", "height_px"):
+        _integers_in(intrinsics, column, 1, INT32_MAX, intrinsics_path, ("sensor_name",))
     _finite(extrinsics, EXTRINSICS_COLUMNS[1:], extrinsics_path, "sensor_name")
     poses = {row["sensor_name"]: row for row in extrinsics.iter_rows(named=True)}
     cameras = {}
@@ -596,7 +617,7 @@ class AV2Adapter(Adapter):
         per_frame: list[list[Box3D]] = [[] for _ in keyframes]
         uuids = table["track_uuid"].to_list()
         categories = table["category"].to_list()
-        points = table["num_interior_pts"].to_numpy()
+        points = _integers_in(table, "num_interior_pts", 0, INT32_MAX, path, ("timestamp_ns", "track_uuid"))
         for n in range(table.height):
             f = int(frame[n])
             per_frame[f].append(

@@ -23,6 +23,7 @@ from cmmi_bench.adapters.base import Adapter, SceneData
 from cmmi_bench.errors import CmmiBenchError, InputError
 from cmmi_bench.executors import Executor, LocalExecutor
 from cmmi_bench.store import DatasetWriter, Manifest
+from cmmi_bench.tables import ValueOutOfRange, samples_to_frames
 
 
 #: How many skip reasons a :class:`NothingConverted` message quotes (the manifest has them all).
@@ -97,31 +98,40 @@ def convert(
     if executor is not None and workers != 1:
         raise ValueError("pass workers or an executor, not both")
     executor = LocalExecutor(workers) if executor is None else executor
-    writer = DatasetWriter(out, adapter.source_info(), sensor_root=adapter.sensor_root)
+    source = adapter.source_info()
+    writer = DatasetWriter(out, source, sensor_root=adapter.sensor_root)
+
+    def bad(scene_id: str, error: InputError, record: str | int | None) -> None:
+        """Stop (``strict``) or skip the scene and list it in the manifest with the reason."""
+        if strict:
+            raise error
+        writer.skip(scene_id, None if record is None else str(record), str(error))
+
     done = writer.done()
     todo = [s for s in adapter.scenes() if s not in done]
     columns = (TextColumn(f"convert {adapter.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=Console(stderr=True), disable=not progress, transient=True) as bar:
         task = bar.add_task("scenes", total=len(todo))
         for scene_id, result in executor.imap_unordered(_convert_one, adapter, todo):
-            if isinstance(result, InputError):
-                if strict:
-                    raise result
-                writer.skip(scene_id, result.record if result.record is None else str(result.record), str(result))
-            else:
-                try:
-                    shared = {m: adapter.load_map(m) for m in _referenced_maps(result) if not writer.has_map(m)}
-                except InputError as exc:  # a bad shared map fails every scene that uses it
-                    if strict:
-                        raise
-                    writer.skip(scene_id, None, str(exc))
-                    bar.advance(task)
-                    continue
-                for map_id, elements in {**result.maps, **shared}.items():
-                    if not writer.has_map(map_id):
-                        writer.write_map(map_id, elements)
-                for rel, data in result.payloads.items():
-                    writer.add_payload(rel, data)
-                writer.write_scene(scene_id, result.samples, result.absent_sensors)
             bar.advance(task)
+            if isinstance(result, InputError):
+                bad(scene_id, result, result.record)
+                continue
+            try:
+                # every value checked against its column before anything of the scene is written
+                frames = samples_to_frames(result.samples)
+            except ValueOutOfRange as exc:
+                bad(scene_id, InputError(source.path, f"{exc.table}.{exc.column}", exc.expected, record=exc.record, got=str(exc.value)), exc.record)
+                continue
+            try:
+                shared = {m: adapter.load_map(m) for m in _referenced_maps(result) if not writer.has_map(m)}
+            except InputError as exc:  # a bad shared map fails every scene that uses it
+                bad(scene_id, exc, None)
+                continue
+            for map_id, elements in {**result.maps, **shared}.items():
+                if not writer.has_map(map_id):
+                    writer.write_map(map_id, elements)
+            for rel, data in result.payloads.items():
+                writer.add_payload(rel, data)
+            writer.write_scene_frames(scene_id, frames, result.absent_sensors)
     return writer.commit()

@@ -292,8 +292,14 @@ class DatasetWriter:
 
     def write_scene(self, scene_id: str, samples: Sequence[Sample], absent: Sequence[AbsentSensor] = ()) -> None:
         """Write one scene's samples (with their boxes and sensors) as part files; ``absent``
-        lists the sensors its keyframes were kept without (counted in the manifest)."""
-        frames = samples_to_frames(samples)
+        lists the sensors its keyframes were kept without (counted in the manifest).
+
+        Raises :class:`~cmmi_bench.tables.ValueOutOfRange` (nothing written) for a value its column cannot hold.
+        """
+        self.write_scene_frames(scene_id, samples_to_frames(samples), absent)
+
+    def write_scene_frames(self, scene_id: str, frames: Mapping[str, pl.DataFrame], absent: Sequence[AbsentSensor] = ()) -> None:
+        """:meth:`write_scene` for samples already flattened by :func:`~cmmi_bench.tables.samples_to_frames`."""
         # samples last: a scene counts as done once its samples part is in the journal
         for table in ("boxes", "sensors", "samples"):
             self._write_part(table, scene_id, frames[table])

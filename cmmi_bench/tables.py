@@ -50,12 +50,52 @@ def _stack(arrays: Sequence[np.ndarray], shape: tuple[int, ...], dtype: Any = np
     return np.stack(arrays).astype(dtype, copy=False)
 
 
+class ValueOutOfRange(ValueError):
+    """A record's integer field that its table column cannot hold (an int32 point count of 2**40, say).
+
+    Raised by :func:`samples_to_frames` before anything is built, so that the caller can name
+    the source file; ``table``, ``column``, ``record`` (the sample, box or sensor key), ``value``
+    and ``expected`` (the column's range in words) say which value and why.
+    """
+
+    def __init__(self, table: str, column: str, record: str, value: int, expected: str) -> None:
+        super().__init__(f"{table}.{column} of {record!r}: expected {expected}, got {value}")
+        self.table = table
+        self.column = column
+        self.record = record
+        self.value = value
+        self.expected = expected
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return type(self), (self.table, self.column, self.record, self.value, self.expected)
+
+
+def _check_integers(table: str, columns: dict[str, Any], schema: pl.Schema, records: Sequence[str]) -> None:
+    """Raise :class:`ValueOutOfRange` for the first value of an integer column outside its dtype's range.
+
+    polars would raise its own overflow error deep inside the frame constructor, naming
+    neither the record nor the field.
+    """
+    for name, dtype in schema.items():
+        if not dtype.is_integer() or name not in columns or not len(columns[name]):
+            continue
+        values = columns[name]
+        info = np.iinfo(np.dtype(str(dtype).lower()))  # Int32 -> int32 ...
+        lo, hi = min(values), max(values)
+        if lo < info.min or hi > info.max:
+            row = next(i for i, v in enumerate(values) if not info.min <= v <= info.max)
+            raise ValueOutOfRange(table, name, records[row], int(values[row]), f"an integer in [{info.min}, {info.max}] ({dtype})")
+
+
 def _frame(columns: dict[str, Any], schema: pl.Schema) -> pl.DataFrame:
     return pl.DataFrame([pl.Series(name, columns[name], dtype=dtype) for name, dtype in schema.items()])
 
 
 def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
-    """Flatten samples into the ``samples``, ``boxes`` and ``sensors`` tables."""
+    """Flatten samples into the ``samples``, ``boxes`` and ``sensors`` tables.
+
+    Raises :class:`ValueOutOfRange` when an integer field does not fit its column.
+    """
     samples = list(samples)
     boxes = [(s.token, i, b) for s in samples for i, b in enumerate(s.boxes)]
     sensors = [(s.token, i, r) for s in samples for i, r in enumerate(s.sensors)]
@@ -119,6 +159,9 @@ def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
         "translation": _stack([r.sensor_to_ego.translation for _, _, r in sensors], (3,)),
         "rotation": _stack([r.sensor_to_ego.rotation for _, _, r in sensors], (4,)),
     }
+    _check_integers("samples", sample_cols, SAMPLES_SCHEMA, sample_cols["token"])
+    _check_integers("boxes", box_cols, BOXES_SCHEMA, box_cols["token"])
+    _check_integers("sensors", sensor_cols, SENSORS_SCHEMA, [f"{t}/{r.channel}" for t, _, r in sensors])
     return {
         "samples": _frame(sample_cols, SAMPLES_SCHEMA),
         "boxes": _frame(box_cols, BOXES_SCHEMA),

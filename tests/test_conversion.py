@@ -1,5 +1,6 @@
 """The conversion driver: workers, resume, skip accounting and strict mode, for any adapter."""
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -7,10 +8,10 @@ import numpy as np
 import pytest
 import shapely
 
-from cmmi_bench.adapters.base import Adapter, SceneData
-from cmmi_bench.conversion import convert
+from cmmi_bench.adapters.base import Adapter, SceneData, SensorFiles
+from cmmi_bench.conversion import QUOTED_REASONS, NothingConverted, convert, require_samples
 from cmmi_bench.errors import InputError
-from cmmi_bench.schema import EgoState, MapElement, Pose, Sample, SensorRef
+from cmmi_bench.schema import Box3D, EgoState, MapElement, Pose, Sample, SensorRef
 from cmmi_bench.store import Dataset, SourceInfo, payload_path
 from cmmi_bench.validate import validate_dataset
 
@@ -135,3 +136,99 @@ def test_an_adapter_without_shared_maps_names_the_missing_map(tmp_path):
     assert manifest.counts["skipped"] == 2 and "town-0" in manifest.skipped[0]["reason"]
     with pytest.raises(InputError, match="town-0"):
         convert(Forgetful(2), tmp_path / "strict", strict=True, progress=False)
+
+
+class OutOfRangeAdapter(CountingAdapter):
+    """Like CountingAdapter, but scene ``bad_value_scene`` holds one box whose point count is ``points``."""
+
+    name = "out-of-range"
+
+    def __init__(self, n: int, points: int, bad_value_scene: int = 1) -> None:
+        super().__init__(n)
+        self.points, self.bad_value_scene = points, bad_value_scene
+
+    def source_info(self) -> SourceInfo:
+        return SourceInfo("synthetic", "out-of-range-1", path="/src/out-of-range", options={"points": self.points})
+
+    def convert_scene(self, scene_id: str) -> SceneData:
+        data = super().convert_scene(scene_id)
+        if int(scene_id.split("-")[1]) != self.bad_value_scene:
+            return data
+        first = data.samples[0]
+        box = Box3D(f"{first.token}-b0", "track-0", "car", "car", (5.0, 0.0, 0.0), (4.0, 2.0, 1.5), 0.0, (0.0, 0.0), num_lidar_points=self.points)
+        return SceneData([dataclasses.replace(first, boxes=(box,)), *data.samples[1:]], data.maps, data.payloads)
+
+
+@pytest.mark.parametrize("points", [2**31, -(2**31) - 1, 2**40])
+def test_a_value_its_column_cannot_hold_skips_the_scene_naming_the_field_and_the_record(tmp_path, points):
+    manifest = convert(OutOfRangeAdapter(3, points), tmp_path / "ds", progress=False)
+    assert manifest.scenes == ("scene-00", "scene-02") and manifest.counts["skipped"] == 1
+    skipped = manifest.skipped[0]
+    assert skipped["scene"] == "scene-01" and skipped["record"] == "scene-01/0-b0"
+    assert "/src/out-of-range" in skipped["reason"] and "boxes.num_lidar_points" in skipped["reason"] and str(points) in skipped["reason"]
+    with pytest.raises(InputError) as err:
+        convert(OutOfRangeAdapter(3, points), tmp_path / "strict", strict=True, progress=False)
+    assert err.value.field == "boxes.num_lidar_points" and err.value.record == "scene-01/0-b0" and err.value.path == "/src/out-of-range"
+    # stopped before any part of scene-01 was written (boxes go first): only scene-00's parts are there
+    assert [len(list((tmp_path / "strict" / t).glob("*.parquet"))) for t in ("boxes", "sensors", "samples")] == [1, 1, 1]
+
+
+def test_the_int32_edges_are_held(tmp_path):
+    for points in (2**31 - 1, -(2**31)):
+        manifest = convert(OutOfRangeAdapter(2, points), tmp_path / str(points), progress=False)
+        assert manifest.counts["skipped"] == 0
+        assert Dataset(tmp_path / str(points)).sample("scene-01/0").boxes[0].num_lidar_points == points
+
+
+class AbsentCameraAdapter(CountingAdapter):
+    """Like CountingAdapter, but odd scenes' keyframes lack their camera file: kept without it, listed as absent."""
+
+    name = "absent-camera"
+
+    def convert_scene(self, scene_id: str) -> SceneData:
+        data = super().convert_scene(scene_id)
+        if int(scene_id.split("-")[1]) % 2 == 0:
+            return data
+        files = SensorFiles(require=False)
+        samples = [dataclasses.replace(s, sensors=()) for s in data.samples
+                   if not files.present(Path("/nowhere") / f"{s.token}.jpg", sample_token=s.token, channel="CAM_FRONT", rel=f"{s.token}.jpg")]
+        return SceneData(samples, data.maps, {}, absent_sensors=tuple(files.absent))
+
+
+def test_absent_sensors_are_counted_per_scene_and_channel_and_survive_a_resume(tmp_path, monkeypatch):
+    expected = [{"scene": f"scene-{i:02d}", "channel": "CAM_FRONT", "keyframes": i % 3 + 1, "example": f"scene-{i:02d}/0.jpg"} for i in (1, 3)]
+    manifest = convert(AbsentCameraAdapter(5), tmp_path / "ref", progress=False)
+    assert list(manifest.absent_sensors) == expected and manifest.counts["absent_sensors"] == sum(e["keyframes"] for e in expected)
+    assert manifest.counts["samples"] == sum(i % 3 + 1 for i in range(5))  # no keyframe lost
+    assert list(Dataset(tmp_path / "ref").manifest.absent_sensors) == expected  # as written to manifest.json
+
+    original = AbsentCameraAdapter.convert_scene
+    calls: list[str] = []
+
+    def crash_after_two(self, scene_id):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(scene_id)
+        return original(self, scene_id)
+
+    monkeypatch.setattr(AbsentCameraAdapter, "convert_scene", crash_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        convert(AbsentCameraAdapter(5), tmp_path / "ds", progress=False)
+    monkeypatch.setattr(AbsentCameraAdapter, "convert_scene", original)
+    assert list(convert(AbsentCameraAdapter(5), tmp_path / "ds", progress=False).absent_sensors) == expected
+
+
+def test_require_sensors_turns_an_absent_file_into_bad_input():
+    with pytest.raises(InputError) as err:
+        SensorFiles(require=True).present(Path("/nowhere/x.jpg"), sample_token="t0", channel="CAM_FRONT", rel="x.jpg")
+    assert err.value.path == "/nowhere/x.jpg" and err.value.record == "t0/CAM_FRONT" and err.value.got == "no such file"
+
+
+def test_a_conversion_without_samples_is_an_error_quoting_the_reasons(tmp_path):
+    manifest = convert(CountingAdapter(5, bad=range(5)), tmp_path / "ds", progress=False)
+    with pytest.raises(NothingConverted) as err:
+        require_samples(tmp_path / "ds", manifest)
+    message = str(err.value)
+    assert err.value.exit_code == 2 and "wrote 0 samples" in message and "5 skipped as bad input" in message
+    assert message.count("ego_pose") == QUOTED_REASONS and f"and {5 - QUOTED_REASONS} more" in message
+    assert require_samples(tmp_path / "ok", convert(CountingAdapter(1), tmp_path / "ok", progress=False)).counts["samples"] == 1

@@ -313,6 +313,23 @@ def test_unknown_category_and_missing_column_name_file_and_record(log_dir, tmp_p
     assert err.value.field == "num_interior_pts"
 
 
+@pytest.mark.parametrize("points", [2**31, 2**40, -1, 2.5])
+def test_a_point_count_the_schema_cannot_hold_names_file_field_and_record(log_dir, tmp_path, points):
+    """num_interior_pts goes into an int32 column of counts: beyond int32, negative or fractional is bad input."""
+    log = _link_log(log_dir, tmp_path / "val" / LOG_ID, skip=("annotations.feather",))
+    table = pl.read_ipc(log_dir / "annotations.feather").head(50)
+    if isinstance(points, float):
+        table = table.with_columns(pl.col("num_interior_pts").cast(pl.Float64))
+    table = table.with_columns(pl.when(pl.int_range(pl.len()) == 7).then(points).otherwise(pl.col("num_interior_pts")).alias("num_interior_pts"))
+    table.write_ipc(log / "annotations.feather")
+    row = table.row(7, named=True)
+    result = CliRunner().invoke(app, ["convert", "av2", str(tmp_path / "val"), str(tmp_path / "ds"), "--strict"])
+    err = result.exception
+    assert isinstance(err, InputError), result.output
+    assert err.path == str(log / "annotations.feather") and err.field == "num_interior_pts"
+    assert err.record == f"{row['timestamp_ns']}/{row['track_uuid']}" and err.got == str(points)
+
+
 def test_bad_scene_is_skipped_and_reported_unless_strict(log_dir, tmp_path):
     log = _link_log(log_dir, tmp_path / "src" / "val" / LOG_ID, skip=("city_SE3_egovehicle.feather",))
     (log / "city_SE3_egovehicle.feather").write_bytes(b"not arrow")

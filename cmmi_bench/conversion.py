@@ -24,6 +24,7 @@ from cmmi_bench.errors import CmmiBenchError, InputError
 from cmmi_bench.executors import Executor, LocalExecutor
 from cmmi_bench.store import DatasetWriter, Manifest
 from cmmi_bench.tables import ValueOutOfRange, samples_to_frames
+from cmmi_bench.validate import check_scene_frames
 
 
 #: How many skip reasons a :class:`NothingConverted` message quotes (the manifest has them all).
@@ -118,10 +119,16 @@ def convert(
                 bad(scene_id, result, result.record)
                 continue
             try:
-                # every value checked against its column before anything of the scene is written
+                # every value checked against its column, and by validate's record checks, before anything of the scene is written
                 frames = samples_to_frames(result.samples)
             except ValueOutOfRange as exc:
                 bad(scene_id, InputError(source.path, f"{exc.table}.{exc.column}", exc.expected, record=exc.record, got=str(exc.value)), exc.record)
+                continue
+            problems = check_scene_frames(frames)
+            if problems:
+                first = problems[0]
+                got = f"{first.check} ({first.count} record(s){f'; {len(problems) - 1} other check(s) failed' if len(problems) > 1 else ''})"
+                bad(scene_id, InputError(source.path, first.table, "records that pass `cmmi-bench validate`", record=first.examples[0], got=got), first.examples[0])
                 continue
             try:
                 shared = {m: adapter.load_map(m) for m in _referenced_maps(result) if not writer.has_map(m)}

@@ -19,7 +19,7 @@ True
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -121,7 +121,7 @@ def _bad_quaternion(q: np.ndarray) -> np.ndarray:
     return ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL)
 
 
-def _check_samples(df: pl.DataFrame, c: _Checker, file: str) -> None:
+def _check_samples(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = df["token"].to_list()
     c.check("samples", "empty token", (df["token"].str.len_chars() == 0).to_numpy(), ids, file)
     c.check("samples", "dataset not a known SourceDataset", _not_in(df["dataset"], {v.value for v in SourceDataset}), ids, file)
@@ -138,7 +138,7 @@ def _check_samples(df: pl.DataFrame, c: _Checker, file: str) -> None:
     c.check("samples", "traffic light state unknown to TrafficLightState", _not_in(states["s"], {v.value for v in TrafficLightState}), states["token"].to_list(), file)
 
 
-def _check_boxes(df: pl.DataFrame, c: _Checker, file: str) -> None:
+def _check_boxes(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = (df["sample_token"] + "#" + df["box_index"].cast(pl.String)).to_list()
     c.check("boxes", "category not in the unified taxonomy", _not_in(df["category"], {v.value for v in Category}), ids, file)
     center, size = df["center"].to_numpy(), df["size"].to_numpy()
@@ -149,7 +149,7 @@ def _check_boxes(df: pl.DataFrame, c: _Checker, file: str) -> None:
     c.check("boxes", "future not finite where valid", _not_finite(df["future"].to_numpy(), df["future_valid"].to_numpy()), ids, file)
 
 
-def _check_sensors(df: pl.DataFrame, c: _Checker, file: str) -> None:
+def _check_sensors(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = (df["sample_token"] + "#" + df["channel"]).to_list()
     c.check("sensors", "modality not camera/lidar/radar", _not_in(df["modality"], {v.value for v in SensorModality}), ids, file)
     c.check("sensors", "empty path", (df["path"].str.len_chars() == 0).to_numpy(), ids, file)
@@ -206,6 +206,20 @@ def _read_part(ds: Dataset, table: str, part: PartFile, c: _Checker) -> pl.DataF
     if frame.height != part.rows:
         c.fail(table, "row count differs from the manifest", f"{frame.height} != {part.rows}", part.path)
     return frame
+
+
+def check_scene_frames(frames: Mapping[str, pl.DataFrame]) -> list[Problem]:
+    """The per-record checks of :func:`validate_dataset` on one scene's tables before they are written.
+
+    ``frames`` are the ``samples``, ``boxes`` and ``sensors`` frames of
+    :func:`~cmmi_bench.tables.samples_to_frames`; the conversion driver runs this on every scene, so
+    that a value ``cmmi-bench validate`` would flag (a 1e6 m box, a NaN pose) never enters the store.
+    """
+    report = ValidationReport("")
+    c = _Checker(report)
+    for table in ("samples", "boxes", "sensors"):
+        _TABLE_CHECKS[table](frames[table], c, None)
+    return report.problems
 
 
 def validate_dataset(root: str | Path) -> ValidationReport:

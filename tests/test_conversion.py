@@ -232,3 +232,24 @@ def test_a_conversion_without_samples_is_an_error_quoting_the_reasons(tmp_path):
     assert err.value.exit_code == 2 and "wrote 0 samples" in message and "5 skipped as bad input" in message
     assert message.count("ego_pose") == QUOTED_REASONS and f"and {5 - QUOTED_REASONS} more" in message
     assert require_samples(tmp_path / "ok", convert(CountingAdapter(1), tmp_path / "ok", progress=False)).counts["samples"] == 1
+
+
+def test_a_record_validate_would_flag_never_enters_the_store(tmp_path):
+    """An absurd box (1e6 m long) is caught by the validator's record checks before its scene is written."""
+
+    class Absurd(OutOfRangeAdapter):
+        def convert_scene(self, scene_id: str) -> SceneData:
+            data = super().convert_scene(scene_id)
+            if scene_id != "scene-01":
+                return data
+            first = data.samples[0]
+            box = dataclasses.replace(first.boxes[0], size=np.array([1e6, 2.0, 1.5]))
+            return SceneData([dataclasses.replace(first, boxes=(box,)), *data.samples[1:]], data.maps, data.payloads)
+
+    manifest = convert(Absurd(3, 10), tmp_path / "ds", progress=False)
+    assert manifest.scenes == ("scene-00", "scene-02") and manifest.skipped[0]["record"] == "scene-01/0#0"
+    assert "size not in (0, 60] m" in manifest.skipped[0]["reason"] and "/src/out-of-range" in manifest.skipped[0]["reason"]
+    assert validate_dataset(tmp_path / "ds").ok
+    with pytest.raises(InputError) as err:
+        convert(Absurd(3, 10), tmp_path / "strict", strict=True, progress=False)
+    assert err.value.field == "boxes" and err.value.record == "scene-01/0#0"

@@ -38,6 +38,8 @@ from enum import Enum
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cmmi_bench.errors import InputError
 
 PROFILE = os.environ.get("CMMI_FUZZ_PROFILE", "quick")
@@ -45,6 +47,7 @@ LONG_MUTANTS = 200
 QUICK_MUTANTS = 20  # per component in the quick (CI) profile
 CASE_TIMEOUT_S = float(os.environ.get("CMMI_FUZZ_TIMEOUT_S", "30"))
 NEUTRAL_RTOL = 1e-9  # a neutral mutation may reorder float sums; nothing else may change
+VALUE_RANGE_ROUNDS = 10 if PROFILE == "long" else 1  # runs of each value-range mutant factory per component
 
 
 def mutant_count(quick: int) -> int:
@@ -287,6 +290,41 @@ def random_structural(obj: Any, rng: random.Random) -> tuple[str, Any]:
     return label, set_at(obj, path, value)
 
 
+#: Integers no count, size or index holds: past int32 and int64's edges, and negative.
+HUGE_INTEGERS = (2**31, 2**40, 2**63 - 1, 2**64)
+NEGATIVE_INTEGERS = (-1, -(2**31) - 1)
+#: Floats no pose, size or score holds: not finite, and absurd magnitudes (1e12 m is past the Sun).
+EXTREME_FLOATS = (float("nan"), float("inf"), float("-inf"), 1e12, -1e12, 1e300)
+
+
+def extreme_number(like: Any, rng: random.Random) -> int | float:
+    """A value-range replacement for the number ``like``: a huge or negative integer for an
+    integer, a non-finite or absurd float for a float."""
+    if isinstance(like, (int, np.integer)) and not isinstance(like, (bool, np.bool_)):
+        return rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS)
+    return rng.choice(EXTREME_FLOATS)
+
+
+def extreme_leaf(obj: Any, rng: random.Random) -> tuple[str, Any]:
+    """``obj`` with one numeric leaf (a number in a nested dict/list) set to :func:`extreme_number` of it."""
+    paths = numeric_paths(obj)
+    if not paths:
+        return "no number to mutate", obj
+    path = rng.choice(paths)
+    value = extreme_number(get_at(obj, path), rng)
+    return f"{value} at {'/'.join(map(str, path))[:120]}", set_at(obj, path, value)
+
+
+def out_of_order(items: list, rng: random.Random) -> list:
+    """``items`` with two of them (not equal) swapped: out-of-order timestamps or frames."""
+    if len(items) < 2:
+        return items
+    i, j = rng.sample(range(len(items)), 2)
+    items = list(items)
+    items[i], items[j] = items[j], items[i]
+    return items
+
+
 def reorder_keys(obj: Any, rng: random.Random) -> Any:
     """The same JSON value with the keys of every object shuffled (a neutral change)."""
     if isinstance(obj, dict):
@@ -375,18 +413,23 @@ def fuzz(
     skipped: Callable[[Any], bool] = lambda value: False,
     lost: Callable[[Path, Any], str | None] = lambda folder, value: None,
     count: int | None = None,
+    value_ranges: Sequence[Callable[[random.Random], Mutant]] = (),
 ) -> Tally:
     """Run ``count`` (profile default) seeded mutants of the input folder ``base`` through ``evaluate``.
 
     ``evaluate(folder)`` returns a JSON-like result; ``lost(folder, value)`` says which output
-    went missing, if any (a scene neither written nor counted as skipped).
+    went missing, if any (a scene neither written nor counted as skipped). Each of the
+    ``value_ranges`` factories (huge and negative integers, NaN and out-of-order timestamps,
+    absurd sizes) runs too, :data:`VALUE_RANGE_ROUNDS` times, after the random mutants: a bounded
+    number of cases that every run covers, whatever the weighted draw picked.
     """
     baseline = run_with_timeout(lambda: evaluate(base))
     assert baseline.status == "result", f"{component}: the unmutated input does not evaluate: {baseline.detail}"
     assert check(baseline.value) is None, f"{component}: the unmutated result fails its check: {check(baseline.value)}"
     tally = Tally(component)
-    for index in range(mutant_count(quick) if count is None else count):
-        mutant = draw(component, index, mutators)
+    drawn = [draw(component, index, mutators) for index in range(mutant_count(quick) if count is None else count)]
+    ranged = [factory(random.Random(f"{component}:range:{k}:{r}")) for k, factory in enumerate(value_ranges) for r in range(VALUE_RANGE_ROUNDS)]
+    for index, mutant in enumerate(drawn + ranged):
         folder = workdir / f"{component}-{index}"
         shutil.copytree(base, folder, symlinks=True)
         mutant.apply(folder)

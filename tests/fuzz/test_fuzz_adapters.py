@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-from fuzzlib import QUICK_MUTANTS, Kind, Mutant, Tally, file_bytes_mutant, fuzz, judge, json_mutant, mutant_count, random_structural, reorder_keys, run_with_timeout
+from fuzzlib import (EXTREME_FLOATS, HUGE_INTEGERS, NEGATIVE_INTEGERS, QUICK_MUTANTS, Kind, Mutant, Tally, extreme_leaf, extreme_number, file_bytes_mutant, fuzz,
+                     judge, json_mutant, mutant_count, out_of_order, random_structural, reorder_keys, run_with_timeout)
 
 from cmmi_bench.adapters.base import Adapter
 from cmmi_bench.conversion import convert
@@ -65,7 +66,7 @@ def _lost(folder: Path, value: dict[str, Any]) -> str | None:
     return None
 
 
-def _fuzz_adapter(component: str, base: Path, make: Any, mutators: list, tmp_path: Path, quick: int) -> None:
+def _fuzz_adapter(component: str, base: Path, make: Any, mutators: list, tmp_path: Path, quick: int, value_ranges: list) -> None:
     def evaluate(folder: Path) -> dict[str, Any]:
         out = folder.parent / f"{folder.name}.out"  # outside the source: adapters scan their folder
         shutil.rmtree(out, ignore_errors=True)  # a fresh conversion, never a resumed one
@@ -74,7 +75,8 @@ def _fuzz_adapter(component: str, base: Path, make: Any, mutators: list, tmp_pat
         finally:
             shutil.rmtree(out, ignore_errors=True)
 
-    fuzz(component, base, evaluate, mutators, tmp_path, quick=quick, check=_valid, equal=_same_tables, skipped=_skipped, lost=_lost).check()
+    fuzz(component, base, evaluate, mutators, tmp_path, quick=quick, check=_valid, equal=_same_tables, skipped=_skipped, lost=_lost,
+         value_ranges=value_ranges).check()
 
 
 def _link_tree(src: Path, dst: Path) -> Path:
@@ -199,11 +201,37 @@ def _tables_mutators(folder: str) -> list:
     ]
 
 
+def _extreme_record(rows: list, rng: random.Random) -> list:
+    i = rng.randrange(len(rows))
+    rows[i] = extreme_leaf(rows[i], rng)[1]
+    return rows
+
+
+def _huge_or_negative(value: Any, rng: random.Random) -> int:
+    return rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS)
+
+
+def _tables_value_ranges(folder: str) -> list:
+    """Huge and negative point counts, NaN and out-of-range timestamps, absurd sizes, any number out of range."""
+
+    def on_table(table: str, label: str, edit):
+        return lambda rng: json_mutant(f"{folder}/{table}.json", label, Kind.ANY, lambda rows, r: edit(rows, r), rng)
+
+    return [
+        on_table("sample_annotation", "huge or negative point count", _set_field("num_lidar_pts", _huge_or_negative)),
+        lambda rng: on_table(rng.choice(["sample", "sample_data", "ego_pose"]), "extreme timestamp",
+                             _set_field("timestamp", lambda v, r: r.choice([float("nan"), *HUGE_INTEGERS, *NEGATIVE_INTEGERS])))(rng),
+        on_table("sample_annotation", "absurd box size", _set_field("size", lambda v, r: [r.choice([1e6, 1e300]), *v[1:]])),
+        lambda rng: on_table(rng.choice(["sample", "sample_data", "ego_pose", "sample_annotation", "calibrated_sensor"]), "extreme number", _extreme_record)(rng),
+    ]
+
+
 def test_fuzz_lyft_tables(real_data: Path, tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 
     base = _link_tree(real_data / "lyft_nuscenes_schema" / "v1.01-train", tmp_path / "base")
-    _fuzz_adapter("lyft", base, lambda f: NuScenesAdapter(f, flavour="lyft", check_files=False), _tables_mutators("v1.01-train"), tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("lyft", base, lambda f: NuScenesAdapter(f, flavour="lyft", check_files=False), _tables_mutators("v1.01-train"), tmp_path, QUICK_MUTANTS,
+                  _tables_value_ranges("v1.01-train"))
 
 
 def test_fuzz_nuscenes_tables(tmp_path: Path) -> None:
@@ -212,7 +240,8 @@ def test_fuzz_nuscenes_tables(tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 
     write_tables(tmp_path / "base")
-    _fuzz_adapter("nuscenes", tmp_path / "base", lambda f: NuScenesAdapter(f, check_files=False), _tables_mutators("v1.0-test"), tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("nuscenes", tmp_path / "base", lambda f: NuScenesAdapter(f, check_files=False), _tables_mutators("v1.0-test"), tmp_path, QUICK_MUTANTS,
+                  _tables_value_ranges("v1.0-test"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -277,7 +306,8 @@ INFOS_MUTATORS = [
     (1, lambda rng: file_bytes_mutant(INFO, "flip", rng)),
     (1, lambda rng: file_bytes_mutant(PCD, "truncate", rng, record_size=20)),
     (1, lambda rng: file_bytes_mutant(PCD, "empty", rng)),
-    (1, lambda rng: Mutant("a camera image missing", Kind.INVALID, lambda f: next(f.glob("*CAM_FRONT__*.jpg")).unlink())),
+    # a missing sensor file keeps its keyframe (the absence is counted in the manifest): a valid result
+    (1, lambda rng: Mutant("a camera image missing", Kind.VALID, lambda f: next(f.glob("*CAM_FRONT__*.jpg")).unlink())),
     (1, _pickled("NaN/inf ego2global", Kind.INVALID, _in_sample(_ego2global(_poke_matrix)))),
     (1, _pickled("ego2global not a rotation", Kind.INVALID, _in_sample(_ego2global(_scale_rotation)))),
     (1, _pickled("NaN/inf box", Kind.INVALID, _in_sample(_instance_field("bbox_3d", _bad_component)))),
@@ -291,13 +321,21 @@ INFOS_MUTATORS = [
 ]
 
 
+INFOS_VALUE_RANGES = [
+    _pickled("huge or negative point count", Kind.ANY, _in_sample(_instance_field("num_lidar_pts", _huge_or_negative))),
+    _pickled("extreme timestamp", Kind.ANY, _in_sample(lambda d, r: {**d, "timestamp": r.choice([float("nan"), 1e300, -1.0, 2**63])})),
+    _pickled("absurd box size", Kind.ANY, _in_sample(_instance_field("bbox_3d", lambda v, r: [*v[:3], r.choice([1e6, 1e300]), *v[4:]]))),
+    _pickled("extreme number", Kind.ANY, _in_sample(lambda d, r: extreme_leaf(d, r)[1])),
+]
+
+
 def test_fuzz_nuscenes_infos(real_data: Path, tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter
 
     base = _link_tree(real_data / "nuscenes_keyframe", tmp_path / "base")
     (base / INFO).unlink()  # a copy, not a link: the adapter resolves the pickle's path and finds the sensor files beside it
     (base / INFO).write_bytes((real_data / "nuscenes_keyframe" / INFO).read_bytes())
-    _fuzz_adapter("nuscenes-infos", base, lambda f: NuScenesInfosAdapter(f / INFO), INFOS_MUTATORS, tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("nuscenes-infos", base, lambda f: NuScenesInfosAdapter(f / INFO), INFOS_MUTATORS, tmp_path, QUICK_MUTANTS, INFOS_VALUE_RANGES)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,6 +398,17 @@ AV2_MUTATORS = [
 ]
 
 
+AV2_VALUE_RANGES = [
+    # int64 in the file: values past int32 (the schema's column) and negative ones
+    _feather("annotations.feather", "huge or negative num_interior_pts", Kind.ANY, _set_cell("num_interior_pts", lambda r: r.choice([2**31, 2**40, 2**63 - 1, -1]))),
+    lambda rng: _feather(rng.choice(["annotations.feather", "city_SE3_egovehicle.feather"]), "extreme timestamp", Kind.ANY,
+                         _set_cell("timestamp_ns", lambda r: r.choice([-1, 0, 2**62, 2**63 - 1])))(rng),
+    _feather("city_SE3_egovehicle.feather", "pose rows out of order", Kind.NEUTRAL, lambda t, rng: t[out_of_order(list(range(t.height)), rng)]),
+    lambda rng: _feather("annotations.feather", "absurd box size", Kind.ANY, _set_cell(rng.choice(["length_m", "width_m", "height_m"]), lambda r: r.choice([1e6, 1e300, -1.0])))(rng),
+    _feather("calibration/intrinsics.feather", "zero image size", Kind.ANY, _set_cell("height_px", 0)),
+]
+
+
 def test_fuzz_av2(real_data: Path, tmp_path: Path) -> None:
     from cmmi_bench.adapters.av2 import AV2Adapter
 
@@ -369,7 +418,7 @@ def test_fuzz_av2(real_data: Path, tmp_path: Path) -> None:
     table = pl.read_ipc(src / "annotations.feather")
     keep = table["timestamp_ns"].unique().sort()[:4]
     table.filter(pl.col("timestamp_ns").is_in(keep.implode())).write_ipc(log / "annotations.feather")
-    _fuzz_adapter("av2", tmp_path / "base", lambda f: AV2Adapter(f), AV2_MUTATORS, tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("av2", tmp_path / "base", lambda f: AV2Adapter(f), AV2_MUTATORS, tmp_path, QUICK_MUTANTS, AV2_VALUE_RANGES)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -441,6 +490,14 @@ NAVSIM_MUTATORS = [
 ]
 
 
+NAVSIM_VALUE_RANGES = [
+    _frames("frames out of order", Kind.ANY, out_of_order),
+    _frames("extreme timestamp", Kind.ANY, _one_frame(lambda f, r: {**f, "timestamp": r.choice([-1, 2**62, 2**63 - 1, float("nan")])})),
+    _frames("absurd box value", Kind.ANY, _one_frame(lambda f, r: _frame_array(("anns", "gt_boxes"), r.choice([1e6, 1e300, -1e12]))(f, r))),
+    _frames("extreme number", Kind.ANY, _one_frame(lambda f, r: extreme_leaf(f, r)[1])),
+]
+
+
 def test_fuzz_navsim(tmp_path: Path) -> None:
     from test_navsim import FRAMES, make_frame, write_log
     from test_nuplan_map import build_test_map
@@ -451,7 +508,7 @@ def test_fuzz_navsim(tmp_path: Path) -> None:
     build_test_map(base / "maps")
     write_log(base / "navsim_logs" / "navtest", [make_frame(i) for i in range(FRAMES)])
     make = lambda f: NavsimAdapter(f / "navsim_logs" / "navtest", f / "maps")  # noqa: E731
-    _fuzz_adapter("navsim", base, make, NAVSIM_MUTATORS, tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("navsim", base, make, NAVSIM_MUTATORS, tmp_path, QUICK_MUTANTS, NAVSIM_VALUE_RANGES)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -518,13 +575,20 @@ B2D_MUTATORS = [
 ]
 
 
+B2D_VALUE_RANGES = [
+    _anno("absurd actor extent", Kind.ANY, _actor_field("extent", lambda v, r: [r.choice([1e6, 1e300, -1.0]), *v[1:]])),
+    _anno("extreme ego speed", Kind.ANY, lambda a, r: {**a, "speed": extreme_number(1.0, r)}),
+    _anno("extreme number", Kind.ANY, lambda a, r: extreme_leaf(a, r)[1]),
+]
+
+
 def test_fuzz_bench2drive(tmp_path: Path) -> None:
     from test_bench2drive import write_clip
 
     from cmmi_bench.adapters.bench2drive import Bench2DriveAdapter
 
     write_clip(tmp_path / "base")
-    _fuzz_adapter("bench2drive", tmp_path / "base", lambda f: Bench2DriveAdapter(f), B2D_MUTATORS, tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("bench2drive", tmp_path / "base", lambda f: Bench2DriveAdapter(f), B2D_MUTATORS, tmp_path, QUICK_MUTANTS, B2D_VALUE_RANGES)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -543,6 +607,54 @@ def _mcap_mutators() -> list:
     ]
 
 
+def _log_time_mutant(label: str, new_times) -> Any:
+    """Rewrite drive.mcap record by record with ``new_times(log_times, rng)`` as the messages' log and publish times."""
+
+    def factory(rng: random.Random) -> Mutant:
+        seed = rng.randrange(1 << 30)
+
+        def apply(folder: Path) -> None:
+            from mcap.reader import make_reader
+            from mcap.writer import Writer
+
+            path = folder / "drive.mcap"
+            with open(path, "rb") as fh:
+                messages = list(make_reader(fh).iter_messages())
+            times = new_times([m.log_time for _, _, m in messages], random.Random(seed))
+            path.unlink()
+            with open(path, "wb") as fh:
+                writer = Writer(fh)
+                writer.start(profile="ros2")
+                schemas: dict[int, int] = {}
+                channels: dict[int, int] = {}
+                for (schema, channel, message), t in zip(messages, times):
+                    if schema.id not in schemas:
+                        schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                    if channel.id not in channels:
+                        channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
+                    writer.add_message(channels[channel.id], t, message.data, t)
+                writer.finish()
+
+        return Mutant(f"{label} in drive.mcap", Kind.ANY, apply)
+
+    return factory
+
+
+def _one_time(value_of):
+    def edit(times: list, rng: random.Random) -> list:
+        i = rng.randrange(len(times))
+        return [*times[:i], value_of(times[i], rng), *times[i + 1 :]]
+
+    return edit
+
+
+#: Value ranges: log times (uint64 nanoseconds) out of order, zero, past int64, at the uint64 edge
+MCAP_VALUE_RANGES = [
+    _log_time_mutant("log times out of order", out_of_order),
+    _log_time_mutant("extreme log time", _one_time(lambda t, r: r.choice([0, 1, 2**63, 2**64 - 1]))),
+]
+
+
 def test_fuzz_mcap(real_data: Path, tmp_path: Path) -> None:
     from test_mcap import write_drive
 
@@ -553,7 +665,7 @@ def test_fuzz_mcap(real_data: Path, tmp_path: Path) -> None:
     write_drive(base / "drive.mcap", seconds=3.0)
     for name in MCAP_REAL:
         (base / name).symlink_to(real_data / "mcap" / name)
-    _fuzz_adapter("mcap", base, lambda f: McapAdapter(f), _mcap_mutators(), tmp_path, QUICK_MUTANTS)
+    _fuzz_adapter("mcap", base, lambda f: McapAdapter(f), _mcap_mutators(), tmp_path, QUICK_MUTANTS, MCAP_VALUE_RANGES)
 
 
 # ----------------------------------------------------------------------------------------------

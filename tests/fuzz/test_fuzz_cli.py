@@ -125,15 +125,23 @@ def test_a_real_process_exits_2_with_one_line(real_data: Path, tmp_path: Path) -
 
 
 def test_a_bad_scene_is_skipped_counted_and_reported(real_data: Path, tmp_path: Path) -> None:
-    """``convert`` without --strict: the broken log is skipped, the manifest counts it, stdout says so; --strict exits 2."""
+    """``convert`` without --strict: the broken log is skipped, the manifest counts it, stdout says so; --strict exits 2;
+    with no good log left, the command exits 2 quoting the reason."""
     import test_fuzz_adapters as ad
 
     src = real_data / "argoverse2" / "sensor" / "val" / ad.AV2_LOG
     log = ad._link_tree(src, tmp_path / "src" / "val" / ad.AV2_LOG)
     (log / "city_SE3_egovehicle.feather").unlink()
     (log / "city_SE3_egovehicle.feather").write_bytes((src / "city_SE3_egovehicle.feather").read_bytes()[:1000])
+    code, output = invoke(["convert", "av2", str(tmp_path / "src"), str(tmp_path / "alone")])
+    assert code == 2 and "wrote 0 samples" in output and "city_SE3_egovehicle.feather" in output, output
+    assert len(json.loads((tmp_path / "alone" / "manifest.json").read_text())["skipped"]) == 1  # the reasons stay on record
+    good = ad._link_tree(src, tmp_path / "src" / "val" / "good-log")  # a second, whole log (its first two keyframes)
+    (good / "annotations.feather").unlink()
+    table = pl.read_ipc(src / "annotations.feather")
+    table.filter(pl.col("timestamp_ns").is_in(table["timestamp_ns"].unique().sort()[:2].implode())).write_ipc(good / "annotations.feather")
     code, output = invoke(["convert", "av2", str(tmp_path / "src"), str(tmp_path / "ds")])
-    assert code == 0 and "1 scenes skipped" in output, output
+    assert code == 0 and "1 scenes, 2 samples" in output and "1 scenes skipped" in output, output
     manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert len(manifest["skipped"]) == 1 and "city_SE3_egovehicle.feather" in json.dumps(manifest["skipped"])
     code, output = invoke(["convert", "av2", str(tmp_path / "src"), str(tmp_path / "strict"), "--strict"])

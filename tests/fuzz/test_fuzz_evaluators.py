@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-from fuzzlib import (QUICK_MUTANTS, Kind, Mutant, Tally, file_bytes_mutant, finite_or_null, fuzz, judge, json_mutant, mutant_count, random_structural,
-                     reorder_keys, run_with_timeout, set_at)
+from fuzzlib import (EXTREME_FLOATS, HUGE_INTEGERS, NEGATIVE_INTEGERS, QUICK_MUTANTS, Kind, Mutant, Tally, extreme_leaf, file_bytes_mutant,
+                     finite_or_null, fuzz, judge, json_mutant, mutant_count, random_structural, reorder_keys, run_with_timeout, set_at)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -78,12 +78,27 @@ BENCH2DRIVE_MUTATORS = [
 ]
 
 
+def _extreme_record(records: list, rng: random.Random) -> list:
+    i = rng.randrange(len(records))
+    records[i] = extreme_leaf(records[i], rng)[1]
+    return records
+
+
+#: Value ranges: absurd route lengths and scores, negative durations, any number of a record pushed out of range.
+BENCH2DRIVE_VALUE_RANGES = [
+    lambda rng: json_mutant(B2D, "absurd route_length", Kind.ANY, _records(_record_field(("meta", "route_length"), rng.choice([1e12, -1.0, 0.0]))), rng),
+    lambda rng: json_mutant(B2D, "score_route out of [0, 100]", Kind.ANY, _records(_record_field(("scores", "score_route"), rng.choice([1e300, -5.0]))), rng),
+    lambda rng: json_mutant(B2D, "extreme number in a record", Kind.ANY, _records(_extreme_record), rng),
+]
+
+
 def test_fuzz_bench2drive(real_data: Path, tmp_path: Path) -> None:
     base = tmp_path / "base"
     base.mkdir()
     (base / B2D).write_bytes((real_data / "bench2drive" / "merged" / "UniAD-Base.json").read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("bench2drive-results", base, _bench2drive, BENCH2DRIVE_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("bench2drive-results", base, _bench2drive, BENCH2DRIVE_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
+         value_ranges=BENCH2DRIVE_VALUE_RANGES).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -167,13 +182,21 @@ NAVSIM_SCORES_MUTATORS = [
 ]
 
 
+NAVSIM_SCORES_VALUE_RANGES = [
+    lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(EXTREME_FLOATS[3:]))), Kind.ANY, "absurd score")(rng),
+    lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), Kind.ANY, "huge or negative integer score")(rng),
+    lambda rng: _csv_lines(_set_cell("start_time", str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), Kind.ANY, "extreme start_time")(rng),
+]
+
+
 def test_fuzz_navsim_scores(real_data: Path, tmp_path: Path) -> None:
     base = tmp_path / "base"
     base.mkdir()
     lines = (real_data / "navsim" / "human_replay_stock_reactive.csv").read_text().splitlines()
     (base / CSV).write_text("\n".join([*lines[:301], lines[-1]]) + "\n")  # header, 300 tokens, the aggregate row
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("navsim-scores", base, _navsim_scores, NAVSIM_SCORES_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("navsim-scores", base, _navsim_scores, NAVSIM_SCORES_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
+         value_ranges=NAVSIM_SCORES_VALUE_RANGES).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -247,6 +270,20 @@ NUSCENES_DET_MUTATORS = [
 ]
 
 
+def _extreme_box(boxes: list, rng: random.Random) -> list:
+    i = rng.randrange(len(boxes))
+    boxes[i] = extreme_leaf(boxes[i], rng)[1]
+    return boxes
+
+
+NUSCENES_DET_VALUE_RANGES = [
+    lambda rng: json_mutant(rng.choice([GT, RES]), "absurd box size", Kind.ANY, _in_results(_box_field("size", lambda v, r: [1e6, v[1], v[2]])), rng),
+    lambda rng: json_mutant(RES, "detection_score out of [0, 1]", Kind.ANY, _in_results(_box_field("detection_score", lambda v, r: r.choice([1e300, -1.0, 2**40]))), rng),
+    lambda rng: json_mutant(GT, "huge or negative num_pts", Kind.ANY, _in_results(_box_field("num_pts", lambda v, r: r.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), rng),
+    lambda rng: json_mutant(rng.choice([GT, RES]), "extreme number in a box", Kind.ANY, _in_results(_extreme_box), rng),
+]
+
+
 def test_fuzz_nuscenes_det(tmp_path: Path) -> None:
     from nuscenes_detection_cases import make_case, write_case
 
@@ -257,7 +294,8 @@ def test_fuzz_nuscenes_det(tmp_path: Path) -> None:
     for src, name in ((folder / "gt.json", GT), (folder / "pred.json", RES)):
         (base / name).write_bytes(src.read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("nuscenes-det", base, _nuscenes_det, NUSCENES_DET_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("nuscenes-det", base, _nuscenes_det, NUSCENES_DET_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
+         value_ranges=NUSCENES_DET_VALUE_RANGES).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -317,6 +355,13 @@ AV2_MUTATORS = [
 ]
 
 
+AV2_VALUE_RANGES = [
+    _frame_mutant("extreme timestamp", Kind.ANY, lambda t, rng: _set_value("timestamp_ns", rng.choice([-1, 0, 2**62]))(t, rng)),
+    _frame_mutant("absurd box size", Kind.ANY, lambda t, rng: _set_value(rng.choice(["length_m", "width_m", "height_m"]), rng.choice([1e6, -2.0, 0.0]))(t, rng)),
+    _frame_mutant("absurd position", Kind.ANY, lambda t, rng: _set_value(rng.choice(["tx_m", "ty_m"]), rng.choice([1e12, -1e12]))(t, rng)),
+]
+
+
 def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
     from av2_detection_cases import perturbed_detections, real_ground_truth
 
@@ -329,7 +374,7 @@ def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
     # distinct scores: with ties, av2's ranking (and so AP) depends on row order, and a shuffle would not be neutral
     perturbed_detections(gts, 3, tied_scores=False).unique("score", keep="first", maintain_order=True).write_ipc(base / AV2_DT)
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("av2-det", base, _av2, AV2_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("av2-det", base, _av2, AV2_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=AV2_VALUE_RANGES).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -405,6 +450,11 @@ BEV_MUTATORS = [
 ]
 
 
+BEV_VALUE_RANGES = [
+    _npz_mutant("pred.npz", "absurd probability", Kind.ANY, lambda a, r: _poke("pred", float(r.choice([1e300, -1e12, 2**40])))(a, r)),
+]
+
+
 def test_fuzz_bev_seg(tmp_path: Path) -> None:
     rng = np.random.default_rng(0)
     base = tmp_path / "base"
@@ -414,7 +464,7 @@ def test_fuzz_bev_seg(tmp_path: Path) -> None:
     np.savez(base / "pred.npz", pred=pred)
     np.savez(base / "gt.npz", gt=gt)
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("bev-seg", base, _bev_seg, BEV_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("bev-seg", base, _bev_seg, BEV_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=BEV_VALUE_RANGES).check()
 
 
 def _nuscenes_plan(folder: Path) -> dict[str, Any]:
@@ -439,6 +489,11 @@ PLAN_MUTATORS = [
 ]
 
 
+PLAN_VALUE_RANGES = [
+    _npz_mutant("arrays.npz", "absurd waypoint", Kind.ANY, lambda a, r: _poke(r.choice(["pred", "gt"]), float(r.choice([1e12, -1e12, 1e300])))(a, r)),
+]
+
+
 def test_fuzz_nuscenes_plan(tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     base = tmp_path / "base"
@@ -447,7 +502,7 @@ def test_fuzz_nuscenes_plan(tmp_path: Path) -> None:
     occupancy = rng.random((6, 6, 200, 200)) > 0.995
     np.savez(base / "arrays.npz", pred=gt + rng.normal(0, 0.5, gt.shape), gt=gt, gt_valid=np.ones((6, 6), bool), occupancy=occupancy)
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("nuscenes-plan", base, _nuscenes_plan, PLAN_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("nuscenes-plan", base, _nuscenes_plan, PLAN_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=PLAN_VALUE_RANGES).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -511,6 +566,11 @@ NAVSIM_MUTATORS = [
 ]
 
 
+NAVSIM_VALUE_RANGES = [
+    lambda rng: _prediction_frame("absurd waypoint", Kind.ANY, _trajectory_value(rng.choice([1e12, -1e12, 1e300])))(rng),
+]
+
+
 def test_fuzz_navsim(tmp_path: Path) -> None:
     from test_navsim import FRAMES, make_frame, write_log
     from test_nuplan_map import build_test_map
@@ -534,7 +594,7 @@ def test_fuzz_navsim(tmp_path: Path) -> None:
         base.mkdir(exist_ok=True)
         (base / ("reference.parquet" if name == "reference" else PRED)).write_bytes((run / PRED).read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("navsim-pdms", base, _navsim(data), NAVSIM_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check).check()
+    fuzz("navsim-pdms", base, _navsim(data), NAVSIM_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=NAVSIM_VALUE_RANGES).check()
 
 
 @settings(max_examples=mutant_count(10), deadline=None, derandomize=True, database=None,

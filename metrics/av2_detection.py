@@ -8,14 +8,17 @@ Rules reproduced (av2-api 0.3.x, ``DetectionCfg`` defaults)
 ------------------------------------------------------------
 * Only the 26 :class:`AV2Category` competition categories are scored; boxes of other categories
   never interact with them (every rule below works per (log, sweep, category) group).
-* Detections of a group are ranked by descending score. Ties inside a group follow numpy's
-  default (quick)sort of ``-score``, as av2's ``np.argsort(-scores)`` does; everywhere else
-  ties keep the input order after a stable sort by (log_id, timestamp_ns, category). That
-  default sort is not stable and its order of equal keys depends on the numpy build and CPU
-  (its SIMD paths): on an AVX-512 machine numpy 2.4 and av2's numpy 1.26 order ties alike in
-  groups of up to 64 detections but not always in larger ones, so tied scores inside a
-  group that large can make a true positive change places with an equally scored detection
-  (same AP, an ATE/ASE/AOE off in the 6th decimal, measured).
+* Detections of a group are ranked by descending score. Ties inside a group follow the order
+  av2's ``np.argsort(-scores)`` gives them under numpy 1.26 (av2-api 0.3.x's numpy); everywhere
+  else ties keep the input order after a stable sort by (log_id, timestamp_ns, category). That
+  default sort is not stable and its order of equal keys depends on the CPU: without AVX-512,
+  numpy 1.26 runs its scalar introsort, which :func:`numpy_introsort_argsort` reproduces
+  exactly (numpy 2.x would take an AVX2 path that orders ties otherwise: AP off in the 3rd
+  decimal, measured on an AMD EPYC); with AVX-512 both numpy versions use x86-simd-sort, and
+  numpy's own default sort is taken, which orders ties alike in groups of up to 64 detections
+  but not always in larger ones, so tied scores inside a group that large can make a true
+  positive change places with an equally scored detection (same AP, an ATE/ASE/AOE off in the
+  6th decimal, measured).
 * A box is evaluated when its centre's 3-D norm in the ego frame is strictly below
   ``max_range_m``; detections also only while at most ``max_dts_per_category`` in-range
   detections of the group rank at or above them; ground truth also needs
@@ -358,11 +361,110 @@ def _group_bounds(group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.nd
     return start, count
 
 
+#: numpy's ``SMALL_QUICKSORT``: partitions this short or shorter are insertion-sorted.
+_SMALL_QUICKSORT = 15
+#: Whether numpy's sorts take their AVX-512 (x86-simd-sort) path on this CPU, as numpy 1.26's argsort does there.
+_HAS_AVX512_SKX = bool(np._core._multiarray_umath.__cpu_features__.get("AVX512_SKX"))
+
+
+def numpy_introsort_argsort(keys: np.ndarray) -> np.ndarray:
+    """The order numpy's scalar ``np.argsort(keys)`` (kind ``quicksort``) gives, as indices (N,).
+
+    numpy's introsort (``aquicksort_`` in ``npysort/quicksort.cpp``): median-of-3 quicksort
+    that stops on equal keys, insertion sort for partitions of at most 15, heapsort below a depth
+    of ``2 floor(log2 N)``. numpy 1.26 runs it on CPUs without AVX-512; its order of equal keys
+    is what av2 ranks tied detections by there. Pure Python: used only on groups with ties.
+
+    Examples
+    --------
+    >>> numpy_introsort_argsort(np.array([0.5, -1.0, 0.5, 0.25])).tolist()
+    [1, 3, 0, 2]
+    """
+    v = np.asarray(keys, dtype=np.float64).tolist()
+    n = len(v)
+    order = list(range(n))
+    stack: list[tuple[int, int, int]] = []
+    lo, hi, depth = 0, n - 1, 2 * (max(n, 1).bit_length() - 1)
+    while True:
+        if depth < 0:
+            _numpy_heapsort(v, order, lo, hi - lo + 1)
+        else:
+            while hi - lo > _SMALL_QUICKSORT:
+                mid = lo + ((hi - lo) >> 1)
+                if v[order[mid]] < v[order[lo]]:
+                    order[mid], order[lo] = order[lo], order[mid]
+                if v[order[hi]] < v[order[mid]]:
+                    order[hi], order[mid] = order[mid], order[hi]
+                if v[order[mid]] < v[order[lo]]:
+                    order[mid], order[lo] = order[lo], order[mid]
+                pivot = v[order[mid]]
+                i, j = lo, hi - 1
+                order[mid], order[j] = order[j], order[mid]
+                while True:
+                    i += 1
+                    while v[order[i]] < pivot:
+                        i += 1
+                    j -= 1
+                    while pivot < v[order[j]]:
+                        j -= 1
+                    if i >= j:
+                        break
+                    order[i], order[j] = order[j], order[i]
+                order[i], order[hi - 1] = order[hi - 1], order[i]
+                depth -= 1
+                if i - lo < hi - i:  # the larger part waits on the stack
+                    stack.append((i + 1, hi, depth))
+                    hi = i - 1
+                else:
+                    stack.append((lo, i - 1, depth))
+                    lo = i + 1
+            for i in range(lo + 1, hi + 1):
+                moving, key, j = order[i], v[order[i]], i
+                while j > lo and key < v[order[j - 1]]:
+                    order[j] = order[j - 1]
+                    j -= 1
+                order[j] = moving
+        if not stack:
+            return np.array(order, dtype=np.int64)
+        lo, hi, depth = stack.pop()
+
+
+def _numpy_heapsort(v: list[float], order: list[int], start: int, n: int) -> None:
+    """numpy's ``aheapsort_`` of ``order[start : start + n]`` by ``v``, in place (1-based heap as numpy's)."""
+    a = start - 1
+
+    def sift(i: int, size: int, moving: int) -> None:
+        j = 2 * i
+        while j <= size:
+            if j < size and v[order[a + j]] < v[order[a + j + 1]]:
+                j += 1
+            if not v[moving] < v[order[a + j]]:
+                break
+            order[a + i] = order[a + j]
+            i, j = j, 2 * j
+        order[a + i] = moving
+
+    for first in range(n >> 1, 0, -1):
+        sift(first, n, order[a + first])
+    while n > 1:
+        moving = order[a + n]
+        order[a + n] = order[a + 1]
+        n -= 1
+        sift(1, n, moving)
+
+
+def _reference_tie_order(keys: np.ndarray) -> np.ndarray:
+    """``np.argsort(keys)`` as av2's numpy 1.26 computes it on this CPU (see the module notes)."""
+    if _HAS_AVX512_SKX:
+        return np.argsort(keys)
+    return numpy_introsort_argsort(keys)
+
+
 def _score_rank_order(group: np.ndarray, score: np.ndarray) -> np.ndarray:
     """Indices ordering boxes by group, then as ``np.argsort(-score)`` orders each group.
 
     A stable sort is exact for groups without tied scores; groups with ties are re-sorted one
-    by one with numpy's default sort, because av2 uses that (unstable) order for them.
+    by one in the (unstable) order av2's numpy gives them (:func:`_reference_tie_order`).
     """
     order = np.lexsort((-score, group))
     sorted_group, sorted_score = group[order], score[order]
@@ -372,7 +474,7 @@ def _score_rank_order(group: np.ndarray, score: np.ndarray) -> np.ndarray:
         for g in np.unique(sorted_group[1:][tied]):
             members = order[start[g] : start[g] + count[g]]
             members.sort()
-            order[start[g] : start[g] + count[g]] = members[np.argsort(-score[members])]
+            order[start[g] : start[g] + count[g]] = members[_reference_tie_order(-score[members])]
     return order
 
 

@@ -88,6 +88,37 @@ def test_parity_with_official_av2_roi_filter_on_real_log(real_data: Path, tmp_pa
     assert report.extra["av2_table"] == expected["rounded"] and report.inputs["roi"] is True
 
 
+TIE_ORDER_SCRIPT = """
+import json, sys
+import numpy as np
+cases = json.load(open(sys.argv[1]))
+json.dump({"quicksort": [np.argsort(np.array(c)).tolist() for c in cases],
+           "heapsort": [np.argsort(np.array(c), kind="heapsort").tolist() for c in cases]}, open(sys.argv[2], "w"))
+"""
+
+
+@pytest.mark.parity
+def test_tied_scores_are_ordered_as_av2s_numpy_orders_them_on_this_cpu(tmp_path: Path) -> None:
+    """av2 ranks tied detections by its numpy's unstable ``np.argsort(-scores)``, whose order of
+    equal keys depends on the numpy build and the CPU: ours must give av2's order on whatever CPU
+    runs the test (numpy 2.x's own order differs without AVX-512)."""
+    rng = np.random.default_rng(0)
+    cases = [(-np.round(rng.random(int(rng.integers(1, 700))) / q) * q).tolist() for q in (0.05, 0.2, 0.5, 1.0) for _ in range(15)]
+    (tmp_path / "cases.json").write_text(json.dumps(cases))
+    (tmp_path / "order.py").write_text(TIE_ORDER_SCRIPT)
+    proc = subprocess.run([str(ensure_venv(AV2_API)), str(tmp_path / "order.py"), str(tmp_path / "cases.json"), str(tmp_path / "out.json")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    theirs = json.loads((tmp_path / "out.json").read_text())
+    assert [av2._reference_tie_order(np.array(c)).tolist() for c in cases] == theirs["quicksort"]
+    assert sum(len(set(c)) < len(c) and len(c) > 16 for c in cases) > 40  # ties in partitions that quicksort splits
+    # the introsort's heapsort fallback (too deep a recursion) is numpy's heapsort
+    for case, expected in zip(cases, theirs["heapsort"]):
+        order = list(range(len(case)))
+        av2._numpy_heapsort(case, order, 0, len(case))
+        assert order == expected
+
+
 def test_pillow_fill_and_roi_raster_match_av2(real_data: Path, tmp_path: Path) -> None:
     # Random polygons, some with many horizontal edges (few distinct y) and vertices off the
     # canvas, some closed; each filled alone by av2's Pillow rasteriser and by ours.

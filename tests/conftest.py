@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 import pytest
@@ -25,16 +25,30 @@ from cmmi_bench.schema import (
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "real"
+#: Fixtures that hand a test its reference (real third-party data, an official devkit venv, the
+#: paper's source): a test using one is marked ``parity`` (see pyproject's markers).
+REFERENCE_FIXTURES = frozenset({"real_data", "devkit_python", "paper_tex", "paper_text"})
+DESELECT_HINT = "deselect the tests that need it with -m 'not parity'"
+
+
+def missing_reference(what: str) -> NoReturn:
+    """Fail the test whose reference cannot run: a skip would let a run pass without the check
+    it exists for, on any machine. Deselecting (``-m 'not parity'``) is the explicit way out."""
+    pytest.fail(f"{what}; {DESELECT_HINT}", pytrace=False)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark every test that needs a reference ``parity``, so that ``-m 'not parity'`` deselects them."""
+    for item in items:
+        if REFERENCE_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.parity)
 
 
 def real_data_dir() -> Path:
-    """``../shared/real``: fail under CI (env ``CI`` set) when it is missing, skip elsewhere."""
-    if REAL_DATA.is_dir():
-        return REAL_DATA
-    message = f"real third-party samples not found at {REAL_DATA}"
-    if os.environ.get("CI"):
-        pytest.fail(message + " (required under CI)")
-    pytest.skip(message)
+    """``../shared/real``; the test fails when it is missing (deselect with ``-m 'not parity'``)."""
+    if not REAL_DATA.is_dir():
+        missing_reference(f"real third-party samples not found at {REAL_DATA}")
+    return REAL_DATA
 
 
 @pytest.fixture

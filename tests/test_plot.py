@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 from pathlib import Path
 
@@ -33,9 +32,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def paper_text() -> str:
     if not PAPER.is_file():
-        if os.environ.get("CI"):
-            pytest.fail(f"the paper is missing at {PAPER} (required under CI)")
-        pytest.skip(f"the paper is not at {PAPER}")
+        pytest.fail(f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False)
     return re.sub(r"\s+", " ", PAPER.read_text(encoding="utf-8"))
 
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,9 +47,7 @@ def devkit_python() -> Path:
     try:
         return ensure_venv(NUSCENES_DEVKIT)
     except DevkitVenvError as exc:
-        if os.environ.get("CI"):
-            pytest.fail(f"could not build the nuscenes-devkit venv (required under CI): {exc}")
-        pytest.skip(f"could not build the nuscenes-devkit venv: {exc}")
+        pytest.fail(f"could not build the nuscenes-devkit venv: {exc}\n(deselect the parity tests with -m 'not parity')", pytrace=False)
 
 
 def _rejected_inputs(root: Path) -> dict[str, Path]:

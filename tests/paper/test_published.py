@@ -8,7 +8,6 @@ reads the .tex): each table environment is found by its ``\\label``, its body ro
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
@@ -55,9 +54,7 @@ PAPER_MARK_DEVIATIONS = {
 @pytest.fixture(scope="module")
 def paper_tex() -> str:
     if not PAPER.is_file():
-        if os.environ.get("CI"):
-            pytest.fail(f"the paper is missing at {PAPER} (required under CI)")
-        pytest.skip(f"the paper is not at {PAPER}")
+        pytest.fail(f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False)
     text = PAPER.read_text(encoding="utf-8")
     return "\n".join(re.sub(r"(?<!\\)%.*", "", line) for line in text.splitlines())  # drop LaTeX comments
 

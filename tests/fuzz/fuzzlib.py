@@ -15,6 +15,10 @@ says what a correct toolkit must do with it:
   clear error, counted skip, or result that passes the component's check (``cmmi-bench
   validate`` for a dataset, finite-or-null metrics for an evaluator).
 
+Besides the weighted random draw, each component names *value-range* mutants (huge and negative
+integers, NaN, extreme and out-of-order timestamps, absurd sizes: :func:`extreme_number`,
+:func:`extreme_leaf`, :func:`out_of_order`) that run every time, :data:`VALUE_RANGE_ROUNDS` each.
+
 Whatever the kind, another exception is a *crash* and running past the timeout a *hang*.
 Mutants are drawn from ``random.Random(f"{component}:{index}")``, so a failure names its
 mutant by index and reproduces alone. ``CMMI_FUZZ_PROFILE=long`` runs at least 200 mutants per

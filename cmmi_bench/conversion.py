@@ -94,7 +94,7 @@ def convert(
     strict
         Raise on the first bad scene instead of skipping it.
     progress
-        Show a rich progress bar on stderr.
+        Show a rich progress bar on stderr (when it is a terminal).
     """
     if executor is not None and workers != 1:
         raise ValueError("pass workers or an executor, not both")
@@ -111,7 +111,9 @@ def convert(
     done = writer.done()
     todo = [s for s in adapter.scenes() if s not in done]
     columns = (TextColumn(f"convert {adapter.name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), disable=not progress, transient=True) as bar:
+    console = Console(stderr=True)
+    # not on a pipe or a log file: a transient bar cannot be erased there and leaves a blank line before the result or the error
+    with Progress(*columns, console=console, disable=not progress or not console.is_terminal, transient=True) as bar:
         task = bar.add_task("scenes", total=len(todo))
         for scene_id, result in executor.imap_unordered(_convert_one, adapter, todo):
             bar.advance(task)

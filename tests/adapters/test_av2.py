@@ -246,7 +246,7 @@ def test_a_conversion_that_writes_nothing_exits_2_with_the_reasons(log_dir, tmp_
     (tmp_path / "empty").mkdir()
     none_found = subprocess.run([sys.executable, "-m", "cmmi_bench", "convert", "av2", str(tmp_path / "empty"), str(tmp_path / "ds")],
                                 capture_output=True, text=True, timeout=120)
-    assert none_found.returncode == 2 and none_found.stdout == ""
+    assert none_found.returncode == 2 and none_found.stdout == "" and none_found.stderr.startswith("error:")
     assert "wrote 0 samples" in none_found.stderr and "no scenes found" in none_found.stderr
     # every log skipped (--require-sensors on logs without their sweeps): the reason is quoted
     log = _link_log(log_dir, tmp_path / "val" / LOG_ID, skip=("annotations.feather",))

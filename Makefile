@@ -15,10 +15,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# Lint (ruff) and the package's import contracts (pyproject.toml [tool.importlinter]).
+# Lint (ruff), the package's import contracts (pyproject.toml [tool.importlinter]) and mypy --strict
+# on the layers held to it.
 lint: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python tests/tools/import_layers.py
+	$(BIN)/python tests/tools/installed_tree.py lint-imports
+	$(BIN)/python tests/tools/installed_tree.py mypy
 
 # The benchmark suite on small inputs (CI runs it after the tests): exits 1 when any case's
 # outputs disagree with its anchor.

@@ -40,7 +40,7 @@ import socket
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar, cast
 
 from cmmi_bench.core.errors import CmmiBenchError, MissingExtra
 
@@ -112,9 +112,9 @@ class LocalExecutor:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
                     yield future.result()
-                    item = next(queue, _END)
-                    if item is not _END:
-                        pending.add(pool.submit(fn, shared, item))
+                    following = next(queue, _END)
+                    if following is not _END:
+                        pending.add(pool.submit(fn, shared, cast(T, following)))
 
     def map(self, fn: Callable[[S, T], R], shared: S, items: Sequence[T]) -> list[R]:
         if self.workers <= 1:
@@ -209,9 +209,9 @@ class RayExecutor:
                     except ray.exceptions.RayTaskError as exc:  # the task's own error (an InputError, say), as raised
                         raise (exc.cause if isinstance(exc.cause, BaseException) else exc) from None
                     yield result
-                    item = next(queue, _END)
-                    if item is not _END:
-                        pending.append(task.remote(fn, shared_ref, item))
+                    following = next(queue, _END)
+                    if following is not _END:
+                        pending.append(task.remote(fn, shared_ref, following))
         finally:
             for ref in pending:  # left by an error or a consumer that stopped early
                 ray.cancel(ref)

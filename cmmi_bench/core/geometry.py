@@ -96,7 +96,8 @@ def yaw_from_quaternion(q: ArrayLike) -> FloatArray:
     """
     q = np.asarray(q, dtype=np.float64)
     w, x, y, z = np.moveaxis(q, -1, 0)
-    return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    yaw: NDArray[np.float64] = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return yaw
 
 
 def rotate_2d(vectors: ArrayLike, angle: ArrayLike) -> FloatArray:

@@ -21,6 +21,7 @@ from typing import Any
 import polars as pl
 
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.schema import table_schema
 
 #: Route statuses that count as reaching the end of the route.
 SUCCESS_STATUSES = ("Completed", "Perfect")
@@ -55,7 +56,7 @@ def infraction_count_column(kind: InfractionKind) -> str:
 
 
 #: Columns of the route-records table, one row per route record.
-ROUTE_RECORDS_SCHEMA = pl.Schema(
+ROUTE_RECORDS_SCHEMA = table_schema(
     {
         "source_file": pl.String,
         "route_id": pl.String,  # "RouteScenario_<route>_rep<repetition>"

@@ -59,8 +59,8 @@ class MetricReport:
     protocol: str
     protocol_version: str
     inputs: dict[str, Any]
-    summary: dict[str, float | int | None]
-    per_class: dict[str, dict[str, float | int | None]] = field(default_factory=dict)
+    summary: Mapping[str, float | int | None]
+    per_class: Mapping[str, Mapping[str, float | int | None]] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -70,7 +70,7 @@ class MetricReport:
 
     def to_json(self) -> dict[str, Any]:
         """The ``metrics.json`` object, with NaN and infinities written as ``null``."""
-        return _finite_or_null(
+        report: dict[str, Any] = _finite_or_null(
             {
                 "format_version": METRICS_FORMAT_VERSION,
                 "protocol": self.protocol,
@@ -82,6 +82,7 @@ class MetricReport:
                 "environment": environment(),
             }
         )
+        return report
 
 
 def _finite_or_null(obj: Any) -> Any:

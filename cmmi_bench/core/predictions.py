@@ -45,7 +45,7 @@ from cmmi_bench import __version__
 from cmmi_bench.core import atomic
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.provenance import environment
-from cmmi_bench.core.schema import FUTURE_STEPS
+from cmmi_bench.core.schema import FUTURE_STEPS, table_schema
 from cmmi_bench.core.taxonomy import Category
 
 PREDICTION_FORMAT_VERSION = "1.0.0"
@@ -65,7 +65,7 @@ PREDICTED_BOX = pl.Struct(
         "score": pl.Float64,
     }
 )
-PREDICTIONS_SCHEMA = pl.Schema(
+PREDICTIONS_SCHEMA = table_schema(
     {
         "token": pl.String,
         "trajectory": _TRAJ,
@@ -231,8 +231,9 @@ def read_run(run_dir: str | Path) -> dict[str, Any]:
     if path.is_dir():
         path = path / RUN_FILE
     try:
-        return json.loads(path.read_text())
+        run: dict[str, Any] = json.loads(path.read_text())
     except FileNotFoundError:
         raise InputError(path, None, "an existing run.json") from None
     except json.JSONDecodeError as exc:
         raise InputError(path, None, "valid JSON", got=str(exc)) from None
+    return run

@@ -6,6 +6,7 @@ both read the one rule here.
 
 from __future__ import annotations
 
+import numpy as np
 import polars as pl
 
 from cmmi_bench.core.schema import CONTEXT_SPLIT_SUFFIX
@@ -39,5 +40,5 @@ def navtest_tokens(dataset: Dataset) -> list[str]:
         chain = chain.select("token", pl.col("next_back").alias("back"))
     deep = chain.join(links.select(pl.col("token").alias("back")), on="back", how="semi")["token"]
     future = samples["ego_future_valid"].to_numpy().reshape(len(samples), -1).all(axis=1)
-    complete = set(samples["token"].filter(pl.Series(future)).to_list())
+    complete = set(samples["token"].filter(pl.Series(np.asarray(future))).to_list())
     return sorted(t for t in deep.to_list() if t in complete)

@@ -31,6 +31,7 @@ Examples
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from enum import Enum
 from typing import Any
@@ -39,6 +40,7 @@ import numpy as np
 import polars as pl
 import shapely
 from numpy.typing import ArrayLike, NDArray
+from polars.datatypes import DataType, DataTypeClass
 
 from cmmi_bench.core.geometry import quaternion_to_matrix, yaw_from_quaternion
 from cmmi_bench.core.taxonomy import Category
@@ -402,12 +404,27 @@ class MapElement(_Record):
 # on-disk polars schemas
 # --------------------------------------------------------------------------------------
 
+#: A column's polars type as a schema literal holds it: a class (``pl.String``) or an instance (``pl.Array(pl.Float64, 3)``).
+ColumnType = DataType | DataTypeClass
+
+
+def table_schema(columns: Mapping[str, ColumnType]) -> pl.Schema:
+    """The polars schema of a table, from ``{column: type}`` in column order.
+
+    Examples
+    --------
+    >>> table_schema({"token": pl.String, "xy": pl.Array(pl.Float64, 2)})
+    Schema({'token': String, 'xy': Array(Float64, shape=(2,))})
+    """
+    return pl.Schema(columns)
+
+
 _F64 = pl.Float64
 _VEC2 = pl.Array(_F64, 2)
 _VEC3 = pl.Array(_F64, 3)
 _QUAT = pl.Array(_F64, 4)
 
-SAMPLES_SCHEMA = pl.Schema(
+SAMPLES_SCHEMA = table_schema(
     {
         "token": pl.String,
         "dataset": pl.String,
@@ -436,7 +453,7 @@ SAMPLES_SCHEMA = pl.Schema(
     }
 )
 
-BOXES_SCHEMA = pl.Schema(
+BOXES_SCHEMA = table_schema(
     {
         "sample_token": pl.String,
         "box_index": pl.Int32,
@@ -457,7 +474,7 @@ BOXES_SCHEMA = pl.Schema(
     }
 )
 
-SENSORS_SCHEMA = pl.Schema(
+SENSORS_SCHEMA = table_schema(
     {
         "sample_token": pl.String,
         "sensor_index": pl.Int32,
@@ -474,7 +491,7 @@ SENSORS_SCHEMA = pl.Schema(
     }
 )
 
-MAP_SCHEMA = pl.Schema(
+MAP_SCHEMA = table_schema(
     {
         "map_id": pl.String,
         "element_id": pl.String,

@@ -263,7 +263,7 @@ class DatasetWriter:
 
     def _load_journal(self) -> dict[str, Any] | None:
         try:
-            journal = json.loads(self._journal_path.read_text())
+            journal: dict[str, Any] = json.loads(self._journal_path.read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             return None
         if journal.get("source") != self.source.to_json() or journal.get("sensor_root") != self.sensor_root:

@@ -159,8 +159,8 @@ def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
         "translation": _stack([r.sensor_to_ego.translation for _, _, r in sensors], (3,)),
         "rotation": _stack([r.sensor_to_ego.rotation for _, _, r in sensors], (4,)),
     }
-    _check_integers("samples", sample_cols, SAMPLES_SCHEMA, sample_cols["token"])
-    _check_integers("boxes", box_cols, BOXES_SCHEMA, box_cols["token"])
+    _check_integers("samples", sample_cols, SAMPLES_SCHEMA, [s.token for s in samples])
+    _check_integers("boxes", box_cols, BOXES_SCHEMA, [b.token for _, _, b in boxes])
     _check_integers("sensors", sensor_cols, SENSORS_SCHEMA, [f"{t}/{r.channel}" for t, _, r in sensors])
     return {
         "samples": _frame(sample_cols, SAMPLES_SCHEMA),

@@ -109,7 +109,8 @@ def _not_finite(arr: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
     arr = np.asarray(arr, dtype=np.float64)
     if valid is not None:
         arr = np.where(valid[..., None], arr, 0.0)
-    return ~np.isfinite(arr.reshape(len(arr), int(np.prod(arr.shape[1:])))).all(axis=1)
+    flags: np.ndarray = ~np.isfinite(arr.reshape(len(arr), int(np.prod(arr.shape[1:])))).all(axis=1)
+    return flags
 
 
 def _not_in(values: pl.Series, allowed: set[str]) -> np.ndarray:
@@ -118,7 +119,8 @@ def _not_in(values: pl.Series, allowed: set[str]) -> np.ndarray:
 
 def _bad_quaternion(q: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(q, axis=-1)
-    return ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL)
+    flags: np.ndarray = ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOL)
+    return flags
 
 
 def _check_samples(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
@@ -143,8 +145,8 @@ def _check_boxes(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     c.check("boxes", "category not in the unified taxonomy", _not_in(df["category"], {v.value for v in Category}), ids, file)
     center, size = df["center"].to_numpy(), df["size"].to_numpy()
     c.check("boxes", "centre or yaw not finite", _not_finite(center) | ~np.isfinite(df["yaw"].to_numpy()), ids, file)
-    c.check("boxes", f"centre farther than {MAX_BOX_RANGE_M:g} m from the ego", np.linalg.norm(np.nan_to_num(center[:, :2]), axis=1) > MAX_BOX_RANGE_M, ids, file)
-    c.check("boxes", f"size not in (0, {MAX_BOX_SIZE_M:g}] m", ~((size > 0) & (size <= MAX_BOX_SIZE_M)).all(axis=1), ids, file)
+    c.check("boxes", f"centre farther than {MAX_BOX_RANGE_M:g} m from the ego", np.asarray(np.linalg.norm(np.nan_to_num(center[:, :2]), axis=1) > MAX_BOX_RANGE_M), ids, file)
+    c.check("boxes", f"size not in (0, {MAX_BOX_SIZE_M:g}] m", np.asarray(~((size > 0) & (size <= MAX_BOX_SIZE_M)).all(axis=1)), ids, file)
     c.check("boxes", "velocity infinite (NaN marks unknown)", np.isinf(df["velocity"].to_numpy()).any(axis=1), ids, file)
     c.check("boxes", "future not finite where valid", _not_finite(df["future"].to_numpy(), df["future_valid"].to_numpy()), ids, file)
 
@@ -160,7 +162,7 @@ def _check_sensors(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     c.check("sensors", "camera without intrinsics or image size", camera & (no_k | bad_size), ids, file)
 
 
-def _check_map(df: pl.DataFrame, c: _Checker, file: str) -> None:
+def _check_map(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = (df["map_id"] + "/" + df["element_id"]).to_list()
     c.check("map", "layer not a MapLayer", _not_in(df["layer"], {v.value for v in MapLayer}), ids, file)
     try:
@@ -176,7 +178,7 @@ def _check_map(df: pl.DataFrame, c: _Checker, file: str) -> None:
     c.check("map", "geometry has non-finite coordinates", ~np.array([np.isfinite(shapely.get_coordinates(g)).all() for g in geoms], dtype=bool), ids, file)
 
 
-_TABLE_CHECKS: dict[str, Callable[[pl.DataFrame, _Checker, str], None]] = {
+_TABLE_CHECKS: dict[str, Callable[[pl.DataFrame, _Checker, str | None], None]] = {
     "samples": _check_samples,
     "boxes": _check_boxes,
     "sensors": _check_sensors,

@@ -85,7 +85,8 @@ def nuscenes_open_loop(
 def _npz_array(arrays: Any, key: str, dtype: type | None = None) -> np.ndarray | None:
     if key not in arrays.files:
         return None
-    return arrays[key] if dtype is None else arrays[key].astype(dtype)
+    member: np.ndarray = arrays[key] if dtype is None else arrays[key].astype(dtype)
+    return member
 
 
 def _open_loop_from_arrays(

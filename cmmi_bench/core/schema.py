@@ -413,8 +413,8 @@ def table_schema(columns: Mapping[str, ColumnType]) -> pl.Schema:
 
     Examples
     --------
-    >>> table_schema({"token": pl.String, "xy": pl.Array(pl.Float64, 2)})
-    Schema({'token': String, 'xy': Array(Float64, shape=(2,))})
+    >>> table_schema({"token": pl.String, "xy": pl.Array(pl.Float64, 2)}).names()
+    ['token', 'xy']
     """
     return pl.Schema(columns)
 

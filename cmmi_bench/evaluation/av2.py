@@ -31,6 +31,21 @@ def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluati
     Evaluation
         Report ``av2-detection`` (version: the av2-api version and whether the ROI filter ran),
         one row per sweep; ``extra["av2_table"]`` is av2's own summary table.
+
+    Examples
+    --------
+    One vehicle, detected 0.3 m off, without the ROI filter:
+
+    >>> import tempfile, pathlib
+    >>> import polars as pl
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> box = dict(log_id="log", timestamp_ns=0, category="REGULAR_VEHICLE", tx_m=10.0, ty_m=0.0, tz_m=0.0,
+    ...            length_m=4.5, width_m=1.9, height_m=1.6, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    >>> pl.DataFrame([box | {"num_interior_pts": 50}]).write_ipc(folder / "gts.feather")
+    >>> pl.DataFrame([box | {"tx_m": 10.3, "score": 0.9}]).write_ipc(folder / "dts.feather")
+    >>> evaluation = av2_detection(folder / "gts.feather", folder / "dts.feather", dataset_dir=None)
+    >>> evaluation.report.protocol_version.endswith("roi off"), evaluation.report.extra["av2_table"]["REGULAR_VEHICLE"]["AP"]
+    (True, 1.0)
     """
     gts = detection_inputs.av2_ground_truth(Dataset(gt)) if gt.is_dir() else av2.read_boxes(gt, detections=False)
     rois = None if dataset_dir is None else av2.load_rois(dataset_dir, gts["log_id"].unique().sort().to_list())

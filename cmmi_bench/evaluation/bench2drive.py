@@ -30,6 +30,21 @@ def bench2drive(path: Path, *, routes_xml: Path | None = None, present_only: boo
     Evaluation
         Report ``bench2drive``, one row per route record; ``result`` is the
         :class:`~cmmi_bench.metrics.bench2drive.Bench2DriveEvaluation`.
+
+    Examples
+    --------
+    One perfect route in a leaderboard checkpoint file:
+
+    >>> import json, tempfile, pathlib
+    >>> from cmmi_bench.core.leaderboard import InfractionKind
+    >>> record = {"route_id": "RouteScenario_1711_rep0", "status": "Perfect", "infractions": {k.value: [] for k in InfractionKind},
+    ...           "scores": {"score_route": 100.0, "score_penalty": 1.0, "score_composed": 100.0},
+    ...           "meta": {"route_length": 250.0, "duration_game": 30.0, "duration_system": 60.0}}
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "checkpoint.json"
+    >>> _ = path.write_text(json.dumps({"_checkpoint": {"records": [record]}}))
+    >>> evaluation = bench2drive(path, present_only=True)
+    >>> evaluation.report.summary["driving_score"], evaluation.report.summary["success_rate"]
+    (100.0, 100.0)
     """
     results = read_leaderboard_results(path)
     evaluation = evaluate_bench2drive(results, routes_xml=routes_xml, present_only=present_only)

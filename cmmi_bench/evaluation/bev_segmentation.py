@@ -34,6 +34,19 @@ def bev_segmentation(pred: Path, gt: Path, classes: ClassSet = ClassSet.nuscenes
     Evaluation
         Report ``bev-segmentation``; one row per sample with its IoU per class at the class's
         dataset-wide best threshold (exact counts).
+
+    Examples
+    --------
+    Probabilities that put every ground-truth pixel at 0.7 and every other at 0.2:
+
+    >>> import tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> gt = np.random.default_rng(0).random((2, 6, 20, 20)) < 0.3
+    >>> np.savez(folder / "gt.npz", gt=gt)
+    >>> np.savez(folder / "pred.npz", pred=np.where(gt, 0.7, 0.2).astype(np.float32))
+    >>> evaluation = bev_segmentation(folder / "pred.npz", folder / "gt.npz")
+    >>> evaluation.report.summary["miou"], evaluation.per_sample.height
+    (1.0, 2)
     """
     names = CLASS_NAMES[classes]
     if gt.is_dir():

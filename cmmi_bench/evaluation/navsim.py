@@ -64,6 +64,19 @@ def navsim_dataset(
     Evaluation
         Report ``navsim`` (version ``v1.1`` or ``v2``), one row per scene; ``result`` is the
         :class:`~cmmi_bench.metrics.navsim.accumulator.NavsimAccumulator`.
+
+    Examples
+    --------
+    The logged expert of the embedded synthetic dataset, against PDM-Closed planned here:
+
+    >>> from pathlib import Path
+    >>> import cmmi_bench
+    >>> data = Path(cmmi_bench.__file__).resolve().parents[1] / "data_samples" / "synthetic"
+    >>> evaluation = navsim_dataset(data, "expert", None, NavsimVersion.V1)
+    >>> evaluation.report.protocol_version, evaluation.per_sample.height == evaluation.report.summary["scenes"]
+    ('v1.1', True)
+    >>> 0.0 <= evaluation.report.summary["pdms"] <= 100.0
+    True
     """
     references = None if reference is None else read_trajectories(reference)
     accumulator = navsim_data.evaluate(data, trajectories, references, version, executor=executor, chunk_scenes=chunk_scenes)
@@ -104,6 +117,19 @@ def navsim_metric_cache(
     -------
     Evaluation
         Report ``navsim``, one row per scene; EP against each cache's own PDM-Closed trajectory.
+
+    Examples
+    --------
+    Official v1.1 metric caches and the trajectories scored on them (the parity fixture beside
+    a source checkout):
+
+    >>> from pathlib import Path
+    >>> import cmmi_bench
+    >>> root = Path(cmmi_bench.__file__).resolve().parents[2] / "shared" / "reference" / "navsim_official_fixture"
+    >>> plans = read_trajectories(root / "predictions.json")
+    >>> evaluation = navsim_metric_cache(root / "metric_cache_v1", "predictions.json", plans, NavsimVersion.V1)
+    >>> evaluation.report.inputs["reference"], evaluation.report.summary["scenes"]
+    ('metric cache (PDM-Closed)', 200)
     """
     accumulator = navsim_cache.evaluate_metric_cache(root, trajectories, version)
     report = MetricReport(
@@ -123,6 +149,18 @@ def navsim_score_csv(csv: Path, version: NavsimVersion | None = None) -> Evaluat
     Every row's score is recomputed from its sub-scores by the version's formula; ``version``
     ``None`` detects it from the columns. The per-sample table has a ``mismatch`` column for rows
     whose file score disagrees.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> f = pathlib.Path(tempfile.mkdtemp()) / "scores.csv"
+    >>> _ = f.write_text(
+    ...     "token,valid,no_at_fault_collisions,drivable_area_compliance,ego_progress,"
+    ...     "time_to_collision_within_bound,comfort,score\\n"
+    ...     "a,True,1.0,1.0,0.5,1.0,1.0,0.7916666666666666\\n")
+    >>> evaluation = navsim_score_csv(f)
+    >>> evaluation.report.protocol_version, round(evaluation.report.summary["pdms"], 4)
+    ('v1.1', 79.1667)
     """
     check = navsim_scores.check_score_csv(csv, version=version)
     report = MetricReport(

@@ -56,6 +56,19 @@ def nuscenes_open_loop(
         Neither or both of ``arrays`` and ``data``, or ``pred`` without ``data``.
     InputError
         Unreadable or mis-shaped inputs, naming the file and the field.
+
+    Examples
+    --------
+    Two samples' waypoints as arrays, the second 1 m off at every step:
+
+    >>> import tempfile, pathlib
+    >>> gt = np.cumsum(np.full((2, 6, 2), [2.0, 0.0]), axis=1)
+    >>> pred = gt + np.array([[0.0, 0.0], [0.0, 1.0]])[:, None, :]
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "arrays.npz"
+    >>> np.savez(path, pred=pred, gt=gt)
+    >>> evaluation = nuscenes_open_loop(open_loop.Convention.UNIAD, arrays=path)
+    >>> evaluation.report.summary["l2_avg"], evaluation.per_sample.height
+    (0.5, 2)
     """
     spec = open_loop.convention_spec(convention)
     if (arrays is None) == (data is None):
@@ -166,6 +179,21 @@ def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019"
     ------
     ValueError
         A run's predictions with a JSON ground truth (its ego poses are needed to place the boxes).
+
+    Examples
+    --------
+    One car, predicted 0.3 m off, in files of the devkit's formats:
+
+    >>> import json, tempfile, pathlib
+    >>> folder = pathlib.Path(tempfile.mkdtemp())
+    >>> car = dict(sample_token="s1", translation=[10.0, 0.0, 1.0], size=[2.0, 4.5, 1.6], rotation=[1.0, 0.0, 0.0, 0.0],
+    ...            velocity=[0.0, 0.0], detection_name="car", attribute_name="vehicle.parked")
+    >>> _ = (folder / "gt.json").write_text(json.dumps({"s1": [car | dict(ego_translation=[10.0, 0.0, 1.0], num_pts=12)]}))
+    >>> pred = car | dict(translation=[10.3, 0.0, 1.0], detection_score=0.9)
+    >>> _ = (folder / "pred.json").write_text(json.dumps({"meta": {}, "results": {"s1": [pred]}}))
+    >>> evaluation = nuscenes_detection(folder / "gt.json", folder / "pred.json")
+    >>> round(evaluation.report.summary["mean_ap"], 6), sorted(evaluation.sidecars)
+    (0.1, ['metrics_details.json', 'metrics_summary.json'])
     """
     cfg = nd.load_config(config)
     truth, predictions = _nuscenes_detection_inputs(gt, pred, cfg)

@@ -8,7 +8,8 @@ bicycle-model step for every trajectory at once.
 Tracker (``batch_lqr.py``, ``batch_lqr_utils.py``, a port of nuPlan's ``LQRTracker``)
     * The reference velocity (40 values) and curvature (40 values) profiles are regularised
       least-squares fits to the 41 reference poses (jerk penalty 1e-4, curvature-rate penalty
-      1e-2, initial-curvature penalty 1e-10).
+      1e-2, initial-curvature penalty 1e-10). The "jerk" penalty is, as navsim builds its
+      difference matrix, a ridge penalty on the accelerations (:func:`_jerk_penalty_matrix`).
     * At step k the look-ahead index is ``min(k + 10, 39)`` (the profile has 40 entries, so
       the last usable index is 39); the curvature window is ``curvature[k:idx]`` padded with
       ``curvature[idx]``.
@@ -106,6 +107,22 @@ def _regularised_least_squares(a: NDArray[np.float64], penalty: NDArray[np.float
     return np.linalg.solve(a_t @ a + penalty, np.einsum("bij,bj->bi", a_t, y)[..., None])[..., 0]
 
 
+def _jerk_penalty_matrix(unknowns: int) -> NDArray[np.float64]:
+    """R^T R of the velocity fit's regulariser, R (unknowns - 2, unknowns) over [v0, a_0 .. a_{m-2}].
+
+    The intent is R x = [a_1 - a_0, a_2 - a_1, ...] (a jerk penalty), but navsim's
+    ``_make_banded_difference_matrix`` writes ``+eye`` into columns 1.. and then ``-eye`` into
+    columns ..-1 of the same zero matrix, and the second write zeroes every +1 but the last row's.
+    Its R is therefore ``-a_i`` in row i, plus ``+a_{i+1}`` in the last row only: a ridge penalty
+    on the accelerations. The scores follow that matrix, so it is reproduced here.
+    """
+    rows = unknowns - 2
+    r = np.zeros((rows, unknowns))
+    r[np.arange(rows), np.arange(1, rows + 1)] = -1.0
+    r[rows - 1, rows + 1] = 1.0
+    return r.T @ r
+
+
 def fit_velocity_curvature(poses: NDArray[np.float64], params: TrackerParameters = TrackerParameters(), dt: float = STEP_S) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Velocity and curvature profiles of reference poses.
 
@@ -130,10 +147,7 @@ def fit_velocity_curvature(poses: NDArray[np.float64], params: TrackerParameters
     a = np.repeat(direction[..., None] * dt**2, m, axis=2)
     a[..., 0] = direction * dt
     a[:, np.repeat(np.triu(np.ones((m, m), dtype=bool), k=1), 2, axis=0)] = 0.0
-    jerk = np.zeros((m - 2, m))
-    jerk[np.arange(m - 2), np.arange(1, m - 1)] = -1.0
-    jerk[np.arange(m - 2), np.arange(2, m)] = 1.0
-    x = _regularised_least_squares(a, params.jerk_penalty * np.broadcast_to(jerk.T @ jerk, (n, m, m)), xy)
+    x = _regularised_least_squares(a, params.jerk_penalty * np.broadcast_to(_jerk_penalty_matrix(m), (n, m, m)), xy)
     velocity = _integrate_profile(x[:, 0], x[:, 1:], dt)  # (N, m)
 
     # dheading_i = v_i dt (k0 + sum_{j<i} kr_j dt); unknowns [k0, kr_0 .. kr_{m-2}]

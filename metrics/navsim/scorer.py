@@ -27,7 +27,7 @@ Sub-metrics (official CSV column names)
     * ``time_to_collision_within_bound`` (TTC): the ego box at t projected 0, 0.3, 0.6, 0.9 s
       ahead at constant velocity vs frame t + 0/3/6/9 (t = 0..40 in v1.1, 0..31 in v2);
       skipped while the ego is slower than 5e-3 m/s; each (proposal, object) decided by its
-      first event in (t, offset) order: a violation if the object is within 20 deg of the
+      first event in (t, offset) order: a violation if the object is within 30 deg of the
       ego heading, or the ego is in multiple lanes / off-road / with its rear axle inside an
       intersection and the object is not more than 150 deg off; else ignored afterwards.
     * ``comfort`` (C, v1.1), ``history_comfort`` (HC, v2), ``two_frame_extended_comfort``
@@ -96,7 +96,7 @@ HUMAN_FILTERED: tuple[str, ...] = (NC, DAC, DDC, TLC, EP, TTC, LK, HC)
 STOPPED_EGO_SPEED = 5e-2  # m/s, get_collision_type's default
 STOPPED_TRACK_SPEED = 5e-3  # m/s, nuPlan is_track_stopped
 TTC_STOPPED_SPEED = 5e-3  # m/s, PDMScorerConfig.stopped_speed_threshold
-AHEAD_ANGLE = np.deg2rad(20.0)  # nuPlan idm/utils.py is_agent_ahead default
+AHEAD_ANGLE = np.deg2rad(30.0)  # nuPlan idm/utils.py is_agent_ahead default (nuplan-devkit v1.2)
 BEHIND_ANGLE = np.deg2rad(150.0)  # nuPlan idm/utils.py is_agent_behind default
 TTC_OFFSETS = np.arange(0, 10, 3)  # steps of 0.1 s: 0, 0.3, 0.6, 0.9 s
 DDC_WINDOW = int(1.0 / STEP_S)  # driving_direction_horizon 1 s

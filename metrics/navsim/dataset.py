@@ -9,8 +9,9 @@ What NAVSIM's metric cache holds, rebuilt from our schema:
   (``next_token`` chain, 0 ... 5 s for v1.1, 0 ... 4 s for v2), matched by ``track_id`` and moved
   to the global frame, then :func:`~cmmi_bench.metrics.navsim.observation.interpolate_keyframes`.
   Objects of the nuPlan ``Agent`` types (vehicles, pedestrians, bicycles; motorcycles count as
-  vehicles) are agents, everything else static. A chain that ends early leaves the later
-  keyframes empty;
+  vehicles) are agents, everything else static. Keyframes after the dataset's last sample
+  come from that sample's box futures (the logged positions of the objects it holds), as
+  NAVSIM only scores frames whose future frames are in the log;
 * **drivable map**: roadblock, lane, lane connector, intersection and carpark elements within
   100 m of the ego centre (``_map_radius = 100``); lanes and connectors whose id is in
   ``route_lane_ids`` are on route;
@@ -52,6 +53,7 @@ from numpy.typing import NDArray
 
 from cmmi_bench.errors import InputError
 from cmmi_bench.executors import Executor, LocalExecutor
+from cmmi_bench.geometry import se2_from_frame
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
@@ -62,7 +64,7 @@ from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_
 from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.state import NUM_STATES, initial_state_array
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
-from cmmi_bench.schema import CONTEXT_SPLIT_SUFFIX, MapElement, MapLayer, Sample, TrafficLightState
+from cmmi_bench.schema import CONTEXT_SPLIT_SUFFIX, FUTURE_STEPS, MapElement, MapLayer, Sample, TrafficLightState
 from cmmi_bench.store import Dataset
 from cmmi_bench.taxonomy import Category
 
@@ -142,7 +144,12 @@ def _chains(dataset: Dataset, tokens: Sequence[str], steps: int, link: str) -> l
 
 
 def _keyframe_boxes(chains: list[list[Sample | None]]) -> tuple[NDArray[np.float64], ...]:
-    """(B, K, N, 5) boxes, (B, K, N, 2) velocities, (B, K, N) presence and (B, N) agent flags, global frame."""
+    """(B, K, N, 5) boxes, (B, K, N, 2) velocities, (B, K, N) presence and (B, N) agent flags, global frame.
+
+    Keyframe k of a chain is its k-th sample; past the chain's last sample (a dataset that
+    ends before the observation horizon) it is completed from that sample's box futures
+    (:func:`_completed_keyframes`).
+    """
     tracks: list[dict[str, int]] = []
     for chain in chains:
         ids: dict[str, int] = {}
@@ -176,7 +183,33 @@ def _keyframe_boxes(chains: list[list[Sample | None]]) -> tuple[NDArray[np.float
                 if box.track_id not in seen:
                     seen.add(box.track_id)
                     is_agent[i, ids[box.track_id]] = is_agent_category(box.category)
+        _completed_keyframes(chain, ids, boxes[i], present[i])
     return boxes, velocity, present, is_agent
+
+
+def _completed_keyframes(chain: list[Sample | None], ids: dict[str, int], boxes: NDArray[np.float64], present: NDArray[np.bool_]) -> None:
+    """Fill the keyframes after a chain's last sample from that sample's box futures, in place.
+
+    ``boxes`` (K, N, 5) and ``present`` (K, N) of one chain. NAVSIM never scores a frame
+    without its logged future frames (the navtest filter asks for 10), but a converted
+    dataset's last frames have valid ego futures and no later samples. Left empty, every
+    track of such a frame would be seen in a single keyframe, and the metric cache's rule
+    for those (the box inserted, unchanged, into all 10 Hz frames) would freeze moving
+    vehicles in the ego's path. The boxes' own futures (``Box3D.future``, 0.5 ... 4.0 s,
+    ego frame of their keyframe) are the logged positions of those keyframes; objects that
+    only come into range later stay unseen. Velocities are left 0: the observation reads an
+    object's speed at its first keyframe only, which is never a completed one.
+    """
+    last = max(j for j, sample in enumerate(chain) if sample is not None)
+    sample = chain[last]
+    assert sample is not None  # the chain starts with the scored sample
+    origin = _ego_pose(sample)
+    for offset in range(1, min(len(chain) - 1 - last, FUTURE_STEPS) + 1):
+        for box in sample.boxes:
+            if box.future.valid[offset - 1]:
+                pose = se2_from_frame(box.future.poses[offset - 1], origin)
+                boxes[last + offset, ids[box.track_id]] = (*pose, *box.size[:2])
+                present[last + offset, ids[box.track_id]] = True
 
 
 def _heading_at(line: shapely.LineString, point: shapely.Point) -> float:

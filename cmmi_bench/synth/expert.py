@@ -116,6 +116,7 @@ class EgoRoute:
     speed_cap : (P,) highest comfortable speed at each point, m/s.
     stop_s : arc length of the stop line of the junction the route crosses (``None`` without).
     signal_group : the signal group governing the route's connector (``None`` without).
+    signal_exit_s : arc length where that connector ends (``None`` without).
     turns : (start, end, turn) arc-length spans of the connectors on the route.
     base_s, path_s : matching arc lengths along the route's centreline path and along
         ``path`` (they differ where a lane change shifts the path sideways on a curve).
@@ -130,6 +131,7 @@ class EgoRoute:
     speed_cap: FloatArray
     stop_s: float | None
     signal_group: int | None
+    signal_exit_s: float | None
     turns: tuple[tuple[float, float, Turn], ...]
     base_s: FloatArray
     path_s: FloatArray
@@ -217,7 +219,7 @@ def build_ego_route(network: RoadNetwork, lanes: Sequence[str], lane_change: Lan
                 np.sqrt(_YAW_ACCEL_CAP_RPS2 / np.maximum(dkappa, 1e-9)),
             ]
         )
-    stop_s, group = None, None
+    stop_s, group, exit_s = None, None, None
     turns = []
     for i, lane_id in enumerate(lanes):
         lane = network.lanes[lane_id]
@@ -228,6 +230,7 @@ def build_ego_route(network: RoadNetwork, lanes: Sequence[str], lane_change: Lan
                 before = network.lanes[lanes[i - 1]]
                 if before.stop_line_s is not None:
                     stop_s, group = to_path[lanes[i - 1]] + before.stop_line_s, lane.signal_group
+                    exit_s = to_path[lane_id] + lane.length_m
     return EgoRoute(
         lanes=tuple(driven),
         enter_s=tuple(enter),
@@ -238,6 +241,7 @@ def build_ego_route(network: RoadNetwork, lanes: Sequence[str], lane_change: Lan
         speed_cap=cap,
         stop_s=stop_s,
         signal_group=group,
+        signal_exit_s=exit_s,
         turns=tuple(turns),
         base_s=sigma,
         path_s=raw_s,
@@ -393,15 +397,21 @@ class EgoExpert:
             return np.inf
         if light == 1 and self._yellow_go is None:
             # Go on only if a gentle stop (after the jerk-limited brake ramp) cannot make it and
-            # the line is reached before red; otherwise stop, harder if need be.
+            # the whole ego is past the connector before red (NAVSIM's TLC fails a box that
+            # touches a connector while its light is red, wherever it entered); otherwise stop,
+            # harder if need be.
             ramp = 0.6 * self.speed
             gentle = to_line - _GAP_TO_STOP_LINE_M - ramp >= self.speed**2 / (2.0 * _YELLOW_STOP_DECEL_MPS2)
-            # time to the line, slowing for the turn beyond it (as the free-road speed does)
+            # time to the line, slowing for the turn beyond it (as the free-road speed does),
+            # then through the connector at that speed until the rear bumper leaves it
             i, j = int(self.s_front / route.step), int((route.stop_s + 10.0) / route.step) + 1
             cap = float(route.speed_cap[i:j].min()) if j > i else self.speed
             at_line = min(self.speed, max(cap, float(np.sqrt(max(self.speed**2 - 2.0 * _CURVE_DECEL_MPS2 * to_line, 0.0)))))
             reach_s = to_line / max(0.5 * (self.speed + at_line), 0.1)
-            self._yellow_go = not gentle and reach_s < _YELLOW_S - 0.3
+            assert route.signal_exit_s is not None  # set with stop_s
+            beyond = route.signal_exit_s - route.stop_s + EGO_LENGTH_M
+            clear_s = reach_s + beyond / max(at_line, 0.1)
+            self._yellow_go = not gentle and clear_s < _YELLOW_S - 0.3
         if light == 2 and self._yellow_go and to_line - _GAP_TO_STOP_LINE_M > self.speed**2 / (2.0 * _RED_STOP_DECEL_MPS2):
             self._yellow_go = False  # held up on the way and the light turned red: stop after all
         if self._yellow_go:

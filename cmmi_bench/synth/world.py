@@ -35,6 +35,11 @@ import shapely.ops
 from numpy.typing import NDArray
 
 from cmmi_bench.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
+from cmmi_bench.metrics.navsim.footprint import Corner, ego_corners
+from cmmi_bench.metrics.navsim.geometry import rectangles_intersect
+from cmmi_bench.metrics.navsim.interpolation import reference_poses
+from cmmi_bench.metrics.navsim.simulation import simulate
+from cmmi_bench.metrics.navsim.state import NUM_STATES, StateIndex, initial_state_array
 from cmmi_bench.schema import (
     FUTURE_STEPS,
     LINE_LAYERS,
@@ -75,7 +80,7 @@ from cmmi_bench.taxonomy import Category
 
 #: Version of the generator: part of every dataset's ``SourceInfo``; bump it when the same
 #: seed and config would give different scenes.
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
 #: Seconds of simulated history before the first keyframe, and of future after the last.
 HISTORY_S = PAST_STEPS / TRAJECTORY_HZ
 FUTURE_S = FUTURE_STEPS / TRAJECTORY_HZ
@@ -108,6 +113,13 @@ _STANDSTILL_START_SHARE = 0.1
 _START_STOP_DECEL_MPS2 = 1.2
 #: Distance (metres) from the ego's path within which background traffic is placed.
 _TRAFFIC_RADIUS_M = 90.0
+#: Draws of one scene index before generation gives up (see :func:`simulate_scene`).
+MAX_DRAWS = 12
+#: Clearance (metres) the NAVSIM replay of the expert keeps from the drivable area's edge and
+#: from every road user's box: a margin over the float rounding of the stored scene.
+_REPLAY_MARGIN_M = 0.05
+#: Map layers whose union NAVSIM counts as drivable (roadblocks, intersections, car parks).
+_DRIVABLE_LAYERS = (MapLayer.roadblock, MapLayer.intersection, MapLayer.carpark)
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,13 +281,29 @@ def scene_event(index: int, config: SynthConfig) -> EventKind:
 def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
     """Build scene ``index`` of a dataset with ``seed`` and simulate it at 10 Hz.
 
+    A scene the expert cannot drive by NAVSIM's rules is not generated: when
+    :func:`replay_faults` finds a keyframe whose logged future, replayed by NAVSIM's tracker,
+    leaves the drivable area, touches a road user or a red light's connector (a collision
+    the world did not avoid, or a yellow light met too close to stop and too far to clear),
+    the next draw of the same index is simulated, up to :data:`MAX_DRAWS`. Draw 0 uses the
+    index's own random stream, so scenes that pass are those of the first draw.
+
     Examples
     --------
     >>> run = simulate_scene(0, 1, SynthConfig(duration_s=2.0, sensors=False))
-    >>> run.ego_pose.shape, bool(np.isclose(run.times_s[0], -HISTORY_S))
-    ((76, 3), True)
+    >>> run.ego_pose.shape, bool(np.isclose(run.times_s[0], -HISTORY_S)), replay_faults(run, SynthConfig(duration_s=2.0).keyframes)
+    ((76, 3), True, ())
     """
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+    for draw in range(MAX_DRAWS):
+        run = _simulate_draw(seed, index, config, draw)
+        if not replay_faults(run, config.keyframes):
+            return run
+    raise RuntimeError(f"{scene_id(seed, index)}: no draw of {MAX_DRAWS} whose expert NAVSIM's tracker replays without a fault")
+
+
+def _simulate_draw(seed: int, index: int, config: SynthConfig, draw: int) -> SceneRun:
+    """Draw ``draw`` of scene ``index``: the layout, traffic and events from its own random stream, simulated."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,) if draw == 0 else (index, 0, draw)))
     event = scene_event(index, config)
     sid = scene_id(seed, index)
     last_keyframe_s = (config.keyframes - 1) / TRAJECTORY_HZ
@@ -304,6 +332,52 @@ def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
     )
     expert = EgoExpert(route, start_path_s, speed)
     return _run(sid, index, config, event, network, route, signals, traffic, expert, times, plan)
+
+
+def replay_faults(run: SceneRun, keyframes: int) -> tuple[str, ...]:
+    """Where NAVSIM's tracker, replaying the expert, breaks a rule the logged expert keeps.
+
+    For every keyframe, the logged 8-pose future (what ``eval navsim --pred expert`` scores)
+    is interpolated and tracked from the keyframe's logged state exactly as the scorer does
+    (:func:`~cmmi_bench.metrics.navsim.simulation.simulate`), and the replayed Pacifica box
+    at each of its 41 states, with :data:`_REPLAY_MARGIN_M` to spare, must have every corner
+    in the map's roadblocks / intersections / car parks, meet no active road user at the same
+    10 Hz step, and not meet the route's signalled connector while its light (held from the
+    2 Hz keyframes, as NAVSIM does) is red. Returns one ``"<keyframe>: <fault>"`` per failing
+    keyframe; empty when the scene is fine.
+    """
+    first = int(round(HISTORY_S / SIM_DT_S))
+    steps = first + _STEPS_PER_KEYFRAME * np.arange(keyframes)
+    origin = run.ego_pose[steps]
+    initial = initial_state_array(origin, np.column_stack([run.ego_speed[steps], np.zeros(keyframes)]),
+                                  np.column_stack([run.ego_accel[steps], run.ego_lat_accel[steps]]))  # fmt: skip
+    future = np.stack([_ego_trajectory(run, int(i), range(1, FUTURE_STEPS + 1)).poses for i in steps])
+    t0_us = EPOCH_US + run.index * _SCENE_SPACING_US + np.round(run.times_s[steps] * 1e6).astype(np.int64)
+    states = simulate(initial, reference_poses(origin, future[:, None], t0_us))[:, 0]  # (K, 41, 11)
+    corners = ego_corners(states[:, None])[:, 0]  # (K, 41, 5, 2)
+    faults = np.zeros((keyframes, 3), dtype=bool)
+
+    drivable = shapely.union_all([e.geometry for e in run.network.elements if e.layer in _DRIVABLE_LAYERS]).buffer(-_REPLAY_MARGIN_M)
+    inside = shapely.contains_xy(drivable, corners[..., : Corner.CENTER, 0], corners[..., : Corner.CENTER, 1])
+    faults[:, 0] = ~inside.all(axis=(1, 2))
+
+    at = steps[:, None] + np.arange(NUM_STATES)  # (K, 41) simulation steps of the replay
+    n = run.actor_pose.shape[1]
+    ego = np.concatenate([corners[..., Corner.CENTER, :], states[..., StateIndex.HEADING, None],
+                          np.broadcast_to([EGO_LENGTH_M + 2 * _REPLAY_MARGIN_M, EGO_WIDTH_M + 2 * _REPLAY_MARGIN_M], at.shape + (2,))], axis=-1)  # fmt: skip
+    actors = np.concatenate([run.actor_pose[at], np.broadcast_to(run.sizes[:, :2], at.shape + (n, 2))], axis=-1)  # (K, 41, N, 5)
+    hit = rectangles_intersect(np.repeat(ego[:, :, None], n, axis=2).reshape(-1, 5), actors.reshape(-1, 5)).reshape(at.shape + (n,))
+    faults[:, 1] = (hit & run.actor_active[at]).any(axis=(1, 2))
+
+    connector = next((lane for lane_id in run.route.lanes if (lane := run.network.lanes[lane_id]).is_connector
+                      and lane.signal_group is not None and lane.signal_group == run.route.signal_group), None)  # fmt: skip
+    if connector is not None:
+        held = steps[:, None] + _STEPS_PER_KEYFRAME * (np.arange(NUM_STATES) // _STEPS_PER_KEYFRAME)
+        red = run.signal_codes[held, connector.signal_group] == _LIGHTS.index(TrafficLightState.red)
+        boxes = shapely.polygons(corners[..., [0, 1, 2, 3, 0], :])
+        faults[:, 2] = (red & shapely.intersects(boxes, connector.polygon.buffer(_REPLAY_MARGIN_M))).any(axis=1)
+    names = ("off the drivable area", "meets a road user", "on a red connector")
+    return tuple(f"{k}: {names[j]}" for k, j in zip(*np.nonzero(faults)))
 
 
 def _layout(rng: np.random.Generator, map_id: str, config: SynthConfig, event: EventKind, reach: float) -> tuple[RoadNetwork, tuple[str, ...], float, float]:

@@ -32,6 +32,7 @@ from cmmi_bench.metrics import (
 from cmmi_bench.store import Dataset
 from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 from cmmi_bench.metrics.navsim import metric_cache as navsim_metric_cache
+from cmmi_bench.metrics.navsim import rules as navsim_rules
 from cmmi_bench.metrics.navsim import trajectory_inputs as navsim_trajectory_inputs
 
 app = typer.Typer(
@@ -278,8 +279,8 @@ def navsim_report(
         inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
                 "scenes": accumulator.summary()["scenes"], "splits": splits},  # fmt: skip
         summary=accumulator.summary(),
-        extra={"ep_reference": "PDM-Closed planned per scene (10 Hz)" if reference is None
-               else "2 Hz reference trajectories from --reference, interpolated like the agent's"},  # fmt: skip
+        extra={"official_rules": navsim_rules.official_rules(version, navsim_rules.InputPath.DATA,
+                                                             reference="pdm-closed" if reference is None else str(reference))},  # fmt: skip
     )
     return report, per_scene
 
@@ -295,7 +296,7 @@ def navsim_metric_cache_report(
         inputs={"metric_cache": str(root), "pred": pred, "reference": "metric cache (PDM-Closed)", "version": version.value,
                 "scenes": accumulator.summary()["scenes"]},  # fmt: skip
         summary=accumulator.summary(),
-        extra={"ep_reference": "the PDM-Closed trajectory stored in each metric cache, sampled at 10 Hz"},
+        extra={"official_rules": navsim_rules.official_rules(version, navsim_rules.InputPath.METRIC_CACHE)},
     )
     return report, accumulator.per_scene()
 

@@ -17,7 +17,8 @@ One concept per module:
 * :mod:`.dataset` -- scorer inputs from a converted dataset;
 * :mod:`.metric_cache_pickle` -- the restricted unpickler of NAVSIM metric caches and submissions;
 * :mod:`.metric_cache` -- scorer inputs from official NAVSIM metric caches;
-* :mod:`.trajectory_inputs` -- predicted trajectories from a run, a JSON file or a submission pickle.
+* :mod:`.trajectory_inputs` -- predicted trajectories from a run, a JSON file or a submission pickle;
+* :mod:`.rules` -- which official rules a report reproduces (its ``metrics.json`` ``extra``).
 
 Versions are :class:`cmmi_bench.metrics.navsim_scores.NavsimVersion` (``v1`` = NAVSIM v1.1
 PDMS, ``v2`` = EPDMS), shared with the score-CSV checker.

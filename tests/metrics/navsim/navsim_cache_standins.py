@@ -164,6 +164,7 @@ class SceneObjectMetadata:
     token: str
     track_id: int | None
     track_token: str | None
+    category_name: str | None = None
 
 
 class SceneObject:
@@ -172,7 +173,9 @@ class SceneObject:
 
 
 class StaticObject(SceneObject):
-    pass
+    def __init__(self, tracked_object_type, oriented_box, metadata) -> None:
+        super().__init__(tracked_object_type, oriented_box, metadata)
+        self.predictions, self.past_trajectory, self.velocity = None, None, StateVector2D(0.0, 0.0)
 
 
 class Agent(SceneObject):

@@ -170,3 +170,34 @@ def test_navtest_tokens_need_three_previous_samples_and_a_full_future(tmp_path, 
     with DatasetWriter(tmp_path, SourceInfo("synthetic", "t")) as w:
         w.write_scene("scene-n", scene)
     assert navtest_tokens(Dataset(tmp_path)) == ["scene-n-t3", "scene-n-t4", "scene-n-t6"]
+
+
+def test_keyframes_after_the_last_sample_come_from_its_box_futures(tmp_path):
+    """The last samples of a dataset have logged futures but no later samples: their objects'
+    box futures stand in for the missing keyframes. Left empty, the lead car below would be
+    seen in one keyframe only and NAVSIM's single-keyframe rule would freeze it 15 m ahead of
+    the ego for 5 s: the logged expert, following it, would score NC 0 and TTC 0."""
+    import dataclasses
+
+    gap, k = 15.0, np.arange(1, 9) * 0.5
+    samples = []
+    for sample in _scene(n=4):
+        future = Trajectory(np.stack([gap + SPEED * k, np.zeros(8), np.zeros(8)], axis=-1), np.ones(8, bool))
+        car = Box3D(f"{sample.token}-lead", "lead", "car", "vehicle", [gap, 0.0, 0.8], [4.5, 2.0, 1.6], 0.0, [SPEED, 0.0], future=future)
+        samples.append(dataclasses.replace(sample, boxes=(car,)))
+    root = tmp_path / "ds"
+    with DatasetWriter(root, SourceInfo("synthetic", "navsim-test")) as writer:
+        writer.write_map("m", _road())
+        writer.write_scene("scene", samples)
+
+    last = samples[-1]
+    observation = load_inputs(Dataset(root), [last.token], NavsimVersion.V1).scenes.observation
+    ego_x = last.ego.pose.translation[0]
+    frames = np.arange(observation.num_frames)
+    np.testing.assert_array_equal(observation.present[0, :, 0], frames <= 40)  # logged for 4 s, not seen after
+    np.testing.assert_allclose(observation.boxes[0, :41, 0, 0], ego_x + gap + SPEED * 0.1 * frames[:41], atol=1e-5)
+
+    from cmmi_bench.metrics.navsim.dataset import evaluate
+
+    row = evaluate(Dataset(root), None, {last.token: last.ego_future.poses}, NavsimVersion.V1).per_scene().row(0, named=True)
+    assert row["no_at_fault_collisions"] == 1.0 and row["time_to_collision_within_bound"] == 1.0

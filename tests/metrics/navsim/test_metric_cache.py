@@ -300,3 +300,46 @@ def test_moved_cache_and_cache_without_metadata(caches, tmp_path):
     csv.write_text("file_name\n/elsewhere/log-a/unknown/gone/metric_cache.pkl\n")
     with pytest.raises(InputError, match="line 2"):
         metric_cache_index(moved)
+
+
+def _layout(value, out: dict | None = None) -> dict[str, tuple[frozenset[str], frozenset[int]]]:
+    """Class name -> (attribute names, constructor-argument counts) of every pickled record under ``value``."""
+    from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject
+
+    out = {} if out is None else out  # merged over calls
+    if isinstance(value, PickledObject):
+        names, counts = out.get(value.type_name, (frozenset(), frozenset()))
+        out[value.type_name] = (names | set(value.state), counts | {len(value.args)})
+        children = [*value.state.values(), *value.args]
+    elif isinstance(value, dict):
+        children = list(value.values())
+    elif isinstance(value, (list, tuple)):
+        children = list(value)
+    else:
+        children = []
+    for child in children:
+        _layout(child, out)
+    return out
+
+
+@pytest.mark.parametrize("version", list(NavsimVersion))
+def test_cache_writer_uses_the_official_pickle_layout(caches, navsim_fixture, version):
+    """The caches the tests above score equal to `--data` pickle like navsim's own: every class
+    they name is in a cache navsim wrote (the fixture's), with the same attributes and
+    constructor arguments, so `--data` and `--metric-cache` agree on caches of navsim's layout."""
+    from cmmi_bench.metrics.navsim.metric_cache_pickle import unpickle
+
+    def layout(paths) -> dict[str, tuple[frozenset[str], frozenset[int]]]:
+        out: dict[str, tuple[frozenset[str], frozenset[int]]] = {}
+        for path in paths:
+            _layout(unpickle(lzma.decompress(path.read_bytes()), str(path)), out)
+        return out
+
+    official = layout(sorted(metric_cache_index(navsim_fixture / f"metric_cache_{version.value}").values())[:40])
+    ours = layout(metric_cache_index(caches[version]).values())
+    assert ours, "no records read"
+    unknown = sorted(set(ours) - set(official))
+    assert not unknown, f"not in navsim's {version.value} caches: {unknown}"
+    differ = {name: (sorted(attributes ^ official[name][0]), sorted(counts - official[name][1]))
+              for name, (attributes, counts) in ours.items() if attributes != official[name][0] or not counts <= official[name][1]}  # fmt: skip
+    assert not differ, f"(attributes in one layout only, argument counts navsim never pickles) per class: {differ}"

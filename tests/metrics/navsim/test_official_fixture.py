@@ -5,14 +5,13 @@ metric caches of 200 generated scenes, the trajectory scored for each, and what 
 gave for them: v1.1 ``pdm_score`` and v2's one-stage pipeline (human-penalty filter,
 log-replay traffic, ``infer_start_adjacent_mapping`` pairing for EC, ``compute_final_scores``).
 Every sub-score and the score of every token must agree. Missing fixture: skipped locally,
-a failure under CI (env ``CI`` set), as ``tests/conftest.py`` does for ``../shared/real``.
+a failure under CI (env ``CI`` set); see ``conftest.py``.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -22,26 +21,15 @@ from cmmi_bench.metrics.navsim import NavsimVersion
 from cmmi_bench.metrics.navsim.metric_cache import evaluate_metric_cache
 from cmmi_bench.metrics.navsim_scores import FORMULAS
 
-FIXTURE = Path(__file__).resolve().parents[3].parent / "shared" / "reference" / "navsim_official_fixture"
-#: |ours - official| allowed per value. The official values are float64 sums of at most a few
-#: dozen terms of ~1e2 m (EP) or fractions; 1e-6 is the issue's bound and leaves many orders of
-#: magnitude to rounding while any rule difference (a 0/1 flip, a shifted normaliser) exceeds it.
+#: |ours - official| allowed per value (the issue's bound). Sub-scores are float64 fractions
+#: computed from coordinates of ~1e3 m, so rounding differences are ~1e-13 (largest measured:
+#: 2.8e-14, in EP); any rule difference (a 0/1 flip, a shifted normaliser) is far above 1e-6.
 TOLERANCE = 1e-6
 #: The official JSONL keys -> our CSV column names.
 COLUMNS = {key: column for column, key in FORMULAS[NavsimVersion.V2].summary_keys.items() if key != "epdms"} | {
     "comfort": "comfort",
     "score": "score",
 }
-
-
-def fixture_dir() -> Path:
-    """The fixture folder: fail under CI when it is missing, skip elsewhere."""
-    if FIXTURE.is_dir():
-        return FIXTURE
-    message = f"official NAVSIM fixture not found at {FIXTURE}"
-    if os.environ.get("CI"):
-        pytest.fail(message + " (required under CI)")
-    pytest.skip(message)
 
 
 def _same(ours: float, official: float) -> bool:
@@ -51,8 +39,8 @@ def _same(ours: float, official: float) -> bool:
 
 
 @pytest.mark.parametrize("version", [NavsimVersion.V1, NavsimVersion.V2])
-def test_every_token_equals_the_official_scorer(version: NavsimVersion) -> None:
-    root = fixture_dir()
+def test_every_token_equals_the_official_scorer(navsim_fixture: Path, version: NavsimVersion) -> None:
+    root = navsim_fixture
     predictions = {token: np.asarray(poses, dtype=np.float64) for token, poses in json.loads((root / "predictions.json").read_text()).items()}
     official = [json.loads(line) for line in (root / f"official_scores_{version.value}.jsonl").read_text().splitlines() if line.strip()]
     accumulator = evaluate_metric_cache(root / f"metric_cache_{version.value}", predictions, version)

@@ -39,24 +39,29 @@ def _register(module: str, *classes: type) -> None:
         setattr(mod, cls.__qualname__, cls)
 
 
-# nuplan/common/actor_state/state_representation.py
+# nuplan/common/actor_state/state_representation.py: slotted classes, pickled as (None, slots)
 @dataclass
 class TimePoint:
     time_us: int
+    __slots__ = "time_us"
 
 
 @dataclass
 class Point2D:
     x: float
     y: float
+    __slots__ = "x", "y"
 
 
 @dataclass
 class StateSE2(Point2D):
     heading: float
+    __slots__ = "heading"
 
 
 class StateVector2D:
+    __slots__ = "_x", "_y", "_array"
+
     def __init__(self, x: float, y: float) -> None:
         self._x, self._y = x, y
         self._array = np.array([x, y], dtype=np.float64)

@@ -114,10 +114,10 @@ _START_STOP_DECEL_MPS2 = 1.2
 #: Distance (metres) from the ego's path within which background traffic is placed.
 _TRAFFIC_RADIUS_M = 90.0
 #: Draws of one scene index before generation gives up (see :func:`simulate_scene`).
-MAX_DRAWS = 12
+MAX_DRAWS = 32
 #: Clearance (metres) the NAVSIM replay of the expert keeps from the drivable area's edge and
 #: from every road user's box: a margin over the float rounding of the stored scene.
-_REPLAY_MARGIN_M = 0.05
+_REPLAY_MARGIN_M = 0.01
 #: Map layers whose union NAVSIM counts as drivable (roadblocks, intersections, car parks).
 _DRIVABLE_LAYERS = (MapLayer.roadblock, MapLayer.intersection, MapLayer.carpark)
 

@@ -128,6 +128,8 @@ def test_cli_eval_navsim(tmp_path):
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert report["protocol"] == "navsim" and report["protocol_version"] == "v1.1"
+    rules = report["extra"]["official_rules"]
+    assert rules["navsim"].startswith("v1.1") and "not NAVSIM's PDM-Closed" in rules["ep_reference"] and "ec_pairing" not in rules
     # told to stand still at 5 m/s, the tracked ego brakes over a few metres; the reference drives 20 m
     assert 0.0 < report["summary"]["ep"] < 40.0
     assert report["summary"]["nc"] == 100.0
@@ -151,6 +153,8 @@ def test_cli_eval_navsim_v2_with_extended_comfort(tmp_path):
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert report["protocol_version"] == "v2" and report["summary"]["epdms"] == 100.0
+    rules = report["extra"]["official_rules"]
+    assert rules["navsim"].startswith("v2") and "LogReplayTrafficAgents" in rules["traffic"] and "prev_token" in rules["ec_pairing"]
     table = pl.read_parquet(tmp_path / "out" / "per_sample.parquet")
     # s3's predecessor s2 has no prediction: EC NaN and its weight dropped; s4, s5 compare with s3, s4
     assert table["two_frame_extended_comfort"].to_list()[1:] == [1.0, 1.0]

@@ -275,6 +275,9 @@ def test_cli_eval_navsim_metric_cache(caches, tmp_path):
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert report["protocol_version"] == "v2" and report["summary"]["scenes"] == len(TOKENS[NavsimVersion.V2])
+    rules = report["extra"]["official_rules"]
+    assert "infer_start_adjacent_mapping" in rules["ec_pairing"] and "human_penalty_filter=True" in rules["pipeline"]
+    assert "the PDM-Closed trajectory stored in each metric cache" in rules["ep_reference"]
     table = pl.read_parquet(tmp_path / "out" / "per_sample.parquet")
     expected = evaluate_metric_cache(caches[NavsimVersion.V2], trajectories, NavsimVersion.V2).per_scene()
     assert table.equals(expected, null_equal=True)

@@ -14,6 +14,9 @@ frame), past and future poses (ego frame), the boxes of every road user within
 lane connector, route lanes, the driving command and the navigation prompt, and a front
 camera image and a LiDAR sweep stored inside the dataset (``payloads/<scene>/...``).
 
+A draw whose expert NAVSIM's tracker cannot replay on the road, clear of every road user
+and off red connectors is not generated: :func:`simulate_scene` draws the index again.
+
 Examples
 --------
 >>> cfg = SynthConfig(duration_s=2.0, sensors=False)
@@ -303,6 +306,7 @@ def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
 
 def _simulate_draw(seed: int, index: int, config: SynthConfig, draw: int) -> SceneRun:
     """Draw ``draw`` of scene ``index``: the layout, traffic and events from its own random stream, simulated."""
+    # (index, 1) is the sensors' stream (generate_scene), so later draws branch off (index, 0, draw)
     rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,) if draw == 0 else (index, 0, draw)))
     event = scene_event(index, config)
     sid = scene_id(seed, index)
@@ -343,8 +347,8 @@ def replay_faults(run: SceneRun, keyframes: int) -> tuple[str, ...]:
     at each of its 41 states, with :data:`_REPLAY_MARGIN_M` to spare, must have every corner
     in the map's roadblocks / intersections / car parks, meet no active road user at the same
     10 Hz step, and not meet the route's signalled connector while its light (held from the
-    2 Hz keyframes, as NAVSIM does) is red. Returns one ``"<keyframe>: <fault>"`` per failing
-    keyframe; empty when the scene is fine.
+    2 Hz keyframes, as NAVSIM does) is red. Returns one ``"<keyframe>: <fault>"`` per fault
+    and keyframe; empty when the scene is fine.
     """
     first = int(round(HISTORY_S / SIM_DT_S))
     steps = first + _STEPS_PER_KEYFRAME * np.arange(keyframes)
@@ -352,8 +356,7 @@ def replay_faults(run: SceneRun, keyframes: int) -> tuple[str, ...]:
     initial = initial_state_array(origin, np.column_stack([run.ego_speed[steps], np.zeros(keyframes)]),
                                   np.column_stack([run.ego_accel[steps], run.ego_lat_accel[steps]]))  # fmt: skip
     future = np.stack([_ego_trajectory(run, int(i), range(1, FUTURE_STEPS + 1)).poses for i in steps])
-    t0_us = EPOCH_US + run.index * _SCENE_SPACING_US + np.round(run.times_s[steps] * 1e6).astype(np.int64)
-    states = simulate(initial, reference_poses(origin, future[:, None], t0_us))[:, 0]  # (K, 41, 11)
+    states = simulate(initial, reference_poses(origin, future[:, None], _timestamps_us(run, steps)))[:, 0]  # (K, 41, 11)
     corners = ego_corners(states[:, None])[:, 0]  # (K, 41, 5, 2)
     faults = np.zeros((keyframes, 3), dtype=bool)
 
@@ -536,9 +539,8 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
     camera_map = _CameraMap(run.network) if config.sensors else None
     lidar = LidarConfig(azimuth_resolution_deg=config.lidar_azimuth_resolution_deg) if config.sensors and config.lidar else None
     samples, payloads = [], []
-    for k, (i, token) in enumerate(zip(steps, tokens)):
+    for k, (i, token, timestamp) in enumerate(zip(steps, tokens, _timestamps_us(run, np.array(steps)).tolist())):
         origin = run.ego_pose[i]
-        timestamp = EPOCH_US + run.index * _SCENE_SPACING_US + int(round(run.times_s[i] * 1e6))
         boxes = _boxes(run, i, token, origin, config.box_range_m)
         sensors: list[SensorRef] = []
         if camera_map is not None:
@@ -583,6 +585,11 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
             )
         )
     return samples, payloads
+
+
+def _timestamps_us(run: SceneRun, steps: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(S,) µs timestamps of the samples at simulation steps ``steps`` (S,): scenes an hour apart."""
+    return EPOCH_US + run.index * _SCENE_SPACING_US + np.round(run.times_s[steps] * 1e6).astype(np.int64)
 
 
 def _ego_trajectory(run: SceneRun, i: int, offsets: range) -> Trajectory:

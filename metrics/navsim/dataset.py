@@ -300,6 +300,8 @@ def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapEle
     """v2 red-light polygons: on-route lane connectors whose light is red, per 10 Hz frame.
 
     The 2 Hz statuses are held until the next keyframe (``_interpolate_traffic_light_status``).
+    Past the dataset's last sample they are unknown and count as not red: holding a red would
+    fail a logged ego that drives on once the light (unrecorded) turns green.
     """
     polygons, scenes, red = [], [], []
     frames = np.arange(NUM_STATES)

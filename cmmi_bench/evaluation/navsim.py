@@ -14,7 +14,7 @@ from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import navsim_scores
 from cmmi_bench.metrics.navsim import dataset as navsim_data
 from cmmi_bench.metrics.navsim import metric_cache as navsim_cache
-from cmmi_bench.metrics.navsim import trajectory_inputs
+from cmmi_bench.metrics.navsim import rules, trajectory_inputs
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
 
@@ -90,8 +90,8 @@ def navsim_dataset(
         inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
                 "scenes": accumulator.summary()["scenes"], "splits": splits},  # fmt: skip
         summary=accumulator.summary(),
-        extra={"ep_reference": "PDM-Closed planned per scene (10 Hz)" if reference is None
-               else "2 Hz reference trajectories from --reference, interpolated like the agent's"},  # fmt: skip
+        extra={"official_rules": rules.official_rules(version, rules.InputPath.DATA,
+                                                      reference="pdm-closed" if reference is None else str(reference))},  # fmt: skip
     )
     return Evaluation(report, per_scene, accumulator)
 
@@ -138,7 +138,7 @@ def navsim_metric_cache(
         inputs={"metric_cache": str(root), "pred": pred, "reference": "metric cache (PDM-Closed)", "version": version.value,
                 "scenes": accumulator.summary()["scenes"]},  # fmt: skip
         summary=accumulator.summary(),
-        extra={"ep_reference": "the PDM-Closed trajectory stored in each metric cache, sampled at 10 Hz"},
+        extra={"official_rules": rules.official_rules(version, rules.InputPath.METRIC_CACHE)},
     )
     return Evaluation(report, accumulator.per_scene(), accumulator)
 

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -81,8 +82,10 @@ MISSING_INPUT = [
 def test_an_input_that_does_not_exist_is_exit_2_naming_it(args, tmp_path):
     missing = tmp_path / "no-such-input"
     argv = [a.format(missing=missing, tmp=tmp_path) for a in args]
-    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *argv], capture_output=True, text=True, timeout=120)
+    # a wide terminal, so that the usage-error box does not break the path across lines
+    env = dict(os.environ, COLUMNS="1000")
+    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *argv], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == "" and "Traceback" not in proc.stderr
-    assert "no-such-input" in proc.stderr.replace("\n", "")
+    assert "no-such-input" in proc.stderr
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("metrics.json"))

@@ -39,24 +39,29 @@ def _register(module: str, *classes: type) -> None:
         setattr(mod, cls.__qualname__, cls)
 
 
-# nuplan/common/actor_state/state_representation.py
+# nuplan/common/actor_state/state_representation.py: slotted classes, pickled as (None, slots)
 @dataclass
 class TimePoint:
     time_us: int
+    __slots__ = "time_us"
 
 
 @dataclass
 class Point2D:
     x: float
     y: float
+    __slots__ = "x", "y"
 
 
 @dataclass
 class StateSE2(Point2D):
     heading: float
+    __slots__ = "heading"
 
 
 class StateVector2D:
+    __slots__ = "_x", "_y", "_array"
+
     def __init__(self, x: float, y: float) -> None:
         self._x, self._y = x, y
         self._array = np.array([x, y], dtype=np.float64)
@@ -164,6 +169,7 @@ class SceneObjectMetadata:
     token: str
     track_id: int | None
     track_token: str | None
+    category_name: str | None = None
 
 
 class SceneObject:
@@ -172,7 +178,9 @@ class SceneObject:
 
 
 class StaticObject(SceneObject):
-    pass
+    def __init__(self, tracked_object_type, oriented_box, metadata) -> None:
+        super().__init__(tracked_object_type, oriented_box, metadata)
+        self.predictions, self.past_trajectory, self.velocity = None, None, StateVector2D(0.0, 0.0)
 
 
 class Agent(SceneObject):

@@ -17,6 +17,7 @@ Data flow (B batch, D = config.dim, all tokens batch-first)::
     BEV map + lift(B^)              -> fused BEV map -> detection and segmentation heads
     [V^, B^, T, E]                  -> DFM planner -> K candidates (B,K,8,2)
     POTR(candidates, seg, boxes)    -> refined candidates, scores exp(-Gamma), best
+                                       (prior covariance: the DFM posterior's spread per waypoint)
 
 Frames: the BEV map, boxes, segmentation and trajectories are in the sample's ego frame (rear
 axle, x forward, y left, metres).
@@ -32,7 +33,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cmmi_bench.models.baselines import EgoMLP, constant_velocity
-from cmmi_bench.models.config import CameraLidarFusion, ModelConfig, Planner, PromptInteraction
+from cmmi_bench.models.config import CameraLidarFusion, ModelConfig, Planner, PriorCovariance, PromptInteraction
 from cmmi_bench.models.data import bev_grid
 from cmmi_bench.models.encoders import CameraEncoder, EgoEncoder, LidarEncoder, TextEncoder
 from cmmi_bench.models.heads import (
@@ -303,11 +304,16 @@ class CMMIModel(nn.Module):
             seg_probs = torch.sigmoid(self.segmentation(enc.bev_map))
             boxes = decode_boxes(self.detection(enc.bev_map), cfg)
         context, mask = self.context(enc)
-        raw = self.planner.sample(context, mask, k, generator=generator)  # (B, K, 8, 2)
+        samples = self.planner.sample_with_covariance(context, mask, k, generator=generator)
+        raw = samples.candidates  # (B, K, 8, 2)
         if cfg.refine and seg_probs is not None:
             from cmmi_bench.models.refine import refine_candidates
 
-            result = refine_candidates(raw, raw[:, -1], seg_probs, boxes.boxes, boxes.mask, bev_grid(cfg), self.refinement_config())
+            # the Mahalanobis prior's Sigma_i: each candidate's posterior spread, and the final
+            # state's for the common scoring prior (the final state itself)
+            cov = samples.covariance if PriorCovariance(cfg.refine_prior_covariance) is PriorCovariance.posterior else None
+            result = refine_candidates(raw, raw[:, -1], seg_probs, boxes.boxes, boxes.mask, bev_grid(cfg), self.refinement_config(),
+                                       prior_covariance=cov, given_prior_covariance=None if cov is None else cov[:, -1])  # fmt: skip
             refined, scores, best = result.refined, result.score, result.best
         else:  # no POTR: the last denoising state is the plan
             refined, best = raw, raw[:, -1]

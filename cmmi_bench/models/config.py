@@ -56,6 +56,13 @@ class PriorSource(str, Enum):
     given = "given"  # one given trajectory for every candidate (the public code scores against the final DFM state)
 
 
+class PriorCovariance(str, Enum):
+    """The covariance ``Sigma_i`` of POTR's Mahalanobis prior."""
+
+    posterior = "posterior"  # the DFM posterior's spread per waypoint and candidate (the paper)
+    identity = "identity"  # Sigma = I (the public code's identity weight)
+
+
 class Planner(str, Enum):
     """What produces the trajectory."""
 
@@ -158,6 +165,9 @@ class ModelConfig:
     #: scored PDMS 0, where the paper reports 91.5.
     refine_score_prior: str = PriorSource.given.value
     refine_iterations: int = 50
+    #: :class:`PriorCovariance` of POTR's prior: the DFM posterior's spread (``"posterior"``) or
+    #: the public code's identity.
+    refine_prior_covariance: str = PriorCovariance.posterior.value
     det_weight: float = 1.0
     seg_weight: float = 1.0
     #: Multiplies det_weight / seg_weight for the perception terms of the planning stage (the
@@ -204,6 +214,7 @@ class ModelConfig:
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         PlanLossForm(self.plan_loss)  # a clear error for an unknown form
+        PriorCovariance(self.refine_prior_covariance)
         if not self.sample_temperature > 0:
             raise ValueError(f"sample_temperature must be > 0, got {self.sample_temperature}")
         if self.backbone_dtype not in ("float32", "bfloat16", "float16"):

@@ -190,6 +190,21 @@ class MetricPath:
         return _categorical(self.probability(x1, t), generator)
 
 
+@dataclass(frozen=True)
+class CTMCSamples:
+    """The sampler's kept states and the spread of the posterior behind each.
+
+    ``states[k]`` (B, L) long: the state after step ``k + 1``. ``mean[k]``, ``variance[k]``
+    (B, L) metres and m^2: the mean and variance of the token values under the posterior
+    ``p_{1|t_k}`` that step ``k + 1`` drew ``x1_hat`` from (after the temperature), i.e. the
+    distribution the step moved ``states[k]`` towards; for the last state, a draw from it.
+    """
+
+    states: list[Tensor]
+    mean: list[Tensor]
+    variance: list[Tensor]
+
+
 def ctmc_euler_sample(
     posterior: Callable[[Tensor, Tensor], Tensor],
     x0: Tensor,
@@ -198,7 +213,7 @@ def ctmc_euler_sample(
     generator: torch.Generator | None = None,
     *,
     temperature: float = 1.0,
-) -> list[Tensor]:
+) -> CTMCSamples:
     """Integrate the CTMC of the metric-induced path from ``x0`` with ``steps`` Euler steps.
 
     Parameters
@@ -220,9 +235,9 @@ def ctmc_euler_sample(
 
     Returns
     -------
-    list[Tensor]
+    CTMCSamples
         ``steps`` states (B, L) long, after steps 1..steps; the last is ``x1_hat`` of the
-        final step, i.e. the sample.
+        final step, i.e. the sample; with the mean and variance of each step's posterior.
 
     Examples
     --------
@@ -230,20 +245,25 @@ def ctmc_euler_sample(
     >>> target = torch.tensor([[150, 20]])
     >>> def exact(x_t, t):  # a posterior that knows the answer
     ...     return F.one_hot(target, tok.num_tokens).float().expand(len(x_t), -1, -1)
-    >>> states = ctmc_euler_sample(exact, torch.zeros(1, 2, dtype=torch.long), MetricPath(tok), 5)
-    >>> len(states), states[-1].tolist()
-    (5, [[150, 20]])
+    >>> out = ctmc_euler_sample(exact, torch.zeros(1, 2, dtype=torch.long), MetricPath(tok), 5)
+    >>> len(out.states), out.states[-1].tolist(), out.variance[-1].tolist()
+    (5, [[150, 20]], [[0.0, 0.0]])
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     h = 1.0 / steps
     x_t = x0
-    states: list[Tensor] = []
+    values = path.tokenizer.values(x0.device)
+    out = CTMCSamples([], [], [])
     for k in range(steps):
         t = torch.full((x_t.shape[0],), k * h, device=x_t.device)
         p1 = posterior(x_t, t)
         if temperature != 1.0:  # p**(1/T) up to normalisation, as ratios to the mode: no row underflows to all zeros
             p1 = (p1.clamp_min(0.0) / p1.amax(-1, keepdim=True)) ** (1.0 / temperature)
+        weights = p1.to(values.dtype) / p1.sum(-1, keepdim=True).to(values.dtype)
+        mean = weights @ values
+        out.mean.append(mean)
+        out.variance.append((weights * (values - mean.unsqueeze(-1)).square()).sum(-1))
         x1_hat = _categorical(p1, generator)
         if k == steps - 1:
             x_t = x1_hat
@@ -255,8 +275,8 @@ def ctmc_euler_sample(
             total = rate.sum(-1)
             jump = torch.rand(total.shape, generator=generator, device=total.device) < -torch.expm1(-h * total)
             x_t = torch.where(jump, _categorical(rate, generator), x_t)
-        states.append(x_t)
-    return states
+        out.states.append(x_t)
+    return out
 
 
 # ----------------------------------------------------------------------------------------

@@ -105,7 +105,7 @@ def test_sampler_with_the_exact_posterior_ends_at_the_target_monotonically(metri
     gen = torch.Generator().manual_seed(3)
     target = torch.randint(0, SMALL.num_tokens, (64, 16), generator=gen)
     x0 = torch.randint(0, SMALL.num_tokens, (64, 16), generator=gen)
-    states = ctmc_euler_sample(_delta_posterior(target), x0, path, 5, gen)
+    states = ctmc_euler_sample(_delta_posterior(target), x0, path, 5, gen).states
     assert len(states) == 5 and torch.equal(states[-1], target)
     distances = [path.distance(s, target) for s in [x0, *states]]
     for before, after in itertools.pairwise(distances):
@@ -117,7 +117,7 @@ def test_sampler_with_the_exact_posterior_ends_at_the_target_monotonically(metri
 def test_sampler_single_step_and_temperature() -> None:
     path = MetricPath(SMALL)
     target = torch.tensor([[3, 300]])
-    states = ctmc_euler_sample(_delta_posterior(target), torch.zeros(1, 2, dtype=torch.long), path, 1, temperature=0.5)
+    states = ctmc_euler_sample(_delta_posterior(target), torch.zeros(1, 2, dtype=torch.long), path, 1, temperature=0.5).states
     assert len(states) == 1 and torch.equal(states[0], target)
     with pytest.raises(ValueError):
         ctmc_euler_sample(_delta_posterior(target), target, path, 0)

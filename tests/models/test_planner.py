@@ -113,7 +113,7 @@ def test_sample_temperature_sharpens_the_sampler_posterior() -> None:
         def posterior(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             return torch.softmax(cold.logits(context, mask, x_t, t), -1)
 
-        states = ctmc_euler_sample(posterior, x0, cold.path, 3, generator=gen, temperature=1e-3)
+        states = ctmc_euler_sample(posterior, x0, cold.path, 3, generator=gen, temperature=1e-3).states
         expected = torch.stack([sequence_to_waypoints(cold.tokenizer.decode(s)) for s in states], 1)
         assert torch.equal(got, expected)
         t_last = torch.full((2,), 1.0 - 1.0 / 3)  # the last step's posterior decides the final state
@@ -149,3 +149,32 @@ def test_plan_loss_public_is_the_cmmi_code_form() -> None:
     assert torch.allclose(out["public"].plan, expected.total, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError):
         replace(CONFIG, plan_loss="mean")
+
+
+def test_sample_with_covariance_is_the_posterior_spread_of_each_step() -> None:
+    """Each candidate's covariance is diag(Var x_i, Var y_i) of the posterior its step drew from,
+    computed here in numpy from the posteriors of the sampler run by hand, plus res^2 / 12."""
+    torch.manual_seed(0)
+    planner = DFMPlanner(CONFIG).eval()
+    context, mask = torch.randn(2, 6, CONFIG.dim), torch.ones(2, 6, dtype=torch.bool)
+    with torch.no_grad():
+        got = planner.sample_with_covariance(context, mask, 3, generator=torch.Generator().manual_seed(1))
+        gen = torch.Generator().manual_seed(1)
+        x0 = torch.randint(0, planner.tokenizer.num_tokens, (2, 16), generator=gen)
+        seen = []
+
+        def posterior(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            p = torch.softmax(planner.logits(context, mask, x_t, t), -1)
+            seen.append(p.double().numpy())
+            return p
+
+        states = ctmc_euler_sample(posterior, x0, planner.path, 3, generator=gen).states
+    assert torch.equal(got.candidates, torch.stack([sequence_to_waypoints(planner.tokenizer.decode(s)) for s in states], 1))
+    values = np.linspace(-100.0, 100.0, 2001)  # the tiny preset's tokens, 0.1 m apart
+    for k, p in enumerate(seen):
+        p = p / p.sum(-1, keepdims=True)
+        mean = (p * values).sum(-1, keepdims=True)
+        var = (p * (values - mean) ** 2).sum(-1).reshape(2, 8, 2) + 0.1**2 / 12
+        np.testing.assert_allclose(got.covariance[:, k].diagonal(dim1=-2, dim2=-1).numpy(), var, rtol=1e-4)
+    assert float(got.covariance[..., 0, 1].abs().max()) == 0.0  # x and y tokens are independent under the posterior
+    assert float(got.covariance.diagonal(dim1=-2, dim2=-1).min()) > 1.0  # an untrained posterior is wide: a weak prior

@@ -294,3 +294,46 @@ def test_without_the_prior_the_waypoint_range_keeps_candidates_where_a_planner_c
     assert float(bounded.refined.abs().max()) <= 100.0 and float(bounded.refined[0, 0, -1, 0]) > 30.0  # still off the grid ahead
     with_prior = refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False))
     _close(with_prior.refined, refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False, waypoint_range=None)).refined, rtol=0, atol=0)
+
+
+def test_per_candidate_prior_covariance_refines_with_its_own_and_scores_with_the_given_one() -> None:
+    """A (B, K, T, 2, 2) covariance: each candidate's Gamma_prior is its own Mahalanobis distance
+    (numpy reference), the normal equations are those of central differences, and with
+    ``score_prior="given"`` the scores read the given prior's covariance instead."""
+    seg, boxes, mask, cands = _scene(seed=2)
+    b, k, t, _ = cands.shape
+    gen = torch.Generator().manual_seed(4)
+    a = torch.rand(b, k, t, 2, 2, generator=gen, dtype=torch.float64)
+    cov = a @ a.transpose(-1, -2) + 0.2 * torch.eye(2, dtype=torch.float64)
+    prior = cands + 0.7
+    config = RefinementConfig(drcm=False, srcm=False, smooth=False, prior_weight=0.5)
+    got = potr_cost(cands, prior, None, None, None, BEV, config, prior_covariance=cov).prior
+    delta = (cands - prior).numpy()
+    expected = 0.5 * np.einsum("bkti,bktij,bktj->bk", delta, np.linalg.inv(cov.numpy()), delta)
+    _close(got, torch.from_numpy(expected), rtol=1e-10)
+    assert float(got.std()) > 0.1  # the candidates' covariances differ, and so do their costs
+    # LM with a quadratic prior only lands on tau~ whatever Sigma is; with risk it is the balance
+    full = RefinementConfig(drcm_decay=1.5)
+    given_cov = cov[:, -1] * 3.0
+    out = refine_candidates(cands, cands[:, -1], seg, boxes, mask, BEV, dataclasses.replace(full, score_prior="given"),
+                            prior_covariance=cov, given_prior_covariance=given_cov)  # fmt: skip
+    scored = potr_cost(out.refined, cands[:, -1:].expand_as(cands), seg, boxes, mask, BEV, full, prior_covariance=given_cov)
+    _close(out.cost, scored.total, rtol=1e-9)
+    own = refine_candidates(cands, None, seg, boxes, mask, BEV, full, prior_covariance=cov)
+    identity = refine_candidates(cands, None, seg, boxes, mask, BEV, full)
+    _close(own.cost, potr_cost(own.refined, cands, seg, boxes, mask, BEV, full, prior_covariance=cov).total, rtol=1e-9)
+    assert float((own.refined - identity.refined).abs().max()) > 1e-3  # the covariance changes the optimum
+    scene = _prepare_scene(seg, boxes, mask, BEV, full, b, cands, cov, None, None)
+    problem = torch.arange(b * k)
+    problems = scene.for_problems(problem // k, problem % k)
+    x, p = cands.reshape(b * k, t, 2), prior.reshape(b * k, t, 2)
+
+    def residuals(z: torch.Tensor) -> torch.Tensor:
+        return torch.cat(list(_residual_blocks(z.view(-1, t, 2), p, problems, full).values()), -1)
+
+    jac = batched_jacobian(residuals, x.reshape(b * k, -1), "finite-difference", fd_step=1e-6)
+    blocks, derivatives = _potr_blocks(x, p, problems, full, jacobian=True)
+    jtj, _ = _normal_equations(blocks, derivatives, x)
+    _close(jtj, jac.transpose(1, 2) @ jac, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="per-candidate"):
+        scene.for_problems(problem // k)

@@ -184,6 +184,26 @@ def test_potr_ablations_switch_one_term_and_no_refine_does_not_call_potr(batch, 
     assert calls
 
 
+def test_potr_prior_covariance_is_the_planners_posterior_spread(batch, monkeypatch):
+    """predict hands POTR each candidate's DFM posterior covariance and the final state's for the
+    common scoring prior; ``refine_prior_covariance="identity"`` hands it none."""
+    import cmmi_bench.models.refine as refine
+
+    seen: list[dict] = []
+    original = refine.refine_candidates
+    monkeypatch.setattr(refine, "refine_candidates", lambda *a, **k: seen.append(k) or original(*a, **k))
+    for covariance in ("posterior", "identity"):
+        torch.manual_seed(0)
+        model = CMMIModel(replace(resolve("cmmi").config(base=BASE), refine_prior_covariance=covariance)).eval()
+        samples = model.planner.sample_with_covariance(*model.context(model.encode(batch)), BASE.steps, generator=torch.Generator().manual_seed(0))
+        model.predict(batch, generator=torch.Generator().manual_seed(0))
+        if covariance == "posterior":
+            assert torch.equal(seen[-1]["prior_covariance"], samples.covariance)
+            assert torch.equal(seen[-1]["given_prior_covariance"], samples.covariance[:, -1])
+        else:
+            assert seen[-1]["prior_covariance"] is None and seen[-1]["given_prior_covariance"] is None
+
+
 def test_plan_loss_ablations_drop_their_terms(batch):
     torch.manual_seed(0)
     for name, expect in (("match-only", ("match",)), ("match-diversity", ("match", "diversity"))):

@@ -133,6 +133,10 @@ class ModelConfig:
     #: POTR's semantic risk omega_c per ``seg_classes`` entry (the public code's weights where a
     #: class matches: drivable 0, crossing 0.5, walkway 1, divider 0.3; stop line and car park 0).
     seg_class_weights: tuple[float, ...] = (0.0, 0.5, 1.0, 0.0, 0.0, 0.3)
+    #: POTR's off-road risk omega_off (1 - P(drivable_area)) (:mod:`cmmi_bench.models.refine`):
+    #: leaving the road costs as much as the walkway, the highest map-class weight (the paper
+    #: gives no weights; the public code has no such term).
+    seg_offroad_weight: float = 1.0
     fusion: CameraLidarFusion = CameraLidarFusion.agot
     prompts: PromptInteraction = PromptInteraction.dcmt
     planner: Planner = Planner.dfm

@@ -10,8 +10,9 @@ the paper minimises
   :meth:`cmmi_bench.models.planner.DFMPlanner.sample_with_covariance`), so a waypoint the
   planner is sure of is held close and an uncertain one is free to move. ``Sigma = I`` (the
   public code's identity weight) when none is given;
-* ``Gamma_risk = SRCM + DRCM``: the semantic risk ``sum_i sum_c omega_c P(c | x_i, y_i)`` read
-  bilinearly (:func:`sample_bev`, ``grid_sample``'s values) from the predicted BEV class probabilities, and the detection risk
+* ``Gamma_risk = SRCM + DRCM``: the semantic risk ``sum_i [sum_c omega_c P(c | x_i, y_i) +
+  omega_off (1 - P(drivable | x_i, y_i))]`` read bilinearly (:func:`sample_bev`,
+  ``grid_sample``'s values) from the predicted BEV class probabilities, and the detection risk
   ``sum_i sum_j sigma_j exp(-D_j(x_i, y_i) / sigma)`` over the distance ``D_j`` from the waypoint
   to box j's footprint (signed: negative inside, so a waypoint inside a box is pushed out);
 * ``Gamma_smooth = sum_i ||kappa_i||^2 + sum_i ||tau_{i+1} - 2 tau_i + tau_{i-1}||^2`` with the
@@ -26,6 +27,16 @@ under the square roots of the SRCM residuals, which the reported costs leave out
 :func:`_normal_equations`: the prior, SRCM and DRCM rows are local to one waypoint, so most of
 ``J^T J`` is 2 x 2 blocks on the diagonal). Then ``score = exp(-Gamma)`` of every refined
 candidate and the best is the argmax.
+
+The off-road term: the paper's SRCM "assign[s] different costs to road information, such as
+drivable, lane, vehicle and sidewalk", but with the drivable class at weight 0 (the public
+code's) and no channel for what is not road, a waypoint that leaves the road costs nothing
+unless it lands on a mapped walkway or crossing. The maps are multi-label sigmoid
+probabilities (BEVFusion's classes have no "off-road" channel), so the probability of being off
+the road is ``1 - P(drivable)``; weighted by ``offroad_weight`` it is one more class of
+``sum_c omega_c P(c)``, computed as the constant ``omega_off`` plus ``-omega_off`` on the drivable
+channel. Outside the BEV grid with ``seg_padding="zeros"`` P(drivable) reads 0: unknown ground
+is off-road.
 
 Where the public CMMI code departs from the paper, :class:`RefinementConfig` has the option:
 the heatmap form of the detection term (``drcm_source="heatmap"``), its central-difference
@@ -339,6 +350,9 @@ class RefinementConfig:
     class_weights, seg_classes
         ``omega_c`` per channel of the segmentation probabilities, and the channel names
         (public code: :data:`CMMI_CLASS_WEIGHTS` over :data:`CMMI_SEG_CLASSES`).
+    offroad_weight, drivable_class
+        ``omega_off`` of the off-road probability ``1 - P(drivable_class)`` (module docstring;
+        0 = none, the public code; CMMI's models use ``ModelConfig.seg_offroad_weight``).
     srcm_weight
         Multiplies the semantic risk.
     srcm_epsilon
@@ -386,6 +400,8 @@ class RefinementConfig:
     prior_weight: float = 1.0
     class_weights: tuple[float, ...] = CMMI_CLASS_WEIGHTS
     seg_classes: tuple[str, ...] = CMMI_SEG_CLASSES
+    offroad_weight: float = 0.0
+    drivable_class: str = "drivable_area"
     srcm_weight: float = 1.0
     srcm_epsilon: float = 1e-6
     drcm_weight: float = 1.0
@@ -409,6 +425,8 @@ class RefinementConfig:
     def __post_init__(self) -> None:
         if len(self.class_weights) != len(self.seg_classes):
             raise ValueError(f"{len(self.class_weights)} class weights for {len(self.seg_classes)} segmentation classes")
+        if self.offroad_weight != 0 and self.drivable_class not in self.seg_classes:
+            raise ValueError(f"an off-road weight needs the drivable class {self.drivable_class!r} among the segmentation classes {self.seg_classes}")
         # accept the enums' string values too ("heatmap", "given", ...)
         object.__setattr__(self, "drcm_source", DetectionSource(self.drcm_source))
         object.__setattr__(self, "box_distance", BoxDistance(self.box_distance))
@@ -432,6 +450,7 @@ def model_refinement_config(config: ModelConfig) -> RefinementConfig:
     the rest at the defaults."""
     return RefinementConfig(prior=config.refine_prior, drcm=config.refine_drcm, srcm=config.refine_srcm, smooth=config.refine_smooth,
                             class_weights=config.seg_class_weights, seg_classes=config.seg_classes,
+                            offroad_weight=config.seg_offroad_weight,
                             score_prior=config.refine_score_prior, iterations=config.refine_iterations,
                             waypoint_range=(config.token_low, config.token_high))  # fmt: skip
 
@@ -489,7 +508,8 @@ class _Scene:
 
     bev: BevGridSpec
     seg_probs: Tensor | None  # (B, C, H, W) class probabilities; the risk is sum_c omega_c P_c
-    class_weights: Tensor | None  # (C,) omega_c
+    class_weights: Tensor | None  # (C,) omega_c, the drivable channel's less omega_off
+    risk_offset: float  # omega_off: the off-road risk is omega_off (1 - P(drivable))
     det_map: Tensor | None  # (B, 1, H, W) heatmap (drcm_source="heatmap")
     boxes: Tensor | None  # (B | A, J, 7)
     box_sigma: Tensor | None  # (B | A, J) sigma_j, 0 for masked boxes
@@ -550,7 +570,10 @@ def _prepare_scene(
         if tuple(seg_probs.shape[-2:]) != bev.shape:
             raise ValueError(f"seg_probs is {tuple(seg_probs.shape[-2:])} pixels but the BEV grid is {bev.shape}")
         seg_probs = seg_probs.to(like.dtype)  # sampled as it is: the risk is combined per sampled point
-        class_weights = torch.tensor(config.class_weights, dtype=like.dtype, device=like.device)
+        weights = list(config.class_weights)
+        if config.offroad_weight != 0:  # omega_off (1 - P_drivable) = omega_off - omega_off P_drivable
+            weights[config.seg_classes.index(config.drivable_class)] -= config.offroad_weight
+        class_weights = torch.tensor(weights, dtype=like.dtype, device=like.device)
     if config.drcm and config.drcm_source is DetectionSource.heatmap:
         if det_heatmap is None or det_heatmap.dim() != 4 or det_heatmap.shape[:2] != (batch, 1):
             raise ValueError(f'drcm_source="heatmap" needs det_heatmap ({batch}, 1, H, W)')
@@ -568,7 +591,8 @@ def _prepare_scene(
             sigma = sigma * box_mask.to(like.dtype)
     if config.prior:
         factor = _precision_factor(prior_covariance, batch, like.shape[1], like)
-    return _Scene(bev, seg_probs if config.srcm else None, class_weights, det_map, boxes if config.drcm else None, sigma, factor)
+    offset = config.offroad_weight if config.srcm else 0.0
+    return _Scene(bev, seg_probs if config.srcm else None, class_weights, offset, det_map, boxes if config.drcm else None, sigma, factor)
 
 
 def _residual_blocks(traj: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:
@@ -605,15 +629,16 @@ def _potr_blocks(
     maps = []
     if config.srcm:
         assert scene.seg_probs is not None
-        maps.append(("srcm", scene.seg_probs, scene.class_weights, config.srcm_weight))
+        maps.append(("srcm", scene.seg_probs, scene.class_weights, config.srcm_weight, scene.risk_offset))
     if config.drcm and config.drcm_source is DetectionSource.heatmap:
         assert scene.det_map is not None
-        maps.append(("drcm", scene.det_map, None, config.drcm_weight))
-    for name, risk_map, channel_weights, weight in maps:  # r = sqrt(w max(risk, 0) + eps)
+        maps.append(("drcm", scene.det_map, None, config.drcm_weight, 0.0))
+    for name, risk_map, channel_weights, weight, offset in maps:  # r = sqrt(w max(risk, 0) + eps)
         if jacobian:
             risk, gradient = sample_bev_gradient(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
         else:
             risk = sample_bev(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
+        risk = risk + offset
         r = torch.sqrt((weight * risk).clamp_min(0.0) + config.srcm_epsilon)  # (A, T, 1)
         blocks[name] = r.squeeze(-1)
         if jacobian:

@@ -11,6 +11,7 @@ import torch
 from scipy.ndimage import map_coordinates
 
 from cmmi_bench.core.rasterize import BevGrid
+from cmmi_bench.models.config import preset
 from cmmi_bench.models.lm import batched_jacobian
 from cmmi_bench.models.refine import (
     BevGridSpec,
@@ -21,6 +22,7 @@ from cmmi_bench.models.refine import (
     _residual_blocks,
     box_distance,
     box_distance_gradient,
+    model_refinement_config,
     potr_cost,
     refine_candidates,
     sample_bev,
@@ -337,3 +339,41 @@ def test_per_candidate_prior_covariance_refines_with_its_own_and_scores_with_the
     _close(jtj, jac.transpose(1, 2) @ jac, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError, match="per-candidate"):
         scene.for_problems(problem // k)
+
+
+def test_srcm_charges_leaving_the_drivable_area() -> None:
+    """A road strip |y| < 3 m (P(drivable) = 1, else 0, no other class): SRCM is omega_off per
+    waypoint off the road, counted by hand; on a soft-edged road LM pulls a candidate that
+    drifts off back towards it, which without the off-road term (drivable weight 0) costs
+    nothing to leave."""
+    x, y = BEV.pixel_centres()
+    road = np.broadcast_to(np.abs(y)[None, :] < 3.0, BEV.shape).astype(np.float64)
+    seg = torch.zeros(1, 6, *BEV.shape, dtype=torch.float64)
+    seg[0, 0] = torch.from_numpy(road)  # drivable_area
+    t = 8
+    xs = torch.linspace(2.25, 16.25, t, dtype=torch.float64)  # pixel centres along x
+    ys = torch.tensor([0.25, 0.25, 0.75, 1.75, 3.75, 5.25, 6.25, 7.25], dtype=torch.float64)  # pixel centres: the last four off the road
+    cand = torch.stack([xs, ys], -1)[None, None]
+    config = RefinementConfig(prior=False, drcm=False, smooth=False, offroad_weight=2.5)
+    cost = potr_cost(cand, cand, seg, None, None, BEV, config)
+    off_road = int((np.abs(ys.numpy()) >= 3.0).sum())
+    assert off_road == 4 and float(cost.srcm) == pytest.approx(2.5 * off_road, rel=1e-9)
+    assert float(potr_cost(cand, cand, seg, None, None, BEV, dataclasses.replace(config, offroad_weight=0.0)).srcm) == 0.0
+    # the off-road term with other classes: omega_off (1 - P_drivable) + sum_c omega_c P_c at one point, by hand
+    mixed = torch.rand(1, 6, *BEV.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    point = torch.tensor([[[[4.25, 1.75]]]], dtype=torch.float64)
+    row, col = (int(v) for v in BEV.metres_to_pixels(point[0, 0, 0].numpy()))
+    p = mixed[0, :, row, col].numpy()
+    expected = 2.5 * (1 - p[0]) + float(np.dot(config.class_weights, p))
+    assert float(potr_cost(point, point, mixed, None, None, BEV, config).srcm) == pytest.approx(expected, rel=1e-9)
+    # refinement on a predicted (soft-edged) road: the off-road waypoints come back towards it only with the term
+    soft = torch.zeros_like(seg)
+    soft[0, 0] = torch.from_numpy(np.broadcast_to(1.0 / (1.0 + np.exp(np.abs(y) - 3.0))[None, :], BEV.shape).copy())
+    refine = RefinementConfig(drcm=False, offroad_weight=2.5, srcm_weight=4.0)
+    back = refine_candidates(cand, None, soft, None, None, BEV, refine).refined
+    stays = refine_candidates(cand, None, soft, None, None, BEV, dataclasses.replace(refine, offroad_weight=0.0)).refined
+    assert float(back[0, 0, -4:, 1].mean()) < float(stays[0, 0, -4:, 1].mean()) - 0.5
+    with pytest.raises(ValueError, match="drivable"):
+        RefinementConfig(offroad_weight=1.0, seg_classes=("a", "b"), class_weights=(0.0, 1.0))
+    tiny = dataclasses.replace(preset("tiny"), seg_offroad_weight=1.5)
+    assert model_refinement_config(tiny).offroad_weight == 1.5 and "drivable_area" in tiny.seg_classes  # the model's POTR has the term

@@ -11,8 +11,16 @@ planning section) and the FUDOKI/WAM-Flow code it builds on (Shaul et al., ICLR 
   ``u_t(x, z | x1) = p_t(x | x1) * beta_dot_t * relu(d(z, x1) - d(x, x1))``: only jumps to
   tokens closer to ``x1``.
 * **Sampler.** :func:`ctmc_euler_sample` draws ``x1_hat ~ p_{1|t}(. | x_t)`` from the model's
-  posterior, jumps with probability ``1 - exp(-h sum_x u(x))`` to ``x ~ u``, and sets
+  posterior, jumps with probability ``1 - exp(-sum_x U(x))`` to ``x ~ U``, and sets
   ``x_t = x1_hat`` on the last step; every intermediate state is returned (CMMI's K candidates).
+  ``U`` is the rate integrated over the step, ``U(x) = p_t(x | x1_hat) (beta_{t+h} - beta_t)
+  relu(d(z, x1_hat) - d(x, x1_hat))``: the schedule factor ``beta_dot`` is integrated exactly
+  and the rest is frozen at ``t`` (first order, as Euler). FUDOKI/WAM-Flow/CMMI use ``h
+  beta_dot_t`` instead, and with ``a < 1`` ``beta_dot`` diverges at ``t = 0`` (integrably), which
+  they take as 0: their first step never jumps, so CMMI's first candidate is the uniform noise
+  ``x0`` over the whole token range (+-100 m), a candidate that carries no information. Here
+  the first step integrates ``beta`` from 0 to ``h``, and every kept state has moved towards
+  the posterior.
 * **Losses.** :func:`dfm_loss` (the posterior cross-entropy WAM-Flow trains with),
   :func:`planning_loss` (the paper's ``L_plan`` = match - diversity + monotone consistency over
   decoded candidates), :func:`posterior_planning_loss` (the same made differentiable through
@@ -130,16 +138,6 @@ class MetricPath:
     def beta(self, t: Tensor) -> Tensor:
         """``beta_t = c (t / (1 - t))**a`` (any shape); 0 at t = 0, inf at t = 1."""
         return self.c * (t / (1.0 - t)) ** self.a
-
-    def beta_dot(self, t: Tensor) -> Tensor:
-        """``d beta / dt = c a (t / (1 - t))**(a - 1) / (1 - t)**2``.
-
-        For ``a < 1`` the derivative diverges at t = 0 (integrably: ``beta`` itself is 0 there);
-        like the FUDOKI/WAM-Flow solver, it is taken as 0 at t = 0, so the first Euler step from
-        the uniform source does not move.
-        """
-        rate = self.c * self.a * (t / (1.0 - t)) ** (self.a - 1.0) / (1.0 - t) ** 2
-        return torch.where(t > 0, rate, torch.zeros_like(rate))
 
     # -- distances ------------------------------------------------------------------------
     def _normalised_embedding(self, device: torch.device) -> Tensor:
@@ -271,9 +269,10 @@ def ctmc_euler_sample(
             d_all = path.distance_to_all(x1_hat)
             d_now = d_all.gather(-1, x_t.unsqueeze(-1))
             p_t = path._log_probability(d_all, t).exp()
-            rate = p_t * path.beta_dot(t).view(-1, 1, 1) * (d_now - d_all).clamp_min(0.0)  # zero at x_t itself
+            schedule = (path.beta(t + h) - path.beta(t)).view(-1, 1, 1)  # the integral of beta_dot over the step
+            rate = p_t * schedule * (d_now - d_all).clamp_min(0.0)  # integrated over the step; zero at x_t itself
             total = rate.sum(-1)
-            jump = torch.rand(total.shape, generator=generator, device=total.device) < -torch.expm1(-h * total)
+            jump = torch.rand(total.shape, generator=generator, device=total.device) < -torch.expm1(-total)
             x_t = torch.where(jump, _categorical(rate, generator), x_t)
         out.states.append(x_t)
     return out

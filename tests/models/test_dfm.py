@@ -34,15 +34,11 @@ def _embedding_path(seed: int = 0) -> tuple[MetricPath, torch.Tensor]:
     return MetricPath(SMALL, metric="embedding", embedding=table), table
 
 
-def test_schedule_matches_its_formula_and_derivative() -> None:
+def test_schedule_matches_its_formula() -> None:
     path = MetricPath(SMALL)
     t = torch.tensor([0.0, 0.1, 0.5, 0.9, 0.99], dtype=torch.float64)
     np.testing.assert_allclose(path.beta(t).numpy(), 3.0 * (t.numpy() / (1 - t.numpy())) ** 0.9)
-    h = 1e-6
-    inner = t[1:]
-    numeric = (path.beta(inner + h) - path.beta(inner - h)) / (2 * h)
-    np.testing.assert_allclose(path.beta_dot(inner).numpy(), numeric.numpy(), rtol=1e-6)
-    assert float(path.beta(t[:1])) == 0.0 and float(path.beta_dot(t[:1])) == 0.0
+    assert float(path.beta(t[:1])) == 0.0
 
 
 @pytest.mark.parametrize("metric", ["value", "embedding"])
@@ -110,8 +106,41 @@ def test_sampler_with_the_exact_posterior_ends_at_the_target_monotonically(metri
     distances = [path.distance(s, target) for s in [x0, *states]]
     for before, after in itertools.pairwise(distances):
         assert bool((after <= before + 1e-6).all())  # kinetic-optimal jumps only go closer to x1
-    assert torch.equal(states[0], x0)  # beta_dot(0) = 0: the first step never jumps
-    assert float(distances[4].mean()) < float(distances[1].mean())  # the intermediate steps do move
+    assert float(distances[1].mean()) < float(distances[0].mean())  # the first step moves too (beta integrated from 0)
+    assert float(distances[4].mean()) < float(distances[1].mean())  # and so do the later ones
+
+
+def test_first_kept_state_follows_the_integrated_rate_and_is_no_longer_noise() -> None:
+    """The first Euler step from uniform noise, against its transition computed in numpy: stay
+    with probability exp(-sum_x U(x)), else jump to x ~ U, U(x) = p_0(x) (beta_h - beta_0)
+    relu(d(z, x1) - d(x, x1)) with p_0 uniform. Over +-100 m (the planner's tokens), the first
+    candidate is then far closer to the posterior's answer than the noise it started from."""
+    tok = WaypointTokenizer(-100.0, 100.0, 1.0)  # 201 tokens, 1 m apart
+    path = MetricPath(tok)
+    target, start, n = 130, 20, 20_000  # x1 = 30 m; every chain starts at -80 m
+    x0 = torch.full((n, 1), start)
+    states = ctmc_euler_sample(_delta_posterior_of(tok, torch.full((n, 1), target)), x0, path, 5, torch.Generator().manual_seed(0)).states
+    values = np.linspace(-100.0, 100.0, 201)
+    d = np.abs(values - values[target]) / 10.0  # the value metric, 10 m scale
+    beta_h = 3.0 * (0.2 / 0.8) ** 0.9
+    u = beta_h * np.maximum(d[start] - d, 0.0) / len(values)
+    expected = u / u.sum() * -np.expm1(-u.sum())
+    expected[start] += np.exp(-u.sum())
+    observed = np.bincount(states[0][:, 0].numpy(), minlength=len(values)) / n
+    assert np.abs(np.cumsum(observed) - np.cumsum(expected)).max() < 2.4 / np.sqrt(n)  # Kolmogorov-Smirnov, p < 1e-4
+    assert expected[start] < 0.1  # the reference itself: the start is almost surely left
+    # from uniform noise over the planner's range, the first kept state has moved most of the way
+    uniform = torch.randint(0, tok.num_tokens, (n, 1), generator=torch.Generator().manual_seed(1))
+    first = ctmc_euler_sample(_delta_posterior_of(tok, torch.full((n, 1), target)), uniform, path, 5, torch.Generator().manual_seed(2)).states[0]
+    noise_error, first_error = (float((tok.decode(x) - 30.0).abs().mean()) for x in (uniform, first))
+    assert noise_error > 50.0 and first_error < 0.6 * noise_error
+
+
+def _delta_posterior_of(tok: WaypointTokenizer, target: torch.Tensor):
+    def posterior(x_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return F.one_hot(target, tok.num_tokens).float()
+
+    return posterior
 
 
 def test_sampler_single_step_and_temperature() -> None:

@@ -8,7 +8,14 @@ two-way AGOT (``V~``, ``B~``) and the navigation text tokens ``T``:
 2. ``L_unf`` is the negative log-likelihood of the latents under ``N(0, I)`` with the flow's
    log-determinant (change of variables), per modality the mean over its (valid) tokens, summed
    over the three modalities (the paper writes sums over tokens; the mean keeps the loss weight
-   independent of the token counts);
+   independent of the token counts). The paper: "this unified normalizing flow is optimized by
+   maximizing the ... log-likelihood", so L_unf trains the flow and reads the tokens
+   **detached**: a density of tokens that the encoders may move has no lower bound (shrinking
+   every token towards a point makes its density as large as one likes, and did: the NLL went
+   from 46 to -247 in a small experiment). With the log-scales of every layer soft-clamped to
+   ``|log s| < 3`` (ActNorm's too), ``log|det J| <= layers * 3 * (D + ceil(D / 2))`` and
+   ``L_unf >= M * (D / 2 * log(2 pi) - layers * 3 * (D + ceil(D / 2)))`` for M modalities
+   (:meth:`TokenFlow.nll_lower_bound`), whatever the tokens;
 3. ``L_consist = D(P_t, P_c) + D(P_t, P_b) + D(P_b, P_c)``, ``D`` the Sinkhorn distance
    ``<P*, C>`` of :func:`cmmi_bench.models.sinkhorn.sinkhorn_distance` between the latent token
    sets (squared Euclidean cost divided by ``D``, uniform marginals over valid tokens). The
@@ -49,8 +56,14 @@ _LOG_SCALE_LIMIT = 3.0  # |log s| of a coupling stays below this (soft clamp), f
 DCMT_LOSSES = ("unf", "consist", "ot", "reg")
 
 
+def _soft_clamp(log_scale: Tensor) -> Tensor:
+    """``3 tanh(s / 3)``: the identity near 0, bounded by :data:`_LOG_SCALE_LIMIT` (so is every log-det)."""
+    return _LOG_SCALE_LIMIT * torch.tanh(log_scale / _LOG_SCALE_LIMIT)
+
+
 class _ActNorm(nn.Module):
-    """Per-feature affine map ``y = x * exp(log_scale) + shift``, initialised to the identity.
+    """Per-feature affine map ``y = x * exp(c(log_scale)) + shift``, initialised to the identity;
+    ``c`` the soft clamp to ``|.| < 3`` (:func:`_soft_clamp`: an unclamped scale makes L_unf unbounded below).
 
     ActNorm-style, without Glow's data-dependent initialisation (so the module is a pure
     function of its parameters and the first batch does not change it).
@@ -62,10 +75,11 @@ class _ActNorm(nn.Module):
         self.shift = nn.Parameter(torch.zeros(dim))
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        return x * torch.exp(self.log_scale) + self.shift, self.log_scale.sum().expand(x.shape[:-1])
+        log_scale = _soft_clamp(self.log_scale)
+        return x * torch.exp(log_scale) + self.shift, log_scale.sum().expand(x.shape[:-1])
 
     def inverse(self, y: Tensor) -> Tensor:
-        return (y - self.shift) * torch.exp(-self.log_scale)
+        return (y - self.shift) * torch.exp(-_soft_clamp(self.log_scale))
 
 
 class _AffineCoupling(nn.Module):
@@ -88,7 +102,7 @@ class _AffineCoupling(nn.Module):
 
     def _scale_shift(self, x1: Tensor) -> tuple[Tensor, Tensor]:
         raw_log_scale, shift = self.conditioner(x1).chunk(2, dim=-1)
-        return _LOG_SCALE_LIMIT * torch.tanh(raw_log_scale / _LOG_SCALE_LIMIT), shift
+        return _soft_clamp(raw_log_scale), shift
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         x1, x2 = x[..., : self.split], x[..., self.split :]
@@ -183,6 +197,13 @@ class TokenFlow(nn.Module):
         """Scalar mean NLL per (valid) token of ``x`` ``(..., D)`` under the flow (:func:`gaussian_nll`)."""
         z, logdet = self(x)
         return gaussian_nll(z, logdet, mask)
+
+    def nll_lower_bound(self) -> float:
+        """The least NLL per token any input can have: ``D / 2 log(2 pi) - max log|det J|``, with
+        every ActNorm (D) and coupling (``D - floor(D / 2)``) log-scale below 3 in magnitude."""
+        dim = self.blocks[0][0].shift.shape[0]
+        max_logdet = len(self.blocks) * _LOG_SCALE_LIMIT * (dim + dim - dim // 2)
+        return 0.5 * dim * math.log(2.0 * math.pi) - max_logdet
 
 
 @dataclass(frozen=True)
@@ -303,15 +324,13 @@ class ModalityTransfer(nn.Module):
             raise ValueError(f"this DCMT was built {built} visual tokens, got visual={'None' if visual is None else 'tokens'}")
         if text_mask is not None:
             text = torch.where(text_mask[:, :, None], text, torch.zeros_like(text))
-        # the flow's log-determinants are a by-product of the couplings (sums of their log-scales)
-        z_visual, logdet_visual = self.flow(visual) if visual is not None else (None, None)
-        z_bev, logdet_bev = self.flow(bev)
-        z_text, logdet_text = self.flow(text)
+        z_visual = self.flow(visual)[0] if visual is not None else None
+        z_bev, z_text = self.flow(bev)[0], self.flow(text)[0]
         unf = consist = transport = reg = None
-        if "unf" in wanted:
-            nll = [gaussian_nll(z_bev, logdet_bev), gaussian_nll(z_text, logdet_text, text_mask)]
-            if z_visual is not None:
-                nll.insert(0, gaussian_nll(z_visual, logdet_visual))
+        if "unf" in wanted:  # the flow's likelihood of the tokens as they are (detached: module docstring)
+            nll = [self.flow.nll(bev.detach()), self.flow.nll(text.detach(), text_mask)]
+            if visual is not None:
+                nll.insert(0, self.flow.nll(visual.detach()))
             unf = _sum(nll)
         if "consist" in wanted:
             distance = dict(epsilon=self.epsilon, iterations=self.iterations)

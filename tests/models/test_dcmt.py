@@ -165,3 +165,37 @@ def test_lidar_only_dcmt_runs_the_same_steps_on_bev_and_text():
         lidar_only(visual, bev, text, text_mask)
     with pytest.raises(ValueError, match="with visual"):
         full(None, bev, text, text_mask)
+
+
+def test_unf_is_bounded_below_and_cannot_shrink_the_tokens():
+    """L_unf reads the tokens detached (no gradient reaches them, so an encoder cannot collapse
+    them) and every log-scale is clamped: minimising L_unf over the flow on tokens shrunk a
+    million-fold stays above M (D/2 log 2 pi - layers 3 (D + ceil(D/2))), the bound by hand."""
+    dim, layers = 8, 2
+    torch.manual_seed(5)
+    dcmt = ModalityTransfer(dim, flow_layers=layers, heads=2)
+    g = torch.Generator().manual_seed(6)
+    tokens = [torch.nn.Parameter(1e-6 * torch.randn(2, n, dim, generator=g)) for n in (7, 5, 4)]
+    bound = 3 * (0.5 * dim * np.log(2 * np.pi) - layers * 3.0 * (dim + int(np.ceil(dim / 2))))
+    assert dcmt.flow.nll_lower_bound() * 3 == pytest.approx(bound)
+    unf = dcmt(*tokens, losses=("unf",)).unf_loss
+    unf.backward()
+    assert all(t.grad is None for t in tokens)  # the tokens get nothing from L_unf
+    start = float(sum(dcmt.flow.nll(t.detach()) for t in tokens).detach())
+    assert float(unf.detach()) == pytest.approx(start, rel=1e-6)  # what L_unf is
+    optimizer = torch.optim.Adam(dcmt.flow.parameters(), lr=0.2)
+    lowest = np.inf
+    for _ in range(60):  # the flow alone, as L_unf trains it
+        unf = sum(dcmt.flow.nll(t.detach()) for t in tokens)
+        optimizer.zero_grad()
+        unf.backward()
+        optimizer.step()
+        lowest = min(lowest, float(unf.detach()))
+    assert bound < lowest < start - 100.0  # driven far down by the shrunk tokens' density, never through the bound
+    for block in dcmt.flow.blocks:  # the clamp: ActNorm's effective log-scale is below 3 whatever its parameter
+        x = torch.randn(3, dim, dtype=torch.float64)
+        actnorm = block[0].double()
+        jacobian = torch.autograd.functional.jacobian(lambda t: actnorm(t)[0], x[0])
+        logdet = float(actnorm(x)[1][0].detach())
+        assert logdet == pytest.approx(float(torch.linalg.slogdet(jacobian)[1]), abs=1e-10)
+        assert logdet <= 3.0 * dim

@@ -44,6 +44,7 @@ from cmmi_bench.models.heads import (
     decode_boxes,
     focal_heatmap_loss,
     segmentation_loss,
+    velocity_loss,
 )
 from cmmi_bench.models.planner import DFMPlanner, headings_from_waypoints
 
@@ -266,9 +267,14 @@ class CMMIModel(nn.Module):
         return losses
 
     def _detection_loss(self, bev_map: Tensor, batch: dict[str, Any]) -> Tensor:
-        """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``."""
+        """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``, plus
+        the velocity L1 where the batch carries ``box_velocity`` (B, 2, F, F) m/s targets."""
         det = self.detection(bev_map)
-        return focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        if "box_velocity" in batch:
+            assert det.velocity is not None
+            loss = loss + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"])
+        return loss
 
     def total_loss(self, losses: dict[str, Tensor]) -> Tensor:
         """Sum of ``weight * term`` over the computed terms."""

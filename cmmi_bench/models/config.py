@@ -23,7 +23,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from enum import Enum
 from typing import Any
 
-from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.core.taxonomy import AV2, Category
 
 
 class CameraLidarFusion(str, Enum):
@@ -71,16 +71,40 @@ class Planner(str, Enum):
     constant_velocity = "constant-velocity"  # no learning: keep the current velocity
 
 
-#: Detection classes of the centre heatmap (one channel each); other categories are ignored.
-DEFAULT_DETECTION_CLASSES: tuple[Category, ...] = (
+#: The ten nuScenes detection classes, in the devkit's order (nuscenes-devkit ``DETECTION_NAMES``):
+#: the classes NDS and its mAP are defined over. Written out here (the models may not import
+#: ``metrics``); ``tests/models`` checks them against ``metrics.nuscenes_detection.constants``.
+NUSCENES_DETECTION_CLASSES: tuple[Category, ...] = (
     Category.car,
     Category.truck,
     Category.bus,
+    Category.trailer,
+    Category.construction_vehicle,
     Category.pedestrian,
+    Category.motorcycle,
     Category.bicycle,
     Category.traffic_cone,
     Category.barrier,
 )
+
+#: The unified categories of every Argoverse 2 annotated class (:data:`cmmi_bench.core.taxonomy.AV2`),
+#: in first-appearance order: the head's classes when trained on AV2.
+AV2_DETECTION_CLASSES: tuple[Category, ...] = tuple(dict.fromkeys(AV2.values()))
+
+#: Detection classes per source dataset (:func:`detection_classes_for`).
+DETECTION_CLASSES: dict[str, tuple[Category, ...]] = {"nuscenes": NUSCENES_DETECTION_CLASSES, "av2": AV2_DETECTION_CLASSES}
+
+
+def detection_classes_for(source: str) -> tuple[Category, ...]:
+    """The detection head's classes for a model trained on ``source`` (``nuscenes`` or ``av2``;
+    every other source uses the nuScenes ten, the default).
+
+    Examples
+    --------
+    >>> len(detection_classes_for("nuscenes")), Category.sign in detection_classes_for("av2")
+    (10, True)
+    """
+    return DETECTION_CLASSES.get(source, NUSCENES_DETECTION_CLASSES)
 
 
 @dataclass(frozen=True)
@@ -128,7 +152,7 @@ class ModelConfig:
     camera_height_range: tuple[float, float] = (-10.0, 10.0)
     text_len: int = 32
     text_vocab: int = 2048
-    detection_classes: tuple[Category, ...] = DEFAULT_DETECTION_CLASSES
+    detection_classes: tuple[Category, ...] = NUSCENES_DETECTION_CLASSES
     seg_classes: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
     #: POTR's semantic risk omega_c per ``seg_classes`` entry (the public code's weights where a
     #: class matches: drivable 0, crossing 0.5, walkway 1, divider 0.3; stop line and car park 0).

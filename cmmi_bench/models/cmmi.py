@@ -10,7 +10,7 @@ Data flow (B batch, D = config.dim, all tokens batch-first)::
     image (B,3,S,S) --CameraEncoder--> image feature map (B,D,S/p,S/p), V (B,Nv,D)   (one pass)
     points (B,P,4) --LidarEncoder----> BEV map (B,C,F,F), B (B,Nb,D)
     AGOT(V, B)                      -> V~ = V (+) P* B,  B~ = B (+) P*^T V        (fusion = agot)
-    ConvFuser(BEV map, LSS(image map, K, T_cam->ego))
+    ConvFuser(BEV map, up(pool(LSS(image map, K, T_cam->ego))))
                                     -> fused BEV map, B~ its pooled tokens        (fusion = bevfusion)
     DCMT(V~, B~, T)                 -> V^ = V~ (+) P_VT T, B^ = B~ (+) P_BT T     (prompts = dcmt;
                                        without a camera: DCMT(B~, T) -> B^)
@@ -18,6 +18,15 @@ Data flow (B batch, D = config.dim, all tokens batch-first)::
     [V^, B^, T, E]                  -> DFM planner -> K candidates (B,K,8,2)
     POTR(candidates, seg, boxes)    -> refined candidates, scores exp(-Gamma), best
                                        (prior covariance: the DFM posterior's spread per waypoint)
+
+Camera resolution of the ``bevfusion`` ablation: under AGOT, camera information reaches the
+heads only through B^, a ``bev_pool x bev_pool`` token grid (14 x 14 in the paper preset) lifted
+and bilinearly resized onto the F x F BEV map. BEVFusion's camera BEV map (LSS) is F x F; fused
+at that resolution it would give the ``bevfusion`` row camera detail that CMMI's own path
+cannot carry, and the abl-manner comparison would favour it for that reason alone. So the
+camera BEV map is average-pooled to the same ``bev_pool x bev_pool`` grid (as the LiDAR tokens
+are pooled) and resized back with the same bilinear map as B^'s lift before the ConvFuser: in
+both rows the LiDAR BEV map is full resolution and the camera enters at the token grid's.
 
 Frames: the BEV map, boxes, segmentation and trajectories are in the sample's ego frame (rear
 axle, x forward, y left, metres).
@@ -106,6 +115,11 @@ class ModelOutput:
     raw_candidates: Tensor
 
 
+def _onto_feature_map(grid: Tensor, fmap: Tensor) -> Tensor:
+    """(B, C, g, g) token-grid features bilinearly resized onto the (B, C', F, F) BEV map's F x F cells."""
+    return F.interpolate(grid, size=fmap.shape[-2:], mode="bilinear", align_corners=False)
+
+
 class CMMIModel(nn.Module):
     """CMMI and every variant of it (see the module docstring)."""
 
@@ -171,7 +185,9 @@ class CMMIModel(nn.Module):
             fmap = self.lidar.feature_map(batch["points"], batch["point_mask"])
             if self.fuser is not None:  # BEVFusion fuses the BEV maps; B~ is then pooled from the fused map
                 camera_bev = self.camera_bev(image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"])
-                fmap = self.fuser(torch.cat([fmap, camera_bev], 1))
+                # at the resolution camera information has on CMMI's path to the heads (module docstring)
+                camera_grid = F.adaptive_avg_pool2d(camera_bev, cfg.bev_pool)
+                fmap = self.fuser(torch.cat([fmap, _onto_feature_map(camera_grid, fmap)], 1))
             bev = self.lidar.tokens(fmap)
         if self.agot is not None:
             out = self.agot(visual, bev)
@@ -202,7 +218,7 @@ class CMMIModel(nn.Module):
         if fmap is not None:
             g = cfg.bev_pool
             grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
-            fmap = fmap + F.interpolate(self.lift(grid), size=fmap.shape[-2:], mode="bilinear", align_corners=False)
+            fmap = fmap + _onto_feature_map(self.lift(grid), fmap)
         return Encoded(visual, bev, text, text_mask, ego, fmap, losses)
 
     def loss_weight(self, name: str) -> float:

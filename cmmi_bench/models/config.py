@@ -30,7 +30,7 @@ class CameraLidarFusion(str, Enum):
     """How camera and LiDAR tokens interact (the first stage of the multi-modality interaction)."""
 
     agot = "agot"  # Affinity-Guided OT two-way fusion (the paper)
-    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift, then its ConvFuser with the LiDAR BEV map
+    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift at the token grid's resolution, then its ConvFuser with the LiDAR BEV map
     none = "none"  # no camera: LiDAR-only counterpart
 
 

@@ -163,3 +163,37 @@ def test_bevfusion_forward_backward_reaches_the_lift_and_the_fuser(batch):
     with torch.no_grad():
         out = model.eval().predict(batch, generator=torch.Generator().manual_seed(0))
     assert out.trajectory.shape == (2, 8, 3) and torch.isfinite(out.trajectory).all()
+
+
+def _bilinear_matrix(size: int, grid: int) -> np.ndarray:
+    """(size, grid) half-pixel-centre bilinear resize weights from ``grid`` cells to ``size``."""
+    w = np.zeros((size, grid))
+    for i in range(size):
+        src = max(0.0, (i + 0.5) * grid / size - 0.5)
+        i0 = min(int(np.floor(src)), grid - 1)
+        i1, frac = min(i0 + 1, grid - 1), src - min(int(np.floor(src)), grid - 1)
+        w[i, i0] += 1 - frac
+        w[i, i1] += frac
+    return w
+
+
+def test_the_camera_reaches_the_fuser_at_the_token_grid_resolution(batch):
+    """The camera BEV map enters the ConvFuser as CMMI's camera path reaches the heads: the
+    mean over each bev_pool x bev_pool block, bilinearly resized back (numpy); so a cell-level
+    checkerboard arrives as its mean, 0.5, everywhere."""
+    torch.manual_seed(0)
+    model = CMMIModel(resolve("cmmi", "bevfusion").config(base=BASE)).eval()
+    f, g, c = BASE.feature_cells, BASE.bev_pool, BASE.camera_bev_channels
+    rng = np.random.default_rng(0)
+    checker = (np.indices((f, f)).sum(0) % 2).astype(np.float32)
+    camera = np.stack([np.broadcast_to(checker, (c, f, f)), rng.random((c, f, f), dtype=np.float32)])  # (B=2, C, F, F)
+    model.camera_bev.register_forward_hook(lambda *_: torch.from_numpy(camera.copy()))
+    seen = []
+    model.fuser.register_forward_pre_hook(lambda _, args: seen.append(args[0][:, -c:].numpy()))
+    with torch.no_grad():
+        model.encode(batch)
+    block = camera.reshape(2, c, g, f // g, g, f // g).mean((3, 5))
+    w = _bilinear_matrix(f, g)
+    expected = np.einsum("ip,ncpq,jq->ncij", w, block, w)
+    np.testing.assert_allclose(seen[0], expected, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(seen[0][0], 0.5, atol=1e-6)

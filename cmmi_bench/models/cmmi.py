@@ -10,13 +10,23 @@ Data flow (B batch, D = config.dim, all tokens batch-first)::
     image (B,3,S,S) --CameraEncoder--> image feature map (B,D,S/p,S/p), V (B,Nv,D)   (one pass)
     points (B,P,4) --LidarEncoder----> BEV map (B,C,F,F), B (B,Nb,D)
     AGOT(V, B)                      -> V~ = V (+) P* B,  B~ = B (+) P*^T V        (fusion = agot)
-    ConvFuser(BEV map, LSS(image map, K, T_cam->ego))
+    ConvFuser(BEV map, up(pool(LSS(image map, K, T_cam->ego))))
                                     -> fused BEV map, B~ its pooled tokens        (fusion = bevfusion)
     DCMT(V~, B~, T)                 -> V^ = V~ (+) P_VT T, B^ = B~ (+) P_BT T     (prompts = dcmt;
                                        without a camera: DCMT(B~, T) -> B^)
     BEV map + lift(B^)              -> fused BEV map -> detection and segmentation heads
     [V^, B^, T, E]                  -> DFM planner -> K candidates (B,K,8,2)
     POTR(candidates, seg, boxes)    -> refined candidates, scores exp(-Gamma), best
+                                       (prior covariance: the DFM posterior's spread per waypoint)
+
+Camera resolution of the ``bevfusion`` ablation: under AGOT, camera information reaches the
+heads only through B^, a ``bev_pool x bev_pool`` token grid (14 x 14 in the paper preset) lifted
+and bilinearly resized onto the F x F BEV map. BEVFusion's camera BEV map (LSS) is F x F; fused
+at that resolution it would give the ``bevfusion`` row camera detail that CMMI's own path
+cannot carry, and the abl-manner comparison would favour it for that reason alone. So the
+camera BEV map is average-pooled to the same ``bev_pool x bev_pool`` grid (as the LiDAR tokens
+are pooled) and resized back with the same bilinear map as B^'s lift before the ConvFuser: in
+both rows the LiDAR BEV map is full resolution and the camera enters at the token grid's.
 
 Frames: the BEV map, boxes, segmentation and trajectories are in the sample's ego frame (rear
 axle, x forward, y left, metres).
@@ -32,7 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cmmi_bench.models.baselines import EgoMLP, constant_velocity
-from cmmi_bench.models.config import CameraLidarFusion, ModelConfig, Planner, PromptInteraction
+from cmmi_bench.models.config import CameraLidarFusion, ModelConfig, Planner, PriorCovariance, PromptInteraction
 from cmmi_bench.models.data import bev_grid
 from cmmi_bench.models.encoders import CameraEncoder, EgoEncoder, LidarEncoder, TextEncoder
 from cmmi_bench.models.heads import (
@@ -43,6 +53,7 @@ from cmmi_bench.models.heads import (
     decode_boxes,
     focal_heatmap_loss,
     segmentation_loss,
+    velocity_loss,
 )
 from cmmi_bench.models.planner import DFMPlanner, headings_from_waypoints
 
@@ -102,6 +113,11 @@ class ModelOutput:
     seg_probs: Tensor | None
     boxes: DecodedBoxes | None
     raw_candidates: Tensor
+
+
+def _onto_feature_map(grid: Tensor, fmap: Tensor) -> Tensor:
+    """(B, C, g, g) token-grid features bilinearly resized onto the (B, C', F, F) BEV map's F x F cells."""
+    return F.interpolate(grid, size=fmap.shape[-2:], mode="bilinear", align_corners=False)
 
 
 class CMMIModel(nn.Module):
@@ -169,7 +185,9 @@ class CMMIModel(nn.Module):
             fmap = self.lidar.feature_map(batch["points"], batch["point_mask"])
             if self.fuser is not None:  # BEVFusion fuses the BEV maps; B~ is then pooled from the fused map
                 camera_bev = self.camera_bev(image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"])
-                fmap = self.fuser(torch.cat([fmap, camera_bev], 1))
+                # at the resolution camera information has on CMMI's path to the heads (module docstring)
+                camera_grid = F.adaptive_avg_pool2d(camera_bev, cfg.bev_pool)
+                fmap = self.fuser(torch.cat([fmap, _onto_feature_map(camera_grid, fmap)], 1))
             bev = self.lidar.tokens(fmap)
         if self.agot is not None:
             out = self.agot(visual, bev)
@@ -200,7 +218,7 @@ class CMMIModel(nn.Module):
         if fmap is not None:
             g = cfg.bev_pool
             grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
-            fmap = fmap + F.interpolate(self.lift(grid), size=fmap.shape[-2:], mode="bilinear", align_corners=False)
+            fmap = fmap + _onto_feature_map(self.lift(grid), fmap)
         return Encoded(visual, bev, text, text_mask, ego, fmap, losses)
 
     def loss_weight(self, name: str) -> float:
@@ -265,9 +283,14 @@ class CMMIModel(nn.Module):
         return losses
 
     def _detection_loss(self, bev_map: Tensor, batch: dict[str, Any]) -> Tensor:
-        """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``."""
+        """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``, plus
+        the velocity L1 where the batch carries ``box_velocity`` (B, 2, F, F) m/s targets."""
         det = self.detection(bev_map)
-        return focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        if "box_velocity" in batch:
+            assert det.velocity is not None
+            loss = loss + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"])
+        return loss
 
     def total_loss(self, losses: dict[str, Tensor]) -> Tensor:
         """Sum of ``weight * term`` over the computed terms."""
@@ -303,11 +326,16 @@ class CMMIModel(nn.Module):
             seg_probs = torch.sigmoid(self.segmentation(enc.bev_map))
             boxes = decode_boxes(self.detection(enc.bev_map), cfg)
         context, mask = self.context(enc)
-        raw = self.planner.sample(context, mask, k, generator=generator)  # (B, K, 8, 2)
+        samples = self.planner.sample_with_covariance(context, mask, k, generator=generator)
+        raw = samples.candidates  # (B, K, 8, 2)
         if cfg.refine and seg_probs is not None:
             from cmmi_bench.models.refine import refine_candidates
 
-            result = refine_candidates(raw, raw[:, -1], seg_probs, boxes.boxes, boxes.mask, bev_grid(cfg), self.refinement_config())
+            # the Mahalanobis prior's Sigma_i: each candidate's posterior spread, and the final
+            # state's for the common scoring prior (the final state itself)
+            cov = samples.covariance if PriorCovariance(cfg.refine_prior_covariance) is PriorCovariance.posterior else None
+            result = refine_candidates(raw, raw[:, -1], seg_probs, boxes.boxes, boxes.mask, bev_grid(cfg), self.refinement_config(),
+                                       prior_covariance=cov, given_prior_covariance=None if cov is None else cov[:, -1])  # fmt: skip
             refined, scores, best = result.refined, result.score, result.best
         else:  # no POTR: the last denoising state is the plan
             refined, best = raw, raw[:, -1]

@@ -23,14 +23,14 @@ from dataclasses import asdict, dataclass, fields, replace
 from enum import Enum
 from typing import Any
 
-from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.core.taxonomy import AV2, Category
 
 
 class CameraLidarFusion(str, Enum):
     """How camera and LiDAR tokens interact (the first stage of the multi-modality interaction)."""
 
     agot = "agot"  # Affinity-Guided OT two-way fusion (the paper)
-    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift, then its ConvFuser with the LiDAR BEV map
+    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift at the token grid's resolution, then its ConvFuser with the LiDAR BEV map
     none = "none"  # no camera: LiDAR-only counterpart
 
 
@@ -56,6 +56,13 @@ class PriorSource(str, Enum):
     given = "given"  # one given trajectory for every candidate (the public code scores against the final DFM state)
 
 
+class PriorCovariance(str, Enum):
+    """The covariance ``Sigma_i`` of POTR's Mahalanobis prior."""
+
+    posterior = "posterior"  # the DFM posterior's spread per waypoint and candidate (the paper)
+    identity = "identity"  # Sigma = I (the public code's identity weight)
+
+
 class Planner(str, Enum):
     """What produces the trajectory."""
 
@@ -64,16 +71,40 @@ class Planner(str, Enum):
     constant_velocity = "constant-velocity"  # no learning: keep the current velocity
 
 
-#: Detection classes of the centre heatmap (one channel each); other categories are ignored.
-DEFAULT_DETECTION_CLASSES: tuple[Category, ...] = (
+#: The ten nuScenes detection classes, in the devkit's order (nuscenes-devkit ``DETECTION_NAMES``):
+#: the classes NDS and its mAP are defined over. Written out here (the models may not import
+#: ``metrics``); ``tests/models`` checks them against ``metrics.nuscenes_detection.constants``.
+NUSCENES_DETECTION_CLASSES: tuple[Category, ...] = (
     Category.car,
     Category.truck,
     Category.bus,
+    Category.trailer,
+    Category.construction_vehicle,
     Category.pedestrian,
+    Category.motorcycle,
     Category.bicycle,
     Category.traffic_cone,
     Category.barrier,
 )
+
+#: The unified categories of every Argoverse 2 annotated class (:data:`cmmi_bench.core.taxonomy.AV2`),
+#: in first-appearance order: the head's classes when trained on AV2.
+AV2_DETECTION_CLASSES: tuple[Category, ...] = tuple(dict.fromkeys(AV2.values()))
+
+#: Detection classes per source dataset (:func:`detection_classes_for`).
+DETECTION_CLASSES: dict[str, tuple[Category, ...]] = {"nuscenes": NUSCENES_DETECTION_CLASSES, "av2": AV2_DETECTION_CLASSES}
+
+
+def detection_classes_for(source: str) -> tuple[Category, ...]:
+    """The detection head's classes for a model trained on ``source`` (``nuscenes`` or ``av2``;
+    every other source uses the nuScenes ten, the default).
+
+    Examples
+    --------
+    >>> len(detection_classes_for("nuscenes")), Category.sign in detection_classes_for("av2")
+    (10, True)
+    """
+    return DETECTION_CLASSES.get(source, NUSCENES_DETECTION_CLASSES)
 
 
 @dataclass(frozen=True)
@@ -121,11 +152,15 @@ class ModelConfig:
     camera_height_range: tuple[float, float] = (-10.0, 10.0)
     text_len: int = 32
     text_vocab: int = 2048
-    detection_classes: tuple[Category, ...] = DEFAULT_DETECTION_CLASSES
+    detection_classes: tuple[Category, ...] = NUSCENES_DETECTION_CLASSES
     seg_classes: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
     #: POTR's semantic risk omega_c per ``seg_classes`` entry (the public code's weights where a
     #: class matches: drivable 0, crossing 0.5, walkway 1, divider 0.3; stop line and car park 0).
     seg_class_weights: tuple[float, ...] = (0.0, 0.5, 1.0, 0.0, 0.0, 0.3)
+    #: POTR's off-road risk omega_off (1 - P(drivable_area)) (:mod:`cmmi_bench.models.refine`):
+    #: leaving the road costs as much as the walkway, the highest map-class weight (the paper
+    #: gives no weights; the public code has no such term).
+    seg_offroad_weight: float = 1.0
     fusion: CameraLidarFusion = CameraLidarFusion.agot
     prompts: PromptInteraction = PromptInteraction.dcmt
     planner: Planner = Planner.dfm
@@ -158,6 +193,9 @@ class ModelConfig:
     #: scored PDMS 0, where the paper reports 91.5.
     refine_score_prior: str = PriorSource.given.value
     refine_iterations: int = 50
+    #: :class:`PriorCovariance` of POTR's prior: the DFM posterior's spread (``"posterior"``) or
+    #: the public code's identity.
+    refine_prior_covariance: str = PriorCovariance.posterior.value
     det_weight: float = 1.0
     seg_weight: float = 1.0
     #: Multiplies det_weight / seg_weight for the perception terms of the planning stage (the
@@ -204,6 +242,7 @@ class ModelConfig:
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         PlanLossForm(self.plan_loss)  # a clear error for an unknown form
+        PriorCovariance(self.refine_prior_covariance)
         if not self.sample_temperature > 0:
             raise ValueError(f"sample_temperature must be > 0, got {self.sample_temperature}")
         if self.backbone_dtype not in ("float32", "bfloat16", "float16"):

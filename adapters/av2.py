@@ -94,13 +94,16 @@ from cmmi_bench.core.schema import (
     Sample,
     SensorModality,
     SensorRef,
+    SensorRole,
     SourceDataset,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
 from cmmi_bench.core.taxonomy import UnknownLabel, unify
 from cmmi_bench.core.validate import MAX_BOX_SIZE_M
 from cmmi_bench.sensors.image import check_jpeg_whole
+from cmmi_bench.sensors.point_cloud import PointCloudFormat
 
 #: The AV2 sensor-dataset release whose layout this adapter reads.
 AV2_SENSOR_VERSION = "2.0"
@@ -650,7 +653,7 @@ class AV2Adapter(Adapter):
             rel = f"{scene_id}/sensors/lidar/{ts}.feather"
             if ts in lidar:
                 _check_feather_whole(self.base / rel, record)
-                refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, "feather", ts // 1000, Pose.identity()))
+                refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, PointCloudFormat.feather.value, ts // 1000, Pose.identity(), role=SensorRole.reference_lidar))
             else:
                 files.missing(self.base / rel, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the keyframe's lidar sweep", record=record)
             for name, calibration in cameras.items():
@@ -664,7 +667,8 @@ class AV2Adapter(Adapter):
                 check_jpeg_whole(self.base / rel, record)
                 refs.append(
                     SensorRef(name, SensorModality.camera, rel, "jpg", nearest // 1000, calibration.sensor_to_ego,
-                              calibration.width, calibration.height, calibration.intrinsics)
+                              calibration.width, calibration.height, calibration.intrinsics,
+                              role=default_sensor_role(SourceDataset.av2, name, SensorModality.camera))
                 )  # fmt: skip
             out.append(tuple(refs))
         return out

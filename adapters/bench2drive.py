@@ -55,7 +55,7 @@ Fields mapped (per frame JSON; others are ignored)
   ``S @ cam2ego @ U`` with ``U`` the optical-to-UE4 axis permutation.
 * ``lidar/<frame>.laz`` is referenced with format :data:`LIDAR_FORMAT`: its points are already
   in the (left-handed) CARLA ego frame, so ``sensor_to_ego`` is the identity and
-  :func:`read_lidar_points` returns them in the right-handed ego frame (y negated).
+  :func:`cmmi_bench.sensors.point_cloud.decode_point_cloud` returns them in the right-handed ego frame (y negated).
 
 Keyframes are every ``stride``-th frame (default 5: 2 Hz); ego past/future and box futures
 come from the 10 Hz frames 0.5 s apart (valid where the frame exists).
@@ -97,21 +97,24 @@ from cmmi_bench.core.schema import (
     Sample,
     SensorModality,
     SensorRef,
+    SensorRole,
     SourceDataset,
     TrafficLight,
     TrafficLightState,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
 from cmmi_bench.core.taxonomy import Category, UnknownLabel, unify_carla
 from cmmi_bench.sensors.image import check_jpeg_whole
+from cmmi_bench.sensors.point_cloud import PointCloudFormat
 
 #: The clip layout version this adapter reads (Bench2Drive ``tools/data_collect.py``).
 BENCH2DRIVE_CLIP_VERSION = "base-v0"
 #: CARLA's fixed simulation step in Bench2Drive data collection.
 FRAME_RATE_HZ = 10
 #: ``SensorRef.format`` of the clip LiDAR files: LAZ with points in CARLA's left-handed ego frame.
-LIDAR_FORMAT = "laz-carla"
+LIDAR_FORMAT = PointCloudFormat.laz_carla.value
 LIDAR_CHANNEL = "LIDAR_TOP"
 ROUTES_FILE = "routes.parquet"
 ROUTES_SUMMARY_FILE = "routes.json"
@@ -177,22 +180,6 @@ def camera_pose(cam2ego: NDArray[np.float64]) -> Pose:
     """``sensor_to_ego`` of the optical camera frame from Bench2Drive's ``cam2ego`` (CARLA ego from UE4 camera)."""
     m = np.asarray(cam2ego, dtype=np.float64)
     return Pose(MIRROR_Y @ m[:3, 3], matrix_to_quaternion(MIRROR_Y @ m[:3, :3] @ UE4_FROM_OPTICAL))
-
-
-def read_lidar_points(path: str | Path) -> NDArray[np.float64]:
-    """The ``(N, 3)`` points of a Bench2Drive ``.laz`` in the right-handed ego frame, metres.
-
-    Needs ``laspy`` with a LAZ backend (``pip install 'cmmi-bench[laz]'``).
-    """
-    try:
-        import laspy
-    except ImportError:  # pragma: no cover - depends on the installed extras
-        raise InputError(path, None, "laspy with lazrs installed to read .laz (pip install 'cmmi-bench[laz]')") from None
-    try:
-        las = laspy.read(path)
-    except Exception as exc:  # laspy raises several error types for bad files
-        raise InputError(path, None, "a readable LAS/LAZ file", got=f"{type(exc).__name__}: {exc}"[:160]) from None
-    return carla_to_right_handed(np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]))
 
 
 # --------------------------------------------------------------------------------------
@@ -501,14 +488,15 @@ class Bench2DriveAdapter(Adapter):
             width = int(_number(calibration.get("image_size_x"), frame.path, f"sensors.{channel}.image_size_x", record))
             height = int(_number(calibration.get("image_size_y"), frame.path, f"sensors.{channel}.image_size_y", record))
             pose = camera_pose(_matrix(calibration.get("cam2ego"), frame.path, f"sensors.{channel}.cam2ego", record))
-            refs.append(SensorRef(channel, SensorModality.camera, rel, "jpg", timestamp, pose, width, height, k))
+            refs.append(SensorRef(channel, SensorModality.camera, rel, "jpg", timestamp, pose, width, height, k,
+                                  role=default_sensor_role(SourceDataset.bench2drive, channel, SensorModality.camera)))  # fmt: skip
         rel = f"{scene_id}/lidar/{frame.index:05d}.laz"
         lidar = self.base / rel
         if files.present(lidar, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the frame's LiDAR sweep", record=record):
             with open(lidar, "rb") as fh:
                 if fh.read(4) != b"LASF":
                     raise InputError(lidar, None, "a LAS/LAZ file (signature LASF)", record=record)
-            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, LIDAR_FORMAT, timestamp, Pose.identity()))
+            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, LIDAR_FORMAT, timestamp, Pose.identity(), role=SensorRole.reference_lidar))
         return tuple(refs)
 
 

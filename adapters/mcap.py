@@ -87,6 +87,7 @@ from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     FUTURE_TIMES_S,
     PAST_TIMES_S,
+    ROLE_CHANNELS,
     Box3D,
     EgoState,
     MapElement,
@@ -94,15 +95,17 @@ from cmmi_bench.core.schema import (
     Sample,
     SensorModality,
     SensorRef,
+    SensorRole,
     SourceDataset,
     TrafficLight,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo, payload_path
 from cmmi_bench.core.tables import frame_to_map
 from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.sensors.image import encode_png
-from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT, encode_pcd_bin
+from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT, decode_packed_points, encode_pcd_bin
 
 ADAPTER_VERSION = "1"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -643,23 +646,6 @@ _ROS_POINT_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4
 _FOXGLOVE_NUMERIC_TYPES = {1: "u1", 2: "i1", 3: "u2", 4: "i2", 5: "u4", 6: "i4", 7: "f4", 8: "f8"}
 
 
-def _cloud_points(data: bytes, fields: dict[str, tuple[int, str]], stride: int, count: int, big_endian: bool, path: Path, topic: str) -> NDArray[np.float32]:
-    """``(N, 5)`` float32 x, y, z, intensity, ring from packed point records; non-finite points dropped."""
-    if any(axis not in fields for axis in "xyz"):
-        raise InputError(path, "fields", "point fields x, y and z", record=topic, got=", ".join(fields))
-    if stride <= 0 or len(data) < stride * count:
-        raise InputError(path, "data", f"{count} points of {stride} bytes", record=topic, got=f"{len(data)} bytes")
-    order = ">" if big_endian else "<"
-    dtype = np.dtype({"names": list(fields), "formats": [order + k for _, k in fields.values()], "offsets": [o for o, _ in fields.values()], "itemsize": stride})
-    rec = np.frombuffer(data, dtype=dtype, count=count)
-    out = np.zeros((count, 5), dtype=np.float32)
-    for col, names in enumerate((("x",), ("y",), ("z",), ("intensity", "i", "reflectivity"), ("ring", "channel", "laser_id"))):
-        name = next((n for n in names if n in fields), None)
-        if name is not None:
-            out[:, col] = rec[name]
-    return out[np.isfinite(out[:, :3]).all(axis=1)]
-
-
 def _decode_cloud(kind: _Kind, msg: Any, path: Path, topic: str) -> NDArray[np.float32]:
     data = _bytes(_get(msg, "data"))
     if kind is _Kind.pointcloud2:
@@ -668,10 +654,10 @@ def _decode_cloud(kind: _Kind, msg: Any, path: Path, topic: str) -> NDArray[np.f
         step, row_step = int(_get(msg, "point_step")), int(_get(msg, "row_step"))
         if height > 1 and row_step != width * step:
             data = b"".join(data[r * row_step : r * row_step + width * step] for r in range(height))
-        return _cloud_points(data, fields, step, width * height, bool(_get(msg, "is_bigendian", default=False)), path, topic)
+        return decode_packed_points(data, fields, step, width * height, big_endian=bool(_get(msg, "is_bigendian", default=False)), path=path, record=topic)
     fields = {str(_get(f, "name")): (int(_get(f, "offset")), _FOXGLOVE_NUMERIC_TYPES.get(int(_get(f, "type")), "u1")) for f in _get(msg, "fields")}
     stride = int(_get(msg, "point_stride"))
-    points = _cloud_points(data, fields, stride, len(data) // stride if stride else 0, False, path, topic)
+    points = decode_packed_points(data, fields, stride, len(data) // stride if stride else 0, path=path, record=topic)
     trans, rot = _pose(_get(msg, "pose", default=None))
     if np.any(trans != 0.0) or np.any(rot != np.array([1.0, 0.0, 0.0, 0.0])):
         points[:, :3] = (points[:, :3].astype(np.float64) @ quaternion_to_matrix(rot).T + trans).astype(np.float32)
@@ -1034,6 +1020,7 @@ def read_recording(
         if "velocity" in info:
             velocity, accel, yaw_rate = np.asarray(info["velocity"], float), np.asarray(info["acceleration"], float), float(info["yaw_rate"])
         refs = []
+        source = info.get("dataset", SourceDataset.mcap.value)
         for top in [*cameras, *lidars]:
             if top.topic not in sensors:
                 continue
@@ -1043,13 +1030,15 @@ def read_recording(
             rel = f"{scene_tok}/{top.channel}/{tokens[i]}.{fmt}"
             payloads[rel] = data
             if top.role is TopicRole.lidar:
-                refs.append(SensorRef(top.channel, SensorModality.lidar, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego))
+                # the one lidar topic is the reference LiDAR whatever source the recording was exported from
+                refs.append(SensorRef(top.channel, SensorModality.lidar, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego, role=SensorRole.reference_lidar))
             else:
                 calib = got.calibrations.get(top.channel) or got.calibrations.get(frame)
                 if calib is None and len(got.calibrations) == 1 and len(cameras) == 1:
                     calib = next(iter(got.calibrations.values()))
                 width, height = (calib["width"], calib["height"]) if calib and calib["width"] else size()
-                refs.append(SensorRef(top.channel, SensorModality.camera, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego, width, height, None if calib is None else calib["K"]))
+                refs.append(SensorRef(top.channel, SensorModality.camera, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego, width, height,
+                                      None if calib is None else calib["K"], role=_camera_role(source, top.channel)))  # fmt: skip
         map_id = info.get("map_id")
         try:
             sample = Sample(
@@ -1111,6 +1100,17 @@ def _decode_sensors(
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(path, channel.topic, "a complete sensor message", record=f"log_time {message.log_time}", got=f"missing or bad field {exc}") from None
     return out
+
+
+def _camera_role(source: str, channel: str) -> SensorRole:
+    """Front camera: the ``cam_front`` topic role (channel ``CAM_FRONT``), or the front channel of the
+    source an exported recording came from (``CAM_F0`` of a NAVSIM dataset, say)."""
+    if channel == ROLE_CHANNELS[SourceDataset.mcap][SensorRole.front_camera]:
+        return SensorRole.front_camera
+    try:
+        return default_sensor_role(source, channel, SensorModality.camera)
+    except ValueError:  # an unknown source name: the Sample constructor reports it
+        return SensorRole.other
 
 
 def _trajectory(ego_pose: Callable[[int, int], Any], t_key: int, offsets_s: NDArray[np.float64], origin: NDArray[np.float64]) -> Trajectory:

@@ -101,13 +101,16 @@ from cmmi_bench.core.schema import (
     Sample,
     SensorModality,
     SensorRef,
+    SensorRole,
     SourceDataset,
     TrafficLight,
     TrafficLightState,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import Manifest, SourceInfo
 from cmmi_bench.core.taxonomy import UnknownLabel, unify
+from cmmi_bench.sensors.point_cloud import PointCloudFormat
 
 #: Frame spacing of the OpenScene logs, µs, and the tolerance a neighbouring frame may deviate by.
 FRAME_INTERVAL_US = 500_000
@@ -346,7 +349,8 @@ def _sensors(reader: _Reader, frame: _Frame, blobs: Path, files: SensorFiles) ->
     sensors = []
     if raw.get("lidar_path") and files.present(blobs / str(raw["lidar_path"]), sample_token=frame.token, channel="LIDAR_PC", rel=str(raw["lidar_path"]),
                                                expected="the LiDAR file lidar_path names"):
-        sensors.append(SensorRef("LIDAR_PC", SensorModality.lidar, str(raw["lidar_path"]), "pcd", frame.timestamp_us, lidar2ego))
+        sensors.append(SensorRef("LIDAR_PC", SensorModality.lidar, str(raw["lidar_path"]), PointCloudFormat.pcd.value, frame.timestamp_us, lidar2ego,
+                                 role=SensorRole.reference_lidar))  # fmt: skip
     l2e_r = quaternion_to_matrix(lidar2ego.rotation)
     for channel, cam in sorted((raw.get("cams") or {}).items()):
         record = f"{frame.token}/{channel}"
@@ -360,7 +364,7 @@ def _sensors(reader: _Reader, frame: _Frame, blobs: Path, files: SensorFiles) ->
         if not files.present(blobs / path, sample_token=frame.token, channel=str(channel), rel=path, expected="the image data_path names", record=record):
             continue
         sensors.append(SensorRef(str(channel), SensorModality.camera, path, Path(path).suffix.lstrip(".") or "jpg", frame.timestamp_us,
-                                 to_ego, CAMERA_SIZE[0], CAMERA_SIZE[1], intrinsics))  # fmt: skip
+                                 to_ego, CAMERA_SIZE[0], CAMERA_SIZE[1], intrinsics, role=default_sensor_role(SourceDataset.navsim, str(channel), SensorModality.camera)))  # fmt: skip
     return tuple(sensors)
 
 

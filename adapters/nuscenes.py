@@ -67,7 +67,17 @@ from cmmi_bench.adapters.nuscenes_map import expansion_path, load_expansion
 from cmmi_bench.core.adapter import Adapter, SceneData, SensorFiles
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import points_to_frame, rotate_2d, wrap_angle, yaw_from_quaternion
-from cmmi_bench.core.schema import Box3D, EgoState, MapElement, Pose, Sample, SensorModality, SensorRef, SourceDataset
+from cmmi_bench.core.schema import (
+    Box3D,
+    EgoState,
+    MapElement,
+    Pose,
+    Sample,
+    SensorModality,
+    SensorRef,
+    SourceDataset,
+    default_sensor_role,
+)
 from cmmi_bench.core.store import SourceInfo
 
 #: The tables this adapter reads (``map.json`` is not needed: maps are found by location).
@@ -644,6 +654,7 @@ class NuScenesAdapter(Adapter):
             width=int(data.get("width") or 0) if camera else 0,
             height=int(data.get("height") or 0) if camera else 0,
             intrinsics=np.asarray(intrinsic, dtype=np.float64) if intrinsic else None,
+            role=default_sensor_role(self.dataset, channel, modality),
         )
 
     def _check_file(self, data: Mapping[str, Any], filename: str, channel: str, modality: str, sample_token: str, files: SensorFiles) -> bool:

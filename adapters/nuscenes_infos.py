@@ -83,6 +83,7 @@ from cmmi_bench.core.schema import (
     SensorRef,
     SourceDataset,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
 
@@ -566,7 +567,8 @@ class NuScenesInfosAdapter(Adapter):
         refs = []
         lidar_rel = self._located(info.lidar_path, LIDAR_CHANNEL, True, info.token, info.token, files)
         if lidar_rel is not None:
-            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego)))
+            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego),
+                                  role=default_sensor_role(self.dataset, LIDAR_CHANNEL, SensorModality.lidar)))  # fmt: skip
         for cam in info.cameras:
             rel = self._located(cam.path, cam.channel, False, info.token, f"{info.token}/{cam.channel}", files)
             if rel is None:
@@ -577,7 +579,8 @@ class NuScenesInfosAdapter(Adapter):
             # the camera in the keyframe's ego frame with the ego motion since its exposure, where the file has it
             cam2ego = cam.cam2ego if cam.cam2lidar is None else info.lidar2ego @ cam.cam2lidar
             refs.append(
-                SensorRef(cam.channel, SensorModality.camera, rel, sensor_format(rel), cam.timestamp_us, pose_from_matrix(cam2ego), width, height, cam.intrinsics)
+                SensorRef(cam.channel, SensorModality.camera, rel, sensor_format(rel), cam.timestamp_us, pose_from_matrix(cam2ego), width, height, cam.intrinsics,
+                          role=default_sensor_role(self.dataset, cam.channel, SensorModality.camera))  # fmt: skip
             )
         refs.sort(key=lambda r: r.channel)
         for k, sweep in enumerate(info.sweeps[: self.sweeps], start=1):

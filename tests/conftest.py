@@ -110,9 +110,10 @@ def make_scene(scene: str = "scene-0", n: int = 3, seed: int = 0, map_id: str | 
                 boxes=tuple(boxes),
                 sensors=(
                     SensorRef("CAM_FRONT", "camera", f"cam/{token}.jpg", "jpg", 1_600_000_000_000_000 + 500_000 * i,
-                              Pose([1.5, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5]), 320, 240, np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]])),
+                              Pose([1.5, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5]), 320, 240, np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]]),
+                              role="front_camera"),
                     SensorRef("LIDAR_TOP", "lidar", f"lidar/{token}.pcd.bin", "pcd.bin", 1_600_000_000_000_000 + 500_000 * i,
-                              Pose([0.9, 0.0, 1.8], [1.0, 0, 0, 0])),
+                              Pose([0.9, 0.0, 1.8], [1.0, 0, 0, 0]), role="reference_lidar"),
                 ),
             )
         )

@@ -18,6 +18,10 @@ _ABLATION_HELP = "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompt
                  "match-diversity, no-prior, no-drcm, no-srcm, no-smooth, no-refine)."  # fmt: skip
 
 
+_MISSING_HELP = ("Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting them in "
+                 "the run's JSON (default: such a sample is an error naming it and the channel).")
+
+
 def _device(device: str) -> str:
     import torch
 
@@ -66,6 +70,7 @@ def train(
     split: Annotated[str, typer.Option("--split", help="Which split to train on ('all' for every sample).")] = "train",
     max_steps: Annotated[int | None, typer.Option("--max-steps", min=1, help="Cap on optimiser steps per epoch (smoke runs).")] = None,
     limit: Annotated[int | None, typer.Option("--limit", min=1, help="Train on the first N samples of the split only (smoke runs).")] = None,
+    allow_missing_sensors: Annotated[bool, typer.Option("--allow-missing-sensors", help=_MISSING_HELP)] = False,
     init: Annotated[Path | None, typer.Option("--init", help="Start from this checkpoint's weights (e.g. --stage planning from a perception.pt).")] = None,
     backbone: Annotated[str | None, typer.Option("--backbone", help="Planner backbone: tiny, janus-1.5b, qwen2.5-3b or llava-7b (default: the preset's).")] = None,
     backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Local folder of the Hugging Face backbone's weights "
@@ -86,7 +91,8 @@ def train(
     except ValueError as exc:
         raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None
     result = train_model(spec, config, data, out, stage=stage, epochs=epochs, seed=seed, device=_device(device),
-                         split=None if split == "all" else split, max_steps=max_steps, limit=limit, init=init)  # fmt: skip
+                         split=None if split == "all" else split, max_steps=max_steps, limit=limit, init=init,
+                         allow_missing_sensors=allow_missing_sensors)  # fmt: skip
     if not DistributedRun.from_env().is_main:
         return  # under torchrun rank 0 reports for all
     rows = [[h["stage"], h["epoch"] + 1, h["steps"], h.get("total")] for h in result.history]
@@ -109,6 +115,7 @@ def run(
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
     preset: Annotated[str, typer.Option("--preset", help="Preset of checkpoint-free models (constant-velocity).")] = "tiny",
     limit: Annotated[int | None, typer.Option("--limit", min=1, help="Predict the first N samples only (smoke runs).")] = None,
+    allow_missing_sensors: Annotated[bool, typer.Option("--allow-missing-sensors", help=_MISSING_HELP)] = False,
     navtest: Annotated[bool, typer.Option("--navtest", help="Predict only NAVSIM scenes (1.5 s history, 4 s future): what eval navsim v2 scores.")] = False,
     backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Where the Hugging Face backbone's weights are now "
                                                        "(default: the folder recorded in the checkpoint).")] = None,
@@ -146,7 +153,8 @@ def run(
         _, config, net, _ = load_model(checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes)
     path = run_model(spec, config, net, data, out, checkpoint=checkpoint, seed=seed, device=dev, split=None if split == "all" else split,
                      batch_size=batch_size, limit=limit, navtest=navtest, options={"steps": steps, "split": split, "paper_rows": _paper_rows(spec, config.steps),
-                              "sample_temperature": config.sample_temperature, "refine_score_prior": config.refine_score_prior})  # fmt: skip
+                              "sample_temperature": config.sample_temperature, "refine_score_prior": config.refine_score_prior},
+                     allow_missing_sensors=allow_missing_sensors)  # fmt: skip
     stderr.print(f"wrote {path}", highlight=False)
 
 

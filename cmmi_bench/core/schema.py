@@ -45,7 +45,9 @@ from cmmi_bench.core.taxonomy import Category
 
 #: Version of the on-disk tables and of this module's dataclasses. Bump the major part
 #: for changes a reader of the previous version cannot read.
-SCHEMA_VERSION = "1.0.0"
+#: 1.1.0 added ``SensorRef.role`` (the ``role`` column of ``sensors``); 1.0 datasets are read with
+#: the roles :func:`default_sensor_role` gives their channels.
+SCHEMA_VERSION = "1.1.0"
 
 TRAJECTORY_HZ = 2
 PAST_STEPS = 4
@@ -116,6 +118,48 @@ class SensorModality(str, Enum):
     camera = "camera"
     lidar = "lidar"
     radar = "radar"
+
+
+class SensorRole(str, Enum):
+    """What a model uses a sensor for: the front camera and the reference LiDAR, one of each per
+    sample at most; every other sensor (side cameras, LiDAR sweeps before the keyframe, radar) is
+    ``other``. Adapters set it (:func:`default_sensor_role`; MCAP from its ``--topic`` roles), and
+    models pick sensors by role, never by channel name."""
+
+    front_camera = "front_camera"
+    reference_lidar = "reference_lidar"
+    other = "other"
+
+
+#: Per source, the channel of the front camera and of the reference LiDAR.
+#: nuScenes / Lyft: the devkit channels; NAVSIM: ``CAM_F0`` and ``LIDAR_PC``, OpenScene's merged
+#: point cloud of the five LiDARs; AV2: ``ring_front_center`` and ``lidar`` (both roof LiDARs, one
+#: sweep); Bench2Drive: ``CAM_FRONT`` (``rgb_front``) and ``LIDAR_TOP``; MCAP: the ``cam_front`` and
+#: ``lidar`` topic roles (``--topic``), stored as ``CAM_FRONT`` and ``LIDAR_TOP``; synthetic likewise.
+ROLE_CHANNELS: dict[SourceDataset, dict[SensorRole, str]] = {
+    SourceDataset.nuscenes: {SensorRole.front_camera: "CAM_FRONT", SensorRole.reference_lidar: "LIDAR_TOP"},
+    SourceDataset.lyft: {SensorRole.front_camera: "CAM_FRONT", SensorRole.reference_lidar: "LIDAR_TOP"},
+    SourceDataset.navsim: {SensorRole.front_camera: "CAM_F0", SensorRole.reference_lidar: "LIDAR_PC"},
+    SourceDataset.av2: {SensorRole.front_camera: "ring_front_center", SensorRole.reference_lidar: "lidar"},
+    SourceDataset.bench2drive: {SensorRole.front_camera: "CAM_FRONT", SensorRole.reference_lidar: "LIDAR_TOP"},
+    SourceDataset.mcap: {SensorRole.front_camera: "CAM_FRONT", SensorRole.reference_lidar: "LIDAR_TOP"},
+    SourceDataset.synthetic: {SensorRole.front_camera: "CAM_FRONT", SensorRole.reference_lidar: "LIDAR_TOP"},
+}
+_MODALITY_OF_ROLE = {SensorRole.front_camera: SensorModality.camera, SensorRole.reference_lidar: SensorModality.lidar}
+
+
+def default_sensor_role(dataset: SourceDataset | str, channel: str, modality: SensorModality | str) -> SensorRole:
+    """The role of a source's sensor channel (:data:`ROLE_CHANNELS`): exact channel and modality match.
+
+    Examples
+    --------
+    >>> default_sensor_role("navsim", "CAM_F0", "camera").value, default_sensor_role("nuscenes", "LIDAR_TOP_sweep_1", "lidar").value
+    ('front_camera', 'other')
+    """
+    for role, name in ROLE_CHANNELS[SourceDataset(dataset)].items():
+        if channel == name and SensorModality(modality) is _MODALITY_OF_ROLE[role]:
+            return role
+    return SensorRole.other
 
 
 # --------------------------------------------------------------------------------------
@@ -300,7 +344,8 @@ class SensorRef(_Record):
     ``path`` is relative to the dataset's sensor root (the manifest's ``sensor_root``, or
     the dataset folder itself when payloads were copied in). ``sensor_to_ego`` is the
     sensor's pose in the ego frame. ``intrinsics`` (3, 3) pinhole matrix in pixels for
-    cameras, ``None`` otherwise; ``width``/``height`` in pixels (0 for non-cameras).
+    cameras, ``None`` otherwise; ``width``/``height`` in pixels (0 for non-cameras). ``role``
+    marks the front camera and the reference LiDAR (:class:`SensorRole`).
     """
 
     channel: str
@@ -312,9 +357,13 @@ class SensorRef(_Record):
     width: int = 0
     height: int = 0
     intrinsics: NDArray[np.float64] | None = None
+    role: SensorRole = SensorRole.other
 
     def __post_init__(self) -> None:
         _set(self, "modality", SensorModality(self.modality))
+        _set(self, "role", SensorRole(self.role))
+        if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
+            raise ValueError(f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}")
         _set(self, "timestamp_us", int(self.timestamp_us))
         if self.intrinsics is not None:
             _set(self, "intrinsics", _array(self.intrinsics, (3, 3), np.float64, "intrinsics"))
@@ -358,17 +407,27 @@ class Sample(_Record):
         _set(self, "traffic_lights", tuple(self.traffic_lights))
         _set(self, "boxes", tuple(self.boxes))
         _set(self, "sensors", tuple(self.sensors))
+        roles = [s.role for s in self.sensors if s.role is not SensorRole.other]
+        if len(roles) != len(set(roles)):
+            raise ValueError(f"sample {self.token}: more than one sensor with role {next(r for r in roles if roles.count(r) > 1).value}")
         if self.ego_past.poses.shape[0] != PAST_STEPS:
             raise ValueError(f"ego_past: expected {PAST_STEPS} poses, got {self.ego_past.poses.shape[0]}")
         if self.ego_future.poses.shape[0] != FUTURE_STEPS:
             raise ValueError(f"ego_future: expected {FUTURE_STEPS} poses, got {self.ego_future.poses.shape[0]}")
 
+    def sensor(self, role: SensorRole) -> SensorRef | None:
+        """The sensor with ``role`` (:class:`SensorRole`, not ``other``); ``None`` when the sample has none."""
+        return next((s for s in self.sensors if s.role is role), None)
+
     @property
     def lidar(self) -> SensorRef | None:
-        """The sample's reference LiDAR: ``LIDAR_TOP`` where the source has several (nuScenes,
-        Lyft), else its first LiDAR sensor whatever the channel is called (AV2: ``lidar``); ``None`` without one."""
-        sweeps = [s for s in self.sensors if s.modality is SensorModality.lidar]
-        return next((s for s in sweeps if s.channel == "LIDAR_TOP"), sweeps[0] if sweeps else None)
+        """The sample's reference LiDAR (role ``reference_lidar``), ``None`` without one."""
+        return self.sensor(SensorRole.reference_lidar)
+
+    @property
+    def front_camera(self) -> SensorRef | None:
+        """The sample's front camera (role ``front_camera``), ``None`` without one."""
+        return self.sensor(SensorRole.front_camera)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -471,6 +530,7 @@ SENSORS_SCHEMA = pl.Schema(
         "intrinsics": pl.Array(_F64, (3, 3)),
         "translation": _VEC3,
         "rotation": _QUAT,
+        "role": pl.String,
     }
 )
 
@@ -500,3 +560,23 @@ TABLE_SCHEMAS: dict[str, pl.Schema] = {
     "sensors": SENSORS_SCHEMA,
     "map": MAP_SCHEMA,
 }
+
+#: Columns added by a minor version: table -> column -> the schema version that added it. A dataset
+#: of an older minor version lacks them; readers insert them as nulls (see :func:`table_schema`).
+ADDED_COLUMNS: dict[str, dict[str, str]] = {"sensors": {"role": "1.1.0"}}
+
+
+def _version_key(version: str) -> tuple[int, ...]:
+    return tuple(int(p) if p.isdigit() else 0 for p in version.split("."))
+
+
+def table_schema(table: str, version: str = SCHEMA_VERSION) -> pl.Schema:
+    """The schema of ``table`` in a dataset written at schema ``version`` (same major version).
+
+    Examples
+    --------
+    >>> "role" in table_schema("sensors", "1.0.0"), "role" in table_schema("sensors")
+    (False, True)
+    """
+    added = ADDED_COLUMNS.get(table, {})
+    return pl.Schema({k: v for k, v in TABLE_SCHEMAS[table].items() if _version_key(added.get(k, "0")) <= _version_key(version)})

@@ -56,7 +56,7 @@ from cmmi_bench import __version__
 from cmmi_bench.core import atomic
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import se2_to_frame
-from cmmi_bench.core.schema import SCHEMA_VERSION, TABLE_SCHEMAS, MapElement, Sample
+from cmmi_bench.core.schema import SCHEMA_VERSION, TABLE_SCHEMAS, MapElement, Sample, table_schema
 from cmmi_bench.core.tables import frame_to_map, frames_to_samples, map_to_frame, samples_to_frames
 
 MANIFEST_FILE = "manifest.json"
@@ -392,19 +392,29 @@ class Dataset:
         return [self.root / p.path for p in self.manifest.tables[table]]
 
     def scan(self, table: str) -> pl.LazyFrame:
-        """Lazy frame over ``table`` (``samples``, ``boxes``, ``sensors`` or ``map``)."""
+        """Lazy frame over ``table`` (``samples``, ``boxes``, ``sensors`` or ``map``) in the current
+        schema: columns a dataset of an older minor version lacks come back as nulls."""
         schema = TABLE_SCHEMAS[table]
         paths = self.part_paths(table)
         if not paths:
             return pl.LazyFrame(schema=schema)
-        return pl.scan_parquet(paths, schema=schema)
+        return self._read(paths, table)
+
+    def _read(self, paths: list[Path] | Path, table: str) -> pl.LazyFrame:
+        """Part files of ``table`` as stored at the dataset's schema version, brought to the current one."""
+        schema, stored = TABLE_SCHEMAS[table], table_schema(table, self.manifest.schema_version)
+        frame = pl.scan_parquet(paths, schema=stored)
+        if len(stored) == len(schema):
+            return frame
+        return frame.with_columns(pl.lit(None, dtype).alias(name) for name, dtype in schema.items() if name not in stored).select(schema.names())
 
     def iter_samples(self) -> Iterator[Sample]:
         """All samples, scene by scene (sorted by scene id), in stored order."""
         by_key = {t: {p.key: self.root / p.path for p in self.manifest.tables[t]} for t in PER_SCENE_TABLES}
         for scene in self.manifest.scenes:
             frames = [
-                pl.read_parquet(by_key[t][scene], schema=TABLE_SCHEMAS[t]) if scene in by_key[t] else pl.DataFrame(schema=TABLE_SCHEMAS[t])
+                self._read(by_key[t][scene], t).collect()
+                if scene in by_key[t] else pl.DataFrame(schema=TABLE_SCHEMAS[t])
                 for t in PER_SCENE_TABLES
             ]
             yield from frames_to_samples(*frames)

@@ -39,8 +39,10 @@ from cmmi_bench.core.schema import (
     Pose,
     Sample,
     SensorRef,
+    SensorRole,
     TrafficLight,
     Trajectory,
+    default_sensor_role,
 )
 
 
@@ -158,6 +160,7 @@ def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
         "intrinsics": [None if r.intrinsics is None else r.intrinsics.tolist() for _, _, r in sensors],
         "translation": _stack([r.sensor_to_ego.translation for _, _, r in sensors], (3,)),
         "rotation": _stack([r.sensor_to_ego.rotation for _, _, r in sensors], (4,)),
+        "role": [r.role.value for _, _, r in sensors],
     }
     _check_integers("samples", sample_cols, SAMPLES_SCHEMA, sample_cols["token"])
     _check_integers("boxes", box_cols, BOXES_SCHEMA, box_cols["token"])
@@ -214,6 +217,8 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
     boxes_of = _rows_by_sample(boxes, "box_index")
     translation = sensors["translation"].to_numpy()
     rotation = sensors["rotation"].to_numpy()
+    # a null role is a dataset written before roles were stored (schema 1.0): its source's channel roles
+    source_of = dict(zip(samples["token"].to_list(), samples["dataset"].to_list()))
     all_sensors = [
         SensorRef(
             channel=row["channel"],
@@ -225,6 +230,9 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
             width=row["width"],
             height=row["height"],
             intrinsics=row["intrinsics"],
+            role=row["role"] if row["role"] is not None
+            else default_sensor_role(source_of[row["sample_token"]], row["channel"], row["modality"]) if row["sample_token"] in source_of
+            else SensorRole.other,
         )
         for i, row in enumerate(sensors.select(pl.exclude("translation", "rotation")).iter_rows(named=True))
     ]

@@ -29,12 +29,13 @@ import shapely
 
 from cmmi_bench.core.schema import (
     LINE_LAYERS,
-    TABLE_SCHEMAS,
     DrivingCommand,
     MapLayer,
     SensorModality,
+    SensorRole,
     SourceDataset,
     TrafficLightState,
+    table_schema,
 )
 from cmmi_bench.core.store import Dataset, PartFile, sha256_file
 from cmmi_bench.core.taxonomy import Category
@@ -158,6 +159,13 @@ def _check_sensors(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     no_k = df["intrinsics"].is_null().to_numpy()
     bad_size = ((df["width"] <= 0) | (df["height"] <= 0)).to_numpy()
     c.check("sensors", "camera without intrinsics or image size", camera & (no_k | bad_size), ids, file)
+    if "role" in df.columns:  # schema 1.1 on
+        c.check("sensors", "role not a SensorRole", _not_in(df["role"], {v.value for v in SensorRole}), ids, file)
+        wrong = ((df["role"] == SensorRole.front_camera.value) & (df["modality"] != SensorModality.camera.value)) | (
+            (df["role"] == SensorRole.reference_lidar.value) & (df["modality"] != SensorModality.lidar.value))
+        c.check("sensors", "front_camera not a camera or reference_lidar not a LiDAR", wrong.fill_null(False).to_numpy(), ids, file)
+        twice = df.select(pl.struct("sample_token", "role").is_duplicated() & (pl.col("role") != SensorRole.other.value)).to_series()
+        c.check("sensors", "two sensors of one sample with the same role", twice.fill_null(False).to_numpy(), ids, file)
 
 
 def _check_map(df: pl.DataFrame, c: _Checker, file: str) -> None:
@@ -198,7 +206,7 @@ def _read_part(ds: Dataset, table: str, part: PartFile, c: _Checker) -> pl.DataF
     except Exception as exc:  # polars raises several types for corrupt Parquet
         c.fail(table, "not a readable Parquet file", f"{type(exc).__name__}: {exc}"[:200], part.path)
         return None
-    expected = TABLE_SCHEMAS[table]
+    expected = table_schema(table, ds.manifest.schema_version)
     if dict(schema) != dict(expected):
         diff = sorted({*schema.items()} ^ {*expected.items()}, key=str)
         c.fail(table, "schema differs from the sample schema", "; ".join(f"{k}: {v}" for k, v in diff[:6]), part.path)

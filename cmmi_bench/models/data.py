@@ -38,16 +38,18 @@ from typing import Any
 
 import cv2
 import numpy as np
+import polars as pl
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.rasterize import BevGrid, rasterize_map
-from cmmi_bench.core.schema import DrivingCommand, Sample, SensorModality
+from cmmi_bench.core.schema import ROLE_CHANNELS, DrivingCommand, Sample, SensorRef, SensorRole
 from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.tables import frames_to_samples
 from cmmi_bench.models.config import ModelConfig
-from cmmi_bench.sensors.image import decode_image
-from cmmi_bench.sensors.point_cloud import decode_pcd_bin
+from cmmi_bench.sensors.image import read_image
+from cmmi_bench.sensors.point_cloud import decode_point_cloud
 
 #: The driving command one-hot order (NAVSIM's: left, straight, right, unknown).
 COMMANDS = (DrivingCommand.left, DrivingCommand.straight, DrivingCommand.right, DrivingCommand.unknown)
@@ -187,6 +189,11 @@ class DrivingDataset(TorchDataset):
         Keep only the first ``limit`` samples (smoke runs, tests).
     cache
         Keep built items in memory (the synthetic sets are small; epochs then cost no I/O).
+    allow_missing_sensors
+        A sample without a sensor the config needs (the front camera with ``use_camera``, the
+        reference LiDAR with ``use_lidar``; :class:`~cmmi_bench.core.schema.SensorRole`) is bad input
+        (:class:`InputError` naming the sample and the channel) unless this is set: then the
+        sensor's input is zeros, and :meth:`missing_sensors` counts such samples.
     """
 
     def __init__(
@@ -198,9 +205,11 @@ class DrivingDataset(TorchDataset):
         tokens: Sequence[str] | None = None,
         limit: int | None = None,
         cache: bool = True,
+        allow_missing_sensors: bool = False,
     ) -> None:
         self.dataset = root if isinstance(root, Dataset) else Dataset(root)
         self.config = config
+        self.allow_missing_sensors = allow_missing_sensors
         frame = self.dataset.scan("samples").select("token", "split").collect()
         if tokens is not None:
             self.tokens = list(tokens)
@@ -211,6 +220,40 @@ class DrivingDataset(TorchDataset):
 
     def __len__(self) -> int:
         return len(self.tokens)
+
+    @property
+    def needed_roles(self) -> tuple[SensorRole, ...]:
+        """The sensor roles the config reads: the front camera (``use_camera``), the reference LiDAR (``use_lidar``)."""
+        return tuple(r for r, used in ((SensorRole.front_camera, self.config.use_camera), (SensorRole.reference_lidar, self.config.use_lidar)) if used)
+
+    def missing_sensors(self) -> dict[str, int]:
+        """Per needed role (:attr:`needed_roles`), how many of the samples (:attr:`tokens`) lack that sensor.
+
+        Read from the samples and sensors tables only (no payload is opened); with
+        ``allow_missing_sensors`` unset, the first sample lacking one raises :class:`InputError`
+        (:meth:`check_sensor`), so a run fails before its first step rather than mid-epoch.
+        """
+        counts = {role.value: 0 for role in self.needed_roles}
+        if not counts:
+            return counts
+        wanted = pl.Series("token", self.tokens, dtype=pl.String).implode()
+        samples = self.dataset.scan("samples").filter(pl.col("token").is_in(wanted)).collect()
+        sensors = self.dataset.scan("sensors").filter(pl.col("sample_token").is_in(wanted)).collect()
+        for sample in frames_to_samples(samples, self.dataset.scan("boxes").head(0).collect(), sensors):
+            for role in self.needed_roles:
+                if self.check_sensor(sample, role) is None:
+                    counts[role.value] += 1
+        return counts
+
+    def check_sensor(self, sample: Sample, role: SensorRole) -> SensorRef | None:
+        """``sample``'s sensor of ``role``; ``None`` when it has none and that is allowed (the role is
+        not needed, or ``allow_missing_sensors``), else :class:`InputError` naming the sample and channel."""
+        ref = sample.sensor(role)
+        if ref is None and role in self.needed_roles and not self.allow_missing_sensors:
+            channel = ROLE_CHANNELS[sample.dataset][role]
+            raise InputError(self.dataset.root, channel, f"the {role.value} sensor ({sample.dataset.value} channel {channel}) the model reads; "
+                             "--allow-missing-sensors feeds zeros instead and counts them", record=sample.token, got="no such sensor in the sample")  # fmt: skip
+        return ref
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         """One sample's tensors.
@@ -270,22 +313,13 @@ class DrivingDataset(TorchDataset):
             "box_mask": torch.from_numpy(mask),
         }
 
-    def _sensor_path(self, sample: Sample, modality: SensorModality) -> tuple[Path | None, Any]:
-        for ref in sample.sensors:
-            if ref.modality is modality and (modality is not SensorModality.camera or "FRONT" in ref.channel.upper()):
-                return self.dataset.sensor_root / ref.path, ref
-        return None, None
-
     def _image(self, sample: Sample) -> tuple[np.ndarray, tuple[int, int] | None]:
         """(3, S, S) float32 RGB in [0, 1] resized to ``image_size`` and the decoded (width, height), or zeros and None."""
         size = self.config.image_size
-        path, _ = self._sensor_path(sample, SensorModality.camera)
-        if path is None:
+        ref = self.check_sensor(sample, SensorRole.front_camera)
+        if ref is None:
             return np.zeros((3, size, size), dtype=np.float32), None
-        try:
-            rgb = decode_image(path.read_bytes())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, "image", "a readable JPEG/PNG front camera image", record=sample.token, got=str(exc)) from None
+        rgb = read_image(self.dataset.sensor_root / ref.path, record=sample.token)
         source_size = (int(rgb.shape[1]), int(rgb.shape[0]))
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(rgb.transpose(2, 0, 1), dtype=np.float32) / 255.0, source_size
@@ -294,7 +328,7 @@ class DrivingDataset(TorchDataset):
         """The front camera's (3, 3) ``K`` scaled to the resized image (:func:`resized_intrinsics`
         from the decoded size ``source_size``), its (4, 4) camera-to-ego transform, and whether both
         exist; identity placeholders and False without an image or intrinsics."""
-        _, ref = self._sensor_path(sample, SensorModality.camera)
+        ref = sample.front_camera
         if source_size is None or ref is None or ref.intrinsics is None:
             return np.eye(3, dtype=np.float32), np.eye(4, dtype=np.float32), False
         size = self.config.image_size
@@ -304,13 +338,10 @@ class DrivingDataset(TorchDataset):
         cfg = self.config
         out = np.zeros((cfg.max_points, POINT_FEATURES), dtype=np.float32)
         mask = np.zeros(cfg.max_points, dtype=bool)
-        path, ref = self._sensor_path(sample, SensorModality.lidar)
-        if path is None:
+        ref = self.check_sensor(sample, SensorRole.reference_lidar)
+        if ref is None:
             return out, mask
-        try:
-            raw = decode_pcd_bin(path.read_bytes())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, "points", "a nuScenes-style .pcd.bin LiDAR sweep", record=sample.token, got=str(exc)) from None
+        raw = decode_point_cloud(self.dataset.sensor_root / ref.path, ref.format, record=sample.token)
         m = ref.sensor_to_ego.matrix
         xyz = raw[:, :3].astype(np.float64) @ m[:3, :3].T + m[:3, 3]
         inside = (np.abs(xyz[:, 0]) < cfg.bev_range) & (np.abs(xyz[:, 1]) < cfg.bev_range)

@@ -69,17 +69,21 @@ def run_model(
     navtest: bool = False,
     options: dict[str, Any] | None = None,
     progress: bool = True,
+    allow_missing_sensors: bool = False,
 ) -> Path:
     """Predict every sample of ``data`` (of ``split``, or all; only NAVSIM scenes with ``navtest``;
-    the first ``limit``) and write the run folder ``out``."""
+    the first ``limit``) and write the run folder ``out``. A sample without a sensor the model
+    reads is bad input unless ``allow_missing_sensors`` (zeros, counted in ``run.json``'s
+    ``options.missing_sensors``)."""
     dev = torch.device(device)
     set_determinism(seed, dev)
     out = Path(out)
     model = model.to(dev).eval()
-    dataset = DrivingDataset(data, config, split=split, limit=limit, cache=False)
+    dataset = DrivingDataset(data, config, split=split, limit=limit, cache=False, allow_missing_sensors=allow_missing_sensors)
     if navtest:  # only NAVSIM scenes: 1.5 s of logged history and 4 s of logged future (what v2 scores)
         scenes = set(navtest_tokens(dataset.dataset))
         dataset.tokens = [t for t in DrivingDataset(data, config, split=split, cache=False).tokens if t in scenes][:limit]
+    missing_sensors = dataset.missing_sensors()  # before the first batch: a missing sensor fails here
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=0)
     generator = torch.Generator(device=dev).manual_seed(derived_seed(seed, "run"))
     predictions: list[Prediction] = []
@@ -115,7 +119,8 @@ def run_model(
         steps=config.steps,
         device=device,
         dataset=str(data),
-        options={**(options or {}), "config": config.to_json(), "split": split, "batch_size": batch_size, "limit": limit, "navtest": navtest},
+        options={**(options or {}), "config": config.to_json(), "split": split, "batch_size": batch_size, "limit": limit, "navtest": navtest,
+                 "missing_sensors": {"allowed": allow_missing_sensors, "samples": len(dataset), **missing_sensors}},
         timings={"seconds": seconds, "samples": len(predictions), "samples_per_s": len(predictions) / seconds if seconds > 0 else 0.0,
                  "torch_threads": torch.get_num_threads()},
         bev_seg=bev_seg_info(config) if has_seg else None,

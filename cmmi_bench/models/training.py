@@ -154,6 +154,7 @@ def train(
     limit: int | None = None,
     init: str | Path | None = None,
     progress: bool = True,
+    allow_missing_sensors: bool = False,
 ) -> TrainResult:
     """Train ``spec`` on ``data`` into ``out`` (resuming from ``out/checkpoints/last.pt`` if present).
 
@@ -162,13 +163,15 @@ def train(
     weights of another checkpoint of the same architecture (e.g. ``--stage planning`` from a
     ``perception.pt``); ignored when resuming. Under ``torchrun``, ``device`` cuda means
     ``cuda:LOCAL_RANK``, ``max_steps`` caps the steps of each rank and ``limit`` the samples
-    of all ranks together.
+    of all ranks together. A sample without a sensor the model reads is bad input unless
+    ``allow_missing_sensors`` (zeros, counted in ``train.json``'s ``missing_sensors``).
     """
     run = DistributedRun.from_env()
     dev = run.device(device)
     with process_group(run, dev):
         return _train(spec, config, data, out, stage=stage, epochs=epochs, seed=seed, device=device, split=split,
-                      max_steps=max_steps, limit=limit, init=init, progress=progress, run=run, dev=dev)  # fmt: skip
+                      max_steps=max_steps, limit=limit, init=init, progress=progress, run=run, dev=dev,
+                      allow_missing_sensors=allow_missing_sensors)  # fmt: skip
 
 
 def _train(
@@ -188,6 +191,7 @@ def _train(
     progress: bool,
     run: DistributedRun,
     dev: torch.device,
+    allow_missing_sensors: bool,
 ) -> TrainResult:
     started = time.perf_counter()
     set_determinism(seed, dev)
@@ -213,9 +217,10 @@ def _train(
     stage_losses: nn.Module = _StageLosses(model)
     if run.distributed and any(p.requires_grad for p in model.parameters()):  # constant velocity has nothing to train
         stage_losses = DistributedDataParallel(stage_losses, find_unused_parameters=True)
-    dataset = DrivingDataset(data, config, split=split, limit=limit)
+    dataset = DrivingDataset(data, config, split=split, limit=limit, allow_missing_sensors=allow_missing_sensors)
     if len(dataset) == 0:
         raise InputError(data, "split", f"samples of split {split!r} to train on")
+    missing_sensors = dataset.missing_sensors()  # before the first step: a missing sensor fails here
     for current in stage_order(stage):
         if current in state.done:
             continue
@@ -243,7 +248,8 @@ def _train(
     if run.is_main:
         atomic.write_json(out / "train.json", {"model": spec.model, "variant": spec.variant, "preset": config.name, "seed": seed, "device": device,
                                                "world_size": run.world_size, "stages": list(state.done), "epochs": epochs, "history": state.history,
-                                               "seconds": seconds, "config": config.to_json()})  # fmt: skip
+                                               "seconds": seconds, "config": config.to_json(),
+                                               "missing_sensors": {"allowed": allow_missing_sensors, "samples": len(dataset), **missing_sensors}})  # fmt: skip
     barrier(run)  # no rank returns before rank 0's files are in place
     return TrainResult(resume, state.history, seconds, model)
 

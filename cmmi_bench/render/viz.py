@@ -40,7 +40,6 @@ import numpy as np
 import shapely
 from numpy.typing import ArrayLike, NDArray
 
-from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import box_corners_2d
 from cmmi_bench.core.palette import (
     BEV_BACKGROUND_RGB,
@@ -62,8 +61,8 @@ from cmmi_bench.core.schema import MapElement, MapLayer, Sample, SensorModality,
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.vehicle import PACIFICA
 from cmmi_bench.render.figures import wrap_text
-from cmmi_bench.sensors.image import decode_image
-from cmmi_bench.synth.camera import FRONT_CAMERA_CHANNEL, PinholeCamera, project_points
+from cmmi_bench.sensors.image import read_image
+from cmmi_bench.synth.camera import PinholeCamera, project_points
 from cmmi_bench.synth.markings import GROUND_AREA_LAYERS, PAINTED_LINE_LAYERS, marking_quads, zebra_stripes
 
 #: The ego footprint drawn in the BEV: nuPlan's Chrysler Pacifica (the NAVSIM ego), metres.
@@ -293,7 +292,7 @@ def render_frame(
     size = bev.shape[0]
     ref = _front_camera(sample)
     if ref is None:
-        camera = _blank_panel(size, f"no {FRONT_CAMERA_CHANNEL} image")
+        camera = _blank_panel(size, "no front camera image")
     else:
         camera = _camera_panel(dataset, sample, ref, predictions, size)
     gap = np.full((size, 4, 3), CAPTION_BACKGROUND_RGB, dtype=np.uint8)
@@ -405,19 +404,13 @@ def _draw_scale_bar(canvas: _BevCanvas) -> None:
 
 
 def _front_camera(sample: Sample) -> SensorRef | None:
+    """The sample's front camera by role, else its first camera (a picture of some view beats none)."""
     cameras = [s for s in sample.sensors if s.modality is SensorModality.camera]
-    front = [s for s in cameras if s.channel == FRONT_CAMERA_CHANNEL]
-    return (front or cameras or [None])[0]
+    return sample.front_camera or (cameras or [None])[0]
 
 
 def _camera_panel(dataset: Dataset, sample: Sample, ref: SensorRef, prediction: Prediction | None, size: int) -> NDArray[np.uint8]:
-    path = dataset.sensor_root / ref.path
-    try:
-        img = decode_image(path.read_bytes())
-    except FileNotFoundError:
-        raise InputError(path, None, f"the {ref.channel} image that sample {sample.token} references") from None
-    except ValueError as exc:
-        raise InputError(path, None, "a JPEG or PNG image", record=sample.token, got=str(exc)) from None
+    img = read_image(dataset.sensor_root / ref.path, record=sample.token)
     if ref.intrinsics is not None:
         camera = PinholeCamera(img.shape[1], img.shape[0], ref.intrinsics, ref.sensor_to_ego)
         future = sample.ego_future.poses[sample.ego_future.valid, :2]

@@ -5,6 +5,7 @@ OpenCV works in BGR; every function here takes and returns RGB, so callers never
 
 from __future__ import annotations
 
+from os import PathLike
 from pathlib import Path
 
 import cv2
@@ -47,6 +48,21 @@ def decode_image(data: bytes) -> NDArray[np.uint8]:
     if bgr is None:
         raise ValueError(f"not a decodable image ({len(data)} bytes)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_image(path: str | PathLike[str], *, record: str | None = None) -> NDArray[np.uint8]:
+    """The ``(H, W, 3)`` uint8 RGB image of a stored JPEG/PNG file (every camera format a dataset
+    stores: nuScenes, NAVSIM, AV2 and Bench2Drive JPEGs, MCAP and synthetic JPEG/PNG).
+
+    Raises :class:`InputError` naming the file (and ``record``, the sample) when it is missing or
+    not a decodable image.
+    """
+    try:
+        return decode_image(Path(path).read_bytes())
+    except OSError as exc:
+        raise InputError(path, None, "a readable JPEG/PNG camera image", record=record, got=f"{type(exc).__name__}: {exc.strerror}") from None
+    except ValueError as exc:
+        raise InputError(path, None, "a JPEG or PNG image", record=record, got=str(exc)) from None
 
 
 def _encode(ext: str, img: NDArray[np.uint8], params: list[int]) -> bytes:

@@ -55,7 +55,16 @@ from cmmi_bench.core.palette import (
     CATEGORY_RGB,
     RGB,
 )
-from cmmi_bench.core.schema import Box3D, MapElement, MapLayer, Pose, SensorModality, SensorRef
+from cmmi_bench.core.schema import (
+    Box3D,
+    MapElement,
+    MapLayer,
+    Pose,
+    SensorModality,
+    SensorRef,
+    SourceDataset,
+    default_sensor_role,
+)
 from cmmi_bench.synth.markings import GROUND_AREA_LAYERS, PAINTED_LINE_LAYERS, marking_quads, zebra_stripes
 
 #: The channel name of the front camera (nuScenes naming).
@@ -157,6 +166,7 @@ class PinholeCamera:
             width=self.width,
             height=self.height,
             intrinsics=self.intrinsics,
+            role=default_sensor_role(SourceDataset.synthetic, channel, SensorModality.camera),
         )
 
     @classmethod

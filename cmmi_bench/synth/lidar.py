@@ -44,7 +44,7 @@ from typing import Mapping
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cmmi_bench.core.schema import Box3D, Pose, SensorModality, SensorRef
+from cmmi_bench.core.schema import Box3D, Pose, SensorModality, SensorRef, SourceDataset, default_sensor_role
 from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT
 
@@ -151,7 +151,8 @@ class LidarConfig:
         >>> ref.channel, ref.modality.value, ref.format
         ('LIDAR_TOP', 'lidar', 'pcd.bin')
         """
-        return SensorRef(channel, SensorModality.lidar, path, PCD_BIN_FORMAT, timestamp_us, self.sensor_to_ego)
+        return SensorRef(channel, SensorModality.lidar, path, PCD_BIN_FORMAT, timestamp_us, self.sensor_to_ego,
+                         role=default_sensor_role(SourceDataset.synthetic, channel, SensorModality.lidar))  # fmt: skip
 
 
 def default_lidar() -> LidarConfig:

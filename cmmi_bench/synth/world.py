@@ -46,7 +46,6 @@ from cmmi_bench.core.schema import (
     MapLayer,
     Pose,
     Sample,
-    SensorModality,
     SensorRef,
     SourceDataset,
     TrafficLight,
@@ -480,7 +479,7 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
             boxes = [_with_points(b, n) for b, n in zip(boxes, _points_per_box(ego_points, boxes))]
             rel = f"{run.scene_id}/{LIDAR_CHANNEL}/{token}.pcd.bin"
             payloads.append((rel, encode_pcd_bin(points)))
-            sensors.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, f"{PAYLOAD_DIR}/{rel}", "pcd.bin", timestamp, lidar.sensor_to_ego))
+            sensors.append(lidar.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
         speed, accel, lat = run.ego_speed[i], run.ego_accel[i], run.ego_lat_accel[i]
         instruction = navigation_instruction(run.route, float(run.ego_s[i]))
         samples.append(

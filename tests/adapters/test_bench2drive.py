@@ -18,11 +18,12 @@ import pytest
 from typer.testing import CliRunner
 
 from cmmi_bench.adapters import bench2drive as b2d
-from cmmi_bench.adapters.bench2drive import CAMERA_FOLDERS, Bench2DriveAdapter, read_lidar_points
+from cmmi_bench.adapters.bench2drive import CAMERA_FOLDERS, Bench2DriveAdapter
 from cmmi_bench.cli.app import app
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.validate import validate_dataset
+from cmmi_bench.sensors.point_cloud import decode_point_cloud
 
 CLIP = "AccidentTwoWays_Town12_Route1444_Weather3"
 FRAMES = 12
@@ -216,7 +217,7 @@ def test_lidar_refs_and_points_in_the_right_handed_ego_frame(clip_dataset):
     assert [len(x) for x in lidar] == [1, 1, 0]
     ref = lidar[0][0]
     assert ref.format == b2d.LIDAR_FORMAT and ref.path == f"{CLIP}/lidar/00000.laz"
-    points = read_lidar_points(clip_dataset.sensor_root / ref.path)
+    points = decode_point_cloud(clip_dataset.sensor_root / ref.path, ref.format)[:, :3]
     np.testing.assert_allclose(points, LIDAR_POINTS * [1.0, -1.0, 1.0], atol=5e-4)  # 1 mm LAS quantisation
 
 

@@ -70,14 +70,25 @@ def test_ego_speed_and_pose_yaw():
     assert ego.pose.yaw == pytest.approx(0.5)
 
 
-def test_reference_lidar_is_lidar_top_else_the_first_lidar(scene_factory):
+def test_sensors_are_picked_by_role_not_by_channel_name(scene_factory):
     from dataclasses import replace
 
-    from cmmi_bench.core.schema import Pose, SensorRef
+    from cmmi_bench.core.schema import Pose, SensorRef, SensorRole, default_sensor_role
 
     sample = scene_factory(n=1)[0]
-    lidar = lambda ch: SensorRef(ch, "lidar", f"{ch}.bin", "pcd.bin", 0, Pose.identity())  # noqa: E731
+    lidar = lambda ch, role="other": SensorRef(ch, "lidar", f"{ch}.bin", "pcd.bin", 0, Pose.identity(), role=role)  # noqa: E731
     camera = next(s for s in sample.sensors if s.modality.value == "camera")
-    assert replace(sample, sensors=(camera, lidar("LIDAR_FRONT_LEFT"), lidar("LIDAR_TOP"))).lidar.channel == "LIDAR_TOP"  # Lyft
-    assert replace(sample, sensors=(camera, lidar("lidar"))).lidar.channel == "lidar"  # AV2
-    assert replace(sample, sensors=(camera,)).lidar is None
+    assert camera.role is SensorRole.front_camera and sample.front_camera is camera
+    picked = replace(sample, sensors=(camera, lidar("LIDAR_TOP"), lidar("LIDAR_PC", "reference_lidar")))
+    assert picked.lidar.channel == "LIDAR_PC"  # the role decides, not the name LIDAR_TOP
+    assert replace(sample, sensors=(camera, lidar("LIDAR_TOP"))).lidar is None
+    with pytest.raises(ValueError, match="more than one sensor with role reference_lidar"):
+        replace(sample, sensors=(lidar("a", "reference_lidar"), lidar("b", "reference_lidar")))
+    with pytest.raises(ValueError, match="needs modality camera"):
+        lidar("LIDAR_TOP", "front_camera")
+    roles = {(src, ch): default_sensor_role(src, ch, mod).value for src, ch, mod in [
+        ("nuscenes", "CAM_FRONT", "camera"), ("navsim", "CAM_F0", "camera"), ("navsim", "CAM_FRONT", "camera"), ("av2", "ring_front_center", "camera"),
+        ("av2", "lidar", "lidar"), ("navsim", "LIDAR_PC", "lidar"), ("nuscenes", "LIDAR_TOP_sweep_1", "lidar")]}  # fmt: skip
+    assert roles == {("nuscenes", "CAM_FRONT"): "front_camera", ("navsim", "CAM_F0"): "front_camera", ("navsim", "CAM_FRONT"): "other",
+                     ("av2", "ring_front_center"): "front_camera", ("av2", "lidar"): "reference_lidar", ("navsim", "LIDAR_PC"): "reference_lidar",
+                     ("nuscenes", "LIDAR_TOP_sweep_1"): "other"}  # fmt: skip

@@ -108,3 +108,65 @@ def test_word_hash_ids_are_stable_and_padded():
     a, mask = hash_words("Turn left at the next intersection.", 2048, 10)
     b, _ = hash_words("turn LEFT at the next intersection .", 2048, 10)
     assert a.tolist() == b.tolist() and mask.sum() == 7 and (a[~mask] == 0).all() and (a[mask] > 0).all()
+
+
+def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | None = None) -> list[str]:
+    """A NAVSIM-shaped dataset: front camera ``CAM_F0``, a side camera ``CAM_L0`` (a different image)
+    and the merged cloud ``LIDAR_PC`` as a binary PCD with OpenScene's fields, written by hand."""
+    from dataclasses import replace
+
+    from cmmi_bench.core.schema import Pose, SensorRef
+    from cmmi_bench.core.store import DatasetWriter, SourceInfo
+    from cmmi_bench.sensors.image import encode_png
+
+    k = np.array([[100.0, 0, 32], [0, 100, 32], [0, 0, 1]])
+    cam_pose = Pose([1.5, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5])
+    (root / "sensors").mkdir(parents=True)
+    (root / "sensors" / "front.png").write_bytes(encode_png(np.full((64, 64, 3), 200, np.uint8)))
+    (root / "sensors" / "left.png").write_bytes(encode_png(np.full((64, 64, 3), 10, np.uint8)))
+    rows = np.array([[5.0, 1.0, 0.5, 30.0, 2.0, 0.0], [-4.0, 2.0, 0.0, 60.0, 5.0, 1.0]], dtype="<f4")
+    header = ("VERSION 0.7\nFIELDS x y z intensity ring lidar_info\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+              "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA binary\n").encode()  # fmt: skip
+    (root / "sensors" / "merged.pcd").write_bytes(header + rows.tobytes())
+    samples = []
+    for i, s in enumerate(samples_factory(n=3, map_id=None)):
+        sensors = [
+            SensorRef("CAM_L0", "camera", "sensors/left.png", "png", s.timestamp_us, cam_pose, 64, 64, k),  # listed first on purpose
+            SensorRef("CAM_F0", "camera", "sensors/front.png", "png", s.timestamp_us, cam_pose, 64, 64, k, role="front_camera"),
+        ]
+        if i != drop_lidar_of:
+            sensors.append(SensorRef("LIDAR_PC", "lidar", "sensors/merged.pcd", "pcd", s.timestamp_us, Pose([0.0, 0.0, 2.0], [1.0, 0, 0, 0]),
+                                     role="reference_lidar"))  # fmt: skip
+        samples.append(replace(s, dataset="navsim", sensors=tuple(sensors)))
+    with DatasetWriter(root / "ds", SourceInfo("navsim", "test"), sensor_root=root) as w:
+        w.write_scene("scene-0", samples)
+    return [s.token for s in samples]
+
+
+def test_loader_picks_the_front_camera_and_reference_lidar_by_role(tmp_path, scene_factory, tiny):
+    tokens = _navsim_like_dataset(tmp_path, scene_factory)
+    ds = DrivingDataset(tmp_path / "ds", tiny)
+    item = ds[0]
+    assert bool(item["has_image"]) and float(item["image"].mean()) == pytest.approx(200 / 255, abs=1e-6)  # CAM_F0, not CAM_L0
+    points = item["points"][item["point_mask"]].numpy()
+    np.testing.assert_allclose(points, [[5.0, 1.0, 2.5, 30.0], [-4.0, 2.0, 2.0, 60.0]])  # the PCD moved up by lidar2ego
+    assert ds.missing_sensors() == {"front_camera": 0, "reference_lidar": 0} and ds.tokens == tokens
+
+
+def test_a_missing_needed_sensor_names_sample_and_channel_unless_allowed(tmp_path, scene_factory, tiny):
+    from cmmi_bench.core.errors import InputError
+
+    tokens = _navsim_like_dataset(tmp_path, scene_factory, drop_lidar_of=1)
+    strict = DrivingDataset(tmp_path / "ds", tiny)
+    with pytest.raises(InputError) as err:
+        strict.missing_sensors()
+    assert err.value.record == tokens[1] and err.value.field == "LIDAR_PC" and "--allow-missing-sensors" in str(err.value)
+    with pytest.raises(InputError):
+        strict[1]
+    lenient = DrivingDataset(tmp_path / "ds", tiny, allow_missing_sensors=True)
+    assert lenient.missing_sensors() == {"front_camera": 0, "reference_lidar": 1}
+    assert not lenient[1]["point_mask"].any() and lenient[0]["point_mask"].any()
+    # a camera-only model does not need the LiDAR: nothing is missing for it
+    from dataclasses import replace
+
+    assert DrivingDataset(tmp_path / "ds", replace(tiny, use_lidar=False)).missing_sensors() == {"front_camera": 0}

@@ -216,3 +216,24 @@ def test_map_geometry_round_trips_exactly(tmp_path, map_factory):
     for e in elements:
         assert back[e.element_id] == e
         assert shapely.equals_exact(back[e.element_id].geometry, e.geometry, 0.0)
+
+
+def test_a_schema_1_0_dataset_without_sensor_roles_reads_and_validates(tmp_path, scene_factory):
+    """Schema 1.1 added the sensors' ``role`` column; a 1.0 dataset gets its channels' default roles."""
+    from cmmi_bench.core.store import sha256_file
+
+    scene = scene_factory(n=2)
+    ds = _write(tmp_path, [scene])
+    manifest = json.loads((tmp_path / MANIFEST_FILE).read_text())
+    for part in manifest["tables"]["sensors"]:  # what a 1.0 writer wrote: no role column
+        path = tmp_path / part["path"]
+        pl.read_parquet(path).drop("role").write_parquet(path)
+        part["sha256"] = sha256_file(path)
+    manifest["schema_version"] = "1.0.0"
+    (tmp_path / MANIFEST_FILE).write_text(json.dumps(manifest))
+    old = Dataset(tmp_path)
+    assert ds.manifest.schema_version == "1.1.0" and list(old.iter_samples()) == scene  # roles from the channels
+    assert old.sample(scene[1].token).front_camera.channel == "CAM_FRONT" and old.samples([scene[0].token])[0].lidar.channel == "LIDAR_TOP"
+    assert old.scan("sensors").collect()["role"].null_count() == 4
+    report = validate_dataset(tmp_path)
+    assert report.ok, report.problems

@@ -176,6 +176,32 @@ class CMMIModel(nn.Module):
             visual, bev = out.query, out.key
             self._add(losses, "reg", lambda: self.agot.regularization_loss())
             self._add(losses, "ot", lambda: self.agot.transport_loss(out))
+        if self.dcmt is not None or self.prompt_visual is not None or self.prompt_bev is not None:
+            visual, bev = self._prompt_interaction(visual, bev, text, text_mask, losses)
+        if fmap is not None:
+            g = cfg.bev_pool
+            grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
+            fmap = fmap + F.interpolate(self.lift(grid), size=fmap.shape[-2:], mode="bilinear", align_corners=False)
+        return Encoded(visual, bev, text, text_mask, ego, fmap, losses)
+
+    def _prompt_interaction(self, visual: Tensor | None, bev: Tensor | None, text: Tensor, text_mask: Tensor,
+                            losses: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:  # fmt: skip
+        """The prompt interaction (DCMT, or AGOT on the untransformed tokens): V^, B^, and its losses
+        added to ``losses``.
+
+        A batch item without any prompt token (an empty ``Sample.prompt``) has an empty set to
+        transport to: its tokens pass through unchanged and it adds nothing to the text losses,
+        which are the means over the items that have text. Only those items are interacted, so
+        no Sinkhorn marginal and no attention row is ever empty.
+        """
+        keep = text_mask.any(dim=1)
+        if not bool(keep.any()):
+            return visual, bev
+        if not bool(keep.all()):
+            sub_visual, sub_bev = self._prompt_interaction(None if visual is None else visual[keep], None if bev is None else bev[keep],
+                                                           text[keep], text_mask[keep], losses)  # fmt: skip
+            return (None if visual is None else visual.index_put((keep,), sub_visual),
+                    None if bev is None else bev.index_put((keep,), sub_bev))  # fmt: skip
         if self.dcmt is not None:
             from cmmi_bench.models.dcmt import DCMT_LOSSES
 
@@ -197,11 +223,7 @@ class CMMIModel(nn.Module):
                     bev = out.query
                 self._add(losses, "reg", lambda m=module: m.regularization_loss())
                 self._add(losses, "ot", lambda m=module, o=out: m.transport_loss(o))
-        if fmap is not None:
-            g = cfg.bev_pool
-            grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
-            fmap = fmap + F.interpolate(self.lift(grid), size=fmap.shape[-2:], mode="bilinear", align_corners=False)
-        return Encoded(visual, bev, text, text_mask, ego, fmap, losses)
+        return visual, bev
 
     def loss_weight(self, name: str) -> float:
         """The weight of loss term ``name`` under this configuration (:data:`LOSS_WEIGHTS`)."""

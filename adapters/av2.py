@@ -85,6 +85,7 @@ from cmmi_bench.core.geometry import (
     wrap_angle,
     yaw_from_quaternion,
 )
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.schema import (
     FUTURE_TIMES_S,
     PAST_TIMES_S,
@@ -513,7 +514,7 @@ class AV2Adapter(Adapter):
         self.require_sensors = bool(require_sensors)
 
     def source_info(self) -> SourceInfo:
-        options = {"split": self.split, "camera_tolerance_ms": self.camera_tolerance_ms, "require_sensors": self.require_sensors}
+        options = {"split": self.split, "camera_tolerance_ms": self.camera_tolerance_ms, "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
         return SourceInfo(self.name, AV2_SENSOR_VERSION, str(self.root), options)
 
     @property
@@ -557,6 +558,7 @@ class AV2Adapter(Adapter):
         samples = []
         for i, ts in enumerate(keyframes):
             velocity, acceleration, yaw_rate = ego_dynamics(poses, int(ts))
+            future = relative_trajectory(poses, int(ts), FUTURE_TIMES_S)
             samples.append(
                 Sample(
                     token=tokens[i],
@@ -571,8 +573,9 @@ class AV2Adapter(Adapter):
                     prev_token=tokens[i - 1] if i > 0 else None,
                     next_token=tokens[i + 1] if i + 1 < len(tokens) else None,
                     map_id=map_id,
+                    command=command_from_future(future),  # AV2 logs no command
                     ego_past=relative_trajectory(poses, int(ts), PAST_TIMES_S),
-                    ego_future=relative_trajectory(poses, int(ts), FUTURE_TIMES_S),
+                    ego_future=future,
                     boxes=boxes[i],
                     sensors=sensors[i],
                 )

@@ -83,6 +83,7 @@ from cmmi_bench.core.geometry import (
     yaw_from_quaternion,
 )
 from cmmi_bench.core.mcap_layout import MAP_ATTACHMENT_MEDIA_TYPE, SAMPLE_INFO_SCHEMA
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     FUTURE_TIMES_S,
@@ -714,7 +715,8 @@ class ReadOptions:
     split: str = "train"
 
     def to_options(self) -> dict[str, Any]:
-        return {"topics": [list(p) for p in self.mapping], "rate_hz": self.rate_hz, "map_frame": self.map_frame, "ego_frame": self.ego_frame, "split": self.split}
+        return {"topics": [list(p) for p in self.mapping], "rate_hz": self.rate_hz, "map_frame": self.map_frame, "ego_frame": self.ego_frame, "split": self.split,
+                "command_rule": COMMAND_RULE}  # fmt: skip
 
 
 @dataclass(frozen=True, slots=True)
@@ -1054,7 +1056,7 @@ def read_recording(
                 prev_token=info["prev_token"] if "token" in info else (tokens[i - 1] if i > 0 else None),
                 next_token=info["next_token"] if "token" in info else (tokens[i + 1] if i + 1 < len(tokens) else None),
                 map_id=map_id if map_id in got.maps else None,
-                command=info.get("command", "unknown"),
+                command=info["command"] if "command" in info else command_from_future(future),  # a plain recording logs no command
                 prompt=str(info.get("prompt", "")),
                 ego_past=past,
                 ego_future=future,

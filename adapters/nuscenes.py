@@ -67,6 +67,7 @@ from cmmi_bench.adapters.nuscenes_map import expansion_path, load_expansion
 from cmmi_bench.core.adapter import Adapter, SceneData, SensorFiles
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import points_to_frame, rotate_2d, wrap_angle, yaw_from_quaternion
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.schema import (
     Box3D,
     EgoState,
@@ -425,7 +426,7 @@ class NuScenesAdapter(Adapter):
 
     def source_info(self) -> SourceInfo:
         options = {"flavour": self.flavour.value, "split": self.split, "tables": str(self.tables_dir), "check_files": self.check_files, "sweeps": self.sweeps,
-                   "require_sensors": self.require_sensors}
+                   "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
         if self.scene_names is not None:
             options["scene_names"] = list(self.scene_names)
         return SourceInfo(self.dataset.value, self.tables_dir.name, str(self.root), options)
@@ -494,6 +495,7 @@ class NuScenesAdapter(Adapter):
                     prev_token=tokens[index - 1] if index > 0 else None,
                     next_token=tokens[index + 1] if index + 1 < len(tokens) else None,
                     map_id=map_id,
+                    command=command_from_future(future),  # nuScenes logs no command
                     ego_past=past,
                     ego_future=future,
                     boxes=self._boxes(tables, token, pose, t0, futures),

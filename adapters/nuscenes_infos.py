@@ -73,6 +73,7 @@ from cmmi_bench.adapters.nuscenes_common import (
 )
 from cmmi_bench.core.adapter import Adapter, SceneData, SensorFiles
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.safe_pickle import load_pickle
 from cmmi_bench.core.schema import (
     Box3D,
@@ -490,7 +491,7 @@ class NuScenesInfosAdapter(Adapter):
     def source_info(self) -> SourceInfo:
         infos = self._infos()
         options = {"layout": infos.layout, "flavour": self.flavour.value, "split": self.split, "check_files": self.check_files, "sweeps": self.sweeps,
-                   "require_sensors": self.require_sensors}
+                   "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
         if infos.layout == "legacy":
             options["legacy_boxes"] = self.legacy_boxes
         return SourceInfo(self.dataset.value, infos.version, str(self.info_path), options)
@@ -630,6 +631,7 @@ class NuScenesInfosAdapter(Adapter):
                     ego=EgoState(pose, velocity, acceleration, yaw_rate),
                     prev_token=infos[index - 1].token if index > 0 else None,
                     next_token=infos[index + 1].token if index + 1 < len(infos) else None,
+                    command=command_from_future(future),  # the info pickles carry no command
                     ego_past=past,
                     ego_future=future,
                     boxes=self._boxes(info, futures_in_ego(futures, info.track_ids, t0, pose)),

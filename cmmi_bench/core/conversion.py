@@ -8,8 +8,10 @@ interrupted run of the same conversion are not converted again. A scene whose in
 bad (:class:`~cmmi_bench.core.errors.InputError`) stops the conversion under ``strict``;
 otherwise it is skipped, counted and listed in the manifest with the reason. A keyframe
 whose sensor file is not there is kept without it, and the absence counted in the manifest
-(:class:`~cmmi_bench.core.adapter.SensorFiles`). A conversion that wrote no sample at all
-is an error for the command line (:func:`require_samples`).
+(:class:`~cmmi_bench.core.adapter.SensorFiles`). A sample the adapter leaves without a
+prompt gets the navigation prompt built from its fields (:func:`cmmi_bench.core.prompt.with_prompt`),
+so every source carries one. A conversion that wrote no sample at all is an error for the
+command line (:func:`require_samples`).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from cmmi_bench.core.adapter import Adapter, SceneData
 from cmmi_bench.core.errors import CmmiBenchError, InputError
 from cmmi_bench.core.executors import Executor, LocalExecutor
+from cmmi_bench.core.prompt import with_prompt
 from cmmi_bench.core.store import DatasetWriter, Manifest
 from cmmi_bench.core.tables import ValueOutOfRange, samples_to_frames
 from cmmi_bench.core.validate import check_scene_frames
@@ -121,7 +124,7 @@ def convert(
                 continue
             try:
                 # every value checked against its column, and by validate's record checks, before anything of the scene is written
-                frames = samples_to_frames(result.samples)
+                frames = samples_to_frames([with_prompt(s) for s in result.samples])
             except ValueOutOfRange as exc:
                 bad(scene_id, InputError(source.path, f"{exc.table}.{exc.column}", exc.expected, record=exc.record, got=str(exc.value)), exc.record)
                 continue

@@ -19,10 +19,8 @@ only thing the expert decides at each 10 Hz step is its longitudinal acceleratio
 The ego is the NAVSIM Pacifica: 5.176 m long, 2.297 m wide, rear axle 1.461 m behind the
 box centre. Everything is in the map's global frame (metres, radians, m/s) unless noted.
 
-Examples
---------
->>> navigation_prompt("turn left at the next intersection", (8.314, 0.0), (-0.5, 0.012))
-'The navigation information is: turn left at the next intersection. The current position is (0.00,0.00). Current velocity is: (8.31,0.00) and current accelerate is: (-0.50,0.01). Predict the optimal driving action for the next 4 seconds with 8 new waypoints.'
+The keyframe's navigation prompt is built from :func:`navigation_instruction` by
+:func:`cmmi_bench.core.prompt.navigation_prompt`.
 """
 
 from __future__ import annotations
@@ -511,19 +509,3 @@ def navigation_instruction(route: EgoRoute, s: float) -> str:
     if turn is Turn.straight:
         return "go straight at the next intersection"
     return f"turn {turn.value} at the next intersection"
-
-
-def navigation_prompt(instruction: str, velocity: Sequence[float], acceleration: Sequence[float]) -> str:
-    """The language prompt of a keyframe, in the WAM-Flow/CMMI agent's wording.
-
-    ``velocity`` and ``acceleration`` are (longitudinal, lateral) in the ego frame (m/s,
-    m/s^2), written with two decimals as the model's number tokens are. The image and BEV
-    placeholders of the model's chat template are the model's business and not included.
-    """
-    vx, vy = velocity
-    ax, ay = acceleration
-    return (
-        f"The navigation information is: {instruction}. The current position is (0.00,0.00). "
-        f"Current velocity is: ({vx:.2f},{vy:.2f}) and current accelerate is: ({ax:.2f},{ay:.2f}). "
-        "Predict the optimal driving action for the next 4 seconds with 8 new waypoints."
-    )

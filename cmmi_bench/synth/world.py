@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -35,6 +35,7 @@ import shapely.ops
 from numpy.typing import NDArray
 
 from cmmi_bench.core.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
+from cmmi_bench.core.prompt import navigation_prompt
 from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     LINE_LAYERS,
@@ -68,7 +69,6 @@ from cmmi_bench.synth.expert import (
     build_ego_route,
     driving_command,
     navigation_instruction,
-    navigation_prompt,
 )
 from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, raycast_lidar
 from cmmi_bench.synth.roads import SPEED_LIMITS_MPS, RoadNetwork, Topology, Turn, build_road_network
@@ -482,8 +482,7 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
             sensors.append(lidar.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
         speed, accel, lat = run.ego_speed[i], run.ego_accel[i], run.ego_lat_accel[i]
         instruction = navigation_instruction(run.route, float(run.ego_s[i]))
-        samples.append(
-            Sample(
+        sample = Sample(
                 token=token,
                 dataset=SourceDataset.synthetic,
                 split=run.split,
@@ -497,7 +496,6 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
                 next_token=tokens[k + 1] if k + 1 < len(tokens) else None,
                 map_id=run.network.map_id,
                 command=driving_command(run.route, float(run.ego_s[i])),
-                prompt=navigation_prompt(instruction, (speed, 0.0), (accel, lat)),
                 ego_past=_ego_trajectory(run, i, range(-PAST_STEPS, 0)),
                 ego_future=_ego_trajectory(run, i, range(1, FUTURE_STEPS + 1)),
                 route_lane_ids=run.route.lanes_from(float(run.ego_s[i])),
@@ -508,7 +506,7 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
                 boxes=tuple(boxes),
                 sensors=tuple(sensors),
             )
-        )
+        samples.append(replace(sample, prompt=navigation_prompt(sample, instruction)))
     return samples, payloads
 
 

@@ -395,3 +395,24 @@ def test_scenes_ego_trajectories_and_agent_futures_from_keyframes(real_data: Pat
     path.write_bytes(pickle.dumps(legacy))
     assert NuScenesInfosAdapter(path, real_data / KEYFRAME).scenes() == ["sceneA"]
     assert log_name_of("host-a017_lidar1_1236118886901125926.bin") == "host-a017"
+
+
+def test_command_from_the_logged_future_and_prompt_from_the_pose_history(real_data: Path, tmp_path: Path) -> None:
+    """The info pickles log neither a command nor an ego speed: the keyframe 0.5 s later, 2 m ahead and
+    2.5 m to the left, makes the command ``left`` (lateral-offset rule) and the velocity (4, 5) m/s."""
+    from cmmi_bench.core.prompt import COMMAND_RULE
+
+    legacy = _legacy_from_v11(real_data / INFO, "v1")
+    first = legacy["infos"][0]
+    q = first["ego2global_rotation"]
+    step = Rotation.from_quat([*q[1:], q[0]]).apply([2.0, 2.5, 0.0])
+    later = {**first, "token": "later", "timestamp": first["timestamp"] + 500_000, "ego2global_translation": (np.array(first["ego2global_translation"]) + step).tolist()}
+    legacy["infos"] = [first, later]
+    path = tmp_path / "two.pkl"
+    path.write_bytes(pickle.dumps(legacy))
+    manifest = convert(NuScenesInfosAdapter(path, real_data / KEYFRAME), tmp_path / "ds", progress=False)
+    assert manifest.source["options"]["command_rule"] == COMMAND_RULE
+    s0, s1 = Dataset(tmp_path / "ds").iter_samples()
+    assert (s0.command.value, s1.command.value) == ("left", "unknown")  # the last keyframe has no future
+    assert s0.prompt.startswith("The navigation information is: left. The current position is (0.00,0.00). Current velocity is: (4.00,5.00)")
+    assert s1.prompt.startswith("The navigation information is: unknown.") and s1.prompt.endswith("with 8 new waypoints.")

@@ -110,7 +110,7 @@ def test_word_hash_ids_are_stable_and_padded():
     assert a.tolist() == b.tolist() and mask.sum() == 7 and (a[~mask] == 0).all() and (a[mask] > 0).all()
 
 
-def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | None = None) -> list[str]:
+def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | None = None, drop_camera_of: int | None = None) -> list[str]:
     """A NAVSIM-shaped dataset: front camera ``CAM_F0``, a side camera ``CAM_L0`` (a different image)
     and the merged cloud ``LIDAR_PC`` as a binary PCD with OpenScene's fields, written by hand."""
     from dataclasses import replace
@@ -130,10 +130,9 @@ def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | No
     (root / "sensors" / "merged.pcd").write_bytes(header + rows.tobytes())
     samples = []
     for i, s in enumerate(samples_factory(n=3, map_id=None)):
-        sensors = [
-            SensorRef("CAM_L0", "camera", "sensors/left.png", "png", s.timestamp_us, cam_pose, 64, 64, k),  # listed first on purpose
-            SensorRef("CAM_F0", "camera", "sensors/front.png", "png", s.timestamp_us, cam_pose, 64, 64, k, role="front_camera"),
-        ]
+        sensors = [SensorRef("CAM_L0", "camera", "sensors/left.png", "png", s.timestamp_us, cam_pose, 64, 64, k)]  # listed first on purpose
+        if i != drop_camera_of:
+            sensors.append(SensorRef("CAM_F0", "camera", "sensors/front.png", "png", s.timestamp_us, cam_pose, 64, 64, k, role="front_camera"))
         if i != drop_lidar_of:
             sensors.append(SensorRef("LIDAR_PC", "lidar", "sensors/merged.pcd", "pcd", s.timestamp_us, Pose([0.0, 0.0, 2.0], [1.0, 0, 0, 0]),
                                      role="reference_lidar"))  # fmt: skip
@@ -170,3 +169,25 @@ def test_a_missing_needed_sensor_names_sample_and_channel_unless_allowed(tmp_pat
     from dataclasses import replace
 
     assert DrivingDataset(tmp_path / "ds", replace(tiny, use_lidar=False)).missing_sensors() == {"front_camera": 0}
+
+
+def test_train_cli_exits_2_on_a_missing_sensor_and_counts_it_when_allowed(tmp_path, scene_factory):
+    import json
+
+    from typer.testing import CliRunner
+
+    from cmmi_bench.cli.app import app
+    from cmmi_bench.core.errors import InputError
+
+    # the camera-only DFM baseline has no perception loss: the stage is checked and skipped, no step is taken
+    tokens = _navsim_like_dataset(tmp_path, scene_factory, drop_camera_of=1)
+    args = ["train", "--data", str(tmp_path / "ds"), "--split", "all", "--stage", "perception", "--model", "dfm"]
+    failed = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "a")])
+    # the console script's main() prints an InputError as one line and exits with its code, 2
+    assert isinstance(failed.exception, InputError) and failed.exception.exit_code == 2
+    assert failed.exception.record == tokens[1] and failed.exception.field == "CAM_F0"
+    assert not (tmp_path / "a" / "train.json").exists()
+    allowed = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "b"), "--allow-missing-sensors"])
+    assert allowed.exit_code == 0, allowed.stderr
+    counts = json.loads((tmp_path / "b" / "train.json").read_text())["missing_sensors"]
+    assert counts == {"allowed": True, "samples": 3, "front_camera": 1}  # dfm reads no LiDAR

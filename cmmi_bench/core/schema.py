@@ -31,7 +31,7 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from enum import Enum
 from typing import Any
 
@@ -345,7 +345,9 @@ class SensorRef(_Record):
     the dataset folder itself when payloads were copied in). ``sensor_to_ego`` is the
     sensor's pose in the ego frame. ``intrinsics`` (3, 3) pinhole matrix in pixels for
     cameras, ``None`` otherwise; ``width``/``height`` in pixels (0 for non-cameras). ``role``
-    marks the front camera and the reference LiDAR (:class:`SensorRole`).
+    marks the front camera and the reference LiDAR (:class:`SensorRole`); ``None`` stands for the
+    source's role of the channel (:func:`default_sensor_role`), which the :class:`Sample` holding
+    the reference fills in (and what a dataset of schema 1.0, which stored no roles, reads as).
     """
 
     channel: str
@@ -357,10 +359,12 @@ class SensorRef(_Record):
     width: int = 0
     height: int = 0
     intrinsics: NDArray[np.float64] | None = None
-    role: SensorRole = SensorRole.other
+    role: SensorRole | None = None
 
     def __post_init__(self) -> None:
         _set(self, "modality", SensorModality(self.modality))
+        if self.role is None:
+            return
         _set(self, "role", SensorRole(self.role))
         if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
             raise ValueError(f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}")
@@ -406,7 +410,8 @@ class Sample(_Record):
         _set(self, "route_lane_ids", tuple(self.route_lane_ids))
         _set(self, "traffic_lights", tuple(self.traffic_lights))
         _set(self, "boxes", tuple(self.boxes))
-        _set(self, "sensors", tuple(self.sensors))
+        _set(self, "sensors", tuple(s if s.role is not None else replace(s, role=default_sensor_role(self.dataset, s.channel, s.modality))
+                                    for s in self.sensors))  # fmt: skip
         roles = [s.role for s in self.sensors if s.role is not SensorRole.other]
         if len(roles) != len(set(roles)):
             raise ValueError(f"sample {self.token}: more than one sensor with role {next(r for r in roles if roles.count(r) > 1).value}")

@@ -39,10 +39,8 @@ from cmmi_bench.core.schema import (
     Pose,
     Sample,
     SensorRef,
-    SensorRole,
     TrafficLight,
     Trajectory,
-    default_sensor_role,
 )
 
 
@@ -217,8 +215,6 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
     boxes_of = _rows_by_sample(boxes, "box_index")
     translation = sensors["translation"].to_numpy()
     rotation = sensors["rotation"].to_numpy()
-    # a null role is a dataset written before roles were stored (schema 1.0): its source's channel roles
-    source_of = dict(zip(samples["token"].to_list(), samples["dataset"].to_list()))
     all_sensors = [
         SensorRef(
             channel=row["channel"],
@@ -230,9 +226,7 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
             width=row["width"],
             height=row["height"],
             intrinsics=row["intrinsics"],
-            role=row["role"] if row["role"] is not None
-            else default_sensor_role(source_of[row["sample_token"]], row["channel"], row["modality"]) if row["sample_token"] in source_of
-            else SensorRole.other,
+            role=row["role"],  # null in a schema 1.0 dataset: the Sample fills in its source's role
         )
         for i, row in enumerate(sensors.select(pl.exclude("translation", "rotation")).iter_rows(named=True))
     ]

@@ -10,8 +10,8 @@ topic                 schema                      what
                                                   keyframe and at the ego past/future times (the
                                                   2 Hz pose stream), ``base_link -> CHANNEL`` (the
                                                   sensor mounts) at every keyframe
-``/lidar``            ``foxglove.PointCloud``     the ``LIDAR_TOP`` sweep, sensor frame, fields
-                                                  x, y, z, intensity, ring (float32)
+``/lidar``            ``foxglove.PointCloud``     the LiDAR sweeps (any stored format), sensor
+                                                  frame, fields x, y, z, intensity, ring (float32)
 ``/cam/<name>``       ``foxglove.CompressedImage``  each camera's JPEG/PNG (``CAM_FRONT`` ->
                                                   ``/cam/front``), frame ``CHANNEL``
 ``/cam/<name>/calibration``  ``foxglove.CameraCalibration``  its intrinsics and size
@@ -79,6 +79,7 @@ from cmmi_bench.core.schema import (
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.tables import map_to_frame
 from cmmi_bench.core.taxonomy import Category
+from cmmi_bench.sensors.point_cloud import PointCloudFormat, decode_point_cloud, encode_pcd_bin
 
 MAP_FRAME = "map"
 EGO_FRAME = "base_link"
@@ -87,6 +88,7 @@ _NS = 1_000_000_000
 # Poses of the ego past/future closer than this to a keyframe's own pose are not added to /tf.
 _POSE_DEDUP_NS = 10_000_000
 _IMAGE_FORMATS = {"jpg": "jpeg", "jpeg": "jpeg", "png": "png"}
+_POINT_FORMATS = frozenset(f.value for f in PointCloudFormat)
 
 # --------------------------------------------------------------------------------------
 # JSON Schemas of the Foxglove messages written (field names and types as Foxglove defines them)
@@ -363,8 +365,9 @@ def _scene_messages(
                  "translation": _xyz(ref.sensor_to_ego.translation), "rotation": _xyzw(ref.sensor_to_ego.rotation)}
             )  # fmt: skip
             t = ref.timestamp_us * 1000
-            if ref.modality is SensorModality.lidar and ref.format == "pcd.bin":
-                data = _sensor_bytes(ds, s, ref)
+            if ref.modality is SensorModality.lidar and ref.format in _POINT_FORMATS:
+                # any stored LiDAR format, re-encoded as the .pcd.bin point layout the message declares
+                data = encode_pcd_bin(decode_point_cloud(ds.sensor_root / ref.path, ref.format, record=s.token))
                 msgs.append((t, LIDAR_TOPIC, {"timestamp": _time(t), "frame_id": ref.channel, "pose": {"position": _xyz((0, 0, 0)), "orientation": _xyzw((1, 0, 0, 0))},
                                               "point_stride": 20, "fields": _PCD_FIELDS, "data": base64.b64encode(data).decode("ascii")}))  # fmt: skip
             elif ref.modality is SensorModality.camera and ref.format.lower() in _IMAGE_FORMATS:

@@ -8,7 +8,7 @@ alone, against the field lists of Foxglove's published schemas (docs.foxglove.de
 from __future__ import annotations
 
 import json
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -208,3 +208,28 @@ def test_cli_export_then_convert(rich_dataset, tmp_path):
     assert isinstance(result.exception, InputError) and str(truncated) in str(result.exception)  # main() turns it into exit code 2
     result = runner.invoke(app, ["convert", "mcap", str(out), str(tmp_path / "ds2"), "--topic", "sonar=/x"])
     assert result.exit_code == 2
+
+
+def test_a_lidar_sweep_of_any_stored_format_exports(tmp_path, scene_factory):
+    """An AV2 feather sweep (written here with polars) goes out as the .pcd.bin layout and comes back equal."""
+    import polars as pl
+
+    from cmmi_bench.sensors.point_cloud import decode_point_cloud
+
+    (sample,) = scene_factory(n=1)
+    points = np.array([[1.5, -2.0, 0.25, 40.0, 3.0], [12.0, 4.5, -1.0, 200.0, 17.0]], dtype=np.float32)
+    sweep = tmp_path / "sensors" / "lidar" / "0.feather"
+    sweep.parent.mkdir(parents=True)
+    pl.DataFrame({"x": pl.Series(points[:, 0], dtype=pl.Float16), "y": pl.Series(points[:, 1], dtype=pl.Float16), "z": pl.Series(points[:, 2], dtype=pl.Float16),
+                  "intensity": pl.Series(points[:, 3].astype(np.uint8)), "laser_number": pl.Series(points[:, 4].astype(np.uint8))}).write_ipc(sweep)  # fmt: skip
+    lidar = next(r for r in sample.sensors if r.modality.value == "lidar")
+    sample = replace(sample, sensors=(replace(lidar, path="lidar/0.feather", format="feather"),))
+    with DatasetWriter(tmp_path / "ds", SourceInfo("synthetic", "t"), sensor_root=tmp_path / "sensors") as w:
+        w.write_scene(sample.scene_token, [sample])
+    summary = export_mcap(tmp_path / "ds", tmp_path / "x.mcap", progress=False)
+    assert summary.skipped_sensors == ()
+    convert(McapAdapter(tmp_path / "x.mcap"), tmp_path / "back", progress=False)
+    back = Dataset(tmp_path / "back")
+    ref = next(back.iter_samples()).lidar
+    assert ref.format == "pcd.bin"
+    np.testing.assert_array_equal(decode_point_cloud(back.sensor_root / ref.path, ref.format), points)

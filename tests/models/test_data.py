@@ -171,7 +171,7 @@ def test_a_missing_needed_sensor_names_sample_and_channel_unless_allowed(tmp_pat
     assert DrivingDataset(tmp_path / "ds", replace(tiny, use_lidar=False)).missing_sensors() == {"front_camera": 0}
 
 
-def test_train_cli_exits_2_on_a_missing_sensor_and_counts_it_when_allowed(tmp_path, scene_factory):
+def test_train_and_run_exit_2_on_a_missing_sensor_and_count_it_when_allowed(tmp_path, scene_factory):
     import json
 
     from typer.testing import CliRunner
@@ -191,3 +191,8 @@ def test_train_cli_exits_2_on_a_missing_sensor_and_counts_it_when_allowed(tmp_pa
     assert allowed.exit_code == 0, allowed.stderr
     counts = json.loads((tmp_path / "b" / "train.json").read_text())["missing_sensors"]
     assert counts == {"allowed": True, "samples": 3, "front_camera": 1}  # dfm reads no LiDAR
+    run = ["run", "--model", "dfm", "--data", str(tmp_path / "ds"), "--checkpoint", str(tmp_path / "b" / "checkpoints" / "last.pt"), "--steps", "1"]
+    assert isinstance(CliRunner().invoke(app, [*run, "--out", str(tmp_path / "r1")]).exception, InputError)
+    ran = CliRunner().invoke(app, [*run, "--out", str(tmp_path / "r2"), "--allow-missing-sensors"])
+    assert ran.exit_code == 0, ran.stderr
+    assert json.loads((tmp_path / "r2" / "run.json").read_text())["options"]["missing_sensors"] == counts

@@ -219,7 +219,9 @@ def _train(
         stage_losses = DistributedDataParallel(stage_losses, find_unused_parameters=True)
     dataset = DrivingDataset(data, config, split=split, limit=limit, allow_missing_sensors=allow_missing_sensors)
     if len(dataset) == 0:
-        raise InputError(data, "split", f"samples of split {split!r} to train on")
+        splits = sorted(set(dataset.dataset.scan("samples").select("split").collect()["split"].to_list()))
+        raise InputError(data, "split", f"samples of split {split!r} to train on (--split all trains on every sample)",
+                         got=f"splits {', '.join(map(repr, splits[:5]))}{' ...' if len(splits) > 5 else ''}" if splits else "no samples")  # fmt: skip
     missing_sensors = dataset.missing_sensors()  # before the first step: a missing sensor fails here
     for current in stage_order(stage):
         if current in state.done:

@@ -187,6 +187,8 @@ def test_train_and_run_exit_2_on_a_missing_sensor_and_count_it_when_allowed(tmp_
     assert isinstance(failed.exception, InputError) and failed.exception.exit_code == 2
     assert failed.exception.record == tokens[1] and failed.exception.field == "CAM_F0"
     assert not (tmp_path / "a" / "train.json").exists()
+    no_split = CliRunner().invoke(app, [*args[:3], *args[5:], "--split", "test", "--out", str(tmp_path / "c")])
+    assert isinstance(no_split.exception, InputError) and "'train'" in str(no_split.exception) and "--split all" in str(no_split.exception)
     allowed = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "b"), "--allow-missing-sensors"])
     assert allowed.exit_code == 0, allowed.stderr
     counts = json.loads((tmp_path / "b" / "train.json").read_text())["missing_sensors"]

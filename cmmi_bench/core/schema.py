@@ -363,14 +363,13 @@ class SensorRef(_Record):
 
     def __post_init__(self) -> None:
         _set(self, "modality", SensorModality(self.modality))
-        if self.role is None:
-            return
-        _set(self, "role", SensorRole(self.role))
-        if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
-            raise ValueError(f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}")
         _set(self, "timestamp_us", int(self.timestamp_us))
         if self.intrinsics is not None:
             _set(self, "intrinsics", _array(self.intrinsics, (3, 3), np.float64, "intrinsics"))
+        if self.role is not None:
+            _set(self, "role", SensorRole(self.role))
+            if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
+                raise ValueError(f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}")
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -83,8 +83,9 @@ def test_sensors_are_picked_by_role_not_by_channel_name(scene_factory):
     assert picked.lidar.channel == "LIDAR_PC"  # the role decides, not the name LIDAR_TOP
     assert replace(sample, sensors=(camera, lidar("LIDAR_TOP"))).lidar is None
     # a reference without a role gets its source's role for the channel from the sample holding it
-    unset = SensorRef("LIDAR_TOP", "lidar", "l.bin", "pcd.bin", 0, Pose.identity())
-    assert unset.role is None and replace(sample, sensors=(unset,)).lidar.role is SensorRole.reference_lidar
+    unset = SensorRef("LIDAR_TOP", "lidar", "l.bin", "pcd.bin", 0.0, Pose.identity(), intrinsics=[[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    assert unset.role is None and type(unset.timestamp_us) is int and unset.intrinsics.dtype == np.float64  # still normalised
+    assert replace(sample, sensors=(unset,)).lidar.role is SensorRole.reference_lidar
     assert replace(sample, dataset="navsim", sensors=(unset,)).lidar is None  # NAVSIM's reference LiDAR is LIDAR_PC
     with pytest.raises(ValueError, match="more than one sensor with role reference_lidar"):
         replace(sample, sensors=(lidar("a", "reference_lidar"), lidar("b", "reference_lidar")))

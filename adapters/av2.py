@@ -85,6 +85,7 @@ from cmmi_bench.core.geometry import (
     wrap_angle,
     yaw_from_quaternion,
 )
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.schema import (
     FUTURE_TIMES_S,
     PAST_TIMES_S,
@@ -94,13 +95,16 @@ from cmmi_bench.core.schema import (
     Sample,
     SensorModality,
     SensorRef,
+    SensorRole,
     SourceDataset,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
 from cmmi_bench.core.taxonomy import UnknownLabel, unify
 from cmmi_bench.core.validate import MAX_BOX_SIZE_M
 from cmmi_bench.sensors.image import check_jpeg_whole
+from cmmi_bench.sensors.point_cloud import PointCloudFormat
 
 #: The AV2 sensor-dataset release whose layout this adapter reads.
 AV2_SENSOR_VERSION = "2.0"
@@ -510,7 +514,7 @@ class AV2Adapter(Adapter):
         self.require_sensors = bool(require_sensors)
 
     def source_info(self) -> SourceInfo:
-        options = {"split": self.split, "camera_tolerance_ms": self.camera_tolerance_ms, "require_sensors": self.require_sensors}
+        options = {"split": self.split, "camera_tolerance_ms": self.camera_tolerance_ms, "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
         return SourceInfo(self.name, AV2_SENSOR_VERSION, str(self.root), options)
 
     @property
@@ -554,6 +558,7 @@ class AV2Adapter(Adapter):
         samples = []
         for i, ts in enumerate(keyframes):
             velocity, acceleration, yaw_rate = ego_dynamics(poses, int(ts))
+            future = relative_trajectory(poses, int(ts), FUTURE_TIMES_S)
             samples.append(
                 Sample(
                     token=tokens[i],
@@ -568,8 +573,9 @@ class AV2Adapter(Adapter):
                     prev_token=tokens[i - 1] if i > 0 else None,
                     next_token=tokens[i + 1] if i + 1 < len(tokens) else None,
                     map_id=map_id,
+                    command=command_from_future(future),  # AV2 logs no command
                     ego_past=relative_trajectory(poses, int(ts), PAST_TIMES_S),
-                    ego_future=relative_trajectory(poses, int(ts), FUTURE_TIMES_S),
+                    ego_future=future,
                     boxes=boxes[i],
                     sensors=sensors[i],
                 )
@@ -650,7 +656,7 @@ class AV2Adapter(Adapter):
             rel = f"{scene_id}/sensors/lidar/{ts}.feather"
             if ts in lidar:
                 _check_feather_whole(self.base / rel, record)
-                refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, "feather", ts // 1000, Pose.identity()))
+                refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, PointCloudFormat.feather.value, ts // 1000, Pose.identity(), role=SensorRole.reference_lidar))
             else:
                 files.missing(self.base / rel, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the keyframe's lidar sweep", record=record)
             for name, calibration in cameras.items():
@@ -664,7 +670,8 @@ class AV2Adapter(Adapter):
                 check_jpeg_whole(self.base / rel, record)
                 refs.append(
                     SensorRef(name, SensorModality.camera, rel, "jpg", nearest // 1000, calibration.sensor_to_ego,
-                              calibration.width, calibration.height, calibration.intrinsics)
+                              calibration.width, calibration.height, calibration.intrinsics,
+                              role=default_sensor_role(SourceDataset.av2, name, SensorModality.camera))
                 )  # fmt: skip
             out.append(tuple(refs))
         return out

@@ -73,6 +73,7 @@ from cmmi_bench.adapters.nuscenes_common import (
 )
 from cmmi_bench.core.adapter import Adapter, SceneData, SensorFiles
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.safe_pickle import load_pickle
 from cmmi_bench.core.schema import (
     Box3D,
@@ -83,6 +84,7 @@ from cmmi_bench.core.schema import (
     SensorRef,
     SourceDataset,
     Trajectory,
+    default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
 
@@ -489,7 +491,7 @@ class NuScenesInfosAdapter(Adapter):
     def source_info(self) -> SourceInfo:
         infos = self._infos()
         options = {"layout": infos.layout, "flavour": self.flavour.value, "split": self.split, "check_files": self.check_files, "sweeps": self.sweeps,
-                   "require_sensors": self.require_sensors}
+                   "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
         if infos.layout == "legacy":
             options["legacy_boxes"] = self.legacy_boxes
         return SourceInfo(self.dataset.value, infos.version, str(self.info_path), options)
@@ -566,7 +568,8 @@ class NuScenesInfosAdapter(Adapter):
         refs = []
         lidar_rel = self._located(info.lidar_path, LIDAR_CHANNEL, True, info.token, info.token, files)
         if lidar_rel is not None:
-            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego)))
+            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego),
+                                  role=default_sensor_role(self.dataset, LIDAR_CHANNEL, SensorModality.lidar)))  # fmt: skip
         for cam in info.cameras:
             rel = self._located(cam.path, cam.channel, False, info.token, f"{info.token}/{cam.channel}", files)
             if rel is None:
@@ -577,7 +580,8 @@ class NuScenesInfosAdapter(Adapter):
             # the camera in the keyframe's ego frame with the ego motion since its exposure, where the file has it
             cam2ego = cam.cam2ego if cam.cam2lidar is None else info.lidar2ego @ cam.cam2lidar
             refs.append(
-                SensorRef(cam.channel, SensorModality.camera, rel, sensor_format(rel), cam.timestamp_us, pose_from_matrix(cam2ego), width, height, cam.intrinsics)
+                SensorRef(cam.channel, SensorModality.camera, rel, sensor_format(rel), cam.timestamp_us, pose_from_matrix(cam2ego), width, height, cam.intrinsics,
+                          role=default_sensor_role(self.dataset, cam.channel, SensorModality.camera))  # fmt: skip
             )
         refs.sort(key=lambda r: r.channel)
         for k, sweep in enumerate(info.sweeps[: self.sweeps], start=1):
@@ -627,6 +631,7 @@ class NuScenesInfosAdapter(Adapter):
                     ego=EgoState(pose, velocity, acceleration, yaw_rate),
                     prev_token=infos[index - 1].token if index > 0 else None,
                     next_token=infos[index + 1].token if index + 1 < len(infos) else None,
+                    command=command_from_future(future),  # the info pickles carry no command
                     ego_past=past,
                     ego_future=future,
                     boxes=self._boxes(info, futures_in_ego(futures, info.track_ids, t0, pose)),

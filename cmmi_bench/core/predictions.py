@@ -45,7 +45,7 @@ from cmmi_bench import __version__
 from cmmi_bench.core import atomic
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.provenance import environment
-from cmmi_bench.core.schema import FUTURE_STEPS, table_schema
+from cmmi_bench.core.schema import FUTURE_STEPS, polars_schema
 from cmmi_bench.core.taxonomy import Category
 
 PREDICTION_FORMAT_VERSION = "1.0.0"
@@ -65,7 +65,7 @@ PREDICTED_BOX = pl.Struct(
         "score": pl.Float64,
     }
 )
-PREDICTIONS_SCHEMA = table_schema(
+PREDICTIONS_SCHEMA = polars_schema(
     {
         "token": pl.String,
         "trajectory": _TRAJ,

@@ -158,6 +158,7 @@ def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
         "intrinsics": [None if r.intrinsics is None else r.intrinsics.tolist() for _, _, r in sensors],
         "translation": _stack([r.sensor_to_ego.translation for _, _, r in sensors], (3,)),
         "rotation": _stack([r.sensor_to_ego.rotation for _, _, r in sensors], (4,)),
+        "role": [None if r.role is None else r.role.value for _, _, r in sensors],
     }
     _check_integers("samples", sample_cols, SAMPLES_SCHEMA, [s.token for s in samples])
     _check_integers("boxes", box_cols, BOXES_SCHEMA, [b.token for _, _, b in boxes])
@@ -225,6 +226,7 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
             width=row["width"],
             height=row["height"],
             intrinsics=row["intrinsics"],
+            role=row["role"],  # null in a schema 1.0 dataset: the Sample fills in its source's role
         )
         for i, row in enumerate(sensors.select(pl.exclude("translation", "rotation")).iter_rows(named=True))
     ]

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -38,6 +38,7 @@ import shapely.ops
 from numpy.typing import NDArray
 
 from cmmi_bench.core.geometry import quaternion_from_yaw, se2_from_frame, se2_to_frame
+from cmmi_bench.core.prompt import navigation_prompt
 from cmmi_bench.core.schema import (
     FUTURE_STEPS,
     LINE_LAYERS,
@@ -49,7 +50,6 @@ from cmmi_bench.core.schema import (
     MapLayer,
     Pose,
     Sample,
-    SensorModality,
     SensorRef,
     SourceDataset,
     TrafficLight,
@@ -77,7 +77,6 @@ from cmmi_bench.synth.expert import (
     build_ego_route,
     driving_command,
     navigation_instruction,
-    navigation_prompt,
 )
 from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, raycast_lidar
 from cmmi_bench.synth.roads import SPEED_LIMITS_MPS, RoadNetwork, Topology, Turn, build_road_network
@@ -556,11 +555,10 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
             boxes = [_with_points(b, n) for b, n in zip(boxes, _points_per_box(ego_points, boxes))]
             rel = f"{run.scene_id}/{LIDAR_CHANNEL}/{token}.pcd.bin"
             payloads.append((rel, encode_pcd_bin(points)))
-            sensors.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, f"{PAYLOAD_DIR}/{rel}", "pcd.bin", timestamp, lidar.sensor_to_ego))
+            sensors.append(lidar.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
         speed, accel, lat = run.ego_speed[i], run.ego_accel[i], run.ego_lat_accel[i]
         instruction = navigation_instruction(run.route, float(run.ego_s[i]))
-        samples.append(
-            Sample(
+        sample = Sample(
                 token=token,
                 dataset=SourceDataset.synthetic,
                 split=run.split,
@@ -574,7 +572,6 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
                 next_token=tokens[k + 1] if k + 1 < len(tokens) else None,
                 map_id=run.network.map_id,
                 command=driving_command(run.route, float(run.ego_s[i])),
-                prompt=navigation_prompt(instruction, (speed, 0.0), (accel, lat)),
                 ego_past=_ego_trajectory(run, i, range(-PAST_STEPS, 0)),
                 ego_future=_ego_trajectory(run, i, range(1, FUTURE_STEPS + 1)),
                 route_lane_ids=run.route.lanes_from(float(run.ego_s[i])),
@@ -585,7 +582,7 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
                 boxes=tuple(boxes),
                 sensors=tuple(sensors),
             )
-        )
+        samples.append(replace(sample, prompt=navigation_prompt(sample, instruction)))
     return samples, payloads
 
 

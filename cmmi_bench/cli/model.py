@@ -79,6 +79,10 @@ def train(
                                                            "expected distance (posterior, default) or the CMMI code's form (public).")] = None,
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
+    from dataclasses import replace
+
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.models.config import detection_classes_for
     from cmmi_bench.models.distributed import DistributedRun
     from cmmi_bench.models.training import stage_order
     from cmmi_bench.models.training import train as train_model
@@ -90,6 +94,8 @@ def train(
         config = spec.config(preset, steps=steps, batch_size=batch_size, lr=lr, plan_loss=None if plan_loss is None else plan_loss.value, **hf)
     except ValueError as exc:
         raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None
+    # the detection head learns the classes of the dataset it is trained on (AV2's on AV2, else the nuScenes ten)
+    config = replace(config, detection_classes=detection_classes_for(Dataset(data).manifest.source["dataset"]))
     result = train_model(spec, config, data, out, stage=stage, epochs=epochs, seed=seed, device=_device(device),
                          split=None if split == "all" else split, max_steps=max_steps, limit=limit, init=init,
                          allow_missing_sensors=allow_missing_sensors)  # fmt: skip

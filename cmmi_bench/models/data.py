@@ -132,13 +132,14 @@ def gaussian_radius(length: float, width: float, cell: float) -> int:
 
 
 def detection_targets(
-    centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray, labels: np.ndarray, config: ModelConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray, velocities: np.ndarray, labels: np.ndarray, config: ModelConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """CenterPoint-style targets on the BEV feature map.
 
     Parameters
     ----------
     centers : (J, 3) box centres, ego frame, metres. sizes : (J, 3) l, w, h. yaws : (J,) rad.
+    velocities : (J, 2) vx, vy in the ego frame, m/s; NaN where the source cannot tell.
     labels : (J,) index into ``config.detection_classes`` (boxes of other classes are dropped
         by the caller).
 
@@ -147,14 +148,17 @@ def detection_targets(
     heatmap : (C, F, F) float32 in [0, 1], a Gaussian of peak 1 at each centre's cell.
     regression : (8, F, F) float32 (:data:`BOX_REGRESSION`) at centre cells, 0 elsewhere.
     mask : (F, F) bool, True at centre cells.
+    velocity : (2, F, F) float32 m/s at centre cells, NaN elsewhere and where unknown (the
+        velocity loss counts only finite targets at centre cells).
     """
     cells = config.feature_cells
     cell = 2 * config.bev_range / cells
     heat = np.zeros((len(config.detection_classes), cells, cells), dtype=np.float32)
     reg = np.zeros((BOX_REGRESSION, cells, cells), dtype=np.float32)
     mask = np.zeros((cells, cells), dtype=bool)
+    velocity = np.full((2, cells, cells), np.nan, dtype=np.float32)
     if len(centers) == 0:
-        return heat, reg, mask
+        return heat, reg, mask, velocity
     rc = world_to_cell(centers[:, :2], -config.bev_range, -config.bev_range, cell)
     rows, cols = np.arange(cells)[:, None], np.arange(cells)[None, :]
     for j in range(len(centers)):
@@ -169,7 +173,8 @@ def detection_targets(
         heat[labels[j]] = np.maximum(heat[labels[j]], g)
         reg[:, r, c] = [rc[j, 0] - r, rc[j, 1] - c, centers[j, 2], *np.log(np.maximum(sizes[j], 1e-3)), np.sin(yaws[j]), np.cos(yaws[j])]
         mask[r, c] = True
-    return heat, reg, mask
+        velocity[:, r, c] = velocities[j]
+    return heat, reg, mask, velocity
 
 
 class DrivingDataset(TorchDataset):
@@ -267,7 +272,8 @@ class DrivingDataset(TorchDataset):
         ``point_mask`` (P,) bool; ``text`` (L,) int64 and ``text_mask`` (L,) bool; ``ego``
         (8,) float32 (:func:`ego_status`); ``target`` (8, 3) float32 future x, y, heading (ego
         frame) and ``target_valid`` (8,) bool; ``seg`` (C, H, W) float32 in {0, 1};
-        ``heatmap`` (K, F, F), ``box_regression`` (8, F, F), ``box_mask`` (F, F); ``token`` str.
+        ``heatmap`` (K, F, F), ``box_regression`` (8, F, F), ``box_mask`` (F, F), ``box_velocity`` (2, F, F) m/s
+        (NaN where unknown or off centre); ``token`` str.
         """
         if self._cache is not None and index in self._cache:
             return self._cache[index]
@@ -286,10 +292,11 @@ class DrivingDataset(TorchDataset):
         seg = self._segmentation(sample)
         keep = [j for j, b in enumerate(sample.boxes) if b.category in cfg.detection_classes]
         boxes = [sample.boxes[j] for j in keep]
-        heat, reg, mask = detection_targets(
+        heat, reg, mask, velocity = detection_targets(
             np.array([b.center for b in boxes]).reshape(-1, 3),
             np.array([b.size for b in boxes]).reshape(-1, 3),
             np.array([b.yaw for b in boxes]),
+            np.array([b.velocity for b in boxes]).reshape(-1, 2),
             np.array([cfg.detection_classes.index(b.category) for b in boxes], dtype=np.int64),
             cfg,
         )
@@ -311,6 +318,7 @@ class DrivingDataset(TorchDataset):
             "heatmap": torch.from_numpy(heat),
             "box_regression": torch.from_numpy(reg),
             "box_mask": torch.from_numpy(mask),
+            "box_velocity": torch.from_numpy(velocity),
         }
 
     def _image(self, sample: Sample) -> tuple[np.ndarray, tuple[int, int] | None]:

@@ -71,7 +71,8 @@ def test_a_box_lands_in_the_heatmap_cell_that_contains_its_centre(tiny):
     centers = np.array([[10.3, -4.7, 0.8], [-20.0, 15.2, 1.0]])
     sizes = np.array([[4.5, 1.9, 1.6], [0.6, 0.6, 1.7]])
     yaws = np.array([0.4, -2.0])
-    heat, reg, mask = detection_targets(centers, sizes, yaws, np.array([0, 3]), tiny)
+    velocities = np.array([[3.0, -0.5], [np.nan, np.nan]])
+    heat, reg, mask, velocity = detection_targets(centers, sizes, yaws, velocities, np.array([0, 3]), tiny)
     cell = 2 * tiny.bev_range / tiny.feature_cells
     for j, c in enumerate((0, 3)):
         r, k = np.unravel_index(np.argmax(heat[c]), heat[c].shape)
@@ -79,6 +80,9 @@ def test_a_box_lands_in_the_heatmap_cell_that_contains_its_centre(tiny):
         # the cell centre, from the documented layout (row along +x from x_min, column along +y)
         cx, cy = -tiny.bev_range + (r + 0.5) * cell, -tiny.bev_range + (k + 0.5) * cell
         assert abs(cx - centers[j, 0]) <= cell / 2 and abs(cy - centers[j, 1]) <= cell / 2
+        # the velocity target sits at the centre cell (NaN stays unknown), nowhere else
+        np.testing.assert_array_equal(velocity[:, r, k], velocities[j].astype(np.float32))
+    assert np.isnan(velocity[:, ~mask]).all() and int(mask.sum()) == 2
     # decoding perfect head outputs gives the boxes back
     logits = torch.logit(torch.from_numpy(heat).clamp(1e-6, 1 - 1e-6))[None]
     decoded = decode_boxes(DetectionOutput(logits, torch.from_numpy(reg)[None]), tiny, threshold=0.99)

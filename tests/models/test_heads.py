@@ -74,10 +74,11 @@ def test_the_detection_loss_adds_the_velocity_term_when_the_batch_has_velocity_t
     batch = collate([ds[0], ds[1]])
     torch.manual_seed(0)
     model = CMMIModel(base).eval()
+    velocity = batch["box_velocity"]  # the loader's targets: the boxes' velocities at their centre cells
+    assert bool(torch.isfinite(velocity).any()) and not bool(torch.isfinite(velocity).any(dim=1)[~batch["box_mask"]].any())
     with torch.no_grad():
-        plain = model.losses(batch, PERCEPTION)["det"]
-        velocity = torch.randn(2, 2, base.feature_cells, base.feature_cells, generator=torch.Generator().manual_seed(2))
-        with_velocity = model.losses({**batch, "box_velocity": velocity}, PERCEPTION)["det"]
+        plain = model.losses({k: v for k, v in batch.items() if k != "box_velocity"}, PERCEPTION)["det"]
+        with_velocity = model.losses(batch, PERCEPTION)["det"]
         det = model.detection(model.encode(batch).bev_map)
     base_loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
     assert float(plain) == pytest.approx(float(base_loss), rel=1e-6)

@@ -195,10 +195,13 @@ def _risk_config() -> ModelConfig:
 
 
 def _segmentation(config: ModelConfig) -> np.ndarray:
-    """(C, 32, 32): walkway probability 1 on the WALKWAY cells, 0 elsewhere (row along +x from -16 m, column along +y)."""
+    """(C, 32, 32): walkway probability 1 on the WALKWAY cells, drivable area 1 everywhere else
+    (row along +x from -16 m, column along +y): off the road only on the walkway."""
     seg = np.zeros((len(config.seg_classes), 32, 32), dtype=np.float16)
     rows = slice(int(WALKWAY_X[0] + RISK_RANGE_M), int(WALKWAY_X[1] + RISK_RANGE_M))
     cols = slice(int(WALKWAY_Y[0] + RISK_RANGE_M), int(WALKWAY_Y[1] + RISK_RANGE_M))
+    seg[config.seg_classes.index("drivable_area")] = 1.0
+    seg[config.seg_classes.index("drivable_area"), rows, cols] = 0.0
     seg[config.seg_classes.index("walkway"), rows, cols] = 1.0
     return seg
 
@@ -243,7 +246,9 @@ def test_risk_cost_map_is_the_weighted_segmentation_plus_the_box_risk() -> None:
     x, y = np.meshgrid(np.arange(32) - 15.5, np.arange(32) - 15.5, indexing="ij")
     ax, ay = np.abs(x - 3.0) - 2.0, np.abs(y + 2.0) - 1.0
     distance = np.hypot(np.maximum(ax, 0.0), np.maximum(ay, 0.0)) + np.minimum(np.maximum(ax, ay), 0.0)
-    expected = np.tensordot(np.asarray(config.seg_class_weights), seg, axes=1) + refine.drcm_weight * np.exp(-distance / refine.drcm_decay)
+    # SRCM: the class-weighted probabilities plus the off-road risk omega_off (1 - P(drivable))
+    off_road = refine.offroad_weight * (1.0 - seg[list(config.seg_classes).index(refine.drivable_class)])
+    expected = np.tensordot(np.asarray(config.seg_class_weights), seg, axes=1) + off_road + refine.drcm_weight * np.exp(-distance / refine.drcm_decay)
     np.testing.assert_allclose(risk.values, expected, rtol=1e-6, atol=1e-9)
     assert risk.terms == ("srcm", "drcm")
 

@@ -13,8 +13,10 @@ import json
 import os
 import platform
 import resource
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -109,6 +111,58 @@ def run_child(cmd: list[str], what: str) -> subprocess.CompletedProcess[str]:
     if proc.returncode != 0:
         raise RuntimeError(f"{what} failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
     return proc
+
+
+@dataclass(frozen=True, slots=True)
+class CommandTimes:
+    """Wall and CPU seconds (user + system, the command's process and its children) of repeated runs of one command."""
+
+    wall_s: tuple[float, ...]
+    cpu_s: tuple[float, ...]
+
+    @property
+    def median_s(self) -> float:
+        return statistics.median(self.wall_s)
+
+    def summary(self) -> dict[str, float | int]:
+        """Median, min and max wall seconds and the median CPU seconds, rounded to ms, and the number of runs."""
+        return {"median_s": round(self.median_s, 3), "min_s": round(min(self.wall_s), 3), "max_s": round(max(self.wall_s), 3),
+                "cpu_median_s": round(statistics.median(self.cpu_s), 3), "runs": len(self.wall_s)}  # fmt: skip
+
+
+def time_command(cmd: list[str], what: str, repeat: int = 5, warmup: int = 1, cwd: Path | None = None) -> CommandTimes:
+    """Time ``repeat`` runs of a whole command, each a fresh process (interpreter start-up and imports included).
+
+    ``warmup`` untimed runs come first, with Python's bytecode caches allowed (``PYTHONDONTWRITEBYTECODE``
+    removed), so that every timed run finds them, as the second run of an installed tool does. CPU
+    seconds are the run's own (``wait4``): on a loaded machine they show what the wall time would be
+    on an idle one. A failing run names ``what`` and shows its stderr.
+    """
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    wall: list[float] = []
+    cpu: list[float] = []
+    for i in range(warmup + repeat):
+        with tempfile.TemporaryFile() as err:
+            start = time.perf_counter()
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=cwd)
+            _, status, usage = os.wait4(proc.pid, 0)
+            elapsed = time.perf_counter() - start
+            proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait for it again
+            if proc.returncode != 0:
+                err.seek(0)
+                raise RuntimeError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{err.read().decode(errors='replace')[-4000:]}")
+        if i >= warmup:
+            wall.append(elapsed)
+            cpu.append(usage.ru_utime + usage.ru_stime)
+    return CommandTimes(tuple(wall), tuple(cpu))
+
+
+def cmmi_bench_command() -> list[str]:
+    """The ``cmmi-bench`` console script of this interpreter's environment, as a user runs it."""
+    script = Path(sys.executable).with_name("cmmi-bench")
+    if not script.is_file():
+        raise RuntimeError(f"no cmmi-bench console script beside {sys.executable}: install the package (pip install -e .)")
+    return [str(script)]
 
 
 def machine() -> dict[str, Any]:

@@ -73,15 +73,13 @@ from enum import Enum
 from os import PathLike
 from pathlib import Path
 
-import cv2
 import numpy as np
 import polars as pl
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import quaternion_to_matrix
+from cmmi_bench.metrics.protocols import AV2_API_VERSION as AV2_API_VERSION  # re-exported: the release reproduced
 
-#: av2-api release whose ``evaluate`` this module reproduces.
-AV2_API_VERSION = "0.3.6"
 #: The decimals av2 rounds its summary table to.
 NUM_DECIMALS = 3
 #: The name of av2's average row.
@@ -684,6 +682,8 @@ class RegionOfInterest:
         for polygon in polygons:
             cells = np.round((polygon[:, :2] + np.array([-x_min, -y_min])) * scale).astype(np.int64)
             fill_polygon_like_pillow(drivable, cells)
+        import cv2  # here, not at module level: only the ROI filter needs it, and it costs a scoring run's start-up
+
         distance = cv2.distanceTransform(1 - drivable, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
         return cls(distance.astype(np.float32) <= np.float32(ROI_DILATION_M * scale), (x_min, y_min))
 

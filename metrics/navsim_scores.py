@@ -42,13 +42,13 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from enum import Enum
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 #: Largest |recomputed - file| a per-token score may differ by. The official CSVs carry
 #: round-trip (17-digit) floats and the recomputation follows the official operation order, so
@@ -64,13 +64,6 @@ SUMMARY_ROW_TOKENS = frozenset(
 PLAIN_MEAN_ROW_TOKENS = frozenset({"aggregate_summary_row", "average", "average_all_frames"})
 
 EXTENDED_COMFORT_COLUMN = "two_frame_extended_comfort"
-
-
-class NavsimVersion(str, Enum):
-    """Which NAVSIM scoring rules a CSV follows."""
-
-    V1 = "v1"  # NAVSIM v1.1 PDMS
-    V2 = "v2"  # NAVSIM v2 EPDMS
 
 
 @dataclass(frozen=True, slots=True)

@@ -118,6 +118,8 @@ from enum import Enum
 import cv2
 import numpy as np
 
+from cmmi_bench.metrics.protocols import Convention
+
 #: Future steps (0.5 s ... 3.0 s at 2 Hz) and the horizons in seconds (steps 2, 4, 6).
 NUM_STEPS = 6
 HORIZONS_S = (1, 2, 3)
@@ -125,16 +127,6 @@ _STEP_S = 0.5
 
 #: The lidar-to-IMU distance BEV-Planner and OmniDrive add to the 0.5 m box offset.
 LIDAR_TO_IMU_M = 0.985793
-
-
-class Convention(str, Enum):
-    """Which reference code's rules to follow."""
-
-    UNIAD = "uniad"
-    STP3 = "stp3"
-    VAD = "vad"
-    BEV_PLANNER = "bev-planner"
-    OMNIDRIVE = "omnidrive"
 
 
 class Aggregation(str, Enum):

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
@@ -64,6 +63,8 @@ def bench(
     unknown = [n for n in selected if n not in cases.CASE_MODULES]
     if unknown:
         raise typer.BadParameter(f"unknown case {unknown[0]!r}; known: {', '.join(cases.CASE_MODULES)}")
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn  # not at start-up: only a run shows it
+
     results = []
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
     with Progress(*columns, console=stderr, transient=True) as progress:

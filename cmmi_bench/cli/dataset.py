@@ -10,9 +10,6 @@ import typer
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr, stdout
-from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.summary import dataset_summary
-from cmmi_bench.core.validate import validate_dataset
 
 DatasetArg = typer.Argument(..., help="A converted dataset folder (holds manifest.json).", exists=True, file_okay=False)
 FormatOpt = typer.Option(OutputFormat.rich, "--format", "-f", help="Output format.")
@@ -27,6 +24,8 @@ def validate(dataset: Path = DatasetArg, fmt: OutputFormat = FormatOpt) -> None:
     sane size and range; enums hold known values; map geometry is valid WKB of the right
     kind; every box, sensor and map reference points to something that exists.
     """
+    from cmmi_bench.core.validate import validate_dataset  # the store, polars and shapely: not at start-up
+
     report = validate_dataset(dataset)
     if fmt is OutputFormat.json:
         stdout.print_json(json.dumps(report.to_json()))
@@ -42,6 +41,9 @@ def validate(dataset: Path = DatasetArg, fmt: OutputFormat = FormatOpt) -> None:
 
 def info(dataset: Path = DatasetArg, fmt: OutputFormat = FormatOpt) -> None:
     """Summarise a dataset: source, schema version, counts, splits, categories, sensors, map layers."""
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.core.summary import dataset_summary
+
     summary = dataset_summary(Dataset(dataset))
     if fmt is OutputFormat.json:
         stdout.print_json(json.dumps(summary))

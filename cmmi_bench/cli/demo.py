@@ -1,180 +1,17 @@
 """``cmmi-bench demo``: the main job, end to end on the embedded ``data_samples/``.
 
-For each dataset: validate; train tiny CMMI and the WAM-Flow-style ``dfm`` for one epoch per
-stage (a pipeline check on CPU, not trained models); run them on the NAVSIM scenes of the val
-split at 1..5 denoising steps, CMMI's refinement ablations on its checkpoint, and the
-constant-velocity baseline; score every run with NAVSIM v1.1 (and the main runs with v2, the
-nuScenes open-loop protocol, and CMMI's boxes and BEV maps with the detection and segmentation
-protocols); print the paper's ``navsim-v1``, ``abl-refine`` and ``navsim-v2`` tables with these
-rows marked as measured; draw the speed figure and one sample's picture; summarise where
-everything went. Every number it prints was measured in this run.
+The command's options only; the job is :mod:`cmmi_bench.cli.demo_job`, imported when it runs
+(it loads torch, the models and every metric, which the rest of the CLI must start without).
 """
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-from cmmi_bench import evaluation
-from cmmi_bench.cli.common import OutputFormat
-from cmmi_bench.cli.render import render_table
-from cmmi_bench.cli.table import print_table
-from cmmi_bench.core import atomic
-from cmmi_bench.core.console import stderr, stdout
-from cmmi_bench.core.errors import InputError
-from cmmi_bench.core.predictions import read_predictions
-from cmmi_bench.core.store import MANIFEST_FILE, Dataset
-from cmmi_bench.core.summary import dataset_summary
-from cmmi_bench.core.validate import validate_dataset
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
-from cmmi_bench.paper.assemble import assemble_table
-from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
-from cmmi_bench.render.figures import draw_chart
-from cmmi_bench.sensors.image import encode_png
 
 #: ``data_samples/`` beside the package in a source checkout (editable install).
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data_samples"
-
-#: The demo's schedule: one epoch per stage on the dataset's train split. It checks the whole
-#: pipeline on CPU in seconds; the models are not trained.
-DEMO_EPOCHS = 1
-DEMO_SPLIT = "val"
-#: Denoising steps K of the speed figure's runs (the paper's 1..5).
-DEMO_STEPS = (1, 2, 3, 4, 5)
-#: CMMI's refinement ablations of the ``abl-refine`` table: run-time switches on the full checkpoint.
-REFINE_ABLATIONS = ("no-prior", "no-drcm", "no-srcm", "no-smooth")
-#: The runs the NAVSIM tables show (and NAVSIM v2 and the open-loop protocol score), with their row labels.
-MAIN_ROWS = {"cmmi": "CMMI tiny (demo)", "dfm": "WAM-Flow-style DFM tiny (demo)", "constant-velocity": "constant velocity"}
-
-
-@dataclass(frozen=True)
-class DemoRun:
-    """One ``cmmi-bench run`` of the demo: its folder name, model, ablation and steps."""
-
-    name: str
-    model: str
-    ablation: str | None = None
-    steps: int | None = None
-
-
-def demo_runs() -> list[DemoRun]:
-    """The runs in the order they are made: the ablations first (they warm the model, data and
-    POTR code paths, so that the speed runs after them are timed warm), then K = 1..5 of cmmi and dfm.
-
-    Examples
-    --------
-    >>> [r.name for r in demo_runs()][:6]
-    ['cmmi-no-prior', 'cmmi-no-drcm', 'cmmi-no-srcm', 'cmmi-no-smooth', 'cmmi-k1', 'cmmi-k2']
-    """
-    runs = [DemoRun(f"cmmi-{a}", "cmmi", a) for a in REFINE_ABLATIONS]
-    for model in ("cmmi", "dfm"):
-        runs += [DemoRun(model if k == DEMO_STEPS[-1] else f"{model}-k{k}", model, None, k) for k in DEMO_STEPS]
-    return [*runs, DemoRun("constant-velocity", "constant-velocity")]
-
-
-def find_datasets(root: Path) -> list[Path]:
-    """Dataset folders (those holding a manifest) at or one level below ``root``."""
-    if (root / MANIFEST_FILE).exists():
-        return [root]
-    return sorted(p.parent for p in root.glob(f"*/{MANIFEST_FILE}"))
-
-
-def _validated(root: Path) -> None:
-    report = validate_dataset(root)
-    if not report.ok:
-        for problem in report.problems:
-            stderr.print(f"  {problem}")
-        raise InputError(root, None, "a dataset that passes `cmmi-bench validate`", got=f"{len(report.problems)} problem(s)")
-    summary = dataset_summary(Dataset(root))
-    stdout.print(f"[green]valid[/]: {root} ({report.checks_run} checks)")
-    rows = [(k, summary[k]) for k in ("source", "schema_version", "scenes", "samples", "boxes", "sensors", "map_elements")]
-    render_table(f"Dataset {root.name}", ["field", "value"], rows, OutputFormat.rich)
-
-
-def _train_and_run(root: Path, out: Path) -> dict[str, Path]:
-    """Train tiny cmmi and dfm; make every run of :func:`demo_runs`. Returns run name -> folder."""
-    from cmmi_bench.cli import model as model_cli
-
-    for model in ("cmmi", "dfm"):
-        stderr.print(f"[bold]train[/] tiny {model}, {DEMO_EPOCHS} epoch per stage (a pipeline check, not a trained model)")
-        model_cli.train(data=root, out=out / "train" / model, model=model, epochs=DEMO_EPOCHS, seed=0)
-    runs: dict[str, Path] = {}
-    for run in demo_runs():
-        runs[run.name] = out / "runs" / run.name
-        checkpoint = None if run.model == "constant-velocity" else out / "train" / run.model / "checkpoints" / "last.pt"
-        model_cli.run(data=root, out=runs[run.name], model=run.model, ablation=run.ablation, checkpoint=checkpoint, steps=run.steps,
-                      split=DEMO_SPLIT, navtest=True)  # fmt: skip
-    return runs
-
-
-def _evaluate(root: Path, out: Path, runs: dict[str, Path]) -> dict[tuple[str, NavsimVersion], Path]:
-    """NAVSIM v1.1 for the expert and every run, v2 for the expert and the main runs; the reports by (name, version)."""
-    predictions = {name: read_predictions(run) for name, run in runs.items()}
-    tokens = predictions["cmmi"]["token"].to_list()
-    dataset = Dataset(root)
-    # (name, what `inputs.pred` records: a run folder, whose run.json the tables read, or "expert")
-    trajectories = {("expert", "expert"): {t: dataset.sample(t).ego_future.poses for t in tokens}}
-    for name, frame in predictions.items():
-        plans = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
-        trajectories[(name, str(runs[name]))] = dict(zip(frame["token"].to_list(), plans))
-    jobs = [(key, plans, version) for key, plans in trajectories.items() for version in NavsimVersion
-            if version is NavsimVersion.V1 or key[0] in ("expert", *MAIN_ROWS)]  # fmt: skip
-    reports: dict[tuple[str, NavsimVersion], Path] = {}
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=stderr) as bar:
-        task = bar.add_task("eval navsim", total=len(jobs))
-        for (name, pred), plans, version in jobs:
-            reports[(name, version)] = evaluation.navsim_dataset(root, pred, plans, version).write(out / "eval" / f"{name}-navsim-{version.value}")
-            bar.update(task, advance=1)
-    return reports
-
-
-def _other_protocols(root: Path, out: Path, runs: dict[str, Path]) -> None:
-    """nuScenes open-loop (the paper's OmniDrive convention) for the main runs; CMMI's boxes (nuScenes
-    detection) and BEV maps (BEVFusion segmentation); through the evaluation library the CLI calls."""
-    from cmmi_bench.cli.eval import show_bev_segmentation, show_nuscenes_detection, show_open_loop
-    from cmmi_bench.core.rasterize import ClassSet
-    from cmmi_bench.metrics.open_loop import Convention
-
-    for name in MAIN_ROWS:
-        plan = evaluation.nuscenes_open_loop(Convention.OMNIDRIVE, data=root, pred=runs[name])
-        show_open_loop(plan, plan.write(out / "eval" / f"{name}-nuscenes-plan"))
-    detection = evaluation.nuscenes_detection(root, runs["cmmi"])
-    show_nuscenes_detection(detection, detection.write(out / "eval" / "cmmi-nuscenes-det"))
-    segmentation = evaluation.bev_segmentation(runs["cmmi"], root, ClassSet.nuscenes)
-    show_bev_segmentation(segmentation, segmentation.write(out / "eval" / "cmmi-bev-seg"))
-
-
-def _tables(reports: dict[tuple[str, NavsimVersion], Path]) -> None:
-    for version, name in ((NavsimVersion.V1, "navsim-v1"), (NavsimVersion.V2, "navsim-v2")):
-        rows = [("expert", "logged expert"), *MAIN_ROWS.items()]
-        print_table(assemble_table(name, [reports[(r, version)] for r, _ in rows], [label for _, label in rows]), OutputFormat.rich)
-        if version is NavsimVersion.V1:
-            refine = ["cmmi", *(f"cmmi-{a}" for a in REFINE_ABLATIONS)]
-            labels = [f"CMMI tiny (demo), {'full' if r == 'cmmi' else r.removeprefix('cmmi-')}" for r in refine]
-            print_table(assemble_table("abl-refine", [reports[(r, NavsimVersion.V1)] for r in refine], labels), OutputFormat.rich)
-
-
-def _speed_figure(out: Path, reports: dict[tuple[str, NavsimVersion], Path]) -> Path:
-    names = [r.name for r in demo_runs() if r.steps is not None]
-    measured, _ = measured_points([reports[(n, NavsimVersion.V1)] for n in names])
-    img, _ = draw_chart(speed_tradeoff_chart(load_published_points(), measured))
-    target = out / "figures" / "speed-tradeoff.png"
-    atomic.write_bytes(target, encode_png(img))
-    return target
-
-
-def _picture(root: Path, out: Path, run: Path) -> Path:
-    from cmmi_bench.cli import viz as viz_cli
-
-    target = out / "figures" / "viz-cmmi.png"
-    token = read_predictions(run)["token"][0]
-    viz_cli.viz(target=run, out=target, token=token, data=root)
-    return target
 
 
 def demo(
@@ -193,27 +30,6 @@ def demo(
     these measured rows; draw the speed-tradeoff figure and one sample's picture. Everything goes
     to OUT/<dataset>/ (train/, runs/, eval/, figures/).
     """
-    datasets = find_datasets(data) if data.is_dir() else []
-    if not datasets:
-        raise InputError(data, None, "a folder holding converted datasets (data_samples/ of a source checkout, or pass --data)")
-    for root in datasets:
-        started = time.perf_counter()
-        _validated(root)
-        out_ds = out / root.name
-        runs = _train_and_run(root, out_ds)
-        reports = _evaluate(root, out_ds, runs)
-        _other_protocols(root, out_ds, runs)
-        _tables(reports)
-        figure = _speed_figure(out_ds, reports)
-        picture = _picture(root, out_ds, runs["cmmi"])
-        where = [
-            ("dataset (validated)", str(root)),
-            ("checkpoints", f"{out_ds / 'train'}/{{cmmi,dfm}}/checkpoints/last.pt"),
-            ("runs (run.json, predictions.parquet)", f"{out_ds / 'runs'}/ ({len(runs)}: {', '.join(runs)})"),
-            ("metric reports (metrics.json)", f"{out_ds / 'eval'}/ ({len(reports)} NAVSIM, {len(MAIN_ROWS)} open-loop, detection, BEV seg)"),
-            ("speed-tradeoff figure", str(figure)),
-            ("picture of one sample (cmmi)", str(picture)),
-        ]
-        stdout.print(f"[bold]demo on {root.name}[/] done in {time.perf_counter() - started:.0f} s; written:", highlight=False)
-        for what, path in where:
-            stdout.print(f"  {what}: {path}", highlight=False, soft_wrap=True)
+    from cmmi_bench.cli.demo_job import run_demo
+
+    run_demo(data, out)

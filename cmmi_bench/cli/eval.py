@@ -3,22 +3,30 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from cmmi_bench import evaluation
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.executor_options import AddressOption, ExecutorOption, executor_option
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr
 from cmmi_bench.core.executors import ExecutorKind
-from cmmi_bench.core.rasterize import ClassSet
-from cmmi_bench.evaluation.navsim import read_trajectories
-from cmmi_bench.evaluation.nuscenes import run_predictions_path
-from cmmi_bench.metrics import av2_detection, bench2drive, bev_segmentation, nuscenes_detection, open_loop
-from cmmi_bench.metrics.navsim import dataset as navsim_dataset
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.metrics.protocols import Convention, NavsimVersion
+
+if TYPE_CHECKING:
+    from cmmi_bench.evaluation.result import Evaluation
+    from cmmi_bench.metrics.bev_segmentation import BevSegmentationResult
+    from cmmi_bench.metrics.nuscenes_detection import DetectionResult
+    from cmmi_bench.metrics.open_loop import OpenLoopResult
+
+# The commands import their evaluation in their bodies: the options below name only light enums,
+# so that `cmmi-bench --help` and each command start without loading the metrics they do not run.
+
+#: ``cmmi_bench.metrics.navsim.dataset.BATCH_SCENES``, not imported here (that module loads the
+#: whole NAVSIM scorer, SciPy included); tests/cli/test_cli.py checks that they agree.
+NAVSIM_CHUNK_SCENES = 512
 
 app = typer.Typer(
     name="eval",
@@ -34,7 +42,7 @@ def _print_summary(title: str, summary: dict[str, float | int | None]) -> None:
 @app.command("nuscenes-plan")
 def nuscenes_plan_command(
     convention: Annotated[
-        open_loop.Convention,
+        Convention,
         typer.Option("--convention", help="uniad (value at the step), stp3 / vad (mean up to the horizon), "
                      "bev-planner / omnidrive (any hit within the horizon, yawed box, 0.1 m grid)."),
     ],
@@ -60,11 +68,13 @@ def nuscenes_plan_command(
         raise typer.BadParameter("--pred needs --data DATASET.")
     if data is None and arrays is None:
         raise typer.BadParameter("pass --arrays FILE.npz, or --data DATASET (with --pred RUN, or the logged expert).")
-    result = evaluation.nuscenes_open_loop(convention, arrays=arrays, data=data, pred=pred)
+    from cmmi_bench.evaluation import nuscenes_open_loop
+
+    result = nuscenes_open_loop(convention, arrays=arrays, data=data, pred=pred)
     show_open_loop(result, result.write(out))
 
 
-def show_open_loop(result: evaluation.Evaluation[open_loop.OpenLoopResult], target: Path) -> None:
+def show_open_loop(result: Evaluation[OpenLoopResult], target: Path) -> None:
     """Print a written nuScenes open-loop evaluation: the summary table, then where it went."""
     report = result.report
     _print_summary(f"nuScenes open-loop, {report.protocol_version} ({report.inputs['samples_counted']} samples counted)", report.summary)
@@ -81,11 +91,14 @@ def bench2drive_command(
     ] = None,
 ) -> None:
     """Bench2Drive closed-loop DS / RC / IS / SR, per-km infractions and multi-ability rates."""
-    result = evaluation.bench2drive(path, routes_xml=routes_xml, present_only=present_only)
+    from cmmi_bench.evaluation import bench2drive
+    from cmmi_bench.metrics.bench2drive import INFRACTION_NORMALISATION
+
+    result = bench2drive(path, routes_xml=routes_xml, present_only=present_only)
     target = result.write(out)
     scores = result.result.scores
     _print_summary(f"Bench2Drive ({scores.routes} routes, / {scores.denominator})", result.report.summary)
-    stderr.print(f"infractions: {bench2drive.INFRACTION_NORMALISATION}", highlight=False)
+    stderr.print(f"infractions: {INFRACTION_NORMALISATION}", highlight=False)
     stderr.print(f"wrote {target}", highlight=False)
 
 
@@ -98,7 +111,9 @@ def navsim_scores_command(
     ] = None,
 ) -> None:
     """Re-check and aggregate an official NAVSIM per-token score CSV."""
-    result = evaluation.navsim_score_csv(csv, version=version)
+    from cmmi_bench.evaluation import navsim_score_csv
+
+    result = navsim_score_csv(csv, version=version)
     target = result.write(out)
     check = result.result
     _print_summary(f"NAVSIM {result.report.protocol_version} score CSV ({check.rows} rows)", result.report.summary)
@@ -130,21 +145,24 @@ def navsim_command(
     address: AddressOption = None,
     chunk_scenes: Annotated[
         int, typer.Option("--chunk-scenes", min=1, help="Scenes scored per chunk (one Ray task each); the scores do not depend on it.")
-    ] = navsim_dataset.BATCH_SCENES,
+    ] = NAVSIM_CHUNK_SCENES,
 ) -> None:
     """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset or official metric caches: LQR + bicycle roll-out and the PDM scorer."""
     if (data is None) == (metric_cache is None):
         raise typer.BadParameter("pass --data DATASET or --metric-cache ROOT, exactly one of them.")
+    from cmmi_bench.evaluation import navsim_dataset, navsim_metric_cache
+    from cmmi_bench.evaluation.navsim import read_trajectories
+
     trajectories = None if pred == "expert" else read_trajectories(Path(pred))
     if metric_cache is not None and reference is not None:
         raise typer.BadParameter("--reference is for --data: a metric cache holds its own PDM-Closed reference.")
     if metric_cache is not None:
-        result = evaluation.navsim_metric_cache(metric_cache, pred, trajectories, version)
+        result = navsim_metric_cache(metric_cache, pred, trajectories, version)
         source = ", metric cache"
     else:
         assert data is not None
-        result = evaluation.navsim_dataset(data, pred, trajectories, version, reference=reference,
-                                           executor=executor_option(executor, address), chunk_scenes=chunk_scenes)  # fmt: skip
+        result = navsim_dataset(data, pred, trajectories, version, reference=reference,
+                                executor=executor_option(executor, address), chunk_scenes=chunk_scenes)  # fmt: skip
         source = ""
     target = result.write(out)
     _print_summary(f"NAVSIM {result.report.protocol_version} ({result.report.summary['scenes']} scenes{source})", result.report.summary)
@@ -170,13 +188,16 @@ def nuscenes_det_command(
     config: Annotated[str, typer.Option("--config", help="detection_cvpr_2019, or a devkit detection config JSON.")] = "detection_cvpr_2019",
 ) -> None:
     """nuScenes detection mAP / NDS, exactly as nuscenes-devkit computes them."""
+    from cmmi_bench.evaluation import nuscenes_detection
+    from cmmi_bench.evaluation.nuscenes import run_predictions_path
+
     if not gt.is_dir() and run_predictions_path(pred) is not None:
         raise typer.BadParameter("a run's predictions.parquet needs --gt DATASET (its ego poses place the boxes).")
-    result = evaluation.nuscenes_detection(gt, pred, config)
+    result = nuscenes_detection(gt, pred, config)
     show_nuscenes_detection(result, result.write(out))
 
 
-def show_nuscenes_detection(result: evaluation.Evaluation[nuscenes_detection.DetectionResult], target: Path) -> None:
+def show_nuscenes_detection(result: Evaluation[DetectionResult], target: Path) -> None:
     """Print a written nuScenes detection evaluation: summary, per-class table, eval time and where it went."""
     report = result.report
     _print_summary(f"nuScenes detection, {report.protocol_version} ({len(result.result.sample_tokens)} samples)", report.summary)
@@ -207,13 +228,16 @@ def av2_det_command(
     """Argoverse 2 detection AP / ATE / ASE / AOE / CDS, exactly as av2-api computes them."""
     if (dataset_dir is None) == (not no_roi):
         raise typer.BadParameter("pass --dataset-dir (av2's default ROI filter) or --no-roi, exactly one of them.")
-    result = evaluation.av2_detection(gt, pred, dataset_dir=dataset_dir)
+    from cmmi_bench.evaluation import av2_detection
+    from cmmi_bench.metrics.av2_detection import AV2Metric
+
+    result = av2_detection(gt, pred, dataset_dir=dataset_dir)
     target = result.write(out)
     report = result.report
     roi = "roi on" if report.inputs["roi"] else "roi off"
     _print_summary(f"Argoverse 2 detection ({report.inputs['sweeps']} sweeps, {roi})", report.summary)
-    rows = [(name, *(row[m.value] for m in av2_detection.AV2Metric)) for name, row in report.extra["av2_table"].items()]
-    render_table("per category (av2 table)", ["category", *(m.value.upper() for m in av2_detection.AV2Metric)], rows, OutputFormat.rich)
+    rows = [(name, *(row[m.value] for m in AV2Metric)) for name, row in report.extra["av2_table"].items()]
+    render_table("per category (av2 table)", ["category", *(m.value.upper() for m in AV2Metric)], rows, OutputFormat.rich)
     stderr.print(f"wrote {target}", highlight=False)
 
 
@@ -235,11 +259,13 @@ def bev_seg_command(
     ] = ClassSet.nuscenes,
 ) -> None:
     """BEV map segmentation IoU per class and mIoU, exactly as BEVFusion's evaluate_map computes them."""
-    result = evaluation.bev_segmentation(pred, gt, classes)
+    from cmmi_bench.evaluation import bev_segmentation
+
+    result = bev_segmentation(pred, gt, classes)
     show_bev_segmentation(result, result.write(out))
 
 
-def show_bev_segmentation(result: evaluation.Evaluation[bev_segmentation.BevSegmentationResult], target: Path) -> None:
+def show_bev_segmentation(result: Evaluation[BevSegmentationResult], target: Path) -> None:
     """Print a written BEV segmentation evaluation: the summary table, then where it went."""
     classes = result.report.inputs["classes"]
     _print_summary(f"BEV segmentation, {classes} classes ({result.result.counts.num_samples} samples)", result.report.summary)

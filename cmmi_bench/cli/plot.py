@@ -7,11 +7,7 @@ from typing import Annotated
 
 import typer
 
-from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr, stdout
-from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
-from cmmi_bench.render.figures import draw_chart
-from cmmi_bench.sensors.image import encode_png
 
 app = typer.Typer(help="Plot the paper's figures from measured runs (PNG).", no_args_is_help=True)
 
@@ -29,6 +25,12 @@ def speed_tradeoff(
 ) -> None:
     """PDMS against samples/s for denoising steps K (Fig. "FIG_abl_speed"): the paper's CMMI and
     WAM-Flow points and, with --results, measured runs (one series per model, variant and machine)."""
+    # here, not at module level: the chart's points name the models' rows (the model registry)
+    from cmmi_bench.core import atomic
+    from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
+    from cmmi_bench.render.figures import draw_chart
+    from cmmi_bench.sensors.image import encode_png
+
     measured, notes = measured_points(results or [])
     for note in notes:
         stderr.print(f"[yellow]note:[/] {note}", highlight=False)

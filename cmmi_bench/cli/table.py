@@ -8,17 +8,19 @@ per method, one column per metric, plus where each measured row comes from.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import Cell, Emphasis, latex_escape, render_table
 from cmmi_bench.core.console import stderr
-from cmmi_bench.paper.assemble import MEASURED_MARK, PaperTable, assemble_table
 from cmmi_bench.paper.catalog import TABLES, Attribute, AttributeKind, Metric
 from cmmi_bench.paper.marking import Rank
-from cmmi_bench.paper.published import PublishedRow
+
+if TYPE_CHECKING:
+    from cmmi_bench.paper.assemble import PaperTable
+    from cmmi_bench.paper.published import PublishedRow
 
 _EMPHASIS = {Rank.best: Emphasis.bold, Rank.second: Emphasis.underline}
 _LATEX_CHECK = {True: r"\ding{51}", False: r"\ding{55}"}
@@ -71,6 +73,7 @@ def _header(metric: Metric) -> Cell:
 
 def _display_rows(table: PaperTable) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
     """Method-per-row layout: columns, rows and the group sections."""
+    from cmmi_bench.paper.assemble import MEASURED_MARK
     spec = table.spec
     columns = [Cell("method", text="Method"), *(Cell(a.key, text=a.header) for a in spec.attributes), *map(_header, spec.metrics)]
     rows: list[list[Cell]] = []
@@ -153,6 +156,9 @@ def table(
     ] = False,
 ) -> None:
     """Render a paper table: the published rows (bold / underline recomputed) and rows measured here."""
+    # here, not at module level: measured rows are read with polars and the store, which `--help` must not load
+    from cmmi_bench.paper.assemble import assemble_table
+
     assembled = assemble_table(name, results or [], label or [], allow_other_rules=allow_other_rules)
     for note in assembled.notes:
         stderr.print(f"[yellow]note:[/] {note}", highlight=False)

@@ -11,20 +11,21 @@ from __future__ import annotations
 
 from itertools import islice
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
-import polars as pl
 import typer
 
-from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr, stdout
 from cmmi_bench.core.errors import InputError
-from cmmi_bench.core.predictions import RUN_FILE, Prediction, frame_to_predictions, read_predictions, read_run
-from cmmi_bench.core.schema import Sample
-from cmmi_bench.core.store import Dataset
-from cmmi_bench.render.viz import HeatLayer, render_frame
-from cmmi_bench.sensors.image import encode_png
+
+if TYPE_CHECKING:
+    from cmmi_bench.core.predictions import Prediction
+    from cmmi_bench.core.schema import Sample
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.render.viz import HeatLayer
+
+# The readers and the renderer (polars, shapely, OpenCV) are imported where they run, not at
+# module level: every command of the CLI imports this module at start-up.
 
 
 def viz(
@@ -45,6 +46,14 @@ def viz(
     right with the expert's future (and the prediction) drawn on the road; a caption gives
     the token, command, speed and navigation prompt, and a key of the trajectory colours.
     """
+    import polars as pl
+
+    from cmmi_bench.core import atomic
+    from cmmi_bench.core.predictions import RUN_FILE, frame_to_predictions, read_predictions, read_run
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.render.viz import render_frame
+    from cmmi_bench.sensors.image import encode_png
+
     if token is not None and index is not None:
         raise typer.BadParameter("give --token or --index, not both")
     run_dir = target if (target / RUN_FILE).is_file() else None
@@ -77,6 +86,8 @@ def viz(
 
 
 def _run_dataset(run_dir: Path, info: dict[str, Any], data: Path | None) -> Path:
+    from cmmi_bench.core.predictions import RUN_FILE
+
     if data is not None:
         return data
     named = info.get("dataset")
@@ -87,6 +98,11 @@ def _run_dataset(run_dir: Path, info: dict[str, Any], data: Path | None) -> Path
 
 def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None, str]:
     """POTR's risk cost map of ``prediction`` from the run's stored BEV segmentation and boxes, and a caption line."""
+    import numpy as np
+
+    from cmmi_bench.core.predictions import RUN_FILE, read_run
+    from cmmi_bench.render.viz import HeatLayer
+
     info = read_run(run_dir)
     grid_info, config_json = info.get("bev_seg"), (info.get("options") or {}).get("config")
     if prediction.bev_seg_path is None or not isinstance(grid_info, dict) or not isinstance(config_json, dict):

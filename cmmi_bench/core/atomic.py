@@ -6,6 +6,7 @@ leaves at most a hidden ``.NAME.tmp-*`` sibling, which no reader looks at.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -76,3 +77,12 @@ def write_json(target: str | os.PathLike[str], obj: Any) -> None:
     Non-finite floats are refused (JSON has no NaN); convert them to ``None`` first.
     """
     write_text(target, json.dumps(obj, indent=2, sort_keys=True, allow_nan=False) + "\n")
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes (what manifests and metric reports record of the files written)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -34,9 +34,9 @@ from typing import Any
 import polars as pl
 
 from cmmi_bench.core import atomic
+from cmmi_bench.core.atomic import sha256_file
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.provenance import environment
-from cmmi_bench.core.store import sha256_file
 
 METRICS_FORMAT_VERSION = "1"
 METRICS_FILE = "metrics.json"

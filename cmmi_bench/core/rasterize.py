@@ -65,7 +65,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from enum import Enum
 
 import cv2
 import numpy as np
@@ -73,16 +72,10 @@ import shapely
 
 from cmmi_bench.core.geometry import box_corners_2d
 from cmmi_bench.core.schema import Box3D, MapElement, MapLayer
+from cmmi_bench.core.taxonomy import ClassSet
 
 #: ``cv2.polylines`` thickness (px) of divider lines in the devkit's rasteriser.
 DIVIDER_THICKNESS_PX = 2
-
-
-class ClassSet(str, Enum):
-    """Which six classes a (N, C, H, W) array holds, in this order."""
-
-    nuscenes = "nuscenes"
-    av2 = "av2"
 
 
 #: BEVFusion's nuScenes ``map_classes`` (configs/nuscenes/default.yaml).

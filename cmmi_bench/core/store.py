@@ -54,6 +54,7 @@ import shapely
 
 from cmmi_bench import __version__
 from cmmi_bench.core import atomic
+from cmmi_bench.core.atomic import sha256_file
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import se2_to_frame
 from cmmi_bench.core.schema import SCHEMA_VERSION, TABLE_SCHEMAS, MapElement, Sample
@@ -69,15 +70,6 @@ PER_SCENE_TABLES = ("samples", "boxes", "sensors")
 def payload_path(rel_path: str) -> str:
     """The ``SensorRef.path`` of a payload stored with :meth:`DatasetWriter.add_payload`."""
     return f"{PAYLOAD_DIR}/{rel_path}"
-
-
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _key_hash(key: str) -> str:

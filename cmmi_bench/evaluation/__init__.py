@@ -6,10 +6,17 @@ becomes ``metrics.json``, its per-sample table and the metric's own result objec
 ``Evaluation.write(out)`` writes them as ``cmmi-bench eval ...`` does; the CLI only parses its
 options, calls these functions and prints.
 
+The functions are imported on first use (:pep:`562`): a protocol loads its own metric only,
+so that ``cmmi-bench eval navsim-scores`` never loads the NAVSIM scorer, nor
+``eval nuscenes-det`` OpenCV. Import them from this package (``from cmmi_bench.evaluation import
+bench2drive``); ``cmmi_bench.evaluation.bench2drive`` and ``.bev_segmentation`` are also the
+names of the modules that define them.
+
 Examples
 --------
 >>> from pathlib import Path
 >>> import cmmi_bench
+>>> from cmmi_bench.evaluation import Convention, nuscenes_open_loop
 >>> data = Path(cmmi_bench.__file__).resolve().parents[1] / "data_samples" / "synthetic"
 >>> evaluation = nuscenes_open_loop(Convention.UNIAD, data=data)
 >>> evaluation.report.protocol, evaluation.report.inputs["pred"]
@@ -18,23 +25,49 @@ Examples
 0.0
 """
 
-from cmmi_bench.evaluation.av2 import av2_detection
-from cmmi_bench.evaluation.bench2drive import bench2drive
-from cmmi_bench.evaluation.bev_segmentation import bev_segmentation
-from cmmi_bench.evaluation.navsim import navsim_dataset, navsim_metric_cache, navsim_score_csv
-from cmmi_bench.evaluation.nuscenes import nuscenes_detection, nuscenes_open_loop
-from cmmi_bench.evaluation.result import Evaluation
-from cmmi_bench.metrics.open_loop import Convention
+from __future__ import annotations
 
-__all__ = [
-    "Convention",
-    "Evaluation",
-    "av2_detection",
-    "bench2drive",
-    "bev_segmentation",
-    "navsim_dataset",
-    "navsim_metric_cache",
-    "navsim_score_csv",
-    "nuscenes_detection",
-    "nuscenes_open_loop",
-]
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from cmmi_bench.evaluation.result import Evaluation
+from cmmi_bench.metrics.protocols import Convention
+
+if TYPE_CHECKING:  # what __getattr__ binds, for type checkers (redundant aliases: re-exports)
+    from cmmi_bench.evaluation.av2 import av2_detection as av2_detection
+    from cmmi_bench.evaluation.bench2drive import bench2drive as bench2drive
+    from cmmi_bench.evaluation.bev_segmentation import bev_segmentation as bev_segmentation
+    from cmmi_bench.evaluation.navsim import navsim_dataset as navsim_dataset
+    from cmmi_bench.evaluation.navsim import navsim_metric_cache as navsim_metric_cache
+    from cmmi_bench.evaluation.navsim_csv import navsim_score_csv as navsim_score_csv
+    from cmmi_bench.evaluation.nuscenes import nuscenes_detection as nuscenes_detection
+    from cmmi_bench.evaluation.open_loop import nuscenes_open_loop as nuscenes_open_loop
+
+#: function name -> the module (under this package) that defines it.
+_LAZY = {
+    "av2_detection": "av2",
+    "bench2drive": "bench2drive",
+    "bev_segmentation": "bev_segmentation",
+    "navsim_dataset": "navsim",
+    "navsim_metric_cache": "navsim",
+    "navsim_score_csv": "navsim_csv",
+    "nuscenes_detection": "nuscenes",
+    "nuscenes_open_loop": "open_loop",
+}
+
+__all__ = ["Convention", "Evaluation", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    """Import the module of protocol function ``name`` and bind the function here (:pep:`562`)."""
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    function = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    # Importing a submodule binds it on the package under its own name (bench2drive,
+    # bev_segmentation): the function replaces it, as the eager imports of this package did.
+    globals()[name] = function
+    return function
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -5,10 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.store import Dataset
 from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import av2_detection as av2
-from cmmi_bench.metrics import detection_inputs
 
 
 def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluation[av2.AV2DetectionResult]:
@@ -32,7 +30,13 @@ def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluati
         Report ``av2-detection`` (version: the av2-api version and whether the ROI filter ran),
         one row per sweep; ``extra["av2_table"]`` is av2's own summary table.
     """
-    gts = detection_inputs.av2_ground_truth(Dataset(gt)) if gt.is_dir() else av2.read_boxes(gt, detections=False)
+    if gt.is_dir():  # the store (and shapely) only for a dataset: feather files start without them
+        from cmmi_bench.core.store import Dataset
+        from cmmi_bench.metrics import detection_inputs
+
+        gts = detection_inputs.av2_ground_truth(Dataset(gt))
+    else:
+        gts = av2.read_boxes(gt, detections=False)
     rois = None if dataset_dir is None else av2.load_rois(dataset_dir, gts["log_id"].unique().sort().to_list())
     result = av2.evaluate(av2.read_boxes(pred, detections=True), gts, rois=rois)
     roi = "roi on" if rois is not None else "roi off"

@@ -1,4 +1,4 @@
-"""NAVSIM protocols: PDMS (v1.1) and EPDMS (v2) from a converted dataset or official metric caches, and score CSVs."""
+"""NAVSIM protocols: PDMS (v1.1) and EPDMS (v2) from a converted dataset or official metric caches (score CSVs: :mod:`.navsim_csv`)."""
 
 from __future__ import annotations
 
@@ -10,17 +10,13 @@ import polars as pl
 from cmmi_bench.core.executors import Executor
 from cmmi_bench.core.metric_report import MetricReport
 from cmmi_bench.core.store import Dataset
+from cmmi_bench.evaluation.navsim_csv import navsim_protocol_version
 from cmmi_bench.evaluation.result import Evaluation
-from cmmi_bench.metrics import navsim_scores
 from cmmi_bench.metrics.navsim import dataset as navsim_data
 from cmmi_bench.metrics.navsim import metric_cache as navsim_cache
 from cmmi_bench.metrics.navsim import trajectory_inputs
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim_scores import NavsimVersion
-
-
-def _protocol_version(version: NavsimVersion) -> str:
-    return "v1.1" if version is NavsimVersion.V1 else "v2"
 
 
 def read_trajectories(path: Path) -> dict[str, np.ndarray]:
@@ -73,7 +69,7 @@ def navsim_dataset(
               .select("split").unique().collect()["split"].sort().to_list())  # fmt: skip
     report = MetricReport(
         protocol="navsim",
-        protocol_version=_protocol_version(version),
+        protocol_version=navsim_protocol_version(version),
         inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
                 "scenes": accumulator.summary()["scenes"], "splits": splits},  # fmt: skip
         summary=accumulator.summary(),
@@ -108,35 +104,10 @@ def navsim_metric_cache(
     accumulator = navsim_cache.evaluate_metric_cache(root, trajectories, version)
     report = MetricReport(
         protocol="navsim",
-        protocol_version=_protocol_version(version),
+        protocol_version=navsim_protocol_version(version),
         inputs={"metric_cache": str(root), "pred": pred, "reference": "metric cache (PDM-Closed)", "version": version.value,
                 "scenes": accumulator.summary()["scenes"]},  # fmt: skip
         summary=accumulator.summary(),
         extra={"ep_reference": "the PDM-Closed trajectory stored in each metric cache, sampled at 10 Hz"},
     )
     return Evaluation(report, accumulator.per_scene(), accumulator)
-
-
-def navsim_score_csv(csv: Path, version: NavsimVersion | None = None) -> Evaluation[navsim_scores.ScoreCsvCheck]:
-    """Re-check and aggregate an official NAVSIM per-token score CSV (``run_pdm_score*.py`` output).
-
-    Every row's score is recomputed from its sub-scores by the version's formula; ``version``
-    ``None`` detects it from the columns. The per-sample table has a ``mismatch`` column for rows
-    whose file score disagrees.
-    """
-    check = navsim_scores.check_score_csv(csv, version=version)
-    report = MetricReport(
-        protocol="navsim",
-        protocol_version=_protocol_version(check.version),
-        inputs={"csv": str(csv), "version": check.version.value},
-        summary=check.summary(),
-        extra={
-            "valid_rows": check.valid_rows,
-            "tolerance": check.tolerance,
-            "file_score_mean": check.file_score_mean,
-            "sub_score_means": dict(check.sub_score_means),
-            "summary_rows": {token: dict(row) for token, row in check.summary_rows.items()},
-            "summary_row_deviation": check.summary_row_deviation,
-        },
-    )
-    return Evaluation(report, check.per_token, check)

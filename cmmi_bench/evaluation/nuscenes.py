@@ -1,142 +1,29 @@
-"""nuScenes protocols: open-loop planning (L2, collision, intersection) and detection (mAP, NDS)."""
+"""nuScenes detection (mAP, TP errors, NDS), exactly as nuscenes-devkit computes them.
+
+Scoring two JSON files needs only the metric: the dataset readers (a converted dataset as the
+ground truth, a run's ``predictions.parquet``) are imported when such an input is given, so that
+``cmmi-bench eval nuscenes-det`` on JSON files starts without shapely and the store.
+"""
 
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import polars as pl
 
-from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.predictions import PREDICTIONS_FILE, read_predictions
-from cmmi_bench.core.store import Dataset
 from cmmi_bench.evaluation.result import Evaluation
-from cmmi_bench.metrics import detection_inputs, open_loop, open_loop_inputs
 from cmmi_bench.metrics import nuscenes_detection as nd
-
-#: The ``.npz`` member (and ``inputs.road_mask`` value) of each convention's road test.
-OPEN_LOOP_ROAD_KEY = {open_loop.RoadTest.BOUNDARY_BOX_HIT: "boundary", open_loop.RoadTest.OFF_DRIVABLE: "drivable"}
-
-
-def nuscenes_open_loop(
-    convention: open_loop.Convention,
-    *,
-    arrays: Path | None = None,
-    data: Path | None = None,
-    pred: Path | None = None,
-) -> Evaluation[open_loop.OpenLoopResult]:
-    """nuScenes open-loop L2 / collision / intersection in one of the published conventions.
-
-    Parameters
-    ----------
-    convention
-        Whose indexing and aggregation (UniAD, ST-P3, VAD, BEV-Planner, OmniDrive).
-    arrays
-        ``FILE.npz`` with ``pred`` and ``gt`` (N, 6, 2) waypoints (ego frame, x forward, y left,
-        metres) and optional ``gt_valid`` (N, 6), ``occupancy`` (N, 6, H, W) and the convention's
-        road mask (N, H, W). Exclusive with ``data``.
-    data
-        A converted dataset: the GT future, the agents' future boxes and the road masks are
-        rasterised from it.
-    pred
-        With ``data``: a run folder or its ``predictions.parquet``; ``None`` scores the logged expert.
-
-    Returns
-    -------
-    Evaluation
-        Report ``nuscenes-open-loop`` (version: the convention), one row per sample.
-
-    Raises
-    ------
-    ValueError
-        Neither or both of ``arrays`` and ``data``, or ``pred`` without ``data``.
-    InputError
-        Unreadable or mis-shaped inputs, naming the file and the field.
-    """
-    spec = open_loop.convention_spec(convention)
-    if (arrays is None) == (data is None):
-        raise ValueError("pass arrays or data, exactly one of them")
-    if data is not None:
-        result, inputs = _open_loop_from_dataset(data, pred, convention)
-    else:
-        if pred is not None:
-            raise ValueError("pred needs data (a converted dataset)")
-        assert arrays is not None
-        result, inputs = _open_loop_from_arrays(arrays, convention, OPEN_LOOP_ROAD_KEY.get(spec.road_test))
-    report = MetricReport(
-        protocol="nuscenes-open-loop",
-        protocol_version=convention.value,
-        inputs=inputs | {"samples": len(result.counted), "samples_counted": int(result.counted.sum())},
-        summary=result.summary(),
-        extra={
-            "units": "l2 in metres; collision and intersection in percent",
-            "grid": {"size": spec.grid_size, "resolution_m": spec.resolution_m, "layout": spec.layout.value},
-            "aggregation": spec.aggregation.value,
-            "ego_box_m": {"length": spec.ego_length_m, "width": spec.ego_width_m, "offset": spec.ego_offset_m, "yawed": spec.yawed},
-        },
-    )
-    return Evaluation(report, pl.DataFrame(result.per_sample()), result)
-
-
-def _npz_array(arrays: Any, key: str, dtype: type | None = None) -> np.ndarray | None:
-    if key not in arrays.files:
-        return None
-    return arrays[key] if dtype is None else arrays[key].astype(dtype)
-
-
-def _open_loop_from_arrays(
-    arrays: Path, convention: open_loop.Convention, road_key: str | None
-) -> tuple[open_loop.OpenLoopResult, dict[str, Any]]:
-    try:
-        npz = np.load(arrays)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise InputError(arrays, None, "an .npz archive", got=str(exc)) from None
-    with npz:
-        for key in ("pred", "gt"):
-            if key not in npz.files:
-                raise InputError(arrays, key, "an (N, 6, 2) array")
-        try:  # members are read lazily: a damaged member surfaces here
-            valid, occupancy = _npz_array(npz, "gt_valid", bool), _npz_array(npz, "occupancy", bool)
-            road = None if road_key is None else _npz_array(npz, road_key, bool)
-            pred, gt = npz["pred"].astype(np.float64), npz["gt"].astype(np.float64)
-        except (OSError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as exc:
-            raise InputError(arrays, None, "an .npz archive of numeric arrays", got=str(exc)) from None
-    try:
-        result = open_loop.evaluate_open_loop(pred, gt, valid, occupancy=occupancy, road=road, convention=convention)
-    except ValueError as exc:
-        raise InputError(arrays, None, "arrays shaped as `cmmi-bench eval nuscenes-plan --help` describes", got=str(exc)) from None
-    inputs = {"arrays": str(arrays), "gt_valid": valid is not None, "occupancy": occupancy is not None,
-              "road_mask": road_key if road is not None else None}  # fmt: skip
-    return result, inputs
-
-
-def _open_loop_from_dataset(
-    data: Path, pred: Path | None, convention: open_loop.Convention
-) -> tuple[open_loop.OpenLoopResult, dict[str, Any]]:
-    dataset = Dataset(data)
-    predictions_path = None if pred is None else (pred / PREDICTIONS_FILE if pred.is_dir() else pred)
-    predictions = None if predictions_path is None else read_predictions(predictions_path)
-    parts = [
-        open_loop.evaluate_open_loop(chunk.pred, chunk.gt, chunk.gt_valid, occupancy=chunk.occupancy, road=chunk.road,
-                                     convention=convention)  # fmt: skip
-        for chunk in open_loop_inputs.iter_open_loop_arrays(dataset, predictions, convention, source=str(predictions_path))
-    ]
-    if not parts:
-        raise InputError(data if predictions_path is None else predictions_path, "token", "at least one sample")
-    spec = open_loop.convention_spec(convention)
-    inputs = {"data": str(data), "pred": "expert (logged ego future)" if predictions_path is None else str(predictions_path),
-              "gt_valid": True, "occupancy": "agents' future boxes, rasterised here",
-              "road_mask": OPEN_LOOP_ROAD_KEY.get(spec.road_test)}  # fmt: skip
-    return open_loop.OpenLoopResult.concatenate(parts), inputs
 
 
 def run_predictions_path(pred: Path) -> Path | None:
     """The ``predictions.parquet`` of a run folder or file, or ``None`` for a results JSON."""
-    return pred / PREDICTIONS_FILE if pred.is_dir() else pred if pred.suffix == ".parquet" else None
+    if pred.is_dir():
+        from cmmi_bench.core.predictions import PREDICTIONS_FILE  # a run: its readers are needed next anyway
+
+        return pred / PREDICTIONS_FILE
+    return pred if pred.suffix == ".parquet" else None
 
 
 def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019") -> Evaluation[nd.DetectionResult]:
@@ -194,12 +81,16 @@ def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019"
 def _nuscenes_detection_inputs(gt: Path, pred: Path, config: nd.DetectionConfig) -> tuple[nd.GroundTruth, nd.Predictions]:
     """Ground truth from an EvalBoxes JSON or a converted dataset; predictions from a results
     JSON or a run's predictions.parquet (boxes brought into the dataset's global frame)."""
-    dataset = Dataset(gt) if gt.is_dir() else None
     run_predictions = run_predictions_path(pred)
-    if dataset is None:
+    if not gt.is_dir():
         if run_predictions is not None:
             raise ValueError("a run's predictions.parquet needs a converted dataset as ground truth (its ego poses place the boxes)")
         return nd.load_ground_truth(gt), nd.load_predictions(pred, config)
+    from cmmi_bench.core.predictions import read_predictions
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.metrics import detection_inputs
+
+    dataset = Dataset(gt)
     if run_predictions is not None:
         frame = read_predictions(run_predictions)
         results = detection_inputs.nuscenes_results(dataset, frame, source=str(run_predictions))

@@ -12,11 +12,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from cmmi_bench.paper.catalog import TableSpec, table_spec
 from cmmi_bench.paper.marking import Rank, rank_column
-from cmmi_bench.paper.measured import MeasuredRow, measured_rows
 from cmmi_bench.paper.published import PublishedRow, load_published
+
+if TYPE_CHECKING:
+    from cmmi_bench.paper.measured import MeasuredRow
 
 MEASURED_MARK = "†"
 
@@ -94,5 +97,9 @@ def assemble_table(name: str, results: Sequence[str | Path] = (), labels: Sequen
     spec = table_spec(name)
     published = load_published(name)
     variants = {r.variant for r in published if r.variant is not None}
-    measured, notes = measured_rows(spec, [Path(p) for p in results], list(labels), variants, allow_other_rules=allow_other_rules) if results else ((), ())
+    measured, notes = ((), ())
+    if results:  # the reports are read with polars and the store: a table of published rows alone starts without them
+        from cmmi_bench.paper.measured import measured_rows
+
+        measured, notes = measured_rows(spec, [Path(p) for p in results], list(labels), variants, allow_other_rules=allow_other_rules)
     return PaperTable(spec, published, measured, _ranks(spec, published), notes)

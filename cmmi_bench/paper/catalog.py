@@ -23,7 +23,7 @@ from enum import Enum
 from typing import Any
 
 from cmmi_bench.core.errors import InputError
-from cmmi_bench.metrics.av2_detection import AV2_API_VERSION
+from cmmi_bench.metrics.protocols import AV2_API_VERSION
 
 
 class Direction(str, Enum):

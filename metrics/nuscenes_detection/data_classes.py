@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.json_reader import load_json
 from cmmi_bench.metrics.nuscenes_detection.config import DETECTION_CVPR_2019, DetectionConfig
 from cmmi_bench.metrics.nuscenes_detection.constants import (
     ATTRIBUTE_INDEX,
@@ -212,8 +213,7 @@ class Predictions:
 def _read_json(path: str | PathLike[str]) -> Any:
     path = Path(path)
     try:
-        with path.open() as fh:
-            return json.load(fh)
+        return load_json(path)  # json.load's values and errors, read several times faster
     except FileNotFoundError:
         raise InputError(path, None, "an existing JSON file") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

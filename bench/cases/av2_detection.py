@@ -1,9 +1,14 @@
-"""Argoverse 2 detection scoring: ours next to av2-api's ``evaluate`` on the same tables.
+"""Argoverse 2 detection scoring: ``cmmi-bench eval av2-det`` next to av2-api's ``evaluate``, both whole.
 
 The input is the real val log of ``../shared/real/argoverse2/`` replicated under 20 log ids
 (2 with ``--quick``), each copy with its own perturbed detections (noise, misses, duplicates,
-false positives; untied scores, see ``tests/tools/av2_detection_cases.py``). Both times cover
-``evaluate`` on in-memory tables; av2 runs with 2 worker processes (the machine's cores).
+false positives; untied scores, see ``tests/tools/av2_detection_cases.py``), written as feather
+files. Both sides run as their own process, start-up and reading included
+(:func:`~cmmi_bench.bench.harness.time_command`, the median of 5 runs): ``cmmi-bench eval av2-det
+--no-roi`` against ``tests/tools/av2_detection_runner.py`` (pandas ``read_feather`` and
+``evaluate`` with 2 worker processes, the machine's cores; ``eval_only_roi_instances=False``),
+minus the second ``summarize_metrics`` the runner makes for the unrounded numbers. ``evaluate``
+alone is reported in the details.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from cmmi_bench.bench.harness import REPO, Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
+from cmmi_bench.bench.harness import REPO, Case, CaseResult, cmmi_bench_command, peak_mb, time_command, use_test_tools
 
 TARGET_SPEEDUP = 5.0
 REAL = REPO.parent / "shared" / "real"
@@ -36,33 +41,43 @@ def run(quick: bool) -> CaseResult:
         gts.append(base.with_columns(log_id))
         dts.append(perturbed_detections(base, seed=copy, tied_scores=False).with_columns(log_id))
     gt_table, dt_table = pl.concat(gts), pl.concat(dts)
-    ours_s, result = best_of(2, lambda: av2.evaluate(dt_table, gt_table))
-
     case = Path(tempfile.mkdtemp(prefix="bench-av2-det-"))
     dt_table.write_ipc(case / "dts.feather", compression="uncompressed")
     gt_table.write_ipc(case / "gts.feather", compression="uncompressed")
-    run_child([str(ensure_venv(AV2_API)), str(tools / "av2_detection_runner.py"), str(case), "2"], "av2-api evaluate")
+    official_cmd = [str(ensure_venv(AV2_API)), str(tools / "av2_detection_runner.py"), str(case), "2"]
+    # av2's packages were byte-compiled when pip installed them: no warm-up run
+    official_times = time_command(official_cmd, "av2-api evaluate", repeat=5, warmup=0)
     official = json.loads((case / "official.json").read_text())
+    official_s = official_times.median_s - official["summarize_seconds"]
+    ours_cmd = [*cmmi_bench_command(), "eval", "av2-det", "--gt", str(case / "gts.feather"), "--pred", str(case / "dts.feather"),
+                "--out", str(case / "ours"), "--no-roi"]  # fmt: skip
+    ours_times = time_command(ours_cmd, "cmmi-bench eval av2-det", repeat=5)
+    report = json.loads((case / "ours" / "metrics.json").read_text())
 
-    rows = [c.value for c in result.config.categories] + [av2.AVERAGE_ROW]
+    rows = [c.value for c in av2.AV2DetectionConfig().categories] + [av2.AVERAGE_ROW]
+    # metrics.json holds av2's rounded table; the unrounded numbers come from the library on the same tables
+    result = av2.evaluate(dt_table, gt_table)
     theirs = np.array([[official["unrounded"][r][m.value] for m in av2.AV2Metric] for r in rows])
     difference = float(np.abs(result.unrounded_table() - theirs).max())
-    agree = result.table() == official["rounded"] and difference <= 1e-9
-    speedup = official["seconds"] / ours_s
+    agree = report["extra"]["av2_table"] == official["rounded"] and difference <= 1e-9
+    speedup = official_s / ours_times.median_s
     return CaseResult(
         name="av2-det",
-        description="Argoverse 2 detection AP/ATE/ASE/AOE/CDS",
-        size=f"{result.per_sweep.height} sweeps, {gt_table.height} GT cuboids, {dt_table.height} detections",
-        ours_s=ours_s,
+        description="cmmi-bench eval av2-det (whole command) vs av2-api evaluate (whole process)",
+        size=f"{report['inputs']['sweeps']} sweeps, {gt_table.height} GT cuboids, {dt_table.height} detections",
+        ours_s=ours_times.median_s,
         target=f">= {TARGET_SPEEDUP:g}x faster, equal numbers",
         met=speedup >= TARGET_SPEEDUP and agree,
-        anchor="av2-api 0.3.6 evaluation.detection.eval.evaluate (n_jobs=2)",
-        anchor_s=official["seconds"],
+        anchor="av2-api 0.3.6: read_feather + evaluation.detection.eval.evaluate (n_jobs=2), own process",
+        anchor_s=official_s,
         speedup=speedup,
         agree=agree,
         difference=difference,
         anchor_peak_mb=round(peak_mb(children=True), 1),
-        details={"map": result.summary()["map"], "cds": result.summary()["cds"]},
+        details={"map": report["summary"]["map"], "cds": report["summary"]["cds"], "ours": ours_times.summary(),
+                 "av2 (runner process, second summary included)": official_times.summary(),
+                 "av2 second summarize_metrics s": round(official["summarize_seconds"], 3),
+                 "av2 evaluate alone s": round(official["seconds"], 3)},  # fmt: skip
     )
 
 

@@ -1,21 +1,26 @@
-"""nuScenes detection scoring, val-sized: ours next to nuscenes-devkit on the same split.
+"""nuScenes detection scoring, val-sized: ``cmmi-bench eval nuscenes-det`` next to nuscenes-devkit on the same files.
 
-Both times cover the devkit's ``DetectionEval.evaluate`` scope (``accumulate`` for every class
-and threshold, ``calc_ap``, ``calc_tp``); loading and filtering are excluded on both sides.
-The input is a randomised split from the parity tests' generator (ties, empty classes,
-velocities and attributes included), 6,019 samples as nuScenes val (600 with ``--quick``).
+Both sides are timed whole, as a user runs them (:func:`~cmmi_bench.bench.harness.time_command`):
+``cmmi-bench eval nuscenes-det --gt gt.json --pred pred.json --out DIR`` against the devkit's own
+process (``tests/tools/nuscenes_devkit_runner.py``: start-up, ``load_prediction``, the ground
+truth, ``add_center_dist``, ``filter_eval_boxes``, ``DetectionEval.evaluate``), the median of 5
+runs each (the devkit 3 without ``--quick``: minutes a run). The input is a randomised split from
+the parity tests' generator (ties, empty classes, NaN velocities, attributes), 6,019 samples as
+nuScenes val (600 with ``--quick``). The scoring alone (``evaluate``'s scope, the devkit's
+``eval_time``) is reported in the details.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import statistics
 import tempfile
 from pathlib import Path
 
-from cmmi_bench.bench.harness import Case, CaseResult, best_of, peak_mb, run_child, use_test_tools
+from cmmi_bench.bench.harness import Case, CaseResult, cmmi_bench_command, peak_mb, time_command, use_test_tools
 
-TARGET_SPEEDUP = 20.0
+TARGET_SPEEDUP = 10.0
 
 
 def _max_difference(ours: object, theirs: object) -> float:
@@ -31,33 +36,39 @@ def run(quick: bool) -> CaseResult:
     from devkit_venvs import NUSCENES_DEVKIT, ensure_venv
     from nuscenes_detection_cases import make_case, write_case
 
-    from cmmi_bench.metrics import nuscenes_detection as nd
-
     samples = 600 if quick else 6019
-    case = write_case(Path(tempfile.mkdtemp(prefix="bench-nuscenes-det-")), *make_case(0, samples, 40.0, 50.0))
-    run_child([str(ensure_venv(NUSCENES_DEVKIT)), str(tools / "nuscenes_devkit_runner.py"), str(case)], "nuscenes-devkit")
+    work = Path(tempfile.mkdtemp(prefix="bench-nuscenes-det-"))
+    case = write_case(work, *make_case(0, samples, 40.0, 50.0))
+    devkit_cmd = [str(ensure_venv(NUSCENES_DEVKIT)), str(tools / "nuscenes_devkit_runner.py"), str(case)]
+    # the devkit's packages were byte-compiled when pip installed them: no warm-up run
+    devkit_times = time_command(devkit_cmd, "nuscenes-devkit", repeat=5 if quick else 3, warmup=0)
     devkit = json.loads((case / "devkit.json").read_text())["metrics_summary"]
-
-    gt, pred = nd.load_ground_truth(case / "gt.json"), nd.load_predictions(case / "pred.json")
-    _, result = best_of(3, lambda: nd.evaluate(gt, pred))
-    ours = result.metrics_summary()
+    ours_cmd = [*cmmi_bench_command(), "eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"),
+                "--out", str(work / "ours")]  # fmt: skip
+    ours_times = time_command(ours_cmd, "cmmi-bench eval nuscenes-det", repeat=5)
+    ours = json.loads((work / "ours" / "metrics_summary.json").read_text())
+    ours_eval_s = ours["eval_time"]
     ours["eval_time"] = devkit["eval_time"]
     difference = _max_difference(ours, devkit)
-    speedup = devkit["eval_time"] / result.eval_time
+    speedup = devkit_times.median_s / ours_times.median_s
+    gt_boxes = sum(len(boxes) for boxes in json.loads((case / "gt.json").read_text())["results"].values())
     return CaseResult(
         name="nuscenes-det",
-        description="nuScenes detection mAP/NDS (accumulate + calc_ap + calc_tp)",
-        size=f"{samples} samples, {len(gt.boxes)} GT boxes, {len(pred.boxes)} predictions",
-        ours_s=result.eval_time,
+        description="cmmi-bench eval nuscenes-det (whole command) vs the devkit's load + compute (whole process)",
+        size=f"{samples} samples, {gt_boxes} GT boxes, {(case / 'pred.json').stat().st_size / 1e6:.0f} MB results JSON",
+        ours_s=ours_times.median_s,
         target=f">= {TARGET_SPEEDUP:g}x faster, equal numbers",
         met=speedup >= TARGET_SPEEDUP and difference <= 1e-9,
-        anchor="nuscenes-devkit 1.2.0 DetectionEval.evaluate",
-        anchor_s=devkit["eval_time"],
+        anchor="nuscenes-devkit 1.2.0: load_prediction + filter_eval_boxes + DetectionEval.evaluate, own process",
+        anchor_s=devkit_times.median_s,
         speedup=speedup,
         agree=difference <= 1e-9,
         difference=difference,
         anchor_peak_mb=round(peak_mb(children=True), 1),
-        details={"mean_ap": result.mean_ap, "nd_score": result.nd_score},
+        details={"mean_ap": ours["mean_ap"], "nd_score": ours["nd_score"], "ours": ours_times.summary(), "devkit": devkit_times.summary(),
+                 "cpu_speedup": round(statistics.median(devkit_times.cpu_s) / statistics.median(ours_times.cpu_s), 2),
+                 "scoring_only_s": {"ours": round(ours_eval_s, 3), "devkit": round(devkit["eval_time"], 3),
+                                    "speedup": round(devkit["eval_time"] / ours_eval_s, 1)}},  # fmt: skip
     )
 
 

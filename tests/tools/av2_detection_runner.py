@@ -11,7 +11,8 @@ without it ``eval_only_roi_instances=False``. It then runs ``summarize_metrics``
 the annotated tables to get the same numbers before av2 rounds them.
 
 It writes ``CASE_DIR/official.json``: ``{"rounded": {row: {metric: value}}, "unrounded": ...,
-"seconds": evaluate's wall time}``.
+"seconds": evaluate's wall time, "summarize_seconds": the second summary's}``
+(the benchmark times the runner's process whole and takes that second summary off).
 """
 
 from __future__ import annotations
@@ -35,10 +36,12 @@ def main(case: Path, n_jobs: int, dataset_dir: Path | None) -> None:
     seconds = time.perf_counter() - start
     unrounded = summarize_metrics(dts_out, gts_out, cfg)
     unrounded.loc["AVERAGE_METRICS"] = unrounded.mean()
+    summarize_seconds = time.perf_counter() - start - seconds
     out = {
         "rounded": {row: {k: float(v) for k, v in metrics.loc[row].items()} for row in metrics.index},
         "unrounded": {row: {k: float(v) for k, v in unrounded.loc[row].items()} for row in unrounded.index},
         "seconds": seconds,
+        "summarize_seconds": summarize_seconds,
     }
     (case / "official.json").write_text(json.dumps(out))
 

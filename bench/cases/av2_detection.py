@@ -47,6 +47,7 @@ def run(quick: bool) -> CaseResult:
     official_cmd = [str(ensure_venv(AV2_API)), str(tools / "av2_detection_runner.py"), str(case), "2"]
     # av2's packages were byte-compiled when pip installed them: no warm-up run
     official_times = time_command(official_cmd, "av2-api evaluate", repeat=5, warmup=0)
+    anchor_peak = round(peak_mb(children=True), 1)  # before our runs, which are children of this process too
     official = json.loads((case / "official.json").read_text())
     official_s = official_times.median_s - official["summarize_seconds"]
     ours_cmd = [*cmmi_bench_command(), "eval", "av2-det", "--gt", str(case / "gts.feather"), "--pred", str(case / "dts.feather"),
@@ -73,7 +74,7 @@ def run(quick: bool) -> CaseResult:
         speedup=speedup,
         agree=agree,
         difference=difference,
-        anchor_peak_mb=round(peak_mb(children=True), 1),
+        anchor_peak_mb=anchor_peak,
         details={"map": report["summary"]["map"], "cds": report["summary"]["cds"], "ours": ours_times.summary(),
                  "av2 (runner process, second summary included)": official_times.summary(),
                  "av2 second summarize_metrics s": round(official["summarize_seconds"], 3),

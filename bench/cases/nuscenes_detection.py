@@ -42,6 +42,7 @@ def run(quick: bool) -> CaseResult:
     devkit_cmd = [str(ensure_venv(NUSCENES_DEVKIT)), str(tools / "nuscenes_devkit_runner.py"), str(case)]
     # the devkit's packages were byte-compiled when pip installed them: no warm-up run
     devkit_times = time_command(devkit_cmd, "nuscenes-devkit", repeat=5 if quick else 3, warmup=0)
+    anchor_peak = round(peak_mb(children=True), 1)  # before our runs, which are children of this process too
     devkit = json.loads((case / "devkit.json").read_text())["metrics_summary"]
     ours_cmd = [*cmmi_bench_command(), "eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"),
                 "--out", str(work / "ours")]  # fmt: skip
@@ -64,7 +65,7 @@ def run(quick: bool) -> CaseResult:
         speedup=speedup,
         agree=difference <= 1e-9,
         difference=difference,
-        anchor_peak_mb=round(peak_mb(children=True), 1),
+        anchor_peak_mb=anchor_peak,
         details={"mean_ap": ours["mean_ap"], "nd_score": ours["nd_score"], "ours": ours_times.summary(), "devkit": devkit_times.summary(),
                  "cpu_speedup": round(statistics.median(devkit_times.cpu_s) / statistics.median(ours_times.cpu_s), 2),
                  "scoring_only_s": {"ours": round(ours_eval_s, 3), "devkit": round(devkit["eval_time"], 3),

@@ -27,6 +27,7 @@ import numpy as np
 import polars as pl
 import shapely
 
+from cmmi_bench.core.atomic import sha256_file
 from cmmi_bench.core.schema import (
     LINE_LAYERS,
     DrivingCommand,
@@ -37,7 +38,7 @@ from cmmi_bench.core.schema import (
     TrafficLightState,
     table_schema,
 )
-from cmmi_bench.core.store import Dataset, PartFile, sha256_file
+from cmmi_bench.core.store import Dataset, PartFile
 from cmmi_bench.core.taxonomy import Category
 
 #: Boxes farther than this from the ego (metres), or larger than ``MAX_BOX_SIZE_M``, are flagged.

@@ -8,8 +8,9 @@ import numpy as np
 import polars as pl
 
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.rasterize import CLASS_NAMES, ClassSet
+from cmmi_bench.core.rasterize import CLASS_NAMES
 from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.taxonomy import ClassSet
 from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import bev_seg_inputs
 from cmmi_bench.metrics import bev_segmentation as bev

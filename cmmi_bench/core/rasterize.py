@@ -37,28 +37,6 @@ drivable-area polygons plus each annotation category's cuboid footprints, filled
 Both are filled on the BEVFusion grid above, in the same grid frame, with the same
 clip-round-``cv2.fillPoly`` rule, so every footprint that meets the grid covers at least the
 pixel of its rounded vertices (a 0.3 m bollard is not lost between pixel centres).
-
-The Argoverse 2 classes
------------------------
-The paper scores AV2 on CMGFA's six classes (Kuang et al., "CMGFA: A BEV Segmentation Model
-Based on Cross-Modal Group-Mix Attention Feature Aggregator", IEEE RA-L 2024): drivable,
-bicycle, vehicle, stop sign, pedestrian, bollard. Neither CMGFA's code nor an official AV2
-BEV-segmentation tool is public (av2-api has none), so the label is defined here, after the
-closest public precedent, BEVGen's AV2 layouts (Swerdlow et al., RA-L 2024: the log's
-drivable-area polygons plus each annotation category's cuboid footprints, filled with OpenCV):
-
-* ``drivable``: the map's :attr:`~cmmi_bench.core.schema.MapLayer.drivable_area` polygons (AV2's
-  ``drivable_areas``), filled like BEVFusion's polygon layers.
-* the five object classes: the ground footprints (length x width rectangle about the centre,
-  turned by the yaw) of the sample's cuboids whose AV2 ``category`` (the box's
-  ``source_label``) is listed in :data:`AV2_CLASS_CATEGORIES`, every annotated cuboid of the
-  keyframe (no interior-point or visibility filter). ``vehicle`` is av2-api's ``VEHICLE``
-  group (``av2.evaluation.detection.constants.LCA["VEHICLE"]``); the others are the AV2
-  category of that name.
-
-Both are filled on the BEVFusion grid above, in the same grid frame, with the same
-clip-round-``cv2.fillPoly`` rule, so every footprint that meets the grid covers at least the
-pixel of its rounded vertices (a 0.3 m bollard is not lost between pixel centres).
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import torch
 from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.data import DrivingDataset, collate
-from cmmi_bench.models.heads import box_regression_loss, focal_heatmap_loss, segmentation_loss
+from cmmi_bench.models.heads import box_regression_loss, focal_heatmap_loss, segmentation_loss, velocity_loss
 from cmmi_bench.models.registry import resolve
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
@@ -39,7 +39,8 @@ def test_planning_stage_supervises_perception_with_the_weighted_terms(batch):
         # the perception terms recomputed here from the heads' outputs on the fused BEV map
         fmap = model.encode(batch).bev_map
         det = model.detection(fmap)
-        det_expected = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        det_expected = (focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+                        + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"]))
         seg_expected = segmentation_loss(model.segmentation(fmap), batch["seg"])
     assert {"dfm", "plan", "aux_det", "aux_seg"} <= set(losses) and not {"det", "seg"} & set(losses)
     assert float(losses["aux_det"]) == pytest.approx(float(det_expected), rel=1e-6)

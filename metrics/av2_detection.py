@@ -78,7 +78,6 @@ import polars as pl
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import quaternion_to_matrix
-from cmmi_bench.metrics.protocols import AV2_API_VERSION as AV2_API_VERSION  # re-exported: the release reproduced
 
 #: The decimals av2 rounds its summary table to.
 NUM_DECIMALS = 3

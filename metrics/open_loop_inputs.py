@@ -46,7 +46,8 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.schema import LINE_LAYERS, MapLayer, Sample
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.taxonomy import Category
-from cmmi_bench.metrics.open_loop import NUM_STEPS, Convention, ConventionSpec, GridLayout, RoadTest, convention_spec
+from cmmi_bench.metrics.open_loop import NUM_STEPS, ConventionSpec, GridLayout, RoadTest, convention_spec
+from cmmi_bench.metrics.protocols import Convention
 
 _VEHICLES = frozenset({Category.car, Category.truck, Category.bus, Category.trailer, Category.construction_vehicle,
                        Category.motorcycle, Category.bicycle})

@@ -2,9 +2,8 @@
 
 Reports record them (``protocol_version``) and the command line declares its options with them
 at start-up, so they live apart from the metrics and import neither NumPy, polars nor OpenCV:
-``cmmi-bench --help`` and ``cmmi-bench table`` must not load a metric to name it. Each metric
-module re-exports its own (``open_loop.Convention``, ``navsim_scores.NavsimVersion``,
-``av2_detection.AV2_API_VERSION``).
+``cmmi-bench --help`` and ``cmmi-bench table`` must not load a metric to name it. Everything,
+the metrics included, imports these names from here.
 """
 
 from __future__ import annotations
@@ -13,6 +12,11 @@ from enum import Enum
 
 #: The av2-api release whose ``evaluate`` :mod:`cmmi_bench.metrics.av2_detection` reproduces.
 AV2_API_VERSION = "0.3.6"
+
+
+#: Scenes a NAVSIM evaluation scores per chunk (one Ray task each): bounds memory; the scores do
+#: not depend on it. Here because ``eval navsim --chunk-scenes`` declares it as its default.
+NAVSIM_BATCH_SCENES = 512
 
 
 class Convention(str, Enum):

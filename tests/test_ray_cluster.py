@@ -42,7 +42,7 @@ from cmmi_bench.core.conversion import convert  # noqa: E402
 from cmmi_bench.core.executors import ExecutorKind, LocalExecutor, RayClusterUnreachable, RayExecutor, executor_for  # noqa: E402
 from cmmi_bench.core.store import MANIFEST_FILE  # noqa: E402
 from cmmi_bench.metrics.navsim.dataset import evaluate  # noqa: E402
-from cmmi_bench.metrics.navsim_scores import NavsimVersion  # noqa: E402
+from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.render.mcap_export import export_mcap  # noqa: E402
 from cmmi_bench.synth.adapter import SyntheticAdapter  # noqa: E402
 

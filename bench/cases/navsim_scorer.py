@@ -19,7 +19,6 @@ import shapely
 from cmmi_bench.bench.harness import Case, CaseResult
 from cmmi_bench.metrics.navsim import (
     DrivableMap,
-    NavsimVersion,
     SceneBatch,
     initial_state_array,
     interpolate_keyframes,
@@ -27,6 +26,7 @@ from cmmi_bench.metrics.navsim import (
 )
 from cmmi_bench.metrics.navsim.interpolation import reference_poses
 from cmmi_bench.metrics.navsim.simulation import simulate
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 TARGET_SCENES_PER_S = 200.0
 CHUNK = 2000

@@ -29,7 +29,7 @@ from cmmi_bench.core.predictions import read_predictions
 from cmmi_bench.core.store import MANIFEST_FILE, Dataset
 from cmmi_bench.core.summary import dataset_summary
 from cmmi_bench.core.validate import validate_dataset
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.paper.assemble import assemble_table
 from cmmi_bench.paper.speed_figure import load_published_points, measured_points, speed_tradeoff_chart
 from cmmi_bench.render.figures import draw_chart
@@ -133,8 +133,8 @@ def _other_protocols(root: Path, out: Path, runs: dict[str, Path]) -> None:
     """nuScenes open-loop (the paper's OmniDrive convention) for the main runs; CMMI's boxes (nuScenes
     detection) and BEV maps (BEVFusion segmentation); through the evaluation library the CLI calls."""
     from cmmi_bench.cli.eval import show_bev_segmentation, show_nuscenes_detection, show_open_loop
-    from cmmi_bench.core.rasterize import ClassSet
-    from cmmi_bench.metrics.open_loop import Convention
+    from cmmi_bench.core.taxonomy import ClassSet
+    from cmmi_bench.metrics.protocols import Convention
 
     for name in MAIN_ROWS:
         plan = evaluation.nuscenes_open_loop(Convention.OMNIDRIVE, data=root, pred=runs[name])

@@ -13,7 +13,7 @@ from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr
 from cmmi_bench.core.executors import ExecutorKind
 from cmmi_bench.core.taxonomy import ClassSet
-from cmmi_bench.metrics.protocols import Convention, NavsimVersion
+from cmmi_bench.metrics.protocols import NAVSIM_BATCH_SCENES, Convention, NavsimVersion
 
 if TYPE_CHECKING:
     from cmmi_bench.evaluation.result import Evaluation
@@ -23,10 +23,6 @@ if TYPE_CHECKING:
 
 # The commands import their evaluation in their bodies: the options below name only light enums,
 # so that `cmmi-bench --help` and each command start without loading the metrics they do not run.
-
-#: ``cmmi_bench.metrics.navsim.dataset.BATCH_SCENES``, not imported here (that module loads the
-#: whole NAVSIM scorer, SciPy included); tests/cli/test_cli.py checks that they agree.
-NAVSIM_CHUNK_SCENES = 512
 
 app = typer.Typer(
     name="eval",
@@ -145,7 +141,7 @@ def navsim_command(
     address: AddressOption = None,
     chunk_scenes: Annotated[
         int, typer.Option("--chunk-scenes", min=1, help="Scenes scored per chunk (one Ray task each); the scores do not depend on it.")
-    ] = NAVSIM_CHUNK_SCENES,
+    ] = NAVSIM_BATCH_SCENES,
 ) -> None:
     """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset or official metric caches: LQR + bicycle roll-out and the PDM scorer."""
     if (data is None) == (metric_cache is None):

@@ -7,6 +7,7 @@ from pathlib import Path
 from cmmi_bench.core.metric_report import MetricReport
 from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import av2_detection as av2
+from cmmi_bench.metrics.protocols import AV2_API_VERSION
 
 
 def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluation[av2.AV2DetectionResult]:
@@ -57,7 +58,7 @@ def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluati
     roi = "roi on" if rois is not None else "roi off"
     report = MetricReport(
         protocol="av2-detection",
-        protocol_version=f"av2-api {av2.AV2_API_VERSION}, {roi}",
+        protocol_version=f"av2-api {AV2_API_VERSION}, {roi}",
         inputs={
             "gt": str(gt),
             "pred": str(pred),

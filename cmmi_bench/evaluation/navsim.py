@@ -16,7 +16,7 @@ from cmmi_bench.metrics.navsim import dataset as navsim_data
 from cmmi_bench.metrics.navsim import metric_cache as navsim_cache
 from cmmi_bench.metrics.navsim import rules, trajectory_inputs
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
-from cmmi_bench.metrics.protocols import NavsimVersion
+from cmmi_bench.metrics.protocols import NAVSIM_BATCH_SCENES, NavsimVersion
 
 
 def read_trajectories(path: Path) -> dict[str, np.ndarray]:
@@ -34,7 +34,7 @@ def navsim_dataset(
     *,
     reference: Path | None = None,
     executor: Executor | None = None,
-    chunk_scenes: int = navsim_data.BATCH_SCENES,
+    chunk_scenes: int = NAVSIM_BATCH_SCENES,
 ) -> Evaluation[NavsimAccumulator]:
     """Score ``trajectories`` on the NAVSIM scenes of a converted dataset.
 

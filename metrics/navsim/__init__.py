@@ -20,7 +20,7 @@ One concept per module:
 * :mod:`.trajectory_inputs` -- predicted trajectories from a run, a JSON file or a submission pickle;
 * :mod:`.rules` -- which official rules a report reproduces (its ``metrics.json`` ``extra``).
 
-Versions are :class:`cmmi_bench.metrics.navsim_scores.NavsimVersion` (``v1`` = NAVSIM v1.1
+Versions are :class:`cmmi_bench.metrics.protocols.NavsimVersion` (``v1`` = NAVSIM v1.1
 PDMS, ``v2`` = EPDMS), shared with the score-CSV checker.
 """
 
@@ -33,7 +33,7 @@ from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, score_trajector
 from cmmi_bench.metrics.navsim.scorer import ProposalScores, RedLights, SceneBatch, aggregate, score_proposals
 from cmmi_bench.metrics.navsim.simulation import simulate
 from cmmi_bench.metrics.navsim.state import StateIndex, initial_state_array
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 __all__ = [
     "PACIFICA",

@@ -7,7 +7,7 @@ recombining the column means does not reproduce the score (navsim issue #116).
 Examples
 --------
 >>> import numpy as np
->>> from cmmi_bench.metrics.navsim_scores import NavsimVersion
+>>> from cmmi_bench.metrics.protocols import NavsimVersion
 >>> from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores
 >>> acc = NavsimAccumulator(NavsimVersion.V1)
 >>> cols = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
@@ -26,7 +26,8 @@ import polars as pl
 
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES
-from cmmi_bench.metrics.navsim_scores import FORMULAS, NavsimVersion
+from cmmi_bench.metrics.navsim_scores import FORMULAS
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 
 class NavsimAccumulator:

@@ -66,7 +66,7 @@ from cmmi_bench.metrics.navsim.pdm_closed import PlannerInputs, plan_pdm_closed
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.state import NUM_STATES, initial_state_array
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NAVSIM_BATCH_SCENES, NavsimVersion
 
 MAP_RADIUS_M = 100.0
 MAX_ROUTE_LANES = 30
@@ -401,9 +401,6 @@ def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
     return np.array([s.ego_future.poses for s in samples]).reshape(-1, 8, 3)
 
 
-#: Scenes scored per chunk by :func:`evaluate` (bounds memory; results do not depend on it).
-BATCH_SCENES = 512
-
 
 def evaluate(
     dataset: Dataset | str | Path,
@@ -412,7 +409,7 @@ def evaluate(
     version: NavsimVersion,
     *,
     executor: Executor | None = None,
-    chunk_scenes: int = BATCH_SCENES,
+    chunk_scenes: int = NAVSIM_BATCH_SCENES,
 ) -> NavsimAccumulator:
     """Score trajectories of a converted dataset's samples against a reference planner.
 

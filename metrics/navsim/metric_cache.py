@@ -59,7 +59,7 @@ from numpy.typing import NDArray
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
-from cmmi_bench.metrics.navsim.dataset import BATCH_SCENES, EC_MAX_GAP_US
+from cmmi_bench.metrics.navsim.dataset import EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
 from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, unpickle
@@ -67,7 +67,7 @@ from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES, RedLights, SceneBatch
 from cmmi_bench.metrics.navsim.state import NUM_STATES, STATE_SIZE, StateIndex
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NAVSIM_BATCH_SCENES, NavsimVersion
 
 CACHE_FILE = "metric_cache.pkl"
 #: Observation frames each version's scorer reads (``PDMObservation`` of the metric cache).
@@ -495,7 +495,7 @@ def _log_batches(tokens: Sequence[str], index: Mapping[str, Path]) -> list[list[
         logs.setdefault(index[token].parent.parent.parent.name, []).append(token)
     batches: list[list[str]] = [[]]
     for group in logs.values():
-        if batches[-1] and len(batches[-1]) + len(group) > BATCH_SCENES:
+        if batches[-1] and len(batches[-1]) + len(group) > NAVSIM_BATCH_SCENES:
             batches.append([])
         batches[-1].extend(group)
     return [b for b in batches if b]

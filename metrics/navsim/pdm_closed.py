@@ -77,7 +77,7 @@ from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.scorer import RedLights, SceneBatch, score_proposals
 from cmmi_bench.metrics.navsim.simulation import normalize_angle, simulate
 from cmmi_bench.metrics.navsim.state import NUM_STATES, NUM_STEPS, STEP_S, StateIndex
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 #: Observation frames the planner's scorer gets: 0 ... 5 s (``PDMObservation``: proposal
 #: horizon + 1 s, or the 50-pose trajectory horizon if longer).

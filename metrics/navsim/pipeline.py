@@ -36,7 +36,7 @@ from cmmi_bench.metrics.navsim.interpolation import reference_poses
 from cmmi_bench.metrics.navsim.scorer import SceneBatch, aggregate, apply_human_filter, score_proposals
 from cmmi_bench.metrics.navsim.simulation import simulate
 from cmmi_bench.metrics.navsim.state import NUM_STATES, STATE_SIZE
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 #: Row of the agent in the two-proposal batch (``pdm_score``'s ``pred_idx``).
 AGENT_INDEX = 1

@@ -17,7 +17,7 @@ from __future__ import annotations
 from enum import Enum
 from typing import Any
 
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 #: The official code the rules come from (tags and commits of github.com/autonomousvision/navsim).
 NAVSIM_V1 = "v1.1 (autonomousvision/navsim tag v1.1)"

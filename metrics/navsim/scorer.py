@@ -72,7 +72,8 @@ from cmmi_bench.metrics.navsim.footprint import PACIFICA, Corner, VehicleParamet
 from cmmi_bench.metrics.navsim.geometry import convex_intersects, rectangles_intersect, relative_angle
 from cmmi_bench.metrics.navsim.observation import Observation, overlapping_at_start
 from cmmi_bench.metrics.navsim.state import NUM_STATES, STEP_S, StateIndex
-from cmmi_bench.metrics.navsim_scores import FORMULAS, NavsimVersion, recompute_scores
+from cmmi_bench.metrics.navsim_scores import FORMULAS, recompute_scores
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 NC = "no_at_fault_collisions"
 DAC = "drivable_area_compliance"

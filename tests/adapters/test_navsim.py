@@ -37,7 +37,7 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.validate import validate_dataset
 from cmmi_bench.metrics.navsim.dataset import evaluate, load_inputs
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_nuplan_map import LOCATION, THETA, build_test_map, road_tables, to_map  # noqa: E402

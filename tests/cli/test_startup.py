@@ -76,7 +76,9 @@ for args in (["info", {str(DATA)!r}], ["validate", {str(DATA)!r}], ["table", "na
 
 
 def test_the_navsim_chunk_default_is_the_scorers() -> None:
-    from cmmi_bench.cli.eval import NAVSIM_CHUNK_SCENES
-    from cmmi_bench.metrics.navsim.dataset import BATCH_SCENES
+    import inspect
 
-    assert NAVSIM_CHUNK_SCENES == BATCH_SCENES
+    from cmmi_bench.evaluation.navsim import navsim_dataset
+    from cmmi_bench.metrics.protocols import NAVSIM_BATCH_SCENES
+
+    assert inspect.signature(navsim_dataset).parameters["chunk_scenes"].default == NAVSIM_BATCH_SCENES

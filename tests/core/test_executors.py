@@ -22,7 +22,7 @@ from cmmi_bench.core.errors import MissingExtra
 from cmmi_bench.core.executors import LocalExecutor, RayExecutor
 from cmmi_bench.core.store import MANIFEST_FILE, DatasetWriter
 from cmmi_bench.metrics.navsim.dataset import evaluate
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.synth.adapter import SyntheticAdapter
 from cmmi_bench.synth.world import SynthConfig
 

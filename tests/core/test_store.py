@@ -220,7 +220,7 @@ def test_map_geometry_round_trips_exactly(tmp_path, map_factory):
 
 def test_a_schema_1_0_dataset_without_sensor_roles_reads_and_validates(tmp_path, scene_factory):
     """Schema 1.1 added the sensors' ``role`` column; a 1.0 dataset gets its channels' default roles."""
-    from cmmi_bench.core.store import sha256_file
+    from cmmi_bench.core.atomic import sha256_file
 
     scene = scene_factory(n=2)
     ds = _write(tmp_path, [scene])

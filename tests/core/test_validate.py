@@ -33,7 +33,7 @@ def _rewrite_part(root, table, edit):
     """Edit a stored part in place, keeping its manifest checksum valid, to reach the invariant checks."""
     import json
 
-    from cmmi_bench.core.store import sha256_file
+    from cmmi_bench.core.atomic import sha256_file
 
     ds = Dataset(root)
     part = ds.part_paths(table)[0]

@@ -38,6 +38,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cmmi_bench.core import leaderboard, rasterize
+from cmmi_bench.core.taxonomy import ClassSet
 from cmmi_bench.metrics import (
     av2_detection,
     bench2drive,
@@ -46,6 +47,7 @@ from cmmi_bench.metrics import (
     nuscenes_detection,
     open_loop,
 )
+from cmmi_bench.metrics.protocols import Convention, NavsimVersion
 
 # ----------------------------------------------------------------------------------------------
 # Bench2Drive: the real merged UniAD-Base results
@@ -407,7 +409,7 @@ def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
 # BEV segmentation and nuScenes open-loop planning: generated arrays in .npz files
 # ----------------------------------------------------------------------------------------------
 
-NAMES = rasterize.CLASS_NAMES[rasterize.ClassSet.nuscenes]
+NAMES = rasterize.CLASS_NAMES[ClassSet.nuscenes]
 
 
 def _bev_seg(folder: Path) -> dict[str, Any]:
@@ -497,7 +499,7 @@ def _nuscenes_plan(folder: Path) -> dict[str, Any]:
     """The arrays path of ``cmmi-bench eval nuscenes-plan`` (the library's reader and the metric)."""
     from cmmi_bench.evaluation import nuscenes_open_loop
 
-    return {"summary": nuscenes_open_loop(open_loop.Convention.STP3, arrays=folder / "arrays.npz").report.summary}
+    return {"summary": nuscenes_open_loop(Convention.STP3, arrays=folder / "arrays.npz").report.summary}
 
 
 PLAN_MUTATORS = [
@@ -543,7 +545,7 @@ def _navsim(data: Path):
         from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 
         accumulator = navsim_dataset.evaluate(data, read_trajectories(folder / PRED), read_trajectories(folder / "reference.parquet"),
-                                              navsim_scores.NavsimVersion.V1)
+                                              NavsimVersion.V1)
         return {"summary": accumulator.summary()}
 
     return evaluate
@@ -629,7 +631,7 @@ def test_fuzz_navsim(tmp_path: Path) -> None:
     steps=st.sampled_from([6, 6, 6, 5, 8]),
     width=st.sampled_from([2, 2, 2, 3]),
     values=st.lists(st.one_of(st.floats(-60, 60), st.sampled_from([float("nan"), float("inf"), 1e308])), min_size=1, max_size=8),
-    convention=st.sampled_from(list(open_loop.Convention)),
+    convention=st.sampled_from(list(Convention)),
 )
 def test_fuzz_nuscenes_plan_arrays_drawn_by_hypothesis(tmp_path_factory: Any, n: int, steps: int, width: int, values: list, convention: Any) -> None:
     """Arrays of any shape and any values (hypothesis): a clear error for the wrong shape or a

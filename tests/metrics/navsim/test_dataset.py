@@ -16,8 +16,9 @@ from cmmi_bench.core.geometry import quaternion_from_yaw
 from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
 from cmmi_bench.core.schema import Box3D, EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
 from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
-from cmmi_bench.metrics.navsim import NavsimVersion, reference_poses, score_trajectories
+from cmmi_bench.metrics.navsim import reference_poses, score_trajectories
 from cmmi_bench.metrics.navsim.dataset import load_inputs
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 SPEED = 5.0
 

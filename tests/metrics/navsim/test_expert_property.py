@@ -19,11 +19,11 @@ import numpy as np
 import pytest
 
 from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
-from cmmi_bench.metrics.navsim import NavsimVersion
 from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 from cmmi_bench.metrics.navsim.interpolation import reference_poses
 from cmmi_bench.metrics.navsim.scorer import DAC, DDC, NC, TLC, score_proposals
 from cmmi_bench.metrics.navsim.simulation import simulate
+from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.synth.world import SynthConfig, generate_scene
 
 MULTIPLIERS = {NavsimVersion.V1: (NC, DAC, DDC), NavsimVersion.V2: (NC, DAC, DDC, TLC)}

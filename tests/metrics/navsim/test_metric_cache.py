@@ -27,12 +27,12 @@ from cmmi_bench.core.geometry import quaternion_from_yaw
 from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
 from cmmi_bench.core.schema import Box3D, EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
 from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
-from cmmi_bench.metrics.navsim import NavsimVersion
 from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer
 from cmmi_bench.metrics.navsim.metric_cache import evaluate_metric_cache, metric_cache_index, read_metric_cache
 from cmmi_bench.metrics.navsim.pdm_closed import PlannerInputs, plan_pdm_closed
 from cmmi_bench.metrics.navsim.trajectory_inputs import read_trajectories
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 WRITER = Path(__file__).with_name("navsim_cache_standins.py")
 SPEED = 5.0

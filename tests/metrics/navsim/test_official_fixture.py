@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cmmi_bench.metrics.navsim import NavsimVersion
 from cmmi_bench.metrics.navsim.metric_cache import evaluate_metric_cache
 from cmmi_bench.metrics.navsim_scores import FORMULAS
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 #: |ours - official| allowed per value (the issue's bound). Sub-scores are float64 fractions
 #: computed from coordinates of ~1e3 m, so rounding differences are ~1e-13 (largest measured:

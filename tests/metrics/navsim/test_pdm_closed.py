@@ -17,14 +17,7 @@ from cmmi_bench.core.geometry import quaternion_from_yaw
 from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
 from cmmi_bench.core.schema import EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
 from cmmi_bench.core.store import DatasetWriter, SourceInfo
-from cmmi_bench.metrics.navsim import (
-    DrivableMap,
-    NavsimVersion,
-    Observation,
-    RedLights,
-    SceneBatch,
-    initial_state_array,
-)
+from cmmi_bench.metrics.navsim import DrivableMap, Observation, RedLights, SceneBatch, initial_state_array
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
 from cmmi_bench.metrics.navsim.pdm_closed import (
     IDMParameters,
@@ -35,6 +28,7 @@ from cmmi_bench.metrics.navsim.pdm_closed import (
     plan_pdm_closed,
     proposal_paths,
 )
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 IDM = IDMParameters()
 FAR = 1e9

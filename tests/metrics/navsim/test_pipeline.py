@@ -9,7 +9,6 @@ import shapely
 from cmmi_bench.metrics.navsim import (
     DrivableMap,
     NavsimAccumulator,
-    NavsimVersion,
     SceneBatch,
     initial_state_array,
     interpolate_keyframes,
@@ -17,6 +16,7 @@ from cmmi_bench.metrics.navsim import (
     score_trajectories,
 )
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 V1, V2 = NavsimVersion.V1, NavsimVersion.V2
 

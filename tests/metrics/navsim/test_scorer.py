@@ -32,7 +32,7 @@ from cmmi_bench.metrics.navsim.scorer import (
     history_comfort,
     score_proposals,
 )
-from cmmi_bench.metrics.navsim_scores import NavsimVersion
+from cmmi_bench.metrics.protocols import NavsimVersion
 
 V1, V2 = NavsimVersion.V1, NavsimVersion.V2
 T = np.arange(41) * 0.1

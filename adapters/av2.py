@@ -121,9 +121,21 @@ SPLITS = ("train", "val", "test")
 SENSOR_DATASET = "sensor"
 
 ANNOTATION_COLUMNS = (
-    "timestamp_ns", "track_uuid", "category", "length_m", "width_m", "height_m",
-    "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m", "num_interior_pts",
-)  # fmt: skip
+    "timestamp_ns",
+    "track_uuid",
+    "category",
+    "length_m",
+    "width_m",
+    "height_m",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "tx_m",
+    "ty_m",
+    "tz_m",
+    "num_interior_pts",
+)
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 INTRINSICS_COLUMNS = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "height_px", "width_px")
 EXTRINSICS_COLUMNS = ("sensor_name", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
@@ -173,7 +185,9 @@ def slerp(q0: ArrayLike, q1: ArrayLike, alpha: ArrayLike) -> NDArray[np.float64]
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
-def interpolate_poses(table: PoseTable, query_ns: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+def interpolate_poses(
+    table: PoseTable, query_ns: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """Poses at ``query_ns`` (Q,) int64: ``(translations (Q, 3), rotations (Q, 4), valid (Q,))``.
 
     A query equal to a table timestamp returns that row exactly; one strictly between two rows
@@ -218,7 +232,9 @@ def _to_frames(poses: NDArray[np.float64], origins: NDArray[np.float64]) -> NDAr
     return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(poses[..., 2] - origins[:, None, 2])], axis=-1)
 
 
-def ego_dynamics(table: PoseTable, timestamp_ns: int, half_window_s: float = EGO_DIFFERENCE_S) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+def ego_dynamics(
+    table: PoseTable, timestamp_ns: int, half_window_s: float = EGO_DIFFERENCE_S
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """``(velocity (2,), acceleration (2,), yaw_rate)`` at ``timestamp_ns`` in that time's ego frame.
 
     Finite differences of :func:`interpolate_poses` at ``t - h, t, t + h`` (clamped to the
@@ -236,7 +252,11 @@ def ego_dynamics(table: PoseTable, timestamp_ns: int, half_window_s: float = EGO
     ([2.0, 0.0], [4.0, 0.0], 0.0)
     """
     h = int(round(half_window_s * 1e9))
-    times = np.clip(np.array([timestamp_ns - h, timestamp_ns, timestamp_ns + h], dtype=np.int64), table.timestamps_ns[0], table.timestamps_ns[-1])
+    times = np.clip(
+        np.array([timestamp_ns - h, timestamp_ns, timestamp_ns + h], dtype=np.int64),
+        table.timestamps_ns[0],
+        table.timestamps_ns[-1],
+    )
     t, q, _ = interpolate_poses(table, times)
     dt = np.diff(times).astype(np.float64) / 1e9
     world_to_ego = quaternion_to_matrix(q[1]).T
@@ -272,7 +292,9 @@ def _read_feather(path: Path, columns: Sequence[str]) -> pl.DataFrame:
     try:
         table = pl.read_ipc(path)
     except Exception as exc:  # polars raises several error types for bad Arrow files
-        raise InputError(path, None, "a readable feather (Arrow IPC) file", got=f"{type(exc).__name__}: {exc}"[:200]) from None
+        raise InputError(
+            path, None, "a readable feather (Arrow IPC) file", got=f"{type(exc).__name__}: {exc}"[:200]
+        ) from None
     missing = [c for c in columns if c not in table.columns]
     if missing:
         raise InputError(path, missing[0], f"the AV2 columns {', '.join(columns)}", got=f"columns {table.columns}")
@@ -284,14 +306,18 @@ def _finite(table: pl.DataFrame, columns: Sequence[str], path: Path, record_colu
     bad = ~np.isfinite(values)
     if bad.any():
         row, col = np.argwhere(bad)[0]
-        raise InputError(path, columns[col], "a finite number", record=str(table[record_column][int(row)]), got=str(values[row, col]))
+        raise InputError(
+            path, columns[col], "a finite number", record=str(table[record_column][int(row)]), got=str(values[row, col])
+        )
 
 
 #: The largest value of the schema's int32 columns (point counts, image sizes).
 INT32_MAX = int(np.iinfo(np.int32).max)
 
 
-def _integers_in(table: pl.DataFrame, column: str, low: int, high: int, path: Path, record_of: Sequence[str]) -> NDArray[np.int64]:
+def _integers_in(
+    table: pl.DataFrame, column: str, low: int, high: int, path: Path, record_of: Sequence[str]
+) -> NDArray[np.int64]:
     """``column`` as int64 (N,), after checking that it holds whole numbers in ``[low, high]``.
 
     ``record_of`` are the columns that name a row in the error (``timestamp_ns``, ``track_uuid``).
@@ -302,7 +328,13 @@ def _integers_in(table: pl.DataFrame, column: str, low: int, high: int, path: Pa
     bad = np.flatnonzero(~((values >= low) & (values <= high) & (np.floor(values) == values)))
     if bad.size:
         row = table.row(int(bad[0]), named=True)
-        raise InputError(path, column, f"a whole number in [{low}, {high}]", record="/".join(str(row[c]) for c in record_of), got=str(row[column]))
+        raise InputError(
+            path,
+            column,
+            f"a whole number in [{low}, {high}]",
+            record="/".join(str(row[c]) for c in record_of),
+            got=str(row[column]),
+        )
     return values.astype(np.int64)
 
 
@@ -321,7 +353,13 @@ def read_pose_table(path: Path) -> PoseTable:
     norms = np.linalg.norm(rotations, axis=1)
     if (np.abs(norms - 1.0) > 1e-3).any():
         row = int(np.argmax(np.abs(norms - 1.0)))
-        raise InputError(path, "qw,qx,qy,qz", "a unit quaternion", record=int(table["timestamp_ns"][row]), got=f"norm {norms[row]:.6f}")
+        raise InputError(
+            path,
+            "qw,qx,qy,qz",
+            "a unit quaternion",
+            record=int(table["timestamp_ns"][row]),
+            got=f"norm {norms[row]:.6f}",
+        )
     rotations /= norms[:, None]
     flips = np.cumsum(np.concatenate([[0], (np.sum(rotations[1:] * rotations[:-1], axis=1) < 0).astype(np.int64)])) % 2
     rotations[flips == 1] *= -1.0
@@ -358,21 +396,33 @@ def read_cameras(log_dir: Path) -> dict[str, CameraCalibration]:
     for row in intrinsics.iter_rows(named=True):
         name = row["sensor_name"]
         if name not in poses:
-            raise InputError(extrinsics_path, "sensor_name", "a pose for every camera of intrinsics.feather", record=name, got="missing")
+            raise InputError(
+                extrinsics_path,
+                "sensor_name",
+                "a pose for every camera of intrinsics.feather",
+                record=name,
+                got="missing",
+            )
         pose = poses[name]
         rotation = np.array([pose["qw"], pose["qx"], pose["qy"], pose["qz"]], dtype=np.float64)
         k = np.array([[row["fx_px"], 0.0, row["cx_px"]], [0.0, row["fy_px"], row["cy_px"]], [0.0, 0.0, 1.0]])
         cameras[name] = CameraCalibration(
-            k, int(row["width_px"]), int(row["height_px"]),
+            k,
+            int(row["width_px"]),
+            int(row["height_px"]),
             Pose([pose["tx_m"], pose["ty_m"], pose["tz_m"]], rotation / np.linalg.norm(rotation)),
-        )  # fmt: skip
+        )
     return cameras
 
 
 def _sensor_timestamps(folder: Path, suffix: str) -> NDArray[np.int64]:
     if not folder.is_dir():
         return np.zeros(0, dtype=np.int64)
-    stamps = sorted(int(p.name.removesuffix(suffix)) for p in folder.iterdir() if p.name.endswith(suffix) and p.name.removesuffix(suffix).isdigit())
+    stamps = sorted(
+        int(p.name.removesuffix(suffix))
+        for p in folder.iterdir()
+        if p.name.endswith(suffix) and p.name.removesuffix(suffix).isdigit()
+    )
     return np.array(stamps, dtype=np.int64)
 
 
@@ -380,7 +430,13 @@ def _check_feather_whole(path: Path, record: str) -> None:
     try:
         pl.read_ipc_schema(path)  # the schema sits in the footer: a truncated file has none
     except Exception as exc:  # polars raises several error types for bad Arrow files
-        raise InputError(path, None, "a whole feather file (a truncated file lacks its footer)", record=record, got=f"{type(exc).__name__}: {exc}"[:160]) from None
+        raise InputError(
+            path,
+            None,
+            "a whole feather file (a truncated file lacks its footer)",
+            record=record,
+            got=f"{type(exc).__name__}: {exc}"[:160],
+        ) from None
 
 
 # --------------------------------------------------------------------------------------
@@ -388,7 +444,9 @@ def _check_feather_whole(path: Path, record: str) -> None:
 # --------------------------------------------------------------------------------------
 
 
-def box_velocities(track: NDArray[np.int64], timestamps_ns: NDArray[np.int64], centers_city: NDArray[np.float64]) -> NDArray[np.float64]:
+def box_velocities(
+    track: NDArray[np.int64], timestamps_ns: NDArray[np.int64], centers_city: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """City-frame velocities (N, 3) m/s of annotations by the nuScenes-devkit rule (NaN = unknown).
 
     ``track`` (N,) integer track codes, ``timestamps_ns`` (N,), ``centers_city`` (N, 3). Each
@@ -471,7 +529,10 @@ def track_futures(
 
 def _is_log_dir(path: Path) -> bool:
     # a log that lost its pose table is still a log (its conversion fails and is counted), not a folder to pass over
-    return any((path / name).exists() for name in ("city_SE3_egovehicle.feather", "annotations.feather", "calibration", "sensors"))
+    return any(
+        (path / name).exists()
+        for name in ("city_SE3_egovehicle.feather", "annotations.feather", "calibration", "sensors")
+    )
 
 
 def _find_logs(folder: Path) -> list[Path]:
@@ -506,7 +567,14 @@ class AV2Adapter(Adapter):
 
     name = SourceDataset.av2.value
 
-    def __init__(self, root: str | Path, *, split: str | None = None, camera_tolerance_ms: float = 50.0, require_sensors: bool = False) -> None:
+    def __init__(
+        self,
+        root: str | Path,
+        *,
+        split: str | None = None,
+        camera_tolerance_ms: float = 50.0,
+        require_sensors: bool = False,
+    ) -> None:
         self.root = Path(root).resolve()
         self.base = self.root.parent if _is_log_dir(self.root) else self.root
         self.split = split
@@ -514,7 +582,12 @@ class AV2Adapter(Adapter):
         self.require_sensors = bool(require_sensors)
 
     def source_info(self) -> SourceInfo:
-        options = {"split": self.split, "camera_tolerance_ms": self.camera_tolerance_ms, "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
+        options = {
+            "split": self.split,
+            "camera_tolerance_ms": self.camera_tolerance_ms,
+            "require_sensors": self.require_sensors,
+            "command_rule": COMMAND_RULE,
+        }
         return SourceInfo(self.name, AV2_SENSOR_VERSION, str(self.root), options)
 
     @property
@@ -546,12 +619,24 @@ class AV2Adapter(Adapter):
             annotations = None
             keyframes = lidar_stamps
         if len(keyframes) == 0:
-            raise InputError(log_dir, "annotations.feather", "annotations or lidar sweeps to take keyframes from", got="neither")
+            raise InputError(
+                log_dir, "annotations.feather", "annotations or lidar sweeps to take keyframes from", got="neither"
+            )
         ego_t, ego_q, covered = interpolate_poses(poses, keyframes)
         if not covered.all():
             ts = int(keyframes[np.argmin(covered)])
-            raise InputError(log_dir / "city_SE3_egovehicle.feather", "timestamp_ns", "an ego pose span covering every keyframe", record=ts, got="keyframe outside the pose table")
-        boxes = self._boxes(annotations, annotations_path, keyframes, ego_t, ego_q, log_id) if annotations is not None else [() for _ in keyframes]
+            raise InputError(
+                log_dir / "city_SE3_egovehicle.feather",
+                "timestamp_ns",
+                "an ego pose span covering every keyframe",
+                record=ts,
+                got="keyframe outside the pose table",
+            )
+        boxes = (
+            self._boxes(annotations, annotations_path, keyframes, ego_t, ego_q, log_id)
+            if annotations is not None
+            else [() for _ in keyframes]
+        )
         files = SensorFiles(self.require_sensors)
         sensors = self._sensors(log_dir, scene_id, keyframes, lidar_stamps, log_id, files)
         tokens = [f"{log_id}_{int(ts)}" for ts in keyframes]
@@ -583,18 +668,32 @@ class AV2Adapter(Adapter):
         return SceneData(samples, {map_id: map_elements}, absent_sensors=tuple(files.absent))
 
     def _boxes(
-        self, table: pl.DataFrame, path: Path, keyframes: NDArray[np.int64], ego_t: NDArray[np.float64], ego_q: NDArray[np.float64], log_id: str
+        self,
+        table: pl.DataFrame,
+        path: Path,
+        keyframes: NDArray[np.int64],
+        ego_t: NDArray[np.float64],
+        ego_q: NDArray[np.float64],
+        log_id: str,
     ) -> list[tuple[Box3D, ...]]:
         duplicated = table.filter(pl.struct("timestamp_ns", "track_uuid").is_duplicated())
         if duplicated.height:
             row = duplicated.row(0, named=True)
-            raise InputError(path, "track_uuid", "one cuboid per track and timestamp", record=f"{row['timestamp_ns']}/{row['track_uuid']}", got="two")
+            raise InputError(
+                path,
+                "track_uuid",
+                "one cuboid per track and timestamp",
+                record=f"{row['timestamp_ns']}/{row['track_uuid']}",
+                got="two",
+            )
         labels = {}
         for label in table["category"].unique().to_list():
             try:
                 labels[label] = unify("av2", label)
             except UnknownLabel:
-                raise InputError(path, "category", "an AV2 category of the taxonomy", record=label, got=repr(label)) from None
+                raise InputError(
+                    path, "category", "an AV2 category of the taxonomy", record=label, got=repr(label)
+                ) from None
         frame = np.searchsorted(keyframes, table["timestamp_ns"].to_numpy().astype(np.int64))
         centers = table.select("tx_m", "ty_m", "tz_m").to_numpy().astype(np.float64)
         sizes = table.select("length_m", "width_m", "height_m").to_numpy().astype(np.float64)
@@ -603,8 +702,13 @@ class AV2Adapter(Adapter):
         bad = np.flatnonzero((np.abs(norms - 1.0) > 1e-3) | ~((sizes > 0) & (sizes <= MAX_BOX_SIZE_M)).all(axis=1))
         if bad.size:  # a cuboid that is not one: a scale in its rotation, or no sensible extent
             row = table.row(int(bad[0]), named=True)
-            raise InputError(path, "qw,qx,qy,qz / length_m,width_m,height_m", f"a unit quaternion and sizes in (0, {MAX_BOX_SIZE_M:g}] m",
-                             record=f"{row['timestamp_ns']}/{row['track_uuid']}", got=f"norm {norms[bad[0]]:.6f}, size {sizes[bad[0]].tolist()}")
+            raise InputError(
+                path,
+                "qw,qx,qy,qz / length_m,width_m,height_m",
+                f"a unit quaternion and sizes in (0, {MAX_BOX_SIZE_M:g}] m",
+                record=f"{row['timestamp_ns']}/{row['track_uuid']}",
+                got=f"norm {norms[bad[0]]:.6f}, size {sizes[bad[0]].tolist()}",
+            )
         quats /= norms[:, None]
         ego_r = quaternion_to_matrix(ego_q)
         centers_city = np.einsum("nij,nj->ni", ego_r[frame], centers) + ego_t[frame]
@@ -613,7 +717,9 @@ class AV2Adapter(Adapter):
         timestamps = table["timestamp_ns"].to_numpy().astype(np.int64)
         velocity_city = box_velocities(track, timestamps, centers_city)
         velocity = np.einsum("nji,nj->ni", ego_r[frame], velocity_city)[:, :2]  # R^T v, NaN stays NaN
-        future_city, future_valid = track_futures(track, timestamps, np.column_stack([centers_city[:, :2], yaw_city]), FUTURE_TIMES_S)
+        future_city, future_valid = track_futures(
+            track, timestamps, np.column_stack([centers_city[:, :2], yaw_city]), FUTURE_TIMES_S
+        )
         future = _to_frames(future_city, _se2(ego_t, ego_q)[frame])
         future[~future_valid] = 0.0
         yaw = yaw_from_quaternion(quats)
@@ -640,13 +746,24 @@ class AV2Adapter(Adapter):
         return [tuple(f) for f in per_frame]
 
     def _sensors(
-        self, log_dir: Path, scene_id: str, keyframes: NDArray[np.int64], lidar_stamps: NDArray[np.int64], log_id: str, files: SensorFiles
+        self,
+        log_dir: Path,
+        scene_id: str,
+        keyframes: NDArray[np.int64],
+        lidar_stamps: NDArray[np.int64],
+        log_id: str,
+        files: SensorFiles,
     ) -> list[tuple[SensorRef, ...]]:
         camera_root = log_dir / "sensors" / "cameras"
         cameras = read_cameras(log_dir) if (log_dir / "calibration").is_dir() else {}
         image_stamps = {name: _sensor_timestamps(camera_root / name, ".jpg") for name in cameras}
         if camera_root.is_dir() and not cameras and any(camera_root.iterdir()):
-            raise InputError(log_dir / "calibration", None, "camera calibration for the log's camera images", got="no calibration folder")
+            raise InputError(
+                log_dir / "calibration",
+                None,
+                "camera calibration for the log's camera images",
+                got="no calibration folder",
+            )
         tolerance = int(round(self.camera_tolerance_ms * 1e6))
         lidar = set(lidar_stamps.tolist())
         out = []
@@ -656,22 +773,55 @@ class AV2Adapter(Adapter):
             rel = f"{scene_id}/sensors/lidar/{ts}.feather"
             if ts in lidar:
                 _check_feather_whole(self.base / rel, record)
-                refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, PointCloudFormat.feather.value, ts // 1000, Pose.identity(), role=SensorRole.reference_lidar))
+                refs.append(
+                    SensorRef(
+                        LIDAR_CHANNEL,
+                        SensorModality.lidar,
+                        rel,
+                        PointCloudFormat.feather.value,
+                        ts // 1000,
+                        Pose.identity(),
+                        role=SensorRole.reference_lidar,
+                    )
+                )
             else:
-                files.missing(self.base / rel, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the keyframe's lidar sweep", record=record)
+                files.missing(
+                    self.base / rel,
+                    sample_token=record,
+                    channel=LIDAR_CHANNEL,
+                    rel=rel,
+                    expected="the keyframe's lidar sweep",
+                    record=record,
+                )
             for name, calibration in cameras.items():
                 stamps = image_stamps[name]
                 nearest = int(stamps[np.argmin(np.abs(stamps - ts))]) if len(stamps) else None
                 if nearest is None or abs(nearest - ts) > tolerance:
-                    files.missing(camera_root / name, sample_token=record, channel=name, rel=f"{scene_id}/sensors/cameras/{name}/",
-                                  expected=f"an image within {self.camera_tolerance_ms:g} ms of the keyframe", record=record, got="none")
+                    files.missing(
+                        camera_root / name,
+                        sample_token=record,
+                        channel=name,
+                        rel=f"{scene_id}/sensors/cameras/{name}/",
+                        expected=f"an image within {self.camera_tolerance_ms:g} ms of the keyframe",
+                        record=record,
+                        got="none",
+                    )
                     continue
                 rel = f"{scene_id}/sensors/cameras/{name}/{nearest}.jpg"
                 check_jpeg_whole(self.base / rel, record)
                 refs.append(
-                    SensorRef(name, SensorModality.camera, rel, "jpg", nearest // 1000, calibration.sensor_to_ego,
-                              calibration.width, calibration.height, calibration.intrinsics,
-                              role=default_sensor_role(SourceDataset.av2, name, SensorModality.camera))
-                )  # fmt: skip
+                    SensorRef(
+                        name,
+                        SensorModality.camera,
+                        rel,
+                        "jpg",
+                        nearest // 1000,
+                        calibration.sensor_to_ego,
+                        calibration.width,
+                        calibration.height,
+                        calibration.intrinsics,
+                        role=default_sensor_role(SourceDataset.av2, name, SensorModality.camera),
+                    )
+                )
             out.append(tuple(refs))
         return out

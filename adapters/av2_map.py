@@ -126,7 +126,9 @@ def _divider_key(line: NDArray[np.float64]) -> tuple[float, ...]:
     return tuple(ends.ravel().tolist())
 
 
-def map_elements_from_archive(archive: Mapping[str, Any], map_id: str, *, path: Path = Path("<memory>")) -> list[MapElement]:
+def map_elements_from_archive(
+    archive: Mapping[str, Any], map_id: str, *, path: Path = Path("<memory>")
+) -> list[MapElement]:
     """Map elements (city frame) of a parsed ``log_map_archive_*.json``; see the module docstring.
 
     Raises :class:`InputError` naming ``path``, the element id and the field for malformed entries.
@@ -167,8 +169,12 @@ def map_elements_from_archive(archive: Mapping[str, Any], map_id: str, *, path: 
         elements.append(MapElement(map_id, record, MapLayer.drivable_area, _polygon(ring)))
     for key, crossing in archive["pedestrian_crossings"].items():
         record = str(crossing.get("id", key)) if isinstance(crossing, Mapping) else str(key)
-        edges = [_xy(crossing.get(e) if isinstance(crossing, Mapping) else None, path, record, e) for e in ("edge1", "edge2")]
-        elements.append(MapElement(map_id, record, MapLayer.ped_crossing, _polygon(np.concatenate([edges[0], edges[1][::-1]]))))
+        edges = [
+            _xy(crossing.get(e) if isinstance(crossing, Mapping) else None, path, record, e) for e in ("edge1", "edge2")
+        ]
+        elements.append(
+            MapElement(map_id, record, MapLayer.ped_crossing, _polygon(np.concatenate([edges[0], edges[1][::-1]])))
+        )
     return elements
 
 
@@ -188,7 +194,11 @@ def read_map_archive(path: str | Path) -> tuple[str, list[MapElement]]:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(path, None, "valid JSON", got=str(exc)) from None
     if not isinstance(archive, Mapping):
-        raise InputError(path, None, "a JSON object with lane_segments, drivable_areas, pedestrian_crossings", got=type(archive).__name__)
+        raise InputError(
+            path,
+            None,
+            "a JSON object with lane_segments, drivable_areas, pedestrian_crossings",
+            got=type(archive).__name__,
+        )
     map_id = map_id_of(path)
     return map_id, map_elements_from_archive(archive, map_id, path=path)
-

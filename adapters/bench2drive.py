@@ -137,7 +137,11 @@ ROAD_OPTION_COMMANDS: Mapping[int, DrivingCommand] = {
     6: DrivingCommand.right,
 }
 #: CARLA ``TrafficLightState`` value -> state (3 = Off and 4 = Unknown are unknown).
-TRAFFIC_LIGHT_STATES: Mapping[int, TrafficLightState] = {0: TrafficLightState.red, 1: TrafficLightState.yellow, 2: TrafficLightState.green}
+TRAFFIC_LIGHT_STATES: Mapping[int, TrafficLightState] = {
+    0: TrafficLightState.red,
+    1: TrafficLightState.yellow,
+    2: TrafficLightState.green,
+}
 
 #: ``S``: mirrors CARLA's left-handed axes into right-handed ones (and back).
 MIRROR_Y = np.diag([1.0, -1.0, 1.0])
@@ -147,7 +151,12 @@ _TOWN = re.compile(r"Town\d+[A-Za-z0-9]*")
 #: What a converted frame keeps of its JSON, and of each actor entry.
 _FRAME_KEYS = ("speed", "acceleration", "angular_velocity", "command_near", "sensors")
 _ACTOR_KEYS = ("class", "id", "type_id", "base_type", "state", "speed", "num_points", "extent")
-_STATIC_VEHICLE_KINDS = (("Truck", Category.truck), ("Bus", Category.bus), ("Motorcycle", Category.motorcycle), ("Bicycle", Category.bicycle))
+_STATIC_VEHICLE_KINDS = (
+    ("Truck", Category.truck),
+    ("Bus", Category.bus),
+    ("Motorcycle", Category.motorcycle),
+    ("Bicycle", Category.bicycle),
+)
 
 
 # --------------------------------------------------------------------------------------
@@ -214,8 +223,16 @@ def read_frame(path: Path) -> dict[str, Any]:
     try:
         with gzip.open(path, "rt", encoding="utf-8") as fh:
             data = json.load(fh)
-    except (OSError, EOFError, UnicodeDecodeError, json.JSONDecodeError, zlib.error) as exc:  # zlib.error: a corrupted deflate stream
-        raise InputError(path, None, "a whole gzip-compressed JSON annotation", got=f"{type(exc).__name__}: {exc}"[:160]) from None
+    except (
+        OSError,
+        EOFError,
+        UnicodeDecodeError,
+        json.JSONDecodeError,
+        zlib.error,
+    ) as exc:  # zlib.error: a corrupted deflate stream
+        raise InputError(
+            path, None, "a whole gzip-compressed JSON annotation", got=f"{type(exc).__name__}: {exc}"[:160]
+        ) from None
     if not isinstance(data, dict) or not isinstance(data.get("bounding_boxes"), list):
         raise InputError(path, "bounding_boxes", "an annotation object with a bounding_boxes list")
     return data
@@ -245,8 +262,12 @@ def _parse_frame(index: int, path: Path) -> _Frame:
     record = f"frame {index}"
     egos = [b for b in data["bounding_boxes"] if isinstance(b, Mapping) and b.get("class") == "ego_vehicle"]
     if len(egos) != 1:
-        raise InputError(path, "bounding_boxes", "exactly one entry of class 'ego_vehicle'", record=record, got=str(len(egos)))
-    world_from_ego = np.linalg.inv(_matrix(egos[0].get("world2ego"), path, "bounding_boxes.ego_vehicle.world2ego", record))
+        raise InputError(
+            path, "bounding_boxes", "exactly one entry of class 'ego_vehicle'", record=record, got=str(len(egos))
+        )
+    world_from_ego = np.linalg.inv(
+        _matrix(egos[0].get("world2ego"), path, "bounding_boxes.ego_vehicle.world2ego", record)
+    )
     actors: dict[str, _Actor] = {}
     for entry in data["bounding_boxes"]:
         if not isinstance(entry, Mapping):
@@ -273,7 +294,9 @@ def _category(entry: Mapping[str, Any], path: Path, record: str) -> Category:
         base_type = entry.get("base_type")
         return unify_carla(type_id, None if base_type is None else str(base_type))
     except UnknownLabel:
-        raise InputError(path, "type_id", "a CARLA actor type of the taxonomy", record=record, got=repr(type_id)) from None
+        raise InputError(
+            path, "type_id", "a CARLA actor type of the taxonomy", record=record, got=repr(type_id)
+        ) from None
 
 
 def _traffic_light_state(value: Any) -> TrafficLightState:
@@ -347,7 +370,11 @@ class Bench2DriveAdapter(Adapter):
 
     def convert_scene(self, scene_id: str) -> SceneData:
         clip = self.base / scene_id
-        files = {int(p.name.removesuffix(".json.gz")): p for p in (clip / "anno").glob("*.json.gz") if p.name.removesuffix(".json.gz").isdigit()}
+        files = {
+            int(p.name.removesuffix(".json.gz")): p
+            for p in (clip / "anno").glob("*.json.gz")
+            if p.name.removesuffix(".json.gz").isdigit()
+        }
         if not files:
             raise InputError(clip / "anno", None, "at least one <frame>.json.gz annotation")
         frames = {i: _parse_frame(i, files[i]) for i in sorted(files)}
@@ -402,7 +429,9 @@ class Bench2DriveAdapter(Adapter):
         valid = np.array([i + d in frames for d in offsets])
         poses = np.zeros((len(offsets), 3))
         if valid.any():
-            poses[valid] = se2_to_frame(np.stack([_se2(frames[i + d].ego) for d, v in zip(offsets, valid) if v]), origin)
+            poses[valid] = se2_to_frame(
+                np.stack([_se2(frames[i + d].ego) for d, v in zip(offsets, valid) if v]), origin
+            )
         return Trajectory(poses, valid)
 
     def _boxes(self, frames: Mapping[int, _Frame], i: int, token: str) -> tuple[Box3D, ...]:
@@ -442,7 +471,9 @@ class Bench2DriveAdapter(Adapter):
                     size=2.0 * extent,
                     yaw=yaw,
                     velocity=velocity,
-                    num_lidar_points=int(points) if isinstance(points, (int, float)) and not isinstance(points, bool) else -1,
+                    num_lidar_points=int(points)
+                    if isinstance(points, (int, float)) and not isinstance(points, bool)
+                    else -1,
                     attribute=attribute,
                     future=Trajectory(future, valid),
                 )
@@ -466,7 +497,9 @@ class Bench2DriveAdapter(Adapter):
         dt = (last - first) / FRAME_RATE_HZ
         return (frames[last].actors[actor_id].center - frames[first].actors[actor_id].center) / dt
 
-    def _sensors(self, clip: Path, scene_id: str, frame: _Frame, record: str, files: SensorFiles) -> tuple[SensorRef, ...]:
+    def _sensors(
+        self, clip: Path, scene_id: str, frame: _Frame, record: str, files: SensorFiles
+    ) -> tuple[SensorRef, ...]:
         sensors = frame.data.get("sensors")
         if not isinstance(sensors, Mapping):
             raise InputError(frame.path, "sensors", "an object of sensor calibrations", record=record)
@@ -475,28 +508,73 @@ class Bench2DriveAdapter(Adapter):
         for channel, folder in CAMERA_FOLDERS.items():
             rel = f"{scene_id}/camera/{folder}/{frame.index:05d}.jpg"
             calibration = sensors.get(channel)
-            if not files.present(self.base / rel, sample_token=record, channel=channel, rel=rel, expected=f"the {channel} image", record=record):
+            if not files.present(
+                self.base / rel,
+                sample_token=record,
+                channel=channel,
+                rel=rel,
+                expected=f"the {channel} image",
+                record=record,
+            ):
                 continue
             if not isinstance(calibration, Mapping):  # an image nothing says how to project is as good as absent
-                files.missing(frame.path, sample_token=record, channel=channel, rel=rel, expected=f"the {channel} calibration (sensors.{channel})",
-                              record=record, got="missing")
+                files.missing(
+                    frame.path,
+                    sample_token=record,
+                    channel=channel,
+                    rel=rel,
+                    expected=f"the {channel} calibration (sensors.{channel})",
+                    record=record,
+                    got="missing",
+                )
                 continue
             check_jpeg_whole(self.base / rel, record)
             k = np.array(calibration.get("intrinsic"), dtype=np.float64)
             if k.shape != (3, 3) or not np.isfinite(k).all():
                 raise InputError(frame.path, f"sensors.{channel}.intrinsic", "a finite 3x3 matrix", record=record)
             width = int(_number(calibration.get("image_size_x"), frame.path, f"sensors.{channel}.image_size_x", record))
-            height = int(_number(calibration.get("image_size_y"), frame.path, f"sensors.{channel}.image_size_y", record))
+            height = int(
+                _number(calibration.get("image_size_y"), frame.path, f"sensors.{channel}.image_size_y", record)
+            )
             pose = camera_pose(_matrix(calibration.get("cam2ego"), frame.path, f"sensors.{channel}.cam2ego", record))
-            refs.append(SensorRef(channel, SensorModality.camera, rel, "jpg", timestamp, pose, width, height, k,
-                                  role=default_sensor_role(SourceDataset.bench2drive, channel, SensorModality.camera)))  # fmt: skip
+            refs.append(
+                SensorRef(
+                    channel,
+                    SensorModality.camera,
+                    rel,
+                    "jpg",
+                    timestamp,
+                    pose,
+                    width,
+                    height,
+                    k,
+                    role=default_sensor_role(SourceDataset.bench2drive, channel, SensorModality.camera),
+                )
+            )
         rel = f"{scene_id}/lidar/{frame.index:05d}.laz"
         lidar = self.base / rel
-        if files.present(lidar, sample_token=record, channel=LIDAR_CHANNEL, rel=rel, expected="the frame's LiDAR sweep", record=record):
+        if files.present(
+            lidar,
+            sample_token=record,
+            channel=LIDAR_CHANNEL,
+            rel=rel,
+            expected="the frame's LiDAR sweep",
+            record=record,
+        ):
             with open(lidar, "rb") as fh:
                 if fh.read(4) != b"LASF":
                     raise InputError(lidar, None, "a LAS/LAZ file (signature LASF)", record=record)
-            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, rel, LIDAR_FORMAT, timestamp, Pose.identity(), role=SensorRole.reference_lidar))
+            refs.append(
+                SensorRef(
+                    LIDAR_CHANNEL,
+                    SensorModality.lidar,
+                    rel,
+                    LIDAR_FORMAT,
+                    timestamp,
+                    Pose.identity(),
+                    role=SensorRole.reference_lidar,
+                )
+            )
         return tuple(refs)
 
 
@@ -525,7 +603,9 @@ def routes_table(results: LeaderboardResults) -> pl.DataFrame:
     >>> table.select("route", "scenario_type", "success").row(0)
     (3, 'Accident', True)
     """
-    return results.records.with_columns(pl.col("scenario_name").str.replace(_SCENARIO_SUFFIX.pattern, "").alias("scenario_type"))
+    return results.records.with_columns(
+        pl.col("scenario_name").str.replace(_SCENARIO_SUFFIX.pattern, "").alias("scenario_type")
+    )
 
 
 def write_routes_table(results_path: str | Path, out: str | Path) -> pl.DataFrame:

@@ -163,7 +163,9 @@ class SceneFilter:
             "num_future_frames": self.num_future_frames,
             "frame_interval": self.frame_interval,
             "has_route": self.has_route,
-            "log_names": None if self.log_names is None else {"count": len(self.log_names), "sha1": digest(self.log_names)},
+            "log_names": None
+            if self.log_names is None
+            else {"count": len(self.log_names), "sha1": digest(self.log_names)},
             "tokens": None if self.tokens is None else {"count": len(self.tokens), "sha1": digest(self.tokens)},
         }
 
@@ -251,7 +253,9 @@ class _Reader:
         dynamic = self.floats(self.get(raw, "ego_dynamic_state", token), "ego_dynamic_state", token, (4,))
         command = np.asarray(self.get(raw, "driving_command", token)).reshape(-1)
         if command.shape != (4,) or not np.isin(command, (0, 1)).all() or command.sum() > 1:
-            raise self.fail("driving_command", "a one-hot (left, straight, right, unknown) vector of 4", token, command.tolist())
+            raise self.fail(
+                "driving_command", "a one-hot (left, straight, right, unknown) vector of 4", token, command.tolist()
+            )
         lights = []
         for entry in self.get(raw, "traffic_lights", token) or ():
             try:
@@ -259,23 +263,37 @@ class _Reader:
             except (TypeError, ValueError):
                 raise self.fail("traffic_lights", "(lane_connector_id, is_red) pairs", token, entry) from None
             connector_id = str(int(connector)) if isinstance(connector, (int, np.integer)) else str(connector)
-            lights.append(TrafficLight(connector_id, TrafficLightState.red if bool(is_red) else TrafficLightState.green))
+            lights.append(
+                TrafficLight(connector_id, TrafficLightState.red if bool(is_red) else TrafficLightState.green)
+            )
         try:
             timestamp = int(self.get(raw, "timestamp", token))
         except (TypeError, ValueError):
             raise self.fail("timestamp", "an integer (µs)", token, raw.get("timestamp")) from None
         anns = raw.get("anns") or {}  # test-split logs carry no annotations
         if not isinstance(anns, Mapping):
-            raise self.fail("anns", "a dict of gt_boxes, gt_names, gt_velocity_3d, instance_tokens, track_tokens", token, type(anns).__name__)
+            raise self.fail(
+                "anns",
+                "a dict of gt_boxes, gt_names, gt_velocity_3d, instance_tokens, track_tokens",
+                token,
+                type(anns).__name__,
+            )
         boxes = self.rows(anns.get("gt_boxes", ()), "anns.gt_boxes", token, 7)
         if not np.isfinite(boxes).all():
             raise self.fail("anns.gt_boxes", "finite x, y, z, length, width, height, yaw", token)
         n = len(boxes)
         velocity = self.rows(anns.get("gt_velocity_3d", np.zeros((n, 3))), "anns.gt_velocity_3d", token, 3)
         try:
-            fields = {name: [str(v) for v in anns.get(name, ())] for name in ("gt_names", "instance_tokens", "track_tokens")}
+            fields = {
+                name: [str(v) for v in anns.get(name, ())] for name in ("gt_names", "instance_tokens", "track_tokens")
+            }
         except TypeError:  # not a sequence
-            raise self.fail("anns", "gt_names, instance_tokens and track_tokens as sequences", token, {k: type(anns.get(k)).__name__ for k in anns}) from None
+            raise self.fail(
+                "anns",
+                "gt_names, instance_tokens and track_tokens as sequences",
+                token,
+                {k: type(anns.get(k)).__name__ for k in anns},
+            ) from None
         for name, values in {**fields, "gt_velocity_3d": velocity}.items():
             if len(values) != n:
                 raise self.fail(f"anns.{name}", f"{n} entries, one per gt_box", token, f"{len(values)}")
@@ -344,27 +362,71 @@ def _box_global(frame: _Frame) -> NDArray[np.float64]:
 def _sensors(reader: _Reader, frame: _Frame, blobs: Path, files: SensorFiles) -> tuple[SensorRef, ...]:
     """The frame's LiDAR and cameras whose files are under ``blobs`` (the others go to ``files``)."""
     raw = frame.raw
-    lidar2ego = reader.pose(reader.get(raw, "lidar2ego_rotation", frame.token), reader.get(raw, "lidar2ego_translation", frame.token),
-                            "lidar2ego", frame.token)  # fmt: skip
+    lidar2ego = reader.pose(
+        reader.get(raw, "lidar2ego_rotation", frame.token),
+        reader.get(raw, "lidar2ego_translation", frame.token),
+        "lidar2ego",
+        frame.token,
+    )
     sensors = []
-    if raw.get("lidar_path") and files.present(blobs / str(raw["lidar_path"]), sample_token=frame.token, channel="LIDAR_PC", rel=str(raw["lidar_path"]),
-                                               expected="the LiDAR file lidar_path names"):
-        sensors.append(SensorRef("LIDAR_PC", SensorModality.lidar, str(raw["lidar_path"]), PointCloudFormat.pcd.value, frame.timestamp_us, lidar2ego,
-                                 role=SensorRole.reference_lidar))  # fmt: skip
+    if raw.get("lidar_path") and files.present(
+        blobs / str(raw["lidar_path"]),
+        sample_token=frame.token,
+        channel="LIDAR_PC",
+        rel=str(raw["lidar_path"]),
+        expected="the LiDAR file lidar_path names",
+    ):
+        sensors.append(
+            SensorRef(
+                "LIDAR_PC",
+                SensorModality.lidar,
+                str(raw["lidar_path"]),
+                PointCloudFormat.pcd.value,
+                frame.timestamp_us,
+                lidar2ego,
+                role=SensorRole.reference_lidar,
+            )
+        )
     l2e_r = quaternion_to_matrix(lidar2ego.rotation)
     for channel, cam in sorted((raw.get("cams") or {}).items()):
         record = f"{frame.token}/{channel}"
         if not isinstance(cam, Mapping) or not cam.get("data_path"):
             raise reader.fail("cams", "a camera dict with data_path", record, cam)
-        s2l = reader.pose(reader.get(cam, "sensor2lidar_rotation", record), reader.get(cam, "sensor2lidar_translation", record),
-                          "sensor2lidar", record)  # fmt: skip
-        to_ego = Pose(l2e_r @ s2l.translation + lidar2ego.translation, matrix_to_quaternion(l2e_r @ quaternion_to_matrix(s2l.rotation)))
+        s2l = reader.pose(
+            reader.get(cam, "sensor2lidar_rotation", record),
+            reader.get(cam, "sensor2lidar_translation", record),
+            "sensor2lidar",
+            record,
+        )
+        to_ego = Pose(
+            l2e_r @ s2l.translation + lidar2ego.translation,
+            matrix_to_quaternion(l2e_r @ quaternion_to_matrix(s2l.rotation)),
+        )
         intrinsics = reader.floats(reader.get(cam, "cam_intrinsic", record), "cam_intrinsic", record, (3, 3))
         path = str(cam["data_path"])
-        if not files.present(blobs / path, sample_token=frame.token, channel=str(channel), rel=path, expected="the image data_path names", record=record):
+        if not files.present(
+            blobs / path,
+            sample_token=frame.token,
+            channel=str(channel),
+            rel=path,
+            expected="the image data_path names",
+            record=record,
+        ):
             continue
-        sensors.append(SensorRef(str(channel), SensorModality.camera, path, Path(path).suffix.lstrip(".") or "jpg", frame.timestamp_us,
-                                 to_ego, CAMERA_SIZE[0], CAMERA_SIZE[1], intrinsics, role=default_sensor_role(SourceDataset.navsim, str(channel), SensorModality.camera)))  # fmt: skip
+        sensors.append(
+            SensorRef(
+                str(channel),
+                SensorModality.camera,
+                path,
+                Path(path).suffix.lstrip(".") or "jpg",
+                frame.timestamp_us,
+                to_ego,
+                CAMERA_SIZE[0],
+                CAMERA_SIZE[1],
+                intrinsics,
+                role=default_sensor_role(SourceDataset.navsim, str(channel), SensorModality.camera),
+            )
+        )
     return tuple(sensors)
 
 
@@ -439,7 +501,9 @@ def _current_block(graph: RoadblockGraph, pose: NDArray[np.float64], route: Sequ
     return candidates[int(np.argmin(block_err))], candidates
 
 
-def _bfs(graph: RoadblockGraph, start: str, targets: Sequence[str], max_depth: int, forward: bool) -> tuple[list[str], bool]:
+def _bfs(
+    graph: RoadblockGraph, start: str, targets: Sequence[str], max_depth: int, forward: bool
+) -> tuple[list[str], bool]:
     """NAVSIM's ``BreadthFirstSearchRoadBlock``: the block path from ``start`` to one of ``targets`` (start first when forward)."""
     level, depth, parent = [start], 1, {(start, 1): None}
     end, end_depth = start, 1
@@ -524,8 +588,16 @@ class NavsimAdapter(Adapter):
 
     name = "navsim"
 
-    def __init__(self, logs: str | Path, maps_root: str | Path, split: str | None = None, scene_filter: SceneFilter | None = None,
-                 sensor_blobs: str | Path | None = None, *, require_sensors: bool = False) -> None:  # fmt: skip
+    def __init__(
+        self,
+        logs: str | Path,
+        maps_root: str | Path,
+        split: str | None = None,
+        scene_filter: SceneFilter | None = None,
+        sensor_blobs: str | Path | None = None,
+        *,
+        require_sensors: bool = False,
+    ) -> None:
         self.logs = Path(logs)
         self.maps_root = Path(maps_root)
         self.split = split or self.logs.resolve().name
@@ -553,7 +625,9 @@ class NavsimAdapter(Adapter):
 
     def scenes(self) -> list[str]:
         if not self.logs.is_dir():
-            raise InputError(self.logs, None, "a folder of NAVSIM/OpenScene log pickles (<log_name>.pkl)", got="no such folder")
+            raise InputError(
+                self.logs, None, "a folder of NAVSIM/OpenScene log pickles (<log_name>.pkl)", got="no such folder"
+            )
         logs = sorted(p.stem for p in self.logs.glob("*.pkl"))
         if self.scene_filter is not None and self.scene_filter.log_names is not None:
             logs = [log for log in logs if log in self.scene_filter.log_names]
@@ -571,7 +645,9 @@ class NavsimAdapter(Adapter):
         path = self.logs / f"{scene_id}.pkl"
         raw_frames = load_pickle(path)
         if not isinstance(raw_frames, list):
-            raise InputError(path, None, "a list of frame dicts (one NAVSIM/OpenScene log)", got=type(raw_frames).__name__)
+            raise InputError(
+                path, None, "a list of frame dicts (one NAVSIM/OpenScene log)", got=type(raw_frames).__name__
+            )
         if not raw_frames:
             return SceneData([])
         reader = _Reader(path)
@@ -592,7 +668,9 @@ class NavsimAdapter(Adapter):
         times = np.array([f.timestamp_us for f in frames], dtype=np.int64)
         if np.any(np.diff(times) <= 0):
             bad = int(np.flatnonzero(np.diff(times) <= 0)[0]) + 1
-            raise reader.fail("timestamp", "strictly increasing timestamps (frames in time order)", frames[bad].token, int(times[bad]))
+            raise reader.fail(
+                "timestamp", "strictly increasing timestamps (frames in time order)", frames[bad].token, int(times[bad])
+            )
         poses = np.array([f.pose for f in frames])
         yaw_rate = np.gradient(np.unwrap(poses[:, 2]), times * 1e-6) if len(frames) > 1 else np.zeros(1)
         global_boxes = [_box_global(f) for f in frames]
@@ -613,7 +691,9 @@ class NavsimAdapter(Adapter):
                     map_location=frame.map_location,
                     timestamp_us=frame.timestamp_us,
                     frame_index=i,
-                    ego=EgoState(Pose(frame.translation, frame.rotation), frame.velocity, frame.acceleration, float(yaw_rate[i])),
+                    ego=EgoState(
+                        Pose(frame.translation, frame.rotation), frame.velocity, frame.acceleration, float(yaw_rate[i])
+                    ),
                     prev_token=frames[i - 1].token if i - 1 in kept else None,
                     next_token=frames[i + 1].token if i + 1 in kept else None,
                     map_id=map_id,
@@ -626,19 +706,30 @@ class NavsimAdapter(Adapter):
                     sensors=_sensors(reader, frame, self.sensor_blobs, files) if self.sensor_blobs is not None else (),
                 )
             )
-        return SceneData(samples, absent_sensors=tuple(files.absent))  # the city map comes from load_map, once per dataset
+        return SceneData(
+            samples, absent_sensors=tuple(files.absent)
+        )  # the city map comes from load_map, once per dataset
 
     @staticmethod
     def _route_lanes(reader: _Reader, frame: _Frame, graph: RoadblockGraph) -> tuple[str, ...]:
         unknown = [b for b in frame.roadblock_ids if b not in graph.blocks]
         if unknown:
-            raise reader.fail("roadblock_ids", "roadblock / roadblock-connector ids of the log's map", frame.token, unknown[0])
+            raise reader.fail(
+                "roadblock_ids", "roadblock / roadblock-connector ids of the log's map", frame.token, unknown[0]
+            )
         route = correct_route(graph, frame.pose, frame.roadblock_ids)
         return tuple(lane.element_id for block in route for lane in graph.interior.get(block, ()))
 
     @staticmethod
-    def _boxes(reader: _Reader, frames: Sequence[_Frame], i: int, times: NDArray[np.int64], global_boxes: Sequence[NDArray[np.float64]],
-               track_rows: Sequence[dict[str, int]], future_steps: Sequence[int]) -> tuple[Box3D, ...]:  # fmt: skip
+    def _boxes(
+        reader: _Reader,
+        frames: Sequence[_Frame],
+        i: int,
+        times: NDArray[np.int64],
+        global_boxes: Sequence[NDArray[np.float64]],
+        track_rows: Sequence[dict[str, int]],
+        future_steps: Sequence[int],
+    ) -> tuple[Box3D, ...]:
         frame = frames[i]
         idx, on_time = _offsets(times, i, future_steps)
         boxes = []
@@ -646,8 +737,13 @@ class NavsimAdapter(Adapter):
             try:
                 category = unify("navsim", name)
             except UnknownLabel:
-                raise reader.fail("anns.gt_names", "a nuPlan object type (vehicle, pedestrian, bicycle, traffic_cone, barrier, "
-                                  "czone_sign, generic_object)", frame.token, name) from None  # fmt: skip
+                raise reader.fail(
+                    "anns.gt_names",
+                    "a nuPlan object type (vehicle, pedestrian, bicycle, traffic_cone, barrier, "
+                    "czone_sign, generic_object)",
+                    frame.token,
+                    name,
+                ) from None
             track = frame.track_tokens[j]
             future = np.zeros((FUTURE_STEPS, 3))
             valid = np.zeros(FUTURE_STEPS, dtype=bool)
@@ -673,9 +769,19 @@ class NavsimAdapter(Adapter):
         return tuple(boxes)
 
 
-def convert_navsim(logs: str | Path, maps_root: str | Path, out: str | Path, *, split: str | None = None,
-                   scene_filter: SceneFilter | None = None, sensor_blobs: str | Path | None = None, workers: int = 1,
-                   strict: bool = False, progress: bool = True, require_sensors: bool = False) -> Manifest:  # fmt: skip
+def convert_navsim(
+    logs: str | Path,
+    maps_root: str | Path,
+    out: str | Path,
+    *,
+    split: str | None = None,
+    scene_filter: SceneFilter | None = None,
+    sensor_blobs: str | Path | None = None,
+    workers: int = 1,
+    strict: bool = False,
+    progress: bool = True,
+    require_sensors: bool = False,
+) -> Manifest:
     """Convert the NAVSIM/OpenScene logs in ``logs`` into the dataset folder ``out`` (resumable).
 
     Examples

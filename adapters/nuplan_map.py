@@ -87,8 +87,14 @@ _AREA_TABLES = {
     "stop_polygons": MapLayer.stop_line,
 }
 #: Tables every nuPlan map has and the conversion cannot do without.
-REQUIRED_TABLES = ("lanes_polygons", "lane_connectors", "baseline_paths", "gen_lane_connectors_scaled_width_polygons",
-                   "lane_groups_polygons", "lane_group_connectors")  # fmt: skip
+REQUIRED_TABLES = (
+    "lanes_polygons",
+    "lane_connectors",
+    "baseline_paths",
+    "gen_lane_connectors_scaled_width_polygons",
+    "lane_groups_polygons",
+    "lane_group_connectors",
+)
 
 
 def gpkg_wkb(blob: bytes, path: str | Path | None = None, record: str | None = None) -> bytes | None:
@@ -99,17 +105,23 @@ def gpkg_wkb(blob: bytes, path: str | Path | None = None, record: str | None = N
     """
     data = bytes(blob)
     if len(data) < 8 or data[:2] != b"GP":
-        raise InputError(path, "geometry", "a GeoPackage binary geometry (magic 'GP')", record=record, got=repr(data[:4]))
+        raise InputError(
+            path, "geometry", "a GeoPackage binary geometry (magic 'GP')", record=record, got=repr(data[:4])
+        )
     flags = data[3]
     if flags & 0b0010_0000:
-        raise InputError(path, "geometry", "a standard GeoPackage geometry", record=record, got="an extended GeoPackage geometry")
+        raise InputError(
+            path, "geometry", "a standard GeoPackage geometry", record=record, got="an extended GeoPackage geometry"
+        )
     envelope = _ENVELOPE_BYTES.get((flags >> 1) & 0b111)
     if envelope is None:
         raise InputError(path, "geometry", "an envelope indicator 0-4", record=record, got=str((flags >> 1) & 0b111))
     return None if flags & 0b0001_0000 else data[8 + envelope :]
 
 
-def parse_gpkg_geometry(blob: bytes, path: str | Path | None = None, record: str | None = None) -> shapely.Geometry | None:
+def parse_gpkg_geometry(
+    blob: bytes, path: str | Path | None = None, record: str | None = None
+) -> shapely.Geometry | None:
     """One GeoPackage-binary geometry blob as a shapely geometry; ``None`` for an empty geometry.
 
     Raises :class:`InputError` (naming ``path`` and ``record``) for a blob that is not
@@ -121,7 +133,9 @@ def parse_gpkg_geometry(blob: bytes, path: str | Path | None = None, record: str
     try:
         return shapely.from_wkb(wkb)
     except shapely.errors.GEOSException as exc:
-        raise InputError(path, "geometry", "valid WKB after the GeoPackage header", record=record, got=str(exc)) from None
+        raise InputError(
+            path, "geometry", "valid WKB after the GeoPackage header", record=record, got=str(exc)
+        ) from None
 
 
 def gpkg_srs_id(blob: bytes) -> int:
@@ -167,8 +181,12 @@ class _GeoPackage:
             self.srs = {int(r["srs_id"]): r for r in _rows(self.conn, "gpkg_spatial_ref_sys")}
         except sqlite3.Error as exc:
             self.conn.close()
-            raise InputError(path, None, "a GeoPackage (SQLite with gpkg_contents, gpkg_geometry_columns, gpkg_spatial_ref_sys)",
-                             got=str(exc)) from None  # fmt: skip
+            raise InputError(
+                path,
+                None,
+                "a GeoPackage (SQLite with gpkg_contents, gpkg_geometry_columns, gpkg_spatial_ref_sys)",
+                got=str(exc),
+            ) from None
         self.tables = contents
         self.projection = self._projection()
 
@@ -183,14 +201,21 @@ class _GeoPackage:
             return  # undefined Cartesian / geographic: taken as the map's own frame
         srs = self.srs.get(srs_id)
         if srs is None:
-            raise InputError(self.path, "srs_id", "a coordinate system listed in gpkg_spatial_ref_sys", record=table, got=str(srs_id))
+            raise InputError(
+                self.path, "srs_id", "a coordinate system listed in gpkg_spatial_ref_sys", record=table, got=str(srs_id)
+            )
         named = f"{srs.get('organization', '')}:{srs.get('organization_coordsys_id', '')}"
         zone = utm_zone(named) or utm_zone(str(srs.get("definition") or ""))
         wanted = utm_zone(self.projection) if self.projection else None
         if zone is None or (wanted is not None and zone != wanted):
-            raise InputError(self.path, "srs_id", f"geometries in the map's UTM frame ({self.projection or 'a UTM zone'}); "
-                             "reprojection needs GDAL/PROJ, which this reader does not use",
-                             record=table, got=f"{named} {str(srs.get('srs_name') or '')}".strip())  # fmt: skip
+            raise InputError(
+                self.path,
+                "srs_id",
+                f"geometries in the map's UTM frame ({self.projection or 'a UTM zone'}); "
+                "reprojection needs GDAL/PROJ, which this reader does not use",
+                record=table,
+                got=f"{named} {str(srs.get('srs_name') or '')}".strip(),
+            )
 
     def table(self, table: str) -> list[dict[str, Any]]:
         """Rows of ``table``; ``fid`` is the primary key as ``str`` and ``geometry`` a shapely geometry (or None)."""
@@ -211,10 +236,14 @@ class _GeoPackage:
                 checked.add(srs_id)
             wkbs.append(None if blob is None else gpkg_wkb(blob, self.path, f"{table}/{row['fid']}"))
         try:
-            geometries = shapely.force_2d(shapely.from_wkb(np.array(wkbs, dtype=object)))  # one vectorised call per table
+            geometries = shapely.force_2d(
+                shapely.from_wkb(np.array(wkbs, dtype=object))
+            )  # one vectorised call per table
         except shapely.errors.GEOSException as exc:
             bad = next((row["fid"] for row, wkb in zip(rows, wkbs) if wkb is not None and not _parses(wkb)), None)
-            raise InputError(self.path, "geometry", "valid WKB after the GeoPackage header", record=f"{table}/{bad}", got=str(exc)) from None
+            raise InputError(
+                self.path, "geometry", "valid WKB after the GeoPackage header", record=f"{table}/{bad}", got=str(exc)
+            ) from None
         for row, geometry in zip(rows, geometries):
             row["geometry"] = geometry
         return rows
@@ -271,7 +300,12 @@ def _elements(gpkg: _GeoPackage, map_id: str) -> tuple[MapElement, ...]:
     path = gpkg.path
     missing = [t for t in REQUIRED_TABLES if t not in gpkg.tables]
     if missing:
-        raise InputError(path, missing[0], "a nuPlan map table (see cmmi_bench.adapters.nuplan_map)", got=f"{len(missing)} required table(s) missing")
+        raise InputError(
+            path,
+            missing[0],
+            "a nuPlan map table (see cmmi_bench.adapters.nuplan_map)",
+            got=f"{len(missing)} required table(s) missing",
+        )
     baselines_by_lane: dict[str, shapely.LineString] = {}
     baselines_by_connector: dict[str, shapely.LineString] = {}
     for row in gpkg.table("baseline_paths"):
@@ -282,7 +316,9 @@ def _elements(gpkg: _GeoPackage, map_id: str) -> tuple[MapElement, ...]:
             baselines_by_lane[lane] = line
         if (connector := _id(row.get("lane_connector_fid"))) is not None:
             baselines_by_connector[connector] = line
-    connector_polygons = {_id(r["lane_connector_fid"]): r["geometry"] for r in gpkg.table("gen_lane_connectors_scaled_width_polygons")}
+    connector_polygons = {
+        _id(r["lane_connector_fid"]): r["geometry"] for r in gpkg.table("gen_lane_connectors_scaled_width_polygons")
+    }
 
     connectors = gpkg.table("lane_connectors")
     lane_out: dict[str, list[str]] = defaultdict(list)
@@ -306,17 +342,46 @@ def _elements(gpkg: _GeoPackage, map_id: str) -> tuple[MapElement, ...]:
         fid = row["fid"]
         if row["geometry"] is None:
             raise InputError(path, "geometry", "a lane polygon", record=f"lanes_polygons/{fid}")
-        elements.append(MapElement(map_id, fid, MapLayer.lane, row["geometry"], baselines_by_lane.get(fid),
-                                   tuple(lane_in[fid]), tuple(lane_out[fid]), _id(row.get("lane_group_fid")),
-                                   _speed(row.get("speed_limit_mps"))))  # fmt: skip
+        elements.append(
+            MapElement(
+                map_id,
+                fid,
+                MapLayer.lane,
+                row["geometry"],
+                baselines_by_lane.get(fid),
+                tuple(lane_in[fid]),
+                tuple(lane_out[fid]),
+                _id(row.get("lane_group_fid")),
+                _speed(row.get("speed_limit_mps")),
+            )
+        )
     for row in connectors:
         fid = row["fid"]
         polygon = connector_polygons.get(fid)
         if polygon is None:
-            raise InputError(path, "geometry", "a polygon in gen_lane_connectors_scaled_width_polygons", record=f"lane_connectors/{fid}")
-        links = tuple(x for x in (_id(row.get("exit_lane_fid")),) if x), tuple(x for x in (_id(row.get("entry_lane_fid")),) if x)
-        elements.append(MapElement(map_id, fid, MapLayer.lane_connector, polygon, baselines_by_connector.get(fid),
-                                   links[0], links[1], _id(row.get("lane_group_connector_fid")), _speed(row.get("speed_limit_mps"))))  # fmt: skip
+            raise InputError(
+                path,
+                "geometry",
+                "a polygon in gen_lane_connectors_scaled_width_polygons",
+                record=f"lane_connectors/{fid}",
+            )
+        links = (
+            tuple(x for x in (_id(row.get("exit_lane_fid")),) if x),
+            tuple(x for x in (_id(row.get("entry_lane_fid")),) if x),
+        )
+        elements.append(
+            MapElement(
+                map_id,
+                fid,
+                MapLayer.lane_connector,
+                polygon,
+                baselines_by_connector.get(fid),
+                links[0],
+                links[1],
+                _id(row.get("lane_group_connector_fid")),
+                _speed(row.get("speed_limit_mps")),
+            )
+        )
     for table, layer in _AREA_TABLES.items():
         if table not in gpkg.tables:
             continue  # optional layers (every released map has them)
@@ -327,7 +392,10 @@ def _elements(gpkg: _GeoPackage, map_id: str) -> tuple[MapElement, ...]:
             if table == "lane_groups_polygons":
                 links = tuple(block_in[fid]), tuple(block_out[fid])
             elif table == "lane_group_connectors":
-                links = tuple(x for x in (_id(row.get("from_lane_group_fid")),) if x), tuple(x for x in (_id(row.get("to_lane_group_fid")),) if x)
+                links = (
+                    tuple(x for x in (_id(row.get("from_lane_group_fid")),) if x),
+                    tuple(x for x in (_id(row.get("to_lane_group_fid")),) if x),
+                )
             else:
                 links = (), ()
             elements.append(MapElement(map_id, fid, layer, row["geometry"], None, links[0], links[1]))
@@ -353,6 +421,10 @@ def resolve_map(maps_root: str | Path, location: str) -> tuple[Path, str]:
     else:
         candidates = sorted((root / location).glob("*/map.gpkg"))
     if len(candidates) != 1 or not candidates[0].is_file():
-        raise InputError(root / location, "map.gpkg", "exactly one nuPlan map GeoPackage LOCATION/VERSION/map.gpkg",
-                         got=f"{len([c for c in candidates if c.is_file()])} found")  # fmt: skip
+        raise InputError(
+            root / location,
+            "map.gpkg",
+            "exactly one nuPlan map GeoPackage LOCATION/VERSION/map.gpkg",
+            got=f"{len([c for c in candidates if c.is_file()])} found",
+        )
     return candidates[0], f"{location}/{candidates[0].parent.name}"

@@ -83,9 +83,19 @@ from cmmi_bench.core.store import SourceInfo
 
 #: The tables this adapter reads (``map.json`` is not needed: maps are found by location).
 TABLES = (
-    "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
-    "sample_annotation", "instance", "category", "attribute", "visibility", "log",
-)  # fmt: skip
+    "scene",
+    "sample",
+    "sample_data",
+    "ego_pose",
+    "calibrated_sensor",
+    "sensor",
+    "sample_annotation",
+    "instance",
+    "category",
+    "attribute",
+    "visibility",
+    "log",
+)
 #: The devkit's ``box_velocity`` default: neighbours further apart in time give no velocity.
 VELOCITY_MAX_TIME_DIFF_S = 1.5
 #: The channel whose keyframe defines the ego pose of a sample.
@@ -116,7 +126,9 @@ class Tables:
         try:
             return record[name]
         except KeyError:
-            raise InputError(self.path(table), name, "a value (the field is missing)", record=record.get("token")) from None
+            raise InputError(
+                self.path(table), name, "a value (the field is missing)", record=record.get("token")
+            ) from None
 
     def ref(self, table: str, record: Mapping[str, Any], name: str, target: str) -> Mapping[str, Any]:
         """The ``target`` record that ``record[name]`` points at; a dangling token is an :class:`InputError`."""
@@ -124,7 +136,9 @@ class Tables:
         try:
             return self.rows[target][token]
         except (KeyError, TypeError):
-            raise InputError(self.path(table), name, f"a token of {target}.json", record=record.get("token"), got=repr(token)) from None
+            raise InputError(
+                self.path(table), name, f"a token of {target}.json", record=record.get("token"), got=repr(token)
+            ) from None
 
     def pose(self, table: str, record: Mapping[str, Any]) -> Pose:
         """``record``'s ``translation`` and ``rotation`` as a :class:`Pose`; NaN/inf or a non-unit quaternion is an :class:`InputError`."""
@@ -132,10 +146,24 @@ class Tables:
         try:
             pose = Pose(translation, rotation)
         except (TypeError, ValueError):
-            raise InputError(self.path(table), "translation, rotation", "3 and 4 numbers", record=record.get("token"), got=f"{translation!r}, {rotation!r}"[:120]) from None
-        if not np.isfinite(pose.translation).all() or not abs(float(np.linalg.norm(pose.rotation)) - 1.0) <= UNIT_QUATERNION_TOL:
-            raise InputError(self.path(table), "translation, rotation", "a finite translation and a unit quaternion", record=record.get("token"),
-                             got=f"{pose.translation.tolist()}, {pose.rotation.tolist()}")
+            raise InputError(
+                self.path(table),
+                "translation, rotation",
+                "3 and 4 numbers",
+                record=record.get("token"),
+                got=f"{translation!r}, {rotation!r}"[:120],
+            ) from None
+        if (
+            not np.isfinite(pose.translation).all()
+            or not abs(float(np.linalg.norm(pose.rotation)) - 1.0) <= UNIT_QUATERNION_TOL
+        ):
+            raise InputError(
+                self.path(table),
+                "translation, rotation",
+                "a finite translation and a unit quaternion",
+                record=record.get("token"),
+                got=f"{pose.translation.tolist()}, {pose.rotation.tolist()}",
+            )
         return pose
 
     def link(self, table: str, token: str) -> Mapping[str, Any] | None:
@@ -253,7 +281,10 @@ def iter_json_list(path: Path, chunk_chars: int = JSON_CHUNK_CHARS) -> Iterator[
 
 
 def _read_table(
-    folder: Path, table: str, keep: Callable[[Mapping[str, Any]], bool] | None = None, shared: dict[str, str] | None = None
+    folder: Path,
+    table: str,
+    keep: Callable[[Mapping[str, Any]], bool] | None = None,
+    shared: dict[str, str] | None = None,
 ) -> dict[str, Mapping[str, Any]]:
     """``table``'s records by token: every record is checked, only those ``keep`` accepts are kept.
 
@@ -264,7 +295,9 @@ def _read_table(
     if not path.is_file():
         raise InputError(path, None, f"the {table} table of the nuScenes schema (file missing)")
     rows: dict[str, Mapping[str, Any]] = {}
-    token_keys: tuple[str, ...] = ()  # the token fields, from the first kept record (a table's records share their fields)
+    token_keys: tuple[
+        str, ...
+    ] = ()  # the token fields, from the first kept record (a table's records share their fields)
     for index, record in enumerate(iter_json_list(path)):
         if not isinstance(record, dict) or not isinstance(record.get("token"), str):
             raise InputError(path, "token", "a record with a string token", record=index)
@@ -272,7 +305,9 @@ def _read_table(
             continue
         if shared is not None:
             if not rows:
-                token_keys = tuple(k for k in record if k in ("token", "prev", "next") or k.endswith(("token", "tokens")))
+                token_keys = tuple(
+                    k for k in record if k in ("token", "prev", "next") or k.endswith(("token", "tokens"))
+                )
             for key in token_keys:
                 value = record.get(key)
                 if type(value) is str:
@@ -299,14 +334,21 @@ def load_tables(folder: Path) -> Tables:
 @lru_cache(maxsize=2)
 def _load_tables(folder: Path, signature: tuple[tuple[int, int], ...]) -> Tables:
     shared: dict[str, str] = {}
-    rows = {table: _read_table(folder, table, shared=shared) for table in TABLES if table not in ("sample_data", "ego_pose")}
+    rows = {
+        table: _read_table(folder, table, shared=shared) for table in TABLES if table not in ("sample_data", "ego_pose")
+    }
     lidar_calibrations = {
-        token for token, record in rows["calibrated_sensor"].items()
+        token
+        for token, record in rows["calibrated_sensor"].items()
         if rows["sensor"].get(record.get("sensor_token"), {}).get("modality") == SensorModality.lidar.value
-    }  # fmt: skip
+    }
 
     def needed_data(record: Mapping[str, Any]) -> bool:
-        return bool(record.get("is_key_frame")) or not lidar_calibrations or record.get("calibrated_sensor_token") in lidar_calibrations
+        return (
+            bool(record.get("is_key_frame"))
+            or not lidar_calibrations
+            or record.get("calibrated_sensor_token") in lidar_calibrations
+        )
 
     rows["sample_data"] = _read_table(folder, "sample_data", needed_data, shared)
     poses = {record.get("ego_pose_token") for record in rows["sample_data"].values()}
@@ -320,12 +362,16 @@ def _load_tables(folder: Path, signature: tuple[tuple[int, int], ...]) -> Tables
         by_sample[tables.field("sample_data", record, "sample_token")].append(token)
     annotations: dict[str, list[str]] = defaultdict(list)
     for token, record in rows["sample_annotation"].items():
-        tables.ref("sample_annotation", record, "sample_token", "sample")  # an annotation of no sample is an error, as in the devkit
+        tables.ref(
+            "sample_annotation", record, "sample_token", "sample"
+        )  # an annotation of no sample is an error, as in the devkit
         annotations[tables.field("sample_annotation", record, "sample_token")].append(token)
     return Tables(folder, rows, dict(by_scene), dict(by_sample), dict(annotations))
 
 
-def box_velocity(tables: Tables, annotation: Mapping[str, Any], max_time_diff_s: float = VELOCITY_MAX_TIME_DIFF_S) -> np.ndarray:
+def box_velocity(
+    tables: Tables, annotation: Mapping[str, Any], max_time_diff_s: float = VELOCITY_MAX_TIME_DIFF_S
+) -> np.ndarray:
     """(3,) global velocity of an annotation as nuscenes-devkit's ``NuScenes.box_velocity`` computes it, m/s.
 
     The centred difference of the previous and next annotation of the instance over their
@@ -345,7 +391,9 @@ def box_velocity(tables: Tables, annotation: Mapping[str, Any], max_time_diff_s:
     limit = 2 * max_time_diff_s if first is not annotation and last is not annotation else max_time_diff_s
     if span > limit or span <= 0:
         return np.full(3, np.nan)
-    return (np.asarray(last["translation"], dtype=np.float64) - np.asarray(first["translation"], dtype=np.float64)) / span
+    return (
+        np.asarray(last["translation"], dtype=np.float64) - np.asarray(first["translation"], dtype=np.float64)
+    ) / span
 
 
 def sensor_format(filename: str, declared: object = None) -> str:
@@ -425,8 +473,15 @@ class NuScenesAdapter(Adapter):
         return self.root
 
     def source_info(self) -> SourceInfo:
-        options = {"flavour": self.flavour.value, "split": self.split, "tables": str(self.tables_dir), "check_files": self.check_files, "sweeps": self.sweeps,
-                   "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
+        options = {
+            "flavour": self.flavour.value,
+            "split": self.split,
+            "tables": str(self.tables_dir),
+            "check_files": self.check_files,
+            "sweeps": self.sweeps,
+            "require_sensors": self.require_sensors,
+            "command_rule": COMMAND_RULE,
+        }
         if self.scene_names is not None:
             options["scene_names"] = list(self.scene_names)
         return SourceInfo(self.dataset.value, self.tables_dir.name, str(self.root), options)
@@ -441,11 +496,15 @@ class NuScenesAdapter(Adapter):
         if names is not None:
             missing = names - {tables.rows["scene"][t].get("name") for t in chosen}
             if missing:
-                raise InputError(tables.path("scene"), "name", "the scene names asked for", got=f"unknown {sorted(missing)[:5]}")
+                raise InputError(
+                    tables.path("scene"), "name", "the scene names asked for", got=f"unknown {sorted(missing)[:5]}"
+                )
         return chosen
 
     def _map_id(self, location: str) -> str | None:
-        return f"{self.flavour.value}-{location}" if location and expansion_path(self.root, location).is_file() else None
+        return (
+            f"{self.flavour.value}-{location}" if location and expansion_path(self.root, location).is_file() else None
+        )
 
     def load_map(self, map_id: str) -> list[MapElement]:
         """The map-expansion layers of the location ``map_id`` names (``<flavour>-<location>``)."""
@@ -455,11 +514,21 @@ class NuScenesAdapter(Adapter):
     def convert_scene(self, scene_id: str) -> SceneData:
         try:
             return self._convert_scene(scene_id)
-        except (TypeError, ValueError, IndexError, KeyError) as exc:  # a field of the wrong type or shape somewhere in the scene's records
+        except (
+            TypeError,
+            ValueError,
+            IndexError,
+            KeyError,
+        ) as exc:  # a field of the wrong type or shape somewhere in the scene's records
             if isinstance(exc, InputError):
                 raise
-            raise InputError(self._tables().folder, None, "records with fields of the nuScenes schema's types", record=scene_id,
-                             got=f"{type(exc).__name__}: {exc}") from None
+            raise InputError(
+                self._tables().folder,
+                None,
+                "records with fields of the nuScenes schema's types",
+                record=scene_id,
+                got=f"{type(exc).__name__}: {exc}",
+            ) from None
 
     def _convert_scene(self, scene_id: str) -> SceneData:
         tables = self._tables()
@@ -469,7 +538,9 @@ class NuScenesAdapter(Adapter):
         log = tables.ref("scene", scene, "log_token", "log")
         location = str(tables.field("log", log, "location"))
         map_id = self._map_id(location)
-        tokens = sorted(tables.samples_by_scene.get(scene_id, ()), key=lambda t: float(tables.rows["sample"][t]["timestamp"]))
+        tokens = sorted(
+            tables.samples_by_scene.get(scene_id, ()), key=lambda t: float(tables.rows["sample"][t]["timestamp"])
+        )
         keyframes = [self._reference_data(tables, t) for t in tokens]
         track_t, track = self._ego_track(tables, tokens)
         futures = track_futures(self._instance_tracks(tables, tokens))
@@ -502,7 +573,9 @@ class NuScenesAdapter(Adapter):
                     sensors=self._sensors(tables, token, reference, ego_record, files),
                 )
             )
-        return SceneData(samples, absent_sensors=tuple(files.absent))  # the location's map comes from load_map, once per dataset
+        return SceneData(
+            samples, absent_sensors=tuple(files.absent)
+        )  # the location's map comes from load_map, once per dataset
 
     # -- pieces of a scene ---------------------------------------------------------------
 
@@ -516,9 +589,17 @@ class NuScenesAdapter(Adapter):
         keyframes = [tables.rows["sample_data"][t] for t in tables.data_by_sample.get(sample_token, ())]
         keyframes = [d for d in keyframes if d.get("is_key_frame")]
         if not keyframes:
-            raise InputError(tables.path("sample_data"), "sample_token", "at least one keyframe sample_data per sample", record=sample_token)
+            raise InputError(
+                tables.path("sample_data"),
+                "sample_token",
+                "at least one keyframe sample_data per sample",
+                record=sample_token,
+            )
         channels = [self._channel(tables, d) for d in keyframes]
-        order = sorted(range(len(keyframes)), key=lambda i: (channels[i][0] != REFERENCE_CHANNEL, channels[i][1] != "lidar", channels[i][0]))
+        order = sorted(
+            range(len(keyframes)),
+            key=lambda i: (channels[i][0] != REFERENCE_CHANNEL, channels[i][1] != "lidar", channels[i][0]),
+        )
         return keyframes[order[0]]
 
     def _ego_track(self, tables: Tables, tokens: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -548,17 +629,31 @@ class NuScenesAdapter(Adapter):
                 centre = tables.field("sample_annotation", ann, "translation")
                 yaw = float(yaw_from_quaternion(tables.field("sample_annotation", ann, "rotation")))
                 instance = tables.field("sample_annotation", ann, "instance_token")
-                if tracks[instance] and tracks[instance][-1][0] == t:  # two boxes of one object at one time: no track to follow
-                    raise InputError(tables.path("sample_annotation"), "instance_token", "one annotation per instance and sample", record=ann_token, got=repr(instance))
+                if (
+                    tracks[instance] and tracks[instance][-1][0] == t
+                ):  # two boxes of one object at one time: no track to follow
+                    raise InputError(
+                        tables.path("sample_annotation"),
+                        "instance_token",
+                        "one annotation per instance and sample",
+                        record=ann_token,
+                        got=repr(instance),
+                    )
                 tracks[instance].append((t, np.array([*centre[:3], yaw], dtype=np.float64)))
         return {k: (np.array([t for t, _ in v]), np.array([p for _, p in v])) for k, v in tracks.items()}
 
-    def _boxes(self, tables: Tables, sample_token: str, pose: Pose, t0: float, futures: TrackFutures) -> tuple[Box3D, ...]:
+    def _boxes(
+        self, tables: Tables, sample_token: str, pose: Pose, t0: float, futures: TrackFutures
+    ) -> tuple[Box3D, ...]:
         table = "sample_annotation"
         records = [tables.rows[table][t] for t in tables.annotations_by_sample.get(sample_token, ())]
         if not records:
             return ()
-        centres = points_to_frame(np.array([tables.field(table, r, "translation") for r in records], dtype=np.float64), pose.translation, pose.rotation)
+        centres = points_to_frame(
+            np.array([tables.field(table, r, "translation") for r in records], dtype=np.float64),
+            pose.translation,
+            pose.rotation,
+        )
         rotations = np.array([tables.field(table, r, "rotation") for r in records], dtype=np.float64).reshape(-1, 4)
         # Headings and ground velocities turn by the ego yaw alone: nuScenes boxes rotate about
         # +z only, so the global box is recovered exactly (metrics/detection_inputs.py).
@@ -572,18 +667,37 @@ class NuScenesAdapter(Adapter):
             label = str(tables.field("category", category, "name"))
             unified = unify_label(self.flavour, label)
             if unified is None:
-                raise InputError(tables.path("category"), "name", f"a {self.flavour.value} category of the taxonomy", record=category["token"], got=repr(label))
+                raise InputError(
+                    tables.path("category"),
+                    "name",
+                    f"a {self.flavour.value} category of the taxonomy",
+                    record=category["token"],
+                    got=repr(label),
+                )
             w, l, h = (float(v) for v in tables.field(table, record, "size"))
             if not np.isfinite([w, l, h, *centre, yaw]).all():
-                raise InputError(tables.path(table), "translation, size, rotation", "finite numbers", record=record["token"],
-                                 got=f"centre {list(centre)}, size {[w, l, h]}, yaw {yaw}")
+                raise InputError(
+                    tables.path(table),
+                    "translation, size, rotation",
+                    "finite numbers",
+                    record=record["token"],
+                    got=f"centre {list(centre)}, size {[w, l, h]}, yaw {yaw}",
+                )
             velocity = rotate_2d(box_velocity(tables, record)[:2], -ego_yaw)
             attributes = [tables.rows["attribute"].get(a) for a in record.get("attribute_tokens", ())]
             if any(a is None for a in attributes):
-                raise InputError(tables.path(table), "attribute_tokens", "tokens of attribute.json", record=record["token"])
+                raise InputError(
+                    tables.path(table), "attribute_tokens", "tokens of attribute.json", record=record["token"]
+                )
             visibility = str(record.get("visibility_token") or "")
             if visibility and visibility not in tables.rows["visibility"]:
-                raise InputError(tables.path(table), "visibility_token", "a token of visibility.json", record=record["token"], got=repr(visibility))
+                raise InputError(
+                    tables.path(table),
+                    "visibility_token",
+                    "a token of visibility.json",
+                    record=record["token"],
+                    got=repr(visibility),
+                )
             boxes.append(
                 Box3D(
                     token=record["token"],
@@ -604,7 +718,12 @@ class NuScenesAdapter(Adapter):
         return tuple(boxes)
 
     def _sensors(
-        self, tables: Tables, sample_token: str, reference: Mapping[str, Any], keyframe_ego: Mapping[str, Any], files: SensorFiles
+        self,
+        tables: Tables,
+        sample_token: str,
+        reference: Mapping[str, Any],
+        keyframe_ego: Mapping[str, Any],
+        files: SensorFiles,
     ) -> tuple[SensorRef, ...]:
         """The keyframe ``sample_data`` of the sample, then ``sweeps`` earlier sweeps of the reference LiDAR
         (those whose files are absent left out, in ``files``)."""
@@ -614,7 +733,11 @@ class NuScenesAdapter(Adapter):
             data = tables.rows["sample_data"][data_token]
             if data.get("is_key_frame"):
                 channel, modality = self._channel(tables, data)
-                refs.append(self._sensor_ref(tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"], sample_token, files))
+                refs.append(
+                    self._sensor_ref(
+                        tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"], sample_token, files
+                    )
+                )
         refs = [r for r in refs if r is not None]
         refs.sort(key=lambda r: r.channel)
         channel, modality = self._channel(tables, reference)
@@ -623,14 +746,30 @@ class NuScenesAdapter(Adapter):
             data = tables.link("sample_data", str(data.get("prev", "")))
             if data is None:
                 break
-            sweep = self._sensor_ref(tables, data, f"{channel}{SWEEP_SUFFIX}{k}", modality, global_to_keyframe, keyframe_ego["token"], sample_token, files)
+            sweep = self._sensor_ref(
+                tables,
+                data,
+                f"{channel}{SWEEP_SUFFIX}{k}",
+                modality,
+                global_to_keyframe,
+                keyframe_ego["token"],
+                sample_token,
+                files,
+            )
             if sweep is not None:
                 refs.append(sweep)
         return tuple(refs)
 
     def _sensor_ref(
-        self, tables: Tables, data: Mapping[str, Any], channel: str, modality: str, global_to_keyframe: np.ndarray, keyframe_ego_token: str,
-        sample_token: str, files: SensorFiles,
+        self,
+        tables: Tables,
+        data: Mapping[str, Any],
+        channel: str,
+        modality: str,
+        global_to_keyframe: np.ndarray,
+        keyframe_ego_token: str,
+        sample_token: str,
+        files: SensorFiles,
     ) -> SensorRef | None:
         """The reference of one ``sample_data`` record; ``None`` when its file is absent."""
         calibration = tables.ref("sample_data", data, "calibrated_sensor_token", "calibrated_sensor")
@@ -659,12 +798,29 @@ class NuScenesAdapter(Adapter):
             role=default_sensor_role(self.dataset, channel, modality),
         )
 
-    def _check_file(self, data: Mapping[str, Any], filename: str, channel: str, modality: str, sample_token: str, files: SensorFiles) -> bool:
+    def _check_file(
+        self, data: Mapping[str, Any], filename: str, channel: str, modality: str, sample_token: str, files: SensorFiles
+    ) -> bool:
         """Whether the file is there (whole, else bad input); an absent one goes to ``files``."""
         path = self.root / filename
-        if not files.present(path, sample_token=sample_token, channel=channel, rel=filename, expected="the sensor file sample_data.json names", record=data["token"]):
+        if not files.present(
+            path,
+            sample_token=sample_token,
+            channel=channel,
+            rel=filename,
+            expected="the sensor file sample_data.json names",
+            record=data["token"],
+        ):
             return False
         size = path.stat().st_size
-        if size == 0 or (modality == SensorModality.lidar.value and filename.endswith(".bin") and size % LIDAR_POINT_BYTES):
-            raise InputError(path, None, f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)", record=data["token"], got=f"{size} bytes")
+        if size == 0 or (
+            modality == SensorModality.lidar.value and filename.endswith(".bin") and size % LIDAR_POINT_BYTES
+        ):
+            raise InputError(
+                path,
+                None,
+                f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)",
+                record=data["token"],
+                got=f"{size} bytes",
+            )
         return True

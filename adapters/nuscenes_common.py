@@ -99,7 +99,12 @@ def pose_matrix(translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.float
 
 
 def interpolate_track(
-    times_s: ArrayLike, track: ArrayLike, query_s: ArrayLike, *, max_gap_s: float = MAX_GAP_S, tolerance_s: float = EDGE_TOLERANCE_S
+    times_s: ArrayLike,
+    track: ArrayLike,
+    query_s: ArrayLike,
+    *,
+    max_gap_s: float = MAX_GAP_S,
+    tolerance_s: float = EDGE_TOLERANCE_S,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Resample a track of poses at ``query_s`` by linear interpolation.
 

@@ -91,9 +91,16 @@ from cmmi_bench.core.store import SourceInfo
 LIDAR_CHANNEL = "LIDAR_TOP"
 #: mmdetection3d's ``nus_attributes`` (``mmdet3d/datasets/convert_utils.py``): what ``attr_label`` indexes.
 NUSCENES_ATTRIBUTES = (
-    "cycle.with_rider", "cycle.without_rider", "pedestrian.moving", "pedestrian.standing",
-    "pedestrian.sitting_lying_down", "vehicle.moving", "vehicle.parked", "vehicle.stopped", "None",
-)  # fmt: skip
+    "cycle.with_rider",
+    "cycle.without_rider",
+    "pedestrian.moving",
+    "pedestrian.standing",
+    "pedestrian.sitting_lying_down",
+    "vehicle.moving",
+    "vehicle.parked",
+    "vehicle.stopped",
+    "None",
+)
 #: A camera record and its instance are one box when their LiDAR-frame centres are this close (m);
 #: the real nuScenes keyframe's agree to 2e-6 m (``lidar2cam`` is stored in float32).
 CAM_INSTANCE_MATCH_M = 0.01
@@ -177,8 +184,16 @@ def _matrix(path: Path, value: Any, key: str, record: Any, shape: tuple[int, int
     if m.shape != shape or not np.isfinite(m).all():
         raise InputError(path, key, f"a finite {shape} matrix", record=record, got=f"shape {m.shape}")
     rotation = m[:3, :3]
-    if key not in ("cam2img", "cam_intrinsic") and not (np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-5) and np.linalg.det(rotation) > 0):
-        raise InputError(path, key, "a rigid transform (its 3 x 3 block a rotation)", record=record, got=str(rotation.round(4).tolist()))
+    if key not in ("cam2img", "cam_intrinsic") and not (
+        np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-5) and np.linalg.det(rotation) > 0
+    ):
+        raise InputError(
+            path,
+            key,
+            "a rigid transform (its 3 x 3 block a rotation)",
+            record=record,
+            got=str(rotation.round(4).tolist()),
+        )
     return m
 
 
@@ -196,11 +211,19 @@ def _boxes(path: Path, value: Any, key: str, record: Any, n: int | None = None) 
     if boxes.ndim != 2 or boxes.shape[1] < 7 or (n is not None and len(boxes) != n):
         raise InputError(path, key, "an (N, 7+) array of boxes", record=record, got=f"shape {boxes.shape}")
     if not np.isfinite(boxes[:, :7]).all():
-        raise InputError(path, key, "finite box values", record=record, got=f"box {int(np.flatnonzero(~np.isfinite(boxes[:, :7]).all(axis=1))[0])} is not")
+        raise InputError(
+            path,
+            key,
+            "finite box values",
+            record=record,
+            got=f"box {int(np.flatnonzero(~np.isfinite(boxes[:, :7]).all(axis=1))[0])} is not",
+        )
     return boxes[:, :7]
 
 
-def _column(path: Path, entry: Mapping[str, Any], key: str, record: Any, n: int, fill: float, width: int = 0) -> np.ndarray:
+def _column(
+    path: Path, entry: Mapping[str, Any], key: str, record: Any, n: int, fill: float, width: int = 0
+) -> np.ndarray:
     if key not in entry or entry[key] is None:
         return np.full((n, width) if width else n, fill, dtype=np.float64)
     arr = np.asarray(entry[key], dtype=np.float64)
@@ -216,7 +239,9 @@ def _track_ids(entry: Mapping[str, Any], n: int) -> tuple[str, ...]:
     return ("",) * n
 
 
-def _cam_instance_attributes(path: Path, token: str, entry: Mapping[str, Any], centres: np.ndarray, labels: np.ndarray) -> tuple[str, ...]:
+def _cam_instance_attributes(
+    path: Path, token: str, entry: Mapping[str, Any], centres: np.ndarray, labels: np.ndarray
+) -> tuple[str, ...]:
     """Per instance ((N, 3) LiDAR-frame centres, (N,) class indices), the attribute its ``cam_instances`` records give ("" for none)."""
     attributes: list[str | None] = [None] * len(centres)
     images = dict(entry.get("images") or {})
@@ -233,17 +258,39 @@ def _cam_instance_attributes(path: Path, token: str, entry: Mapping[str, Any], c
             here = f"{where}/{k}"
             attr = int(record["attr_label"])
             if not 0 <= attr < len(NUSCENES_ATTRIBUTES):
-                raise InputError(path, "attr_label", f"an index below {len(NUSCENES_ATTRIBUTES)} (mmdetection3d's nus_attributes)", record=here, got=str(attr))
+                raise InputError(
+                    path,
+                    "attr_label",
+                    f"an index below {len(NUSCENES_ATTRIBUTES)} (mmdetection3d's nus_attributes)",
+                    record=here,
+                    got=str(attr),
+                )
             box = np.asarray(_get(path, record, "bbox_3d", here), dtype=np.float64).reshape(-1)
             centre = cam2lidar[:3, :3] @ box[:3] + cam2lidar[:3, 3]
-            distance = np.where(labels == int(record.get("bbox_label_3d", record.get("bbox_label", -1))), np.linalg.norm(centres - centre, axis=1), np.inf)
+            distance = np.where(
+                labels == int(record.get("bbox_label_3d", record.get("bbox_label", -1))),
+                np.linalg.norm(centres - centre, axis=1),
+                np.inf,
+            )
             j = int(np.argmin(distance)) if len(distance) else -1
             if j < 0 or distance[j] > CAM_INSTANCE_MATCH_M:
                 nearest = f"{distance[j]:.3f} m" if j >= 0 and np.isfinite(distance[j]) else "none of its class"
-                raise InputError(path, "bbox_3d", f"a camera box within {CAM_INSTANCE_MATCH_M} m of an instance of its class", record=here, got=f"nearest {nearest}")
+                raise InputError(
+                    path,
+                    "bbox_3d",
+                    f"a camera box within {CAM_INSTANCE_MATCH_M} m of an instance of its class",
+                    record=here,
+                    got=f"nearest {nearest}",
+                )
             name = "" if NUSCENES_ATTRIBUTES[attr] == "None" else NUSCENES_ATTRIBUTES[attr]
             if attributes[j] is not None and attributes[j] != name:
-                raise InputError(path, "attr_label", f"one attribute per instance (instance {j} has {attributes[j]!r})", record=here, got=repr(name))
+                raise InputError(
+                    path,
+                    "attr_label",
+                    f"one attribute per instance (instance {j} has {attributes[j]!r})",
+                    record=here,
+                    got=repr(name),
+                )
             attributes[j] = name
     return tuple(a or "" for a in attributes)
 
@@ -255,13 +302,23 @@ def _legacy_entry(path: Path, index: int, entry: Mapping[str, Any], legacy_boxes
         boxes = boxes[:, [0, 1, 2, 4, 3, 5, 6]]
         boxes[:, 6] = -boxes[:, 6] - np.pi / 2
     n = len(boxes)
-    lidar2ego = pose_matrix(_get(path, entry, "lidar2ego_translation", token), _get(path, entry, "lidar2ego_rotation", token))
+    lidar2ego = pose_matrix(
+        _get(path, entry, "lidar2ego_translation", token), _get(path, entry, "lidar2ego_rotation", token)
+    )
     sweeps = []
     for k, sweep in enumerate(entry.get("sweeps") or ()):
         where = f"{token}/sweeps/{k}"
-        rotation = _matrix(path, _get(path, sweep, "sensor2lidar_rotation", where), "sensor2lidar_rotation", where, (3, 3))
+        rotation = _matrix(
+            path, _get(path, sweep, "sensor2lidar_rotation", where), "sensor2lidar_rotation", where, (3, 3)
+        )
         translation = np.asarray(_get(path, sweep, "sensor2lidar_translation", where), dtype=np.float64).reshape(3)
-        sweeps.append(SweepInfo(str(_get(path, sweep, "data_path", where)), lidar2ego @ _rigid(rotation, translation), round(float(_get(path, sweep, "timestamp", where)))))
+        sweeps.append(
+            SweepInfo(
+                str(_get(path, sweep, "data_path", where)),
+                lidar2ego @ _rigid(rotation, translation),
+                round(float(_get(path, sweep, "timestamp", where))),
+            )
+        )
     names = tuple(str(v) for v in entry.get("gt_names", ()))
     if len(names) != n:
         raise InputError(path, "gt_names", f"{n} names, one per box", record=token, got=str(len(names)))
@@ -272,7 +329,9 @@ def _legacy_entry(path: Path, index: int, entry: Mapping[str, Any], legacy_boxes
             CameraInfo(
                 channel=str(channel),
                 path=str(_get(path, cam, "data_path", where)),
-                cam2ego=pose_matrix(_get(path, cam, "sensor2ego_translation", where), _get(path, cam, "sensor2ego_rotation", where)),
+                cam2ego=pose_matrix(
+                    _get(path, cam, "sensor2ego_translation", where), _get(path, cam, "sensor2ego_rotation", where)
+                ),
                 intrinsics=_matrix(path, _get(path, cam, "cam_intrinsic", where), "cam_intrinsic", where, (3, 3)),
                 timestamp_us=round(float(_get(path, cam, "timestamp", where))),
                 cam2lidar=_rigid(
@@ -287,7 +346,9 @@ def _legacy_entry(path: Path, index: int, entry: Mapping[str, Any], legacy_boxes
         index=index,
         token=token,
         timestamp_us=round(float(_get(path, entry, "timestamp", token))),
-        ego2global=pose_matrix(_get(path, entry, "ego2global_translation", token), _get(path, entry, "ego2global_rotation", token)),
+        ego2global=pose_matrix(
+            _get(path, entry, "ego2global_translation", token), _get(path, entry, "ego2global_rotation", token)
+        ),
         lidar2ego=lidar2ego,
         lidar_path=str(_get(path, entry, "lidar_path", token)),
         cameras=tuple(cameras),
@@ -307,17 +368,26 @@ def _v11_entry(path: Path, index: int, entry: Mapping[str, Any], classes: Sequen
     token = str(_get(path, entry, "token", index))
     lidar = _get(path, entry, "lidar_points", token)
     instances = list(entry.get("instances") or ())
-    boxes = _boxes(path, [_get(path, inst, "bbox_3d", f"{token}/instances/{i}") for i, inst in enumerate(instances)], "bbox_3d", token)
+    boxes = _boxes(
+        path,
+        [_get(path, inst, "bbox_3d", f"{token}/instances/{i}") for i, inst in enumerate(instances)],
+        "bbox_3d",
+        token,
+    )
     names, labels = [], []
     for i, inst in enumerate(instances):
         label = int(inst.get("bbox_label_3d", inst.get("bbox_label", -1)))
         if label >= len(classes):
-            raise InputError(path, "bbox_label_3d", f"a class index below {len(classes)} (metainfo categories)", record=f"{token}/instances/{i}", got=str(label))
+            raise InputError(
+                path,
+                "bbox_label_3d",
+                f"a class index below {len(classes)} (metainfo categories)",
+                record=f"{token}/instances/{i}",
+                got=str(label),
+            )
         names.append(classes[label] if label >= 0 else "")
         labels.append(label)
-    per_box = {
-        key: [inst.get(key) for inst in instances] for key in ("velocity", "num_lidar_pts", "num_radar_pts")
-    }
+    per_box = {key: [inst.get(key) for inst in instances] for key in ("velocity", "num_lidar_pts", "num_radar_pts")}
     table = {key: values for key, values in per_box.items() if all(v is not None for v in values)}
     cameras = []
     for channel, cam in sorted(dict(entry.get("images") or {}).items()):
@@ -331,7 +401,9 @@ def _v11_entry(path: Path, index: int, entry: Mapping[str, Any], classes: Sequen
                 cam2ego=_matrix(path, _get(path, cam, "cam2ego", where), "cam2ego", where, (4, 4)),
                 intrinsics=_matrix(path, _get(path, cam, "cam2img", where), "cam2img", where, (3, 3)),
                 timestamp_us=round(1e6 * float(_get(path, cam, "timestamp", where))),
-                cam2lidar=np.linalg.inv(_matrix(path, cam["lidar2cam"], "lidar2cam", where, (4, 4))) if cam.get("lidar2cam") is not None else None,
+                cam2lidar=np.linalg.inv(_matrix(path, cam["lidar2cam"], "lidar2cam", where, (4, 4)))
+                if cam.get("lidar2cam") is not None
+                else None,
             )
         )
     n = len(boxes)
@@ -343,7 +415,13 @@ def _v11_entry(path: Path, index: int, entry: Mapping[str, Any], classes: Sequen
         points = _get(path, sweep, "lidar_points", where)
         sweep2global = _matrix(path, _get(path, sweep, "ego2global", where), "ego2global", where, (4, 4))
         sweep_lidar2ego = _matrix(path, _get(path, points, "lidar2ego", where), "lidar2ego", where, (4, 4))
-        sweeps.append(SweepInfo(str(_get(path, points, "lidar_path", where)), global2ego @ sweep2global @ sweep_lidar2ego, round(1e6 * float(_get(path, sweep, "timestamp", where)))))
+        sweeps.append(
+            SweepInfo(
+                str(_get(path, points, "lidar_path", where)),
+                global2ego @ sweep2global @ sweep_lidar2ego,
+                round(1e6 * float(_get(path, sweep, "timestamp", where))),
+            )
+        )
     return KeyframeInfo(
         index=index,
         token=token,
@@ -357,11 +435,18 @@ def _v11_entry(path: Path, index: int, entry: Mapping[str, Any], classes: Sequen
         velocity=_column(path, table, "velocity", token, n, np.nan, 2),
         num_lidar=_column(path, table, "num_lidar_pts", token, n, -1),
         num_radar=_column(path, table, "num_radar_pts", token, n, -1),
-        track_ids=_track_ids({"instance_tokens": [inst.get("instance_token") for inst in instances]} if all(inst.get("instance_token") for inst in instances) else {}, n),
+        track_ids=_track_ids(
+            {"instance_tokens": [inst.get("instance_token") for inst in instances]}
+            if all(inst.get("instance_token") for inst in instances)
+            else {},
+            n,
+        ),
         scene_token=str(entry["scene_token"]) if entry.get("scene_token") else None,
         map_location=str(entry.get("map_location") or ""),
         sweeps=tuple(sweeps),
-        attributes=_cam_instance_attributes(path, token, entry, boxes[:, :3], np.array(labels, dtype=np.int64)) if entry.get("cam_instances") else (),
+        attributes=_cam_instance_attributes(path, token, entry, boxes[:, :3], np.array(labels, dtype=np.int64))
+        if entry.get("cam_instances")
+        else (),
     )
 
 
@@ -374,10 +459,21 @@ def read_infos(path: Path, legacy_boxes: str = "v1") -> InfoFile:
 def _read_infos(path: Path, legacy_boxes: str, signature: tuple[tuple[int, int], ...]) -> InfoFile:
     try:
         info = _parse_infos(path, legacy_boxes)
-    except (TypeError, ValueError, KeyError, IndexError, AttributeError) as exc:  # a value of the wrong type somewhere in an entry
+    except (
+        TypeError,
+        ValueError,
+        KeyError,
+        IndexError,
+        AttributeError,
+    ) as exc:  # a value of the wrong type somewhere in an entry
         if isinstance(exc, InputError):
             raise
-        raise InputError(path, None, "entries with the types of the mmdetection3d info layout", got=f"{type(exc).__name__}: {exc}"[:200]) from None
+        raise InputError(
+            path,
+            None,
+            "entries with the types of the mmdetection3d info layout",
+            got=f"{type(exc).__name__}: {exc}"[:200],
+        ) from None
     tokens = [e.token for e in info.entries]
     if len(set(tokens)) != len(tokens):
         duplicate = next(t for i, t in enumerate(tokens) if t in tokens[:i])
@@ -400,7 +496,12 @@ def _parse_infos(path: Path, legacy_boxes: str) -> InfoFile:
         meta = dict(data.get("metadata") or {})
         entries = tuple(_legacy_entry(path, i, e, legacy_boxes) for i, e in enumerate(data["infos"]))
         return InfoFile("legacy", str(meta.get("version", "")), "", entries)
-    raise InputError(path, None, "an info pickle: {'metainfo', 'data_list'} (v1.1) or {'infos', 'metadata'} (legacy)", got=type(data).__name__)
+    raise InputError(
+        path,
+        None,
+        "an info pickle: {'metainfo', 'data_list'} (v1.1) or {'infos', 'metadata'} (legacy)",
+        got=type(data).__name__,
+    )
 
 
 def log_name_of(lidar_path: str) -> str:
@@ -478,7 +579,9 @@ class NuScenesInfosAdapter(Adapter):
         if self._flavour is not None:
             return self._flavour
         infos = self._infos()
-        return Flavour.lyft if infos.version.startswith("v1.01") or infos.dataset.lower() == "lyft" else Flavour.nuscenes
+        return (
+            Flavour.lyft if infos.version.startswith("v1.01") or infos.dataset.lower() == "lyft" else Flavour.nuscenes
+        )
 
     @property
     def dataset(self) -> SourceDataset:
@@ -490,8 +593,15 @@ class NuScenesInfosAdapter(Adapter):
 
     def source_info(self) -> SourceInfo:
         infos = self._infos()
-        options = {"layout": infos.layout, "flavour": self.flavour.value, "split": self.split, "check_files": self.check_files, "sweeps": self.sweeps,
-                   "require_sensors": self.require_sensors, "command_rule": COMMAND_RULE}
+        options = {
+            "layout": infos.layout,
+            "flavour": self.flavour.value,
+            "split": self.split,
+            "check_files": self.check_files,
+            "sweeps": self.sweeps,
+            "require_sensors": self.require_sensors,
+            "command_rule": COMMAND_RULE,
+        }
         if infos.layout == "legacy":
             options["legacy_boxes"] = self.legacy_boxes
         return SourceInfo(self.dataset.value, infos.version, str(self.info_path), options)
@@ -552,14 +662,28 @@ class NuScenesInfosAdapter(Adapter):
             return
         size = (self.data_root / rel).stat().st_size
         if size == 0 or (lidar and rel.endswith(".bin") and size % LIDAR_POINT_BYTES):
-            raise InputError(self.data_root / rel, None, f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)", record=record, got=f"{size} bytes")
+            raise InputError(
+                self.data_root / rel,
+                None,
+                f"a whole sensor file ({LIDAR_POINT_BYTES}-byte points for a LiDAR .bin)",
+                record=record,
+                got=f"{size} bytes",
+            )
 
-    def _located(self, stored: str, channel: str, lidar: bool, token: str, record: str, files: SensorFiles) -> str | None:
+    def _located(
+        self, stored: str, channel: str, lidar: bool, token: str, record: str, files: SensorFiles
+    ) -> str | None:
         """The path of a sensor the keyframe stores, relative to ``data_root``; ``None`` when its file is absent."""
         rel, found = self._resolve(stored, channel, lidar, record)
         if self.check_files and not found:
-            files.missing(self.data_root / rel, sample_token=token, channel=channel, rel=rel, record=record,
-                          expected=f"the sensor file the info pickle names ({stored!r}, looked for under {self.data_root})")
+            files.missing(
+                self.data_root / rel,
+                sample_token=token,
+                channel=channel,
+                rel=rel,
+                record=record,
+                expected=f"the sensor file the info pickle names ({stored!r}, looked for under {self.data_root})",
+            )
             return None
         self._check(rel, lidar, record)
         return rel
@@ -568,8 +692,17 @@ class NuScenesInfosAdapter(Adapter):
         refs = []
         lidar_rel = self._located(info.lidar_path, LIDAR_CHANNEL, True, info.token, info.token, files)
         if lidar_rel is not None:
-            refs.append(SensorRef(LIDAR_CHANNEL, SensorModality.lidar, lidar_rel, sensor_format(lidar_rel), info.timestamp_us, pose_from_matrix(info.lidar2ego),
-                                  role=default_sensor_role(self.dataset, LIDAR_CHANNEL, SensorModality.lidar)))  # fmt: skip
+            refs.append(
+                SensorRef(
+                    LIDAR_CHANNEL,
+                    SensorModality.lidar,
+                    lidar_rel,
+                    sensor_format(lidar_rel),
+                    info.timestamp_us,
+                    pose_from_matrix(info.lidar2ego),
+                    role=default_sensor_role(self.dataset, LIDAR_CHANNEL, SensorModality.lidar),
+                )
+            )
         for cam in info.cameras:
             rel = self._located(cam.path, cam.channel, False, info.token, f"{info.token}/{cam.channel}", files)
             if rel is None:
@@ -580,15 +713,36 @@ class NuScenesInfosAdapter(Adapter):
             # the camera in the keyframe's ego frame with the ego motion since its exposure, where the file has it
             cam2ego = cam.cam2ego if cam.cam2lidar is None else info.lidar2ego @ cam.cam2lidar
             refs.append(
-                SensorRef(cam.channel, SensorModality.camera, rel, sensor_format(rel), cam.timestamp_us, pose_from_matrix(cam2ego), width, height, cam.intrinsics,
-                          role=default_sensor_role(self.dataset, cam.channel, SensorModality.camera))  # fmt: skip
+                SensorRef(
+                    cam.channel,
+                    SensorModality.camera,
+                    rel,
+                    sensor_format(rel),
+                    cam.timestamp_us,
+                    pose_from_matrix(cam2ego),
+                    width,
+                    height,
+                    cam.intrinsics,
+                    role=default_sensor_role(self.dataset, cam.channel, SensorModality.camera),
+                )
             )
         refs.sort(key=lambda r: r.channel)
         for k, sweep in enumerate(info.sweeps[: self.sweeps], start=1):
-            rel = self._located(sweep.path, f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}", True, info.token, f"{info.token}/sweep {k}", files)
+            rel = self._located(
+                sweep.path, f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}", True, info.token, f"{info.token}/sweep {k}", files
+            )
             if rel is None:
                 continue
-            refs.append(SensorRef(f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}", SensorModality.lidar, rel, sensor_format(rel), sweep.timestamp_us, pose_from_matrix(sweep.lidar2keyframe_ego)))
+            refs.append(
+                SensorRef(
+                    f"{LIDAR_CHANNEL}{SWEEP_SUFFIX}{k}",
+                    SensorModality.lidar,
+                    rel,
+                    sensor_format(rel),
+                    sweep.timestamp_us,
+                    pose_from_matrix(sweep.lidar2keyframe_ego),
+                )
+            )
         return tuple(refs)
 
     @staticmethod
@@ -611,7 +765,9 @@ class NuScenesInfosAdapter(Adapter):
             for track_id, row in zip(e.track_ids, self._boxes_in(e, e.ego2global @ e.lidar2ego)):
                 if track_id:
                     tracks[track_id].append((1e-6 * e.timestamp_us, row))
-        futures = track_futures({k: (np.array([t for t, _ in v]), np.array([p for _, p in v])) for k, v in tracks.items()})
+        futures = track_futures(
+            {k: (np.array([t for t, _ in v]), np.array([p for _, p in v])) for k, v in tracks.items()}
+        )
         samples = []
         files = SensorFiles(self.require_sensors)
         for index, info in enumerate(infos):
@@ -650,7 +806,13 @@ class NuScenesInfosAdapter(Adapter):
         for i, name in enumerate(info.names):
             category = unify_label(flavour, name) if name else Category.other
             if category is None:
-                raise InputError(self.info_path, "names", f"a {flavour.value} class name of the taxonomy", record=f"{info.token}/{i}", got=repr(name))
+                raise InputError(
+                    self.info_path,
+                    "names",
+                    f"a {flavour.value} class name of the taxonomy",
+                    record=f"{info.token}/{i}",
+                    got=repr(name),
+                )
             future = futures[i]
             boxes.append(
                 Box3D(

@@ -46,7 +46,9 @@ def expansion_path(root: Path, location: str) -> Path:
     return root / "maps" / "expansion" / f"{location}.json"
 
 
-def arcline_points(start_pose: Sequence[float], shape: str, radius: float, segment_lengths: Sequence[float], resolution: float) -> np.ndarray:
+def arcline_points(
+    start_pose: Sequence[float], shape: str, radius: float, segment_lengths: Sequence[float], resolution: float
+) -> np.ndarray:
     """(K, 2) points along one arcline path: ``shape`` is three of ``L`` / ``S`` / ``R``.
 
     Starts at ``start_pose`` (x, y, heading) and follows each segment for its length: ``L``
@@ -117,7 +119,9 @@ class _Expansion:
         try:
             return [self.nodes[t] for t in tokens]
         except KeyError as exc:
-            raise InputError(self.path, field, "node tokens of the expansion", record=record, got=repr(exc.args[0])) from None
+            raise InputError(
+                self.path, field, "node tokens of the expansion", record=record, got=repr(exc.args[0])
+            ) from None
 
     def polygon(self, token: str, record: str, field: str = "polygon_token") -> shapely.Polygon:
         poly = self.polygons.get(token)
@@ -125,7 +129,11 @@ class _Expansion:
             raise InputError(self.path, field, "a polygon token of the expansion", record=record, got=repr(token))
         shell = self._coords(poly.get("exterior_node_tokens", ()), token, "exterior_node_tokens")
         holes = [self._coords(h.get("node_tokens", ()), token, "holes") for h in poly.get("holes", ())]
-        return shapely.make_valid(shapely.Polygon(shell, [h for h in holes if len(h) >= 3])) if len(shell) >= 3 else shapely.Polygon()
+        return (
+            shapely.make_valid(shapely.Polygon(shell, [h for h in holes if len(h) >= 3]))
+            if len(shell) >= 3
+            else shapely.Polygon()
+        )
 
     def line(self, token: str, record: str) -> shapely.LineString:
         line = self.lines.get(token)
@@ -137,7 +145,12 @@ class _Expansion:
         paths = self.data.get("arcline_path_3", {}).get(lane)
         if not paths:
             return None
-        parts = [arcline_points(p["start_pose"], p["shape"], float(p["radius"]), p["segment_length"], CENTERLINE_RESOLUTION_M) for p in paths]
+        parts = [
+            arcline_points(
+                p["start_pose"], p["shape"], float(p["radius"]), p["segment_length"], CENTERLINE_RESOLUTION_M
+            )
+            for p in paths
+        ]
         points = np.concatenate([parts[0], *(part[1:] for part in parts[1:])])
         return shapely.LineString(points) if len(points) >= 2 else None
 
@@ -158,7 +171,12 @@ class _Expansion:
         for name, layer in _POLYGON_LAYERS.items():
             for record in self._layer(name):
                 parent = record.get("road_segment_token") or record.get("road_block_token")
-                add(layer, record["token"], self.polygon(record["polygon_token"], record["token"]), parent_id=parent or None)
+                add(
+                    layer,
+                    record["token"],
+                    self.polygon(record["polygon_token"], record["token"]),
+                    parent_id=parent or None,
+                )
         for name, layer in _LINE_LAYERS.items():
             for record in self._layer(name):
                 add(layer, record["token"], self.line(record["line_token"], record["token"]))

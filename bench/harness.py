@@ -108,8 +108,12 @@ class Timing:
 
     def summary(self) -> dict[str, float | int]:
         """Median, min and max wall seconds (and the median CPU seconds, where measured), rounded to ms, and the number of runs."""
-        out: dict[str, float | int] = {"median_s": round(self.median_s, 3), "min_s": round(self.min_s, 3),
-                                       "max_s": round(self.max_s, 3), "runs": self.runs}  # fmt: skip
+        out: dict[str, float | int] = {
+            "median_s": round(self.median_s, 3),
+            "min_s": round(self.min_s, 3),
+            "max_s": round(self.max_s, 3),
+            "runs": self.runs,
+        }
         if self.cpu_median_s is not None:
             out["cpu_median_s"] = round(self.cpu_median_s, 3)
         if self.peak_max_mb is not None:
@@ -118,8 +122,15 @@ class Timing:
 
     def to_json(self) -> dict[str, Any]:
         """Every run unrounded, and the median, min and max of them for a reader of the JSON."""
-        return {"median_s": self.median_s, "min_s": self.min_s, "max_s": self.max_s, "runs": self.runs,
-                "wall_s": list(self.wall_s), "cpu_s": list(self.cpu_s), "peak_mb": list(self.peak_mb)}  # fmt: skip
+        return {
+            "median_s": self.median_s,
+            "min_s": self.min_s,
+            "max_s": self.max_s,
+            "runs": self.runs,
+            "wall_s": list(self.wall_s),
+            "cpu_s": list(self.cpu_s),
+            "peak_mb": list(self.peak_mb),
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Timing:
@@ -145,7 +156,12 @@ class Anchor:
     peak_mb: float | None = None
 
     def to_json(self) -> dict[str, Any]:
-        return {"name": self.name, "timing": self.timing.to_json(), "difference": self.difference, "peak_mb": self.peak_mb}
+        return {
+            "name": self.name,
+            "timing": self.timing.to_json(),
+            "difference": self.difference,
+            "peak_mb": self.peak_mb,
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> Anchor:
@@ -206,17 +222,40 @@ class CaseResult:
     def to_json(self) -> dict[str, Any]:
         """The fields, with the fastest anchor's name and the speed-up written out for a reader of the JSON."""
         best = self.fastest_anchor
-        return {"name": self.name, "description": self.description, "size": self.size, "ours": self.ours.to_json(),
-                "target": self.target, "met": self.met, "anchors": [a.to_json() for a in self.anchors],
-                "fastest_anchor": None if best is None else best.name, "speedup": self.speedup, "agree": self.agree,
-                "difference": self.difference, "peak_mb": self.peak_mb, "threads": self.threads, "details": self.details}  # fmt: skip
+        return {
+            "name": self.name,
+            "description": self.description,
+            "size": self.size,
+            "ours": self.ours.to_json(),
+            "target": self.target,
+            "met": self.met,
+            "anchors": [a.to_json() for a in self.anchors],
+            "fastest_anchor": None if best is None else best.name,
+            "speedup": self.speedup,
+            "agree": self.agree,
+            "difference": self.difference,
+            "peak_mb": self.peak_mb,
+            "threads": self.threads,
+            "details": self.details,
+        }
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> CaseResult:
         """The inverse of :meth:`to_json` (the derived ``fastest_anchor`` and ``speedup`` are recomputed)."""
-        return cls(data["name"], data["description"], data["size"], Timing.from_json(data["ours"]), data["target"], data["met"],
-                   tuple(Anchor.from_json(a) for a in data["anchors"]), data["agree"], data["difference"], data["peak_mb"],
-                   data["threads"], data["details"])  # fmt: skip
+        return cls(
+            data["name"],
+            data["description"],
+            data["size"],
+            Timing.from_json(data["ours"]),
+            data["target"],
+            data["met"],
+            tuple(Anchor.from_json(a) for a in data["anchors"]),
+            data["agree"],
+            data["difference"],
+            data["peak_mb"],
+            data["threads"],
+            data["details"],
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,7 +279,9 @@ def peak_mb(children: bool = False) -> float:
     return resource.getrusage(who).ru_maxrss / 1024.0
 
 
-def time_call(fn: Callable[[], T], repeat: int, warmup: int = 1, before: Callable[[], object] | None = None) -> tuple[Timing, T]:
+def time_call(
+    fn: Callable[[], T], repeat: int, warmup: int = 1, before: Callable[[], object] | None = None
+) -> tuple[Timing, T]:
     """Time ``repeat`` calls of ``fn`` after ``warmup`` untimed ones; the timing and the last call's result.
 
     The warm-up call pays what only a first call pays (lazy imports, allocator growth, caches) on
@@ -288,7 +329,9 @@ class CommandRun:
     stdout: str
 
 
-def measure_command(cmd: list[str], what: str, env: dict[str, str] | None = None, cwd: Path | None = None) -> CommandRun:
+def measure_command(
+    cmd: list[str], what: str, env: dict[str, str] | None = None, cwd: Path | None = None
+) -> CommandRun:
     """Run ``cmd`` once to its end, measured as :func:`time_command` describes; a failure names ``what`` and shows its stderr."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.perf_counter()
@@ -304,9 +347,16 @@ def measure_command(cmd: list[str], what: str, env: dict[str, str] | None = None
         proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait for it again
         if proc.returncode != 0:
             err.seek(0)
-            raise RuntimeError(f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{err.read().decode(errors='replace')[-4000:]}")
+            raise RuntimeError(
+                f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{err.read().decode(errors='replace')[-4000:]}"
+            )
         out.seek(0)
-        return CommandRun(elapsed, usage.ru_utime + usage.ru_stime, max(tree_peak, usage.ru_maxrss / 1024.0), out.read().decode(errors="replace"))
+        return CommandRun(
+            elapsed,
+            usage.ru_utime + usage.ru_stime,
+            max(tree_peak, usage.ru_maxrss / 1024.0),
+            out.read().decode(errors="replace"),
+        )
 
 
 def tree_rss_mb(pid: int) -> float:
@@ -348,7 +398,9 @@ def cmmi_bench_command() -> list[str]:
     """The ``cmmi-bench`` console script of this interpreter's environment, as a user runs it."""
     script = Path(sys.executable).with_name("cmmi-bench")
     if not script.is_file():
-        raise RuntimeError(f"no cmmi-bench console script beside {sys.executable}: install the package (pip install -e .)")
+        raise RuntimeError(
+            f"no cmmi-bench console script beside {sys.executable}: install the package (pip install -e .)"
+        )
     return [str(script)]
 
 
@@ -378,7 +430,9 @@ def run_isolated(name: str, quick: bool, threads: int, timeout_s: float | None =
     ``threads`` pins the case process and its children (:func:`pin_threads`). The interpreter starts with the thread variables already set, so even libraries loaded before
     ``run_case`` pins them see the count.
     """
-    cmd = [sys.executable, "-m", "cmmi_bench.bench.run_case", name, "--threads", str(threads)] + (["--quick"] if quick else [])
+    cmd = [sys.executable, "-m", "cmmi_bench.bench.run_case", name, "--threads", str(threads)] + (
+        ["--quick"] if quick else []
+    )
     env = os.environ | thread_environment(threads)
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=timeout_s, env=env)
     if proc.returncode != 0:
@@ -390,8 +444,13 @@ def write_json(path: Path, results: list[CaseResult], quick: bool) -> None:
     """``{"schema": RESULTS_SCHEMA, "machine": ..., "quick": ..., "cases": [...]}``, written atomically."""
     from cmmi_bench.core import atomic
 
-    atomic.write_text(path, json.dumps({"schema": RESULTS_SCHEMA, "machine": machine(), "quick": quick,
-                                        "cases": [r.to_json() for r in results]}, indent=2))  # fmt: skip
+    atomic.write_text(
+        path,
+        json.dumps(
+            {"schema": RESULTS_SCHEMA, "machine": machine(), "quick": quick, "cases": [r.to_json() for r in results]},
+            indent=2,
+        ),
+    )
 
 
 def use_test_tools() -> Path:

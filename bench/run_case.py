@@ -24,7 +24,9 @@ def main() -> None:
     result = case.run(args.quick)
     torch = sys.modules.get("torch")
     if torch is not None and torch.get_num_threads() != args.threads:  # the count stated must be the count that ran
-        raise RuntimeError(f"case {args.name!r} ran torch with {torch.get_num_threads()} threads, not the {args.threads} pinned")
+        raise RuntimeError(
+            f"case {args.name!r} ran torch with {torch.get_num_threads()} threads, not the {args.threads} pinned"
+        )
     print(json.dumps(replace(result, peak_mb=round(peak_mb(), 1), threads=args.threads).to_json()))
 
 

@@ -213,7 +213,10 @@ class AV2DetectionResult:
         """av2's summary table, rounded as av2 rounds it: ``{category | AVERAGE_METRICS: {AP: ...}}``."""
         names = [c.value for c in self.config.categories] + [AVERAGE_ROW]
         rounded = np.round(self.unrounded_table(), NUM_DECIMALS)
-        return {name: {m.value: float(v) for m, v in zip(AV2Metric, row, strict=True)} for name, row in zip(names, rounded, strict=True)}
+        return {
+            name: {m.value: float(v) for m, v in zip(AV2Metric, row, strict=True)}
+            for name, row in zip(names, rounded, strict=True)
+        }
 
     def summary(self) -> dict[str, float]:
         """``map``, ``cds`` in percent (as papers print them) and ``mate`` (m), ``mase``, ``maoe`` (rad)."""
@@ -275,9 +278,17 @@ def read_boxes(path: str | PathLike[str], *, detections: bool) -> pl.DataFrame:
     numeric = (*BOX_COLUMNS, "score" if detections else "num_interior_pts")
     for column in required:
         dtype = table.schema[column]
-        kind_ok = dtype == pl.String if column in ("log_id", "category") else dtype.is_integer() if column == "timestamp_ns" else dtype.is_numeric()
+        kind_ok = (
+            dtype == pl.String
+            if column in ("log_id", "category")
+            else dtype.is_integer()
+            if column == "timestamp_ns"
+            else dtype.is_numeric()
+        )
         if not kind_ok:
-            raise InputError(path, column, "a string" if column in ("log_id", "category") else "numbers", got=str(dtype))
+            raise InputError(
+                path, column, "a string" if column in ("log_id", "category") else "numbers", got=str(dtype)
+            )
         nulls = table[column].is_null()
         if nulls.any():
             first = nulls.arg_max()
@@ -353,7 +364,9 @@ def _sorted_by_sweep_and_category(table: pl.DataFrame, categories: list[str], co
     return (
         table.select(columns)
         .filter(pl.col("category").is_in(categories))
-        .with_columns(pl.col("log_id").cast(pl.String), pl.col("timestamp_ns").cast(pl.Int64), pl.col("category").cast(pl.String))
+        .with_columns(
+            pl.col("log_id").cast(pl.String), pl.col("timestamp_ns").cast(pl.Int64), pl.col("category").cast(pl.String)
+        )
         .sort(["log_id", "timestamp_ns", "category"], maintain_order=True)
     )
 
@@ -515,7 +528,9 @@ def evaluate(
     dts = dts.join(groups, on=keys, how="left", maintain_order="left")
     gts = gts.join(groups, on=keys, how="left", maintain_order="left")
     num_groups = groups.height
-    category_of_group = groups["category"].replace_strict(categories, list(range(len(categories))), return_dtype=pl.Int64).to_numpy()
+    category_of_group = (
+        groups["category"].replace_strict(categories, list(range(len(categories))), return_dtype=pl.Int64).to_numpy()
+    )
 
     dt_group = dts["group"].to_numpy().astype(np.int64)
     gt_group = gts["group"].to_numpy().astype(np.int64)
@@ -601,7 +616,10 @@ def evaluate(
             continue
         ranked = by_score[bounds[c] : bounds[c + 1]]
         if len(ranked):
-            ap[c] = [average_precision(is_tp[ranked, t], int(num_gts[c]), config.num_recall_samples) for t in range(len(thresholds))]
+            ap[c] = [
+                average_precision(is_tp[ranked, t], int(num_gts[c]), config.num_recall_samples)
+                for t in range(len(thresholds))
+            ]
             true_positives = ranked[is_tp[ranked, middle]]
             if len(true_positives):
                 tp_errors[c] = [np.mean(tp_errors_per_dt[true_positives, k]) for k in range(3)]
@@ -612,7 +630,12 @@ def evaluate(
 
 
 def _per_sweep_counts(
-    dts: pl.DataFrame, gts: pl.DataFrame, dt_evaluated: np.ndarray, gt_evaluated: np.ndarray, is_tp: np.ndarray, thresholds: np.ndarray
+    dts: pl.DataFrame,
+    gts: pl.DataFrame,
+    dt_evaluated: np.ndarray,
+    gt_evaluated: np.ndarray,
+    is_tp: np.ndarray,
+    thresholds: np.ndarray,
 ) -> pl.DataFrame:
     tp_columns = [f"tp_{t:g}m".replace(".", "_") for t in thresholds]
     dt_rows = dts.select(SWEEP_COLUMNS).with_columns(
@@ -628,7 +651,6 @@ def _per_sweep_counts(
         .select(*SWEEP_COLUMNS, "num_gts", "num_dts", *tp_columns)
         .sort(list(SWEEP_COLUMNS))
     )
-
 
 
 # --------------------------------------------------------------------------------------
@@ -708,7 +730,9 @@ class RegionOfInterest:
 
     def contains(self, xy_city: np.ndarray) -> np.ndarray:
         """(N,) bool: the (N, 2) city points (m) whose cell (truncated, as av2 indexes) is in the ROI."""
-        cells = ((xy_city[:, :2] + np.array([-self.origin_m[0], -self.origin_m[1]])) / ROI_RESOLUTION_M).astype(np.int64)
+        cells = ((xy_city[:, :2] + np.array([-self.origin_m[0], -self.origin_m[1]])) / ROI_RESOLUTION_M).astype(
+            np.int64
+        )
         rows, cols = self.mask.shape
         inside = (cells[:, 1] >= 0) & (cells[:, 1] < rows) & (cells[:, 0] >= 0) & (cells[:, 0] < cols)
         out = np.zeros(len(cells), dtype=bool)
@@ -774,16 +798,25 @@ def cuboids_in_roi(
         (N,) the sweep of each box; every sweep needs an exact pose timestamp.
     """
     out = np.zeros(len(boxes), dtype=bool)
-    corners = np.array([[1, 1, 1], [1, -1, 1], [1, -1, -1], [1, 1, -1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [-1, 1, -1]])
+    corners = np.array(
+        [[1, 1, 1], [1, -1, 1], [1, -1, -1], [1, 1, -1], [-1, 1, 1], [-1, -1, 1], [-1, -1, -1], [-1, 1, -1]]
+    )
     for log_id in np.unique(log_ids):
         if log_id not in rois:
             raise InputError(str(log_id), None, "a map and poses for every log (pass its dataset folder)")
         log = rois[log_id]
         rows = np.flatnonzero(log_ids == log_id)
         pose = np.searchsorted(log.timestamps_ns, timestamps_ns[rows])
-        found = (pose < len(log.timestamps_ns)) & (log.timestamps_ns[np.minimum(pose, len(log.timestamps_ns) - 1)] == timestamps_ns[rows])
+        found = (pose < len(log.timestamps_ns)) & (
+            log.timestamps_ns[np.minimum(pose, len(log.timestamps_ns) - 1)] == timestamps_ns[rows]
+        )
         if not found.all():
-            raise InputError(str(log_id), "timestamp_ns", "an ego pose at every sweep", got=f"none at {timestamps_ns[rows][~found][0]}")
+            raise InputError(
+                str(log_id),
+                "timestamp_ns",
+                "an ego pose at every sweep",
+                got=f"none at {timestamps_ns[rows][~found][0]}",
+            )
         q = boxes[rows, 6:10]
         ego_from_box = quaternion_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
         city_from_ego = log.rotations[pose]
@@ -807,9 +840,9 @@ def _round_half_up_f32(values: NDArray[np.float32] | np.float32) -> NDArray[np.i
 def _round_half_down_f32(values: NDArray[np.float32] | np.float32) -> NDArray[np.int64]:
     """Pillow's ``ROUND_DOWN`` on float32: halves towards zero (a 0-d array for a scalar)."""
     half = np.float32(0.5)
-    rounded: NDArray[np.int64] = np.where(
-        values >= 0, np.ceil(values - half), -np.ceil(np.abs(values) - half)
-    ).astype(np.int64)
+    rounded: NDArray[np.int64] = np.where(values >= 0, np.ceil(values - half), -np.ceil(np.abs(values) - half)).astype(
+        np.int64
+    )
     return rounded
 
 
@@ -849,23 +882,35 @@ def fill_polygon_like_pillow(mask: np.ndarray, vertices: np.ndarray) -> None:
     bottom = min(max(0, int(ymax.max())), height)
     slanted = ~flat
     ex0, ey0, eymin, eymax = x0[slanted], y0[slanted], ymin[slanted], ymax[slanted]
-    dx = (np.float32(1) * (x1[slanted] - x0[slanted]).astype(np.float32)) / (y1[slanted] - y0[slanted]).astype(np.float32)
+    dx = (np.float32(1) * (x1[slanted] - x0[slanted]).astype(np.float32)) / (y1[slanted] - y0[slanted]).astype(
+        np.float32
+    )
     if not len(dx):
         return
     rows = np.arange(top, bottom + 1)
-    crossing = ((rows[:, None] - ey0[None]).astype(np.float32) * dx[None]).astype(np.float32) + ex0[None].astype(np.float32)
+    crossing = ((rows[:, None] - ey0[None]).astype(np.float32) * dx[None]).astype(np.float32) + ex0[None].astype(
+        np.float32
+    )
     active = (rows[:, None] >= eymin[None]) & (rows[:, None] <= eymax[None])
     repeated = active & (rows[:, None] == eymax[None]) & (rows[:, None] < bottom)
     # Corner adjustments happen only where a crossing is an integer at an edge's end row.
     corner_rows = np.flatnonzero(
-        (active & ~repeated & (dx[None] != 0) & (np.round(crossing) == crossing)
-         & ((rows[:, None] == eymin[None]) | (rows[:, None] == eymax[None]))).any(axis=1)
+        (
+            active
+            & ~repeated
+            & (dx[None] != 0)
+            & (np.round(crossing) == crossing)
+            & ((rows[:, None] == eymin[None]) | (rows[:, None] == eymax[None]))
+        ).any(axis=1)
     )
     values = np.where(np.concatenate([active, repeated], axis=1), np.concatenate([crossing, crossing], axis=1), np.inf)
     values.sort(axis=1)
     present = np.isfinite(values[:, 1::2])
     values[~np.isfinite(values)] = 0
-    starts, ends = _round_half_up_f32(values[:, 0::2].astype(np.float32)), _round_half_down_f32(values[:, 1::2].astype(np.float32))
+    starts, ends = (
+        _round_half_up_f32(values[:, 0::2].astype(np.float32)),
+        _round_half_down_f32(values[:, 1::2].astype(np.float32)),
+    )
     span_rows = np.broadcast_to(rows[:, None], present.shape)
     regular = np.ones(len(rows), dtype=bool)
     regular[corner_rows] = False
@@ -874,7 +919,9 @@ def fill_polygon_like_pillow(mask: np.ndarray, vertices: np.ndarray) -> None:
     for r in corner_rows:
         xx = _pillow_row_crossings(int(rows[r]), bottom, ex0, ey0, eymin, eymax, dx)
         for a, b in zip(xx[0::2], xx[1::2], strict=False):
-            _pillow_hline(mask, int(_round_half_up_f32(np.float32(a))), int(rows[r]), int(_round_half_down_f32(np.float32(b))))
+            _pillow_hline(
+                mask, int(_round_half_up_f32(np.float32(a))), int(rows[r]), int(_round_half_down_f32(np.float32(b)))
+            )
 
 
 def _pillow_edges(xy: list[tuple[int, int]]) -> list[tuple[int, ...]]:

@@ -54,15 +54,22 @@ def grid_pose(sample: Sample) -> tuple[float, float, float]:
     return float(t[0]), float(t[1]), float(yaw_from_quaternion(lidar.sensor_to_ego.rotation))
 
 
-def ground_truth(dataset: Dataset, sample: Sample, grid: BevGrid = BevGrid(), classes: ClassSet = ClassSet.nuscenes) -> np.ndarray:
+def ground_truth(
+    dataset: Dataset, sample: Sample, grid: BevGrid = BevGrid(), classes: ClassSet = ClassSet.nuscenes
+) -> np.ndarray:
     """(6, H, W) bool label of ``sample`` in ``CLASS_NAMES[classes]`` order.
 
     ``nuscenes``: BEVFusion's map label; ``av2``: the Argoverse 2 label (drivable area and cuboid
     footprints), for Argoverse 2 samples only (:class:`InputError` otherwise).
     """
     if classes is ClassSet.av2 and sample.dataset is not SourceDataset.av2:
-        raise InputError(dataset.root, "samples.dataset", "an Argoverse 2 dataset for the av2 classes", record=sample.token,
-                         got=sample.dataset.value)  # fmt: skip
+        raise InputError(
+            dataset.root,
+            "samples.dataset",
+            "an Argoverse 2 dataset for the av2 classes",
+            record=sample.token,
+            got=sample.dataset.value,
+        )
     half = max(abs(v) for v in (*grid.xbound[:2], *grid.ybound[:2]))
     elements = dataset.local_map(sample, radius=half * 1.5 + 5.0) if sample.map_id is not None else []
     if classes is ClassSet.av2:
@@ -89,8 +96,12 @@ def resample(probs: np.ndarray, info: Mapping[str, Any], grid: BevGrid, pose: tu
     i1, j1 = np.minimum(i0 + 1, h - 1), np.minimum(j0 + 1, w - 1)
     di, dj = (fi - i0)[None], (fj - j0)[None]
     p = probs.astype(np.float32)
-    out = (p[:, i0, j0] * (1 - di) * (1 - dj) + p[:, i1, j0] * di * (1 - dj)
-           + p[:, i0, j1] * (1 - di) * dj + p[:, i1, j1] * di * dj)  # fmt: skip
+    out = (
+        p[:, i0, j0] * (1 - di) * (1 - dj)
+        + p[:, i1, j0] * di * (1 - dj)
+        + p[:, i0, j1] * (1 - di) * dj
+        + p[:, i1, j1] * di * dj
+    )
     return np.where(inside[None], out, 0.0).astype(np.float32)
 
 
@@ -114,7 +125,9 @@ def iter_run_batches(
     order = _class_order(info, CLASS_NAMES[classes], run_dir / "run.json")
     frame = read_predictions(run_dir).filter(pl.col("bev_seg_path").is_not_null())
     if frame.height == 0:
-        raise InputError(run_dir / "predictions.parquet", "bev_seg_path", "at least one sample with a BEV segmentation array")
+        raise InputError(
+            run_dir / "predictions.parquet", "bev_seg_path", "at least one sample with a BEV segmentation array"
+        )
     tokens, paths = frame["token"].to_list(), frame["bev_seg_path"].to_list()
     for start in range(0, len(tokens), batch):
         probs, labels = [], []

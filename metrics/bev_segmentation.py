@@ -52,6 +52,8 @@ from cmmi_bench.core.rasterize import NUSCENES_MAP_CLASSES
 BEVFUSION_THRESHOLDS = np.array([0.35, 0.40, 0.45, 0.50, 0.55, 0.60, 0.65], dtype=np.float32)
 #: The ``+ 1e-7`` of BEVFusion's IoU denominator.
 IOU_EPSILON = 1e-7
+
+
 @dataclass(frozen=True, slots=True)
 class SegmentationCounts:
     """Dataset-wide TP/FP/FN per class and threshold, each (C, T).
@@ -209,7 +211,10 @@ class BevSegmentationResult:
 
     def summary(self) -> dict[str, float]:
         """``miou`` and ``iou_<class>``, fractions (BEVFusion's float32 values)."""
-        return {"miou": self.miou(), **{f"iou_{name}": float(v) for name, v in zip(self.classes, self.class_ious(), strict=True)}}
+        return {
+            "miou": self.miou(),
+            **{f"iou_{name}": float(v) for name, v in zip(self.classes, self.class_ious(), strict=True)},
+        }
 
     def per_class(self) -> dict[str, dict[str, float]]:
         """Per class: ``iou@max``, the best threshold, each ``iou@0.35`` ... and the exact IoU."""
@@ -217,9 +222,15 @@ class BevSegmentationResult:
         out: dict[str, dict[str, float]] = {}
         for c, name in enumerate(self.classes):
             best = int(np.argmax(self.ious[c]))
-            row = {"iou_max": float(self.ious[c, best]), "best_threshold": float(self.counts.thresholds[best]),
-                   "exact_iou_max": float(exact[c].max())}
-            row |= {f"iou_{t:.2f}".replace(".", "_"): float(v) for t, v in zip(self.counts.thresholds, self.ious[c], strict=True)}
+            row = {
+                "iou_max": float(self.ious[c, best]),
+                "best_threshold": float(self.counts.thresholds[best]),
+                "exact_iou_max": float(exact[c].max()),
+            }
+            row |= {
+                f"iou_{t:.2f}".replace(".", "_"): float(v)
+                for t, v in zip(self.counts.thresholds, self.ious[c], strict=True)
+            }
             out[name] = row
         return out
 
@@ -263,10 +274,14 @@ def iter_npz_batches(path: str | PathLike[str], key: str, batch_size: int = 32) 
     with archive, _open_member(archive, path, key) as member:
         try:  # a damaged member shows as a bad header, a CRC mismatch or a short read
             version = np.lib.format.read_magic(member)
-            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            read_header = (
+                np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            )
             shape, fortran_order, dtype = read_header(member)
         except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-            raise InputError(path, key, "a readable .npy array member", got=f"{type(exc).__name__}: {exc}"[:160]) from None
+            raise InputError(
+                path, key, "a readable .npy array member", got=f"{type(exc).__name__}: {exc}"[:160]
+            ) from None
         if fortran_order or dtype.hasobject or len(shape) < 1:
             raise InputError(path, key, "a C-ordered numeric (N, ...) array")
         per_sample = int(np.prod(shape[1:], dtype=np.int64))
@@ -276,7 +291,9 @@ def iter_npz_batches(path: str | PathLike[str], key: str, batch_size: int = 32) 
                 data = member.read(n * per_sample * dtype.itemsize)
                 batch = np.frombuffer(data, dtype=dtype).reshape((n, *shape[1:]))
             except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
-                raise InputError(path, key, "a whole .npy array member", record=start, got=f"{type(exc).__name__}: {exc}"[:160]) from None
+                raise InputError(
+                    path, key, "a whole .npy array member", record=start, got=f"{type(exc).__name__}: {exc}"[:160]
+                ) from None
             yield batch
 
 
@@ -298,9 +315,15 @@ def evaluate_batches(
     per_sample = []
     for pred, gt in batches:
         if pred.ndim != 4 or pred.shape != gt.shape or pred.shape[1] != len(classes):
-            raise InputError(source, "pred", f"(N, {len(classes)}, H, W) matching gt's shape", got=f"{pred.shape} vs gt {gt.shape}")
-        if np.issubdtype(pred.dtype, np.floating) and not np.isfinite(pred).all():  # NaN fails every threshold: a silent miss
-            raise InputError(source, "pred", "finite probabilities", got=f"{int((~np.isfinite(pred)).sum())} NaN or inf values")
+            raise InputError(
+                source, "pred", f"(N, {len(classes)}, H, W) matching gt's shape", got=f"{pred.shape} vs gt {gt.shape}"
+            )
+        if (
+            np.issubdtype(pred.dtype, np.floating) and not np.isfinite(pred).all()
+        ):  # NaN fails every threshold: a silent miss
+            raise InputError(
+                source, "pred", "finite probabilities", got=f"{int((~np.isfinite(pred)).sum())} NaN or inf values"
+            )
         accumulator = accumulator or BevIouAccumulator(len(classes))
         per_sample.append(accumulator.update(pred, gt))
     if accumulator is None:
@@ -308,11 +331,14 @@ def evaluate_batches(
     return BevSegmentationResult.from_counts(accumulator.counts(), classes), np.concatenate(per_sample)
 
 
-def evaluate_npz(pred_path: str | PathLike[str], gt_path: str | PathLike[str], classes: Sequence[str], batch_size: int = 32
-                 ) -> tuple[BevSegmentationResult, np.ndarray]:
+def evaluate_npz(
+    pred_path: str | PathLike[str], gt_path: str | PathLike[str], classes: Sequence[str], batch_size: int = 32
+) -> tuple[BevSegmentationResult, np.ndarray]:
     """Stream ``PRED.npz`` (``pred`` (N, C, H, W) float) against ``GT.npz`` (``gt`` (N, C, H, W) bool).
 
     Returns the result and the (N, C, T, 3) per-sample counts.
     """
-    pairs = zip(iter_npz_batches(pred_path, "pred", batch_size), iter_npz_batches(gt_path, "gt", batch_size), strict=True)
+    pairs = zip(
+        iter_npz_batches(pred_path, "pred", batch_size), iter_npz_batches(gt_path, "gt", batch_size), strict=True
+    )
     return evaluate_batches(pairs, classes, pred_path)

@@ -59,11 +59,19 @@ def _ego_poses(dataset: Dataset, tokens: Sequence[str] | None) -> pl.DataFrame:
     frame = samples.collect()
     if tokens is not None and frame.height != len(set(tokens)):
         missing = sorted(set(tokens) - set(frame["token"].to_list()))
-        raise InputError(dataset.root, "token", "sample tokens of this dataset", record=missing[0], got=f"{len(missing)} unknown tokens")
+        raise InputError(
+            dataset.root,
+            "token",
+            "sample tokens of this dataset",
+            record=missing[0],
+            got=f"{len(missing)} unknown tokens",
+        )
     return frame
 
 
-def _to_global(translation: np.ndarray, rotation: np.ndarray, center: np.ndarray, yaw: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, ...]:
+def _to_global(
+    translation: np.ndarray, rotation: np.ndarray, center: np.ndarray, yaw: np.ndarray, velocity: np.ndarray
+) -> tuple[np.ndarray, ...]:
     """Per-box ego poses (N, 3)/(N, 4) and ego-frame centres, yaws, velocities -> global ones."""
     rot = quaternion_to_matrix(rotation).reshape(-1, 3, 3)
     centre_global = np.einsum("nij,nj->ni", rot, center) + translation
@@ -72,7 +80,12 @@ def _to_global(translation: np.ndarray, rotation: np.ndarray, center: np.ndarray
 
 
 def _box_rows(
-    sample_token: str, translation: np.ndarray, size_lwh: np.ndarray, rotation: np.ndarray, velocity: np.ndarray, names: list[str]
+    sample_token: str,
+    translation: np.ndarray,
+    size_lwh: np.ndarray,
+    rotation: np.ndarray,
+    velocity: np.ndarray,
+    names: list[str],
 ) -> list[dict[str, Any]]:
     return [
         {
@@ -109,8 +122,19 @@ def nuscenes_ground_truth(dataset: Dataset, tokens: Sequence[str] | None = None)
     poses = _ego_poses(dataset, tokens)
     boxes = (
         dataset.scan("boxes")
-        .select("sample_token", "box_index", "source_label", "category", "center", "size", "yaw", "velocity",
-                "num_lidar_points", "num_radar_points", "attribute")
+        .select(
+            "sample_token",
+            "box_index",
+            "source_label",
+            "category",
+            "center",
+            "size",
+            "yaw",
+            "velocity",
+            "num_lidar_points",
+            "num_radar_points",
+            "attribute",
+        )
         .join(poses.lazy().rename({"token": "sample_token"}), on="sample_token", how="inner")
         .sort("sample_token", "box_index")
         .collect()
@@ -141,8 +165,11 @@ def nuscenes_ground_truth(dataset: Dataset, tokens: Sequence[str] | None = None)
     for i, token in enumerate(sample_tokens):
         if rack[i]:
             racks.setdefault(token, []).append(
-                {"translation": centre[i].tolist(), "size": [float(size[i, 1]), float(size[i, 0]), float(size[i, 2])],
-                 "rotation": rotation[i].tolist()}
+                {
+                    "translation": centre[i].tolist(),
+                    "size": [float(size[i, 1]), float(size[i, 0]), float(size[i, 2])],
+                    "rotation": rotation[i].tolist(),
+                }
             )
         name = names[i]
         if name is None:
@@ -157,7 +184,9 @@ def nuscenes_ground_truth(dataset: Dataset, tokens: Sequence[str] | None = None)
     return {"results": results, "ego_positions": ego_positions, "bike_racks": racks}
 
 
-def nuscenes_results(dataset: Dataset, predictions: pl.DataFrame, *, source: str = "predictions.parquet") -> dict[str, Any]:
+def nuscenes_results(
+    dataset: Dataset, predictions: pl.DataFrame, *, source: str = "predictions.parquet"
+) -> dict[str, Any]:
     """A run's predicted boxes (ego frame) as an official nuScenes results object (global frame).
 
     Boxes of unified categories outside the ten detection classes are dropped; the attribute
@@ -183,16 +212,26 @@ def nuscenes_results(dataset: Dataset, predictions: pl.DataFrame, *, source: str
             np.array([b["yaw"] for b in boxes], np.float64),
             np.array([b["velocity"] for b in boxes], np.float64),
         )
-        rows = _box_rows(token, centre, np.array([b["size"] for b in boxes], np.float64), rotation, velocity,
-                         [b["category"] for b in boxes])
+        rows = _box_rows(
+            token,
+            centre,
+            np.array([b["size"] for b in boxes], np.float64),
+            rotation,
+            velocity,
+            [b["category"] for b in boxes],
+        )
         for row, box in zip(rows, boxes):
             if not np.isfinite(box["score"]):
-                raise InputError(source, "boxes.score", "a finite detection score", record=token, got=repr(box["score"]))
+                raise InputError(
+                    source, "boxes.score", "a finite detection score", record=token, got=repr(box["score"])
+                )
             row["detection_score"] = float(box["score"])
             row["attribute_name"] = ""
         results[token] = rows
-    return {"meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False},
-            "results": results}
+    return {
+        "meta": {"use_camera": True, "use_lidar": True, "use_radar": False, "use_map": False, "use_external": False},
+        "results": results,
+    }
 
 
 def av2_ground_truth(dataset: Dataset) -> pl.DataFrame:
@@ -205,7 +244,10 @@ def av2_ground_truth(dataset: Dataset) -> pl.DataFrame:
     frame = (
         dataset.scan("boxes")
         .select("sample_token", "source_label", "center", "size", "yaw", "num_lidar_points")
-        .join(dataset.scan("samples").select(pl.col("token").alias("sample_token"), "log_name", "timestamp_us"), on="sample_token")
+        .join(
+            dataset.scan("samples").select(pl.col("token").alias("sample_token"), "log_name", "timestamp_us"),
+            on="sample_token",
+        )
         .collect()
     )
     centre, size = frame["center"].to_numpy().reshape(-1, 3), frame["size"].to_numpy().reshape(-1, 3)
@@ -215,9 +257,16 @@ def av2_ground_truth(dataset: Dataset) -> pl.DataFrame:
             "log_id": frame["log_name"],
             "timestamp_ns": frame["timestamp_us"] * 1000,
             "category": frame["source_label"],
-            "tx_m": centre[:, 0], "ty_m": centre[:, 1], "tz_m": centre[:, 2],
-            "length_m": size[:, 0], "width_m": size[:, 1], "height_m": size[:, 2],
-            "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
+            "tx_m": centre[:, 0],
+            "ty_m": centre[:, 1],
+            "tz_m": centre[:, 2],
+            "length_m": size[:, 0],
+            "width_m": size[:, 1],
+            "height_m": size[:, 2],
+            "qw": q[:, 0],
+            "qx": q[:, 1],
+            "qy": q[:, 2],
+            "qz": q[:, 3],
             "num_interior_pts": frame["num_lidar_points"].cast(pl.Int64),
         }
     )

@@ -375,7 +375,9 @@ def check_score_csv(
             raise InputError(path, column, "a number on every valid row", record=token, got="empty or NaN")
 
     if not path.read_bytes().endswith(b"\n"):  # NAVSIM (pandas) ends every row with a newline: the last row was cut off
-        raise InputError(path, None, "a CSV whose last row ends with a newline", got="a file cut off inside its last row")
+        raise InputError(
+            path, None, "a CSV whose last row ends with a newline", got="a file cut off inside its last row"
+        )
     recomputed = recompute_scores(sub_scores, formula)
     diff = np.abs(recomputed - file_scores)
     mismatch = valid & (diff > tolerance)
@@ -388,7 +390,13 @@ def check_score_csv(
     stated_columns = {column: _float_column(summary_frame, column, path) for column in [*sub_columns, "score"]}
     for column, values in stated_columns.items():
         if np.isnan(values).any():
-            raise InputError(path, column, "a number in every summary row", record=summary_frame["token"][int(np.flatnonzero(np.isnan(values))[0])], got="empty")
+            raise InputError(
+                path,
+                column,
+                "a number in every summary row",
+                record=summary_frame["token"][int(np.flatnonzero(np.isnan(values))[0])],
+                got="empty",
+            )
     summary_rows = {
         token: {column: float(values[i]) for column, values in stated_columns.items()}
         for i, token in enumerate(summary_frame["token"].to_list())

@@ -205,31 +205,56 @@ _STP3_FAMILY = _Family(
     grid_size=200, resolution_m=0.5, ego_length_m=4.084, ego_width_m=1.85, ego_offset_m=0.5, yawed=False
 )
 _NVLABS_FAMILY = _Family(
-    grid_size=1000, resolution_m=0.1, ego_length_m=4.084, ego_width_m=1.85, ego_offset_m=0.5 + LIDAR_TO_IMU_M, yawed=True
+    grid_size=1000,
+    resolution_m=0.1,
+    ego_length_m=4.084,
+    ego_width_m=1.85,
+    ego_offset_m=0.5 + LIDAR_TO_IMU_M,
+    yawed=True,
 )
 
 CONVENTIONS: dict[Convention, ConventionSpec] = {
     Convention.UNIAD: ConventionSpec(
-        Convention.UNIAD, **_STP3_FAMILY, layout=GridLayout.ROWS_FORWARD, aggregation=Aggregation.AT_STEP,
-        valid_samples_only=False, road_test=RoadTest.NONE,
+        Convention.UNIAD,
+        **_STP3_FAMILY,
+        layout=GridLayout.ROWS_FORWARD,
+        aggregation=Aggregation.AT_STEP,
+        valid_samples_only=False,
+        road_test=RoadTest.NONE,
     ),
     Convention.STP3: ConventionSpec(
-        Convention.STP3, **_STP3_FAMILY, layout=GridLayout.ROWS_FORWARD, aggregation=Aggregation.MEAN_TO_HORIZON,
-        valid_samples_only=False, road_test=RoadTest.NONE,
+        Convention.STP3,
+        **_STP3_FAMILY,
+        layout=GridLayout.ROWS_FORWARD,
+        aggregation=Aggregation.MEAN_TO_HORIZON,
+        valid_samples_only=False,
+        road_test=RoadTest.NONE,
     ),
     Convention.VAD: ConventionSpec(
-        Convention.VAD, **_STP3_FAMILY, layout=GridLayout.ROWS_FLIPPED, aggregation=Aggregation.MEAN_TO_HORIZON,
-        valid_samples_only=True, road_test=RoadTest.NONE,
+        Convention.VAD,
+        **_STP3_FAMILY,
+        layout=GridLayout.ROWS_FLIPPED,
+        aggregation=Aggregation.MEAN_TO_HORIZON,
+        valid_samples_only=True,
+        road_test=RoadTest.NONE,
     ),
     Convention.BEV_PLANNER: ConventionSpec(
-        Convention.BEV_PLANNER, **_NVLABS_FAMILY, layout=GridLayout.ROWS_LEFT, aggregation=Aggregation.ANY_WITHIN_HORIZON,
-        valid_samples_only=True, road_test=RoadTest.BOUNDARY_BOX_HIT,
+        Convention.BEV_PLANNER,
+        **_NVLABS_FAMILY,
+        layout=GridLayout.ROWS_LEFT,
+        aggregation=Aggregation.ANY_WITHIN_HORIZON,
+        valid_samples_only=True,
+        road_test=RoadTest.BOUNDARY_BOX_HIT,
     ),
     Convention.OMNIDRIVE: ConventionSpec(
-        Convention.OMNIDRIVE, **_NVLABS_FAMILY, layout=GridLayout.ROWS_LEFT, aggregation=Aggregation.ANY_WITHIN_HORIZON,
-        valid_samples_only=True, road_test=RoadTest.OFF_DRIVABLE,
+        Convention.OMNIDRIVE,
+        **_NVLABS_FAMILY,
+        layout=GridLayout.ROWS_LEFT,
+        aggregation=Aggregation.ANY_WITHIN_HORIZON,
+        valid_samples_only=True,
+        road_test=RoadTest.OFF_DRIVABLE,
     ),
-}  # fmt: skip
+}
 
 #: OmniDrive's ``ego_boxes``: centre x, and the (box[3], box[4]) = (4.08, 1.85) its corner formula
 #: reads as (width, length) (quirk Q9).
@@ -429,11 +454,16 @@ MAX_WAYPOINT_M = 1000.0
 def _check_trajectories(pred: np.ndarray, gt: np.ndarray) -> None:
     if pred.shape != gt.shape or pred.ndim != 3 or pred.shape[1:] != (NUM_STEPS, 2):
         raise ValueError(f"pred and gt must both be (N, {NUM_STEPS}, 2), got {pred.shape} and {gt.shape}")
-    for name, xy in (("pred", pred), ("gt", gt)):  # NaN/inf would be cast to garbage grid cells; invalid steps need any finite value
+    for name, xy in (
+        ("pred", pred),
+        ("gt", gt),
+    ):  # NaN/inf would be cast to garbage grid cells; invalid steps need any finite value
         bad = np.flatnonzero(~(np.abs(xy) <= MAX_WAYPOINT_M).all(axis=(1, 2)))
         if bad.size:
-            raise ValueError(f"{name} must be finite and within {MAX_WAYPOINT_M:g} m (invalid gt steps too: mask them with gt_valid), "
-                             f"sample {int(bad[0])} is not")
+            raise ValueError(
+                f"{name} must be finite and within {MAX_WAYPOINT_M:g} m (invalid gt steps too: mask them with gt_valid), "
+                f"sample {int(bad[0])} is not"
+            )
 
 
 def _check_grid(name: str, mask: np.ndarray, ndim: int, spec: ConventionSpec, num_samples: int) -> None:
@@ -615,13 +645,22 @@ class OpenLoopResult:
             values = [getattr(p, name) for p in parts]
             return None if values[0] is None else np.concatenate(values)
 
-        return cls(parts[0].spec, np.concatenate([p.counted for p in parts]), np.concatenate([p.l2 for p in parts]),
-                   join("collision"), join("intersection"))
+        return cls(
+            parts[0].spec,
+            np.concatenate([p.counted for p in parts]),
+            np.concatenate([p.l2 for p in parts]),
+            join("collision"),
+            join("intersection"),
+        )
 
     def summary(self) -> dict[str, float | None]:
         """``l2_{1,2,3}s``, ``l2_avg`` (m), ``collision_*``, ``intersection_*`` (percent; ``None`` if absent)."""
         out: dict[str, float | None] = {}
-        for name, values, scale in (("l2", self.l2, 1.0), ("collision", self.collision, 100.0), ("intersection", self.intersection, 100.0)):
+        for name, values, scale in (
+            ("l2", self.l2, 1.0),
+            ("collision", self.collision, 100.0),
+            ("intersection", self.intersection, 100.0),
+        ):
             rates = (None,) * 4 if values is None else _rates(values, self.counted, scale)
             out |= dict(zip((f"{name}_1s", f"{name}_2s", f"{name}_3s", f"{name}_avg"), rates))
         return out
@@ -672,9 +711,13 @@ def evaluate_open_loop(
     collision = None
     if occupancy is not None:
         _check_grid("occupancy", occupancy, 4, spec, len(pred))
-        collision = aggregate_horizons(collision_per_step(pred, gt, occupancy, spec).astype(float), counted, spec, any_hit=True)
+        collision = aggregate_horizons(
+            collision_per_step(pred, gt, occupancy, spec).astype(float), counted, spec, any_hit=True
+        )
     intersection = None
     if road is not None:
         _check_grid("road mask", road, 3, spec, len(pred))
-        intersection = aggregate_horizons(intersection_per_step(pred, gt, road, spec).astype(float), counted, spec, any_hit=True)
+        intersection = aggregate_horizons(
+            intersection_per_step(pred, gt, road, spec).astype(float), counted, spec, any_hit=True
+        )
     return OpenLoopResult(spec, counted, l2, collision, intersection)

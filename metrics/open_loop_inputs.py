@@ -49,8 +49,17 @@ from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.metrics.open_loop import NUM_STEPS, ConventionSpec, GridLayout, RoadTest, convention_spec
 from cmmi_bench.metrics.protocols import Convention
 
-_VEHICLES = frozenset({Category.car, Category.truck, Category.bus, Category.trailer, Category.construction_vehicle,
-                       Category.motorcycle, Category.bicycle})
+_VEHICLES = frozenset(
+    {
+        Category.car,
+        Category.truck,
+        Category.bus,
+        Category.trailer,
+        Category.construction_vehicle,
+        Category.motorcycle,
+        Category.bicycle,
+    }
+)
 #: the agents each convention's occupancy holds
 OCCUPANCY_CATEGORIES: dict[Convention, frozenset[Category]] = {
     Convention.UNIAD: _VEHICLES,
@@ -98,7 +107,11 @@ def to_pixels(xy: np.ndarray, spec: ConventionSpec) -> np.ndarray:
         row, col = (left + half) / spec.resolution_m, (forward + half) / spec.resolution_m
     else:  # column along lidar +x (right); rows forward, or flipped (row 0 ahead) for VAD
         col = (-left + half) / spec.resolution_m
-        row = (forward + half) / spec.resolution_m if spec.layout is GridLayout.ROWS_FORWARD else (half - forward) / spec.resolution_m
+        row = (
+            (forward + half) / spec.resolution_m
+            if spec.layout is GridLayout.ROWS_FORWARD
+            else (half - forward) / spec.resolution_m
+        )
     return np.stack([col, row], axis=-1)
 
 
@@ -106,13 +119,16 @@ def _box_polygons(centres: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.
     """(K, 4, 2) corners of rotated rectangles: centres (K, 2), yaw (K,), size (K, 2) length, width."""
     c, s = np.cos(yaw), np.sin(yaw)
     local = np.array([[0.5, 0.5], [0.5, -0.5], [-0.5, -0.5], [-0.5, 0.5]])[None] * size[:, None, :]
-    corners: np.ndarray = np.stack(
-        [
-            c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
-            s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
-        ],
-        axis=-1,
-    ) + centres[:, None, :]
+    corners: np.ndarray = (
+        np.stack(
+            [
+                c[:, None] * local[..., 0] - s[:, None] * local[..., 1],
+                s[:, None] * local[..., 0] + c[:, None] * local[..., 1],
+            ],
+            axis=-1,
+        )
+        + centres[:, None, :]
+    )
     return corners
 
 
@@ -125,7 +141,9 @@ def occupancy_grid(sample: Sample, spec: ConventionSpec, origin: np.ndarray) -> 
         if not boxes:
             continue
         centres = np.array([b.future.poses[step, :2] for b in boxes]) - origin
-        corners = _box_polygons(centres, np.array([b.future.poses[step, 2] for b in boxes]), np.array([b.size[:2] for b in boxes]))
+        corners = _box_polygons(
+            centres, np.array([b.future.poses[step, 2] for b in boxes]), np.array([b.size[:2] for b in boxes])
+        )
         cv2.fillPoly(grid[step], list(np.round(to_pixels(corners, spec)).astype(np.int32)), 1)
     return grid.astype(bool)
 
@@ -147,16 +165,26 @@ def road_mask(dataset: Dataset, sample: Sample, spec: ConventionSpec, origin: np
             if part.is_empty:
                 continue
             if element.layer in LINE_LAYERS:
-                cv2.polylines(canvas, [np.round(to_pixels(np.asarray(part.coords)[:, :2], spec)).astype(np.int32)], False, 1, 1)
+                cv2.polylines(
+                    canvas, [np.round(to_pixels(np.asarray(part.coords)[:, :2], spec)).astype(np.int32)], False, 1, 1
+                )
             elif isinstance(part, shapely.Polygon):
-                cv2.fillPoly(canvas, [np.round(to_pixels(np.asarray(part.exterior.coords)[:, :2], spec)).astype(np.int32)], 1)
+                cv2.fillPoly(
+                    canvas, [np.round(to_pixels(np.asarray(part.exterior.coords)[:, :2], spec)).astype(np.int32)], 1
+                )
                 for ring in part.interiors:
-                    cv2.fillPoly(canvas, [np.round(to_pixels(np.asarray(ring.coords)[:, :2], spec)).astype(np.int32)], 0)
+                    cv2.fillPoly(
+                        canvas, [np.round(to_pixels(np.asarray(ring.coords)[:, :2], spec)).astype(np.int32)], 0
+                    )
     return canvas.astype(bool)
 
 
 def iter_open_loop_arrays(
-    dataset: Dataset, predictions: pl.DataFrame | None, convention: Convention | str, *, chunk: int = 64,
+    dataset: Dataset,
+    predictions: pl.DataFrame | None,
+    convention: Convention | str,
+    *,
+    chunk: int = 64,
     source: str = "predictions.parquet",
 ) -> Iterator[OpenLoopArrays]:
     """Every input of ``convention`` for the predicted samples, ``chunk`` samples at a time (the

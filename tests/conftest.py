@@ -74,7 +74,12 @@ def make_scene(scene: str = "scene-0", n: int = 3, seed: int = 0, map_id: str | 
                     token=f"{token}-b{j}",
                     track_id=f"track-{j}",
                     category=["car", "pedestrian", "traffic_cone", "bus"][j % 4],
-                    source_label=["vehicle.car", "human.pedestrian.adult", "movable_object.trafficcone", "vehicle.bus.rigid"][j % 4],
+                    source_label=[
+                        "vehicle.car",
+                        "human.pedestrian.adult",
+                        "movable_object.trafficcone",
+                        "vehicle.bus.rigid",
+                    ][j % 4],
                     center=rng.uniform(-40, 40, 3),
                     size=rng.uniform(0.5, 5, 3),
                     yaw=float(rng.uniform(-np.pi, np.pi)),
@@ -97,7 +102,12 @@ def make_scene(scene: str = "scene-0", n: int = 3, seed: int = 0, map_id: str | 
                 map_location="synth-town",
                 timestamp_us=1_600_000_000_000_000 + 500_000 * i,
                 frame_index=i,
-                ego=EgoState(Pose(rng.uniform(-500, 500, 3), quaternion_from_yaw(yaw)), rng.normal(size=2), rng.normal(size=2), float(rng.normal())),
+                ego=EgoState(
+                    Pose(rng.uniform(-500, 500, 3), quaternion_from_yaw(yaw)),
+                    rng.normal(size=2),
+                    rng.normal(size=2),
+                    float(rng.normal()),
+                ),
                 prev_token=tokens[i - 1] if i > 0 else None,
                 next_token=tokens[i + 1] if i + 1 < n else None,
                 map_id=map_id,
@@ -109,11 +119,27 @@ def make_scene(scene: str = "scene-0", n: int = 3, seed: int = 0, map_id: str | 
                 traffic_lights=(TrafficLight("conn-1", "red"), TrafficLight("conn-2", "green")),
                 boxes=tuple(boxes),
                 sensors=(
-                    SensorRef("CAM_FRONT", "camera", f"cam/{token}.jpg", "jpg", 1_600_000_000_000_000 + 500_000 * i,
-                              Pose([1.5, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5]), 320, 240, np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]]),
-                              role="front_camera"),
-                    SensorRef("LIDAR_TOP", "lidar", f"lidar/{token}.pcd.bin", "pcd.bin", 1_600_000_000_000_000 + 500_000 * i,
-                              Pose([0.9, 0.0, 1.8], [1.0, 0, 0, 0]), role="reference_lidar"),
+                    SensorRef(
+                        "CAM_FRONT",
+                        "camera",
+                        f"cam/{token}.jpg",
+                        "jpg",
+                        1_600_000_000_000_000 + 500_000 * i,
+                        Pose([1.5, 0.0, 1.5], [0.5, -0.5, 0.5, -0.5]),
+                        320,
+                        240,
+                        np.array([[200.0, 0, 160], [0, 200, 120], [0, 0, 1]]),
+                        role="front_camera",
+                    ),
+                    SensorRef(
+                        "LIDAR_TOP",
+                        "lidar",
+                        f"lidar/{token}.pcd.bin",
+                        "pcd.bin",
+                        1_600_000_000_000_000 + 500_000 * i,
+                        Pose([0.9, 0.0, 1.8], [1.0, 0, 0, 0]),
+                        role="reference_lidar",
+                    ),
                 ),
             )
         )
@@ -124,15 +150,38 @@ def make_map(map_id: str = "map-a") -> list[MapElement]:
     """A small map with area and line layers, a lane with a centreline and graph links."""
     return [
         MapElement(map_id, "da-0", "drivable_area", shapely.box(-100, -10, 100, 10)),
-        MapElement(map_id, "lane-1", "lane", shapely.box(-100, -3.5, 0, 0), centerline=shapely.LineString([(-100, -1.75), (0, -1.75)]),
-                   successors=("lane-2",), parent_id="rb-0", speed_limit_mps=13.9),
-        MapElement(map_id, "lane-2", "lane", shapely.box(0, -3.5, 100, 0), centerline=shapely.LineString([(0, -1.75), (100, -1.75)]),
-                   predecessors=("lane-1",), parent_id="rb-0"),
-        MapElement(map_id, "conn-1", "lane_connector", shapely.box(-5, -3.5, 5, 0), centerline=shapely.LineString([(-5, -1.75), (5, -1.75)])),
+        MapElement(
+            map_id,
+            "lane-1",
+            "lane",
+            shapely.box(-100, -3.5, 0, 0),
+            centerline=shapely.LineString([(-100, -1.75), (0, -1.75)]),
+            successors=("lane-2",),
+            parent_id="rb-0",
+            speed_limit_mps=13.9,
+        ),
+        MapElement(
+            map_id,
+            "lane-2",
+            "lane",
+            shapely.box(0, -3.5, 100, 0),
+            centerline=shapely.LineString([(0, -1.75), (100, -1.75)]),
+            predecessors=("lane-1",),
+            parent_id="rb-0",
+        ),
+        MapElement(
+            map_id,
+            "conn-1",
+            "lane_connector",
+            shapely.box(-5, -3.5, 5, 0),
+            centerline=shapely.LineString([(-5, -1.75), (5, -1.75)]),
+        ),
         MapElement(map_id, "xing-0", "ped_crossing", shapely.Polygon([(20, -10), (24, -10), (24, 10), (20, 10)])),
         MapElement(map_id, "div-0", "lane_divider", shapely.LineString([(-100, 0), (100, 0)])),
         MapElement(map_id, "far-0", "walkway", shapely.box(900, 900, 910, 910)),
-        MapElement(map_id, "cp-0", "carpark", shapely.MultiPolygon([shapely.box(30, 12, 40, 20), shapely.box(50, 12, 60, 20)])),
+        MapElement(
+            map_id, "cp-0", "carpark", shapely.MultiPolygon([shapely.box(30, 12, 40, 20), shapely.box(50, 12, 60, 20)])
+        ),
     ]
 
 

@@ -8,7 +8,9 @@ TOOLS = Path(__file__).resolve().parent / "tools"
 
 
 def test_import_contracts_are_kept():
-    proc = subprocess.run([sys.executable, str(TOOLS / "installed_tree.py"), "lint-imports"], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, str(TOOLS / "installed_tree.py"), "lint-imports"], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
     assert "Contracts: 4 kept, 0 broken." in proc.stdout
 
@@ -27,7 +29,13 @@ def test_a_broken_contract_fails(tmp_path, monkeypatch):
     (metrics / "__init__.py").write_text("")
     (metrics / "leak.py").write_text("from cmmi_bench.models import registry\n")
     lint = Path(sys.executable).with_name("lint-imports")
-    proc = subprocess.run([str(lint), str(installed_tree.REPO / "pyproject.toml")], cwd=root, capture_output=True, text=True,
-                          env={"PYTHONPATH": str(root), "PATH": ""}, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [str(lint), str(installed_tree.REPO / "pyproject.toml")],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        env={"PYTHONPATH": str(root), "PATH": ""},
+        timeout=300,
+    )
     assert proc.returncode != 0
     assert "metrics import only core BROKEN" in proc.stdout

@@ -28,10 +28,23 @@ def _worker_module():
 
 def test_two_gloo_ranks_end_with_the_same_weights_as_the_checkpoint(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-               str(WORKER), str(DATA), str(tmp_path / "out"), str(tmp_path / "hashes"), "7"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        str(WORKER),
+        str(DATA),
+        str(tmp_path / "out"),
+        str(tmp_path / "hashes"),
+        "7",
+    ]
     # a session of its own, so that a hang can be ended with the ranks torchrun started
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True)
+    proc = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, start_new_session=True
+    )
     try:
         _, stderr = proc.communicate(timeout=180)
     except subprocess.TimeoutExpired:
@@ -40,7 +53,9 @@ def test_two_gloo_ranks_end_with_the_same_weights_as_the_checkpoint(tmp_path):
     assert proc.returncode == 0, stderr[-3000:]
     ranks = [json.loads((tmp_path / "hashes" / f"rank-{r}.json").read_text()) for r in (0, 1)]
     assert ranks[0]["a"] == ranks[1]["a"]  # the replicas agree
-    assert ranks[0]["b"] == ranks[0]["a"] and ranks[1]["b"] == ranks[1]["a"]  # and a rerun with the seed gives them again
+    assert (
+        ranks[0]["b"] == ranks[0]["a"] and ranks[1]["b"] == ranks[1]["a"]
+    )  # and a rerun with the seed gives them again
     hash_weights = _worker_module().weights_sha256
     for run in ("a", "b"):
         folder = tmp_path / "out" / run

@@ -14,8 +14,10 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-m", "cmmi_bench", "demo", "--data", str(DATA), "--out", str(tmp_path)],
-        capture_output=True, text=True, timeout=900,
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "synthetic"
     assert "valid" in proc.stdout
@@ -26,7 +28,9 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
     for model in ("cmmi", "dfm"):
         steps = {runs[name]["steps"]: runs[name] for name in runs if name == model or name.startswith(f"{model}-k")}
         assert sorted(steps) == [1, 2, 3, 4, 5]
-        assert all(r["model"] == model and r["variant"] == "full" and r["timings"]["samples_per_s"] > 0 for r in steps.values())
+        assert all(
+            r["model"] == model and r["variant"] == "full" and r["timings"]["samples_per_s"] > 0 for r in steps.values()
+        )
     # the refinement ablations run on the full model's checkpoint
     for variant in ("no-prior", "no-drcm", "no-srcm", "no-smooth"):
         run = runs[f"cmmi-{variant}"]
@@ -45,8 +49,17 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
         report = json.loads((out / "eval" / f"{name}-nuscenes-plan" / "metrics.json").read_text())
         assert report["protocol"] == "nuscenes-open-loop" and report["protocol_version"] == "omnidrive"
     # the three tables print the published rows and the measured rows, labelled
-    for text in ("(navsim-v1)", "(navsim-v2)", "(abl-refine)", "WAM-Flow", "w/o SRCM", "logged expert †", "constant velocity †",
-                 "no-smooth = w/o Smooth †", "Measured on a SYNTHETIC split"):  # fmt: skip
+    for text in (
+        "(navsim-v1)",
+        "(navsim-v2)",
+        "(abl-refine)",
+        "WAM-Flow",
+        "w/o SRCM",
+        "logged expert †",
+        "constant velocity †",
+        "no-smooth = w/o Smooth †",
+        "Measured on a SYNTHETIC split",
+    ):
         assert text in proc.stdout, text
     # the figures: valid PNGs, named in the summary
     for png in (out / "figures" / "speed-tradeoff.png", out / "figures" / "viz-cmmi.png"):
@@ -57,5 +70,10 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
 
 
 def test_demo_without_data_is_a_clear_error(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", "demo", "--data", str(tmp_path)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", "demo", "--data", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "--data" in proc.stderr

@@ -20,7 +20,12 @@ def _modules() -> list[str]:
 
 def test_every_package_is_walked():
     modules = _modules()
-    assert {"cmmi_bench.core.store", "cmmi_bench.adapters.av2", "cmmi_bench.metrics.navsim.scorer", "cmmi_bench.bench.harness"} <= set(modules)
+    assert {
+        "cmmi_bench.core.store",
+        "cmmi_bench.adapters.av2",
+        "cmmi_bench.metrics.navsim.scorer",
+        "cmmi_bench.bench.harness",
+    } <= set(modules)
 
 
 @pytest.mark.parametrize("name", _modules())

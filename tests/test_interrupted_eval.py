@@ -54,16 +54,34 @@ def test_eval_killed_at_random_points_leaves_complete_or_no_results(tmp_path: Pa
     reference = tmp_path / "reference"
     started = time.perf_counter()
     subprocess.run(_cli(*args, "--out", str(reference)), check=True, capture_output=True, env=env, timeout=300)
-    duration = time.perf_counter() - started  # imports included: kill points are fractions of it, whatever the machine's speed
+    duration = (
+        time.perf_counter() - started
+    )  # imports included: kill points are fractions of it, whatever the machine's speed
     killed = tmp_path / "killed"
     # an older, different evaluation already sits in the folder: a kill must not pair its files with the new ones
     older = write_case(tmp_path / "older", *make_case(12, num_samples=10, gt_per_sample=4.0))
-    subprocess.run(_cli("eval", "nuscenes-det", "--gt", str(older / "gt.json"), "--pred", str(older / "pred.json"), "--out", str(killed)),
-                   check=True, capture_output=True, env=env, timeout=300)  # fmt: skip
+    subprocess.run(
+        _cli(
+            "eval",
+            "nuscenes-det",
+            "--gt",
+            str(older / "gt.json"),
+            "--pred",
+            str(older / "pred.json"),
+            "--out",
+            str(killed),
+        ),
+        check=True,
+        capture_output=True,
+        env=env,
+        timeout=300,
+    )
     rng = random.Random(20261214)
     kills = 0
     for _ in range(8):  # until 3 runs were killed: on a loaded machine a run may still finish before its kill
-        proc = subprocess.Popen(_cli(*args, "--out", str(killed)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        proc = subprocess.Popen(
+            _cli(*args, "--out", str(killed)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
+        )
         time.sleep(rng.uniform(0.3, 0.95) * duration)
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
@@ -79,7 +97,10 @@ def test_eval_killed_at_random_points_leaves_complete_or_no_results(tmp_path: Pa
     assert ours.keys() == theirs.keys() == set(OUTPUTS) and ours["per_sample.parquet"] == theirs["per_sample.parquet"]
     assert ours["metrics_details.json"] == theirs["metrics_details.json"]
     # metrics_summary.json keeps the devkit's eval_time (a timing), so it and its sha256 in metrics.json differ; nothing else does
-    summary_ours, summary_theirs = json.loads(ours.pop("metrics_summary.json")), json.loads(theirs.pop("metrics_summary.json"))
+    summary_ours, summary_theirs = (
+        json.loads(ours.pop("metrics_summary.json")),
+        json.loads(theirs.pop("metrics_summary.json")),
+    )
     summary_ours.pop("eval_time"), summary_theirs.pop("eval_time")
     assert summary_ours == summary_theirs
     metrics_ours, metrics_theirs = json.loads(ours.pop("metrics.json")), json.loads(theirs.pop("metrics.json"))
@@ -95,7 +116,9 @@ def test_a_failure_while_rewriting_leaves_no_metrics_json(tmp_path: Path, monkey
     from cmmi_bench.core import metric_report
     from cmmi_bench.core.metric_report import MetricReport, write_report
 
-    write_report(tmp_path, MetricReport("demo", "1", {}, {"score": 1.0}), pl.DataFrame({"token": ["a"], "score": [1.0]}))
+    write_report(
+        tmp_path, MetricReport("demo", "1", {}, {"score": 1.0}), pl.DataFrame({"token": ["a"], "score": [1.0]})
+    )
     _assert_consistent(tmp_path)
 
     def killed(*args, **kwargs):
@@ -103,5 +126,9 @@ def test_a_failure_while_rewriting_leaves_no_metrics_json(tmp_path: Path, monkey
 
     monkeypatch.setattr(metric_report.atomic, "write_json", killed)
     with pytest.raises(KeyboardInterrupt):
-        write_report(tmp_path, MetricReport("demo", "1", {}, {"score": 2.0}), pl.DataFrame({"token": ["a", "b"], "score": [2.0, 0.0]}))
+        write_report(
+            tmp_path,
+            MetricReport("demo", "1", {}, {"score": 2.0}),
+            pl.DataFrame({"token": ["a", "b"], "score": [2.0, 0.0]}),
+        )
     assert not (tmp_path / "metrics.json").exists() and pl.read_parquet(tmp_path / "per_sample.parquet").height == 2

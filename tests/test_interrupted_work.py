@@ -33,7 +33,9 @@ def test_training_killed_at_random_points_resumes_to_the_same_weights(tmp_path: 
     killed = tmp_path / "killed"
     kills = 0
     for _ in range(3):
-        proc = subprocess.Popen(_cli(*TRAIN, "--out", str(killed)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        proc = subprocess.Popen(
+            _cli(*TRAIN, "--out", str(killed)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
+        )
         time.sleep(rng.uniform(3.0, 9.0))  # imports take ~3 s; the whole run ~10 s on the reference machine
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)

@@ -20,7 +20,11 @@ def _declared_packages() -> dict[str, Path]:
     for pkg in config["packages"]:
         # the longest mapped prefix decides where a package lives
         prefix = max((p for p in roots if pkg == p or pkg.startswith(p + ".")), key=len)
-        out[pkg] = REPO / roots[prefix] / Path(*pkg[len(prefix) :].lstrip(".").split(".")) if pkg != prefix else REPO / roots[prefix]
+        out[pkg] = (
+            REPO / roots[prefix] / Path(*pkg[len(prefix) :].lstrip(".").split("."))
+            if pkg != prefix
+            else REPO / roots[prefix]
+        )
     return out
 
 
@@ -44,8 +48,10 @@ def test_editable_install_maps_the_namespaces():
 def test_wheel_has_no_top_level_adapters_or_metrics(tmp_path):
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(REPO)],
-        check=True, capture_output=True, timeout=300,
-    )  # fmt: skip
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
     (wheel,) = (tmp_path / "dist").glob("cmmi_bench-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names}
@@ -54,8 +60,14 @@ def test_wheel_has_no_top_level_adapters_or_metrics(tmp_path):
 
     # a normal (non-editable) install of that wheel imports from where it was installed
     target = tmp_path / "site"
-    subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)], check=True, timeout=300)
+    subprocess.run(
+        [sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target), str(wheel)],
+        check=True,
+        timeout=300,
+    )
     assert not any((target / top).exists() for top in ("adapters", "metrics", "bench"))
     probe = "import sys; sys.path.insert(0, sys.argv[1]); import cmmi_bench.metrics, cmmi_bench.adapters; print(cmmi_bench.metrics.__file__)"
-    out = subprocess.run([sys.executable, "-c", probe, str(target)], check=True, capture_output=True, text=True, cwd=tmp_path).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", probe, str(target)], check=True, capture_output=True, text=True, cwd=tmp_path
+    ).stdout
     assert Path(out.strip()).resolve() == (target / "cmmi_bench" / "metrics" / "__init__.py").resolve()

@@ -32,17 +32,23 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def paper_text() -> str:
     if not PAPER.is_file():
-        pytest.fail(f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False)
+        pytest.fail(
+            f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False
+        )
     return re.sub(r"\s+", " ", PAPER.read_text(encoding="utf-8"))
 
 
 def test_published_points_are_the_numbers_the_paper_text_states(paper_text: str) -> None:
     # the figure's image is not in the source, so its points can only come from the text
-    figure = paper_text[paper_text.index(r"\begin{figure}", paper_text.index("FIG_abl_speed") - 400) : paper_text.index("FIG_abl_speed")]
+    figure = paper_text[
+        paper_text.index(r"\begin{figure}", paper_text.index("FIG_abl_speed") - 400) : paper_text.index("FIG_abl_speed")
+    ]
     assert re.search(r"\\includegraphics\[[^]]*\]\{\s*\}", figure)
     one = re.search(r"With (\d+)-step denoising, our method achieves ([\d.]+) PDMS at ([\d.]+) samples/s", paper_text)
-    five = re.search(r"reaching ([\d.]+) PDMS at (\d+) steps, while still maintaining a higher inference speed \(([\d.]+) v\.s\. ([\d.]+) samples/s\)",
-                     paper_text)  # fmt: skip
+    five = re.search(
+        r"reaching ([\d.]+) PDMS at (\d+) steps, while still maintaining a higher inference speed \(([\d.]+) v\.s\. ([\d.]+) samples/s\)",
+        paper_text,
+    )
     assert one and five
     stated = {
         ("Ours", int(one[1])): (float(one[3]), float(one[2])),
@@ -76,11 +82,15 @@ def _frame(img: np.ndarray) -> tuple[int, int, int, int]:
 def test_a_point_lands_where_the_axis_mapping_puts_it() -> None:
     blue, orange = (31, 119, 180), (255, 127, 14)
     chart = Chart(
-        "t", Axis("samples/s", 1.0, 100.0, log=True), Axis("PDMS", 50.0, 100.0),
-        (Series("log point", ((20.0, 90.0), (3.0, 60.0)), ("K=1", "K=5"), blue, Marker.square),
-         Series("other", ((50.0, 70.0), (50.0, 130.0)), (), orange, Marker.circle, connect=False)),
+        "t",
+        Axis("samples/s", 1.0, 100.0, log=True),
+        Axis("PDMS", 50.0, 100.0),
+        (
+            Series("log point", ((20.0, 90.0), (3.0, 60.0)), ("K=1", "K=5"), blue, Marker.square),
+            Series("other", ((50.0, 70.0), (50.0, 130.0)), (), orange, Marker.circle, connect=False),
+        ),
         notes=("a note",),
-    )  # fmt: skip
+    )
     img, _ = draw_chart(chart, width=900, height=600)
     left, top, right, bottom = _frame(img)
     assert 0 < left < right < 900 and 0 < top < bottom < 600
@@ -94,8 +104,11 @@ def test_a_point_lands_where_the_axis_mapping_puts_it() -> None:
 
 def _run_with_report(root: Path, name: str, model: str, steps: int, samples_per_s: float, pdms: float) -> Path:
     run = root / name
-    write_run(run, RunInfo(model, "full", steps=steps, device="cpu", timings={"samples_per_s": samples_per_s}),
-              [Prediction("t0", np.zeros((8, 3)))])  # fmt: skip
+    write_run(
+        run,
+        RunInfo(model, "full", steps=steps, device="cpu", timings={"samples_per_s": samples_per_s}),
+        [Prediction("t0", np.zeros((8, 3)))],
+    )
     summary = {"nc": 90.0, "dac": 80.0, "ttc": 85.0, "comfort": 100.0, "ep": 70.0, "pdms": pdms, "scenes": 3}
     write_report(run / "navsim-v1", MetricReport("navsim", "v1.1", {"pred": str(run), "scenes": 3}, summary))
     return run
@@ -115,7 +128,10 @@ def test_cli_speed_tradeoff_draws_measured_runs_beside_the_paper(tmp_path: Path)
     img = decode_image(data)
     assert img.shape == (640, 1100, 3)
     assert re.search(r"cmmi/full K=1 \(cpu\b[^)]*\): 40.00 samples/s, PDMS 55.00", result.stdout)
-    assert re.search(r"dfm/full K=5 \(cpu\b[^)]*\): 30.00 samples/s, PDMS 50.00", result.stdout) and "constant-velocity" not in result.stdout
+    assert (
+        re.search(r"dfm/full K=5 \(cpu\b[^)]*\): 30.00 samples/s, PDMS 50.00", result.stdout)
+        and "constant-velocity" not in result.stdout
+    )
     assert "3 measured point(s)" in result.stdout
     for rgb in (MODEL_RGB["cmmi"], MODEL_RGB["dfm"]):
         assert (img == np.array(rgb, np.uint8)).all(-1).sum() > 50

@@ -51,7 +51,10 @@ pytestmark = pytest.mark.slow  # a cluster of two nodes and three commands as su
 RAY = Path(sys.executable).with_name("ray")
 #: Node processes shut down at once on SIGTERM (Ray's default drains for 30 s first); no usage stats.
 ENV = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"} | {
-    "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0", "RAY_USAGE_STATS_ENABLED": "0", "OMP_NUM_THREADS": "1"}  # fmt: skip
+    "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
+    "RAY_USAGE_STATS_ENABLED": "0",
+    "OMP_NUM_THREADS": "1",
+}
 READY = "block forever"  # what `ray start --block` prints once its node has joined
 START_TIMEOUT_S = 90.0
 COMMAND_TIMEOUT_S = 120.0
@@ -66,8 +69,13 @@ def _free_port() -> int:
 def _start_node(args: list[str], temp_dir: Path, log: Path) -> subprocess.Popen[bytes]:
     """``ray start ARGS --block`` in its own process group, its output in ``log``."""
     with open(log, "wb") as out:
-        return subprocess.Popen([str(RAY), "start", *args, "--num-cpus=1", f"--temp-dir={temp_dir}", "--disable-usage-stats", "--block"],
-                                stdout=out, stderr=subprocess.STDOUT, env=ENV, start_new_session=True)  # fmt: skip
+        return subprocess.Popen(
+            [str(RAY), "start", *args, "--num-cpus=1", f"--temp-dir={temp_dir}", "--disable-usage-stats", "--block"],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=ENV,
+            start_new_session=True,
+        )
 
 
 def _wait_joined(node: subprocess.Popen[bytes], log: Path, deadline: float) -> None:
@@ -116,7 +124,11 @@ def cluster() -> Iterator[str]:
         started = time.monotonic()
         # started together: the worker node's ray start retries the head until it answers
         logs = {"head": temp_dir / "head.log", "worker": temp_dir / "worker.log"}
-        nodes.append(_start_node(["--head", f"--port={address.rsplit(':', 1)[1]}", "--include-dashboard=false"], temp_dir, logs["head"]))
+        nodes.append(
+            _start_node(
+                ["--head", f"--port={address.rsplit(':', 1)[1]}", "--include-dashboard=false"], temp_dir, logs["head"]
+            )
+        )
         nodes.append(_start_node([f"--address={address}"], temp_dir, logs["worker"]))
         for node, log in zip(nodes, logs.values(), strict=True):
             _wait_joined(node, log, started + START_TIMEOUT_S)
@@ -142,13 +154,32 @@ def local_dataset(tmp_path_factory) -> Path:
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:
     """``cmmi-bench ARGS`` in a subprocess, as a user runs it."""
-    return subprocess.run([sys.executable, "-m", "cmmi_bench", *args], capture_output=True, text=True, env=ENV, timeout=COMMAND_TIMEOUT_S)
+    return subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", *args], capture_output=True, text=True, env=ENV, timeout=COMMAND_TIMEOUT_S
+    )
 
 
 def test_convert_on_a_running_cluster_writes_the_same_bytes(cluster, local_dataset, tmp_path):
     out = tmp_path / "ray"
-    done = _cli("convert", "synthetic", str(out), "--scenes", str(SCENES), "--seed", str(SEED), "--duration", str(DURATION),
-                "--event-share", "1", "--image-size", f"{IMAGE[0]}x{IMAGE[1]}", "--executor", "ray", "--address", cluster)  # fmt: skip
+    done = _cli(
+        "convert",
+        "synthetic",
+        str(out),
+        "--scenes",
+        str(SCENES),
+        "--seed",
+        str(SEED),
+        "--duration",
+        str(DURATION),
+        "--event-share",
+        "1",
+        "--image-size",
+        f"{IMAGE[0]}x{IMAGE[1]}",
+        "--executor",
+        "ray",
+        "--address",
+        cluster,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     ray_files, local_files = _files(out), _files(local_dataset)
     assert any(name.startswith("payloads/") for name in ray_files) and len(ray_files) > 4 * SCENES
@@ -160,8 +191,24 @@ def test_navsim_eval_on_a_running_cluster_equals_local(cluster, local_dataset, t
     local = evaluate(local_dataset, None, None, NavsimVersion.V2)
     assert local.summary()["scenes"] > 4  # more chunks than one
     out = tmp_path / "ray"
-    done = _cli("eval", "navsim", "--data", str(local_dataset), "--pred", "expert", "--version", "v2", "--out", str(out),
-                "--executor", "ray", "--address", cluster, "--chunk-scenes", "3")  # fmt: skip
+    done = _cli(
+        "eval",
+        "navsim",
+        "--data",
+        str(local_dataset),
+        "--pred",
+        "expert",
+        "--version",
+        "v2",
+        "--out",
+        str(out),
+        "--executor",
+        "ray",
+        "--address",
+        cluster,
+        "--chunk-scenes",
+        "3",
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     assert json.loads((out / "metrics.json").read_text())["summary"] == local.summary()
     assert pl.read_parquet(out / "per_sample.parquet").equals(local.per_scene())

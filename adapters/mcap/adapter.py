@@ -91,10 +91,18 @@ class McapAdapter(Adapter):
             index: dict[str, tuple[str, str | None, LogTimeWindow]] = {}
             for rid, files in self._recordings.items():
                 exported = _exported_scenes(files[0]) if len(files) == 1 else {}
-                entries = [(scene, (rid, scene, w)) for scene, w in exported.items()] or [(rid.replace("/", "__"), (rid, None, None))]
+                entries = [(scene, (rid, scene, w)) for scene, w in exported.items()] or [
+                    (rid.replace("/", "__"), (rid, None, None))
+                ]
                 for scene, entry in entries:
                     if scene in index:
-                        raise InputError(files[0], "scene_token", "scene tokens found in one recording only", record=scene, got=f"also in {index[scene][0]}")
+                        raise InputError(
+                            files[0],
+                            "scene_token",
+                            "scene tokens found in one recording only",
+                            record=scene,
+                            got=f"also in {index[scene][0]}",
+                        )
                     index[scene] = entry
             self._scene_index = index
         return self._scene_index
@@ -104,5 +112,7 @@ class McapAdapter(Adapter):
 
     def convert_scene(self, scene_id: str) -> SceneData:
         rid, token, window = self._index()[scene_id]
-        data = read_recording(self._recordings[rid], self.options, scene_token=token, scene_name=scene_id, window=window)
+        data = read_recording(
+            self._recordings[rid], self.options, scene_token=token, scene_name=scene_id, window=window
+        )
         return SceneData(data.samples, data.maps, data.payloads)

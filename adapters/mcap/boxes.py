@@ -29,7 +29,10 @@ from cmmi_bench.core.taxonomy import Category
 
 
 def _metadata(entity: Any) -> dict[str, str]:
-    return {str(message_field(kv, "key")): str(message_field(kv, "value")) for kv in message_field(entity, "metadata", default=[]) or []}
+    return {
+        str(message_field(kv, "key")): str(message_field(kv, "value"))
+        for kv in message_field(entity, "metadata", default=[]) or []
+    }
 
 
 def _float(text: str | None, default: float) -> float:
@@ -48,7 +51,9 @@ class _TrackedBox:
     size: NDArray[np.float64]
 
 
-def tracked_boxes(got: CollectedMessages, drafts: Sequence[Any], tol_ns: float, ego: str, world: str) -> list[list[_TrackedBox]]:
+def tracked_boxes(
+    got: CollectedMessages, drafts: Sequence[Any], tol_ns: float, ego: str, world: str
+) -> list[list[_TrackedBox]]:
     """Per keyframe, its boxes (cubes of the nearest SceneUpdate) in the global frame."""
     out: list[list[_TrackedBox]] = []
     times = np.array([t for t, _ in got.boxes], dtype=np.int64)
@@ -74,7 +79,15 @@ def tracked_boxes(got: CollectedMessages, drafts: Sequence[Any], tol_ns: float, 
                         center = f_trans + f_rot @ pos
                         yaw = float(yaw_from_quaternion(quaternion_multiply(f_quat, q)))
                         eid = str(message_field(entity, "id", default=""))
-                        boxes.append(_TrackedBox(eid if len(cubes) == 1 else f"{eid}-{c}", meta, center, yaw, vector3_array(message_field(cube, "size"))))
+                        boxes.append(
+                            _TrackedBox(
+                                eid if len(cubes) == 1 else f"{eid}-{c}",
+                                meta,
+                                center,
+                                yaw,
+                                vector3_array(message_field(cube, "size")),
+                            )
+                        )
         out.append(boxes)
     return out
 
@@ -114,7 +127,10 @@ def sample_boxes(
         meta = b.meta
         track = meta.get("track_id", b.entity)
         if "future" in meta:
-            fut = Trajectory(np.asarray(json.loads(meta["future"]), float).reshape(FUTURE_STEPS, 3), np.asarray(json.loads(meta["future_valid"]), bool))
+            fut = Trajectory(
+                np.asarray(json.loads(meta["future"]), float).reshape(FUTURE_STEPS, 3),
+                np.asarray(json.loads(meta["future_valid"]), bool),
+            )
         else:
             poses, valid = np.zeros((FUTURE_STEPS, 3)), np.zeros(FUTURE_STEPS, dtype=bool)
             for j, boxes_j in enumerate(later):
@@ -132,7 +148,9 @@ def sample_boxes(
                 center=center,
                 size=b.size,
                 yaw=float(wrap_angle(b.yaw - origin[2])),
-                velocity=np.array([_float(meta.get("velocity_x"), float("nan")), _float(meta.get("velocity_y"), float("nan"))]),
+                velocity=np.array(
+                    [_float(meta.get("velocity_x"), float("nan")), _float(meta.get("velocity_y"), float("nan"))]
+                ),
                 num_lidar_points=int(_float(meta.get("num_lidar_points"), -1)),
                 num_radar_points=int(_float(meta.get("num_radar_points"), -1)),
                 attribute=meta.get("attribute", ""),

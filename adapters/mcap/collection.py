@@ -54,7 +54,9 @@ class CollectedMessages:
     odometry_frames: list[str] = field(default_factory=list)
 
 
-def collect_messages(files: Sequence[Path], listing: Sequence[TopicListing], decoders: MessageDecoders, window: LogTimeWindow) -> CollectedMessages:
+def collect_messages(
+    files: Sequence[Path], listing: Sequence[TopicListing], decoders: MessageDecoders, window: LogTimeWindow
+) -> CollectedMessages:
     """Read ``files`` once (within ``window``): decode the messages of the small topics of ``listing``, keep
     the sensor topics' messages by reference, add odometry to the TF tree and gather the map attachments."""
     roles = {t.topic: t for t in listing if t.role is not None}
@@ -80,13 +82,23 @@ def collect_messages(files: Sequence[Path], listing: Sequence[TopicListing], dec
                         inner = message_field(tf, "transform", default=tf)
                         t, parent = stamp_and_frame(tf)  # ROS: the header's frame; Foxglove: parent_frame_id
                         parent = str(message_field(tf, "parent_frame_id", default=parent))
-                        out.tree.add(message.log_time if t is None else t, parent, str(message_field(tf, "child_frame_id")), vector3_array(message_field(inner, "translation")), quaternion_array(message_field(inner, "rotation")), static)
+                        out.tree.add(
+                            message.log_time if t is None else t,
+                            parent,
+                            str(message_field(tf, "child_frame_id")),
+                            vector3_array(message_field(inner, "translation")),
+                            quaternion_array(message_field(inner, "rotation")),
+                            static,
+                        )
                 elif role is TopicRole.odometry:
                     t, parent = stamp_and_frame(msg)
                     t = message.log_time if t is None else t
                     trans, rot = pose_arrays(message_field(message_field(msg, "pose"), "pose"))
                     twist = message_field(message_field(msg, "twist"), "twist")
-                    lin, ang = vector3_array(message_field(twist, "linear")), vector3_array(message_field(twist, "angular"))
+                    lin, ang = (
+                        vector3_array(message_field(twist, "linear")),
+                        vector3_array(message_field(twist, "angular")),
+                    )
                     odometry.append((t, parent, str(message_field(msg, "child_frame_id")), trans, rot))
                     out.twists.append((t, float(lin[0]), float(lin[1]), float(ang[2])))
                 elif role is TopicRole.calibration:
@@ -94,13 +106,23 @@ def collect_messages(files: Sequence[Path], listing: Sequence[TopicListing], dec
                     k = np.asarray(message_field(msg, "K", "k"), dtype=np.float64)
                     key = roles[topic].channel or frame
                     if k.shape == (9,) and key not in out.calibrations:
-                        out.calibrations[key] = {"K": k.reshape(3, 3), "width": int(message_field(msg, "width", default=0)), "height": int(message_field(msg, "height", default=0))}
+                        out.calibrations[key] = {
+                            "K": k.reshape(3, 3),
+                            "width": int(message_field(msg, "width", default=0)),
+                            "height": int(message_field(msg, "height", default=0)),
+                        }
                 elif role is TopicRole.boxes:
                     out.boxes.append((message.log_time, msg))
                 elif role is TopicRole.sample_info:
                     out.infos.append((message.log_time, msg))
             except (KeyError, TypeError, ValueError) as exc:
-                raise InputError(path, topic, f"a complete {roles[topic].schema_name} message", record=f"log_time {message.log_time}", got=f"missing or bad field {exc}") from None
+                raise InputError(
+                    path,
+                    topic,
+                    f"a complete {roles[topic].schema_name} message",
+                    record=f"log_time {message.log_time}",
+                    got=f"missing or bad field {exc}",
+                ) from None
         out.maps.update(map_attachments(path))
     out.odometry_frames = sorted({child for _, _, child, _, _ in odometry})
     for t, parent, child, trans, rot in odometry:

@@ -55,14 +55,18 @@ READ_ERRORS: tuple[type[BaseException], ...] = (McapError, struct.error, Excepti
 LogTimeWindow = tuple[int, int] | None
 
 
-def iter_messages(path: Path, topics: Sequence[str] | None, window: LogTimeWindow = None) -> Iterator[tuple[Schema | None, Channel, Any]]:
+def iter_messages(
+    path: Path, topics: Sequence[str] | None, window: LogTimeWindow = None
+) -> Iterator[tuple[Schema | None, Channel, Any]]:
     """Messages of ``topics`` (``None``: all) in file order, chunk CRCs checked; corrupt data is an InputError."""
     start, end = (None, None) if window is None else window
     try:
         with open(path, "rb") as fh:
             reader = SeekingReader(fh, validate_crcs=True)
             # file order, not log-time order: callers sort what they keep, and the merge costs more than the read
-            messages = reader.iter_messages(topics=None if topics is None else list(topics), starting_at=start, ending_at=end, log_time_order=False)
+            messages = reader.iter_messages(
+                topics=None if topics is None else list(topics), starting_at=start, ending_at=end, log_time_order=False
+            )
             for schema, channel, message in messages:
                 yield schema, channel, message
     except InputError:

@@ -42,7 +42,9 @@ def message_field(msg: Any, *names: str, default: Any = _MISSING) -> Any:
 
 def stamp_ns(stamp: Any) -> int:
     """Nanoseconds of a ROS ``Time`` or a protobuf/JSON ``Timestamp``; a missing part is 0."""
-    return int(message_field(stamp, "sec", "seconds", default=0)) * NS_PER_S + int(message_field(stamp, "nsec", "nanosec", "nanos", default=0))
+    return int(message_field(stamp, "sec", "seconds", default=0)) * NS_PER_S + int(
+        message_field(stamp, "nsec", "nanosec", "nanos", default=0)
+    )
 
 
 def stamp_and_frame(msg: Any) -> tuple[int | None, str]:
@@ -64,21 +66,36 @@ def _bytes(value: Any) -> bytes:
 
 def vector3_array(v: Any) -> NDArray[np.float64]:
     """(x, y, z) of a vector or point message; a missing component is 0."""
-    return np.array([float(message_field(v, "x", default=0.0)), float(message_field(v, "y", default=0.0)), float(message_field(v, "z", default=0.0))])
+    return np.array(
+        [
+            float(message_field(v, "x", default=0.0)),
+            float(message_field(v, "y", default=0.0)),
+            float(message_field(v, "z", default=0.0)),
+        ]
+    )
 
 
 def quaternion_array(v: Any) -> NDArray[np.float64]:
     """(w, x, y, z) of a ROS/Foxglove quaternion (x, y, z, w); a missing one is the identity."""
     if v is None:
         return np.array([1.0, 0.0, 0.0, 0.0])
-    return np.array([float(message_field(v, "w", default=1.0)), float(message_field(v, "x", default=0.0)), float(message_field(v, "y", default=0.0)), float(message_field(v, "z", default=0.0))])
+    return np.array(
+        [
+            float(message_field(v, "w", default=1.0)),
+            float(message_field(v, "x", default=0.0)),
+            float(message_field(v, "y", default=0.0)),
+            float(message_field(v, "z", default=0.0)),
+        ]
+    )
 
 
 def pose_arrays(p: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(translation, rotation w-x-y-z) of a pose message; a missing pose is the identity."""
     if p is None:
         return np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])
-    return vector3_array(message_field(p, "position", default=None) or {}), quaternion_array(message_field(p, "orientation", default=None))
+    return vector3_array(message_field(p, "position", default=None) or {}), quaternion_array(
+        message_field(p, "orientation", default=None)
+    )
 
 
 class _JsonDecoderFactory(DecoderFactory):
@@ -106,13 +123,26 @@ class MessageDecoders:
         fn = self.cache.get(key)
         try:
             if fn is None:
-                fn = next((f for f in (fac.decoder_for(channel.message_encoding, schema) for fac in self.factories) if f is not None), None)
+                fn = next(
+                    (
+                        f
+                        for f in (fac.decoder_for(channel.message_encoding, schema) for fac in self.factories)
+                        if f is not None
+                    ),
+                    None,
+                )
                 if fn is None:
                     raise ValueError(f"no decoder for {channel.message_encoding}")
                 self.cache[key] = fn
             return fn(data)
         except Exception as exc:  # any decoder failure is a malformed message of a topic we read
-            raise InputError(path, channel.topic, f"a decodable {schema.name if schema else channel.message_encoding} message", record=f"log_time {log_time}", got=f"{type(exc).__name__}: {exc}"[:200]) from None
+            raise InputError(
+                path,
+                channel.topic,
+                f"a decodable {schema.name if schema else channel.message_encoding} message",
+                record=f"log_time {log_time}",
+                got=f"{type(exc).__name__}: {exc}"[:200],
+            ) from None
 
 
 # --------------------------------------------------------------------------------------
@@ -129,13 +159,33 @@ def decode_point_cloud(kind: MessageKind, msg: Any, path: Path, topic: str) -> N
     or a Foxglove ``PointCloud`` message, the latter moved by its ``pose`` into its frame."""
     data = _bytes(message_field(msg, "data"))
     if kind is MessageKind.pointcloud2:
-        fields = {str(message_field(f, "name")): (int(message_field(f, "offset")), _ROS_POINT_TYPES.get(int(message_field(f, "datatype")), "u1")) for f in message_field(msg, "fields")}
+        fields = {
+            str(message_field(f, "name")): (
+                int(message_field(f, "offset")),
+                _ROS_POINT_TYPES.get(int(message_field(f, "datatype")), "u1"),
+            )
+            for f in message_field(msg, "fields")
+        }
         width, height = int(message_field(msg, "width")), int(message_field(msg, "height"))
         step, row_step = int(message_field(msg, "point_step")), int(message_field(msg, "row_step"))
         if height > 1 and row_step != width * step:
             data = b"".join(data[r * row_step : r * row_step + width * step] for r in range(height))
-        return decode_packed_points(data, fields, step, width * height, big_endian=bool(message_field(msg, "is_bigendian", default=False)), path=path, record=topic)
-    fields = {str(message_field(f, "name")): (int(message_field(f, "offset")), _FOXGLOVE_NUMERIC_TYPES.get(int(message_field(f, "type")), "u1")) for f in message_field(msg, "fields")}
+        return decode_packed_points(
+            data,
+            fields,
+            step,
+            width * height,
+            big_endian=bool(message_field(msg, "is_bigendian", default=False)),
+            path=path,
+            record=topic,
+        )
+    fields = {
+        str(message_field(f, "name")): (
+            int(message_field(f, "offset")),
+            _FOXGLOVE_NUMERIC_TYPES.get(int(message_field(f, "type")), "u1"),
+        )
+        for f in message_field(msg, "fields")
+    }
     stride = int(message_field(msg, "point_stride"))
     points = decode_packed_points(data, fields, stride, len(data) // stride if stride else 0, path=path, record=topic)
     trans, rot = pose_arrays(message_field(msg, "pose", default=None))
@@ -154,11 +204,21 @@ def decode_image(kind: MessageKind, msg: Any, path: Path, topic: str) -> tuple[b
             return data, "jpg"
         fmt = str(message_field(msg, "format", default="")).lower()
         return data, next((f for f in ("webp", "avif", "png") if f in fmt), "jpg")
-    width, height, step = int(message_field(msg, "width")), int(message_field(msg, "height")), int(message_field(msg, "step"))
+    width, height, step = (
+        int(message_field(msg, "width")),
+        int(message_field(msg, "height")),
+        int(message_field(msg, "step")),
+    )
     encoding = str(message_field(msg, "encoding")).lower()
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1, "8uc1": 1, "8uc3": 3}.get(encoding)
     if channels is None or len(data) < step * height or step < width * channels:
-        raise InputError(path, "encoding", "an 8-bit rgb8/bgr8/rgba8/bgra8/mono8 image of step x height bytes", record=topic, got=f"{encoding}, {len(data)} bytes")
+        raise InputError(
+            path,
+            "encoding",
+            "an 8-bit rgb8/bgr8/rgba8/bgra8/mono8 image of step x height bytes",
+            record=topic,
+            got=f"{encoding}, {len(data)} bytes",
+        )
     rows = np.frombuffer(data, dtype=np.uint8, count=step * height).reshape(height, step)[:, : width * channels]
     pixels = rows.reshape(height, width, channels)
     if channels == 1:

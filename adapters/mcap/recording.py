@@ -80,8 +80,14 @@ class ReadOptions:
     split: str = "train"
 
     def to_options(self) -> dict[str, Any]:
-        return {"topics": [list(p) for p in self.mapping], "rate_hz": self.rate_hz, "map_frame": self.map_frame, "ego_frame": self.ego_frame, "split": self.split,
-                "command_rule": COMMAND_RULE}  # fmt: skip
+        return {
+            "topics": [list(p) for p in self.mapping],
+            "rate_hz": self.rate_hz,
+            "map_frame": self.map_frame,
+            "ego_frame": self.ego_frame,
+            "split": self.split,
+            "command_rule": COMMAND_RULE,
+        }
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,7 +104,12 @@ def _scene_window(paths: Sequence[Path], listing: Sequence[TopicListing], scene_
     """Log-time range (ns) holding one exported scene: its sample-info times widened by the
     ego past/future horizons and half a second for sensors."""
     topics = [t.topic for t in listing if t.role is TopicRole.sample_info]
-    times = [m.log_time for p in paths for _, _, m in iter_messages(p, topics) if json.loads(m.data).get("scene_token") == scene_token]
+    times = [
+        m.log_time
+        for p in paths
+        for _, _, m in iter_messages(p, topics)
+        if json.loads(m.data).get("scene_token") == scene_token
+    ]
     return padded_scene_window(min(times), max(times)) if times else None
 
 
@@ -202,7 +213,9 @@ def read_recording(
 
     cameras = sorted(by_role.get(TopicRole.camera, []), key=lambda t: t.channel)
     lidars = by_role.get(TopicRole.lidar, [])
-    sensor_refs = {top.topic: sorted(got.sensor_times.get(top.topic, []), key=lambda r: r.log_time) for top in [*cameras, *lidars]}
+    sensor_refs = {
+        top.topic: sorted(got.sensor_times.get(top.topic, []), key=lambda r: r.log_time) for top in [*cameras, *lidars]
+    }
     sensor_clock = {topic: np.array([r.log_time for r in refs], dtype=np.int64) for topic, refs in sensor_refs.items()}
     chosen: list[dict[str, tuple[str, int]]] = []  # per keyframe: topic -> (topic, log_time) of its message
     for _, t_log, _ in keyframes:
@@ -231,8 +244,7 @@ def read_recording(
         drafts.append((t_key_sample, t_log, info, pose, sensors))
 
     tokens = [
-        str(info["token"]) if info is not None else f"{scene}-{i:04d}"
-        for i, (_, _, info, _, _) in enumerate(drafts)
+        str(info["token"]) if info is not None else f"{scene}-{i:04d}" for i, (_, _, info, _, _) in enumerate(drafts)
     ]
     payloads: dict[str, bytes] = {}
     samples = []
@@ -246,7 +258,11 @@ def read_recording(
         future = _trajectory(ego_pose, t_key, FUTURE_TIMES_S, origin)
         velocity, accel, yaw_rate = _motion(got, ego_pose, t_key, rot)
         if "velocity" in info:
-            velocity, accel, yaw_rate = np.asarray(info["velocity"], float), np.asarray(info["acceleration"], float), float(info["yaw_rate"])
+            velocity, accel, yaw_rate = (
+                np.asarray(info["velocity"], float),
+                np.asarray(info["acceleration"], float),
+                float(info["yaw_rate"]),
+            )
         refs = []
         source = info.get("dataset", SourceDataset.mcap.value)
         for top in [*cameras, *lidars]:
@@ -259,14 +275,36 @@ def read_recording(
             payloads[rel] = data
             if top.role is TopicRole.lidar:
                 # the one lidar topic is the reference LiDAR whatever source the recording was exported from
-                refs.append(SensorRef(top.channel, SensorModality.lidar, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego, role=SensorRole.reference_lidar))
+                refs.append(
+                    SensorRef(
+                        top.channel,
+                        SensorModality.lidar,
+                        payload_path(rel),
+                        fmt,
+                        t_sensor // 1000,
+                        sensor_to_ego,
+                        role=SensorRole.reference_lidar,
+                    )
+                )
             else:
                 calib = got.calibrations.get(top.channel) or got.calibrations.get(frame)
                 if calib is None and len(got.calibrations) == 1 and len(cameras) == 1:
                     calib = next(iter(got.calibrations.values()))
                 width, height = (calib["width"], calib["height"]) if calib and calib["width"] else size()
-                refs.append(SensorRef(top.channel, SensorModality.camera, payload_path(rel), fmt, t_sensor // 1000, sensor_to_ego, width, height,
-                                      None if calib is None else calib["K"], role=_camera_role(source, top.channel)))  # fmt: skip
+                refs.append(
+                    SensorRef(
+                        top.channel,
+                        SensorModality.camera,
+                        payload_path(rel),
+                        fmt,
+                        t_sensor // 1000,
+                        sensor_to_ego,
+                        width,
+                        height,
+                        None if calib is None else calib["K"],
+                        role=_camera_role(source, top.channel),
+                    )
+                )
         map_id = info.get("map_id")
         try:
             sample = Sample(
@@ -282,24 +320,38 @@ def read_recording(
                 prev_token=info["prev_token"] if "token" in info else (tokens[i - 1] if i > 0 else None),
                 next_token=info["next_token"] if "token" in info else (tokens[i + 1] if i + 1 < len(tokens) else None),
                 map_id=map_id if map_id in got.maps else None,
-                command=info["command"] if "command" in info else command_from_future(future),  # a plain recording logs no command
+                command=info["command"]
+                if "command" in info
+                else command_from_future(future),  # a plain recording logs no command
                 prompt=str(info.get("prompt", "")),
                 ego_past=past,
                 ego_future=future,
                 route_lane_ids=tuple(info.get("route_lane_ids", ())),
-                traffic_lights=tuple(TrafficLight(tl["lane_connector_id"], tl["state"]) for tl in info.get("traffic_lights", ())),
+                traffic_lights=tuple(
+                    TrafficLight(tl["lane_connector_id"], tl["state"]) for tl in info.get("traffic_lights", ())
+                ),
                 boxes=tuple(sample_boxes(box_tracks, key_times, i, tokens[i], origin, trans, rot)),
                 sensors=tuple(refs),
             )
         except (KeyError, TypeError, ValueError) as exc:  # a hand-edited sample-info or box-metadata field
-            raise InputError(paths[0], SAMPLE_INFO_SCHEMA, "sample fields of the schema's types", record=tokens[i], got=f"{type(exc).__name__}: {exc}"[:200]) from None
+            raise InputError(
+                paths[0],
+                SAMPLE_INFO_SCHEMA,
+                "sample fields of the schema's types",
+                record=tokens[i],
+                got=f"{type(exc).__name__}: {exc}"[:200],
+            ) from None
         samples.append(sample)
     used_maps = {s.map_id for s in samples if s.map_id is not None}
     return RecordingData(tuple(samples), payloads, {m: got.maps[m] for m in sorted(used_maps)}, listing)
 
 
 def _decode_sensors(
-    paths: Sequence[Path], listing: Sequence[TopicListing], wanted: set[tuple[str, int]], decoders: MessageDecoders, window: LogTimeWindow
+    paths: Sequence[Path],
+    listing: Sequence[TopicListing],
+    wanted: set[tuple[str, int]],
+    decoders: MessageDecoders,
+    window: LogTimeWindow,
 ) -> dict[tuple[str, int], Any]:
     """(stamp ns, frame id, payload bytes, format, size()) of each wanted sensor message."""
     by_topic = {t.topic: t for t in listing}
@@ -326,7 +378,13 @@ def _decode_sensors(
             except InputError:
                 raise
             except (KeyError, TypeError, ValueError) as exc:
-                raise InputError(path, channel.topic, "a complete sensor message", record=f"log_time {message.log_time}", got=f"missing or bad field {exc}") from None
+                raise InputError(
+                    path,
+                    channel.topic,
+                    "a complete sensor message",
+                    record=f"log_time {message.log_time}",
+                    got=f"missing or bad field {exc}",
+                ) from None
     return out
 
 
@@ -341,7 +399,9 @@ def _camera_role(source: str, channel: str) -> SensorRole:
         return SensorRole.other
 
 
-def _trajectory(ego_pose: Callable[[int, int], Any], t_key: int, offsets_s: NDArray[np.float64], origin: NDArray[np.float64]) -> Trajectory:
+def _trajectory(
+    ego_pose: Callable[[int, int], Any], t_key: int, offsets_s: NDArray[np.float64], origin: NDArray[np.float64]
+) -> Trajectory:
     poses = np.zeros((len(offsets_s), 3))
     valid = np.zeros(len(offsets_s), dtype=bool)
     for j, dt in enumerate(offsets_s):
@@ -354,7 +414,9 @@ def _trajectory(ego_pose: Callable[[int, int], Any], t_key: int, offsets_s: NDAr
     return Trajectory(local, valid)
 
 
-def _motion(got: CollectedMessages, ego_pose: Callable[[int, int], Any], t: int, rot: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
+def _motion(
+    got: CollectedMessages, ego_pose: Callable[[int, int], Any], t: int, rot: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
     """Ego-frame velocity (2,), acceleration (2,) and yaw rate at ``t``: from odometry twists when
     present, else central differences of the pose stream over +-0.25 s; zeros where unknown."""
     half = NS_PER_S // 4
@@ -366,7 +428,11 @@ def _motion(got: CollectedMessages, ego_pose: Callable[[int, int], Any], t: int,
             return np.array([np.interp(tt, times, tw[:, c]) for c in (1, 2, 3)])
 
         v = at(t)
-        a = (at(t + half)[:2] - at(t - half)[:2]) / (2 * half / NS_PER_S) if times[0] <= t - half and t + half <= times[-1] else np.zeros(2)
+        a = (
+            (at(t + half)[:2] - at(t - half)[:2]) / (2 * half / NS_PER_S)
+            if times[0] <= t - half and t + half <= times[-1]
+            else np.zeros(2)
+        )
         return v[:2], a, float(v[2])
     before, after = ego_pose(t - half, 0), ego_pose(t + half, 0)
     if before is None or after is None or not (before[2] and after[2]):

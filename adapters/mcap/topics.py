@@ -104,7 +104,22 @@ _ROLE_OF_KIND: Mapping[MessageKind, TopicRole] = {
 #: (message encoding, schema encoding) pairs this adapter decodes.
 _DECODABLE = frozenset({("cdr", "ros2msg"), ("protobuf", "protobuf"), ("json", "jsonschema"), ("json", "")})
 _MAPPING_ROLES = ("lidar", "odom", "tf", "boxes")
-_CAMERA_WORDS = frozenset({"cam", "camera", "cameras", "image", "image_raw", "image_rect", "image_color", "image_rect_color", "compressed", "raw", "rgb", "color"})
+_CAMERA_WORDS = frozenset(
+    {
+        "cam",
+        "camera",
+        "cameras",
+        "image",
+        "image_raw",
+        "image_rect",
+        "image_color",
+        "image_rect_color",
+        "compressed",
+        "raw",
+        "rgb",
+        "color",
+    }
+)
 
 
 def normalise_schema_name(name: str) -> str:
@@ -146,7 +161,9 @@ def parse_topic_mapping(pairs: Sequence[str]) -> tuple[tuple[str, str], ...]:
         if not sep or not role or not topic:
             raise ValueError(f"expected ROLE=TOPIC, got {pair!r}")
         if role not in _MAPPING_ROLES and not re.fullmatch(r"(cam|calib)_[0-9A-Za-z_]+", role):
-            raise ValueError(f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, calib_<name>")
+            raise ValueError(
+                f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, calib_<name>"
+            )
         if role != "tf" and any(r == role for r, _ in out):
             raise ValueError(f"role {role!r} mapped twice")
         out.append((role, topic))
@@ -213,7 +230,13 @@ def read_channels(path: Path) -> list[_Channel]:
 
 
 def _channel(ch: Channel, schema: Schema | None, count: int | None) -> _Channel:
-    return _Channel(ch.topic, "" if schema is None else schema.name, "" if schema is None else schema.encoding, ch.message_encoding, count)
+    return _Channel(
+        ch.topic,
+        "" if schema is None else schema.name,
+        "" if schema is None else schema.encoding,
+        ch.message_encoding,
+        count,
+    )
 
 
 def _merge_channels(per_file: Sequence[Sequence[_Channel]]) -> list[_Channel]:
@@ -225,8 +248,14 @@ def _merge_channels(per_file: Sequence[Sequence[_Channel]]) -> list[_Channel]:
             if old is None:
                 merged[ch.topic] = ch
             else:
-                count = None if old.message_count is None or ch.message_count is None else old.message_count + ch.message_count
-                merged[ch.topic] = _Channel(old.topic, old.schema_name, old.schema_encoding, old.message_encoding, count)
+                count = (
+                    None
+                    if old.message_count is None or ch.message_count is None
+                    else old.message_count + ch.message_count
+                )
+                merged[ch.topic] = _Channel(
+                    old.topic, old.schema_name, old.schema_encoding, old.message_encoding, count
+                )
     return list(merged.values())
 
 
@@ -258,15 +287,35 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
     explicit: dict[str, tuple[TopicRole, str]] = {}
     for role, topic in mapping:
         if topic not in by_topic:
-            raise InputError(None, f"--topic {role}", f"a topic of the recording ({', '.join(sorted(by_topic)) or 'none'})", got=topic)
+            raise InputError(
+                None,
+                f"--topic {role}",
+                f"a topic of the recording ({', '.join(sorted(by_topic)) or 'none'})",
+                got=topic,
+            )
         ch = by_topic[topic]
         kind = _kind(ch)
-        wanted = {"lidar": TopicRole.lidar, "odom": TopicRole.odometry, "tf": TopicRole.tf, "boxes": TopicRole.boxes}.get(role)
+        wanted = {
+            "lidar": TopicRole.lidar,
+            "odom": TopicRole.odometry,
+            "tf": TopicRole.tf,
+            "boxes": TopicRole.boxes,
+        }.get(role)
         if wanted is None:
             wanted = TopicRole.camera if role.startswith("cam_") else TopicRole.calibration
         if kind is None or _ROLE_OF_KIND[kind] is not wanted:
-            raise InputError(None, f"--topic {role}", f"a topic whose schema is a {wanted.value} message", record=topic, got=ch.schema_name or "no schema")
-        channel = LIDAR_CHANNEL if wanted is TopicRole.lidar else ("CAM_" + role.split("_", 1)[1].upper() if role.startswith(("cam_", "calib_")) else "")
+            raise InputError(
+                None,
+                f"--topic {role}",
+                f"a topic whose schema is a {wanted.value} message",
+                record=topic,
+                got=ch.schema_name or "no schema",
+            )
+        channel = (
+            LIDAR_CHANNEL
+            if wanted is TopicRole.lidar
+            else ("CAM_" + role.split("_", 1)[1].upper() if role.startswith(("cam_", "calib_")) else "")
+        )
         explicit[topic] = (wanted, channel)
     mapped_roles = {r for r, _ in explicit.values()}
 
@@ -306,7 +355,9 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
                 reasons[ch.topic] = f"{used} is the {role.value} topic{hint}"
     cams_mapped = any(r is TopicRole.camera for r, _ in explicit.values())
     # compressed before raw, so that a camera recorded both ways keeps its compressed stream
-    for ch in sorted(candidates.get(TopicRole.camera, []), key=lambda c: (_kind(c) is not MessageKind.compressed_image, c.topic)):
+    for ch in sorted(
+        candidates.get(TopicRole.camera, []), key=lambda c: (_kind(c) is not MessageKind.compressed_image, c.topic)
+    ):
         name = camera_channel(ch.topic)
         taken = next((t for t, (r, c) in chosen.items() if r is TopicRole.camera and c == name), None)
         if cams_mapped:
@@ -330,7 +381,18 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
     listing = []
     for ch in channels:
         role, channel = chosen.get(ch.topic, (None, ""))
-        listing.append(TopicListing(ch.topic, ch.schema_name, ch.schema_encoding, ch.message_encoding, ch.message_count, role, channel, reasons.get(ch.topic, "")))
+        listing.append(
+            TopicListing(
+                ch.topic,
+                ch.schema_name,
+                ch.schema_encoding,
+                ch.message_encoding,
+                ch.message_count,
+                role,
+                channel,
+                reasons.get(ch.topic, ""),
+            )
+        )
     return tuple(listing)
 
 

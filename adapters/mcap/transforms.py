@@ -50,7 +50,15 @@ class FrameTree:
         self.edges: dict[str, _Edge] = {}
         self._arrays: dict[str, tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]] = {}
 
-    def add(self, t_ns: int, parent: str, child: str, translation: NDArray[np.float64], rotation: NDArray[np.float64], static: bool) -> None:
+    def add(
+        self,
+        t_ns: int,
+        parent: str,
+        child: str,
+        translation: NDArray[np.float64],
+        rotation: NDArray[np.float64],
+        static: bool,
+    ) -> None:
         edge = self.edges.get(child)
         if edge is None:
             edge = self.edges[child] = _Edge(parent, static)
@@ -59,12 +67,18 @@ class FrameTree:
         edge.times.append(int(t_ns))
         edge.translations.append(translation)
         norm = float(np.linalg.norm(rotation))
-        edge.rotations.append(rotation if abs(norm - 1.0) < 1e-9 else rotation / norm)  # keep exact unit quaternions exact
+        edge.rotations.append(
+            rotation if abs(norm - 1.0) < 1e-9 else rotation / norm
+        )  # keep exact unit quaternions exact
 
     def freeze(self) -> None:
         for child, e in self.edges.items():
             order = np.argsort(np.asarray(e.times, dtype=np.int64), kind="stable")
-            self._arrays[child] = (np.asarray(e.times, dtype=np.int64)[order], np.asarray(e.translations)[order], np.asarray(e.rotations)[order])
+            self._arrays[child] = (
+                np.asarray(e.times, dtype=np.int64)[order],
+                np.asarray(e.translations)[order],
+                np.asarray(e.rotations)[order],
+            )
 
     def has(self, frame: str) -> bool:
         return frame in self.edges or any(e.parent == frame for e in self.edges.values())
@@ -102,7 +116,9 @@ class FrameTree:
         ok = static or (t1 - t0) <= MAX_POSE_GAP_S * NS_PER_S
         return trans[i - 1] + f * (trans[i] - trans[i - 1]), _slerp(rots[i - 1], rots[i], f), ok
 
-    def pose(self, frame: str, target: str, t: int, hold_ns: int = -1) -> tuple[NDArray[np.float64], NDArray[np.float64], bool] | None:
+    def pose(
+        self, frame: str, target: str, t: int, hold_ns: int = -1
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], bool] | None:
         """Pose (translation, rotation w-x-y-z, valid) of ``frame`` in ``target`` at ``t`` ns, or
         ``None`` if the frames are not connected. Past the ends of an edge's samples the
         nearest is held; it counts as valid only within ``hold_ns`` (``-1``: always)."""

@@ -33,8 +33,12 @@ def _sources(work: Path) -> dict[str, Callable[[], Adapter]]:
     synthetic_mcap = work / "synthetic.mcap"
     export_mcap(REPO / "data_samples" / "synthetic", synthetic_mcap, progress=False)
     return {
-        "nuscenes (Lyft tables)": lambda: NuScenesAdapter(REAL / "lyft_nuscenes_schema", flavour="lyft", check_files=False),
-        "nuscenes-infos (v1.1 keyframe)": lambda: NuScenesInfosAdapter(REAL / "nuscenes_keyframe" / "n015-2018-07-24-11-22-45+0800.pkl"),
+        "nuscenes (Lyft tables)": lambda: NuScenesAdapter(
+            REAL / "lyft_nuscenes_schema", flavour="lyft", check_files=False
+        ),
+        "nuscenes-infos (v1.1 keyframe)": lambda: NuScenesInfosAdapter(
+            REAL / "nuscenes_keyframe" / "n015-2018-07-24-11-22-45+0800.pkl"
+        ),
         "av2 (real val log)": lambda: AV2Adapter(AV2_LOG),
         "mcap (export of data_samples)": lambda: McapAdapter(synthetic_mcap),
     }
@@ -48,8 +52,11 @@ def run(quick: bool) -> CaseResult:
     try:
         for name, make in _sources(work).items():
             out = work / f"timed-{len(rows)}"
-            timing, manifest = time_call(lambda: convert(make(), out, progress=False), repeat,
-                                         before=lambda: shutil.rmtree(out, ignore_errors=True))  # fmt: skip
+            timing, manifest = time_call(
+                lambda: convert(make(), out, progress=False),
+                repeat,
+                before=lambda: shutil.rmtree(out, ignore_errors=True),
+            )
             # memory in a second, traced run: tracemalloc slows Python code several-fold
             tracemalloc.start()
             convert(make(), work / f"traced-{len(rows)}", progress=False)
@@ -57,8 +64,12 @@ def run(quick: bool) -> CaseResult:
             tracemalloc.stop()
             timings.append(timing)
             samples = manifest.counts["samples"]
-            rows[name] = {"samples": samples, **timing.summary(), "samples_per_s": round(samples / timing.median_s, 1),
-                          "peak_traced_mb": round(peak, 1)}  # fmt: skip
+            rows[name] = {
+                "samples": samples,
+                **timing.summary(),
+                "samples_per_s": round(samples / timing.median_s, 1),
+                "peak_traced_mb": round(peak, 1),
+            }
     finally:
         shutil.rmtree(work, ignore_errors=True)
     # run i of the whole is every adapter's run i: one conversion of each source

@@ -63,8 +63,18 @@ def run(quick: bool) -> CaseResult:
     anchor_peak = round(peak_mb(children=True), 1)  # before our runs, which are children of this process too
     official = json.loads((case / "official.json").read_text())
     official_timing = official_times.minus(official["summarize_seconds"])
-    ours_cmd = [*cmmi_bench_command(), "eval", "av2-det", "--gt", str(case / "gts.feather"), "--pred", str(case / "dts.feather"),
-                "--out", str(case / "ours"), "--no-roi"]  # fmt: skip
+    ours_cmd = [
+        *cmmi_bench_command(),
+        "eval",
+        "av2-det",
+        "--gt",
+        str(case / "gts.feather"),
+        "--pred",
+        str(case / "dts.feather"),
+        "--out",
+        str(case / "ours"),
+        "--no-roi",
+    ]
     ours_times = time_command(ours_cmd, "cmmi-bench eval av2-det", repeats(quick))
     report = json.loads((case / "ours" / "metrics.json").read_text())
 
@@ -74,8 +84,14 @@ def run(quick: bool) -> CaseResult:
     theirs = np.array([[official["unrounded"][r][m.value] for m in av2.AV2Metric] for r in rows])
     difference = float(np.abs(result.unrounded_table() - theirs).max())
     agree = report["extra"]["av2_table"] == official["rounded"] and difference <= 1e-9
-    anchors = (Anchor("av2-api 0.3.6: read_feather + evaluation.detection.eval.evaluate (n_jobs=2), own process", official_timing,
-                      difference, anchor_peak),)  # fmt: skip
+    anchors = (
+        Anchor(
+            "av2-api 0.3.6: read_feather + evaluation.detection.eval.evaluate (n_jobs=2), own process",
+            official_timing,
+            difference,
+            anchor_peak,
+        ),
+    )
     ratio = speedup(ours_times, anchors)
     assert ratio is not None
     return CaseResult(
@@ -88,10 +104,13 @@ def run(quick: bool) -> CaseResult:
         anchors=anchors,
         agree=agree,
         difference=difference,
-        details={"map": report["summary"]["map"], "cds": report["summary"]["cds"],
-                 "av2 (runner process, second summary included)": official_times.summary(),
-                 "av2 second summarize_metrics s": round(official["summarize_seconds"], 3),
-                 "av2 evaluate alone s": round(official["seconds"], 3)},  # fmt: skip
+        details={
+            "map": report["summary"]["map"],
+            "cds": report["summary"]["cds"],
+            "av2 (runner process, second summary included)": official_times.summary(),
+            "av2 second summarize_metrics s": round(official["summarize_seconds"], 3),
+            "av2 evaluate alone s": round(official["seconds"], 3),
+        },
     )
 
 

@@ -70,7 +70,9 @@ def run(quick: bool) -> CaseResult:
         pred_path, gt_path = write_split(folder, size, seed=size)
         (ours_result, ours_mb) = _traced(lambda: bev.evaluate_npz(pred_path, gt_path, CLASSES)[0])
         (ref_ious, ref_mb) = _traced(lambda: reference_ious(pred_path, gt_path))
-        rows[size] = dict(ours_mb=ours_mb, ref_mb=ref_mb, difference=float(np.abs(ours_result.class_ious() - ref_ious).max()))
+        rows[size] = dict(
+            ours_mb=ours_mb, ref_mb=ref_mb, difference=float(np.abs(ours_result.class_ious() - ref_ious).max())
+        )
     # times at 4N, on the files just read: the traced runs were the warm-up
     ours_timing, _ = time_call(lambda: bev.evaluate_npz(pred_path, gt_path, CLASSES), repeat, warmup=0)
     ref_timing, _ = time_call(lambda: reference_ious(pred_path, gt_path), repeat, warmup=0)
@@ -87,9 +89,9 @@ def run(quick: bool) -> CaseResult:
         anchors=(Anchor("all-in-memory numpy reference", ref_timing, large["difference"]),),
         agree=difference <= 1e-6,
         difference=difference,
-        details={
-            f"ours_peak_traced_mb_n{size}": round(r["ours_mb"], 1) for size, r in rows.items()
-        } | {f"reference_peak_traced_mb_n{size}": round(r["ref_mb"], 1) for size, r in rows.items()} | {"ours_growth_n_to_4n": round(growth, 3)},
+        details={f"ours_peak_traced_mb_n{size}": round(r["ours_mb"], 1) for size, r in rows.items()}
+        | {f"reference_peak_traced_mb_n{size}": round(r["ref_mb"], 1) for size, r in rows.items()}
+        | {"ours_growth_n_to_4n": round(growth, 3)},
     )
 
 

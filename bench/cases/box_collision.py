@@ -70,7 +70,11 @@ def run(quick: bool) -> CaseResult:
     anchor_timing, anchor_pairs = time_call(lambda: shapely_strtree(ego, agents), repeat)
     agree = ours_pairs.shape == anchor_pairs.shape and bool((ours_pairs == anchor_pairs).all())
     difference = float(abs(len(ours_pairs) - len(anchor_pairs)))
-    anchors = (Anchor(f"shapely {shapely.__version__} STRtree.query(predicate='intersects') per step", anchor_timing, difference),)
+    anchors = (
+        Anchor(
+            f"shapely {shapely.__version__} STRtree.query(predicate='intersects') per step", anchor_timing, difference
+        ),
+    )
     ratio = speedup(ours_timing, anchors)
     assert ratio is not None
     return CaseResult(

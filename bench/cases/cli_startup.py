@@ -36,7 +36,10 @@ def run(quick: bool) -> CaseResult:
     }
     interpreter = time_command([sys.executable, "-c", "pass"], "python -c pass", repeat)
     libraries = time_command([sys.executable, "-c", LIBRARIES], f"python -c {LIBRARIES!r}", repeat)
-    times = {name: time_command([*cmmi_bench_command(), *args], f"cmmi-bench {' '.join(args)}", repeat) for name, args in commands.items()}
+    times = {
+        name: time_command([*cmmi_bench_command(), *args], f"cmmi-bench {' '.join(args)}", repeat)
+        for name, args in commands.items()
+    }
     slowest = max(times.values(), key=lambda t: t.median_s)
     return CaseResult(
         name="cli-startup",
@@ -45,7 +48,11 @@ def run(quick: bool) -> CaseResult:
         ours=slowest,
         target=f"<= {TARGET_S:g} s each (median)",
         met=slowest.median_s <= TARGET_S,
-        details={"python -c pass": interpreter.summary(), f"python -c '{LIBRARIES}'": libraries.summary(), **{f"cmmi-bench {name}": t.summary() for name, t in times.items()}},
+        details={
+            "python -c pass": interpreter.summary(),
+            f"python -c '{LIBRARIES}'": libraries.summary(),
+            **{f"cmmi-bench {name}": t.summary() for name, t in times.items()},
+        },
     )
 
 

@@ -30,9 +30,45 @@ def run(quick: bool) -> CaseResult:
     data = str(root / "ds")
     # one run per step: the case measures memory at size, and a 20,000-sample conversion takes minutes
     steps = {
-        "convert": [*cli, "convert", "synthetic", data, "--scenes", str(scenes), "--duration", str(DURATION_S), "--no-sensors", "--workers", "2"],
-        "eval_nuscenes_plan": [*cli, "eval", "nuscenes-plan", "--convention", "uniad", "--data", data, "--out", str(root / "plan")],
-        "eval_navsim_v2": [*cli, "eval", "navsim", "--data", data, "--pred", "expert", "--version", "v2", "--workers", "2", "--out", str(root / "navsim")],
+        "convert": [
+            *cli,
+            "convert",
+            "synthetic",
+            data,
+            "--scenes",
+            str(scenes),
+            "--duration",
+            str(DURATION_S),
+            "--no-sensors",
+            "--workers",
+            "2",
+        ],
+        "eval_nuscenes_plan": [
+            *cli,
+            "eval",
+            "nuscenes-plan",
+            "--convention",
+            "uniad",
+            "--data",
+            data,
+            "--out",
+            str(root / "plan"),
+        ],
+        "eval_navsim_v2": [
+            *cli,
+            "eval",
+            "navsim",
+            "--data",
+            data,
+            "--pred",
+            "expert",
+            "--version",
+            "v2",
+            "--workers",
+            "2",
+            "--out",
+            str(root / "navsim"),
+        ],
     }
     try:
         timings = {step: time_command(cmd, f"large-dataset {step}", repeat=1, warmup=0) for step, cmd in steps.items()}
@@ -49,16 +85,24 @@ def run(quick: bool) -> CaseResult:
     return CaseResult(
         name="large-dataset",
         description="convert synthetic (no sensors, 2 workers), eval nuscenes-plan (expert, uniad) and eval navsim v2 (expert, PDM-Closed, "
-                    "2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
+        "2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
         size=f"{scenes} scenes x {DURATION_S:g} s = {samples:,} samples ({scored:,} open-loop, {navsim_scenes:,} NAVSIM scenes)",
         ours=Timing((sum(t.median_s for t in timings.values()),)),
         target=f"peak RSS <= {RSS_CEILING_MB:g} MB (convert, nuscenes-plan) and <= {NAVSIM_RSS_CEILING_MB:g} MB (navsim) at 20,000 samples",
         met=all(peaks[step] <= ceilings[step] for step in steps),
-        details={**{f"{step}_s": round(t.median_s, 1) for step, t in timings.items()},
-                 **{f"{step}_cpu_s": round(t.cpu_median_s or 0.0, 1) for step, t in timings.items()},
-                 **{f"{step}_peak_mb": round(peaks[step], 1) for step in steps},
-                 "samples": samples, "navsim_scenes": navsim_scenes},  # fmt: skip
+        details={
+            **{f"{step}_s": round(t.median_s, 1) for step, t in timings.items()},
+            **{f"{step}_cpu_s": round(t.cpu_median_s or 0.0, 1) for step, t in timings.items()},
+            **{f"{step}_peak_mb": round(peaks[step], 1) for step in steps},
+            "samples": samples,
+            "navsim_scenes": navsim_scenes,
+        },
     )
 
 
-CASE = Case("large-dataset", "20,000-sample dataset: conversion and evaluation in bounded memory", f"peak RSS <= {RSS_CEILING_MB:g} MB", run)
+CASE = Case(
+    "large-dataset",
+    "20,000-sample dataset: conversion and evaluation in bounded memory",
+    f"peak RSS <= {RSS_CEILING_MB:g} MB",
+    run,
+)

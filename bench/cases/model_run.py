@@ -42,8 +42,13 @@ def run(quick: bool) -> CaseResult:
     cmmi = models["cmmi"]
     plain = CMMIModel(replace(cmmi.config, refine=False)).eval()
     plain.load_state_dict(cmmi.state_dict())
-    timings = {f"{name}_steps{k}": time_call(lambda: _predict_all(model, batches, k), repeat)[0]  # called at once: no late binding
-               for k in range(1, 6) for name, model in models.items()}  # fmt: skip
+    timings = {
+        f"{name}_steps{k}": time_call(lambda: _predict_all(model, batches, k), repeat)[
+            0
+        ]  # called at once: no late binding
+        for k in range(1, 6)
+        for name, model in models.items()
+    }
     timings["cmmi_no_refine_steps5"] = time_call(lambda: _predict_all(plain, batches, 5), repeat)[0]
     rates = {key: round(len(items) / t.median_s, 2) for key, t in timings.items() if key != "cmmi_no_refine_steps5"}
     potr_s = (timings["cmmi_steps5"].median_s - timings["cmmi_no_refine_steps5"].median_s) / len(items)
@@ -54,9 +59,12 @@ def run(quick: bool) -> CaseResult:
         ours=timings["cmmi_steps5"],
         target="samples/s reported; CMMI overhead over dfm",
         met=None,
-        details={**{f"{key} samples/s": rate for key, rate in rates.items()}, "potr_s_per_sample_k5": round(potr_s, 4),
-                 "cmmi_over_dfm_k5": round(timings["cmmi_steps5"].median_s / timings["dfm_steps5"].median_s, 2),
-                 "torch_threads": torch.get_num_threads()},  # fmt: skip
+        details={
+            **{f"{key} samples/s": rate for key, rate in rates.items()},
+            "potr_s_per_sample_k5": round(potr_s, 4),
+            "cmmi_over_dfm_k5": round(timings["cmmi_steps5"].median_s / timings["dfm_steps5"].median_s, 2),
+            "torch_threads": torch.get_num_threads(),
+        },
     )
 
 

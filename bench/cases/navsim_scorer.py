@@ -57,8 +57,22 @@ def _dataset(scenes: int) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
     partial = Path(tempfile.mkdtemp(prefix=target.name + ".", dir=target.parent))
     try:
-        measure_command([*cmmi_bench_command(), "convert", "synthetic", str(partial / "ds"), "--scenes", str(scenes), "--seed", str(SEED),
-                         "--no-sensors", "--workers", str(WORKERS)], "convert synthetic for bench navsim")  # fmt: skip
+        measure_command(
+            [
+                *cmmi_bench_command(),
+                "convert",
+                "synthetic",
+                str(partial / "ds"),
+                "--scenes",
+                str(scenes),
+                "--seed",
+                str(SEED),
+                "--no-sensors",
+                "--workers",
+                str(WORKERS),
+            ],
+            "convert synthetic for bench navsim",
+        )
         (partial / "ds").rename(target)
     finally:
         shutil.rmtree(partial, ignore_errors=True)
@@ -80,14 +94,43 @@ def run(quick: bool) -> CaseResult:
     try:
         for version in ("v1", "v2"):
             out = work / f"data-{version}"
-            cmd = [*cli, "eval", "navsim", "--data", str(data), "--pred", "expert", "--version", version, "--workers", str(WORKERS), "--out", str(out)]
-            timings[f"data_{version}"] = time_command(cmd, f"eval navsim --data --version {version}", repeat=repeats(quick), warmup=0)
+            cmd = [
+                *cli,
+                "eval",
+                "navsim",
+                "--data",
+                str(data),
+                "--pred",
+                "expert",
+                "--version",
+                version,
+                "--workers",
+                str(WORKERS),
+                "--out",
+                str(out),
+            ]
+            timings[f"data_{version}"] = time_command(
+                cmd, f"eval navsim --data --version {version}", repeat=repeats(quick), warmup=0
+            )
             scenes[f"data_{version}"] = _scenes(out)
             if FIXTURE.is_dir():
                 out = work / f"cache-{version}"
-                cmd = [*cli, "eval", "navsim", "--metric-cache", str(FIXTURE / f"metric_cache_{version}"), "--pred", str(FIXTURE / "predictions.json"),
-                       "--version", version, "--out", str(out)]  # fmt: skip
-                timings[f"metric_cache_{version}"] = time_command(cmd, f"eval navsim --metric-cache --version {version}", repeat=repeats(quick))
+                cmd = [
+                    *cli,
+                    "eval",
+                    "navsim",
+                    "--metric-cache",
+                    str(FIXTURE / f"metric_cache_{version}"),
+                    "--pred",
+                    str(FIXTURE / "predictions.json"),
+                    "--version",
+                    version,
+                    "--out",
+                    str(out),
+                ]
+                timings[f"metric_cache_{version}"] = time_command(
+                    cmd, f"eval navsim --metric-cache --version {version}", repeat=repeats(quick)
+                )
                 scenes[f"metric_cache_{version}"] = _scenes(out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -98,7 +141,11 @@ def run(quick: bool) -> CaseResult:
         name="navsim",
         description=f"eval navsim --pred expert, whole command: --data (PDM-Closed planned here, {WORKERS} workers) and --metric-cache, v1.1 and v2",
         size=f"{scenes['data_v1']:,} NAVSIM scenes of a synthetic dataset; metric caches: "
-             + (f"{scenes.get('metric_cache_v1', 0):,} official fixture scenes" if FIXTURE.is_dir() else "fixture missing, not run"),
+        + (
+            f"{scenes.get('metric_cache_v1', 0):,} official fixture scenes"
+            if FIXTURE.is_dir()
+            else "fixture missing, not run"
+        ),
         ours=timings["data_v1"],
         target=f">= {TARGET_SCENES_PER_S:g} scenes/s and peak RSS <= {RSS_CEILING_MB:g} MB with --data, v1.1 and v2, on 2 cores",
         met=min(rates[name] for name in data_runs) >= TARGET_SCENES_PER_S and peak <= RSS_CEILING_MB,
@@ -112,4 +159,9 @@ def run(quick: bool) -> CaseResult:
     )
 
 
-CASE = Case("navsim", "NAVSIM PDMS/EPDMS, whole eval navsim command", f">= {TARGET_SCENES_PER_S:g} scenes/s, <= {RSS_CEILING_MB:g} MB", run)
+CASE = Case(
+    "navsim",
+    "NAVSIM PDMS/EPDMS, whole eval navsim command",
+    f">= {TARGET_SCENES_PER_S:g} scenes/s, <= {RSS_CEILING_MB:g} MB",
+    run,
+)

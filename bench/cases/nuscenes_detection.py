@@ -53,15 +53,30 @@ def run(quick: bool) -> CaseResult:
     devkit_times = time_command(devkit_cmd, "nuscenes-devkit", repeats(quick), warmup=0)
     anchor_peak = round(peak_mb(children=True), 1)  # before our runs, which are children of this process too
     devkit = json.loads((case / "devkit.json").read_text())["metrics_summary"]
-    ours_cmd = [*cmmi_bench_command(), "eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"),
-                "--out", str(work / "ours")]  # fmt: skip
+    ours_cmd = [
+        *cmmi_bench_command(),
+        "eval",
+        "nuscenes-det",
+        "--gt",
+        str(case / "gt.json"),
+        "--pred",
+        str(case / "pred.json"),
+        "--out",
+        str(work / "ours"),
+    ]
     ours_times = time_command(ours_cmd, "cmmi-bench eval nuscenes-det", repeats(quick))
     ours = json.loads((work / "ours" / "metrics_summary.json").read_text())
     ours_eval_s = ours["eval_time"]
     ours["eval_time"] = devkit["eval_time"]
     difference = _max_difference(ours, devkit)
-    anchors = (Anchor("nuscenes-devkit 1.2.0: load_prediction + filter_eval_boxes + DetectionEval.evaluate, own process", devkit_times,
-                      difference, anchor_peak),)  # fmt: skip
+    anchors = (
+        Anchor(
+            "nuscenes-devkit 1.2.0: load_prediction + filter_eval_boxes + DetectionEval.evaluate, own process",
+            devkit_times,
+            difference,
+            anchor_peak,
+        ),
+    )
     ratio = speedup(ours_times, anchors)
     assert ratio is not None
     gt_boxes = sum(len(boxes) for boxes in json.loads((case / "gt.json").read_text())["results"].values())
@@ -75,10 +90,16 @@ def run(quick: bool) -> CaseResult:
         anchors=anchors,
         agree=difference <= 1e-9,
         difference=difference,
-        details={"mean_ap": ours["mean_ap"], "nd_score": ours["nd_score"],
-                 "cpu_speedup": round(devkit_times.cpu_median_s / ours_times.cpu_median_s, 2),
-                 "scoring_only_s": {"ours": round(ours_eval_s, 3), "devkit": round(devkit["eval_time"], 3),
-                                    "speedup": round(devkit["eval_time"] / ours_eval_s, 1)}},  # fmt: skip
+        details={
+            "mean_ap": ours["mean_ap"],
+            "nd_score": ours["nd_score"],
+            "cpu_speedup": round(devkit_times.cpu_median_s / ours_times.cpu_median_s, 2),
+            "scoring_only_s": {
+                "ours": round(ours_eval_s, 3),
+                "devkit": round(devkit["eval_time"], 3),
+                "speedup": round(devkit["eval_time"] / ours_eval_s, 1),
+            },
+        },
     )
 
 

@@ -70,7 +70,9 @@ def numpy_residuals(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCo
     unit = seg / np.sqrt((seg**2).sum(-1, keepdims=True) + c.tangent_epsilon**2)
     kappa = np.diff(unit, axis=0)
     second = path[2:] - 2 * path[1:-1] + path[:-2]
-    r_smooth = np.concatenate([np.sqrt(c.curvature_weight) * kappa.ravel(), np.sqrt(c.second_difference_weight) * second.ravel()])
+    r_smooth = np.concatenate(
+        [np.sqrt(c.curvature_weight) * kappa.ravel(), np.sqrt(c.second_difference_weight) * second.ravel()]
+    )
     return np.concatenate([r_prior, r_srcm, r_drcm, r_smooth])
 
 
@@ -97,8 +99,16 @@ def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCon
     r0, c0 = base.T
     v00, v01, v10, v11 = risk_map[r0, c0], risk_map[r0, c0 + 1], risk_map[r0 + 1, c0], risk_map[r0 + 1, c0 + 1]
     risk = (1 - fr) * ((1 - fc) * v00 + fc * v01) + fr * ((1 - fc) * v10 + fc * v11)
-    gradient = np.stack([((1 - fc) * (v10 - v00) + fc * (v11 - v01)) * free[:, 0],
-                         ((1 - fr) * (v01 - v00) + fr * (v11 - v10)) * free[:, 1]], -1) / bev.resolution  # fmt: skip
+    gradient = (
+        np.stack(
+            [
+                ((1 - fc) * (v10 - v00) + fc * (v11 - v01)) * free[:, 0],
+                ((1 - fr) * (v01 - v00) + fr * (v11 - v10)) * free[:, 1],
+            ],
+            -1,
+        )
+        / bev.resolution
+    )
     r_srcm = np.sqrt(c.srcm_weight * np.maximum(risk, 0) + c.srcm_epsilon)
     slope = np.where(risk > 0, c.srcm_weight / (2 * r_srcm), 0.0)
     srcm = np.einsum("is,ic->isc", eye, slope[:, None] * gradient).reshape(t, 2 * t)
@@ -117,7 +127,9 @@ def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCon
     alpha = np.where(nearer_end, np.sign(along_signed), alpha)
     beta = np.where(inside & ~nearer_end, np.sign(across_signed), beta)
     r_drcm = np.sqrt(c.drcm_weight) * np.exp(-dist / (2 * c.drcm_decay))
-    d_drcm = (-r_drcm / (2 * c.drcm_decay))[..., None] * np.stack([alpha * cos - beta * sin, alpha * sin + beta * cos], -1)
+    d_drcm = (-r_drcm / (2 * c.drcm_decay))[..., None] * np.stack(
+        [alpha * cos - beta * sin, alpha * sin + beta * cos], -1
+    )
     drcm = np.einsum("is,ijc->ijsc", eye, d_drcm).reshape(t * j, 2 * t)
     # smoothness: kappa_i = unit_{i+1} - unit_i, unit_s = seg_s / n_s, d unit_s / d seg_s = I / n_s - seg_s seg_s^T / n_s^3
     seg = np.diff(np.vstack([np.zeros((1, 2)), traj]), axis=0)
@@ -129,9 +141,15 @@ def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCon
     curvature[i, :, i] = -(m[1:] + m[:-1])
     curvature[i[1:], :, i[1:] - 1] = m[1:-1]
     band = np.eye(t - 1, t, 1) - 2 * np.eye(t - 1, t) + np.eye(t - 1, t, -1)
-    return np.vstack([np.sqrt(c.prior_weight) * np.eye(2 * t), srcm, drcm,
-                      np.sqrt(c.curvature_weight) * curvature.reshape(2 * (t - 1), 2 * t),
-                      np.sqrt(c.second_difference_weight) * np.kron(band, np.eye(2))])  # fmt: skip
+    return np.vstack(
+        [
+            np.sqrt(c.prior_weight) * np.eye(2 * t),
+            srcm,
+            drcm,
+            np.sqrt(c.curvature_weight) * curvature.reshape(2 * (t - 1), 2 * t),
+            np.sqrt(c.second_difference_weight) * np.kron(band, np.eye(2)),
+        ]
+    )
 
 
 def run(quick: bool) -> CaseResult:
@@ -143,7 +161,9 @@ def run(quick: bool) -> CaseResult:
     def tensor(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(a).to(torch.float64)
 
-    ours_timing, ours = time_call(lambda: refine_candidates(tensor(cands), None, tensor(seg), tensor(boxes), None, bev, config), repeat)
+    ours_timing, ours = time_call(
+        lambda: refine_candidates(tensor(cands), None, tensor(seg), tensor(boxes), None, bev, config), repeat
+    )
     refined = ours.refined.double().numpy()
 
     risk = np.einsum("bchw,c->bhw", seg, np.array(config.class_weights))
@@ -154,8 +174,9 @@ def run(quick: bool) -> CaseResult:
             for k in range(CANDIDATES):
                 args = (cands[b, k], risk[b], boxes[b], bev, config)
                 jac = numpy_jacobian if analytic else "2-point"  # least_squares passes args to both
-                out[b, k] = least_squares(numpy_residuals, cands[b, k].ravel(), jac=jac, method="lm", max_nfev=2000,
-                                          args=args).x.reshape(-1, 2)  # fmt: skip
+                out[b, k] = least_squares(
+                    numpy_residuals, cands[b, k].ravel(), jac=jac, method="lm", max_nfev=2000, args=args
+                ).x.reshape(-1, 2)
         return out
 
     def gamma(traj: np.ndarray) -> np.ndarray:
@@ -168,11 +189,20 @@ def run(quick: bool) -> CaseResult:
 
     g_ours, g_start = gamma(refined), gamma(cands)
     anchors, details = [], {}
-    for analytic, name in ((True, "the same closed-form Jacobian (jac=, MINPACK lmder)"), (False, "forward differences (MINPACK lmdif)")):
+    for analytic, name in (
+        (True, "the same closed-form Jacobian (jac=, MINPACK lmder)"),
+        (False, "forward differences (MINPACK lmdif)"),
+    ):
         timing, solution = time_call(lambda: scipy_all(analytic), repeat)
         g_scipy = gamma(solution)
         relative = np.abs(g_ours - g_scipy) / np.maximum(g_scipy, 1e-12)
-        anchors.append(Anchor(f"scipy.optimize.least_squares(method='lm') per candidate, float64, {name}", timing, float(relative.max())))
+        anchors.append(
+            Anchor(
+                f"scipy.optimize.least_squares(method='lm') per candidate, float64, {name}",
+                timing,
+                float(relative.max()),
+            )
+        )
         key = "scipy_jacobian" if analytic else "scipy_forward_differences"
         details[f"gamma_mean_{key}"] = round(float(g_scipy.mean()), 5)
         details[f"median_relative_cost_difference_{key}"] = float(np.median(relative))
@@ -199,5 +229,9 @@ def run(quick: bool) -> CaseResult:
     )
 
 
-CASE = Case("refine", "batched LM refinement vs scipy least_squares (closed-form and finite-difference Jacobians)",
-            f">= {TARGET_SPEEDUP:g}x the faster scipy, same costs", run)  # fmt: skip
+CASE = Case(
+    "refine",
+    "batched LM refinement vs scipy least_squares (closed-form and finite-difference Jacobians)",
+    f">= {TARGET_SPEEDUP:g}x the faster scipy, same costs",
+    run,
+)

@@ -45,8 +45,10 @@ def run(quick: bool) -> CaseResult:
     batch = 4 if quick else 32
     repeat = repeats(quick)
     g = torch.Generator().manual_seed(0)
-    cost = squared_euclidean_cost(torch.randn(batch, ROWS, DIM, generator=g, dtype=torch.float64),
-                                  torch.randn(batch, COLS, DIM, generator=g, dtype=torch.float64))  # fmt: skip
+    cost = squared_euclidean_cost(
+        torch.randn(batch, ROWS, DIM, generator=g, dtype=torch.float64),
+        torch.randn(batch, COLS, DIM, generator=g, dtype=torch.float64),
+    )
     cost_np = cost.numpy()
     a, b = np.full(ROWS, 1.0 / ROWS), np.full(COLS, 1.0 / COLS)
 
@@ -68,16 +70,24 @@ def run(quick: bool) -> CaseResult:
 
     anchors, iterations = [], {}
     pot = f"POT {ot.__version__}"
-    for name, solve in ((f"{pot} ot.sinkhorn (method='sinkhorn', numpy) per item", ot.sinkhorn),
-                        (f"{pot} ot.bregman.sinkhorn_log (numpy) per item", pot_sinkhorn_log)):  # fmt: skip
+    for name, solve in (
+        (f"{pot} ot.sinkhorn (method='sinkhorn', numpy) per item", ot.sinkhorn),
+        (f"{pot} ot.bregman.sinkhorn_log (numpy) per item", pot_sinkhorn_log),
+    ):
         timing, (anchor_plan, counts) = time_call(per_item(solve), repeat)
         anchors.append(Anchor(name, timing, float(np.abs(anchor_plan - plan).max())))
         iterations[name] = [min(counts), max(counts)]
     if hasattr(ot, "batch"):
-        timing, batch_plan = time_call(lambda: ot.batch.solve_batch(cost, EPSILON, max_iter=100_000, tol=TOL, method="log_sinkhorn").plan,
-                                       repeat)  # fmt: skip
-        anchors.append(Anchor(f"{pot} ot.batch.solve_batch(method='log_sinkhorn') (torch)", timing,
-                              float(np.abs(batch_plan.numpy() - plan).max())))  # fmt: skip
+        timing, batch_plan = time_call(
+            lambda: ot.batch.solve_batch(cost, EPSILON, max_iter=100_000, tol=TOL, method="log_sinkhorn").plan, repeat
+        )
+        anchors.append(
+            Anchor(
+                f"{pot} ot.batch.solve_batch(method='log_sinkhorn') (torch)",
+                timing,
+                float(np.abs(batch_plan.numpy() - plan).max()),
+            )
+        )
     difference = max(x.difference for x in anchors if x.difference is not None)
     ratio = speedup(ours_timing, anchors)
     assert ratio is not None
@@ -92,9 +102,17 @@ def run(quick: bool) -> CaseResult:
         anchors=tuple(anchors),
         agree=agree,
         difference=difference,
-        details={"ours_iterations": result.iterations, "torch_threads": torch.get_num_threads(),
-                 **{f"iterations (min, max): {name}": counts for name, counts in iterations.items()}},  # fmt: skip
+        details={
+            "ours_iterations": result.iterations,
+            "torch_threads": torch.get_num_threads(),
+            **{f"iterations (min, max): {name}": counts for name, counts in iterations.items()},
+        },
     )
 
 
-CASE = Case("sinkhorn", "batched Sinkhorn vs POT (plain, log-domain, batch)", f">= {TARGET_SPEEDUP:g}x the fastest POT, plans equal to {PLAN_TOLERANCE:g}", run)
+CASE = Case(
+    "sinkhorn",
+    "batched Sinkhorn vs POT (plain, log-domain, batch)",
+    f">= {TARGET_SPEEDUP:g}x the fastest POT, plans equal to {PLAN_TOLERANCE:g}",
+    run,
+)

@@ -24,8 +24,11 @@ def run(quick: bool) -> CaseResult:
     target_s = TARGET_S_FULL * (scenes * duration) / (FULL_SCENES * FULL_DURATION_S)
     out = Path(tempfile.mkdtemp(prefix="bench-synthetic-")) / "dataset"
     try:
-        timing, manifest = time_call(lambda: generate_dataset(out, scenes, 0, SynthConfig(duration_s=duration), workers=2, progress=False),
-                                     repeats(quick), before=lambda: shutil.rmtree(out, ignore_errors=True))  # fmt: skip
+        timing, manifest = time_call(
+            lambda: generate_dataset(out, scenes, 0, SynthConfig(duration_s=duration), workers=2, progress=False),
+            repeats(quick),
+            before=lambda: shutil.rmtree(out, ignore_errors=True),
+        )
         size_mb = sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) / 1e6
     finally:
         shutil.rmtree(out.parent, ignore_errors=True)
@@ -37,7 +40,11 @@ def run(quick: bool) -> CaseResult:
         ours=timing,
         target=f"<= {target_s:.1f} s ({TARGET_S_FULL:g} s for {FULL_SCENES} x {FULL_DURATION_S:g} s)",
         met=timing.median_s <= target_s,
-        details={"samples_per_s": round(samples / timing.median_s, 2), "dataset_mb": round(size_mb, 1), "boxes": manifest.counts["boxes"]},
+        details={
+            "samples_per_s": round(samples / timing.median_s, 2),
+            "dataset_mb": round(size_mb, 1),
+            "boxes": manifest.counts["boxes"],
+        },
     )
 
 

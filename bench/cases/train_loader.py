@@ -43,15 +43,32 @@ SPEED_MARGIN = 2.0
 
 
 def _convert(root: Path, scenes: int) -> Path:
-    measure_command([*cmmi_bench_command(), "convert", "synthetic", str(root), "--scenes", str(scenes), "--duration", str(DURATION_S),
-                     "--seed", "0", "--workers", "2"], f"convert synthetic --scenes {scenes}")  # fmt: skip
+    measure_command(
+        [
+            *cmmi_bench_command(),
+            "convert",
+            "synthetic",
+            str(root),
+            "--scenes",
+            str(scenes),
+            "--duration",
+            str(DURATION_S),
+            "--seed",
+            "0",
+            "--workers",
+            "2",
+        ],
+        f"convert synthetic --scenes {scenes}",
+    )
     return root
 
 
 def _loader_pass(data: Path, preset: str, batches: int) -> dict[str, Any]:
     """Run :func:`_child` in a fresh process: its result and the peak summed RSS of its tree, MB."""
-    run = measure_command([sys.executable, "-m", "cmmi_bench.bench.cases.train_loader", str(data), preset, str(batches)],
-                          f"loader pass on {data} ({preset})")  # fmt: skip
+    run = measure_command(
+        [sys.executable, "-m", "cmmi_bench.bench.cases.train_loader", str(data), preset, str(batches)],
+        f"loader pass on {data} ({preset})",
+    )
     return {**json.loads(run.stdout.strip().splitlines()[-1]), "peak_mb": round(run.peak_mb, 1)}
 
 
@@ -75,8 +92,13 @@ def _child(data: str, preset_name: str, batches: int) -> dict[str, Any]:
     first = time.perf_counter()
     samples = sum(len(batch["token"]) for batch in loader)
     seconds = time.perf_counter() - first
-    return {"samples": len(dataset), "index_s": round(indexed - start, 2), "first_batch_s": round(first - indexed, 2),
-            "seconds": round(seconds, 2), "samples_per_s": round(samples / seconds, 1)}  # fmt: skip
+    return {
+        "samples": len(dataset),
+        "index_s": round(indexed - start, 2),
+        "first_batch_s": round(first - indexed, 2),
+        "seconds": round(seconds, 2),
+        "samples_per_s": round(samples / seconds, 1),
+    }
 
 
 def _consumption(data: Path, steps: int) -> dict[str, float]:
@@ -123,16 +145,25 @@ def run(quick: bool) -> CaseResult:
         datasets = [_convert(root / f"s{scenes}", scenes) for scenes in sizes]
         for preset in ("tiny", "paper"):
             for scenes, data in zip(sizes, datasets):
-                details[f"{preset}_{KEYFRAMES_PER_SCENE * scenes}"] = _loader_pass(data, preset, BATCHES[preset][1 if quick else 0])
+                details[f"{preset}_{KEYFRAMES_PER_SCENE * scenes}"] = _loader_pass(
+                    data, preset, BATCHES[preset][1 if quick else 0]
+                )
         consumption = _consumption(datasets[0], TRAIN_STEPS[1 if quick else 0])
     finally:
         shutil.rmtree(root, ignore_errors=True)
     details["train_step_samples_per_s_tiny"] = consumption
     small, large = (KEYFRAMES_PER_SCENE * s for s in sizes)
-    growth = {p: round(details[f"{p}_{large}"]["peak_mb"] / details[f"{p}_{small}"]["peak_mb"], 3) for p in ("tiny", "paper")}
+    growth = {
+        p: round(details[f"{p}_{large}"]["peak_mb"] / details[f"{p}_{small}"]["peak_mb"], 3) for p in ("tiny", "paper")
+    }
     margin = round(details[f"tiny_{large}"]["samples_per_s"] / max(consumption.values()), 2)
-    details.update({"rss_growth": growth, "loader_over_train_step_tiny": margin, "load_average_before_after": [round(load_before[0], 2),
-                                                                                                              round(os.getloadavg()[0], 2)]})  # fmt: skip
+    details.update(
+        {
+            "rss_growth": growth,
+            "loader_over_train_step_tiny": margin,
+            "load_average_before_after": [round(load_before[0], 2), round(os.getloadavg()[0], 2)],
+        }
+    )
     return CaseResult(
         name="train-loader",
         description=f"training loader ({WORKERS} workers) at the tiny and paper input sizes: samples/s and peak RSS, and a tiny training step's rate",
@@ -144,8 +175,12 @@ def run(quick: bool) -> CaseResult:
     )
 
 
-CASE = Case("train-loader", "streaming training loader: samples/s and peak RSS by dataset size, vs a training step",
-            f"RSS growth < {RSS_GROWTH_LIMIT}x 4k -> 20k samples; loader >= {SPEED_MARGIN:g}x train step (tiny)", run)  # fmt: skip
+CASE = Case(
+    "train-loader",
+    "streaming training loader: samples/s and peak RSS by dataset size, vs a training step",
+    f"RSS growth < {RSS_GROWTH_LIMIT}x 4k -> 20k samples; loader >= {SPEED_MARGIN:g}x train step (tiny)",
+    run,
+)
 
 
 if __name__ == "__main__":

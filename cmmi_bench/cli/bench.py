@@ -49,14 +49,21 @@ def _timing(timing) -> str:  # type: ignore[no-untyped-def]  # a harness.Timing 
 def bench(
     names: Annotated[list[str] | None, typer.Argument(help="Cases to run (default: all); see --list.")] = None,
     quick: Annotated[bool, typer.Option("--quick", help="Small inputs: minutes instead of tens of minutes.")] = False,
-    out: Annotated[Path | None, typer.Option("--out", help="Write every result and the machine description to this JSON file.")] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Write every result and the machine description to this JSON file.")
+    ] = None,
     markdown: Annotated[
-        Path | None, typer.Option("--markdown", help="Also write the results as a Markdown document (e.g. docs/benchmarks.md).")
+        Path | None,
+        typer.Option("--markdown", help="Also write the results as a Markdown document (e.g. docs/benchmarks.md)."),
     ] = None,
     threads: Annotated[
         int,
-        typer.Option("--threads", min=1, help="Threads of every case process and its anchors' children (OpenMP, MKL, OpenBLAS, "
-                     "polars, torch), stated in the results."),  # fmt: skip
+        typer.Option(
+            "--threads",
+            min=1,
+            help="Threads of every case process and its anchors' children (OpenMP, MKL, OpenBLAS, "
+            "polars, torch), stated in the results.",
+        ),
     ] = 1,
     list_cases: Annotated[bool, typer.Option("--list", help="List the cases and their targets, run nothing.")] = False,
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Table format on stdout.")] = OutputFormat.rich,
@@ -70,7 +77,9 @@ def bench(
     """
     cases, harness = _suite()
     if list_cases:
-        rows = [(name, case.description, case.target) for name in cases.CASE_MODULES for case in [cases.load_case(name)]]
+        rows = [
+            (name, case.description, case.target) for name in cases.CASE_MODULES for case in [cases.load_case(name)]
+        ]
         render_table("benchmark cases", ["case", "what", "target"], rows, fmt)
         return
     selected = names or list(cases.CASE_MODULES)
@@ -80,7 +89,12 @@ def bench(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn  # not at start-up: only a run shows it
 
     results = []
-    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn())
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+    )
     with Progress(*columns, console=stderr, transient=True) as progress:
         task = progress.add_task("benchmarks", total=len(selected))
         for name in selected:
@@ -98,7 +112,9 @@ def bench(
         stderr.print(f"wrote {markdown}", highlight=False)
     disagreeing = [r.name for r in results if r.agree is False]
     if disagreeing:  # a speed-up means nothing when the outputs differ: fail, as CI's `bench --quick` relies on
-        stderr.print(f"[bold red]error:[/] outputs disagree with the anchor in: {', '.join(disagreeing)}", highlight=False)
+        stderr.print(
+            f"[bold red]error:[/] outputs disagree with the anchor in: {', '.join(disagreeing)}", highlight=False
+        )
         raise typer.Exit(1)
 
 
@@ -107,9 +123,18 @@ _COLUMNS = ["case", "input", "threads", "ours s", "fastest anchor s", "speed-up"
 
 def _rows(results: list) -> list[tuple[str, ...]]:  # type: ignore[type-arg]
     return [
-        (r.name, r.size, str(r.threads), _timing(r.ours), _timing(None if r.fastest_anchor is None else r.fastest_anchor.timing),
-         _fmt(r.speedup, 2), "-" if r.agree is None else str(r.agree), f"{r.peak_mb:.0f}", r.target,
-         "-" if r.met is None else ("yes" if r.met else "NO"))
+        (
+            r.name,
+            r.size,
+            str(r.threads),
+            _timing(r.ours),
+            _timing(None if r.fastest_anchor is None else r.fastest_anchor.timing),
+            _fmt(r.speedup, 2),
+            "-" if r.agree is None else str(r.agree),
+            f"{r.peak_mb:.0f}",
+            r.target,
+            "-" if r.met is None else ("yes" if r.met else "NO"),
+        )
         for r in results
     ]
 

@@ -33,7 +33,9 @@ def validate(dataset: Path = DatasetArg, fmt: OutputFormat = FormatOpt) -> None:
         stdout.print(f"[green]ok[/]: {dataset} passed {report.checks_run} checks")
     else:
         rows = [(p.file or p.table, p.check, p.count, ", ".join(p.examples)) for p in report.problems]
-        render_table(f"{len(report.problems)} problem(s) in {dataset}", ["where", "check", "records", "examples"], rows, fmt)
+        render_table(
+            f"{len(report.problems)} problem(s) in {dataset}", ["where", "check", "records", "examples"], rows, fmt
+        )
     if not report.ok:
         stderr.print(f"[bold red]invalid:[/] {len(report.problems)} problem(s) found in {dataset}")
         raise typer.Exit(1)

@@ -15,8 +15,12 @@ DEFAULT_DATA = Path(__file__).resolve().parents[2] / "data_samples"
 
 
 def demo(
-    data: Path = typer.Option(DEFAULT_DATA, "--data", help="Dataset folder, or a folder of datasets (default: data_samples/)."),
-    out: Path = typer.Option(Path("runs/demo"), "--out", help="Folder for the runs, reports and figures of each stage."),
+    data: Path = typer.Option(
+        DEFAULT_DATA, "--data", help="Dataset folder, or a folder of datasets (default: data_samples/)."
+    ),
+    out: Path = typer.Option(
+        Path("runs/demo"), "--out", help="Folder for the runs, reports and figures of each stage."
+    ),
 ) -> None:
     """Run the main job end to end on the embedded default data (data_samples/).
 

@@ -44,7 +44,11 @@ DEMO_STEPS = (1, 2, 3, 4, 5)
 #: CMMI's refinement ablations of the ``abl-refine`` table: run-time switches on the full checkpoint.
 REFINE_ABLATIONS = ("no-prior", "no-drcm", "no-srcm", "no-smooth")
 #: The runs the NAVSIM tables show (and NAVSIM v2 and the open-loop protocol score), with their row labels.
-MAIN_ROWS = {"cmmi": "CMMI tiny (demo)", "dfm": "WAM-Flow-style DFM tiny (demo)", "constant-velocity": "constant velocity"}
+MAIN_ROWS = {
+    "cmmi": "CMMI tiny (demo)",
+    "dfm": "WAM-Flow-style DFM tiny (demo)",
+    "constant-velocity": "constant velocity",
+}
 
 
 @dataclass(frozen=True)
@@ -84,10 +88,14 @@ def _validated(root: Path) -> None:
     if not report.ok:
         for problem in report.problems:
             stderr.print(f"  {problem}")
-        raise InputError(root, None, "a dataset that passes `cmmi-bench validate`", got=f"{len(report.problems)} problem(s)")
+        raise InputError(
+            root, None, "a dataset that passes `cmmi-bench validate`", got=f"{len(report.problems)} problem(s)"
+        )
     summary = dataset_summary(Dataset(root))
     stdout.print(f"[green]valid[/]: {root} ({report.checks_run} checks)")
-    rows = [(k, summary[k]) for k in ("source", "schema_version", "scenes", "samples", "boxes", "sensors", "map_elements")]
+    rows = [
+        (k, summary[k]) for k in ("source", "schema_version", "scenes", "samples", "boxes", "sensors", "map_elements")
+    ]
     render_table(f"Dataset {root.name}", ["field", "value"], rows, OutputFormat.rich)
 
 
@@ -96,14 +104,24 @@ def _train_and_run(root: Path, out: Path) -> dict[str, Path]:
     from cmmi_bench.cli import model as model_cli
 
     for model in ("cmmi", "dfm"):
-        stderr.print(f"[bold]train[/] tiny {model}, {DEMO_EPOCHS} epoch per stage (a pipeline check, not a trained model)")
+        stderr.print(
+            f"[bold]train[/] tiny {model}, {DEMO_EPOCHS} epoch per stage (a pipeline check, not a trained model)"
+        )
         model_cli.train(data=root, out=out / "train" / model, model=model, epochs=DEMO_EPOCHS, seed=0)
     runs: dict[str, Path] = {}
     for run in demo_runs():
         runs[run.name] = out / "runs" / run.name
         checkpoint = None if run.model == "constant-velocity" else out / "train" / run.model / "checkpoints" / "last.pt"
-        model_cli.run(data=root, out=runs[run.name], model=run.model, ablation=run.ablation, checkpoint=checkpoint, steps=run.steps,
-                      split=DEMO_SPLIT, navtest=True)  # fmt: skip
+        model_cli.run(
+            data=root,
+            out=runs[run.name],
+            model=run.model,
+            ablation=run.ablation,
+            checkpoint=checkpoint,
+            steps=run.steps,
+            split=DEMO_SPLIT,
+            navtest=True,
+        )
     return runs
 
 
@@ -117,14 +135,20 @@ def _evaluate(root: Path, out: Path, runs: dict[str, Path]) -> dict[tuple[str, N
     for name, frame in predictions.items():
         plans = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
         trajectories[(name, str(runs[name]))] = dict(zip(frame["token"].to_list(), plans))
-    jobs = [(key, plans, version) for key, plans in trajectories.items() for version in NavsimVersion
-            if version is NavsimVersion.V1 or key[0] in ("expert", *MAIN_ROWS)]  # fmt: skip
+    jobs = [
+        (key, plans, version)
+        for key, plans in trajectories.items()
+        for version in NavsimVersion
+        if version is NavsimVersion.V1 or key[0] in ("expert", *MAIN_ROWS)
+    ]
     reports: dict[tuple[str, NavsimVersion], Path] = {}
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=stderr) as bar:
         task = bar.add_task("eval navsim", total=len(jobs))
         for (name, pred), plans, version in jobs:
-            reports[(name, version)] = evaluation.navsim_dataset(root, pred, plans, version).write(out / "eval" / f"{name}-navsim-{version.value}")
+            reports[(name, version)] = evaluation.navsim_dataset(root, pred, plans, version).write(
+                out / "eval" / f"{name}-navsim-{version.value}"
+            )
             bar.update(task, advance=1)
     return reports
 
@@ -148,11 +172,17 @@ def _other_protocols(root: Path, out: Path, runs: dict[str, Path]) -> None:
 def _tables(reports: dict[tuple[str, NavsimVersion], Path]) -> None:
     for version, name in ((NavsimVersion.V1, "navsim-v1"), (NavsimVersion.V2, "navsim-v2")):
         rows = [("expert", "logged expert"), *MAIN_ROWS.items()]
-        print_table(assemble_table(name, [reports[(r, version)] for r, _ in rows], [label for _, label in rows]), OutputFormat.rich)
+        print_table(
+            assemble_table(name, [reports[(r, version)] for r, _ in rows], [label for _, label in rows]),
+            OutputFormat.rich,
+        )
         if version is NavsimVersion.V1:
             refine = ["cmmi", *(f"cmmi-{a}" for a in REFINE_ABLATIONS)]
             labels = [f"CMMI tiny (demo), {'full' if r == 'cmmi' else r.removeprefix('cmmi-')}" for r in refine]
-            print_table(assemble_table("abl-refine", [reports[(r, NavsimVersion.V1)] for r in refine], labels), OutputFormat.rich)
+            print_table(
+                assemble_table("abl-refine", [reports[(r, NavsimVersion.V1)] for r in refine], labels),
+                OutputFormat.rich,
+            )
 
 
 def _speed_figure(out: Path, reports: dict[tuple[str, NavsimVersion], Path]) -> Path:
@@ -177,7 +207,9 @@ def run_demo(data: Path, out: Path) -> None:
     """The job of ``cmmi-bench demo`` (:mod:`cmmi_bench.cli.demo` declares its options)."""
     datasets = find_datasets(data) if data.is_dir() else []
     if not datasets:
-        raise InputError(data, None, "a folder holding converted datasets (data_samples/ of a source checkout, or pass --data)")
+        raise InputError(
+            data, None, "a folder holding converted datasets (data_samples/ of a source checkout, or pass --data)"
+        )
     for root in datasets:
         started = time.perf_counter()
         _validated(root)
@@ -192,10 +224,15 @@ def run_demo(data: Path, out: Path) -> None:
             ("dataset (validated)", str(root)),
             ("checkpoints", f"{out_ds / 'train'}/{{cmmi,dfm}}/checkpoints/last.pt"),
             ("runs (run.json, predictions.parquet)", f"{out_ds / 'runs'}/ ({len(runs)}: {', '.join(runs)})"),
-            ("metric reports (metrics.json)", f"{out_ds / 'eval'}/ ({len(reports)} NAVSIM, {len(MAIN_ROWS)} open-loop, detection, BEV seg)"),
+            (
+                "metric reports (metrics.json)",
+                f"{out_ds / 'eval'}/ ({len(reports)} NAVSIM, {len(MAIN_ROWS)} open-loop, detection, BEV seg)",
+            ),
             ("speed-tradeoff figure", str(figure)),
             ("picture of one sample (cmmi)", str(picture)),
         ]
-        stdout.print(f"[bold]demo on {root.name}[/] done in {time.perf_counter() - started:.0f} s; written:", highlight=False)
+        stdout.print(
+            f"[bold]demo on {root.name}[/] done in {time.perf_counter() - started:.0f} s; written:", highlight=False
+        )
         for what, path in where:
             stdout.print(f"  {what}: {path}", highlight=False, soft_wrap=True)

@@ -10,14 +10,20 @@ from cmmi_bench.core.executors import ExecutorKind, LocalExecutor, RayExecutor, 
 
 ExecutorOption = Annotated[
     ExecutorKind,
-    typer.Option("--executor", help="local (this machine: --workers processes) or ray (one task per scene / chunk on a Ray cluster; "
-                 "needs the ray extra of cmmi-bench)."),
+    typer.Option(
+        "--executor",
+        help="local (this machine: --workers processes) or ray (one task per scene / chunk on a Ray cluster; "
+        "needs the ray extra of cmmi-bench).",
+    ),
 ]
 WorkersOption = Annotated[int, typer.Option("--workers", min=1, help="Worker processes (with --executor local).")]
 AddressOption = Annotated[
     str | None,
-    typer.Option("--address", help="With --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379; a HOST:PORT where "
-                 "nothing listens fails at once, exit 2); default: RAY_ADDRESS, else a local Ray instance for this command."),
+    typer.Option(
+        "--address",
+        help="With --executor ray: the cluster to join (auto, ray://HOST:10001, HOST:6379; a HOST:PORT where "
+        "nothing listens fails at once, exit 2); default: RAY_ADDRESS, else a local Ray instance for this command.",
+    ),
 ]
 
 

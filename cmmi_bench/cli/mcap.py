@@ -13,12 +13,22 @@ from cmmi_bench.core.executors import ExecutorKind
 
 
 def convert_mcap(
-    src: Path = typer.Argument(..., help="An .mcap file, or a folder of recordings (a rosbag2 folder with metadata.yaml is one recording)."),
+    src: Path = typer.Argument(
+        ..., help="An .mcap file, or a folder of recordings (a rosbag2 folder with metadata.yaml is one recording)."
+    ),
     out: Path = typer.Argument(..., help="Dataset folder to write (an interrupted run with the same options resumes)."),
-    topic: list[str] = typer.Option([], "--topic", help="ROLE=TOPIC: lidar, odom, tf (repeatable), boxes, cam_<name>, calib_<name>; unmapped roles are found by schema name."),
+    topic: list[str] = typer.Option(
+        [],
+        "--topic",
+        help="ROLE=TOPIC: lidar, odom, tf (repeatable), boxes, cam_<name>, calib_<name>; unmapped roles are found by schema name.",
+    ),
     rate: float = typer.Option(2.0, "--rate", min=0.001, help="Keyframe rate, Hz."),
-    map_frame: str = typer.Option("map", "--map-frame", help="TF frame of the global pose (the ego frame's TF root when absent)."),
-    ego_frame: str = typer.Option("base_link", "--ego-frame", help="TF frame of the ego rear axle (x forward, y left, z up)."),
+    map_frame: str = typer.Option(
+        "map", "--map-frame", help="TF frame of the global pose (the ego frame's TF root when absent)."
+    ),
+    ego_frame: str = typer.Option(
+        "base_link", "--ego-frame", help="TF frame of the ego rear axle (x forward, y left, z up)."
+    ),
     split: str = typer.Option("train", "--split", help="Split of the samples (exported files keep their own)."),
     workers: WorkersOption = 1,
     executor: ExecutorOption = ExecutorKind.local,
@@ -48,17 +58,27 @@ def convert_mcap(
             continue
         for t in listing:
             used = f"{t.role.value} {t.channel}".strip() if t.role is not None else f"[dim]skipped: {t.reason}[/]"
-            table.add_row(t.topic, t.schema_name, t.message_encoding, "?" if t.message_count is None else str(t.message_count), used)
+            table.add_row(
+                t.topic,
+                t.schema_name,
+                t.message_encoding,
+                "?" if t.message_count is None else str(t.message_count),
+                used,
+            )
         stderr.print(table)
     manifest = require_samples(out, convert(adapter, out, strict=strict, executor=runner))
     c = manifest.counts
-    stdout.print(f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} sensor files, {c['skipped']} skipped")
+    stdout.print(
+        f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} sensor files, {c['skipped']} skipped"
+    )
 
 
 def export_mcap(
     dataset: Path = typer.Argument(..., help="A converted dataset folder."),
     out: Path = typer.Argument(..., help="The .mcap file to write."),
-    pred: Path | None = typer.Option(None, "--pred", help="A run folder or its predictions.parquet: adds /pred/boxes and /plan."),
+    pred: Path | None = typer.Option(
+        None, "--pred", help="A run folder or its predictions.parquet: adds /pred/boxes and /plan."
+    ),
     scene: list[str] = typer.Option([], "--scene", help="Scene token to export (repeatable; default all)."),
 ) -> None:
     """Write a dataset (and a run's predictions) as an MCAP file with Foxglove schemas: /tf, /lidar,
@@ -67,5 +87,9 @@ def export_mcap(
 
     summary = write(dataset, out, predictions=pred, scenes=scene or None)
     if summary.skipped_sensors:
-        stderr.print(f"[yellow]{len(summary.skipped_sensors)} sensor files have no Foxglove form here and were left out[/], e.g. {summary.skipped_sensors[0]}")
-    stdout.print(f"[green]ok[/]: {out}: {summary.scenes} scenes, {summary.samples} samples, {summary.predictions} predictions, {summary.messages} messages")
+        stderr.print(
+            f"[yellow]{len(summary.skipped_sensors)} sensor files have no Foxglove form here and were left out[/], e.g. {summary.skipped_sensors[0]}"
+        )
+    stdout.print(
+        f"[green]ok[/]: {out}: {summary.scenes} scenes, {summary.samples} samples, {summary.predictions} predictions, {summary.messages} messages"
+    )

@@ -15,12 +15,16 @@ from cmmi_bench.models.config import PlanLossForm, PriorSource
 from cmmi_bench.models.options import LRSchedule, Precision
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
-_ABLATION_HELP = "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, match-only, " \
-                 "match-diversity, no-prior, no-drcm, no-srcm, no-smooth, no-refine)."  # fmt: skip
+_ABLATION_HELP = (
+    "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, match-only, "
+    "match-diversity, no-prior, no-drcm, no-srcm, no-smooth, no-refine)."
+)
 
 
-_MISSING_HELP = ("Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting them in "
-                 "the run's JSON (default: such a sample is an error naming it and the channel).")
+_MISSING_HELP = (
+    "Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting them in "
+    "the run's JSON (default: such a sample is an error naming it and the channel)."
+)
 
 
 def _device(device: str) -> str:
@@ -52,55 +56,143 @@ def _spec(model: str, ablation: str | None):  # noqa: ANN202 - ModelSpec, import
     try:
         return resolve(model, ablation)
     except ValueError as exc:
-        raise InputError(None, "--ablation" if ablation and "ablation" in str(exc) else "--model", "a known model and ablation", got=str(exc)) from None
+        raise InputError(
+            None,
+            "--ablation" if ablation and "ablation" in str(exc) else "--model",
+            "a known model and ablation",
+            got=str(exc),
+        ) from None
 
 
-_WORKERS_HELP = ("Loader worker processes building the batches beside the model (0: in the main process). The batches are the "
-                 "same for any number.")
-_CACHE_HELP = ("Keep built items (decoded sensors, rasterised map, targets) on disk in this folder, keyed by the dataset and the "
-               "inputs the preset reads, and read them back on later epochs and runs (default: no cache).")
+_WORKERS_HELP = (
+    "Loader worker processes building the batches beside the model (0: in the main process). The batches are the "
+    "same for any number."
+)
+_CACHE_HELP = (
+    "Keep built items (decoded sensors, rasterised map, targets) on disk in this folder, keyed by the dataset and the "
+    "inputs the preset reads, and read them back on later epochs and runs (default: no cache)."
+)
 
 
 def train(
-    data: Annotated[Path, typer.Option("--data", help="A converted dataset (trains on its `train` split; with --planning-data, "
-                                        "the perception stage's).")],
+    data: Annotated[
+        Path,
+        typer.Option(
+            "--data",
+            help="A converted dataset (trains on its `train` split; with --planning-data, the perception stage's).",
+        ),
+    ],
     out: Annotated[Path, typer.Option("--out", help="Run folder: checkpoints/, train.json. An existing one resumes.")],
-    planning_data: Annotated[Path | None, typer.Option("--planning-data", help="Fine-tune the planning stage on this dataset "
-                                                       "(the paper: perception on nuScenes, planning on NAVSIM; default: --data).")] = None,
-    resume: Annotated[Path | None, typer.Option("--resume", help="Continue the run in this folder (its checkpoints/last.pt: weights, "
-                                                "optimiser, scaler, schedule, step, RNG), writing to --out.")] = None,
+    planning_data: Annotated[
+        Path | None,
+        typer.Option(
+            "--planning-data",
+            help="Fine-tune the planning stage on this dataset "
+            "(the paper: perception on nuScenes, planning on NAVSIM; default: --data).",
+        ),
+    ] = None,
+    resume: Annotated[
+        Path | None,
+        typer.Option(
+            "--resume",
+            help="Continue the run in this folder (its checkpoints/last.pt: weights, "
+            "optimiser, scaler, schedule, step, RNG), writing to --out.",
+        ),
+    ] = None,
     model: Annotated[str, typer.Option("--model", help=_MODEL_HELP)] = "cmmi",
     ablation: Annotated[str | None, typer.Option("--ablation", help=_ABLATION_HELP)] = None,
-    preset: Annotated[str, typer.Option("--preset", help="tiny (CPU) or paper (the paper's sizes; needs a GPU).")] = "tiny",
-    stage: Annotated[str, typer.Option("--stage", help="perception, planning or all (perception pretraining, then planning).")] = "all",
+    preset: Annotated[
+        str, typer.Option("--preset", help="tiny (CPU) or paper (the paper's sizes; needs a GPU).")
+    ] = "tiny",
+    stage: Annotated[
+        str, typer.Option("--stage", help="perception, planning or all (perception pretraining, then planning).")
+    ] = "all",
     epochs: Annotated[int, typer.Option("--epochs", min=1, help="Epochs per stage.")] = 1,
     seed: Annotated[int, typer.Option("--seed", help="Seed of weights, batch order and DFM noise.")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda[:N].")] = "cpu",
-    steps: Annotated[int | None, typer.Option("--steps", min=1, help="K: DFM steps = candidates (default: the preset's, 5).")] = None,
-    batch_size: Annotated[int | None, typer.Option("--batch-size", min=1, help="Batch size (default: the preset's).")] = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, help="K: DFM steps = candidates (default: the preset's, 5).")
+    ] = None,
+    batch_size: Annotated[
+        int | None, typer.Option("--batch-size", min=1, help="Batch size (default: the preset's).")
+    ] = None,
     lr: Annotated[float | None, typer.Option("--lr", help="AdamW learning rate (default: the preset's).")] = None,
     split: Annotated[str, typer.Option("--split", help="Which split to train on ('all' for every sample).")] = "train",
-    max_steps: Annotated[int | None, typer.Option("--max-steps", min=1, help="Cap on optimiser steps per epoch (smoke runs).")] = None,
-    limit: Annotated[int | None, typer.Option("--limit", min=1, help="Train on the first N samples of the split only (smoke runs).")] = None,
+    max_steps: Annotated[
+        int | None, typer.Option("--max-steps", min=1, help="Cap on optimiser steps per epoch (smoke runs).")
+    ] = None,
+    limit: Annotated[
+        int | None, typer.Option("--limit", min=1, help="Train on the first N samples of the split only (smoke runs).")
+    ] = None,
     allow_missing_sensors: Annotated[bool, typer.Option("--allow-missing-sensors", help=_MISSING_HELP)] = False,
-    init: Annotated[Path | None, typer.Option("--init", help="Start from this checkpoint's weights (e.g. --stage planning from a perception.pt).")] = None,
-    backbone: Annotated[str | None, typer.Option("--backbone", help="Planner backbone: tiny, janus-1.5b, qwen2.5-3b or llava-7b (default: the preset's).")] = None,
-    backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Local folder of the Hugging Face backbone's weights "
-                                                       "(save_pretrained format; never downloaded). Needs the extra hf.")] = None,
-    plan_loss: Annotated[PlanLossForm | None, typer.Option("--plan-loss", help="How L_plan is made differentiable: each candidate posterior's "
-                                                           "expected distance (posterior, default) or the CMMI code's form (public).")] = None,
-    precision: Annotated[Precision, typer.Option("--precision", help="Forward-pass precision: fp32, bf16 (autocast) or fp16 (autocast "
-                                                 "and loss scaling); weights and optimiser stay fp32.")] = Precision.fp32,
-    accumulate: Annotated[int, typer.Option("--accumulate", min=1, help="Micro-batches per optimiser step (gradient accumulation: "
-                                            "an effective batch of N x --batch-size).")] = 1,
+    init: Annotated[
+        Path | None,
+        typer.Option(
+            "--init", help="Start from this checkpoint's weights (e.g. --stage planning from a perception.pt)."
+        ),
+    ] = None,
+    backbone: Annotated[
+        str | None,
+        typer.Option(
+            "--backbone", help="Planner backbone: tiny, janus-1.5b, qwen2.5-3b or llava-7b (default: the preset's)."
+        ),
+    ] = None,
+    backbone_path: Annotated[
+        Path | None,
+        typer.Option(
+            "--backbone-path",
+            help="Local folder of the Hugging Face backbone's weights "
+            "(save_pretrained format; never downloaded). Needs the extra hf.",
+        ),
+    ] = None,
+    plan_loss: Annotated[
+        PlanLossForm | None,
+        typer.Option(
+            "--plan-loss",
+            help="How L_plan is made differentiable: each candidate posterior's "
+            "expected distance (posterior, default) or the CMMI code's form (public).",
+        ),
+    ] = None,
+    precision: Annotated[
+        Precision,
+        typer.Option(
+            "--precision",
+            help="Forward-pass precision: fp32, bf16 (autocast) or fp16 (autocast "
+            "and loss scaling); weights and optimiser stay fp32.",
+        ),
+    ] = Precision.fp32,
+    accumulate: Annotated[
+        int,
+        typer.Option(
+            "--accumulate",
+            min=1,
+            help="Micro-batches per optimiser step (gradient accumulation: an effective batch of N x --batch-size).",
+        ),
+    ] = 1,
     workers: Annotated[int, typer.Option("--workers", min=0, help=_WORKERS_HELP)] = 0,
     cache_dir: Annotated[Path | None, typer.Option("--cache-dir", help=_CACHE_HELP)] = None,
-    grad_checkpointing: Annotated[bool, typer.Option("--grad-checkpointing", help="Recompute the Hugging Face backbone's activations "
-                                                     "in the backward pass (less memory, one more forward).")] = False,
-    checkpoint_every: Annotated[int | None, typer.Option("--checkpoint-every", min=1, help="Also write checkpoints/last.pt every N "
-                                                         "optimiser steps (default: at the end of each epoch).")] = None,
-    lr_schedule: Annotated[LRSchedule, typer.Option("--lr-schedule", help="Learning rate per stage: constant or cosine (to 0).")] = LRSchedule.constant,
-    warmup_steps: Annotated[int, typer.Option("--warmup-steps", min=0, help="Linear learning-rate warm-up steps per stage.")] = 0,
+    grad_checkpointing: Annotated[
+        bool,
+        typer.Option(
+            "--grad-checkpointing",
+            help="Recompute the Hugging Face backbone's activations "
+            "in the backward pass (less memory, one more forward).",
+        ),
+    ] = False,
+    checkpoint_every: Annotated[
+        int | None,
+        typer.Option(
+            "--checkpoint-every",
+            min=1,
+            help="Also write checkpoints/last.pt every N optimiser steps (default: at the end of each epoch).",
+        ),
+    ] = None,
+    lr_schedule: Annotated[
+        LRSchedule, typer.Option("--lr-schedule", help="Learning rate per stage: constant or cosine (to 0).")
+    ] = LRSchedule.constant,
+    warmup_steps: Annotated[
+        int, typer.Option("--warmup-steps", min=0, help="Linear learning-rate warm-up steps per stage.")
+    ] = 0,
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
     from dataclasses import replace
@@ -115,22 +207,55 @@ def train(
     hf = {"backbone": _backbone(backbone), "backbone_path": _local_path(backbone_path)}
     try:
         stage_order(stage)
-        config = spec.config(preset, steps=steps, batch_size=batch_size, lr=lr, plan_loss=None if plan_loss is None else plan_loss.value, **hf)
+        config = spec.config(
+            preset,
+            steps=steps,
+            batch_size=batch_size,
+            lr=lr,
+            plan_loss=None if plan_loss is None else plan_loss.value,
+            **hf,
+        )
     except ValueError as exc:
         raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None
     # the detection head learns the classes of the dataset it is trained on (AV2's on AV2, else the nuScenes ten)
     config = replace(config, detection_classes=detection_classes_for(Dataset(data).manifest.source["dataset"]))
-    options = TrainOptions(precision=precision.value, accumulate=accumulate, workers=workers, cache_dir=_local_path(cache_dir),
-                           grad_checkpointing=grad_checkpointing, checkpoint_every=checkpoint_every, lr_schedule=lr_schedule.value,
-                           warmup_steps=warmup_steps)  # fmt: skip
-    result = train_model(spec, config, data, out, planning_data=planning_data, stage=stage, epochs=epochs, seed=seed, device=_device(device),
-                         split=None if split == "all" else split, max_steps=max_steps, limit=limit, init=init, resume=resume,
-                         options=options, allow_missing_sensors=allow_missing_sensors)  # fmt: skip
+    options = TrainOptions(
+        precision=precision.value,
+        accumulate=accumulate,
+        workers=workers,
+        cache_dir=_local_path(cache_dir),
+        grad_checkpointing=grad_checkpointing,
+        checkpoint_every=checkpoint_every,
+        lr_schedule=lr_schedule.value,
+        warmup_steps=warmup_steps,
+    )
+    result = train_model(
+        spec,
+        config,
+        data,
+        out,
+        planning_data=planning_data,
+        stage=stage,
+        epochs=epochs,
+        seed=seed,
+        device=_device(device),
+        split=None if split == "all" else split,
+        max_steps=max_steps,
+        limit=limit,
+        init=init,
+        resume=resume,
+        options=options,
+        allow_missing_sensors=allow_missing_sensors,
+    )
     if not DistributedRun.from_env().is_main:
         return  # under torchrun rank 0 reports for all
     rows = [[h["stage"], h["epoch"] + 1, h["steps"], h.get("total")] for h in result.history]
-    render_table(f"trained {spec.model}/{spec.variant} ({config.name}, seed {seed}) in {result.seconds:.1f} s",
-                 ["stage", "epoch", "steps", "mean loss"], rows, OutputFormat.rich)  # fmt: skip
+    render_table(
+        f"trained {spec.model}/{spec.variant} ({config.name}, seed {seed}) in {result.seconds:.1f} s",
+        ["stage", "epoch", "steps", "mean loss"],
+        rows,
+        OutputFormat.rich,
+    )
     stderr.print(f"wrote {result.checkpoint}", highlight=False)
 
 
@@ -138,24 +263,62 @@ def run(
     data: Annotated[Path, typer.Option("--data", help="A converted dataset.")],
     out: Annotated[Path, typer.Option("--out", help="Run folder for run.json, predictions.parquet and bev_seg/.")],
     model: Annotated[str, typer.Option("--model", help=_MODEL_HELP)] = "cmmi",
-    ablation: Annotated[str | None, typer.Option("--ablation", help=_ABLATION_HELP + " Inference-only ablations "
-                                                  "(no-prior, no-drcm, no-srcm, no-smooth, no-refine) may run a full model's checkpoint.")] = None,
-    checkpoint: Annotated[Path | None, typer.Option("--checkpoint", help="A checkpoint from `cmmi-bench train` (not needed for constant-velocity).")] = None,
-    steps: Annotated[int | None, typer.Option("--steps", min=1, help="K: DFM steps = candidates (default: the checkpoint's).")] = None,
+    ablation: Annotated[
+        str | None,
+        typer.Option(
+            "--ablation",
+            help=_ABLATION_HELP + " Inference-only ablations "
+            "(no-prior, no-drcm, no-srcm, no-smooth, no-refine) may run a full model's checkpoint.",
+        ),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option("--checkpoint", help="A checkpoint from `cmmi-bench train` (not needed for constant-velocity)."),
+    ] = None,
+    steps: Annotated[
+        int | None, typer.Option("--steps", min=1, help="K: DFM steps = candidates (default: the checkpoint's).")
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the DFM sampler's noise.")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda[:N].")] = "cpu",
     split: Annotated[str, typer.Option("--split", help="Which split to predict ('all' for every sample).")] = "all",
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 8,
-    preset: Annotated[str, typer.Option("--preset", help="Preset of checkpoint-free models (constant-velocity).")] = "tiny",
-    limit: Annotated[int | None, typer.Option("--limit", min=1, help="Predict the first N samples only (smoke runs).")] = None,
+    preset: Annotated[
+        str, typer.Option("--preset", help="Preset of checkpoint-free models (constant-velocity).")
+    ] = "tiny",
+    limit: Annotated[
+        int | None, typer.Option("--limit", min=1, help="Predict the first N samples only (smoke runs).")
+    ] = None,
     allow_missing_sensors: Annotated[bool, typer.Option("--allow-missing-sensors", help=_MISSING_HELP)] = False,
-    navtest: Annotated[bool, typer.Option("--navtest", help="Predict only NAVSIM scenes (1.5 s history, 4 s future): what eval navsim v2 scores.")] = False,
-    backbone_path: Annotated[Path | None, typer.Option("--backbone-path", help="Where the Hugging Face backbone's weights are now "
-                                                       "(default: the folder recorded in the checkpoint).")] = None,
-    temperature: Annotated[float | None, typer.Option("--temperature", min=1e-3, help="Sharpen the DFM sampler's posterior to p**(1/T), T >= 0.001 "
-                                                        "(the public CMMI solver's option; default: the checkpoint's, 1).")] = None,
-    score_prior: Annotated[PriorSource | None, typer.Option("--score-prior", help="POTR's prior when scoring the refined candidates: the final "
-                                                           "DFM state for all (given) or each its own (candidate); default: the checkpoint's.")] = None,
+    navtest: Annotated[
+        bool,
+        typer.Option(
+            "--navtest", help="Predict only NAVSIM scenes (1.5 s history, 4 s future): what eval navsim v2 scores."
+        ),
+    ] = False,
+    backbone_path: Annotated[
+        Path | None,
+        typer.Option(
+            "--backbone-path",
+            help="Where the Hugging Face backbone's weights are now (default: the folder recorded in the checkpoint).",
+        ),
+    ] = None,
+    temperature: Annotated[
+        float | None,
+        typer.Option(
+            "--temperature",
+            min=1e-3,
+            help="Sharpen the DFM sampler's posterior to p**(1/T), T >= 0.001 "
+            "(the public CMMI solver's option; default: the checkpoint's, 1).",
+        ),
+    ] = None,
+    score_prior: Annotated[
+        PriorSource | None,
+        typer.Option(
+            "--score-prior",
+            help="POTR's prior when scoring the refined candidates: the final "
+            "DFM state for all (given) or each its own (candidate); default: the checkpoint's.",
+        ),
+    ] = None,
     workers: Annotated[int, typer.Option("--workers", min=0, help=_WORKERS_HELP)] = 0,
     cache_dir: Annotated[Path | None, typer.Option("--cache-dir", help=_CACHE_HELP)] = None,
 ) -> None:
@@ -178,18 +341,44 @@ def run(
         if trained.model != spec.model:
             raise InputError(checkpoint, "model", f"a checkpoint of {spec.model}", got=trained.model)
         if trained.ablation != spec.ablation and not (trained.ablation is None and spec.ablation in INFERENCE_ONLY):
-            raise InputError(checkpoint, "ablation", f"a checkpoint of variant {spec.variant} (or of the full model for "
-                             f"{', '.join(INFERENCE_ONLY)})", got=trained.variant)  # fmt: skip
+            raise InputError(
+                checkpoint,
+                "ablation",
+                f"a checkpoint of variant {spec.variant} (or of the full model for {', '.join(INFERENCE_ONLY)})",
+                got=trained.variant,
+            )
         inference_changes = dict(ABLATIONS[spec.ablation].changes) if spec.ablation in INFERENCE_ONLY else {}
         if score_prior is not None:
             inference_changes["refine_score_prior"] = score_prior.value
         if temperature is not None:
             inference_changes["sample_temperature"] = temperature
-        _, config, net, _ = load_model(checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes)
-    path = run_model(spec, config, net, data, out, checkpoint=checkpoint, seed=seed, device=dev, split=None if split == "all" else split,
-                     batch_size=batch_size, limit=limit, navtest=navtest, options={"steps": steps, "split": split, "paper_rows": _paper_rows(spec, config.steps),
-                              "sample_temperature": config.sample_temperature, "refine_score_prior": config.refine_score_prior},
-                     allow_missing_sensors=allow_missing_sensors, workers=workers, cache_dir=_local_path(cache_dir))  # fmt: skip
+        _, config, net, _ = load_model(
+            checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes
+        )
+    path = run_model(
+        spec,
+        config,
+        net,
+        data,
+        out,
+        checkpoint=checkpoint,
+        seed=seed,
+        device=dev,
+        split=None if split == "all" else split,
+        batch_size=batch_size,
+        limit=limit,
+        navtest=navtest,
+        options={
+            "steps": steps,
+            "split": split,
+            "paper_rows": _paper_rows(spec, config.steps),
+            "sample_temperature": config.sample_temperature,
+            "refine_score_prior": config.refine_score_prior,
+        },
+        allow_missing_sensors=allow_missing_sensors,
+        workers=workers,
+        cache_dir=_local_path(cache_dir),
+    )
     stderr.print(f"wrote {path}", highlight=False)
 
 

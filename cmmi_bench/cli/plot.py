@@ -17,8 +17,11 @@ def speed_tradeoff(
     out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.", dir_okay=False)],
     results: Annotated[
         list[Path] | None,
-        typer.Option("--results", help="A NAVSIM v1.1 metrics.json, a folder holding one, a run folder or a folder of runs "
-                     "(repeatable); each run needs run.json (steps, timings.samples_per_s)."),
+        typer.Option(
+            "--results",
+            help="A NAVSIM v1.1 metrics.json, a folder holding one, a run folder or a folder of runs "
+            "(repeatable); each run needs run.json (steps, timings.samples_per_s).",
+        ),
     ] = None,
     width: Annotated[int, typer.Option("--width", min=480, help="Image width, pixels.")] = 1100,
     height: Annotated[int, typer.Option("--height", min=360, help="Image height, pixels.")] = 640,
@@ -37,5 +40,10 @@ def speed_tradeoff(
     img, _ = draw_chart(speed_tradeoff_chart(load_published_points(), measured), width=width, height=height)
     atomic.write_bytes(out, encode_png(img))
     for p in sorted(measured, key=lambda p: (p.model, p.variant, p.machine, p.steps)):
-        stdout.print(f"  {p.model}/{p.variant} K={p.steps} ({p.machine}): {p.samples_per_s:.2f} samples/s, PDMS {p.pdms:.2f}", highlight=False)
-    stdout.print(f"[green]wrote[/] {out} ({img.shape[1]}x{img.shape[0]}, {len(measured)} measured point(s))", highlight=False)
+        stdout.print(
+            f"  {p.model}/{p.variant} K={p.steps} ({p.machine}): {p.samples_per_s:.2f} samples/s, PDMS {p.pdms:.2f}",
+            highlight=False,
+        )
+    stdout.print(
+        f"[green]wrote[/] {out} ({img.shape[1]}x{img.shape[0]}, {len(measured)} measured point(s))", highlight=False
+    )

@@ -70,8 +70,18 @@ def _emphasis(value: Any) -> Emphasis | None:
     return value.emphasis if isinstance(value, Cell) else None
 
 
-_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#", "$": r"\$", "{": r"\{", "}": r"\}",
-                  "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+_LATEX_SPECIAL = {
+    "\\": r"\textbackslash{}",
+    "&": r"\&",
+    "%": r"\%",
+    "_": r"\_",
+    "#": r"\#",
+    "$": r"\$",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+}
 
 
 def latex_escape(text: str) -> str:
@@ -81,7 +91,9 @@ def latex_escape(text: str) -> str:
 
 def _latex(value: Any) -> str:
     body = value.latex if isinstance(value, Cell) and value.latex is not None else latex_escape(_cell(value))
-    return {Emphasis.bold: rf"\textbf{{{body}}}", Emphasis.underline: rf"\underline{{{body}}}"}.get(_emphasis(value), body)  # type: ignore[arg-type]
+    return {Emphasis.bold: rf"\textbf{{{body}}}", Emphasis.underline: rf"\underline{{{body}}}"}.get(
+        _emphasis(value), body
+    )  # type: ignore[arg-type]
 
 
 def _markdown(value: Any) -> str:
@@ -118,7 +130,11 @@ def render_table(
     groups = groups or {}
     keys = [str(_raw(c)) for c in columns]
     if fmt is OutputFormat.json:
-        stdout.print_json(json.dumps({"title": title, "caption": caption, "rows": [dict(zip(keys, map(_raw, r))) for r in rows]}, default=str))
+        stdout.print_json(
+            json.dumps(
+                {"title": title, "caption": caption, "rows": [dict(zip(keys, map(_raw, r))) for r in rows]}, default=str
+            )
+        )
     elif fmt is OutputFormat.csv:
         buf = io.StringIO()
         writer = csv.writer(buf, lineterminator="\n")
@@ -135,14 +151,22 @@ def render_table(
             lines += ["", caption]
         print("\n".join(lines))
     elif fmt is OutputFormat.latex:
-        lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{" + (align or "l" * len(columns)) + "}", r"\toprule"]
+        lines = [
+            r"\begin{table}[t]",
+            r"\centering",
+            r"\begin{tabular}{" + (align or "l" * len(columns)) + "}",
+            r"\toprule",
+        ]
         lines.append(" & ".join(_latex(c) for c in columns) + r" \\")
         lines.append(r"\midrule")
         for i, r in enumerate(rows):
             if i in groups and i > 0:
                 lines.append(r"\midrule")
             if groups.get(i):
-                lines += [rf"\multicolumn{{{len(columns)}}}{{c}}{{\textbf{{\emph{{{latex_escape(groups[i] or '')}}}}}}} \\", r"\midrule"]
+                lines += [
+                    rf"\multicolumn{{{len(columns)}}}{{c}}{{\textbf{{\emph{{{latex_escape(groups[i] or '')}}}}}}} \\",
+                    r"\midrule",
+                ]
             lines.append(" & ".join(_latex(v) for v in r) + r" \\")
         lines += [r"\bottomrule", r"\end{tabular}", r"\caption{" + latex_escape(caption or title) + "}", r"\end{table}"]
         print("\n".join(lines))

@@ -74,32 +74,51 @@ def _header(metric: Metric) -> Cell:
 def _display_rows(table: PaperTable) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
     """Method-per-row layout: columns, rows and the group sections."""
     from cmmi_bench.paper.assemble import MEASURED_MARK
+
     spec = table.spec
-    columns = [Cell("method", text="Method"), *(Cell(a.key, text=a.header) for a in spec.attributes), *map(_header, spec.metrics)]
+    columns = [
+        Cell("method", text="Method"),
+        *(Cell(a.key, text=a.header) for a in spec.attributes),
+        *map(_header, spec.metrics),
+    ]
     rows: list[list[Cell]] = []
     groups: dict[int, str | None] = {}
     headings = {g.key: g.heading for g in spec.groups}
     for i, row in enumerate(table.published):
         if i == 0 or row.group != table.published[i - 1].group:
             groups[i] = headings[row.group]
-        rows.append([_method_cell(row), *(_attribute_cell(a, row.attributes[a.key]) for a in spec.attributes),
-                     *(_metric_cell(row.values[m.key], m, table.rank(i, m.key)) for m in spec.metrics)])  # fmt: skip
+        rows.append(
+            [
+                _method_cell(row),
+                *(_attribute_cell(a, row.attributes[a.key]) for a in spec.attributes),
+                *(_metric_cell(row.values[m.key], m, table.rank(i, m.key)) for m in spec.metrics),
+            ]
+        )
     if table.measured:
         groups[len(rows)] = MEASURED_HEADING
     for measured in table.measured:
         twin = table.published_by_variant(measured.matches) if measured.matches else None
-        attributes = [_attribute_cell(a, twin.attributes[a.key]) if twin else Cell(None, text="") for a in spec.attributes]
+        attributes = [
+            _attribute_cell(a, twin.attributes[a.key]) if twin else Cell(None, text="") for a in spec.attributes
+        ]
         label = measured.label + (f" = {twin.method}" if twin else "")
-        method = Cell(measured.label, text=f"{label} {MEASURED_MARK}", latex=latex_escape(label) + r"\textsuperscript{\dag}")
+        method = Cell(
+            measured.label, text=f"{label} {MEASURED_MARK}", latex=latex_escape(label) + r"\textsuperscript{\dag}"
+        )
         rows.append([method, *attributes, *(_metric_cell(measured.values[m.key], m, None) for m in spec.metrics)])
     return columns, rows, groups
 
 
-def _transposed(columns: list[Cell], rows: list[list[Cell]], table: PaperTable) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
+def _transposed(
+    columns: list[Cell], rows: list[list[Cell]], table: PaperTable
+) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
     """Methods as columns (the paper's segmentation tables): one row per attribute and metric."""
     methods = [r[0] for r in rows]
     new_columns = [Cell("class", text="Method"), *(Cell(m.value, text=m.text, latex=m.latex) for m in methods)]
-    new_rows = [[Cell(columns[j].value, text=columns[j].text, latex=columns[j].latex), *(r[j] for r in rows)] for j in range(1, len(columns))]
+    new_rows = [
+        [Cell(columns[j].value, text=columns[j].text, latex=columns[j].latex), *(r[j] for r in rows)]
+        for j in range(1, len(columns))
+    ]
     n_attr = len(table.spec.attributes)
     groups: dict[int, str | None] = {0: None}
     if n_attr:
@@ -111,18 +130,50 @@ def _transposed(columns: list[Cell], rows: list[list[Cell]], table: PaperTable) 
 def _tidy(table: PaperTable) -> tuple[list[str], list[list[Any]]]:
     """One row per method (published, then measured), one column per attribute and metric."""
     spec = table.spec
-    keys = ["method", "source", "citation", "venue", "group", *(["variant"] if spec.variant_key else []),
-            *(a.key for a in spec.attributes), *(m.key for m in spec.metrics), "measured_on", "run"]  # fmt: skip
+    keys = [
+        "method",
+        "source",
+        "citation",
+        "venue",
+        "group",
+        *(["variant"] if spec.variant_key else []),
+        *(a.key for a in spec.attributes),
+        *(m.key for m in spec.metrics),
+        "measured_on",
+        "run",
+    ]
     rows: list[list[Any]] = []
     for row in table.published:
-        rows.append([row.method, "paper", row.citation, row.venue, row.group, *([row.variant] if spec.variant_key else []),
-                     *(row.attributes[a.key] for a in spec.attributes), *(row.values[m.key] for m in spec.metrics), None, None])  # fmt: skip
+        rows.append(
+            [
+                row.method,
+                "paper",
+                row.citation,
+                row.venue,
+                row.group,
+                *([row.variant] if spec.variant_key else []),
+                *(row.attributes[a.key] for a in spec.attributes),
+                *(row.values[m.key] for m in spec.metrics),
+                None,
+                None,
+            ]
+        )
     for measured in table.measured:
         twin = table.published_by_variant(measured.matches) if measured.matches else None
-        rows.append([measured.label, "measured", None, None, "measured", *([measured.matches] if spec.variant_key else []),
-                     *((twin.attributes[a.key] if twin else None) for a in spec.attributes),
-                     *(measured.values[m.key] for m in spec.metrics),
-                     " | ".join(p.describe() for p in measured.sources), measured.run.describe()])  # fmt: skip
+        rows.append(
+            [
+                measured.label,
+                "measured",
+                None,
+                None,
+                "measured",
+                *([measured.matches] if spec.variant_key else []),
+                *((twin.attributes[a.key] if twin else None) for a in spec.attributes),
+                *(measured.values[m.key] for m in spec.metrics),
+                " | ".join(p.describe() for p in measured.sources),
+                measured.run.describe(),
+            ]
+        )
     return keys, rows
 
 
@@ -136,23 +187,38 @@ def print_table(table: PaperTable, fmt: OutputFormat) -> None:
     columns, rows, groups = _display_rows(table)
     if table.spec.transposed:
         columns, rows, groups = _transposed(columns, rows, table)
-    render_table(title, columns, rows, fmt, caption=table.caption(), groups=groups, align="l" + "c" * (len(columns) - 1))
+    render_table(
+        title, columns, rows, fmt, caption=table.caption(), groups=groups, align="l" + "c" * (len(columns) - 1)
+    )
 
 
 def table(
-    name: Annotated[str, typer.Argument(metavar="NAME", help="Which table: " + ", ".join(TABLES) + ".", show_default=False)],
+    name: Annotated[
+        str, typer.Argument(metavar="NAME", help="Which table: " + ", ".join(TABLES) + ".", show_default=False)
+    ],
     results: Annotated[
         list[Path] | None,
-        typer.Option("--results", metavar="RUN_OR_METRICS", help="A metrics.json, a folder holding one, a run folder, or a folder of runs (ablation tables: "
-                     "rows matched to variants by run.json). Repeatable."),
+        typer.Option(
+            "--results",
+            metavar="RUN_OR_METRICS",
+            help="A metrics.json, a folder holding one, a run folder, or a folder of runs (ablation tables: "
+            "rows matched to variants by run.json). Repeatable.",
+        ),
     ] = None,
     label: Annotated[
-        list[str] | None, typer.Option("--label", metavar="TEXT", help="Name of the measured rows: once for all, or once per --results.")
+        list[str] | None,
+        typer.Option("--label", metavar="TEXT", help="Name of the measured rows: once for all, or once per --results."),
     ] = None,
-    fmt: Annotated[OutputFormat, typer.Option("--format", help="rich, markdown, latex (booktabs), csv or json (tidy).")] = OutputFormat.rich,
+    fmt: Annotated[
+        OutputFormat, typer.Option("--format", help="rich, markdown, latex (booktabs), csv or json (tidy).")
+    ] = OutputFormat.rich,
     allow_other_rules: Annotated[
-        bool, typer.Option("--allow-other-rules", help="Also show reports scored under other protocol versions than the table's (NAVSIM v2 "
-                           "in navsim-v1, another open-loop convention ...), each such row labelled with its rules.")
+        bool,
+        typer.Option(
+            "--allow-other-rules",
+            help="Also show reports scored under other protocol versions than the table's (NAVSIM v2 "
+            "in navsim-v1, another open-loop convention ...), each such row labelled with its rules.",
+        ),
     ] = False,
 ) -> None:
     """Render a paper table: the published rows (bold / underline recomputed) and rows measured here."""

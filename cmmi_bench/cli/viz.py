@@ -29,14 +29,34 @@ if TYPE_CHECKING:
 
 
 def viz(
-    target: Annotated[Path, typer.Argument(help="A converted dataset folder, or a run folder (holds run.json).", exists=True, file_okay=False)],
+    target: Annotated[
+        Path,
+        typer.Argument(
+            help="A converted dataset folder, or a run folder (holds run.json).", exists=True, file_okay=False
+        ),
+    ],
     out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.", dir_okay=False)],
     token: Annotated[str | None, typer.Option("--token", "-t", help="The sample to draw, by token.")] = None,
-    index: Annotated[int | None, typer.Option("--index", "-i", help="The sample to draw, by position in the dataset's stored order "
-                                              "(default: the run's first prediction, or sample 0).")] = None,
-    pred: Annotated[Path | None, typer.Option("--pred", help="With a DATASET: a run's predictions.parquet (or the run folder) to overlay.")] = None,
-    data: Annotated[Path | None, typer.Option("--data", help="With a RUN: its dataset, where run.json's path does not hold it here.")] = None,
-    risk: Annotated[bool, typer.Option("--risk/--no-risk", help="Draw POTR's risk cost map (runs with BEV segmentation).")] = True,
+    index: Annotated[
+        int | None,
+        typer.Option(
+            "--index",
+            "-i",
+            help="The sample to draw, by position in the dataset's stored order "
+            "(default: the run's first prediction, or sample 0).",
+        ),
+    ] = None,
+    pred: Annotated[
+        Path | None,
+        typer.Option("--pred", help="With a DATASET: a run's predictions.parquet (or the run folder) to overlay."),
+    ] = None,
+    data: Annotated[
+        Path | None,
+        typer.Option("--data", help="With a RUN: its dataset, where run.json's path does not hold it here."),
+    ] = None,
+    risk: Annotated[
+        bool, typer.Option("--risk/--no-risk", help="Draw POTR's risk cost map (runs with BEV segmentation).")
+    ] = True,
     extent_m: Annotated[float, typer.Option("--extent", help="Half the side of the BEV view, metres.", min=1.0)] = 32.0,
     px_per_m: Annotated[float, typer.Option("--px-per-m", help="BEV resolution, pixels per metre.", min=0.5)] = 8.0,
 ) -> None:
@@ -72,7 +92,9 @@ def viz(
         rows = frame_to_predictions(frame.filter(pl.col("token") == sample.token))
         prediction = rows[0] if rows else None
         if prediction is None:
-            stderr.print(f"[yellow]warning:[/] {run_dir or pred} has no prediction for {sample.token}; drawing without one")
+            stderr.print(
+                f"[yellow]warning:[/] {run_dir or pred} has no prediction for {sample.token}; drawing without one"
+            )
     heat, notes = None, []
     if info is not None:
         notes.append(f"run {run_dir}: model {info.get('model')}/{info.get('variant')}, K={info.get('steps')} steps")
@@ -92,7 +114,9 @@ def _run_dataset(run_dir: Path, info: dict[str, Any], data: Path | None) -> Path
         return data
     named = info.get("dataset")
     if not isinstance(named, str) or not (Path(named) / "manifest.json").is_file():
-        raise InputError(run_dir / RUN_FILE, "dataset", "the path of the run's dataset (or pass --data DATASET)", got=repr(named))
+        raise InputError(
+            run_dir / RUN_FILE, "dataset", "the path of the run's dataset (or pass --data DATASET)", got=repr(named)
+        )
     return Path(named)
 
 
@@ -119,18 +143,32 @@ def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None
     except ValueError as exc:
         raise InputError(path, None, "a .npy array", record=prediction.token, got=str(exc)) from None
     try:
-        grid = BevGridSpec(grid_info["x_min"], grid_info["x_max"], grid_info["y_min"], grid_info["y_max"], grid_info["resolution"])
+        grid = BevGridSpec(
+            grid_info["x_min"], grid_info["x_max"], grid_info["y_min"], grid_info["y_max"], grid_info["resolution"]
+        )
         config = risk_config(ModelConfig.from_json(config_json))
     except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(run_dir / RUN_FILE, "bev_seg / options.config", "the BEV grid and model config `cmmi-bench run` writes",
-                         got=str(exc)) from None  # fmt: skip
+        raise InputError(
+            run_dir / RUN_FILE,
+            "bev_seg / options.config",
+            "the BEV grid and model config `cmmi-bench run` writes",
+            got=str(exc),
+        ) from None
     if seg.shape != (len(config.seg_classes), *grid.shape):
-        raise InputError(path, None, f"a {(len(config.seg_classes), *grid.shape)} array (classes x grid of run.json)",
-                         record=prediction.token, got=str(seg.shape))  # fmt: skip
+        raise InputError(
+            path,
+            None,
+            f"a {(len(config.seg_classes), *grid.shape)} array (classes x grid of run.json)",
+            record=prediction.token,
+            got=str(seg.shape),
+        )
     risk = risk_cost_map(seg, prediction.boxes, grid, config)
     label = " + ".join(t.upper() for t in risk.terms)
     layer = HeatLayer(risk.values, grid.x_min, grid.y_min, grid.resolution, grid.pixel_centre, label="risk")
-    return layer, f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max {float(risk.values.max()):.3g}"
+    return (
+        layer,
+        f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max {float(risk.values.max()):.3g}",
+    )
 
 
 def _pick(ds: Dataset, token: str | None, index: int) -> Sample:

@@ -68,7 +68,16 @@ class SensorFiles:
         self.require = require
         self.absent: list[AbsentSensor] = []
 
-    def present(self, path: Path, *, sample_token: str, channel: str, rel: str, expected: str = "the sensor file", record: str | None = None) -> bool:
+    def present(
+        self,
+        path: Path,
+        *,
+        sample_token: str,
+        channel: str,
+        rel: str,
+        expected: str = "the sensor file",
+        record: str | None = None,
+    ) -> bool:
         """Whether ``path`` is a file; when it is not, raise (``require``) or note it as absent.
 
         ``rel`` is the path as the sample would store it, ``expected`` says in words what
@@ -79,8 +88,17 @@ class SensorFiles:
         self.missing(path, sample_token=sample_token, channel=channel, rel=rel, expected=expected, record=record)
         return False
 
-    def missing(self, path: Path, *, sample_token: str, channel: str, rel: str, expected: str = "the sensor file", record: str | None = None,
-                got: str = "no such file") -> None:
+    def missing(
+        self,
+        path: Path,
+        *,
+        sample_token: str,
+        channel: str,
+        rel: str,
+        expected: str = "the sensor file",
+        record: str | None = None,
+        got: str = "no such file",
+    ) -> None:
         """Apply the rule to a sensor already known to be missing (an image outside the time tolerance, say)."""
         if self.require:
             raise InputError(path, None, expected, record=record or f"{sample_token}/{channel}", got=got)

@@ -51,7 +51,9 @@ class NothingConverted(CmmiBenchError):
         more = len(manifest.skipped) - len(reasons)
         if more:
             reasons.append(f"  ... and {more} more")
-        super().__init__("\n".join([f"{out}: the conversion wrote 0 samples: {why} (see {Path(out) / 'manifest.json'})", *reasons]))
+        super().__init__(
+            "\n".join([f"{out}: the conversion wrote 0 samples: {why} (see {Path(out) / 'manifest.json'})", *reasons])
+        )
         self.out = str(out)
         self.manifest = manifest
 
@@ -76,7 +78,13 @@ def _referenced_maps(result: SceneData) -> list[str]:
 
 
 def convert(
-    adapter: Adapter, out: str | Path, *, workers: int = 1, strict: bool = False, progress: bool = True, executor: Executor | None = None
+    adapter: Adapter,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    strict: bool = False,
+    progress: bool = True,
+    executor: Executor | None = None,
 ) -> Manifest:
     """Convert every scene of ``adapter`` into the dataset folder ``out``; returns its manifest.
 
@@ -120,13 +128,29 @@ def convert(
                 # every value checked against its column, and by validate's record checks, before anything of the scene is written
                 frames = samples_to_frames([with_prompt(s) for s in result.samples])
             except ValueOutOfRange as exc:
-                bad(scene_id, InputError(source.path, f"{exc.table}.{exc.column}", exc.expected, record=exc.record, got=str(exc.value)), exc.record)
+                bad(
+                    scene_id,
+                    InputError(
+                        source.path, f"{exc.table}.{exc.column}", exc.expected, record=exc.record, got=str(exc.value)
+                    ),
+                    exc.record,
+                )
                 continue
             problems = check_scene_frames(frames)
             if problems:
                 first = problems[0]
                 got = f"{first.check} ({first.count} record(s){f'; {len(problems) - 1} other check(s) failed' if len(problems) > 1 else ''})"
-                bad(scene_id, InputError(source.path, first.table, "records that pass `cmmi-bench validate`", record=first.examples[0], got=got), first.examples[0])
+                bad(
+                    scene_id,
+                    InputError(
+                        source.path,
+                        first.table,
+                        "records that pass `cmmi-bench validate`",
+                        record=first.examples[0],
+                        got=got,
+                    ),
+                    first.examples[0],
+                )
                 continue
             try:
                 shared = {m: adapter.load_map(m) for m in _referenced_maps(result) if not writer.has_map(m)}

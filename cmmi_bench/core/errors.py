@@ -76,7 +76,9 @@ class MissingExtra(CmmiBenchError):
     exit_code = 2
 
     def __init__(self, extra: str, package: str, what: str) -> None:
-        super().__init__(f"{what} needs the optional extra {extra!r}: pip install 'cmmi-bench[{extra}]' ({package} is not installed)")
+        super().__init__(
+            f"{what} needs the optional extra {extra!r}: pip install 'cmmi-bench[{extra}]' ({package} is not installed)"
+        )
         self.extra = extra
         self.package = package
         self.what = what

@@ -136,7 +136,9 @@ class RayClusterUnreachable(CmmiBenchError, ConnectionError):
     exit_code = 2
 
     def __init__(self, address: str, reason: str) -> None:
-        super().__init__(f"no Ray cluster answers at {address!r} ({reason}): start one there (ray start --head) or fix --address / RAY_ADDRESS")
+        super().__init__(
+            f"no Ray cluster answers at {address!r} ({reason}): start one there (ray start --head) or fix --address / RAY_ADDRESS"
+        )
         self.address = address
         self.reason = reason
 
@@ -222,7 +224,9 @@ class RayExecutor:
         return _in_order(self, fn, shared, items)
 
 
-def executor_for(kind: ExecutorKind | str, *, workers: int = 1, address: str | None = None) -> LocalExecutor | RayExecutor:
+def executor_for(
+    kind: ExecutorKind | str, *, workers: int = 1, address: str | None = None
+) -> LocalExecutor | RayExecutor:
     """The executor of ``--executor KIND`` (``workers``: local processes; ``address``: the Ray cluster)."""
     kind = ExecutorKind(kind)
     if kind is ExecutorKind.local:

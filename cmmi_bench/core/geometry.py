@@ -37,12 +37,18 @@ def quaternion_to_matrix(q: ArrayLike) -> FloatArray:
     w, x, y, z = np.moveaxis(q, -1, 0)
     m = np.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         axis=-1,
-    )  # fmt: skip
+    )
     return m.reshape(q.shape[:-1] + (3, 3))
 
 
@@ -65,16 +71,28 @@ def matrix_to_quaternion(m: ArrayLike) -> FloatArray:
         s = m[sel]
         if k == 0:
             r = np.sqrt(1.0 + tr[sel]) * 2
-            q[sel] = np.stack([0.25 * r, (s[:, 2, 1] - s[:, 1, 2]) / r, (s[:, 0, 2] - s[:, 2, 0]) / r, (s[:, 1, 0] - s[:, 0, 1]) / r], axis=1)
+            q[sel] = np.stack(
+                [0.25 * r, (s[:, 2, 1] - s[:, 1, 2]) / r, (s[:, 0, 2] - s[:, 2, 0]) / r, (s[:, 1, 0] - s[:, 0, 1]) / r],
+                axis=1,
+            )
         elif k == 1:
             r = np.sqrt(1.0 + s[:, 0, 0] - s[:, 1, 1] - s[:, 2, 2]) * 2
-            q[sel] = np.stack([(s[:, 2, 1] - s[:, 1, 2]) / r, 0.25 * r, (s[:, 0, 1] + s[:, 1, 0]) / r, (s[:, 0, 2] + s[:, 2, 0]) / r], axis=1)
+            q[sel] = np.stack(
+                [(s[:, 2, 1] - s[:, 1, 2]) / r, 0.25 * r, (s[:, 0, 1] + s[:, 1, 0]) / r, (s[:, 0, 2] + s[:, 2, 0]) / r],
+                axis=1,
+            )
         elif k == 2:
             r = np.sqrt(1.0 + s[:, 1, 1] - s[:, 0, 0] - s[:, 2, 2]) * 2
-            q[sel] = np.stack([(s[:, 0, 2] - s[:, 2, 0]) / r, (s[:, 0, 1] + s[:, 1, 0]) / r, 0.25 * r, (s[:, 1, 2] + s[:, 2, 1]) / r], axis=1)
+            q[sel] = np.stack(
+                [(s[:, 0, 2] - s[:, 2, 0]) / r, (s[:, 0, 1] + s[:, 1, 0]) / r, 0.25 * r, (s[:, 1, 2] + s[:, 2, 1]) / r],
+                axis=1,
+            )
         else:
             r = np.sqrt(1.0 + s[:, 2, 2] - s[:, 0, 0] - s[:, 1, 1]) * 2
-            q[sel] = np.stack([(s[:, 1, 0] - s[:, 0, 1]) / r, (s[:, 0, 2] + s[:, 2, 0]) / r, (s[:, 1, 2] + s[:, 2, 1]) / r, 0.25 * r], axis=1)
+            q[sel] = np.stack(
+                [(s[:, 1, 0] - s[:, 0, 1]) / r, (s[:, 0, 2] + s[:, 2, 0]) / r, (s[:, 1, 2] + s[:, 2, 1]) / r, 0.25 * r],
+                axis=1,
+            )
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
     return q.reshape(batch + (4,))
 
@@ -181,7 +199,12 @@ def box_corners_2d(center_xy: ArrayLike, length: ArrayLike, width: ArrayLike, ya
     half_w = 0.5 * np.atleast_1d(np.asarray(width, dtype=np.float64))
     yaw = np.atleast_1d(np.asarray(yaw, dtype=np.float64))
     local = np.stack(
-        [np.stack([half_l, half_w], -1), np.stack([-half_l, half_w], -1), np.stack([-half_l, -half_w], -1), np.stack([half_l, -half_w], -1)],
+        [
+            np.stack([half_l, half_w], -1),
+            np.stack([-half_l, half_w], -1),
+            np.stack([-half_l, -half_w], -1),
+            np.stack([half_l, -half_w], -1),
+        ],
         axis=1,
     )
     cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]

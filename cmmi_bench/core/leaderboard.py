@@ -120,7 +120,9 @@ class LeaderboardResults:
     stated: Mapping[str, float] = field(default_factory=dict)
 
 
-def _require(mapping: Mapping[str, Any], key: str, path: str, where: str, record: str | int | None, expected: str) -> Any:
+def _require(
+    mapping: Mapping[str, Any], key: str, path: str, where: str, record: str | int | None, expected: str
+) -> Any:
     if not isinstance(mapping, Mapping):
         raise InputError(path, where.rstrip(".") or key, "an object", record=record, got=type(mapping).__name__)
     if key not in mapping:
@@ -165,7 +167,9 @@ def _parse_record(raw: Any, path: str, position: int) -> dict[str, Any]:
     route_id = _require(raw, "route_id", path, "", position, "a route id 'RouteScenario_<id>_rep<k>'")
     match = _ROUTE_ID.match(route_id) if isinstance(route_id, str) else None
     if match is None:
-        raise InputError(path, "route_id", "a route id 'RouteScenario_<id>_rep<k>'", record=position, got=repr(route_id))
+        raise InputError(
+            path, "route_id", "a route id 'RouteScenario_<id>_rep<k>'", record=position, got=repr(route_id)
+        )
     status = _require(raw, "status", path, "", route_id, "a status string")
     if not isinstance(status, str):
         raise InputError(path, "status", "a status string", record=route_id, got=repr(status))
@@ -178,7 +182,11 @@ def _parse_record(raw: Any, path: str, position: int) -> dict[str, Any]:
     if unknown:
         # The success rule looks at every list, so an unknown one cannot be ignored silently.
         raise InputError(
-            path, f"infractions.{unknown[0]}", "only the leaderboard-2.0 infraction keys", record=route_id, got="an unknown key"
+            path,
+            f"infractions.{unknown[0]}",
+            "only the leaderboard-2.0 infraction keys",
+            record=route_id,
+            got="an unknown key",
         )
     row: dict[str, Any] = {
         "route_id": route_id,
@@ -205,7 +213,11 @@ def _parse_record(raw: Any, path: str, position: int) -> dict[str, Any]:
         value = _require(scores, key, path, "scores.", route_id, "a finite number")
         row[key] = _number(value, path, f"scores.{key}", route_id)
     meta = _require(raw, "meta", path, "", route_id, "an object with route_length, duration_game, duration_system")
-    meta_columns = (("route_length", "route_length_m"), ("duration_game", "duration_game_s"), ("duration_system", "duration_system_s"))
+    meta_columns = (
+        ("route_length", "route_length_m"),
+        ("duration_game", "duration_game_s"),
+        ("duration_system", "duration_system_s"),
+    )
     for key, column in meta_columns:
         value = _require(meta, key, path, "meta.", route_id, "a finite number")
         row[column] = _number(value, path, f"meta.{key}", route_id)
@@ -249,10 +261,16 @@ def route_records_from_dicts(records: Sequence[Any], *, path: str = "<memory>") 
     (3, 1, True)
     """
     rows = [_parse_record(raw, path, i) for i, raw in enumerate(records)]
-    columns = {name: [row[name] for row in rows] for name in ROUTE_RECORDS_SCHEMA if name not in ("source_file", "success")}
+    columns = {
+        name: [row[name] for row in rows] for name in ROUTE_RECORDS_SCHEMA if name not in ("source_file", "success")
+    }
     columns["source_file"] = [path] * len(rows)
     frame = pl.DataFrame(
-        [pl.Series(name, columns[name], dtype=dtype) for name, dtype in ROUTE_RECORDS_SCHEMA.items() if name != "success"]
+        [
+            pl.Series(name, columns[name], dtype=dtype)
+            for name, dtype in ROUTE_RECORDS_SCHEMA.items()
+            if name != "success"
+        ]
     )
     return frame.with_columns(_success_expr().alias("success"))
 
@@ -334,7 +352,11 @@ def read_leaderboard_results(path: str | Path) -> LeaderboardResults:
         for route_id in table["route_id"]:
             if route_id in first_file_of:
                 raise InputError(
-                    file, "route_id", "each route id in one record only", record=route_id, got=f"also in {first_file_of[route_id]}"
+                    file,
+                    "route_id",
+                    "each route id in one record only",
+                    record=route_id,
+                    got=f"also in {first_file_of[route_id]}",
                 )
             first_file_of[route_id] = str(file)
         frames.append(table)

@@ -97,8 +97,12 @@ def _finite_or_null(obj: Any) -> Any:
     return obj
 
 
-def write_report(out_dir: str | Path, report: MetricReport, per_sample: pl.DataFrame | None = None,
-                 sidecars: Mapping[str, str] | None = None) -> Path:
+def write_report(
+    out_dir: str | Path,
+    report: MetricReport,
+    per_sample: pl.DataFrame | None = None,
+    sidecars: Mapping[str, str] | None = None,
+) -> Path:
     """Write ``metrics.json`` (and ``per_sample.parquet`` when given) into ``out_dir``.
 
     ``sidecars`` are further text files of the evaluation (name -> content, e.g. the devkit's

@@ -96,4 +96,3 @@ TRAFFIC_LIGHT_RGB: Mapping[TrafficLightState, RGB] = MappingProxyType(
         TrafficLightState.unknown: (150, 150, 150),
     }
 )
-

@@ -130,7 +130,9 @@ class RunInfo:
     package_version: str = __version__
     prediction_format_version: str = PREDICTION_FORMAT_VERSION
     environment: dict[str, Any] = field(default_factory=environment)  # versions, git commit, interpreter
-    created_utc: str = field(default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat())
+    created_utc: str = field(
+        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
+    )
 
 
 def predictions_frame(predictions: Sequence[Prediction]) -> pl.DataFrame:
@@ -158,7 +160,14 @@ def frame_to_predictions(frame: pl.DataFrame) -> list[Prediction]:
     out = []
     for row in frame.iter_rows(named=True):
         boxes = tuple(
-            PredictedBox(tuple(b["center"]), tuple(b["size"]), b["yaw"], tuple(b["velocity"]), Category(b["category"]), b["score"])
+            PredictedBox(
+                tuple(b["center"]),
+                tuple(b["size"]),
+                b["yaw"],
+                tuple(b["velocity"]),
+                Category(b["category"]),
+                b["score"],
+            )
             for b in row["boxes"]
         )
         out.append(
@@ -198,16 +207,25 @@ def check_predictions(frame: pl.DataFrame, path: str | Path) -> None:
     traj = frame["trajectory"].to_numpy()
     bad = ~np.isfinite(traj.reshape(len(traj), -1)).all(axis=1) if len(traj) else np.zeros(0, bool)
     if bad.any():
-        raise InputError(path, "trajectory", "finite (8, 3) poses", record=frame["token"][int(np.argmax(bad))], got="NaN or inf")
+        raise InputError(
+            path, "trajectory", "finite (8, 3) poses", record=frame["token"][int(np.argmax(bad))], got="NaN or inf"
+        )
     far = (np.abs(traj.reshape(len(traj), -1)) > MAX_TRAJECTORY_VALUE).any(axis=1) if len(traj) else np.zeros(0, bool)
     if far.any():  # no vehicle covers a kilometre in 4 s: such numbers are a corrupted file, and they break the roll-out's geometry
-        raise InputError(path, "trajectory", f"poses within {MAX_TRAJECTORY_VALUE:g} m (and rad) of the ego", record=frame["token"][int(np.argmax(far))],
-                         got=str(np.abs(traj[int(np.argmax(far))]).max()))
+        raise InputError(
+            path,
+            "trajectory",
+            f"poses within {MAX_TRAJECTORY_VALUE:g} m (and rad) of the ego",
+            record=frame["token"][int(np.argmax(far))],
+            got=str(np.abs(traj[int(np.argmax(far))]).max()),
+        )
     n_cand = frame["candidates"].list.len()
     n_score = frame["candidate_scores"].list.len()
     mismatch = (n_cand != n_score).to_numpy()
     if mismatch.any():
-        raise InputError(path, "candidate_scores", "one score per candidate", record=frame["token"][int(np.argmax(mismatch))])
+        raise InputError(
+            path, "candidate_scores", "one score per candidate", record=frame["token"][int(np.argmax(mismatch))]
+        )
 
 
 def read_predictions(path: str | Path) -> pl.DataFrame:

@@ -25,7 +25,17 @@ from typing import Any
 from cmmi_bench import __version__
 
 #: The distributions whose versions can change a number this toolkit computes.
-TRACKED_DISTRIBUTIONS = ("torch", "numpy", "polars", "shapely", "opencv-python-headless", "scipy", "typer", "mcap", "transformers")
+TRACKED_DISTRIBUTIONS = (
+    "torch",
+    "numpy",
+    "polars",
+    "shapely",
+    "opencv-python-headless",
+    "scipy",
+    "typer",
+    "mcap",
+    "transformers",
+)
 _CHECKOUT = Path(__file__).resolve().parents[2]
 
 

@@ -67,8 +67,17 @@ AV2_CLASSES = ("drivable", "bicycle", "vehicle", "stop_sign", "pedestrian", "bol
 #: AV2 annotation categories whose cuboid footprints make each AV2 object class (see the module docstring).
 AV2_CLASS_CATEGORIES: dict[str, tuple[str, ...]] = {
     "bicycle": ("BICYCLE",),
-    "vehicle": ("REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "BOX_TRUCK", "TRUCK", "VEHICULAR_TRAILER",
-                "TRUCK_CAB", "SCHOOL_BUS", "ARTICULATED_BUS"),  # fmt: skip
+    "vehicle": (
+        "REGULAR_VEHICLE",
+        "LARGE_VEHICLE",
+        "BUS",
+        "BOX_TRUCK",
+        "TRUCK",
+        "VEHICULAR_TRAILER",
+        "TRUCK_CAB",
+        "SCHOOL_BUS",
+        "ARTICULATED_BUS",
+    ),
     "stop_sign": ("STOP_SIGN",),
     "pedestrian": ("PEDESTRIAN",),
     "bollard": ("BOLLARD",),
@@ -105,7 +114,9 @@ class BevGrid:
     @property
     def shape(self) -> tuple[int, int]:
         """(rows along x, columns along y), as BEVFusion's ``int(extent / step)``."""
-        return int((self.xbound[1] - self.xbound[0]) / self.xbound[2]), int((self.ybound[1] - self.ybound[0]) / self.ybound[2])
+        return int((self.xbound[1] - self.xbound[0]) / self.xbound[2]), int(
+            (self.ybound[1] - self.ybound[0]) / self.ybound[2]
+        )
 
 
 def rasterize_map(
@@ -160,9 +171,11 @@ def rasterize_map(
 
 
 def rasterize_av2(
-    elements: Sequence[MapElement], boxes: Sequence[Box3D], grid: BevGrid = BevGrid(),
+    elements: Sequence[MapElement],
+    boxes: Sequence[Box3D],
+    grid: BevGrid = BevGrid(),
     grid_pose: tuple[float, float, float] = (0.0, 0.0, 0.0),
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """The (6, H, W) bool Argoverse 2 label in :data:`AV2_CLASSES` order (module docstring).
 
     Parameters
@@ -193,7 +206,10 @@ def rasterize_av2(
         chosen = [b for b in boxes if b.source_label in AV2_CLASS_CATEGORIES[name]]
         if chosen:
             corners = box_corners_2d(
-                np.array([b.center[:2] for b in chosen]), [b.size[0] for b in chosen], [b.size[1] for b in chosen], [b.yaw for b in chosen]
+                np.array([b.center[:2] for b in chosen]),
+                [b.size[0] for b in chosen],
+                [b.size[1] for b in chosen],
+                [b.yaw for b in chosen],
             )
             labels[c] = frame.fill(list(shapely.polygons(corners)))
     return labels
@@ -259,4 +275,6 @@ def _line_parts(geometry: shapely.Geometry) -> list[shapely.LineString]:
 
 def _draw_lines(canvas: np.ndarray, geometry: shapely.Geometry) -> None:
     for line in _line_parts(geometry):
-        cv2.polylines(canvas, [np.asarray(line.coords).astype(np.int32).reshape(-1, 1, 2)], False, 1, DIVIDER_THICKNESS_PX)
+        cv2.polylines(
+            canvas, [np.asarray(line.coords).astype(np.int32).reshape(-1, 1, 2)], False, 1, DIVIDER_THICKNESS_PX
+        )

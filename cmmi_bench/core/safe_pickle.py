@@ -87,6 +87,16 @@ def load_pickle(path: str | PathLike[str]) -> Any:
         raise
     except FileNotFoundError:
         raise InputError(file, None, "an existing pickle file", got="no such file") from None
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, AttributeError, ImportError, KeyError, MemoryError) as exc:
+    except (
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        TypeError,
+        IndexError,
+        AttributeError,
+        ImportError,
+        KeyError,
+        MemoryError,
+    ) as exc:
         # MemoryError: a corrupted length field asks for an absurd allocation
         raise InputError(file, None, "a complete, valid pickle", got=f"{type(exc).__name__}: {exc}"[:200]) from None

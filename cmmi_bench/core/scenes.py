@@ -26,11 +26,7 @@ def navtest_tokens(dataset: Dataset) -> list[str]:
     its filtered scenes) are never scenes themselves. The same filter serves v1 and v2, so
     both versions score the same scenes.
     """
-    samples = (
-        dataset.scan("samples")
-        .select("token", "prev_token", "ego_future_valid", "split")
-        .collect()
-    )
+    samples = dataset.scan("samples").select("token", "prev_token", "ego_future_valid", "split").collect()
     links = samples.select("token", "prev_token")
     samples = samples.filter(~pl.col("split").str.ends_with(CONTEXT_SPLIT_SUFFIX))
     chain = samples.select("token", pl.col("prev_token").alias("back"))

@@ -190,7 +190,11 @@ def _values_equal(a: Any, b: Any) -> bool:
             and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
         )
     if isinstance(a, shapely.Geometry) or isinstance(b, shapely.Geometry):
-        return isinstance(a, shapely.Geometry) and isinstance(b, shapely.Geometry) and bool(shapely.equals_exact(a, b, 0.0))
+        return (
+            isinstance(a, shapely.Geometry)
+            and isinstance(b, shapely.Geometry)
+            and bool(shapely.equals_exact(a, b, 0.0))
+        )
     if isinstance(a, float) and isinstance(b, float):
         return a == b or (a != a and b != b)  # NaN marks "unknown" and equals itself here
     if isinstance(a, tuple) and isinstance(b, tuple):
@@ -371,7 +375,9 @@ class SensorRef(_Record):
         if self.role is not None:
             _set(self, "role", SensorRole(self.role))
             if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
-                raise ValueError(f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}")
+                raise ValueError(
+                    f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}"
+                )
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -411,11 +417,19 @@ class Sample(_Record):
         _set(self, "route_lane_ids", tuple(self.route_lane_ids))
         _set(self, "traffic_lights", tuple(self.traffic_lights))
         _set(self, "boxes", tuple(self.boxes))
-        _set(self, "sensors", tuple(s if s.role is not None else replace(s, role=default_sensor_role(self.dataset, s.channel, s.modality))
-                                    for s in self.sensors))  # fmt: skip
+        _set(
+            self,
+            "sensors",
+            tuple(
+                s if s.role is not None else replace(s, role=default_sensor_role(self.dataset, s.channel, s.modality))
+                for s in self.sensors
+            ),
+        )
         roles = [s.role for s in self.sensors if s.role is not None and s.role is not SensorRole.other]
         if len(roles) != len(set(roles)):
-            raise ValueError(f"sample {self.token}: more than one sensor with role {next(r for r in roles if roles.count(r) > 1).value}")
+            raise ValueError(
+                f"sample {self.token}: more than one sensor with role {next(r for r in roles if roles.count(r) > 1).value}"
+            )
         if self.ego_past.poses.shape[0] != PAST_STEPS:
             raise ValueError(f"ego_past: expected {PAST_STEPS} poses, got {self.ego_past.poses.shape[0]}")
         if self.ego_future.poses.shape[0] != FUTURE_STEPS:
@@ -600,4 +614,6 @@ def table_schema(table: str, version: str = SCHEMA_VERSION) -> pl.Schema:
     (False, True)
     """
     added = ADDED_COLUMNS.get(table, {})
-    return pl.Schema({k: v for k, v in TABLE_SCHEMAS[table].items() if _version_key(added.get(k, "0")) <= _version_key(version)})
+    return pl.Schema(
+        {k: v for k, v in TABLE_SCHEMAS[table].items() if _version_key(added.get(k, "0")) <= _version_key(version)}
+    )

@@ -115,8 +115,15 @@ def _absence_summary(scene_id: str, absent: Sequence[AbsentSensor]) -> list[dict
     by_channel: dict[str, list[AbsentSensor]] = {}
     for a in absent:
         by_channel.setdefault(a.channel, []).append(a)
-    return [{"scene": scene_id, "channel": channel, "keyframes": len({a.sample_token for a in group}), "example": group[0].path}
-            for channel, group in sorted(by_channel.items())]
+    return [
+        {
+            "scene": scene_id,
+            "channel": channel,
+            "keyframes": len({a.sample_token for a in group}),
+            "example": group[0].path,
+        }
+        for channel, group in sorted(by_channel.items())
+    ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -183,17 +190,28 @@ class Manifest:
         try:
             obj = json.loads(path.read_text())
         except FileNotFoundError:
-            raise InputError(path, None, "a converted dataset folder with a manifest.json (run `cmmi-bench convert` first)") from None
+            raise InputError(
+                path, None, "a converted dataset folder with a manifest.json (run `cmmi-bench convert` first)"
+            ) from None
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise InputError(path, None, "valid JSON", got=str(exc)) from None
         if not isinstance(obj, dict) or obj.get("format") != DATASET_FORMAT:
-            raise InputError(path, "format", f"{DATASET_FORMAT!r}", got=repr(obj.get("format") if isinstance(obj, dict) else obj))
+            raise InputError(
+                path, "format", f"{DATASET_FORMAT!r}", got=repr(obj.get("format") if isinstance(obj, dict) else obj)
+            )
         version = str(obj.get("schema_version", ""))
         if version.split(".")[0] != SCHEMA_VERSION.split(".")[0]:
-            raise InputError(path, "schema_version", f"major version {SCHEMA_VERSION.split('.')[0]} (this toolkit reads {SCHEMA_VERSION})", got=version)
+            raise InputError(
+                path,
+                "schema_version",
+                f"major version {SCHEMA_VERSION.split('.')[0]} (this toolkit reads {SCHEMA_VERSION})",
+                got=version,
+            )
         try:
             tables = {
-                name: tuple(PartFile(p["path"], int(p["rows"]), p["sha256"], p["key"]) for p in obj["tables"].get(name, []))
+                name: tuple(
+                    PartFile(p["path"], int(p["rows"]), p["sha256"], p["key"]) for p in obj["tables"].get(name, [])
+                )
                 for name in TABLE_SCHEMAS
             }
             return cls(
@@ -210,7 +228,9 @@ class Manifest:
                 curation=obj.get("curation"),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
-            raise InputError(path, str(exc).strip("'"), "a complete cmmi-bench manifest", got=type(exc).__name__) from None
+            raise InputError(
+                path, str(exc).strip("'"), "a complete cmmi-bench manifest", got=type(exc).__name__
+            ) from None
 
 
 def _next_generation(root: Path) -> int:
@@ -255,7 +275,13 @@ class DatasetWriter:
         journal = self._load_journal()
         if journal is None:
             generation = _next_generation(self.root)
-            journal = {"source": source.to_json(), "sensor_root": self.sensor_root, "generation": generation, "parts": {}, "skipped": {}}
+            journal = {
+                "source": source.to_json(),
+                "sensor_root": self.sensor_root,
+                "generation": generation,
+                "parts": {},
+                "skipped": {},
+            }
         self._journal = journal
         self.generation: int = journal["generation"]
 
@@ -297,7 +323,9 @@ class DatasetWriter:
         """
         self.write_scene_frames(scene_id, samples_to_frames(samples), absent)
 
-    def write_scene_frames(self, scene_id: str, frames: Mapping[str, pl.DataFrame], absent: Sequence[AbsentSensor] = ()) -> None:
+    def write_scene_frames(
+        self, scene_id: str, frames: Mapping[str, pl.DataFrame], absent: Sequence[AbsentSensor] = ()
+    ) -> None:
         """:meth:`write_scene` for samples already flattened by :func:`~cmmi_bench.core.tables.samples_to_frames`."""
         # samples last: a scene counts as done once its samples part is in the journal
         for table in ("boxes", "sensors", "samples"):
@@ -337,10 +365,7 @@ class DatasetWriter:
     def commit(self) -> Manifest:
         """Write ``manifest.json`` (atomically, last), then delete superseded part files."""
         parts = self._journal["parts"]
-        tables = {
-            name: tuple(PartFile(**p) for _, p in sorted(parts.get(name, {}).items()))
-            for name in TABLE_SCHEMAS
-        }
+        tables = {name: tuple(PartFile(**p) for _, p in sorted(parts.get(name, {}).items())) for name in TABLE_SCHEMAS}
         manifest = Manifest(
             schema_version=SCHEMA_VERSION,
             source=self.source.to_json(),
@@ -397,17 +422,24 @@ def resplit(root: str | Path, splits: Mapping[str, str], curation: Mapping[str, 
     root = Path(root)
     old = Manifest.read(root / MANIFEST_FILE)
     generation = _next_generation(root)
-    mapping = pl.DataFrame({"token": list(splits), "new_split": list(splits.values())}, schema={"token": pl.String, "new_split": pl.String})
+    mapping = pl.DataFrame(
+        {"token": list(splits), "new_split": list(splits.values())}, schema={"token": pl.String, "new_split": pl.String}
+    )
     parts = []
     for part in old.tables["samples"]:
         frame = pl.read_parquet(root / part.path)
-        frame = (frame.join(mapping, on="token", how="left", maintain_order="left")
-                 .with_columns(pl.coalesce("new_split", "split").alias("split")).drop("new_split"))  # fmt: skip
+        frame = (
+            frame.join(mapping, on="token", how="left", maintain_order="left")
+            .with_columns(pl.coalesce("new_split", "split").alias("split"))
+            .drop("new_split")
+        )
         rel = f"samples/part-g{generation}-{_key_hash(part.key)}.parquet"
         with atomic.atomic_path(root / rel) as tmp:
             frame.write_parquet(tmp, compression="zstd", statistics=True)
         parts.append(PartFile(rel, frame.height, sha256_file(root / rel), part.key))
-    manifest = dataclasses.replace(old, generation=generation, tables={**old.tables, "samples": tuple(parts)}, curation=dict(curation))
+    manifest = dataclasses.replace(
+        old, generation=generation, tables={**old.tables, "samples": tuple(parts)}, curation=dict(curation)
+    )
     atomic.write_json(root / MANIFEST_FILE, manifest.to_json())
     for stale in old.tables["samples"]:
         (root / stale.path).unlink(missing_ok=True)
@@ -460,7 +492,9 @@ class Dataset:
         frame = pl.scan_parquet(paths, schema=stored)
         if len(stored) == len(schema):
             return frame
-        return frame.with_columns(pl.lit(None, dtype).alias(name) for name, dtype in schema.items() if name not in stored).select(schema.names())
+        return frame.with_columns(
+            pl.lit(None, dtype).alias(name) for name, dtype in schema.items() if name not in stored
+        ).select(schema.names())
 
     def iter_samples(self) -> Iterator[Sample]:
         """All samples, scene by scene (sorted by scene id), in stored order."""
@@ -468,7 +502,8 @@ class Dataset:
         for scene in self.manifest.scenes:
             frames = [
                 self._read(by_key[t][scene], t).collect()
-                if scene in by_key[t] else pl.DataFrame(schema=TABLE_SCHEMAS[t])
+                if scene in by_key[t]
+                else pl.DataFrame(schema=TABLE_SCHEMAS[t])
                 for t in PER_SCENE_TABLES
             ]
             yield from frames_to_samples(*frames)
@@ -495,7 +530,10 @@ class Dataset:
         parts = self.manifest.tables["samples"]
         if not parts:
             return pl.DataFrame(schema={"token": pl.String, "split": pl.String, "part": pl.String})
-        frames = [self._read(self.root / p.path, "samples").select("token", "split", pl.lit(p.key).alias("part")) for p in parts]
+        frames = [
+            self._read(self.root / p.path, "samples").select("token", "split", pl.lit(p.key).alias("part"))
+            for p in parts
+        ]
         return pl.concat(frames).collect()
 
     def samples_in_parts(self, keys: Sequence[str], tokens: Sequence[str], *, boxes: bool = True) -> list[Sample]:
@@ -533,13 +571,17 @@ class Dataset:
         query = (self._read(own, "map") if own else self.scan("map")).filter(pl.col("map_id") == map_id)
         if bbox is not None:
             x0, y0, x1, y1 = bbox
-            query = query.filter((pl.col("max_x") >= x0) & (pl.col("min_x") <= x1) & (pl.col("max_y") >= y0) & (pl.col("min_y") <= y1))
+            query = query.filter(
+                (pl.col("max_x") >= x0) & (pl.col("min_x") <= x1) & (pl.col("max_y") >= y0) & (pl.col("min_y") <= y1)
+            )
         if layers is not None:
             query = query.filter(pl.col("layer").is_in([str(getattr(v, "value", v)) for v in layers]))
         return query
 
     def map_regions(
-        self, regions: Sequence[tuple[str, tuple[float, float, float, float] | None]], layers: Sequence[str] | None = None
+        self,
+        regions: Sequence[tuple[str, tuple[float, float, float, float] | None]],
+        layers: Sequence[str] | None = None,
     ) -> dict[str, list[MapElement]]:
         """Map elements of several regions in one read: ``{map_id: elements}`` (global frame).
 
@@ -551,7 +593,9 @@ class Dataset:
         if not regions:
             return {}
         out: dict[str, list[MapElement]] = {}
-        for element in frame_to_map(pl.concat([self.map_rows(map_id, bbox, layers) for map_id, bbox in regions]).collect()):
+        for element in frame_to_map(
+            pl.concat([self.map_rows(map_id, bbox, layers) for map_id, bbox in regions]).collect()
+        ):
             out.setdefault(element.map_id, []).append(element)
         return out
 

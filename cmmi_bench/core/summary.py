@@ -33,7 +33,11 @@ def dataset_summary(ds: Dataset) -> dict[str, Any]:
         frame = ds.scan(table).group_by(column).len().sort(column).collect()
         return {str(k): int(v) for k, v in frame.iter_rows()}
 
-    span = ds.scan("samples").select(pl.col("timestamp_us").min().alias("lo"), pl.col("timestamp_us").max().alias("hi")).collect()
+    span = (
+        ds.scan("samples")
+        .select(pl.col("timestamp_us").min().alias("lo"), pl.col("timestamp_us").max().alias("hi"))
+        .collect()
+    )
     return {
         "root": str(ds.root),
         "source": m.source.get("dataset"),

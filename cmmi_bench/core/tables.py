@@ -84,7 +84,9 @@ def _check_integers(table: str, columns: dict[str, Any], schema: pl.Schema, reco
         lo, hi = min(values), max(values)
         if lo < info.min or hi > info.max:
             row = next(i for i, v in enumerate(values) if not info.min <= v <= info.max)
-            raise ValueOutOfRange(table, name, records[row], int(values[row]), f"an integer in [{info.min}, {info.max}] ({dtype})")
+            raise ValueOutOfRange(
+                table, name, records[row], int(values[row]), f"an integer in [{info.min}, {info.max}] ({dtype})"
+            )
 
 
 def _frame(columns: dict[str, Any], schema: pl.Schema) -> pl.DataFrame:
@@ -124,7 +126,8 @@ def samples_to_frames(samples: Iterable[Sample]) -> dict[str, pl.DataFrame]:
         "ego_future_valid": _stack([s.ego_future.valid for s in samples], (FUTURE_STEPS,), np.bool_),
         "route_lane_ids": [list(s.route_lane_ids) for s in samples],
         "traffic_lights": [
-            [{"lane_connector_id": t.lane_connector_id, "state": t.state.value} for t in s.traffic_lights] for s in samples
+            [{"lane_connector_id": t.lane_connector_id, "state": t.state.value} for t in s.traffic_lights]
+            for s in samples
         ],
     }
     box_cols = {
@@ -201,7 +204,9 @@ def frames_to_boxes(boxes: pl.DataFrame) -> list[Box3D]:
             visibility=row["visibility"],
             future=Trajectory(future[i], future_valid[i]),
         )
-        for i, row in enumerate(boxes.select(pl.exclude("center", "size", "velocity", "future", "future_valid")).iter_rows(named=True))
+        for i, row in enumerate(
+            boxes.select(pl.exclude("center", "size", "velocity", "future", "future_valid")).iter_rows(named=True)
+        )
     ]
 
 
@@ -235,10 +240,16 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
     arrays = {
         name: samples[name].to_numpy()
         for name in (
-            "ego_translation", "ego_rotation", "ego_velocity", "ego_acceleration",
-            "ego_past", "ego_past_valid", "ego_future", "ego_future_valid",
+            "ego_translation",
+            "ego_rotation",
+            "ego_velocity",
+            "ego_acceleration",
+            "ego_past",
+            "ego_past_valid",
+            "ego_future",
+            "ego_future_valid",
         )
-    }  # fmt: skip
+    }
     scalar_rows = samples.select(pl.exclude(*arrays)).iter_rows(named=True)
     out = []
     for i, row in enumerate(scalar_rows):
@@ -313,5 +324,7 @@ def frame_to_map(frame: pl.DataFrame) -> list[MapElement]:
             parent_id=row["parent_id"],
             speed_limit_mps=row["speed_limit_mps"],
         )
-        for i, row in enumerate(frame.select(pl.exclude("geometry", "min_x", "min_y", "max_x", "max_y")).iter_rows(named=True))
+        for i, row in enumerate(
+            frame.select(pl.exclude("geometry", "min_x", "min_y", "max_x", "max_y")).iter_rows(named=True)
+        )
     ]

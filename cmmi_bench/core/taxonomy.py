@@ -48,7 +48,6 @@ class Category(str, Enum):
         return self in (Category.traffic_cone, Category.barrier, Category.sign, Category.static_object)
 
 
-
 class ClassSet(str, Enum):
     """Which six BEV map-segmentation classes a (N, C, H, W) array holds, in this order
     (:mod:`cmmi_bench.core.rasterize` names them; kept here, free of OpenCV and shapely, for the CLI's options)."""

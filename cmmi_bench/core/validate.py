@@ -128,36 +128,96 @@ def _bad_quaternion(q: np.ndarray) -> np.ndarray:
 def _check_samples(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = df["token"].to_list()
     c.check("samples", "empty token", (df["token"].str.len_chars() == 0).to_numpy(), ids, file)
-    c.check("samples", "dataset not a known SourceDataset", _not_in(df["dataset"], {v.value for v in SourceDataset}), ids, file)
-    c.check("samples", "command not left/straight/right/unknown", _not_in(df["command"], {v.value for v in DrivingCommand}), ids, file)
+    c.check(
+        "samples",
+        "dataset not a known SourceDataset",
+        _not_in(df["dataset"], {v.value for v in SourceDataset}),
+        ids,
+        file,
+    )
+    c.check(
+        "samples",
+        "command not left/straight/right/unknown",
+        _not_in(df["command"], {v.value for v in DrivingCommand}),
+        ids,
+        file,
+    )
     rot = df["ego_rotation"].to_numpy()
-    c.check("samples", "ego pose not finite", _not_finite(df["ego_translation"].to_numpy()) | _not_finite(rot), ids, file)
+    c.check(
+        "samples", "ego pose not finite", _not_finite(df["ego_translation"].to_numpy()) | _not_finite(rot), ids, file
+    )
     c.check("samples", "ego_rotation not a unit quaternion", _bad_quaternion(rot), ids, file)
-    dyn = np.column_stack([df["ego_velocity"].to_numpy(), df["ego_acceleration"].to_numpy(), df["ego_yaw_rate"].to_numpy()])
+    dyn = np.column_stack(
+        [df["ego_velocity"].to_numpy(), df["ego_acceleration"].to_numpy(), df["ego_yaw_rate"].to_numpy()]
+    )
     c.check("samples", "ego velocity/acceleration/yaw rate not finite", _not_finite(dyn), ids, file)
     for name in ("ego_past", "ego_future"):
-        c.check("samples", f"{name} not finite where valid", _not_finite(df[name].to_numpy(), df[f"{name}_valid"].to_numpy()), ids, file)
-    states = df.select(pl.col("token"), pl.col("traffic_lights").list.eval(pl.element().struct.field("state")).alias("s")).explode("s")
+        c.check(
+            "samples",
+            f"{name} not finite where valid",
+            _not_finite(df[name].to_numpy(), df[f"{name}_valid"].to_numpy()),
+            ids,
+            file,
+        )
+    states = df.select(
+        pl.col("token"), pl.col("traffic_lights").list.eval(pl.element().struct.field("state")).alias("s")
+    ).explode("s")
     states = states.filter(pl.col("s").is_not_null())
-    c.check("samples", "traffic light state unknown to TrafficLightState", _not_in(states["s"], {v.value for v in TrafficLightState}), states["token"].to_list(), file)
+    c.check(
+        "samples",
+        "traffic light state unknown to TrafficLightState",
+        _not_in(states["s"], {v.value for v in TrafficLightState}),
+        states["token"].to_list(),
+        file,
+    )
 
 
 def _check_boxes(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = (df["sample_token"] + "#" + df["box_index"].cast(pl.String)).to_list()
-    c.check("boxes", "category not in the unified taxonomy", _not_in(df["category"], {v.value for v in Category}), ids, file)
+    c.check(
+        "boxes", "category not in the unified taxonomy", _not_in(df["category"], {v.value for v in Category}), ids, file
+    )
     center, size = df["center"].to_numpy(), df["size"].to_numpy()
     c.check("boxes", "centre or yaw not finite", _not_finite(center) | ~np.isfinite(df["yaw"].to_numpy()), ids, file)
-    c.check("boxes", f"centre farther than {MAX_BOX_RANGE_M:g} m from the ego", np.asarray(np.linalg.norm(np.nan_to_num(center[:, :2]), axis=1) > MAX_BOX_RANGE_M), ids, file)
-    c.check("boxes", f"size not in (0, {MAX_BOX_SIZE_M:g}] m", np.asarray(~((size > 0) & (size <= MAX_BOX_SIZE_M)).all(axis=1)), ids, file)
-    c.check("boxes", "velocity infinite (NaN marks unknown)", np.isinf(df["velocity"].to_numpy()).any(axis=1), ids, file)
-    c.check("boxes", "future not finite where valid", _not_finite(df["future"].to_numpy(), df["future_valid"].to_numpy()), ids, file)
+    c.check(
+        "boxes",
+        f"centre farther than {MAX_BOX_RANGE_M:g} m from the ego",
+        np.asarray(np.linalg.norm(np.nan_to_num(center[:, :2]), axis=1) > MAX_BOX_RANGE_M),
+        ids,
+        file,
+    )
+    c.check(
+        "boxes",
+        f"size not in (0, {MAX_BOX_SIZE_M:g}] m",
+        np.asarray(~((size > 0) & (size <= MAX_BOX_SIZE_M)).all(axis=1)),
+        ids,
+        file,
+    )
+    c.check(
+        "boxes", "velocity infinite (NaN marks unknown)", np.isinf(df["velocity"].to_numpy()).any(axis=1), ids, file
+    )
+    c.check(
+        "boxes",
+        "future not finite where valid",
+        _not_finite(df["future"].to_numpy(), df["future_valid"].to_numpy()),
+        ids,
+        file,
+    )
 
 
 def _check_sensors(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     ids = (df["sample_token"] + "#" + df["channel"]).to_list()
-    c.check("sensors", "modality not camera/lidar/radar", _not_in(df["modality"], {v.value for v in SensorModality}), ids, file)
+    c.check(
+        "sensors",
+        "modality not camera/lidar/radar",
+        _not_in(df["modality"], {v.value for v in SensorModality}),
+        ids,
+        file,
+    )
     c.check("sensors", "empty path", (df["path"].str.len_chars() == 0).to_numpy(), ids, file)
-    c.check("sensors", "sensor_to_ego rotation not a unit quaternion", _bad_quaternion(df["rotation"].to_numpy()), ids, file)
+    c.check(
+        "sensors", "sensor_to_ego rotation not a unit quaternion", _bad_quaternion(df["rotation"].to_numpy()), ids, file
+    )
     camera = (df["modality"] == SensorModality.camera.value).to_numpy()
     no_k = df["intrinsics"].is_null().to_numpy()
     bad_size = ((df["width"] <= 0) | (df["height"] <= 0)).to_numpy()
@@ -165,9 +225,18 @@ def _check_sensors(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     if "role" in df.columns:  # schema 1.1 on
         c.check("sensors", "role not a SensorRole", _not_in(df["role"], {v.value for v in SensorRole}), ids, file)
         wrong = ((df["role"] == SensorRole.front_camera.value) & (df["modality"] != SensorModality.camera.value)) | (
-            (df["role"] == SensorRole.reference_lidar.value) & (df["modality"] != SensorModality.lidar.value))
-        c.check("sensors", "front_camera not a camera or reference_lidar not a LiDAR", wrong.fill_null(False).to_numpy(), ids, file)
-        twice = df.select(pl.struct("sample_token", "role").is_duplicated() & (pl.col("role") != SensorRole.other.value)).to_series()
+            (df["role"] == SensorRole.reference_lidar.value) & (df["modality"] != SensorModality.lidar.value)
+        )
+        c.check(
+            "sensors",
+            "front_camera not a camera or reference_lidar not a LiDAR",
+            wrong.fill_null(False).to_numpy(),
+            ids,
+            file,
+        )
+        twice = df.select(
+            pl.struct("sample_token", "role").is_duplicated() & (pl.col("role") != SensorRole.other.value)
+        ).to_series()
         c.check("sensors", "two sensors of one sample with the same role", twice.fill_null(False).to_numpy(), ids, file)
 
 
@@ -183,8 +252,16 @@ def _check_map(df: pl.DataFrame, c: _Checker, file: str | None) -> None:
     is_line_layer = df["layer"].is_in([v.value for v in LINE_LAYERS]).to_numpy()
     line_types, area_types = (1, 2, 5), (3, 6)  # LineString, LinearRing, MultiLineString; Polygon, MultiPolygon
     wrong = np.where(is_line_layer, ~np.isin(types, line_types), ~np.isin(types, area_types))
-    c.check("map", "geometry type does not fit the layer (lines vs polygons)", wrong | shapely.is_empty(geoms), ids, file)
-    c.check("map", "geometry has non-finite coordinates", ~np.array([np.isfinite(shapely.get_coordinates(g)).all() for g in geoms], dtype=bool), ids, file)
+    c.check(
+        "map", "geometry type does not fit the layer (lines vs polygons)", wrong | shapely.is_empty(geoms), ids, file
+    )
+    c.check(
+        "map",
+        "geometry has non-finite coordinates",
+        ~np.array([np.isfinite(shapely.get_coordinates(g)).all() for g in geoms], dtype=bool),
+        ids,
+        file,
+    )
 
 
 _TABLE_CHECKS: dict[str, Callable[[pl.DataFrame, _Checker, str | None], None]] = {
@@ -252,11 +329,23 @@ def validate_dataset(root: str | Path) -> ValidationReport:
             if table == "samples":
                 tokens.extend(frame["token"].to_list())
                 links.append(frame.select("token", "prev_token", "next_token", "map_id", "scene_token"))
-                c.check("samples", "scene_token differs from the part's scene", (frame["scene_token"] != part.key).to_numpy(), frame["token"].to_list(), part.path)
+                c.check(
+                    "samples",
+                    "scene_token differs from the part's scene",
+                    (frame["scene_token"] != part.key).to_numpy(),
+                    frame["token"].to_list(),
+                    part.path,
+                )
             elif table == "boxes":
                 box_samples.append(frame["sample_token"])
                 keys = frame.select(pl.concat_str("sample_token", pl.col("box_index").cast(pl.String), separator="#"))
-                c.check("boxes", "duplicate (sample_token, box_index)", keys.to_series().is_duplicated().to_numpy(), keys.to_series().to_list(), part.path)
+                c.check(
+                    "boxes",
+                    "duplicate (sample_token, box_index)",
+                    keys.to_series().is_duplicated().to_numpy(),
+                    keys.to_series().to_list(),
+                    part.path,
+                )
             elif table == "sensors":
                 sensor_samples.append(frame["sample_token"])
             else:
@@ -272,12 +361,24 @@ def validate_dataset(root: str | Path) -> ValidationReport:
             c.check("samples", f"{col} points to no sample", dangling.to_numpy(), ids, None)
         nxt = dict(zip(ids, link["next_token"].to_list()))
         not_reciprocal = [p is not None and p in nxt and nxt[p] != t for t, p in zip(ids, link["prev_token"].to_list())]
-        c.check("samples", "prev_token's sample does not point back with next_token", np.array(not_reciprocal, dtype=bool), ids, None)
+        c.check(
+            "samples",
+            "prev_token's sample does not point back with next_token",
+            np.array(not_reciprocal, dtype=bool),
+            ids,
+            None,
+        )
         if ds.manifest.tables["map"]:
             missing_map = link["map_id"].is_not_null() & ~link["map_id"].is_in(sorted(map_ids))
             c.check("samples", "map_id not in the map table", missing_map.to_numpy(), ids, None)
     for table, series in (("boxes", box_samples), ("sensors", sensor_samples)):
         if series:
             owners = pl.concat(series)
-            c.check(table, "sample_token points to no sample", (~owners.is_in(known.implode())).to_numpy(), owners.to_list(), None)
+            c.check(
+                table,
+                "sample_token points to no sample",
+                (~owners.is_in(known.implode())).to_numpy(),
+                owners.to_list(),
+                None,
+            )
     return report

@@ -45,5 +45,10 @@ class VehicleParameters:
 #: nuPlan ``get_pacifica_parameters()`` (nuplan/common/actor_state/vehicle_parameters.py),
 #: the ego of NAVSIM and of the synthetic world.
 PACIFICA = VehicleParameters(
-    width=1.1485 * 2.0, front_length=4.049, rear_length=1.127, wheel_base=3.089, cog_position_from_rear_axle=1.67, height=1.777
+    width=1.1485 * 2.0,
+    front_length=4.049,
+    rear_length=1.127,
+    wheel_base=3.089,
+    cog_position_from_rear_axle=1.67,
+    height=1.777,
 )

@@ -70,6 +70,9 @@ def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluati
         },
         summary=result.summary(),
         per_class=result.per_class(),
-        extra={"av2_table": result.table(), "units": "av2_table: fractions rounded to 3 decimals; summary/per_class ap and cds in percent"},
+        extra={
+            "av2_table": result.table(),
+            "units": "av2_table: fractions rounded to 3 decimals; summary/per_class ap and cds in percent",
+        },
     )
     return Evaluation(report, result.per_sweep, result)

@@ -13,7 +13,9 @@ from cmmi_bench.metrics.bench2drive import Bench2DriveEvaluation, evaluate_bench
 BENCH2DRIVE_VERSION = "v0.0.3"
 
 
-def bench2drive(path: Path, *, routes_xml: Path | None = None, present_only: bool = False) -> Evaluation[Bench2DriveEvaluation]:
+def bench2drive(
+    path: Path, *, routes_xml: Path | None = None, present_only: bool = False
+) -> Evaluation[Bench2DriveEvaluation]:
     """Score CARLA leaderboard-2.0 results as Bench2Drive's tools do.
 
     Parameters
@@ -51,7 +53,12 @@ def bench2drive(path: Path, *, routes_xml: Path | None = None, present_only: boo
     report = MetricReport(
         protocol="bench2drive",
         protocol_version=BENCH2DRIVE_VERSION,
-        inputs={"path": str(path), "layout": results.layout.value, "routes_xml": evaluation.routes_xml, "present_only": present_only},
+        inputs={
+            "path": str(path),
+            "layout": results.layout.value,
+            "routes_xml": evaluation.routes_xml,
+            "present_only": present_only,
+        },
         summary=evaluation.summary(),
         per_class=evaluation.per_ability(),
         extra=evaluation.extra(),

@@ -75,19 +75,38 @@ def navsim_dataset(
     True
     """
     references = None if reference is None else read_trajectories(reference)
-    accumulator = navsim_data.evaluate(data, trajectories, references, version, executor=executor, chunk_scenes=chunk_scenes)
+    accumulator = navsim_data.evaluate(
+        data, trajectories, references, version, executor=executor, chunk_scenes=chunk_scenes
+    )
     per_scene = accumulator.per_scene()
     # the splits of the scenes scored (not of the whole dataset), for the tables' "measured on"
-    splits = (Dataset(data).scan("samples").filter(pl.col("token").is_in(per_scene["token"].implode()))
-              .select("split").unique().collect()["split"].sort().to_list())  # fmt: skip
+    splits = (
+        Dataset(data)
+        .scan("samples")
+        .filter(pl.col("token").is_in(per_scene["token"].implode()))
+        .select("split")
+        .unique()
+        .collect()["split"]
+        .sort()
+        .to_list()
+    )
     report = MetricReport(
         protocol="navsim",
         protocol_version=navsim_protocol_version(version),
-        inputs={"data": str(data), "pred": pred, "reference": "pdm-closed" if reference is None else str(reference), "version": version.value,
-                "scenes": accumulator.summary()["scenes"], "splits": splits},  # fmt: skip
+        inputs={
+            "data": str(data),
+            "pred": pred,
+            "reference": "pdm-closed" if reference is None else str(reference),
+            "version": version.value,
+            "scenes": accumulator.summary()["scenes"],
+            "splits": splits,
+        },
         summary=accumulator.summary(),
-        extra={"official_rules": rules.official_rules(version, rules.InputPath.DATA,
-                                                      reference="pdm-closed" if reference is None else str(reference))},  # fmt: skip
+        extra={
+            "official_rules": rules.official_rules(
+                version, rules.InputPath.DATA, reference="pdm-closed" if reference is None else str(reference)
+            )
+        },
     )
     return Evaluation(report, per_scene, accumulator)
 
@@ -131,8 +150,13 @@ def navsim_metric_cache(
     report = MetricReport(
         protocol="navsim",
         protocol_version=navsim_protocol_version(version),
-        inputs={"metric_cache": str(root), "pred": pred, "reference": "metric cache (PDM-Closed)", "version": version.value,
-                "scenes": accumulator.summary()["scenes"]},  # fmt: skip
+        inputs={
+            "metric_cache": str(root),
+            "pred": pred,
+            "reference": "metric cache (PDM-Closed)",
+            "version": version.value,
+            "scenes": accumulator.summary()["scenes"],
+        },
         summary=accumulator.summary(),
         extra={"official_rules": rules.official_rules(version, rules.InputPath.METRIC_CACHE)},
     )

@@ -89,17 +89,24 @@ def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019"
         extra={"metrics_summary": {k: v for k, v in metrics_summary.items() if k != "eval_time"}},
     )
     # The devkit's own files (NaN written as NaN as the devkit does, for tools that read them).
-    sidecars = {"metrics_summary.json": json.dumps(metrics_summary, indent=2), "metrics_details.json": json.dumps(result.metrics_details())}
+    sidecars = {
+        "metrics_summary.json": json.dumps(metrics_summary, indent=2),
+        "metrics_details.json": json.dumps(result.metrics_details()),
+    }
     return Evaluation(report, pl.DataFrame(result.per_sample()), result, sidecars)
 
 
-def _nuscenes_detection_inputs(gt: Path, pred: Path, config: nd.DetectionConfig) -> tuple[nd.GroundTruth, nd.Predictions]:
+def _nuscenes_detection_inputs(
+    gt: Path, pred: Path, config: nd.DetectionConfig
+) -> tuple[nd.GroundTruth, nd.Predictions]:
     """Ground truth from an EvalBoxes JSON or a converted dataset; predictions from a results
     JSON or a run's predictions.parquet (boxes brought into the dataset's global frame)."""
     run_predictions = run_predictions_path(pred)
     if not gt.is_dir():
         if run_predictions is not None:
-            raise ValueError("a run's predictions.parquet needs a converted dataset as ground truth (its ego poses place the boxes)")
+            raise ValueError(
+                "a run's predictions.parquet needs a converted dataset as ground truth (its ego poses place the boxes)"
+            )
         return nd.load_ground_truth(gt), nd.load_predictions(pred, config)
     from cmmi_bench.core.predictions import read_predictions
     from cmmi_bench.core.store import Dataset

@@ -88,7 +88,12 @@ def nuscenes_open_loop(
             "units": "l2 in metres; collision and intersection in percent",
             "grid": {"size": spec.grid_size, "resolution_m": spec.resolution_m, "layout": spec.layout.value},
             "aggregation": spec.aggregation.value,
-            "ego_box_m": {"length": spec.ego_length_m, "width": spec.ego_width_m, "offset": spec.ego_offset_m, "yawed": spec.yawed},
+            "ego_box_m": {
+                "length": spec.ego_length_m,
+                "width": spec.ego_width_m,
+                "offset": spec.ego_offset_m,
+                "yawed": spec.yawed,
+            },
         },
     )
     return Evaluation(report, pl.DataFrame(result.per_sample()), result)
@@ -121,9 +126,15 @@ def _open_loop_from_arrays(
     try:
         result = open_loop.evaluate_open_loop(pred, gt, valid, occupancy=occupancy, road=road, convention=convention)
     except ValueError as exc:
-        raise InputError(arrays, None, "arrays shaped as `cmmi-bench eval nuscenes-plan --help` describes", got=str(exc)) from None
-    inputs = {"arrays": str(arrays), "gt_valid": valid is not None, "occupancy": occupancy is not None,
-              "road_mask": road_key if road is not None else None}  # fmt: skip
+        raise InputError(
+            arrays, None, "arrays shaped as `cmmi-bench eval nuscenes-plan --help` describes", got=str(exc)
+        ) from None
+    inputs = {
+        "arrays": str(arrays),
+        "gt_valid": valid is not None,
+        "occupancy": occupancy is not None,
+        "road_mask": road_key if road is not None else None,
+    }
     return result, inputs
 
 
@@ -134,14 +145,21 @@ def _open_loop_from_dataset(
     predictions_path = None if pred is None else (pred / PREDICTIONS_FILE if pred.is_dir() else pred)
     predictions = None if predictions_path is None else read_predictions(predictions_path)
     parts = [
-        open_loop.evaluate_open_loop(chunk.pred, chunk.gt, chunk.gt_valid, occupancy=chunk.occupancy, road=chunk.road,
-                                     convention=convention)  # fmt: skip
-        for chunk in open_loop_inputs.iter_open_loop_arrays(dataset, predictions, convention, source=str(predictions_path))
+        open_loop.evaluate_open_loop(
+            chunk.pred, chunk.gt, chunk.gt_valid, occupancy=chunk.occupancy, road=chunk.road, convention=convention
+        )
+        for chunk in open_loop_inputs.iter_open_loop_arrays(
+            dataset, predictions, convention, source=str(predictions_path)
+        )
     ]
     if not parts:
         raise InputError(data if predictions_path is None else predictions_path, "token", "at least one sample")
     spec = open_loop.convention_spec(convention)
-    inputs = {"data": str(data), "pred": "expert (logged ego future)" if predictions_path is None else str(predictions_path),
-              "gt_valid": True, "occupancy": "agents' future boxes, rasterised here",
-              "road_mask": OPEN_LOOP_ROAD_KEY.get(spec.road_test)}  # fmt: skip
+    inputs = {
+        "data": str(data),
+        "pred": "expert (logged ego future)" if predictions_path is None else str(predictions_path),
+        "gt_valid": True,
+        "occupancy": "agents' future boxes, rasterised here",
+        "road_mask": OPEN_LOOP_ROAD_KEY.get(spec.road_test),
+    }
     return open_loop.OpenLoopResult.concatenate(parts), inputs

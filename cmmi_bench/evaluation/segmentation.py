@@ -16,7 +16,9 @@ from cmmi_bench.metrics import bev_seg_inputs
 from cmmi_bench.metrics import bev_segmentation as bev
 
 
-def bev_segmentation(pred: Path, gt: Path, classes: ClassSet = ClassSet.nuscenes) -> Evaluation[bev.BevSegmentationResult]:
+def bev_segmentation(
+    pred: Path, gt: Path, classes: ClassSet = ClassSet.nuscenes
+) -> Evaluation[bev.BevSegmentationResult]:
     """Score BEV segmentation probabilities against ground truth.
 
     Parameters

@@ -38,7 +38,13 @@ class EgoMLP(nn.Module):
 
     def __init__(self, config: ModelConfig, hidden: int = 128) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(EGO_FEATURES, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 2 * FUTURE_STEPS))
+        self.net = nn.Sequential(
+            nn.Linear(EGO_FEATURES, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, 2 * FUTURE_STEPS),
+        )
 
     def forward(self, ego: Tensor) -> Tensor:
         """(B, 8) -> (B, 8, 2) waypoints, metres, ego frame (scaled by 10 m so outputs start O(1))."""

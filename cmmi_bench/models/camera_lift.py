@@ -108,7 +108,9 @@ def unproject(frustum: Tensor, intrinsics: Tensor, camera_to_ego: Tensor) -> Ten
     return points + camera_to_ego[:, None, None, None, :3, 3]
 
 
-def splat(features: Tensor, points: Tensor, *, bev_range: float, cells: int, height_range: tuple[float, float]) -> Tensor:
+def splat(
+    features: Tensor, points: Tensor, *, bev_range: float, cells: int, height_range: tuple[float, float]
+) -> Tensor:
     """Sum-pool frustum features into the BEV cells their ego points fall in.
 
     Parameters
@@ -141,10 +143,14 @@ def splat(features: Tensor, points: Tensor, *, bev_range: float, cells: int, hei
     z = points[..., 2]
     inside = (row >= 0) & (row < cells) & (col >= 0) & (col < cells) & (z >= height_range[0]) & (z < height_range[1])
     batch = torch.arange(b, device=points.device).view(b, 1, 1, 1)
-    index = (batch * cells * cells + row.clamp(0, cells - 1).long() * cells + col.clamp(0, cells - 1).long())
-    index = torch.where(inside, index, torch.full_like(index, b * cells * cells)).reshape(-1)  # dropped points: a dump cell
+    index = batch * cells * cells + row.clamp(0, cells - 1).long() * cells + col.clamp(0, cells - 1).long()
+    index = torch.where(inside, index, torch.full_like(index, b * cells * cells)).reshape(
+        -1
+    )  # dropped points: a dump cell
     flat = features.permute(0, 2, 3, 4, 1).reshape(-1, c)
-    total = torch.zeros(b * cells * cells + 1, c, dtype=features.dtype, device=features.device).index_add(0, index, flat)
+    total = torch.zeros(b * cells * cells + 1, c, dtype=features.dtype, device=features.device).index_add(
+        0, index, flat
+    )
     return total[:-1].view(b, cells, cells, c).permute(0, 3, 1, 2).contiguous()
 
 
@@ -187,7 +193,9 @@ class LiftSplat(nn.Module):
         logits = self.depth_net(feature_map)
         return logits[:, : self.bins].softmax(1), logits[:, self.bins :]
 
-    def forward(self, feature_map: Tensor, intrinsics: Tensor, camera_to_ego: Tensor, valid: Tensor | None = None) -> Tensor:
+    def forward(
+        self, feature_map: Tensor, intrinsics: Tensor, camera_to_ego: Tensor, valid: Tensor | None = None
+    ) -> Tensor:
         """Lift, unproject and splat.
 
         Parameters
@@ -209,7 +217,13 @@ class LiftSplat(nn.Module):
         features = depth[:, None] * context[:, :, None]  # (B, C, D, H, W): the outer product
         frustum = frustum_pixels(tuple(feature_map.shape[-2:]), self.image_size, self.depths).to(feature_map.device)
         points = unproject(frustum, intrinsics.to(torch.float32), camera_to_ego.to(torch.float32))
-        bev = splat(features, points.to(features.dtype), bev_range=self.bev_range, cells=self.cells, height_range=self.height_range)
+        bev = splat(
+            features,
+            points.to(features.dtype),
+            bev_range=self.bev_range,
+            cells=self.cells,
+            height_range=self.height_range,
+        )
         if valid is not None:
             bev = bev * valid.to(bev.dtype).view(-1, 1, 1, 1)
         return bev

@@ -137,7 +137,9 @@ class CMMIModel(nn.Module):
         if config.fusion is CameraLidarFusion.agot:
             from cmmi_bench.models.agot import AffinityGuidedOT
 
-            self.agot = AffinityGuidedOT(d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations)
+            self.agot = AffinityGuidedOT(
+                d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations
+            )
         elif config.fusion is CameraLidarFusion.bevfusion:
             from cmmi_bench.models.camera_lift import LiftSplat
 
@@ -145,23 +147,35 @@ class CMMIModel(nn.Module):
             self.camera_bev = LiftSplat(config, d)
             c = config.bev_channels
             self.fuser = nn.Sequential(
-                nn.Conv2d(c + config.camera_bev_channels, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True)
+                nn.Conv2d(c + config.camera_bev_channels, c, 3, padding=1, bias=False),
+                nn.BatchNorm2d(c),
+                nn.ReLU(inplace=True),
             )
         if config.prompts is PromptInteraction.dcmt:
             if not config.use_lidar:
-                raise ValueError("DCMT transfers the BEV tokens (and camera tokens if any) with the text: it needs LiDAR")
+                raise ValueError(
+                    "DCMT transfers the BEV tokens (and camera tokens if any) with the text: it needs LiDAR"
+                )
             from cmmi_bench.models.dcmt import ModalityTransfer
 
             self.dcmt = ModalityTransfer(
-                d, with_visual=config.use_camera, flow_layers=config.flow_layers, epsilon=config.ot_epsilon, iterations=config.ot_iterations
+                d,
+                with_visual=config.use_camera,
+                flow_layers=config.flow_layers,
+                epsilon=config.ot_epsilon,
+                iterations=config.ot_iterations,
             )
         elif config.prompts is PromptInteraction.direct:
             from cmmi_bench.models.agot import AffinityGuidedOT
 
             if config.use_camera:
-                self.prompt_visual = AffinityGuidedOT(d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations, fuse_key=False)
+                self.prompt_visual = AffinityGuidedOT(
+                    d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations, fuse_key=False
+                )
             if config.use_lidar:
-                self.prompt_bev = AffinityGuidedOT(d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations, fuse_key=False)
+                self.prompt_bev = AffinityGuidedOT(
+                    d, heads=config.heads, epsilon=config.ot_epsilon, iterations=config.ot_iterations, fuse_key=False
+                )
         if config.use_lidar:
             self.lift = nn.Conv2d(d, config.bev_channels, 1)
             self.detection = DetectionHead(config)
@@ -184,7 +198,9 @@ class CMMIModel(nn.Module):
         if self.lidar is not None:
             fmap = self.lidar.feature_map(batch["points"], batch["point_mask"])
             if self.fuser is not None:  # BEVFusion fuses the BEV maps; B~ is then pooled from the fused map
-                camera_bev = self.camera_bev(image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"])
+                camera_bev = self.camera_bev(
+                    image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"]
+                )
                 # at the resolution camera information has on CMMI's path to the heads (module docstring)
                 camera_grid = F.adaptive_avg_pool2d(camera_bev, cfg.bev_pool)
                 fmap = self.fuser(torch.cat([fmap, _onto_feature_map(camera_grid, fmap)], 1))
@@ -202,8 +218,9 @@ class CMMIModel(nn.Module):
             fmap = fmap + _onto_feature_map(self.lift(grid), fmap)
         return Encoded(visual, bev, text, text_mask, ego, fmap, losses)
 
-    def _prompt_interaction(self, visual: Tensor | None, bev: Tensor | None, text: Tensor, text_mask: Tensor,
-                            losses: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None]:  # fmt: skip
+    def _prompt_interaction(
+        self, visual: Tensor | None, bev: Tensor | None, text: Tensor, text_mask: Tensor, losses: dict[str, Tensor]
+    ) -> tuple[Tensor | None, Tensor | None]:
         """The prompt interaction (DCMT, or AGOT on the untransformed tokens): V^, B^, and its losses
         added to ``losses``.
 
@@ -216,10 +233,17 @@ class CMMIModel(nn.Module):
         if not bool(keep.any()):
             return visual, bev
         if not bool(keep.all()):
-            sub_visual, sub_bev = self._prompt_interaction(None if visual is None else visual[keep], None if bev is None else bev[keep],
-                                                           text[keep], text_mask[keep], losses)  # fmt: skip
-            return (None if visual is None else visual.index_put((keep,), sub_visual),
-                    None if bev is None else bev.index_put((keep,), sub_bev))  # fmt: skip
+            sub_visual, sub_bev = self._prompt_interaction(
+                None if visual is None else visual[keep],
+                None if bev is None else bev[keep],
+                text[keep],
+                text_mask[keep],
+                losses,
+            )
+            return (
+                None if visual is None else visual.index_put((keep,), sub_visual),
+                None if bev is None else bev.index_put((keep,), sub_bev),
+            )
         if self.dcmt is not None:
             from cmmi_bench.models.dcmt import DCMT_LOSSES
 
@@ -308,7 +332,9 @@ class CMMIModel(nn.Module):
         """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``, plus
         the velocity L1 where the batch carries ``box_velocity`` (B, 2, F, F) m/s targets."""
         det = self.detection(bev_map)
-        loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+        loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(
+            det.regression, batch["box_regression"], batch["box_mask"]
+        )
         if "box_velocity" in batch:
             assert det.velocity is not None
             loss = loss + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"])
@@ -330,14 +356,18 @@ class CMMIModel(nn.Module):
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
-    def predict(self, batch: dict[str, Any], steps: int | None = None, generator: torch.Generator | None = None) -> ModelOutput:
+    def predict(
+        self, batch: dict[str, Any], steps: int | None = None, generator: torch.Generator | None = None
+    ) -> ModelOutput:
         """Trajectory, candidates, scores, BEV segmentation and boxes of a batch (eval mode)."""
         cfg = self.config
         k = cfg.steps if steps is None else steps
         ego = batch["ego"]
         if cfg.planner is Planner.constant_velocity:
             traj = constant_velocity(ego)
-            return ModelOutput(traj, traj[:, None], torch.ones(len(ego), 1, device=ego.device), None, None, traj[:, None, :, :2])
+            return ModelOutput(
+                traj, traj[:, None], torch.ones(len(ego), 1, device=ego.device), None, None, traj[:, None, :, :2]
+            )
         if cfg.planner is Planner.ego_mlp:
             xy = self.ego_mlp(ego)
             traj = torch.cat([xy, headings_from_waypoints(xy)[..., None]], -1)
@@ -355,9 +385,22 @@ class CMMIModel(nn.Module):
 
             # the Mahalanobis prior's Sigma_i: each candidate's posterior spread, and the final
             # state's for the common scoring prior (the final state itself)
-            cov = samples.covariance if PriorCovariance(cfg.refine_prior_covariance) is PriorCovariance.posterior else None
-            result = refine_candidates(raw, raw[:, -1], seg_probs, boxes.boxes, boxes.mask, bev_grid(cfg), self.refinement_config(),
-                                       prior_covariance=cov, given_prior_covariance=None if cov is None else cov[:, -1])  # fmt: skip
+            cov = (
+                samples.covariance
+                if PriorCovariance(cfg.refine_prior_covariance) is PriorCovariance.posterior
+                else None
+            )
+            result = refine_candidates(
+                raw,
+                raw[:, -1],
+                seg_probs,
+                boxes.boxes,
+                boxes.mask,
+                bev_grid(cfg),
+                self.refinement_config(),
+                prior_covariance=cov,
+                given_prior_covariance=None if cov is None else cov[:, -1],
+            )
             refined, scores, best = result.refined, result.score, result.best
         else:  # no POTR: the last denoising state is the plan
             refined, best = raw, raw[:, -1]

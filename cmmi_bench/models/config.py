@@ -92,7 +92,10 @@ NUSCENES_DETECTION_CLASSES: tuple[Category, ...] = (
 AV2_DETECTION_CLASSES: tuple[Category, ...] = tuple(dict.fromkeys(AV2.values()))
 
 #: Detection classes per source dataset (:func:`detection_classes_for`).
-DETECTION_CLASSES: dict[str, tuple[Category, ...]] = {"nuscenes": NUSCENES_DETECTION_CLASSES, "av2": AV2_DETECTION_CLASSES}
+DETECTION_CLASSES: dict[str, tuple[Category, ...]] = {
+    "nuscenes": NUSCENES_DETECTION_CLASSES,
+    "av2": AV2_DETECTION_CLASSES,
+}
 
 
 def detection_classes_for(source: str) -> tuple[Category, ...]:
@@ -240,7 +243,9 @@ class ModelConfig:
         object.__setattr__(self, "camera_height_range", tuple(float(v) for v in self.camera_height_range))
         low, high, step = self.camera_depth
         if not (0 < low < high and step > 0):
-            raise ValueError(f"camera_depth must be (min, max, step) with 0 < min < max and step > 0, got {self.camera_depth}")
+            raise ValueError(
+                f"camera_depth must be (min, max, step) with 0 < min < max and step > 0, got {self.camera_depth}"
+            )
         if self.steps < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         PlanLossForm(self.plan_loss)  # a clear error for an unknown form

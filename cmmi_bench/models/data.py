@@ -85,7 +85,9 @@ def bev_grid(config: ModelConfig, resolution: float | None = None) -> Any:
     from cmmi_bench.models.refine import BevGridSpec
 
     r = config.bev_range
-    return BevGridSpec(x_min=-r, x_max=r, y_min=-r, y_max=r, resolution=config.bev_resolution if resolution is None else resolution)
+    return BevGridSpec(
+        x_min=-r, x_max=r, y_min=-r, y_max=r, resolution=config.bev_resolution if resolution is None else resolution
+    )
 
 
 def world_to_cell(xy: np.ndarray, x_min: float, y_min: float, resolution: float) -> np.ndarray:
@@ -96,7 +98,9 @@ def world_to_cell(xy: np.ndarray, x_min: float, y_min: float, resolution: float)
     return np.column_stack([(xy[:, 0] - x_min) / resolution, (xy[:, 1] - y_min) / resolution])
 
 
-def resized_intrinsics(intrinsics: np.ndarray, source_size: tuple[int, int], target_size: tuple[int, int]) -> np.ndarray:
+def resized_intrinsics(
+    intrinsics: np.ndarray, source_size: tuple[int, int], target_size: tuple[int, int]
+) -> np.ndarray:
     """(3, 3) float32 pinhole ``K`` of an image resized from ``source_size`` to ``target_size`` (width, height).
 
     Pixel coordinates are integer at pixel centres (as :class:`~cmmi_bench.core.schema.SensorRef`'s),
@@ -149,7 +153,12 @@ def gaussian_radius(length: float, width: float, cell: float) -> int:
 
 
 def detection_targets(
-    centers: np.ndarray, sizes: np.ndarray, yaws: np.ndarray, velocities: np.ndarray, labels: np.ndarray, config: ModelConfig
+    centers: np.ndarray,
+    sizes: np.ndarray,
+    yaws: np.ndarray,
+    velocities: np.ndarray,
+    labels: np.ndarray,
+    config: ModelConfig,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """CenterPoint-style targets on the BEV feature map.
 
@@ -189,7 +198,14 @@ def detection_targets(
         g = np.exp(-((rows - r) ** 2 + (cols - c) ** 2) / (2 * sigma**2)).astype(np.float32)
         window = heat[labels[j], r0:r1, c0:c1]
         np.maximum(window, g, out=window)
-        reg[:, r, c] = [rc[j, 0] - r, rc[j, 1] - c, centers[j, 2], *np.log(np.maximum(sizes[j], 1e-3)), np.sin(yaws[j]), np.cos(yaws[j])]
+        reg[:, r, c] = [
+            rc[j, 0] - r,
+            rc[j, 1] - c,
+            centers[j, 2],
+            *np.log(np.maximum(sizes[j], 1e-3)),
+            np.sin(yaws[j]),
+            np.cos(yaws[j]),
+        ]
         mask[r, c] = True
         velocity[:, r, c] = velocities[j]
     return heat, reg, mask, velocity
@@ -200,8 +216,20 @@ ITEM_FORMAT = 1
 
 #: The :class:`~cmmi_bench.models.config.ModelConfig` fields an item depends on (sizes, grids,
 #: classes, which sensors are read); the on-disk cache key hashes exactly these.
-INPUT_FIELDS = ("image_size", "use_camera", "use_lidar", "max_points", "bev_range", "bev_resolution", "pillar_resolution",
-                "bev_stride", "text_len", "text_vocab", "detection_classes", "seg_classes")  # fmt: skip
+INPUT_FIELDS = (
+    "image_size",
+    "use_camera",
+    "use_lidar",
+    "max_points",
+    "bev_range",
+    "bev_resolution",
+    "pillar_resolution",
+    "bev_stride",
+    "text_len",
+    "text_vocab",
+    "detection_classes",
+    "seg_classes",
+)
 
 #: The map layers :func:`~cmmi_bench.core.rasterize.rasterize_map` draws: all a segmentation target reads.
 SEG_LAYERS = tuple(dict.fromkeys(layer for layers in NUSCENES_CLASS_LAYERS.values() for layer in layers))
@@ -232,7 +260,10 @@ def input_key(config: ModelConfig, dataset: Dataset, allow_missing_sensors: bool
     """
     fields = {name: value for name, value in config.to_json().items() if name in INPUT_FIELDS}
     manifest = hashlib.sha256((dataset.root / MANIFEST_FILE).read_bytes()).hexdigest()
-    text = json.dumps({"format": ITEM_FORMAT, "config": fields, "manifest": manifest, "allow_missing_sensors": allow_missing_sensors}, sort_keys=True)
+    text = json.dumps(
+        {"format": ITEM_FORMAT, "config": fields, "manifest": manifest, "allow_missing_sensors": allow_missing_sensors},
+        sort_keys=True,
+    )
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -272,7 +303,11 @@ class _MapLayers:
     table for every sample."""
 
     def __init__(self, dataset: Dataset, map_id: str) -> None:
-        rows = dataset.map_rows(map_id, layers=SEG_LAYERS).select("layer", "geometry", "min_x", "min_y", "max_x", "max_y").collect()
+        rows = (
+            dataset.map_rows(map_id, layers=SEG_LAYERS)
+            .select("layer", "geometry", "min_x", "min_y", "max_x", "max_y")
+            .collect()
+        )
         self.map_id = map_id
         self.layers = [MapLayer(v) for v in rows["layer"].to_list()]
         self.geometries = shapely.from_wkb(rows["geometry"].to_numpy()) if rows.height else np.zeros(0, dtype=object)
@@ -343,13 +378,21 @@ class DrivingDataset(TorchDataset):
         index = self.dataset.sample_parts()
         self._parts: list[str] = list(dict.fromkeys(index["part"].to_list()))
         number = {key: i for i, key in enumerate(self._parts)}
-        self._part_of: dict[str, int] = {t: number[k] for t, k in zip(index["token"].to_list(), index["part"].to_list())}
+        self._part_of: dict[str, int] = {
+            t: number[k] for t, k in zip(index["token"].to_list(), index["part"].to_list())
+        }
         if tokens is not None:
             self.tokens = list(tokens)
         else:
-            self.tokens = [t for t, s in zip(index["token"].to_list(), index["split"].to_list()) if split is None or s == split]
+            self.tokens = [
+                t for t, s in zip(index["token"].to_list(), index["split"].to_list()) if split is None or s == split
+            ]
         self.tokens = self.tokens[:limit]
-        self.cache = None if cache_dir is None else ItemCache(Path(cache_dir), input_key(config, self.dataset, allow_missing_sensors))
+        self.cache = (
+            None
+            if cache_dir is None
+            else ItemCache(Path(cache_dir), input_key(config, self.dataset, allow_missing_sensors))
+        )
         self._maps: OrderedDict[str, _MapLayers] = OrderedDict()
 
     def __getstate__(self) -> dict[str, Any]:
@@ -362,7 +405,14 @@ class DrivingDataset(TorchDataset):
     @property
     def needed_roles(self) -> tuple[SensorRole, ...]:
         """The sensor roles the config reads: the front camera (``use_camera``), the reference LiDAR (``use_lidar``)."""
-        return tuple(r for r, used in ((SensorRole.front_camera, self.config.use_camera), (SensorRole.reference_lidar, self.config.use_lidar)) if used)
+        return tuple(
+            r
+            for r, used in (
+                (SensorRole.front_camera, self.config.use_camera),
+                (SensorRole.reference_lidar, self.config.use_lidar),
+            )
+            if used
+        )
 
     def missing_sensors(self) -> dict[str, int]:
         """Per needed role (:attr:`needed_roles`), how many of the samples (:attr:`tokens`) lack that sensor.
@@ -400,8 +450,14 @@ class DrivingDataset(TorchDataset):
         ref = sample.sensor(role)
         if ref is None and role in self.needed_roles and not self.allow_missing_sensors:
             channel = ROLE_CHANNELS[sample.dataset][role]
-            raise InputError(self.dataset.root, channel, f"the {role.value} sensor ({sample.dataset.value} channel {channel}) the model reads; "
-                             "--allow-missing-sensors feeds zeros instead and counts them", record=sample.token, got="no such sensor in the sample")  # fmt: skip
+            raise InputError(
+                self.dataset.root,
+                channel,
+                f"the {role.value} sensor ({sample.dataset.value} channel {channel}) the model reads; "
+                "--allow-missing-sensors feeds zeros instead and counts them",
+                record=sample.token,
+                got="no such sensor in the sample",
+            )
         return ref
 
     def __getitem__(self, index: int) -> dict[str, Any]:
@@ -468,7 +524,9 @@ class DrivingDataset(TorchDataset):
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
         return np.ascontiguousarray(rgb.transpose(2, 0, 1)), source_size
 
-    def _camera_calibration(self, sample: Sample, source_size: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, bool]:
+    def _camera_calibration(
+        self, sample: Sample, source_size: tuple[int, int] | None
+    ) -> tuple[np.ndarray, np.ndarray, bool]:
         """The front camera's (3, 3) ``K`` scaled to the resized image (:func:`resized_intrinsics`
         from the decoded size ``source_size``), its (4, 4) camera-to-ego transform, and whether both
         exist; identity placeholders and False without an image or intrinsics."""
@@ -476,7 +534,11 @@ class DrivingDataset(TorchDataset):
         if source_size is None or ref is None or ref.intrinsics is None:
             return np.eye(3, dtype=np.float32), np.eye(4, dtype=np.float32), False
         size = self.config.image_size
-        return resized_intrinsics(ref.intrinsics, source_size, (size, size)), ref.sensor_to_ego.matrix.astype(np.float32), True
+        return (
+            resized_intrinsics(ref.intrinsics, source_size, (size, size)),
+            ref.sensor_to_ego.matrix.astype(np.float32),
+            True,
+        )
 
     def _points(self, sample: Sample) -> np.ndarray:
         """(n, 4) float32 x, y, z (ego frame, inside the grid), intensity; n <= ``max_points`` (none without a LiDAR)."""
@@ -543,7 +605,10 @@ def item_tensors(token: str, arrays: dict[str, np.ndarray], config: ModelConfig)
     return {
         "token": token,
         "image": torch.from_numpy(np.ascontiguousarray(arrays["image"], dtype=np.float32) / 255.0),
-        **{name: torch.from_numpy(arrays[name]) for name in ("has_image", "intrinsics", "camera_to_ego", "has_calibration")},
+        **{
+            name: torch.from_numpy(arrays[name])
+            for name in ("has_image", "intrinsics", "camera_to_ego", "has_calibration")
+        },
         "points": torch.from_numpy(points),
         "point_mask": torch.from_numpy(point_mask),
         **{name: torch.from_numpy(arrays[name]) for name in ("text", "text_mask", "ego", "target", "target_valid")},
@@ -597,7 +662,9 @@ def seed_worker(worker_id: int) -> None:
     random.seed(seed)
 
 
-def make_loader(dataset: DrivingDataset, plan: BatchPlan, *, workers: int = 0, seed: int = 0, pin_memory: bool = False) -> DataLoader[Any]:
+def make_loader(
+    dataset: DrivingDataset, plan: BatchPlan, *, workers: int = 0, seed: int = 0, pin_memory: bool = False
+) -> DataLoader[Any]:
     """A loader of ``dataset`` over the batches of ``plan``, collated by :func:`collate`.
 
     ``workers`` > 0 starts that many worker processes for the loader's lifetime (``spawn``: a
@@ -610,5 +677,12 @@ def make_loader(dataset: DrivingDataset, plan: BatchPlan, *, workers: int = 0, s
     options: dict[str, Any] = {}
     if workers > 0:
         options = {"multiprocessing_context": "spawn", "persistent_workers": True, "worker_init_fn": seed_worker}
-    return DataLoader(dataset, batch_sampler=plan, collate_fn=collate, num_workers=workers, pin_memory=pin_memory,
-                      generator=torch.Generator().manual_seed(seed), **options)  # fmt: skip
+    return DataLoader(
+        dataset,
+        batch_sampler=plan,
+        collate_fn=collate,
+        num_workers=workers,
+        pin_memory=pin_memory,
+        generator=torch.Generator().manual_seed(seed),
+        **options,
+    )

@@ -296,8 +296,15 @@ class ModalityTransfer(nn.Module):
         self.visual_text = AffinityGuidedOT(dim, **options) if with_visual else None
         self.bev_text = AffinityGuidedOT(dim, **options)
 
-    def forward(self, visual: Tensor | None, bev: Tensor, text: Tensor, text_mask: Tensor | None = None, *,
-                losses: Collection[str] = DCMT_LOSSES) -> DCMTOutput:  # fmt: skip
+    def forward(
+        self,
+        visual: Tensor | None,
+        bev: Tensor,
+        text: Tensor,
+        text_mask: Tensor | None = None,
+        *,
+        losses: Collection[str] = DCMT_LOSSES,
+    ) -> DCMTOutput:
         """Transfer the text semantics into the visual and BEV tokens.
 
         Parameters
@@ -321,7 +328,9 @@ class ModalityTransfer(nn.Module):
             raise ValueError(f"unknown DCMT losses {sorted(wanted - set(DCMT_LOSSES))} ({', '.join(DCMT_LOSSES)})")
         if (visual is None) != (self.visual_text is None):
             built = "with" if self.visual_text is not None else "without"
-            raise ValueError(f"this DCMT was built {built} visual tokens, got visual={'None' if visual is None else 'tokens'}")
+            raise ValueError(
+                f"this DCMT was built {built} visual tokens, got visual={'None' if visual is None else 'tokens'}"
+            )
         if text_mask is not None:
             text = torch.where(text_mask[:, :, None], text, torch.zeros_like(text))
         z_visual = self.flow(visual)[0] if visual is not None else None

@@ -131,7 +131,9 @@ class MetricPath:
                 raise ValueError('metric="embedding" needs an embedding table')
             rows = (embedding.weight if isinstance(embedding, nn.Embedding) else embedding).shape[0]
             if rows != tokenizer.num_tokens:
-                raise ValueError(f"the embedding table must have {tokenizer.num_tokens} rows (one per number token), got {rows}")
+                raise ValueError(
+                    f"the embedding table must have {tokenizer.num_tokens} rows (one per number token), got {rows}"
+                )
         self.embedding = embedding
 
     # -- schedule -----------------------------------------------------------------------
@@ -294,14 +296,23 @@ def waypoints_to_sequence(waypoints: Tensor) -> Tensor:
 
 
 def sample_training_times(
-    batch: int, *, generator: torch.Generator | None = None, device: torch.device | str | None = None, t_max: float = 0.999
+    batch: int,
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    t_max: float = 0.999,
 ) -> Tensor:
     """(batch,) times ``U[0, t_max)`` (WAM-Flow trains with ``rand * (1 - 0.001)``)."""
     return torch.rand(batch, generator=generator, device=device) * t_max
 
 
 def sorted_training_times(
-    batch: int, k: int, *, generator: torch.Generator | None = None, device: torch.device | str | None = None, t_max: float = 0.999
+    batch: int,
+    k: int,
+    *,
+    generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
+    t_max: float = 0.999,
 ) -> Tensor:
     """(batch, k) ascending times ``U[0, t_max)``: the public CMMI code's K corruption levels per sample."""
     return (torch.rand(batch, k, generator=generator, device=device) * t_max).sort(dim=-1).values
@@ -362,7 +373,9 @@ def _distances_to_target(candidates: Tensor, target: Tensor, weight: Tensor, dis
     return (per_point * weight.unsqueeze(1)).sum(-1)
 
 
-def _diversity_term(candidates: Tensor, valid: Tensor | None, reduction: DiversityReduction, cap: float | None) -> Tensor:
+def _diversity_term(
+    candidates: Tensor, valid: Tensor | None, reduction: DiversityReduction, cap: float | None
+) -> Tensor:
     """Minus the pairwise L2 distances of the (B, K, T, 2) candidates (valid waypoints only), (B,)."""
     b, k = candidates.shape[:2]
     if k < 2:
@@ -431,7 +444,11 @@ def planning_loss(
 
 
 def expected_waypoint_distance(
-    probs: Tensor, target: Tensor, tokenizer: WaypointTokenizer, valid: Tensor | None = None, distance: PlanDistance | str = PlanDistance.l1
+    probs: Tensor,
+    target: Tensor,
+    tokenizer: WaypointTokenizer,
+    valid: Tensor | None = None,
+    distance: PlanDistance | str = PlanDistance.l1,
 ) -> Tensor:
     """The posterior's expected dissimilarity to the target, per candidate: (B, K, L, V), (B, T, 2) -> (B, K).
 
@@ -571,7 +588,9 @@ def planning_proxy_loss(
     """
     b, k, length, _ = logits.shape
     token_mask = None if valid is None else valid.repeat_interleave(2, dim=-1)  # (B, L)
-    ce = F.cross_entropy(logits.flatten(0, -2), x1.unsqueeze(1).expand(b, k, length).flatten(), reduction="none").view(b, k, length)
+    ce = F.cross_entropy(logits.flatten(0, -2), x1.unsqueeze(1).expand(b, k, length).flatten(), reduction="none").view(
+        b, k, length
+    )
     if token_mask is None:
         ce_k = ce.mean(-1)
     else:

@@ -61,7 +61,12 @@ class PillarScatter(nn.Module):
         self.range = config.bev_range
         self.cells = config.pillar_cells
         self.res = config.pillar_resolution
-        self.mlp = nn.Sequential(nn.Linear(POINT_FEATURES + 2, channels), nn.LayerNorm(channels), nn.ReLU(inplace=True), nn.Linear(channels, channels))
+        self.mlp = nn.Sequential(
+            nn.Linear(POINT_FEATURES + 2, channels),
+            nn.LayerNorm(channels),
+            nn.ReLU(inplace=True),
+            nn.Linear(channels, channels),
+        )
 
     def forward(self, points: Tensor, mask: Tensor) -> Tensor:
         b, p, _ = points.shape
@@ -70,14 +75,25 @@ class PillarScatter(nn.Module):
         col = ((points[..., 1] + self.range) / self.res).floor().clamp(0, g - 1)
         centre_x = (row + 0.5) * self.res - self.range
         centre_y = (col + 0.5) * self.res - self.range
-        feats = torch.cat([points / torch.tensor([self.range, self.range, 4.0, 1.0], device=points.device),
-                           ((points[..., :2] - torch.stack([centre_x, centre_y], -1)) / self.res)], -1)  # fmt: skip
+        feats = torch.cat(
+            [
+                points / torch.tensor([self.range, self.range, 4.0, 1.0], device=points.device),
+                ((points[..., :2] - torch.stack([centre_x, centre_y], -1)) / self.res),
+            ],
+            -1,
+        )
         feats = torch.relu(self.mlp(feats))  # (B, P, C)
         index = (row * g + col).long() + (torch.arange(b, device=points.device) * g * g)[:, None]
-        index = torch.where(mask, index, torch.full_like(index, b * g * g)).reshape(-1)  # masked points go to a dump cell
+        index = torch.where(mask, index, torch.full_like(index, b * g * g)).reshape(
+            -1
+        )  # masked points go to a dump cell
         c = feats.shape[-1]
-        total = torch.zeros(b * g * g + 1, c, device=points.device, dtype=feats.dtype).index_add(0, index, feats.reshape(-1, c))
-        count = torch.zeros(b * g * g + 1, device=points.device, dtype=feats.dtype).index_add(0, index, torch.ones_like(index, dtype=feats.dtype))
+        total = torch.zeros(b * g * g + 1, c, device=points.device, dtype=feats.dtype).index_add(
+            0, index, feats.reshape(-1, c)
+        )
+        count = torch.zeros(b * g * g + 1, device=points.device, dtype=feats.dtype).index_add(
+            0, index, torch.ones_like(index, dtype=feats.dtype)
+        )
         grid = total / count.clamp(min=1.0)[:, None]
         return grid[:-1].view(b, g, g, c).permute(0, 3, 1, 2).contiguous()
 
@@ -144,4 +160,6 @@ class EgoEncoder(nn.Module):
         self.command = nn.Linear(EGO_FEATURES - 4, d)
 
     def forward(self, ego: Tensor) -> Tensor:
-        return torch.stack([self.velocity(ego[:, 0:2] / 10.0), self.acceleration(ego[:, 2:4] / 3.0), self.command(ego[:, 4:])], 1)
+        return torch.stack(
+            [self.velocity(ego[:, 0:2] / 10.0), self.acceleration(ego[:, 2:4] / 3.0), self.command(ego[:, 4:])], 1
+        )

@@ -84,7 +84,12 @@ class SegmentationHead(nn.Module):
         super().__init__()
         c = config.bev_channels
         self.cells = config.seg_cells
-        self.net = nn.Sequential(nn.Conv2d(c, c, 3, padding=1, bias=False), nn.BatchNorm2d(c), nn.ReLU(inplace=True), nn.Conv2d(c, len(config.seg_classes), 1))
+        self.net = nn.Sequential(
+            nn.Conv2d(c, c, 3, padding=1, bias=False),
+            nn.BatchNorm2d(c),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c, len(config.seg_classes), 1),
+        )
 
     def forward(self, bev: Tensor) -> Tensor:
         logits = self.net(bev)
@@ -150,7 +155,11 @@ def decode_boxes(out: DetectionOutput, config: ModelConfig, top_k: int = 32, thr
 def to_predicted_boxes(decoded: DecodedBoxes, index: int, config: ModelConfig) -> tuple[PredictedBox, ...]:
     """The kept detections of batch item ``index`` as the run format's :class:`PredictedBox`."""
     keep = decoded.mask[index].nonzero().flatten().tolist()
-    boxes, scores, labels = decoded.boxes[index].detach().cpu().double(), decoded.scores[index].detach().cpu(), decoded.labels[index].cpu()
+    boxes, scores, labels = (
+        decoded.boxes[index].detach().cpu().double(),
+        decoded.scores[index].detach().cpu(),
+        decoded.labels[index].cpu(),
+    )
     velocity = decoded.velocity[index].detach().cpu().double()
     return tuple(
         PredictedBox(

@@ -138,26 +138,52 @@ def load_decoder(name: str, path: str | Path | None, dtype: str = "float32") -> 
     arch = ARCHITECTURES[name]
     what = f"the backbone {name!r}"
     if path is None:
-        raise InputError(None, "backbone_path", f"a local folder with the {name} weights in transformers format (--backbone-path); "
-                         "nothing is downloaded at run time")  # fmt: skip
+        raise InputError(
+            None,
+            "backbone_path",
+            f"a local folder with the {name} weights in transformers format (--backbone-path); "
+            "nothing is downloaded at run time",
+        )
     folder = Path(path)
     if not folder.is_dir():
-        raise InputError(folder, "backbone_path", f"an existing folder with the {name} weights (config.json + safetensors from save_pretrained)")
+        raise InputError(
+            folder,
+            "backbone_path",
+            f"an existing folder with the {name} weights (config.json + safetensors from save_pretrained)",
+        )
     if not (folder / "config.json").is_file():
-        raise InputError(folder / "config.json", None, f"the transformers config of {name} (a folder written by save_pretrained)")
+        raise InputError(
+            folder / "config.json", None, f"the transformers config of {name} (a folder written by save_pretrained)"
+        )
     transformers = import_transformers(what)
     with _quiet(transformers):
         try:
             hf_config = transformers.AutoConfig.from_pretrained(folder, local_files_only=True)
         except (OSError, ValueError) as exc:
-            raise InputError(folder / "config.json", None, f"a transformers config of {name}", got=f"{type(exc).__name__}: {exc}"[:200]) from None
+            raise InputError(
+                folder / "config.json",
+                None,
+                f"a transformers config of {name}",
+                got=f"{type(exc).__name__}: {exc}"[:200],
+            ) from None
         if hf_config.model_type != arch.model_type:
-            raise InputError(folder / "config.json", "model_type", f"{arch.model_type!r} for the backbone {name}", got=repr(hf_config.model_type))
+            raise InputError(
+                folder / "config.json",
+                "model_type",
+                f"{arch.model_type!r} for the backbone {name}",
+                got=repr(hf_config.model_type),
+            )
         try:
-            model = getattr(transformers, arch.model_class).from_pretrained(folder, local_files_only=True, dtype=DTYPES[dtype], attn_implementation="sdpa")
+            model = getattr(transformers, arch.model_class).from_pretrained(
+                folder, local_files_only=True, dtype=DTYPES[dtype], attn_implementation="sdpa"
+            )
         except OSError as exc:  # no weight files, or unreadable ones
-            raise InputError(folder, None, f"the {name} weights (safetensors or a torch bin written by save_pretrained)",
-                             got=f"{type(exc).__name__}: {exc}"[:200]) from None  # fmt: skip
+            raise InputError(
+                folder,
+                None,
+                f"the {name} weights (safetensors or a torch bin written by save_pretrained)",
+                got=f"{type(exc).__name__}: {exc}"[:200],
+            ) from None
     decoder = model
     for attribute in arch.decoder_path.split("."):
         decoder = getattr(decoder, attribute)
@@ -214,5 +240,7 @@ class HFBackbone(nn.Module):
         dtype = next(self.decoder.parameters()).dtype
         x = self.project_in(torch.cat([context, queries], 1)).to(dtype)
         keep = torch.cat([context_mask, torch.ones(queries.shape[:2], dtype=torch.bool, device=queries.device)], 1)
-        out = self.decoder(inputs_embeds=x, attention_mask=bidirectional_mask(keep, dtype), use_cache=False).last_hidden_state
+        out = self.decoder(
+            inputs_embeds=x, attention_mask=bidirectional_mask(keep, dtype), use_cache=False
+        ).last_hidden_state
         return self.norm(self.project_out(out[:, context.shape[1] :].to(queries.dtype)))

@@ -81,7 +81,9 @@ def run_model(
     set_determinism(seed, dev)
     out = Path(out)
     model = model.to(dev).eval()
-    dataset = DrivingDataset(data, config, split=split, cache_dir=cache_dir, allow_missing_sensors=allow_missing_sensors)
+    dataset = DrivingDataset(
+        data, config, split=split, cache_dir=cache_dir, allow_missing_sensors=allow_missing_sensors
+    )
     if navtest:  # only NAVSIM scenes: 1.5 s of logged history and 4 s of logged future (what v2 scores)
         scenes = set(navtest_tokens(dataset.dataset))
         dataset.tokens = [t for t in dataset.tokens if t in scenes]
@@ -89,7 +91,9 @@ def run_model(
     missing_sensors = dataset.missing_sensors()  # before the first batch: a missing sensor fails here
     plan = BatchPlan()
     plan.set([list(range(i, min(i + batch_size, len(dataset)))) for i in range(0, len(dataset), batch_size)])
-    loader = make_loader(dataset, plan, workers=workers, seed=derived_seed(seed, "loader"), pin_memory=dev.type == "cuda")
+    loader = make_loader(
+        dataset, plan, workers=workers, seed=derived_seed(seed, "loader"), pin_memory=dev.type == "cuda"
+    )
     generator = torch.Generator(device=dev).manual_seed(derived_seed(seed, "run"))
     predictions: list[Prediction] = []
     started = time.perf_counter()
@@ -124,11 +128,23 @@ def run_model(
         steps=config.steps,
         device=device,
         dataset=str(data),
-        options={**(options or {}), "config": config.to_json(), "split": split, "batch_size": batch_size, "limit": limit, "navtest": navtest,
-                 "workers": workers, "cache_dir": None if cache_dir is None else str(cache_dir),
-                 "missing_sensors": {"allowed": allow_missing_sensors, "samples": len(dataset), **missing_sensors}},
-        timings={"seconds": seconds, "samples": len(predictions), "samples_per_s": len(predictions) / seconds if seconds > 0 else 0.0,
-                 "torch_threads": torch.get_num_threads()},
+        options={
+            **(options or {}),
+            "config": config.to_json(),
+            "split": split,
+            "batch_size": batch_size,
+            "limit": limit,
+            "navtest": navtest,
+            "workers": workers,
+            "cache_dir": None if cache_dir is None else str(cache_dir),
+            "missing_sensors": {"allowed": allow_missing_sensors, "samples": len(dataset), **missing_sensors},
+        },
+        timings={
+            "seconds": seconds,
+            "samples": len(predictions),
+            "samples_per_s": len(predictions) / seconds if seconds > 0 else 0.0,
+            "torch_threads": torch.get_num_threads(),
+        },
         bev_seg=bev_seg_info(config) if has_seg else None,
     )
     return write_run(out, info, predictions)

@@ -211,7 +211,9 @@ def levenberg_marquardt(
             jacobian_of = running(jacobian)
         else:
             method = JacobianMethod(jacobian)
-            jacobian_of = lambda z, index: batched_jacobian(lambda w: residuals_of(w, index), z, method, fd_step=fd_step)  # noqa: E731
+            jacobian_of = lambda z, index: batched_jacobian(
+                lambda w: residuals_of(w, index), z, method, fd_step=fd_step
+            )  # noqa: E731
 
         def normal_of(z: Tensor, index: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
             jac = jacobian_of(z, index)
@@ -221,8 +223,22 @@ def levenberg_marquardt(
         ftol = max(1e-10, 10.0 * torch.finfo(x0.dtype).eps)
 
     with torch.no_grad():  # the solver itself is not differentiated; torch.func ignores this for the Jacobians
-        return _solve(evaluate, normal_of, x, DampingMode(damping_mode), max_iterations, float(damping),
-                      damping_min, damping_max, damping_decrease, damping_increase, ftol, gtol, bounds)
+        return _solve(
+            evaluate,
+            normal_of,
+            x,
+            DampingMode(damping_mode),
+            max_iterations,
+            float(damping),
+            damping_min,
+            damping_max,
+            damping_decrease,
+            damping_increase,
+            ftol,
+            gtol,
+            bounds,
+        )
+
 
 def _solve(
     evaluate: Callable[[Tensor, Tensor], tuple[Tensor, Tensor | None, Tensor | None]],
@@ -270,7 +286,9 @@ def _solve(
             jtj, grad = normal_of(x_a, index, r_a)
         flat = grad.abs().amax(-1) <= gtol
         going = ~flat
-        scale = eye if mode is DampingMode.identity else torch.diag_embed(jtj.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+        scale = (
+            eye if mode is DampingMode.identity else torch.diag_embed(jtj.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+        )
         delta, info = torch.linalg.solve_ex(jtj + lam_a.view(-1, 1, 1) * scale, -grad)
         solved = (info == 0) & torch.isfinite(delta).all(-1)
         delta = torch.where((going & solved).unsqueeze(-1), delta, torch.zeros_like(delta))
@@ -285,7 +303,11 @@ def _solve(
         # so a step that gained little only because the model was poor does not end the problem
         predicted = -((grad * delta).sum(-1) + 0.5 * (delta.unsqueeze(-2) @ jtj @ delta.unsqueeze(-1)).view(-1))
         small = accept & (cost_a - cost_trial <= ftol * cost_a) & (predicted <= ftol * cost_a)
-        lam_a = torch.where(accept, (lam_a * damping_decrease).clamp_min(damping_min), torch.where(going, lam_a * damping_increase, lam_a))
+        lam_a = torch.where(
+            accept,
+            (lam_a * damping_decrease).clamp_min(damping_min),
+            torch.where(going, lam_a * damping_increase, lam_a),
+        )
         x_a = torch.where(accept.unsqueeze(-1), x_trial, x_a)
         r_a = torch.where(accept.unsqueeze(-1), r_trial, r_a)
         cost_a = torch.where(accept, cost_trial, cost_a)
@@ -297,7 +319,14 @@ def _solve(
         if bool(done.any()):
             write_back(done, True)
             keep = ~done
-            index, x_a, r_a, cost_a, lam_a, iterations_a = index[keep], x_a[keep], r_a[keep], cost_a[keep], lam_a[keep], iterations_a[keep]
+            index, x_a, r_a, cost_a, lam_a, iterations_a = (
+                index[keep],
+                x_a[keep],
+                r_a[keep],
+                cost_a[keep],
+                lam_a[keep],
+                iterations_a[keep],
+            )
             if jtj_a is not None and grad_a is not None:
                 jtj_a, grad_a = jtj_a[keep], grad_a[keep]
             if index.numel() == 0:

@@ -58,14 +58,28 @@ class TrainOptions:
     def __post_init__(self) -> None:
         object.__setattr__(self, "precision", Precision(self.precision))
         object.__setattr__(self, "lr_schedule", LRSchedule(self.lr_schedule))
-        if self.accumulate < 1 or self.workers < 0 or self.warmup_steps < 0 or (self.checkpoint_every is not None and self.checkpoint_every < 1):
+        if (
+            self.accumulate < 1
+            or self.workers < 0
+            or self.warmup_steps < 0
+            or (self.checkpoint_every is not None and self.checkpoint_every < 1)
+        ):
             raise ValueError(f"accumulate and checkpoint_every must be >= 1, workers and warmup_steps >= 0: {self}")
 
     def trajectory(self) -> dict[str, Any]:
         """The options a resumed run must share with the run it resumes (they change the weights it reaches)."""
-        return {"precision": self.precision.value, "accumulate": self.accumulate, "lr_schedule": self.lr_schedule.value,
-                "warmup_steps": self.warmup_steps}  # fmt: skip
+        return {
+            "precision": self.precision.value,
+            "accumulate": self.accumulate,
+            "lr_schedule": self.lr_schedule.value,
+            "warmup_steps": self.warmup_steps,
+        }
 
     def to_json(self) -> dict[str, Any]:
-        return {**self.trajectory(), "workers": self.workers, "cache_dir": self.cache_dir, "grad_checkpointing": self.grad_checkpointing,
-                "checkpoint_every": self.checkpoint_every}  # fmt: skip
+        return {
+            **self.trajectory(),
+            "workers": self.workers,
+            "cache_dir": self.cache_dir,
+            "grad_checkpointing": self.grad_checkpointing,
+            "checkpoint_every": self.checkpoint_every,
+        }

@@ -146,7 +146,12 @@ class BevGridSpec:
 
 
 def sample_bev(
-    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "border", map_index: Tensor | None = None, weights: Tensor | None = None
+    maps: Tensor,
+    xy: Tensor,
+    bev: BevGridSpec,
+    padding: str = "border",
+    map_index: Tensor | None = None,
+    weights: Tensor | None = None,
 ) -> Tensor:
     """Bilinear values of (B, C, H, W) maps at (A, N, 2) ego points (metres): (A, N, C).
 
@@ -173,7 +178,12 @@ def sample_bev(
 
 
 def sample_bev_gradient(
-    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str = "border", map_index: Tensor | None = None, weights: Tensor | None = None
+    maps: Tensor,
+    xy: Tensor,
+    bev: BevGridSpec,
+    padding: str = "border",
+    map_index: Tensor | None = None,
+    weights: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """:func:`sample_bev`'s (A, N, C) values and their (A, N, C, 2) gradient in ``(x, y)``, per metre.
 
@@ -239,13 +249,21 @@ def _bilinear_corners(
     inside = (r >= 0) & (r <= rows - 1) & (c >= 0) & (c <= cols - 1)
     read = torch.arange(channels, device=maps.device) if weights is None else weights.nonzero().squeeze(1)
     # flat indices into the (B, C, H, W) layout as it is: no copy of the maps
-    pixel = map_index[:, None] * (channels * rows * cols) + r.clamp(0, rows - 1).long() * cols + c.clamp(0, cols - 1).long()  # (4, A, N)
+    pixel = (
+        map_index[:, None] * (channels * rows * cols) + r.clamp(0, rows - 1).long() * cols + c.clamp(0, cols - 1).long()
+    )  # (4, A, N)
     index = pixel.unsqueeze(-1) + read * (rows * cols)  # (4, A, N, C_read)
     corner = maps.reshape(-1).index_select(0, index.flatten()).view(index.shape) * inside.unsqueeze(-1)
     if weights is not None:
         corner = corner @ weights[read].to(corner.dtype).unsqueeze(-1)  # (4, A, N, 1)
-    return _BilinearCorners(corner, (row - row0).unsqueeze(-1), (col - col0).unsqueeze(-1),
-                            row_free.unsqueeze(-1), col_free.unsqueeze(-1), bev.resolution)  # fmt: skip
+    return _BilinearCorners(
+        corner,
+        (row - row0).unsqueeze(-1),
+        (col - col0).unsqueeze(-1),
+        row_free.unsqueeze(-1),
+        col_free.unsqueeze(-1),
+        bev.resolution,
+    )
 
 
 class BoxDistance(str, Enum):
@@ -271,7 +289,9 @@ def box_distance(points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDis
     return _box_distance(points, boxes, BoxDistance(kind), gradient=False)[0]
 
 
-def box_distance_gradient(points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDistance.signed) -> tuple[Tensor, Tensor]:
+def box_distance_gradient(
+    points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDistance.signed
+) -> tuple[Tensor, Tensor]:
     """:func:`box_distance` (B, N, J) and its (B, N, J, 2) gradient in the points' ``(x, y)``.
 
     Outside a box the gradient is the unit vector from the nearest footprint point; inside a
@@ -328,7 +348,9 @@ class RefinementJacobian(str, Enum):
     """How POTR's LM forms the residual Jacobian."""
 
     analytic = "analytic"  # the closed-form derivatives of every term (_potr_blocks), one pass per Jacobian
-    banded_finite_difference = "banded-finite-difference"  # central differences exploiting the sparsity (_banded_fd_jacobian)
+    banded_finite_difference = (
+        "banded-finite-difference"  # central differences exploiting the sparsity (_banded_fd_jacobian)
+    )
     finite_difference = "finite-difference"  # plain central differences, 4 T residual calls (the public code)
     autograd = "autograd"  # reverse mode through the residuals
     forward = "forward"  # forward mode through the residuals
@@ -424,9 +446,13 @@ class RefinementConfig:
 
     def __post_init__(self) -> None:
         if len(self.class_weights) != len(self.seg_classes):
-            raise ValueError(f"{len(self.class_weights)} class weights for {len(self.seg_classes)} segmentation classes")
+            raise ValueError(
+                f"{len(self.class_weights)} class weights for {len(self.seg_classes)} segmentation classes"
+            )
         if self.offroad_weight != 0 and self.drivable_class not in self.seg_classes:
-            raise ValueError(f"an off-road weight needs the drivable class {self.drivable_class!r} among the segmentation classes {self.seg_classes}")
+            raise ValueError(
+                f"an off-road weight needs the drivable class {self.drivable_class!r} among the segmentation classes {self.seg_classes}"
+            )
         # accept the enums' string values too ("heatmap", "given", ...)
         object.__setattr__(self, "drcm_source", DetectionSource(self.drcm_source))
         object.__setattr__(self, "box_distance", BoxDistance(self.box_distance))
@@ -443,16 +469,23 @@ class RefinementConfig:
             object.__setattr__(self, "waypoint_range", (low, high))
 
 
-
 def model_refinement_config(config: ModelConfig) -> RefinementConfig:
     """POTR's settings from a model config: its term switches (the refinement ablations), class
     weights and channels, scoring prior, iteration budget and the tokenizer's waypoint range;
     the rest at the defaults."""
-    return RefinementConfig(prior=config.refine_prior, drcm=config.refine_drcm, srcm=config.refine_srcm, smooth=config.refine_smooth,
-                            class_weights=config.seg_class_weights, seg_classes=config.seg_classes,
-                            offroad_weight=config.seg_offroad_weight,
-                            score_prior=config.refine_score_prior, iterations=config.refine_iterations,
-                            waypoint_range=(config.token_low, config.token_high))  # fmt: skip
+    return RefinementConfig(
+        prior=config.refine_prior,
+        drcm=config.refine_drcm,
+        srcm=config.refine_srcm,
+        smooth=config.refine_smooth,
+        class_weights=config.seg_class_weights,
+        seg_classes=config.seg_classes,
+        offroad_weight=config.seg_offroad_weight,
+        score_prior=config.refine_score_prior,
+        iterations=config.refine_iterations,
+        waypoint_range=(config.token_low, config.token_high),
+    )
+
 
 @dataclass(frozen=True)
 class PotrCost:
@@ -513,7 +546,9 @@ class _Scene:
     det_map: Tensor | None  # (B, 1, H, W) heatmap (drcm_source="heatmap")
     boxes: Tensor | None  # (B | A, J, 7)
     box_sigma: Tensor | None  # (B | A, J) sigma_j, 0 for masked boxes
-    precision_factor: Tensor | None  # (B, K | 1, T, 2, 2) or, per problem, (A, T, 2, 2): L with Sigma^-1 = L L^T; None for I
+    precision_factor: (
+        Tensor | None
+    )  # (B, K | 1, T, 2, 2) or, per problem, (A, T, 2, 2): L with Sigma^-1 = L L^T; None for I
     map_index: Tensor | None = None  # (A,) the sample of each problem; None: one problem per sample
 
     def for_problems(self, sample: Tensor, candidate: Tensor | None = None) -> _Scene:
@@ -529,7 +564,9 @@ class _Scene:
             if factor.shape[1] > 1 and candidate is None:
                 raise ValueError("a per-candidate prior covariance needs the candidate of each problem")
             factor = factor[sample, 0 if factor.shape[1] == 1 else candidate]
-        return dataclasses.replace(self, boxes=take(self.boxes), box_sigma=take(self.box_sigma), precision_factor=factor, map_index=sample)
+        return dataclasses.replace(
+            self, boxes=take(self.boxes), box_sigma=take(self.box_sigma), precision_factor=factor, map_index=sample
+        )
 
 
 def _precision_factor(covariance: Tensor | None, batch: int, candidates: int, like: Tensor) -> Tensor | None:
@@ -545,7 +582,9 @@ def _precision_factor(covariance: Tensor | None, batch: int, candidates: int, li
     if cov.dim() == 4:
         cov = cov.unsqueeze(1)
     if cov.dim() != 5 or cov.shape[0] != batch or cov.shape[1] not in (1, candidates) or cov.shape[2:] != (t, 2, 2):
-        raise ValueError(f"a prior covariance must be (T, 2, 2), (B, T, 2, 2) or (B, K, T, 2, 2) with B={batch}, K={candidates}, T={t}, got {tuple(covariance.shape)}")
+        raise ValueError(
+            f"a prior covariance must be (T, 2, 2), (B, T, 2, 2) or (B, K, T, 2, 2) with B={batch}, K={candidates}, T={t}, got {tuple(covariance.shape)}"
+        )
     return torch.linalg.cholesky(torch.linalg.inv(cov))
 
 
@@ -566,7 +605,9 @@ def _prepare_scene(
         if seg_probs is None:
             raise ValueError("RefinementConfig.srcm needs seg_probs (B, C, H, W)")
         if seg_probs.dim() != 4 or seg_probs.shape[0] != batch or seg_probs.shape[1] != len(config.class_weights):
-            raise ValueError(f"seg_probs must be ({batch}, {len(config.class_weights)}, H, W), got {tuple(seg_probs.shape)}")
+            raise ValueError(
+                f"seg_probs must be ({batch}, {len(config.class_weights)}, H, W), got {tuple(seg_probs.shape)}"
+            )
         if tuple(seg_probs.shape[-2:]) != bev.shape:
             raise ValueError(f"seg_probs is {tuple(seg_probs.shape[-2:])} pixels but the BEV grid is {bev.shape}")
         seg_probs = seg_probs.to(like.dtype)  # sampled as it is: the risk is combined per sampled point
@@ -592,7 +633,16 @@ def _prepare_scene(
     if config.prior:
         factor = _precision_factor(prior_covariance, batch, like.shape[1], like)
     offset = config.offroad_weight if config.srcm else 0.0
-    return _Scene(bev, seg_probs if config.srcm else None, class_weights, offset, det_map, boxes if config.drcm else None, sigma, factor)
+    return _Scene(
+        bev,
+        seg_probs if config.srcm else None,
+        class_weights,
+        offset,
+        det_map,
+        boxes if config.drcm else None,
+        sigma,
+        factor,
+    )
 
 
 def _residual_blocks(traj: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:
@@ -619,7 +669,9 @@ def _potr_blocks(
     a, t = traj.shape[:2]
     if config.prior:
         delta = traj - prior
-        factor = None if scene.precision_factor is None else scene.precision_factor.transpose(-1, -2)  # ||L^T delta||^2 = delta^T Sigma^-1 delta
+        factor = (
+            None if scene.precision_factor is None else scene.precision_factor.transpose(-1, -2)
+        )  # ||L^T delta||^2 = delta^T Sigma^-1 delta
         if factor is not None:
             delta = (factor @ delta.unsqueeze(-1)).squeeze(-1)
         blocks["prior"] = (config.prior_weight**0.5) * delta.flatten(1)
@@ -635,7 +687,9 @@ def _potr_blocks(
         maps.append(("drcm", scene.det_map, None, config.drcm_weight, 0.0))
     for name, risk_map, channel_weights, weight, offset in maps:  # r = sqrt(w max(risk, 0) + eps)
         if jacobian:
-            risk, gradient = sample_bev_gradient(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
+            risk, gradient = sample_bev_gradient(
+                risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights
+            )
         else:
             risk = sample_bev(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
         risk = risk + offset
@@ -674,7 +728,10 @@ def _normal_equations(blocks: dict[str, Tensor], derivatives: dict[str, Tensor],
     a, t = like.shape[:2]
     n = 2 * t
     if "curvature" in derivatives:
-        curvature, second = derivatives["curvature"].flatten(2), derivatives["second"].flatten(1)  # (A, 2(T-1), 2T), (2(T-1), 2T)
+        curvature, second = (
+            derivatives["curvature"].flatten(2),
+            derivatives["second"].flatten(1),
+        )  # (A, 2(T-1), 2T), (2(T-1), 2T)
         r_curvature, r_second = blocks["smooth"].split([curvature.shape[1], second.shape[0]], dim=-1)
         jtj = torch.baddbmm(second.T @ second, curvature.transpose(1, 2), curvature)
         jtr = (curvature.transpose(1, 2) @ r_curvature.unsqueeze(-1)).squeeze(-1) + r_second @ second
@@ -699,7 +756,10 @@ def _curvature_jacobian(seg: Tensor, norm: Tensor) -> Tensor:
     by ``-(M_{i+1} + M_i)`` and with ``tau_{i-1}`` by ``M_i``.
     """
     a, t, _ = seg.shape
-    m = torch.eye(2, dtype=seg.dtype, device=seg.device) / norm.unsqueeze(-1) - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3
+    m = (
+        torch.eye(2, dtype=seg.dtype, device=seg.device) / norm.unsqueeze(-1)
+        - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3
+    )
     m = m.transpose(0, 1)  # (T, A, 2, 2): indexing below puts the waypoint axis first
     jac = seg.new_zeros(a, t - 1, 2, t, 2)
     i = torch.arange(t - 1, device=seg.device)
@@ -714,15 +774,26 @@ def _second_difference_matrix(t: int, dtype: torch.dtype, device: torch.device) 
     """(2 (T - 1), T, 2) the linear map from T waypoints to the second differences
     ``tau_{i+1} - 2 tau_i + tau_{i-1}`` (``tau_0`` the fixed origin), per coordinate."""
     ones = torch.ones(t - 1, dtype=dtype, device=device)
-    band = torch.diag(ones, 1)[: t - 1] - 2.0 * torch.eye(t, dtype=dtype, device=device)[: t - 1] + torch.diag(ones, -1)[: t - 1]
+    band = (
+        torch.diag(ones, 1)[: t - 1]
+        - 2.0 * torch.eye(t, dtype=dtype, device=device)[: t - 1]
+        + torch.diag(ones, -1)[: t - 1]
+    )
     return torch.einsum("is,cd->icsd", band, torch.eye(2, dtype=dtype, device=device)).reshape(2 * (t - 1), t, 2)
 
 
-def _candidate_blocks(trajectories: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig) -> dict[str, Tensor]:
+def _candidate_blocks(
+    trajectories: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig
+) -> dict[str, Tensor]:
     """:func:`_residual_blocks` of (B, K, T, 2) trajectories and priors, each block (B, K, m_term)."""
     b, k, t, _ = trajectories.shape
     problem = torch.arange(b * k, device=trajectories.device)
-    blocks = _residual_blocks(trajectories.reshape(b * k, t, 2), prior.reshape(b * k, t, 2), scene.for_problems(problem // k, problem % k), config)
+    blocks = _residual_blocks(
+        trajectories.reshape(b * k, t, 2),
+        prior.reshape(b * k, t, 2),
+        scene.for_problems(problem // k, problem % k),
+        config,
+    )
     return {name: r.view(b, k, -1) for name, r in blocks.items()}
 
 
@@ -830,7 +901,18 @@ def potr_residuals(
     left out. Arguments as in :func:`refine_candidates`.
     """
     _check_candidates(trajectories)
-    scene = _prepare_scene(seg_probs, boxes, box_mask, bev, config, trajectories.shape[0], trajectories, prior_covariance, det_heatmap, box_weights)
+    scene = _prepare_scene(
+        seg_probs,
+        boxes,
+        box_mask,
+        bev,
+        config,
+        trajectories.shape[0],
+        trajectories,
+        prior_covariance,
+        det_heatmap,
+        box_weights,
+    )
     return torch.cat(list(_candidate_blocks(trajectories, prior, scene, config).values()), dim=-1)
 
 
@@ -858,7 +940,18 @@ def potr_cost(
     (14.25, 0.0461)
     """
     _check_candidates(trajectories)
-    scene = _prepare_scene(seg_probs, boxes, box_mask, bev, config, trajectories.shape[0], trajectories, prior_covariance, det_heatmap, box_weights)
+    scene = _prepare_scene(
+        seg_probs,
+        boxes,
+        box_mask,
+        bev,
+        config,
+        trajectories.shape[0],
+        trajectories,
+        prior_covariance,
+        det_heatmap,
+        box_weights,
+    )
     return _cost_from_blocks(_candidate_blocks(trajectories, prior, scene, config), config, trajectories)
 
 
@@ -925,7 +1018,18 @@ def refine_candidates(
     _check_candidates(candidates)
     b, k, t, _ = candidates.shape
     covariance = {PriorSource.candidate: prior_covariance, PriorSource.given: given_prior_covariance}
-    scene = _prepare_scene(seg_probs, boxes, box_mask, bev, config, b, candidates, covariance[config.refine_prior], det_heatmap, box_weights)
+    scene = _prepare_scene(
+        seg_probs,
+        boxes,
+        box_mask,
+        bev,
+        config,
+        b,
+        candidates,
+        covariance[config.refine_prior],
+        det_heatmap,
+        box_weights,
+    )
     anchor = _prior_for(config.refine_prior, candidates, prior)
 
     anchors = anchor.reshape(b * k, t, 2)
@@ -961,9 +1065,17 @@ def refine_candidates(
         local_config = dataclasses.replace(config, smooth=False)
         smooth_config = dataclasses.replace(config, prior=False, srcm=False, drcm=False)
         has_local = config.prior or config.srcm or config.drcm
-        owner = _owner_rows(_candidate_blocks(candidates[:1, :1], anchor[:1, :1], scene, local_config), t, candidates) if has_local else None
+        owner = (
+            _owner_rows(_candidate_blocks(candidates[:1, :1], anchor[:1, :1], scene, local_config), t, candidates)
+            if has_local
+            else None
+        )
         jacobian = _banded_fd_jacobian(
-            residuals_for(local_config) if has_local else None, residuals_for(smooth_config) if config.smooth else None, owner, t, config.fd_step
+            residuals_for(local_config) if has_local else None,
+            residuals_for(smooth_config) if config.smooth else None,
+            owner,
+            t,
+            config.fd_step,
         )
     else:
         jacobian = JacobianMethod(config.jacobian.value)
@@ -982,9 +1094,15 @@ def refine_candidates(
     )
     refined = solution.x.view(b, k, t, 2)
     if config.prior and config.score_prior is not config.refine_prior:
-        scene = dataclasses.replace(scene, precision_factor=_precision_factor(covariance[config.score_prior], b, k, candidates))
+        scene = dataclasses.replace(
+            scene, precision_factor=_precision_factor(covariance[config.score_prior], b, k, candidates)
+        )
     with torch.no_grad():
-        terms = _cost_from_blocks(_candidate_blocks(refined, _prior_for(config.score_prior, candidates, prior), scene, config), config, refined)
+        terms = _cost_from_blocks(
+            _candidate_blocks(refined, _prior_for(config.score_prior, candidates, prior), scene, config),
+            config,
+            refined,
+        )
     score = torch.exp(-terms.total)
     best_index = terms.total.argmin(-1)  # = argmax of exp(-cost), without underflow ties
     best = refined[torch.arange(b, device=refined.device), best_index]

@@ -51,31 +51,77 @@ class Ablation:
 ABLATIONS: dict[str, Ablation] = {
     a.name: a
     for a in (
-        Ablation("bevfusion", {"fusion": CameraLidarFusion.bevfusion}, (TableRow("abl-manner", "BEVFusion"),),
-                 "BEVFusion's fusion instead of AGOT: LSS camera-to-BEV lift splatted on the LiDAR BEV grid, then its ConvFuser"),
-        Ablation("lidar-only", {"use_camera": False, "fusion": CameraLidarFusion.none},
-                 (TableRow("abl-manner", "LiDAR-only counterpart"),),
-                 "no camera (so no camera-LiDAR AGOT); DCMT on the BEV and text tokens"),
-        Ablation("no-dcmt", {"prompts": PromptInteraction.direct}, (TableRow("abl-manner", "w/o DCMT"),),
-                 "prompt AGOT on the untransformed tokens (no shared flow, no L_unf, no L_consist)"),
-        Ablation("no-prompts", {"prompts": PromptInteraction.none}, (TableRow("abl-manner", "w/o prompts interaction"),),
-                 "no prompt interaction (text tokens reach only the planner)"),
+        Ablation(
+            "bevfusion",
+            {"fusion": CameraLidarFusion.bevfusion},
+            (TableRow("abl-manner", "BEVFusion"),),
+            "BEVFusion's fusion instead of AGOT: LSS camera-to-BEV lift splatted on the LiDAR BEV grid, then its ConvFuser",
+        ),
+        Ablation(
+            "lidar-only",
+            {"use_camera": False, "fusion": CameraLidarFusion.none},
+            (TableRow("abl-manner", "LiDAR-only counterpart"),),
+            "no camera (so no camera-LiDAR AGOT); DCMT on the BEV and text tokens",
+        ),
+        Ablation(
+            "no-dcmt",
+            {"prompts": PromptInteraction.direct},
+            (TableRow("abl-manner", "w/o DCMT"),),
+            "prompt AGOT on the untransformed tokens (no shared flow, no L_unf, no L_consist)",
+        ),
+        Ablation(
+            "no-prompts",
+            {"prompts": PromptInteraction.none},
+            (TableRow("abl-manner", "w/o prompts interaction"),),
+            "no prompt interaction (text tokens reach only the planner)",
+        ),
         Ablation("no-reg", {"reg_weight": 0.0}, (TableRow("abl-interaction", "w/o L_reg"),), "AGOT without L_reg"),
         Ablation("no-ot-loss", {"ot_weight": 0.0}, (TableRow("abl-interaction", "w/o L_ot"),), "AGOT without L_ot"),
         Ablation("no-unf", {"unf_weight": 0.0}, (TableRow("abl-interaction", "w/o L_unf"),), "DCMT without L_unf"),
-        Ablation("no-consist", {"consist_weight": 0.0}, (TableRow("abl-interaction", "w/o L_consist"),), "DCMT without L_consist"),
-        Ablation("match-only", {"diversity_weight": 0.0, "consistency_weight": 0.0}, (TableRow("abl-plan-loss", "L_match"),),
-                 "L_plan = match only"),
-        Ablation("match-diversity", {"consistency_weight": 0.0}, (TableRow("abl-plan-loss", "L_match + L_diversity"),),
-                 "L_plan = match - diversity"),
-        Ablation("no-prior", {"refine_prior": False}, (TableRow("abl-refine", "w/o Prior"),), "POTR without Gamma_prior"),
-        Ablation("no-drcm", {"refine_drcm": False}, (TableRow("abl-refine", "w/o DRCM"),), "POTR without the detection risk cost map"),
-        Ablation("no-srcm", {"refine_srcm": False}, (TableRow("abl-refine", "w/o SRCM"),), "POTR without the semantic risk cost map"),
-        Ablation("no-smooth", {"refine_smooth": False}, (TableRow("abl-refine", "w/o Smooth"),), "POTR without Gamma_smooth"),
-        Ablation("no-refine", {"refine": False}, (TableRow("fig-abl-opt", "w/o optimization"),),
-                 "no POTR: the last denoising state is the plan"),
+        Ablation(
+            "no-consist",
+            {"consist_weight": 0.0},
+            (TableRow("abl-interaction", "w/o L_consist"),),
+            "DCMT without L_consist",
+        ),
+        Ablation(
+            "match-only",
+            {"diversity_weight": 0.0, "consistency_weight": 0.0},
+            (TableRow("abl-plan-loss", "L_match"),),
+            "L_plan = match only",
+        ),
+        Ablation(
+            "match-diversity",
+            {"consistency_weight": 0.0},
+            (TableRow("abl-plan-loss", "L_match + L_diversity"),),
+            "L_plan = match - diversity",
+        ),
+        Ablation(
+            "no-prior", {"refine_prior": False}, (TableRow("abl-refine", "w/o Prior"),), "POTR without Gamma_prior"
+        ),
+        Ablation(
+            "no-drcm",
+            {"refine_drcm": False},
+            (TableRow("abl-refine", "w/o DRCM"),),
+            "POTR without the detection risk cost map",
+        ),
+        Ablation(
+            "no-srcm",
+            {"refine_srcm": False},
+            (TableRow("abl-refine", "w/o SRCM"),),
+            "POTR without the semantic risk cost map",
+        ),
+        Ablation(
+            "no-smooth", {"refine_smooth": False}, (TableRow("abl-refine", "w/o Smooth"),), "POTR without Gamma_smooth"
+        ),
+        Ablation(
+            "no-refine",
+            {"refine": False},
+            (TableRow("fig-abl-opt", "w/o optimization"),),
+            "no POTR: the last denoising state is the plan",
+        ),
     )
-}  # fmt: skip
+}
 
 
 #: Ablations that change inference only (POTR switches): they may run a full model's checkpoint.
@@ -84,17 +130,48 @@ INFERENCE_ONLY = tuple(name for name, a in ABLATIONS.items() if all(k.startswith
 
 #: Models: name -> (changes to the preset, paper rows, summary).
 MODELS: dict[str, tuple[dict[str, Any], tuple[TableRow, ...], str]] = {
-    "cmmi": ({}, (TableRow("navsim-v1", "Ours"), TableRow("navsim-v2", "Ours"), TableRow("abl-manner", "Ours"),
-                  TableRow("abl-interaction", "Ours"), TableRow("abl-plan-loss", "Ours (L_match + L_diversity + L_cons.)"), TableRow("abl-refine", "Ours")),
-             "CMMI: AGOT + DCMT + perception heads + DFM multi-trajectory planner + POTR"),
-    "dfm": ({"use_lidar": False, "fusion": CameraLidarFusion.none, "prompts": PromptInteraction.none, "refine": False},
-            (TableRow("navsim-v1", "WAM-Flow"), TableRow("fig-abl-speed", "WAM-Flow")),
-            "WAM-Flow-style single-camera DFM planner (no LiDAR, AGOT, DCMT, POTR)"),
-    "ego-mlp": ({"use_camera": False, "use_lidar": False, "fusion": CameraLidarFusion.none, "prompts": PromptInteraction.none,
-                 "planner": Planner.ego_mlp, "refine": False}, (), "MLP from the ego status (velocity, acceleration, command); not in the paper"),
-    "constant-velocity": ({"use_camera": False, "use_lidar": False, "fusion": CameraLidarFusion.none, "prompts": PromptInteraction.none,
-                           "planner": Planner.constant_velocity, "refine": False}, (), "keeps the current velocity; no training; not in the paper"),
-}  # fmt: skip
+    "cmmi": (
+        {},
+        (
+            TableRow("navsim-v1", "Ours"),
+            TableRow("navsim-v2", "Ours"),
+            TableRow("abl-manner", "Ours"),
+            TableRow("abl-interaction", "Ours"),
+            TableRow("abl-plan-loss", "Ours (L_match + L_diversity + L_cons.)"),
+            TableRow("abl-refine", "Ours"),
+        ),
+        "CMMI: AGOT + DCMT + perception heads + DFM multi-trajectory planner + POTR",
+    ),
+    "dfm": (
+        {"use_lidar": False, "fusion": CameraLidarFusion.none, "prompts": PromptInteraction.none, "refine": False},
+        (TableRow("navsim-v1", "WAM-Flow"), TableRow("fig-abl-speed", "WAM-Flow")),
+        "WAM-Flow-style single-camera DFM planner (no LiDAR, AGOT, DCMT, POTR)",
+    ),
+    "ego-mlp": (
+        {
+            "use_camera": False,
+            "use_lidar": False,
+            "fusion": CameraLidarFusion.none,
+            "prompts": PromptInteraction.none,
+            "planner": Planner.ego_mlp,
+            "refine": False,
+        },
+        (),
+        "MLP from the ego status (velocity, acceleration, command); not in the paper",
+    ),
+    "constant-velocity": (
+        {
+            "use_camera": False,
+            "use_lidar": False,
+            "fusion": CameraLidarFusion.none,
+            "prompts": PromptInteraction.none,
+            "planner": Planner.constant_velocity,
+            "refine": False,
+        },
+        (),
+        "keeps the current velocity; no training; not in the paper",
+    ),
+}
 
 
 @dataclass(frozen=True)

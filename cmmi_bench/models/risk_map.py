@@ -47,7 +47,9 @@ def risk_config(config: ModelConfig) -> RefinementConfig:
     (True, True)
     """
     on = not config.refine
-    return dataclasses.replace(model_refinement_config(config), drcm=config.refine_drcm or on, srcm=config.refine_srcm or on)
+    return dataclasses.replace(
+        model_refinement_config(config), drcm=config.refine_drcm or on, srcm=config.refine_srcm or on
+    )
 
 
 def risk_cost_map(
@@ -82,8 +84,14 @@ def risk_cost_map(
     rows, cols = grid.shape
     x, y = grid.pixel_centres()
     xy = np.stack(np.meshgrid(x, y, indexing="ij"), axis=-1).reshape(1, rows * cols, 1, 2)  # B=1, K=pixels, T=1
-    seg = None if seg_probs is None or not config.srcm else torch.as_tensor(np.asarray(seg_probs, dtype=np.float64))[None]
-    box_tensor = torch.tensor([[[*b.center, *b.size, b.yaw] for b in boxes]], dtype=torch.float64).reshape(1, len(boxes), 7)
-    cost = potr_cost(torch.as_tensor(xy), torch.as_tensor(xy), seg, box_tensor if config.drcm else None, None, grid, config)
+    seg = (
+        None if seg_probs is None or not config.srcm else torch.as_tensor(np.asarray(seg_probs, dtype=np.float64))[None]
+    )
+    box_tensor = torch.tensor([[[*b.center, *b.size, b.yaw] for b in boxes]], dtype=torch.float64).reshape(
+        1, len(boxes), 7
+    )
+    cost = potr_cost(
+        torch.as_tensor(xy), torch.as_tensor(xy), seg, box_tensor if config.drcm else None, None, grid, config
+    )
     terms = tuple(name for name, on in (("srcm", config.srcm), ("drcm", config.drcm)) if on)
     return RiskMap((cost.srcm + cost.drcm).reshape(rows, cols).numpy(), grid, terms)

@@ -178,7 +178,9 @@ def sinkhorn_log(
         log_v = log_v + col_bias
         plan = _plan(log_kernel, log_u, log_v)
     else:
-        log_u, log_v, run, plan = _scaled_plan_iterations(cost, epsilon, a, b, log_a, log_b, row_bias, col_bias, tol, max_iterations, padded)
+        log_u, log_v, run, plan = _scaled_plan_iterations(
+            cost, epsilon, a, b, log_a, log_b, row_bias, col_bias, tol, max_iterations, padded
+        )
     with torch.no_grad():
         marginal_error = torch.maximum((plan.sum(dim=2) - a).abs().amax(dim=1), (plan.sum(dim=1) - b).abs().amax(dim=1))
     return SinkhornResult(
@@ -259,7 +261,9 @@ def _scaled_first_iteration(
         )
     if not safe:
         return None
-    stored = u[:, :, None] * kernel * v[:, None, :] if kernel_out is None else kernel.mul_(u[:, :, None]).mul_(v[:, None, :])
+    stored = (
+        u[:, :, None] * kernel * v[:, None, :] if kernel_out is None else kernel.mul_(u[:, :, None]).mul_(v[:, None, :])
+    )
     return torch.log(u), torch.log(v), stored
 
 
@@ -310,8 +314,20 @@ class _ScaledIterate:
     :meth:`converged` and :meth:`step` then run the loop of :func:`_scaled_plan_iterations`.
     """
 
-    def __init__(self, cost: Tensor, epsilon: float, a: Tensor, b: Tensor, log_a: Tensor, log_b: Tensor, row_bias: Tensor,
-                 col_bias: Tensor, padded: bool, differentiable: bool, kernel_out: Tensor | None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        cost: Tensor,
+        epsilon: float,
+        a: Tensor,
+        b: Tensor,
+        log_a: Tensor,
+        log_b: Tensor,
+        row_bias: Tensor,
+        col_bias: Tensor,
+        padded: bool,
+        differentiable: bool,
+        kernel_out: Tensor | None,
+    ) -> None:
         self.log_kernel = _log_kernel(cost, epsilon, row_bias, col_bias, padded)
         self.a, self.b, self.log_a, self.log_b = a, b, log_a, log_b
         self.row_bias, self.col_bias, self.differentiable = row_bias, col_bias, differentiable
@@ -405,8 +421,19 @@ def _scaled_plan_iterations(
     parts = [slice(start, start + width) for start in range(0, batch, width)]
     iterates = []
     for part in parts:
-        iterate = _ScaledIterate(cost[part], epsilon, a[part], b[part], log_a[part], log_b[part], row_bias[part], col_bias[part],
-                                 padded, differentiable, None if plan is None else plan[part])  # fmt: skip
+        iterate = _ScaledIterate(
+            cost[part],
+            epsilon,
+            a[part],
+            b[part],
+            log_a[part],
+            log_b[part],
+            row_bias[part],
+            col_bias[part],
+            padded,
+            differentiable,
+            None if plan is None else plan[part],
+        )
         while iterate.run < max_iterations and not iterate.converged(tol):
             iterate.step()
         iterates.append(iterate)

@@ -103,5 +103,7 @@ class WaypointTokenizer:
         posterior); rows need not be normalised exactly, they are used as given.
         """
         if probs.shape[-1] != self.num_tokens:
-            raise ValueError(f"probs must have {self.num_tokens} entries in the last dimension, got shape {tuple(probs.shape)}")
+            raise ValueError(
+                f"probs must have {self.num_tokens} entries in the last dimension, got shape {tuple(probs.shape)}"
+            )
         return probs @ self.values(probs.device, probs.dtype)

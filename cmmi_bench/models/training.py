@@ -109,8 +109,12 @@ def set_determinism(seed: int, device: torch.device) -> None:
 def check_precision(precision: Precision, device: torch.device) -> None:
     """An :class:`InputError` naming ``--precision`` when ``device`` cannot run ``precision``."""
     if device.type == "cuda" and precision is Precision.bf16 and not torch.cuda.is_bf16_supported():
-        raise InputError(None, "--precision", f"a precision {torch.cuda.get_device_name(device)} supports (fp32 or fp16: it has no bfloat16)",
-                         got="bf16")  # fmt: skip
+        raise InputError(
+            None,
+            "--precision",
+            f"a precision {torch.cuda.get_device_name(device)} supports (fp32 or fp16: it has no bfloat16)",
+            got="bf16",
+        )
 
 
 def autocast(precision: Precision, device: torch.device) -> AbstractContextManager[Any]:
@@ -200,13 +204,25 @@ class TrainState:
     history: list[dict[str, Any]] = field(default_factory=list)
 
     def to_json(self) -> dict[str, Any]:
-        return {"done": list(self.done), "stage": self.stage, "epoch": self.epoch, "step": self.step, "sums": dict(self.sums),
-                "history": self.history}  # fmt: skip
+        return {
+            "done": list(self.done),
+            "stage": self.stage,
+            "epoch": self.epoch,
+            "step": self.step,
+            "sums": dict(self.sums),
+            "history": self.history,
+        }
 
     @classmethod
     def from_json(cls, saved: dict[str, Any]) -> TrainState:
-        return cls(list(saved["done"]), saved["stage"], int(saved["epoch"]), int(saved.get("step", 0)), dict(saved.get("sums", {})),
-                   list(saved["history"]))  # fmt: skip
+        return cls(
+            list(saved["done"]),
+            saved["stage"],
+            int(saved["epoch"]),
+            int(saved.get("step", 0)),
+            dict(saved.get("sums", {})),
+            list(saved["history"]),
+        )
 
 
 @dataclass(frozen=True)
@@ -230,7 +246,11 @@ class _Optimisation:
     def state_dict(self) -> dict[str, Any] | None:
         if self.optimizer is None or self.scaler is None or self.scheduler is None:
             return None
-        return {"optimizer": self.optimizer.state_dict(), "scaler": self.scaler.state_dict(), "scheduler": self.scheduler.state_dict()}
+        return {
+            "optimizer": self.optimizer.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+        }
 
     def load_state_dict(self, saved: dict[str, Any]) -> None:
         if self.optimizer is None or self.scaler is None or self.scheduler is None:
@@ -243,7 +263,10 @@ class _Optimisation:
 
 
 def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+    }
 
 
 def _set_rng_state(saved: dict[str, Any] | None) -> None:
@@ -254,8 +277,16 @@ def _set_rng_state(saved: dict[str, Any] | None) -> None:
         torch.cuda.set_rng_state_all(saved["cuda"])
 
 
-def save_checkpoint(path: Path, spec: ModelSpec, config: ModelConfig, model: CMMIModel, seed: int, state: TrainState,
-                    optimisation: dict[str, Any] | None = None, options: TrainOptions = TrainOptions()) -> None:  # fmt: skip
+def save_checkpoint(
+    path: Path,
+    spec: ModelSpec,
+    config: ModelConfig,
+    model: CMMIModel,
+    seed: int,
+    state: TrainState,
+    optimisation: dict[str, Any] | None = None,
+    options: TrainOptions = TrainOptions(),
+) -> None:
     """Write a checkpoint atomically (weights on CPU, so it loads on any device).
 
     ``optimisation``: the stage's optimiser, scaler and schedule states (:class:`_Optimisation`),
@@ -288,7 +319,12 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     except Exception as exc:  # truncated or not a torch file
         raise InputError(path, None, "a readable torch checkpoint", got=f"{type(exc).__name__}: {exc}"[:200]) from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(path, "format", repr(CHECKPOINT_FORMAT), got=repr(payload.get("format") if isinstance(payload, dict) else type(payload)))
+        raise InputError(
+            path,
+            "format",
+            repr(CHECKPOINT_FORMAT),
+            got=repr(payload.get("format") if isinstance(payload, dict) else type(payload)),
+        )
     if payload.get("version", 1) == 1:  # the optimiser state alone, at an epoch boundary
         optimizer = payload.pop("optimizer", None)
         payload["optimisation"] = None if optimizer is None else {"optimizer": optimizer}
@@ -296,7 +332,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return payload
 
 
-def load_model(path: str | Path, device: torch.device | str = "cpu", **config_overrides: Any) -> tuple[ModelSpec, ModelConfig, CMMIModel, dict[str, Any]]:
+def load_model(
+    path: str | Path, device: torch.device | str = "cpu", **config_overrides: Any
+) -> tuple[ModelSpec, ModelConfig, CMMIModel, dict[str, Any]]:
     """The spec, config and model (weights loaded, eval mode, on ``device``) of a checkpoint.
 
     ``config_overrides`` change inference-only fields (``steps``, the ``refine*`` switches);
@@ -344,17 +382,38 @@ def train(
     ``allow_missing_sensors`` (zeros, counted in ``train.json``'s ``missing_sensors``).
     """
     if planning_data is not None and PLANNING not in stage_order(stage):
-        raise InputError(planning_data, "--planning-data", "a stage that plans (--stage planning or all) to train on it", got=f"--stage {stage}")
+        raise InputError(
+            planning_data,
+            "--planning-data",
+            "a stage that plans (--stage planning or all) to train on it",
+            got=f"--stage {stage}",
+        )
     run = DistributedRun.from_env()
     dev = run.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise InputError(None, "--device", "a device torch can use (no CUDA device is visible here)", got=device)
     check_precision(options.precision, dev)
     with process_group(run, dev):
-        return _train(spec, config, {PERCEPTION: Path(data), PLANNING: Path(planning_data if planning_data is not None else data)}, Path(out),
-                      stage=stage, epochs=epochs, seed=seed, device=device, split=split, max_steps=max_steps, limit=limit, init=init,
-                      resume=None if resume is None else Path(resume), options=options, progress=progress, run=run, dev=dev,
-                      allow_missing_sensors=allow_missing_sensors)  # fmt: skip
+        return _train(
+            spec,
+            config,
+            {PERCEPTION: Path(data), PLANNING: Path(planning_data if planning_data is not None else data)},
+            Path(out),
+            stage=stage,
+            epochs=epochs,
+            seed=seed,
+            device=device,
+            split=split,
+            max_steps=max_steps,
+            limit=limit,
+            init=init,
+            resume=None if resume is None else Path(resume),
+            options=options,
+            progress=progress,
+            run=run,
+            dev=dev,
+            allow_missing_sensors=allow_missing_sensors,
+        )
 
 
 def _resume_source(out: Path, resume: Path | None) -> Path | None:
@@ -364,10 +423,18 @@ def _resume_source(out: Path, resume: Path | None) -> Path | None:
         return own if own.exists() else None
     source = resume / CHECKPOINT_DIR / LAST
     if not source.exists():
-        raise InputError(resume, "--resume", f"a run folder with {CHECKPOINT_DIR}/{LAST} (the --out of an earlier `cmmi-bench train`)")
+        raise InputError(
+            resume,
+            "--resume",
+            f"a run folder with {CHECKPOINT_DIR}/{LAST} (the --out of an earlier `cmmi-bench train`)",
+        )
     if own.exists() and source.resolve() != own.resolve():
-        raise InputError(out, "--out", f"a run folder without {CHECKPOINT_DIR}/{LAST} to resume {resume} into (or --out {resume})",
-                         got="it holds a run of its own")  # fmt: skip
+        raise InputError(
+            out,
+            "--out",
+            f"a run folder without {CHECKPOINT_DIR}/{LAST} to resume {resume} into (or --out {resume})",
+            got="it holds a run of its own",
+        )
     return source
 
 
@@ -401,11 +468,26 @@ def _train(
     saved: dict[str, Any] | None = None
     if source is not None:
         saved = read_checkpoint(source)
-        if saved["model"] != spec.model or saved["ablation"] != spec.ablation or saved["config"] != config.to_json() or saved["seed"] != seed:
-            raise InputError(source, "config", f"a checkpoint of the same model, variant, config and seed to resume ({spec.model}/{spec.variant}, seed {seed}); "
-                             "use another --out", got=f"{saved['model']}/{saved['ablation'] or 'full'}, seed {saved['seed']}")  # fmt: skip
+        if (
+            saved["model"] != spec.model
+            or saved["ablation"] != spec.ablation
+            or saved["config"] != config.to_json()
+            or saved["seed"] != seed
+        ):
+            raise InputError(
+                source,
+                "config",
+                f"a checkpoint of the same model, variant, config and seed to resume ({spec.model}/{spec.variant}, seed {seed}); "
+                "use another --out",
+                got=f"{saved['model']}/{saved['ablation'] or 'full'}, seed {saved['seed']}",
+            )
         if saved["training"] != options.trajectory():
-            raise InputError(source, "training", f"a checkpoint trained with the same options to resume ({options.trajectory()})", got=str(saved["training"]))
+            raise InputError(
+                source,
+                "training",
+                f"a checkpoint trained with the same options to resume ({options.trajectory()})",
+                got=str(saved["training"]),
+            )
         model.load_state_dict(saved["weights"])
         state = TrainState.from_json(saved["state"])
     elif init is not None:
@@ -413,8 +495,14 @@ def _train(
     if options.grad_checkpointing:
         backbone = getattr(model.planner, "backbone", None)
         if not isinstance(backbone, HFBackbone):
-            raise InputError(None, "--grad-checkpointing", "a Hugging Face planner backbone (--backbone janus-1.5b, qwen2.5-3b or llava-7b)",
-                             got=f"backbone {config.backbone}" if model.planner is not None else f"{spec.model}, which has no planner backbone")  # fmt: skip
+            raise InputError(
+                None,
+                "--grad-checkpointing",
+                "a Hugging Face planner backbone (--backbone janus-1.5b, qwen2.5-3b or llava-7b)",
+                got=f"backbone {config.backbone}"
+                if model.planner is not None
+                else f"{spec.model}, which has no planner backbone",
+            )
         backbone.enable_gradient_checkpointing()
     model.to(dev)
     # one wrapper for every stage: parameters a stage does not use get no gradient (find_unused_parameters)
@@ -424,9 +512,18 @@ def _train(
     stages = stage_order(stage)
     datasets: dict[Path, DrivingDataset] = {}
     for path in dict.fromkeys(data[s] for s in stages):
-        datasets[path] = DrivingDataset(path, config, split=split, limit=limit, cache_dir=options.cache_dir, allow_missing_sensors=allow_missing_sensors)
+        datasets[path] = DrivingDataset(
+            path,
+            config,
+            split=split,
+            limit=limit,
+            cache_dir=options.cache_dir,
+            allow_missing_sensors=allow_missing_sensors,
+        )
         _check_not_empty(datasets[path], split)
-    missing = {path: ds.missing_sensors() for path, ds in datasets.items()}  # before the first step: a missing sensor fails here
+    missing = {
+        path: ds.missing_sensors() for path, ds in datasets.items()
+    }  # before the first step: a missing sensor fails here
     if saved is not None:
         _set_rng_state(saved.get("rng"))
     for current in stages:
@@ -435,9 +532,24 @@ def _train(
         if state.stage != current:
             state.stage, state.epoch, state.step, state.sums = current, 0, 0, {}
             saved = None  # its optimiser belongs to the stage that was interrupted
-        _run_stage(model, stage_losses, datasets[data[current]], current, state, spec=spec, config=config, seed=seed, epochs=epochs,
-                   max_steps=max_steps, options=options, saved=None if saved is None else saved["optimisation"], progress=progress,
-                   run=run, dev=dev, last=ckpt_dir / LAST)  # fmt: skip
+        _run_stage(
+            model,
+            stage_losses,
+            datasets[data[current]],
+            current,
+            state,
+            spec=spec,
+            config=config,
+            seed=seed,
+            epochs=epochs,
+            max_steps=max_steps,
+            options=options,
+            saved=None if saved is None else saved["optimisation"],
+            progress=progress,
+            run=run,
+            dev=dev,
+            last=ckpt_dir / LAST,
+        )
         saved = None
         state.done.append(current)
         if run.is_main:
@@ -445,14 +557,37 @@ def _train(
             save_checkpoint(ckpt_dir / LAST, spec, config, model, seed, state, options=options)
     seconds = time.perf_counter() - started
     if run.is_main:
-        atomic.write_json(out / "train.json", {
-            "model": spec.model, "variant": spec.variant, "preset": config.name, "seed": seed, "device": device, "world_size": run.world_size,
-            **options.to_json(), "resumed_from": None if source is None else str(source),
-            "stages": [{"stage": s, "data": str(data[s].resolve()), "samples": len(datasets[data[s]]), "done": s in state.done} for s in stages],
-            "epochs": epochs, "history": state.history, "seconds": seconds, "config": config.to_json(),
-            "missing_sensors": {"allowed": allow_missing_sensors, "samples": sum(len(ds) for ds in datasets.values()),
-                                **{role: sum(m[role] for m in missing.values()) for role in next(iter(missing.values()))}},
-        })  # fmt: skip
+        atomic.write_json(
+            out / "train.json",
+            {
+                "model": spec.model,
+                "variant": spec.variant,
+                "preset": config.name,
+                "seed": seed,
+                "device": device,
+                "world_size": run.world_size,
+                **options.to_json(),
+                "resumed_from": None if source is None else str(source),
+                "stages": [
+                    {
+                        "stage": s,
+                        "data": str(data[s].resolve()),
+                        "samples": len(datasets[data[s]]),
+                        "done": s in state.done,
+                    }
+                    for s in stages
+                ],
+                "epochs": epochs,
+                "history": state.history,
+                "seconds": seconds,
+                "config": config.to_json(),
+                "missing_sensors": {
+                    "allowed": allow_missing_sensors,
+                    "samples": sum(len(ds) for ds in datasets.values()),
+                    **{role: sum(m[role] for m in missing.values()) for role in next(iter(missing.values()))},
+                },
+            },
+        )
     barrier(run)  # no rank returns before rank 0's files are in place
     return TrainResult(ckpt_dir / LAST, state.history, seconds, model)
 
@@ -460,8 +595,14 @@ def _train(
 def _check_not_empty(dataset: DrivingDataset, split: str | None) -> None:
     if len(dataset) == 0:
         splits = sorted(set(dataset.dataset.scan("samples").select("split").collect()["split"].to_list()))
-        raise InputError(dataset.dataset.root, "split", f"samples of split {split!r} to train on (--split all trains on every sample)",
-                         got=f"splits {', '.join(map(repr, splits[:5]))}{' ...' if len(splits) > 5 else ''}" if splits else "no samples")  # fmt: skip
+        raise InputError(
+            dataset.dataset.root,
+            "split",
+            f"samples of split {split!r} to train on (--split all trains on every sample)",
+            got=f"splits {', '.join(map(repr, splits[:5]))}{' ...' if len(splits) > 5 else ''}"
+            if splits
+            else "no samples",
+        )
 
 
 class _StageLosses(nn.Module):
@@ -471,7 +612,9 @@ class _StageLosses(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, batch: dict[str, Any], stage: str, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+    def forward(
+        self, batch: dict[str, Any], stage: str, generator: torch.Generator | None = None
+    ) -> dict[str, torch.Tensor]:
         return self.model.losses(batch, stage, generator=generator)
 
 
@@ -482,24 +625,48 @@ def _has_losses(model: CMMIModel, dataset: DrivingDataset, stage: str, device: t
         return False
     model.eval()
     with torch.no_grad():  # its own noise: the check leaves torch's global generator where a resumed run expects it
-        return bool(model.losses(to_device(collate([dataset[0]]), device), stage, generator=torch.Generator(device=device).manual_seed(0)))
+        return bool(
+            model.losses(
+                to_device(collate([dataset[0]]), device), stage, generator=torch.Generator(device=device).manual_seed(0)
+            )
+        )
 
 
 def _epoch_batches(n: int, batch_size: int, seed: int, stage: str, epoch: int, run: DistributedRun) -> list[list[int]]:
     """The batches of one epoch of this process: a permutation seeded by ``(seed, stage, epoch)``,
     or under torchrun this rank's :class:`DistributedSampler` share (padded to equal steps on every rank)."""
     if run.distributed:
-        sampler = DistributedSampler(range(n), num_replicas=run.world_size, rank=run.rank, shuffle=True, seed=derived_seed(seed, stage, "order"))
+        sampler = DistributedSampler(
+            range(n), num_replicas=run.world_size, rank=run.rank, shuffle=True, seed=derived_seed(seed, stage, "order")
+        )
         sampler.set_epoch(epoch)
         order = list(sampler)
     else:
-        order = torch.randperm(n, generator=torch.Generator().manual_seed(derived_seed(seed, stage, epoch, "order"))).tolist()
+        order = torch.randperm(
+            n, generator=torch.Generator().manual_seed(derived_seed(seed, stage, epoch, "order"))
+        ).tolist()
     return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
 
 
-def _run_stage(model: CMMIModel, stage_losses: nn.Module, dataset: DrivingDataset, stage: str, state: TrainState, *, spec: ModelSpec,
-               config: ModelConfig, seed: int, epochs: int, max_steps: int | None, options: TrainOptions, saved: dict[str, Any] | None,
-               progress: bool, run: DistributedRun, dev: torch.device, last: Path) -> None:  # fmt: skip
+def _run_stage(
+    model: CMMIModel,
+    stage_losses: nn.Module,
+    dataset: DrivingDataset,
+    stage: str,
+    state: TrainState,
+    *,
+    spec: ModelSpec,
+    config: ModelConfig,
+    seed: int,
+    epochs: int,
+    max_steps: int | None,
+    options: TrainOptions,
+    saved: dict[str, Any] | None,
+    progress: bool,
+    run: DistributedRun,
+    dev: torch.device,
+    last: Path,
+) -> None:
     """Train ``stage`` from ``state``'s position to its last epoch, writing ``last`` as it goes."""
     params = model.trainable(stage)
     if not _has_losses(model, dataset, stage, dev):
@@ -508,15 +675,24 @@ def _run_stage(model: CMMIModel, stage_losses: nn.Module, dataset: DrivingDatase
     per_epoch = math.ceil(math.ceil(math.ceil(len(dataset) / run.world_size) / config.batch_size) / options.accumulate)
     steps = per_epoch if max_steps is None else min(max_steps, per_epoch)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    opt = _Optimisation(optimizer, torch.amp.GradScaler(dev.type, enabled=options.precision is Precision.fp16),
-                        torch.optim.lr_scheduler.LambdaLR(optimizer, lr_factor(options.lr_schedule, options.warmup_steps, epochs * steps)))  # fmt: skip
+    opt = _Optimisation(
+        optimizer,
+        torch.amp.GradScaler(dev.type, enabled=options.precision is Precision.fp16),
+        torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lr_factor(options.lr_schedule, options.warmup_steps, epochs * steps)
+        ),
+    )
     if saved is not None:
         opt.load_state_dict(saved)
     plan = BatchPlan()
-    loader = make_loader(dataset, plan, workers=options.workers, seed=derived_seed(seed, stage, "loader"), pin_memory=dev.type == "cuda")
+    loader = make_loader(
+        dataset, plan, workers=options.workers, seed=derived_seed(seed, stage, "loader"), pin_memory=dev.type == "cuda"
+    )
     no_sync = stage_losses.no_sync if isinstance(stage_losses, DistributedDataParallel) else None
     while state.epoch < epochs:
-        groups = _groups(_epoch_batches(len(dataset), config.batch_size, seed, stage, state.epoch, run), options.accumulate)[:steps]
+        groups = _groups(
+            _epoch_batches(len(dataset), config.batch_size, seed, stage, state.epoch, run), options.accumulate
+        )[:steps]
         plan.set([b for g in groups[state.step :] for b in g])
         batches: Iterator[dict[str, Any]] = iter(loader) if plan.batches else iter(())
         model.train()
@@ -524,8 +700,11 @@ def _run_stage(model: CMMIModel, stage_losses: nn.Module, dataset: DrivingDatase
             task = bar.add_task(f"{stage} {state.epoch + 1}/{epochs}", total=steps, completed=state.step, losses="")
             while state.step < steps:
                 micro = [to_device(next(batches), dev) for _ in groups[state.step]]
-                noise = torch.Generator(device=dev).manual_seed(derived_seed(seed, stage, state.epoch, state.step, "noise",
-                                                                             *((run.rank,) if run.distributed else ())))  # fmt: skip
+                noise = torch.Generator(device=dev).manual_seed(
+                    derived_seed(
+                        seed, stage, state.epoch, state.step, "noise", *((run.rank,) if run.distributed else ())
+                    )
+                )
 
                 def loss(batch: dict[str, Any], noise: torch.Generator = noise) -> tuple[Tensor, dict[str, Tensor]]:
                     terms = stage_losses(batch, stage, generator=noise)
@@ -539,10 +718,22 @@ def _run_stage(model: CMMIModel, stage_losses: nn.Module, dataset: DrivingDatase
                 for k, v in values.items():
                     state.sums[k] = state.sums.get(k, 0.0) + v
                 bar.update(task, advance=1, losses=" ".join(f"{k} {v:.3f}" for k, v in values.items()))
-                if options.checkpoint_every is not None and state.step % options.checkpoint_every == 0 and state.step < steps and run.is_main:
+                if (
+                    options.checkpoint_every is not None
+                    and state.step % options.checkpoint_every == 0
+                    and state.step < steps
+                    and run.is_main
+                ):
                     save_checkpoint(last, spec, config, model, seed, state, opt.state_dict(), options)
         broadcast_buffers(model, run)
-        state.history.append({"stage": stage, "epoch": state.epoch, "steps": steps, **{k: v / max(steps, 1) for k, v in state.sums.items()}})
+        state.history.append(
+            {
+                "stage": stage,
+                "epoch": state.epoch,
+                "steps": steps,
+                **{k: v / max(steps, 1) for k, v in state.sums.items()},
+            }
+        )
         state.epoch, state.step, state.sums = state.epoch + 1, 0, {}
         if run.is_main:
             save_checkpoint(last, spec, config, model, seed, state, opt.state_dict(), options)
@@ -570,5 +761,12 @@ class _NoProgress:
 def _progress(enabled: bool) -> Any:
     if not enabled:
         return _NoProgress()
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[losses]}"),
-                    console=stderr, transient=False)  # fmt: skip
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[losses]}"),
+        console=stderr,
+        transient=False,
+    )

@@ -46,28 +46,40 @@ class PaperTable:
     def caption(self) -> str:
         """What the marks mean, where each measured row comes from, and whether it is comparable."""
         spec = self.spec
-        lines = [f"{spec.title}; the paper's Table \"{spec.label}\"."]
+        lines = [f'{spec.title}; the paper\'s Table "{spec.label}".']
         if spec.marked_groups:
-            scope = "" if spec.marked_groups == {g.key for g in spec.groups} else " among the " + " and ".join(
-                g.heading or "Ours" for g in spec.groups if g.key in spec.marked_groups
-            ) + " rows"
+            scope = (
+                ""
+                if spec.marked_groups == {g.key for g in spec.groups}
+                else " among the "
+                + " and ".join(g.heading or "Ours" for g in spec.groups if g.key in spec.marked_groups)
+                + " rows"
+            )
             per = "class (row)" if spec.transposed else "column"
-            lines.append(f"Bold / underline: best / second-best published result per {per}{scope}, recomputed from the numbers "
-                         "in each metric's better direction.")  # fmt: skip
+            lines.append(
+                f"Bold / underline: best / second-best published result per {per}{scope}, recomputed from the numbers "
+                "in each metric's better direction."
+            )
         if spec.note:
             lines.append(spec.note)
         if self.measured:
-            lines.append(f"Rows marked {MEASURED_MARK} were measured with cmmi-bench, not taken from the paper, and are not ranked:")
+            lines.append(
+                f"Rows marked {MEASURED_MARK} were measured with cmmi-bench, not taken from the paper, and are not ranked:"
+            )
             for row in self.measured:
                 measured_on = "; ".join(p.describe() for p in row.sources)
                 lines.append(f"{MEASURED_MARK} {row.label}: {measured_on}; {row.run.describe()}.")
             if any(r.synthetic for r in self.measured):
                 lines.append("Measured on a SYNTHETIC split: not comparable with the published numbers.")
             if any(r.small for r in self.measured):
-                lines.append("Measured on a SMALL split (fewer items than the paper's): not comparable with the published numbers.")
+                lines.append(
+                    "Measured on a SMALL split (fewer items than the paper's): not comparable with the published numbers."
+                )
             if any(r.other_rules for r in self.measured):
-                lines.append("Rows labelled [other rules: ...] were scored under other rules than this table's (--allow-other-rules): "
-                             "not comparable with the published numbers or with the other rows.")
+                lines.append(
+                    "Rows labelled [other rules: ...] were scored under other rules than this table's (--allow-other-rules): "
+                    "not comparable with the published numbers or with the other rows."
+                )
             untouched = [m.header for m in spec.metrics if m.source is None]
             if untouched:
                 lines.append(f"Not measurable here: {', '.join(untouched)} (labels withheld by the benchmark).")
@@ -84,7 +96,9 @@ def _ranks(spec: TableSpec, published: Sequence[PublishedRow]) -> dict[tuple[int
     return out
 
 
-def assemble_table(name: str, results: Sequence[str | Path] = (), labels: Sequence[str] = (), *, allow_other_rules: bool = False) -> PaperTable:
+def assemble_table(
+    name: str, results: Sequence[str | Path] = (), labels: Sequence[str] = (), *, allow_other_rules: bool = False
+) -> PaperTable:
     """Table ``name`` with its published rows and the measured rows of ``results``.
 
     Parameters
@@ -101,5 +115,7 @@ def assemble_table(name: str, results: Sequence[str | Path] = (), labels: Sequen
     if results:  # the reports are read with polars and the store: a table of published rows alone starts without them
         from cmmi_bench.paper.measured import measured_rows
 
-        measured, notes = measured_rows(spec, [Path(p) for p in results], list(labels), variants, allow_other_rules=allow_other_rules)
+        measured, notes = measured_rows(
+            spec, [Path(p) for p in results], list(labels), variants, allow_other_rules=allow_other_rules
+        )
     return PaperTable(spec, published, measured, _ranks(spec, published), notes)

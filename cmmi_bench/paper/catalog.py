@@ -155,28 +155,85 @@ class TableSpec:
 NAVSIM_NAVTEST = 12_146  # navtest tokens, the split of both NAVSIM tables
 NUSCENES_VAL = 6_019  # nuScenes v1.0-trainval val keyframes
 
-NAVSIM_V1 = Protocol("navsim", "v1.1", "NAVSIM v1.1 PDMS", ("inputs.scenes", "summary.rows"), "scenes", NAVSIM_NAVTEST, "navtest")
-NAVSIM_V2 = Protocol("navsim", "v2", "NAVSIM v2 EPDMS", ("inputs.scenes", "summary.rows"), "scenes", NAVSIM_NAVTEST, "navtest")
-BENCH2DRIVE = Protocol("bench2drive", "v0.0.3", "Bench2Drive", ("extra.denominator", "summary.routes"), "routes", 220, "bench2drive220")
-OPEN_LOOP = Protocol("nuscenes-open-loop", "omnidrive", "nuScenes open-loop (OmniDrive convention)",
-                     ("inputs.samples_counted",), "samples", NUSCENES_VAL, "nuScenes val")  # fmt: skip
-NUSCENES_DET = Protocol("nuscenes-detection", "detection_cvpr_2019", "nuScenes detection", ("inputs.samples",), "samples",
-                        NUSCENES_VAL, "nuScenes val")  # fmt: skip
-AV2_DET = Protocol("av2-detection", f"av2-api {AV2_API_VERSION}, roi on", "Argoverse 2 detection", ("inputs.sweeps",), "sweeps",
-                   None, "Argoverse 2 val")  # fmt: skip
-NUSCENES_SEG = Protocol("bev-segmentation", "bevfusion-evaluate_map", "BEV segmentation (nuScenes classes)", ("inputs.samples",),
-                        "samples", NUSCENES_VAL, "nuScenes val", (("classes", "nuscenes"),))  # fmt: skip
-AV2_SEG = Protocol("bev-segmentation", "bevfusion-evaluate_map", "BEV segmentation (Argoverse 2 classes)", ("inputs.samples",),
-                   "samples", None, "Argoverse 2 val", (("classes", "av2"),))  # fmt: skip
+NAVSIM_V1 = Protocol(
+    "navsim", "v1.1", "NAVSIM v1.1 PDMS", ("inputs.scenes", "summary.rows"), "scenes", NAVSIM_NAVTEST, "navtest"
+)
+NAVSIM_V2 = Protocol(
+    "navsim", "v2", "NAVSIM v2 EPDMS", ("inputs.scenes", "summary.rows"), "scenes", NAVSIM_NAVTEST, "navtest"
+)
+BENCH2DRIVE = Protocol(
+    "bench2drive", "v0.0.3", "Bench2Drive", ("extra.denominator", "summary.routes"), "routes", 220, "bench2drive220"
+)
+OPEN_LOOP = Protocol(
+    "nuscenes-open-loop",
+    "omnidrive",
+    "nuScenes open-loop (OmniDrive convention)",
+    ("inputs.samples_counted",),
+    "samples",
+    NUSCENES_VAL,
+    "nuScenes val",
+)
+NUSCENES_DET = Protocol(
+    "nuscenes-detection",
+    "detection_cvpr_2019",
+    "nuScenes detection",
+    ("inputs.samples",),
+    "samples",
+    NUSCENES_VAL,
+    "nuScenes val",
+)
+AV2_DET = Protocol(
+    "av2-detection",
+    f"av2-api {AV2_API_VERSION}, roi on",
+    "Argoverse 2 detection",
+    ("inputs.sweeps",),
+    "sweeps",
+    None,
+    "Argoverse 2 val",
+)
+NUSCENES_SEG = Protocol(
+    "bev-segmentation",
+    "bevfusion-evaluate_map",
+    "BEV segmentation (nuScenes classes)",
+    ("inputs.samples",),
+    "samples",
+    NUSCENES_VAL,
+    "nuScenes val",
+    (("classes", "nuscenes"),),
+)
+AV2_SEG = Protocol(
+    "bev-segmentation",
+    "bevfusion-evaluate_map",
+    "BEV segmentation (Argoverse 2 classes)",
+    ("inputs.samples",),
+    "samples",
+    None,
+    "Argoverse 2 val",
+    (("classes", "av2"),),
+)
 
 _UP, _DOWN = r"~$\uparrow$", r"~$\downarrow$"
 
 
-def _metric(key: str, header: str, source: MetricSource | None, decimals: int = 1, direction: Direction = Direction.higher,
-         unit: str = "%") -> Metric:  # fmt: skip
+def _metric(
+    key: str,
+    header: str,
+    source: MetricSource | None,
+    decimals: int = 1,
+    direction: Direction = Direction.higher,
+    unit: str = "%",
+) -> Metric:
     """A metric column; ``header`` gets the paper's arrow (↑ plain, ``$\\uparrow$`` in LaTeX)."""
     up = direction is Direction.higher
-    return Metric(key, header + (" ↑" if up else " ↓"), header.replace("%", r"\%") + (_UP if up else _DOWN), unit, decimals, direction, source)
+    return Metric(
+        key,
+        header + (" ↑" if up else " ↓"),
+        header.replace("%", r"\%") + (_UP if up else _DOWN),
+        unit,
+        decimals,
+        direction,
+        source,
+    )
 
 
 def _navsim_metrics(protocol: Protocol) -> tuple[Metric, ...]:
@@ -200,25 +257,53 @@ def _check(key: str, header: str, false_mark: str = "✗") -> Attribute:
 
 def _open_loop_metrics() -> tuple[Metric, ...]:
     return tuple(
-        _metric(f"{name}_{horizon}", f"{header} {label}", MetricSource(OPEN_LOOP, f"{name}_{horizon}"), 2, Direction.lower, unit)
-        for name, header, unit in (("l2", "L2 (m)", "m"), ("collision", "Collision (%)", "%"), ("intersection", "Intersection (%)", "%"))
+        _metric(
+            f"{name}_{horizon}",
+            f"{header} {label}",
+            MetricSource(OPEN_LOOP, f"{name}_{horizon}"),
+            2,
+            Direction.lower,
+            unit,
+        )
+        for name, header, unit in (
+            ("l2", "L2 (m)", "m"),
+            ("collision", "Collision (%)", "%"),
+            ("intersection", "Intersection (%)", "%"),
+        )
         for horizon, label in (("1s", "1s"), ("2s", "2s"), ("3s", "3s"), ("avg", "Avg."))
     )
 
 
 def _b2d_metrics() -> tuple[Metric, ...]:
-    core = (("ds", "DS", "driving_score", "%"), ("rc", "RC", "route_completion", "%"), ("is", "IS", "infraction_score", "fraction"),
-            ("sr", "SR", "success_rate", "%"))  # fmt: skip
-    infractions = tuple(_metric(k, k.upper(), MetricSource(BENCH2DRIVE, k), 2, Direction.lower, "per km")
-                        for k in ("cp", "cv", "cl", "rl", "ss", "or", "ab", "yev"))  # fmt: skip
+    core = (
+        ("ds", "DS", "driving_score", "%"),
+        ("rc", "RC", "route_completion", "%"),
+        ("is", "IS", "infraction_score", "fraction"),
+        ("sr", "SR", "success_rate", "%"),
+    )
+    infractions = tuple(
+        _metric(k, k.upper(), MetricSource(BENCH2DRIVE, k), 2, Direction.lower, "per km")
+        for k in ("cp", "cv", "cl", "rl", "ss", "or", "ab", "yev")
+    )
     return (*(_metric(k, h, MetricSource(BENCH2DRIVE, s), 2, unit=u) for k, h, s, u in core), *infractions)
 
 
-_NUSCENES_SEG_CLASSES = (("drivable", "Drivable", "drivable_area"), ("ped_crossing", "Ped.Cross.", "ped_crossing"),
-                         ("walkway", "Walkway", "walkway"), ("stop_line", "Stop Line", "stop_line"),
-                         ("carpark", "Carpark", "carpark_area"), ("divider", "Divider", "divider"))  # fmt: skip
-_AV2_SEG_CLASSES = (("drivable", "Drivable", "drivable"), ("bicycle", "Bicycle", "bicycle"), ("vehicle", "Vehicle", "vehicle"),
-                    ("stop_sign", "Stop sign", "stop_sign"), ("pedestrian", "Pedestrian", "pedestrian"), ("bollard", "Bollard", "bollard"))  # fmt: skip
+_NUSCENES_SEG_CLASSES = (
+    ("drivable", "Drivable", "drivable_area"),
+    ("ped_crossing", "Ped.Cross.", "ped_crossing"),
+    ("walkway", "Walkway", "walkway"),
+    ("stop_line", "Stop Line", "stop_line"),
+    ("carpark", "Carpark", "carpark_area"),
+    ("divider", "Divider", "divider"),
+)
+_AV2_SEG_CLASSES = (
+    ("drivable", "Drivable", "drivable"),
+    ("bicycle", "Bicycle", "bicycle"),
+    ("vehicle", "Vehicle", "vehicle"),
+    ("stop_sign", "Stop sign", "stop_sign"),
+    ("pedestrian", "Pedestrian", "pedestrian"),
+    ("bollard", "Bollard", "bollard"),
+)
 
 
 def _seg_metrics(classes: tuple[tuple[str, str, str], ...], protocol: Protocol) -> tuple[Metric, ...]:
@@ -226,64 +311,112 @@ def _seg_metrics(classes: tuple[tuple[str, str, str], ...], protocol: Protocol) 
     return (*rows, _metric("mean", "Average", MetricSource(protocol, "miou", 100.0)))
 
 
-_AV2_DET_CLASSES = (("vehicle", "Veh.", "regular_vehicle"), ("bus", "Bus", "bus"), ("pedestrian", "Ped.", "pedestrian"),
-                    ("truck", "Truck", "truck"), ("bicyclist", "Bicyclist", "bicyclist"))  # fmt: skip
+_AV2_DET_CLASSES = (
+    ("vehicle", "Veh.", "regular_vehicle"),
+    ("bus", "Bus", "bus"),
+    ("pedestrian", "Ped.", "pedestrian"),
+    ("truck", "Truck", "truck"),
+    ("bicyclist", "Bicyclist", "bicyclist"),
+)
 
-_TEST_SPLIT_NOTE = ("The paper's nuScenes mAP / NDS here equal its nuScenes test-split numbers (Ours 74.0 / 78.0, BEVFusion "
-                    "69.2 / 71.8 in nuscenes-det); a measured row has what its nuscenes-det report scored.")
+_TEST_SPLIT_NOTE = (
+    "The paper's nuScenes mAP / NDS here equal its nuScenes test-split numbers (Ours 74.0 / 78.0, BEVFusion "
+    "69.2 / 71.8 in nuscenes-det); a measured row has what its nuscenes-det report scored."
+)
 
 TABLES: dict[str, TableSpec] = {
     spec.name: spec
     for spec in (
         TableSpec(
-            "navsim-v1", "table_navsim-v1", "NAVSIM navtest, original open-loop metrics (PDMS)",
+            "navsim-v1",
+            "table_navsim-v1",
+            "NAVSIM navtest, original open-loop metrics (PDMS)",
             (Attribute("paradigm", "Paradigm"), Attribute("backbone", "Backbone"), Attribute("input", "Input")),
             _navsim_metrics(NAVSIM_V1),
-            (Group("traditional", "Traditional End-to-End Manner"), Group("vla", "VLA-Based End-to-End Manner"), Group("ours", None)),
+            (
+                Group("traditional", "Traditional End-to-End Manner"),
+                Group("vla", "VLA-Based End-to-End Manner"),
+                Group("ours", None),
+            ),
             frozenset({"vla", "ours"}),
         ),
         TableSpec(
-            "navsim-v2", "table_navsim-v2", "NAVSIM navtest, extended open-loop metrics (EPDMS)",
+            "navsim-v2",
+            "table_navsim-v2",
+            "NAVSIM navtest, extended open-loop metrics (EPDMS)",
             (Attribute("input", "Input"),),
-            tuple(_metric(k, h, MetricSource(NAVSIM_V2, k)) for k, h in (("nc", "NC"), ("dac", "DAC"), ("ep", "EP"), ("ttc", "TTC"),
-                                                                       ("ddc", "DDC"), ("lk", "LK"), ("ec", "EC"), ("epdms", "EPDMS"))),  # fmt: skip
+            tuple(
+                _metric(k, h, MetricSource(NAVSIM_V2, k))
+                for k, h in (
+                    ("nc", "NC"),
+                    ("dac", "DAC"),
+                    ("ep", "EP"),
+                    ("ttc", "TTC"),
+                    ("ddc", "DDC"),
+                    ("lk", "LK"),
+                    ("ec", "EC"),
+                    ("epdms", "EPDMS"),
+                )
+            ),
             (Group("methods", None), Group("ours", None)),
             frozenset({"methods", "ours"}),
         ),
         TableSpec(
-            "bench2drive", "table_benchdrive", "Bench2Drive closed-loop core metrics and subdivision infraction scores",
+            "bench2drive",
+            "table_benchdrive",
+            "Bench2Drive closed-loop core metrics and subdivision infraction scores",
             (Attribute("input", "Input Modality"),),
             _b2d_metrics(),
-            (Group("traditional", "Traditional End-to-End Manner"), Group("vla", "VLM/VLA-Based End-to-End Manner"), Group("ours", None)),
+            (
+                Group("traditional", "Traditional End-to-End Manner"),
+                Group("vla", "VLM/VLA-Based End-to-End Manner"),
+                Group("ours", None),
+            ),
             frozenset({"vla", "ours"}),
         ),
         TableSpec(
-            "nuscenes-plan", "table_nuscenes", "nuScenes open-loop planning (OmniDrive convention)",
+            "nuscenes-plan",
+            "table_nuscenes",
+            "nuScenes open-loop planning (OmniDrive convention)",
             (_check("ego_bev", "Ego Status BEV", "-"), _check("ego_planner", "Ego Status Planner", "-")),
             _open_loop_metrics(),
-            (Group("traditional", "Traditional Modular End-to-End Paradigm"), Group("vla", "VLM/VLA-Based End-to-End Paradigm"),
-             Group("ours", None)),  # fmt: skip
+            (
+                Group("traditional", "Traditional Modular End-to-End Paradigm"),
+                Group("vla", "VLM/VLA-Based End-to-End Paradigm"),
+                Group("ours", None),
+            ),
             frozenset({"vla", "ours"}),
         ),
         TableSpec(
-            "nuscenes-det", "table_perception-nuscene", "nuScenes 3D object detection, validation and test",
+            "nuscenes-det",
+            "table_perception-nuscene",
+            "nuScenes 3D object detection, validation and test",
             (Attribute("modality", "Modality"),),
-            (_metric("val_map", "val mAP", MetricSource(NUSCENES_DET, "mean_ap", 100.0)),
-             _metric("val_nds", "val NDS", MetricSource(NUSCENES_DET, "nd_score", 100.0)),
-             _metric("test_map", "test mAP", None), _metric("test_nds", "test NDS", None)),  # fmt: skip
+            (
+                _metric("val_map", "val mAP", MetricSource(NUSCENES_DET, "mean_ap", 100.0)),
+                _metric("val_nds", "val NDS", MetricSource(NUSCENES_DET, "nd_score", 100.0)),
+                _metric("test_map", "test mAP", None),
+                _metric("test_nds", "test NDS", None),
+            ),
             (Group("methods", None), Group("ours", None)),
             frozenset({"methods", "ours"}),
         ),
         TableSpec(
-            "av2-det", "table_arg_detection", "Argoverse 2 3D object detection",
+            "av2-det",
+            "table_arg_detection",
+            "Argoverse 2 3D object detection",
             (),
-            (_metric("map", "mAP", MetricSource(AV2_DET, "map")),
-             *(_metric(k, h, MetricSource(AV2_DET, "ap", per_class=c)) for k, h, c in _AV2_DET_CLASSES)),  # fmt: skip
+            (
+                _metric("map", "mAP", MetricSource(AV2_DET, "map")),
+                *(_metric(k, h, MetricSource(AV2_DET, "ap", per_class=c)) for k, h, c in _AV2_DET_CLASSES),
+            ),
             (Group("methods", None), Group("ours", None)),
             frozenset({"methods", "ours"}),
         ),
         TableSpec(
-            "nuscenes-seg", "table_segment-nuscene", "nuScenes BEV map segmentation IoU (val)",
+            "nuscenes-seg",
+            "table_segment-nuscene",
+            "nuScenes BEV map segmentation IoU (val)",
             (Attribute("modality", "Modality"),),
             _seg_metrics(_NUSCENES_SEG_CLASSES, NUSCENES_SEG),
             (Group("methods", None),),
@@ -291,7 +424,9 @@ TABLES: dict[str, TableSpec] = {
             transposed=True,
         ),
         TableSpec(
-            "av2-seg", "table_segment-arg", "Argoverse 2 BEV segmentation IoU",
+            "av2-seg",
+            "table_segment-arg",
+            "Argoverse 2 BEV segmentation IoU",
             (),
             _seg_metrics(_AV2_SEG_CLASSES, AV2_SEG),
             (Group("methods", None),),
@@ -299,7 +434,9 @@ TABLES: dict[str, TableSpec] = {
             transposed=True,
         ),
         TableSpec(
-            "abl-manner", "table_abl_manner", "Ablation: interaction manners (nuScenes and NAVSIM)",
+            "abl-manner",
+            "table_abl_manner",
+            "Ablation: interaction manners (nuScenes and NAVSIM)",
             (),
             _NUSCENES_AND_NAVSIM,
             _ABLATION_GROUPS,
@@ -309,8 +446,15 @@ TABLES: dict[str, TableSpec] = {
             note=_TEST_SPLIT_NOTE,
         ),
         TableSpec(
-            "abl-interaction", "table_abl_interaction", "Ablation: AGOT and DCMT losses (nuScenes and NAVSIM)",
-            (_check("l_reg", "AGOT L_reg"), _check("l_ot", "AGOT L_ot"), _check("l_unf", "DCMT L_unf"), _check("l_consist", "DCMT L_consist")),
+            "abl-interaction",
+            "table_abl_interaction",
+            "Ablation: AGOT and DCMT losses (nuScenes and NAVSIM)",
+            (
+                _check("l_reg", "AGOT L_reg"),
+                _check("l_ot", "AGOT L_ot"),
+                _check("l_unf", "DCMT L_unf"),
+                _check("l_consist", "DCMT L_consist"),
+            ),
             _NUSCENES_AND_NAVSIM,
             _ABLATION_GROUPS,
             frozenset(),
@@ -319,8 +463,14 @@ TABLES: dict[str, TableSpec] = {
             note=_TEST_SPLIT_NOTE,
         ),
         TableSpec(
-            "abl-plan-loss", "table_abl_multi_traj", "Ablation: planning losses L_plan (NAVSIM)",
-            (_check("l_match", "L_match", ""), _check("l_diversity", "L_diversity", ""), _check("l_cons", "L_cons.", "")),
+            "abl-plan-loss",
+            "table_abl_multi_traj",
+            "Ablation: planning losses L_plan (NAVSIM)",
+            (
+                _check("l_match", "L_match", ""),
+                _check("l_diversity", "L_diversity", ""),
+                _check("l_cons", "L_cons.", ""),
+            ),
             _navsim_metrics(NAVSIM_V1),
             (Group("rows", None),),
             frozenset(),
@@ -328,7 +478,9 @@ TABLES: dict[str, TableSpec] = {
             model="cmmi",
         ),
         TableSpec(
-            "abl-backbone", "table_abl_vlm", "Ablation: VLA foundations (NAVSIM)",
+            "abl-backbone",
+            "table_abl_vlm",
+            "Ablation: VLA foundations (NAVSIM)",
             (),
             _navsim_metrics(NAVSIM_V1),
             (Group("rows", None),),
@@ -337,7 +489,9 @@ TABLES: dict[str, TableSpec] = {
             model="cmmi",
         ),
         TableSpec(
-            "abl-refine", "table_abl_opt", "Ablation: perception-oriented trajectory refinement objectives (NAVSIM)",
+            "abl-refine",
+            "table_abl_opt",
+            "Ablation: perception-oriented trajectory refinement objectives (NAVSIM)",
             (_check("prior", "Prior"), _check("drcm", "DRCM"), _check("srcm", "SRCM"), _check("smooth", "Smooth")),
             _navsim_metrics(NAVSIM_V1),
             (Group("full", None), Group("ablations", None)),

@@ -29,7 +29,9 @@ class Rank(str, Enum):
     second = "second"
 
 
-def rank_column(values: Sequence[float | None], direction: Direction, eligible: Sequence[bool] | None = None) -> list[Rank | None]:
+def rank_column(
+    values: Sequence[float | None], direction: Direction, eligible: Sequence[bool] | None = None
+) -> list[Rank | None]:
     """The :class:`Rank` of each value (``None`` for the rest), better meaning ``direction``.
 
     Parameters

@@ -73,10 +73,18 @@ class Provenance:
         where = ", ".join(x for x in (self.data, None if self.split is None else f"split(s) {self.split}") if x)
         size = "size unknown" if self.size is None else f"{self.size:,} {self.protocol.size_unit}"
         bench = self.protocol.benchmark_size
-        paper = f"the paper: {self.protocol.benchmark_split}" + ("" if bench is None else f", {bench:,} {self.protocol.size_unit}")
-        rules = f"{self.protocol.name} {self.protocol.version}" if self.other_rules is None else f"{self.other_rules} (NOT the table's {self.protocol.version})"
-        return (f"{rules} on {self.dataset or 'an unnamed dataset'}"
-                f"{f' ({where})' if where else ''}, {size} ({paper}) [{self.path}]")  # fmt: skip
+        paper = f"the paper: {self.protocol.benchmark_split}" + (
+            "" if bench is None else f", {bench:,} {self.protocol.size_unit}"
+        )
+        rules = (
+            f"{self.protocol.name} {self.protocol.version}"
+            if self.other_rules is None
+            else f"{self.other_rules} (NOT the table's {self.protocol.version})"
+        )
+        return (
+            f"{rules} on {self.dataset or 'an unnamed dataset'}"
+            f"{f' ({where})' if where else ''}, {size} ({paper}) [{self.path}]"
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,7 +105,11 @@ class RunIdentity:
         if self.path is None:
             return "no run.json (model, variant and checkpoint unknown)"
         parts = [f"model {self.model}", f"variant {self.variant}"]
-        parts += [f"{k} {v}" for k, v in (("backbone", self.backbone), ("preset", self.preset), ("steps", self.steps)) if v is not None]
+        parts += [
+            f"{k} {v}"
+            for k, v in (("backbone", self.backbone), ("preset", self.preset), ("steps", self.steps))
+            if v is not None
+        ]
         parts.append(f"checkpoint {self.checkpoint or 'none recorded'}")
         return f"run {self.path}: " + ", ".join(parts)
 
@@ -143,8 +155,17 @@ def _run_identity(run_dir: Path) -> RunIdentity:
     backbone = info.get("backbone") or options.get("backbone") or config.get("backbone")
     if backbone is None and info.get("preset") == "paper":
         backbone = PAPER_PRESET_BACKBONE
-    return RunIdentity(str(run_dir), info.get("model"), info.get("variant"), backbone, info.get("preset"), info.get("checkpoint"),
-                       info.get("steps"), info.get("dataset"), options.get("split"))  # fmt: skip
+    return RunIdentity(
+        str(run_dir),
+        info.get("model"),
+        info.get("variant"),
+        backbone,
+        info.get("preset"),
+        info.get("checkpoint"),
+        info.get("steps"),
+        info.get("dataset"),
+        options.get("split"),
+    )
 
 
 def _run_of_report(report_path: Path, report: MetricReport, root: Path) -> Path | None:
@@ -168,12 +189,16 @@ def _candidates(path: Path) -> list[_Candidate]:
         report_path = path if path.is_file() else path / METRICS_FILE
         report = read_report(report_path)
         run = _run_of_report(report_path, report, report_path.parent.parent)  # RUN/EVAL/metrics.json belongs to RUN
-        return [_Candidate(((report_path, report),), RunIdentity() if run is None else _run_identity(run), explicit=True)]
+        return [
+            _Candidate(((report_path, report),), RunIdentity() if run is None else _run_identity(run), explicit=True)
+        ]
     if not path.is_dir():
         raise InputError(path, None, "a metrics.json, a folder holding one, a run folder or a folder of runs")
     found = sorted(path.rglob(METRICS_FILE))
     if not found:
-        raise InputError(path, None, "a folder with metrics.json files below it (written by `cmmi-bench eval ... --out`)")
+        raise InputError(
+            path, None, "a folder with metrics.json files below it (written by `cmmi-bench eval ... --out`)"
+        )
     by_run: dict[Path | None, list[tuple[Path, MetricReport]]] = {}
     for report_path in found:
         report = read_report(report_path)
@@ -191,7 +216,10 @@ def _dotted(report: MetricReport, field: str) -> Any:
 
 def _dataset_of(report: MetricReport, run: RunIdentity) -> tuple[str | None, str | None, str | None]:
     """(dataset name, data path, split) of what a report scored, as far as its inputs tell."""
-    data = next((report.inputs[k] for k in ("data", "gt", "arrays", "csv", "path") if isinstance(report.inputs.get(k), str)), None)
+    data = next(
+        (report.inputs[k] for k in ("data", "gt", "arrays", "csv", "path") if isinstance(report.inputs.get(k), str)),
+        None,
+    )
     name, split = run.dataset, run.split
     if report.protocol == "bench2drive":
         name, split = "bench2drive", "present routes only" if report.inputs.get("present_only") else "bench2drive220"
@@ -221,7 +249,9 @@ def _provenance(report_path: Path, report: MetricReport, protocol: Protocol, run
     return Provenance(str(report_path), protocol, name, data, split, size, _rules_of(report, protocol))
 
 
-def _assign(spec: TableSpec, candidate: _Candidate, allow_other_rules: bool = False) -> tuple[dict[Protocol, tuple[Path, MetricReport]], list[str]]:
+def _assign(
+    spec: TableSpec, candidate: _Candidate, allow_other_rules: bool = False
+) -> tuple[dict[Protocol, tuple[Path, MetricReport]], list[str]]:
     """Which report fills which of the table's evaluators, and notes on reports left out.
 
     With ``allow_other_rules`` a report of a table's evaluator under other rules fills that
@@ -240,34 +270,62 @@ def _assign(spec: TableSpec, candidate: _Candidate, allow_other_rules: bool = Fa
         fits = [p for p in spec.protocols if p.accepts(report.protocol, report.protocol_version, report.inputs)]
         for protocol in fits:
             if protocol in used:
-                raise InputError(report_path, "protocol", f"one {protocol.title} report per row of table {spec.name}",
-                                 got=f"another one in {used[protocol][0]}")  # fmt: skip
+                raise InputError(
+                    report_path,
+                    "protocol",
+                    f"one {protocol.title} report per row of table {spec.name}",
+                    got=f"another one in {used[protocol][0]}",
+                )
             used[protocol] = (report_path, report)
         if not fits and report.protocol in names:
             mismatched.append((report_path, report))
         elif not fits and candidate.explicit:
-            raise InputError(report_path, "protocol", f"a report of {' / '.join(p.title for p in spec.protocols)} for table {spec.name}",
-                             got=f"{report.protocol} {report.protocol_version}")  # fmt: skip
+            raise InputError(
+                report_path,
+                "protocol",
+                f"a report of {' / '.join(p.title for p in spec.protocols)} for table {spec.name}",
+                got=f"{report.protocol} {report.protocol_version}",
+            )
     notes = []
     for report_path, report in mismatched:
         same_name = [p for p in spec.protocols if p.name == report.protocol]
-        rules = " or ".join(f"protocol_version {p.version!r}" + "".join(f", inputs.{k} {v!r}" for k, v in p.inputs) for p in same_name)
-        got = f"protocol_version {report.protocol_version!r}" + "".join(f", inputs.{k} {report.inputs.get(k)!r}" for p in same_name for k, _ in p.inputs)
-        if any(p in used for p in same_name):  # e.g. the run's NAVSIM v2 report beside the v1.1 report a v1.1 table uses
-            notes.append(f"left out {report_path}: {got}, the row has its {' / '.join(p.title for p in same_name if p in used)} report already")
+        rules = " or ".join(
+            f"protocol_version {p.version!r}" + "".join(f", inputs.{k} {v!r}" for k, v in p.inputs) for p in same_name
+        )
+        got = f"protocol_version {report.protocol_version!r}" + "".join(
+            f", inputs.{k} {report.inputs.get(k)!r}" for p in same_name for k, _ in p.inputs
+        )
+        if any(
+            p in used for p in same_name
+        ):  # e.g. the run's NAVSIM v2 report beside the v1.1 report a v1.1 table uses
+            notes.append(
+                f"left out {report_path}: {got}, the row has its {' / '.join(p.title for p in same_name if p in used)} report already"
+            )
             continue
         if allow_other_rules:
             used[same_name[0]] = (report_path, report)
             continue
         if candidate.explicit:
-            raise InputError(report_path, "protocol_version", f"{report.protocol} metrics under the rules of table {spec.name}: {rules} "
-                             "(--allow-other-rules shows it anyway, labelled)", got=got)
+            raise InputError(
+                report_path,
+                "protocol_version",
+                f"{report.protocol} metrics under the rules of table {spec.name}: {rules} "
+                "(--allow-other-rules shows it anyway, labelled)",
+                got=got,
+            )
         notes.append(f"left out {report_path}: {got}, table {spec.name} needs {rules}")
     return used, notes
 
 
-def _value(spec_key: str, report_path: Path, report: MetricReport, key: str, per_class: str | None, scale: float,
-           other_rules: bool = False) -> float | None:
+def _value(
+    spec_key: str,
+    report_path: Path,
+    report: MetricReport,
+    key: str,
+    per_class: str | None,
+    scale: float,
+    other_rules: bool = False,
+) -> float | None:
     table = report.summary if per_class is None else report.per_class.get(per_class)
     field = f"summary.{key}" if per_class is None else f"per_class.{per_class}.{key}"
     if table is None or key not in table:
@@ -294,7 +352,12 @@ def _match(spec: TableSpec, run: RunIdentity, variants: set[str]) -> str | None:
 
 
 def measured_rows(
-    spec: TableSpec, results: list[Path], labels: list[str], variants: set[str] | None = None, *, allow_other_rules: bool = False
+    spec: TableSpec,
+    results: list[Path],
+    labels: list[str],
+    variants: set[str] | None = None,
+    *,
+    allow_other_rules: bool = False,
 ) -> tuple[tuple[MeasuredRow, ...], tuple[str, ...]]:
     """The measured rows of ``results`` for table ``spec``, and notes on what was left out.
 
@@ -314,7 +377,9 @@ def measured_rows(
         or of another variant when named directly, or a path that yields no row.
     """
     if labels and len(labels) not in (1, len(results)):
-        raise InputError(None, "--label", f"no --label, one, or one per --results ({len(results)})", got=f"{len(labels)} labels")
+        raise InputError(
+            None, "--label", f"no --label, one, or one per --results ({len(results)})", got=f"{len(labels)} labels"
+        )
     rows: list[MeasuredRow] = []
     notes: list[str] = []
     for index, path in enumerate(results):
@@ -324,17 +389,24 @@ def measured_rows(
             used, refused = _assign(spec, candidate, allow_other_rules)
             notes += refused
             if not used:
-                notes.append(f"left out {candidate.run.path or candidate.reports[0][0]}: no {' / '.join(p.title for p in spec.protocols)} report")
+                notes.append(
+                    f"left out {candidate.run.path or candidate.reports[0][0]}: no {' / '.join(p.title for p in spec.protocols)} report"
+                )
                 continue
             matches = None
             if spec.variant_key is not None:
                 matches = _match(spec, candidate.run, variants or set())
                 if matches is None:
-                    what = candidate.run.describe() if candidate.run.path else f"{candidate.reports[0][0]} (no run.json)"
+                    what = (
+                        candidate.run.describe() if candidate.run.path else f"{candidate.reports[0][0]} (no run.json)"
+                    )
                     if candidate.explicit or len(candidates) == 1:
-                        raise InputError(candidate.run.path or used[next(iter(used))][0], RUN_FILE,
-                                         f"a run of model {spec.model} whose {spec.variant_key.value} is one of {sorted(variants or ())}",
-                                         got=what)  # fmt: skip
+                        raise InputError(
+                            candidate.run.path or used[next(iter(used))][0],
+                            RUN_FILE,
+                            f"a run of model {spec.model} whose {spec.variant_key.value} is one of {sorted(variants or ())}",
+                            got=what,
+                        )
                     notes.append(f"left out {what}: not a row of {spec.name}")
                     continue
             values: dict[str, float | None] = {}
@@ -344,8 +416,15 @@ def measured_rows(
                     values[metric.key] = None
                     continue
                 report_path, report = used[source.protocol]
-                values[metric.key] = _value(metric.key, report_path, report, source.key, source.per_class, source.scale,
-                                            other_rules=_rules_of(report, source.protocol) is not None)
+                values[metric.key] = _value(
+                    metric.key,
+                    report_path,
+                    report,
+                    source.key,
+                    source.per_class,
+                    source.scale,
+                    other_rules=_rules_of(report, source.protocol) is not None,
+                )
             run = candidate.run
             name = f"{run.model}/{run.variant}" if run.path else Path(used[next(iter(used))][0]).parent.name
             label = labels[0 if len(labels) == 1 else index] if labels else f"measured: {name}"
@@ -358,5 +437,7 @@ def measured_rows(
             rows.append(MeasuredRow(label, run, values, sources, matches))
             produced += 1
         if not produced:
-            raise InputError(path, None, f"at least one run or report for table {spec.name}", got="; ".join(notes[-3:]) or "none")
+            raise InputError(
+                path, None, f"at least one run or report for table {spec.name}", got="; ".join(notes[-3:]) or "none"
+            )
     return tuple(rows), tuple(notes)

@@ -86,7 +86,12 @@ def load_published(name: str, path: str | Path | None = None) -> tuple[Published
     path = data_path(name) if path is None else Path(path)
     doc = read_data_file(path, f"the published-rows data file of table {name!r}")
     if doc.get("table") != name or doc.get("paper_label") != spec.label:
-        raise InputError(path, "table", f"table {name!r} with paper_label {spec.label!r}", got=f"{doc.get('table')!r}, {doc.get('paper_label')!r}")
+        raise InputError(
+            path,
+            "table",
+            f"table {name!r} with paper_label {spec.label!r}",
+            got=f"{doc.get('table')!r}, {doc.get('paper_label')!r}",
+        )
     rows = doc.get("rows")
     if not isinstance(rows, list) or not rows:
         raise InputError(path, "rows", "a non-empty list of rows")
@@ -109,18 +114,35 @@ def _check_row(spec: TableSpec, path: Path, index: int, row: Any) -> PublishedRo
         raise InputError(path, "variant", "a variant name on every ablation-table row and none elsewhere", record=where)
     attributes, values = row["attributes"], row["values"]
     if not isinstance(attributes, dict) or list(attributes) != [a.key for a in spec.attributes]:
-        raise InputError(path, "attributes", f"the keys {[a.key for a in spec.attributes]} in order", record=where,
-                         got=str(list(attributes) if isinstance(attributes, dict) else attributes))  # fmt: skip
+        raise InputError(
+            path,
+            "attributes",
+            f"the keys {[a.key for a in spec.attributes]} in order",
+            record=where,
+            got=str(list(attributes) if isinstance(attributes, dict) else attributes),
+        )
     for a in spec.attributes:
         v = attributes[a.key]
         ok = isinstance(v, bool) if a.kind is AttributeKind.check else (v is None or isinstance(v, str))
         if not ok:
-            raise InputError(path, f"attributes.{a.key}", "true/false" if a.kind is AttributeKind.check else "a string or null",
-                             record=where, got=repr(v))  # fmt: skip
+            raise InputError(
+                path,
+                f"attributes.{a.key}",
+                "true/false" if a.kind is AttributeKind.check else "a string or null",
+                record=where,
+                got=repr(v),
+            )
     if not isinstance(values, dict) or list(values) != [m.key for m in spec.metrics]:
-        raise InputError(path, "values", f"the keys {[m.key for m in spec.metrics]} in order", record=where,
-                         got=str(list(values) if isinstance(values, dict) else values))  # fmt: skip
+        raise InputError(
+            path,
+            "values",
+            f"the keys {[m.key for m in spec.metrics]} in order",
+            record=where,
+            got=str(list(values) if isinstance(values, dict) else values),
+        )
     for key, v in values.items():
         if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))):
             raise InputError(path, f"values.{key}", "a number or null (the paper's '-')", record=where, got=repr(v))
-    return PublishedRow(row["method"], row["citation"], row["venue"], row["group"], row["variant"], dict(attributes), dict(values))
+    return PublishedRow(
+        row["method"], row["citation"], row["venue"], row["group"], row["variant"], dict(attributes), dict(values)
+    )

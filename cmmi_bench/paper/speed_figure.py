@@ -94,8 +94,12 @@ def load_published_points(path: str | Path | None = None) -> tuple[PublishedSpee
     path = data_path() if path is None else Path(path)
     doc = read_data_file(path, f"the published-points data file of figure {FIGURE}")
     if doc.get("figure") != FIGURE or doc.get("paper_label") != PAPER_LABEL:
-        raise InputError(path, "figure", f"figure {FIGURE!r} with paper_label {PAPER_LABEL!r}",
-                         got=f"{doc.get('figure')!r}, {doc.get('paper_label')!r}")  # fmt: skip
+        raise InputError(
+            path,
+            "figure",
+            f"figure {FIGURE!r} with paper_label {PAPER_LABEL!r}",
+            got=f"{doc.get('figure')!r}, {doc.get('paper_label')!r}",
+        )
     points = doc.get("points")
     if not isinstance(points, list) or not points:
         raise InputError(path, "points", "a non-empty list of points")
@@ -119,8 +123,16 @@ def _check_point(path: Path, index: int, point: Any) -> PublishedSpeedPoint:
     pdms = point["pdms"]
     if pdms is not None and (isinstance(pdms, bool) or not isinstance(pdms, (int, float)) or not 0 <= pdms <= 100):
         raise InputError(path, "pdms", "a number in 0..100 or null (not stated)", record=index, got=repr(pdms))
-    return PublishedSpeedPoint(point["method"], point["model"], point["citation"], point["venue"], point["steps"], float(speed),
-                               None if pdms is None else float(pdms), point["quote"])  # fmt: skip
+    return PublishedSpeedPoint(
+        point["method"],
+        point["model"],
+        point["citation"],
+        point["venue"],
+        point["steps"],
+        float(speed),
+        None if pdms is None else float(pdms),
+        point["quote"],
+    )
 
 
 def _machine(info: dict[str, Any]) -> str:
@@ -128,10 +140,18 @@ def _machine(info: dict[str, Any]) -> str:
     older runs, the architecture of the platform string) and torch's thread count, as run.json has them."""
     environment = info.get("environment") or {}
     platform = str(environment.get("platform") or "")
-    arch = next((part for part in platform.split("-") if part in {"x86_64", "aarch64", "arm64", "AMD64", "ppc64le"}), None)
+    arch = next(
+        (part for part in platform.split("-") if part in {"x86_64", "aarch64", "arm64", "AMD64", "ppc64le"}), None
+    )
     threads = (info.get("timings") or {}).get("torch_threads")
-    cpu = re.sub(r"\((R|TM)\)", "", str(environment.get("cpu") or "")).strip()  # "Intel(R) Xeon(R)" -> "Intel Xeon": labels stay one parenthesis deep
-    parts = (str(info.get("device") or "device unknown"), cpu or arch, None if threads is None else f"{threads} threads")
+    cpu = re.sub(
+        r"\((R|TM)\)", "", str(environment.get("cpu") or "")
+    ).strip()  # "Intel(R) Xeon(R)" -> "Intel Xeon": labels stay one parenthesis deep
+    parts = (
+        str(info.get("device") or "device unknown"),
+        cpu or arch,
+        None if threads is None else f"{threads} threads",
+    )
     return ", ".join(str(x) for x in parts if x)
 
 
@@ -155,26 +175,48 @@ def measured_points(results: Sequence[str | Path]) -> tuple[tuple[MeasuredSpeedP
     for row in rows:
         report = row.sources[0].path
         if row.run.path is None:
-            left_out.append(f"left out {report}: no run.json (the logged expert, or a report without its run), so no samples/s")
+            left_out.append(
+                f"left out {report}: no run.json (the logged expert, or a report without its run), so no samples/s"
+            )
             continue
         if steps_row(str(row.run.model), 1) is None:
-            left_out.append(f"left out {row.run.path}: model {row.run.model} has no denoising steps (not a series of the figure)")
+            left_out.append(
+                f"left out {row.run.path}: model {row.run.model} has no denoising steps (not a series of the figure)"
+            )
             continue
         info = read_run(row.run.path)
         speed = (info.get("timings") or {}).get("samples_per_s")
         run_file = Path(row.run.path) / RUN_FILE
         if isinstance(speed, bool) or not isinstance(speed, (int, float)) or not speed > 0:
-            raise InputError(run_file, "timings.samples_per_s", "a number > 0 (written by `cmmi-bench run`)", got=repr(speed))
+            raise InputError(
+                run_file, "timings.samples_per_s", "a number > 0 (written by `cmmi-bench run`)", got=repr(speed)
+            )
         if not isinstance(row.run.steps, int):
             raise InputError(run_file, "steps", "the number of denoising steps", got=repr(row.run.steps))
         pdms = row.values.get("pdms")
         if pdms is None or not math.isfinite(pdms):
             raise InputError(report, "summary.pdms", "a PDMS value", got=repr(pdms))
-        points.append(MeasuredSpeedPoint(str(row.run.model), str(row.run.variant), row.run.steps, _machine(info), float(speed), float(pdms),
-                                         row.run.path, report, row.synthetic, row.sources[0].size))  # fmt: skip
+        points.append(
+            MeasuredSpeedPoint(
+                str(row.run.model),
+                str(row.run.variant),
+                row.run.steps,
+                _machine(info),
+                float(speed),
+                float(pdms),
+                row.run.path,
+                report,
+                row.synthetic,
+                row.sources[0].size,
+            )
+        )
     if results and not points:
-        raise InputError(Path(results[0]), None, "at least one run with a NAVSIM v1.1 report and run.json timings",
-                         got="; ".join(left_out[-3:]) or "none")  # fmt: skip
+        raise InputError(
+            Path(results[0]),
+            None,
+            "at least one run with a NAVSIM v1.1 report and run.json timings",
+            got="; ".join(left_out[-3:]) or "none",
+        )
     return tuple(points), tuple(left_out)
 
 
@@ -205,32 +247,61 @@ def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Seq
     by_method: dict[str, list[PublishedSpeedPoint]] = {}
     for p in published:
         if p.pdms is None:
-            verticals.append(VerticalLine(p.samples_per_s, f"paper: {p.method}, K={p.steps}: {p.samples_per_s:g} samples/s (PDMS not stated)",
-                                          _colour(p.model, others)))  # fmt: skip
+            verticals.append(
+                VerticalLine(
+                    p.samples_per_s,
+                    f"paper: {p.method}, K={p.steps}: {p.samples_per_s:g} samples/s (PDMS not stated)",
+                    _colour(p.model, others),
+                )
+            )
         else:
             by_method.setdefault(p.method, []).append(p)
     for method, pts in by_method.items():
         pts = sorted(pts, key=lambda p: p.steps)
         name = f"{method} (CMMI)" if pts[0].model == "cmmi" and method == "Ours" else method
-        series.append(Series(f"paper: {name}", tuple((p.samples_per_s, float(p.pdms)) for p in pts),  # type: ignore[arg-type]
-                             tuple(f"K={p.steps}" for p in pts), _colour(pts[0].model, others), Marker.square))  # fmt: skip
+        series.append(
+            Series(
+                f"paper: {name}",
+                tuple((p.samples_per_s, float(p.pdms)) for p in pts),  # type: ignore[arg-type]
+                tuple(f"K={p.steps}" for p in pts),
+                _colour(pts[0].model, others),
+                Marker.square,
+            )
+        )
     by_run: dict[tuple[str, str, str], list[MeasuredSpeedPoint]] = {}
     for m in measured:
         by_run.setdefault((m.model, m.variant, m.machine), []).append(m)
     for (model, variant, machine), pts in by_run.items():
         pts = sorted(pts, key=lambda p: p.steps)
         colour = _colour(model if variant == "full" else f"{model}/{variant}", others)  # a variant gets its own colour
-        series.append(Series(f"measured: {model}/{variant}, {machine}", tuple((p.samples_per_s, p.pdms) for p in pts),
-                             tuple(f"K={p.steps}" for p in pts), colour, Marker.circle))  # fmt: skip
+        series.append(
+            Series(
+                f"measured: {model}/{variant}, {machine}",
+                tuple((p.samples_per_s, p.pdms) for p in pts),
+                tuple(f"K={p.steps}" for p in pts),
+                colour,
+                Marker.circle,
+            )
+        )
     xs = [x for s in series for x, _ in s.points] + [v.x for v in verticals]
     ys = [y for s in series for _, y in s.points] or [0.0, 100.0]
-    notes = ["Paper points: typed in from the paper's text (the figure's image is not in its LaTeX source); "
-             "only the points the text states are drawn. K = denoising steps."]  # fmt: skip
+    notes = [
+        "Paper points: typed in from the paper's text (the figure's image is not in its LaTeX source); "
+        "only the points the text states are drawn. K = denoising steps."
+    ]
     if measured:
         scenes = sorted({m.scenes for m in measured if m.scenes is not None})
         where = "a SYNTHETIC split" if any(m.synthetic for m in measured) else "the split of each report"
-        notes.append(f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the run's "
-                     "samples/s (prediction loop incl. data loading, on the machine named in the legend): "
-                     "not comparable with the paper's.")  # fmt: skip
-    return Chart("PDMS vs. inference speed (denoising steps K)", axis_for("samples/s", xs, log=True), axis_for("NAVSIM PDMS", ys),
-                 tuple(series), tuple(verticals), tuple(notes))  # fmt: skip
+        notes.append(
+            f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the run's "
+            "samples/s (prediction loop incl. data loading, on the machine named in the legend): "
+            "not comparable with the paper's."
+        )
+    return Chart(
+        "PDMS vs. inference speed (denoising steps K)",
+        axis_for("samples/s", xs, log=True),
+        axis_for("NAVSIM PDMS", ys),
+        tuple(series),
+        tuple(verticals),
+        tuple(notes),
+    )

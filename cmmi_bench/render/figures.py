@@ -148,7 +148,10 @@ class PlotArea:
 
     def pixel(self, x_axis: Axis, y_axis: Axis, x: float, y: float) -> tuple[float, float]:
         """``(u, v)``: column and row of data point ``(x, y)``, not rounded."""
-        return (self.left + x_axis.fraction(x) * (self.right - self.left), self.bottom - y_axis.fraction(y) * (self.bottom - self.top))
+        return (
+            self.left + x_axis.fraction(x) * (self.right - self.left),
+            self.bottom - y_axis.fraction(y) * (self.bottom - self.top),
+        )
 
 
 def axis_for(label: str, values: Sequence[float], *, log: bool = False, pad: float = 0.08) -> Axis:
@@ -165,7 +168,12 @@ def axis_for(label: str, values: Sequence[float], *, log: bool = False, pad: flo
     if log:
         lo, hi = math.log10(min(finite)), math.log10(max(finite))
         span = max(hi - lo, 0.3)
-        return Axis(label, 10.0 ** (lo - pad * span - (span - (hi - lo)) / 2), 10.0 ** (hi + pad * span + (span - (hi - lo)) / 2), log=True)
+        return Axis(
+            label,
+            10.0 ** (lo - pad * span - (span - (hi - lo)) / 2),
+            10.0 ** (hi + pad * span + (span - (hi - lo)) / 2),
+            log=True,
+        )
     lo, hi = min(finite), max(finite)
     span = max(hi - lo, 1.0)
     mid_pad = (span - (hi - lo)) / 2
@@ -191,7 +199,9 @@ def _marker(img: NDArray[np.uint8], u: int, v: int, marker: Marker, rgb: RGB) ->
     elif marker is Marker.square:
         cv2.rectangle(img, (u - r + 1, v - r + 1), (u + r - 1, v + r - 1), rgb, -1)
     else:
-        cv2.fillConvexPoly(img, np.array([[u, v - r - 1], [u + r + 1, v], [u, v + r + 1], [u - r - 1, v]], np.int32), rgb, cv2.LINE_AA)
+        cv2.fillConvexPoly(
+            img, np.array([[u, v - r - 1], [u + r + 1, v], [u, v + r + 1], [u - r - 1, v]], np.int32), rgb, cv2.LINE_AA
+        )
 
 
 def _dashed_vertical(img: NDArray[np.uint8], u: int, top: int, bottom: int, rgb: RGB) -> None:
@@ -227,8 +237,9 @@ def draw_chart(chart: Chart, *, width: int = 1000, height: int = 640) -> tuple[N
     legend = [(s.label, s.rgb, s.marker) for s in chart.series] + [(v.label, v.rgb, None) for v in chart.verticals]
     legend_width = max((_text_width(text, _TICK_SCALE) for text, _, _ in legend), default=0) + 48
     y_tick_width = max((_text_width(_tick_text(t), _TICK_SCALE) for t in chart.y.ticks()), default=0)
-    area = PlotArea(left=y_tick_width + 44, top=40, right=width - legend_width - 16,
-                    bottom=height - 56 - _NOTE_LINE_PX * len(notes))  # fmt: skip
+    area = PlotArea(
+        left=y_tick_width + 44, top=40, right=width - legend_width - 16, bottom=height - 56 - _NOTE_LINE_PX * len(notes)
+    )
     if area.right - area.left < 80 or area.bottom - area.top < 80:
         raise ValueError(f"a {width} x {height} image leaves no room for the plot beside the legend and notes")
 
@@ -267,14 +278,28 @@ def draw_chart(chart: Chart, *, width: int = 1000, height: int = 640) -> tuple[N
         anchors = np.array([px(x, y) for x, y in series.points], dtype=np.int32) - offset
         for i, ((u, v), text) in enumerate(zip(anchors, series.point_labels)):
             below = i % 2 == 1  # alternate above / below, so labels of neighbouring points do not overprint
-            _put(view, text, (int(u) + _MARKER_PX - 2, int(v) + (2 * _MARKER_PX + 8 if below else -_MARKER_PX - 2)), _TICK_SCALE, series.rgb)
+            _put(
+                view,
+                text,
+                (int(u) + _MARKER_PX - 2, int(v) + (2 * _MARKER_PX + 8 if below else -_MARKER_PX - 2)),
+                _TICK_SCALE,
+                series.rgb,
+            )
     inner[:] = view
 
     # frame, axis labels, title
     cv2.rectangle(img, (area.left, area.top), (area.right, area.bottom), FRAME_RGB, 1)
     x_label = chart.x.label + (" (log scale)" if chart.x.log else "")
-    _put(img, x_label, ((area.left + area.right - _text_width(x_label, _LABEL_SCALE)) // 2, area.bottom + 44), _LABEL_SCALE, TEXT_RGB)
-    y_label = cv2.rotate(_label_strip(chart.y.label + (" (log scale)" if chart.y.log else "")), cv2.ROTATE_90_COUNTERCLOCKWISE)
+    _put(
+        img,
+        x_label,
+        ((area.left + area.right - _text_width(x_label, _LABEL_SCALE)) // 2, area.bottom + 44),
+        _LABEL_SCALE,
+        TEXT_RGB,
+    )
+    y_label = cv2.rotate(
+        _label_strip(chart.y.label + (" (log scale)" if chart.y.log else "")), cv2.ROTATE_90_COUNTERCLOCKWISE
+    )
     v0 = max(0, (area.top + area.bottom - y_label.shape[0]) // 2)
     rows = min(y_label.shape[0], height - v0)
     img[v0 : v0 + rows, 4 : 4 + y_label.shape[1]] = y_label[:rows]

@@ -115,7 +115,16 @@ _POSE = _obj(position=_VEC3, orientation=_QUAT)
 _COLOR = _obj(r=_NUM, g=_NUM, b=_NUM, a=_NUM)
 _FRAME_TRANSFORM = _obj(timestamp=_TIME, parent_frame_id=_STR, child_frame_id=_STR, translation=_VEC3, rotation=_QUAT)
 _CUBE = _obj(pose=_POSE, size=_VEC3, color=_COLOR)
-_LINE = _obj(type=_INT, pose=_POSE, thickness=_NUM, scale_invariant=_BOOL, points=_arr(_VEC3), color=_COLOR, colors=_arr(_COLOR), indices=_arr(_INT))
+_LINE = _obj(
+    type=_INT,
+    pose=_POSE,
+    thickness=_NUM,
+    scale_invariant=_BOOL,
+    points=_arr(_VEC3),
+    color=_COLOR,
+    colors=_arr(_COLOR),
+    indices=_arr(_INT),
+)
 _ENTITY = _obj(
     timestamp=_TIME,
     frame_id=_STR,
@@ -136,11 +145,24 @@ _ENTITY = _obj(
 SCHEMAS: Mapping[str, dict[str, Any]] = {
     "foxglove.FrameTransforms": _obj(transforms=_arr(_FRAME_TRANSFORM)),
     "foxglove.PointCloud": _obj(
-        timestamp=_TIME, frame_id=_STR, pose=_POSE, point_stride=_INT, fields=_arr(_obj(name=_STR, offset=_INT, type=_INT)), data=_BYTES
+        timestamp=_TIME,
+        frame_id=_STR,
+        pose=_POSE,
+        point_stride=_INT,
+        fields=_arr(_obj(name=_STR, offset=_INT, type=_INT)),
+        data=_BYTES,
     ),
     "foxglove.CompressedImage": _obj(timestamp=_TIME, frame_id=_STR, data=_BYTES, format=_STR),
     "foxglove.CameraCalibration": _obj(
-        timestamp=_TIME, frame_id=_STR, width=_INT, height=_INT, distortion_model=_STR, D=_arr(_NUM), K=_arr(_NUM), R=_arr(_NUM), P=_arr(_NUM)
+        timestamp=_TIME,
+        frame_id=_STR,
+        width=_INT,
+        height=_INT,
+        distortion_model=_STR,
+        D=_arr(_NUM),
+        K=_arr(_NUM),
+        R=_arr(_NUM),
+        P=_arr(_NUM),
     ),
     "foxglove.SceneUpdate": _obj(deletions=_arr(_obj(timestamp=_TIME, type=_INT, id=_STR)), entities=_arr(_ENTITY)),
     SAMPLE_INFO_SCHEMA: _obj(
@@ -166,7 +188,9 @@ SCHEMAS: Mapping[str, dict[str, Any]] = {
 }
 #: foxglove.NumericType FLOAT32, and the point layout of a ``.pcd.bin`` sweep
 _FLOAT32 = 7
-_PCD_FIELDS = [{"name": n, "offset": 4 * i, "type": _FLOAT32} for i, n in enumerate(("x", "y", "z", "intensity", "ring"))]
+_PCD_FIELDS = [
+    {"name": n, "offset": 4 * i, "type": _FLOAT32} for i, n in enumerate(("x", "y", "z", "intensity", "ring"))
+]
 _LINE_STRIP, _DELETE_ALL = 0, 1
 
 
@@ -187,7 +211,16 @@ def _rgba(rgb: Sequence[int], alpha: float) -> dict[str, float]:
     return {"r": rgb[0] / 255.0, "g": rgb[1] / 255.0, "b": rgb[2] / 255.0, "a": float(alpha)}
 
 
-def _entity(ns: int, frame: str, eid: str, *, locked: bool, metadata: Mapping[str, str] = {}, cubes: Sequence[Any] = (), lines: Sequence[Any] = ()) -> dict[str, Any]:
+def _entity(
+    ns: int,
+    frame: str,
+    eid: str,
+    *,
+    locked: bool,
+    metadata: Mapping[str, str] = {},
+    cubes: Sequence[Any] = (),
+    lines: Sequence[Any] = (),
+) -> dict[str, Any]:
     return {
         "timestamp": _time(ns),
         "frame_id": frame,
@@ -224,8 +257,14 @@ def _line(points: np.ndarray, rgb: Sequence[int], thickness: float, alpha: float
     }
 
 
-def _cube(center: Sequence[float], size: Sequence[float], yaw: float, rgb: Sequence[int], alpha: float) -> dict[str, Any]:
-    return {"pose": {"position": _xyz(center), "orientation": _xyzw(quaternion_from_yaw(yaw))}, "size": _xyz(size), "color": _rgba(rgb, alpha)}
+def _cube(
+    center: Sequence[float], size: Sequence[float], yaw: float, rgb: Sequence[int], alpha: float
+) -> dict[str, Any]:
+    return {
+        "pose": {"position": _xyz(center), "orientation": _xyzw(quaternion_from_yaw(yaw))},
+        "size": _xyz(size),
+        "color": _rgba(rgb, alpha),
+    }
 
 
 # --------------------------------------------------------------------------------------
@@ -289,7 +328,9 @@ def _sample_info(s: Sample) -> dict[str, Any]:
         "command": s.command.value,
         "prompt": s.prompt,
         "route_lane_ids": list(s.route_lane_ids),
-        "traffic_lights": [{"lane_connector_id": tl.lane_connector_id, "state": tl.state.value} for tl in s.traffic_lights],
+        "traffic_lights": [
+            {"lane_connector_id": tl.lane_connector_id, "state": tl.state.value} for tl in s.traffic_lights
+        ],
         "velocity": s.ego.velocity.tolist(),
         "acceleration": s.ego.acceleration.tolist(),
         "yaw_rate": s.ego.yaw_rate,
@@ -314,17 +355,32 @@ def _gt_boxes(s: Sample) -> dict[str, Any]:
             "future": json.dumps(b.future.poses.tolist()),
             "future_valid": json.dumps(b.future.valid.tolist()),
         }
-        entities.append(_entity(ns, EGO_FRAME, b.token, locked=True, metadata=meta, cubes=[_cube(b.center, b.size, b.yaw, CATEGORY_RGB[b.category], 0.5)]))
+        entities.append(
+            _entity(
+                ns,
+                EGO_FRAME,
+                b.token,
+                locked=True,
+                metadata=meta,
+                cubes=[_cube(b.center, b.size, b.yaw, CATEGORY_RGB[b.category], 0.5)],
+            )
+        )
     return _scene_update(ns, entities)
 
 
 def _prediction_messages(s: Sample, p: Prediction) -> list[tuple[int, str, Any]]:
     ns = s.timestamp_us * 1000
     boxes = [
-        _entity(ns, EGO_FRAME, f"pred-{k}", locked=True, metadata={"category": Category(b.category).value, "score": repr(float(b.score))},
-                cubes=[_cube(b.center, b.size, b.yaw, CATEGORY_RGB[Category(b.category)], 0.2 + 0.6 * float(b.score))])
+        _entity(
+            ns,
+            EGO_FRAME,
+            f"pred-{k}",
+            locked=True,
+            metadata={"category": Category(b.category).value, "score": repr(float(b.score))},
+            cubes=[_cube(b.center, b.size, b.yaw, CATEGORY_RGB[Category(b.category)], 0.2 + 0.6 * float(b.score))],
+        )
         for k, b in enumerate(p.boxes)
-    ]  # fmt: skip
+    ]
     plan_lines = []
     if p.candidates is not None and len(p.candidates) > 1:
         for cand in p.candidates:
@@ -341,15 +397,27 @@ def _map_update(ns: int, elements: Sequence[MapElement]) -> dict[str, Any]:
         rings = []
         geoms = getattr(e.geometry, "geoms", [e.geometry])
         for g in geoms:
-            rings.append(np.asarray(g.coords if e.layer in LINE_LAYERS or g.geom_type == "LineString" else g.exterior.coords))
+            rings.append(
+                np.asarray(g.coords if e.layer in LINE_LAYERS or g.geom_type == "LineString" else g.exterior.coords)
+            )
         if e.centerline is not None:
             rings.append(np.asarray(e.centerline.coords))
         by_layer.setdefault(e.layer.value, []).extend(_line(r[:, :2], rgb, 0.15) for r in rings if len(r) >= 2)
-    return _scene_update(ns, [_entity(ns, MAP_FRAME, f"map/{layer}", locked=False, lines=lines) for layer, lines in sorted(by_layer.items())])
+    return _scene_update(
+        ns,
+        [
+            _entity(ns, MAP_FRAME, f"map/{layer}", locked=False, lines=lines)
+            for layer, lines in sorted(by_layer.items())
+        ],
+    )
 
 
 def _scene_messages(
-    ds: Dataset, samples: Sequence[Sample], predictions: Mapping[str, Prediction], maps: Mapping[str, Sequence[MapElement]], skipped: list[str]
+    ds: Dataset,
+    samples: Sequence[Sample],
+    predictions: Mapping[str, Prediction],
+    maps: Mapping[str, Sequence[MapElement]],
+    skipped: list[str],
 ) -> list[tuple[int, str, Any]]:
     """(log time ns, topic, message) of one scene, in time order."""
     msgs: list[tuple[int, str, Any]] = []
@@ -361,30 +429,79 @@ def _scene_messages(
         msgs.append((ns, "/gt/boxes", _gt_boxes(s)))
         for ref in s.sensors:
             mounts.setdefault(ns, []).append(
-                {"timestamp": _time(ns), "parent_frame_id": EGO_FRAME, "child_frame_id": ref.channel,
-                 "translation": _xyz(ref.sensor_to_ego.translation), "rotation": _xyzw(ref.sensor_to_ego.rotation)}
-            )  # fmt: skip
+                {
+                    "timestamp": _time(ns),
+                    "parent_frame_id": EGO_FRAME,
+                    "child_frame_id": ref.channel,
+                    "translation": _xyz(ref.sensor_to_ego.translation),
+                    "rotation": _xyzw(ref.sensor_to_ego.rotation),
+                }
+            )
             t = ref.timestamp_us * 1000
             if ref.modality is SensorModality.lidar and ref.format in _POINT_FORMATS:
                 # any stored LiDAR format, re-encoded as the .pcd.bin point layout the message declares
                 data = encode_pcd_bin(decode_point_cloud(ds.sensor_root / ref.path, ref.format, record=s.token))
-                msgs.append((t, LIDAR_TOPIC, {"timestamp": _time(t), "frame_id": ref.channel, "pose": {"position": _xyz((0, 0, 0)), "orientation": _xyzw((1, 0, 0, 0))},
-                                              "point_stride": 20, "fields": _PCD_FIELDS, "data": base64.b64encode(data).decode("ascii")}))  # fmt: skip
+                msgs.append(
+                    (
+                        t,
+                        LIDAR_TOPIC,
+                        {
+                            "timestamp": _time(t),
+                            "frame_id": ref.channel,
+                            "pose": {"position": _xyz((0, 0, 0)), "orientation": _xyzw((1, 0, 0, 0))},
+                            "point_stride": 20,
+                            "fields": _PCD_FIELDS,
+                            "data": base64.b64encode(data).decode("ascii"),
+                        },
+                    )
+                )
             elif ref.modality is SensorModality.camera and ref.format.lower() in _IMAGE_FORMATS:
                 data = _sensor_bytes(ds, s, ref)
                 topic = camera_topic(ref.channel)
-                msgs.append((t, topic, {"timestamp": _time(t), "frame_id": ref.channel, "data": base64.b64encode(data).decode("ascii"), "format": _IMAGE_FORMATS[ref.format.lower()]}))
+                msgs.append(
+                    (
+                        t,
+                        topic,
+                        {
+                            "timestamp": _time(t),
+                            "frame_id": ref.channel,
+                            "data": base64.b64encode(data).decode("ascii"),
+                            "format": _IMAGE_FORMATS[ref.format.lower()],
+                        },
+                    )
+                )
                 if ref.intrinsics is not None:
                     k = ref.intrinsics
                     p = np.hstack([k, np.zeros((3, 1))])
-                    msgs.append((t, f"{topic}/calibration", {"timestamp": _time(t), "frame_id": ref.channel, "width": ref.width, "height": ref.height, "distortion_model": "",
-                                                            "D": [], "K": k.ravel().tolist(), "R": np.eye(3).ravel().tolist(), "P": p.ravel().tolist()}))  # fmt: skip
+                    msgs.append(
+                        (
+                            t,
+                            f"{topic}/calibration",
+                            {
+                                "timestamp": _time(t),
+                                "frame_id": ref.channel,
+                                "width": ref.width,
+                                "height": ref.height,
+                                "distortion_model": "",
+                                "D": [],
+                                "K": k.ravel().tolist(),
+                                "R": np.eye(3).ravel().tolist(),
+                                "P": p.ravel().tolist(),
+                            },
+                        )
+                    )
             else:
                 skipped.append(f"{s.token}: {ref.channel} ({ref.modality.value}, {ref.format})")
         if s.token in predictions:
             msgs.extend(_prediction_messages(s, predictions[s.token]))
     for t, (trans, rot) in stream.items():
-        ego = {"timestamp": _time(t), "parent_frame_id": MAP_FRAME, "child_frame_id": EGO_FRAME, "translation": _xyz(trans), "rotation": _xyzw(rot)}
+        ego = {
+            "timestamp": _time(t),
+            "parent_frame_id": MAP_FRAME,
+            "child_frame_id": EGO_FRAME,
+            "translation": _xyz(trans),
+            "rotation": _xyzw(rot),
+        }
         msgs.append((t, "/tf", {"transforms": [ego, *mounts.get(t, [])]}))
     start = min(m[0] for m in msgs)
     for map_id in sorted({s.map_id for s in samples if s.map_id is not None and s.map_id in maps}):
@@ -412,7 +529,12 @@ def _scene_groups(ds: Dataset, wanted: set[str] | None) -> Iterable[tuple[str, l
 
 
 def export_mcap(
-    dataset: str | Path, out: str | Path, *, predictions: str | Path | None = None, scenes: Sequence[str] | None = None, progress: bool = True
+    dataset: str | Path,
+    out: str | Path,
+    *,
+    predictions: str | Path | None = None,
+    scenes: Sequence[str] | None = None,
+    progress: bool = True,
 ) -> ExportSummary:
     """Write the samples of ``dataset`` (and the predictions of a run) as one MCAP file ``out``.
 
@@ -436,7 +558,9 @@ def export_mcap(
         known = set(ds.scan("samples").select("scene_token").unique().collect()["scene_token"].to_list())
         unknown = sorted(wanted - known)
         if unknown:
-            raise InputError(ds.root, "scene", f"scene tokens of the dataset ({len(known)} scenes)", got=", ".join(unknown[:5]))
+            raise InputError(
+                ds.root, "scene", f"scene tokens of the dataset ({len(known)} scenes)", got=", ".join(unknown[:5])
+            )
     total = len(wanted) if wanted is not None else ds.manifest.counts["scenes"]
     skipped: list[str] = []
     n_samples = n_messages = n_preds = n_scenes = 0
@@ -444,11 +568,18 @@ def export_mcap(
     map_cache: dict[str, list[MapElement]] = {}
     out = Path(out)
     columns = (TextColumn("export-mcap"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with atomic.atomic_path(out) as tmp, open(tmp, "wb") as fh, Progress(*columns, console=Console(stderr=True), disable=not progress, transient=True) as bar:
+    with (
+        atomic.atomic_path(out) as tmp,
+        open(tmp, "wb") as fh,
+        Progress(*columns, console=Console(stderr=True), disable=not progress, transient=True) as bar,
+    ):
         task = bar.add_task("scenes", total=total)
         writer = Writer(fh, compression=CompressionType.ZSTD)
         writer.start(profile="", library=f"cmmi-bench {__version__}")
-        schema_ids = {name: writer.register_schema(name, "jsonschema", json.dumps({"title": name, **schema}).encode()) for name, schema in SCHEMAS.items()}
+        schema_ids = {
+            name: writer.register_schema(name, "jsonschema", json.dumps({"title": name, **schema}).encode())
+            for name, schema in SCHEMAS.items()
+        }
         channels: dict[str, int] = {}
 
         def channel(topic: str, schema: str) -> int:
@@ -463,11 +594,18 @@ def export_mcap(
             lo, hi = msgs[0][0], msgs[-1][0]
             clash = next((name for a, b, name in windows if lo <= b and a <= hi), None)
             if clash is not None:
-                raise InputError(ds.root, "scene", "scenes whose time ranges do not overlap, to share one MCAP file (export them one at a time with --scene)",
-                                 record=scene, got=f"overlaps scene {clash}")  # fmt: skip
+                raise InputError(
+                    ds.root,
+                    "scene",
+                    "scenes whose time ranges do not overlap, to share one MCAP file (export them one at a time with --scene)",
+                    record=scene,
+                    got=f"overlaps scene {clash}",
+                )
             windows.append((lo, hi, scene))
             for t, topic, msg in msgs:
-                schema = _TOPIC_SCHEMAS.get(topic) or ("foxglove.CameraCalibration" if topic.endswith("/calibration") else "foxglove.CompressedImage")
+                schema = _TOPIC_SCHEMAS.get(topic) or (
+                    "foxglove.CameraCalibration" if topic.endswith("/calibration") else "foxglove.CompressedImage"
+                )
                 data = json.dumps(msg, allow_nan=True).encode()
                 writer.add_message(channel(topic, schema), log_time=t, data=data, publish_time=t)
             n_samples += len(samples)

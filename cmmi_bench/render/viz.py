@@ -142,8 +142,14 @@ class _BevCanvas:
         rows = (metres - layer.x_min) / layer.resolution - layer.pixel_centre
         cols = (metres - layer.y_min) / layer.resolution - layer.pixel_centre
         map_cols, map_rows = np.meshgrid(cols, rows)  # image (v, u): source column from y(u), row from x(v)
-        sampled = cv2.remap(values, map_cols.astype(np.float32), map_rows.astype(np.float32), cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
+        sampled = cv2.remap(
+            values,
+            map_cols.astype(np.float32),
+            map_rows.astype(np.float32),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0.0,
+        )
         t = np.clip(np.nan_to_num(sampled, nan=0.0) / peak, 0.0, 1.0)[..., None]
         colour = _HEAT_LOW_RGB + t * (_HEAT_HIGH_RGB - _HEAT_LOW_RGB)
         alpha = _HEAT_MAX_ALPHA * np.sqrt(t)
@@ -216,10 +222,17 @@ def render_bev(
         canvas.fill_polygons(polygons(layer), BEV_LAYER_RGB[layer])
     route = set(sample.route_lane_ids)
     canvas.fill_polygons(polygons(MapLayer.lane, route) + polygons(MapLayer.lane_connector, route), BEV_ROUTE_RGB)
-    canvas.fill_polygons([s for c in polygons(MapLayer.ped_crossing) for s in zebra_stripes(c)], BEV_LAYER_RGB[MapLayer.ped_crossing])
+    canvas.fill_polygons(
+        [s for c in polygons(MapLayer.ped_crossing) for s in zebra_stripes(c)], BEV_LAYER_RGB[MapLayer.ped_crossing]
+    )
     canvas.fill_polygons(polygons(MapLayer.stop_line), BEV_LAYER_RGB[MapLayer.stop_line])
     for layer, width_m, dash_m, gap_m in PAINTED_LINE_LAYERS:
-        lines = [p for e in by_layer.get(layer, []) for p in shapely.get_parts(e.geometry) if isinstance(p, shapely.LineString)]
+        lines = [
+            p
+            for e in by_layer.get(layer, [])
+            for p in shapely.get_parts(e.geometry)
+            if isinstance(p, shapely.LineString)
+        ]
         quads = marking_quads(lines, max(width_m, _MIN_LINE_PX / px_per_m), dash_m=dash_m, gap_m=gap_m)
         canvas.fill_quads(quads, BEV_LAYER_RGB[layer])
     _draw_traffic_lights(canvas, sample, by_layer.get(MapLayer.lane_connector, []))
@@ -299,12 +312,24 @@ def render_frame(
     top = np.concatenate([bev, gap, camera], axis=1)
     speed = float(np.hypot(*sample.ego.velocity))
     header = f"{sample.token}   command: {sample.command.value}   speed: {speed:.1f} m/s"
-    lines = [header, *_wrap(sample.prompt, top.shape[1] - 16), *(w for note in notes for w in _wrap(note, top.shape[1] - 16))]
+    lines = [
+        header,
+        *_wrap(sample.prompt, top.shape[1] - 16),
+        *(w for note in notes for w in _wrap(note, top.shape[1] - 16)),
+    ]
     strips = [top, _caption(lines, top.shape[1])]
     if predictions is not None:
         k = 0 if predictions.candidates is None else len(predictions.candidates)
-        strips.append(_key([("GT (expert) future", BEV_EGO_FUTURE_RGB), ("plan (refined, chosen)", BEV_PREDICTION_RGB),
-                            (f"all {k} candidates", BEV_CANDIDATE_RGB)], top.shape[1]))  # fmt: skip
+        strips.append(
+            _key(
+                [
+                    ("GT (expert) future", BEV_EGO_FUTURE_RGB),
+                    ("plan (refined, chosen)", BEV_PREDICTION_RGB),
+                    (f"all {k} candidates", BEV_CANDIDATE_RGB),
+                ],
+                top.shape[1],
+            )
+        )
     return np.concatenate(strips, axis=0)
 
 
@@ -409,7 +434,9 @@ def _front_camera(sample: Sample) -> SensorRef | None:
     return sample.front_camera or (cameras or [None])[0]
 
 
-def _camera_panel(dataset: Dataset, sample: Sample, ref: SensorRef, prediction: Prediction | None, size: int) -> NDArray[np.uint8]:
+def _camera_panel(
+    dataset: Dataset, sample: Sample, ref: SensorRef, prediction: Prediction | None, size: int
+) -> NDArray[np.uint8]:
     img = read_image(dataset.sensor_root / ref.path, record=sample.token)
     if ref.intrinsics is not None:
         camera = PinholeCamera(img.shape[1], img.shape[0], ref.intrinsics, ref.sensor_to_ego)
@@ -460,5 +487,7 @@ def _key(entries: Sequence[tuple[str, RGB]], width: int) -> NDArray[np.uint8]:
 def _caption(lines: Sequence[str], width: int) -> NDArray[np.uint8]:
     strip = np.full((_CAPTION_LINE_PX * len(lines) + 10, width, 3), CAPTION_BACKGROUND_RGB, dtype=np.uint8)
     for i, line in enumerate(lines):
-        cv2.putText(strip, line, (8, 18 + i * _CAPTION_LINE_PX), _CAPTION_FONT, _CAPTION_SCALE, CAPTION_TEXT_RGB, 1, cv2.LINE_AA)
+        cv2.putText(
+            strip, line, (8, 18 + i * _CAPTION_LINE_PX), _CAPTION_FONT, _CAPTION_SCALE, CAPTION_TEXT_RGB, 1, cv2.LINE_AA
+        )
     return strip

@@ -60,7 +60,9 @@ def read_image(path: str | PathLike[str], *, record: str | None = None) -> NDArr
     try:
         return decode_image(Path(path).read_bytes())
     except OSError as exc:
-        raise InputError(path, None, "a readable JPEG/PNG camera image", record=record, got=f"{type(exc).__name__}: {exc.strerror}") from None
+        raise InputError(
+            path, None, "a readable JPEG/PNG camera image", record=record, got=f"{type(exc).__name__}: {exc.strerror}"
+        ) from None
     except ValueError as exc:
         raise InputError(path, None, "a JPEG or PNG image", record=record, got=str(exc)) from None
 
@@ -82,4 +84,10 @@ def check_jpeg_whole(path: Path, record: str) -> None:
         fh.seek(max(path.stat().st_size - 2, 0))
         tail = fh.read(2)
     if head != b"\xff\xd8" or tail != b"\xff\xd9":
-        raise InputError(path, None, "a whole JPEG file (start and end markers)", record=record, got=f"first bytes {head.hex()}, last bytes {tail.hex()}")
+        raise InputError(
+            path,
+            None,
+            "a whole JPEG file (start and end markers)",
+            record=record,
+            got=f"first bytes {head.hex()}, last bytes {tail.hex()}",
+        )

@@ -65,7 +65,11 @@ def encode_pcd_bin(points: ArrayLike) -> bytes:
 
 
 def decode_point_cloud(
-    source: bytes | str | PathLike[str], format: str | PointCloudFormat, *, path: str | PathLike[str] | None = None, record: str | None = None
+    source: bytes | str | PathLike[str],
+    format: str | PointCloudFormat,
+    *,
+    path: str | PathLike[str] | None = None,
+    record: str | None = None,
 ) -> NDArray[np.float32]:
     """``(N, 5)`` float32 ``x, y, z, intensity, ring`` of a stored sweep (a writable array).
 
@@ -78,18 +82,32 @@ def decode_point_cloud(
     try:
         fmt = PointCloudFormat(format)
     except ValueError:
-        raise InputError(where, "format", f"a point-cloud format ({', '.join(f.value for f in PointCloudFormat)})", record=record, got=repr(format)) from None
+        raise InputError(
+            where,
+            "format",
+            f"a point-cloud format ({', '.join(f.value for f in PointCloudFormat)})",
+            record=record,
+            got=repr(format),
+        ) from None
     if isinstance(source, (str, PathLike)):
         try:
             data = Path(source).read_bytes()
         except OSError as exc:
-            raise InputError(where, None, f"a readable {fmt.value} LiDAR file", record=record, got=f"{type(exc).__name__}: {exc.strerror}") from None
+            raise InputError(
+                where,
+                None,
+                f"a readable {fmt.value} LiDAR file",
+                record=record,
+                got=f"{type(exc).__name__}: {exc.strerror}",
+            ) from None
     else:
         data = bytes(source)
     return _DECODERS[fmt](data, where, record)
 
 
-def decode_pcd_bin(data: bytes, path: str | PathLike[str] | None = None, record: str | None = None) -> NDArray[np.float32]:
+def decode_pcd_bin(
+    data: bytes, path: str | PathLike[str] | None = None, record: str | None = None
+) -> NDArray[np.float32]:
     """nuScenes ``.pcd.bin`` (and Lyft ``.bin``): headerless little-endian float32 rows
     ``x, y, z, intensity, ring`` in the LiDAR's own frame (nuScenes ``LIDAR_TOP``: x right,
     y forward, z up, metres; intensity 0..255; ring 0..31), kept as they are (NaNs included).
@@ -101,7 +119,9 @@ def decode_pcd_bin(data: bytes, path: str | PathLike[str] | None = None, record:
     """
     row = 4 * len(POINT_COLUMNS)
     if len(data) % row:
-        raise InputError(path, None, "a .pcd.bin of 20-byte rows (5 little-endian float32)", record=record, got=f"{len(data)} bytes")
+        raise InputError(
+            path, None, "a .pcd.bin of 20-byte rows (5 little-endian float32)", record=record, got=f"{len(data)} bytes"
+        )
     return np.frombuffer(data, dtype="<f4").reshape(-1, len(POINT_COLUMNS)).astype(np.float32)
 
 
@@ -133,7 +153,14 @@ def decode_packed_points(
     if stride <= 0 or count < 0 or len(data) < stride * count:
         raise InputError(path, "data", f"{count} points of {stride} bytes", record=record, got=f"{len(data)} bytes")
     order = ">" if big_endian else "<"
-    dtype = np.dtype({"names": list(fields), "formats": [order + k for _, k in fields.values()], "offsets": [o for o, _ in fields.values()], "itemsize": stride})
+    dtype = np.dtype(
+        {
+            "names": list(fields),
+            "formats": [order + k for _, k in fields.values()],
+            "offsets": [o for o, _ in fields.values()],
+            "itemsize": stride,
+        }
+    )
     rec = np.frombuffer(data, dtype=dtype, count=count)
     out = np.zeros((count, len(POINT_COLUMNS)), dtype=np.float32)
     for col, names in enumerate((("x",), ("y",), ("z",), INTENSITY_FIELDS, RING_FIELDS)):
@@ -144,8 +171,18 @@ def decode_packed_points(
 
 
 # PCD TYPE letter + SIZE -> numpy kind
-_PCD_KINDS = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
-              ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}  # fmt: skip
+_PCD_KINDS = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+}
 _PCD_KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS", "DATA")
 
 
@@ -174,7 +211,13 @@ def decode_pcd(data: bytes, path: str | PathLike[str] | None = None, record: str
     while "DATA" not in header:
         end = data.find(b"\n", offset)
         if end < 0:
-            raise InputError(path, "DATA", "a PCD header ending in a DATA line", record=record, got=f"{len(header)} header lines and no DATA")
+            raise InputError(
+                path,
+                "DATA",
+                "a PCD header ending in a DATA line",
+                record=record,
+                got=f"{len(header)} header lines and no DATA",
+            )
         line = data[offset:end].split(b"#", 1)[0].decode("ascii", errors="replace").split()
         offset = end + 1
         if line:
@@ -185,15 +228,26 @@ def decode_pcd(data: bytes, path: str | PathLike[str] | None = None, record: str
     sizes, types = _pcd_ints(header, "SIZE", path, record), header.get("TYPE", [])
     counts = _pcd_ints(header, "COUNT", path, record) if "COUNT" in header else [1] * len(names)
     if not (len(names) == len(sizes) == len(types) == len(counts)):
-        raise InputError(path, "FIELDS", "as many SIZE, TYPE and COUNT entries as FIELDS", record=record,
-                         got=f"{len(names)} fields, {len(sizes)} sizes, {len(types)} types, {len(counts)} counts")  # fmt: skip
+        raise InputError(
+            path,
+            "FIELDS",
+            "as many SIZE, TYPE and COUNT entries as FIELDS",
+            record=record,
+            got=f"{len(names)} fields, {len(sizes)} sizes, {len(types)} types, {len(counts)} counts",
+        )
     width, height = (_pcd_ints(header, key, path, record)[0] for key in ("WIDTH", "HEIGHT"))
     points = _pcd_ints(header, "POINTS", path, record)[0] if "POINTS" in header else width * height
     mode = header["DATA"][0].lower() if header["DATA"] else ""
     kinds = []
     for name, size, kind in zip(names, sizes, types):
         if (kind.upper(), size) not in _PCD_KINDS:
-            raise InputError(path, "TYPE", "F (4 or 8 bytes), U or I (1, 2, 4 or 8 bytes)", record=record, got=f"field {name!r}: {kind} of {size} bytes")
+            raise InputError(
+                path,
+                "TYPE",
+                "F (4 or 8 bytes), U or I (1, 2, 4 or 8 bytes)",
+                record=record,
+                got=f"field {name!r}: {kind} of {size} bytes",
+            )
         kinds.append(_PCD_KINDS[kind.upper(), size])
     if mode == "binary":
         fields, at = {}, 0
@@ -210,7 +264,13 @@ def decode_pcd(data: bytes, path: str | PathLike[str] | None = None, record: str
         except ValueError as exc:
             raise InputError(path, "DATA", "ASCII point rows of numbers", record=record, got=str(exc)[:120]) from None
         if table.shape != (points, sum(counts)) and not (points == 0 and table.size == 0):
-            raise InputError(path, "POINTS", f"{points} rows of {sum(counts)} numbers", record=record, got=f"{table.shape[0]} rows of {table.shape[1]}")
+            raise InputError(
+                path,
+                "POINTS",
+                f"{points} rows of {sum(counts)} numbers",
+                record=record,
+                got=f"{table.shape[0]} rows of {table.shape[1]}",
+            )
         table = table.reshape(points, sum(counts))
         if any(axis not in columns for axis in "xyz"):
             raise InputError(path, "FIELDS", "point fields x, y and z", record=record, got=" ".join(names))
@@ -220,17 +280,27 @@ def decode_pcd(data: bytes, path: str | PathLike[str] | None = None, record: str
             if chosen is not None:
                 out[:, col] = table[:, columns[chosen]]
         return out[np.isfinite(out[:, :3]).all(axis=1)]
-    raise InputError(path, "DATA", "ascii or binary (binary_compressed PCD is not supported)", record=record, got=" ".join(header["DATA"]) or "nothing")
+    raise InputError(
+        path,
+        "DATA",
+        "ascii or binary (binary_compressed PCD is not supported)",
+        record=record,
+        got=" ".join(header["DATA"]) or "nothing",
+    )
 
 
-def _pcd_ints(header: Mapping[str, list[str]], key: str, path: str | PathLike[str] | None, record: str | None) -> list[int]:
+def _pcd_ints(
+    header: Mapping[str, list[str]], key: str, path: str | PathLike[str] | None, record: str | None
+) -> list[int]:
     values = header.get(key)
     try:
         if not values:
             raise ValueError
         return [int(v) for v in values]
     except ValueError:
-        raise InputError(path, key, "non-negative integers in the PCD header", record=record, got=" ".join(values or []) or "missing") from None
+        raise InputError(
+            path, key, "non-negative integers in the PCD header", record=record, got=" ".join(values or []) or "missing"
+        ) from None
 
 
 #: Columns of an Argoverse 2 sweep feather: x, y, z float16 metres, intensity uint8,
@@ -238,7 +308,9 @@ def _pcd_ints(header: Mapping[str, list[str]], key: str, path: str | PathLike[st
 AV2_SWEEP_COLUMNS = ("x", "y", "z", "intensity", "laser_number", "offset_ns")
 
 
-def decode_av2_feather(data: bytes, path: str | PathLike[str] | None = None, record: str | None = None) -> NDArray[np.float32]:
+def decode_av2_feather(
+    data: bytes, path: str | PathLike[str] | None = None, record: str | None = None
+) -> NDArray[np.float32]:
     """An Argoverse 2 sweep ``sensors/lidar/<timestamp_ns>.feather`` (Arrow IPC).
 
     Columns :data:`AV2_SWEEP_COLUMNS`; the points of both roof LiDARs are already motion-compensated
@@ -251,11 +323,22 @@ def decode_av2_feather(data: bytes, path: str | PathLike[str] | None = None, rec
     try:
         table = pl.read_ipc(io.BytesIO(data))
     except Exception as exc:  # polars raises several error types for a file that is not Arrow IPC
-        raise InputError(path, None, "an Argoverse 2 sweep feather (Arrow IPC) file", record=record, got=f"{type(exc).__name__}: {exc}"[:160]) from None
+        raise InputError(
+            path,
+            None,
+            "an Argoverse 2 sweep feather (Arrow IPC) file",
+            record=record,
+            got=f"{type(exc).__name__}: {exc}"[:160],
+        ) from None
     missing = [c for c in AV2_SWEEP_COLUMNS[:4] if c not in table.columns]
     if missing:
-        raise InputError(path, missing[0], f"AV2 sweep columns {', '.join(AV2_SWEEP_COLUMNS[:4])} (laser_number optional)", record=record,
-                         got=", ".join(table.columns) or "no columns")  # fmt: skip
+        raise InputError(
+            path,
+            missing[0],
+            f"AV2 sweep columns {', '.join(AV2_SWEEP_COLUMNS[:4])} (laser_number optional)",
+            record=record,
+            got=", ".join(table.columns) or "no columns",
+        )
     out = np.zeros((table.height, len(POINT_COLUMNS)), dtype=np.float32)
     for col, name in enumerate(("x", "y", "z", "intensity", "laser_number")):
         if name in table.columns:
@@ -266,7 +349,9 @@ def decode_av2_feather(data: bytes, path: str | PathLike[str] | None = None, rec
     return out
 
 
-def decode_las(data: bytes, path: str | PathLike[str] | None = None, record: str | None = None, *, left_handed: bool = False) -> NDArray[np.float32]:
+def decode_las(
+    data: bytes, path: str | PathLike[str] | None = None, record: str | None = None, *, left_handed: bool = False
+) -> NDArray[np.float32]:
     """A LAS or LAZ file (needs ``laspy`` with ``lazrs``: ``pip install 'cmmi-bench[laz]'``).
 
     ``x, y, z`` are the scaled coordinates (``X * scale + offset``), metres; ``intensity`` the
@@ -282,7 +367,9 @@ def decode_las(data: bytes, path: str | PathLike[str] | None = None, record: str
     try:
         las = laspy.read(io.BytesIO(data))
     except Exception as exc:  # laspy raises several error types for bad files
-        raise InputError(path, None, "a readable LAS/LAZ file", record=record, got=f"{type(exc).__name__}: {exc}"[:160]) from None
+        raise InputError(
+            path, None, "a readable LAS/LAZ file", record=record, got=f"{type(exc).__name__}: {exc}"[:160]
+        ) from None
     out = np.zeros((len(las.points), len(POINT_COLUMNS)), dtype=np.float32)
     out[:, 0], out[:, 1], out[:, 2] = np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)
     out[:, 3] = np.asarray(las.intensity)

@@ -28,7 +28,11 @@ class SyntheticAdapter(Adapter):
         self.config = config or SynthConfig()
 
     def source_info(self) -> SourceInfo:
-        return SourceInfo(SourceDataset.synthetic.value, GENERATOR_VERSION, options={"seed": self.seed, "scenes": self.count, **self.config.to_options()})
+        return SourceInfo(
+            SourceDataset.synthetic.value,
+            GENERATOR_VERSION,
+            options={"seed": self.seed, "scenes": self.count, **self.config.to_options()},
+        )
 
     def scenes(self) -> list[str]:
         return [scene_id(self.seed, i) for i in range(self.count)]
@@ -39,7 +43,13 @@ class SyntheticAdapter(Adapter):
 
 
 def generate_dataset(
-    out: str | Path, scenes: int, seed: int = 0, config: SynthConfig | None = None, workers: int = 1, *, progress: bool = True
+    out: str | Path,
+    scenes: int,
+    seed: int = 0,
+    config: SynthConfig | None = None,
+    workers: int = 1,
+    *,
+    progress: bool = True,
 ) -> Manifest:
     """Generate ``scenes`` synthetic scenes into the dataset folder ``out`` (resumable, deterministic).
 

@@ -85,12 +85,12 @@ _EDGE_DARKEN = 0.55
 
 # Box corners in box-local units (multiply by size): bottom FL, FR, RR, RL, then top FL, FR, RR, RL.
 _UNIT_CORNERS = 0.5 * np.array(
-    [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]], dtype=np.float64
+    [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
+    dtype=np.float64,
 )
 # Faces as corner indices (cyclic order) with their outward normals in the box frame.
 _FACES = np.array([[0, 1, 5, 4], [3, 7, 6, 2], [0, 4, 7, 3], [1, 2, 6, 5], [4, 5, 6, 7], [0, 3, 2, 1]])
 _FACE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.float64)
-
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -147,7 +147,9 @@ class PinholeCamera:
         inv[:3, 3] = -m[:3, :3].T @ m[:3, 3]
         return inv
 
-    def to_sensor_ref(self, path: str, timestamp_us: int, *, channel: str = FRONT_CAMERA_CHANNEL, fmt: str = "jpg") -> SensorRef:
+    def to_sensor_ref(
+        self, path: str, timestamp_us: int, *, channel: str = FRONT_CAMERA_CHANNEL, fmt: str = "jpg"
+    ) -> SensorRef:
         """The :class:`SensorRef` of an image taken with this camera, stored at ``path``.
 
         Examples
@@ -261,7 +263,9 @@ def project_points(
     return uv, depth, in_front
 
 
-def render_camera(camera: PinholeCamera, map_elements_ego: Sequence[MapElement], boxes: Sequence[Box3D]) -> NDArray[np.uint8]:
+def render_camera(
+    camera: PinholeCamera, map_elements_ego: Sequence[MapElement], boxes: Sequence[Box3D]
+) -> NDArray[np.uint8]:
     """Render what ``camera`` sees of a flat world: map on the ground plane, boxes on top.
 
     Parameters
@@ -306,7 +310,12 @@ def render_camera(camera: PinholeCamera, map_elements_ego: Sequence[MapElement],
     shapes += _ground_shapes(stripes, CAMERA_LAYER_RGB[MapLayer.ped_crossing])
     shapes += _ground_shapes(_polygons(by_layer.get(MapLayer.stop_line, [])), CAMERA_LAYER_RGB[MapLayer.stop_line])
     for layer, width_m, dash_m, gap_m in PAINTED_LINE_LAYERS:
-        lines = [part for g in by_layer.get(layer, []) for part in shapely.get_parts(g) if isinstance(part, shapely.LineString)]
+        lines = [
+            part
+            for g in by_layer.get(layer, [])
+            for part in shapely.get_parts(g)
+            if isinstance(part, shapely.LineString)
+        ]
         quads = marking_quads(lines, width_m, dash_m=dash_m, gap_m=gap_m)
         ground = np.concatenate([quads, np.zeros(quads.shape[:2] + (1,))], axis=2)
         shapes += [_Shape((q,), CAMERA_LAYER_RGB[layer]) for q in ground]
@@ -372,9 +381,7 @@ def _box_shapes(camera: PinholeCamera, boxes: Sequence[Box3D]) -> list[_Shape]:
     edge = np.clip(np.round(fill * _EDGE_DARKEN), 0, 255).astype(int)
     order = np.argsort(-np.linalg.norm(centers - eye, axis=1), kind="stable")
     return [
-        _Shape((face_pts[b, f],), _rgb(fill[b, f]), _rgb(edge[b, f]))
-        for b in order
-        for f in np.flatnonzero(facing[b])
+        _Shape((face_pts[b, f],), _rgb(fill[b, f]), _rgb(edge[b, f])) for b in order for f in np.flatnonzero(facing[b])
     ]
 
 
@@ -486,4 +493,6 @@ def _paint_sky_and_ground(img: NDArray[np.uint8], camera: PinholeCamera) -> None
     corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
     ground = _clip_convex(corners, -line)
     if len(ground) >= 3:
-        cv2.fillPoly(img, [np.round(ground * (1 << _SHIFT)).astype(np.int32)], CAMERA_LAYER_RGB["off_road"], cv2.LINE_AA, _SHIFT)
+        cv2.fillPoly(
+            img, [np.round(ground * (1 << _SHIFT)).astype(np.int32)], CAMERA_LAYER_RGB["off_road"], cv2.LINE_AA, _SHIFT
+        )

@@ -151,12 +151,24 @@ def score_scenes(dataset: Dataset, tokens: Sequence[str]) -> SceneScores:
     """
     version = NavsimVersion.V1  # NAVSIM curated navtrain and navtest with PDMS
     inputs = load_inputs(dataset, tokens, version)
-    plan = plan_pdm_closed(PlannerInputs(inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights), version)
+    plan = plan_pdm_closed(
+        PlannerInputs(
+            inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights
+        ),
+        version,
+    )
     origin = inputs.initial_states[:, :3]
-    pdm = np.stack([se2_to_frame(poses[_POSE_STRIDE::_POSE_STRIDE], o) for poses, o in zip(plan.poses, origin)]).reshape(-1, len(FUTURE_TIMES_S), 3)
+    pdm = np.stack(
+        [se2_to_frame(poses[_POSE_STRIDE::_POSE_STRIDE], o) for poses, o in zip(plan.poses, origin)]
+    ).reshape(-1, len(FUTURE_TIMES_S), 3)
     velocity = inputs.initial_states[:, StateIndex.VELOCITY_X : StateIndex.VELOCITY_Y + 1]
     agents = {"constant_velocity": constant_velocity_poses(velocity), "expert": inputs.expert, "pdm_closed": pdm}
-    scores = {name: score_trajectories(inputs.initial_states, inputs.timestamp_us, poses, plan.poses, inputs.scenes, version).score for name, poses in agents.items()}
+    scores = {
+        name: score_trajectories(
+            inputs.initial_states, inputs.timestamp_us, poses, plan.poses, inputs.scenes, version
+        ).score
+        for name, poses in agents.items()
+    }
     return SceneScores(tuple(tokens), **scores)
 
 
@@ -191,12 +203,26 @@ def curate_navsim(
     dataset = Dataset(root)
     if dataset.manifest.curation is not None:
         # its dropped scenes are context frames now, no longer NAVSIM scenes to score
-        raise InputError(root / MANIFEST_FILE, "curation", "a dataset not curated yet (convert it again)", got=f"curated by {dataset.manifest.curation.get('name')}")
+        raise InputError(
+            root / MANIFEST_FILE,
+            "curation",
+            "a dataset not curated yet (convert it again)",
+            got=f"curated by {dataset.manifest.curation.get('name')}",
+        )
     samples = dataset.scan("samples").select("token", "scene_token", "split").collect()
     scenes = set(navtest_tokens(dataset))
-    logs = [sorted(group["token"].to_list()) for _, group in samples.filter(pl.col("token").is_in(list(scenes))).group_by("scene_token", maintain_order=True)]
+    logs = [
+        sorted(group["token"].to_list())
+        for _, group in samples.filter(pl.col("token").is_in(list(scenes))).group_by("scene_token", maintain_order=True)
+    ]
     console = Console(stderr=True)
-    columns = (TextColumn("curate navsim"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
+    columns = (
+        TextColumn("curate navsim"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
     results: list[SceneScores] = []
     with Progress(*columns, console=console, disable=not progress or not console.is_terminal, transient=True) as bar:
         task = bar.add_task("logs", total=len(logs))
@@ -208,7 +234,9 @@ def curate_navsim(
     return record
 
 
-def apply_rule(scores: Sequence[SceneScores], split_of: Mapping[str, str], rule: CurationRule = CurationRule()) -> tuple[dict[str, str], dict[str, Any]]:
+def apply_rule(
+    scores: Sequence[SceneScores], split_of: Mapping[str, str], rule: CurationRule = CurationRule()
+) -> tuple[dict[str, str], dict[str, Any]]:
     """The curated split of every sample and the manifest's ``curation`` record.
 
     Parameters
@@ -244,10 +272,13 @@ def apply_rule(scores: Sequence[SceneScores], split_of: Mapping[str, str], rule:
 def _scores_frame(results: Sequence[SceneScores], rule: CurationRule) -> pl.DataFrame:
     """One row per NAVSIM scene, sorted by token: the planners' PDMS and the rule's verdict."""
     frame = pl.DataFrame(
-        {"token": [t for r in results for t in r.tokens], **{name: np.concatenate([getattr(r, name) for r in results] or [np.zeros(0)]) for name in PLANNERS},
-         "kept": np.concatenate([r.kept(rule) for r in results] or [np.zeros(0, dtype=bool)])},
+        {
+            "token": [t for r in results for t in r.tokens],
+            **{name: np.concatenate([getattr(r, name) for r in results] or [np.zeros(0)]) for name in PLANNERS},
+            "kept": np.concatenate([r.kept(rule) for r in results] or [np.zeros(0, dtype=bool)]),
+        },
         schema={"token": pl.String, **{name: pl.Float64 for name in PLANNERS}, "kept": pl.Boolean},
-    )  # fmt: skip
+    )
     return frame.sort("token")
 
 
@@ -260,13 +291,26 @@ def _record(scored: pl.DataFrame, rule: CurationRule) -> dict[str, Any]:
     def counts(rows: pl.DataFrame) -> dict[str, int]:
         trivial = rows["constant_velocity"] >= rule.threshold
         fails = ~trivial & (rows["expert"] < rule.threshold)
-        return {"scenes": rows.height, "dropped_trivial": int(trivial.sum()), "dropped_expert_fails": int(fails.sum()), "kept": int(rows["kept"].sum())}
+        return {
+            "scenes": rows.height,
+            "dropped_trivial": int(trivial.sum()),
+            "dropped_expert_fails": int(fails.sum()),
+            "kept": int(rows["kept"].sum()),
+        }
 
     kept = scored.filter("kept")
-    by_split = {split: counts(scored.filter(pl.col("split").str.strip_suffix(CONTEXT_SPLIT_SUFFIX) == split))
-                for split in sorted(scored["split"].str.strip_suffix(CONTEXT_SPLIT_SUFFIX).unique().to_list())}  # fmt: skip
+    by_split = {
+        split: counts(scored.filter(pl.col("split").str.strip_suffix(CONTEXT_SPLIT_SUFFIX) == split))
+        for split in sorted(scored["split"].str.strip_suffix(CONTEXT_SPLIT_SUFFIX).unique().to_list())
+    }
     pdms = {name: None if kept.is_empty() else round(100.0 * float(kept[name].mean()), 4) for name in PLANNERS}
-    return {"name": "navsim", "version": CURATION_VERSION, **rule.to_json(), "counts": {"all": counts(scored), **by_split}, "pdms_on_kept": pdms}
+    return {
+        "name": "navsim",
+        "version": CURATION_VERSION,
+        **rule.to_json(),
+        "counts": {"all": counts(scored), **by_split},
+        "pdms_on_kept": pdms,
+    }
 
 
 def curation_summary(record: Mapping[str, Any]) -> str:
@@ -281,8 +325,10 @@ def curation_summary(record: Mapping[str, Any]) -> str:
     c = record["counts"]["all"]
     share = 100.0 * c["kept"] / c["scenes"] if c["scenes"] else 0.0
     t = record["threshold"]
-    head = (f"curated {c['scenes']} NAVSIM scenes: {c['dropped_trivial']} trivial for constant velocity (PDMS >= {t}), "
-            f"{c['dropped_expert_fails']} where the expert scores < {t}, {c['kept']} kept ({share:.1f}%)")  # fmt: skip
+    head = (
+        f"curated {c['scenes']} NAVSIM scenes: {c['dropped_trivial']} trivial for constant velocity (PDMS >= {t}), "
+        f"{c['dropped_expert_fails']} where the expert scores < {t}, {c['kept']} kept ({share:.1f}%)"
+    )
     p = record["pdms_on_kept"]
     if p["expert"] is None:
         return head

@@ -81,7 +81,14 @@ class EventKind(str, Enum):
 
 
 #: The events a scene can draw, in a fixed order.
-EVENTS = (EventKind.cut_in, EventKind.pedestrian_step_out, EventKind.stopped_vehicle, EventKind.cone_closure, EventKind.lead_stops, EventKind.red_light)
+EVENTS = (
+    EventKind.cut_in,
+    EventKind.pedestrian_step_out,
+    EventKind.stopped_vehicle,
+    EventKind.cone_closure,
+    EventKind.lead_stops,
+    EventKind.red_light,
+)
 #: Distance (metres, along the ego's path from its front bumper at the scene start) over
 #: which an event is staged; a junction's stop line must be farther than this.
 EVENT_REACH_M = 110.0
@@ -125,7 +132,14 @@ class EventPlan:
 
 
 def plan_event(
-    kind: EventKind, network: RoadNetwork, route: Sequence[str], start_s: float, speed: float, rng: np.random.Generator, *, id_prefix: str = "event"
+    kind: EventKind,
+    network: RoadNetwork,
+    route: Sequence[str],
+    start_s: float,
+    speed: float,
+    rng: np.random.Generator,
+    *,
+    id_prefix: str = "event",
 ) -> EventPlan:
     """Stage ``kind`` ahead of an ego starting at rear-axle arc length ``start_s`` of ``route`` at ``speed``.
 
@@ -208,7 +222,15 @@ def lane_stretches(network: RoadNetwork, lanes: Sequence[str], s_from: float, s_
     return out
 
 
-def _blocked_lane(kind: EventKind, network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str) -> EventPlan:
+def _blocked_lane(
+    kind: EventKind,
+    network: RoadNetwork,
+    route: tuple[str, ...],
+    start_s: float,
+    speed: float,
+    rng: np.random.Generator,
+    prefix: str,
+) -> EventPlan:
     """A stopped vehicle or a cone taper in the ego's start lane; the ego changes onto ``route``."""
     front = start_s + EGO_FRONT_M
     obstacle_s = front + float(rng.uniform(55.0, 75.0)) + 1.5 * speed  # rear end of the obstruction
@@ -231,27 +253,62 @@ def _blocked_lane(kind: EventKind, network: RoadNetwork, route: tuple[str, ...],
     statics: list[StaticObject] = []
     if kind is EventKind.stopped_vehicle:
         category = Category.car if rng.random() < 0.7 else Category.truck
-        size = (float(rng.uniform(4.3, 5.0)), float(rng.uniform(1.8, 2.0)), 1.6) if category is Category.car else (float(rng.uniform(7.0, 9.0)), 2.45, 3.2)
-        statics.append(StaticObject(f"{prefix}-{category.value}", category, size, place(obstacle_s + 0.5 * size[0], float(rng.uniform(-0.3, 0.3))), "vehicle.stopped"))
+        size = (
+            (float(rng.uniform(4.3, 5.0)), float(rng.uniform(1.8, 2.0)), 1.6)
+            if category is Category.car
+            else (float(rng.uniform(7.0, 9.0)), 2.45, 3.2)
+        )
+        statics.append(
+            StaticObject(
+                f"{prefix}-{category.value}",
+                category,
+                size,
+                place(obstacle_s + 0.5 * size[0], float(rng.uniform(-0.3, 0.3))),
+                "vehicle.stopped",
+            )
+        )
         end_s = obstacle_s + size[0]
     else:
         taper = np.linspace(-1.3, 1.3, 5)
         for i, lateral in enumerate(taper):
-            statics.append(StaticObject(f"{prefix}-cone-{i}", Category.traffic_cone, (0.4, 0.4, 0.75), place(obstacle_s + 3.0 * i, float(lateral))))
+            statics.append(
+                StaticObject(
+                    f"{prefix}-cone-{i}",
+                    Category.traffic_cone,
+                    (0.4, 0.4, 0.75),
+                    place(obstacle_s + 3.0 * i, float(lateral)),
+                )
+            )
         x, y, h = place(obstacle_s + 3.0, -0.2)
         statics.append(StaticObject(f"{prefix}-barrier", Category.barrier, (2.0, 0.4, 1.0), (x, y, h + 0.5 * np.pi)))
         for j in range(6):
-            statics.append(StaticObject(f"{prefix}-cone-{len(taper) + j}", Category.traffic_cone, (0.4, 0.4, 0.75), place(obstacle_s + 16.0 + 4.0 * j, 1.3)))
+            statics.append(
+                StaticObject(
+                    f"{prefix}-cone-{len(taper) + j}",
+                    Category.traffic_cone,
+                    (0.4, 0.4, 0.75),
+                    place(obstacle_s + 16.0 + 4.0 * j, 1.3),
+                )
+            )
         end_s = obstacle_s + 36.0
     lane_change = LaneChange(tuple(start_lanes), offset, change_start, change_length)
     keep = [
         *lane_stretches(network, route, start_s - 120.0, end_s + 40.0),  # the lane the ego changes into
         *lane_stretches(network, start_lanes, front + 5.0, end_s + 10.0),  # between the ego and the obstruction
     ]
-    return EventPlan(kind, route, lane_change, statics=tuple(statics), keep_clear=tuple(keep), actor_ids=tuple(s.track_id for s in statics))
+    return EventPlan(
+        kind,
+        route,
+        lane_change,
+        statics=tuple(statics),
+        keep_clear=tuple(keep),
+        actor_ids=tuple(s.track_id for s in statics),
+    )
 
 
-def _cut_in(network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str) -> EventPlan:
+def _cut_in(
+    network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str
+) -> EventPlan:
     """A car in the neighbouring lane that changes into the ego's lane a short gap ahead of it.
 
     Two times in three it is slower than the ego and starts 25-45 m ahead: it changes lane
@@ -291,7 +348,9 @@ def _cut_in(network: RoadNetwork, route: tuple[str, ...], start_s: float, speed:
     return EventPlan(EventKind.cut_in, route, vehicles=(car,), keep_clear=tuple(keep), actor_ids=(car.track_id,))
 
 
-def _step_out(network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str) -> EventPlan:
+def _step_out(
+    network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str
+) -> EventPlan:
     """A pedestrian stepping off the kerb on the ego's right, away from any crossing, and crossing the road.
 
     The walker steps out when the ego, at its speed or the limit, would reach its path a second
@@ -311,7 +370,9 @@ def _step_out(network: RoadNetwork, route: tuple[str, ...], start_s: float, spee
     # seconds until the walker, from the middle of the sidewalk, enters the ego's corridor
     # (0.4 m beside its body): the ego, held at v_ref, would meet it a second later; it must
     # still be able to stop braking at _STEP_OUT_DECEL_MPS2, once its 3 s prediction sees the walker coming
-    enters_s = (0.5 * SIDEWALK_WIDTH_M + SHOULDER_M + lanes_to_kerb * LANE_WIDTH_M + 0.5 * LANE_WIDTH_M - 1.55) / walker_speed
+    enters_s = (
+        0.5 * SIDEWALK_WIDTH_M + SHOULDER_M + lanes_to_kerb * LANE_WIDTH_M + 0.5 * LANE_WIDTH_M - 1.55
+    ) / walker_speed
     stop_m = v_ref * max(enters_s - 3.0, 0.0) + v_ref**2 / (2.0 * _STEP_OUT_DECEL_MPS2) + 0.6 * v_ref + 4.0
     trigger = max(v_ref * (enters_s + 1.0), stop_m)
     for _ in range(8):
@@ -326,8 +387,15 @@ def _step_out(network: RoadNetwork, route: tuple[str, ...], start_s: float, spee
     start = p - (kerb + 0.5 * SIDEWALK_WIDTH_M) * left
     across = shapely.LineString([start, start + 60.0 * left])
     # the carriageway is the first stretch of road surface the walk line meets
-    pieces = [part for part in shapely.get_parts(shapely.intersection(across, network.road_surface)) if part.length > 1.0]
-    spans = sorted(tuple(sorted(float(across.line_locate_point(shapely.Point(xy))) for xy in shapely.get_coordinates(part)[[0, -1]])) for part in pieces)
+    pieces = [
+        part for part in shapely.get_parts(shapely.intersection(across, network.road_surface)) if part.length > 1.0
+    ]
+    spans = sorted(
+        tuple(
+            sorted(float(across.line_locate_point(shapely.Point(xy))) for xy in shapely.get_coordinates(part)[[0, -1]])
+        )
+        for part in pieces
+    )
     far = spans[0][1] if spans else kerb + 2.0 * LANE_WIDTH_M
     walk = np.stack([start, start + (far + 0.5 * SIDEWALK_WIDTH_M) * left])
     walker = Pedestrian(
@@ -347,10 +415,18 @@ def _step_out(network: RoadNetwork, route: tuple[str, ...], start_s: float, spee
         if abs(d[0]) < 20.0 and -5.0 < s[0] < lane.length_m + 5.0:
             keep.append(KeepClear(lane_id, max(float(s[0]) - 110.0, 0.0), min(float(s[0]) + 30.0, lane.length_m)))
     keep += lane_stretches(network, route, front, at + 30.0)
-    return EventPlan(EventKind.pedestrian_step_out, route, pedestrians=(walker,), keep_clear=tuple(keep), actor_ids=(walker.track_id,))
+    return EventPlan(
+        EventKind.pedestrian_step_out,
+        route,
+        pedestrians=(walker,),
+        keep_clear=tuple(keep),
+        actor_ids=(walker.track_id,),
+    )
 
 
-def _lead_stops(network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str) -> EventPlan:
+def _lead_stops(
+    network: RoadNetwork, route: tuple[str, ...], start_s: float, speed: float, rng: np.random.Generator, prefix: str
+) -> EventPlan:
     """A vehicle ahead in the ego's lane, at the ego's speed, that stops twice and drives on each time.
 
     Its first stop is 30-50 m ahead of where its front starts, its second 45-70 m further but
@@ -361,18 +437,33 @@ def _lead_stops(network: RoadNetwork, route: tuple[str, ...], start_s: float, sp
     limit = network.lanes[route[0]].speed_limit_mps
     van = rng.random() < 0.4
     category = Category.truck if van else Category.car
-    size = (float(rng.uniform(5.5, 7.0)), 2.2, 2.6) if van else (float(rng.uniform(4.3, 4.9)), float(rng.uniform(1.75, 1.95)), 1.55)
+    size = (
+        (float(rng.uniform(5.5, 7.0)), 2.2, 2.6)
+        if van
+        else (float(rng.uniform(4.3, 4.9)), float(rng.uniform(1.75, 1.95)), 1.55)
+    )
     rear = front + float(rng.uniform(12.0, 20.0)) + 1.2 * speed
     lead_front = rear + size[0]
     first = lead_front + float(rng.uniform(30.0, 50.0))
     second = min(first + float(rng.uniform(45.0, 70.0)), front + EVENT_REACH_M + 20.0)
     halts = (Halt(first, float(rng.uniform(2.0, 5.0))), Halt(second, float(rng.uniform(2.0, 5.0))))
-    lead = Vehicle(f"{prefix}-{category.value}", category, size, route, rear + 0.5 * size[0], speed, limit * float(rng.uniform(0.8, 0.95)), halts=halts)
+    lead = Vehicle(
+        f"{prefix}-{category.value}",
+        category,
+        size,
+        route,
+        rear + 0.5 * size[0],
+        speed,
+        limit * float(rng.uniform(0.8, 0.95)),
+        halts=halts,
+    )
     keep = lane_stretches(network, route, start_s - 30.0, front + EVENT_REACH_M + 40.0)
     return EventPlan(EventKind.lead_stops, route, vehicles=(lead,), keep_clear=tuple(keep), actor_ids=(lead.track_id,))
 
 
-def _red_light(network: RoadNetwork, route: tuple[str, ...], start_s: float, rng: np.random.Generator, prefix: str) -> EventPlan:
+def _red_light(
+    network: RoadNetwork, route: tuple[str, ...], start_s: float, rng: np.random.Generator, prefix: str
+) -> EventPlan:
     """The ego's light turns green 9-13 s into the scene; until then, cross traffic passes in front of it.
 
     The cross traffic is 2-4 cars of the signal group served just before the ego's (green
@@ -416,10 +507,20 @@ def _red_light(network: RoadNetwork, route: tuple[str, ...], start_s: float, rng
         arrive = float(rng.uniform(0.5, green_at - 7.0))
         on_lane = [c for c in cars if c.route[0] == own[0]]
         if on_lane:  # after the car before it on this lane, by its headway
-            arrive = max(arrive, max(_SIMULATION_START_S + (line_s - c.start_s - 0.5 * c.size[0]) / c.speed for c in on_lane) + 2.5)
+            arrive = max(
+                arrive,
+                max(_SIMULATION_START_S + (line_s - c.start_s - 0.5 * c.size[0]) / c.speed for c in on_lane) + 2.5,
+            )
         centre = line_s - 0.5 * size[0] - free * (arrive - _SIMULATION_START_S)
         if centre < 0.5 * size[0] + 1.0 or arrive > green_at - 6.5:
             continue  # it would have to start off the map, or after its green
         cars.append(Vehicle(f"{prefix}-cross-{k}", Category.car, size, tuple(own), centre, free, free))
         keep += lane_stretches(network, own, 0.0, line_s + 10.0)
-    return EventPlan(EventKind.red_light, route, green_at_s=green_at, vehicles=tuple(cars), keep_clear=tuple(keep), actor_ids=tuple(c.track_id for c in cars))
+    return EventPlan(
+        EventKind.red_light,
+        route,
+        green_at_s=green_at,
+        vehicles=tuple(cars),
+        keep_clear=tuple(keep),
+        actor_ids=tuple(c.track_id for c in cars),
+    )

@@ -316,7 +316,9 @@ class EgoExpert:
 
     def state(self) -> EgoStep:
         kappa = self.route.curvature_at(self.s)
-        return EgoStep(self.route.pose(self.s), self.speed, self.accel, self.speed * kappa, self.speed**2 * kappa, self.s)
+        return EgoStep(
+            self.route.pose(self.s), self.speed, self.accel, self.speed * kappa, self.speed**2 * kappa, self.s
+        )
 
     def footprint(self) -> FloatArray:
         """(4, 2) global corners of the ego's box (front-left, rear-left, rear-right, front-right)."""
@@ -326,7 +328,9 @@ class EgoExpert:
         left = np.array([-s, c])
         centre = np.array([x, y]) + EGO_REAR_AXLE_TO_CENTER_M * forward
         half_l, half_w = 0.5 * EGO_LENGTH_M * forward, 0.5 * EGO_WIDTH_M * left
-        return np.stack([centre + half_l + half_w, centre - half_l + half_w, centre - half_l - half_w, centre + half_l - half_w])
+        return np.stack(
+            [centre + half_l + half_w, centre - half_l + half_w, centre - half_l - half_w, centre + half_l - half_w]
+        )
 
     def as_road_user(self) -> EgoState2D:
         return EgoState2D(self.footprint(), self.s_front, self.speed, self.route.pose(self.s)[2])
@@ -362,7 +366,9 @@ class EgoExpert:
         # road users: car following (free road, leader, intruder)
         gap = np.array([np.inf, leader[0], intruder[0]])
         lead = np.array([0.0, leader[1], intruder[1]])
-        free_road, behind_leader, before_intruder = acc_acceleration(np.full(3, self.speed), np.full(3, free), gap, lead, s0=_GAP_TO_ROAD_USERS_M, **_CAR_FOLLOWING)
+        free_road, behind_leader, before_intruder = acc_acceleration(
+            np.full(3, self.speed), np.full(3, free), gap, lead, s0=_GAP_TO_ROAD_USERS_M, **_CAR_FOLLOWING
+        )
         # a prediction alone never justifies braking beyond comfort; what is in the way now may
         wanted = float(min(free_road, behind_leader, max(before_intruder, -MAX_DECEL_MPS2)))
         # places to stop at (a red light, the end of the route): a constant-deceleration stop
@@ -415,19 +421,27 @@ class EgoExpert:
             # then through the connector at that speed until the rear bumper leaves it
             i, j = int(self.s_front / route.step), int((route.stop_s + 10.0) / route.step) + 1
             cap = float(route.speed_cap[i:j].min()) if j > i else self.speed
-            at_line = min(self.speed, max(cap, float(np.sqrt(max(self.speed**2 - 2.0 * _CURVE_DECEL_MPS2 * to_line, 0.0)))))
+            at_line = min(
+                self.speed, max(cap, float(np.sqrt(max(self.speed**2 - 2.0 * _CURVE_DECEL_MPS2 * to_line, 0.0))))
+            )
             reach_s = to_line / max(0.5 * (self.speed + at_line), 0.1)
             assert route.signal_exit_s is not None  # set with stop_s
             beyond = route.signal_exit_s - route.stop_s + EGO_LENGTH_M
             clear_s = reach_s + beyond / max(at_line, 0.1)
             self._yellow_go = not gentle and clear_s < _YELLOW_S - 0.3
-        if light == 2 and self._yellow_go and to_line - _GAP_TO_STOP_LINE_M > self.speed**2 / (2.0 * _RED_STOP_DECEL_MPS2):
+        if (
+            light == 2
+            and self._yellow_go
+            and to_line - _GAP_TO_STOP_LINE_M > self.speed**2 / (2.0 * _RED_STOP_DECEL_MPS2)
+        ):
             self._yellow_go = False  # held up on the way and the light turned red: stop after all
         if self._yellow_go:
             return np.inf
         return max(to_line, 0.1)
 
-    def _corridor_obstacles(self, current: FloatArray, predicted: FloatArray, sizes: FloatArray, velocity: FloatArray) -> tuple[tuple[float, float], tuple[float, float]]:
+    def _corridor_obstacles(
+        self, current: FloatArray, predicted: FloatArray, sizes: FloatArray, velocity: FloatArray
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
         """(gap, speed along the path) of the nearest road user in the corridor ahead, and of
         the nearest one predicted to enter it; ``(inf, 0)`` when there is none.
 

@@ -139,7 +139,9 @@ class LidarConfig:
         """(azimuth_steps * beams, 3) unit ray directions in the LiDAR frame, firing order."""
         az = np.radians(np.arange(self.azimuth_steps) * self.azimuth_resolution_deg)[:, None]
         el = np.radians(self.elevations_deg)[None, :]
-        d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), (az.size, el.size))], axis=-1)
+        d = np.stack(
+            [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.broadcast_to(np.sin(el), (az.size, el.size))], axis=-1
+        )
         return d.reshape(-1, 3)
 
     def to_sensor_ref(self, path: str, timestamp_us: int, *, channel: str = LIDAR_CHANNEL) -> SensorRef:
@@ -151,8 +153,15 @@ class LidarConfig:
         >>> ref.channel, ref.modality.value, ref.format
         ('LIDAR_TOP', 'lidar', 'pcd.bin')
         """
-        return SensorRef(channel, SensorModality.lidar, path, PCD_BIN_FORMAT, timestamp_us, self.sensor_to_ego,
-                         role=default_sensor_role(SourceDataset.synthetic, channel, SensorModality.lidar))  # fmt: skip
+        return SensorRef(
+            channel,
+            SensorModality.lidar,
+            path,
+            PCD_BIN_FORMAT,
+            timestamp_us,
+            self.sensor_to_ego,
+            role=default_sensor_role(SourceDataset.synthetic, channel, SensorModality.lidar),
+        )
 
 
 def default_lidar() -> LidarConfig:
@@ -310,9 +319,13 @@ def _candidate_pairs(config: LidarConfig, boxes: Sequence[Box3D]) -> tuple[NDArr
     yaws = np.array([b.yaw for b in boxes])
     cos, sin = np.cos(yaws)[:, None], np.sin(yaws)[:, None]
     local = _CORNER_SIGNS[None] * (0.5 * sizes[:, None, :])  # (B, 8, 3)
-    corners_ego = np.stack(
-        [cos * local[..., 0] - sin * local[..., 1], sin * local[..., 0] + cos * local[..., 1], local[..., 2]], axis=-1
-    ) + centers[:, None, :]
+    corners_ego = (
+        np.stack(
+            [cos * local[..., 0] - sin * local[..., 1], sin * local[..., 0] + cos * local[..., 1], local[..., 2]],
+            axis=-1,
+        )
+        + centers[:, None, :]
+    )
     corners = (corners_ego - mount[:3, 3]) @ mount[:3, :3]  # LiDAR frame
     center = (centers - mount[:3, 3]) @ mount[:3, :3]
     radius = 0.5 * np.linalg.norm(sizes, axis=1)

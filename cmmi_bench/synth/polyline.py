@@ -146,7 +146,9 @@ def project(xy: ArrayLike, points: ArrayLike) -> tuple[FloatArray, FloatArray]:
     return cum[nearest] + c * rel[:, 0] + sn * rel[:, 1], -sn * rel[:, 0] + c * rel[:, 1]
 
 
-def quintic_hermite(p0: ArrayLike, h0: float, p1: ArrayLike, h1: float, tangent_scale: float, step: float = STEP_M) -> FloatArray:
+def quintic_hermite(
+    p0: ArrayLike, h0: float, p1: ArrayLike, h1: float, tangent_scale: float, step: float = STEP_M
+) -> FloatArray:
     """A curve from ``p0`` (heading ``h0``) to ``p1`` (heading ``h1``) with zero curvature at both ends.
 
     Quintic Hermite interpolation with end tangents of length ``tangent_scale`` times the

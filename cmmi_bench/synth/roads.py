@@ -146,7 +146,6 @@ class Lane:
         return float(polyline.arc_length(self.centerline)[-1])
 
 
-
 @dataclass(frozen=True, slots=True, eq=False)
 class Crossing:
     """A pedestrian crossing: its area and the walking line across it.
@@ -236,19 +235,31 @@ class _Builder:
     lanes: dict[str, dict] = field(default_factory=dict)
     elements: list[MapElement] = field(default_factory=list)
 
-    def element(self, element_id: str, layer: MapLayer, geometry: shapely.Geometry, *, simplify: bool = True, **links: object) -> None:
+    def element(
+        self, element_id: str, layer: MapLayer, geometry: shapely.Geometry, *, simplify: bool = True, **links: object
+    ) -> None:
         """Add a map element; its geometry freed of collinear vertices unless ``simplify`` is off (built from simplified lines)."""
         if simplify:
             geometry = _simple(geometry)
         self.elements.append(MapElement(self.map_id, element_id, layer, geometry, **links))  # type: ignore[arg-type]
 
-    def lane(self, lane_id: str, centerline: NDArray[np.float64], speed_limit: float, roadblock: str, polygon: shapely.Polygon | None = None, **extra: object) -> None:
+    def lane(
+        self,
+        lane_id: str,
+        centerline: NDArray[np.float64],
+        speed_limit: float,
+        roadblock: str,
+        polygon: shapely.Polygon | None = None,
+        **extra: object,
+    ) -> None:
         """Add a lane; its area is ``polygon`` as given, or the centreline widened to a lane's width."""
         half = 0.5 * LANE_WIDTH_M
         self.lanes[lane_id] = {
             "lane_id": lane_id,
             "centerline": centerline,
-            "polygon": polygon if polygon is not None else _simple(shapely.Polygon(polyline.ribbon(centerline, half, -half))),
+            "polygon": polygon
+            if polygon is not None
+            else _simple(shapely.Polygon(polyline.ribbon(centerline, half, -half))),
             "width_m": LANE_WIDTH_M,
             "speed_limit_mps": speed_limit,
             "roadblock_id": roadblock,
@@ -262,7 +273,9 @@ class _Builder:
         self.lanes[after]["predecessors"].append(before)
 
 
-def build_road_network(map_id: str, topology: Topology, rng: np.random.Generator, *, min_arm_length_m: float) -> RoadNetwork:
+def build_road_network(
+    map_id: str, topology: Topology, rng: np.random.Generator, *, min_arm_length_m: float
+) -> RoadNetwork:
     """Build a random road network of the given topology.
 
     Parameters
@@ -297,12 +310,19 @@ def build_road_network(map_id: str, topology: Topology, rng: np.random.Generator
         _road_lanes(builder, road)
     if junction is not None:
         _connectors(builder, roads)
-    lanes = {lane_id: Lane(**{**spec, "predecessors": tuple(spec["predecessors"]), "successors": tuple(spec["successors"])}) for lane_id, spec in builder.lanes.items()}
+    lanes = {
+        lane_id: Lane(**{**spec, "predecessors": tuple(spec["predecessors"]), "successors": tuple(spec["successors"])})
+        for lane_id, spec in builder.lanes.items()
+    }
 
     # simplified first: the dense straight edges would make every union and buffer slow
-    strips = [_simple(shapely.Polygon(polyline.ribbon(r.reference, r.half_widths[0], -r.half_widths[1]))) for r in roads]
+    strips = [
+        _simple(shapely.Polygon(polyline.ribbon(r.reference, r.half_widths[0], -r.half_widths[1]))) for r in roads
+    ]
     # a turning car sweeps wider than its lane: the junction's surface covers the connectors widened
-    connector_polygons = [lane.polygon.buffer(_SWEPT_MARGIN_M, quad_segs=2) for lane in lanes.values() if lane.is_connector]
+    connector_polygons = [
+        lane.polygon.buffer(_SWEPT_MARGIN_M, quad_segs=2) for lane in lanes.values() if lane.is_connector
+    ]
     # the junction is grown by 5 cm so that it overlaps the arms instead of sharing an edge
     # with them (shared edges leave slivers, and the slivers leave stray kerbs)
     overlap = [] if junction is None else [junction.buffer(0.05, join_style="mitre")]
@@ -376,7 +396,13 @@ def _breaks(rng: np.random.Generator, length: float, first: float) -> tuple[floa
 
 
 def _winding_curvature(
-    rng: np.random.Generator, n: int, *, straight_m: float, radius_m: tuple[float, float], angle_deg: tuple[float, float], max_heading_deg: float
+    rng: np.random.Generator,
+    n: int,
+    *,
+    straight_m: float,
+    radius_m: tuple[float, float],
+    angle_deg: tuple[float, float],
+    max_heading_deg: float,
 ) -> FloatArray:
     """(n,) curvature (1/m) every ``STEP_M`` of a road that runs straight for ``straight_m`` metres, then winds.
 
@@ -443,7 +469,9 @@ def _through_road(topology: Topology, rng: np.random.Generator, half_length: flo
     )
 
 
-def _junction_arms(topology: Topology, rng: np.random.Generator, arm_length: float) -> tuple[list[_Road], shapely.Polygon]:
+def _junction_arms(
+    topology: Topology, rng: np.random.Generator, arm_length: float
+) -> tuple[list[_Road], shapely.Polygon]:
     """The arms of a four-way or T junction and the junction area (hull of the arm mouths).
 
     Arms 0 and 2 form the main road; arm 1 (and 3 at a four-way) the side road. The
@@ -468,7 +496,9 @@ def _junction_arms(topology: Topology, rng: np.random.Generator, arm_length: flo
     mouths = []
     for i, (angle, n) in enumerate(zip(angles, lanes)):
         u = np.array([np.cos(angle), np.sin(angle)])
-        kappa = _winding_curvature(rng, int(np.ceil(length / STEP_M)), straight_m=float(rng.uniform(*_ARM_STRAIGHT_M)), **_WINDING_ARM)
+        kappa = _winding_curvature(
+            rng, int(np.ceil(length / STEP_M)), straight_m=float(rng.uniform(*_ARM_STRAIGHT_M)), **_WINDING_ARM
+        )
         reference = polyline.resample(polyline.from_curvature(radius * u, float(angle), kappa))
         roads.append(
             _Road(
@@ -550,8 +580,14 @@ def _road_lanes(builder: _Builder, road: _Road) -> None:
                 if road.arm is not None and not forward and i == 0:
                     length = float(polyline.arc_length(centre)[-1])
                     extra["stop_line_s"] = length - STOP_LINE_FROM_MOUTH_M
-                builder.lane(_lane_id(road.name, i, forward, k), polyline.resample(centre), road.speed_limit_mps, _roadblock_id(road.name, i, forward),
-                             polygon=polygon, **extra)
+                builder.lane(
+                    _lane_id(road.name, i, forward, k),
+                    polyline.resample(centre),
+                    road.speed_limit_mps,
+                    _roadblock_id(road.name, i, forward),
+                    polygon=polygon,
+                    **extra,
+                )
     for i in range(len(sections) - 1):
         for k in range(road.lanes_forward):
             builder.link(_lane_id(road.name, i, True, k), _lane_id(road.name, i + 1, True, k))
@@ -587,7 +623,9 @@ def _connectors(builder: _Builder, arms: Sequence[_Road]) -> None:
                 end = builder.lanes[lane_out]["centerline"][0]
                 curve = polyline.quintic_hermite(start, heading_in, end, heading_out, _CONNECTOR_TANGENT)
                 conn_id = f"conn-{a.name}.{k_in}-{b.name}.{k_out}"
-                builder.lane(conn_id, curve, min(a.speed_limit_mps, b.speed_limit_mps), block, turn=turn, signal_group=a.arm)
+                builder.lane(
+                    conn_id, curve, min(a.speed_limit_mps, b.speed_limit_mps), block, turn=turn, signal_group=a.arm
+                )
                 builder.link(lane_in, conn_id)
                 builder.link(conn_id, lane_out)
 
@@ -600,10 +638,20 @@ def _roadblocks(builder: _Builder, roads: Sequence[_Road], lanes: Mapping[str, L
             middle = _simple_line(_side_line(road, 0.0, s0, s1))
             if road.lanes_forward:
                 edge = _simple_line(_side_line(road, -right, s0, s1))
-                builder.element(_roadblock_id(road.name, i, True), MapLayer.roadblock, shapely.Polygon(np.concatenate([middle, edge[::-1]])), simplify=False)
+                builder.element(
+                    _roadblock_id(road.name, i, True),
+                    MapLayer.roadblock,
+                    shapely.Polygon(np.concatenate([middle, edge[::-1]])),
+                    simplify=False,
+                )
             if road.lanes_backward:
                 edge = _simple_line(_side_line(road, left, s0, s1))
-                builder.element(_roadblock_id(road.name, i, False), MapLayer.roadblock, shapely.Polygon(np.concatenate([edge, middle[::-1]])), simplify=False)
+                builder.element(
+                    _roadblock_id(road.name, i, False),
+                    MapLayer.roadblock,
+                    shapely.Polygon(np.concatenate([edge, middle[::-1]])),
+                    simplify=False,
+                )
     groups: dict[str, list[shapely.Polygon]] = {}
     for lane in lanes.values():
         if lane.is_connector:
@@ -622,17 +670,26 @@ def _end_caps(roads: Sequence[_Road]) -> shapely.Geometry:
     caps = []
     for road in roads:
         width = 2.0 * (max(road.half_widths) + SIDEWALK_WIDTH_M) + 20.0
-        for is_open, tip, before in ((road.open_start, road.reference[0], road.reference[1]), (road.open_end, road.reference[-1], road.reference[-2])):
+        for is_open, tip, before in (
+            (road.open_start, road.reference[0], road.reference[1]),
+            (road.open_end, road.reference[-1], road.reference[-2]),
+        ):
             if not is_open:
                 continue
             u = (tip - before) / np.hypot(*(tip - before))
             n = np.array([-u[1], u[0]])
             near, far = tip - 0.01 * u, tip + 40.0 * u
-            caps.append(shapely.Polygon([near + 0.5 * width * n, far + 0.5 * width * n, far - 0.5 * width * n, near - 0.5 * width * n]))
+            caps.append(
+                shapely.Polygon(
+                    [near + 0.5 * width * n, far + 0.5 * width * n, far - 0.5 * width * n, near - 0.5 * width * n]
+                )
+            )
     return shapely.union_all(caps)
 
 
-def _carparks(roads: Sequence[_Road], road_surface: shapely.Geometry, rng: np.random.Generator) -> list[shapely.Polygon]:
+def _carparks(
+    roads: Sequence[_Road], road_surface: shapely.Geometry, rng: np.random.Generator
+) -> list[shapely.Polygon]:
     """Zero or one car park behind a sidewalk, clear of every road and sidewalk."""
     if rng.random() < 0.25:
         return []
@@ -685,17 +742,27 @@ def _sidewalk_lines(roads: Sequence[_Road], at_junction: bool) -> list[NDArray[n
 def _stop_lines(builder: _Builder, arms: Sequence[_Road]) -> None:
     """A stop line across the incoming lanes of every arm, ``STOP_LINE_FROM_MOUTH_M`` before the mouth."""
     for arm in arms:
-        ref = _section(arm, STOP_LINE_FROM_MOUTH_M - 0.5 * STOP_LINE_DEPTH_M, STOP_LINE_FROM_MOUTH_M + 0.5 * STOP_LINE_DEPTH_M)
-        builder.element(f"stop-{arm.name}", MapLayer.stop_line, shapely.Polygon(polyline.ribbon(ref, arm.half_widths[0], 0.0)))
+        ref = _section(
+            arm, STOP_LINE_FROM_MOUTH_M - 0.5 * STOP_LINE_DEPTH_M, STOP_LINE_FROM_MOUTH_M + 0.5 * STOP_LINE_DEPTH_M
+        )
+        builder.element(
+            f"stop-{arm.name}", MapLayer.stop_line, shapely.Polygon(polyline.ribbon(ref, arm.half_widths[0], 0.0))
+        )
 
 
-def _painted_lines(builder: _Builder, roads: Sequence[_Road], road_surface: shapely.Geometry, ends: shapely.Geometry) -> None:
+def _painted_lines(
+    builder: _Builder, roads: Sequence[_Road], road_surface: shapely.Geometry, ends: shapely.Geometry
+) -> None:
     """Lane dividers between same-direction lanes, road dividers between the directions, kerbs."""
     for road in roads:
         for forward, count in ((True, road.lanes_forward), (False, road.lanes_backward)):
             for k in range(1, count):
                 line = polyline.offset(road.reference, -k * LANE_WIDTH_M if forward else k * LANE_WIDTH_M)
-                builder.element(f"lane-divider-{road.name}-{'f' if forward else 'b'}{k}", MapLayer.lane_divider, shapely.LineString(line))
+                builder.element(
+                    f"lane-divider-{road.name}-{'f' if forward else 'b'}{k}",
+                    MapLayer.lane_divider,
+                    shapely.LineString(line),
+                )
         if road.lanes_forward and road.lanes_backward:
             builder.element(f"road-divider-{road.name}", MapLayer.road_divider, shapely.LineString(road.reference))
     kerbs = shapely.difference(shapely.boundary(road_surface), ends.buffer(0.05))

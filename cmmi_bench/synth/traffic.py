@@ -141,7 +141,9 @@ class SignalPlan:
         return float(self.walk_s - into_walk) if 0.0 <= into_walk < self.walk_s else 0.0
 
 
-def plan_signals(network: RoadNetwork, rng: np.random.Generator, *, group: int | None, green_within_s: tuple[float, float]) -> SignalPlan:
+def plan_signals(
+    network: RoadNetwork, rng: np.random.Generator, *, group: int | None, green_within_s: tuple[float, float]
+) -> SignalPlan:
     """A signal program whose ``group`` turns green at a random time in ``green_within_s``.
 
     The window (scene clock, seconds) lets a scene put the ego's arm on green soon enough
@@ -281,7 +283,15 @@ class EgoState2D:
 
 
 def acc_acceleration(
-    speed: FloatArray, desired: FloatArray, gap: FloatArray, lead_speed: FloatArray, *, a_max: FloatArray | float, b: float, headway_s: FloatArray | float, s0: FloatArray | float
+    speed: FloatArray,
+    desired: FloatArray,
+    gap: FloatArray,
+    lead_speed: FloatArray,
+    *,
+    a_max: FloatArray | float,
+    b: float,
+    headway_s: FloatArray | float,
+    s0: FloatArray | float,
 ) -> FloatArray:
     """Car-following acceleration (m/s^2), element-wise: the ACC model of Kesting et al. (2010).
 
@@ -409,15 +419,23 @@ class Traffic:
         self.pedestrians = tuple(pedestrians)
         self.statics = tuple(statics)
         self.track_ids = tuple(a.track_id for a in (*self.vehicles, *self.pedestrians, *self.statics))
-        self.categories = tuple([v.category for v in self.vehicles] + [Category.pedestrian] * len(self.pedestrians) + [s.category for s in self.statics])
-        self.sizes = np.array([a.size for a in (*self.vehicles, *self.pedestrians, *self.statics)], dtype=np.float64).reshape(-1, 3)
+        self.categories = tuple(
+            [v.category for v in self.vehicles]
+            + [Category.pedestrian] * len(self.pedestrians)
+            + [s.category for s in self.statics]
+        )
+        self.sizes = np.array(
+            [a.size for a in (*self.vehicles, *self.pedestrians, *self.statics)], dtype=np.float64
+        ).reshape(-1, 3)
         self._lane_ids = list(network.lanes)
         self._lane_index = {lane_id: i for i, lane_id in enumerate(self._lane_ids)}
         lanes = list(network.lanes.values())
         self._lane_lines = np.array([shapely.LineString(lane.centerline) for lane in lanes], dtype=object)
         self._pose_cache: FloatArray | None = None
         self._steps = 0
-        self._build_pieces(lanes, shapely.simplify(shapely.LineString(ego_path), 0.2) if len(ego_path) > 1 else shapely.Point(0.0, 0.0))
+        self._build_pieces(
+            lanes, shapely.simplify(shapely.LineString(ego_path), 0.2) if len(ego_path) > 1 else shapely.Point(0.0, 0.0)
+        )
         self._lane_len = np.array([lane.length_m for lane in lanes])
         self._lane_is_connector = np.array([lane.is_connector for lane in lanes], dtype=bool)
         self._near_road = network.road_surface.buffer(1.0)
@@ -431,8 +449,12 @@ class Traffic:
         self._static_pose = np.array([s.pose for s in self.statics], dtype=np.float64).reshape(-1, 3)
         first = len(self.vehicles) + len(self.pedestrians)
         if self.statics:
-            static_corners = box_corners_2d(self._static_pose[:, :2], self.sizes[first:, 0], self.sizes[first:, 1], self._static_pose[:, 2])
-            found = self._occupancy(static_corners, self._static_pose[:, :2], self._static_pose[:, 2], 0.5 * self.sizes[first:, :2])
+            static_corners = box_corners_2d(
+                self._static_pose[:, :2], self.sizes[first:, 0], self.sizes[first:, 1], self._static_pose[:, 2]
+            )
+            found = self._occupancy(
+                static_corners, self._static_pose[:, :2], self._static_pose[:, 2], 0.5 * self.sizes[first:, :2]
+            )
             self._static_occupancy = (first + found[0], found[1], found[2])
         else:
             self._static_occupancy = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
@@ -445,7 +467,9 @@ class Traffic:
             row[self._lane_index[lane_id]] = s
         return row
 
-    def _route_arrays(self, route: Sequence[str], speed_factor: float) -> tuple[FloatArray, FloatArray, FloatArray, float | None, int]:
+    def _route_arrays(
+        self, route: Sequence[str], speed_factor: float
+    ) -> tuple[FloatArray, FloatArray, FloatArray, float | None, int]:
         """Path, speed cap, lane-offset row, stop-line arc length and signal group of a route.
 
         The cap is each lane's speed limit times ``speed_factor`` (how fast this driver
@@ -466,7 +490,9 @@ class Traffic:
         n = len(self.vehicles)
         factors = [v.desired_speed / self.network.lanes[v.route[0]].speed_limit_mps for v in self.vehicles]
         routes = [self._route_arrays(v.route, f) for v, f in zip(self.vehicles, factors)]
-        cut_routes = [self._route_arrays(v.cut_in.route, f) if v.cut_in else None for v, f in zip(self.vehicles, factors)]
+        cut_routes = [
+            self._route_arrays(v.cut_in.route, f) if v.cut_in else None for v, f in zip(self.vehicles, factors)
+        ]
         width = max([len(r[0]) for r in routes] + [len(r[0]) for r in cut_routes if r] + [2])
         self._v_path = np.zeros((n, width, 2))
         self._v_free = np.zeros((n, width))  # anticipated free-road speed along the path
@@ -480,7 +506,9 @@ class Traffic:
             self._set_route(i, arrays)
             self._v_lateral[i] = self.vehicles[i].lateral_offset_m
         self._cut_routes = cut_routes
-        self._v_shifted = np.array([v.lateral_offset_m != 0.0 or v.cut_in is not None for v in self.vehicles], dtype=bool)
+        self._v_shifted = np.array(
+            [v.lateral_offset_m != 0.0 or v.cut_in is not None for v in self.vehicles], dtype=bool
+        )
         self._v_s = np.array([v.start_s for v in self.vehicles], dtype=np.float64)
         self._v_speed = np.array([v.speed for v in self.vehicles], dtype=np.float64)
         self._v_desired = np.array([v.desired_speed for v in self.vehicles], dtype=np.float64)
@@ -541,7 +569,9 @@ class Traffic:
     # ---- state -------------------------------------------------------------------
 
     @staticmethod
-    def _along(paths: FloatArray, step: FloatArray, s: FloatArray, rows: NDArray[np.int64]) -> tuple[FloatArray, FloatArray]:
+    def _along(
+        paths: FloatArray, step: FloatArray, s: FloatArray, rows: NDArray[np.int64]
+    ) -> tuple[FloatArray, FloatArray]:
         """Points (K, 2) and headings (K,) at arc lengths ``s`` (K,) of the paths ``rows`` (K,)."""
         pos = np.minimum(np.maximum(s / step[rows], 0.0), paths.shape[1] - 2.000001)
         i = pos.astype(np.int64)
@@ -570,7 +600,11 @@ class Traffic:
         v_pose = self._vehicle_pose(v_s, np.tile(np.arange(nv), copies))
         p_xy, _ = self._along(self._p_path, self._p_step, p_s, np.tile(np.arange(npd), copies))
         p_pose = np.column_stack([p_xy, np.tile(p_heading, copies)])
-        parts = [v_pose.reshape(copies, nv, 3), p_pose.reshape(copies, npd, 3), np.broadcast_to(self._static_pose, (copies, len(self.statics), 3))]
+        parts = [
+            v_pose.reshape(copies, nv, 3),
+            p_pose.reshape(copies, npd, 3),
+            np.broadcast_to(self._static_pose, (copies, len(self.statics), 3)),
+        ]
         return np.concatenate(parts, axis=1).reshape(-1, 3)
 
     def _active(self) -> NDArray[np.bool_]:
@@ -583,10 +617,18 @@ class Traffic:
         tree = cKDTree(path[:: max(int(1.0 / polyline.STEP_M), 1)])  # about a metre apart
         reach = distance_m + 1.0 + 0.5 * np.hypot(self.sizes[:, 0], self.sizes[:, 1])
         tracks = [self._v_path[i][: int(self._v_len[i] / self._v_step[i]) + 1 : 4] for i in range(len(self.vehicles))]
-        tracks += [self._p_path[i][: int(self._p_len[i] / self._p_step[i]) + 1 : 2] for i in range(len(self.pedestrians))]
+        tracks += [
+            self._p_path[i][: int(self._p_len[i] / self._p_step[i]) + 1 : 2] for i in range(len(self.pedestrians))
+        ]
         tracks += [pose[None, :2] for pose in self._static_pose]
-        near = np.array([bool(np.isfinite(tree.query(t, distance_upper_bound=r)[0]).any()) for t, r in zip(tracks, reach)], dtype=bool)
-        return near | np.array([v.cut_in is not None for v in self.vehicles] + [False] * (len(self.pedestrians) + len(self.statics)), dtype=bool)
+        near = np.array(
+            [bool(np.isfinite(tree.query(t, distance_upper_bound=r)[0]).any()) for t, r in zip(tracks, reach)],
+            dtype=bool,
+        )
+        return near | np.array(
+            [v.cut_in is not None for v in self.vehicles] + [False] * (len(self.pedestrians) + len(self.statics)),
+            dtype=bool,
+        )
 
     def _current_pose(self) -> FloatArray:
         """(N, 3) poses now (computed once per step)."""
@@ -597,7 +639,13 @@ class Traffic:
     def snapshot(self) -> Snapshot:
         """The current state of every actor."""
         pose = self._current_pose()
-        moving = np.concatenate([self._v_speed * self._v_active, np.where(self._p_moving(), self._p_speed, 0.0), np.zeros(len(self.statics))])
+        moving = np.concatenate(
+            [
+                self._v_speed * self._v_active,
+                np.where(self._p_moving(), self._p_speed, 0.0),
+                np.zeros(len(self.statics)),
+            ]
+        )
         velocity = moving[:, None] * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
         return Snapshot(pose, velocity, self._active())
 
@@ -607,7 +655,9 @@ class Traffic:
 
     def corners_of(self, actors: NDArray[np.int64], pose: FloatArray) -> FloatArray:
         """(K, 4, 2) footprints of ``actors`` (K,) at ``pose`` (K, 3)."""
-        return box_corners_2d(pose[:, :2], self.sizes[actors, 0], self.sizes[actors, 1], pose[:, 2]).reshape(len(actors), 4, 2)
+        return box_corners_2d(pose[:, :2], self.sizes[actors, 0], self.sizes[actors, 1], pose[:, 2]).reshape(
+            len(actors), 4, 2
+        )
 
     def predict(self, horizons_s: FloatArray, actors: NDArray[np.int64]) -> FloatArray:
         """Box centres and yaw of ``actors`` (K,) ``horizons_s`` (T,) seconds ahead, ``(K, T, 3)``.
@@ -621,14 +671,24 @@ class Traffic:
         v = actors[actors < nv]
         if len(v):
             front = self._v_s[v] + 0.5 * self.sizes[v, 0]
-            limit = np.maximum(np.where(self._v_decision[v] == 2, self._v_stop[v] - front + self._v_s[v], self._v_len[v]), self._v_s[v])
+            limit = np.maximum(
+                np.where(self._v_decision[v] == 2, self._v_stop[v] - front + self._v_s[v], self._v_len[v]), self._v_s[v]
+            )
             v_s = np.minimum(self._v_s[v] + self._v_speed[v] * tau, limit)
-            out[actors < nv] = self._vehicle_pose(v_s.reshape(-1), np.tile(v, len(tau))).reshape(len(tau), len(v), 3).transpose(1, 0, 2)
+            out[actors < nv] = (
+                self._vehicle_pose(v_s.reshape(-1), np.tile(v, len(tau)))
+                .reshape(len(tau), len(v), 3)
+                .transpose(1, 0, 2)
+            )
         is_p = (actors >= nv) & (actors < nv + npd)
         p = actors[is_p] - nv
         if len(p):
-            p_limit = np.maximum(np.where(self._p_released[p], self._p_len[p], np.minimum(self._p_hold[p], self._p_len[p])), self._p_s[p])
-            p_s = np.where(self._p_moving()[p], np.minimum(self._p_s[p] + self._p_speed[p] * tau, p_limit), self._p_s[p])
+            p_limit = np.maximum(
+                np.where(self._p_released[p], self._p_len[p], np.minimum(self._p_hold[p], self._p_len[p])), self._p_s[p]
+            )
+            p_s = np.where(
+                self._p_moving()[p], np.minimum(self._p_s[p] + self._p_speed[p] * tau, p_limit), self._p_s[p]
+            )
             xy, _ = self._along(self._p_path, self._p_step, p_s.reshape(-1), np.tile(p, len(tau)))
             out[is_p, :, :2] = xy.reshape(len(tau), len(p), 2).transpose(1, 0, 2)
             out[is_p, :, 2] = self._p_heading[p][:, None]
@@ -636,7 +696,9 @@ class Traffic:
         out[static] = self._static_pose[actors[static] - nv - npd][:, None, :]
         return out
 
-    def _occupancy(self, corners: FloatArray, centres: FloatArray, headings: FloatArray, half_extent: FloatArray) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
+    def _occupancy(
+        self, corners: FloatArray, centres: FloatArray, headings: FloatArray, half_extent: FloatArray
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], FloatArray]:
         """(actor, lane, arc length of the actor's rear-most point along the lane) for every overlap."""
         actor, piece = self._piece_tree.query(shapely.polygons(corners), predicate="intersects")
         if not len(actor):
@@ -647,7 +709,11 @@ class Traffic:
         origin = pts[rows, nearest]
         tangent = pts[rows, np.minimum(nearest + 1, pts.shape[1] - 1)] - pts[rows, np.maximum(nearest - 1, 0)]
         tangent /= np.maximum(np.hypot(tangent[:, 0], tangent[:, 1]), 1e-9)[:, None]
-        s = self._piece_s0[piece] + nearest * self._piece_step[piece] + ((centres[actor] - origin) * tangent).sum(axis=1)
+        s = (
+            self._piece_s0[piece]
+            + nearest * self._piece_step[piece]
+            + ((centres[actor] - origin) * tangent).sum(axis=1)
+        )
         rel = np.abs(np.cos(headings[actor] - np.arctan2(tangent[:, 1], tangent[:, 0])))
         extent = half_extent[actor, 0] * rel + half_extent[actor, 1] * np.sqrt(np.maximum(1.0 - rel**2, 0.0))
         return actor, self._piece_lane[piece], s - extent
@@ -719,7 +785,9 @@ class Traffic:
         """(V,) the vehicles' accelerations for the next steps, m/s^2."""
         nv, npd = len(self.vehicles), len(self.pedestrians)
         headings = np.concatenate([pose[:, 2], [ego.heading]])
-        speeds = np.concatenate([self._v_speed, np.where(self._p_moving(), self._p_speed, 0.0), np.zeros(len(self.statics)), [ego.speed]])
+        speeds = np.concatenate(
+            [self._v_speed, np.where(self._p_moving(), self._p_speed, 0.0), np.zeros(len(self.statics)), [ego.speed]]
+        )
         # vehicles on plain lanes occupy the lanes of their route; whoever may stand across
         # lanes (in the junction, changing lane, a pedestrian near the road, the ego) is
         # tested against the lane pieces
@@ -731,7 +799,8 @@ class Traffic:
         geometric = np.concatenate(
             [
                 np.flatnonzero(across & self._v_active),
-                nv + np.flatnonzero(shapely.contains_xy(self._near_road, pose[nv : nv + npd, 0], pose[nv : nv + npd, 1])),
+                nv
+                + np.flatnonzero(shapely.contains_xy(self._near_road, pose[nv : nv + npd, 0], pose[nv : nv + npd, 1])),
                 [len(pose)],
             ]
         ).astype(np.int64)
@@ -746,7 +815,14 @@ class Traffic:
         return self._vehicle_accelerations(t, pose[:nv], actor, lane, rear_s, headings, speeds)
 
     def _vehicle_accelerations(
-        self, t: float, v_pose: FloatArray, actor: NDArray[np.int64], lane: NDArray[np.int64], rear_s: FloatArray, headings: FloatArray, speeds: FloatArray
+        self,
+        t: float,
+        v_pose: FloatArray,
+        actor: NDArray[np.int64],
+        lane: NDArray[np.int64],
+        rear_s: FloatArray,
+        headings: FloatArray,
+        speeds: FloatArray,
     ) -> FloatArray:
         """Car following behind whatever occupies a lane of each route, and stops at red lights."""
         nv = len(self.vehicles)
@@ -776,9 +852,15 @@ class Traffic:
         at = np.minimum((self._v_s / self._v_step).astype(np.int64), self._v_free.shape[1] - 1)
         desired = np.minimum(self._v_desired, self._v_free[np.arange(nv), at])
         both = acc_acceleration(  # the leader and the stop line at once, stacked
-            np.tile(self._v_speed, 2), np.tile(desired, 2), np.concatenate([lead_gap, stop_gap]), np.concatenate([lead_v, np.zeros(nv)]),
-            a_max=np.tile(self._v_amax, 2), b=COMFORT_DECEL_MPS2, headway_s=np.tile(self._v_headway, 2), s0=np.repeat([2.0, 0.5], nv),
-        )  # fmt: skip
+            np.tile(self._v_speed, 2),
+            np.tile(desired, 2),
+            np.concatenate([lead_gap, stop_gap]),
+            np.concatenate([lead_v, np.zeros(nv)]),
+            a_max=np.tile(self._v_amax, 2),
+            b=COMFORT_DECEL_MPS2,
+            headway_s=np.tile(self._v_headway, 2),
+            s0=np.repeat([2.0, 0.5], nv),
+        )
         accel = np.minimum(np.minimum(both[:nv], both[nv:]), self._halt_accelerations(t, front))
         return np.clip(accel, -MAX_DECEL_MPS2, self._v_amax)
 
@@ -835,7 +917,9 @@ class Traffic:
             self._p_released[i] = go
         moving = self._p_moving()
         limit = np.where(self._p_released, self._p_len, np.minimum(self._p_hold, self._p_len))
-        self._p_s = np.where(moving, np.minimum(self._p_s + self._p_speed * SIM_DT_S, np.maximum(limit, self._p_s)), self._p_s)
+        self._p_s = np.where(
+            moving, np.minimum(self._p_s + self._p_speed * SIM_DT_S, np.maximum(limit, self._p_s)), self._p_s
+        )
         heading = self._along(self._p_path, self._p_step, self._p_s, np.arange(len(self.pedestrians)))[1]
         self._p_heading = np.where(self._p_s < self._p_len - 1e-6, heading, self._p_heading)
 
@@ -854,7 +938,9 @@ class Traffic:
         active = np.concatenate([self._v_active, [True]])
         distance = offsets + entry[None, :] - fronts[:, None]  # (V + 1, lanes)
         stop_distance = speeds**2 / (2.0 * COMFORT_DECEL_MPS2) + 1.5 * speeds + 5.0
-        on_or_near = np.isfinite(distance) & (distance > -(lengths[:, None] + 6.0)) & (distance < stop_distance[:, None])
+        on_or_near = (
+            np.isfinite(distance) & (distance > -(lengths[:, None] + 6.0)) & (distance < stop_distance[:, None])
+        )
         return not bool((on_or_near & active[:, None]).any())
 
     def _trigger_cut_ins(self, ego: EgoState2D, v_pose: FloatArray) -> None:
@@ -912,7 +998,9 @@ def _uniform(rng: np.random.Generator, bounds: tuple[float, float]) -> float:
     return float(rng.uniform(*bounds))
 
 
-def random_route(network: RoadNetwork, start: str, length_m: float, rng: np.random.Generator, *, straight: bool = False) -> tuple[str, ...]:
+def random_route(
+    network: RoadNetwork, start: str, length_m: float, rng: np.random.Generator, *, straight: bool = False
+) -> tuple[str, ...]:
     """Lanes from ``start`` picking random successors until ``length_m`` is covered or the map ends.
 
     With ``straight`` the route goes straight through junctions where it can (long vehicles:
@@ -1051,15 +1139,21 @@ def _place_vehicles(
             else:
                 gap = lane.length_m - s - 0.5 * size[0] + 20.0
                 if lane.stop_line_s is not None:
-                    gap = lane.stop_line_s - s - 0.5 * size[0] if codes.size and _red_ahead(network, lane, codes) else gap
+                    gap = (
+                        lane.stop_line_s - s - 0.5 * size[0] if codes.size and _red_ahead(network, lane, codes) else gap
+                    )
             if category is Category.bicycle:
                 desired = _uniform(rng, (3.5, 6.0))
             elif category is Category.car:
                 desired = lane.speed_limit_mps * _uniform(rng, (0.85, 1.05))
             else:
                 desired = lane.speed_limit_mps * _uniform(rng, (0.7, 0.9))
-            speed = min(desired * _uniform(rng, (0.6, 1.0)), float(np.sqrt(2.0 * COMFORT_DECEL_MPS2 * max(gap - 3.0, 0.0))))
-            route = random_route(network, lane_id, s + reach_m, rng, straight=category in (Category.truck, Category.bus))
+            speed = min(
+                desired * _uniform(rng, (0.6, 1.0)), float(np.sqrt(2.0 * COMFORT_DECEL_MPS2 * max(gap - 3.0, 0.0)))
+            )
+            route = random_route(
+                network, lane_id, s + reach_m, rng, straight=category in (Category.truck, Category.bus)
+            )
             vehicles.append(Vehicle(next_id(category), category, size, route, s, speed, desired, lateral))
     return vehicles
 
@@ -1071,7 +1165,12 @@ def _red_ahead(network: RoadNetwork, lane: Lane, codes: NDArray[np.int8]) -> boo
 
 
 def _place_pedestrians(
-    network: RoadNetwork, rng: np.random.Generator, density: TrafficDensity, region: shapely.Geometry, reach_m: float, next_id: Callable[[Category], str]
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    density: TrafficDensity,
+    region: shapely.Geometry,
+    reach_m: float,
+    next_id: Callable[[Category], str],
 ) -> list[Pedestrian]:
     """Walkers along the sidewalks inside ``region`` and crossers heading for its crossings."""
     out: list[Pedestrian] = []
@@ -1103,7 +1202,17 @@ def _place_pedestrians(
             if walk is None:
                 continue
             release = Release.signal if crossing.signalised else Release.gap
-            out.append(Pedestrian(next_id(Category.pedestrian), _person(rng), walk, _uniform(rng, (1.1, 1.5)), hold, release, crossing.crossing_id))
+            out.append(
+                Pedestrian(
+                    next_id(Category.pedestrian),
+                    _person(rng),
+                    walk,
+                    _uniform(rng, (1.1, 1.5)),
+                    hold,
+                    release,
+                    crossing.crossing_id,
+                )
+            )
     return out
 
 
@@ -1140,7 +1249,13 @@ def _crossing_walk(network: RoadNetwork, ends: FloatArray, rng: np.random.Genera
     return walk, float(polyline.arc_length(legs[0])[-1])
 
 
-def _place_statics(network: RoadNetwork, rng: np.random.Generator, density: TrafficDensity, region: shapely.Geometry, next_id: Callable[[Category], str]) -> list[StaticObject]:
+def _place_statics(
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    density: TrafficDensity,
+    region: shapely.Geometry,
+    next_id: Callable[[Category], str],
+) -> list[StaticObject]:
     """Parked cars in the car parks and a few road works (cones, barriers) at sidewalk edges."""
     out: list[StaticObject] = []
     for carpark in network.carparks:
@@ -1163,7 +1278,15 @@ def _place_statics(network: RoadNetwork, rng: np.random.Generator, density: Traf
                     continue
                 size = (_uniform(rng, (4.2, 4.9)), _uniform(rng, (1.75, 1.95)), _uniform(rng, (1.45, 1.7)))
                 yaw = float(np.arctan2(n[1], n[0])) + (np.pi if rng.random() < 0.5 else 0.0)
-                out.append(StaticObject(next_id(Category.car), Category.car, size, (float(centre[0]), float(centre[1]), yaw), "vehicle.parked"))
+                out.append(
+                    StaticObject(
+                        next_id(Category.car),
+                        Category.car,
+                        size,
+                        (float(centre[0]), float(centre[1]), yaw),
+                        "vehicle.parked",
+                    )
+                )
     for line in network.sidewalks:
         if rng.random() > 0.3:
             continue

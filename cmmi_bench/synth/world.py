@@ -101,7 +101,15 @@ _MARKINGS_VIEW_M = 55.0
 #: Painted lines are cut into pieces this long (four 9 m dash periods) for the camera.
 _LINE_PIECE_M = 36.0
 _CAMERA_LAYERS = frozenset(
-    {MapLayer.walkway, MapLayer.carpark, MapLayer.drivable_area, MapLayer.intersection, MapLayer.ped_crossing, MapLayer.stop_line, *LINE_LAYERS}
+    {
+        MapLayer.walkway,
+        MapLayer.carpark,
+        MapLayer.drivable_area,
+        MapLayer.intersection,
+        MapLayer.ped_crossing,
+        MapLayer.stop_line,
+        *LINE_LAYERS,
+    }
 )
 #: Every way out of the map centre is at least this long (metres): room for the ego's start
 #: before a junction when an event is staged there, and for its history.
@@ -177,7 +185,9 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         if not 1.0 / TRAJECTORY_HZ <= self.duration_s < math.inf:  # written so that NaN fails too
-            raise ValueError(f"duration_s must be at least one keyframe interval ({1.0 / TRAJECTORY_HZ} s) and finite, got {self.duration_s}")
+            raise ValueError(
+                f"duration_s must be at least one keyframe interval ({1.0 / TRAJECTORY_HZ} s) and finite, got {self.duration_s}"
+            )
         if not 0.0 <= self.event_share <= 1.0 or not 0.0 <= self.val_fraction <= 1.0:
             raise ValueError("event_share and val_fraction must lie in [0, 1]")
         if not 0.0 < self.box_range_m < math.inf:
@@ -188,8 +198,14 @@ class SynthConfig:
             raise ValueError("topologies must not be empty")
         object.__setattr__(self, "events", tuple(EventKind(e) for e in self.events))
         object.__setattr__(self, "topologies", tuple(Topology(t) for t in self.topologies))
-        if self.event_share > 0.0 and any(e.needs_junction for e in self.events) and not set(self.topologies) & _JUNCTIONS:
-            raise ValueError(f"events {[e.value for e in self.events if e.needs_junction]} need a junction topology ({', '.join(sorted(t.value for t in _JUNCTIONS))})")
+        if (
+            self.event_share > 0.0
+            and any(e.needs_junction for e in self.events)
+            and not set(self.topologies) & _JUNCTIONS
+        ):
+            raise ValueError(
+                f"events {[e.value for e in self.events if e.needs_junction]} need a junction topology ({', '.join(sorted(t.value for t in _JUNCTIONS))})"
+            )
 
     @property
     def keyframes(self) -> int:
@@ -312,7 +328,9 @@ def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
         run = _simulate_draw(seed, index, config, draw)
         if not replay_faults(run, config.keyframes):
             return run
-    raise RuntimeError(f"{scene_id(seed, index)}: no draw of {MAX_DRAWS} whose expert NAVSIM's tracker replays without a fault")
+    raise RuntimeError(
+        f"{scene_id(seed, index)}: no draw of {MAX_DRAWS} whose expert NAVSIM's tracker replays without a fault"
+    )
 
 
 def _simulate_draw(seed: int, index: int, config: SynthConfig, draw: int) -> SceneRun:
@@ -333,7 +351,7 @@ def _simulate_draw(seed: int, index: int, config: SynthConfig, draw: int) -> Sce
 
     front = start_s + EGO_FRONT_M
     keep: list[KeepClear] = [*plan.keep_clear]
-    for lanes_of in ([plan.route] if plan.lane_change is None else [plan.route, list(plan.lane_change.from_lanes)]):
+    for lanes_of in [plan.route] if plan.lane_change is None else [plan.route, list(plan.lane_change.from_lanes)]:
         keep += lane_stretches(network, lanes_of, front - EGO_LENGTH_M - 20.0 - 1.5 * speed, front + 12.0 + 2.0 * speed)
     # traffic goes where the ego can see it: around the stretch of its path it can drive
     limit = network.lanes[plan.route[0]].speed_limit_mps
@@ -341,10 +359,23 @@ def _simulate_draw(seed: int, index: int, config: SynthConfig, draw: int) -> Sce
     seen = route.path[int(max(start_path_s - 60.0, 0.0) / route.step) : int((start_path_s + ahead) / route.step) + 2]
     region = shapely.LineString(seen).buffer(_TRAFFIC_RADIUS_M)
     vehicles, pedestrians, statics = populate_traffic(
-        network, rng, config.density, region=region, keep_clear=[(k.lane_id, k.s_from, k.s_to) for k in keep], signals=signals, t0=float(times[0]), reach_m=reach
+        network,
+        rng,
+        config.density,
+        region=region,
+        keep_clear=[(k.lane_id, k.s_from, k.s_to) for k in keep],
+        signals=signals,
+        t0=float(times[0]),
+        reach_m=reach,
     )
     traffic = Traffic(
-        network, signals, [*vehicles, *plan.vehicles], [*pedestrians, *plan.pedestrians], [*statics, *plan.statics], dict(route.lane_offsets), route.path
+        network,
+        signals,
+        [*vehicles, *plan.vehicles],
+        [*pedestrians, *plan.pedestrians],
+        [*statics, *plan.statics],
+        dict(route.lane_offsets),
+        route.path,
     )
     expert = EgoExpert(route, start_path_s, speed)
     return _run(sid, index, config, event, network, route, signals, traffic, expert, times, plan)
@@ -365,29 +396,56 @@ def replay_faults(run: SceneRun, keyframes: int) -> tuple[str, ...]:
     first = int(round(HISTORY_S / SIM_DT_S))
     steps = first + _STEPS_PER_KEYFRAME * np.arange(keyframes)
     origin = run.ego_pose[steps]
-    initial = initial_state_array(origin, np.column_stack([run.ego_speed[steps], np.zeros(keyframes)]),
-                                  np.column_stack([run.ego_accel[steps], run.ego_lat_accel[steps]]))  # fmt: skip
+    initial = initial_state_array(
+        origin,
+        np.column_stack([run.ego_speed[steps], np.zeros(keyframes)]),
+        np.column_stack([run.ego_accel[steps], run.ego_lat_accel[steps]]),
+    )
     future = np.stack([_ego_trajectory(run, int(i), range(1, FUTURE_STEPS + 1)).poses for i in steps])
-    states = simulate(initial, reference_poses(origin, future[:, None], _timestamps_us(run, steps)))[:, 0]  # (K, 41, 11)
+    states = simulate(initial, reference_poses(origin, future[:, None], _timestamps_us(run, steps)))[
+        :, 0
+    ]  # (K, 41, 11)
     corners = ego_corners(states[:, None])[:, 0]  # (K, 41, 5, 2)
     faults = np.zeros((keyframes, 3), dtype=bool)
 
     # closed first: the seams where two drivable polygons meet (a roadblock and the junction) are
     # cracks of float width in the union, which the margin would widen into gaps
-    drivable = shapely.union_all([e.geometry for e in run.network.elements if e.layer in _DRIVABLE_LAYERS]).buffer(_SEAM_M).buffer(-_SEAM_M - _REPLAY_MARGIN_M)
+    drivable = (
+        shapely.union_all([e.geometry for e in run.network.elements if e.layer in _DRIVABLE_LAYERS])
+        .buffer(_SEAM_M)
+        .buffer(-_SEAM_M - _REPLAY_MARGIN_M)
+    )
     inside = shapely.contains_xy(drivable, corners[..., : Corner.CENTER, 0], corners[..., : Corner.CENTER, 1])
     faults[:, 0] = ~inside.all(axis=(1, 2))
 
     at = steps[:, None] + np.arange(NUM_STATES)  # (K, 41) simulation steps of the replay
     n = run.actor_pose.shape[1]
-    ego = np.concatenate([corners[..., Corner.CENTER, :], states[..., StateIndex.HEADING, None],
-                          np.broadcast_to([EGO_LENGTH_M + 2 * _REPLAY_MARGIN_M, EGO_WIDTH_M + 2 * _REPLAY_MARGIN_M], at.shape + (2,))], axis=-1)  # fmt: skip
-    actors = np.concatenate([run.actor_pose[at], np.broadcast_to(run.sizes[:, :2], at.shape + (n, 2))], axis=-1)  # (K, 41, N, 5)
-    hit = rectangles_intersect(np.repeat(ego[:, :, None], n, axis=2).reshape(-1, 5), actors.reshape(-1, 5)).reshape(at.shape + (n,))
+    ego = np.concatenate(
+        [
+            corners[..., Corner.CENTER, :],
+            states[..., StateIndex.HEADING, None],
+            np.broadcast_to([EGO_LENGTH_M + 2 * _REPLAY_MARGIN_M, EGO_WIDTH_M + 2 * _REPLAY_MARGIN_M], at.shape + (2,)),
+        ],
+        axis=-1,
+    )
+    actors = np.concatenate(
+        [run.actor_pose[at], np.broadcast_to(run.sizes[:, :2], at.shape + (n, 2))], axis=-1
+    )  # (K, 41, N, 5)
+    hit = rectangles_intersect(np.repeat(ego[:, :, None], n, axis=2).reshape(-1, 5), actors.reshape(-1, 5)).reshape(
+        at.shape + (n,)
+    )
     faults[:, 1] = (hit & run.actor_active[at]).any(axis=(1, 2))
 
-    connector = next((lane for lane_id in run.route.lanes if (lane := run.network.lanes[lane_id]).is_connector
-                      and lane.signal_group is not None and lane.signal_group == run.route.signal_group), None)  # fmt: skip
+    connector = next(
+        (
+            lane
+            for lane_id in run.route.lanes
+            if (lane := run.network.lanes[lane_id]).is_connector
+            and lane.signal_group is not None
+            and lane.signal_group == run.route.signal_group
+        ),
+        None,
+    )
     if connector is not None:
         held = steps[:, None] + _STEPS_PER_KEYFRAME * (np.arange(NUM_STATES) // _STEPS_PER_KEYFRAME)
         red = run.signal_codes[held, connector.signal_group] == _LIGHTS.index(TrafficLightState.red)
@@ -397,7 +455,9 @@ def replay_faults(run: SceneRun, keyframes: int) -> tuple[str, ...]:
     return tuple(f"{k}: {names[j]}" for k, j in zip(*np.nonzero(faults)))
 
 
-def _layout(rng: np.random.Generator, map_id: str, config: SynthConfig, event: EventKind, reach: float) -> tuple[RoadNetwork, tuple[str, ...], float, float]:
+def _layout(
+    rng: np.random.Generator, map_id: str, config: SynthConfig, event: EventKind, reach: float
+) -> tuple[RoadNetwork, tuple[str, ...], float, float]:
     """A road network and the ego's route, start (rear-axle arc length) and speed."""
     topologies = [t for t in config.topologies if t in _JUNCTIONS] if event.needs_junction else config.topologies
     for _ in range(50):
@@ -440,7 +500,9 @@ def _ego_route(network: RoadNetwork, rng: np.random.Generator, event: EventKind)
         turn = turns[int(rng.choice(len(turns), p=weights / weights.sum()))]
         options = [c for c in mine if c.turn is turn]
         if event.needs_second_lane:
-            options = [c for c in options if lanes[c.predecessors[0]].left_id or lanes[c.predecessors[0]].right_id] or options
+            options = [
+                c for c in options if lanes[c.predecessors[0]].left_id or lanes[c.predecessors[0]].right_id
+            ] or options
         connector = options[int(rng.integers(len(options)))]
         back = [connector.predecessors[0]]
         while lanes[back[-1]].predecessors:
@@ -489,8 +551,12 @@ def _run(
         pose[k], velocity[k], active[k] = snap.pose, snap.velocity, snap.active
         codes[k] = signals.codes(float(t))
         x, y, _ = state.pose
-        watch = np.flatnonzero(near_route & snap.active & (np.hypot(snap.pose[:, 0] - x, snap.pose[:, 1] - y) < _WATCH_RADIUS_M))
-        accel = expert.control(codes[k], snap.pose[watch], traffic.predict(PREDICTION_S, watch), sizes[watch], snap.velocity[watch])
+        watch = np.flatnonzero(
+            near_route & snap.active & (np.hypot(snap.pose[:, 0] - x, snap.pose[:, 1] - y) < _WATCH_RADIUS_M)
+        )
+        accel = expert.control(
+            codes[k], snap.pose[watch], traffic.predict(PREDICTION_S, watch), sizes[watch], snap.velocity[watch]
+        )
         traffic.step(float(t), expert.as_road_user())
         expert.advance(accel)
     static_attr = {s.track_id: s.attribute for s in traffic.statics}
@@ -538,10 +604,14 @@ def generate_scene(seed: int, index: int, config: SynthConfig) -> GeneratedScene
     run = simulate_scene(seed, index, config)
     sensor_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index, 1)))
     samples, payloads = _keyframes(run, config, sensor_rng)
-    return GeneratedScene(run.scene_id, run.network.map_id, run.event, run.network.elements, tuple(samples), tuple(payloads))
+    return GeneratedScene(
+        run.scene_id, run.network.map_id, run.event, run.network.elements, tuple(samples), tuple(payloads)
+    )
 
 
-def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> tuple[list[Sample], list[tuple[str, bytes]]]:
+def _keyframes(
+    run: SceneRun, config: SynthConfig, rng: np.random.Generator
+) -> tuple[list[Sample], list[tuple[str, bytes]]]:
     """The samples of a run's keyframes and their sensor files (path below ``payloads/``, bytes).
 
     ``rng`` drives the LiDAR's dropout and noise only, so the tables do not depend on
@@ -553,7 +623,11 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
     connectors = [lane for lane in run.network.lanes.values() if lane.is_connector]
     camera = default_front_camera(config.image_width, config.image_height)
     camera_map = _CameraMap(run.network) if config.sensors else None
-    lidar = LidarConfig(azimuth_resolution_deg=config.lidar_azimuth_resolution_deg) if config.sensors and config.lidar else None
+    lidar = (
+        LidarConfig(azimuth_resolution_deg=config.lidar_azimuth_resolution_deg)
+        if config.sensors and config.lidar
+        else None
+    )
     samples, payloads = [], []
     for k, (i, token, timestamp) in enumerate(zip(steps, tokens, _timestamps_us(run, np.array(steps)).tolist())):
         origin = run.ego_pose[i]
@@ -566,7 +640,10 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
             sensors.append(camera.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
         if lidar is not None:
             points = raycast_lidar(lidar, boxes, rng)
-            ego_points = points[:, :3].astype(np.float64) @ lidar.sensor_to_ego.matrix[:3, :3].T + lidar.sensor_to_ego.translation
+            ego_points = (
+                points[:, :3].astype(np.float64) @ lidar.sensor_to_ego.matrix[:3, :3].T
+                + lidar.sensor_to_ego.translation
+            )
             boxes = [_with_points(b, n) for b, n in zip(boxes, _points_per_box(ego_points, boxes))]
             rel = f"{run.scene_id}/{LIDAR_CHANNEL}/{token}.pcd.bin"
             payloads.append((rel, encode_pcd_bin(points)))
@@ -574,29 +651,39 @@ def _keyframes(run: SceneRun, config: SynthConfig, rng: np.random.Generator) -> 
         speed, accel, lat = run.ego_speed[i], run.ego_accel[i], run.ego_lat_accel[i]
         instruction = navigation_instruction(run.route, float(run.ego_s[i]))
         sample = Sample(
-                token=token,
-                dataset=SourceDataset.synthetic,
-                split=run.split,
-                scene_token=run.scene_id,
-                log_name=f"{run.scene_id}.{run.network.topology.value}.{run.event.value}",
-                map_location=f"synthetic-{run.network.topology.value}",
-                timestamp_us=timestamp,
-                frame_index=k,
-                ego=EgoState(Pose(np.array([origin[0], origin[1], 0.0]), quaternion_from_yaw(origin[2])), (speed, 0.0), (accel, lat), run.ego_yaw_rate[i]),
-                prev_token=tokens[k - 1] if k > 0 else None,
-                next_token=tokens[k + 1] if k + 1 < len(tokens) else None,
-                map_id=run.network.map_id,
-                command=driving_command(run.route, float(run.ego_s[i])),
-                ego_past=_ego_trajectory(run, i, range(-PAST_STEPS, 0)),
-                ego_future=_ego_trajectory(run, i, range(1, FUTURE_STEPS + 1)),
-                route_lane_ids=run.route.lanes_from(float(run.ego_s[i])),
-                traffic_lights=tuple(
-                    TrafficLight(c.lane_id, _LIGHTS[int(run.signal_codes[i, c.signal_group])] if c.signal_group is not None else TrafficLightState.unknown)
-                    for c in connectors
-                ),
-                boxes=tuple(boxes),
-                sensors=tuple(sensors),
-            )
+            token=token,
+            dataset=SourceDataset.synthetic,
+            split=run.split,
+            scene_token=run.scene_id,
+            log_name=f"{run.scene_id}.{run.network.topology.value}.{run.event.value}",
+            map_location=f"synthetic-{run.network.topology.value}",
+            timestamp_us=timestamp,
+            frame_index=k,
+            ego=EgoState(
+                Pose(np.array([origin[0], origin[1], 0.0]), quaternion_from_yaw(origin[2])),
+                (speed, 0.0),
+                (accel, lat),
+                run.ego_yaw_rate[i],
+            ),
+            prev_token=tokens[k - 1] if k > 0 else None,
+            next_token=tokens[k + 1] if k + 1 < len(tokens) else None,
+            map_id=run.network.map_id,
+            command=driving_command(run.route, float(run.ego_s[i])),
+            ego_past=_ego_trajectory(run, i, range(-PAST_STEPS, 0)),
+            ego_future=_ego_trajectory(run, i, range(1, FUTURE_STEPS + 1)),
+            route_lane_ids=run.route.lanes_from(float(run.ego_s[i])),
+            traffic_lights=tuple(
+                TrafficLight(
+                    c.lane_id,
+                    _LIGHTS[int(run.signal_codes[i, c.signal_group])]
+                    if c.signal_group is not None
+                    else TrafficLightState.unknown,
+                )
+                for c in connectors
+            ),
+            boxes=tuple(boxes),
+            sensors=tuple(sensors),
+        )
         samples.append(replace(sample, prompt=navigation_prompt(sample, instruction)))
     return samples, payloads
 
@@ -664,14 +751,28 @@ def _points_per_box(points: NDArray[np.float64], boxes: Sequence[Box3D]) -> list
     above = points[points[:, 2] > 0.1]  # boxes stand on the ground; ground returns are never inside one
     rel = above[None, :, :] - centre[:, None, :]  # (B, N, 3)
     c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    inside = (np.abs(c * rel[..., 0] + s * rel[..., 1]) <= half[:, 0:1]) & (np.abs(-s * rel[..., 0] + c * rel[..., 1]) <= half[:, 1:2])
+    inside = (np.abs(c * rel[..., 0] + s * rel[..., 1]) <= half[:, 0:1]) & (
+        np.abs(-s * rel[..., 0] + c * rel[..., 1]) <= half[:, 1:2]
+    )
     inside &= np.abs(rel[..., 2]) <= half[:, 2:3]
     return inside.sum(axis=1).tolist()
 
 
 def _with_points(box: Box3D, count: int) -> Box3D:
     return Box3D(
-        box.token, box.track_id, box.category, box.source_label, box.center, box.size, box.yaw, box.velocity, count, box.num_radar_points, box.attribute, box.visibility, box.future
+        box.token,
+        box.track_id,
+        box.category,
+        box.source_label,
+        box.center,
+        box.size,
+        box.yaw,
+        box.velocity,
+        count,
+        box.num_radar_points,
+        box.attribute,
+        box.visibility,
+        box.future,
     )
 
 
@@ -695,7 +796,13 @@ class _CameraMap:
             else:
                 self.elements.append(e)
         self.geometries = np.array([e.geometry for e in self.elements], dtype=object)
-        self.is_area = np.array([e.layer not in LINE_LAYERS and e.layer not in (MapLayer.ped_crossing, MapLayer.stop_line) for e in self.elements], dtype=bool)
+        self.is_area = np.array(
+            [
+                e.layer not in LINE_LAYERS and e.layer not in (MapLayer.ped_crossing, MapLayer.stop_line)
+                for e in self.elements
+            ],
+            dtype=bool,
+        )
         self.tree = shapely.STRtree(self.geometries)
 
     def around(self, origin: NDArray[np.float64]) -> list[MapElement]:

@@ -28,33 +28,79 @@ class Ability(str, Enum):
 #: Scenario types of each ability, as listed in ``tools/ability_benchmark.py`` @ 7ec25d1.
 #: A scenario type may belong to several abilities (only Traffic_Signs overlaps the others).
 ABILITY_SCENARIO_TYPES: Mapping[Ability, frozenset[str]] = {
-    Ability.OVERTAKING: frozenset({
-        "Accident", "AccidentTwoWays", "ConstructionObstacle", "ConstructionObstacleTwoWays",
-        "HazardAtSideLaneTwoWays", "HazardAtSideLane", "ParkedObstacleTwoWays", "ParkedObstacle",
-        "VehicleOpensDoorTwoWays",
-    }),
-    Ability.MERGING: frozenset({
-        "CrossingBicycleFlow", "EnterActorFlow", "HighwayExit", "InterurbanActorFlow", "HighwayCutIn",
-        "InterurbanAdvancedActorFlow", "MergerIntoSlowTrafficV2", "MergerIntoSlowTraffic",
-        "NonSignalizedJunctionLeftTurn", "NonSignalizedJunctionRightTurn",
-        "NonSignalizedJunctionLeftTurnEnterFlow", "ParkingExit", "SequentialLaneChange",
-        "SignalizedJunctionLeftTurn", "SignalizedJunctionRightTurn", "SignalizedJunctionLeftTurnEnterFlow",
-    }),
-    Ability.EMERGENCY_BRAKE: frozenset({
-        "BlockedIntersection", "DynamicObjectCrossing", "HardBreakRoute", "OppositeVehicleTakingPriority",
-        "OppositeVehicleRunningRedLight", "ParkingCutIn", "PedestrianCrossing", "ParkingCrossingPedestrian",
-        "StaticCutIn", "VehicleTurningRoute", "VehicleTurningRoutePedestrian", "ControlLoss",
-    }),
+    Ability.OVERTAKING: frozenset(
+        {
+            "Accident",
+            "AccidentTwoWays",
+            "ConstructionObstacle",
+            "ConstructionObstacleTwoWays",
+            "HazardAtSideLaneTwoWays",
+            "HazardAtSideLane",
+            "ParkedObstacleTwoWays",
+            "ParkedObstacle",
+            "VehicleOpensDoorTwoWays",
+        }
+    ),
+    Ability.MERGING: frozenset(
+        {
+            "CrossingBicycleFlow",
+            "EnterActorFlow",
+            "HighwayExit",
+            "InterurbanActorFlow",
+            "HighwayCutIn",
+            "InterurbanAdvancedActorFlow",
+            "MergerIntoSlowTrafficV2",
+            "MergerIntoSlowTraffic",
+            "NonSignalizedJunctionLeftTurn",
+            "NonSignalizedJunctionRightTurn",
+            "NonSignalizedJunctionLeftTurnEnterFlow",
+            "ParkingExit",
+            "SequentialLaneChange",
+            "SignalizedJunctionLeftTurn",
+            "SignalizedJunctionRightTurn",
+            "SignalizedJunctionLeftTurnEnterFlow",
+        }
+    ),
+    Ability.EMERGENCY_BRAKE: frozenset(
+        {
+            "BlockedIntersection",
+            "DynamicObjectCrossing",
+            "HardBreakRoute",
+            "OppositeVehicleTakingPriority",
+            "OppositeVehicleRunningRedLight",
+            "ParkingCutIn",
+            "PedestrianCrossing",
+            "ParkingCrossingPedestrian",
+            "StaticCutIn",
+            "VehicleTurningRoute",
+            "VehicleTurningRoutePedestrian",
+            "ControlLoss",
+        }
+    ),
     Ability.GIVE_WAY: frozenset({"InvadingTurn", "YieldToEmergencyVehicle"}),
-    Ability.TRAFFIC_SIGNS: frozenset({
-        "BlockedIntersection", "OppositeVehicleTakingPriority", "OppositeVehicleRunningRedLight",
-        "PedestrianCrossing", "VehicleTurningRoute", "VehicleTurningRoutePedestrian", "EnterActorFlow",
-        "CrossingBicycleFlow", "NonSignalizedJunctionLeftTurn", "NonSignalizedJunctionRightTurn",
-        "NonSignalizedJunctionLeftTurnEnterFlow", "SignalizedJunctionLeftTurn", "SignalizedJunctionRightTurn",
-        "SignalizedJunctionLeftTurnEnterFlow", "T_Junction", "VanillaNonSignalizedTurn",
-        "VanillaSignalizedTurnEncounterGreenLight", "VanillaSignalizedTurnEncounterRedLight",
-        "VanillaNonSignalizedTurnEncounterStopsign",
-    }),
+    Ability.TRAFFIC_SIGNS: frozenset(
+        {
+            "BlockedIntersection",
+            "OppositeVehicleTakingPriority",
+            "OppositeVehicleRunningRedLight",
+            "PedestrianCrossing",
+            "VehicleTurningRoute",
+            "VehicleTurningRoutePedestrian",
+            "EnterActorFlow",
+            "CrossingBicycleFlow",
+            "NonSignalizedJunctionLeftTurn",
+            "NonSignalizedJunctionRightTurn",
+            "NonSignalizedJunctionLeftTurnEnterFlow",
+            "SignalizedJunctionLeftTurn",
+            "SignalizedJunctionRightTurn",
+            "SignalizedJunctionLeftTurnEnterFlow",
+            "T_Junction",
+            "VanillaNonSignalizedTurn",
+            "VanillaSignalizedTurnEncounterGreenLight",
+            "VanillaSignalizedTurnEncounterRedLight",
+            "VanillaNonSignalizedTurnEncounterStopsign",
+        }
+    ),
 }
 
 
@@ -102,7 +148,9 @@ def read_route_definitions(xml_path: str | Path) -> pl.DataFrame:
         scenario = route.find("scenarios/scenario")
         scenario_type = None if scenario is None else scenario.get("type")
         if not scenario_type:
-            raise InputError(xml_path, "route.scenarios.scenario.type", "a scenario type", record=route_id, got="missing")
+            raise InputError(
+                xml_path, "route.scenarios.scenario.type", "a scenario type", record=route_id, got="missing"
+            )
         rows.append((int(route_id), route.get("town"), scenario_type))
     if not rows:
         raise InputError(xml_path, "route", "at least one <route>", got="none")
@@ -229,7 +277,9 @@ def multi_ability_success_rates(
         credits: int | None = None
         bounds: tuple[float, float] | None = None
         if ability is Ability.TRAFFIC_SIGNS:
-            creditable = selected.filter(~pl.col("success") & (pl.col("n_stop_infraction") == 0) & (pl.col("n_red_light") == 0))
+            creditable = selected.filter(
+                ~pl.col("success") & (pl.col("n_stop_infraction") == 0) & (pl.col("n_red_light") == 0)
+            )
             failed_routes = selected.filter(~pl.col("success"))["route"].to_list()
             if junction_completion is not None or not failed_routes:
                 completion = junction_completion or {}

@@ -84,7 +84,9 @@ class Bench2DriveEvaluation:
         }
         if self.abilities is not None:
             extra["multi_ability_mean"] = self.abilities.mean
-            extra["multi_ability_mean_bounds"] = None if self.abilities.mean_bounds is None else list(self.abilities.mean_bounds)
+            extra["multi_ability_mean_bounds"] = (
+                None if self.abilities.mean_bounds is None else list(self.abilities.mean_bounds)
+            )
             extra["missing_routes"] = list(self.abilities.missing_routes)
             if self.abilities.abilities[Ability.TRAFFIC_SIGNS].success_rate is None:
                 extra["traffic_signs_note"] = (
@@ -136,7 +138,9 @@ def evaluate_bench2drive(
         definitions = read_route_definitions(routes_xml)
         unknown = sorted(set(results.records["route"].to_list()) - set(definitions["route"].to_list()))
         if unknown:
-            raise InputError(routes_xml, "route.id", "a route for every route record of the results", got=f"no route {unknown[:5]}")
+            raise InputError(
+                routes_xml, "route.id", "a route for every route record of the results", got=f"no route {unknown[:5]}"
+            )
         total_routes = definitions.height
         abilities = multi_ability_success_rates(results.records, definitions)
     return Bench2DriveEvaluation(

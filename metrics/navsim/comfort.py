@@ -132,7 +132,10 @@ def comfortable(
     checks = (
         _within(_smooth(ax, acceleration_window), LON_ACCELERATION_BOUNDS),
         _within(_smooth(ay, acceleration_window), LAT_ACCELERATION_BOUNDS),
-        _within(_derivative(_smooth(_magnitude(states), ACCELERATION_WINDOW), jerk_window, poly=2, order=1), JERK_MAGNITUDE_BOUNDS),
+        _within(
+            _derivative(_smooth(_magnitude(states), ACCELERATION_WINDOW), jerk_window, poly=2, order=1),
+            JERK_MAGNITUDE_BOUNDS,
+        ),
         _within(_derivative(_smooth(ax, ACCELERATION_WINDOW), jerk_window, poly=2, order=1), LON_JERK_BOUNDS),
         _within(_derivative(heading, YAW_WINDOW, poly=3, order=2), YAW_ACCELERATION_BOUNDS),
         _within(_derivative(heading, YAW_WINDOW, poly=2, order=1), YAW_RATE_BOUNDS),

@@ -133,7 +133,9 @@ def _chains(dataset: Dataset, tokens: Sequence[str], steps: int, link: str) -> l
     following = dict(zip(links["token"].to_list(), links[link].to_list()))
     missing = [t for t in tokens if t not in following]
     if missing:
-        raise InputError(dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown")
+        raise InputError(
+            dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown"
+        )
     out = []
     for token in tokens:
         chain: list[str | None] = [token]
@@ -167,8 +169,14 @@ class _GlobalBoxes:
         centre = np.array([box.center[:2] for box in sample.boxes]).reshape(n, 2)
         vel = np.nan_to_num(np.array([box.velocity for box in sample.boxes])).reshape(n, 2)
         size = np.array([box.size[:2] for box in sample.boxes]).reshape(n, 2)
-        boxes = np.column_stack([x + c * centre[:, 0] - s * centre[:, 1], y + s * centre[:, 0] + c * centre[:, 1],
-                                 yaw + np.array([box.yaw for box in sample.boxes]).reshape(n), size])  # fmt: skip
+        boxes = np.column_stack(
+            [
+                x + c * centre[:, 0] - s * centre[:, 1],
+                y + s * centre[:, 0] + c * centre[:, 1],
+                yaw + np.array([box.yaw for box in sample.boxes]).reshape(n),
+                size,
+            ]
+        )
         velocity = np.column_stack([c * vel[:, 0] - s * vel[:, 1], s * vel[:, 0] + c * vel[:, 1]])
         future = np.zeros((n, FUTURE_STEPS, 5))
         future_valid = np.array([box.future.valid for box in sample.boxes], dtype=bool).reshape(n, FUTURE_STEPS)
@@ -221,8 +229,13 @@ def _keyframe_boxes(
     return boxes, velocity, present, is_agent
 
 
-def _completed_keyframes(chain: list[Sample | None], ids: dict[str, int], moved: dict[str, _GlobalBoxes],
-                         boxes: NDArray[np.float64], present: NDArray[np.bool_]) -> None:  # fmt: skip
+def _completed_keyframes(
+    chain: list[Sample | None],
+    ids: dict[str, int],
+    moved: dict[str, _GlobalBoxes],
+    boxes: NDArray[np.float64],
+    present: NDArray[np.bool_],
+) -> None:
     """Fill the keyframes after a chain's last sample from that sample's box futures, in place.
 
     ``boxes`` (K, N, 5) and ``present`` (K, N) of one chain. NAVSIM never scores a frame
@@ -257,10 +270,16 @@ def _heading_at(line: shapely.LineString, point: shapely.Point) -> float:
 
 def _route_lanes(elements: Sequence[MapElement], route_lane_ids: Sequence[str]) -> dict[str, MapElement]:
     route = set(route_lane_ids)
-    return {e.element_id: e for e in elements if e.element_id in route and e.centerline is not None and e.layer in (MapLayer.lane, MapLayer.lane_connector)}
+    return {
+        e.element_id: e
+        for e in elements
+        if e.element_id in route and e.centerline is not None and e.layer in (MapLayer.lane, MapLayer.lane_connector)
+    }
 
 
-def starting_lane(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> MapElement | None:
+def starting_lane(
+    elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]
+) -> MapElement | None:
     """The route lane under the ego with the smallest heading error, else the closest; ``None`` without route lanes."""
     lanes = _route_lanes(elements, route_lane_ids)
     if not lanes:
@@ -272,7 +291,9 @@ def starting_lane(elements: Sequence[MapElement], route_lane_ids: Sequence[str],
     return min(lanes.values(), key=lambda e: e.geometry.distance(point))
 
 
-def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]) -> shapely.LineString | None:
+def route_centerline(
+    elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]
+) -> shapely.LineString | None:
     """The route's centreline from :func:`starting_lane` (see the module notes); ``None`` without route lanes."""
     lanes = _route_lanes(elements, route_lane_ids)
     start = starting_lane(elements, route_lane_ids, pose)
@@ -294,7 +315,9 @@ def route_centerline(elements: Sequence[MapElement], route_lane_ids: Sequence[st
     return shapely.LineString(np.concatenate(coords)[:, :2])
 
 
-def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]], NDArray[np.float64]]:
+def _maps(
+    dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
+) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]], NDArray[np.float64]]:
     """Drivable polygons within 100 m of each ego centre, each sample's route centreline, nearby elements by id and starting-lane speed limit."""
     centre = pose[:, :2] + PACIFICA.rear_axle_to_center * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
     polygons: list[shapely.Geometry] = []
@@ -307,19 +330,33 @@ def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
     by_map: dict[str, list[int]] = {}
     for i, sample in enumerate(samples):
         if sample.map_id is None:
-            raise InputError(dataset.root, "map_id", "samples with a map (NAVSIM scores against the drivable area)", record=sample.token)
+            raise InputError(
+                dataset.root,
+                "map_id",
+                "samples with a map (NAVSIM scores against the drivable area)",
+                record=sample.token,
+            )
         by_map.setdefault(sample.map_id, []).append(i)
     # only the elements whose bounds come within the radius (and 1 m, against rounding) of some
     # ego centre of the batch: a superset of those within the radius, read in one scan
     reach = MAP_RADIUS_M + 1.0
-    regions = [(map_id, (*(centre[rows].min(axis=0) - reach), *(centre[rows].max(axis=0) + reach))) for map_id, rows in by_map.items()]
+    regions = [
+        (map_id, (*(centre[rows].min(axis=0) - reach), *(centre[rows].max(axis=0) + reach)))
+        for map_id, rows in by_map.items()
+    ]
     loaded = dataset.map_regions(regions, layers=list(_LAYERS))
     for map_id, rows in by_map.items():
         elements = loaded.get(map_id, [])
         if not elements:
-            raise InputError(dataset.root, "map", f"roadblock / lane / lane_connector / intersection / carpark elements of map {map_id!r}")
+            raise InputError(
+                dataset.root,
+                "map",
+                f"roadblock / lane / lane_connector / intersection / carpark elements of map {map_id!r}",
+            )
         geometries = np.array([e.geometry for e in elements], dtype=object)
-        near_idx, element_idx = shapely.STRtree(geometries).query(shapely.points(centre[rows]), predicate="dwithin", distance=MAP_RADIUS_M)
+        near_idx, element_idx = shapely.STRtree(geometries).query(
+            shapely.points(centre[rows]), predicate="dwithin", distance=MAP_RADIUS_M
+        )
         # each scene's elements in map-table order, whatever part of the map was read
         order = np.lexsort((element_idx, near_idx))
         near_idx, element_idx = near_idx[order], element_idx[order]
@@ -334,7 +371,12 @@ def _maps(dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
                 on_route.append(e.layer in (MapLayer.lane, MapLayer.lane_connector) and e.element_id in route)
             line = route_centerline(local, samples[row].route_lane_ids, pose[row])
             if line is None:
-                raise InputError(dataset.root, "route_lane_ids", "route lanes with centrelines in the map near the ego", record=samples[row].token)
+                raise InputError(
+                    dataset.root,
+                    "route_lane_ids",
+                    "route lanes with centrelines in the map near the ego",
+                    record=samples[row].token,
+                )
             centerlines[row] = line
             start = starting_lane(local, samples[row].route_lane_ids, pose[row])
             assert start is not None  # route_centerline found a line, so there is a starting lane
@@ -359,13 +401,23 @@ def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapEle
         for k, sample in enumerate(chain[: len(frames) // 5 + 1]):
             for light in sample.traffic_lights if sample is not None else ():
                 element = nearby[row].get(light.lane_connector_id)
-                if light.lane_connector_id in route and element is not None and element.layer is MapLayer.lane_connector:
-                    status.setdefault(light.lane_connector_id, np.zeros(len(chain), dtype=bool))[k] = light.state is TrafficLightState.red
+                if (
+                    light.lane_connector_id in route
+                    and element is not None
+                    and element.layer is MapLayer.lane_connector
+                ):
+                    status.setdefault(light.lane_connector_id, np.zeros(len(chain), dtype=bool))[k] = (
+                        light.state is TrafficLightState.red
+                    )
         for connector, keyframes in status.items():
             polygons.append(nearby[row][connector].geometry)
             scenes.append(row)
             red.append(keyframes[frames // 5])
-    return RedLights(np.array(polygons, dtype=object), np.array(scenes, dtype=np.int64), np.array(red, dtype=bool).reshape(-1, NUM_STATES))
+    return RedLights(
+        np.array(polygons, dtype=object),
+        np.array(scenes, dtype=np.int64),
+        np.array(red, dtype=bool).reshape(-1, NUM_STATES),
+    )
 
 
 def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
@@ -432,9 +484,16 @@ def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: N
         expert_valid=np.array([bool(s.ego_future.valid.all()) for s in samples], dtype=bool),
         scenes=scenes,
         previous_tokens=tuple(None if s is None else s.token for s in previous),
-        previous_initial_states=np.array([np.full(11, np.nan) if s is None else _initial_states([s])[0] for s in previous]).reshape(-1, 11),
+        previous_initial_states=np.array(
+            [np.full(11, np.nan) if s is None else _initial_states([s])[0] for s in previous]
+        ).reshape(-1, 11),
         previous_timestamp_us=np.array([-1 if s is None else s.timestamp_us for s in previous], dtype=np.int64),
-        previous_expert=np.array([np.full((8, 3), np.nan) if s is None or not s.ego_future.valid.all() else s.ego_future.poses for s in previous]).reshape(-1, 8, 3),
+        previous_expert=np.array(
+            [
+                np.full((8, 3), np.nan) if s is None or not s.ego_future.valid.all() else s.ego_future.poses
+                for s in previous
+            ]
+        ).reshape(-1, 8, 3),
         object_velocity=velocity[:, 0],
         speed_limit_mps=speed_limit,
         red_lights=red_lights,
@@ -450,7 +509,6 @@ def _initial_states(samples: Sequence[Sample]) -> NDArray[np.float64]:
 
 def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
     return np.array([s.ego_future.poses for s in samples]).reshape(-1, 8, 3)
-
 
 
 def evaluate(
@@ -495,10 +553,22 @@ def evaluate(
         known = set(dataset.scan("samples").select("token").collect()["token"].to_list())
         unknown = [t for t in tokens if t not in known]
         if unknown:
-            raise InputError(dataset.root, "token", "trajectories of the dataset's samples only", record=unknown[0], got=f"{len(unknown)} unknown tokens")
+            raise InputError(
+                dataset.root,
+                "token",
+                "trajectories of the dataset's samples only",
+                record=unknown[0],
+                got=f"{len(unknown)} unknown tokens",
+            )
     missing = [] if reference is None else [t for t in tokens if t not in reference]
     if missing:
-        raise InputError(None, "--reference", "a reference trajectory for every scored token", record=missing[0], got=f"{len(missing)} missing")
+        raise InputError(
+            None,
+            "--reference",
+            "a reference trajectory for every scored token",
+            record=missing[0],
+            got=f"{len(missing)} missing",
+        )
     ordered = _by_place_and_time(dataset, tokens)
     executor = executor or LocalExecutor()
     if isinstance(executor, LocalExecutor) and executor.workers > 1:
@@ -517,20 +587,33 @@ def evaluate(
     everything = [scored[index] for index in range(len(chunks))]
     accumulator = NavsimAccumulator(version)
     if everything:
-        sub_scores = {name: np.concatenate([s.sub_scores[name] for s in everything])[back] for name in everything[0].sub_scores}
-        accumulator.update(tokens, TrajectoryScores(NavsimVersion(version), sub_scores, np.concatenate([s.score for s in everything])[back]))
+        sub_scores = {
+            name: np.concatenate([s.sub_scores[name] for s in everything])[back] for name in everything[0].sub_scores
+        }
+        accumulator.update(
+            tokens,
+            TrajectoryScores(NavsimVersion(version), sub_scores, np.concatenate([s.score for s in everything])[back]),
+        )
     return accumulator
 
 
 def _by_place_and_time(dataset: Dataset, tokens: Sequence[str]) -> list[str]:
     """``tokens`` grouped by map and log, in time order: a chunk's scenes then share their map
     regions and their keyframe samples, whatever order the tokens came in (NAVSIM's are hashes)."""
-    wanted = dataset.scan("samples").select("token", "map_id", "scene_token", "timestamp_us").filter(pl.col("token").is_in(list(tokens)))
-    ordered = wanted.collect().sort("map_id", "scene_token", "timestamp_us", "token", nulls_last=True)["token"].to_list()
+    wanted = (
+        dataset.scan("samples")
+        .select("token", "map_id", "scene_token", "timestamp_us")
+        .filter(pl.col("token").is_in(list(tokens)))
+    )
+    ordered = (
+        wanted.collect().sort("map_id", "scene_token", "timestamp_us", "token", nulls_last=True)["token"].to_list()
+    )
     if len(ordered) < len(tokens):
         known = set(ordered)
         missing = [t for t in tokens if t not in known]
-        raise InputError(dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown")
+        raise InputError(
+            dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown"
+        )
     return ordered
 
 
@@ -562,15 +645,27 @@ def _score_chunk(job: _ScoringJob, batch: Sequence[str]) -> TrajectoryScores:
     else:
         agent = np.stack([trajectories[t] for t in batch])
     if reference is None:
-        planner = PlannerInputs(inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights)
+        planner = PlannerInputs(
+            inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights
+        )
         ref = plan_pdm_closed(planner, version).poses
     else:
-        ref = reference_poses(inputs.initial_states[:, :3], np.stack([reference[t] for t in batch])[:, None], inputs.timestamp_us)[:, 0]
+        ref = reference_poses(
+            inputs.initial_states[:, :3], np.stack([reference[t] for t in batch])[:, None], inputs.timestamp_us
+        )[:, 0]
     if version is NavsimVersion.V1:
         return score_trajectories(inputs.initial_states, inputs.timestamp_us, agent, ref, inputs.scenes, version)
     previous = _previous_states(inputs, trajectories)
-    return score_trajectories(inputs.initial_states, inputs.timestamp_us, agent, ref, inputs.scenes, version,
-                              human_trajectories=inputs.expert, previous_states=previous)  # fmt: skip
+    return score_trajectories(
+        inputs.initial_states,
+        inputs.timestamp_us,
+        agent,
+        ref,
+        inputs.scenes,
+        version,
+        human_trajectories=inputs.expert,
+        previous_states=previous,
+    )
 
 
 def _previous_states(inputs: NavsimInputs, trajectories: dict[str, NDArray[np.float64]] | None) -> NDArray[np.float64]:

@@ -95,13 +95,17 @@ class DrivableMap:
             np.asarray(on_route, dtype=bool),
         )
 
-    def _pairs(self, points: NDArray[np.float64], mask: NDArray[np.bool_]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    def _pairs(
+        self, points: NDArray[np.float64], mask: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """(point, polygon) index pairs with the point strictly inside, same scene, polygon in ``mask``."""
         b = points.shape[0]
         flat = points.reshape(-1, 2)
         per_scene = flat.shape[0] // b if b else 0
         point_scene = np.arange(len(flat)) // max(per_scene, 1)
-        point_idx, poly_idx = self._index.query(np.concatenate([flat, flat], axis=1), point_scene)  # bounding boxes only
+        point_idx, poly_idx = self._index.query(
+            np.concatenate([flat, flat], axis=1), point_scene
+        )  # bounding boxes only
         keep = mask[poly_idx]
         point_idx, poly_idx = point_idx[keep], poly_idx[keep]
         inside = shapely.contains_xy(self.polygons[poly_idx], flat[point_idx, 0], flat[point_idx, 1])
@@ -161,7 +165,9 @@ def ego_areas(corners: NDArray[np.float64], drivable: DrivableMap) -> EgoAreas:
     one_lane_holds_all[key_box[corners_in_lane == 4]] = True
     multiple_lanes = (lanes_touched > 1) & ~one_lane_holds_all
 
-    route = (corner == Corner.CENTER) & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS]) & drivable.on_route[poly_idx]
+    route = (
+        (corner == Corner.CENTER) & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS]) & drivable.on_route[poly_idx]
+    )
     on_route = np.zeros(n_boxes, dtype=bool)
     on_route[box[route]] = True
     return EgoAreas(multiple_lanes.reshape(shape), non_drivable.reshape(shape), (~on_route).reshape(shape))

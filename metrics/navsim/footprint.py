@@ -50,7 +50,9 @@ def ego_corners(states: NDArray[np.float64], vehicle: VehicleParameters = PACIFI
     """
     heading = states[..., StateIndex.HEADING]
     cos, sin = np.cos(heading), np.sin(heading)
-    center = states[..., : StateIndex.Y + 1] + np.stack([vehicle.rear_axle_to_center * cos, vehicle.rear_axle_to_center * sin], axis=-1)
+    center = states[..., : StateIndex.Y + 1] + np.stack(
+        [vehicle.rear_axle_to_center * cos, vehicle.rear_axle_to_center * sin], axis=-1
+    )
     lon_unit = np.stack([cos, sin], axis=-1)
     lat_unit = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], axis=-1)
     out = np.empty(states.shape[:-1] + (5, 2), dtype=np.float64)

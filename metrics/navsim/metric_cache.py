@@ -73,8 +73,13 @@ CACHE_FILE = "metric_cache.pkl"
 #: Observation frames each version's scorer reads (``PDMObservation`` of the metric cache).
 FRAMES = {NavsimVersion.V1: 51, NavsimVersion.V2: 41}
 #: ``SemanticMapLayer`` values (nuplan/common/maps/maps_datatypes.py) of the drivable-map layers.
-SEMANTIC_LAYERS = {17: DrivableLayer.roadblock, 0: DrivableLayer.lane, 11: DrivableLayer.lane_connector,
-                   1: DrivableLayer.intersection, 15: DrivableLayer.carpark}  # fmt: skip
+SEMANTIC_LAYERS = {
+    17: DrivableLayer.roadblock,
+    0: DrivableLayer.lane,
+    11: DrivableLayer.lane_connector,
+    1: DrivableLayer.intersection,
+    15: DrivableLayer.carpark,
+}
 #: ``TrackedObjectType`` values of nuPlan's ``AGENT_TYPES`` (vehicle, pedestrian, bicycle, ego).
 AGENT_TYPE_VALUES = frozenset({0, 1, 2, 7})
 RED_LIGHT_TOKEN = "red_light"
@@ -128,7 +133,12 @@ def metric_cache_index(root: str | Path) -> dict[str, Path]:
     """token -> cache file of the metric cache folder ``root`` (see the module notes)."""
     root = Path(root)
     if not root.is_dir():
-        raise InputError(root, None, "a NAVSIM metric cache folder (metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl)", got="no such folder")
+        raise InputError(
+            root,
+            None,
+            "a NAVSIM metric cache folder (metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl)",
+            got="no such folder",
+        )
     index: dict[str, Path] = {}
     csvs = sorted((root / "metadata").glob("*.csv"))
     for csv in csvs:
@@ -139,12 +149,16 @@ def metric_cache_index(root: str | Path) -> dict[str, Path]:
                 continue
             path = listed if listed.is_file() else root.joinpath(*listed.parts[-4:])
             if path.name != CACHE_FILE or not path.is_file():
-                raise InputError(csv, None, f"paths of existing {CACHE_FILE} files", record=f"line {number}", got=line.strip()[:200])
+                raise InputError(
+                    csv, None, f"paths of existing {CACHE_FILE} files", record=f"line {number}", got=line.strip()[:200]
+                )
             index[path.parent.name] = path
     if not csvs:
         index = {path.parent.name: path for path in sorted(root.glob(f"*/*/*/{CACHE_FILE}"))}
     if not index:
-        raise InputError(root, None, f"metric caches (metadata/*.csv or <log>/<type>/<token>/{CACHE_FILE})", got="none found")
+        raise InputError(
+            root, None, f"metric caches (metadata/*.csv or <log>/<type>/<token>/{CACHE_FILE})", got="none found"
+        )
     return index
 
 
@@ -159,7 +173,11 @@ class _Fields:
 
     def record(self, value: Any, field: str, *names: str) -> PickledObject:
         if not is_record(value, *names):
-            raise self.fail(field, f"a pickled {' / '.join(names)}", got=type(value).__name__ if not isinstance(value, PickledObject) else value.type_name)
+            raise self.fail(
+                field,
+                f"a pickled {' / '.join(names)}",
+                got=type(value).__name__ if not isinstance(value, PickledObject) else value.type_name,
+            )
         return value
 
     def get(self, value: Any, field: str, attribute: str, *names: str, default: Any = ...) -> Any:
@@ -173,11 +191,19 @@ class _Fields:
     def arg(self, value: Any, field: str, index: int, *names: str) -> Any:
         record = self.record(value, field, *names)
         if len(record.args) <= index:
-            raise self.fail(field, f"{record.type_name} pickled with at least {index + 1} constructor arguments", got=f"{len(record.args)}")
+            raise self.fail(
+                field,
+                f"{record.type_name} pickled with at least {index + 1} constructor arguments",
+                got=f"{len(record.args)}",
+            )
         return record.args[index]
 
     def number(self, value: Any, field: str) -> float:
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)) or not np.isfinite(value):
+        if (
+            isinstance(value, (bool, np.bool_))
+            or not isinstance(value, (int, float, np.integer, np.floating))
+            or not np.isfinite(value)
+        ):
             raise self.fail(field, "a finite number", got=repr(value)[:80])
         return float(value)
 
@@ -188,7 +214,9 @@ class _Fields:
         return x, y, heading
 
     def vector(self, value: Any, field: str) -> tuple[float, float]:
-        return self.number(self.get(value, field, "_x", "StateVector2D"), f"{field}._x"), self.number(self.get(value, field, "_y", "StateVector2D"), f"{field}._y")
+        return self.number(self.get(value, field, "_x", "StateVector2D"), f"{field}._x"), self.number(
+            self.get(value, field, "_y", "StateVector2D"), f"{field}._y"
+        )
 
     def enum_value(self, value: Any, field: str, name: str) -> int:
         return int(self.number(self.arg(value, field, 0, name), field))
@@ -201,23 +229,39 @@ def _ego_state(f: _Fields, ego: Any, field: str) -> tuple[NDArray[np.float64], i
     if "rear_axle" in f.record(footprint, f"{field}._car_footprint", "CarFootprint").state:
         x, y, heading = f.pose(footprint.state["rear_axle"], f"{field}.rear_axle")
     else:
-        cx, cy, heading = f.pose(f.get(footprint, f"{field}._car_footprint", "_center", "CarFootprint"), f"{field}._center")
+        cx, cy, heading = f.pose(
+            f.get(footprint, f"{field}._car_footprint", "_center", "CarFootprint"), f"{field}._center"
+        )
         vehicle = f.get(footprint, f"{field}._car_footprint", "_vehicle_parameters", "CarFootprint")
-        front = f.number(f.arg(vehicle, f"{field}._vehicle_parameters", 1, "VehicleParameters"), f"{field}.front_length")
+        front = f.number(
+            f.arg(vehicle, f"{field}._vehicle_parameters", 1, "VehicleParameters"), f"{field}.front_length"
+        )
         rear = f.number(f.arg(vehicle, f"{field}._vehicle_parameters", 2, "VehicleParameters"), f"{field}.rear_length")
-        back = -((front + rear) / 2.0 - rear)  # CarFootprint.rear_axle: translate_longitudinally(center, -rear_axle_to_center)
+        back = -(
+            (front + rear) / 2.0 - rear
+        )  # CarFootprint.rear_axle: translate_longitudinally(center, -rear_axle_to_center)
         x, y = cx + back * np.cos(heading), cy + back * np.sin(heading)
     dyn = f"{field}._dynamic_car_state"
     state = np.zeros(STATE_SIZE)
     state[: StateIndex.HEADING + 1] = x, y, heading
-    state[StateIndex.VELOCITY_X : StateIndex.VELOCITY_Y + 1] = f.vector(f.get(dynamic, dyn, "_rear_axle_velocity_2d", "DynamicCarState"), f"{dyn}.velocity")
+    state[StateIndex.VELOCITY_X : StateIndex.VELOCITY_Y + 1] = f.vector(
+        f.get(dynamic, dyn, "_rear_axle_velocity_2d", "DynamicCarState"), f"{dyn}.velocity"
+    )
     state[StateIndex.ACCELERATION_X : StateIndex.ACCELERATION_Y + 1] = f.vector(
-        f.get(dynamic, dyn, "_rear_axle_acceleration_2d", "DynamicCarState"), f"{dyn}.acceleration")  # fmt: skip
-    state[StateIndex.STEERING_ANGLE] = f.number(f.get(ego, field, "_tire_steering_angle", "EgoState"), f"{field}._tire_steering_angle")
-    state[StateIndex.STEERING_RATE] = f.number(f.get(dynamic, dyn, "_tire_steering_rate", "DynamicCarState", default=0.0), f"{dyn}._tire_steering_rate")
-    state[StateIndex.ANGULAR_VELOCITY] = f.number(f.get(dynamic, dyn, "_angular_velocity", "DynamicCarState", default=0.0), f"{dyn}._angular_velocity")
+        f.get(dynamic, dyn, "_rear_axle_acceleration_2d", "DynamicCarState"), f"{dyn}.acceleration"
+    )
+    state[StateIndex.STEERING_ANGLE] = f.number(
+        f.get(ego, field, "_tire_steering_angle", "EgoState"), f"{field}._tire_steering_angle"
+    )
+    state[StateIndex.STEERING_RATE] = f.number(
+        f.get(dynamic, dyn, "_tire_steering_rate", "DynamicCarState", default=0.0), f"{dyn}._tire_steering_rate"
+    )
+    state[StateIndex.ANGULAR_VELOCITY] = f.number(
+        f.get(dynamic, dyn, "_angular_velocity", "DynamicCarState", default=0.0), f"{dyn}._angular_velocity"
+    )
     state[StateIndex.ANGULAR_ACCELERATION] = f.number(
-        f.get(dynamic, dyn, "_angular_acceleration", "DynamicCarState", default=0.0), f"{dyn}._angular_acceleration")  # fmt: skip
+        f.get(dynamic, dyn, "_angular_acceleration", "DynamicCarState", default=0.0), f"{dyn}._angular_acceleration"
+    )
     time_us = f.get(f.get(ego, field, "_time_point", "EgoState"), f"{field}._time_point", "time_us", "TimePoint")
     if not isinstance(time_us, (int, np.integer)) or time_us < 0:
         raise f.fail(f"{field}._time_point.time_us", "a non-negative integer (µs)", got=repr(time_us)[:80])
@@ -228,7 +272,11 @@ def _trajectory_states(f: _Fields, trajectory: Any, field: str) -> tuple[NDArray
     """Knot times (K,) as float µs and states (K, 11) of a pickled InterpolatedTrajectory of EgoStates."""
     points = f.arg(trajectory, field, 0, "InterpolatedTrajectory")
     if not isinstance(points, list) or len(points) < 2:
-        raise f.fail(field, "an InterpolatedTrajectory of at least 2 EgoStates", got=f"{type(points).__name__} of {len(points) if isinstance(points, list) else '?'}")
+        raise f.fail(
+            field,
+            "an InterpolatedTrajectory of at least 2 EgoStates",
+            got=f"{type(points).__name__} of {len(points) if isinstance(points, list) else '?'}",
+        )
     parsed = [_ego_state(f, point, f"{field}[{i}]") for i, point in enumerate(points)]
     times = np.array([t for _, t in parsed], dtype=np.float64)
     if not (np.diff(times) > 0).all():
@@ -236,15 +284,24 @@ def _trajectory_states(f: _Fields, trajectory: Any, field: str) -> tuple[NDArray
     return times, np.stack([s for s, _ in parsed])
 
 
-def _sample(knots_us: NDArray[np.float64], states: NDArray[np.float64], times_us: NDArray[np.float64]) -> NDArray[np.float64]:
+def _sample(
+    knots_us: NDArray[np.float64], states: NDArray[np.float64], times_us: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """``InterpolatedTrajectory.get_state_at_times`` then ``ego_states_to_state_array``: (S, 11).
 
     x, y, velocity, acceleration and tire steering angle are linear (scipy ``interp1d``), the
     heading is unwrapped, interpolated and wrapped (``AngularInterpolator``); steering rate,
     yaw rate and yaw acceleration are 0, as ``EgoState.from_split_state`` leaves them.
     """
-    linear = [StateIndex.X, StateIndex.Y, StateIndex.VELOCITY_X, StateIndex.VELOCITY_Y, StateIndex.ACCELERATION_X,
-              StateIndex.ACCELERATION_Y, StateIndex.STEERING_ANGLE]  # fmt: skip
+    linear = [
+        StateIndex.X,
+        StateIndex.Y,
+        StateIndex.VELOCITY_X,
+        StateIndex.VELOCITY_Y,
+        StateIndex.ACCELERATION_X,
+        StateIndex.ACCELERATION_Y,
+        StateIndex.STEERING_ANGLE,
+    ]
     out = np.zeros((len(times_us), STATE_SIZE))
     out[:, linear] = interp1d_linear(knots_us[None], states[:, linear].T[None], times_us[None])[0].T
     heading = interp1d_linear(knots_us[None], np.unwrap(states[:, StateIndex.HEADING])[None], times_us[None])[0]
@@ -257,28 +314,46 @@ def _boxes_from_polygons(f: _Fields, polygons: NDArray[np.object_], field: str) 
     if len(polygons) == 0:
         return np.zeros((0, 5))
     ok = shapely.is_geometry(polygons)
-    ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (shapely.get_num_interior_rings(polygons[ok]) == 0)
+    ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (
+        shapely.get_num_interior_rings(polygons[ok]) == 0
+    )
     ok[ok] = shapely.get_num_coordinates(polygons[ok]) == 5
     if not ok.all():
-        raise f.fail(field, "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)", got=f"{int((~ok).sum())} other geometries")
+        raise f.fail(
+            field,
+            "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)",
+            got=f"{int((~ok).sum())} other geometries",
+        )
     ring = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(-1, 5, 2)
     front_left, rear_left, front_right = ring[:, 0], ring[:, 1], ring[:, 3]
     along = front_left - rear_left
     centre = ring[:, :4].mean(axis=1)
-    return np.column_stack([centre, np.arctan2(along[:, 1], along[:, 0]), np.hypot(*along.T), np.hypot(*(front_left - front_right).T)])
+    return np.column_stack(
+        [centre, np.arctan2(along[:, 1], along[:, 0]), np.hypot(*along.T), np.hypot(*(front_left - front_right).T)]
+    )
 
 
-def _observation(f: _Fields, observation: Any, frames: int) -> tuple[
-    NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64],
-    NDArray[np.object_], NDArray[np.bool_],
+def _observation(
+    f: _Fields, observation: Any, frames: int
+) -> tuple[
+    NDArray[np.float64],
+    NDArray[np.bool_],
+    NDArray[np.bool_],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.object_],
+    NDArray[np.bool_],
 ]:
     """Boxes (T, N, 5), presence (T, N), agent flags, first speed and heading (N,), red-light polygons (K,) and red (K, T)."""
     field = "observation"
     maps = f.get(observation, field, "_occupancy_maps", "PDMObservation")
     unique = f.get(observation, field, "_unique_objects", "PDMObservation")
     if not isinstance(maps, list) or len(maps) < frames:
-        raise f.fail(f"{field}._occupancy_maps", f"{frames} occupancy maps (10 Hz; v1.1 caches hold 51, v2 caches 41)",
-                     got=f"{len(maps) if isinstance(maps, list) else type(maps).__name__}")  # fmt: skip
+        raise f.fail(
+            f"{field}._occupancy_maps",
+            f"{frames} occupancy maps (10 Hz; v1.1 caches hold 51, v2 caches 41)",
+            got=f"{len(maps) if isinstance(maps, list) else type(maps).__name__}",
+        )
     if not isinstance(unique, dict):
         raise f.fail(f"{field}._unique_objects", "a dict of tracked objects by token", got=type(unique).__name__)
     objects: dict[str, int] = {}
@@ -303,7 +378,9 @@ def _observation(f: _Fields, observation: Any, frames: int) -> tuple[
     geometry_array[:] = geometries
     boxes = np.zeros((frames, n, 5))
     present = np.zeros((frames, n), dtype=bool)
-    boxes[index[~is_light, 0], index[~is_light, 1]] = _boxes_from_polygons(f, geometry_array[~is_light], f"{field}._occupancy_maps")
+    boxes[index[~is_light, 0], index[~is_light, 1]] = _boxes_from_polygons(
+        f, geometry_array[~is_light], f"{field}._occupancy_maps"
+    )
     present[index[~is_light, 0], index[~is_light, 1]] = True
     red = np.zeros((k, frames), dtype=bool)
     red[index[is_light, 1], index[is_light, 0]] = True
@@ -316,9 +393,13 @@ def _observation(f: _Fields, observation: Any, frames: int) -> tuple[
         where = f"{field}._unique_objects[{token!r}]"
         tracked = unique.get(token)
         if tracked is None:
-            raise f.fail(f"{field}._unique_objects", "an entry for every token of the occupancy maps", got=f"none for {token!r}")
+            raise f.fail(
+                f"{field}._unique_objects", "an entry for every token of the occupancy maps", got=f"none for {token!r}"
+            )
         names = ("Agent", "StaticObject", "SceneObject")
-        kind = f.enum_value(f.get(tracked, where, "_tracked_object_type", *names), f"{where}._tracked_object_type", "TrackedObjectType")
+        kind = f.enum_value(
+            f.get(tracked, where, "_tracked_object_type", *names), f"{where}._tracked_object_type", "TrackedObjectType"
+        )
         is_agent[slot] = kind in AGENT_TYPE_VALUES
         if "_velocity" in tracked.state and tracked.state["_velocity"] is not None:
             speed[slot] = float(np.hypot(*f.vector(tracked.state["_velocity"], f"{where}._velocity")))
@@ -327,7 +408,9 @@ def _observation(f: _Fields, observation: Any, frames: int) -> tuple[
     return boxes, present, is_agent, speed, heading, red_polygons, red
 
 
-def _drivable(f: _Fields, drivable: Any, route_lane_ids: Any) -> tuple[NDArray[np.object_], tuple[DrivableLayer, ...], NDArray[np.bool_]]:
+def _drivable(
+    f: _Fields, drivable: Any, route_lane_ids: Any
+) -> tuple[NDArray[np.object_], tuple[DrivableLayer, ...], NDArray[np.bool_]]:
     field = "drivable_area_map"
     tokens = f.arg(drivable, field, 0, "PDMDrivableMap")
     types = f.arg(drivable, field, 1, "PDMDrivableMap")
@@ -340,11 +423,17 @@ def _drivable(f: _Fields, drivable: Any, route_lane_ids: Any) -> tuple[NDArray[n
     for i, kind in enumerate(types):
         value = f.enum_value(kind, f"{field}.map_types[{i}]", "SemanticMapLayer")
         if value not in SEMANTIC_LAYERS:
-            raise f.fail(f"{field}.map_types[{i}]", f"a SemanticMapLayer of {sorted(SEMANTIC_LAYERS)} (roadblock, lane, lane connector, intersection, carpark)", got=str(value))
+            raise f.fail(
+                f"{field}.map_types[{i}]",
+                f"a SemanticMapLayer of {sorted(SEMANTIC_LAYERS)} (roadblock, lane, lane connector, intersection, carpark)",
+                got=str(value),
+            )
         layers.append(SEMANTIC_LAYERS[value])
     polygons = np.empty(len(geometries), dtype=object)
     polygons[:] = list(geometries)
-    if len(polygons) and not (shapely.is_geometry(polygons).all() and np.isin(shapely.get_type_id(polygons), [3, 6]).all()):
+    if len(polygons) and not (
+        shapely.is_geometry(polygons).all() and np.isin(shapely.get_type_id(polygons), [3, 6]).all()
+    ):
         raise f.fail(f"{field}.geometries", "polygons")
     route = set(route_lane_ids)
     lanes = (DrivableLayer.lane, DrivableLayer.lane_connector)
@@ -369,7 +458,9 @@ def _relative_poses(f: _Fields, trajectory: Any, field: str) -> NDArray[np.float
     if poses is None or poses.shape != (8, 3) or not np.isfinite(poses).all():
         raise f.fail(f"{field}.poses", "(8, 3) finite x, y, heading", got=None if poses is None else str(poses.shape))
     if not (np.isclose(float(interval or 0), 0.5) and np.isclose(float(horizon or 0), 4.0)):
-        raise f.fail(f"{field}.trajectory_sampling", "8 poses at 0.5 s over 4 s", got=f"interval {interval}, horizon {horizon}")
+        raise f.fail(
+            f"{field}.trajectory_sampling", "8 poses at 0.5 s over 4 s", got=f"interval {interval}, horizon {horizon}"
+        )
     return poses
 
 
@@ -396,7 +487,9 @@ def read_metric_cache(path: str | Path, version: NavsimVersion, token: str | Non
     except FileNotFoundError:
         raise InputError(path, None, "an existing metric cache file", record=token) from None
     except (lzma.LZMAError, EOFError) as exc:
-        raise InputError(path, None, "a complete lzma-compressed metric cache", record=token, got=f"{type(exc).__name__}: {exc}") from None
+        raise InputError(
+            path, None, "a complete lzma-compressed metric cache", record=token, got=f"{type(exc).__name__}: {exc}"
+        ) from None
     cache = unpickle(data, str(path))
     f = _Fields(str(path), token)
     state = f.record(cache, "MetricCache", "MetricCache").state
@@ -405,7 +498,11 @@ def read_metric_cache(path: str | Path, version: NavsimVersion, token: str | Non
             raise f.fail(name, "a MetricCache field", got="missing")
     layout = NavsimVersion.V2 if "past_human_trajectory" in state else NavsimVersion.V1
     if version is NavsimVersion.V2 and layout is NavsimVersion.V1:
-        raise f.fail("past_human_trajectory", "a NAVSIM v2 metric cache (v2 scoring needs the logged history)", got="a v1.1 cache")
+        raise f.fail(
+            "past_human_trajectory",
+            "a NAVSIM v2 metric cache (v2 scoring needs the logged history)",
+            got="a v1.1 cache",
+        )
     initial, t0 = _ego_state(f, state["ego_state"], "ego_state")
     knots, states = _trajectory_states(f, state["trajectory"], "trajectory")
     samples = sample_times_us(np.array([t0]), knots[None])[0]
@@ -421,8 +518,29 @@ def read_metric_cache(path: str | Path, version: NavsimVersion, token: str | Non
         history = _history(f, state["past_human_trajectory"])
         if state.get("human_trajectory") is not None:
             human = _relative_poses(f, state["human_trajectory"], "human_trajectory")
-    return CachedScene(token, str(path), layout, log_name, t0, original, initial, reference, boxes, present, is_agent, speed, heading,
-                       polygons, layers, on_route, _centerline(f, state["centerline"]), red_polygons, red, history, human)  # fmt: skip
+    return CachedScene(
+        token,
+        str(path),
+        layout,
+        log_name,
+        t0,
+        original,
+        initial,
+        reference,
+        boxes,
+        present,
+        is_agent,
+        speed,
+        heading,
+        polygons,
+        layers,
+        on_route,
+        _centerline(f, state["centerline"]),
+        red_polygons,
+        red,
+        history,
+        human,
+    )
 
 
 def scene_batch(scenes: Sequence[CachedScene], version: NavsimVersion) -> SceneBatch:
@@ -438,8 +556,11 @@ def scene_batch(scenes: Sequence[CachedScene], version: NavsimVersion) -> SceneB
         is_agent[i, :m], speed[i, :m], heading[i, :m] = s.is_agent, s.first_speed, s.first_heading
     observation = Observation(boxes, present, is_agent, heading, speed)
     drivable = DrivableMap.from_polygons(
-        [p for s in scenes for p in s.polygons], [layer for s in scenes for layer in s.layers],
-        [i for i, s in enumerate(scenes) for _ in s.polygons], [r for s in scenes for r in s.on_route])  # fmt: skip
+        [p for s in scenes for p in s.polygons],
+        [layer for s in scenes for layer in s.layers],
+        [i for i, s in enumerate(scenes) for _ in s.polygons],
+        [r for s in scenes for r in s.on_route],
+    )
     centerlines = np.empty(b, dtype=object)
     centerlines[:] = [s.centerline for s in scenes]
     if version is NavsimVersion.V1:
@@ -447,7 +568,9 @@ def scene_batch(scenes: Sequence[CachedScene], version: NavsimVersion) -> SceneB
     red_lights = RedLights(
         np.array([p for s in scenes for p in s.red_polygons], dtype=object),
         np.array([i for i, s in enumerate(scenes) for _ in s.red_polygons], dtype=np.int64),
-        np.concatenate([s.red[:, :NUM_STATES] for s in scenes]).reshape(-1, NUM_STATES) if b else np.zeros((0, NUM_STATES), bool),
+        np.concatenate([s.red[:, :NUM_STATES] for s in scenes]).reshape(-1, NUM_STATES)
+        if b
+        else np.zeros((0, NUM_STATES), bool),
     )
     histories = [_history_of(s) for s in scenes]
     length = max(len(h) for h in histories)
@@ -487,13 +610,20 @@ def previous_scenes(scenes: Sequence[CachedScene]) -> dict[str, str]:
     for group in by_log.values():
         group.sort(key=lambda s: s.timestamp_us)
         for prev, cur in zip(group, group[1:]):
-            if abs(cur.timestamp_us - prev.timestamp_us) <= EC_MAX_GAP_US:  # infer_start_adjacent_mapping's time_gap_threshold
+            if (
+                abs(cur.timestamp_us - prev.timestamp_us) <= EC_MAX_GAP_US
+            ):  # infer_start_adjacent_mapping's time_gap_threshold
                 mapping[cur.token] = prev.token
     return mapping
 
 
-def _score(scenes: Sequence[CachedScene], trajectories: Mapping[str, NDArray[np.float64]], version: NavsimVersion,
-           previous: Mapping[str, CachedScene], human_filter: bool) -> TrajectoryScores:  # fmt: skip
+def _score(
+    scenes: Sequence[CachedScene],
+    trajectories: Mapping[str, NDArray[np.float64]],
+    version: NavsimVersion,
+    previous: Mapping[str, CachedScene],
+    human_filter: bool,
+) -> TrajectoryScores:
     initial = np.stack([s.initial_state for s in scenes])
     t0 = np.array([s.timestamp_us for s in scenes], dtype=np.int64)
     agent = np.stack([trajectories[s.token] for s in scenes])
@@ -506,10 +636,16 @@ def _score(scenes: Sequence[CachedScene], trajectories: Mapping[str, NDArray[np.
     start_us = np.zeros(len(scenes), dtype=np.int64)
     for row, scene in enumerate(scenes):
         if (before := previous.get(scene.token)) is not None:
-            start[row], poses[row], start_us[row] = before.initial_state, trajectories[before.token], before.timestamp_us
+            start[row], poses[row], start_us[row] = (
+                before.initial_state,
+                trajectories[before.token],
+                before.timestamp_us,
+            )
     prev_states = previous_frame_states(start, poses, start_us)
     human = np.stack([_human_of(s, "for the v2 human filter") for s in scenes]) if human_filter else None
-    return score_trajectories(initial, t0, agent, reference, batch, version, human_trajectories=human, previous_states=prev_states)
+    return score_trajectories(
+        initial, t0, agent, reference, batch, version, human_trajectories=human, previous_states=prev_states
+    )
 
 
 def _log_batches(tokens: Sequence[str], index: Mapping[str, Path]) -> list[list[str]]:
@@ -546,7 +682,13 @@ def evaluate_metric_cache(
     tokens = sorted(trajectories) if trajectories is not None else sorted(index)
     missing = [t for t in tokens if t not in index]
     if missing:
-        raise InputError(root, "token", "a metric cache for every predicted token", record=missing[0], got=f"{len(missing)} tokens without one")
+        raise InputError(
+            root,
+            "token",
+            "a metric cache for every predicted token",
+            record=missing[0],
+            got=f"{len(missing)} tokens without one",
+        )
     results: dict[str, dict[str, float]] = {}
     for batch in _log_batches(tokens, index):
         scenes = [read_metric_cache(index[t], version, t) for t in batch]
@@ -563,9 +705,16 @@ def evaluate_metric_cache(
                 continue
             scores = _score(group, batch_trajectories, version, previous, human_filter=flag)
             for row, s in enumerate(group):
-                results[s.token] = {name: float(values[row]) for name, values in scores.sub_scores.items()} | {"score": float(scores.score[row])}
+                results[s.token] = {name: float(values[row]) for name, values in scores.sub_scores.items()} | {
+                    "score": float(scores.score[row])
+                }
     accumulator = NavsimAccumulator(version)
-    accumulator.update(tokens, TrajectoryScores(
-        version, {name: np.array([results[t][name] for t in tokens]) for name in SUB_SCORES[version]},
-        np.array([results[t]["score"] for t in tokens])))  # fmt: skip
+    accumulator.update(
+        tokens,
+        TrajectoryScores(
+            version,
+            {name: np.array([results[t][name] for t in tokens]) for name in SUB_SCORES[version]},
+            np.array([results[t]["score"] for t in tokens]),
+        ),
+    )
     return accumulator

@@ -199,7 +199,11 @@ def _path_from_parts(*parts: Any) -> str:
 #: Functions a pickle may call, resolved to safe replacements.
 _FUNCTIONS: Mapping[tuple[str, str], Callable[..., Any]] = {
     ("shapely.io", "from_wkb"): _geometry_from_wkb,
-    **{(module, name): _path_from_parts for module in ("pathlib", "pathlib._local") for name in ("PosixPath", "WindowsPath")},
+    **{
+        (module, name): _path_from_parts
+        for module in ("pathlib", "pathlib._local")
+        for name in ("PosixPath", "WindowsPath")
+    },
 }
 
 

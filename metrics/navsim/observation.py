@@ -71,7 +71,9 @@ class Observation:
 
     def without(self, removed: NDArray[np.bool_]) -> Observation:
         """The observation with the objects flagged in ``removed`` (B, N) absent from all frames."""
-        return Observation(self.boxes, self.present & ~removed[:, None, :], self.is_agent, self.first_heading, self.first_speed)
+        return Observation(
+            self.boxes, self.present & ~removed[:, None, :], self.is_agent, self.first_heading, self.first_speed
+        )
 
 
 def interpolate_keyframes(

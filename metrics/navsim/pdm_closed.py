@@ -186,7 +186,9 @@ def idm_step(
         + velocity * (velocity - lead_velocity) / (2.0 * np.sqrt(idm.accel_max * idm.decel_max))
     )
     gap = np.maximum(lead_progress - progress - lead_rear_length, idm.min_gap_to_lead_agent)
-    acceleration = idm.accel_max * (1.0 - (velocity / target_velocity) ** idm.acceleration_exponent - (desired_gap / gap) ** 2)
+    acceleration = idm.accel_max * (
+        1.0 - (velocity / target_velocity) ** idm.acceleration_exponent - (desired_gap / gap) ** 2
+    )
     acceleration = np.clip(acceleration, -idm.decel_max, idm.accel_max)
     return progress + dt * velocity, velocity + dt * acceleration
 
@@ -269,7 +271,9 @@ def proposal_paths(centerlines: NDArray[np.object_], lateral_offsets: tuple[floa
 
 def _ego_boxes(poses: NDArray[np.float64], vehicle: VehicleParameters) -> NDArray[np.float64]:
     """(..., 5) ego boxes (centre, heading, length, width) from rear-axle poses (..., 3)."""
-    centre = poses[..., :2] + vehicle.rear_axle_to_center * np.stack([np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1)
+    centre = poses[..., :2] + vehicle.rear_axle_to_center * np.stack(
+        [np.cos(poses[..., 2]), np.sin(poses[..., 2])], axis=-1
+    )
     size = np.broadcast_to([vehicle.length, vehicle.width], poses.shape[:-1] + (2,))
     return np.concatenate([centre, poses[..., 2:3], size], axis=-1)
 
@@ -301,8 +305,9 @@ def box_distance(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.f
     return np.where(rectangles_intersect(a, b), 0.0, apart)
 
 
-def forecast_observation(inputs: PlannerInputs, params: PDMClosedParameters = PDMClosedParameters(),
-                         vehicle: VehicleParameters = PACIFICA) -> Observation:  # fmt: skip
+def forecast_observation(
+    inputs: PlannerInputs, params: PDMClosedParameters = PDMClosedParameters(), vehicle: VehicleParameters = PACIFICA
+) -> Observation:
     """The planner's observation: t0 objects forecast at constant velocity, 51 frames at 10 Hz.
 
     Frame t holds the forecast at ``(t // update_steps) * update_steps * 0.1 s``. Objects
@@ -316,7 +321,11 @@ def forecast_observation(inputs: PlannerInputs, params: PDMClosedParameters = PD
     # PDMObjectManager.add_object: agents move along the heading, reversed if driving backwards
     backwards = np.abs(normalize_angle(boxes0[..., 2] - np.arctan2(velocity[..., 1], velocity[..., 0]))) >= np.pi / 2
     direction = np.where(backwards, boxes0[..., 2] + np.pi, boxes0[..., 2])
-    dxy = np.where(observation.is_agent[..., None], speed[..., None] * np.stack([np.cos(direction), np.sin(direction)], axis=-1), 0.0)
+    dxy = np.where(
+        observation.is_agent[..., None],
+        speed[..., None] * np.stack([np.cos(direction), np.sin(direction)], axis=-1),
+        0.0,
+    )
     frames = np.arange(OBSERVATION_FRAMES)
     times = (frames // params.update_steps) * params.update_steps * STEP_S
     boxes = np.repeat(boxes0[:, None], OBSERVATION_FRAMES, axis=1)
@@ -332,7 +341,9 @@ def forecast_observation(inputs: PlannerInputs, params: PDMClosedParameters = PD
     return Observation(boxes, present, observation.is_agent, boxes0[..., 2].copy(), first_speed)
 
 
-def _red_light_obstacles(inputs: PlannerInputs, vehicle: VehicleParameters) -> tuple[NDArray[np.object_], NDArray[np.int64]]:
+def _red_light_obstacles(
+    inputs: PlannerInputs, vehicle: VehicleParameters
+) -> tuple[NDArray[np.object_], NDArray[np.int64]]:
     """Red lights at t0 as static obstacles: (K,) polygons and scenes, less those holding the whole ego box."""
     lights = inputs.red_lights
     if lights is None or len(lights.polygons) == 0:
@@ -345,7 +356,9 @@ def _red_light_obstacles(inputs: PlannerInputs, vehicle: VehicleParameters) -> t
     return polygons[keep], scene[keep]
 
 
-def _corridors(paths: ProposalPaths, start: NDArray[np.float64], reach: NDArray[np.float64], vehicle: VehicleParameters) -> NDArray[np.object_]:
+def _corridors(
+    paths: ProposalPaths, start: NDArray[np.float64], reach: NDArray[np.float64], vehicle: VehicleParameters
+) -> NDArray[np.object_]:
     """(B, L) driving corridors: each path from ``start`` (B, L) over ``reach`` (B,) m, buffered by half the ego width, square caps."""
     length = paths.length
     lo = np.clip(start, 0.0, length)
@@ -357,8 +370,12 @@ def _corridors(paths: ProposalPaths, start: NDArray[np.float64], reach: NDArray[
     return buffered
 
 
-def generate_proposals(inputs: PlannerInputs, observation: Observation, params: PDMClosedParameters = PDMClosedParameters(),
-                       vehicle: VehicleParameters = PACIFICA) -> NDArray[np.float64]:  # fmt: skip
+def generate_proposals(
+    inputs: PlannerInputs,
+    observation: Observation,
+    params: PDMClosedParameters = PDMClosedParameters(),
+    vehicle: VehicleParameters = PACIFICA,
+) -> NDArray[np.float64]:
     """Unroll the IDM policies along the proposal paths.
 
     Parameters
@@ -401,8 +418,22 @@ def generate_proposals(inputs: PlannerInputs, observation: Observation, params: 
     lead = np.zeros((b, num_paths, num_policies, 3))  # progress, velocity, rear length; zeros at t0
     for step in range(1, NUM_STEPS + 1):
         if step % params.update_steps == 0:
-            lead = _leaders(step, progress, poses[..., step - 1, :], observation, light_polygons, obstacle_scene, obstacle_speed,
-                            obstacle_heading, is_light, paths, corridors, corridor_index, path_length, vehicle)  # fmt: skip
+            lead = _leaders(
+                step,
+                progress,
+                poses[..., step - 1, :],
+                observation,
+                light_polygons,
+                obstacle_scene,
+                obstacle_speed,
+                obstacle_heading,
+                is_light,
+                paths,
+                corridors,
+                corridor_index,
+                path_length,
+                vehicle,
+            )
         progress, velocity = idm_step(progress, velocity, lead[..., 0], lead[..., 1], lead[..., 2], target, idm)
         poses[..., step, :] = paths.interpolate(progress)
     return poses.reshape(b, num_paths * num_policies, NUM_STATES, 3)
@@ -447,7 +478,9 @@ def _leaders(
     pair_scene, pair_path = np.repeat(scene, num_policies), np.repeat(path, num_policies)
     pair_policy = np.tile(np.arange(num_policies), len(hit_obstacle))
     ahead = np.repeat(along, num_policies) > ego_progress[pair_scene, pair_path, pair_policy]
-    pair_obstacle, pair_scene, pair_path, pair_policy = (a[ahead] for a in (pair_obstacle, pair_scene, pair_path, pair_policy))
+    pair_obstacle, pair_scene, pair_path, pair_policy = (
+        a[ahead] for a in (pair_obstacle, pair_scene, pair_path, pair_policy)
+    )
     ego = _ego_boxes(ego_poses[pair_scene, pair_path, pair_policy], vehicle)
     light = pair_obstacle >= len(object_boxes)
     distance = np.empty(len(pair_obstacle))
@@ -470,7 +503,9 @@ def _leaders(
     leader_is_light = np.zeros(b * num_paths * num_policies, dtype=bool)
     leader_is_light[proposal[nearest]] = is_light[chosen]
     shape = (b, num_paths, num_policies)
-    has_leader, lead_progress, lead_velocity, leader_is_light = (a.reshape(shape) for a in (has_leader, lead_progress, lead_velocity, leader_is_light))
+    has_leader, lead_progress, lead_velocity, leader_is_light = (
+        a.reshape(shape) for a in (has_leader, lead_progress, lead_velocity, leader_is_light)
+    )
 
     # _update_leading_agents fills one row vector per path, policy after policy, and only sets
     # the fields of the case at hand: a red-light leader keeps the previous policy's velocity,
@@ -486,8 +521,12 @@ def _leaders(
     return out
 
 
-def plan_pdm_closed(inputs: PlannerInputs, version: NavsimVersion, params: PDMClosedParameters = PDMClosedParameters(),
-                    vehicle: VehicleParameters = PACIFICA) -> PDMClosedPlan:  # fmt: skip
+def plan_pdm_closed(
+    inputs: PlannerInputs,
+    version: NavsimVersion,
+    params: PDMClosedParameters = PDMClosedParameters(),
+    vehicle: VehicleParameters = PACIFICA,
+) -> PDMClosedPlan:
     """PDM-Closed's reference trajectory of each scene.
 
     The proposals are simulated (LQR + bicycle) and scored with ``version``'s scorer
@@ -511,7 +550,13 @@ def plan_pdm_closed(inputs: PlannerInputs, version: NavsimVersion, params: PDMCl
     if version is NavsimVersion.V2 and inputs.red_lights is not None:
         held = np.repeat(inputs.red_lights.red[:, :1], NUM_STATES, axis=1)
         red_lights = RedLights(inputs.red_lights.polygons, inputs.red_lights.scene, held)
-    planner_scenes = SceneBatch(observation, scenes.drivable, scenes.centerlines, red_lights, scenes.history if version is NavsimVersion.V2 else None)
+    planner_scenes = SceneBatch(
+        observation,
+        scenes.drivable,
+        scenes.centerlines,
+        red_lights,
+        scenes.history if version is NavsimVersion.V2 else None,
+    )
     scores = score_proposals(simulate(inputs.initial_states, proposals), planner_scenes, version).score
     best = np.argmax(scores, axis=1)
     poses = np.take_along_axis(proposals, best[:, None, None, None], axis=1)[:, 0]

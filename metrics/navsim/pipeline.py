@@ -55,7 +55,9 @@ def previous_frame_states(
     known = np.isfinite(trajectories).all(axis=(1, 2)) & np.isfinite(start_states).all(axis=1)
     if known.any():
         start = start_states[known]
-        out[known] = simulate(start, reference_poses(start[:, :3], trajectories[known][:, None], timestamp_us[known]))[:, 0]
+        out[known] = simulate(start, reference_poses(start[:, :3], trajectories[known][:, None], timestamp_us[known]))[
+            :, 0
+        ]
     return out
 
 
@@ -97,7 +99,9 @@ def score_trajectories(
     version = NavsimVersion(version)
     agent = reference_poses(initial_states[:, :3], trajectories[:, None], timestamp_us)
     proposals = np.concatenate([np.asarray(reference, dtype=np.float64)[:, None], agent], axis=1)
-    previous = None if previous_states is None else np.repeat(np.asarray(previous_states)[:, None], proposals.shape[1], axis=1)
+    previous = (
+        None if previous_states is None else np.repeat(np.asarray(previous_states)[:, None], proposals.shape[1], axis=1)
+    )
     result = score_proposals(simulate(initial_states, proposals), scenes, version, previous).proposal(AGENT_INDEX)
     result.pop("score")
     if version is NavsimVersion.V2 and human_trajectories is not None:

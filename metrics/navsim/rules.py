@@ -86,7 +86,9 @@ def official_rules(version: NavsimVersion, inputs: InputPath, *, reference: str 
             else f"the 8-pose reference trajectories of {reference}, interpolated like the agent's (not NAVSIM's PDM-Closed)"
         )
         rules["checked_against"] = (
-            "the same scorer as --metric-cache (" + PARITY + "); --data builds the metric cache's contents from the converted "
+            "the same scorer as --metric-cache ("
+            + PARITY
+            + "); --data builds the metric cache's contents from the converted "
             "dataset, and scores equal to metric caches written from the same scenes in the official pickle layout"
         )
     return rules

@@ -73,7 +73,9 @@ class SceneIndex:
         scene = np.asarray(scene, dtype=np.int64)
         listed = np.flatnonzero(np.isfinite(bounds).all(axis=1))
         if len(listed) == 0:
-            return cls(bounds, np.zeros(2), MIN_CELL_M, (0, 0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+            return cls(
+                bounds, np.zeros(2), MIN_CELL_M, (0, 0), np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+            )
         box = bounds[listed]
         origin = box[:, :2].min(axis=0)
         # a quarter of a typical geometry: few candidates per query for a few cells per geometry
@@ -86,7 +88,9 @@ class SceneIndex:
         order = np.argsort(keys, kind="stable")
         return cls(bounds, origin, cell, shape, keys[order], listed[owner][order])
 
-    def query(self, bounds: NDArray[np.float64], scene: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    def query(
+        self, bounds: NDArray[np.float64], scene: NDArray[np.int64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Candidate pairs of K query boxes (K, 4) of scenes ``scene`` (K,) and the index's boxes.
 
         Returns ``(query, geometry)`` index arrays, sorted by query then geometry: every pair of
@@ -95,13 +99,17 @@ class SceneIndex:
         """
         bounds = np.asarray(bounds, dtype=np.float64).reshape(-1, 4)
         scene = np.asarray(scene, dtype=np.int64)
-        parts = [self._query_block(bounds[start : start + QUERY_BLOCK], scene[start : start + QUERY_BLOCK], start)
-                 for start in range(0, len(bounds), QUERY_BLOCK)]  # fmt: skip
+        parts = [
+            self._query_block(bounds[start : start + QUERY_BLOCK], scene[start : start + QUERY_BLOCK], start)
+            for start in range(0, len(bounds), QUERY_BLOCK)
+        ]
         if not parts:
             return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
         return np.concatenate([q for q, _ in parts]), np.concatenate([g for _, g in parts])
 
-    def _query_block(self, bounds: NDArray[np.float64], scene: NDArray[np.int64], first: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    def _query_block(
+        self, bounds: NDArray[np.float64], scene: NDArray[np.int64], first: int
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         empty = np.zeros(0, dtype=np.int64)
         if len(self.keys) == 0:
             return empty, empty
@@ -118,13 +126,16 @@ class SceneIndex:
         geometry = self.geometry[np.repeat(start - np.cumsum(count) + count, count) + np.arange(count.sum())]
         meets = np.ones(len(query), dtype=bool)
         for lower, upper in ((0, 2), (1, 3)):
-            meets &= (bounds[query, lower] <= self.bounds[geometry, upper]) & (self.bounds[geometry, lower] <= bounds[query, upper])
+            meets &= (bounds[query, lower] <= self.bounds[geometry, upper]) & (
+                self.bounds[geometry, lower] <= bounds[query, upper]
+            )
         query, geometry = query[meets], geometry[meets]
         if len(owner) > len(inside):
             # a box over several cells meets a geometry once; single cells come out sorted already
             pair = np.unique(query * len(self.bounds) + geometry)
             query, geometry = pair // len(self.bounds), pair % len(self.bounds)
         return query + first, geometry
+
 
 def _cells(xy: NDArray[np.float64], origin: NDArray[np.float64], cell: float) -> NDArray[np.int64]:
     """(K, 2) grid cells of points (K, 2); NaN gives a cell that compares false with everything but is an int."""
@@ -134,7 +145,9 @@ def _cells(xy: NDArray[np.float64], origin: NDArray[np.float64], cell: float) ->
     return np.nan_to_num(scaled, nan=-(2**40), posinf=2**40, neginf=-(2**40)).clip(-(2**40), 2**40).astype(np.int64)
 
 
-def _expand(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+def _expand(
+    lo: NDArray[np.int64], hi: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """Every cell of K cell ranges ``lo`` .. ``hi`` (K, 2), inclusive: (owner row, cell x, cell y)."""
     width = hi - lo + 1
     count = width[:, 0] * width[:, 1]
@@ -143,5 +156,7 @@ def _expand(lo: NDArray[np.int64], hi: NDArray[np.int64]) -> tuple[NDArray[np.in
     return owner, lo[owner, 0] + local // width[owner, 1], lo[owner, 1] + local % width[owner, 1]
 
 
-def _key(scene: NDArray[np.int64], cx: NDArray[np.int64], cy: NDArray[np.int64], shape: tuple[int, int]) -> NDArray[np.int64]:
+def _key(
+    scene: NDArray[np.int64], cx: NDArray[np.int64], cy: NDArray[np.int64], shape: tuple[int, int]
+) -> NDArray[np.int64]:
     return (scene * shape[0] + cx) * shape[1] + cy

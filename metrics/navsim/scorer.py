@@ -178,7 +178,9 @@ class _Events:
     order: NDArray[np.int64]
 
 
-def _contacts(ego_boxes: list[NDArray[np.float64]], frames: list[int], steps: list[int], observation: Observation) -> _Events:
+def _contacts(
+    ego_boxes: list[NDArray[np.float64]], frames: list[int], steps: list[int], observation: Observation
+) -> _Events:
     """All (scene, proposal, object) contacts of ego boxes (B, P, 5), the i-th tested against ``frames[i]``.
 
     A bounding-circle test picks the candidates; the exact rectangle test decides them in
@@ -212,7 +214,9 @@ def _contacts(ego_boxes: list[NDArray[np.float64]], frames: list[int], steps: li
     return _Events(bi, pi, ni, np.asarray(steps, dtype=np.int64)[oi], fi, oi)
 
 
-def _ego_boxes(centres: NDArray[np.float64], headings: NDArray[np.float64], vehicle: VehicleParameters) -> NDArray[np.float64]:
+def _ego_boxes(
+    centres: NDArray[np.float64], headings: NDArray[np.float64], vehicle: VehicleParameters
+) -> NDArray[np.float64]:
     """(..., 5) rectangles of the ego: box centre (..., 2), heading (...), Pacifica length and width."""
     size = np.broadcast_to([vehicle.length, vehicle.width], headings.shape + (2,))
     return np.concatenate([centres, headings[..., None], size], axis=-1)
@@ -248,7 +252,9 @@ def no_at_fault_collision(
     scene, proposal, obj, step = events.scene[first], events.proposal[first], events.obj[first], events.step[first]
     ego = corners[scene, proposal, step]
 
-    speed = np.hypot(states[scene, proposal, step, StateIndex.VELOCITY_X], states[scene, proposal, step, StateIndex.VELOCITY_Y])
+    speed = np.hypot(
+        states[scene, proposal, step, StateIndex.VELOCITY_X], states[scene, proposal, step, StateIndex.VELOCITY_Y]
+    )
     object_box = observation.boxes[scene, step, obj]
     behind = relative_angle(states[scene, proposal, step, :3], object_box[:, :2]) > BEHIND_ANGLE
     front = convex_intersects(ego[:, [Corner.FRONT_LEFT, Corner.FRONT_RIGHT]], box_corners(object_box))
@@ -288,7 +294,9 @@ def raw_progress(centres: NDArray[np.float64], centerlines: NDArray[np.object_])
     return progress
 
 
-def ego_progress(raw: NDArray[np.float64], multiplier: NDArray[np.float64], version: NavsimVersion) -> NDArray[np.float64]:
+def ego_progress(
+    raw: NDArray[np.float64], multiplier: NDArray[np.float64], version: NavsimVersion
+) -> NDArray[np.float64]:
     """EP (B, P): progress normalised by the scene's best multiplier-masked progress.
 
     ``masked = raw * multiplier`` and ``M = max(masked)`` over the scene's proposals. If
@@ -328,12 +336,18 @@ def time_to_collision(
             frames.append(t + int(offset))
             steps.append(t)
     events = _contacts(boxes, frames, steps, observation)
-    moving = speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED  # slow steps are skipped, not ignored
+    moving = (
+        speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED
+    )  # slow steps are skipped, not ignored
     first = _first_per_pair(events, moving, (b, p, observation.boxes.shape[2]))
     scene, proposal, step = events.scene[first], events.proposal[first], events.step[first]
     frame = events.frame[first]
     angle = relative_angle(states[scene, proposal, step, :3], observation.boxes[scene, frame, events.obj[first], :2])
-    risky = areas.multiple_lanes[scene, proposal, step] | areas.non_drivable[scene, proposal, step] | rear_axle_in_intersection[scene, proposal, step]
+    risky = (
+        areas.multiple_lanes[scene, proposal, step]
+        | areas.non_drivable[scene, proposal, step]
+        | rear_axle_in_intersection[scene, proposal, step]
+    )
     violation = (angle < AHEAD_ANGLE) | (risky & ~(angle > BEHIND_ANGLE))
     score = np.ones((b, p))
     score[scene[violation], proposal[violation]] = 0.0
@@ -349,7 +363,9 @@ def traffic_light_compliance(corners: NDArray[np.float64], red_lights: RedLights
     rings = corners[..., [0, 1, 2, 3, 0], :].reshape(-1, 5, 2)  # (B * P * T, 5, 2)
     bounds = np.concatenate([rings.min(axis=1), rings.max(axis=1)], axis=1)
     ego_scene = np.repeat(np.arange(b), p * t)
-    query_idx, light_idx = SceneIndex.build(shapely.bounds(red_lights.polygons), red_lights.scene).query(bounds, ego_scene)
+    query_idx, light_idx = SceneIndex.build(shapely.bounds(red_lights.polygons), red_lights.scene).query(
+        bounds, ego_scene
+    )
     scene, proposal, step = np.unravel_index(query_idx, (b, p, t))
     hit = red_lights.red[light_idx, step]
     query_idx, light_idx, scene, proposal = query_idx[hit], light_idx[hit], scene[hit], proposal[hit]
@@ -359,7 +375,9 @@ def traffic_light_compliance(corners: NDArray[np.float64], red_lights: RedLights
     return score
 
 
-def lane_keeping(centres: NDArray[np.float64], centerlines: NDArray[np.object_], in_intersection: NDArray[np.bool_]) -> NDArray[np.float64]:
+def lane_keeping(
+    centres: NDArray[np.float64], centerlines: NDArray[np.object_], in_intersection: NDArray[np.bool_]
+) -> NDArray[np.float64]:
     """LK (B, P) from centres (B, P, 41, 2) and whether each centre is inside an intersection."""
     deviation = shapely.distance(centerlines[:, None, None], shapely.points(centres))
     exceeds = deviation > LK_DEVIATION_M
@@ -372,7 +390,9 @@ def lane_keeping(centres: NDArray[np.float64], centerlines: NDArray[np.object_],
     return np.where(failed, 0.0, 1.0)
 
 
-def history_comfort(states: NDArray[np.float64], history: NDArray[np.float64] | None, vehicle: VehicleParameters = PACIFICA) -> NDArray[np.float64]:
+def history_comfort(
+    states: NDArray[np.float64], history: NDArray[np.float64] | None, vehicle: VehicleParameters = PACIFICA
+) -> NDArray[np.float64]:
     """HC (B, P): v2 comfort over the logged history followed by the simulated states.
 
     ``history`` (B, H, 11): each scene's history states at 0.1 s steps, right-aligned; rows
@@ -387,7 +407,9 @@ def history_comfort(states: NDArray[np.float64], history: NDArray[np.float64] | 
         rows = np.flatnonzero(lengths == length)
         past = history[rows, history.shape[1] - length :]
         padded = np.concatenate([np.broadcast_to(past[:, None], (len(rows), p) + past.shape[1:]), states[rows]], axis=2)
-        result[rows] = comfortable(padded.reshape(len(rows) * p, *padded.shape[2:]), ComfortRules.v2, vehicle).reshape(len(rows), p)
+        result[rows] = comfortable(padded.reshape(len(rows) * p, *padded.shape[2:]), ComfortRules.v2, vehicle).reshape(
+            len(rows), p
+        )
     return result
 
 
@@ -423,7 +445,9 @@ def score_proposals(
     ttc_last = t - 1 if version is NavsimVersion.V1 else t - 1 - int(TTC_OFFSETS.max())
     frames_needed = ttc_last + int(TTC_OFFSETS.max()) + 1
     if scenes.observation.num_frames < frames_needed:
-        raise ValueError(f"{version.value} needs an observation of {frames_needed} frames, got {scenes.observation.num_frames}")
+        raise ValueError(
+            f"{version.value} needs an observation of {frames_needed} frames, got {scenes.observation.num_frames}"
+        )
     corners = ego_corners(states, vehicle)
     centres = corners[..., Corner.CENTER, :]
     areas = ego_areas(corners, scenes.drivable)
@@ -449,7 +473,9 @@ def score_proposals(
     subs[EP] = ego_progress(raw_progress(centres, scenes.centerlines), multiplier, version)
     subs[TTC] = time_to_collision(states, corners, areas, rear_in_intersection, observation, ttc_last, vehicle)
     if version is NavsimVersion.V1:
-        subs[COMFORT] = comfortable(states.reshape(b * p, t, -1), ComfortRules.v1, vehicle).reshape(b, p).astype(np.float64)
+        subs[COMFORT] = (
+            comfortable(states.reshape(b * p, t, -1), ComfortRules.v1, vehicle).reshape(b, p).astype(np.float64)
+        )
     else:
         subs[LK] = lane_keeping(centres, scenes.centerlines, centre_in_intersection)
         subs[HC] = history_comfort(states, scenes.history, vehicle)
@@ -457,7 +483,9 @@ def score_proposals(
     return ProposalScores(version, subs, aggregate(subs, version))
 
 
-def two_frame_extended_comfort(states: NDArray[np.float64], previous_states: NDArray[np.float64] | None) -> NDArray[np.float64]:
+def two_frame_extended_comfort(
+    states: NDArray[np.float64], previous_states: NDArray[np.float64] | None
+) -> NDArray[np.float64]:
     """EC (B, P): 1/0 per proposal, NaN where there is no previous frame (NaN rows or ``None``)."""
     b, p, t, d = states.shape
     if previous_states is None:
@@ -482,7 +510,9 @@ def aggregate(sub_scores: Mapping[str, NDArray[np.float64]], version: NavsimVers
     return recompute_scores(flat, formula).reshape(shape)
 
 
-def apply_human_filter(agent: Mapping[str, NDArray[np.float64]], human: Mapping[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
+def apply_human_filter(
+    agent: Mapping[str, NDArray[np.float64]], human: Mapping[str, NDArray[np.float64]]
+) -> dict[str, NDArray[np.float64]]:
     """v2 human false-positive filter: agent sub-scores set to 1 where the human's are exactly 0.
 
     ``navsim/evaluate/pdm_score.py`` (``human_penalty_filter``, since commit 359c7f7 the final

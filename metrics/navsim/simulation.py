@@ -89,14 +89,18 @@ def normalize_angle(angle: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.arctan2(np.sin(angle), np.cos(angle))
 
 
-def _integrate_profile(initial: NDArray[np.float64], derivatives: NDArray[np.float64], dt: float) -> NDArray[np.float64]:
+def _integrate_profile(
+    initial: NDArray[np.float64], derivatives: NDArray[np.float64], dt: float
+) -> NDArray[np.float64]:
     """(N,) initial value and (N, M) derivatives -> (N, M+1) profile by cumulative Euler steps."""
     steps = np.cumsum(derivatives * dt, axis=-1)
     profile: NDArray[np.float64] = initial[:, None] + np.concatenate([np.zeros_like(initial)[:, None], steps], axis=-1)
     return profile
 
 
-def _regularised_least_squares(a: NDArray[np.float64], penalty: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+def _regularised_least_squares(
+    a: NDArray[np.float64], penalty: NDArray[np.float64], y: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """argmin ||y - A x||^2 + x^T P x per batch row.
 
     The original multiplies by ``pinv(A^T A + P)``; that matrix is symmetric positive
@@ -123,7 +127,9 @@ def _jerk_penalty_matrix(unknowns: int) -> NDArray[np.float64]:
     return r.T @ r
 
 
-def fit_velocity_curvature(poses: NDArray[np.float64], params: TrackerParameters = TrackerParameters(), dt: float = STEP_S) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def fit_velocity_curvature(
+    poses: NDArray[np.float64], params: TrackerParameters = TrackerParameters(), dt: float = STEP_S
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Velocity and curvature profiles of reference poses.
 
     Parameters
@@ -249,9 +255,13 @@ def track(
     go = ~stop
     b = horizon * dt  # speed after the horizon = v + (H dt) a
     error = speed[go] - reference_speed[go]
-    acceleration[go] = -1.0 / (b * params.q_longitudinal * b + params.r_longitudinal) * b * params.q_longitudinal * error
+    acceleration[go] = (
+        -1.0 / (b * params.q_longitudinal * b + params.r_longitudinal) * b * params.q_longitudinal * error
+    )
     speed_profile = _integrate_profile(speed[go], np.repeat(acceleration[go, None], horizon, axis=-1), dt)[:, :horizon]
-    steering_rate[go] = _lateral_steering_rate(lateral_state[go], speed_profile, curvature_window[go], params, wheel_base, dt)
+    steering_rate[go] = _lateral_steering_rate(
+        lateral_state[go], speed_profile, curvature_window[go], params, wheel_base, dt
+    )
     return acceleration, steering_rate
 
 
@@ -282,7 +292,9 @@ def propagate(
     out[:, S.HEADING] = principal_value(heading + speed * np.tan(steer) / wheel_base * dt)
     out[:, S.VELOCITY_X] = speed + lagged_accel * dt
     out[:, S.VELOCITY_Y] = 0.0
-    out[:, S.STEERING_ANGLE] = np.clip(steer + lagged_steer_rate * dt, -bicycle.max_steering_angle, bicycle.max_steering_angle)
+    out[:, S.STEERING_ANGLE] = np.clip(
+        steer + lagged_steer_rate * dt, -bicycle.max_steering_angle, bicycle.max_steering_angle
+    )
     out[:, S.ANGULAR_VELOCITY] = out[:, S.VELOCITY_X] * np.tan(out[:, S.STEERING_ANGLE]) / wheel_base
     out[:, S.ACCELERATION_X] = lagged_accel
     out[:, S.ACCELERATION_Y] = 0.0
@@ -318,6 +330,8 @@ def simulate(
     states = np.empty((b * p, t, STATE_SIZE))
     states[:, 0] = np.repeat(np.asarray(initial_states, dtype=np.float64), p, axis=0)
     for step in range(NUM_STEPS):
-        acceleration, steering_rate = track(states[:, step], flat_reference, velocity, curvature, step, tracker, vehicle.wheel_base)
+        acceleration, steering_rate = track(
+            states[:, step], flat_reference, velocity, curvature, step, tracker, vehicle.wheel_base
+        )
         states[:, step + 1] = propagate(states[:, step], acceleration, steering_rate, bicycle, vehicle.wheel_base)
     return states.reshape(b, p, t, STATE_SIZE)

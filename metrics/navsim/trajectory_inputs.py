@@ -41,7 +41,9 @@ def _poses(path: Path, token: str, field: str, value: Any) -> NDArray[np.float64
     try:
         poses = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
-        raise InputError(path, field, "(8, 3) numbers: x, y, heading at 0.5 ... 4.0 s", record=token, got=type(value).__name__) from None
+        raise InputError(
+            path, field, "(8, 3) numbers: x, y, heading at 0.5 ... 4.0 s", record=token, got=type(value).__name__
+        ) from None
     if poses.shape != POSES or not np.isfinite(poses).all():
         got = f"shape {poses.shape}" if poses.shape != POSES else "NaN or inf"
         raise InputError(path, field, "(8, 3) finite x, y, heading at 0.5 ... 4.0 s", record=token, got=got)
@@ -68,17 +70,36 @@ def _from_submission(path: Path) -> dict[str, NDArray[np.float64]]:
     submission = unpickle(data, str(path), SUBMISSION_CLASSES)
     groups = submission.get("predictions") if isinstance(submission, dict) else None
     if not isinstance(groups, list) or not all(isinstance(g, dict) for g in groups):
-        raise InputError(path, "predictions", "a NAVSIM submission dict whose 'predictions' is a list of {token: Trajectory}")
+        raise InputError(
+            path, "predictions", "a NAVSIM submission dict whose 'predictions' is a list of {token: Trajectory}"
+        )
     out: dict[str, NDArray[np.float64]] = {}
     for group in groups:
         for token, trajectory in group.items():
             if not isinstance(token, str) or not is_record(trajectory, "Trajectory"):
-                raise InputError(path, "predictions", "navsim Trajectory objects keyed by token", record=str(token), got=type(trajectory).__name__)
+                raise InputError(
+                    path,
+                    "predictions",
+                    "navsim Trajectory objects keyed by token",
+                    record=str(token),
+                    got=type(trajectory).__name__,
+                )
             sampling = trajectory.state.get("trajectory_sampling")
             if is_record(sampling, "TrajectorySampling"):
                 interval, horizon = sampling.state.get("interval_length"), sampling.state.get("time_horizon")
-                if not (isinstance(interval, (int, float)) and isinstance(horizon, (int, float)) and np.isclose(interval, 0.5) and np.isclose(horizon, 4.0)):
-                    raise InputError(path, "trajectory_sampling", "8 poses at 0.5 s over 4 s", record=token, got=f"interval {interval}, horizon {horizon}")
+                if not (
+                    isinstance(interval, (int, float))
+                    and isinstance(horizon, (int, float))
+                    and np.isclose(interval, 0.5)
+                    and np.isclose(horizon, 4.0)
+                ):
+                    raise InputError(
+                        path,
+                        "trajectory_sampling",
+                        "8 poses at 0.5 s over 4 s",
+                        record=token,
+                        got=f"interval {interval}, horizon {horizon}",
+                    )
             out[token] = _poses(path, token, "poses", trajectory.state.get("poses"))
     if not out:
         raise InputError(path, "predictions", "at least one trajectory")
@@ -103,5 +124,10 @@ def read_trajectories(path: str | Path) -> dict[str, NDArray[np.float64]]:
         return _from_submission(path)
     frame = read_predictions(path)
     if frame["trajectory"].null_count():
-        raise InputError(path, "trajectory", "a trajectory for every token", record=frame.filter(frame["trajectory"].is_null())["token"][0])
+        raise InputError(
+            path,
+            "trajectory",
+            "a trajectory for every token",
+            record=frame.filter(frame["trajectory"].is_null())["token"][0],
+        )
     return dict(zip(frame["token"].to_list(), frame["trajectory"].to_numpy().reshape(-1, *POSES).astype(np.float64)))

@@ -356,9 +356,7 @@ class MetricCurves:
         return {name: getattr(self, name).tolist() for name in names}
 
 
-def _curves(
-    is_tp: np.ndarray, score: np.ndarray, num_gt: int, errors: Mapping[TpMetric, np.ndarray]
-) -> MetricCurves:
+def _curves(is_tp: np.ndarray, score: np.ndarray, num_gt: int, errors: Mapping[TpMetric, np.ndarray]) -> MetricCurves:
     """101-point curves from ranked predictions (``is_tp``, ``score``: (P,)) and per-match errors (M,)."""
     tp = np.cumsum(is_tp, dtype=np.int64).astype(float)
     fp = np.cumsum(~is_tp, dtype=np.int64).astype(float)
@@ -466,8 +464,9 @@ def accumulate_class(
         bad_size = ((gt.size[g] <= 0) | (pred.size[p] <= 0)).any(axis=1)
         if bad_size.any():
             # The devkit's scale_iou asserts this on every matched pair.
-            raise InputError(None, "size", "positive sizes on matched boxes",
-                             record=pred.sample_tokens[pred_sample[p[bad_size][0]]])
+            raise InputError(
+                None, "size", "positive sizes on matched boxes", record=pred.sample_tokens[pred_sample[p[bad_size][0]]]
+            )
         delta_xy = pred.translation[p, :2] - gt.translation[g, :2]
         delta_v = pred.velocity[p] - gt.velocity[g]
         gt_attr = gt.attribute[g]

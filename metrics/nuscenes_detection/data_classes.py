@@ -290,8 +290,9 @@ def _parse_boxes(
         # it with the key's ego pose; a box filed under another sample is refused.
         if type(box) is not dict or box.get("sample_token") != token:
             got = repr(box.get("sample_token")) if isinstance(box, dict) else type(box).__name__
-            raise InputError(path, "sample_token", f"a box object of the sample it is filed under ({token!r})",
-                             record=token, got=got)
+            raise InputError(
+                path, "sample_token", f"a box object of the sample it is filed under ({token!r})", record=token, got=got
+            )
 
     translation = _column(rows, "translation", 3, path, row_tokens)
     size = _column(rows, "size", 3, path, row_tokens)
@@ -300,21 +301,43 @@ def _parse_boxes(
     for name, arr in (("translation", translation), ("size", size), ("rotation", rotation)):
         bad = np.flatnonzero(~np.isfinite(arr).all(axis=1))  # NaN or inf: a broken box, never a silent miss
         if bad.size:
-            raise InputError(path, name, "finite numbers (no NaN or inf)", record=row_tokens[bad[0]], got=str(arr[bad[0]].tolist()))
+            raise InputError(
+                path, name, "finite numbers (no NaN or inf)", record=row_tokens[bad[0]], got=str(arr[bad[0]].tolist())
+            )
 
-    label = np.array([CLASS_INDEX.get(name, -1) if isinstance(name, str) else -1
-                      for name in (row.get("detection_name") for row in rows)], np.int64)
+    label = np.array(
+        [
+            CLASS_INDEX.get(name, -1) if isinstance(name, str) else -1
+            for name in (row.get("detection_name") for row in rows)
+        ],
+        np.int64,
+    )
     if (label < 0).any():
         first = int(np.flatnonzero(label < 0)[0])
-        raise InputError(path, "detection_name", "one of " + ", ".join(CLASS_INDEX),
-                         record=row_tokens[first], got=repr(rows[first].get("detection_name")))
+        raise InputError(
+            path,
+            "detection_name",
+            "one of " + ", ".join(CLASS_INDEX),
+            record=row_tokens[first],
+            got=repr(rows[first].get("detection_name")),
+        )
     # -1 is the empty attribute, -2 an unknown one.
-    attribute = np.array([-1 if name == "" else ATTRIBUTE_INDEX.get(name, -2) if isinstance(name, str) else -2
-                          for name in (row.get("attribute_name") for row in rows)], np.int64)
+    attribute = np.array(
+        [
+            -1 if name == "" else ATTRIBUTE_INDEX.get(name, -2) if isinstance(name, str) else -2
+            for name in (row.get("attribute_name") for row in rows)
+        ],
+        np.int64,
+    )
     if (attribute < -1).any():
         first = int(np.flatnonzero(attribute < -1)[0])
-        raise InputError(path, "attribute_name", "'' or one of " + ", ".join(ATTRIBUTE_NAMES),
-                         record=row_tokens[first], got=repr(rows[first].get("attribute_name")))
+        raise InputError(
+            path,
+            "attribute_name",
+            "'' or one of " + ", ".join(ATTRIBUTE_NAMES),
+            record=row_tokens[first],
+            got=repr(rows[first].get("attribute_name")),
+        )
 
     if not ground_truth:
         lacking = [token for row, token in zip(rows, row_tokens) if "detection_score" not in row]
@@ -323,7 +346,9 @@ def _parse_boxes(
     # The devkit applies float() to scores and int() to point counts, and refuses NaN scores.
     score = _numbers([row.get("detection_score", -1.0) for row in rows], "detection_score", path, row_tokens)
     if np.isnan(score).any():
-        raise InputError(path, "detection_score", "a number, not NaN", record=row_tokens[int(np.flatnonzero(np.isnan(score))[0])])
+        raise InputError(
+            path, "detection_score", "a number, not NaN", record=row_tokens[int(np.flatnonzero(np.isnan(score))[0])]
+        )
     points = _numbers([row.get("num_pts", -1) for row in rows], "num_pts", path, row_tokens)
     if not np.isfinite(points).all():
         raise InputError(path, "num_pts", "an integer", record=row_tokens[int(np.flatnonzero(~np.isfinite(points))[0])])

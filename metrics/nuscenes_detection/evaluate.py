@@ -85,9 +85,7 @@ class DetectionResult:
     @property
     def tp_errors(self) -> dict[TpMetric, float]:
         """mATE, mASE, mAOE, mAVE, mAAE: class means that skip NaN classes."""
-        return {
-            m: float(np.nanmean([self.label_tp_errors[c][m] for c in self.config.classes])) for m in TpMetric
-        }
+        return {m: float(np.nanmean([self.label_tp_errors[c][m] for c in self.config.classes])) for m in TpMetric}
 
     @property
     def tp_scores(self) -> dict[TpMetric, float]:
@@ -114,7 +112,9 @@ class DetectionResult:
             "label_aps": {c.value: {str(t): ap for t, ap in aps.items()} for c, aps in self.label_aps.items()},
             "mean_dist_aps": {c.value: ap for c, ap in self.mean_dist_aps.items()},
             "mean_ap": self.mean_ap,
-            "label_tp_errors": {c.value: {m.value: e for m, e in errs.items()} for c, errs in self.label_tp_errors.items()},
+            "label_tp_errors": {
+                c.value: {m.value: e for m, e in errs.items()} for c, errs in self.label_tp_errors.items()
+            },
             "tp_errors": {m.value: e for m, e in self.tp_errors.items()},
             "tp_scores": {m.value: s for m, s in self.tp_scores.items()},
             "nd_score": self.nd_score,
@@ -206,7 +206,9 @@ def evaluate(gt: GroundTruth, pred: Predictions, config: DetectionConfig = DETEC
         gt.bike_racks.size,
         gt.bike_racks.rotation,
     )
-    gt_keep = filter_mask(gt.boxes.label, gt.ego_translation, gt.boxes.num_pts, gt.boxes.translation, gt_sample, racks, config)
+    gt_keep = filter_mask(
+        gt.boxes.label, gt.ego_translation, gt.boxes.num_pts, gt.boxes.translation, gt_sample, racks, config
+    )
     pred_keep = filter_mask(
         pred.boxes.label, pred_ego, pred.boxes.num_pts, pred.boxes.translation, pred.boxes.sample_index, racks, config
     )
@@ -227,7 +229,12 @@ def evaluate(gt: GroundTruth, pred: Predictions, config: DetectionConfig = DETEC
         gt_slice = slice(gt_bounds[class_id], gt_bounds[class_id + 1])
         class_pred = pred_boxes.subset(slice(pred_bounds[class_id], pred_bounds[class_id + 1]))
         curves, is_tp = accumulate_class(
-            class_name, gt_sample[gt_slice], gt_boxes.subset(gt_slice), class_pred.sample_index, class_pred, config.dist_ths
+            class_name,
+            gt_sample[gt_slice],
+            gt_boxes.subset(gt_slice),
+            class_pred.sample_index,
+            class_pred,
+            config.dist_ths,
         )
         for t_index, threshold in enumerate(num_tp):
             num_tp[threshold] += np.bincount(class_pred.sample_index[is_tp[t_index]], minlength=len(tokens))

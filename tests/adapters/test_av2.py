@@ -103,20 +103,30 @@ def test_boxes_per_keyframe_match_annotations_feather(converted, log_dir):
         assert mine["source_label"].to_list() == group["category"].to_list()
         assert mine["num_lidar_points"].to_list() == group["num_interior_pts"].to_list()
         np.testing.assert_array_equal(mine["center"].to_numpy(), group.select("tx_m", "ty_m", "tz_m").to_numpy())
-        np.testing.assert_array_equal(mine["size"].to_numpy(), group.select("length_m", "width_m", "height_m").to_numpy())
-        np.testing.assert_allclose(mine["yaw"].to_numpy(), _yaw(group.select("qw", "qx", "qy", "qz").to_numpy()), atol=1e-6)
+        np.testing.assert_array_equal(
+            mine["size"].to_numpy(), group.select("length_m", "width_m", "height_m").to_numpy()
+        )
+        np.testing.assert_allclose(
+            mine["yaw"].to_numpy(), _yaw(group.select("qw", "qx", "qy", "qz").to_numpy()), atol=1e-6
+        )
     assert set(ours["category"]) >= {"car", "pedestrian", "bicycle", "truck"}
 
 
 def test_keyframe_poses_are_the_raw_rows(converted, log_dir):
     raw = pl.read_ipc(log_dir / "city_SE3_egovehicle.feather")
     samples = converted.scan("samples").collect()
-    joined = samples.with_columns((pl.col("timestamp_us") * 1000).alias("ts")).join(raw, left_on="ts", right_on="timestamp_ns")
+    joined = samples.with_columns((pl.col("timestamp_us") * 1000).alias("ts")).join(
+        raw, left_on="ts", right_on="timestamp_ns"
+    )
     # every annotation timestamp is a pose timestamp in this log, so no keyframe interpolates
     assert joined.height == samples.height == 156
-    np.testing.assert_array_equal(joined["ego_translation"].to_numpy(), joined.select("tx_m", "ty_m", "tz_m").to_numpy())
+    np.testing.assert_array_equal(
+        joined["ego_translation"].to_numpy(), joined.select("tx_m", "ty_m", "tz_m").to_numpy()
+    )
     q = joined.select("qw", "qx", "qy", "qz").to_numpy()
-    np.testing.assert_allclose(joined["ego_rotation"].to_numpy(), q / np.linalg.norm(q, axis=1, keepdims=True), atol=1e-15)
+    np.testing.assert_allclose(
+        joined["ego_rotation"].to_numpy(), q / np.linalg.norm(q, axis=1, keepdims=True), atol=1e-15
+    )
 
 
 def test_pose_interpolation_agrees_with_scipy_slerp_and_lerp(log_dir):
@@ -134,13 +144,19 @@ def test_pose_interpolation_agrees_with_scipy_slerp_and_lerp(log_dir):
     angle = (scipy_slerp(rel_query).inv() * mine).magnitude()
     assert angle.max() < 1e-9
     # outside the table: invalid
-    assert interpolate_poses(read_pose_table(log_dir / "city_SE3_egovehicle.feather"), [ts[0] - 1, ts[-1] + 1])[2].tolist() == [False, False]
+    assert interpolate_poses(read_pose_table(log_dir / "city_SE3_egovehicle.feather"), [ts[0] - 1, ts[-1] + 1])[
+        2
+    ].tolist() == [False, False]
 
 
 def test_ego_future_is_the_hand_interpolated_pose_in_the_ego_frame(converted, log_dir):
     raw = pl.read_ipc(log_dir / "city_SE3_egovehicle.feather").sort("timestamp_ns")
     ts = raw["timestamp_ns"].to_numpy()
-    sample = converted.samples([f"{LOG_ID}_{converted.scan('samples').filter(pl.col('frame_index') == 40).collect()['timestamp_us'][0] * 1000}"])[0]
+    sample = converted.samples(
+        [
+            f"{LOG_ID}_{converted.scan('samples').filter(pl.col('frame_index') == 40).collect()['timestamp_us'][0] * 1000}"
+        ]
+    )[0]
     t0 = sample.timestamp_us * 1000
     target = t0 + 2_000_000_000  # the 4th future pose, +2.0 s
     i = int(np.searchsorted(ts, target))
@@ -151,7 +167,11 @@ def test_ego_future_is_the_hand_interpolated_pose_in_the_ego_frame(converted, lo
     yaw = Slerp([0.0, 1.0], rotations)([a]).as_euler("ZYX")[0, 0]
     ego_yaw = sample.ego.pose.yaw
     d = xy - sample.ego.pose.translation[:2]
-    expected = [np.cos(ego_yaw) * d[0] + np.sin(ego_yaw) * d[1], -np.sin(ego_yaw) * d[0] + np.cos(ego_yaw) * d[1], yaw - ego_yaw]
+    expected = [
+        np.cos(ego_yaw) * d[0] + np.sin(ego_yaw) * d[1],
+        -np.sin(ego_yaw) * d[0] + np.cos(ego_yaw) * d[1],
+        yaw - ego_yaw,
+    ]
     assert sample.ego_future.valid.all()
     np.testing.assert_allclose(sample.ego_future.poses[3], expected, atol=1e-9)
     # the first keyframe has 0.087 s of poses before it: no valid past
@@ -166,14 +186,19 @@ def test_box_velocity_is_the_centred_difference_of_the_track(converted, log_dir)
     rows = raw.filter(pl.col("track_uuid") == track).sort("timestamp_ns").join(poses, on="timestamp_ns", suffix="_ego")
     assert rows.height > 3
     r = Rotation.from_quat(rows.select("qx_ego", "qy_ego", "qz_ego", "qw_ego").to_numpy())
-    city = r.apply(rows.select("tx_m", "ty_m", "tz_m").to_numpy()) + rows.select("tx_m_ego", "ty_m_ego", "tz_m_ego").to_numpy()
+    city = (
+        r.apply(rows.select("tx_m", "ty_m", "tz_m").to_numpy())
+        + rows.select("tx_m_ego", "ty_m_ego", "tz_m_ego").to_numpy()
+    )
     t = rows["timestamp_ns"].to_numpy() / 1e9
     k = rows.height // 2
     v_city = (city[k + 1] - city[k - 1]) / (t[k + 1] - t[k - 1])
     expected = r[k].inv().apply(v_city)[:2]
     token = f"{LOG_ID}_{rows['timestamp_ns'][k]}:{track}"
     box = converted.scan("boxes").filter(pl.col("token") == token).collect()
-    np.testing.assert_allclose(box["velocity"].to_numpy()[0], expected, rtol=1e-5, atol=1e-7)  # city-frame differences of ~5 km coordinates
+    np.testing.assert_allclose(
+        box["velocity"].to_numpy()[0], expected, rtol=1e-5, atol=1e-7
+    )  # city-frame differences of ~5 km coordinates
 
 
 def test_drivable_area_contains_the_ego_at_every_keyframe(converted, log_dir):
@@ -186,10 +211,14 @@ def test_drivable_area_contains_the_ego_at_every_keyframe(converted, log_dir):
     assert by_layer["lane"] + by_layer["lane_connector"] == len(raw["lane_segments"])
     assert by_layer["lane_connector"] == sum(bool(s["is_intersection"]) for s in raw["lane_segments"].values())
     # the drivable area built straight from the JSON, independently of the adapter
-    area = shapely.union_all([shapely.Polygon([(p["x"], p["y"]) for p in a["area_boundary"]]) for a in raw["drivable_areas"].values()])
+    area = shapely.union_all(
+        [shapely.Polygon([(p["x"], p["y"]) for p in a["area_boundary"]]) for a in raw["drivable_areas"].values()]
+    )
     ego = converted.scan("samples").collect()["ego_translation"].to_numpy()[:, :2]
     assert shapely.contains_xy(area, ego[:, 0], ego[:, 1]).all()
-    stored = shapely.union_all([e.geometry for e in converted.map_elements(converted.manifest.tables["map"][0].key, layers=["drivable_area"])])
+    stored = shapely.union_all(
+        [e.geometry for e in converted.map_elements(converted.manifest.tables["map"][0].key, layers=["drivable_area"])]
+    )
     assert shapely.contains_xy(stored, ego[:, 0], ego[:, 1]).all()
     assert abs(stored.area - area.area) < 1e-6 * area.area
 
@@ -244,14 +273,20 @@ def test_the_dataset_root_holding_sensor_splits_is_accepted(log_dir, tmp_path):
 
 def test_a_conversion_that_writes_nothing_exits_2_with_the_reasons(log_dir, tmp_path):
     (tmp_path / "empty").mkdir()
-    none_found = subprocess.run([sys.executable, "-m", "cmmi_bench", "convert", "av2", str(tmp_path / "empty"), str(tmp_path / "ds")],
-                                capture_output=True, text=True, timeout=120)
+    none_found = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", "convert", "av2", str(tmp_path / "empty"), str(tmp_path / "ds")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert none_found.returncode == 2 and none_found.stdout == "" and none_found.stderr.startswith("error:")
     assert "wrote 0 samples" in none_found.stderr and "no scenes found" in none_found.stderr
     # every log skipped (--require-sensors on logs without their sweeps): the reason is quoted
     log = _link_log(log_dir, tmp_path / "val" / LOG_ID, skip=("annotations.feather",))
     stamps = _few_keyframes(log_dir, log, 2)
-    result = CliRunner().invoke(app, ["convert", "av2", str(tmp_path / "val"), str(tmp_path / "ds2"), "--require-sensors"])
+    result = CliRunner().invoke(
+        app, ["convert", "av2", str(tmp_path / "val"), str(tmp_path / "ds2"), "--require-sensors"]
+    )
     assert isinstance(result.exception, NothingConverted) and result.exception.exit_code == 2, result.output
     assert f"{stamps[0]}.feather" in str(result.exception) and "1 skipped as bad input" in str(result.exception)
 
@@ -288,10 +323,16 @@ def test_nearest_camera_image_within_tolerance_is_attached(log_dir, tmp_path):
     assert [len(c) for c in cams] == [1, 0] and [len(s.sensors) for s in scene.samples] == [2, 1]  # + the lidar sweeps
     ref = cams[0][0]
     assert ref.path == f"{LOG_ID}/sensors/cameras/ring_front_center/{near}.jpg" and ref.timestamp_us == near // 1000
-    intrinsics = pl.read_ipc(log_dir / "calibration" / "intrinsics.feather").filter(pl.col("sensor_name") == "ring_front_center").row(0, named=True)
+    intrinsics = (
+        pl.read_ipc(log_dir / "calibration" / "intrinsics.feather")
+        .filter(pl.col("sensor_name") == "ring_front_center")
+        .row(0, named=True)
+    )
     assert (ref.width, ref.height) == (intrinsics["width_px"], intrinsics["height_px"])
     assert ref.intrinsics[0, 0] == intrinsics["fx_px"] and ref.intrinsics[1, 2] == intrinsics["cy_px"]
-    extrinsics = pl.read_ipc(log_dir / "calibration" / "egovehicle_SE3_sensor.feather").filter(pl.col("sensor_name") == "ring_front_center")
+    extrinsics = pl.read_ipc(log_dir / "calibration" / "egovehicle_SE3_sensor.feather").filter(
+        pl.col("sensor_name") == "ring_front_center"
+    )
     np.testing.assert_allclose(ref.sensor_to_ego.translation, extrinsics.select("tx_m", "ty_m", "tz_m").to_numpy()[0])
     with pytest.raises(InputError, match="within 50 ms"):
         AV2Adapter(log, require_sensors=True).convert_scene(LOG_ID)
@@ -306,7 +347,11 @@ def test_unknown_category_and_missing_column_name_file_and_record(log_dir, tmp_p
     table.with_columns(pl.lit("SPACESHIP").alias("category")).write_ipc(log / "annotations.feather")
     with pytest.raises(InputError) as err:
         AV2Adapter(log).convert_scene(LOG_ID)
-    assert err.value.field == "category" and err.value.record == "SPACESHIP" and err.value.path.endswith("annotations.feather")
+    assert (
+        err.value.field == "category"
+        and err.value.record == "SPACESHIP"
+        and err.value.path.endswith("annotations.feather")
+    )
     table.drop("num_interior_pts").write_ipc(log / "annotations.feather")
     with pytest.raises(InputError) as err:
         AV2Adapter(log).convert_scene(LOG_ID)
@@ -320,7 +365,12 @@ def test_a_point_count_the_schema_cannot_hold_names_file_field_and_record(log_di
     table = pl.read_ipc(log_dir / "annotations.feather").head(50)
     if isinstance(points, float):
         table = table.with_columns(pl.col("num_interior_pts").cast(pl.Float64))
-    table = table.with_columns(pl.when(pl.int_range(pl.len()) == 7).then(points).otherwise(pl.col("num_interior_pts")).alias("num_interior_pts"))
+    table = table.with_columns(
+        pl.when(pl.int_range(pl.len()) == 7)
+        .then(points)
+        .otherwise(pl.col("num_interior_pts"))
+        .alias("num_interior_pts")
+    )
     table.write_ipc(log / "annotations.feather")
     row = table.row(7, named=True)
     result = CliRunner().invoke(app, ["convert", "av2", str(tmp_path / "val"), str(tmp_path / "ds"), "--strict"])
@@ -341,8 +391,18 @@ def test_bad_scene_is_skipped_and_reported_unless_strict(log_dir, tmp_path):
 
 
 def test_pose_table_rejects_non_unit_quaternions(tmp_path):
-    pl.DataFrame({"timestamp_ns": [0, 1], "qw": [1.0, 2.0], "qx": [0.0, 0.0], "qy": [0.0, 0.0], "qz": [0.0, 0.0],
-                  "tx_m": [0.0, 1.0], "ty_m": [0.0, 0.0], "tz_m": [0.0, 0.0]}).write_ipc(tmp_path / "p.feather")
+    pl.DataFrame(
+        {
+            "timestamp_ns": [0, 1],
+            "qw": [1.0, 2.0],
+            "qx": [0.0, 0.0],
+            "qy": [0.0, 0.0],
+            "qz": [0.0, 0.0],
+            "tx_m": [0.0, 1.0],
+            "ty_m": [0.0, 0.0],
+            "tz_m": [0.0, 0.0],
+        }
+    ).write_ipc(tmp_path / "p.feather")
     with pytest.raises(InputError, match="unit quaternion") as err:
         read_pose_table(tmp_path / "p.feather")
     assert err.value.record == 1

@@ -36,12 +36,14 @@ def carla_matrix(location, rotation) -> np.ndarray:
     """CARLA's ``Transform.get_matrix()``: rotation ``[pitch, roll, yaw]`` degrees, left-handed frames."""
     pitch, roll, yaw = np.radians(rotation)
     cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-    return np.array([
-        [cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr, location[0]],
-        [sy * cp, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr, location[1]],
-        [sp, -cp * sr, cp * cr, location[2]],
-        [0.0, 0.0, 0.0, 1.0],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr, location[0]],
+            [sy * cp, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr, location[1]],
+            [sp, -cp * sr, cp * cr, location[2]],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def intrinsics() -> np.ndarray:
@@ -56,8 +58,17 @@ def ego_location(frame: int) -> list[float]:
 def actor(kind: str, actor_id: str, type_id: str, center, yaw_deg: float, extent, **extra) -> dict:
     world2actor = np.linalg.inv(carla_matrix(center, [0.0, 0.0, yaw_deg])).tolist()
     key = {"vehicle": "world2vehicle", "walker": "world2ped", "traffic_sign": "world2sign"}.get(kind)
-    entry = {"class": kind, "id": actor_id, "type_id": type_id, "location": list(center), "rotation": [0.0, 0.0, yaw_deg],
-             "center": list(center), "extent": list(extent), "distance": 10.0, **extra}
+    entry = {
+        "class": kind,
+        "id": actor_id,
+        "type_id": type_id,
+        "location": list(center),
+        "rotation": [0.0, 0.0, yaw_deg],
+        "center": list(center),
+        "extent": list(extent),
+        "distance": 10.0,
+        **extra,
+    }
     if key:
         entry[key] = world2actor
     return entry
@@ -67,32 +78,108 @@ def frame_annotation(f: int) -> dict:
     ego_rot = [0.0, 0.0, -90.0]
     ego_m = carla_matrix(ego_location(f), ego_rot)
     actors = [
-        actor("vehicle", "101", "vehicle.tesla.model3", [20.0 + 0.3 * f, -3.0, 0.8], 0.0, [2.4, 1.0, 0.8],
-              base_type="car", speed=3.0, state="dynamic", num_points=50),
-        actor("vehicle", "107", "vehicle.lincoln.mkz_2020", [11.0, -30.0, 0.9], -90.0, [2.4, 1.0, 0.8],
-              base_type="car", speed=0.0, state="dynamic", num_points=12),
-        actor("walker", "202", "walker.pedestrian.0001", [12.0, -4.0 - 0.1 * f, 0.9], -90.0, [0.3, 0.3, 0.9], speed=0.0, num_points=7),
-        actor("vehicle", "303", "/Game/Carla/Static/Car/4Wheeled/ParkedVehicles/Truck/SM_Truck.SM_Truck", [5.0, -8.0, 1.0], 45.0,
-              [3.0, 1.2, 1.4], speed=0.0, state="static", num_points=3),
-        actor("traffic_light", "404", "traffic.traffic_light", [15.0, -10.0, 3.0], 90.0, [0.3, 0.3, 1.5], state=0, affects_ego=True),
+        actor(
+            "vehicle",
+            "101",
+            "vehicle.tesla.model3",
+            [20.0 + 0.3 * f, -3.0, 0.8],
+            0.0,
+            [2.4, 1.0, 0.8],
+            base_type="car",
+            speed=3.0,
+            state="dynamic",
+            num_points=50,
+        ),
+        actor(
+            "vehicle",
+            "107",
+            "vehicle.lincoln.mkz_2020",
+            [11.0, -30.0, 0.9],
+            -90.0,
+            [2.4, 1.0, 0.8],
+            base_type="car",
+            speed=0.0,
+            state="dynamic",
+            num_points=12,
+        ),
+        actor(
+            "walker",
+            "202",
+            "walker.pedestrian.0001",
+            [12.0, -4.0 - 0.1 * f, 0.9],
+            -90.0,
+            [0.3, 0.3, 0.9],
+            speed=0.0,
+            num_points=7,
+        ),
+        actor(
+            "vehicle",
+            "303",
+            "/Game/Carla/Static/Car/4Wheeled/ParkedVehicles/Truck/SM_Truck.SM_Truck",
+            [5.0, -8.0, 1.0],
+            45.0,
+            [3.0, 1.2, 1.4],
+            speed=0.0,
+            state="static",
+            num_points=3,
+        ),
+        actor(
+            "traffic_light",
+            "404",
+            "traffic.traffic_light",
+            [15.0, -10.0, 3.0],
+            90.0,
+            [0.3, 0.3, 1.5],
+            state=0,
+            affects_ego=True,
+        ),
         actor("traffic_sign", "505", "traffic.stop", [8.0, -12.0, 1.0], 180.0, [0.1, 0.4, 1.0], affects_ego=False),
     ]
     if f == 5:
-        actors.append(actor("walker", "606", "walker.pedestrian.0002", [30.0, -5.0, 0.9], 0.0, [0.3, 0.3, 0.9], speed=0.0))
+        actors.append(
+            actor("walker", "606", "walker.pedestrian.0002", [30.0, -5.0, 0.9], 0.0, [0.3, 0.3, 0.9], speed=0.0)
+        )
     sensors = {}
     for name, (location, yaw) in CAMERAS.items():
         cam2ego = carla_matrix(location, [0.0, 0.0, yaw])
-        sensors[name] = {"location": (ego_m @ [*location, 1.0])[:3].tolist(), "rotation": [0.0, 0.0, yaw - 90.0],
-                         "intrinsic": intrinsics().tolist(), "world2cam": np.linalg.inv(ego_m @ cam2ego).tolist(),
-                         "cam2ego": cam2ego.tolist(), "fov": FOV, "image_size_x": WIDTH, "image_size_y": HEIGHT}
-    sensors["LIDAR_TOP"] = {"lidar2ego": carla_matrix([-0.39, 0.0, 1.84], [0, 0, 0]).tolist(),
-                            "world2lidar": np.linalg.inv(ego_m @ carla_matrix([-0.39, 0.0, 1.84], [0, 0, 0])).tolist()}
-    ego = {"class": "ego_vehicle", "id": "1", "type_id": "vehicle.lincoln.mkz_2020", "base_type": "car", "location": ego_location(f),
-           "rotation": ego_rot, "center": ego_location(f), "extent": [2.45, 1.05, 0.75], "speed": EGO_SPEED,
-           "world2ego": np.linalg.inv(ego_m).tolist()}
-    return {"x": ego_location(f)[0], "y": ego_location(f)[1], "theta": 0.0, "speed": EGO_SPEED, "command_near": 1 if f < 6 else 4,
-            "command_far": 4, "acceleration": [0.2, 0.1, 9.81], "angular_velocity": [0.0, 0.0, 0.05],
-            "bounding_boxes": [ego, *actors], "sensors": sensors}
+        sensors[name] = {
+            "location": (ego_m @ [*location, 1.0])[:3].tolist(),
+            "rotation": [0.0, 0.0, yaw - 90.0],
+            "intrinsic": intrinsics().tolist(),
+            "world2cam": np.linalg.inv(ego_m @ cam2ego).tolist(),
+            "cam2ego": cam2ego.tolist(),
+            "fov": FOV,
+            "image_size_x": WIDTH,
+            "image_size_y": HEIGHT,
+        }
+    sensors["LIDAR_TOP"] = {
+        "lidar2ego": carla_matrix([-0.39, 0.0, 1.84], [0, 0, 0]).tolist(),
+        "world2lidar": np.linalg.inv(ego_m @ carla_matrix([-0.39, 0.0, 1.84], [0, 0, 0])).tolist(),
+    }
+    ego = {
+        "class": "ego_vehicle",
+        "id": "1",
+        "type_id": "vehicle.lincoln.mkz_2020",
+        "base_type": "car",
+        "location": ego_location(f),
+        "rotation": ego_rot,
+        "center": ego_location(f),
+        "extent": [2.45, 1.05, 0.75],
+        "speed": EGO_SPEED,
+        "world2ego": np.linalg.inv(ego_m).tolist(),
+    }
+    return {
+        "x": ego_location(f)[0],
+        "y": ego_location(f)[1],
+        "theta": 0.0,
+        "speed": EGO_SPEED,
+        "command_near": 1 if f < 6 else 4,
+        "command_far": 4,
+        "acceleration": [0.2, 0.1, 9.81],
+        "angular_velocity": [0.0, 0.0, 0.05],
+        "bounding_boxes": [ego, *actors],
+        "sensors": sensors,
+    }
 
 
 LIDAR_POINTS = np.array([[5.0, 2.0, -1.5], [-3.0, -4.0, 0.2], [12.5, 0.25, 1.0]])  # CARLA ego frame (y right)
@@ -174,7 +261,12 @@ def test_boxes_are_in_the_ego_frame_with_carla_worked_values(clip_dataset):
     np.testing.assert_allclose(car.size, [4.8, 2.0, 1.6])
     assert car.yaw == pytest.approx(-np.pi / 2)  # CARLA yaw 0 (east), ego faces north
     np.testing.assert_allclose(car.velocity, [0.0, -3.0], atol=1e-12)  # 3 m/s east = to the ego's right
-    assert (car.category.value, car.source_label, car.num_lidar_points, car.attribute) == ("car", "vehicle.tesla.model3", 50, "dynamic")
+    assert (car.category.value, car.source_label, car.num_lidar_points, car.attribute) == (
+        "car",
+        "vehicle.tesla.model3",
+        50,
+        "dynamic",
+    )
     # its future in frame 0's ego frame: frame 5 (21.5, 3) and frame 10 (23, 3)
     np.testing.assert_allclose(car.future.poses[:2], [[3.0, -11.5, -np.pi / 2], [3.0, -13.0, -np.pi / 2]], atol=1e-12)
     assert car.future.valid.tolist() == [True, True] + [False] * 6
@@ -274,20 +366,30 @@ def test_results_become_a_routes_table_with_every_record(real_data, tmp_path, so
     assert result.exit_code == 0, result.output
     table = pl.read_parquet(tmp_path / b2d.ROUTES_FILE)
     raw = _raw_records(path)
-    assert table.height == len(raw) == {"merged/UniAD-Base.json": 218, "merged/VAD.json": 213, "lead_tfv6/per_route": 211}[source]
+    assert (
+        table.height
+        == len(raw)
+        == {"merged/UniAD-Base.json": 218, "merged/VAD.json": 213, "lead_tfv6/per_route": 211}[source]
+    )
     rows = {r["route_id"]: r for r in table.iter_rows(named=True)}
     assert len(rows) == len(raw)
     for record in raw:
         row = rows[record["route_id"]]
         assert (row["status"], row["town"], row["scenario_name"], row["weather_id"]) == (
-            record["status"], record.get("town_name"), record.get("scenario_name"), record.get("weather_id"))
+            record["status"],
+            record.get("town_name"),
+            record.get("scenario_name"),
+            record.get("weather_id"),
+        )
         assert row["scenario_type"] == record["scenario_name"].rsplit("_", 1)[0]
         for kind, messages in record["infractions"].items():
             assert row[kind] == messages
         assert (row["score_route"], row["score_penalty"], row["score_composed"]) == tuple(
-            float(record["scores"][k]) for k in ("score_route", "score_penalty", "score_composed"))
+            float(record["scores"][k]) for k in ("score_route", "score_penalty", "score_composed")
+        )
         assert (row["route_length_m"], row["duration_game_s"], row["duration_system_s"]) == tuple(
-            float(record["meta"][k]) for k in ("route_length", "duration_game", "duration_system"))
+            float(record["meta"][k]) for k in ("route_length", "duration_game", "duration_system")
+        )
     summary = json.loads((tmp_path / b2d.ROUTES_SUMMARY_FILE).read_text())
     assert summary["records"] == len(raw)
     if source == "lead_tfv6/per_route":

@@ -38,42 +38,59 @@ HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
 VECTOR3 = "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z"
 QUATERNION = "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1"
 POINT = "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z"
-POINTCLOUD2 = SEP.join([
-    "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
-    "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
-    HEADER, TIME,
-    "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
-    "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
-])  # fmt: skip
-ODOMETRY = SEP.join([
-    "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist",
-    HEADER, TIME,
-    "MSG: geometry_msgs/PoseWithCovariance\ngeometry_msgs/Pose pose\nfloat64[36] covariance",
-    "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
-    POINT, QUATERNION,
-    "MSG: geometry_msgs/TwistWithCovariance\ngeometry_msgs/Twist twist\nfloat64[36] covariance",
-    "MSG: geometry_msgs/Twist\ngeometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
-    VECTOR3,
-])  # fmt: skip
+POINTCLOUD2 = SEP.join(
+    [
+        "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\nbool is_bigendian\n"
+        "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
+        HEADER,
+        TIME,
+        "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
+        "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
+    ]
+)
+ODOMETRY = SEP.join(
+    [
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist",
+        HEADER,
+        TIME,
+        "MSG: geometry_msgs/PoseWithCovariance\ngeometry_msgs/Pose pose\nfloat64[36] covariance",
+        "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+        POINT,
+        QUATERNION,
+        "MSG: geometry_msgs/TwistWithCovariance\ngeometry_msgs/Twist twist\nfloat64[36] covariance",
+        "MSG: geometry_msgs/Twist\ngeometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
+        VECTOR3,
+    ]
+)
 COMPRESSED_IMAGE = SEP.join(["std_msgs/Header header\nstring format\nuint8[] data", HEADER, TIME])
-CAMERA_INFO = SEP.join([
-    "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\n"
-    "float64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
-    HEADER, TIME,
-    "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
-])  # fmt: skip
-TF_MESSAGE = SEP.join([
-    "geometry_msgs/TransformStamped[] transforms",
-    "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform",
-    HEADER, TIME,
-    "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
-    VECTOR3, QUATERNION,
-])  # fmt: skip
+CAMERA_INFO = SEP.join(
+    [
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\n"
+        "float64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
+        HEADER,
+        TIME,
+        "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
+    ]
+)
+TF_MESSAGE = SEP.join(
+    [
+        "geometry_msgs/TransformStamped[] transforms",
+        "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform",
+        HEADER,
+        TIME,
+        "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
+        VECTOR3,
+        QUATERNION,
+    ]
+)
 STRING = "string data"
 
 T0_NS = 1_700_000_000 * 1_000_000_000
 LIDAR_MOUNT = (np.array([0.9, 0.0, 1.8]), quaternion_from_yaw(0.05))
-CAMERA_MOUNT = (np.array([1.5, 0.1, 1.5]), np.array([0.5, -0.5, 0.5, -0.5]))  # optical frame: x right, y down, z forward
+CAMERA_MOUNT = (
+    np.array([1.5, 0.1, 1.5]),
+    np.array([0.5, -0.5, 0.5, -0.5]),
+)  # optical frame: x right, y down, z forward
 K = np.array([[120.0, 0.0, 32.0], [0.0, 121.0, 24.0], [0.0, 0.0, 1.0]])
 
 
@@ -96,59 +113,152 @@ def xyz(v: np.ndarray) -> dict:
 
 def cloud_points(k: int) -> np.ndarray:
     """(6, 5) x, y, z, intensity, ring of sweep ``k``; row 3 is a NaN return (a real driver's is_dense=false)."""
-    pts = np.array([[5.0 + k, 1.0, -1.2, 10.0, 0], [7.5, -2.0, 0.3, 40.0, 5], [12.0, 0.5, 1.0, 200.0, 31],
-                    [np.nan, np.nan, np.nan, 0.0, 2], [-3.0, 4.0, -0.5, 7.0, 12], [0.5, 0.25, 0.125, 1.0, 1]])  # fmt: skip
+    pts = np.array(
+        [
+            [5.0 + k, 1.0, -1.2, 10.0, 0],
+            [7.5, -2.0, 0.3, 40.0, 5],
+            [12.0, 0.5, 1.0, 200.0, 31],
+            [np.nan, np.nan, np.nan, 0.0, 2],
+            [-3.0, 4.0, -0.5, 7.0, 12],
+            [0.5, 0.25, 0.125, 1.0, 1],
+        ]
+    )
     return pts
 
 
 def pointcloud2(t_ns: int, k: int) -> dict:
     """A velodyne-style PointCloud2: x, y, z, intensity float32 at 0..12, ring uint16 at 16, 4 padding bytes."""
     pts = cloud_points(k)
-    rec = np.zeros(len(pts), dtype=np.dtype({"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4"] * 4 + ["<u2"], "offsets": [0, 4, 8, 12, 16], "itemsize": 22}))
+    rec = np.zeros(
+        len(pts),
+        dtype=np.dtype(
+            {
+                "names": ["x", "y", "z", "intensity", "ring"],
+                "formats": ["<f4"] * 4 + ["<u2"],
+                "offsets": [0, 4, 8, 12, 16],
+                "itemsize": 22,
+            }
+        ),
+    )
     for i, name in enumerate(["x", "y", "z", "intensity", "ring"]):
         rec[name] = pts[:, i]
-    fields = [{"name": n, "offset": o, "datatype": d, "count": 1} for n, o, d in [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4)]]
-    return {"header": {"stamp": stamp(t_ns), "frame_id": "velodyne"}, "height": 1, "width": len(pts), "fields": fields, "is_bigendian": False,
-            "point_step": 22, "row_step": 22 * len(pts), "data": rec.tobytes(), "is_dense": False}  # fmt: skip
+    fields = [
+        {"name": n, "offset": o, "datatype": d, "count": 1}
+        for n, o, d in [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("intensity", 12, 7), ("ring", 16, 4)]
+    ]
+    return {
+        "header": {"stamp": stamp(t_ns), "frame_id": "velodyne"},
+        "height": 1,
+        "width": len(pts),
+        "fields": fields,
+        "is_bigendian": False,
+        "point_step": 22,
+        "row_step": 22 * len(pts),
+        "data": rec.tobytes(),
+        "is_dense": False,
+    }
 
 
 def transform(t_ns: int, parent: str, child: str, trans: np.ndarray, rot: np.ndarray) -> dict:
-    return {"header": {"stamp": stamp(t_ns), "frame_id": parent}, "child_frame_id": child, "transform": {"translation": xyz(trans), "rotation": xyzw(rot)}}
+    return {
+        "header": {"stamp": stamp(t_ns), "frame_id": parent},
+        "child_frame_id": child,
+        "transform": {"translation": xyz(trans), "rotation": xyzw(rot)},
+    }
 
 
-def write_drive(path: Path, *, pose_source: str = "odom", seconds: float = 6.0, hz: int = 10, extra_lidar: bool = False) -> dict[int, bytes]:
+def write_drive(
+    path: Path, *, pose_source: str = "odom", seconds: float = 6.0, hz: int = 10, extra_lidar: bool = False
+) -> dict[int, bytes]:
     """Write a recording: odometry (or TF map->odom->base_link), static mounts on /tf_static,
     lidar, camera + calibration at ``hz``, and a /chatter topic; returns the JPEG bytes by ns."""
     images = {}
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
-        schemas = {name: w.register_msgdef(name, text) for name, text in [
-            ("sensor_msgs/msg/PointCloud2", POINTCLOUD2), ("nav_msgs/msg/Odometry", ODOMETRY), ("sensor_msgs/msg/CompressedImage", COMPRESSED_IMAGE),
-            ("sensor_msgs/msg/CameraInfo", CAMERA_INFO), ("tf2_msgs/msg/TFMessage", TF_MESSAGE), ("std_msgs/msg/String", STRING)]}  # fmt: skip
-        w.write_message("/tf_static", schemas["tf2_msgs/msg/TFMessage"], {"transforms": [
-            transform(T0_NS, "base_link", "velodyne", *LIDAR_MOUNT), transform(T0_NS, "base_link", "camera_front_optical", *CAMERA_MOUNT)]}, T0_NS)  # fmt: skip
+        schemas = {
+            name: w.register_msgdef(name, text)
+            for name, text in [
+                ("sensor_msgs/msg/PointCloud2", POINTCLOUD2),
+                ("nav_msgs/msg/Odometry", ODOMETRY),
+                ("sensor_msgs/msg/CompressedImage", COMPRESSED_IMAGE),
+                ("sensor_msgs/msg/CameraInfo", CAMERA_INFO),
+                ("tf2_msgs/msg/TFMessage", TF_MESSAGE),
+                ("std_msgs/msg/String", STRING),
+            ]
+        }
+        w.write_message(
+            "/tf_static",
+            schemas["tf2_msgs/msg/TFMessage"],
+            {
+                "transforms": [
+                    transform(T0_NS, "base_link", "velodyne", *LIDAR_MOUNT),
+                    transform(T0_NS, "base_link", "camera_front_optical", *CAMERA_MOUNT),
+                ]
+            },
+            T0_NS,
+        )
         if pose_source == "tf":  # a fixed map->odom offset, published once, and a moving odom->base_link
             offset = np.array([-50.0, 10.0, 0.0])
-            w.write_message("/tf", schemas["tf2_msgs/msg/TFMessage"], {"transforms": [transform(T0_NS, "map", "odom", offset, np.array([1.0, 0, 0, 0]))]}, T0_NS)
+            w.write_message(
+                "/tf",
+                schemas["tf2_msgs/msg/TFMessage"],
+                {"transforms": [transform(T0_NS, "map", "odom", offset, np.array([1.0, 0, 0, 0]))]},
+                T0_NS,
+            )
         for k in range(int(seconds * hz) + 1):
             t_ns = T0_NS + k * 1_000_000_000 // hz
             pos, yaw = ego_pose(k / hz)
             if pose_source == "odom":
-                odom = {"header": {"stamp": stamp(t_ns), "frame_id": "odom"}, "child_frame_id": "base_link",
-                        "pose": {"pose": {"position": xyz(pos), "orientation": xyzw(quaternion_from_yaw(yaw))}, "covariance": [0.0] * 36},
-                        "twist": {"twist": {"linear": xyz([5.0, 0.0, 0.0]), "angular": xyz([0.0, 0.0, 0.1])}, "covariance": [0.0] * 36}}  # fmt: skip
+                odom = {
+                    "header": {"stamp": stamp(t_ns), "frame_id": "odom"},
+                    "child_frame_id": "base_link",
+                    "pose": {
+                        "pose": {"position": xyz(pos), "orientation": xyzw(quaternion_from_yaw(yaw))},
+                        "covariance": [0.0] * 36,
+                    },
+                    "twist": {
+                        "twist": {"linear": xyz([5.0, 0.0, 0.0]), "angular": xyz([0.0, 0.0, 0.1])},
+                        "covariance": [0.0] * 36,
+                    },
+                }
                 w.write_message("/odom", schemas["nav_msgs/msg/Odometry"], odom, t_ns)
             else:
-                w.write_message("/tf", schemas["tf2_msgs/msg/TFMessage"], {"transforms": [transform(t_ns, "odom", "base_link", pos - offset, quaternion_from_yaw(yaw))]}, t_ns)
+                w.write_message(
+                    "/tf",
+                    schemas["tf2_msgs/msg/TFMessage"],
+                    {"transforms": [transform(t_ns, "odom", "base_link", pos - offset, quaternion_from_yaw(yaw))]},
+                    t_ns,
+                )
             w.write_message("/velodyne_points", schemas["sensor_msgs/msg/PointCloud2"], pointcloud2(t_ns, k), t_ns)
             if extra_lidar:
-                w.write_message("/radar/points", schemas["sensor_msgs/msg/PointCloud2"], pointcloud2(t_ns, k + 100), t_ns)
+                w.write_message(
+                    "/radar/points", schemas["sensor_msgs/msg/PointCloud2"], pointcloud2(t_ns, k + 100), t_ns
+                )
             image = np.full((48, 64, 3), k * 3 % 255, dtype=np.uint8)
             images[t_ns] = encode_jpeg(image)
-            w.write_message("/camera/front/image/compressed", schemas["sensor_msgs/msg/CompressedImage"], {"header": {"stamp": stamp(t_ns), "frame_id": "camera_front_optical"}, "format": "jpeg", "data": images[t_ns]}, t_ns)
-            info = {"header": {"stamp": stamp(t_ns), "frame_id": "camera_front_optical"}, "height": 48, "width": 64, "distortion_model": "plumb_bob", "d": [0.0] * 5,
-                    "k": K.ravel().tolist(), "r": np.eye(3).ravel().tolist(), "p": np.hstack([K, np.zeros((3, 1))]).ravel().tolist(), "binning_x": 0, "binning_y": 0,
-                    "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}}  # fmt: skip
+            w.write_message(
+                "/camera/front/image/compressed",
+                schemas["sensor_msgs/msg/CompressedImage"],
+                {
+                    "header": {"stamp": stamp(t_ns), "frame_id": "camera_front_optical"},
+                    "format": "jpeg",
+                    "data": images[t_ns],
+                },
+                t_ns,
+            )
+            info = {
+                "header": {"stamp": stamp(t_ns), "frame_id": "camera_front_optical"},
+                "height": 48,
+                "width": 64,
+                "distortion_model": "plumb_bob",
+                "d": [0.0] * 5,
+                "k": K.ravel().tolist(),
+                "r": np.eye(3).ravel().tolist(),
+                "p": np.hstack([K, np.zeros((3, 1))]).ravel().tolist(),
+                "binning_x": 0,
+                "binning_y": 0,
+                "roi": {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False},
+            }
             w.write_message("/camera/front/camera_info", schemas["sensor_msgs/msg/CameraInfo"], info, t_ns)
             w.write_message("/chatter", schemas["std_msgs/msg/String"], {"data": f"hello {k}"}, t_ns)
         w.finish()
@@ -166,7 +276,10 @@ def independent_listing(path: Path) -> dict[str, tuple[str, str, int]]:
         summary = make_reader(fh).get_summary()
     assert summary is not None and summary.statistics is not None
     counts = summary.statistics.channel_message_counts
-    return {ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding, counts.get(cid, 0)) for cid, ch in summary.channels.items()}
+    return {
+        ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding, counts.get(cid, 0))
+        for cid, ch in summary.channels.items()
+    }
 
 
 def test_every_real_rosbag2_file_reads_into_a_listing_of_skipped_topics(real_data, tmp_path):
@@ -181,7 +294,9 @@ def test_every_real_rosbag2_file_reads_into_a_listing_of_skipped_topics(real_dat
         assert all(t.role is None and t.reason for t in data.topics), path.name
     # the whole folder through the conversion driver: one scene per file, nothing skipped, a valid empty dataset
     manifest = convert(McapAdapter(real_data / "mcap"), tmp_path / "ds", progress=False)
-    assert manifest.counts["scenes"] == len(files) and manifest.counts["samples"] == 0 and manifest.counts["skipped"] == 0
+    assert (
+        manifest.counts["scenes"] == len(files) and manifest.counts["samples"] == 0 and manifest.counts["skipped"] == 0
+    )
     assert validate_dataset(tmp_path / "ds").ok
 
 
@@ -235,7 +350,9 @@ def test_hand_built_ros2_recording_converts_to_the_written_poses_and_points(tmp_
                 fpos, fyaw = ego_pose(t)
                 d = fpos[:2] - pos[:2]
                 c, sn = np.cos(yaw), np.sin(yaw)
-                np.testing.assert_allclose(s.ego_future.poses[j], [c * d[0] + sn * d[1], -sn * d[0] + c * d[1], fyaw - yaw], atol=1e-6)
+                np.testing.assert_allclose(
+                    s.ego_future.poses[j], [c * d[0] + sn * d[1], -sn * d[0] + c * d[1], fyaw - yaw], atol=1e-6
+                )
         assert [bool(v) for v in s.ego_past.valid] == [0.5 * k - dt >= -1e-9 for dt in (2.0, 1.5, 1.0, 0.5)]
         if pose_source == "odom":  # the twist, as written
             np.testing.assert_allclose(s.ego.velocity, [5.0, 0.0])
@@ -245,7 +362,9 @@ def test_hand_built_ros2_recording_converts_to_the_written_poses_and_points(tmp_
                 t = 0.5 * k
                 v_global = np.array([5.0, 0.4 * t])
                 c, sn = np.cos(yaw), np.sin(yaw)
-                np.testing.assert_allclose(s.ego.velocity, [c * v_global[0] + sn * v_global[1], -sn * v_global[0] + c * v_global[1]], atol=1e-3)
+                np.testing.assert_allclose(
+                    s.ego.velocity, [c * v_global[0] + sn * v_global[1], -sn * v_global[0] + c * v_global[1]], atol=1e-3
+                )
                 assert s.ego.yaw_rate == pytest.approx(0.1, abs=1e-9)
         lidar = next(r for r in s.sensors if r.channel == "LIDAR_TOP")
         cam = next(r for r in s.sensors if r.channel == "CAM_FRONT")
@@ -310,12 +429,22 @@ def foxglove_protobuf_classes() -> dict:
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 
     F = descriptor_pb2.FieldDescriptorProto
-    fdp = descriptor_pb2.FileDescriptorProto(name="foxglove/cmmi_test.proto", package="foxglove", syntax="proto3", dependency=["google/protobuf/timestamp.proto"])
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="foxglove/cmmi_test.proto",
+        package="foxglove",
+        syntax="proto3",
+        dependency=["google/protobuf/timestamp.proto"],
+    )
 
     def message(name: str, *spec: tuple) -> None:
         m = fdp.message_type.add(name=name)
         for number, (fname, ftype, *rest) in enumerate(spec, 1):
-            f = m.field.add(name=fname, number=number, type=ftype, label=F.LABEL_REPEATED if "repeated" in rest else F.LABEL_OPTIONAL)
+            f = m.field.add(
+                name=fname,
+                number=number,
+                type=ftype,
+                label=F.LABEL_REPEATED if "repeated" in rest else F.LABEL_OPTIONAL,
+            )
             if rest and rest[0] != "repeated":
                 f.type_name = rest[0]
             if ftype == F.TYPE_MESSAGE and "repeated" in rest and len(rest) > 1:
@@ -326,18 +455,52 @@ def foxglove_protobuf_classes() -> dict:
     message("Vector3", ("x", D), ("y", D), ("z", D))
     message("Quaternion", ("x", D), ("y", D), ("z", D), ("w", D))
     message("Pose", ("position", M, ".foxglove.Vector3"), ("orientation", M, ".foxglove.Quaternion"))
-    message("FrameTransform", ts, ("parent_frame_id", S), ("child_frame_id", S), ("translation", M, ".foxglove.Vector3"), ("rotation", M, ".foxglove.Quaternion"))
+    message(
+        "FrameTransform",
+        ts,
+        ("parent_frame_id", S),
+        ("child_frame_id", S),
+        ("translation", M, ".foxglove.Vector3"),
+        ("rotation", M, ".foxglove.Quaternion"),
+    )
     message("PackedElementField", ("name", S), ("offset", U32), ("type", I32))
-    message("PointCloud", ts, ("frame_id", S), ("pose", M, ".foxglove.Pose"), ("point_stride", U32), ("fields", M, "repeated", ".foxglove.PackedElementField"), ("data", B))
+    message(
+        "PointCloud",
+        ts,
+        ("frame_id", S),
+        ("pose", M, ".foxglove.Pose"),
+        ("point_stride", U32),
+        ("fields", M, "repeated", ".foxglove.PackedElementField"),
+        ("data", B),
+    )
     message("CompressedImage", ts, ("frame_id", S), ("data", B), ("format", S))
     message("KeyValuePair", ("key", S), ("value", S))
     message("CubePrimitive", ("pose", M, ".foxglove.Pose"), ("size", M, ".foxglove.Vector3"))
-    message("SceneEntity", ts, ("frame_id", S), ("id", S), ("metadata", M, "repeated", ".foxglove.KeyValuePair"), ("cubes", M, "repeated", ".foxglove.CubePrimitive"))
+    message(
+        "SceneEntity",
+        ts,
+        ("frame_id", S),
+        ("id", S),
+        ("metadata", M, "repeated", ".foxglove.KeyValuePair"),
+        ("cubes", M, "repeated", ".foxglove.CubePrimitive"),
+    )
     message("SceneUpdate", ("entities", M, "repeated", ".foxglove.SceneEntity"))
     pool = descriptor_pool.DescriptorPool()
     pool.Add(descriptor_pb2.FileDescriptorProto.FromString(timestamp_pb2.DESCRIPTOR.serialized_pb))
     pool.Add(fdp)
-    names = ["Vector3", "Quaternion", "Pose", "FrameTransform", "PackedElementField", "PointCloud", "CompressedImage", "KeyValuePair", "CubePrimitive", "SceneEntity", "SceneUpdate"]
+    names = [
+        "Vector3",
+        "Quaternion",
+        "Pose",
+        "FrameTransform",
+        "PackedElementField",
+        "PointCloud",
+        "CompressedImage",
+        "KeyValuePair",
+        "CubePrimitive",
+        "SceneEntity",
+        "SceneUpdate",
+    ]
     classes = {n: message_factory.GetMessageClass(pool.FindMessageTypeByName(f"foxglove.{n}")) for n in names}
     classes["Timestamp"] = message_factory.GetMessageClass(pool.FindMessageTypeByName("google.protobuf.Timestamp"))
     return classes
@@ -364,21 +527,75 @@ def test_foxglove_protobuf_recording_converts(tmp_path):
     png = encode_png(np.zeros((6, 8, 3), np.uint8))
     path = tmp_path / "foxglove_pb.mcap"
     with open(path, "wb") as fh, ProtobufWriter(fh) as w:
-        w.write_message("/tf", pb["FrameTransform"](timestamp=when(T0_NS), parent_frame_id="base_link", child_frame_id="lidar",
-                                                     translation=vec(LIDAR_MOUNT[0]), rotation=quat(LIDAR_MOUNT[1])), T0_NS, T0_NS)  # fmt: skip
+        w.write_message(
+            "/tf",
+            pb["FrameTransform"](
+                timestamp=when(T0_NS),
+                parent_frame_id="base_link",
+                child_frame_id="lidar",
+                translation=vec(LIDAR_MOUNT[0]),
+                rotation=quat(LIDAR_MOUNT[1]),
+            ),
+            T0_NS,
+            T0_NS,
+        )
         for k in range(5):
             t_ns = T0_NS + k * 500_000_000
             pos, yaw = ego_pose(0.5 * k)
-            w.write_message("/tf", pb["FrameTransform"](timestamp=when(t_ns), parent_frame_id="map", child_frame_id="base_link", translation=vec(pos), rotation=quat(quaternion_from_yaw(yaw))), t_ns, t_ns)
+            w.write_message(
+                "/tf",
+                pb["FrameTransform"](
+                    timestamp=when(t_ns),
+                    parent_frame_id="map",
+                    child_frame_id="base_link",
+                    translation=vec(pos),
+                    rotation=quat(quaternion_from_yaw(yaw)),
+                ),
+                t_ns,
+                t_ns,
+            )
             fields = [pb["PackedElementField"](name=n, offset=4 * i, type=7) for i, n in enumerate("xyz")]
-            cloud_pose = pb["Pose"](position=vec([0.0, 0.0, 1.0]), orientation=quat([1.0, 0.0, 0.0, 0.0]))  # points sit 1 m above the lidar origin
-            w.write_message("/lidar", pb["PointCloud"](timestamp=when(t_ns), frame_id="lidar", pose=cloud_pose, point_stride=12, fields=fields, data=points.tobytes()), t_ns, t_ns)
-            w.write_message("/cam/front", pb["CompressedImage"](timestamp=when(t_ns), frame_id="cam", data=png, format="png"), t_ns, t_ns)
-            cube = pb["CubePrimitive"](pose=pb["Pose"](position=vec(box_global), orientation=quat(quaternion_from_yaw(1.0))), size=vec([4.0, 2.0, 1.5]))
-            entity = pb["SceneEntity"](timestamp=when(t_ns), frame_id="map", id="car-7", cubes=[cube], metadata=[pb["KeyValuePair"](key="category", value="car")])
+            cloud_pose = pb["Pose"](
+                position=vec([0.0, 0.0, 1.0]), orientation=quat([1.0, 0.0, 0.0, 0.0])
+            )  # points sit 1 m above the lidar origin
+            w.write_message(
+                "/lidar",
+                pb["PointCloud"](
+                    timestamp=when(t_ns),
+                    frame_id="lidar",
+                    pose=cloud_pose,
+                    point_stride=12,
+                    fields=fields,
+                    data=points.tobytes(),
+                ),
+                t_ns,
+                t_ns,
+            )
+            w.write_message(
+                "/cam/front",
+                pb["CompressedImage"](timestamp=when(t_ns), frame_id="cam", data=png, format="png"),
+                t_ns,
+                t_ns,
+            )
+            cube = pb["CubePrimitive"](
+                pose=pb["Pose"](position=vec(box_global), orientation=quat(quaternion_from_yaw(1.0))),
+                size=vec([4.0, 2.0, 1.5]),
+            )
+            entity = pb["SceneEntity"](
+                timestamp=when(t_ns),
+                frame_id="map",
+                id="car-7",
+                cubes=[cube],
+                metadata=[pb["KeyValuePair"](key="category", value="car")],
+            )
             w.write_message("/boxes", pb["SceneUpdate"](entities=[entity]), t_ns, t_ns)
     data = read_recording([path])
-    assert {t.topic: t.role for t in data.topics} == {"/tf": TopicRole.tf, "/lidar": TopicRole.lidar, "/cam/front": TopicRole.camera, "/boxes": TopicRole.boxes}
+    assert {t.topic: t.role for t in data.topics} == {
+        "/tf": TopicRole.tf,
+        "/lidar": TopicRole.lidar,
+        "/cam/front": TopicRole.camera,
+        "/boxes": TopicRole.boxes,
+    }
     assert len(data.samples) == 5
     for k, s in enumerate(data.samples):
         pos, yaw = ego_pose(0.5 * k)
@@ -408,13 +625,24 @@ def test_a_rosbag2_folder_of_split_files_is_one_recording(real_data, tmp_path):
     (bag / "metadata.yaml").write_text("rosbag2_bagfile_information:\n  storage_identifier: mcap\n")
     shutil.copy(real_data / "mcap" / "talker.mcap", tmp_path / "talker.mcap")
     adapter = McapAdapter(tmp_path)
-    assert adapter.recordings() == {"recording": tuple(bag / p.name for p in parts), "talker": (tmp_path / "talker.mcap",)}
+    assert adapter.recordings() == {
+        "recording": tuple(bag / p.name for p in parts),
+        "talker": (tmp_path / "talker.mcap",),
+    }
     (chatter,) = list_topics(adapter.recordings()["recording"])
-    assert chatter.topic == "/chatter" and chatter.message_count == sum(independent_listing(p)["/chatter"][2] for p in parts)
+    assert chatter.topic == "/chatter" and chatter.message_count == sum(
+        independent_listing(p)["/chatter"][2] for p in parts
+    )
     assert adapter.scenes() == ["recording", "talker"]
 
 
-IMAGE = SEP.join(["std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data", HEADER, TIME])
+IMAGE = SEP.join(
+    [
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data",
+        HEADER,
+        TIME,
+    ]
+)
 
 
 def test_raw_ros_images_are_stored_as_png_in_rgb_order(tmp_path):
@@ -422,7 +650,9 @@ def test_raw_ros_images_are_stored_as_png_in_rgb_order(tmp_path):
 
     bgr = np.zeros((4, 5, 3), np.uint8)
     bgr[..., 0], bgr[..., 2] = 200, 10  # blue-ish in BGR order
-    row = np.concatenate([bgr.reshape(4, 15), np.full((4, 1), 99, np.uint8)], axis=1)  # one padding byte per row: step 16
+    row = np.concatenate(
+        [bgr.reshape(4, 15), np.full((4, 1), 99, np.uint8)], axis=1
+    )  # one padding byte per row: step 16
     path = tmp_path / "raw.mcap"
     with open(path, "wb") as fh:
         w = Ros2Writer(fh)
@@ -430,11 +660,25 @@ def test_raw_ros_images_are_stored_as_png_in_rgb_order(tmp_path):
         odom_schema = w.register_msgdef("nav_msgs/msg/Odometry", ODOMETRY)
         for k in range(3):
             t_ns = T0_NS + k * 500_000_000
-            odom = {"header": {"stamp": stamp(t_ns), "frame_id": "odom"}, "child_frame_id": "base_link",
-                    "pose": {"pose": {"position": xyz([k, 0, 0]), "orientation": xyzw(np.array([1.0, 0, 0, 0]))}, "covariance": [0.0] * 36},
-                    "twist": {"twist": {"linear": xyz([2.0, 0, 0]), "angular": xyz([0, 0, 0])}, "covariance": [0.0] * 36}}  # fmt: skip
+            odom = {
+                "header": {"stamp": stamp(t_ns), "frame_id": "odom"},
+                "child_frame_id": "base_link",
+                "pose": {
+                    "pose": {"position": xyz([k, 0, 0]), "orientation": xyzw(np.array([1.0, 0, 0, 0]))},
+                    "covariance": [0.0] * 36,
+                },
+                "twist": {"twist": {"linear": xyz([2.0, 0, 0]), "angular": xyz([0, 0, 0])}, "covariance": [0.0] * 36},
+            }
             w.write_message("/odom", odom_schema, odom, t_ns)
-            msg = {"header": {"stamp": stamp(t_ns), "frame_id": "cam_left"}, "height": 4, "width": 5, "encoding": "bgr8", "is_bigendian": 0, "step": 16, "data": row.tobytes()}
+            msg = {
+                "header": {"stamp": stamp(t_ns), "frame_id": "cam_left"},
+                "height": 4,
+                "width": 5,
+                "encoding": "bgr8",
+                "is_bigendian": 0,
+                "step": 16,
+                "data": row.tobytes(),
+            }
             w.write_message("/camera/left/image_raw", image_schema, msg, t_ns)
         w.finish()
     data = read_recording([path])

@@ -39,7 +39,22 @@ FOXGLOVE_FIELDS = {
     "foxglove.SceneUpdate": {"deletions", "entities"},
 }
 FRAME_TRANSFORM_FIELDS = {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"}
-SCENE_ENTITY_FIELDS = {"timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata", "arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"}
+SCENE_ENTITY_FIELDS = {
+    "timestamp",
+    "frame_id",
+    "id",
+    "lifetime",
+    "frame_locked",
+    "metadata",
+    "arrows",
+    "cubes",
+    "spheres",
+    "cylinders",
+    "lines",
+    "triangles",
+    "texts",
+    "models",
+}
 
 
 def assert_close(a, b, path: str = "sample", *, skip: frozenset[str] = frozenset()) -> None:
@@ -105,8 +120,12 @@ def rich_dataset(tmp_path, scene_factory, map_factory) -> Path:
             for s in scene:
                 (sensors / "cam").mkdir(parents=True, exist_ok=True)
                 (sensors / "lidar").mkdir(parents=True, exist_ok=True)
-                (sensors / f"cam/{s.token}.jpg").write_bytes(encode_jpeg(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8)))
-                (sensors / f"lidar/{s.token}.pcd.bin").write_bytes(encode_pcd_bin(rng.normal(size=(50, 5)).astype(np.float32)))
+                (sensors / f"cam/{s.token}.jpg").write_bytes(
+                    encode_jpeg(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+                )
+                (sensors / f"lidar/{s.token}.pcd.bin").write_bytes(
+                    encode_pcd_bin(rng.normal(size=(50, 5)).astype(np.float32))
+                )
             w.write_scene(f"scene-{i}", scene)
     return root
 
@@ -151,7 +170,10 @@ def test_export_writes_foxglove_messages_with_predictions(tmp_path):
     preds = []
     for s in samples[:5]:
         cands = rng.normal(size=(3, 8, 3))
-        boxes = (PredictedBox((10.0, 2.0, 0.8), (4.5, 1.9, 1.6), 0.3, (1.0, 0.0), "car", 0.9), PredictedBox((-5.0, 3.0, 0.9), (0.6, 0.6, 1.8), -1.0, (0.0, 0.0), "pedestrian", 0.4))
+        boxes = (
+            PredictedBox((10.0, 2.0, 0.8), (4.5, 1.9, 1.6), 0.3, (1.0, 0.0), "car", 0.9),
+            PredictedBox((-5.0, 3.0, 0.9), (0.6, 0.6, 1.8), -1.0, (0.0, 0.0), "pedestrian", 0.4),
+        )
         preds.append(Prediction(s.token, cands[0], cands, np.array([0.7, 0.2, 0.1]), boxes))
     run = write_run(tmp_path / "run", RunInfo(model="test"), preds)
     out = tmp_path / "pred.mcap"
@@ -159,7 +181,10 @@ def test_export_writes_foxglove_messages_with_predictions(tmp_path):
     assert summary.predictions == 5
     schemas, msgs = read_messages(out)
     assert schemas["/tf"] == "foxglove.FrameTransforms" and schemas["/lidar"] == "foxglove.PointCloud"
-    assert schemas["/cam/front"] == "foxglove.CompressedImage" and schemas["/cam/front/calibration"] == "foxglove.CameraCalibration"
+    assert (
+        schemas["/cam/front"] == "foxglove.CompressedImage"
+        and schemas["/cam/front/calibration"] == "foxglove.CameraCalibration"
+    )
     assert {schemas[t] for t in ("/gt/boxes", "/pred/boxes", "/plan", "/map")} == {"foxglove.SceneUpdate"}
     for topic, _, msg in msgs:
         if schemas[topic] in FOXGLOVE_FIELDS:
@@ -185,11 +210,21 @@ def test_export_writes_foxglove_messages_with_predictions(tmp_path):
         np.testing.assert_allclose(plan, np.vstack([[0.0, 0.0], p.trajectory[:, :2]]))
         assert len(lines) == 4  # three candidates, then the chosen plan
         cubes = [e["cubes"][0] for e in by_time[("/pred/boxes", ns)]["entities"]]
-        np.testing.assert_allclose([[c["pose"]["position"][k] for k in "xyz"] for c in cubes], [b.center for b in p.boxes])
-        assert [e["metadata"] for e in by_time[("/pred/boxes", ns)]["entities"]][1] == [{"key": "category", "value": "pedestrian"}, {"key": "score", "value": "0.4"}]
+        np.testing.assert_allclose(
+            [[c["pose"]["position"][k] for k in "xyz"] for c in cubes], [b.center for b in p.boxes]
+        )
+        assert [e["metadata"] for e in by_time[("/pred/boxes", ns)]["entities"]][1] == [
+            {"key": "category", "value": "pedestrian"},
+            {"key": "score", "value": "0.4"},
+        ]
     # reading the file back takes the ground truth, not the predictions or drawings
     roles = {t.topic: t.role for t in list_topics([out])}
-    assert roles["/gt/boxes"] is TopicRole.boxes and roles["/pred/boxes"] is None and roles["/plan"] is None and roles["/map"] is None
+    assert (
+        roles["/gt/boxes"] is TopicRole.boxes
+        and roles["/pred/boxes"] is None
+        and roles["/plan"] is None
+        and roles["/map"] is None
+    )
 
 
 def test_cli_export_then_convert(rich_dataset, tmp_path):
@@ -198,14 +233,18 @@ def test_cli_export_then_convert(rich_dataset, tmp_path):
     result = runner.invoke(app, ["export-mcap", str(rich_dataset), str(out), "--scene", "scene-0"])
     assert result.exit_code == 0, result.output
     assert "3 samples" in result.stdout
-    result = runner.invoke(app, ["convert", "mcap", str(out), str(tmp_path / "ds"), "--rate", "2", "--topic", "lidar=/lidar", "--strict"])
+    result = runner.invoke(
+        app, ["convert", "mcap", str(out), str(tmp_path / "ds"), "--rate", "2", "--topic", "lidar=/lidar", "--strict"]
+    )
     assert result.exit_code == 0, result.output
     assert "/gt/boxes" in result.stderr and Dataset(tmp_path / "ds").manifest.counts["samples"] == 3
     truncated = tmp_path / "bad" / "cut.mcap"
     truncated.parent.mkdir()
     truncated.write_bytes(out.read_bytes()[:-100])
     result = runner.invoke(app, ["convert", "mcap", str(truncated.parent), str(tmp_path / "bad_ds"), "--strict"])
-    assert isinstance(result.exception, InputError) and str(truncated) in str(result.exception)  # main() turns it into exit code 2
+    assert isinstance(result.exception, InputError) and str(truncated) in str(
+        result.exception
+    )  # main() turns it into exit code 2
     result = runner.invoke(app, ["convert", "mcap", str(out), str(tmp_path / "ds2"), "--topic", "sonar=/x"])
     assert result.exit_code == 2
 
@@ -220,8 +259,15 @@ def test_a_lidar_sweep_of_any_stored_format_exports(tmp_path, scene_factory):
     points = np.array([[1.5, -2.0, 0.25, 40.0, 3.0], [12.0, 4.5, -1.0, 200.0, 17.0]], dtype=np.float32)
     sweep = tmp_path / "sensors" / "lidar" / "0.feather"
     sweep.parent.mkdir(parents=True)
-    pl.DataFrame({"x": pl.Series(points[:, 0], dtype=pl.Float16), "y": pl.Series(points[:, 1], dtype=pl.Float16), "z": pl.Series(points[:, 2], dtype=pl.Float16),
-                  "intensity": pl.Series(points[:, 3].astype(np.uint8)), "laser_number": pl.Series(points[:, 4].astype(np.uint8))}).write_ipc(sweep)  # fmt: skip
+    pl.DataFrame(
+        {
+            "x": pl.Series(points[:, 0], dtype=pl.Float16),
+            "y": pl.Series(points[:, 1], dtype=pl.Float16),
+            "z": pl.Series(points[:, 2], dtype=pl.Float16),
+            "intensity": pl.Series(points[:, 3].astype(np.uint8)),
+            "laser_number": pl.Series(points[:, 4].astype(np.uint8)),
+        }
+    ).write_ipc(sweep)
     lidar = next(r for r in sample.sensors if r.modality.value == "lidar")
     sample = replace(sample, sensors=(replace(lidar, path="lidar/0.feather", format="feather"),))
     with DatasetWriter(tmp_path / "ds", SourceInfo("synthetic", "t"), sensor_root=tmp_path / "sensors") as w:

@@ -56,13 +56,34 @@ def ego_local(t: float) -> tuple[float, float]:
 
 #: agents: name, label, size (l, w, h), z, local position and heading at time t, local velocity, frames present
 AGENTS: dict[str, dict[str, Any]] = {
-    "trk-veh": {"label": "vehicle", "size": (4.5, 2.0, 1.6), "z": 0.8, "pos": lambda t: (30.0 + 9.0 * t, 1.75), "yaw": 0.0,
-                "vel": (9.0, 0.0), "frames": set(range(FRAMES)) - {12}},
-    "trk-ped": {"label": "pedestrian", "size": (0.6, 0.6, 1.8), "z": 0.9, "pos": lambda t: (60.0, 5.0), "yaw": math.pi / 2,
-                "vel": (0.0, 0.0), "frames": set(range(FRAMES))},
-    "trk-cone": {"label": "traffic_cone", "size": (0.4, 0.4, 0.7), "z": 0.35, "pos": lambda t: (40.0, -5.0), "yaw": 0.0,
-                 "vel": (0.0, 0.0), "frames": set(range(11))},
-}  # fmt: skip
+    "trk-veh": {
+        "label": "vehicle",
+        "size": (4.5, 2.0, 1.6),
+        "z": 0.8,
+        "pos": lambda t: (30.0 + 9.0 * t, 1.75),
+        "yaw": 0.0,
+        "vel": (9.0, 0.0),
+        "frames": set(range(FRAMES)) - {12},
+    },
+    "trk-ped": {
+        "label": "pedestrian",
+        "size": (0.6, 0.6, 1.8),
+        "z": 0.9,
+        "pos": lambda t: (60.0, 5.0),
+        "yaw": math.pi / 2,
+        "vel": (0.0, 0.0),
+        "frames": set(range(FRAMES)),
+    },
+    "trk-cone": {
+        "label": "traffic_cone",
+        "size": (0.4, 0.4, 0.7),
+        "z": 0.35,
+        "pos": lambda t: (40.0, -5.0),
+        "yaw": 0.0,
+        "vel": (0.0, 0.0),
+        "frames": set(range(11)),
+    },
+}
 
 
 def _quat_yaw(yaw: float) -> list[float]:
@@ -99,8 +120,11 @@ def make_frame(i: int, *, roadblocks: list[str] | None = None) -> dict[str, Any]
     cams = {
         ch: {
             "data_path": f"{LOG}/{ch}/{token}.jpg",
-            "sensor2lidar_rotation": _rot(k * math.pi / 4) @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
-            "sensor2lidar_translation": np.array([0.5 * math.cos(k * math.pi / 4), 0.5 * math.sin(k * math.pi / 4), -0.3]),
+            "sensor2lidar_rotation": _rot(k * math.pi / 4)
+            @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
+            "sensor2lidar_translation": np.array(
+                [0.5 * math.cos(k * math.pi / 4), 0.5 * math.sin(k * math.pi / 4), -0.3]
+            ),
             "cam_intrinsic": np.array([[1545.0, 0.0, 960.0], [0.0, 1545.0, 560.0], [0.0, 0.0, 1.0]]),
             "distortion": np.array([-0.35, 0.11, 0.0, 0.0, -0.01]),
         }
@@ -182,7 +206,9 @@ def test_scene_filter_conversion_counts(world: dict[str, Path], tmp_path: Path) 
     assert sorted(samples) == list(range(1, 30))
     assert sorted(i for i, s in samples.items() if s.split == "navtest") == list(range(4, 20))
     assert {s.split for i, s in samples.items() if not 4 <= i < 20} == {"navtest-context"}
-    assert samples[1].prev_token is None and samples[2].prev_token == frames[1]["token"] and samples[29].next_token is None
+    assert (
+        samples[1].prev_token is None and samples[2].prev_token == frames[1]["token"] and samples[29].next_token is None
+    )
     picked = SceneFilter(frame_interval=1, tokens={frames[5]["token"], frames[9]["token"]})
     convert_navsim(logs, world["maps"], tmp_path / "picked", split="mini", scene_filter=picked, progress=False)
     samples = _samples(tmp_path / "picked")
@@ -197,11 +223,18 @@ def test_cli_token_list(world: dict[str, Path], tmp_path: Path) -> None:
     tokens = tmp_path / "tokens.txt"
     tokens.write_text(f"{make_frame(7)['token']}\n\n{make_frame(12)['token']}\n")
     base = ["navsim", str(world["logs"]), str(tmp_path / "ds"), "--maps", str(world["maps"])]
-    result = runner.invoke(convert_app, [*base, "--scene-filter", "navtest", "--tokens", str(tokens), "--split", "navtest"])
+    result = runner.invoke(
+        convert_app, [*base, "--scene-filter", "navtest", "--tokens", str(tokens), "--split", "navtest"]
+    )
     assert result.exit_code == 0, result.output
     samples = _samples(tmp_path / "ds")
-    assert sorted(samples) == list(range(4, 23)) and sorted(i for i, s in samples.items() if s.split == "navtest") == [7, 12]
-    assert runner.invoke(convert_app, [*base, "--tokens", str(tokens)]).exit_code == 2  # a token list needs a scene filter
+    assert sorted(samples) == list(range(4, 23)) and sorted(i for i, s in samples.items() if s.split == "navtest") == [
+        7,
+        12,
+    ]
+    assert (
+        runner.invoke(convert_app, [*base, "--tokens", str(tokens)]).exit_code == 2
+    )  # a token list needs a scene filter
     assert runner.invoke(convert_app, [*base, "--scene-filter", "navhard"]).exit_code == 2
 
 
@@ -218,10 +251,18 @@ def test_ego_state_and_trajectories(world: dict[str, Path]) -> None:
         # straight at 8 m/s along the ego's heading: the k-th future pose is (4 k, 0, 0) in the ego frame
         future_valid = np.array([i + k < FRAMES for k in range(1, 9)])
         np.testing.assert_array_equal(s.ego_future.valid, future_valid)
-        np.testing.assert_allclose(s.ego_future.poses[future_valid], np.reshape([[4.0 * k, 0, 0] for k in range(1, 9) if i + k < FRAMES], (-1, 3)), atol=1e-6)
+        np.testing.assert_allclose(
+            s.ego_future.poses[future_valid],
+            np.reshape([[4.0 * k, 0, 0] for k in range(1, 9) if i + k < FRAMES], (-1, 3)),
+            atol=1e-6,
+        )
         past_valid = np.array([i + k >= 0 for k in range(-4, 0)])
         np.testing.assert_array_equal(s.ego_past.valid, past_valid)
-        np.testing.assert_allclose(s.ego_past.poses[past_valid], np.reshape([[4.0 * k, 0, 0] for k in range(-4, 0) if i + k >= 0], (-1, 3)), atol=1e-6)
+        np.testing.assert_allclose(
+            s.ego_past.poses[past_valid],
+            np.reshape([[4.0 * k, 0, 0] for k in range(-4, 0) if i + k >= 0], (-1, 3)),
+            atol=1e-6,
+        )
         assert s.prev_token == (None if i == 0 else samples[i - 1].token)
         assert s.next_token == (None if i == FRAMES - 1 else samples[i + 1].token)
 
@@ -262,11 +303,23 @@ def test_route_lights_map_and_validation(world: dict[str, Path]) -> None:
     # roadblock 100 -> lanes 11, 12; roadblock connector 200 -> lane connectors 21, 22; roadblock 400 -> lanes 31, 32
     assert all(s.route_lane_ids == ("11", "12", "21", "22", "31", "32") for s in samples.values())
     assert {(l.lane_connector_id, l.state.value) for l in samples[0].traffic_lights} == {("21", "red"), ("22", "green")}
-    assert {(l.lane_connector_id, l.state.value) for l in samples[15].traffic_lights} == {("21", "green"), ("22", "green")}
+    assert {(l.lane_connector_id, l.state.value) for l in samples[15].traffic_lights} == {
+        ("21", "green"),
+        ("22", "green"),
+    }
     assert {s.map_id for s in samples.values()} == {f"{LOCATION}/9.15.1915"}
     layers = ds.scan("map").group_by("layer").len().collect()
-    assert dict(zip(layers["layer"], layers["len"])) == {"lane": 4, "lane_connector": 2, "roadblock": 2, "drivable_area": 1,
-                                                          "intersection": 1, "carpark": 1, "ped_crossing": 1, "walkway": 1, "stop_line": 1}  # fmt: skip
+    assert dict(zip(layers["layer"], layers["len"])) == {
+        "lane": 4,
+        "lane_connector": 2,
+        "roadblock": 2,
+        "drivable_area": 1,
+        "intersection": 1,
+        "carpark": 1,
+        "ped_crossing": 1,
+        "walkway": 1,
+        "stop_line": 1,
+    }
     report = validate_dataset(world["full"])
     assert report.ok, report.to_json()
     assert ds.manifest.counts["sensors"] == 0  # no --sensor-blobs: no sensor references
@@ -296,7 +349,9 @@ def _sensor_blobs(blobs: Path, frames: list[dict]) -> Path:
     return blobs
 
 
-def test_a_missing_sensor_file_is_counted_and_the_frame_kept_unless_required(world: dict[str, Path], tmp_path: Path) -> None:
+def test_a_missing_sensor_file_is_counted_and_the_frame_kept_unless_required(
+    world: dict[str, Path], tmp_path: Path
+) -> None:
     frames = [make_frame(i) for i in range(3)]
     logs = write_log(tmp_path / "logs", frames)
     blobs = _sensor_blobs(tmp_path / "sensor_blobs", frames)
@@ -308,7 +363,9 @@ def test_a_missing_sensor_file_is_counted_and_the_frame_kept_unless_required(wor
     assert {s.channel for s in samples[1].sensors} == {*CHANNELS, "LIDAR_PC"} - {"CAM_F0"}
     assert {s.channel for s in samples[0].sensors} == {*CHANNELS, "LIDAR_PC"}
     assert [(a["channel"], a["keyframes"], a["example"]) for a in manifest.absent_sensors] == [("CAM_F0", 1, gone)]
-    required = convert_navsim(logs, world["maps"], tmp_path / "req", sensor_blobs=blobs, progress=False, require_sensors=True)
+    required = convert_navsim(
+        logs, world["maps"], tmp_path / "req", sensor_blobs=blobs, progress=False, require_sensors=True
+    )
     assert required.counts["samples"] == 0 and required.counts["skipped"] == 1 and gone in required.skipped[0]["reason"]
 
 
@@ -327,7 +384,9 @@ def test_sensor_poses(world: dict[str, Path], tmp_path: Path) -> None:
     point = np.array([0.3, -0.2, 7.0, 1.0])  # a point in each camera's frame
     for ch in CHANNELS:
         cam, raw = sensors[ch], frames[1]["cams"][ch]
-        expected = _rot(lidar_yaw) @ (raw["sensor2lidar_rotation"] @ point[:3] + raw["sensor2lidar_translation"]) + np.array([1.5, 0.0, 1.8])
+        expected = _rot(lidar_yaw) @ (
+            raw["sensor2lidar_rotation"] @ point[:3] + raw["sensor2lidar_translation"]
+        ) + np.array([1.5, 0.0, 1.8])
         np.testing.assert_allclose((cam.sensor_to_ego.matrix @ point)[:3], expected, atol=1e-9)
         np.testing.assert_allclose(cam.intrinsics, raw["cam_intrinsic"])
         assert (cam.path, cam.width, cam.height, cam.format) == (raw["data_path"], 1920, 1080, "jpg")
@@ -344,7 +403,9 @@ def test_bad_logs_are_named(world: dict[str, Path], tmp_path: Path) -> None:
         "object": [*good[:2], {"token": "x", "payload": _NotData()}],
         "missing": [{k: v for k, v in good[0].items() if k != "ego_dynamic_state"}],
         "route": [make_frame(0, roadblocks=["100", "999"])],
-        "label": [dict(good[0], anns=dict(good[0]["anns"], gt_names=np.array(["vehicle", "spaceship", "traffic_cone"])))],
+        "label": [
+            dict(good[0], anns=dict(good[0]["anns"], gt_names=np.array(["vehicle", "spaceship", "traffic_cone"])))
+        ],
     }
     logs = tmp_path / "logs"
     for name, frames in cases.items():
@@ -368,9 +429,13 @@ def test_bad_logs_are_named(world: dict[str, Path], tmp_path: Path) -> None:
 def test_expert_scores_on_converted_navtest(world: dict[str, Path], tmp_path: Path) -> None:
     runner = CliRunner()
     out = tmp_path / "navtest"
-    result = runner.invoke(convert_app, ["navsim", str(world["logs"]), str(out), "--maps", str(world["maps"]), "--scene-filter", "navtest"])
+    result = runner.invoke(
+        convert_app, ["navsim", str(world["logs"]), str(out), "--maps", str(world["maps"]), "--scene-filter", "navtest"]
+    )
     assert result.exit_code == 0, result.output
-    result = runner.invoke(eval_app, ["navsim", "--data", str(out), "--pred", "expert", "--version", "v1", "--out", str(tmp_path / "v1")])
+    result = runner.invoke(
+        eval_app, ["navsim", "--data", str(out), "--pred", "expert", "--version", "v1", "--out", str(tmp_path / "v1")]
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "v1" / "metrics.json").read_text())["summary"]
     per_scene = pl.read_parquet(tmp_path / "v1" / "per_sample.parquet")
@@ -395,7 +460,13 @@ def test_expert_scores_on_converted_navtest(world: dict[str, Path], tmp_path: Pa
     # v2 inputs (history from prev_token, lights) score, against the expert itself as reference
     v2 = evaluate(ds, None, expert, NavsimVersion.V2).per_scene()
     assert v2.height == 17
-    for column in ("traffic_light_compliance", "history_comfort", "lane_keeping", "driving_direction_compliance", "drivable_area_compliance"):
+    for column in (
+        "traffic_light_compliance",
+        "history_comfort",
+        "lane_keeping",
+        "driving_direction_compliance",
+        "drivable_area_compliance",
+    ):
         assert v2[column].min() == 1.0, column
     # negative control: the same trajectories 8 m to the left leave the road (walkway beyond y = 3.5)
     shifted = {t: poses + np.array([0.0, 8.0, 0.0]) for t, poses in expert.items()}

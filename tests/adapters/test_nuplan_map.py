@@ -45,7 +45,9 @@ def _line(x0: float, x1: float, y: float) -> shapely.LineString:
     return shapely.LineString(to_map([(x, y) for x in np.linspace(x0, x1, 5)]))
 
 
-def gpkg_blob(geometry: shapely.Geometry | None, srs_id: int, *, envelope: bool = True, big_endian: bool = False) -> bytes:
+def gpkg_blob(
+    geometry: shapely.Geometry | None, srs_id: int, *, envelope: bool = True, big_endian: bool = False
+) -> bytes:
     """GeoPackage binary (spec 2.1.3): 'GP', version 0, flags, srs_id, [envelope xy], WKB."""
     order = ">" if big_endian else "<"
     if geometry is None:
@@ -54,40 +56,67 @@ def gpkg_blob(geometry: shapely.Geometry | None, srs_id: int, *, envelope: bool 
     flags = (0 if big_endian else 1) | ((1 if envelope else 0) << 1)
     x0, y0, x1, y1 = geometry.bounds
     env = struct.pack(order + "4d", x0, x1, y0, y1) if envelope else b""
-    return b"GP" + bytes([0, flags]) + struct.pack(order + "i", srs_id) + env + shapely.to_wkb(geometry, byte_order=0 if big_endian else 1)
+    return (
+        b"GP"
+        + bytes([0, flags])
+        + struct.pack(order + "i", srs_id)
+        + env
+        + shapely.to_wkb(geometry, byte_order=0 if big_endian else 1)
+    )
 
 
-def write_gpkg(path: Path, tables: dict[str, list[dict[str, Any]]], *, srs_id: int = 32611, projection: str | None = UTM11) -> Path:
+def write_gpkg(
+    path: Path, tables: dict[str, list[dict[str, Any]]], *, srs_id: int = 32611, projection: str | None = UTM11
+) -> Path:
     """A GeoPackage with one feature table per entry (rows: ``fid``, ``geometry``, other columns) and a ``meta`` table."""
     path.parent.mkdir(parents=True, exist_ok=True)
     conn = sqlite3.connect(path)
-    conn.execute("CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER PRIMARY KEY, organization TEXT NOT NULL, "
-                 "organization_coordsys_id INTEGER NOT NULL, definition TEXT NOT NULL, description TEXT)")  # fmt: skip
+    conn.execute(
+        "CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER PRIMARY KEY, organization TEXT NOT NULL, "
+        "organization_coordsys_id INTEGER NOT NULL, definition TEXT NOT NULL, description TEXT)"
+    )
     zone = srs_id % 100
-    conn.executemany("INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)", [
-        ("Undefined cartesian SRS", -1, "NONE", -1, "undefined", None),
-        ("Undefined geographic SRS", 0, "NONE", 0, "undefined", None),
-        ("WGS 84 geodetic", 4326, "EPSG", 4326, 'GEOGCS["WGS 84",DATUM["WGS_1984"]]', None),
-        (f"WGS 84 / UTM zone {zone}N", srs_id, "EPSG", srs_id, f'PROJCS["WGS 84 / UTM zone {zone}N"]', None),
-    ] if srs_id != 4326 else [("WGS 84 geodetic", 4326, "EPSG", 4326, 'GEOGCS["WGS 84",DATUM["WGS_1984"]]', None)])  # fmt: skip
-    conn.execute("CREATE TABLE gpkg_contents (table_name TEXT PRIMARY KEY, data_type TEXT NOT NULL, identifier TEXT, description TEXT, "
-                 "last_change DATETIME, min_x DOUBLE, min_y DOUBLE, max_x DOUBLE, max_y DOUBLE, srs_id INTEGER)")  # fmt: skip
-    conn.execute("CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT NULL, geometry_type_name TEXT NOT NULL, "
-                 "srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT NOT NULL)")  # fmt: skip
+    conn.executemany(
+        "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
+        [
+            ("Undefined cartesian SRS", -1, "NONE", -1, "undefined", None),
+            ("Undefined geographic SRS", 0, "NONE", 0, "undefined", None),
+            ("WGS 84 geodetic", 4326, "EPSG", 4326, 'GEOGCS["WGS 84",DATUM["WGS_1984"]]', None),
+            (f"WGS 84 / UTM zone {zone}N", srs_id, "EPSG", srs_id, f'PROJCS["WGS 84 / UTM zone {zone}N"]', None),
+        ]
+        if srs_id != 4326
+        else [("WGS 84 geodetic", 4326, "EPSG", 4326, 'GEOGCS["WGS 84",DATUM["WGS_1984"]]', None)],
+    )
+    conn.execute(
+        "CREATE TABLE gpkg_contents (table_name TEXT PRIMARY KEY, data_type TEXT NOT NULL, identifier TEXT, description TEXT, "
+        "last_change DATETIME, min_x DOUBLE, min_y DOUBLE, max_x DOUBLE, max_y DOUBLE, srs_id INTEGER)"
+    )
+    conn.execute(
+        "CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT NULL, geometry_type_name TEXT NOT NULL, "
+        "srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT NOT NULL)"
+    )
     for table, rows in tables.items():
         columns = sorted({k for row in rows for k in row} - {"fid", "geometry"})
         spec = "".join(f', "{c}" {"TEXT" if any(isinstance(r.get(c), str) for r in rows) else "REAL"}' for c in columns)
         conn.execute(f'CREATE TABLE "{table}" (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, geom BLOB{spec})')
-        conn.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier, srs_id) VALUES (?, 'features', ?, ?)", (table, table, srs_id))
+        conn.execute(
+            "INSERT INTO gpkg_contents (table_name, data_type, identifier, srs_id) VALUES (?, 'features', ?, ?)",
+            (table, table, srs_id),
+        )
         conn.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', 'GEOMETRY', ?, 0, 0)", (table, srs_id))
         for row in rows:
             blob = gpkg_blob(row["geometry"], srs_id)
             names = "".join(f', "{c}"' for c in columns)
             marks = ", ".join("?" * (len(columns) + 2))
-            conn.execute(f'INSERT INTO "{table}" (fid, geom{names}) VALUES ({marks})', (int(row["fid"]), blob, *(row.get(c) for c in columns)))
+            conn.execute(
+                f'INSERT INTO "{table}" (fid, geom{names}) VALUES ({marks})',
+                (int(row["fid"]), blob, *(row.get(c) for c in columns)),
+            )
     if projection is not None:
         conn.execute("CREATE TABLE meta (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, key TEXT, value TEXT)")
-        conn.execute("INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('meta', 'attributes', 'meta')")
+        conn.execute(
+            "INSERT INTO gpkg_contents (table_name, data_type, identifier) VALUES ('meta', 'attributes', 'meta')"
+        )
         conn.execute("INSERT INTO meta (key, value) VALUES ('projectedCoordSystem', ?)", (projection,))
     conn.commit()
     conn.close()
@@ -103,17 +132,39 @@ def road_tables() -> dict[str, list[dict[str, Any]]]:
     a stop line and a car park beside the road.
     """
     lane = lambda fid, block, x0, x1, y0, y1, limit: {  # noqa: E731
-        "fid": fid, "geometry": _box(x0, x1, y0, y1), "lane_fid": fid, "lane_group_fid": block, "speed_limit_mps": limit,
+        "fid": fid,
+        "geometry": _box(x0, x1, y0, y1),
+        "lane_fid": fid,
+        "lane_group_fid": block,
+        "speed_limit_mps": limit,
         "lane_index": 0 if y0 < 0 else 1,
-    }  # fmt: skip
+    }
     return {
-        "lanes_polygons": [lane(11, 100, 0, 100, -3.5, 0, 15.0), lane(12, 100, 0, 100, 0, 3.5, 15.0),
-                           lane(31, 400, 120, 250, -3.5, 0, 15.0), lane(32, 400, 120, 250, 0, 3.5, None)],
+        "lanes_polygons": [
+            lane(11, 100, 0, 100, -3.5, 0, 15.0),
+            lane(12, 100, 0, 100, 0, 3.5, 15.0),
+            lane(31, 400, 120, 250, -3.5, 0, 15.0),
+            lane(32, 400, 120, 250, 0, 3.5, None),
+        ],
         "lane_connectors": [
-            {"fid": 21, "geometry": _line(100, 120, -1.75), "exit_lane_fid": 11, "entry_lane_fid": 31, "lane_group_connector_fid": 200,
-             "speed_limit_mps": 12.0, "traffic_light_stop_line_fids": "800"},
-            {"fid": 22, "geometry": _line(100, 120, 1.75), "exit_lane_fid": 12, "entry_lane_fid": 32, "lane_group_connector_fid": 200,
-             "speed_limit_mps": 12.0, "traffic_light_stop_line_fids": ""},
+            {
+                "fid": 21,
+                "geometry": _line(100, 120, -1.75),
+                "exit_lane_fid": 11,
+                "entry_lane_fid": 31,
+                "lane_group_connector_fid": 200,
+                "speed_limit_mps": 12.0,
+                "traffic_light_stop_line_fids": "800",
+            },
+            {
+                "fid": 22,
+                "geometry": _line(100, 120, 1.75),
+                "exit_lane_fid": 12,
+                "entry_lane_fid": 32,
+                "lane_group_connector_fid": 200,
+                "speed_limit_mps": 12.0,
+                "traffic_light_stop_line_fids": "",
+            },
         ],
         "gen_lane_connectors_scaled_width_polygons": [
             {"fid": 1, "geometry": _box(100, 120, -3.5, 0), "lane_connector_fid": 21},
@@ -127,8 +178,13 @@ def road_tables() -> dict[str, list[dict[str, Any]]]:
             {"fid": 5, "geometry": _line(120, 250, -1.75), "lane_fid": 31},
             {"fid": 6, "geometry": _line(120, 250, 1.75), "lane_fid": 32},
         ],
-        "lane_groups_polygons": [{"fid": 100, "geometry": _box(0, 100, -3.5, 3.5)}, {"fid": 400, "geometry": _box(120, 250, -3.5, 3.5)}],
-        "lane_group_connectors": [{"fid": 200, "geometry": _box(100, 120, -3.5, 3.5), "from_lane_group_fid": 100, "to_lane_group_fid": 400}],
+        "lane_groups_polygons": [
+            {"fid": 100, "geometry": _box(0, 100, -3.5, 3.5)},
+            {"fid": 400, "geometry": _box(120, 250, -3.5, 3.5)},
+        ],
+        "lane_group_connectors": [
+            {"fid": 200, "geometry": _box(100, 120, -3.5, 3.5), "from_lane_group_fid": 100, "to_lane_group_fid": 400}
+        ],
         "intersections": [{"fid": 300, "geometry": _box(100, 120, -3.5, 3.5), "intersection_type_fid": 2}],
         "carpark_areas": [{"fid": 500, "geometry": _box(20, 60, -30, -12)}],
         "crosswalks": [{"fid": 600, "geometry": _box(150, 154, -3.5, 3.5)}],
@@ -157,10 +213,18 @@ def test_gpkg_geometry_header_variants() -> None:
     poly = _box(0, 10, -2, 2)
     for envelope in (True, False):
         for big_endian in (True, False):
-            assert shapely.equals_exact(parse_gpkg_geometry(gpkg_blob(poly, 32611, envelope=envelope, big_endian=big_endian)), poly, 0.0)
+            assert shapely.equals_exact(
+                parse_gpkg_geometry(gpkg_blob(poly, 32611, envelope=envelope, big_endian=big_endian)), poly, 0.0
+            )
     # a 6-double (xyz) envelope, indicator 2, little-endian header
     line = shapely.LineString([(0, 0, 1), (3, 4, 2)])
-    blob = b"GP" + bytes([0, 1 | (2 << 1)]) + struct.pack("<i", 32611) + struct.pack("<6d", 0, 3, 0, 4, 1, 2) + shapely.to_wkb(line)
+    blob = (
+        b"GP"
+        + bytes([0, 1 | (2 << 1)])
+        + struct.pack("<i", 32611)
+        + struct.pack("<6d", 0, 3, 0, 4, 1, 2)
+        + shapely.to_wkb(line)
+    )
     assert shapely.equals_exact(parse_gpkg_geometry(blob), line, 0.0)
     assert parse_gpkg_geometry(gpkg_blob(None, 32611)) is None
     with pytest.raises(InputError, match="magic"):
@@ -179,12 +243,21 @@ def test_utm_zone_names() -> None:
 def test_layers_and_ids(elements: dict[str, Any]) -> None:
     layers = {k: e.layer for k, e in elements.items()}
     assert layers == {
-        "11": MapLayer.lane, "12": MapLayer.lane, "31": MapLayer.lane, "32": MapLayer.lane,
-        "21": MapLayer.lane_connector, "22": MapLayer.lane_connector,
-        "100": MapLayer.roadblock, "400": MapLayer.roadblock, "200": MapLayer.drivable_area,
-        "300": MapLayer.intersection, "500": MapLayer.carpark, "600": MapLayer.ped_crossing,
-        "700": MapLayer.walkway, "800": MapLayer.stop_line,
-    }  # fmt: skip  (boundaries are not converted)
+        "11": MapLayer.lane,
+        "12": MapLayer.lane,
+        "31": MapLayer.lane,
+        "32": MapLayer.lane,
+        "21": MapLayer.lane_connector,
+        "22": MapLayer.lane_connector,
+        "100": MapLayer.roadblock,
+        "400": MapLayer.roadblock,
+        "200": MapLayer.drivable_area,
+        "300": MapLayer.intersection,
+        "500": MapLayer.carpark,
+        "600": MapLayer.ped_crossing,
+        "700": MapLayer.walkway,
+        "800": MapLayer.stop_line,
+    }  # (boundaries are not converted)
     assert {e.map_id for e in elements.values()} == {f"{LOCATION}/{VERSION}"}
 
 
@@ -196,12 +269,20 @@ def test_lane_graph_centrelines_and_speed_limits(elements: dict[str, Any]) -> No
     assert elements["31"].predecessors == ("21",) and elements["32"].predecessors == ("22",)
     assert elements["100"].successors == ("200",) and elements["400"].predecessors == ("200",)
     assert elements["200"].predecessors == ("100",) and elements["200"].successors == ("400",)
-    by_lane = {row.get("lane_fid") or row.get("lane_connector_fid"): row["geometry"] for row in tables["baseline_paths"]}
+    by_lane = {
+        row.get("lane_fid") or row.get("lane_connector_fid"): row["geometry"] for row in tables["baseline_paths"]
+    }
     for fid in (11, 12, 21, 22, 31, 32):
         assert shapely.equals_exact(elements[str(fid)].centerline, by_lane[fid], 1e-9)
     # a connector's polygon comes from gen_lane_connectors_scaled_width_polygons, not from its own (line) geometry
-    assert shapely.equals_exact(connector.geometry, tables["gen_lane_connectors_scaled_width_polygons"][0]["geometry"], 1e-9)
-    assert lane.speed_limit_mps == 15.0 and connector.speed_limit_mps == 12.0 and math.isnan(elements["32"].speed_limit_mps)
+    assert shapely.equals_exact(
+        connector.geometry, tables["gen_lane_connectors_scaled_width_polygons"][0]["geometry"], 1e-9
+    )
+    assert (
+        lane.speed_limit_mps == 15.0
+        and connector.speed_limit_mps == 12.0
+        and math.isnan(elements["32"].speed_limit_mps)
+    )
     # geometry stays in the UTM frame: the lane's first centreline point is to_map((0, -1.75))
     np.testing.assert_allclose(np.asarray(lane.centerline.coords)[0], to_map([(0.0, -1.75)])[0], atol=1e-9)
 
@@ -220,7 +301,10 @@ def test_frame_check_refuses_other_systems(tmp_path: Path) -> None:
         load_nuplan_map(str(path), "incomplete")
     path = write_gpkg(tmp_path / "corrupt" / "map.gpkg", road_tables())
     with sqlite3.connect(path) as conn:  # a GeoPackage header followed by truncated WKB in lane 12
-        conn.execute("UPDATE lanes_polygons SET geom = ? WHERE fid = 12", (b"GP" + bytes([0, 1]) + struct.pack("<i", 32611) + b"\x01\x03\x00",))
+        conn.execute(
+            "UPDATE lanes_polygons SET geom = ? WHERE fid = 12",
+            (b"GP" + bytes([0, 1]) + struct.pack("<i", 32611) + b"\x01\x03\x00",),
+        )
     with pytest.raises(InputError, match="lanes_polygons/12"):
         load_nuplan_map(str(path), "corrupt")
     (tmp_path / "junk.gpkg").write_bytes(b"not sqlite at all" * 10)

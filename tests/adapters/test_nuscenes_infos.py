@@ -78,11 +78,15 @@ def test_cli_converts_the_keyframe_pickle(real_data: Path, tmp_path: Path) -> No
     result = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(real_data / INFO), str(tmp_path / "ds")])
     assert result.exit_code == 0, result.output
     assert "1 samples, 69 boxes, 7 sensor refs" in result.output
-    bad = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(real_data / INFO), str(tmp_path / "ds2"), "--legacy-boxes", "v2"])
+    bad = CliRunner().invoke(
+        app, ["convert", "nuscenes-infos", str(real_data / INFO), str(tmp_path / "ds2"), "--legacy-boxes", "v2"]
+    )
     assert bad.exit_code == 2 and "v0 or v1" in bad.output
 
 
-def test_cli_keeps_keyframes_whose_camera_files_are_absent_and_requires_them_on_request(real_data: Path, tmp_path: Path) -> None:
+def test_cli_keeps_keyframes_whose_camera_files_are_absent_and_requires_them_on_request(
+    real_data: Path, tmp_path: Path
+) -> None:
     """The real Lyft info pickle lists six cameras whose images are not shipped: kept and counted by
     default; with --require-sensors its one scene is skipped and the command exits 2 saying why."""
     info = real_data / LYFT / "lyft_infos.pkl"
@@ -92,7 +96,9 @@ def test_cli_keeps_keyframes_whose_camera_files_are_absent_and_requires_them_on_
     cameras = {c["channel"] for c in manifest.absent_sensors}
     assert manifest.counts["samples"] == 1 and len(cameras) == 6 and all(c.startswith("CAM_") for c in cameras)
     assert f"{manifest.counts['absent_sensors']} sensor files absent" in result.stdout
-    required = CliRunner().invoke(app, ["convert", "nuscenes-infos", str(info), str(tmp_path / "req"), "--require-sensors"])
+    required = CliRunner().invoke(
+        app, ["convert", "nuscenes-infos", str(info), str(tmp_path / "req"), "--require-sensors"]
+    )
     assert isinstance(required.exception, NothingConverted) and required.exception.exit_code == 2
     assert "1 skipped as bad input" in str(required.exception) and ".jpeg" in str(required.exception)
 
@@ -105,7 +111,11 @@ def test_lidar_points_project_into_cam_front(real_data: Path) -> None:
     in_cam = _transform(points, np.linalg.inv(cam.sensor_to_ego.matrix))
     # "in front": depth > 1 m and within 25 deg left/right and 15 deg up/down of the optical axis
     # (the image spans about 32 x 20 deg each side)
-    ahead = (in_cam[:, 2] > 1.0) & (np.abs(np.arctan2(in_cam[:, 0], in_cam[:, 2])) < np.radians(25)) & (np.abs(np.arctan2(in_cam[:, 1], in_cam[:, 2])) < np.radians(15))
+    ahead = (
+        (in_cam[:, 2] > 1.0)
+        & (np.abs(np.arctan2(in_cam[:, 0], in_cam[:, 2])) < np.radians(25))
+        & (np.abs(np.arctan2(in_cam[:, 1], in_cam[:, 2])) < np.radians(15))
+    )
     assert ahead.sum() > 1500
     uvw = in_cam[ahead] @ cam.intrinsics.T
     uv = uvw[:, :2] / uvw[:, 2:]
@@ -114,8 +124,12 @@ def test_lidar_points_project_into_cam_front(real_data: Path) -> None:
     # and the pixels are where mmdetection3d's own stored lidar2cam + cam2img put them
     entry = load_pickle(real_data / INFO)["data_list"][0]
     raw = entry["images"]["CAM_FRONT"]
-    lidar_points = np.fromfile(real_data / KEYFRAME / entry["lidar_points"]["lidar_path"], dtype=np.float32).reshape(-1, 5)[:, :3]
-    theirs = _transform(lidar_points.astype(np.float64)[ahead], np.asarray(raw["lidar2cam"])) @ np.asarray(raw["cam2img"]).T
+    lidar_points = np.fromfile(real_data / KEYFRAME / entry["lidar_points"]["lidar_path"], dtype=np.float32).reshape(
+        -1, 5
+    )[:, :3]
+    theirs = (
+        _transform(lidar_points.astype(np.float64)[ahead], np.asarray(raw["lidar2cam"])) @ np.asarray(raw["cam2img"]).T
+    )
     np.testing.assert_allclose(theirs[:, :2] / theirs[:, 2:], uv, atol=0.01)
 
 
@@ -149,7 +163,11 @@ def test_boxes_hold_their_annotated_lidar_points(real_data: Path) -> None:
         d = points - box.center
         c, s = np.cos(box.yaw), np.sin(box.yaw)
         along, across = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
-        inside = (np.abs(along) <= box.size[0] / 2) & (np.abs(across) <= box.size[1] / 2) & (np.abs(d[:, 2]) <= box.size[2] / 2)
+        inside = (
+            (np.abs(along) <= box.size[0] / 2)
+            & (np.abs(across) <= box.size[1] / 2)
+            & (np.abs(d[:, 2]) <= box.size[2] / 2)
+        )
         counts.append(int(inside.sum()))
         annotated.append(box.num_lidar_points)
     counts, annotated = np.array(counts), np.array(annotated)
@@ -219,13 +237,24 @@ def _assert_same_sample(a: Sample, b: Sample) -> None:
     np.testing.assert_allclose(a.ego.pose.matrix, b.ego.pose.matrix, atol=1e-6)
     assert len(a.boxes) == len(b.boxes)
     for x, y in zip(a.boxes, b.boxes):
-        assert (x.category, x.source_label, x.num_lidar_points, x.num_radar_points) == (y.category, y.source_label, y.num_lidar_points, y.num_radar_points)
+        assert (x.category, x.source_label, x.num_lidar_points, x.num_radar_points) == (
+            y.category,
+            y.source_label,
+            y.num_lidar_points,
+            y.num_radar_points,
+        )
         np.testing.assert_allclose(x.center, y.center, atol=1e-5)
         np.testing.assert_allclose(x.size, y.size, atol=1e-12)
         np.testing.assert_allclose(x.velocity, y.velocity, atol=1e-6)
         assert abs(np.angle(np.exp(1j * (x.yaw - y.yaw)))) < 1e-6
     for x, y in zip(a.sensors, b.sensors, strict=True):
-        assert (x.channel, x.path, x.width, x.height, x.timestamp_us) == (y.channel, y.path, y.width, y.height, y.timestamp_us)
+        assert (x.channel, x.path, x.width, x.height, x.timestamp_us) == (
+            y.channel,
+            y.path,
+            y.width,
+            y.height,
+            y.timestamp_us,
+        )
         np.testing.assert_allclose(x.sensor_to_ego.matrix, y.sensor_to_ego.matrix, atol=1e-6)
 
 
@@ -244,13 +273,17 @@ def test_real_lyft_info_pickles(real_data: Path) -> None:
     raw = load_pickle(real_data / LYFT / "lyft_infos.pkl")
     classes = raw["metainfo"]["CLASSES"]
     assert sample.dataset.value == "lyft"
-    assert [b.source_label for b in sample.boxes] == [classes[i["bbox_label_3d"]] for i in raw["data_list"][0]["instances"]]
+    assert [b.source_label for b in sample.boxes] == [
+        classes[i["bbox_label_3d"]] for i in raw["data_list"][0]["instances"]
+    ]
     assert [b.category.value for b in sample.boxes] == ["car", "other_vehicle", "pedestrian"]
     lidar = next(s for s in sample.sensors if s.channel == "LIDAR_TOP")
     assert lidar.path == "lidar/host-a017_lidar1_1236118886901125926.bin" and (real_data / LYFT / lidar.path).is_file()
     # the legacy pickle of the Lyft tables' sample: the same boxes and cameras as the tables adapter gives
     from_infos = _one_sample(NuScenesInfosAdapter(real_data / LYFT / "lyft_infos_val.pkl", check_files=False))
-    (from_tables,) = (lambda a: a.convert_scene(a.scenes()[0]).samples)(NuScenesAdapter(real_data / LYFT / "v1.01-train", flavour="lyft", check_files=False))
+    (from_tables,) = (lambda a: a.convert_scene(a.scenes()[0]).samples)(
+        NuScenesAdapter(real_data / LYFT / "v1.01-train", flavour="lyft", check_files=False)
+    )
     assert from_infos.token == from_tables.token
     np.testing.assert_allclose(from_infos.ego.pose.matrix, from_tables.ego.pose.matrix, atol=1e-12)
     for x, y in zip(from_infos.boxes, from_tables.boxes, strict=True):
@@ -281,7 +314,11 @@ def test_legacy_sweeps_are_placed_in_the_keyframe_ego_frame(real_data: Path) -> 
     sweeps = [s for s in sample.sensors if s.channel.startswith("LIDAR_TOP_SWEEP_")]
     assert [s.channel for s in sweeps] == [f"LIDAR_TOP_SWEEP_{k}" for k in range(1, 5)]
     for ref, raw in zip(sweeps, entry["sweeps"], strict=False):
-        expected = np.linalg.inv(keyframe) @ matrix(raw["ego2global_translation"], raw["ego2global_rotation"]) @ matrix(raw["sensor2ego_translation"], raw["sensor2ego_rotation"])
+        expected = (
+            np.linalg.inv(keyframe)
+            @ matrix(raw["ego2global_translation"], raw["ego2global_rotation"])
+            @ matrix(raw["sensor2ego_translation"], raw["sensor2ego_rotation"])
+        )
         np.testing.assert_allclose(ref.sensor_to_ego.matrix, expected, atol=1e-6)
         assert ref.timestamp_us == round(raw["timestamp"]) and ref.path.endswith(Path(raw["data_path"]).name)
 
@@ -296,8 +333,17 @@ def test_attributes_come_from_the_cam_instances(real_data: Path, tmp_path: Path)
     sample = _one_sample(NuScenesInfosAdapter(real_data / INFO))
     with open(real_data / INFO, "rb") as f:
         entry = pickle.load(f)["data_list"][0]
-    attribute_names = ("cycle.with_rider", "cycle.without_rider", "pedestrian.moving", "pedestrian.standing",
-                       "pedestrian.sitting_lying_down", "vehicle.moving", "vehicle.parked", "vehicle.stopped", "")  # fmt: skip
+    attribute_names = (
+        "cycle.with_rider",
+        "cycle.without_rider",
+        "pedestrian.moving",
+        "pedestrian.standing",
+        "pedestrian.sitting_lying_down",
+        "vehicle.moving",
+        "vehicle.parked",
+        "vehicle.stopped",
+        "",
+    )
     centres = np.array([b.center for b in sample.boxes])
     sensors = {s.channel: s for s in sample.sensors}
     records, attributed = 0, set()
@@ -313,24 +359,40 @@ def test_attributes_come_from_the_cam_instances(real_data: Path, tmp_path: Path)
             records += 1
             attributed |= {int(hit[0])} if attribute_names[record["attr_label"]] else set()
     assert records == 84
-    kinds = {"pedestrian": "pedestrian.", "car": "vehicle.", "truck": "vehicle.", "bus": "vehicle.", "construction_vehicle": "vehicle.",
-             "trailer": "vehicle.", "bicycle": "cycle.", "motorcycle": "cycle."}  # fmt: skip
+    kinds = {
+        "pedestrian": "pedestrian.",
+        "car": "vehicle.",
+        "truck": "vehicle.",
+        "bus": "vehicle.",
+        "construction_vehicle": "vehicle.",
+        "trailer": "vehicle.",
+        "bicycle": "cycle.",
+        "motorcycle": "cycle.",
+    }
     named = [b for b in sample.boxes if b.attribute]
     assert {i for i, b in enumerate(sample.boxes) if b.attribute} == attributed and len(named) == 43  # of 69 boxes
     for box in named:
         assert box.attribute.startswith(kinds[box.source_label]), (box.source_label, box.attribute)
         speed = float(np.linalg.norm(box.velocity))
         if np.isfinite(speed):
-            assert (speed > 0.5) == box.attribute.endswith(".moving") or box.source_label == "bicycle", (box.attribute, speed)
+            assert (speed > 0.5) == box.attribute.endswith(".moving") or box.source_label == "bicycle", (
+                box.attribute,
+                speed,
+            )
     # a camera record that matches no instance, and an attribute index out of range, name the record
-    for change, field in (({"bbox_3d": [100.0, 0.0, 5.0, 1.0, 1.0, 1.0, 0.0]}, "bbox_3d"), ({"attr_label": 9}, "attr_label")):
+    for change, field in (
+        ({"bbox_3d": [100.0, 0.0, 5.0, 1.0, 1.0, 1.0, 0.0]}, "bbox_3d"),
+        ({"attr_label": 9}, "attr_label"),
+    ):
         data = pickle.loads((real_data / INFO).read_bytes())
         data["data_list"][0]["cam_instances"]["CAM_BACK"][1].update(change)
         bad = tmp_path / f"bad-{field}.pkl"
         bad.write_bytes(pickle.dumps(data))
         with pytest.raises(InputError) as err:
             NuScenesInfosAdapter(bad).scenes()
-        assert err.value.field == field and err.value.record == "ca9a282c9e77460f8360f564131a8af5/cam_instances/CAM_BACK/1"
+        assert (
+            err.value.field == field and err.value.record == "ca9a282c9e77460f8360f564131a8af5/cam_instances/CAM_BACK/1"
+        )
 
 
 def test_bad_pickles_give_clear_errors(real_data: Path, tmp_path: Path) -> None:
@@ -348,14 +410,24 @@ def test_bad_pickles_give_clear_errors(real_data: Path, tmp_path: Path) -> None:
     broken.write_bytes(pickle.dumps(legacy))
     with pytest.raises(InputError) as err:
         NuScenesInfosAdapter(broken, real_data / KEYFRAME).scenes()
-    assert err.value.field == "lidar_path" and err.value.record == "ca9a282c9e77460f8360f564131a8af5" and err.value.path == str(broken)
+    assert (
+        err.value.field == "lidar_path"
+        and err.value.record == "ca9a282c9e77460f8360f564131a8af5"
+        and err.value.path == str(broken)
+    )
     # sensor files that are not there: the keyframe is kept without them, each absence counted
     (tmp_path / "copy.pkl").write_bytes((real_data / INFO).read_bytes())
     manifest = convert(NuScenesInfosAdapter(tmp_path / "copy.pkl"), tmp_path / "ds", progress=False)
-    assert (manifest.counts["samples"], manifest.counts["sensors"], manifest.counts["absent_sensors"]) == (1, 0, 1 + len(CAMERAS))
+    assert (manifest.counts["samples"], manifest.counts["sensors"], manifest.counts["absent_sensors"]) == (
+        1,
+        0,
+        1 + len(CAMERAS),
+    )
     assert {a["channel"] for a in manifest.absent_sensors} == CAMERAS | {"LIDAR_TOP"}
     # ... unless they are required: then the scene is skipped and the reason names the record
-    manifest = convert(NuScenesInfosAdapter(tmp_path / "copy.pkl", require_sensors=True), tmp_path / "req", progress=False)
+    manifest = convert(
+        NuScenesInfosAdapter(tmp_path / "copy.pkl", require_sensors=True), tmp_path / "req", progress=False
+    )
     assert manifest.counts["skipped"] == 1 and "ca9a282c9e77460f8360f564131a8af5" in manifest.skipped[0]["reason"]
 
 
@@ -365,16 +437,34 @@ def test_scenes_ego_trajectories_and_agent_futures_from_keyframes(real_data: Pat
     first = legacy["infos"][0]
     n = len(first["gt_names"])
     first["instance_tokens"] = [f"inst{i}" for i in range(n)]
-    step = 2.0 * Rotation.from_quat([*first["ego2global_rotation"][1:], first["ego2global_rotation"][0]]).apply([1.0, 0.0, 0.0])
-    later = {**first, "token": "later", "timestamp": first["timestamp"] + 500_000, "ego2global_translation": (np.array(first["ego2global_translation"]) + step).tolist()}
-    apart = {**first, "token": "apart", "timestamp": first["timestamp"] + 5_000_000, "instance_tokens": [f"other{i}" for i in range(n)]}
+    step = 2.0 * Rotation.from_quat([*first["ego2global_rotation"][1:], first["ego2global_rotation"][0]]).apply(
+        [1.0, 0.0, 0.0]
+    )
+    later = {
+        **first,
+        "token": "later",
+        "timestamp": first["timestamp"] + 500_000,
+        "ego2global_translation": (np.array(first["ego2global_translation"]) + step).tolist(),
+    }
+    apart = {
+        **first,
+        "token": "apart",
+        "timestamp": first["timestamp"] + 5_000_000,
+        "instance_tokens": [f"other{i}" for i in range(n)],
+    }
     legacy["infos"] = [later, apart, first]  # any order
     path = tmp_path / "three.pkl"
     path.write_bytes(pickle.dumps(legacy))
     adapter = NuScenesInfosAdapter(path, real_data / KEYFRAME)
     assert adapter.scenes() == sorted([first["token"], "apart"])
     s0, s1 = adapter.convert_scene(first["token"]).samples
-    assert (s0.token, s1.token, s0.next_token, s1.prev_token, s1.frame_index) == (first["token"], "later", "later", first["token"], 1)
+    assert (s0.token, s1.token, s0.next_token, s1.prev_token, s1.frame_index) == (
+        first["token"],
+        "later",
+        "later",
+        first["token"],
+        1,
+    )
     assert s0.scene_token == s1.scene_token == first["token"] and s0.log_name == "n015-2018-07-24-11-22-45+0800"
     np.testing.assert_array_equal(s0.ego_future.valid, [True] + [False] * 7)
     # headings are those of horizontal directions seen from the tilted ego frame: 0 to within pitch x roll (~2e-4 rad here)
@@ -406,7 +496,12 @@ def test_command_from_the_logged_future_and_prompt_from_the_pose_history(real_da
     first = legacy["infos"][0]
     q = first["ego2global_rotation"]
     step = Rotation.from_quat([*q[1:], q[0]]).apply([2.0, 2.5, 0.0])
-    later = {**first, "token": "later", "timestamp": first["timestamp"] + 500_000, "ego2global_translation": (np.array(first["ego2global_translation"]) + step).tolist()}
+    later = {
+        **first,
+        "token": "later",
+        "timestamp": first["timestamp"] + 500_000,
+        "ego2global_translation": (np.array(first["ego2global_translation"]) + step).tolist(),
+    }
     legacy["infos"] = [first, later]
     path = tmp_path / "two.pkl"
     path.write_bytes(pickle.dumps(legacy))
@@ -414,5 +509,9 @@ def test_command_from_the_logged_future_and_prompt_from_the_pose_history(real_da
     assert manifest.source["options"]["command_rule"] == COMMAND_RULE
     s0, s1 = Dataset(tmp_path / "ds").iter_samples()
     assert (s0.command.value, s1.command.value) == ("left", "unknown")  # the last keyframe has no future
-    assert s0.prompt.startswith("The navigation information is: left. The current position is (0.00,0.00). Current velocity is: (4.00,5.00)")
-    assert s1.prompt.startswith("The navigation information is: unknown.") and s1.prompt.endswith("with 8 new waypoints.")
+    assert s0.prompt.startswith(
+        "The navigation information is: left. The current position is (0.00,0.00). Current velocity is: (4.00,5.00)"
+    )
+    assert s1.prompt.startswith("The navigation information is: unknown.") and s1.prompt.endswith(
+        "with 8 new waypoints."
+    )

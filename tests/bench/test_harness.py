@@ -30,7 +30,9 @@ def test_timing_of_a_known_sequence() -> None:
 
 def test_time_call_times_every_repeat_after_the_warmup_and_returns_the_last_result() -> None:
     calls, before = [], []
-    timing, last = time_call(lambda: calls.append(len(calls)) or len(calls), repeat=4, warmup=2, before=lambda: before.append(1))
+    timing, last = time_call(
+        lambda: calls.append(len(calls)) or len(calls), repeat=4, warmup=2, before=lambda: before.append(1)
+    )
     assert timing.runs == 4 and len(calls) == 6 and len(before) == 6  # before runs ahead of warm-ups too
     assert last == 6 and all(w >= 0 for w in timing.wall_s) and timing.cpu_s == ()
     with pytest.raises(ValueError, match="repeat"):
@@ -49,11 +51,15 @@ def test_time_command_times_whole_processes_with_their_cpu_seconds() -> None:
 
 
 #: A child that writes what it sees of the thread pins (and torch's pool) to the file argv[1].
-REPORT_THREADS = ("import json, os, sys, torch; open(sys.argv[1], 'w').write(json.dumps("
-                  "{**{k: os.environ.get(k) for k in %r}, 'torch': torch.get_num_threads()}))")  # fmt: skip
+REPORT_THREADS = (
+    "import json, os, sys, torch; open(sys.argv[1], 'w').write(json.dumps("
+    "{**{k: os.environ.get(k) for k in %r}, 'torch': torch.get_num_threads()}))"
+)
 
 
-def test_pinned_threads_reach_the_case_process_its_torch_and_its_children(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+def test_pinned_threads_reach_the_case_process_its_torch_and_its_children(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     torch = pytest.importorskip("torch")
     for name in harness.THREAD_VARIABLES:
         monkeypatch.delenv(name, raising=False)
@@ -65,7 +71,12 @@ def test_pinned_threads_reach_the_case_process_its_torch_and_its_children(monkey
         pin_threads(2)  # what run_case does in the case process
         assert torch.get_num_threads() == 2
         report = tmp_path / "threads.json"
-        time_command([sys.executable, "-c", REPORT_THREADS % (harness.THREAD_VARIABLES,), str(report)], "child", repeat=1, warmup=0)
+        time_command(
+            [sys.executable, "-c", REPORT_THREADS % (harness.THREAD_VARIABLES,), str(report)],
+            "child",
+            repeat=1,
+            warmup=0,
+        )
         assert json.loads(report.read_text()) == {**dict.fromkeys(harness.THREAD_VARIABLES, "2"), "torch": 2}
     finally:
         torch.set_num_threads(before)

@@ -15,11 +15,24 @@ from cmmi_bench.cli.bench import _markdown, _suite
 _, harness = _suite()
 
 
-def result(name: str = "box-collision", agree: bool | None = True, anchors: tuple[tuple[str, tuple[float, ...]], ...] = (("ref", (5.0,)),)):
+def result(
+    name: str = "box-collision",
+    agree: bool | None = True,
+    anchors: tuple[tuple[str, tuple[float, ...]], ...] = (("ref", (5.0,)),),
+):
     """A CaseResult whose ours runs 0.4, 0.5, 0.6 s, with the given anchors (name, runs)."""
-    return harness.CaseResult(name, "pairs", "10 pairs", harness.Timing((0.6, 0.4, 0.5)), "fast", agree,
-                              anchors=tuple(harness.Anchor(n, harness.Timing(runs), 0.0) for n, runs in anchors),
-                              agree=agree, threads=1, details={"overlapping_pairs": 3})  # fmt: skip
+    return harness.CaseResult(
+        name,
+        "pairs",
+        "10 pairs",
+        harness.Timing((0.6, 0.4, 0.5)),
+        "fast",
+        agree,
+        anchors=tuple(harness.Anchor(n, harness.Timing(runs), 0.0) for n, runs in anchors),
+        agree=agree,
+        threads=1,
+        details={"overlapping_pairs": 3},
+    )
 
 
 def test_every_case_loads_and_lists_its_target() -> None:
@@ -53,7 +66,15 @@ def test_results_json_records_the_machine_the_schema_and_every_run(tmp_path: Pat
     assert {"cpu", "cores", "python", "torch", "date_utc"} <= set(content["machine"])
     case = content["cases"][0]
     assert case["speedup"] == pytest.approx(4.0) and case["fastest_anchor"] == "fast" and case["threads"] == 1
-    assert case["ours"] | {"wall_s": None} == {"median_s": 0.5, "min_s": 0.4, "max_s": 0.6, "runs": 3, "wall_s": None, "cpu_s": [], "peak_mb": []}
+    assert case["ours"] | {"wall_s": None} == {
+        "median_s": 0.5,
+        "min_s": 0.4,
+        "max_s": 0.6,
+        "runs": 3,
+        "wall_s": None,
+        "cpu_s": [],
+        "peak_mb": [],
+    }
     assert case["ours"]["wall_s"] == [0.6, 0.4, 0.5]
     assert harness.CaseResult.from_json(case) == r  # run_isolated reads a case's result back this way
 
@@ -68,9 +89,14 @@ def test_markdown_document_holds_the_table_the_runs_the_threads_and_every_anchor
     text = _markdown([r], harness.machine(), quick=True, thread_variables=harness.THREAD_VARIABLES)
     assert "| box-collision | 10 pairs | 1 | 0.500 [0.400, 0.600] x3 | 5.000 [4.000, 6.000] x3 | 10.00 |" in text
     assert "--quick" in text and "overlapping_pairs: 3" in text and "OMP_NUM_THREADS" in text
-    assert "- anchor (fastest): shapely: 5.000 [4.000, 6.000] x3 s" in text and "- anchor: slower: 7.000 [7.000, 7.000] x1 s" in text
+    assert (
+        "- anchor (fastest): shapely: 5.000 [4.000, 6.000] x3 s" in text
+        and "- anchor: slower: 7.000 [7.000, 7.000] x1 s" in text
+    )
     single = _markdown([result()], harness.machine(), quick=False, thread_variables=harness.THREAD_VARIABLES)
-    assert "- anchor: ref: 5.000 [5.000, 5.000] x1 s" in single and "--quick" not in single  # one anchor: nothing to rank
+    assert (
+        "- anchor: ref: 5.000 [5.000, 5.000] x1 s" in single and "--quick" not in single
+    )  # one anchor: nothing to rank
 
 
 def test_a_case_whose_outputs_disagree_fails_the_run(monkeypatch: pytest.MonkeyPatch) -> None:

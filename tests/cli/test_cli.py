@@ -8,11 +8,27 @@ import pytest
 
 from cmmi_bench.core.store import DatasetWriter, SourceInfo
 
-COMMANDS = ["convert", "validate", "info", "train", "run", "eval", "table", "plot", "models", "viz", "export-mcap", "demo", "bench"]
+COMMANDS = [
+    "convert",
+    "validate",
+    "info",
+    "train",
+    "run",
+    "eval",
+    "table",
+    "plot",
+    "models",
+    "viz",
+    "export-mcap",
+    "demo",
+    "bench",
+]
 
 
 def cli(*args, check_rc=None):
-    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *map(str, args)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", *map(str, args)], capture_output=True, text=True, timeout=120
+    )
     if check_rc is not None:
         assert proc.returncode == check_rc, proc.stderr + proc.stdout
     return proc
@@ -69,5 +85,7 @@ def test_bad_input_is_exit_2_on_stderr_without_traceback(tmp_path):
 
 
 def test_open_loop_on_a_folder_that_is_not_a_dataset_is_exit_2(tmp_path):
-    proc = cli("eval", "nuscenes-plan", "--data", tmp_path, "--convention", "uniad", "--out", tmp_path / "o", check_rc=2)
+    proc = cli(
+        "eval", "nuscenes-plan", "--data", tmp_path, "--convention", "uniad", "--out", tmp_path / "o", check_rc=2
+    )
     assert "manifest.json" in proc.stderr and not (tmp_path / "o").exists()

@@ -84,7 +84,9 @@ def test_an_input_that_does_not_exist_is_exit_2_naming_it(args, tmp_path):
     argv = [a.format(missing=missing, tmp=tmp_path) for a in args]
     # a wide terminal, so that the usage-error box does not break the path across lines
     env = dict(os.environ, COLUMNS="1000")
-    proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *argv], capture_output=True, text=True, timeout=120, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", *argv], capture_output=True, text=True, timeout=120, env=env
+    )
     assert proc.returncode == 2, proc.stderr
     assert proc.stdout == "" and "Traceback" not in proc.stderr
     assert "no-such-input" in proc.stderr

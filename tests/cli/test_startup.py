@@ -23,7 +23,9 @@ _REPORT = "\nimport json, sys\nprint(json.dumps(sorted(m for m in {heavy!r} if m
 
 def _loaded(code: str, heavy: tuple[str, ...] = HEAVY) -> list[str]:
     """The modules of ``heavy`` that a fresh interpreter holds after running ``code``."""
-    proc = subprocess.run([sys.executable, "-c", code + _REPORT.format(heavy=heavy)], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code + _REPORT.format(heavy=heavy)], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
@@ -54,8 +56,10 @@ for args in [["--help"], *([*p, "--help"] for p in paths)]:
 
 def test_the_commands_that_need_no_torch_run_without_it(tmp_path: Path) -> None:
     csv = tmp_path / "scores.csv"  # a NAVSIM v1 score CSV of one token (its columns as run_pdm_score.py writes them)
-    csv.write_text(",token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,"
-                   "time_to_collision_within_bound,comfort,score\n0,t0,True,1.0,1.0,1.0,0.5,1.0,1.0,0.7142857142857143\n")  # fmt: skip
+    csv.write_text(
+        ",token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,"
+        "time_to_collision_within_bound,comfort,score\n0,t0,True,1.0,1.0,1.0,0.5,1.0,1.0,0.7142857142857143\n"
+    )
     code = f"""
 import sys
 sys.path.insert(0, {str(TOOLS)!r})

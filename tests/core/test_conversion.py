@@ -36,12 +36,33 @@ class CountingAdapter(Adapter):
             raise InputError(f"/src/{scene_id}.json", "ego_pose", "a finite pose", record=f"{scene_id}/0", got="NaN")
         map_id = f"town-{i % 2}"
         samples = [
-            Sample(f"{scene_id}/{k}", "synthetic", "train", scene_id, "log", "town", 10**15 + k, k,
-                   EgoState(Pose([i, k, 0], [1, 0, 0, 0]), (1.0, 0.0), (0.0, 0.0), 0.0), map_id=map_id,
-                   sensors=(SensorRef("CAM_FRONT", "camera", payload_path(f"{scene_id}/{k}.jpg"), "jpg", 10**15 + k,
-                                      Pose.identity(), 4, 4, np.eye(3)),))
+            Sample(
+                f"{scene_id}/{k}",
+                "synthetic",
+                "train",
+                scene_id,
+                "log",
+                "town",
+                10**15 + k,
+                k,
+                EgoState(Pose([i, k, 0], [1, 0, 0, 0]), (1.0, 0.0), (0.0, 0.0), 0.0),
+                map_id=map_id,
+                sensors=(
+                    SensorRef(
+                        "CAM_FRONT",
+                        "camera",
+                        payload_path(f"{scene_id}/{k}.jpg"),
+                        "jpg",
+                        10**15 + k,
+                        Pose.identity(),
+                        4,
+                        4,
+                        np.eye(3),
+                    ),
+                ),
+            )
             for k in range(i % 3 + 1)
-        ]  # fmt: skip
+        ]
         elements = [MapElement(map_id, "da", "drivable_area", shapely.box(-50, -50, 50, 50))]
         payloads = {f"{scene_id}/{k}.jpg": bytes([i, k]) for k in range(len(samples))}
         return SceneData(samples, {map_id: elements}, payloads)
@@ -155,7 +176,17 @@ class OutOfRangeAdapter(CountingAdapter):
         if int(scene_id.split("-")[1]) != self.bad_value_scene:
             return data
         first = data.samples[0]
-        box = Box3D(f"{first.token}-b0", "track-0", "car", "car", (5.0, 0.0, 0.0), (4.0, 2.0, 1.5), 0.0, (0.0, 0.0), num_lidar_points=self.points)
+        box = Box3D(
+            f"{first.token}-b0",
+            "track-0",
+            "car",
+            "car",
+            (5.0, 0.0, 0.0),
+            (4.0, 2.0, 1.5),
+            0.0,
+            (0.0, 0.0),
+            num_lidar_points=self.points,
+        )
         return SceneData([dataclasses.replace(first, boxes=(box,)), *data.samples[1:]], data.maps, data.payloads)
 
 
@@ -165,12 +196,24 @@ def test_a_value_its_column_cannot_hold_skips_the_scene_naming_the_field_and_the
     assert manifest.scenes == ("scene-00", "scene-02") and manifest.counts["skipped"] == 1
     skipped = manifest.skipped[0]
     assert skipped["scene"] == "scene-01" and skipped["record"] == "scene-01/0-b0"
-    assert "/src/out-of-range" in skipped["reason"] and "boxes.num_lidar_points" in skipped["reason"] and str(points) in skipped["reason"]
+    assert (
+        "/src/out-of-range" in skipped["reason"]
+        and "boxes.num_lidar_points" in skipped["reason"]
+        and str(points) in skipped["reason"]
+    )
     with pytest.raises(InputError) as err:
         convert(OutOfRangeAdapter(3, points), tmp_path / "strict", strict=True, progress=False)
-    assert err.value.field == "boxes.num_lidar_points" and err.value.record == "scene-01/0-b0" and err.value.path == "/src/out-of-range"
+    assert (
+        err.value.field == "boxes.num_lidar_points"
+        and err.value.record == "scene-01/0-b0"
+        and err.value.path == "/src/out-of-range"
+    )
     # stopped before any part of scene-01 was written (boxes go first): only scene-00's parts are there
-    assert [len(list((tmp_path / "strict" / t).glob("*.parquet"))) for t in ("boxes", "sensors", "samples")] == [1, 1, 1]
+    assert [len(list((tmp_path / "strict" / t).glob("*.parquet"))) for t in ("boxes", "sensors", "samples")] == [
+        1,
+        1,
+        1,
+    ]
 
 
 def test_the_int32_edges_are_held(tmp_path):
@@ -190,15 +233,25 @@ class AbsentCameraAdapter(CountingAdapter):
         if int(scene_id.split("-")[1]) % 2 == 0:
             return data
         files = SensorFiles(require=False)
-        samples = [dataclasses.replace(s, sensors=()) for s in data.samples
-                   if not files.present(Path("/nowhere") / f"{s.token}.jpg", sample_token=s.token, channel="CAM_FRONT", rel=f"{s.token}.jpg")]
+        samples = [
+            dataclasses.replace(s, sensors=())
+            for s in data.samples
+            if not files.present(
+                Path("/nowhere") / f"{s.token}.jpg", sample_token=s.token, channel="CAM_FRONT", rel=f"{s.token}.jpg"
+            )
+        ]
         return SceneData(samples, data.maps, {}, absent_sensors=tuple(files.absent))
 
 
 def test_absent_sensors_are_counted_per_scene_and_channel_and_survive_a_resume(tmp_path, monkeypatch):
-    expected = [{"scene": f"scene-{i:02d}", "channel": "CAM_FRONT", "keyframes": i % 3 + 1, "example": f"scene-{i:02d}/0.jpg"} for i in (1, 3)]
+    expected = [
+        {"scene": f"scene-{i:02d}", "channel": "CAM_FRONT", "keyframes": i % 3 + 1, "example": f"scene-{i:02d}/0.jpg"}
+        for i in (1, 3)
+    ]
     manifest = convert(AbsentCameraAdapter(5), tmp_path / "ref", progress=False)
-    assert list(manifest.absent_sensors) == expected and manifest.counts["absent_sensors"] == sum(e["keyframes"] for e in expected)
+    assert list(manifest.absent_sensors) == expected and manifest.counts["absent_sensors"] == sum(
+        e["keyframes"] for e in expected
+    )
     assert manifest.counts["samples"] == sum(i % 3 + 1 for i in range(5))  # no keyframe lost
     assert list(Dataset(tmp_path / "ref").manifest.absent_sensors) == expected  # as written to manifest.json
 
@@ -231,7 +284,10 @@ def test_a_conversion_without_samples_is_an_error_quoting_the_reasons(tmp_path):
     message = str(err.value)
     assert err.value.exit_code == 2 and "wrote 0 samples" in message and "5 skipped as bad input" in message
     assert message.count("ego_pose") == QUOTED_REASONS and f"and {5 - QUOTED_REASONS} more" in message
-    assert require_samples(tmp_path / "ok", convert(CountingAdapter(1), tmp_path / "ok", progress=False)).counts["samples"] == 1
+    assert (
+        require_samples(tmp_path / "ok", convert(CountingAdapter(1), tmp_path / "ok", progress=False)).counts["samples"]
+        == 1
+    )
 
 
 def test_a_record_validate_would_flag_never_enters_the_store(tmp_path):
@@ -248,7 +304,10 @@ def test_a_record_validate_would_flag_never_enters_the_store(tmp_path):
 
     manifest = convert(Absurd(3, 10), tmp_path / "ds", progress=False)
     assert manifest.scenes == ("scene-00", "scene-02") and manifest.skipped[0]["record"] == "scene-01/0#0"
-    assert "size not in (0, 60] m" in manifest.skipped[0]["reason"] and "/src/out-of-range" in manifest.skipped[0]["reason"]
+    assert (
+        "size not in (0, 60] m" in manifest.skipped[0]["reason"]
+        and "/src/out-of-range" in manifest.skipped[0]["reason"]
+    )
     assert validate_dataset(tmp_path / "ds").ok
     with pytest.raises(InputError) as err:
         convert(Absurd(3, 10), tmp_path / "strict", strict=True, progress=False)

@@ -18,9 +18,19 @@ def test_input_error_pickles_by_its_fields() -> None:
     error = InputError("ds/samples.parquet", "ego_rotation", "a unit quaternion", record="tok1", got="norm 2.0")
     copy = pickle.loads(pickle.dumps(error))
     assert type(copy) is InputError and str(copy) == str(error)
-    assert (copy.path, copy.field, copy.expected, copy.record, copy.got) == ("ds/samples.parquet", "ego_rotation", "a unit quaternion", "tok1", "norm 2.0")
+    assert (copy.path, copy.field, copy.expected, copy.record, copy.got) == (
+        "ds/samples.parquet",
+        "ego_rotation",
+        "a unit quaternion",
+        "tok1",
+        "norm 2.0",
+    )
     missing = pickle.loads(pickle.dumps(MissingExtra("ray", "ray", "--executor ray")))
-    assert type(missing) is MissingExtra and (missing.extra, missing.package, missing.what) == ("ray", "ray", "--executor ray")
+    assert type(missing) is MissingExtra and (missing.extra, missing.package, missing.what) == (
+        "ray",
+        "ray",
+        "--executor ray",
+    )
     assert missing.exit_code == 2
 
 

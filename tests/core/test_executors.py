@@ -67,8 +67,23 @@ def test_ray_keeps_order_and_raises_the_tasks_own_error(local_ray):
 
 def test_cli_convert_on_ray_writes_the_same_bytes(local_ray, local_dataset, tmp_path):
     out = tmp_path / "ray"
-    args = ["convert", "synthetic", str(out), "--scenes", str(SCENES), "--seed", str(SEED), "--duration", str(DURATION),
-            "--event-share", "1", "--image-size", f"{IMAGE[0]}x{IMAGE[1]}", "--executor", "ray"]  # fmt: skip
+    args = [
+        "convert",
+        "synthetic",
+        str(out),
+        "--scenes",
+        str(SCENES),
+        "--seed",
+        str(SEED),
+        "--duration",
+        str(DURATION),
+        "--event-share",
+        "1",
+        "--image-size",
+        f"{IMAGE[0]}x{IMAGE[1]}",
+        "--executor",
+        "ray",
+    ]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
     ray_files, local_files = _files(out), _files(local_dataset)
@@ -100,8 +115,22 @@ def test_navsim_eval_on_ray_in_chunks_equals_local(local_ray, local_dataset, tmp
     scenes = local.summary()["scenes"]
     assert scenes > 4  # more chunks than one
     out = tmp_path / "ray"
-    args = ["eval", "navsim", "--data", str(local_dataset), "--pred", "expert", "--version", "v2", "--out", str(out),
-            "--executor", "ray", "--chunk-scenes", "3"]  # fmt: skip
+    args = [
+        "eval",
+        "navsim",
+        "--data",
+        str(local_dataset),
+        "--pred",
+        "expert",
+        "--version",
+        "v2",
+        "--out",
+        str(out),
+        "--executor",
+        "ray",
+        "--chunk-scenes",
+        "3",
+    ]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
     report = json.loads((out / "metrics.json").read_text())

@@ -30,7 +30,9 @@ def test_quaternion_multiply_composes_rotations():
     np.testing.assert_allclose(g.quaternion_multiply(a, b), g.quaternion_from_yaw(0.8), atol=1e-15)
     qx = np.array([np.cos(0.2), np.sin(0.2), 0.0, 0.0])
     np.testing.assert_allclose(
-        g.quaternion_to_matrix(g.quaternion_multiply(a, qx)), g.quaternion_to_matrix(a) @ g.quaternion_to_matrix(qx), atol=1e-15
+        g.quaternion_to_matrix(g.quaternion_multiply(a, qx)),
+        g.quaternion_to_matrix(a) @ g.quaternion_to_matrix(qx),
+        atol=1e-15,
     )
 
 
@@ -51,7 +53,9 @@ def test_se2_round_trip():
     np.testing.assert_allclose(g.wrap_angle(back[:, 2] - poses[:, 2]), 0.0, atol=1e-12)
 
 
-@pytest.mark.parametrize("angle, wrapped", [(np.pi, -np.pi), (-np.pi, -np.pi), (3 * np.pi, -np.pi), (0.5, 0.5), (-7.0, -7.0 + 2 * np.pi)])
+@pytest.mark.parametrize(
+    "angle, wrapped", [(np.pi, -np.pi), (-np.pi, -np.pi), (3 * np.pi, -np.pi), (0.5, 0.5), (-7.0, -7.0 + 2 * np.pi)]
+)
 def test_wrap_angle(angle, wrapped):
     assert g.wrap_angle(angle) == pytest.approx(wrapped)
 

@@ -16,9 +16,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 from nuscenes_detection_cases import make_case, write_case  # noqa: E402
 
 #: Real JSON files of ../shared/real (AV2 map and Sim(2) files, Bench2Drive result files).
-REAL_FILES = ("argoverse2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/map/log_map_archive_7fab2350-7eaf-3b7e-a39d-6937a4c1bede____PIT_city_47896.json",
-              "argoverse2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/map/7fab2350-7eaf-3b7e-a39d-6937a4c1bede___img_Sim2_city.json",
-              "bench2drive/merged/VAD.json", "bench2drive/lead_tfv6/per_route/14909/checkpoint_endpoint.json")  # fmt: skip
+REAL_FILES = (
+    "argoverse2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/map/log_map_archive_7fab2350-7eaf-3b7e-a39d-6937a4c1bede____PIT_city_47896.json",
+    "argoverse2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/map/7fab2350-7eaf-3b7e-a39d-6937a4c1bede___img_Sim2_city.json",
+    "bench2drive/merged/VAD.json",
+    "bench2drive/lead_tfv6/per_route/14909/checkpoint_endpoint.json",
+)
 
 
 def assert_identical(ours: Any, theirs: Any, where: str = "$") -> None:
@@ -55,21 +58,33 @@ def test_real_files_read_identically(real_data: Path) -> None:
         assert_identical(load_json(real_data / name), json_load(real_data / name), name)
 
 
-@pytest.mark.parametrize("text", [
-    '{"v": [NaN, 1.5, -0.0, 0.0, 5e-324, 1e-400, -1e-400, 2.2250738585072014e-308, 1.7976931348623157e308, 0.1, 1e22]}',
-    '[18446744073709551616, -0, 1E5, 1.0, 3]',  # an integer beyond 64 bits, "-0" (an int), exponents
-    '{"a": 1, "a": 2, "b": {"c": [NaN, {"d": NaN}], "e": NaN}}',  # duplicate keys; NaN at every depth
-    'NaN', '[[NaN, [NaN]], NaN]', '{"s": "NaN in a string", "v": NaN}', '{"s": "a, NaN]", "v": [NaN]}',
-    '{"n": null, "v": NaN}', '{"v": Infinity, "w": -Infinity, "x": NaN}', '{"s": "\\u00e9t\\u00e9", "t": "été"}',
-    '["\\ud800"]', '[1e400]', ' \t\r\n[1]\n',
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "text",
+    [
+        '{"v": [NaN, 1.5, -0.0, 0.0, 5e-324, 1e-400, -1e-400, 2.2250738585072014e-308, 1.7976931348623157e308, 0.1, 1e22]}',
+        "[18446744073709551616, -0, 1E5, 1.0, 3]",  # an integer beyond 64 bits, "-0" (an int), exponents
+        '{"a": 1, "a": 2, "b": {"c": [NaN, {"d": NaN}], "e": NaN}}',  # duplicate keys; NaN at every depth
+        "NaN",
+        "[[NaN, [NaN]], NaN]",
+        '{"s": "NaN in a string", "v": NaN}',
+        '{"s": "a, NaN]", "v": [NaN]}',
+        '{"n": null, "v": NaN}',
+        '{"v": Infinity, "w": -Infinity, "x": NaN}',
+        '{"s": "\\u00e9t\\u00e9", "t": "été"}',
+        '["\\ud800"]',
+        "[1e400]",
+        " \t\r\n[1]\n",
+    ],
+)
 def test_edge_cases_read_identically(tmp_path: Path, text: str) -> None:
     path = tmp_path / "a.json"
     path.write_text(text, encoding="utf-8")
     assert_identical(load_json(path), json_load(path))
 
 
-@pytest.mark.parametrize("raw", [b"[1,]", b'{"a": 1} x', b"\xef\xbb\xbf[1]", b'["a\x01"]', b"[nan]", b"[-NaN]", b"", b"\xff[1]"])
+@pytest.mark.parametrize(
+    "raw", [b"[1,]", b'{"a": 1} x', b"\xef\xbb\xbf[1]", b'["a\x01"]', b"[nan]", b"[-NaN]", b"", b"\xff[1]"]
+)
 def test_invalid_input_raises_what_json_load_raises(tmp_path: Path, raw: bytes) -> None:
     path = tmp_path / "a.json"
     path.write_bytes(raw)
@@ -78,4 +93,3 @@ def test_invalid_input_raises_what_json_load_raises(tmp_path: Path, raw: bytes) 
     with pytest.raises(type(theirs.value)) as ours:
         load_json(path)
     assert str(ours.value) == str(theirs.value)
-

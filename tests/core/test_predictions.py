@@ -54,7 +54,9 @@ def test_duplicate_tokens_and_wrong_types(tmp_path):
     frame = predictions_frame(_predictions())
     with pytest.raises(InputError, match="unique tokens"):
         write_run(tmp_path, RunInfo(model="x"), pl.concat([frame, frame]))
-    frame.with_columns(pl.col("trajectory").cast(pl.List(pl.List(pl.Float64)))).write_parquet(tmp_path / "predictions.parquet")
+    frame.with_columns(pl.col("trajectory").cast(pl.List(pl.List(pl.Float64)))).write_parquet(
+        tmp_path / "predictions.parquet"
+    )
     with pytest.raises(InputError, match="field 'trajectory'"):
         read_predictions(tmp_path)
     (tmp_path / "predictions.parquet").write_bytes(b"PAR1 truncated")
@@ -70,5 +72,7 @@ def test_run_json_records_the_environment(tmp_path):
     env = read_run(tmp_path)["environment"]
     assert env["dependencies"]["numpy"] == version("numpy") and env["dependencies"]["torch"] == version("torch")
     # the tests run from a git checkout (CI clones one): the commit is the checkout's HEAD
-    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent).stdout.strip()
+    head = subprocess.run(
+        ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
+    ).stdout.strip()
     assert env["git_commit"] == head and isinstance(env["git_dirty"], bool)

@@ -20,8 +20,10 @@ from cmmi_bench.core.schema import FUTURE_TIMES_S, EgoState, Pose, Sample, Traje
 from cmmi_bench.core.store import Dataset, SourceInfo
 
 #: The WAM-Flow agent's prompt (``wam_flow_agent.py``) without its image placeholder, written out by hand.
-WAM_FLOW = ("The navigation information is: {}. The current position is (0.00,0.00). Current velocity is: ({}) and current "
-            "accelerate is: ({}). Predict the optimal driving action for the next 4 seconds with 8 new waypoints.")  # fmt: skip
+WAM_FLOW = (
+    "The navigation information is: {}. The current position is (0.00,0.00). Current velocity is: ({}) and current "
+    "accelerate is: ({}). Predict the optimal driving action for the next 4 seconds with 8 new waypoints."
+)
 
 
 def _future(lateral_at: dict[float, float], valid_until_s: float = 4.0) -> Trajectory:
@@ -55,7 +57,9 @@ def _sample(**kw) -> Sample:
 
 def test_prompt_is_the_wam_flow_wording_from_the_sample():
     assert navigation_prompt(_sample(command="left")) == WAM_FLOW.format("left", "7.26,-0.00", "-1.00,0.30")
-    assert navigation_prompt(_sample(), "turn right at the next intersection") == WAM_FLOW.format("turn right at the next intersection", "7.26,-0.00", "-1.00,0.30")
+    assert navigation_prompt(_sample(), "turn right at the next intersection") == WAM_FLOW.format(
+        "turn right at the next intersection", "7.26,-0.00", "-1.00,0.30"
+    )
     assert with_prompt(_sample(prompt="kept")).prompt == "kept"
 
 
@@ -71,7 +75,12 @@ class _NoPromptAdapter(Adapter):
         return ["sc"]
 
     def convert_scene(self, scene_id: str) -> SceneData:
-        return SceneData([dataclasses.replace(_sample(command="right"), token="a"), dataclasses.replace(_sample(), token="b", prompt="own words")])
+        return SceneData(
+            [
+                dataclasses.replace(_sample(command="right"), token="a"),
+                dataclasses.replace(_sample(), token="b", prompt="own words"),
+            ]
+        )
 
 
 def test_the_conversion_driver_gives_every_sample_without_one_a_prompt(tmp_path):

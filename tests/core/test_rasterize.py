@@ -11,10 +11,14 @@ from cmmi_bench.core.schema import MapElement, MapLayer
 
 def test_rasterised_polygons_have_the_devkit_pixels() -> None:
     walkway = MapElement("m", "w", MapLayer.walkway, shapely.box(0.0, 0.0, 10.0, 5.0))
-    ring = MapElement("m", "d", MapLayer.drivable_area, shapely.box(-10, -10, 10, 10).difference(shapely.box(-5, -5, 5, 5)))
+    ring = MapElement(
+        "m", "d", MapLayer.drivable_area, shapely.box(-10, -10, 10, 10).difference(shapely.box(-5, -5, 5, 5))
+    )
     beyond = MapElement("m", "x", MapLayer.ped_crossing, shapely.box(40, -60, 60, 60))
     bowtie = MapElement("m", "s", MapLayer.stop_line, shapely.Polygon([(0, 0), (10, 10), (10, 0), (0, 10)]))
-    carparks = MapElement("m", "c", MapLayer.carpark, shapely.MultiPolygon([shapely.box(-30, 20, -29, 21), shapely.box(20, -30, 21, -29)]))
+    carparks = MapElement(
+        "m", "c", MapLayer.carpark, shapely.MultiPolygon([shapely.box(-30, 20, -29, 21), shapely.box(20, -30, 21, -29)])
+    )
     label = rasterize_map([walkway, ring, beyond, bowtie, carparks])
     assert label.shape == (6, 200, 200) and label.dtype == bool
     # Rows index x, columns y: 0..10 m in x -> rows 100..120, 0..5 m in y -> columns 100..110.

@@ -14,7 +14,9 @@ from cmmi_bench.core.safe_pickle import load_pickle
 
 
 def test_real_info_pickles_load_as_plain_pickle_does(real_data):
-    pkls = sorted((real_data / "nuscenes_keyframe").rglob("*.pkl")) + sorted((real_data / "lyft_nuscenes_schema").glob("lyft_infos*.pkl"))
+    pkls = sorted((real_data / "nuscenes_keyframe").rglob("*.pkl")) + sorted(
+        (real_data / "lyft_nuscenes_schema").glob("lyft_infos*.pkl")
+    )
     assert len(pkls) == 3, pkls
     for path in pkls:
         with path.open("rb") as f:

@@ -83,17 +83,36 @@ def test_sensors_are_picked_by_role_not_by_channel_name(scene_factory):
     assert picked.lidar.channel == "LIDAR_PC"  # the role decides, not the name LIDAR_TOP
     assert replace(sample, sensors=(camera, lidar("LIDAR_TOP"))).lidar is None
     # a reference without a role gets its source's role for the channel from the sample holding it
-    unset = SensorRef("LIDAR_TOP", "lidar", "l.bin", "pcd.bin", 0.0, Pose.identity(), intrinsics=[[1, 0, 0], [0, 1, 0], [0, 0, 1]])
-    assert unset.role is None and type(unset.timestamp_us) is int and unset.intrinsics.dtype == np.float64  # still normalised
+    unset = SensorRef(
+        "LIDAR_TOP", "lidar", "l.bin", "pcd.bin", 0.0, Pose.identity(), intrinsics=[[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+    )
+    assert (
+        unset.role is None and type(unset.timestamp_us) is int and unset.intrinsics.dtype == np.float64
+    )  # still normalised
     assert replace(sample, sensors=(unset,)).lidar.role is SensorRole.reference_lidar
     assert replace(sample, dataset="navsim", sensors=(unset,)).lidar is None  # NAVSIM's reference LiDAR is LIDAR_PC
     with pytest.raises(ValueError, match="more than one sensor with role reference_lidar"):
         replace(sample, sensors=(lidar("a", "reference_lidar"), lidar("b", "reference_lidar")))
     with pytest.raises(ValueError, match="needs modality camera"):
         lidar("LIDAR_TOP", "front_camera")
-    roles = {(src, ch): default_sensor_role(src, ch, mod).value for src, ch, mod in [
-        ("nuscenes", "CAM_FRONT", "camera"), ("navsim", "CAM_F0", "camera"), ("navsim", "CAM_FRONT", "camera"), ("av2", "ring_front_center", "camera"),
-        ("av2", "lidar", "lidar"), ("navsim", "LIDAR_PC", "lidar"), ("nuscenes", "LIDAR_TOP_sweep_1", "lidar")]}  # fmt: skip
-    assert roles == {("nuscenes", "CAM_FRONT"): "front_camera", ("navsim", "CAM_F0"): "front_camera", ("navsim", "CAM_FRONT"): "other",
-                     ("av2", "ring_front_center"): "front_camera", ("av2", "lidar"): "reference_lidar", ("navsim", "LIDAR_PC"): "reference_lidar",
-                     ("nuscenes", "LIDAR_TOP_sweep_1"): "other"}  # fmt: skip
+    roles = {
+        (src, ch): default_sensor_role(src, ch, mod).value
+        for src, ch, mod in [
+            ("nuscenes", "CAM_FRONT", "camera"),
+            ("navsim", "CAM_F0", "camera"),
+            ("navsim", "CAM_FRONT", "camera"),
+            ("av2", "ring_front_center", "camera"),
+            ("av2", "lidar", "lidar"),
+            ("navsim", "LIDAR_PC", "lidar"),
+            ("nuscenes", "LIDAR_TOP_sweep_1", "lidar"),
+        ]
+    }
+    assert roles == {
+        ("nuscenes", "CAM_FRONT"): "front_camera",
+        ("navsim", "CAM_F0"): "front_camera",
+        ("navsim", "CAM_FRONT"): "other",
+        ("av2", "ring_front_center"): "front_camera",
+        ("av2", "lidar"): "reference_lidar",
+        ("navsim", "LIDAR_PC"): "reference_lidar",
+        ("nuscenes", "LIDAR_TOP_sweep_1"): "other",
+    }

@@ -39,7 +39,9 @@ def test_round_trip_samples_boxes_sensors_and_map(tmp_path, scene_factory, map_f
     assert list(ds.iter_samples()) == [s for scene in scenes for s in scene]
     assert ds.manifest.counts["samples"] == 12
     assert ds.manifest.counts["boxes"] == sum(len(s.boxes) for sc in scenes for s in sc)
-    assert ds.map_elements("map-a") == sorted(elements, key=lambda e: [x.element_id for x in elements].index(e.element_id))
+    assert ds.map_elements("map-a") == sorted(
+        elements, key=lambda e: [x.element_id for x in elements].index(e.element_id)
+    )
     assert validate_dataset(tmp_path).ok
 
 
@@ -128,7 +130,10 @@ def test_resplit_changes_only_the_split_and_records_why(tmp_path, scene_factory)
     chosen = sorted(before)[:3]
     manifest = resplit(tmp_path, {t: "navtest" for t in chosen}, {"rule": "these three", "counts": {"kept": 3}})
     after = Dataset(tmp_path)
-    assert manifest.generation == ds.manifest.generation + 1 and after.manifest.curation == {"rule": "these three", "counts": {"kept": 3}}
+    assert manifest.generation == ds.manifest.generation + 1 and after.manifest.curation == {
+        "rule": "these three",
+        "counts": {"kept": 3},
+    }
     assert {name: after.manifest.tables[name] for name in others} == others  # untouched
     assert not any(p.exists() for p in old_samples)
     for sample in after.iter_samples():
@@ -181,7 +186,9 @@ with DatasetWriter(root, SourceInfo("synthetic", version)) as w:
 
 
 def _run_child(root: Path, version: str, delay: float) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", _CHILD, str(root), version, str(delay)], stdout=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(root), version, str(delay)], stdout=subprocess.PIPE, text=True
+    )
 
 
 def _table_bytes(root: Path) -> dict[str, list[bytes]]:
@@ -254,7 +261,10 @@ def test_a_schema_1_0_dataset_without_sensor_roles_reads_and_validates(tmp_path,
     (tmp_path / MANIFEST_FILE).write_text(json.dumps(manifest))
     old = Dataset(tmp_path)
     assert ds.manifest.schema_version == "1.1.0" and list(old.iter_samples()) == scene  # roles from the channels
-    assert old.sample(scene[1].token).front_camera.channel == "CAM_FRONT" and old.samples([scene[0].token])[0].lidar.channel == "LIDAR_TOP"
+    assert (
+        old.sample(scene[1].token).front_camera.channel == "CAM_FRONT"
+        and old.samples([scene[0].token])[0].lidar.channel == "LIDAR_TOP"
+    )
     assert old.scan("sensors").collect()["role"].null_count() == 4
     report = validate_dataset(tmp_path)
     assert report.ok, report.problems

@@ -47,17 +47,37 @@ def _rewrite_part(root, table, edit):
 @pytest.mark.parametrize(
     "table, edit, check",
     [
-        ("samples", lambda f: f.with_columns(pl.col("ego_rotation").arr.eval(pl.element() * 2.0)), "ego_rotation not a unit quaternion"),
-        ("samples", lambda f: f.with_columns(pl.lit(float("nan")).alias("ego_yaw_rate")), "ego velocity/acceleration/yaw rate not finite"),
+        (
+            "samples",
+            lambda f: f.with_columns(pl.col("ego_rotation").arr.eval(pl.element() * 2.0)),
+            "ego_rotation not a unit quaternion",
+        ),
+        (
+            "samples",
+            lambda f: f.with_columns(pl.lit(float("nan")).alias("ego_yaw_rate")),
+            "ego velocity/acceleration/yaw rate not finite",
+        ),
         ("samples", lambda f: f.with_columns(pl.lit("nowhere").alias("next_token")), "next_token points to no sample"),
         ("samples", lambda f: f.with_columns(pl.col("token").first().alias("token")), "duplicate token"),
-        ("samples", lambda f: f.with_columns(pl.lit("turn-around").alias("command")), "command not left/straight/right/unknown"),
+        (
+            "samples",
+            lambda f: f.with_columns(pl.lit("turn-around").alias("command")),
+            "command not left/straight/right/unknown",
+        ),
         ("samples", lambda f: f.with_columns(pl.lit("other-map").alias("map_id")), "map_id not in the map table"),
         ("boxes", lambda f: f.with_columns(pl.lit("ufo").alias("category")), "category not in the unified taxonomy"),
         ("boxes", lambda f: f.with_columns(pl.col("size").arr.eval(pl.element() * 0.0)), "size not in (0, 60] m"),
         ("boxes", lambda f: f.with_columns(pl.lit("ghost").alias("sample_token")), "sample_token points to no sample"),
-        ("sensors", lambda f: f.with_columns(pl.lit(None, dtype=f.schema["intrinsics"]).alias("intrinsics")), "camera without intrinsics or image size"),
-        ("map", lambda f: f.with_columns(pl.lit("lane_divider").alias("layer")), "geometry type does not fit the layer (lines vs polygons)"),
+        (
+            "sensors",
+            lambda f: f.with_columns(pl.lit(None, dtype=f.schema["intrinsics"]).alias("intrinsics")),
+            "camera without intrinsics or image size",
+        ),
+        (
+            "map",
+            lambda f: f.with_columns(pl.lit("lane_divider").alias("layer")),
+            "geometry type does not fit the layer (lines vs polygons)",
+        ),
     ],
 )
 def test_each_broken_invariant_is_named(tmp_path, scene_factory, map_factory, table, edit, check):

@@ -64,21 +64,49 @@ def test_av2_log_without_camera_refuses_full_cmmi_and_trains_lidar_only(real_dat
     keyframes without a sweep fed zeros and counted in train.json."""
     data = tmp_path / "ds"
     _ok("convert", "av2", real_data / AV2_ROOT, data)
-    full = CliRunner().invoke(app, ["train", "--model", "cmmi", "--data", str(data), "--out", str(tmp_path / "full"), *STEPS])
+    full = CliRunner().invoke(
+        app, ["train", "--model", "cmmi", "--data", str(data), "--out", str(tmp_path / "full"), *STEPS]
+    )
     # the console script turns an InputError into its message on stderr and exit 2
     assert isinstance(full.exception, InputError), full.output
     assert "ring_front_center" in str(full.exception) and "front_camera" in str(full.exception)
     train, run = tmp_path / "lidar", tmp_path / "run"
-    _ok("train", "--model", "cmmi", "--ablation", "lidar-only", "--allow-missing-sensors", "--data", data, "--out", train, *STEPS)
+    _ok(
+        "train",
+        "--model",
+        "cmmi",
+        "--ablation",
+        "lidar-only",
+        "--allow-missing-sensors",
+        "--data",
+        data,
+        "--out",
+        train,
+        *STEPS,
+    )
     missing = json.loads((train / "train.json").read_text())["missing_sensors"]
     assert missing, "the keyframes without a sweep are counted"
-    _ok("run", "--data", data, "--ablation", "lidar-only", "--allow-missing-sensors", "--checkpoint", train / "checkpoints" / "last.pt",
-        "--out", run, "--steps", "2")  # fmt: skip
+    _ok(
+        "run",
+        "--data",
+        data,
+        "--ablation",
+        "lidar-only",
+        "--allow-missing-sensors",
+        "--checkpoint",
+        train / "checkpoints" / "last.pt",
+        "--out",
+        run,
+        "--steps",
+        "2",
+    )
     _finite_run(run)
 
 
 @pytest.mark.parametrize("name", ["talker.mcap", "only_topics.mcap"])
-def test_mcap_recordings_without_driving_topics_convert_to_nothing_and_say_so(real_data: Path, tmp_path: Path, name: str) -> None:
+def test_mcap_recordings_without_driving_topics_convert_to_nothing_and_say_so(
+    real_data: Path, tmp_path: Path, name: str
+) -> None:
     result = CliRunner().invoke(app, ["convert", "mcap", str(real_data / "mcap" / name), str(tmp_path / "ds")])
     # the console script exits 2 on this error (tests/cli checks that mapping)
     assert isinstance(result.exception, NothingConverted) and "wrote 0 samples" in str(result.exception), result.output

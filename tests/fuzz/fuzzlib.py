@@ -138,16 +138,27 @@ class Tally:
         self.failures.append(f"{self.component}[{index}] {mutant}: {verdict}: {detail.strip()[-1500:]}")
 
     def to_json(self) -> dict[str, Any]:
-        return {"component": self.component, "profile": PROFILE, "tried": self.tried, "outcomes": dict(sorted(self.by_status.items())),
-                "crashes": self.crashes, "wrong_numbers": self.wrong_numbers, "outputs_lost": self.outputs_lost}
+        return {
+            "component": self.component,
+            "profile": PROFILE,
+            "tried": self.tried,
+            "outcomes": dict(sorted(self.by_status.items())),
+            "crashes": self.crashes,
+            "wrong_numbers": self.wrong_numbers,
+            "outputs_lost": self.outputs_lost,
+        }
 
     def check(self) -> None:
         """Record the tally (``CMMI_FUZZ_REPORT``) and fail with every failure listed."""
         report = os.environ.get("CMMI_FUZZ_REPORT")
         if report:
             with open(report, "a", encoding="utf-8") as fh:
-                fh.write(json.dumps(self.to_json() | {"by_mutation": self.by_mutation, "failures": self.failures}) + "\n")
-        assert not self.failures, f"{len(self.failures)} of {self.tried} mutants failed:\n" + "\n\n".join(self.failures[:8])
+                fh.write(
+                    json.dumps(self.to_json() | {"by_mutation": self.by_mutation, "failures": self.failures}) + "\n"
+                )
+        assert not self.failures, f"{len(self.failures)} of {self.tried} mutants failed:\n" + "\n\n".join(
+            self.failures[:8]
+        )
 
 
 def error_names_file(exc: InputError) -> str | None:
@@ -157,8 +168,15 @@ def error_names_file(exc: InputError) -> str | None:
     return None  # field None means the whole file is at fault (missing, truncated, not the format)
 
 
-def judge(kind: Kind, outcome: Outcome, *, baseline: Any, equal: Callable[[Any, Any], bool], check: Callable[[Any], str | None],
-          skipped: Callable[[Any], bool] = lambda value: False) -> tuple[str, str]:
+def judge(
+    kind: Kind,
+    outcome: Outcome,
+    *,
+    baseline: Any,
+    equal: Callable[[Any, Any], bool],
+    check: Callable[[Any], str | None],
+    skipped: Callable[[Any], bool] = lambda value: False,
+) -> tuple[str, str]:
     """The verdict on one outcome: ``error``, ``skip``, ``equal``, ``result`` (passed the check), or a failure
     (``crash``, ``hang``, ``wrong``) with its detail."""
     if outcome.status in ("crash", "hang"):
@@ -289,8 +307,16 @@ def random_structural(obj: Any, rng: random.Random) -> tuple[str, Any]:
     label = f"{op} at {'/'.join(map(str, path))[:120]}"
     if op == "delete":
         return label, delete_at(obj, path)
-    value = {"nan": float("nan"), "inf": float("inf"), "string": "x!", "null": None, "empty": [], "huge": 1e300,
-             "negative": -1, "type": {"unexpected": [1, 2]}}[op]
+    value = {
+        "nan": float("nan"),
+        "inf": float("inf"),
+        "string": "x!",
+        "null": None,
+        "empty": [],
+        "huge": 1e300,
+        "negative": -1,
+        "type": {"unexpected": [1, 2]},
+    }[op]
     return label, set_at(obj, path, value)
 
 
@@ -357,7 +383,9 @@ def draw(component: str, index: int, mutators: Sequence[tuple[float, Callable[[r
 # ----------------------------------------------------------------------------------------------
 
 
-def file_bytes_mutant(name: str, op: str, rng: random.Random, *, kind: Kind | None = None, record_size: int | None = None) -> Mutant:
+def file_bytes_mutant(
+    name: str, op: str, rng: random.Random, *, kind: Kind | None = None, record_size: int | None = None
+) -> Mutant:
     """``truncate`` (INVALID), ``flip`` (ANY) or ``empty`` (INVALID) the file ``name`` of the folder.
 
     With ``record_size`` (fixed-size binary records, a ``.pcd.bin``), a cut on a record boundary
@@ -378,7 +406,9 @@ def file_bytes_mutant(name: str, op: str, rng: random.Random, *, kind: Kind | No
             out = flip_bytes(data, local)
         elif record_size:
             records = local.randrange(0, max(len(data) // record_size, 1))
-            out = data[: records * record_size + (local.randrange(1, record_size) if mutant_kind is Kind.INVALID else 0)]
+            out = data[
+                : records * record_size + (local.randrange(1, record_size) if mutant_kind is Kind.INVALID else 0)
+            ]
         else:
             out = truncate_bytes(data, local)
         path.unlink()
@@ -387,8 +417,16 @@ def file_bytes_mutant(name: str, op: str, rng: random.Random, *, kind: Kind | No
     return Mutant(f"{op} {name}", mutant_kind, apply)
 
 
-def json_mutant(name: str, label: str, kind: Kind, edit: Callable[[Any, random.Random], Any], rng: random.Random,
-                *, loads: Callable[[bytes], Any] = json.loads, dumps: Callable[[Any], bytes] | None = None) -> Mutant:
+def json_mutant(
+    name: str,
+    label: str,
+    kind: Kind,
+    edit: Callable[[Any, random.Random], Any],
+    rng: random.Random,
+    *,
+    loads: Callable[[bytes], Any] = json.loads,
+    dumps: Callable[[Any], bytes] | None = None,
+) -> Mutant:
     """Load ``name`` (JSON by default), ``edit(obj, rng)`` it, write it back."""
     seed = rng.randrange(1 << 30)
 
@@ -432,13 +470,19 @@ def fuzz(
     assert check(baseline.value) is None, f"{component}: the unmutated result fails its check: {check(baseline.value)}"
     tally = Tally(component)
     drawn = [draw(component, index, mutators) for index in range(mutant_count(quick) if count is None else count)]
-    ranged = [factory(random.Random(f"{component}:range:{k}:{r}")) for k, factory in enumerate(value_ranges) for r in range(VALUE_RANGE_ROUNDS)]
+    ranged = [
+        factory(random.Random(f"{component}:range:{k}:{r}"))
+        for k, factory in enumerate(value_ranges)
+        for r in range(VALUE_RANGE_ROUNDS)
+    ]
     for index, mutant in enumerate(drawn + ranged):
         folder = workdir / f"{component}-{index}"
         shutil.copytree(base, folder, symlinks=True)
         mutant.apply(folder)
         outcome = run_with_timeout(lambda: evaluate(folder))
-        verdict, detail = judge(mutant.kind, outcome, baseline=baseline.value, equal=equal, check=check, skipped=skipped)
+        verdict, detail = judge(
+            mutant.kind, outcome, baseline=baseline.value, equal=equal, check=check, skipped=skipped
+        )
         if verdict in ("result", "equal", "skip"):
             missing = lost(folder, outcome.value)
             if missing:

@@ -83,7 +83,9 @@ def _lost(folder: Path, value: dict[str, Any]) -> str | None:
     return None
 
 
-def _fuzz_adapter(component: str, base: Path, make: Any, mutators: list, tmp_path: Path, quick: int, value_ranges: list) -> None:
+def _fuzz_adapter(
+    component: str, base: Path, make: Any, mutators: list, tmp_path: Path, quick: int, value_ranges: list
+) -> None:
     def evaluate(folder: Path) -> dict[str, Any]:
         out = folder.parent / f"{folder.name}.out"  # outside the source: adapters scan their folder
         shutil.rmtree(out, ignore_errors=True)  # a fresh conversion, never a resumed one
@@ -92,8 +94,19 @@ def _fuzz_adapter(component: str, base: Path, make: Any, mutators: list, tmp_pat
         finally:
             shutil.rmtree(out, ignore_errors=True)
 
-    fuzz(component, base, evaluate, mutators, tmp_path, quick=quick, check=_valid, equal=_same_tables, skipped=_skipped, lost=_lost,
-         value_ranges=value_ranges).check()
+    fuzz(
+        component,
+        base,
+        evaluate,
+        mutators,
+        tmp_path,
+        quick=quick,
+        check=_valid,
+        equal=_same_tables,
+        skipped=_skipped,
+        lost=_lost,
+        value_ranges=value_ranges,
+    ).check()
 
 
 def _link_tree(src: Path, dst: Path) -> Path:
@@ -161,16 +174,34 @@ def _many_boxes(folder: str):
 
         def apply(root: Path) -> None:
             local = random.Random(seed)
-            tables = {name: json.loads((root / folder / f"{name}.json").read_bytes()) for name in ("sample_annotation", "instance")}
+            tables = {
+                name: json.loads((root / folder / f"{name}.json").read_bytes())
+                for name in ("sample_annotation", "instance")
+            }
             template = tables["sample_annotation"][local.randrange(len(tables["sample_annotation"]))]
             category = next(i["category_token"] for i in tables["instance"] if i["token"] == template["instance_token"])
             for k in range(520):
                 ann, inst = f"fuzz-ann-{k}", f"fuzz-inst-{k}"
                 x, y, z = template["translation"]
-                tables["sample_annotation"].append({**template, "token": ann, "instance_token": inst, "prev": "", "next": "",
-                                                    "translation": [x + 0.5 * (k % 40), y + 0.5 * (k // 40), z]})
-                tables["instance"].append({"token": inst, "category_token": category, "nbr_annotations": 1,
-                                           "first_annotation_token": ann, "last_annotation_token": ann})
+                tables["sample_annotation"].append(
+                    {
+                        **template,
+                        "token": ann,
+                        "instance_token": inst,
+                        "prev": "",
+                        "next": "",
+                        "translation": [x + 0.5 * (k % 40), y + 0.5 * (k // 40), z],
+                    }
+                )
+                tables["instance"].append(
+                    {
+                        "token": inst,
+                        "category_token": category,
+                        "nbr_annotations": 1,
+                        "first_annotation_token": ann,
+                        "last_annotation_token": ann,
+                    }
+                )
             for name, rows in tables.items():
                 (root / folder / f"{name}.json").unlink()
                 (root / folder / f"{name}.json").write_text(json.dumps(rows))
@@ -182,11 +213,31 @@ def _many_boxes(folder: str):
 
 def _same_instance_twice(rows: list, rng: random.Random) -> list:
     template = rows[rng.randrange(len(rows))]
-    return [*rows, {**template, "token": "fuzz-twin", "prev": "", "next": "", "translation": [v + 1.0 for v in template["translation"]]}]
+    return [
+        *rows,
+        {
+            **template,
+            "token": "fuzz-twin",
+            "prev": "",
+            "next": "",
+            "translation": [v + 1.0 for v in template["translation"]],
+        },
+    ]
 
 
 def _tables_mutators(folder: str) -> list:
-    core = ["sample", "sample_data", "ego_pose", "calibrated_sensor", "scene", "log", "sample_annotation", "instance", "category", "sensor"]
+    core = [
+        "sample",
+        "sample_data",
+        "ego_pose",
+        "calibrated_sensor",
+        "scene",
+        "log",
+        "sample_annotation",
+        "instance",
+        "category",
+        "sensor",
+    ]
 
     def on_table(table: str, label: str, kind: Kind, edit):
         return lambda rng: json_mutant(f"{folder}/{table}.json", label, kind, lambda rows, r: edit(rows, r), rng)
@@ -199,16 +250,53 @@ def _tables_mutators(folder: str) -> list:
         (2, lambda rng: file_bytes_mutant(f"{folder}/{rng.choice(core)}.json", "truncate", rng)),
         (1, lambda rng: file_bytes_mutant(f"{folder}/{rng.choice(core)}.json", "flip", rng)),
         (1, lambda rng: on_table(rng.choice(core), "keys reordered", Kind.NEUTRAL, reorder_keys)(rng)),
-        (1, lambda rng: on_table(rng.choice(["sample_annotation", "sample_data", "ego_pose", "instance"]), "records shuffled", Kind.NEUTRAL, _shuffle)(rng)),
+        (
+            1,
+            lambda rng: on_table(
+                rng.choice(["sample_annotation", "sample_data", "ego_pose", "instance"]),
+                "records shuffled",
+                Kind.NEUTRAL,
+                _shuffle,
+            )(rng),
+        ),
         (1, missing_table),
         (1, on_table("ego_pose", "NaN/inf ego translation", Kind.INVALID, _set_field("translation", _bad_component))),
         (1, on_table("ego_pose", "non-unit ego quaternion", Kind.INVALID, _set_field("rotation", _scaled))),
         (1, on_table("sample_annotation", "NaN/inf box", Kind.INVALID, _set_field("translation", _bad_component))),
         (1, on_table("sample_annotation", "NaN/inf box size", Kind.INVALID, _set_field("size", _bad_component))),
-        (1, on_table("sample_annotation", "annotation pointing nowhere", Kind.INVALID, _set_field("sample_token", lambda v, r: "nowhere"))),
-        (1, on_table("sample_annotation", "instance pointing nowhere", Kind.INVALID, _set_field("instance_token", lambda v, r: "nowhere"))),
-        (1, on_table("sample_data", "ego pose pointing nowhere", Kind.INVALID, _set_field("ego_pose_token", lambda v, r: "nowhere"))),
-        (1, on_table("category", "unknown category", Kind.INVALID, _set_field("name", lambda v, r: "vehicle.spaceship"))),
+        (
+            1,
+            on_table(
+                "sample_annotation",
+                "annotation pointing nowhere",
+                Kind.INVALID,
+                _set_field("sample_token", lambda v, r: "nowhere"),
+            ),
+        ),
+        (
+            1,
+            on_table(
+                "sample_annotation",
+                "instance pointing nowhere",
+                Kind.INVALID,
+                _set_field("instance_token", lambda v, r: "nowhere"),
+            ),
+        ),
+        (
+            1,
+            on_table(
+                "sample_data",
+                "ego pose pointing nowhere",
+                Kind.INVALID,
+                _set_field("ego_pose_token", lambda v, r: "nowhere"),
+            ),
+        ),
+        (
+            1,
+            on_table(
+                "category", "unknown category", Kind.INVALID, _set_field("name", lambda v, r: "vehicle.spaceship")
+            ),
+        ),
         (1, on_table("sample_annotation", "duplicate token", Kind.INVALID, _duplicate_token)),
         (1, on_table("ego_pose", "duplicate token", Kind.INVALID, _duplicate_token)),
         (1, _many_boxes(folder)),
@@ -236,10 +324,19 @@ def _tables_value_ranges(folder: str) -> list:
 
     return [
         on_table("sample_annotation", "huge or negative point count", _set_field("num_lidar_pts", _huge_or_negative)),
-        lambda rng: on_table(rng.choice(["sample", "sample_data", "ego_pose"]), "extreme timestamp",
-                             _set_field("timestamp", lambda v, r: r.choice([float("nan"), *HUGE_INTEGERS, *NEGATIVE_INTEGERS])))(rng),
-        on_table("sample_annotation", "absurd box size", _set_field("size", lambda v, r: [r.choice([1e6, 1e300]), *v[1:]])),
-        lambda rng: on_table(rng.choice(["sample", "sample_data", "ego_pose", "sample_annotation", "calibrated_sensor"]), "extreme number", _extreme_record)(rng),
+        lambda rng: on_table(
+            rng.choice(["sample", "sample_data", "ego_pose"]),
+            "extreme timestamp",
+            _set_field("timestamp", lambda v, r: r.choice([float("nan"), *HUGE_INTEGERS, *NEGATIVE_INTEGERS])),
+        )(rng),
+        on_table(
+            "sample_annotation", "absurd box size", _set_field("size", lambda v, r: [r.choice([1e6, 1e300]), *v[1:]])
+        ),
+        lambda rng: on_table(
+            rng.choice(["sample", "sample_data", "ego_pose", "sample_annotation", "calibrated_sensor"]),
+            "extreme number",
+            _extreme_record,
+        )(rng),
     ]
 
 
@@ -247,8 +344,15 @@ def test_fuzz_lyft_tables(real_data: Path, tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 
     base = _link_tree(real_data / "lyft_nuscenes_schema" / "v1.01-train", tmp_path / "base")
-    _fuzz_adapter("lyft", base, lambda f: NuScenesAdapter(f, flavour="lyft", check_files=False), _tables_mutators("v1.01-train"), tmp_path, QUICK_MUTANTS,
-                  _tables_value_ranges("v1.01-train"))
+    _fuzz_adapter(
+        "lyft",
+        base,
+        lambda f: NuScenesAdapter(f, flavour="lyft", check_files=False),
+        _tables_mutators("v1.01-train"),
+        tmp_path,
+        QUICK_MUTANTS,
+        _tables_value_ranges("v1.01-train"),
+    )
 
 
 def test_fuzz_nuscenes_tables(tmp_path: Path) -> None:
@@ -257,8 +361,15 @@ def test_fuzz_nuscenes_tables(tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes import NuScenesAdapter
 
     write_tables(tmp_path / "base")
-    _fuzz_adapter("nuscenes", tmp_path / "base", lambda f: NuScenesAdapter(f, check_files=False), _tables_mutators("v1.0-test"), tmp_path, QUICK_MUTANTS,
-                  _tables_value_ranges("v1.0-test"))
+    _fuzz_adapter(
+        "nuscenes",
+        tmp_path / "base",
+        lambda f: NuScenesAdapter(f, check_files=False),
+        _tables_mutators("v1.0-test"),
+        tmp_path,
+        QUICK_MUTANTS,
+        _tables_value_ranges("v1.0-test"),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -330,7 +441,14 @@ INFOS_MUTATORS = [
     (1, _pickled("NaN/inf box", Kind.INVALID, _in_sample(_instance_field("bbox_3d", _bad_component)))),
     (1, _pickled("unknown label", Kind.INVALID, _in_sample(_instance_field("bbox_label_3d", lambda v, r: 99)))),
     (1, _pickled("wrong-length box", Kind.INVALID, _in_sample(_instance_field("bbox_3d", lambda v, r: list(v)[:5])))),
-    (1, _pickled("duplicate sample token", Kind.INVALID, lambda obj, rng: {**obj, "data_list": [obj["data_list"][0], dict(obj["data_list"][0])]})),
+    (
+        1,
+        _pickled(
+            "duplicate sample token",
+            Kind.INVALID,
+            lambda obj, rng: {**obj, "data_list": [obj["data_list"][0], dict(obj["data_list"][0])]},
+        ),
+    ),
     (1, _pickled("empty data_list", Kind.ANY, lambda obj, rng: {**obj, "data_list": []})),
     (1, _pickled("metainfo missing", Kind.INVALID, lambda obj, rng: {"data_list": obj["data_list"]})),
     (1, _pickled("520 more boxes", Kind.VALID, _in_sample(_many_instances))),
@@ -340,8 +458,16 @@ INFOS_MUTATORS = [
 
 INFOS_VALUE_RANGES = [
     _pickled("huge or negative point count", Kind.ANY, _in_sample(_instance_field("num_lidar_pts", _huge_or_negative))),
-    _pickled("extreme timestamp", Kind.ANY, _in_sample(lambda d, r: {**d, "timestamp": r.choice([float("nan"), 1e300, -1.0, 2**63])})),
-    _pickled("absurd box size", Kind.ANY, _in_sample(_instance_field("bbox_3d", lambda v, r: [*v[:3], r.choice([1e6, 1e300]), *v[4:]]))),
+    _pickled(
+        "extreme timestamp",
+        Kind.ANY,
+        _in_sample(lambda d, r: {**d, "timestamp": r.choice([float("nan"), 1e300, -1.0, 2**63])}),
+    ),
+    _pickled(
+        "absurd box size",
+        Kind.ANY,
+        _in_sample(_instance_field("bbox_3d", lambda v, r: [*v[:3], r.choice([1e6, 1e300]), *v[4:]])),
+    ),
     _pickled("extreme number", Kind.ANY, _in_sample(lambda d, r: extreme_leaf(d, r)[1])),
 ]
 
@@ -350,9 +476,19 @@ def test_fuzz_nuscenes_infos(real_data: Path, tmp_path: Path) -> None:
     from cmmi_bench.adapters.nuscenes_infos import NuScenesInfosAdapter
 
     base = _link_tree(real_data / "nuscenes_keyframe", tmp_path / "base")
-    (base / INFO).unlink()  # a copy, not a link: the adapter resolves the pickle's path and finds the sensor files beside it
+    (
+        base / INFO
+    ).unlink()  # a copy, not a link: the adapter resolves the pickle's path and finds the sensor files beside it
     (base / INFO).write_bytes((real_data / "nuscenes_keyframe" / INFO).read_bytes())
-    _fuzz_adapter("nuscenes-infos", base, lambda f: NuScenesInfosAdapter(f / INFO), INFOS_MUTATORS, tmp_path, QUICK_MUTANTS, INFOS_VALUE_RANGES)
+    _fuzz_adapter(
+        "nuscenes-infos",
+        base,
+        lambda f: NuScenesInfosAdapter(f / INFO),
+        INFOS_MUTATORS,
+        tmp_path,
+        QUICK_MUTANTS,
+        INFOS_VALUE_RANGES,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,7 +496,12 @@ def test_fuzz_nuscenes_infos(real_data: Path, tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------------------
 
 AV2_LOG = "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
-AV2_FILES = ["annotations.feather", "city_SE3_egovehicle.feather", "calibration/egovehicle_SE3_sensor.feather", "calibration/intrinsics.feather"]
+AV2_FILES = [
+    "annotations.feather",
+    "city_SE3_egovehicle.feather",
+    "calibration/egovehicle_SE3_sensor.feather",
+    "calibration/intrinsics.feather",
+]
 
 
 def _feather(name: str, label: str, kind: Kind, edit):
@@ -382,7 +523,9 @@ def _set_cell(column: str, value: Any):
     def edit(table: pl.DataFrame, rng: random.Random) -> pl.DataFrame:
         values = table[column].to_list()
         values[rng.randrange(len(values))] = value(rng) if callable(value) else value
-        return table.with_columns(pl.Series(column, values, dtype=None if isinstance(values[0], str) else table[column].dtype))
+        return table.with_columns(
+            pl.Series(column, values, dtype=None if isinstance(values[0], str) else table[column].dtype)
+        )
 
     return edit
 
@@ -400,28 +543,107 @@ def _nan(rng: random.Random) -> float:
 AV2_MUTATORS = [
     (2, lambda rng: file_bytes_mutant(f"val/{AV2_LOG}/{rng.choice(AV2_FILES)}", "truncate", rng)),
     (1, lambda rng: file_bytes_mutant(f"val/{AV2_LOG}/{rng.choice(AV2_FILES)}", "flip", rng)),
-    (1, lambda rng: file_bytes_mutant(f"val/{AV2_LOG}/sensors/lidar/315966265259836000.feather", rng.choice(["truncate", "empty"]), rng)),
-    (1, lambda rng: file_bytes_mutant(f"val/{AV2_LOG}/map/log_map_archive_{AV2_LOG}____PIT_city_47896.json", "truncate", rng)),
-    (1, lambda rng: Mutant("missing pose table", Kind.INVALID, lambda f: (f / "val" / AV2_LOG / "city_SE3_egovehicle.feather").unlink())),
-    (1, _feather("annotations.feather", "rows shuffled", Kind.NEUTRAL, lambda t, rng: t.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)))),
-    (1, lambda rng: _feather("city_SE3_egovehicle.feather", "NaN/inf pose", Kind.INVALID, _set_cell(rng.choice(["tx_m", "ty_m", "qw"]), _nan))(rng)),
+    (
+        1,
+        lambda rng: file_bytes_mutant(
+            f"val/{AV2_LOG}/sensors/lidar/315966265259836000.feather", rng.choice(["truncate", "empty"]), rng
+        ),
+    ),
+    (
+        1,
+        lambda rng: file_bytes_mutant(
+            f"val/{AV2_LOG}/map/log_map_archive_{AV2_LOG}____PIT_city_47896.json", "truncate", rng
+        ),
+    ),
+    (
+        1,
+        lambda rng: Mutant(
+            "missing pose table", Kind.INVALID, lambda f: (f / "val" / AV2_LOG / "city_SE3_egovehicle.feather").unlink()
+        ),
+    ),
+    (
+        1,
+        _feather(
+            "annotations.feather",
+            "rows shuffled",
+            Kind.NEUTRAL,
+            lambda t, rng: t.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)),
+        ),
+    ),
+    (
+        1,
+        lambda rng: _feather(
+            "city_SE3_egovehicle.feather",
+            "NaN/inf pose",
+            Kind.INVALID,
+            _set_cell(rng.choice(["tx_m", "ty_m", "qw"]), _nan),
+        )(rng),
+    ),
     (1, _feather("city_SE3_egovehicle.feather", "non-unit quaternion", Kind.INVALID, _scale_quaternion)),
-    (1, lambda rng: _feather("annotations.feather", "NaN/inf box", Kind.INVALID, _set_cell(rng.choice(["tx_m", "length_m", "qz"]), _nan))(rng)),
+    (
+        1,
+        lambda rng: _feather(
+            "annotations.feather", "NaN/inf box", Kind.INVALID, _set_cell(rng.choice(["tx_m", "length_m", "qz"]), _nan)
+        )(rng),
+    ),
     (1, _feather("annotations.feather", "unknown category", Kind.INVALID, _set_cell("category", "SPACESHIP"))),
     (1, _feather("annotations.feather", "non-unit box quaternion", Kind.INVALID, _scale_quaternion)),
-    (1, lambda rng: _feather("annotations.feather", "missing column", Kind.INVALID, lambda t, r: t.drop(r.choice(["tx_m", "category", "track_uuid"])))(rng)),
-    (1, _feather("annotations.feather", "text in a number column", Kind.INVALID, lambda t, rng: t.with_columns(pl.col("tx_m").cast(pl.String)))),
-    (1, _feather("annotations.feather", "duplicate row", Kind.INVALID, lambda t, rng: pl.concat([t, t[rng.randrange(t.height)]]))),
+    (
+        1,
+        lambda rng: _feather(
+            "annotations.feather",
+            "missing column",
+            Kind.INVALID,
+            lambda t, r: t.drop(r.choice(["tx_m", "category", "track_uuid"])),
+        )(rng),
+    ),
+    (
+        1,
+        _feather(
+            "annotations.feather",
+            "text in a number column",
+            Kind.INVALID,
+            lambda t, rng: t.with_columns(pl.col("tx_m").cast(pl.String)),
+        ),
+    ),
+    (
+        1,
+        _feather(
+            "annotations.feather",
+            "duplicate row",
+            Kind.INVALID,
+            lambda t, rng: pl.concat([t, t[rng.randrange(t.height)]]),
+        ),
+    ),
 ]
 
 
 AV2_VALUE_RANGES = [
     # int64 in the file: values past int32 (the schema's column) and negative ones
-    _feather("annotations.feather", "huge or negative num_interior_pts", Kind.ANY, _set_cell("num_interior_pts", lambda r: r.choice([2**31, 2**40, 2**63 - 1, -1]))),
-    lambda rng: _feather(rng.choice(["annotations.feather", "city_SE3_egovehicle.feather"]), "extreme timestamp", Kind.ANY,
-                         _set_cell("timestamp_ns", lambda r: r.choice([-1, 0, 2**62, 2**63 - 1])))(rng),
-    _feather("city_SE3_egovehicle.feather", "pose rows out of order", Kind.NEUTRAL, lambda t, rng: t[out_of_order(list(range(t.height)), rng)]),
-    lambda rng: _feather("annotations.feather", "absurd box size", Kind.ANY, _set_cell(rng.choice(["length_m", "width_m", "height_m"]), lambda r: r.choice([1e6, 1e300, -1.0])))(rng),
+    _feather(
+        "annotations.feather",
+        "huge or negative num_interior_pts",
+        Kind.ANY,
+        _set_cell("num_interior_pts", lambda r: r.choice([2**31, 2**40, 2**63 - 1, -1])),
+    ),
+    lambda rng: _feather(
+        rng.choice(["annotations.feather", "city_SE3_egovehicle.feather"]),
+        "extreme timestamp",
+        Kind.ANY,
+        _set_cell("timestamp_ns", lambda r: r.choice([-1, 0, 2**62, 2**63 - 1])),
+    )(rng),
+    _feather(
+        "city_SE3_egovehicle.feather",
+        "pose rows out of order",
+        Kind.NEUTRAL,
+        lambda t, rng: t[out_of_order(list(range(t.height)), rng)],
+    ),
+    lambda rng: _feather(
+        "annotations.feather",
+        "absurd box size",
+        Kind.ANY,
+        _set_cell(rng.choice(["length_m", "width_m", "height_m"]), lambda r: r.choice([1e6, 1e300, -1.0])),
+    )(rng),
     _feather("calibration/intrinsics.feather", "zero image size", Kind.ANY, _set_cell("height_px", 0)),
 ]
 
@@ -435,7 +657,9 @@ def test_fuzz_av2(real_data: Path, tmp_path: Path) -> None:
     table = pl.read_ipc(src / "annotations.feather")
     keep = table["timestamp_ns"].unique().sort()[:4]
     table.filter(pl.col("timestamp_ns").is_in(keep.implode())).write_ipc(log / "annotations.feather")
-    _fuzz_adapter("av2", tmp_path / "base", lambda f: AV2Adapter(f), AV2_MUTATORS, tmp_path, QUICK_MUTANTS, AV2_VALUE_RANGES)
+    _fuzz_adapter(
+        "av2", tmp_path / "base", lambda f: AV2Adapter(f), AV2_MUTATORS, tmp_path, QUICK_MUTANTS, AV2_VALUE_RANGES
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -480,10 +704,13 @@ def _navsim_boxes(frame: dict, rng: random.Random) -> dict:
     base = np.repeat(anns["gt_boxes"][:1], n, axis=0)
     base[:, 0] += 0.4 * np.arange(n) % 40
     base[:, 1] += 0.4 * (np.arange(n) // 40)
-    frame["anns"] = {"gt_boxes": np.concatenate([anns["gt_boxes"], base]), "gt_names": np.concatenate([anns["gt_names"], np.repeat(anns["gt_names"][:1], n)]),
-                     "gt_velocity_3d": np.concatenate([anns["gt_velocity_3d"], np.repeat(anns["gt_velocity_3d"][:1], n, axis=0)]),
-                     "instance_tokens": [*anns["instance_tokens"], *(f"fuzz-{k}" for k in range(n))],
-                     "track_tokens": [*anns["track_tokens"], *(f"fuzz-track-{k}" for k in range(n))]}  # fmt: skip
+    frame["anns"] = {
+        "gt_boxes": np.concatenate([anns["gt_boxes"], base]),
+        "gt_names": np.concatenate([anns["gt_names"], np.repeat(anns["gt_names"][:1], n)]),
+        "gt_velocity_3d": np.concatenate([anns["gt_velocity_3d"], np.repeat(anns["gt_velocity_3d"][:1], n, axis=0)]),
+        "instance_tokens": [*anns["instance_tokens"], *(f"fuzz-{k}" for k in range(n))],
+        "track_tokens": [*anns["track_tokens"], *(f"fuzz-track-{k}" for k in range(n))],
+    }
     return frame
 
 
@@ -494,14 +721,52 @@ def _navsim_random(frame: dict, rng: random.Random) -> dict:
 NAVSIM_MUTATORS = [
     (2, lambda rng: file_bytes_mutant(NAVSIM_LOG, "truncate", rng)),
     (1, lambda rng: file_bytes_mutant(NAVSIM_LOG, "flip", rng)),
-    (1, _frames("NaN/inf ego translation", Kind.INVALID, _one_frame(_frame_array(("ego2global_translation",), float("nan"))))),
-    (1, _frames("non-unit ego quaternion", Kind.INVALID, _one_frame(lambda f, r: {**f, "ego2global_rotation": 2.0 * np.asarray(f["ego2global_rotation"])}))),
+    (
+        1,
+        _frames(
+            "NaN/inf ego translation", Kind.INVALID, _one_frame(_frame_array(("ego2global_translation",), float("nan")))
+        ),
+    ),
+    (
+        1,
+        _frames(
+            "non-unit ego quaternion",
+            Kind.INVALID,
+            _one_frame(lambda f, r: {**f, "ego2global_rotation": 2.0 * np.asarray(f["ego2global_rotation"])}),
+        ),
+    ),
     (1, _frames("NaN/inf box", Kind.INVALID, _one_frame(_frame_array(("anns", "gt_boxes"), float("inf"))))),
-    (1, _frames("duplicate token", Kind.INVALID, lambda frames, rng: [*frames[:5], {**frames[6], "token": frames[5]["token"]}, *frames[6:]])),
-    (1, _frames("unknown object type", Kind.INVALID, _one_frame(lambda f, r: {**f, "anns": {**f["anns"], "gt_names": np.array(["spaceship"] * len(f["anns"]["gt_names"]))}}))),
+    (
+        1,
+        _frames(
+            "duplicate token",
+            Kind.INVALID,
+            lambda frames, rng: [*frames[:5], {**frames[6], "token": frames[5]["token"]}, *frames[6:]],
+        ),
+    ),
+    (
+        1,
+        _frames(
+            "unknown object type",
+            Kind.INVALID,
+            _one_frame(
+                lambda f, r: {
+                    **f,
+                    "anns": {**f["anns"], "gt_names": np.array(["spaceship"] * len(f["anns"]["gt_names"]))},
+                }
+            ),
+        ),
+    ),
     (1, _frames("empty log", Kind.ANY, lambda frames, rng: [])),
     (1, _frames("keys reordered", Kind.NEUTRAL, lambda frames, rng: reorder_keys(frames, rng))),
-    (1, _frames("wrong box shape", Kind.INVALID, _one_frame(lambda f, r: {**f, "anns": {**f["anns"], "gt_boxes": f["anns"]["gt_boxes"][:, :5]}}))),
+    (
+        1,
+        _frames(
+            "wrong box shape",
+            Kind.INVALID,
+            _one_frame(lambda f, r: {**f, "anns": {**f["anns"], "gt_boxes": f["anns"]["gt_boxes"][:, :5]}}),
+        ),
+    ),
     (1, _frames("520 more boxes", Kind.VALID, _one_frame(_navsim_boxes))),
     (4, _frames("random change of a frame", Kind.ANY, _one_frame(_navsim_random))),
 ]
@@ -509,8 +774,16 @@ NAVSIM_MUTATORS = [
 
 NAVSIM_VALUE_RANGES = [
     _frames("frames out of order", Kind.ANY, out_of_order),
-    _frames("extreme timestamp", Kind.ANY, _one_frame(lambda f, r: {**f, "timestamp": r.choice([-1, 2**62, 2**63 - 1, float("nan")])})),
-    _frames("absurd box value", Kind.ANY, _one_frame(lambda f, r: _frame_array(("anns", "gt_boxes"), r.choice([1e6, 1e300, -1e12]))(f, r))),
+    _frames(
+        "extreme timestamp",
+        Kind.ANY,
+        _one_frame(lambda f, r: {**f, "timestamp": r.choice([-1, 2**62, 2**63 - 1, float("nan")])}),
+    ),
+    _frames(
+        "absurd box value",
+        Kind.ANY,
+        _one_frame(lambda f, r: _frame_array(("anns", "gt_boxes"), r.choice([1e6, 1e300, -1e12]))(f, r)),
+    ),
     _frames("extreme number", Kind.ANY, _one_frame(lambda f, r: extreme_leaf(f, r)[1])),
 ]
 
@@ -572,7 +845,11 @@ def _actor_field(key: str, value: Any):
 def _many_actors(anno: dict, rng: random.Random) -> dict:
     template = anno["bounding_boxes"][1]
     for k in range(520):
-        location = [template["location"][0] + 0.5 * (k % 40), template["location"][1] - 0.5 * (k // 40), template["location"][2]]
+        location = [
+            template["location"][0] + 0.5 * (k % 40),
+            template["location"][1] - 0.5 * (k // 40),
+            template["location"][2],
+        ]
         anno["bounding_boxes"].append({**template, "id": f"9{k:04d}", "location": location, "center": location})
     return anno
 
@@ -582,7 +859,20 @@ B2D_MUTATORS = [
     (1, lambda rng: _clip_file(f"anno/{rng.randrange(12):05d}.json.gz", "flip")(rng)),
     (1, lambda rng: _clip_file("lidar/00005.laz", rng.choice(["truncate", "empty"]))(rng)),
     (1, lambda rng: _clip_file("camera/rgb_front/00005.jpg", rng.choice(["truncate", "empty"]))(rng)),
-    (1, _anno("NaN/inf ego location", Kind.INVALID, lambda a, r: {**a, "bounding_boxes": [{**a["bounding_boxes"][0], "location": [float("nan"), 0.0, 0.0]}, *a["bounding_boxes"][1:]]})),
+    (
+        1,
+        _anno(
+            "NaN/inf ego location",
+            Kind.INVALID,
+            lambda a, r: {
+                **a,
+                "bounding_boxes": [
+                    {**a["bounding_boxes"][0], "location": [float("nan"), 0.0, 0.0]},
+                    *a["bounding_boxes"][1:],
+                ],
+            },
+        ),
+    ),
     (1, _anno("NaN/inf actor extent", Kind.INVALID, _actor_field("extent", _bad_component))),
     (1, _anno("NaN/inf actor location", Kind.INVALID, _actor_field("location", _bad_component))),
     (1, _anno("ego missing", Kind.INVALID, lambda a, r: {**a, "bounding_boxes": a["bounding_boxes"][1:]})),
@@ -605,7 +895,15 @@ def test_fuzz_bench2drive(tmp_path: Path) -> None:
     from cmmi_bench.adapters.bench2drive import Bench2DriveAdapter
 
     write_clip(tmp_path / "base")
-    _fuzz_adapter("bench2drive", tmp_path / "base", lambda f: Bench2DriveAdapter(f), B2D_MUTATORS, tmp_path, QUICK_MUTANTS, B2D_VALUE_RANGES)
+    _fuzz_adapter(
+        "bench2drive",
+        tmp_path / "base",
+        lambda f: Bench2DriveAdapter(f),
+        B2D_MUTATORS,
+        tmp_path,
+        QUICK_MUTANTS,
+        B2D_VALUE_RANGES,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -648,7 +946,9 @@ def _log_time_mutant(label: str, new_times) -> Any:
                     if schema.id not in schemas:
                         schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
                     if channel.id not in channels:
-                        channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata)
+                        channels[channel.id] = writer.register_channel(
+                            channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                        )
                     writer.add_message(channels[channel.id], t, message.data, t)
                 writer.finish()
 
@@ -717,7 +1017,12 @@ def test_fuzz_synthetic(tmp_path: Path) -> None:
         try:
             config = SynthConfig(sensors=False, **values)
         except ValueError as exc:
-            tally.add("error" if any(name in str(exc) for name in values) else "wrong", str(values), index, f"config error naming no field: {exc}")
+            tally.add(
+                "error" if any(name in str(exc) for name in values) else "wrong",
+                str(values),
+                index,
+                f"config error naming no field: {exc}",
+            )
             continue
         first = run_with_timeout(lambda: _converted(SyntheticAdapter(1, seed, config), tmp_path / f"{index}-a"))
         verdict, detail = judge(Kind.ANY, first, baseline=None, equal=_same_tables, check=_valid, skipped=_skipped)

@@ -81,14 +81,55 @@ def _av2_base(real_data: Path, folder: Path) -> None:
 
 
 CASES = {
-    "nuscenes-det": (_nuscenes_det_base, ev.NUSCENES_DET_MUTATORS,
-                     lambda f, out: ["eval", "nuscenes-det", "--gt", str(f / ev.GT), "--pred", str(f / ev.RES), "--out", str(out)]),
-    "av2-det": (_av2_base, ev.AV2_MUTATORS,
-                lambda f, out: ["eval", "av2-det", "--gt", str(f / ev.AV2_GT), "--pred", str(f / ev.AV2_DT), "--no-roi", "--out", str(out)]),
-    "bench2drive": (_bench2drive_base, ev.BENCH2DRIVE_MUTATORS, lambda f, out: ["eval", "bench2drive", str(f / ev.B2D), "--out", str(out)]),
-    "navsim-scores": (_navsim_scores_base, ev.NAVSIM_SCORES_MUTATORS, lambda f, out: ["eval", "navsim-scores", str(f / ev.CSV), "--out", str(out)]),
-    "bev-seg": (_bev_base, ev.BEV_MUTATORS, lambda f, out: ["eval", "bev-seg", "--pred", str(f / "pred.npz"), "--gt", str(f / "gt.npz"), "--out", str(out)]),
-    "nuscenes-plan": (_plan_base, ev.PLAN_MUTATORS, lambda f, out: ["eval", "nuscenes-plan", "--convention", "uniad", "--arrays", str(f / "arrays.npz"), "--out", str(out)]),
+    "nuscenes-det": (
+        _nuscenes_det_base,
+        ev.NUSCENES_DET_MUTATORS,
+        lambda f, out: ["eval", "nuscenes-det", "--gt", str(f / ev.GT), "--pred", str(f / ev.RES), "--out", str(out)],
+    ),
+    "av2-det": (
+        _av2_base,
+        ev.AV2_MUTATORS,
+        lambda f, out: [
+            "eval",
+            "av2-det",
+            "--gt",
+            str(f / ev.AV2_GT),
+            "--pred",
+            str(f / ev.AV2_DT),
+            "--no-roi",
+            "--out",
+            str(out),
+        ],
+    ),
+    "bench2drive": (
+        _bench2drive_base,
+        ev.BENCH2DRIVE_MUTATORS,
+        lambda f, out: ["eval", "bench2drive", str(f / ev.B2D), "--out", str(out)],
+    ),
+    "navsim-scores": (
+        _navsim_scores_base,
+        ev.NAVSIM_SCORES_MUTATORS,
+        lambda f, out: ["eval", "navsim-scores", str(f / ev.CSV), "--out", str(out)],
+    ),
+    "bev-seg": (
+        _bev_base,
+        ev.BEV_MUTATORS,
+        lambda f, out: ["eval", "bev-seg", "--pred", str(f / "pred.npz"), "--gt", str(f / "gt.npz"), "--out", str(out)],
+    ),
+    "nuscenes-plan": (
+        _plan_base,
+        ev.PLAN_MUTATORS,
+        lambda f, out: [
+            "eval",
+            "nuscenes-plan",
+            "--convention",
+            "uniad",
+            "--arrays",
+            str(f / "arrays.npz"),
+            "--out",
+            str(out),
+        ],
+    ),
 }
 
 
@@ -116,8 +157,10 @@ def test_a_real_process_exits_2_with_one_line(real_data: Path, tmp_path: Path) -
     broken.write_bytes((real_data / "bench2drive" / "merged" / "UniAD-Base.json").read_bytes()[:5000])
     (tmp_path / "tables" / "v1.0-x").mkdir(parents=True)
     (tmp_path / "tables" / "v1.0-x" / "sample.json").write_text('[{"token": "s0", "scene_token": ')
-    for args in (["eval", "bench2drive", str(broken), "--out", str(tmp_path / "out")],
-                 ["convert", "nuscenes", str(tmp_path / "tables"), str(tmp_path / "ds")]):
+    for args in (
+        ["eval", "bench2drive", str(broken), "--out", str(tmp_path / "out")],
+        ["convert", "nuscenes", str(tmp_path / "tables"), str(tmp_path / "ds")],
+    ):
         proc = subprocess.run([sys.executable, "-m", "cmmi_bench", *args], capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2, proc.stderr
         assert "Traceback" not in proc.stderr and proc.stderr.startswith("error:") and proc.stdout == ""
@@ -135,11 +178,15 @@ def test_a_bad_scene_is_skipped_counted_and_reported(real_data: Path, tmp_path: 
     (log / "city_SE3_egovehicle.feather").write_bytes((src / "city_SE3_egovehicle.feather").read_bytes()[:1000])
     code, output = invoke(["convert", "av2", str(tmp_path / "src"), str(tmp_path / "alone")])
     assert code == 2 and "wrote 0 samples" in output and "city_SE3_egovehicle.feather" in output, output
-    assert len(json.loads((tmp_path / "alone" / "manifest.json").read_text())["skipped"]) == 1  # the reasons stay on record
+    assert (
+        len(json.loads((tmp_path / "alone" / "manifest.json").read_text())["skipped"]) == 1
+    )  # the reasons stay on record
     good = ad._link_tree(src, tmp_path / "src" / "val" / "good-log")  # a second, whole log (its first two keyframes)
     (good / "annotations.feather").unlink()
     table = pl.read_ipc(src / "annotations.feather")
-    table.filter(pl.col("timestamp_ns").is_in(table["timestamp_ns"].unique().sort()[:2].implode())).write_ipc(good / "annotations.feather")
+    table.filter(pl.col("timestamp_ns").is_in(table["timestamp_ns"].unique().sort()[:2].implode())).write_ipc(
+        good / "annotations.feather"
+    )
     code, output = invoke(["convert", "av2", str(tmp_path / "src"), str(tmp_path / "ds")])
     assert code == 0 and "1 scenes, 2 samples" in output and "1 scenes skipped" in output, output
     manifest = json.loads((tmp_path / "ds" / "manifest.json").read_text())

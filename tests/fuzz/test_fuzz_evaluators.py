@@ -98,9 +98,28 @@ BENCH2DRIVE_MUTATORS = [
     (1, lambda rng: file_bytes_mutant(B2D, "flip", rng)),
     (1, lambda rng: json_mutant(B2D, "keys reordered", Kind.NEUTRAL, reorder_keys, rng)),
     (1, lambda rng: json_mutant(B2D, "records shuffled", Kind.NEUTRAL, _records(_shuffled), rng)),
-    (1, lambda rng: json_mutant(B2D, "NaN score_route", Kind.INVALID, _records(_record_field(("scores", "score_route"), float("nan"))), rng)),
-    (1, lambda rng: json_mutant(B2D, "inf score_penalty", Kind.INVALID, _records(_record_field(("scores", "score_penalty"), float("inf"))), rng)),
-    (1, lambda rng: json_mutant(B2D, "string route_length", Kind.INVALID, _records(_record_field(("meta", "route_length"), "far")), rng)),
+    (
+        1,
+        lambda rng: json_mutant(
+            B2D, "NaN score_route", Kind.INVALID, _records(_record_field(("scores", "score_route"), float("nan"))), rng
+        ),
+    ),
+    (
+        1,
+        lambda rng: json_mutant(
+            B2D,
+            "inf score_penalty",
+            Kind.INVALID,
+            _records(_record_field(("scores", "score_penalty"), float("inf"))),
+            rng,
+        ),
+    ),
+    (
+        1,
+        lambda rng: json_mutant(
+            B2D, "string route_length", Kind.INVALID, _records(_record_field(("meta", "route_length"), "far")), rng
+        ),
+    ),
     (1, lambda rng: json_mutant(B2D, "duplicate route record", Kind.INVALID, _records(_duplicate_one), rng)),
     (4, lambda rng: json_mutant(B2D, "random change of a record", Kind.ANY, _records(_random_record_change), rng)),
 ]
@@ -114,8 +133,20 @@ def _extreme_record(records: list, rng: random.Random) -> list:
 
 #: Value ranges: absurd route lengths and scores, negative durations, any number of a record pushed out of range.
 BENCH2DRIVE_VALUE_RANGES = [
-    lambda rng: json_mutant(B2D, "absurd route_length", Kind.ANY, _records(_record_field(("meta", "route_length"), rng.choice([1e12, -1.0, 0.0]))), rng),
-    lambda rng: json_mutant(B2D, "score_route out of [0, 100]", Kind.ANY, _records(_record_field(("scores", "score_route"), rng.choice([1e300, -5.0]))), rng),
+    lambda rng: json_mutant(
+        B2D,
+        "absurd route_length",
+        Kind.ANY,
+        _records(_record_field(("meta", "route_length"), rng.choice([1e12, -1.0, 0.0]))),
+        rng,
+    ),
+    lambda rng: json_mutant(
+        B2D,
+        "score_route out of [0, 100]",
+        Kind.ANY,
+        _records(_record_field(("scores", "score_route"), rng.choice([1e300, -5.0]))),
+        rng,
+    ),
     lambda rng: json_mutant(B2D, "extreme number in a record", Kind.ANY, _records(_extreme_record), rng),
 ]
 
@@ -125,8 +156,16 @@ def test_fuzz_bench2drive(real_data: Path, tmp_path: Path) -> None:
     base.mkdir()
     (base / B2D).write_bytes((real_data / "bench2drive" / "merged" / "UniAD-Base.json").read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("bench2drive-results", base, _bench2drive, BENCH2DRIVE_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
-         value_ranges=BENCH2DRIVE_VALUE_RANGES).check()
+    fuzz(
+        "bench2drive-results",
+        base,
+        _bench2drive,
+        BENCH2DRIVE_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=BENCH2DRIVE_VALUE_RANGES,
+    ).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -195,7 +234,13 @@ def _truncate_mid_line(rng: random.Random) -> Mutant:
     return Mutant("truncated inside a row", Kind.INVALID, apply)
 
 
-NAVSIM_SCORE_COLUMNS = ["no_at_fault_collisions", "drivable_area_compliance", "ego_progress", "score", "time_to_collision_within_bound"]
+NAVSIM_SCORE_COLUMNS = [
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "ego_progress",
+    "score",
+    "time_to_collision_within_bound",
+]
 NAVSIM_SCORES_MUTATORS = [
     (2, _truncate_mid_line),
     (1, lambda rng: file_bytes_mutant(CSV, "flip", rng)),
@@ -203,17 +248,40 @@ NAVSIM_SCORES_MUTATORS = [
     (1, _csv_lines(_shuffle_rows, Kind.NEUTRAL, "rows shuffled")),
     (1, _csv_lines(_duplicate_row, Kind.INVALID, "duplicate token row")),
     (1, _csv_lines(_drop_column, Kind.INVALID, "a score column missing")),
-    (1, lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "abc"), Kind.INVALID, "text in a score cell")(rng)),
-    (1, lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "inf"), Kind.INVALID, "inf in a score cell")(rng)),
-    (1, lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "1.5"), Kind.ANY, "score out of [0, 1]")(rng)),
+    (
+        1,
+        lambda rng: _csv_lines(
+            _set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "abc"), Kind.INVALID, "text in a score cell"
+        )(rng),
+    ),
+    (
+        1,
+        lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "inf"), Kind.INVALID, "inf in a score cell")(
+            rng
+        ),
+    ),
+    (
+        1,
+        lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), "1.5"), Kind.ANY, "score out of [0, 1]")(
+            rng
+        ),
+    ),
     (1, lambda rng: _csv_lines(_set_cell("token", ""), Kind.INVALID, "empty token")(rng)),
 ]
 
 
 NAVSIM_SCORES_VALUE_RANGES = [
-    lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(EXTREME_FLOATS[3:]))), Kind.ANY, "absurd score")(rng),
-    lambda rng: _csv_lines(_set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), Kind.ANY, "huge or negative integer score")(rng),
-    lambda rng: _csv_lines(_set_cell("start_time", str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), Kind.ANY, "extreme start_time")(rng),
+    lambda rng: _csv_lines(
+        _set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(EXTREME_FLOATS[3:]))), Kind.ANY, "absurd score"
+    )(rng),
+    lambda rng: _csv_lines(
+        _set_cell(rng.choice(NAVSIM_SCORE_COLUMNS), str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))),
+        Kind.ANY,
+        "huge or negative integer score",
+    )(rng),
+    lambda rng: _csv_lines(
+        _set_cell("start_time", str(rng.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), Kind.ANY, "extreme start_time"
+    )(rng),
 ]
 
 
@@ -223,8 +291,16 @@ def test_fuzz_navsim_scores(real_data: Path, tmp_path: Path) -> None:
     lines = (real_data / "navsim" / "human_replay_stock_reactive.csv").read_text().splitlines()
     (base / CSV).write_text("\n".join([*lines[:301], lines[-1]]) + "\n")  # header, 300 tokens, the aggregate row
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("navsim-scores", base, _navsim_scores, NAVSIM_SCORES_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
-         value_ranges=NAVSIM_SCORES_VALUE_RANGES).check()
+    fuzz(
+        "navsim-scores",
+        base,
+        _navsim_scores,
+        NAVSIM_SCORES_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=NAVSIM_SCORES_VALUE_RANGES,
+    ).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -235,7 +311,9 @@ GT, RES = "gt.json", "results.json"
 
 
 def _nuscenes_det(folder: Path) -> dict[str, Any]:
-    result = nuscenes_detection.evaluate(nuscenes_detection.load_ground_truth(folder / GT), nuscenes_detection.load_predictions(folder / RES))
+    result = nuscenes_detection.evaluate(
+        nuscenes_detection.load_ground_truth(folder / GT), nuscenes_detection.load_predictions(folder / RES)
+    )
     return {"summary": result.summary(), "per_class": result.per_class()}
 
 
@@ -272,7 +350,9 @@ def _missing_sample(obj: Any, rng: random.Random) -> Any:
 def _over_500_boxes(obj: Any, rng: random.Random) -> Any:
     token = rng.choice(sorted(t for t, boxes in obj["results"].items() if boxes))
     box = obj["results"][token][0]
-    obj["results"][token] = [{**box, "translation": [box["translation"][0] + 0.01 * k, *box["translation"][1:]]} for k in range(501)]
+    obj["results"][token] = [
+        {**box, "translation": [box["translation"][0] + 0.01 * k, *box["translation"][1:]]} for k in range(501)
+    ]
     return obj
 
 
@@ -288,12 +368,52 @@ NUSCENES_DET_MUTATORS = [
     (1, lambda rng: json_mutant(rng.choice([GT, RES]), "keys reordered", Kind.NEUTRAL, reorder_keys, rng)),
     (1, lambda rng: json_mutant(RES, "results missing a sample", Kind.INVALID, _missing_sample, rng)),
     (1, lambda rng: json_mutant(RES, "501 boxes in one sample", Kind.INVALID, _over_500_boxes, rng)),
-    (1, lambda rng: json_mutant(RES, "unknown detection_name", Kind.INVALID, _in_results(_box_field("detection_name", lambda v, r: "spaceship")), rng)),
-    (2, lambda rng: json_mutant(RES, "NaN/inf box", Kind.INVALID,
-                                _in_results(_box_field(rng.choice(["translation", "size", "rotation"]), _nan_component)), rng)),
-    (1, lambda rng: json_mutant(RES, "NaN score", Kind.INVALID, _in_results(_box_field("detection_score", lambda v, r: float("nan"))), rng)),
-    (1, lambda rng: json_mutant(GT, "NaN GT box", Kind.INVALID, _in_results(_box_field(rng.choice(["translation", "size"]), _nan_component)), rng)),
-    (1, lambda rng: json_mutant(RES, "wrong-length translation", Kind.INVALID, _in_results(_box_field("translation", lambda v, r: v[:2])), rng)),
+    (
+        1,
+        lambda rng: json_mutant(
+            RES,
+            "unknown detection_name",
+            Kind.INVALID,
+            _in_results(_box_field("detection_name", lambda v, r: "spaceship")),
+            rng,
+        ),
+    ),
+    (
+        2,
+        lambda rng: json_mutant(
+            RES,
+            "NaN/inf box",
+            Kind.INVALID,
+            _in_results(_box_field(rng.choice(["translation", "size", "rotation"]), _nan_component)),
+            rng,
+        ),
+    ),
+    (
+        1,
+        lambda rng: json_mutant(
+            RES, "NaN score", Kind.INVALID, _in_results(_box_field("detection_score", lambda v, r: float("nan"))), rng
+        ),
+    ),
+    (
+        1,
+        lambda rng: json_mutant(
+            GT,
+            "NaN GT box",
+            Kind.INVALID,
+            _in_results(_box_field(rng.choice(["translation", "size"]), _nan_component)),
+            rng,
+        ),
+    ),
+    (
+        1,
+        lambda rng: json_mutant(
+            RES,
+            "wrong-length translation",
+            Kind.INVALID,
+            _in_results(_box_field("translation", lambda v, r: v[:2])),
+            rng,
+        ),
+    ),
     (3, lambda rng: json_mutant(RES, "random change of a box", Kind.ANY, _in_results(_random_box_change), rng)),
 ]
 
@@ -305,9 +425,27 @@ def _extreme_box(boxes: list, rng: random.Random) -> list:
 
 
 NUSCENES_DET_VALUE_RANGES = [
-    lambda rng: json_mutant(rng.choice([GT, RES]), "absurd box size", Kind.ANY, _in_results(_box_field("size", lambda v, r: [1e6, v[1], v[2]])), rng),
-    lambda rng: json_mutant(RES, "detection_score out of [0, 1]", Kind.ANY, _in_results(_box_field("detection_score", lambda v, r: r.choice([1e300, -1.0, 2**40]))), rng),
-    lambda rng: json_mutant(GT, "huge or negative num_pts", Kind.ANY, _in_results(_box_field("num_pts", lambda v, r: r.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))), rng),
+    lambda rng: json_mutant(
+        rng.choice([GT, RES]),
+        "absurd box size",
+        Kind.ANY,
+        _in_results(_box_field("size", lambda v, r: [1e6, v[1], v[2]])),
+        rng,
+    ),
+    lambda rng: json_mutant(
+        RES,
+        "detection_score out of [0, 1]",
+        Kind.ANY,
+        _in_results(_box_field("detection_score", lambda v, r: r.choice([1e300, -1.0, 2**40]))),
+        rng,
+    ),
+    lambda rng: json_mutant(
+        GT,
+        "huge or negative num_pts",
+        Kind.ANY,
+        _in_results(_box_field("num_pts", lambda v, r: r.choice(HUGE_INTEGERS + NEGATIVE_INTEGERS))),
+        rng,
+    ),
     lambda rng: json_mutant(rng.choice([GT, RES]), "extreme number in a box", Kind.ANY, _in_results(_extreme_box), rng),
 ]
 
@@ -322,8 +460,16 @@ def test_fuzz_nuscenes_det(tmp_path: Path) -> None:
     for src, name in ((folder / "gt.json", GT), (folder / "pred.json", RES)):
         (base / name).write_bytes(src.read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("nuscenes-det", base, _nuscenes_det, NUSCENES_DET_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check,
-         value_ranges=NUSCENES_DET_VALUE_RANGES).check()
+    fuzz(
+        "nuscenes-det",
+        base,
+        _nuscenes_det,
+        NUSCENES_DET_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=NUSCENES_DET_VALUE_RANGES,
+    ).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,7 +506,9 @@ def _set_value(column: str, value: Any):
         i = rng.randrange(table.height)
         values = table[column].to_list()
         values[i] = value
-        return table.with_columns(pl.Series(column, values, dtype=table[column].dtype if not isinstance(value, str) else pl.String))
+        return table.with_columns(
+            pl.Series(column, values, dtype=table[column].dtype if not isinstance(value, str) else pl.String)
+        )
 
     return edit
 
@@ -373,20 +521,58 @@ def _av2_nan(table: pl.DataFrame, rng: random.Random) -> pl.DataFrame:
 AV2_MUTATORS = [
     (2, lambda rng: file_bytes_mutant(rng.choice([AV2_GT, AV2_DT]), "truncate", rng)),
     (1, lambda rng: file_bytes_mutant(rng.choice([AV2_GT, AV2_DT]), "flip", rng)),
-    (1, _frame_mutant("rows shuffled", Kind.NEUTRAL, lambda t, rng: t.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)))),
+    (
+        1,
+        _frame_mutant(
+            "rows shuffled",
+            Kind.NEUTRAL,
+            lambda t, rng: t.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)),
+        ),
+    ),
     (2, _frame_mutant("NaN/inf box value", Kind.INVALID, _av2_nan)),
-    (1, _frame_mutant("text in a box column", Kind.INVALID, lambda t, rng: t.with_columns(pl.col(rng.choice(["tx_m", "qw"])).cast(pl.String)))),
-    (1, _frame_mutant("missing column", Kind.INVALID, lambda t, rng: t.drop(rng.choice(["tx_m", "category", "timestamp_ns", "qw"])))),
+    (
+        1,
+        _frame_mutant(
+            "text in a box column",
+            Kind.INVALID,
+            lambda t, rng: t.with_columns(pl.col(rng.choice(["tx_m", "qw"])).cast(pl.String)),
+        ),
+    ),
+    (
+        1,
+        _frame_mutant(
+            "missing column",
+            Kind.INVALID,
+            lambda t, rng: t.drop(rng.choice(["tx_m", "category", "timestamp_ns", "qw"])),
+        ),
+    ),
     (1, _frame_mutant("non-unit quaternion", Kind.ANY, lambda t, rng: _set_value("qw", 3.0)(t, rng))),
     (1, _frame_mutant("unknown category", Kind.ANY, lambda t, rng: _set_value("category", "SPACESHIP")(t, rng))),
-    (1, _frame_mutant("null value", Kind.INVALID, lambda t, rng: _set_value(rng.choice(["tx_m", "category"]), None)(t, rng))),
+    (
+        1,
+        _frame_mutant(
+            "null value", Kind.INVALID, lambda t, rng: _set_value(rng.choice(["tx_m", "category"]), None)(t, rng)
+        ),
+    ),
 ]
 
 
 AV2_VALUE_RANGES = [
-    _frame_mutant("extreme timestamp", Kind.ANY, lambda t, rng: _set_value("timestamp_ns", rng.choice([-1, 0, 2**62]))(t, rng)),
-    _frame_mutant("absurd box size", Kind.ANY, lambda t, rng: _set_value(rng.choice(["length_m", "width_m", "height_m"]), rng.choice([1e6, -2.0, 0.0]))(t, rng)),
-    _frame_mutant("absurd position", Kind.ANY, lambda t, rng: _set_value(rng.choice(["tx_m", "ty_m"]), rng.choice([1e12, -1e12]))(t, rng)),
+    _frame_mutant(
+        "extreme timestamp", Kind.ANY, lambda t, rng: _set_value("timestamp_ns", rng.choice([-1, 0, 2**62]))(t, rng)
+    ),
+    _frame_mutant(
+        "absurd box size",
+        Kind.ANY,
+        lambda t, rng: _set_value(rng.choice(["length_m", "width_m", "height_m"]), rng.choice([1e6, -2.0, 0.0]))(
+            t, rng
+        ),
+    ),
+    _frame_mutant(
+        "absurd position",
+        Kind.ANY,
+        lambda t, rng: _set_value(rng.choice(["tx_m", "ty_m"]), rng.choice([1e12, -1e12]))(t, rng),
+    ),
 ]
 
 
@@ -400,9 +586,13 @@ def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
     base.mkdir()
     gts.write_ipc(base / AV2_GT)
     # distinct scores: with ties, av2's ranking (and so AP) depends on row order, and a shuffle would not be neutral
-    perturbed_detections(gts, 3, tied_scores=False).unique("score", keep="first", maintain_order=True).write_ipc(base / AV2_DT)
+    perturbed_detections(gts, 3, tied_scores=False).unique("score", keep="first", maintain_order=True).write_ipc(
+        base / AV2_DT
+    )
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("av2-det", base, _av2, AV2_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=AV2_VALUE_RANGES).check()
+    fuzz(
+        "av2-det", base, _av2, AV2_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=AV2_VALUE_RANGES
+    ).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -469,7 +659,12 @@ BEV_MUTATORS = [
     (1, lambda rng: file_bytes_mutant(rng.choice(["pred.npz", "gt.npz"]), "flip", rng)),
     (1, _npz_mutant("pred.npz", "NaN probability", Kind.INVALID, _poke("pred", float("nan")))),
     (1, _npz_mutant("pred.npz", "extra array", Kind.NEUTRAL, _extra_key)),
-    (1, _npz_mutant("pred.npz", "a class fewer", Kind.INVALID, _reshape("pred", lambda s, r: (s[0], s[1] - 1, s[2], s[3])))),
+    (
+        1,
+        _npz_mutant(
+            "pred.npz", "a class fewer", Kind.INVALID, _reshape("pred", lambda s, r: (s[0], s[1] - 1, s[2], s[3]))
+        ),
+    ),
     (1, _npz_mutant("gt.npz", "a sample fewer", Kind.INVALID, _reshape("gt", lambda s, r: (s[0] - 1, *s[1:])))),
     (1, _npz_mutant("gt.npz", "other grid", Kind.INVALID, _reshape("gt", lambda s, r: (*s[:2], s[2] + 1, s[3])))),
     (1, _npz_mutant("pred.npz", "3-D array", Kind.INVALID, _reshape("pred", lambda s, r: s[1:]))),
@@ -479,7 +674,12 @@ BEV_MUTATORS = [
 
 
 BEV_VALUE_RANGES = [
-    _npz_mutant("pred.npz", "absurd probability", Kind.ANY, lambda a, r: _poke("pred", float(r.choice([1e300, -1e12, 2**40])))(a, r)),
+    _npz_mutant(
+        "pred.npz",
+        "absurd probability",
+        Kind.ANY,
+        lambda a, r: _poke("pred", float(r.choice([1e300, -1e12, 2**40])))(a, r),
+    ),
 ]
 
 
@@ -492,7 +692,16 @@ def test_fuzz_bev_seg(tmp_path: Path) -> None:
     np.savez(base / "pred.npz", pred=pred)
     np.savez(base / "gt.npz", gt=gt)
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("bev-seg", base, _bev_seg, BEV_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=BEV_VALUE_RANGES).check()
+    fuzz(
+        "bev-seg",
+        base,
+        _bev_seg,
+        BEV_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=BEV_VALUE_RANGES,
+    ).check()
 
 
 def _nuscenes_plan(folder: Path) -> dict[str, Any]:
@@ -506,18 +715,44 @@ PLAN_MUTATORS = [
     (1, lambda rng: file_bytes_mutant("arrays.npz", "truncate", rng)),
     (1, lambda rng: file_bytes_mutant("arrays.npz", "flip", rng)),
     (1, _npz_mutant("arrays.npz", "extra array", Kind.NEUTRAL, _extra_key)),
-    (1, _npz_mutant("arrays.npz", "NaN waypoint", Kind.INVALID, lambda a, r: _poke(r.choice(["pred", "gt"]), float("nan"))(a, r))),
+    (
+        1,
+        _npz_mutant(
+            "arrays.npz", "NaN waypoint", Kind.INVALID, lambda a, r: _poke(r.choice(["pred", "gt"]), float("nan"))(a, r)
+        ),
+    ),
     (1, _npz_mutant("arrays.npz", "inf waypoint", Kind.INVALID, lambda a, r: _poke("pred", float("inf"))(a, r))),
     (1, _npz_mutant("arrays.npz", "(N, 8, 2) trajectory", Kind.INVALID, _reshape("pred", lambda s, r: (s[0], 8, 2)))),
     (1, _npz_mutant("arrays.npz", "(N, 6, 3) trajectory", Kind.INVALID, _reshape("gt", lambda s, r: (s[0], 6, 3)))),
-    (1, _npz_mutant("arrays.npz", "pred and gt of other lengths", Kind.INVALID, _reshape("pred", lambda s, r: (s[0] - 1, *s[1:])))),
+    (
+        1,
+        _npz_mutant(
+            "arrays.npz",
+            "pred and gt of other lengths",
+            Kind.INVALID,
+            _reshape("pred", lambda s, r: (s[0] - 1, *s[1:])),
+        ),
+    ),
     (1, _npz_mutant("arrays.npz", "missing pred", Kind.INVALID, _drop("pred"))),
-    (1, _npz_mutant("arrays.npz", "occupancy of another shape", Kind.INVALID, _reshape("occupancy", lambda s, r: (s[0], 6, 100, 100)))),
+    (
+        1,
+        _npz_mutant(
+            "arrays.npz",
+            "occupancy of another shape",
+            Kind.INVALID,
+            _reshape("occupancy", lambda s, r: (s[0], 6, 100, 100)),
+        ),
+    ),
 ]
 
 
 PLAN_VALUE_RANGES = [
-    _npz_mutant("arrays.npz", "absurd waypoint", Kind.ANY, lambda a, r: _poke(r.choice(["pred", "gt"]), float(r.choice([1e12, -1e12, 1e300])))(a, r)),
+    _npz_mutant(
+        "arrays.npz",
+        "absurd waypoint",
+        Kind.ANY,
+        lambda a, r: _poke(r.choice(["pred", "gt"]), float(r.choice([1e12, -1e12, 1e300])))(a, r),
+    ),
 ]
 
 
@@ -527,9 +762,24 @@ def test_fuzz_nuscenes_plan(tmp_path: Path) -> None:
     base.mkdir()
     gt = np.cumsum(rng.normal([2.0, 0.0], 0.3, (6, 6, 2)), axis=1)
     occupancy = rng.random((6, 6, 200, 200)) > 0.995
-    np.savez(base / "arrays.npz", pred=gt + rng.normal(0, 0.5, gt.shape), gt=gt, gt_valid=np.ones((6, 6), bool), occupancy=occupancy)
+    np.savez(
+        base / "arrays.npz",
+        pred=gt + rng.normal(0, 0.5, gt.shape),
+        gt=gt,
+        gt_valid=np.ones((6, 6), bool),
+        occupancy=occupancy,
+    )
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("nuscenes-plan", base, _nuscenes_plan, PLAN_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=PLAN_VALUE_RANGES).check()
+    fuzz(
+        "nuscenes-plan",
+        base,
+        _nuscenes_plan,
+        PLAN_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=PLAN_VALUE_RANGES,
+    ).check()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -544,8 +794,9 @@ def _navsim(data: Path):
         from cmmi_bench.evaluation.navsim import read_trajectories
         from cmmi_bench.metrics.navsim import dataset as navsim_dataset
 
-        accumulator = navsim_dataset.evaluate(data, read_trajectories(folder / PRED), read_trajectories(folder / "reference.parquet"),
-                                              NavsimVersion.V1)
+        accumulator = navsim_dataset.evaluate(
+            data, read_trajectories(folder / PRED), read_trajectories(folder / "reference.parquet"), NavsimVersion.V1
+        )
         return {"summary": accumulator.summary()}
 
     return evaluate
@@ -582,19 +833,42 @@ def _short_trajectories(frame: pl.DataFrame, rng: random.Random) -> pl.DataFrame
 NAVSIM_MUTATORS = [
     (2, lambda rng: file_bytes_mutant(PRED, "truncate", rng)),
     (1, lambda rng: file_bytes_mutant(PRED, "flip", rng)),
-    (1, _prediction_frame("rows shuffled", Kind.NEUTRAL, lambda f, rng: f.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)))),
+    (
+        1,
+        _prediction_frame(
+            "rows shuffled",
+            Kind.NEUTRAL,
+            lambda f, rng: f.sample(fraction=1.0, shuffle=True, seed=rng.randrange(1 << 30)),
+        ),
+    ),
     (1, _prediction_frame("NaN waypoint", Kind.INVALID, _trajectory_value(float("nan")))),
     (1, _prediction_frame("inf waypoint", Kind.INVALID, _trajectory_value(float("inf")))),
     (1, _prediction_frame("(6, 3) trajectories", Kind.INVALID, _short_trajectories)),
-    (1, _prediction_frame("unknown token", Kind.INVALID, lambda f, rng: f.with_columns(pl.when(pl.int_range(pl.len()) == 0).then(pl.lit("nowhere")).otherwise("token").alias("token")))),
+    (
+        1,
+        _prediction_frame(
+            "unknown token",
+            Kind.INVALID,
+            lambda f, rng: f.with_columns(
+                pl.when(pl.int_range(pl.len()) == 0).then(pl.lit("nowhere")).otherwise("token").alias("token")
+            ),
+        ),
+    ),
     (1, _prediction_frame("duplicate token", Kind.INVALID, lambda f, rng: pl.concat([f, f[rng.randrange(f.height)]]))),
     (1, _prediction_frame("missing trajectory column", Kind.INVALID, lambda f, rng: f.drop("trajectory"))),
-    (1, _prediction_frame("a token fewer", Kind.ANY, lambda f, rng: f.filter(pl.int_range(pl.len()) != rng.randrange(f.height)))),
+    (
+        1,
+        _prediction_frame(
+            "a token fewer", Kind.ANY, lambda f, rng: f.filter(pl.int_range(pl.len()) != rng.randrange(f.height))
+        ),
+    ),
 ]
 
 
 NAVSIM_VALUE_RANGES = [
-    lambda rng: _prediction_frame("absurd waypoint", Kind.ANY, _trajectory_value(rng.choice([1e12, -1e12, 1e300])))(rng),
+    lambda rng: _prediction_frame("absurd waypoint", Kind.ANY, _trajectory_value(rng.choice([1e12, -1e12, 1e300])))(
+        rng
+    ),
 ]
 
 
@@ -616,24 +890,45 @@ def test_fuzz_navsim(tmp_path: Path) -> None:
     rng = np.random.default_rng(2)
     base = tmp_path / "base"
     for name, noise in (("reference", 0.0), ("pred", 0.4)):
-        run = write_run(tmp_path / name, RunInfo(model="fuzz"), [
-            Prediction(s.token, s.ego_future.poses + rng.normal(0, noise, (8, 3))) for s in dataset.samples(tokens)])  # fmt: skip
+        run = write_run(
+            tmp_path / name,
+            RunInfo(model="fuzz"),
+            [Prediction(s.token, s.ego_future.poses + rng.normal(0, noise, (8, 3))) for s in dataset.samples(tokens)],
+        )
         base.mkdir(exist_ok=True)
         (base / ("reference.parquet" if name == "reference" else PRED)).write_bytes((run / PRED).read_bytes())
     check = lambda value: finite_or_null(value["summary"])  # noqa: E731
-    fuzz("navsim-pdms", base, _navsim(data), NAVSIM_MUTATORS, tmp_path, quick=QUICK_MUTANTS, check=check, value_ranges=NAVSIM_VALUE_RANGES).check()
+    fuzz(
+        "navsim-pdms",
+        base,
+        _navsim(data),
+        NAVSIM_MUTATORS,
+        tmp_path,
+        quick=QUICK_MUTANTS,
+        check=check,
+        value_ranges=NAVSIM_VALUE_RANGES,
+    ).check()
 
 
-@settings(max_examples=mutant_count(10), deadline=None, derandomize=True, database=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+@settings(
+    max_examples=mutant_count(10),
+    deadline=None,
+    derandomize=True,
+    database=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 @given(
     n=st.integers(1, 4),
     steps=st.sampled_from([6, 6, 6, 5, 8]),
     width=st.sampled_from([2, 2, 2, 3]),
-    values=st.lists(st.one_of(st.floats(-60, 60), st.sampled_from([float("nan"), float("inf"), 1e308])), min_size=1, max_size=8),
+    values=st.lists(
+        st.one_of(st.floats(-60, 60), st.sampled_from([float("nan"), float("inf"), 1e308])), min_size=1, max_size=8
+    ),
     convention=st.sampled_from(list(Convention)),
 )
-def test_fuzz_nuscenes_plan_arrays_drawn_by_hypothesis(tmp_path_factory: Any, n: int, steps: int, width: int, values: list, convention: Any) -> None:
+def test_fuzz_nuscenes_plan_arrays_drawn_by_hypothesis(
+    tmp_path_factory: Any, n: int, steps: int, width: int, values: list, convention: Any
+) -> None:
     """Arrays of any shape and any values (hypothesis): a clear error for the wrong shape or a
     non-finite waypoint, else finite metrics; never another exception."""
     folder = tmp_path_factory.mktemp("plan")

@@ -40,7 +40,13 @@ def official(case: Path, dts: pl.DataFrame, gts: pl.DataFrame, dataset_dir: Path
     dts.write_ipc(case / "dts.feather", compression="uncompressed")
     gts.write_ipc(case / "gts.feather", compression="uncompressed")
     python = ensure_venv(AV2_API)
-    args = [str(python), str(TOOLS / "av2_detection_runner.py"), str(case), "2", *([str(dataset_dir)] if dataset_dir else [])]
+    args = [
+        str(python),
+        str(TOOLS / "av2_detection_runner.py"),
+        str(case),
+        "2",
+        *([str(dataset_dir)] if dataset_dir else []),
+    ]
     proc = subprocess.run(args, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return json.loads((case / "official.json").read_text())
@@ -58,10 +64,19 @@ def test_parity_with_official_av2_on_real_log(real_data: Path, tmp_path: Path, s
     gts = real_ground_truth(real_data)
     if seed == 2:
         # A second log (the same boxes under another id) checks that logs are kept apart.
-        gts = pl.concat([gts, gts.filter(pl.col("timestamp_ns") % 3 == 0).with_columns(pl.lit("0-second-log").alias("log_id"))])
+        gts = pl.concat(
+            [gts, gts.filter(pl.col("timestamp_ns") % 3 == 0).with_columns(pl.lit("0-second-log").alias("log_id"))]
+        )
     dts = perturbed_detections(gts.filter(pl.col("log_id") == LOG_ID), seed)
     if seed == 2:
-        dts = pl.concat([dts, perturbed_detections(gts.filter(pl.col("log_id") != LOG_ID), 10).with_columns(pl.lit("0-second-log").alias("log_id"))])
+        dts = pl.concat(
+            [
+                dts,
+                perturbed_detections(gts.filter(pl.col("log_id") != LOG_ID), 10).with_columns(
+                    pl.lit("0-second-log").alias("log_id")
+                ),
+            ]
+        )
     expected = official(tmp_path, dts, gts)
 
     result = av2.evaluate(dts, gts)
@@ -81,8 +96,20 @@ def test_parity_with_official_av2_roi_filter_on_real_log(real_data: Path, tmp_pa
 
     gts.write_ipc(tmp_path / "gts.feather")
     dts.write_ipc(tmp_path / "dts.feather")
-    res = CliRunner().invoke(eval_app, ["av2-det", "--gt", str(tmp_path / "gts.feather"), "--pred", str(tmp_path / "dts.feather"),
-                                        "--out", str(tmp_path / "out"), "--dataset-dir", str(split)])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "av2-det",
+            "--gt",
+            str(tmp_path / "gts.feather"),
+            "--pred",
+            str(tmp_path / "dts.feather"),
+            "--out",
+            str(tmp_path / "out"),
+            "--dataset-dir",
+            str(split),
+        ],
+    )
     assert res.exit_code == 0, res.output
     report = read_report(tmp_path / "out")
     assert report.extra["av2_table"] == expected["rounded"] and report.inputs["roi"] is True
@@ -103,11 +130,23 @@ def test_tied_scores_are_ordered_as_av2s_numpy_orders_them_on_this_cpu(tmp_path:
     equal keys depends on the numpy build and the CPU: ours must give av2's order on whatever CPU
     runs the test (numpy 2.x's own order differs without AVX-512)."""
     rng = np.random.default_rng(0)
-    cases = [(-np.round(rng.random(int(rng.integers(1, 700))) / q) * q).tolist() for q in (0.05, 0.2, 0.5, 1.0) for _ in range(15)]
+    cases = [
+        (-np.round(rng.random(int(rng.integers(1, 700))) / q) * q).tolist()
+        for q in (0.05, 0.2, 0.5, 1.0)
+        for _ in range(15)
+    ]
     (tmp_path / "cases.json").write_text(json.dumps(cases))
     (tmp_path / "order.py").write_text(TIE_ORDER_SCRIPT)
-    proc = subprocess.run([str(ensure_venv(AV2_API)), str(tmp_path / "order.py"), str(tmp_path / "cases.json"), str(tmp_path / "out.json")],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            str(ensure_venv(AV2_API)),
+            str(tmp_path / "order.py"),
+            str(tmp_path / "cases.json"),
+            str(tmp_path / "out.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     theirs = json.loads((tmp_path / "out.json").read_text())
     assert [av2._reference_tie_order(np.array(c)).tolist() for c in cases] == theirs["quicksort"]
@@ -135,13 +174,17 @@ def test_pillow_fill_and_roi_raster_match_av2(real_data: Path, tmp_path: Path) -
     np.savez(tmp_path / "polygons.npz", size=np.array([64, 64]), **polygons)
     python = ensure_venv(AV2_API)
     log_dir = real_data / "argoverse2" / "sensor" / "val" / LOG_ID
-    proc = subprocess.run([str(python), str(TOOLS / "av2_raster_runner.py"), str(tmp_path), str(log_dir)], capture_output=True, text=True)
+    proc = subprocess.run(
+        [str(python), str(TOOLS / "av2_raster_runner.py"), str(tmp_path), str(log_dir)], capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr[-4000:]
     pillow = np.load(tmp_path / "pillow_masks.npz")
     for name, xy in polygons.items():
         ours = np.zeros((64, 64), np.uint8)
         av2.fill_polygon_like_pillow(ours, xy)
-        np.testing.assert_array_equal(ours, pillow["mask_" + name.removeprefix("vertices_")], err_msg=f"{name}: {xy.tolist()}")
+        np.testing.assert_array_equal(
+            ours, pillow["mask_" + name.removeprefix("vertices_")], err_msg=f"{name}: {xy.tolist()}"
+        )
 
     official_roi = np.load(tmp_path / "roi.npz")
     ours = av2.RegionOfInterest.from_map_json(next((log_dir / "map").glob("log_map_archive_*.json")))
@@ -150,8 +193,20 @@ def test_pillow_fill_and_roi_raster_match_av2(real_data: Path, tmp_path: Path) -
 
 
 def test_ties_inside_a_sweep_follow_argsort_and_no_fallback() -> None:
-    box = dict(log_id="a", timestamp_ns=1, category="PEDESTRIAN", ty_m=0.0, tz_m=0.0, length_m=1.0, width_m=1.0,
-               height_m=1.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    box = dict(
+        log_id="a",
+        timestamp_ns=1,
+        category="PEDESTRIAN",
+        ty_m=0.0,
+        tz_m=0.0,
+        length_m=1.0,
+        width_m=1.0,
+        height_m=1.0,
+        qw=1.0,
+        qx=0.0,
+        qy=0.0,
+        qz=0.0,
+    )
     gts = pl.DataFrame([box | {"tx_m": 10.0, "num_interior_pts": 5}, box | {"tx_m": 11.0, "num_interior_pts": 5}])
     # Both detections are nearest to the box at 10 m; only the first-ranked keeps it and the
     # second does not fall back to the box at 11 m, although it is within 1 m of it.
@@ -163,11 +218,30 @@ def test_ties_inside_a_sweep_follow_argsort_and_no_fallback() -> None:
 
 
 def test_range_cap_and_interior_point_filters() -> None:
-    box = dict(log_id="a", timestamp_ns=1, category="BOLLARD", ty_m=0.0, tz_m=0.0, length_m=0.3, width_m=0.3,
-               height_m=1.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
-    gts = pl.DataFrame([box | {"tx_m": 149.9, "num_interior_pts": 1}, box | {"tx_m": 150.0, "num_interior_pts": 9},
-                        box | {"tx_m": 20.0, "num_interior_pts": 0}])
-    dts = pl.DataFrame([box | {"tx_m": 5.0 + i, "score": 1.0 - i / 200} for i in range(101)] + [box | {"tx_m": 149.9, "score": 0.01}])
+    box = dict(
+        log_id="a",
+        timestamp_ns=1,
+        category="BOLLARD",
+        ty_m=0.0,
+        tz_m=0.0,
+        length_m=0.3,
+        width_m=0.3,
+        height_m=1.0,
+        qw=1.0,
+        qx=0.0,
+        qy=0.0,
+        qz=0.0,
+    )
+    gts = pl.DataFrame(
+        [
+            box | {"tx_m": 149.9, "num_interior_pts": 1},
+            box | {"tx_m": 150.0, "num_interior_pts": 9},
+            box | {"tx_m": 20.0, "num_interior_pts": 0},
+        ]
+    )
+    dts = pl.DataFrame(
+        [box | {"tx_m": 5.0 + i, "score": 1.0 - i / 200} for i in range(101)] + [box | {"tx_m": 149.9, "score": 0.01}]
+    )
     result = av2.evaluate(dts, gts)
     i = list(av2.AV2Category).index(av2.AV2Category.BOLLARD)
     assert result.num_gts[i] == 1  # 150.0 m is out of range; no interior points is out
@@ -176,13 +250,37 @@ def test_range_cap_and_interior_point_filters() -> None:
 
 
 def test_cli_writes_report(tmp_path: Path) -> None:
-    box = dict(log_id="a", timestamp_ns=1, category="BUS", tx_m=10.0, ty_m=0.0, tz_m=0.0, length_m=12.0, width_m=2.5,
-               height_m=3.0, qw=1.0, qx=0.0, qy=0.0, qz=0.0)
+    box = dict(
+        log_id="a",
+        timestamp_ns=1,
+        category="BUS",
+        tx_m=10.0,
+        ty_m=0.0,
+        tz_m=0.0,
+        length_m=12.0,
+        width_m=2.5,
+        height_m=3.0,
+        qw=1.0,
+        qx=0.0,
+        qy=0.0,
+        qz=0.0,
+    )
     pl.DataFrame([box | {"num_interior_pts": 100}]).write_ipc(tmp_path / "gts.feather")
     pl.DataFrame([box | {"tx_m": 10.5, "score": 0.7}]).write_parquet(tmp_path / "dts.parquet")
     out = tmp_path / "out"
-    res = CliRunner().invoke(eval_app, ["av2-det", "--gt", str(tmp_path / "gts.feather"), "--pred", str(tmp_path / "dts.parquet"),
-                                        "--out", str(out), "--no-roi"])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "av2-det",
+            "--gt",
+            str(tmp_path / "gts.feather"),
+            "--pred",
+            str(tmp_path / "dts.parquet"),
+            "--out",
+            str(out),
+            "--no-roi",
+        ],
+    )
     assert res.exit_code == 0, res.output
     report = read_report(out)
     assert report.protocol == "av2-detection"

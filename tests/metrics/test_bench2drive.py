@@ -28,8 +28,15 @@ from cmmi_bench.metrics.bench2drive import (
 OUTSIDE = "Agent went outside its route lanes for about {m} meters (5.0% of the completed route)"
 
 
-def record(route: int, status: str = "Completed", *, score_route: float = 100.0, penalty: float = 1.0,
-           length: float = 1000.0, **infractions: list[str]) -> dict:
+def record(
+    route: int,
+    status: str = "Completed",
+    *,
+    score_route: float = 100.0,
+    penalty: float = 1.0,
+    length: float = 1000.0,
+    **infractions: list[str],
+) -> dict:
     lists = {kind.value: [] for kind in InfractionKind}
     lists.update(infractions)
     return {
@@ -132,13 +139,28 @@ def test_expert_folder_matches_its_summary_csv(real_data):
 def test_cli_writes_one_coherent_report_for_lead(real_data, tmp_path):
     folder = real_data / "bench2drive" / "lead_tfv6" / "per_route"
     xml = real_data / "bench2drive" / "bench2drive220.xml"
-    result = CliRunner().invoke(app, ["eval", "bench2drive", str(folder), "--routes-xml", str(xml), "--out", str(tmp_path)])
+    result = CliRunner().invoke(
+        app, ["eval", "bench2drive", str(folder), "--routes-xml", str(xml), "--out", str(tmp_path)]
+    )
     assert result.exit_code == 0, result.output
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     per_route = pl.read_parquet(tmp_path / "per_sample.parquet")
     summary = metrics["summary"]
-    assert set(summary) == {"driving_score", "route_completion", "infraction_score", "success_rate", "routes",
-                            "cp", "cv", "cl", "rl", "ss", "or", "ab", "yev"}
+    assert set(summary) == {
+        "driving_score",
+        "route_completion",
+        "infraction_score",
+        "success_rate",
+        "routes",
+        "cp",
+        "cv",
+        "cl",
+        "rl",
+        "ss",
+        "or",
+        "ab",
+        "yev",
+    }
     assert summary["routes"] == per_route.height == 211
     assert summary["driving_score"] * 220 == pytest.approx(per_route["score_composed"].sum(), rel=1e-12)
     assert summary["success_rate"] * 220 / 100 == pytest.approx(per_route["success"].sum())
@@ -178,11 +200,13 @@ def test_success_rule(status, infractions, success):
 
 
 def test_missing_routes_count_zero():
-    table = route_records_from_dicts([
-        record(1, "Perfect", score_route=100.0, penalty=1.0),
-        record(2, "Completed", score_route=100.0, penalty=0.6, collisions_vehicle=["c"]),
-        record(3, "Failed - Agent got blocked", score_route=40.0, penalty=0.5, vehicle_blocked=["b"]),
-    ])
+    table = route_records_from_dicts(
+        [
+            record(1, "Perfect", score_route=100.0, penalty=1.0),
+            record(2, "Completed", score_route=100.0, penalty=0.6, collisions_vehicle=["c"]),
+            record(3, "Failed - Agent got blocked", score_route=40.0, penalty=0.5, vehicle_blocked=["b"]),
+        ]
+    )
     scores = closed_loop_scores(table, total_routes=5)
     assert scores.driving_score == pytest.approx((100 + 60 + 20) / 5)
     assert scores.route_completion == pytest.approx((100 + 100 + 40) / 5)
@@ -194,13 +218,26 @@ def test_missing_routes_count_zero():
 
 
 def test_infraction_rates_per_km_driven():
-    table = route_records_from_dicts([
-        # 1 km at 100 % and 3 km at 50 %: 2.5 km driven.
-        record(1, score_route=100.0, length=1000.0, collisions_vehicle=["c1", "c2"],
-               outside_route_lanes=[OUTSIDE.format(m=120.0), OUTSIDE.format(m=999.0)]),
-        record(2, score_route=50.0, length=3000.0, red_light=["r"], vehicle_blocked=["b"],
-               outside_route_lanes=[OUTSIDE.format(m=30.0)]),
-    ])
+    table = route_records_from_dicts(
+        [
+            # 1 km at 100 % and 3 km at 50 %: 2.5 km driven.
+            record(
+                1,
+                score_route=100.0,
+                length=1000.0,
+                collisions_vehicle=["c1", "c2"],
+                outside_route_lanes=[OUTSIDE.format(m=120.0), OUTSIDE.format(m=999.0)],
+            ),
+            record(
+                2,
+                score_route=50.0,
+                length=3000.0,
+                red_light=["r"],
+                vehicle_blocked=["b"],
+                outside_route_lanes=[OUTSIDE.format(m=30.0)],
+            ),
+        ]
+    )
     rates = infraction_rates(table)
     assert rates.km_driven == pytest.approx(2.5)
     cols = rates.paper_columns()
@@ -227,19 +264,24 @@ def routes_xml(path: Path, routes: dict[int, str]) -> Path:
 
 
 def test_multi_ability_counts_and_junction_credit(tmp_path):
-    xml = routes_xml(tmp_path / "r.xml", {
-        1: "Accident",              # Overtaking
-        2: "Accident",
-        3: "BlockedIntersection",   # Emergency_Brake and Traffic_Signs
-        4: "SignalizedJunctionLeftTurn",  # Merging and Traffic_Signs
-        5: "InvadingTurn",          # Give_Way, no record
-    })
-    table = route_records_from_dicts([
-        record(1, "Perfect"),
-        record(2, "Completed", outside_route_lanes=[OUTSIDE.format(m=2.0)]),
-        record(3, "Completed"),
-        record(4, "Failed - Agent got blocked", score_route=60.0, vehicle_blocked=["b"]),
-    ])
+    xml = routes_xml(
+        tmp_path / "r.xml",
+        {
+            1: "Accident",  # Overtaking
+            2: "Accident",
+            3: "BlockedIntersection",  # Emergency_Brake and Traffic_Signs
+            4: "SignalizedJunctionLeftTurn",  # Merging and Traffic_Signs
+            5: "InvadingTurn",  # Give_Way, no record
+        },
+    )
+    table = route_records_from_dicts(
+        [
+            record(1, "Perfect"),
+            record(2, "Completed", outside_route_lanes=[OUTSIDE.format(m=2.0)]),
+            record(3, "Completed"),
+            record(4, "Failed - Agent got blocked", score_route=60.0, vehicle_blocked=["b"]),
+        ]
+    )
     definitions = read_route_definitions(xml)
     without = multi_ability_success_rates(table, definitions)
     assert without.missing_routes == (5,)
@@ -269,8 +311,9 @@ def test_red_light_blocks_junction_credit(tmp_path):
 
 def test_mean_of_five_abilities(tmp_path):
     xml = routes_xml(tmp_path / "r.xml", {1: "Accident", 2: "EnterActorFlow", 3: "ControlLoss", 4: "InvadingTurn"})
-    table = route_records_from_dicts([record(1, "Perfect"), record(2, "Perfect"), record(3, "Failed - TickRuntime"),
-                                      record(4, "Perfect")])
+    table = route_records_from_dicts(
+        [record(1, "Perfect"), record(2, "Perfect"), record(3, "Failed - TickRuntime"), record(4, "Perfect")]
+    )
     # EnterActorFlow is Merging and Traffic_Signs: both 100 %.
     result = multi_ability_success_rates(table, read_route_definitions(xml))
     assert result.mean == pytest.approx((100 + 100 + 0 + 100 + 100) / 5)

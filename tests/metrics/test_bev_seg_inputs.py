@@ -24,8 +24,15 @@ from cmmi_bench.metrics.bev_seg_inputs import grid_pose, ground_truth, resample
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 #: a run grid whose cell centres are BEVFusion's pixel centres (-50 + 0.5 i): resampling is the identity
-ALIGNED = {"x_min": -50.25, "x_max": 49.75, "y_min": -50.25, "y_max": 49.75, "resolution": 0.5,
-           "classes": list(reversed(NUSCENES_MAP_CLASSES)), "shape": [6, 200, 200]}
+ALIGNED = {
+    "x_min": -50.25,
+    "x_max": 49.75,
+    "y_min": -50.25,
+    "y_max": 49.75,
+    "resolution": 0.5,
+    "classes": list(reversed(NUSCENES_MAP_CLASSES)),
+    "shape": [6, 200, 200],
+}
 
 
 def test_resampling_an_aligned_grid_is_the_identity_and_outside_is_zero() -> None:
@@ -55,7 +62,9 @@ def _oracle_run(dataset: Dataset, run: Path, tokens: list[str]) -> None:
         # stored on the ego-aligned run grid: undo the lidar pose by rasterising at the origin instead
         assert grid_pose(sample) == pytest.approx((grid_pose(sample)[0], 0.0, 0.0))
         np.save(run / "bev_seg" / f"{sample.token}.npy", gt[::-1].astype(np.float16))
-        predictions.append(Prediction(sample.token, sample.ego_future.poses, bev_seg_path=f"bev_seg/{sample.token}.npy"))
+        predictions.append(
+            Prediction(sample.token, sample.ego_future.poses, bev_seg_path=f"bev_seg/{sample.token}.npy")
+        )
     shift = grid_pose(dataset.sample(tokens[0]))[0]
     info = {**ALIGNED, "x_min": ALIGNED["x_min"] + shift, "x_max": ALIGNED["x_max"] + shift}
     write_run(run, RunInfo(model="oracle", bev_seg=info), predictions)
@@ -65,10 +74,14 @@ def test_an_oracle_run_scores_one_on_every_class_present(tmp_path: Path) -> None
     dataset = Dataset(DATA)
     tokens = dataset.scan("samples").select("token").collect()["token"].to_list()[:6]
     _oracle_run(dataset, tmp_path / "run", tokens)
-    result = CliRunner().invoke(eval_app, ["bev-seg", "--gt", str(DATA), "--pred", str(tmp_path / "run"), "--out", str(tmp_path / "out")])
+    result = CliRunner().invoke(
+        eval_app, ["bev-seg", "--gt", str(DATA), "--pred", str(tmp_path / "run"), "--out", str(tmp_path / "out")]
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]
-    present = {c for s in dataset.samples(tokens) for c, m in zip(NUSCENES_MAP_CLASSES, ground_truth(dataset, s)) if m.any()}
+    present = {
+        c for s in dataset.samples(tokens) for c, m in zip(NUSCENES_MAP_CLASSES, ground_truth(dataset, s)) if m.any()
+    }
     assert present  # the synthetic map has drivable area and dividers at least
     for name in NUSCENES_MAP_CLASSES:
         assert summary[f"iou_{name}"] == pytest.approx(1.0 if name in present else 0.0, abs=1e-6), name
@@ -138,7 +151,9 @@ def _raw_footprints(annotations: pl.DataFrame) -> list[shapely.Polygon]:
 
 
 @pytest.mark.parametrize("frame_index", [0, 80, 155])
-def test_av2_ground_truth_matches_point_in_polygon_on_the_raw_log(av2_dataset: Dataset, av2_log: Path, frame_index: int) -> None:
+def test_av2_ground_truth_matches_point_in_polygon_on_the_raw_log(
+    av2_dataset: Dataset, av2_log: Path, frame_index: int
+) -> None:
     from scipy.spatial.transform import Rotation
 
     token = av2_dataset.scan("samples").filter(pl.col("frame_index") == frame_index).collect()["token"][0]
@@ -150,20 +165,42 @@ def test_av2_ground_truth_matches_point_in_polygon_on_the_raw_log(av2_dataset: D
 
     # drivable: the JSON's drivable_areas in the city frame; cell centres moved there by the raw pose row
     archive = json.loads(next((av2_log / "map").glob("log_map_archive_*.json")).read_text())
-    drivable = shapely.union_all([shapely.Polygon([(p["x"], p["y"]) for p in a["area_boundary"]]) for a in archive["drivable_areas"].values()])
-    pose = pl.read_ipc(av2_log / "city_SE3_egovehicle.feather").filter(pl.col("timestamp_ns") == timestamp_ns).row(0, named=True)
+    drivable = shapely.union_all(
+        [shapely.Polygon([(p["x"], p["y"]) for p in a["area_boundary"]]) for a in archive["drivable_areas"].values()]
+    )
+    pose = (
+        pl.read_ipc(av2_log / "city_SE3_egovehicle.feather")
+        .filter(pl.col("timestamp_ns") == timestamp_ns)
+        .row(0, named=True)
+    )
     rotation = Rotation.from_quat([pose["qx"], pose["qy"], pose["qz"], pose["qw"]])
-    city = rotation.apply(np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])) + [pose["tx_m"], pose["ty_m"], pose["tz_m"]]
+    city = rotation.apply(np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])) + [
+        pose["tx_m"],
+        pose["ty_m"],
+        pose["tz_m"],
+    ]
     checked = _assert_decided_cells_agree(label[0], drivable, city[:, 0].reshape(x.shape), city[:, 1].reshape(x.shape))
     assert checked > 0.9 * x.size and 0.05 * x.size < label[0].sum() < 0.95 * x.size
 
     # objects: annotations.feather's cuboids of each class's AV2 categories at this timestamp
     annotations = pl.read_ipc(av2_log / "annotations.feather").filter(pl.col("timestamp_ns") == timestamp_ns)
     categories = {
-        "bicycle": ["BICYCLE"], "stop_sign": ["STOP_SIGN"], "pedestrian": ["PEDESTRIAN"], "bollard": ["BOLLARD"],
-        "vehicle": ["REGULAR_VEHICLE", "LARGE_VEHICLE", "BUS", "BOX_TRUCK", "TRUCK", "VEHICULAR_TRAILER", "TRUCK_CAB",
-                    "SCHOOL_BUS", "ARTICULATED_BUS"],  # av2-api's LCA["VEHICLE"]
-    }  # fmt: skip
+        "bicycle": ["BICYCLE"],
+        "stop_sign": ["STOP_SIGN"],
+        "pedestrian": ["PEDESTRIAN"],
+        "bollard": ["BOLLARD"],
+        "vehicle": [
+            "REGULAR_VEHICLE",
+            "LARGE_VEHICLE",
+            "BUS",
+            "BOX_TRUCK",
+            "TRUCK",
+            "VEHICULAR_TRAILER",
+            "TRUCK_CAB",
+            "SCHOOL_BUS",
+            "ARTICULATED_BUS",
+        ],  # av2-api's LCA["VEHICLE"]
+    }
     patch = shapely.box(-50 + DECIDED_M, -50 + DECIDED_M, 49.5 - DECIDED_M, 49.5 - DECIDED_M)
     present = set()
     for c, name in enumerate(AV2_CLASSES[1:], start=1):
@@ -205,9 +242,21 @@ def test_cli_scores_an_av2_run_on_the_converted_log(av2_dataset: Dataset, tmp_pa
         probs = np.stack([gt[AV2_CLASSES.index(name)] for name in order]).astype(np.float16)
         probs[order.index("pedestrian")] = 0.2  # never reaches a threshold: IoU 0
         np.save(tmp_path / "run" / "bev_seg" / f"{sample.token}.npy", probs)
-        predictions.append(Prediction(sample.token, sample.ego_future.poses, bev_seg_path=f"bev_seg/{sample.token}.npy"))
+        predictions.append(
+            Prediction(sample.token, sample.ego_future.poses, bev_seg_path=f"bev_seg/{sample.token}.npy")
+        )
     write_run(tmp_path / "run", RunInfo(model="oracle", bev_seg={**ALIGNED, "classes": order}), predictions)
-    args = ["bev-seg", "--gt", str(av2_dataset.root), "--pred", str(tmp_path / "run"), "--classes", "av2", "--out", str(tmp_path / "out")]
+    args = [
+        "bev-seg",
+        "--gt",
+        str(av2_dataset.root),
+        "--pred",
+        str(tmp_path / "run"),
+        "--classes",
+        "av2",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     result = CliRunner().invoke(eval_app, args)
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]

@@ -36,7 +36,9 @@ def reference_evaluate_map(probs: np.ndarray, gt: np.ndarray) -> tuple[np.ndarra
     return acc, ious, float(np.mean(ious.max(axis=1), dtype=np.float32))
 
 
-def random_case(seed: int, n: int = 9, c: int = 6, size: int = 40, dtype: type = np.float32) -> tuple[np.ndarray, np.ndarray]:
+def random_case(
+    seed: int, n: int = 9, c: int = 6, size: int = 40, dtype: type = np.float32
+) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     gt = rng.random((n, c, size, size)) < rng.uniform(0.05, 0.6, (1, c, 1, 1))
     logits = rng.normal(0, 1.5, gt.shape) + np.where(gt, 1.0, -1.0) * rng.uniform(0, 2, (1, c, 1, 1))
@@ -135,20 +137,45 @@ def test_cli_streams_npz_files(tmp_path: Path) -> None:
     np.savez_compressed(tmp_path / "pred.npz", pred=probs)
     np.savez(tmp_path / "gt.npz", gt=gt)
     out = tmp_path / "out"
-    res = CliRunner().invoke(eval_app, ["bev-seg", "--pred", str(tmp_path / "pred.npz"), "--gt", str(tmp_path / "gt.npz"), "--out", str(out)])
+    res = CliRunner().invoke(
+        eval_app, ["bev-seg", "--pred", str(tmp_path / "pred.npz"), "--gt", str(tmp_path / "gt.npz"), "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     report = read_report(out)
     _, ious, miou = reference_evaluate_map(probs, gt)
     assert report.summary["miou"] == miou
     assert [report.summary[f"iou_{n}"] for n in bs.NUSCENES_MAP_CLASSES] == ious.max(axis=1).tolist()
     assert pl.read_parquet(out / "per_sample.parquet").height == 5
-    res = CliRunner().invoke(eval_app, ["bev-seg", "--pred", str(tmp_path / "pred.npz"), "--gt", str(tmp_path / "gt.npz"),
-                                        "--out", str(out), "--classes", "av2"])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "bev-seg",
+            "--pred",
+            str(tmp_path / "pred.npz"),
+            "--gt",
+            str(tmp_path / "gt.npz"),
+            "--out",
+            str(out),
+            "--classes",
+            "av2",
+        ],
+    )
     assert res.exit_code == 0 and "iou_bollard" in read_report(out).summary
 
 
 def test_cli_rejects_mismatched_arrays(tmp_path: Path) -> None:
     np.savez(tmp_path / "pred.npz", pred=np.zeros((2, 6, 4, 4), np.float32))
     np.savez(tmp_path / "gt.npz", gt=np.zeros((2, 5, 4, 4), bool))
-    res = CliRunner().invoke(eval_app, ["bev-seg", "--pred", str(tmp_path / "pred.npz"), "--gt", str(tmp_path / "gt.npz"), "--out", str(tmp_path / "o")])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "bev-seg",
+            "--pred",
+            str(tmp_path / "pred.npz"),
+            "--gt",
+            str(tmp_path / "gt.npz"),
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
     assert res.exit_code != 0

@@ -48,7 +48,9 @@ def test_ground_truth_is_the_dataset_boxes_in_the_global_frame(dataset: Dataset)
             np.testing.assert_allclose(row["translation"], centre, atol=1e-9)
             np.testing.assert_allclose(np.abs(np.dot(row["rotation"], rotation)), 1.0, atol=1e-12)
             assert row["size"] == [box.size[1], box.size[0], box.size[2]]  # w, l, h
-            np.testing.assert_allclose(row["ego_translation"], np.array(centre) - sample.ego.pose.translation, atol=1e-9)
+            np.testing.assert_allclose(
+                row["ego_translation"], np.array(centre) - sample.ego.pose.translation, atol=1e-9
+            )
             assert row["detection_name"] == box.category.value
     assert nd.GroundTruth.from_json(gt).boxes.translation.shape[0] == sum(len(v) for v in gt["results"].values())
 
@@ -57,8 +59,14 @@ def _run_from_boxes(dataset: Dataset, run_dir: Path, shift: float = 0.0) -> Path
     predictions = []
     for sample in dataset.iter_samples():
         boxes = tuple(
-            PredictedBox(tuple(b.center + [shift, 0.0, 0.0]), tuple(b.size), b.yaw,
-                         tuple(np.nan_to_num(b.velocity)), b.category, 0.5 + 0.4 * (i % 2))
+            PredictedBox(
+                tuple(b.center + [shift, 0.0, 0.0]),
+                tuple(b.size),
+                b.yaw,
+                tuple(np.nan_to_num(b.velocity)),
+                b.category,
+                0.5 + 0.4 * (i % 2),
+            )
             for i, b in enumerate(sample.boxes)
         )
         predictions.append(Prediction(sample.token, sample.ego_future.poses, boxes=boxes))
@@ -73,26 +81,46 @@ def _independent_results(dataset: Dataset, shift: float) -> dict:
         for i, b in enumerate(sample.boxes):
             if b.category.value not in DETECTION_CLASSES:
                 continue
-            moved = type(b)(**{**{f: getattr(b, f) for f in ("token", "track_id", "category", "source_label", "size", "yaw", "velocity")},
-                               "center": b.center + [shift, 0.0, 0.0]})
+            moved = type(b)(
+                **{
+                    **{
+                        f: getattr(b, f)
+                        for f in ("token", "track_id", "category", "source_label", "size", "yaw", "velocity")
+                    },
+                    "center": b.center + [shift, 0.0, 0.0],
+                }
+            )
             centre, rotation = _global_box(sample, moved)
             yaw = sample.ego.pose.yaw
             v = np.nan_to_num(b.velocity)
-            rows.append({"sample_token": sample.token, "translation": centre, "size": [b.size[1], b.size[0], b.size[2]],
-                         "rotation": rotation, "velocity": [np.cos(yaw) * v[0] - np.sin(yaw) * v[1], np.sin(yaw) * v[0] + np.cos(yaw) * v[1]],
-                         "detection_name": b.category.value, "detection_score": 0.5 + 0.4 * (i % 2), "attribute_name": ""})
+            rows.append(
+                {
+                    "sample_token": sample.token,
+                    "translation": centre,
+                    "size": [b.size[1], b.size[0], b.size[2]],
+                    "rotation": rotation,
+                    "velocity": [np.cos(yaw) * v[0] - np.sin(yaw) * v[1], np.sin(yaw) * v[0] + np.cos(yaw) * v[1]],
+                    "detection_name": b.category.value,
+                    "detection_score": 0.5 + 0.4 * (i % 2),
+                    "attribute_name": "",
+                }
+            )
         results[sample.token] = rows
     return {"meta": {}, "results": results}
 
 
-def test_cli_scores_a_run_against_the_dataset_like_an_independent_results_file(dataset: Dataset, tmp_path: Path) -> None:
+def test_cli_scores_a_run_against_the_dataset_like_an_independent_results_file(
+    dataset: Dataset, tmp_path: Path
+) -> None:
     run = _run_from_boxes(dataset, tmp_path / "run", shift=0.7)
     results = tmp_path / "results.json"
     results.write_text(json.dumps(_independent_results(dataset, shift=0.7)))
     summaries, per_class = [], []
     for pred in (run, results):
         out = tmp_path / f"out-{pred.name}"
-        invoked = CliRunner().invoke(eval_app, ["nuscenes-det", "--gt", str(DATA), "--pred", str(pred), "--out", str(out)])
+        invoked = CliRunner().invoke(
+            eval_app, ["nuscenes-det", "--gt", str(DATA), "--pred", str(pred), "--out", str(out)]
+        )
         assert invoked.exit_code == 0, invoked.output
         metrics = json.loads((out / "metrics.json").read_text())
         summaries.append(metrics["summary"])
@@ -109,9 +137,13 @@ def test_cli_scores_a_run_against_the_dataset_like_an_independent_results_file(d
 def test_perfect_predictions_score_every_present_class_fully(dataset: Dataset, tmp_path: Path) -> None:
     run = _run_from_boxes(dataset, tmp_path / "run")
     truth = nd.GroundTruth.from_json(detection_inputs.nuscenes_ground_truth(dataset))
-    pred = nd.Predictions.from_json(detection_inputs.nuscenes_results(dataset, pl.read_parquet(run / "predictions.parquet")))
+    pred = nd.Predictions.from_json(
+        detection_inputs.nuscenes_results(dataset, pl.read_parquet(run / "predictions.parquet"))
+    )
     result = nd.evaluate(truth, pred)
-    present = {c for c in dataset.scan("boxes").select("category").collect()["category"].to_list() if c in DETECTION_CLASSES}
+    present = {
+        c for c in dataset.scan("boxes").select("category").collect()["category"].to_list() if c in DETECTION_CLASSES
+    }
     assert result.summary()["mean_ap"] == pytest.approx(len(present) / len(DETECTION_CLASSES), abs=1e-12)
     # the devkit counts an error of 1 for each class without ground truth
     assert result.summary()["mate"] == pytest.approx(1 - len(present) / len(DETECTION_CLASSES), abs=1e-9)
@@ -128,7 +160,9 @@ def test_av2_ground_truth_table_feeds_the_av2_evaluator(dataset: Dataset) -> Non
     assert gts.height == dataset.scan("boxes").select(pl.len()).collect().item()
     assert set(av2_detection.GTS_COLUMNS) <= set(gts.columns)
     # synthetic labels are unified names; call the cars what a converted AV2 log would
-    gts = gts.with_columns(category=pl.when(pl.col("category") == "car").then(pl.lit("REGULAR_VEHICLE")).otherwise("category"))
+    gts = gts.with_columns(
+        category=pl.when(pl.col("category") == "car").then(pl.lit("REGULAR_VEHICLE")).otherwise("category")
+    )
     # av2 does not evaluate boxes without interior points: copies of those would be false positives
     dts = gts.filter(pl.col("num_interior_pts") > 0).drop("num_interior_pts").with_columns(score=pl.lit(0.9))
     vehicle = av2_detection.evaluate(dts, gts, rois=None).per_class()["regular_vehicle"]
@@ -159,9 +193,13 @@ def test_a_run_of_some_samples_is_scored_against_those_samples(dataset: Dataset,
     frame = pl.read_parquet(run / "predictions.parquet")
     subset = frame.head(10)
     write_run(tmp_path / "part", RunInfo(model="copy-of-gt"), subset)
-    invoked = CliRunner().invoke(eval_app, ["nuscenes-det", "--gt", str(DATA), "--pred", str(tmp_path / "part"), "--out", str(tmp_path / "o")])
+    invoked = CliRunner().invoke(
+        eval_app, ["nuscenes-det", "--gt", str(DATA), "--pred", str(tmp_path / "part"), "--out", str(tmp_path / "o")]
+    )
     assert invoked.exit_code == 0, invoked.output
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert metrics["inputs"]["samples"] == 10
-    gt_boxes = sum(len(b) for b in detection_inputs.nuscenes_ground_truth(dataset, subset["token"].to_list())["results"].values())
+    gt_boxes = sum(
+        len(b) for b in detection_inputs.nuscenes_ground_truth(dataset, subset["token"].to_list())["results"].values()
+    )
     assert metrics["inputs"]["gt_boxes_evaluated"] <= gt_boxes

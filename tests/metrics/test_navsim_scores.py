@@ -22,8 +22,16 @@ from cmmi_bench.metrics.protocols import NavsimVersion
 REAL_CSVS = ["human_replay_stock_reactive.csv", "pdm_closed_stock_reactive.csv"]
 V1_HEADER = ",token,valid,score,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,time_to_collision_within_bound,comfort"
 V2_COLUMNS = [
-    "token", "valid", "no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
-    "traffic_light_compliance", "ego_progress", "time_to_collision_within_bound", "lane_keeping", "history_comfort",
+    "token",
+    "valid",
+    "no_at_fault_collisions",
+    "drivable_area_compliance",
+    "driving_direction_compliance",
+    "traffic_light_compliance",
+    "ego_progress",
+    "time_to_collision_within_bound",
+    "lane_keeping",
+    "history_comfort",
 ]
 
 
@@ -64,7 +72,20 @@ def test_cli_on_real_csv(real_data, tmp_path):
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert metrics["protocol_version"] == "v2"
     summary = metrics["summary"]
-    assert set(summary) == {"epdms", "nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "rows", "mismatched_rows"}
+    assert set(summary) == {
+        "epdms",
+        "nc",
+        "dac",
+        "ddc",
+        "tlc",
+        "ep",
+        "ttc",
+        "lk",
+        "hc",
+        "ec",
+        "rows",
+        "mismatched_rows",
+    }
     assert summary["epdms"] == pytest.approx(100 * float(aggregate_row(path)["score"]), abs=1e-10)
     assert summary["rows"] == 12146 and summary["mismatched_rows"] == 0
     assert pl.read_parquet(tmp_path / "per_sample.parquet").height == 12146

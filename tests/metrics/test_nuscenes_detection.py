@@ -47,7 +47,10 @@ def devkit_python() -> Path:
     try:
         return ensure_venv(NUSCENES_DEVKIT)
     except DevkitVenvError as exc:
-        pytest.fail(f"could not build the nuscenes-devkit venv: {exc}\n(deselect the parity tests with -m 'not parity')", pytrace=False)
+        pytest.fail(
+            f"could not build the nuscenes-devkit venv: {exc}\n(deselect the parity tests with -m 'not parity')",
+            pytrace=False,
+        )
 
 
 def _rejected_inputs(root: Path) -> dict[str, Path]:
@@ -148,8 +151,13 @@ def test_cases_exercise_every_rule(case_dirs: dict[str, Path]) -> None:
     ego_dist = np.hypot(gt.ego_translation[:, 0], gt.ego_translation[:, 1])
     ranges = np.array([nd.DETECTION_CVPR_2019.class_range[c] for c in nd.DetectionClass])
     in_rack = nd.filter_mask(
-        labels, np.zeros_like(gt.ego_translation), np.ones_like(gt.boxes.num_pts), gt.boxes.translation,
-        gt.boxes.sample_index, gt.bike_racks, nd.DETECTION_CVPR_2019,
+        labels,
+        np.zeros_like(gt.ego_translation),
+        np.ones_like(gt.boxes.num_pts),
+        gt.boxes.translation,
+        gt.boxes.sample_index,
+        gt.bike_racks,
+        nd.DETECTION_CVPR_2019,
     )
     assert (~in_rack).sum() > 5, "bike-rack filter removes some ground truth"
     assert (gt.boxes.num_pts == 0).sum() > 50, "zero-point ground truth"

@@ -41,7 +41,13 @@ def grid(size: int, n: int = 1, steps: int = 6) -> np.ndarray:
 
 def test_conventions_constants():
     uniad, bev = ol.convention_spec("uniad"), ol.convention_spec("bev-planner")
-    assert (uniad.grid_size, uniad.resolution_m, uniad.ego_length_m, uniad.ego_width_m, uniad.ego_offset_m) == (200, 0.5, 4.084, 1.85, 0.5)
+    assert (uniad.grid_size, uniad.resolution_m, uniad.ego_length_m, uniad.ego_width_m, uniad.ego_offset_m) == (
+        200,
+        0.5,
+        4.084,
+        1.85,
+        0.5,
+    )
     assert (bev.grid_size, bev.resolution_m, bev.ego_offset_m) == (1000, 0.1, 0.5 + 0.985793)
     assert [c.value for c in ol.Convention] == ["uniad", "stp3", "vad", "bev-planner", "omnidrive"]
     with pytest.raises(ValueError):
@@ -50,7 +56,11 @@ def test_conventions_constants():
 
 @pytest.mark.parametrize(
     ("convention", "rows", "cols"),
-    [("uniad", range(97, 105), range(98, 102)), ("vad", range(97, 105), range(98, 102)), ("bev-planner", range(494, 535), range(491, 509))],
+    [
+        ("uniad", range(97, 105), range(98, 102)),
+        ("vad", range(97, 105), range(98, 102)),
+        ("bev-planner", range(494, 535), range(491, 509)),
+    ],
 )
 def test_footprint_cells(convention, rows, cols):
     cells = ol.ego_footprint_cells(ol.convention_spec(convention))
@@ -195,7 +205,9 @@ def test_l2_with_an_invalid_step_per_convention():
     pred = gt + [3.0, 4.0]  # 5 m off at every step
     valid = np.ones((2, 6), dtype=bool)
     valid[0, 1] = False  # sample 0: step 2 (1.0 s) invalid
-    summaries = {c: ol.evaluate_open_loop(pred, gt, valid, convention=c).summary() for c in ("uniad", "stp3", "vad", "omnidrive")}
+    summaries = {
+        c: ol.evaluate_open_loop(pred, gt, valid, convention=c).summary() for c in ("uniad", "stp3", "vad", "omnidrive")
+    }
     # UniAD: masked step → 0 but counted: step 2 = (0 + 5) / 2 = 2.5; steps 4, 6 = 5.
     assert [summaries["uniad"][k] for k in ("l2_1s", "l2_2s", "l2_3s")] == [2.5, 5.0, 5.0]
     assert summaries["uniad"]["l2_avg"] == pytest.approx(12.5 / 3)
@@ -248,7 +260,9 @@ def test_omnidrive_footprint_corners():
 def test_omnidrive_off_drivable_and_start_already_off():
     pred = straight(step_m=2.0)  # x = 2, 4, .., 12 m; box front = x + 3.525793
     drivable = np.ones((1, 1000, 1000), dtype=bool)
-    drivable[0, :, 600:] = False  # u ≥ 600 (x ≥ 9.95 m) off-road: front u = round((x + 53.525793) / 0.1) ≥ 600 from x = 8
+    drivable[0, :, 600:] = (
+        False  # u ≥ 600 (x ≥ 9.95 m) off-road: front u = round((x + 53.525793) / 0.1) ≥ 600 from x = 8
+    )
     np.testing.assert_allclose(ol.intersection_rate(pred, pred, drivable, "omnidrive"), [0.0, 100.0, 100.0, 200 / 3])
     # The t = 0 footprint (u 494..535) already off the drivable area → the sample never counts (Q10).
     drivable[0, :, 494] = False
@@ -266,7 +280,9 @@ def test_cli_nuscenes_plan_arrays(tmp_path):
     pred[0, 3] = [3.0, 0.0]
     np.savez(tmp_path / "plan.npz", pred=pred, gt=np.zeros((1, 6, 2)), occupancy=occ, gt_valid=np.ones((1, 6), bool))
     out = tmp_path / "out"
-    res = CliRunner().invoke(eval_app, ["nuscenes-plan", "--arrays", str(tmp_path / "plan.npz"), "--convention", "stp3", "--out", str(out)])
+    res = CliRunner().invoke(
+        eval_app, ["nuscenes-plan", "--arrays", str(tmp_path / "plan.npz"), "--convention", "stp3", "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     report = read_report(out)
     assert (report.protocol, report.protocol_version) == ("nuscenes-open-loop", "stp3")
@@ -277,9 +293,33 @@ def test_cli_nuscenes_plan_arrays(tmp_path):
 
 def test_cli_nuscenes_plan_rejects_bad_arrays_and_pending_data_mode(tmp_path):
     np.savez(tmp_path / "bad.npz", pred=np.zeros((1, 6, 2)), gt=np.zeros((1, 6, 2)), occupancy=grid(200))
-    res = CliRunner().invoke(eval_app, ["nuscenes-plan", "--arrays", str(tmp_path / "bad.npz"), "--convention", "omnidrive", "--out", str(tmp_path / "o")])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "nuscenes-plan",
+            "--arrays",
+            str(tmp_path / "bad.npz"),
+            "--convention",
+            "omnidrive",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
     assert res.exit_code != 0 and not (tmp_path / "o" / "metrics.json").exists()
-    res = CliRunner().invoke(eval_app, ["nuscenes-plan", "--data", str(tmp_path), "--pred", "run", "--convention", "uniad", "--out", str(tmp_path / "o")])
+    res = CliRunner().invoke(
+        eval_app,
+        [
+            "nuscenes-plan",
+            "--data",
+            str(tmp_path),
+            "--pred",
+            "run",
+            "--convention",
+            "uniad",
+            "--out",
+            str(tmp_path / "o"),
+        ],
+    )
     assert res.exit_code != 0 and not (tmp_path / "o" / "metrics.json").exists()
 
 
@@ -336,7 +376,9 @@ def test_box_hits_match_a_step_by_step_restatement(convention):
     traj = np.cumsum(steps, axis=1) * rng.choice([0.3, 1.0, 12.0], size=(n, 1, 1))  # some leave the grid
     occupancy = np.zeros((n, 6, spec.grid_size, spec.grid_size), dtype=bool)
     cells = rng.integers(0, spec.grid_size, size=(n * 6 * 400, 2))
-    occupancy.reshape(n * 6, spec.grid_size, spec.grid_size)[np.repeat(np.arange(n * 6), 400), cells[:, 0], cells[:, 1]] = True
+    occupancy.reshape(n * 6, spec.grid_size, spec.grid_size)[
+        np.repeat(np.arange(n * 6), 400), cells[:, 0], cells[:, 1]
+    ] = True
     expected = _restated_box_hits(traj, occupancy, convention)
     assert 0 < expected.sum() < expected.size
     np.testing.assert_array_equal(ol.box_hits(traj, occupancy, spec), expected)

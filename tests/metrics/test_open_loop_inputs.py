@@ -24,17 +24,34 @@ T = np.arange(1, FUTURE_STEPS + 1) * STEP_S
 
 def _box(x: float, y: float, category: str = "car", length: float = 4.0, width: float = 2.0) -> Box3D:
     still = np.tile([x, y, 0.0], (FUTURE_STEPS, 1))
-    return Box3D(f"b-{x}-{y}", f"trk-{x}-{y}", category, category, [x, y, 0.8], [length, width, 1.6], 0.0, [0.0, 0.0],
-                 future=Trajectory(still, np.ones(FUTURE_STEPS, bool)))
+    return Box3D(
+        f"b-{x}-{y}",
+        f"trk-{x}-{y}",
+        category,
+        category,
+        [x, y, 0.8],
+        [length, width, 1.6],
+        0.0,
+        [0.0, 0.0],
+        future=Trajectory(still, np.ones(FUTURE_STEPS, bool)),
+    )
 
 
 def _sample(token: str, boxes: tuple[Box3D, ...], future_y: float, lidar_x: float = 0.0) -> Sample:
     future = np.column_stack([5.0 * T, np.full(FUTURE_STEPS, future_y), np.zeros(FUTURE_STEPS)])
     return Sample(
-        token=token, dataset="synthetic", split="val", scene_token="scene", log_name="log", map_location="town",
-        timestamp_us=0, frame_index=0,
+        token=token,
+        dataset="synthetic",
+        split="val",
+        scene_token="scene",
+        log_name="log",
+        map_location="town",
+        timestamp_us=0,
+        frame_index=0,
         ego=EgoState(Pose([100.0, 50.0, 0.0], quaternion_from_yaw(0.0)), [5.0, 0.0], [0.0, 0.0], 0.0),
-        map_id="m", ego_future=Trajectory(future, np.ones(FUTURE_STEPS, bool)), boxes=boxes,
+        map_id="m",
+        ego_future=Trajectory(future, np.ones(FUTURE_STEPS, bool)),
+        boxes=boxes,
         sensors=(SensorRef("LIDAR_TOP", "lidar", "l.bin", "pcd.bin", 0, Pose([lidar_x, 0.0, 1.8], [1.0, 0, 0, 0])),),
     )
 
@@ -64,9 +81,14 @@ def test_occupancy_keeps_the_conventions_categories() -> None:
 
 
 def _dataset(root: Path) -> Dataset:
-    samples = [_sample("blocked", (_box(12.0, 0.0),), future_y=4.0, lidar_x=1.0), _sample("free", (), future_y=0.0, lidar_x=1.0)]
-    road = [MapElement("m", "rb-0", "road_boundary", shapely.LineString([(50.0, 58.0), (200.0, 58.0)])),
-            MapElement("m", "da-0", "drivable_area", shapely.box(50.0, 40.0, 200.0, 58.0))]
+    samples = [
+        _sample("blocked", (_box(12.0, 0.0),), future_y=4.0, lidar_x=1.0),
+        _sample("free", (), future_y=0.0, lidar_x=1.0),
+    ]
+    road = [
+        MapElement("m", "rb-0", "road_boundary", shapely.LineString([(50.0, 58.0), (200.0, 58.0)])),
+        MapElement("m", "da-0", "drivable_area", shapely.box(50.0, 40.0, 200.0, 58.0)),
+    ]
     with DatasetWriter(root, SourceInfo("synthetic", "open-loop-test")) as writer:
         writer.write_scene("scene", samples)
         writer.write_map("m", road)
@@ -87,9 +109,23 @@ def test_road_masks_come_from_the_map(tmp_path: Path) -> None:
 def test_cli_scores_a_run_that_drives_through_a_parked_car(tmp_path: Path) -> None:
     _dataset(tmp_path / "ds")
     straight = np.column_stack([5.0 * T, np.zeros(FUTURE_STEPS), np.zeros(FUTURE_STEPS)])
-    write_run(tmp_path / "run", RunInfo(model="straight"), [Prediction("blocked", straight), Prediction("free", straight)])
-    result = CliRunner().invoke(eval_app, ["nuscenes-plan", "--convention", "uniad", "--data", str(tmp_path / "ds"),
-                                           "--pred", str(tmp_path / "run"), "--out", str(tmp_path / "out")])
+    write_run(
+        tmp_path / "run", RunInfo(model="straight"), [Prediction("blocked", straight), Prediction("free", straight)]
+    )
+    result = CliRunner().invoke(
+        eval_app,
+        [
+            "nuscenes-plan",
+            "--convention",
+            "uniad",
+            "--data",
+            str(tmp_path / "ds"),
+            "--pred",
+            str(tmp_path / "run"),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+    )
     assert result.exit_code == 0, result.output
     summary = json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]
     # Independently: the car spans x 10..14 m; the ego box (centre 0.5 m ahead, 4.084 m long) at
@@ -102,8 +138,10 @@ def test_cli_scores_a_run_that_drives_through_a_parked_car(tmp_path: Path) -> No
 
 def test_cli_scores_the_logged_expert_without_pred(tmp_path: Path) -> None:
     _dataset(tmp_path / "ds")
-    result = CliRunner().invoke(eval_app, ["nuscenes-plan", "--convention", "omnidrive", "--data", str(tmp_path / "ds"),
-                                           "--out", str(tmp_path / "out")])
+    result = CliRunner().invoke(
+        eval_app,
+        ["nuscenes-plan", "--convention", "omnidrive", "--data", str(tmp_path / "ds"), "--out", str(tmp_path / "out")],
+    )
     assert result.exit_code == 0, result.output
     metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert metrics["summary"]["l2_avg"] == 0.0 and metrics["inputs"]["samples"] == 2

@@ -44,7 +44,9 @@ def test_accumulated_micro_batches_step_like_one_big_batch(accumulate):
     for a, b in zip(big.parameters(), small.parameters()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
     assert big.logged.keys() == small.logged.keys() == {"total", "mse", "l1"}
-    assert small.logged["total"] == pytest.approx(big.logged["total"], rel=1e-5)  # the logged loss is the mean over the micro-batches
+    assert small.logged["total"] == pytest.approx(
+        big.logged["total"], rel=1e-5
+    )  # the logged loss is the mean over the micro-batches
 
 
 def test_the_step_clips_the_summed_gradient():
@@ -52,8 +54,17 @@ def test_the_step_clips_the_summed_gradient():
     reference = copy.deepcopy(net)
     x, y = torch.randn(4, 6), 1000 * torch.randn(4, 3)  # a huge gradient
     optimizer = torch.optim.SGD(net.parameters(), lr=1.0)
-    optimiser_step([(x[:2], y[:2]), (x[2:], y[2:])], _loss(net), list(net.parameters()), optimizer, torch.amp.GradScaler("cpu", enabled=False),
-                   Precision.fp32, torch.device("cpu"))  # fmt: skip
+    optimiser_step(
+        [(x[:2], y[:2]), (x[2:], y[2:])],
+        _loss(net),
+        list(net.parameters()),
+        optimizer,
+        torch.amp.GradScaler("cpu", enabled=False),
+        Precision.fp32,
+        torch.device("cpu"),
+    )
     # SGD with lr 1 moves the weights by the clipped gradient: its global norm is 1
-    moved = torch.sqrt(sum(((a.detach() - b.detach()) ** 2).sum() for a, b in zip(net.parameters(), reference.parameters())))
+    moved = torch.sqrt(
+        sum(((a.detach() - b.detach()) ** 2).sum() for a, b in zip(net.parameters(), reference.parameters()))
+    )
     assert float(moved) == pytest.approx(1.0, rel=1e-4)

@@ -143,10 +143,14 @@ def test_plan_is_the_sinkhorn_plan_of_the_module_cost(cost_map):
     assert (out.cost >= 0).all()
     np.testing.assert_allclose(out.plan.sum(2).numpy(), 1 / 6, atol=1e-6)
     np.testing.assert_allclose(out.plan.sum(1).numpy(), 1 / 4, atol=1e-6)
-    expected_cost = np.logaddexp(0.0, -out.affinity.numpy()) if cost_map is CostMap.SOFTPLUS else np.exp(-out.affinity.numpy())
+    expected_cost = (
+        np.logaddexp(0.0, -out.affinity.numpy()) if cost_map is CostMap.SOFTPLUS else np.exp(-out.affinity.numpy())
+    )
     np.testing.assert_allclose(out.cost.numpy(), expected_cost, rtol=1e-12)
     for i in range(2):
-        expected = pot_sinkhorn_log(np.full(6, 1 / 6), np.full(4, 1 / 4), out.cost[i].numpy(), 0.1, numItermax=100_000, stopThr=1e-15)
+        expected = pot_sinkhorn_log(
+            np.full(6, 1 / 6), np.full(4, 1 / 4), out.cost[i].numpy(), 0.1, numItermax=100_000, stopThr=1e-15
+        )
         np.testing.assert_allclose(out.plan[i].numpy(), expected, atol=1e-6)
 
 
@@ -161,9 +165,13 @@ def test_padded_tokens_change_nothing_and_get_no_mass():
     noisy_key = torch.where(key_mask[:, :, None], key, 1e3 * torch.randn_like(key))
     again = agot(noisy_query, noisy_key, query_mask, key_mask)
     for field in ("query", "key", "plan", "affinity", "cost"):
-        np.testing.assert_allclose(getattr(again, field).detach().numpy(), getattr(out, field).detach().numpy(), atol=1e-6)
+        np.testing.assert_allclose(
+            getattr(again, field).detach().numpy(), getattr(out, field).detach().numpy(), atol=1e-6
+        )
     assert (out.plan[0, :, 2] == 0).all() and (out.plan[1, 4:, :] == 0).all()
-    assert float(agot.transport_loss(again).detach()) == pytest.approx(float(agot.transport_loss(out).detach()), rel=1e-6)
+    assert float(agot.transport_loss(again).detach()) == pytest.approx(
+        float(agot.transport_loss(out).detach()), rel=1e-6
+    )
     changed = agot(query, torch.where(key_mask[:, :, None], key + 1.0, key), query_mask, key_mask)
     assert not torch.allclose(changed.query, out.query)  # valid keys do matter
 
@@ -183,8 +191,12 @@ def test_transport_loss_equals_the_paper_formula():
         distance = cdist(query[i].numpy(), key[i].numpy(), "sqeuclidean")
         positive = plan > 0
         entropy = -np.sum(plan[positive] * np.log(plan[positive]))
-        expected.append(((plan.sum(1) - mu) ** 2).sum() + ((plan.sum(0) - nu) ** 2).sum()
-                        + (plan * np.where(valid[None, :], distance, 0.0)).sum() + entropy)
+        expected.append(
+            ((plan.sum(1) - mu) ** 2).sum()
+            + ((plan.sum(0) - nu) ** 2).sum()
+            + (plan * np.where(valid[None, :], distance, 0.0)).sum()
+            + entropy
+        )
     loss = agot.transport_loss(out)
     assert float(loss.detach()) == pytest.approx(np.mean(expected), rel=1e-10)
     assert float(((out.plan.detach().sum(2) - 1 / 6) ** 2).sum()) > 0  # the marginal terms are live

@@ -25,8 +25,18 @@ from cmmi_bench.models.registry import resolve
 from cmmi_bench.synth.camera import default_front_camera
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
-BASE = replace(preset("tiny"), dim=16, bev_channels=8, camera_bev_channels=8, heads=2, layers=1, max_points=512, steps=2,
-               refine_iterations=2, flow_layers=1)  # fmt: skip
+BASE = replace(
+    preset("tiny"),
+    dim=16,
+    bev_channels=8,
+    camera_bev_channels=8,
+    heads=2,
+    layers=1,
+    max_points=512,
+    steps=2,
+    refine_iterations=2,
+    flow_layers=1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +53,13 @@ def _raw_camera(token: str):
     """The front camera record read here: (K (3, 3), width, height, R (3, 3), t (3,))."""
     ref = next(r for r in Dataset(SAMPLES).sample(token).sensors if r.modality is SensorModality.camera)
     w, x, y, z = ref.sensor_to_ego.rotation
-    return ref.intrinsics, ref.width, ref.height, Rotation.from_quat([x, y, z, w]).as_matrix(), ref.sensor_to_ego.translation
+    return (
+        ref.intrinsics,
+        ref.width,
+        ref.height,
+        Rotation.from_quat([x, y, z, w]).as_matrix(),
+        ref.sensor_to_ego.translation,
+    )
 
 
 def test_batch_carries_the_calibration_of_the_resized_image(dataset):
@@ -51,8 +67,13 @@ def test_batch_carries_the_calibration_of_the_resized_image(dataset):
     item = dataset[0]
     s = BASE.image_size
     # pixel centres at integer coordinates: u' = (u + 0.5) * s / W - 0.5
-    expected = np.array([[k[0, 0] * s / width, 0.0, (k[0, 2] + 0.5) * s / width - 0.5],
-                         [0.0, k[1, 1] * s / height, (k[1, 2] + 0.5) * s / height - 0.5], [0.0, 0.0, 1.0]])  # fmt: skip
+    expected = np.array(
+        [
+            [k[0, 0] * s / width, 0.0, (k[0, 2] + 0.5) * s / width - 0.5],
+            [0.0, k[1, 1] * s / height, (k[1, 2] + 0.5) * s / height - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     np.testing.assert_allclose(item["intrinsics"].numpy(), expected, rtol=1e-6)
     # the synthetic images come from the renderer's default camera: built natively at s x s
     # pixels it has the same intrinsics as the scaled record
@@ -62,8 +83,14 @@ def test_batch_carries_the_calibration_of_the_resized_image(dataset):
     assert item["camera_to_ego"].numpy()[3].tolist() == [0.0, 0.0, 0.0, 1.0] and bool(item["has_calibration"])
 
 
-def _hand_cell(k: np.ndarray, rotation: np.ndarray, translation: np.ndarray, pixel: tuple[int, int], depth: float,
-               feature_size: int) -> tuple[int, int, float]:  # fmt: skip
+def _hand_cell(
+    k: np.ndarray,
+    rotation: np.ndarray,
+    translation: np.ndarray,
+    pixel: tuple[int, int],
+    depth: float,
+    feature_size: int,
+) -> tuple[int, int, float]:
     """The BEV cell (row along +x, column along +y) and ego z of a feature pixel's frustum point,
     from the pinhole formula: x_c = (u - c_x) / f_x z, y_c = (v - c_y) / f_y z, then R p + t."""
     stride = BASE.image_size / feature_size
@@ -109,7 +136,10 @@ def test_a_one_hot_depth_splats_into_the_hand_computed_bev_cell(dataset):
     far = torch.zeros_like(depth)
     far[:, -1, 2, 1] = 1.0
     lift.depth_and_context = lambda fmap: (far, context)
-    assert _hand_cell(k_resized, rotation, translation, (2, 1), low + (BASE.depth_bins - 0.5) * step, h)[0] >= BASE.feature_cells
+    assert (
+        _hand_cell(k_resized, rotation, translation, (2, 1), low + (BASE.depth_bins - 0.5) * step, h)[0]
+        >= BASE.feature_cells
+    )
     assert lift(torch.zeros(2, BASE.dim, h, w), *calib).abs().sum() == 0
     # a sample without calibration gets no camera BEV
     lift.depth_and_context = lambda fmap: (depth, context)

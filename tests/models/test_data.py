@@ -122,9 +122,15 @@ def test_heatmap_equals_the_full_grid_gaussians(name):
     config = preset(name)
     rng = np.random.default_rng(0)
     r = config.bev_range
-    centers = np.vstack([rng.uniform(-r, r, (40, 3)), [[r - 0.1, r - 0.1, 0], [-r, -r + 0.2, 0], [0.0, r - 0.05, 0], [r + 5, 0, 0],
-                                                       [1.0, 1.0, 0], [1.3, 1.2, 0]]])  # fmt: skip
-    sizes = np.column_stack([rng.uniform(0.3, 14.0, len(centers)), rng.uniform(0.3, 3.0, len(centers)), np.full(len(centers), 1.5)])
+    centers = np.vstack(
+        [
+            rng.uniform(-r, r, (40, 3)),
+            [[r - 0.1, r - 0.1, 0], [-r, -r + 0.2, 0], [0.0, r - 0.05, 0], [r + 5, 0, 0], [1.0, 1.0, 0], [1.3, 1.2, 0]],
+        ]
+    )
+    sizes = np.column_stack(
+        [rng.uniform(0.3, 14.0, len(centers)), rng.uniform(0.3, 3.0, len(centers)), np.full(len(centers), 1.5)]
+    )
     labels = np.r_[rng.integers(0, len(config.detection_classes), 40), [0, 1, 2, 3, 4, 4]]
     heat, *_ = detection_targets(centers, sizes, np.zeros(len(centers)), np.zeros((len(centers), 2)), labels, config)
     np.testing.assert_array_equal(heat, _full_grid_heatmap(centers, sizes, labels, config))
@@ -151,7 +157,9 @@ def test_word_hash_ids_are_stable_and_padded():
     assert a.tolist() == b.tolist() and mask.sum() == 7 and (a[~mask] == 0).all() and (a[mask] > 0).all()
 
 
-def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | None = None, drop_camera_of: int | None = None) -> list[str]:
+def _navsim_like_dataset(
+    root: Path, samples_factory, *, drop_lidar_of: int | None = None, drop_camera_of: int | None = None
+) -> list[str]:
     """A NAVSIM-shaped dataset: front camera ``CAM_F0``, a side camera ``CAM_L0`` (a different image)
     and the merged cloud ``LIDAR_PC`` as a binary PCD with OpenScene's fields, written by hand."""
     from dataclasses import replace
@@ -166,17 +174,43 @@ def _navsim_like_dataset(root: Path, samples_factory, *, drop_lidar_of: int | No
     (root / "sensors" / "front.png").write_bytes(encode_png(np.full((64, 64, 3), 200, np.uint8)))
     (root / "sensors" / "left.png").write_bytes(encode_png(np.full((64, 64, 3), 10, np.uint8)))
     rows = np.array([[5.0, 1.0, 0.5, 30.0, 2.0, 0.0], [-4.0, 2.0, 0.0, 60.0, 5.0, 1.0]], dtype="<f4")
-    header = ("VERSION 0.7\nFIELDS x y z intensity ring lidar_info\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
-              "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA binary\n").encode()  # fmt: skip
+    header = (
+        "VERSION 0.7\nFIELDS x y z intensity ring lidar_info\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+        "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA binary\n"
+    ).encode()
     (root / "sensors" / "merged.pcd").write_bytes(header + rows.tobytes())
     samples = []
     for i, s in enumerate(samples_factory(n=3, map_id=None)):
-        sensors = [SensorRef("CAM_L0", "camera", "sensors/left.png", "png", s.timestamp_us, cam_pose, 64, 64, k)]  # listed first on purpose
+        sensors = [
+            SensorRef("CAM_L0", "camera", "sensors/left.png", "png", s.timestamp_us, cam_pose, 64, 64, k)
+        ]  # listed first on purpose
         if i != drop_camera_of:
-            sensors.append(SensorRef("CAM_F0", "camera", "sensors/front.png", "png", s.timestamp_us, cam_pose, 64, 64, k, role="front_camera"))
+            sensors.append(
+                SensorRef(
+                    "CAM_F0",
+                    "camera",
+                    "sensors/front.png",
+                    "png",
+                    s.timestamp_us,
+                    cam_pose,
+                    64,
+                    64,
+                    k,
+                    role="front_camera",
+                )
+            )
         if i != drop_lidar_of:
-            sensors.append(SensorRef("LIDAR_PC", "lidar", "sensors/merged.pcd", "pcd", s.timestamp_us, Pose([0.0, 0.0, 2.0], [1.0, 0, 0, 0]),
-                                     role="reference_lidar"))  # fmt: skip
+            sensors.append(
+                SensorRef(
+                    "LIDAR_PC",
+                    "lidar",
+                    "sensors/merged.pcd",
+                    "pcd",
+                    s.timestamp_us,
+                    Pose([0.0, 0.0, 2.0], [1.0, 0, 0, 0]),
+                    role="reference_lidar",
+                )
+            )
         samples.append(replace(s, dataset="navsim", sensors=tuple(sensors)))
     with DatasetWriter(root / "ds", SourceInfo("navsim", "test"), sensor_root=root) as w:
         w.write_scene("scene-0", samples)
@@ -187,7 +221,9 @@ def test_loader_picks_the_front_camera_and_reference_lidar_by_role(tmp_path, sce
     tokens = _navsim_like_dataset(tmp_path, scene_factory)
     ds = DrivingDataset(tmp_path / "ds", tiny)
     item = ds[0]
-    assert bool(item["has_image"]) and float(item["image"].mean()) == pytest.approx(200 / 255, abs=1e-6)  # CAM_F0, not CAM_L0
+    assert bool(item["has_image"]) and float(item["image"].mean()) == pytest.approx(
+        200 / 255, abs=1e-6
+    )  # CAM_F0, not CAM_L0
     points = item["points"][item["point_mask"]].numpy()
     np.testing.assert_allclose(points, [[5.0, 1.0, 2.5, 30.0], [-4.0, 2.0, 2.0, 60.0]])  # the PCD moved up by lidar2ego
     assert ds.missing_sensors() == {"front_camera": 0, "reference_lidar": 0} and ds.tokens == tokens
@@ -200,7 +236,9 @@ def test_a_missing_needed_sensor_names_sample_and_channel_unless_allowed(tmp_pat
     strict = DrivingDataset(tmp_path / "ds", tiny)
     with pytest.raises(InputError) as err:
         strict.missing_sensors()
-    assert err.value.record == tokens[1] and err.value.field == "LIDAR_PC" and "--allow-missing-sensors" in str(err.value)
+    assert (
+        err.value.record == tokens[1] and err.value.field == "LIDAR_PC" and "--allow-missing-sensors" in str(err.value)
+    )
     with pytest.raises(InputError):
         strict[1]
     lenient = DrivingDataset(tmp_path / "ds", tiny, allow_missing_sensors=True)
@@ -229,12 +267,26 @@ def test_train_and_run_exit_2_on_a_missing_sensor_and_count_it_when_allowed(tmp_
     assert failed.exception.record == tokens[1] and failed.exception.field == "CAM_F0"
     assert not (tmp_path / "a" / "train.json").exists()
     no_split = CliRunner().invoke(app, [*args[:3], *args[5:], "--split", "test", "--out", str(tmp_path / "c")])
-    assert isinstance(no_split.exception, InputError) and "'train'" in str(no_split.exception) and "--split all" in str(no_split.exception)
+    assert (
+        isinstance(no_split.exception, InputError)
+        and "'train'" in str(no_split.exception)
+        and "--split all" in str(no_split.exception)
+    )
     allowed = CliRunner().invoke(app, [*args, "--out", str(tmp_path / "b"), "--allow-missing-sensors"])
     assert allowed.exit_code == 0, allowed.stderr
     counts = json.loads((tmp_path / "b" / "train.json").read_text())["missing_sensors"]
     assert counts == {"allowed": True, "samples": 3, "front_camera": 1}  # dfm reads no LiDAR
-    run = ["run", "--model", "dfm", "--data", str(tmp_path / "ds"), "--checkpoint", str(tmp_path / "b" / "checkpoints" / "last.pt"), "--steps", "1"]
+    run = [
+        "run",
+        "--model",
+        "dfm",
+        "--data",
+        str(tmp_path / "ds"),
+        "--checkpoint",
+        str(tmp_path / "b" / "checkpoints" / "last.pt"),
+        "--steps",
+        "1",
+    ]
     assert isinstance(CliRunner().invoke(app, [*run, "--out", str(tmp_path / "r1")]).exception, InputError)
     ran = CliRunner().invoke(app, [*run, "--out", str(tmp_path / "r2"), "--allow-missing-sensors"])
     assert ran.exit_code == 0, ran.stderr

@@ -61,8 +61,10 @@ def test_nll_is_the_gaussian_change_of_variables():
     expected = []
     for token, latent in zip(x[mask], z[mask]):
         jacobian = torch.autograd.functional.jacobian(lambda t: flow(t)[0], token)
-        expected.append(-multivariate_normal(np.zeros(DIM), np.eye(DIM)).logpdf(latent.detach().numpy())
-                        - float(torch.linalg.slogdet(jacobian)[1]))
+        expected.append(
+            -multivariate_normal(np.zeros(DIM), np.eye(DIM)).logpdf(latent.detach().numpy())
+            - float(torch.linalg.slogdet(jacobian)[1])
+        )
     assert float(flow.nll(x, mask).detach()) == pytest.approx(np.mean(expected), rel=1e-10)
 
 
@@ -121,8 +123,15 @@ def test_consistency_loss_is_the_sum_of_pot_sinkhorn_distances_between_latents()
         z_visual, z_bev, z_text = latents[0][i], latents[1][i], latents[2][i][text_mask[i].numpy()]
         for x, y in ((z_text, z_visual), (z_text, z_bev), (z_bev, z_visual)):
             cost = ot.dist(x, y) / x.shape[1]
-            plan = ot.bregman.sinkhorn_log(np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost, 0.2,
-                                           numItermax=15, stopThr=0.0, warn=False)
+            plan = ot.bregman.sinkhorn_log(
+                np.full(len(x), 1 / len(x)),
+                np.full(len(y), 1 / len(y)),
+                cost,
+                0.2,
+                numItermax=15,
+                stopThr=0.0,
+                warn=False,
+            )
             expected += (plan * cost).sum() / 2
     assert float(out.consist_loss) == pytest.approx(expected, rel=1e-10)
 
@@ -136,7 +145,9 @@ def test_lidar_only_dcmt_runs_the_same_steps_on_bev_and_text():
     with torch.no_grad():
         for parameter in full.flow.parameters():
             parameter.copy_(0.3 * torch.randn_like(parameter))  # away from the identity start
-    lidar_only = ModalityTransfer(DIM * 2, with_visual=False, flow_layers=2, heads=2, epsilon=0.2, iterations=15).double()
+    lidar_only = ModalityTransfer(
+        DIM * 2, with_visual=False, flow_layers=2, heads=2, epsilon=0.2, iterations=15
+    ).double()
     assert lidar_only.visual_text is None
     missing, unexpected = lidar_only.load_state_dict(full.state_dict(), strict=False)
     assert not missing and unexpected and all(k.startswith("visual_text.") for k in unexpected)
@@ -144,7 +155,10 @@ def test_lidar_only_dcmt_runs_the_same_steps_on_bev_and_text():
     with torch.no_grad():
         out = lidar_only(None, bev, text, text_mask)
         reference = full(visual, bev, text, text_mask)
-        (z_bev, logdet_bev), (z_text, logdet_text) = full.flow(bev), full.flow(torch.where(text_mask[:, :, None], text, 0.0))
+        (z_bev, logdet_bev), (z_text, logdet_text) = (
+            full.flow(bev),
+            full.flow(torch.where(text_mask[:, :, None], text, 0.0)),
+        )
     assert out.visual is None and out.visual_text is None
     assert torch.equal(out.bev, reference.bev) and torch.equal(out.bev_text.plan, reference.bev_text.plan)
     gauss = multivariate_normal(np.zeros(DIM * 2), np.eye(DIM * 2))
@@ -155,11 +169,14 @@ def test_lidar_only_dcmt_runs_the_same_steps_on_bev_and_text():
     for i in range(2):
         x, y = z_text[i][text_mask[i]].numpy(), z_bev[i].numpy()
         cost = ot.dist(x, y) / x.shape[1]
-        plan = ot.bregman.sinkhorn_log(np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost, 0.2,
-                                       numItermax=15, stopThr=0.0, warn=False)
+        plan = ot.bregman.sinkhorn_log(
+            np.full(len(x), 1 / len(x)), np.full(len(y), 1 / len(y)), cost, 0.2, numItermax=15, stopThr=0.0, warn=False
+        )
         expected += (plan * cost).sum() / 2
     assert float(out.consist_loss) == pytest.approx(expected, rel=1e-10)
-    assert float(out.transport_loss) == pytest.approx(float(full.bev_text.transport_loss(reference.bev_text)), rel=1e-12)
+    assert float(out.transport_loss) == pytest.approx(
+        float(full.bev_text.transport_loss(reference.bev_text)), rel=1e-12
+    )
     assert float(out.reg_loss) == pytest.approx(float(full.bev_text.regularization_loss().detach()), rel=1e-12)
     with pytest.raises(ValueError, match="without visual"):
         lidar_only(visual, bev, text, text_mask)

@@ -47,7 +47,10 @@ def test_path_is_uniform_at_zero_and_concentrates_on_the_target(metric: str) -> 
     x1 = torch.tensor([[0, 200, 400], [17, 333, 250]])
     p0 = path.probability(x1, torch.zeros(2))
     _close(p0, torch.full_like(p0, 1.0 / SMALL.num_tokens))
-    on_target = [float(path.probability(x1, torch.full((2,), t)).gather(-1, x1.unsqueeze(-1)).min()) for t in (0.5, 0.9, 0.99, 0.9999)]
+    on_target = [
+        float(path.probability(x1, torch.full((2,), t)).gather(-1, x1.unsqueeze(-1)).min())
+        for t in (0.5, 0.9, 0.99, 0.9999)
+    ]
     assert all(a < b for a, b in itertools.pairwise(on_target)) and on_target[-1] > 0.99
     assert torch.equal(path.sample_xt(x1, torch.ones(2)), x1)
     assert torch.equal(path.probability(x1, torch.ones(2)).argmax(-1), x1)
@@ -60,7 +63,9 @@ def test_value_path_is_the_softmax_of_the_scaled_distance() -> None:
     values = np.round(np.linspace(-2, 2, 401), 2)
     logits = -3.0 * (t / (1 - t)) ** 0.9 * (np.abs(values - values[123]) / 2.0) ** 1.5
     expected = np.exp(logits - logits.max())
-    np.testing.assert_allclose(path.probability(x1, torch.tensor([t]))[0, 0].numpy(), expected / expected.sum(), rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(
+        path.probability(x1, torch.tensor([t]))[0, 0].numpy(), expected / expected.sum(), rtol=1e-4, atol=1e-7
+    )
 
 
 def test_embedding_distance_is_the_fourth_power_of_normalised_embeddings() -> None:
@@ -84,7 +89,10 @@ def test_sample_xt_follows_the_path() -> None:
     p = path.probability(x1[:1], t[:1])[0, 0].double()
     # empirical mean |v - v1| against the path's own expectation (Laplace-like, ~0.46 m)
     values = SMALL.values(dtype=torch.float64)
-    mad_emp, mad_true = float((counts * (values - values[200]).abs()).sum()), float((p * (values - values[200]).abs()).sum())
+    mad_emp, mad_true = (
+        float((counts * (values - values[200]).abs()).sum()),
+        float((p * (values - values[200]).abs()).sum()),
+    )
     assert abs(mad_emp - mad_true) < 0.05 * mad_true
 
 
@@ -119,7 +127,9 @@ def test_first_kept_state_follows_the_integrated_rate_and_is_no_longer_noise() -
     path = MetricPath(tok)
     target, start, n = 130, 20, 20_000  # x1 = 30 m; every chain starts at -80 m
     x0 = torch.full((n, 1), start)
-    states = ctmc_euler_sample(_delta_posterior_of(tok, torch.full((n, 1), target)), x0, path, 5, torch.Generator().manual_seed(0)).states
+    states = ctmc_euler_sample(
+        _delta_posterior_of(tok, torch.full((n, 1), target)), x0, path, 5, torch.Generator().manual_seed(0)
+    ).states
     values = np.linspace(-100.0, 100.0, 201)
     d = np.abs(values - values[target]) / 10.0  # the value metric, 10 m scale
     beta_h = 3.0 * (0.2 / 0.8) ** 0.9
@@ -131,7 +141,9 @@ def test_first_kept_state_follows_the_integrated_rate_and_is_no_longer_noise() -
     assert expected[start] < 0.1  # the reference itself: the start is almost surely left
     # from uniform noise over the planner's range, the first kept state has moved most of the way
     uniform = torch.randint(0, tok.num_tokens, (n, 1), generator=torch.Generator().manual_seed(1))
-    first = ctmc_euler_sample(_delta_posterior_of(tok, torch.full((n, 1), target)), uniform, path, 5, torch.Generator().manual_seed(2)).states[0]
+    first = ctmc_euler_sample(
+        _delta_posterior_of(tok, torch.full((n, 1), target)), uniform, path, 5, torch.Generator().manual_seed(2)
+    ).states[0]
     noise_error, first_error = (float((tok.decode(x) - 30.0).abs().mean()) for x in (uniform, first))
     assert noise_error > 50.0 and first_error < 0.6 * noise_error
 
@@ -146,7 +158,9 @@ def _delta_posterior_of(tok: WaypointTokenizer, target: torch.Tensor):
 def test_sampler_single_step_and_temperature() -> None:
     path = MetricPath(SMALL)
     target = torch.tensor([[3, 300]])
-    states = ctmc_euler_sample(_delta_posterior(target), torch.zeros(1, 2, dtype=torch.long), path, 1, temperature=0.5).states
+    states = ctmc_euler_sample(
+        _delta_posterior(target), torch.zeros(1, 2, dtype=torch.long), path, 1, temperature=0.5
+    ).states
     assert len(states) == 1 and torch.equal(states[0], target)
     with pytest.raises(ValueError):
         ctmc_euler_sample(_delta_posterior(target), target, path, 0)
@@ -161,7 +175,9 @@ def test_planning_loss_terms() -> None:
     rng = np.random.default_rng(0)
     target = rng.normal(size=(3, 8, 2))
     cands = target[:, None] + rng.normal(size=(3, 4, 8, 2)) * np.array([3.0, 0.5, 2.0, 1.0])[None, :, None, None]
-    loss = planning_loss(torch.from_numpy(cands), torch.from_numpy(target), diversity_weight=0.5, consistency_weight=2.0)
+    loss = planning_loss(
+        torch.from_numpy(cands), torch.from_numpy(target), diversity_weight=0.5, consistency_weight=2.0
+    )
     d = np.abs(cands - target[:, None]).sum(-1).mean(-1)  # (B, K) mean L1 per waypoint
     div = -np.mean([_pairwise_sum(c) for c in cands])
     cons = np.maximum(d[:, 1:] - d[:, :-1], 0).sum(-1).mean()
@@ -178,7 +194,9 @@ def test_consistency_is_zero_for_monotone_candidates_and_options() -> None:
     cands = target[:, None] + scale * torch.ones(2, 5, 8, 2)
     loss = planning_loss(cands, target, diversity_weight=1.0, consistency_weight=1.0, distance="l2")
     assert float(loss.consistency) == 0.0 and float(loss.match) == 0.0
-    capped = planning_loss(cands, target, diversity_weight=1.0, consistency_weight=1.0, diversity="mean", diversity_cap=1.0)
+    capped = planning_loss(
+        cands, target, diversity_weight=1.0, consistency_weight=1.0, diversity="mean", diversity_cap=1.0
+    )
     assert float(capped.diversity) == -1.0
     valid = torch.ones(2, 8, dtype=torch.bool)
     valid[:, 4:] = False
@@ -186,7 +204,10 @@ def test_consistency_is_zero_for_monotone_candidates_and_options() -> None:
     far[:, :, 4:] = 1e3  # invalid waypoints must not count anywhere
     masked = planning_loss(far, target, valid, diversity_weight=1.0, consistency_weight=1.0)
     reference = planning_loss(cands[:, :, :4], target[:, :4], diversity_weight=1.0, consistency_weight=1.0)
-    for a, b in zip([masked.match, masked.diversity, masked.consistency], [reference.match, reference.diversity, reference.consistency]):
+    for a, b in zip(
+        [masked.match, masked.diversity, masked.consistency],
+        [reference.match, reference.diversity, reference.consistency],
+    ):
         _close(a, b)
 
 
@@ -214,7 +235,9 @@ def test_proxy_loss_min_ce_soft_decode_and_gradients() -> None:
     soft = (logits.detach().softmax(-1) @ tok.values(dtype=torch.float64)).view(2, 3, 2, 2)
     target = tok.decode(x1, dtype=torch.float64).view(2, 2, 2)
     d = torch.linalg.vector_norm(soft - target[:, None], dim=-1).mean(-1)
-    np.testing.assert_allclose(float(loss.consistency.detach()), (d[:, 1:] - d[:, :-1]).clamp_min(0).sum(-1).mean().item())
+    np.testing.assert_allclose(
+        float(loss.consistency.detach()), (d[:, 1:] - d[:, :-1]).clamp_min(0).sum(-1).mean().item()
+    )
     div = -np.mean([_pairwise_sum(s) / 6.0 for s in soft.numpy()])
     np.testing.assert_allclose(float(loss.diversity.detach()), max(div, -1.0))
     loss.total.backward()

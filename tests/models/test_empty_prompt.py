@@ -15,7 +15,17 @@ from cmmi_bench.models.data import DrivingDataset, collate
 from cmmi_bench.models.registry import resolve
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
-BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=512, steps=2, refine_iterations=2, flow_layers=1)
+BASE = replace(
+    preset("tiny"),
+    dim=16,
+    bev_channels=8,
+    heads=2,
+    layers=1,
+    max_points=512,
+    steps=2,
+    refine_iterations=2,
+    flow_layers=1,
+)
 
 
 @pytest.fixture(scope="module")

@@ -53,7 +53,9 @@ def test_heads_shapes_and_focal_loss_value():
     logits[0, 0, 1, 1] = 0.0
     expected = -math.log(0.5) * 0.25 + 8 * (-math.log(1 - 1e-4) * 1e-8)
     assert float(focal_heatmap_loss(logits, target)) == pytest.approx(expected, rel=1e-4)
-    assert float(segmentation_loss(torch.zeros(1, 1, 2, 2), torch.ones(1, 1, 2, 2))) == pytest.approx(math.log(2), rel=1e-6)
+    assert float(segmentation_loss(torch.zeros(1, 1, 2, 2), torch.ones(1, 1, 2, 2))) == pytest.approx(
+        math.log(2), rel=1e-6
+    )
 
 
 def test_backbone_masks_padding_and_hf_backbones_need_a_weights_folder():
@@ -85,7 +87,9 @@ def test_planner_losses_and_samples_have_the_documented_shapes():
     planner = DFMPlanner(cfg)
     ctx, mask = torch.randn(2, 5, 16), torch.ones(2, 5, dtype=torch.bool)
     target = torch.cumsum(torch.rand(2, 8, 2), 1)
-    losses = planner.losses(ctx, mask, target, torch.ones(2, 8, dtype=torch.bool), generator=torch.Generator().manual_seed(0))
+    losses = planner.losses(
+        ctx, mask, target, torch.ones(2, 8, dtype=torch.bool), generator=torch.Generator().manual_seed(0)
+    )
     assert all(torch.isfinite(v) for v in (losses.dfm, losses.plan, losses.match))
     losses.plan.backward()
     assert planner.slot.grad is not None and torch.isfinite(planner.slot.grad).all()

@@ -25,8 +25,17 @@ CFG = replace(preset("tiny"), steps=2)
 @pytest.fixture(scope="module")
 def qwen(tmp_path_factory):
     torch.manual_seed(0)
-    model = transformers.Qwen2ForCausalLM(transformers.Qwen2Config(hidden_size=48, intermediate_size=64, num_hidden_layers=3, num_attention_heads=2,
-                                                                   num_key_value_heads=1, vocab_size=96, max_position_embeddings=256))  # fmt: skip
+    model = transformers.Qwen2ForCausalLM(
+        transformers.Qwen2Config(
+            hidden_size=48,
+            intermediate_size=64,
+            num_hidden_layers=3,
+            num_attention_heads=2,
+            num_key_value_heads=1,
+            vocab_size=96,
+            max_position_embeddings=256,
+        )
+    )
     folder = tmp_path_factory.mktemp("qwen")
     model.save_pretrained(folder)
     return folder
@@ -42,7 +51,11 @@ def _gradients(folder: Path, checkpointing: bool) -> tuple[dict[str, torch.Tenso
     calls, kept = [0], [0]
     hook = net.decoder.layers[0].self_attn.q_proj.register_forward_hook(lambda *_: calls.__setitem__(0, calls[0] + 1))
     torch.manual_seed(2)
-    ctx, mask, q = torch.randn(2, 5, CFG.dim), torch.tensor([[True] * 5, [True, True, True, False, False]]), torch.randn(2, 4, CFG.dim)
+    ctx, mask, q = (
+        torch.randn(2, 5, CFG.dim),
+        torch.tensor([[True] * 5, [True, True, True, False, False]]),
+        torch.randn(2, 4, CFG.dim),
+    )
 
     def pack(t: torch.Tensor) -> torch.Tensor:
         kept[0] += 1
@@ -66,6 +79,8 @@ def test_checkpointed_gradients_equal_the_plain_ones(qwen):
 
 
 def test_the_flag_needs_a_hugging_face_backbone(tmp_path):
-    result = CliRunner().invoke(app, ["train", "--data", str(SAMPLES), "--out", str(tmp_path / "t"), "--grad-checkpointing", "--limit", "2"])
+    result = CliRunner().invoke(
+        app, ["train", "--data", str(SAMPLES), "--out", str(tmp_path / "t"), "--grad-checkpointing", "--limit", "2"]
+    )
     assert isinstance(result.exception, InputError) and result.exception.field == "--grad-checkpointing"
     assert "backbone tiny" in str(result.exception) and not (tmp_path / "t" / "train.json").exists()

@@ -54,7 +54,12 @@ def test_velocity_loss_is_the_l1_at_centre_cells_with_known_velocity() -> None:
     target[0, :, 1, 1] = float("nan")
     mask[0, 1, 1] = True  # a centre whose velocity the source does not know
     p, t, m = pred.numpy(), target.numpy(), mask.numpy()
-    errors = [abs(p[b, a, r, k] - t[b, a, r, k]) for b, r, k in zip(*np.nonzero(m)) for a in range(2) if np.isfinite(t[b, a, r, k])]
+    errors = [
+        abs(p[b, a, r, k] - t[b, a, r, k])
+        for b, r, k in zip(*np.nonzero(m))
+        for a in range(2)
+        if np.isfinite(t[b, a, r, k])
+    ]
     assert float(velocity_loss(pred, target, mask)) == pytest.approx(np.mean(errors), rel=1e-6)
     head = DetectionHead(TINY)
     loss = velocity_loss(head(torch.randn(2, 8, 6, 6, generator=gen)).velocity, target, mask)
@@ -75,12 +80,18 @@ def test_the_detection_loss_adds_the_velocity_term_when_the_batch_has_velocity_t
     torch.manual_seed(0)
     model = CMMIModel(base).eval()
     velocity = batch["box_velocity"]  # the loader's targets: the boxes' velocities at their centre cells
-    assert bool(torch.isfinite(velocity).any()) and not bool(torch.isfinite(velocity).any(dim=1)[~batch["box_mask"]].any())
+    assert bool(torch.isfinite(velocity).any()) and not bool(
+        torch.isfinite(velocity).any(dim=1)[~batch["box_mask"]].any()
+    )
     with torch.no_grad():
         plain = model.losses({k: v for k, v in batch.items() if k != "box_velocity"}, PERCEPTION)["det"]
         with_velocity = model.losses(batch, PERCEPTION)["det"]
         det = model.detection(model.encode(batch).bev_map)
-    base_loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+    base_loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(
+        det.regression, batch["box_regression"], batch["box_mask"]
+    )
     assert float(plain) == pytest.approx(float(base_loss), rel=1e-6)
     assert bool(batch["box_mask"].any())
-    assert float(with_velocity) == pytest.approx(float(base_loss + velocity_loss(det.velocity, velocity, batch["box_mask"])), rel=1e-6)
+    assert float(with_velocity) == pytest.approx(
+        float(base_loss + velocity_loss(det.velocity, velocity, batch["box_mask"])), rel=1e-6
+    )

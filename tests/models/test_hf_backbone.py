@@ -32,19 +32,45 @@ from cmmi_bench.models.planner import DFMPlanner  # noqa: E402
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 HIDDEN = 48  # != the tiny preset's dim (32): the projections are exercised both ways
-_TEXT = dict(hidden_size=HIDDEN, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, num_key_value_heads=1,
-             vocab_size=96, max_position_embeddings=256)  # fmt: skip
+_TEXT = dict(
+    hidden_size=HIDDEN,
+    intermediate_size=64,
+    num_hidden_layers=2,
+    num_attention_heads=2,
+    num_key_value_heads=1,
+    vocab_size=96,
+    max_position_embeddings=256,
+)
 CFG = replace(preset("tiny"), steps=2, refine_iterations=2)
 
 
 def _janus():
     config = transformers.JanusConfig(
         text_config=dict(model_type="llama", **_TEXT),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=32, patch_size=16,
-                           num_image_tokens=4, projection_dim=HIDDEN),
-        vq_config=dict(embed_dim=8, num_embeddings=16, base_channels=32, channel_multiplier=[1, 1], num_res_blocks=1, latent_channels=32,
-                       projection_dim=HIDDEN, num_patches=4, image_token_embed_dim=HIDDEN, num_hidden_layers=1, hidden_size=HIDDEN),
-    )  # fmt: skip
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=16,
+            num_image_tokens=4,
+            projection_dim=HIDDEN,
+        ),
+        vq_config=dict(
+            embed_dim=8,
+            num_embeddings=16,
+            base_channels=32,
+            channel_multiplier=[1, 1],
+            num_res_blocks=1,
+            latent_channels=32,
+            projection_dim=HIDDEN,
+            num_patches=4,
+            image_token_embed_dim=HIDDEN,
+            num_hidden_layers=1,
+            hidden_size=HIDDEN,
+        ),
+    )
     model = transformers.JanusForConditionalGeneration(config)
     return model, model.model.language_model, "LlamaModel"
 
@@ -57,10 +83,18 @@ def _qwen2():
 def _llava():
     config = transformers.LlavaConfig(
         text_config=dict(model_type="llama", **_TEXT),
-        vision_config=dict(model_type="clip_vision_model", hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=16, projection_dim=32),
+        vision_config=dict(
+            model_type="clip_vision_model",
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=16,
+            projection_dim=32,
+        ),
         image_seq_length=4,
-    )  # fmt: skip
+    )
     model = transformers.LlavaForConditionalGeneration(config)
     return model, model.model.language_model, "LlamaModel"
 
@@ -118,13 +152,17 @@ def test_planner_forward_backward_reaches_the_pretrained_weights(saved):
     planner = DFMPlanner(cfg)
     ctx, mask = torch.randn(2, 6, cfg.dim), torch.ones(2, 6, dtype=torch.bool)
     target = torch.cumsum(torch.rand(2, 8, 2), 1)
-    out = planner.losses(ctx, mask, target, torch.ones(2, 8, dtype=torch.bool), generator=torch.Generator().manual_seed(0))
+    out = planner.losses(
+        ctx, mask, target, torch.ones(2, 8, dtype=torch.bool), generator=torch.Generator().manual_seed(0)
+    )
     (out.dfm + out.plan).backward()
     grads = [p.grad for p in planner.backbone.decoder.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads) and any(g.abs().sum() > 0 for g in grads)
     samples = planner.sample(ctx, mask, steps=2, generator=torch.Generator().manual_seed(0))
     assert samples.shape == (2, 2, 8, 2) and torch.isfinite(samples).all()
-    half = build_backbone(replace(cfg, backbone_dtype="bfloat16"))  # a bf16 decoder for inference; the projections stay fp32
+    half = build_backbone(
+        replace(cfg, backbone_dtype="bfloat16")
+    )  # a bf16 decoder for inference; the projections stay fp32
     assert next(half.decoder.parameters()).dtype == torch.bfloat16
     with torch.no_grad():
         out = half(ctx, mask, torch.randn(2, 3, cfg.dim))
@@ -137,19 +175,47 @@ def test_cli_trains_and_runs_with_a_hf_backbone_and_a_moved_weights_folder(saved
     out = tmp_path / "train"
     runner = CliRunner()
     small = ["--limit", "2", "--max-steps", "1", "--steps", "2", "--batch-size", "2"]
-    result = runner.invoke(app, ["train", "--data", str(SAMPLES), "--out", str(out), "--backbone", "qwen2.5-3b", "--backbone-path", str(folder),
-                                 "--grad-checkpointing", *small])  # fmt: skip
+    result = runner.invoke(
+        app,
+        [
+            "train",
+            "--data",
+            str(SAMPLES),
+            "--out",
+            str(out),
+            "--backbone",
+            "qwen2.5-3b",
+            "--backbone-path",
+            str(folder),
+            "--grad-checkpointing",
+            *small,
+        ],
+    )
     assert result.exit_code == 0, (result.output, result.exception)
     assert json.loads((out / "train.json").read_text())["grad_checkpointing"] is True
     payload = torch.load(out / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
     assert payload["config"]["backbone"] == "qwen2.5-3b" and payload["config"]["backbone_path"] == str(folder.resolve())
     key = "layers.0.self_attn.q_proj.weight"
-    assert not torch.equal(payload["weights"][f"planner.backbone.decoder.{key}"], saved["qwen2.5-3b"][1][key])  # fine-tuned in stage 2
+    assert not torch.equal(
+        payload["weights"][f"planner.backbone.decoder.{key}"], saved["qwen2.5-3b"][1][key]
+    )  # fine-tuned in stage 2
     moved = tmp_path / "qwen-moved"
     folder.rename(moved)
-    run = ["run", "--data", str(SAMPLES), "--checkpoint", str(out / "checkpoints" / "last.pt"), "--limit", "2", "--steps", "2"]
+    run = [
+        "run",
+        "--data",
+        str(SAMPLES),
+        "--checkpoint",
+        str(out / "checkpoints" / "last.pt"),
+        "--limit",
+        "2",
+        "--steps",
+        "2",
+    ]
     gone = runner.invoke(app, [*run, "--out", str(tmp_path / "run-gone")])
-    assert isinstance(gone.exception, InputError) and gone.exception.field == "backbone_path"  # the recorded folder is gone
+    assert (
+        isinstance(gone.exception, InputError) and gone.exception.field == "backbone_path"
+    )  # the recorded folder is gone
     result = runner.invoke(app, [*run, "--out", str(tmp_path / "run"), "--backbone-path", str(moved)])
     assert result.exit_code == 0, (result.output, result.exception)
     frame = read_predictions(tmp_path / "run")
@@ -169,9 +235,28 @@ def test_missing_or_wrong_weights_folder_is_an_input_error(saved, tmp_path):
     with pytest.raises(InputError) as err:  # a Qwen2 folder given as Janus
         build_backbone(replace(CFG, backbone="janus-1.5b", backbone_path=str(saved["qwen2.5-3b"][0])))
     assert err.value.field == "model_type" and err.value.got == "'qwen2'"
-    result = CliRunner().invoke(app, ["train", "--data", str(SAMPLES), "--out", str(tmp_path / "t"), "--preset", "paper", "--limit", "1", "--max-steps", "1"])
-    assert isinstance(result.exception, InputError) and "--backbone-path" in str(result.exception)  # the paper preset names janus-1.5b
-    result = CliRunner().invoke(app, ["train", "--data", str(SAMPLES), "--out", str(tmp_path / "t"), "--backbone", "gpt-9"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--data",
+            str(SAMPLES),
+            "--out",
+            str(tmp_path / "t"),
+            "--preset",
+            "paper",
+            "--limit",
+            "1",
+            "--max-steps",
+            "1",
+        ],
+    )
+    assert isinstance(result.exception, InputError) and "--backbone-path" in str(
+        result.exception
+    )  # the paper preset names janus-1.5b
+    result = CliRunner().invoke(
+        app, ["train", "--data", str(SAMPLES), "--out", str(tmp_path / "t"), "--backbone", "gpt-9"]
+    )
     assert isinstance(result.exception, InputError) and result.exception.field == "--backbone"
 
 

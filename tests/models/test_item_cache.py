@@ -20,8 +20,14 @@ SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 
 
 def _same(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and a["token"] == b["token"] and all(
-        a[k].dtype == b[k].dtype and torch.equal(a[k].nan_to_num(-1.0), b[k].nan_to_num(-1.0)) for k in a if k != "token"
+    return (
+        a.keys() == b.keys()
+        and a["token"] == b["token"]
+        and all(
+            a[k].dtype == b[k].dtype and torch.equal(a[k].nan_to_num(-1.0), b[k].nan_to_num(-1.0))
+            for k in a
+            if k != "token"
+        )
     )
 
 
@@ -43,9 +49,20 @@ def test_the_key_follows_the_item_inputs_only():
     tiny = preset("tiny")
     key = input_key(tiny, ds, False)
     assert input_key(replace(tiny, lr=0.5, steps=3, dim=64, refine=False), ds, False) == key  # model-only fields
-    changed = {"image_size": 32, "max_points": 100, "bev_range": 16.0, "bev_resolution": 0.5, "pillar_resolution": 0.5, "bev_stride": 4,
-               "text_len": 8, "text_vocab": 99, "use_camera": False, "use_lidar": False, "detection_classes": tiny.detection_classes[:2],
-               "seg_classes": tiny.seg_classes[::-1]}  # fmt: skip
+    changed = {
+        "image_size": 32,
+        "max_points": 100,
+        "bev_range": 16.0,
+        "bev_resolution": 0.5,
+        "pillar_resolution": 0.5,
+        "bev_stride": 4,
+        "text_len": 8,
+        "text_vocab": 99,
+        "use_camera": False,
+        "use_lidar": False,
+        "detection_classes": tiny.detection_classes[:2],
+        "seg_classes": tiny.seg_classes[::-1],
+    }
     assert set(changed) == set(INPUT_FIELDS)
     for name, value in changed.items():
         assert input_key(replace(tiny, **{name: value}), ds, False) != key, name

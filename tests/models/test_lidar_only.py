@@ -19,8 +19,10 @@ def test_lidar_only_drops_the_camera_parameters_and_nothing_else():
     lidar_only = {name for name, _ in CMMIModel(resolve("cmmi", "lidar-only").config(base=BASE)).named_parameters()}
     assert lidar_only < full
     # the camera encoder, the camera-LiDAR AGOT and DCMT's visual-text AGOT: the modules that read camera tokens
-    assert {name.split(".")[0] if not name.startswith("dcmt.") else ".".join(name.split(".")[:2]) for name in full - lidar_only} == {
-        "camera", "agot", "dcmt.visual_text"}  # fmt: skip
+    assert {
+        name.split(".")[0] if not name.startswith("dcmt.") else ".".join(name.split(".")[:2])
+        for name in full - lidar_only
+    } == {"camera", "agot", "dcmt.visual_text"}
     assert not any(name.startswith("camera") for name in lidar_only)
 
 

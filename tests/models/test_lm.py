@@ -25,6 +25,7 @@ def _scipy_costs(fun, x0: np.ndarray, method: str, exact_jacobian: bool = False)
     """scipy's optimum of each problem alone (the others held at their start), tolerances at their floor."""
     costs = []
     for p, start in enumerate(x0):
+
         def single(z, p=p):
             x = torch.from_numpy(x0.copy())
             x[p] = torch.from_numpy(z)
@@ -36,7 +37,11 @@ def _scipy_costs(fun, x0: np.ndarray, method: str, exact_jacobian: bool = False)
             return batched_jacobian(fun, x)[p].numpy()
 
         tol = dict(ftol=1e-15, xtol=1e-15, gtol=1e-15)
-        costs.append(least_squares(single, start, jac=jac if exact_jacobian else "2-point", method=method, max_nfev=20000, **tol).cost)
+        costs.append(
+            least_squares(
+                single, start, jac=jac if exact_jacobian else "2-point", method=method, max_nfev=20000, **tol
+            ).cost
+        )
     return np.array(costs)
 
 
@@ -55,7 +60,11 @@ def test_exponential_fits_with_different_data() -> None:
     gen = torch.Generator().manual_seed(0)
     t = torch.linspace(0, 4, 25, dtype=torch.float64)
     truth = torch.tensor([[2.0, 0.7, 0.1], [5.0, 1.5, -0.3], [0.5, 0.2, 1.0]], dtype=torch.float64)
-    y = truth[:, :1] * torch.exp(-truth[:, 1:2] * t) + truth[:, 2:] + 0.05 * torch.randn(3, 25, generator=gen, dtype=torch.float64)
+    y = (
+        truth[:, :1] * torch.exp(-truth[:, 1:2] * t)
+        + truth[:, 2:]
+        + 0.05 * torch.randn(3, 25, generator=gen, dtype=torch.float64)
+    )
 
     def fit(x: torch.Tensor) -> torch.Tensor:
         return x[:, :1] * torch.exp(-x[:, 1:2] * t) + x[:, 2:] - y
@@ -74,7 +83,11 @@ def test_iteration_cap_and_user_jacobian() -> None:
 
     def analytic(x: torch.Tensor) -> torch.Tensor:
         zero = torch.zeros_like(x[:, 0])
-        rows = [[-20 * x[:, 0], torch.full_like(zero, 10.0)], [torch.full_like(zero, -1.0), zero], [0.3 * x[:, 1], 0.3 * x[:, 0]]]
+        rows = [
+            [-20 * x[:, 0], torch.full_like(zero, 10.0)],
+            [torch.full_like(zero, -1.0), zero],
+            [0.3 * x[:, 1], 0.3 * x[:, 0]],
+        ]
         return torch.stack([torch.stack(r, -1) for r in rows], 1)
 
     _close(batched_jacobian(rosenbrock_plus, x0), analytic(x0))
@@ -91,14 +104,15 @@ def test_iteration_cap_and_user_jacobian() -> None:
     assert torch.equal(fused.iterations, out.iterations)
 
 
-
 def test_bounds_project_the_iterates_onto_the_box() -> None:
     def pull(x: torch.Tensor) -> torch.Tensor:  # minimum at (5, 0.5): outside the box in x only
         return torch.stack([x[:, 0] - 5.0, 2.0 * (x[:, 1] - 0.5)], -1)
 
     x0 = torch.tensor([[0.0, 0.0], [3.0, 0.9]], dtype=torch.float64)
     out = levenberg_marquardt(pull, x0, bounds=(-1.0, 1.0), max_iterations=100)
-    _close(out.x, torch.tensor([[1.0, 0.5], [1.0, 0.5]], dtype=torch.float64), rtol=0, atol=1e-6)  # x0[1] starts projected
+    _close(
+        out.x, torch.tensor([[1.0, 0.5], [1.0, 0.5]], dtype=torch.float64), rtol=0, atol=1e-6
+    )  # x0[1] starts projected
     assert bool(out.converged.all())
     free = levenberg_marquardt(pull, x0, max_iterations=100)
     _close(free.x, torch.tensor([[5.0, 0.5], [5.0, 0.5]], dtype=torch.float64), rtol=0, atol=1e-6)
@@ -123,6 +137,7 @@ def test_indexed_residuals_see_only_the_running_problems_and_give_the_same_resul
         assert out.iterations.tolist() == whole.iterations.tolist() and bool(out.converged.all())
         assert seen[0] == 4 and min(seen) < 4  # finished problems leave the batch
 
+
 def _potr_problem(smooth_field: bool, b: int = 2):
     gen = torch.Generator().manual_seed(5)
     bev = BevGridSpec(-10.0, 30.0, -10.0, 10.0, 0.5)  # 80 x 40
@@ -136,7 +151,9 @@ def _potr_problem(smooth_field: bool, b: int = 2):
         raw = torch.rand(b, 6, *bev.shape, generator=gen, dtype=torch.float64)
         seg = torch.nn.functional.avg_pool2d(raw, 5, stride=1, padding=2)
         seg = seg / seg.sum(1, keepdim=True)
-    boxes = torch.tensor([[[8.0, 0.5, 0.0, 4.5, 1.9, 1.5, 0.1], [16.0, -3.0, 0.0, 4.0, 1.8, 1.5, 0.0]]] * b, dtype=torch.float64)
+    boxes = torch.tensor(
+        [[[8.0, 0.5, 0.0, 4.5, 1.9, 1.5, 0.1], [16.0, -3.0, 0.0, 4.0, 1.8, 1.5, 0.0]]] * b, dtype=torch.float64
+    )
     boxes[-1, :, 1] += 1.0
     base = torch.stack([torch.linspace(2.5, 20, t), torch.zeros(t)], -1).to(torch.float64)
     cands = base + 0.4 * torch.randn(b, k, t, 2, generator=gen, dtype=torch.float64)
@@ -154,7 +171,9 @@ def test_small_potr_problem_reaches_the_scipy_optimum() -> None:
     assert bool(ours.converged.all())
     assert float((ours.cost / (0.5 * (residuals(x0) ** 2).sum(-1))).max()) < 0.99  # every candidate improved
     for method in ("lm", "trf"):
-        np.testing.assert_allclose(ours.cost.numpy(), _scipy_costs(residuals, x0.numpy(), method, exact_jacobian=True), rtol=1e-6)
+        np.testing.assert_allclose(
+            ours.cost.numpy(), _scipy_costs(residuals, x0.numpy(), method, exact_jacobian=True), rtol=1e-6
+        )
 
 
 def test_potr_on_a_kinked_risk_field_is_no_worse_than_scipy() -> None:

@@ -38,4 +38,6 @@ def test_zero_and_two_workers_give_identical_batches():
         assert a["token"] == b["token"] and a.keys() == b.keys()
         assert all(torch.equal(a[k].nan_to_num(-1.0), b[k].nan_to_num(-1.0)) for k in a if k != "token")
     dataset = DrivingDataset(SAMPLES, preset("tiny"))
-    assert serial[0]["token"] == [dataset.tokens[i] for i in plan[0]] and serial[2]["token"] == [dataset.tokens[i] for i in plan[1]]
+    assert serial[0]["token"] == [dataset.tokens[i] for i in plan[0]] and serial[2]["token"] == [
+        dataset.tokens[i] for i in plan[1]
+    ]

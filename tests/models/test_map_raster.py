@@ -32,7 +32,11 @@ def test_cached_map_rasterises_like_the_per_sample_read(name):
     for i, token in enumerate(ds.tokens):
         want = _reference(raw, token, config.bev_range, config.bev_resolution)
         got = ds._segmentation(raw.sample(token))
-        assert got.dtype == bool and got.shape == want.shape == (len(config.seg_classes), config.seg_cells, config.seg_cells)
+        assert got.dtype == bool and got.shape == want.shape == (
+            len(config.seg_classes),
+            config.seg_cells,
+            config.seg_cells,
+        )
         np.testing.assert_array_equal(got, want, err_msg=f"sample {i} ({token})")
         drawn += int(want.sum())
     assert drawn > 1000  # the samples are on mapped roads: the comparison is not of empty rasters

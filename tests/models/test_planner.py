@@ -42,7 +42,11 @@ def test_expected_distance_is_the_expectation_over_the_token_values() -> None:
                 ex = sum(p[b, k, 2 * w, i] * abs(values[i] - g[b, w, 0]) for i in range(13))
                 ey = sum(p[b, k, 2 * w + 1, i] * abs(values[i] - g[b, w, 1]) for i in range(13))
                 l1.append(ex + ey)
-                sq = sum(p[b, k, 2 * w, i] * (values[i] - g[b, w, 0]) ** 2 + p[b, k, 2 * w + 1, i] * (values[i] - g[b, w, 1]) ** 2 for i in range(13))
+                sq = sum(
+                    p[b, k, 2 * w, i] * (values[i] - g[b, w, 0]) ** 2
+                    + p[b, k, 2 * w + 1, i] * (values[i] - g[b, w, 1]) ** 2
+                    for i in range(13)
+                )
                 l2.append(np.sqrt(sq))
             assert got[b, k] == pytest.approx(np.mean(l1), rel=1e-12)
             assert got_l2[b, k] == pytest.approx(np.mean(l2), rel=1e-12)
@@ -58,7 +62,9 @@ def test_planner_match_is_not_fooled_by_a_posterior_whose_mean_is_the_target() -
     split[[0, tok.num_tokens - 1]] = 0.0  # the range ends, -100 m and +100 m
     planner.logits = lambda context, mask, x_t, t: split.expand(x_t.shape[0], x_t.shape[1], -1)
     target = torch.zeros(1, 8, 2)
-    losses = planner.losses(torch.zeros(1, 1, CONFIG.dim), torch.ones(1, 1, dtype=torch.bool), target, torch.ones(1, 8, dtype=torch.bool))
+    losses = planner.losses(
+        torch.zeros(1, 1, CONFIG.dim), torch.ones(1, 1, dtype=torch.bool), target, torch.ones(1, 8, dtype=torch.bool)
+    )
     assert float(losses.match) == pytest.approx(200.0, rel=1e-6)  # E|dx| + E|dy| = 100 + 100 m per waypoint
 
 
@@ -143,9 +149,23 @@ def test_plan_loss_public_is_the_cmmi_code_form() -> None:
     gen = torch.Generator().manual_seed(3)
     x1 = planner.tokenizer.encode(waypoints_to_sequence(target))
     times = sorted_training_times(2, 3, generator=gen, t_max=T_MAX)
-    logits = torch.stack([planner.logits(context, mask, planner.path.sample_xt(x1, times[:, i], generator=gen), times[:, i]) for i in range(3)], 1)
-    expected = planning_proxy_loss(logits, x1, planner.tokenizer, valid, diversity_weight=CONFIG.diversity_weight,
-                                   consistency_weight=CONFIG.consistency_weight, diversity=CONFIG.diversity_reduction, diversity_cap=CONFIG.diversity_cap)
+    logits = torch.stack(
+        [
+            planner.logits(context, mask, planner.path.sample_xt(x1, times[:, i], generator=gen), times[:, i])
+            for i in range(3)
+        ],
+        1,
+    )
+    expected = planning_proxy_loss(
+        logits,
+        x1,
+        planner.tokenizer,
+        valid,
+        diversity_weight=CONFIG.diversity_weight,
+        consistency_weight=CONFIG.consistency_weight,
+        diversity=CONFIG.diversity_reduction,
+        diversity_cap=CONFIG.diversity_cap,
+    )
     assert torch.allclose(out["public"].plan, expected.total, rtol=1e-6, atol=1e-6)
     with pytest.raises(ValueError):
         replace(CONFIG, plan_loss="mean")
@@ -169,7 +189,9 @@ def test_sample_with_covariance_is_the_posterior_spread_of_each_step() -> None:
             return p
 
         states = ctmc_euler_sample(posterior, x0, planner.path, 3, generator=gen).states
-    assert torch.equal(got.candidates, torch.stack([sequence_to_waypoints(planner.tokenizer.decode(s)) for s in states], 1))
+    assert torch.equal(
+        got.candidates, torch.stack([sequence_to_waypoints(planner.tokenizer.decode(s)) for s in states], 1)
+    )
     values = np.linspace(-100.0, 100.0, 2001)  # the tiny preset's tokens, 0.1 m apart
     for k, p in enumerate(seen):
         p = p / p.sum(-1, keepdims=True)

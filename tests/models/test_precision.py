@@ -26,7 +26,11 @@ SMALL = ["--limit", "4", "--max-steps", "1", "--steps", "2", "--batch-size", "2"
 def test_autocast_lowers_the_matmuls_only_in_reduced_precision():
     layer, x = nn.Linear(4, 4), torch.randn(2, 4)
     cpu = torch.device("cpu")
-    for precision, dtype in ((Precision.fp32, torch.float32), (Precision.bf16, torch.bfloat16), (Precision.fp16, torch.float16)):
+    for precision, dtype in (
+        (Precision.fp32, torch.float32),
+        (Precision.bf16, torch.bfloat16),
+        (Precision.fp16, torch.float16),
+    ):
         with autocast(precision, cpu):
             assert layer(x).dtype == dtype
     assert layer.weight.dtype == torch.float32
@@ -36,8 +40,24 @@ def test_autocast_lowers_the_matmuls_only_in_reduced_precision():
 def test_reduced_precision_training_keeps_float32_master_weights(tmp_path, precision):
     out = tmp_path / precision
     # a perception stage of 2 steps (one mid-epoch checkpoint) so that last.pt holds the optimiser state
-    result = CliRunner().invoke(app, ["train", "--data", SAMPLES, "--out", out, "--precision", precision, "--stage", "perception",
-                                      *SMALL[:2], "--max-steps", "2", *SMALL[4:]])  # fmt: skip
+    result = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--data",
+            SAMPLES,
+            "--out",
+            out,
+            "--precision",
+            precision,
+            "--stage",
+            "perception",
+            *SMALL[:2],
+            "--max-steps",
+            "2",
+            *SMALL[4:],
+        ],
+    )
     assert result.exit_code == 0, (result.output, result.exception)
     log = json.loads((out / "train.json").read_text())
     assert log["precision"] == precision and all(torch.isfinite(torch.tensor(h["total"])) for h in log["history"])
@@ -50,12 +70,26 @@ def test_fp16_checkpoints_its_loss_scale(tmp_path, monkeypatch):
     import cmmi_bench.models.training as training
 
     saved = []
-    monkeypatch.setattr(training, "save_checkpoint", lambda *args, **kwargs: saved.append(args[6] if len(args) > 6 else kwargs.get("optimisation")))
+    monkeypatch.setattr(
+        training,
+        "save_checkpoint",
+        lambda *args, **kwargs: saved.append(args[6] if len(args) > 6 else kwargs.get("optimisation")),
+    )
     spec = resolve("cmmi")
-    train(spec, spec.config("tiny", steps=2, batch_size=2), SAMPLES, tmp_path / "r", stage="perception", limit=4, progress=False,
-          options=training.TrainOptions(precision="fp16", checkpoint_every=1))  # fmt: skip
+    train(
+        spec,
+        spec.config("tiny", steps=2, batch_size=2),
+        SAMPLES,
+        tmp_path / "r",
+        stage="perception",
+        limit=4,
+        progress=False,
+        options=training.TrainOptions(precision="fp16", checkpoint_every=1),
+    )
     mid = next(s for s in saved if s is not None)
-    assert mid["scaler"]["scale"] > 1 and {"optimizer", "scheduler"} <= set(mid)  # dynamic loss scaling, resumed with the run
+    assert mid["scaler"]["scale"] > 1 and {"optimizer", "scheduler"} <= set(
+        mid
+    )  # dynamic loss scaling, resumed with the run
 
 
 def test_the_paper_preset_keeps_float32_weights():

@@ -64,8 +64,12 @@ def test_grid_convention_rows_along_x_columns_along_y() -> None:
     maps[0, 0, 30, 7] = 1.0
     x, y = -10.0 + 30.5 * 0.5, -12.0 + 7.5 * 0.5  # that pixel's centre
     assert float(sample_bev(maps, torch.tensor([[[x, y]]], dtype=torch.float64), BEV)) == pytest.approx(1.0, abs=1e-12)
-    assert float(sample_bev(maps, torch.tensor([[[x + 0.25, y]]], dtype=torch.float64), BEV)) == pytest.approx(0.5, abs=1e-12)  # half-way to row 31
-    assert float(sample_bev(maps, torch.tensor([[[x, y + 0.5]]], dtype=torch.float64), BEV)) == pytest.approx(0.0, abs=1e-12)  # column 8
+    assert float(sample_bev(maps, torch.tensor([[[x + 0.25, y]]], dtype=torch.float64), BEV)) == pytest.approx(
+        0.5, abs=1e-12
+    )  # half-way to row 31
+    assert float(sample_bev(maps, torch.tensor([[[x, y + 0.5]]], dtype=torch.float64), BEV)) == pytest.approx(
+        0.0, abs=1e-12
+    )  # column 8
     rc = np.random.default_rng(0).uniform(0, 40, (5, 2))
     np.testing.assert_allclose(BEV.metres_to_pixels(BEV.pixels_to_metres(rc)), rc)
     xs, ys = BEV.pixel_centres()
@@ -74,12 +78,13 @@ def test_grid_convention_rows_along_x_columns_along_y() -> None:
     assert devkit.shape == BevGrid().shape and devkit.pixel_centres()[0][0] == -50.0
 
 
-
 @pytest.mark.parametrize("padding", ["border", "zeros"])
 def test_sample_bev_equals_grid_sample_inside_and_outside_the_grid(padding: str) -> None:
     gen = torch.Generator().manual_seed(3)
     maps = torch.rand(3, 2, *BEV.shape, generator=gen, dtype=torch.float64)
-    xy = torch.rand(3, 50, 2, generator=gen, dtype=torch.float64) * torch.tensor([60.0, 40.0]) - torch.tensor([20.0, 20.0])
+    xy = torch.rand(3, 50, 2, generator=gen, dtype=torch.float64) * torch.tensor([60.0, 40.0]) - torch.tensor(
+        [20.0, 20.0]
+    )
     xy[:, :5] = torch.tensor([-10.0 + 0.25, -12.0 + 0.25], dtype=torch.float64)  # the first pixel centre, exactly
     rc = BEV.metres_to_pixels(xy)
     rows, cols = BEV.shape
@@ -88,7 +93,13 @@ def test_sample_bev_equals_grid_sample_inside_and_outside_the_grid(padding: str)
     _close(sample_bev(maps, xy, BEV, padding), expected.squeeze(-1).transpose(1, 2), rtol=1e-12, atol=1e-12)
     # rows of a problem subset read their own sample's map
     index = torch.tensor([2, 0, 2, 1])
-    _close(sample_bev(maps, xy[index], BEV, padding, index), expected.squeeze(-1).transpose(1, 2)[index], rtol=1e-12, atol=1e-12)
+    _close(
+        sample_bev(maps, xy[index], BEV, padding, index),
+        expected.squeeze(-1).transpose(1, 2)[index],
+        rtol=1e-12,
+        atol=1e-12,
+    )
+
 
 def test_box_distance_matches_shapely() -> None:
     rng = np.random.default_rng(1)
@@ -119,7 +130,9 @@ def _independent_terms(traj, prior, seg, boxes, mask, config, cov):
     drcm = np.zeros((b, k))
     for bi in range(b):
         rc = BEV.metres_to_pixels(traj[bi].reshape(-1, 2))
-        srcm[bi] = config.srcm_weight * map_coordinates(risk_map[bi], rc.T, order=1, mode="nearest").reshape(k, t).sum(-1)
+        srcm[bi] = config.srcm_weight * map_coordinates(risk_map[bi], rc.T, order=1, mode="nearest").reshape(k, t).sum(
+            -1
+        )
         for j in range(boxes.shape[1]):
             if not mask[bi, j]:
                 continue
@@ -136,7 +149,9 @@ def _independent_terms(traj, prior, seg, boxes, mask, config, cov):
     seg_vec = np.diff(path, axis=2)
     unit = seg_vec / np.sqrt((seg_vec**2).sum(-1, keepdims=True) + config.tangent_epsilon**2)
     kappa = np.diff(unit, axis=2)
-    smooth = config.curvature_weight * (kappa**2).sum((-1, -2)) + config.second_difference_weight * (second**2).sum((-1, -2))
+    smooth = config.curvature_weight * (kappa**2).sum((-1, -2)) + config.second_difference_weight * (second**2).sum(
+        (-1, -2)
+    )
     return {"prior": prior_term, "srcm": srcm, "drcm": drcm, "smooth": smooth}
 
 
@@ -153,7 +168,9 @@ def test_each_flag_removes_exactly_its_term() -> None:
     for name in ("prior", "srcm", "drcm", "smooth"):
         assert float(expected[name].min()) > 0  # every term is live in this scene
         np.testing.assert_allclose(getattr(full, name).numpy(), expected[name], rtol=1e-5, atol=1e-8)
-        off = potr_cost(cands, prior, seg, boxes, mask, BEV, dataclasses.replace(config, **{name: False}), prior_covariance=cov)
+        off = potr_cost(
+            cands, prior, seg, boxes, mask, BEV, dataclasses.replace(config, **{name: False}), prior_covariance=cov
+        )
         np.testing.assert_allclose(off.total.numpy(), full.total.numpy() - expected[name], rtol=1e-5, atol=1e-8)
         assert float(getattr(off, name).abs().max()) == 0.0
 
@@ -196,11 +213,15 @@ def test_common_prior_scoring_and_jacobian_choices() -> None:
     public = RefinementConfig(score_prior="given", drcm_decay=1.5)
     out = refine_candidates(cands, final, seg, boxes, mask, BEV, public)
     _close(out.cost, potr_cost(out.refined, final[:, None].expand_as(cands), seg, boxes, mask, BEV, public).total)
-    dense = refine_candidates(cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, jacobian="finite-difference"))
+    dense = refine_candidates(
+        cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, jacobian="finite-difference")
+    )
     autograd = refine_candidates(cands, final, seg, boxes, mask, BEV, dataclasses.replace(public, jacobian="autograd"))
     _close(dense.refined, out.refined, rtol=0, atol=1e-9)
     _close(autograd.cost, out.cost, rtol=1e-5, atol=0)
-    heat = refine_candidates(cands, None, None, None, None, BEV, RefinementConfig(srcm=False, drcm_source="heatmap"), det_heatmap=seg[:, 4:5])
+    heat = refine_candidates(
+        cands, None, None, None, None, BEV, RefinementConfig(srcm=False, drcm_source="heatmap"), det_heatmap=seg[:, 4:5]
+    )
     assert heat.terms.drcm.shape == (1, 3) and float(heat.terms.drcm.min()) > 0
     with pytest.raises(ValueError):
         refine_candidates(cands, None, None, boxes, mask, BEV, RefinementConfig())  # srcm without seg_probs
@@ -213,7 +234,9 @@ def test_sample_bev_gradient_equals_central_differences(padding: str) -> None:
     gen = torch.Generator().manual_seed(4)
     maps = torch.rand(2, 3, *BEV.shape, generator=gen, dtype=torch.float64)
     # inside the grid, and beyond each edge (clamped coordinates with "border")
-    xy = torch.rand(2, 40, 2, generator=gen, dtype=torch.float64) * torch.tensor([50.0, 34.0], dtype=torch.float64) - torch.tensor([15.0, 17.0], dtype=torch.float64)
+    xy = torch.rand(2, 40, 2, generator=gen, dtype=torch.float64) * torch.tensor(
+        [50.0, 34.0], dtype=torch.float64
+    ) - torch.tensor([15.0, 17.0], dtype=torch.float64)
     weights = torch.tensor([0.5, 0.0, 2.0], dtype=torch.float64)
     for w in (None, weights):
         value, gradient = sample_bev_gradient(maps, xy, BEV, padding, weights=w)
@@ -222,9 +245,14 @@ def test_sample_bev_gradient_equals_central_differences(padding: str) -> None:
         for axis in range(2):
             e = torch.zeros(2, dtype=torch.float64)
             e[axis] = step
-            central = (sample_bev(maps, xy + e, BEV, padding, weights=w) - sample_bev(maps, xy - e, BEV, padding, weights=w)) / (2 * step)
+            central = (
+                sample_bev(maps, xy + e, BEV, padding, weights=w) - sample_bev(maps, xy - e, BEV, padding, weights=w)
+            ) / (2 * step)
             _close(gradient[..., axis], central, rtol=1e-6, atol=1e-7)
-    _close(sample_bev(maps, xy, BEV, padding, weights=weights), torch.einsum("anc,c->an", sample_bev(maps, xy, BEV, padding), weights)[..., None])
+    _close(
+        sample_bev(maps, xy, BEV, padding, weights=weights),
+        torch.einsum("anc,c->an", sample_bev(maps, xy, BEV, padding), weights)[..., None],
+    )
 
 
 @pytest.mark.parametrize("kind", ["signed", "unsigned"])
@@ -247,7 +275,15 @@ def test_box_distance_gradient_equals_central_differences(kind: str) -> None:
 
 @pytest.mark.parametrize(
     "variant",
-    [{}, {"box_distance": "unsigned"}, {"drcm_source": "heatmap"}, {"seg_padding": "zeros"}, {"covariance": True}, {"drcm": False, "prior": False}, {"smooth": False}],
+    [
+        {},
+        {"box_distance": "unsigned"},
+        {"drcm_source": "heatmap"},
+        {"seg_padding": "zeros"},
+        {"covariance": True},
+        {"drcm": False, "prior": False},
+        {"smooth": False},
+    ],
 )
 def test_analytic_normal_equations_equal_those_of_central_differences(variant: dict) -> None:
     """``J^T J`` and ``J^T r`` of POTR's closed-form derivatives against those of a
@@ -286,16 +322,25 @@ def test_without_the_prior_the_waypoint_range_keeps_candidates_where_a_planner_c
     changing off the grid, so a risk that falls towards the far edge draws LM away for ever."""
     x, _ = BEV.pixel_centres()
     seg = torch.zeros(1, 6, *BEV.shape, dtype=torch.float64)
-    seg[0, 4] = torch.from_numpy(np.clip(1.0 - x / 30.0, 0.0, 1.0))[:, None]  # "vehicle" probability: 1 behind, 0 at the far edge
+    seg[0, 4] = torch.from_numpy(np.clip(1.0 - x / 30.0, 0.0, 1.0))[
+        :, None
+    ]  # "vehicle" probability: 1 behind, 0 at the far edge
     seg[0, 5] = 1.0 - seg[0, 4]
     cands = torch.stack([torch.linspace(1.0, 8.0, 8), torch.zeros(8)], -1).to(torch.float64)[None, None]
     config = RefinementConfig(prior=False, drcm=False)
     bounded = refine_candidates(cands, None, seg, None, None, BEV, config)
     free = refine_candidates(cands, None, seg, None, None, BEV, dataclasses.replace(config, waypoint_range=None))
     assert float(free.refined.abs().max()) > 150.0  # unbounded: far beyond the 30 m grid and the tokenizer's 100 m
-    assert float(bounded.refined.abs().max()) <= 100.0 and float(bounded.refined[0, 0, -1, 0]) > 30.0  # still off the grid ahead
+    assert (
+        float(bounded.refined.abs().max()) <= 100.0 and float(bounded.refined[0, 0, -1, 0]) > 30.0
+    )  # still off the grid ahead
     with_prior = refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False))
-    _close(with_prior.refined, refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False, waypoint_range=None)).refined, rtol=0, atol=0)
+    _close(
+        with_prior.refined,
+        refine_candidates(cands, None, seg, None, None, BEV, RefinementConfig(drcm=False, waypoint_range=None)).refined,
+        rtol=0,
+        atol=0,
+    )
 
 
 def test_per_candidate_prior_covariance_refines_with_its_own_and_scores_with_the_given_one() -> None:
@@ -317,9 +362,20 @@ def test_per_candidate_prior_covariance_refines_with_its_own_and_scores_with_the
     # LM with a quadratic prior only lands on tau~ whatever Sigma is; with risk it is the balance
     full = RefinementConfig(drcm_decay=1.5)
     given_cov = cov[:, -1] * 3.0
-    out = refine_candidates(cands, cands[:, -1], seg, boxes, mask, BEV, dataclasses.replace(full, score_prior="given"),
-                            prior_covariance=cov, given_prior_covariance=given_cov)  # fmt: skip
-    scored = potr_cost(out.refined, cands[:, -1:].expand_as(cands), seg, boxes, mask, BEV, full, prior_covariance=given_cov)
+    out = refine_candidates(
+        cands,
+        cands[:, -1],
+        seg,
+        boxes,
+        mask,
+        BEV,
+        dataclasses.replace(full, score_prior="given"),
+        prior_covariance=cov,
+        given_prior_covariance=given_cov,
+    )
+    scored = potr_cost(
+        out.refined, cands[:, -1:].expand_as(cands), seg, boxes, mask, BEV, full, prior_covariance=given_cov
+    )
     _close(out.cost, scored.total, rtol=1e-9)
     own = refine_candidates(cands, None, seg, boxes, mask, BEV, full, prior_covariance=cov)
     identity = refine_candidates(cands, None, seg, boxes, mask, BEV, full)
@@ -352,13 +408,17 @@ def test_srcm_charges_leaving_the_drivable_area() -> None:
     seg[0, 0] = torch.from_numpy(road)  # drivable_area
     t = 8
     xs = torch.linspace(2.25, 16.25, t, dtype=torch.float64)  # pixel centres along x
-    ys = torch.tensor([0.25, 0.25, 0.75, 1.75, 3.75, 5.25, 6.25, 7.25], dtype=torch.float64)  # pixel centres: the last four off the road
+    ys = torch.tensor(
+        [0.25, 0.25, 0.75, 1.75, 3.75, 5.25, 6.25, 7.25], dtype=torch.float64
+    )  # pixel centres: the last four off the road
     cand = torch.stack([xs, ys], -1)[None, None]
     config = RefinementConfig(prior=False, drcm=False, smooth=False, offroad_weight=2.5)
     cost = potr_cost(cand, cand, seg, None, None, BEV, config)
     off_road = int((np.abs(ys.numpy()) >= 3.0).sum())
     assert off_road == 4 and float(cost.srcm) == pytest.approx(2.5 * off_road, rel=1e-9)
-    assert float(potr_cost(cand, cand, seg, None, None, BEV, dataclasses.replace(config, offroad_weight=0.0)).srcm) == 0.0
+    assert (
+        float(potr_cost(cand, cand, seg, None, None, BEV, dataclasses.replace(config, offroad_weight=0.0)).srcm) == 0.0
+    )
     # the off-road term with other classes: omega_off (1 - P_drivable) + sum_c omega_c P_c at one point, by hand
     mixed = torch.rand(1, 6, *BEV.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     point = torch.tensor([[[[4.25, 1.75]]]], dtype=torch.float64)
@@ -371,9 +431,13 @@ def test_srcm_charges_leaving_the_drivable_area() -> None:
     soft[0, 0] = torch.from_numpy(np.broadcast_to(1.0 / (1.0 + np.exp(np.abs(y) - 3.0))[None, :], BEV.shape).copy())
     refine = RefinementConfig(drcm=False, offroad_weight=2.5, srcm_weight=4.0)
     back = refine_candidates(cand, None, soft, None, None, BEV, refine).refined
-    stays = refine_candidates(cand, None, soft, None, None, BEV, dataclasses.replace(refine, offroad_weight=0.0)).refined
+    stays = refine_candidates(
+        cand, None, soft, None, None, BEV, dataclasses.replace(refine, offroad_weight=0.0)
+    ).refined
     assert float(back[0, 0, -4:, 1].mean()) < float(stays[0, 0, -4:, 1].mean()) - 0.5
     with pytest.raises(ValueError, match="drivable"):
         RefinementConfig(offroad_weight=1.0, seg_classes=("a", "b"), class_weights=(0.0, 1.0))
     tiny = dataclasses.replace(preset("tiny"), seg_offroad_weight=1.5)
-    assert model_refinement_config(tiny).offroad_weight == 1.5 and "drivable_area" in tiny.seg_classes  # the model's POTR has the term
+    assert (
+        model_refinement_config(tiny).offroad_weight == 1.5 and "drivable_area" in tiny.seg_classes
+    )  # the model's POTR has the term

@@ -18,7 +18,17 @@ from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY, MODELS, all_sp
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 #: Small enough that a forward pass of every variant takes well under a second.
-BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=512, steps=2, refine_iterations=2, flow_layers=1)
+BASE = replace(
+    preset("tiny"),
+    dim=16,
+    bev_channels=8,
+    heads=2,
+    layers=1,
+    max_points=512,
+    steps=2,
+    refine_iterations=2,
+    flow_layers=1,
+)
 
 #: What each ablation's name says it changes, written out here independently of the registry.
 EXPECTED_FIELDS = {
@@ -55,7 +65,10 @@ def batch():
 def test_every_issue_ablation_and_model_is_registered_with_a_paper_row():
     assert set(ABLATIONS) == set(EXPECTED_FIELDS)
     assert set(MODELS) == {"cmmi", "dfm", "ego-mlp", "constant-velocity"}
-    assert resolve("cmmi", "no-dcmt").rows[0].table == "abl-manner" and resolve("cmmi", "no-dcmt").rows[0].row == "w/o DCMT"
+    assert (
+        resolve("cmmi", "no-dcmt").rows[0].table == "abl-manner"
+        and resolve("cmmi", "no-dcmt").rows[0].row == "w/o DCMT"
+    )
     for spec in all_specs():
         if spec.model in ("cmmi", "dfm"):
             assert spec.rows, spec
@@ -129,7 +142,9 @@ def test_loss_ablation_skips_its_computation_and_changes_nothing_else(name, batc
         b, enc_b = ablated.losses(batch, PLANNING, generator=torch.Generator().manual_seed(0)), ablated.encode(batch)
         counts_ablated = {k: len(v) for k, v in calls.items()}
     assert counts_full[removed] > 0 and counts_ablated[removed] == 0, (counts_full, counts_ablated)
-    assert {k: v for k, v in counts_full.items() if k != removed} == {k: v for k, v in counts_ablated.items() if k != removed}
+    assert {k: v for k, v in counts_full.items() if k != removed} == {
+        k: v for k, v in counts_ablated.items() if k != removed
+    }
     assert set(a) - set(b) == {removed}
     for key in b:
         assert torch.equal(a[key], b[key]), key
@@ -195,7 +210,9 @@ def test_potr_prior_covariance_is_the_planners_posterior_spread(batch, monkeypat
     for covariance in ("posterior", "identity"):
         torch.manual_seed(0)
         model = CMMIModel(replace(resolve("cmmi").config(base=BASE), refine_prior_covariance=covariance)).eval()
-        samples = model.planner.sample_with_covariance(*model.context(model.encode(batch)), BASE.steps, generator=torch.Generator().manual_seed(0))
+        samples = model.planner.sample_with_covariance(
+            *model.context(model.encode(batch)), BASE.steps, generator=torch.Generator().manual_seed(0)
+        )
         model.predict(batch, generator=torch.Generator().manual_seed(0))
         if covariance == "posterior":
             assert torch.equal(seen[-1]["prior_covariance"], samples.covariance)
@@ -212,14 +229,22 @@ def test_plan_loss_ablations_drop_their_terms(batch):
         enc = model.encode(batch)
         ctx, mask = model.context(enc)
         with torch.no_grad():
-            out = model.planner.losses(ctx, mask, batch["target"][..., :2], batch["target_valid"], generator=torch.Generator().manual_seed(0))
+            out = model.planner.losses(
+                ctx, mask, batch["target"][..., :2], batch["target_valid"], generator=torch.Generator().manual_seed(0)
+            )
         total = out.match + (cfg.diversity_weight * out.diversity if "diversity" in expect else 0.0)
         assert float(out.plan) == pytest.approx(float(total), rel=1e-6)
 
 
 def test_baselines_configs():
     dfm = resolve("dfm").config(base=BASE)
-    assert (dfm.use_camera, dfm.use_lidar, dfm.refine, dfm.fusion.value, dfm.prompts.value) == (True, False, False, "none", "none")
+    assert (dfm.use_camera, dfm.use_lidar, dfm.refine, dfm.fusion.value, dfm.prompts.value) == (
+        True,
+        False,
+        False,
+        "none",
+        "none",
+    )
     model = CMMIModel(dfm)
     assert model.agot is None and model.dcmt is None and model.lidar is None and model.detection is None
     assert CMMIModel(resolve("ego-mlp").config(base=BASE)).planner is None

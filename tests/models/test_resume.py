@@ -17,8 +17,25 @@ from cmmi_bench.core.errors import InputError
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 # 8 samples in batches of 2: one epoch of 4 optimiser steps, with a schedule whose state matters
-RUN = ["train", "--data", str(SAMPLES), "--stage", "planning", "--limit", "8", "--batch-size", "2", "--steps", "2", "--seed", "5",
-       "--lr-schedule", "cosine", "--warmup-steps", "1"]  # fmt: skip
+RUN = [
+    "train",
+    "--data",
+    str(SAMPLES),
+    "--stage",
+    "planning",
+    "--limit",
+    "8",
+    "--batch-size",
+    "2",
+    "--steps",
+    "2",
+    "--seed",
+    "5",
+    "--lr-schedule",
+    "cosine",
+    "--warmup-steps",
+    "1",
+]
 
 
 class _Stopped(Exception):
@@ -75,13 +92,18 @@ def test_two_steps_then_resume_equals_four_straight(straight, tmp_path, monkeypa
     assert _equal(ours["weights"], theirs["weights"])
     assert _equal(ours["optimisation"], theirs["optimisation"])  # AdamW moments, scaler, schedule
     log = json.loads((tmp_path / "b" / "train.json").read_text())
-    assert log["history"] == json.loads((straight / "train.json").read_text())["history"] and log["history"][0]["steps"] == 4
+    assert (
+        log["history"] == json.loads((straight / "train.json").read_text())["history"]
+        and log["history"][0]["steps"] == 4
+    )
     assert log["resumed_from"] == str(tmp_path / "a" / "checkpoints" / "last.pt")
 
 
 def test_a_resume_that_would_mix_runs_is_refused(straight, tmp_path):
     other = _invoke("--out", tmp_path / "x", "--resume", straight, "--precision", "bf16")
-    assert isinstance(other.exception, InputError) and other.exception.field == "training"  # another precision: other weights
+    assert (
+        isinstance(other.exception, InputError) and other.exception.field == "training"
+    )  # another precision: other weights
     missing = _invoke("--out", tmp_path / "y", "--resume", tmp_path / "nowhere")
     assert isinstance(missing.exception, InputError) and missing.exception.field == "--resume"
     (tmp_path / "z" / "checkpoints").mkdir(parents=True)

@@ -39,9 +39,11 @@ def test_tolerance_mode_meets_both_marginals_float64():
     col_error = np.abs(plan.sum(axis=1) - b.numpy()).max()
     assert row_error < 1e-6 and col_error < 1e-6
     assert col_error < 1e-10 and row_error < 1e-10  # what tol asked for
-    np.testing.assert_allclose(result.marginal_error.numpy(), np.maximum(
-        np.abs(plan.sum(axis=2) - a.numpy()).max(axis=1), np.abs(plan.sum(axis=1) - b.numpy()).max(axis=1)),
-        atol=1e-15)  # torch and numpy sum in different orders: errors ~1e-17 differ by round-off
+    np.testing.assert_allclose(
+        result.marginal_error.numpy(),
+        np.maximum(np.abs(plan.sum(axis=2) - a.numpy()).max(axis=1), np.abs(plan.sum(axis=1) - b.numpy()).max(axis=1)),
+        atol=1e-15,
+    )  # torch and numpy sum in different orders: errors ~1e-17 differ by round-off
     assert 0 < result.iterations < 10_000
 
 
@@ -51,8 +53,15 @@ def test_converged_plan_equals_pot_sinkhorn_log():
     for i in range(cost.shape[0]):
         expected = pot_plan(cost[i], a[i], b[i], numItermax=100_000, stopThr=1e-15)
         np.testing.assert_allclose(ours[i], expected, rtol=1e-6, atol=1e-12)
-        via_solve = ot.sinkhorn(a[i].numpy(), b[i].numpy(), cost[i].numpy(), EPSILON, method="sinkhorn_log",
-                                numItermax=100_000, stopThr=1e-15)
+        via_solve = ot.sinkhorn(
+            a[i].numpy(),
+            b[i].numpy(),
+            cost[i].numpy(),
+            EPSILON,
+            method="sinkhorn_log",
+            numItermax=100_000,
+            stopThr=1e-15,
+        )
         np.testing.assert_allclose(ours[i], via_solve, rtol=1e-6, atol=1e-12)
 
 
@@ -64,7 +73,6 @@ def test_fixed_iterations_equal_pot_after_the_same_number_of_iterations():
         for i in range(cost.shape[0]):
             expected = pot_plan(cost[i], a[i], b[i], numItermax=iterations, stopThr=0.0, warn=False)
             np.testing.assert_allclose(result.plan[i].numpy(), expected, rtol=1e-10, atol=1e-15)
-
 
 
 @pytest.mark.parametrize("scaling_range", [1.0 + 1e-12, sinkhorn_module.SCALED_PLAN_RANGE, float("inf")])
@@ -79,6 +87,7 @@ def test_tolerance_mode_iterates_equal_pot_whether_or_not_it_falls_back_to_the_l
         for i in range(cost.shape[0]):
             expected = pot_plan(cost[i], a[i], b[i], numItermax=iterations, stopThr=0.0, warn=False)
             np.testing.assert_allclose(result.plan[i].numpy(), expected, rtol=1e-9, atol=1e-15)
+
 
 @pytest.mark.parametrize("slice_bytes", [1, sinkhorn_module.CACHE_SLICE_BYTES])
 def test_tolerance_mode_gives_the_same_plan_under_autograd_and_outside_it(monkeypatch, slice_bytes):
@@ -107,7 +116,9 @@ def test_a_column_beyond_the_exponential_range_takes_the_first_iteration_in_the_
     # a constant added to a column is absorbed by its scaling: the plan is that of the unshifted costs
     ours = sinkhorn_log(shifted, EPSILON, a, b, tol=1e-11, max_iterations=10_000).plan.numpy()
     for i in range(cost.shape[0]):
-        np.testing.assert_allclose(ours[i], pot_plan(cost[i], a[i], b[i], numItermax=100_000, stopThr=1e-15), rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(
+            ours[i], pot_plan(cost[i], a[i], b[i], numItermax=100_000, stopThr=1e-15), rtol=1e-6, atol=1e-12
+        )
 
 
 def test_uniform_marginals_equal_pot_batch_solver():
@@ -186,7 +197,9 @@ def test_sinkhorn_distance_equals_pot_sinkhorn2_on_the_valid_tokens():
         xs, ys = x[i][x_mask[i]].numpy(), y[i][y_mask[i]].numpy()
         cost = ot.dist(xs, ys) / xs.shape[1]  # squared Euclidean, normalised by D
         uniform_x, uniform_y = np.full(len(xs), 1 / len(xs)), np.full(len(ys), 1 / len(ys))
-        expected = ot.sinkhorn2(uniform_x, uniform_y, cost, 0.2, method="sinkhorn_log", numItermax=100_000, stopThr=1e-15)
+        expected = ot.sinkhorn2(
+            uniform_x, uniform_y, cost, 0.2, method="sinkhorn_log", numItermax=100_000, stopThr=1e-15
+        )
         np.testing.assert_allclose(ours[i], expected, rtol=1e-9)
 
 

@@ -17,7 +17,17 @@ from cmmi_bench.models.heads import box_regression_loss, focal_heatmap_loss, seg
 from cmmi_bench.models.registry import resolve
 
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
-BASE = replace(preset("tiny"), dim=16, bev_channels=8, heads=2, layers=1, max_points=512, steps=2, refine_iterations=2, flow_layers=1)
+BASE = replace(
+    preset("tiny"),
+    dim=16,
+    bev_channels=8,
+    heads=2,
+    layers=1,
+    max_points=512,
+    steps=2,
+    refine_iterations=2,
+    flow_layers=1,
+)
 
 
 @pytest.fixture(scope="module")
@@ -39,8 +49,11 @@ def test_planning_stage_supervises_perception_with_the_weighted_terms(batch):
         # the perception terms recomputed here from the heads' outputs on the fused BEV map
         fmap = model.encode(batch).bev_map
         det = model.detection(fmap)
-        det_expected = (focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
-                        + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"]))
+        det_expected = (
+            focal_heatmap_loss(det.heatmap, batch["heatmap"])
+            + box_regression_loss(det.regression, batch["box_regression"], batch["box_mask"])
+            + velocity_loss(det.velocity, batch["box_velocity"], batch["box_mask"])
+        )
         seg_expected = segmentation_loss(model.segmentation(fmap), batch["seg"])
     assert {"dfm", "plan", "aux_det", "aux_seg"} <= set(losses) and not {"det", "seg"} & set(losses)
     assert float(losses["aux_det"]) == pytest.approx(float(det_expected), rel=1e-6)

@@ -60,7 +60,20 @@ def test_train_writes_both_stages_and_a_resume_gives_the_same_weights(trained, t
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     # the planning stage alone, started from the perception checkpoint: the same weights again
     staged = tmp_path / "staged"
-    ok("train", "--data", SAMPLES, "--out", staged, "--seed", "3", "--stage", "planning", "--init", ckpt / "perception.pt", *SMALL)
+    ok(
+        "train",
+        "--data",
+        SAMPLES,
+        "--out",
+        staged,
+        "--seed",
+        "3",
+        "--stage",
+        "planning",
+        "--init",
+        ckpt / "perception.pt",
+        *SMALL,
+    )
     c = _weights(staged / "checkpoints" / "last.pt")
     assert all(torch.equal(a[k], c[k]) for k in a)
     # a resume with another seed is refused rather than mixing runs
@@ -72,9 +85,25 @@ def test_run_writes_the_run_format_scored_by_navsim_and_is_deterministic(trained
     ckpt = trained / "checkpoints" / "last.pt"
     runs = []
     for name, workers in (("a", "0"), ("b", "2")):
-        ok("run", "--data", SAMPLES, "--checkpoint", ckpt, "--out", tmp_path / name, "--seed", "1", "--limit", "2", "--workers", workers)
+        ok(
+            "run",
+            "--data",
+            SAMPLES,
+            "--checkpoint",
+            ckpt,
+            "--out",
+            tmp_path / name,
+            "--seed",
+            "1",
+            "--limit",
+            "2",
+            "--workers",
+            workers,
+        )
         runs.append(read_predictions(tmp_path / name))
-    assert runs[0].equals(runs[1])  # same checkpoint, data and seed: identical predictions, with or without loader workers
+    assert runs[0].equals(
+        runs[1]
+    )  # same checkpoint, data and seed: identical predictions, with or without loader workers
     assert read_run(tmp_path / "b")["options"]["workers"] == 2
     frame = runs[0]
     assert frame.height == 2
@@ -86,28 +115,90 @@ def test_run_writes_the_run_format_scored_by_navsim_and_is_deterministic(trained
     assert {"table": "fig-abl-speed", "row": "Ours (2 steps)"} in info["options"]["paper_rows"]
     seg = np.load(tmp_path / "a" / frame["bev_seg_path"][0])
     assert seg.dtype == np.float16 and list(seg.shape) == info["bev_seg"]["shape"]
-    ok("eval", "navsim", "--data", SAMPLES, "--pred", tmp_path / "a" / "predictions.parquet", "--version", "v1", "--out", tmp_path / "eval")
+    ok(
+        "eval",
+        "navsim",
+        "--data",
+        SAMPLES,
+        "--pred",
+        tmp_path / "a" / "predictions.parquet",
+        "--version",
+        "v1",
+        "--out",
+        tmp_path / "eval",
+    )
     summary = json.loads((tmp_path / "eval" / "metrics.json").read_text())["summary"]
     assert summary["scenes"] == 2 and 0.0 <= summary["pdms"] <= 100.0
-    other = invoke("run", "--data", SAMPLES, "--checkpoint", ckpt, "--out", tmp_path / "c", "--seed", "2", "--limit", "2")
+    other = invoke(
+        "run", "--data", SAMPLES, "--checkpoint", ckpt, "--out", tmp_path / "c", "--seed", "2", "--limit", "2"
+    )
     assert other.exit_code == 0 and not read_predictions(tmp_path / "c").equals(frame)  # the seed drives the sampler
 
 
 def test_inference_only_ablation_runs_a_full_checkpoint(trained, tmp_path):
-    ok("run", "--data", SAMPLES, "--ablation", "no-refine", "--checkpoint", trained / "checkpoints" / "last.pt", "--out", tmp_path / "r",
-       "--limit", "2")  # fmt: skip
+    ok(
+        "run",
+        "--data",
+        SAMPLES,
+        "--ablation",
+        "no-refine",
+        "--checkpoint",
+        trained / "checkpoints" / "last.pt",
+        "--out",
+        tmp_path / "r",
+        "--limit",
+        "2",
+    )
     scores = np.asarray(read_predictions(tmp_path / "r")["candidate_scores"].to_list())
     assert (scores[:, -1] == 1).all() and (scores[:, :-1] == 0).all()
     assert read_run(tmp_path / "r")["variant"] == "no-refine"
-    assert read_run(tmp_path / "r")["options"]["refine_score_prior"] == "given"  # the default the checkpoint was trained with
-    ok("run", "--data", SAMPLES, "--checkpoint", trained / "checkpoints" / "last.pt", "--out", tmp_path / "t", "--limit", "2",
-       "--temperature", "0.5", "--score-prior", "candidate")  # fmt: skip
+    assert (
+        read_run(tmp_path / "r")["options"]["refine_score_prior"] == "given"
+    )  # the default the checkpoint was trained with
+    ok(
+        "run",
+        "--data",
+        SAMPLES,
+        "--checkpoint",
+        trained / "checkpoints" / "last.pt",
+        "--out",
+        tmp_path / "t",
+        "--limit",
+        "2",
+        "--temperature",
+        "0.5",
+        "--score-prior",
+        "candidate",
+    )
     options = read_run(tmp_path / "t")["options"]
     assert (options["sample_temperature"], options["refine_score_prior"]) == (0.5, "candidate")
-    assert invoke("run", "--data", SAMPLES, "--checkpoint", trained / "checkpoints" / "last.pt", "--out", tmp_path / "z",
-                  "--temperature", "0").exit_code == 2  # fmt: skip
-    trained_only = invoke("run", "--data", SAMPLES, "--ablation", "no-dcmt", "--checkpoint", trained / "checkpoints" / "last.pt",
-                          "--out", tmp_path / "x", "--limit", "2")  # fmt: skip
+    assert (
+        invoke(
+            "run",
+            "--data",
+            SAMPLES,
+            "--checkpoint",
+            trained / "checkpoints" / "last.pt",
+            "--out",
+            tmp_path / "z",
+            "--temperature",
+            "0",
+        ).exit_code
+        == 2
+    )
+    trained_only = invoke(
+        "run",
+        "--data",
+        SAMPLES,
+        "--ablation",
+        "no-dcmt",
+        "--checkpoint",
+        trained / "checkpoints" / "last.pt",
+        "--out",
+        tmp_path / "x",
+        "--limit",
+        "2",
+    )
     assert isinstance(trained_only.exception, InputError)  # no-dcmt changes the weights: needs its own checkpoint
 
 
@@ -133,7 +224,25 @@ def test_models_lists_every_model_and_ablation_with_its_row():
 
 
 def test_plan_loss_option_reaches_the_checkpoint(tmp_path):
-    ok("train", "--model", "dfm", "--data", SAMPLES, "--out", tmp_path / "public", "--plan-loss", "public", "--stage", "planning", *SMALL)
-    config = torch.load(tmp_path / "public" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)["config"]
+    ok(
+        "train",
+        "--model",
+        "dfm",
+        "--data",
+        SAMPLES,
+        "--out",
+        tmp_path / "public",
+        "--plan-loss",
+        "public",
+        "--stage",
+        "planning",
+        *SMALL,
+    )
+    config = torch.load(tmp_path / "public" / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)[
+        "config"
+    ]
     assert config["plan_loss"] == "public"
-    assert invoke("train", "--model", "dfm", "--data", SAMPLES, "--out", tmp_path / "x", "--plan-loss", "mean").exit_code == 2
+    assert (
+        invoke("train", "--model", "dfm", "--data", SAMPLES, "--out", tmp_path / "x", "--plan-loss", "mean").exit_code
+        == 2
+    )

@@ -39,12 +39,27 @@ def test_perception_on_one_dataset_then_planning_on_another(planning_set, tmp_pa
     both = tmp_path / "both"
     _ok("train", "--data", SAMPLES, "--planning-data", planning_set, "--out", both, *SMALL)
     log = json.loads((both / "train.json").read_text())
-    assert [(s["stage"], s["data"], s["done"]) for s in log["stages"]] == [("perception", str(SAMPLES), True), ("planning", str(planning_set), True)]
+    assert [(s["stage"], s["data"], s["done"]) for s in log["stages"]] == [
+        ("perception", str(SAMPLES), True),
+        ("planning", str(planning_set), True),
+    ]
     assert [h["stage"] for h in log["history"]] == ["perception", "planning"]
     assert {p.name for p in (both / "checkpoints").iterdir()} == {"perception.pt", "planning.pt", "last.pt"}
     alone = tmp_path / "alone"  # and read by two loader workers: the batches, so the weights, are the same
-    _ok("train", "--data", planning_set, "--stage", "planning", "--init", both / "checkpoints" / "perception.pt", "--out", alone, "--workers", "2",
-        *SMALL)  # fmt: skip
+    _ok(
+        "train",
+        "--data",
+        planning_set,
+        "--stage",
+        "planning",
+        "--init",
+        both / "checkpoints" / "perception.pt",
+        "--out",
+        alone,
+        "--workers",
+        "2",
+        *SMALL,
+    )
     a, b = _weights(both), _weights(alone)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     perception = _weights(both, "perception.pt")
@@ -52,6 +67,19 @@ def test_perception_on_one_dataset_then_planning_on_another(planning_set, tmp_pa
 
 
 def test_planning_data_needs_the_planning_stage(planning_set, tmp_path):
-    result = CliRunner().invoke(app, ["train", "--data", str(SAMPLES), "--planning-data", str(planning_set), "--stage", "perception",
-                                      "--out", str(tmp_path / "x"), *SMALL])  # fmt: skip
+    result = CliRunner().invoke(
+        app,
+        [
+            "train",
+            "--data",
+            str(SAMPLES),
+            "--planning-data",
+            str(planning_set),
+            "--stage",
+            "perception",
+            "--out",
+            str(tmp_path / "x"),
+            *SMALL,
+        ],
+    )
     assert isinstance(result.exception, InputError) and result.exception.field == "--planning-data"

@@ -70,7 +70,17 @@ def runs(tmp_path_factory) -> Path:
     ):
         write_run(root / name, info, predictions)
         for version in versions:
-            evaluate("navsim", "--data", SYNTHETIC, "--pred", root / name, "--version", version, "--out", root / name / f"navsim-{version}")
+            evaluate(
+                "navsim",
+                "--data",
+                SYNTHETIC,
+                "--pred",
+                root / name,
+                "--version",
+                version,
+                "--out",
+                root / name / f"navsim-{version}",
+            )
     return root
 
 
@@ -78,7 +88,9 @@ def test_navsim_v1_row_from_a_run_folder(runs):
     doc = table_json("navsim-v1", "--results", runs / "cmmi-full", "--label", "tiny cmmi")
     (row,) = measured(doc)
     expected = summary(runs / "cmmi-full" / "navsim-v1" / "metrics.json")
-    assert {col: row[col] for col in NAVSIM_V1_COLUMNS} == {col: expected[key] for col, key in NAVSIM_V1_COLUMNS.items()}
+    assert {col: row[col] for col in NAVSIM_V1_COLUMNS} == {
+        col: expected[key] for col, key in NAVSIM_V1_COLUMNS.items()
+    }
     assert row["method"] == "tiny cmmi" and row["group"] == "measured"
     assert "navsim v1.1 on synthetic" in row["measured_on"] and "4 scenes" in row["measured_on"]
     assert "model cmmi, variant full" in row["run"] and "checkpoint ckpt/full.pt" in row["run"]
@@ -98,13 +110,20 @@ def test_folder_of_runs_for_navsim_v2_leaves_out_runs_without_v2(runs):
     rows = measured(json.loads(result.stdout))
     assert [r["method"] for r in rows] == ["measured: cmmi/full"]
     expected = summary(runs / "cmmi-full" / "navsim-v2" / "metrics.json")
-    assert (rows[0]["epdms"], rows[0]["ddc"], rows[0]["lk"], rows[0]["ec"]) == (expected["epdms"], expected["ddc"], expected["lk"], expected["ec"])
+    assert (rows[0]["epdms"], rows[0]["ddc"], rows[0]["lk"], rows[0]["ec"]) == (
+        expected["epdms"],
+        expected["ddc"],
+        expected["lk"],
+        expected["ec"],
+    )
     for run in ("dfm", "cmmi-no-prior"):
         assert f"left out {runs / run / 'navsim-v1' / 'metrics.json'}: protocol_version 'v1.1'" in result.stderr
 
 
 def test_ablation_rows_matched_by_run_json(runs):
-    result = runner.invoke(table_app, ["abl-refine", "--results", str(runs), "--format", "json"], catch_exceptions=False)
+    result = runner.invoke(
+        table_app, ["abl-refine", "--results", str(runs), "--format", "json"], catch_exceptions=False
+    )
     doc = json.loads(result.stdout)
     rows = {r["variant"]: r for r in measured(doc)}
     assert set(rows) == {"full", "no-prior"}  # the dfm run is not a row of this ablation
@@ -126,7 +145,9 @@ def test_abl_manner_joins_perception_and_planning_reports(runs, tmp_path):
     write_run(run, RunInfo("cmmi", "full"), [Prediction("t", np.zeros((8, 3)))])
     for version in ("v1", "v2"):
         (run / f"navsim-{version}").mkdir()
-        (run / f"navsim-{version}" / "metrics.json").write_text((full / f"navsim-{version}" / "metrics.json").read_text())
+        (run / f"navsim-{version}" / "metrics.json").write_text(
+            (full / f"navsim-{version}" / "metrics.json").read_text()
+        )
     case = write_case(tmp_path / "det-case", *make_case(seed=3, num_samples=3, gt_per_sample=6.0))
     evaluate("nuscenes-det", "--gt", case / "gt.json", "--pred", case / "pred.json", "--out", run / "nuscenes-det")
     rng = np.random.default_rng(0)
@@ -144,9 +165,21 @@ def test_abl_manner_joins_perception_and_planning_reports(runs, tmp_path):
     (det_row,) = measured(table_json("nuscenes-det", "--results", run / "nuscenes-det"))
     assert det_row["val_map"] == pytest.approx(100 * det["mean_ap"]) and det_row["test_map"] is None
     (seg_row,) = measured(table_json("nuscenes-seg", "--results", run / "bev-seg"))
-    assert seg_row["walkway"] == pytest.approx(100 * seg["iou_walkway"]) and seg_row["carpark"] == pytest.approx(100 * seg["iou_carpark_area"])
+    assert seg_row["walkway"] == pytest.approx(100 * seg["iou_walkway"]) and seg_row["carpark"] == pytest.approx(
+        100 * seg["iou_carpark_area"]
+    )
 
-    evaluate("bev-seg", "--pred", tmp_path / "pred.npz", "--gt", tmp_path / "gt.npz", "--classes", "av2", "--out", tmp_path / "seg-av2")
+    evaluate(
+        "bev-seg",
+        "--pred",
+        tmp_path / "pred.npz",
+        "--gt",
+        tmp_path / "gt.npz",
+        "--classes",
+        "av2",
+        "--out",
+        tmp_path / "seg-av2",
+    )
     with pytest.raises(InputError, match="inputs.classes 'nuscenes'"):
         runner.invoke(table_app, ["nuscenes-seg", "--results", str(tmp_path / "seg-av2")], catch_exceptions=False)
     (av2_row,) = measured(table_json("av2-seg", "--results", tmp_path / "seg-av2"))
@@ -157,11 +190,15 @@ def test_open_loop_convention_must_match(tmp_path):
     rng = np.random.default_rng(1)
     gt = np.cumsum(rng.normal(1.0, 0.2, (5, 6, 2)), axis=1)
     np.savez(tmp_path / "plan.npz", gt=gt, pred=gt + rng.normal(0, 0.3, gt.shape))
-    evaluate("nuscenes-plan", "--arrays", tmp_path / "plan.npz", "--convention", "omnidrive", "--out", tmp_path / "omnidrive")
+    evaluate(
+        "nuscenes-plan", "--arrays", tmp_path / "plan.npz", "--convention", "omnidrive", "--out", tmp_path / "omnidrive"
+    )
     evaluate("nuscenes-plan", "--arrays", tmp_path / "plan.npz", "--convention", "uniad", "--out", tmp_path / "uniad")
     (row,) = measured(table_json("nuscenes-plan", "--results", tmp_path / "omnidrive"))
     expected = summary(tmp_path / "omnidrive" / "metrics.json")
-    assert [row[f"l2_{h}"] for h in ("1s", "2s", "3s", "avg")] == [expected[f"l2_{h}"] for h in ("1s", "2s", "3s", "avg")]
+    assert [row[f"l2_{h}"] for h in ("1s", "2s", "3s", "avg")] == [
+        expected[f"l2_{h}"] for h in ("1s", "2s", "3s", "avg")
+    ]
     assert row["collision_avg"] is None  # no occupancy given: the column stays empty
     with pytest.raises(InputError, match="'omnidrive'") as info:
         runner.invoke(table_app, ["nuscenes-plan", "--results", str(tmp_path / "uniad")], catch_exceptions=False)
@@ -171,15 +208,23 @@ def test_open_loop_convention_must_match(tmp_path):
 def test_bench2drive_real_uniad_base_row(real_data, tmp_path):
     """The real UniAD-Base merged result file: the measured row shows the published DS 45.81 and SR 16.36."""
     evaluate("bench2drive", real_data / "bench2drive" / "merged" / "UniAD-Base.json", "--out", tmp_path / "uniad")
-    result = runner.invoke(table_app, ["bench2drive", "--results", str(tmp_path / "uniad"), "--label", "UniAD-Base",
-                                       "--format", "markdown"], catch_exceptions=False)  # fmt: skip
+    result = runner.invoke(
+        table_app,
+        ["bench2drive", "--results", str(tmp_path / "uniad"), "--label", "UniAD-Base", "--format", "markdown"],
+        catch_exceptions=False,
+    )
     row = next(line for line in result.stdout.splitlines() if line.startswith("| UniAD-Base †"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert (cells[2], cells[5]) == ("45.81", "16.36")  # DS and SR columns, as the benchmark publishes them
     (tidy,) = measured(table_json("bench2drive", "--results", tmp_path / "uniad"))
     expected = summary(tmp_path / "uniad" / "metrics.json")
     assert (tidy["ds"], tidy["rc"], tidy["is"], tidy["cv"], tidy["yev"]) == (
-        expected["driving_score"], expected["route_completion"], expected["infraction_score"], expected["cv"], expected["yev"])
+        expected["driving_score"],
+        expected["route_completion"],
+        expected["infraction_score"],
+        expected["cv"],
+        expected["yev"],
+    )
     assert "220 routes (the paper: bench2drive220, 220 routes)" in tidy["measured_on"]
 
 
@@ -195,8 +240,13 @@ def test_av2_detection_columns_and_roi_rule(real_data, tmp_path):
     (row,) = measured(table_json("av2-det", "--results", tmp_path / "roi"))
     report = json.loads((tmp_path / "roi" / "metrics.json").read_text())
     assert row["map"] == report["summary"]["map"]
-    for column, category in (("vehicle", "regular_vehicle"), ("bus", "bus"), ("pedestrian", "pedestrian"), ("truck", "truck"),
-                             ("bicyclist", "bicyclist")):  # fmt: skip
+    for column, category in (
+        ("vehicle", "regular_vehicle"),
+        ("bus", "bus"),
+        ("pedestrian", "pedestrian"),
+        ("truck", "truck"),
+        ("bicyclist", "bicyclist"),
+    ):
         assert row[column] == report["per_class"][category]["ap"]
     with pytest.raises(InputError, match="roi on"):
         runner.invoke(table_app, ["av2-det", "--results", str(tmp_path / "no-roi")], catch_exceptions=False)
@@ -206,10 +256,16 @@ def test_backbone_ablation_matched_by_the_run_config(runs, tmp_path):
     """abl-backbone rows are matched on the backbone in run.json (``options.config.backbone``, as ``cmmi-bench run`` writes it)."""
     report = (runs / "cmmi-full" / "navsim-v1" / "metrics.json").read_text()
     for name, backbone in (("qwen", "qwen2.5-3b"), ("tiny", "tiny")):
-        write_run(tmp_path / name, RunInfo("cmmi", "full", options={"config": {"backbone": backbone}}), [Prediction("t", np.zeros((8, 3)))])
+        write_run(
+            tmp_path / name,
+            RunInfo("cmmi", "full", options={"config": {"backbone": backbone}}),
+            [Prediction("t", np.zeros((8, 3)))],
+        )
         (tmp_path / name / "navsim-v1").mkdir()
         (tmp_path / name / "navsim-v1" / "metrics.json").write_text(report)
-    result = runner.invoke(table_app, ["abl-backbone", "--results", str(tmp_path), "--format", "json"], catch_exceptions=False)
+    result = runner.invoke(
+        table_app, ["abl-backbone", "--results", str(tmp_path), "--format", "json"], catch_exceptions=False
+    )
     (row,) = measured(json.loads(result.stdout))
     assert row["variant"] == "qwen2.5-3b" and row["pdms"] == json.loads(report)["summary"]["pdms"]
     assert "backbone tiny" in result.stderr and "not a row of abl-backbone" in result.stderr

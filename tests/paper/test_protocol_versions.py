@@ -26,8 +26,19 @@ def reports(tmp_path_factory) -> dict[str, Path]:
     np.savez(root / "arrays.npz", pred=gt + rng.normal(0, 0.4, gt.shape), gt=gt)
     out = {}
     for convention in ("omnidrive", "uniad"):
-        result = runner.invoke(app, ["eval", "nuscenes-plan", "--convention", convention, "--arrays", str(root / "arrays.npz"),
-                                     "--out", str(root / "runs" / convention)])  # fmt: skip
+        result = runner.invoke(
+            app,
+            [
+                "eval",
+                "nuscenes-plan",
+                "--convention",
+                convention,
+                "--arrays",
+                str(root / "arrays.npz"),
+                "--out",
+                str(root / "runs" / convention),
+            ],
+        )
         assert result.exit_code == 0, result.output
         out[convention] = root / "runs" / convention / "metrics.json"
     out["folder"] = root / "runs"
@@ -39,22 +50,35 @@ def _measured(result) -> list[dict]:
 
 
 def test_a_report_under_other_rules_is_refused_with_exit_2(reports):
-    result = runner.invoke(app, ["table", "nuscenes-plan", "--results", str(reports["omnidrive"]), "--results", str(reports["uniad"])])
+    result = runner.invoke(
+        app, ["table", "nuscenes-plan", "--results", str(reports["omnidrive"]), "--results", str(reports["uniad"])]
+    )
     assert isinstance(result.exception, InputError) and result.exception.exit_code == 2  # main() prints it and exits 2
     assert result.exception.path == str(reports["uniad"]) and result.exception.field == "protocol_version"
     assert "'uniad'" in str(result.exception) and "--allow-other-rules" in str(result.exception)
 
 
 def test_a_folder_mixing_rules_keeps_only_the_tables_rules(reports):
-    result = runner.invoke(app, ["table", "nuscenes-plan", "--results", str(reports["folder"]), "--format", "json"], catch_exceptions=False)
+    result = runner.invoke(
+        app, ["table", "nuscenes-plan", "--results", str(reports["folder"]), "--format", "json"], catch_exceptions=False
+    )
     rows = _measured(result)
     assert len(rows) == 1 and "[other rules" not in rows[0]["method"]
     assert f"left out {reports['uniad']}: protocol_version 'uniad'" in result.stderr
 
 
 def test_allow_other_rules_shows_and_labels_both_rows(reports):
-    args = ["table", "nuscenes-plan", "--results", str(reports["omnidrive"]), "--results", str(reports["uniad"]),
-            "--allow-other-rules", "--format", "json"]  # fmt: skip
+    args = [
+        "table",
+        "nuscenes-plan",
+        "--results",
+        str(reports["omnidrive"]),
+        "--results",
+        str(reports["uniad"]),
+        "--allow-other-rules",
+        "--format",
+        "json",
+    ]
     result = runner.invoke(app, args, catch_exceptions=False)
     rows = _measured(result)
     assert len(rows) == 2

@@ -23,10 +23,20 @@ PAPER = Path(__file__).resolve().parents[3] / "shared" / "paper" / "cmmi_paper.t
 
 #: Row counts of the paper's tables, counted by hand from the PDF layout.
 PAPER_ROW_COUNTS = {
-    "navsim-v1": 12, "navsim-v2": 5, "bench2drive": 8, "nuscenes-plan": 10, "nuscenes-det": 6, "av2-det": 7,
-    "nuscenes-seg": 5, "av2-seg": 4, "abl-manner": 5, "abl-interaction": 5, "abl-plan-loss": 3, "abl-backbone": 3,
+    "navsim-v1": 12,
+    "navsim-v2": 5,
+    "bench2drive": 8,
+    "nuscenes-plan": 10,
+    "nuscenes-det": 6,
+    "av2-det": 7,
+    "nuscenes-seg": 5,
+    "av2-seg": 4,
+    "abl-manner": 5,
+    "abl-interaction": 5,
+    "abl-plan-loss": 3,
+    "abl-backbone": 3,
     "abl-refine": 5,
-}  # fmt: skip
+}
 
 #: Cells where the paper's own bold/underline departs from its majority rule (dense ranking:
 #: ties share a mark and the next distinct value is still second). (table, method, column) ->
@@ -54,7 +64,9 @@ PAPER_MARK_DEVIATIONS = {
 @pytest.fixture(scope="module")
 def paper_tex() -> str:
     if not PAPER.is_file():
-        pytest.fail(f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False)
+        pytest.fail(
+            f"the paper is missing at {PAPER}; deselect the tests that need it with -m 'not parity'", pytrace=False
+        )
     text = PAPER.read_text(encoding="utf-8")
     return "\n".join(re.sub(r"(?<!\\)%.*", "", line) for line in text.splitlines())  # drop LaTeX comments
 
@@ -85,7 +97,7 @@ def _table_env(tex: str, label: str) -> str:
 
 
 def _body_rows(env: str) -> list[list[str]]:
-    body = env[env.index(r"\midrule"):]
+    body = env[env.index(r"\midrule") :]
     rows = []
     for line in body.split("\\\\"):
         line = re.sub(r"\\(mid|bottom)rule\s*(\[[^\]]*\])?", "", line).strip()
@@ -102,7 +114,9 @@ def _check_number(text: str, value: float | int | None, decimals: int, where: st
     if "." in text:
         assert isinstance(value, float) and len(text.split(".")[1]) == decimals, f"{where}: paper prints {text}"
     else:
-        assert isinstance(value, int), f"{where}: the paper prints the integer {text}; the data file should hold it as one"
+        assert isinstance(value, int), (
+            f"{where}: the paper prints the integer {text}; the data file should hold it as one"
+        )
 
 
 def _check_attribute(spec: TableSpec, key: str, text: str, value: object, where: str) -> None:
@@ -128,17 +142,23 @@ def _paper_cells(tex: str, spec: TableSpec) -> list[dict]:
     out = []
     if spec.transposed:
         header = re.search(r"Method\s*&(.*?)\\\\\s*\\midrule", env, re.S).group(1)
-        header = re.sub(r"\\begin\{tabular\}\[c\]\{@\{\}c@\{\}\}(.*?)\\\\\s*(\\cite\{[^}]*\})\\end\{tabular\}", r"\1~\2", header)
+        header = re.sub(
+            r"\\begin\{tabular\}\[c\]\{@\{\}c@\{\}\}(.*?)\\\\\s*(\\cite\{[^}]*\})\\end\{tabular\}", r"\1~\2", header
+        )
         methods = [_method_parts(c) for c in _split(header, "&")]
         by_name = {r[0]: r[1:] for r in rows}
         metric_rows = [r for r in rows if r[0] != "Modality"]
         assert len(metric_rows) == len(spec.metrics)
         for j, (method, cite, venue) in enumerate(methods):
-            out.append({
-                "method": method, "citation": cite, "venue": venue,
-                "attributes": {"modality": by_name["Modality"][j]} if "Modality" in by_name else {},
-                "metrics": [_mark(r[1 + j]) for r in metric_rows],
-            })  # fmt: skip
+            out.append(
+                {
+                    "method": method,
+                    "citation": cite,
+                    "venue": venue,
+                    "attributes": {"modality": by_name["Modality"][j]} if "Modality" in by_name else {},
+                    "metrics": [_mark(r[1 + j]) for r in metric_rows],
+                }
+            )
         return out
     for cells in rows:
         lead, metrics = cells[: -len(spec.metrics)], cells[-len(spec.metrics) :]
@@ -146,7 +166,15 @@ def _paper_cells(tex: str, spec: TableSpec) -> list[dict]:
         assert has_method or len(lead) == len(spec.attributes), f"{spec.name}: row {cells}"
         method, cite, venue = _method_parts(lead[0]) if has_method else (None, None, None)
         attributes = dict(zip((a.key for a in spec.attributes), lead[1:] if has_method else lead))
-        out.append({"method": method, "citation": cite, "venue": venue, "attributes": attributes, "metrics": [_mark(c) for c in metrics]})
+        out.append(
+            {
+                "method": method,
+                "citation": cite,
+                "venue": venue,
+                "attributes": attributes,
+                "metrics": [_mark(c) for c in metrics],
+            }
+        )
     return out
 
 
@@ -232,8 +260,14 @@ def test_the_full_model_rows_agree_across_tables():
     for name in ("abl-manner", "abl-interaction"):
         full = rows[name]["full"]
         assert (full["pdms"], full["epdms"]) == (navsim["pdms"], rows["navsim-v2"]["Ours"]["epdms"])
-        assert (full["map"], full["nds"], full["miou"]) == (rows["nuscenes-det"]["Ours"]["test_map"], rows["nuscenes-det"]["Ours"]["test_nds"],
-                                                            rows["nuscenes-seg"]["Ours"]["mean"])  # fmt: skip
+        assert (full["map"], full["nds"], full["miou"]) == (
+            rows["nuscenes-det"]["Ours"]["test_map"],
+            rows["nuscenes-det"]["Ours"]["test_nds"],
+            rows["nuscenes-seg"]["Ours"]["mean"],
+        )
     bevfusion = rows["abl-manner"]["bevfusion"]
     assert (bevfusion["map"], bevfusion["nds"], bevfusion["miou"]) == (
-        rows["nuscenes-det"]["BEVFusion"]["test_map"], rows["nuscenes-det"]["BEVFusion"]["test_nds"], rows["nuscenes-seg"]["BEVFusion"]["mean"])
+        rows["nuscenes-det"]["BEVFusion"]["test_map"],
+        rows["nuscenes-det"]["BEVFusion"]["test_nds"],
+        rows["nuscenes-seg"]["BEVFusion"]["mean"],
+    )

@@ -54,7 +54,13 @@ def compile_latex(text: str, tmp_path) -> None:
         return
     doc = "\\documentclass{article}\n\\usepackage{booktabs,pifont}\n\\begin{document}\n" + text + "\n\\end{document}\n"
     (tmp_path / "t.tex").write_text(doc, encoding="utf-8")
-    proc = subprocess.run([engine, "-interaction=nonstopmode", "-halt-on-error", "t.tex"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [engine, "-interaction=nonstopmode", "-halt-on-error", "t.tex"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:]
 
 
@@ -72,7 +78,9 @@ def test_every_format(name, tmp_path):
 
     rows = list(csv.DictReader(io.StringIO(run_table(name, "--format", "csv"))))
     assert [r["method"] for r in rows] == methods
-    assert [float(r[spec.metrics[-1].key]) if r[spec.metrics[-1].key] else None for r in rows] == [p.values[spec.metrics[-1].key] for p in published]
+    assert [float(r[spec.metrics[-1].key]) if r[spec.metrics[-1].key] else None for r in rows] == [
+        p.values[spec.metrics[-1].key] for p in published
+    ]
 
     markdown = run_table(name, "--format", "markdown")
     table_lines = [line for line in markdown.splitlines() if line.startswith("|")]
@@ -99,7 +107,10 @@ def test_marks_reach_every_format():
     latex = run_table("navsim-v1", "--format", "latex")
     assert r"\textbf{92.2}" in latex and r"\underline{90.3}" in latex
     assert r"\textbf{90.3}" not in latex and r"\underline{90.3}" in latex
-    assert "GoalFlow~\\cite{xing2025goalflow}~[CVPR2025] & - & - & 3×Cam + LiDAR & 98.4 & 98.3 & 94.6 & 100 & 85.0 & 90.3" in latex
+    assert (
+        "GoalFlow~\\cite{xing2025goalflow}~[CVPR2025] & - & - & 3×Cam + LiDAR & 98.4 & 98.3 & 94.6 & 100 & 85.0 & 90.3"
+        in latex
+    )
     markdown = run_table("navsim-v1", "--format", "markdown")
     assert "**92.2**" in markdown and "<ins>90.3</ins>" in markdown
     assert "| *VLA-Based End-to-End Manner* |" in markdown

@@ -49,8 +49,20 @@ def _map_ego() -> list[MapElement]:
     return [
         MapElement("m", "da", MapLayer.drivable_area, shapely.box(-40, -7, 80, 7)),
         MapElement("m", "wk", MapLayer.walkway, shapely.box(-40, 7, 80, 10)),
-        MapElement("m", "lane0", MapLayer.lane, shapely.box(-40, -3.5, 20, 0), centerline=shapely.LineString([(-40, -1.75), (20, -1.75)])),
-        MapElement("m", "lc0", MapLayer.lane_connector, shapely.box(20, -3.5, 40, 0), centerline=shapely.LineString([(20, -1.75), (40, -1.75)])),
+        MapElement(
+            "m",
+            "lane0",
+            MapLayer.lane,
+            shapely.box(-40, -3.5, 20, 0),
+            centerline=shapely.LineString([(-40, -1.75), (20, -1.75)]),
+        ),
+        MapElement(
+            "m",
+            "lc0",
+            MapLayer.lane_connector,
+            shapely.box(20, -3.5, 40, 0),
+            centerline=shapely.LineString([(20, -1.75), (40, -1.75)]),
+        ),
         MapElement("m", "pc", MapLayer.ped_crossing, shapely.box(22, -7, 26, 7)),
         MapElement("m", "sl", MapLayer.stop_line, shapely.box(20, -3.5, 20.5, 0)),
         MapElement("m", "ld", MapLayer.lane_divider, shapely.LineString([(-40, 3.5), (20, 3.5)])),
@@ -71,12 +83,27 @@ def _sample(sensors: tuple = ()) -> Sample:
     future = np.column_stack([np.arange(1, 9) * 2.0, np.full(8, -1.75) * np.linspace(0, 1, 8), np.zeros(8)])
     past = np.column_stack([np.arange(-4, 0) * 2.0, np.zeros(4), np.zeros(4)])
     return Sample(
-        "tok0", "synthetic", "train", "scene0", "log0", "town", 0, 0,
-        EgoState(Pose([EGO_GLOBAL[0], EGO_GLOBAL[1], 0.0], quaternion_from_yaw(EGO_GLOBAL[2])), (4.0, 0.0), (0.5, 0.0), 0.0),
-        map_id="m", command="straight", prompt="Go straight through the next intersection at 4.0 m/s.",
-        ego_past=Trajectory(past, np.ones(4, bool)), ego_future=Trajectory(future, np.ones(8, bool)),
-        route_lane_ids=("lane0", "lc0"), traffic_lights=(TrafficLight("lc0", "red"),), boxes=_boxes(), sensors=sensors,
-    )  # fmt: skip
+        "tok0",
+        "synthetic",
+        "train",
+        "scene0",
+        "log0",
+        "town",
+        0,
+        0,
+        EgoState(
+            Pose([EGO_GLOBAL[0], EGO_GLOBAL[1], 0.0], quaternion_from_yaw(EGO_GLOBAL[2])), (4.0, 0.0), (0.5, 0.0), 0.0
+        ),
+        map_id="m",
+        command="straight",
+        prompt="Go straight through the next intersection at 4.0 m/s.",
+        ego_past=Trajectory(past, np.ones(4, bool)),
+        ego_future=Trajectory(future, np.ones(8, bool)),
+        route_lane_ids=("lane0", "lc0"),
+        traffic_lights=(TrafficLight("lc0", "red"),),
+        boxes=_boxes(),
+        sensors=sensors,
+    )
 
 
 def _prediction() -> Prediction:
@@ -87,7 +114,9 @@ def _prediction() -> Prediction:
 
 
 def _to_global(geometry: shapely.Geometry) -> shapely.Geometry:
-    return shapely.transform(geometry, lambda xy: se2_from_frame(np.column_stack([xy, np.zeros(len(xy))]), EGO_GLOBAL)[:, :2])
+    return shapely.transform(
+        geometry, lambda xy: se2_from_frame(np.column_stack([xy, np.zeros(len(xy))]), EGO_GLOBAL)[:, :2]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -96,8 +125,19 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
     camera = default_front_camera(128, 128)
     image = render_camera(camera, _map_ego(), _boxes())
     with DatasetWriter(root, SourceInfo("synthetic", "test")) as writer:
-        writer.write_map("m", [MapElement(e.map_id, e.element_id, e.layer, _to_global(e.geometry),
-                                          None if e.centerline is None else _to_global(e.centerline)) for e in _map_ego()])  # fmt: skip
+        writer.write_map(
+            "m",
+            [
+                MapElement(
+                    e.map_id,
+                    e.element_id,
+                    e.layer,
+                    _to_global(e.geometry),
+                    None if e.centerline is None else _to_global(e.centerline),
+                )
+                for e in _map_ego()
+            ],
+        )
         ref = camera.to_sensor_ref(writer.add_payload("scene0/cam_front_0.jpg", encode_jpeg(image)), 0)
         writer.write_scene("scene0", [_sample((ref,))])
     write_run(root / "run", RunInfo(model="test"), [_prediction()])
@@ -156,14 +196,30 @@ def test_frame_without_camera_has_a_placeholder(dataset: Dataset) -> None:
 def test_frame_with_missing_payload_names_the_file(dataset: Dataset) -> None:
     sample = next(dataset.iter_samples())
     ref = sample.sensors[0]
-    broken = _sample((type(ref)(ref.channel, ref.modality, "nowhere.jpg", ref.format, 0, ref.sensor_to_ego, ref.width, ref.height, ref.intrinsics),))
+    broken = _sample(
+        (
+            type(ref)(
+                ref.channel,
+                ref.modality,
+                "nowhere.jpg",
+                ref.format,
+                0,
+                ref.sensor_to_ego,
+                ref.width,
+                ref.height,
+                ref.intrinsics,
+            ),
+        )
+    )
     with pytest.raises(InputError, match="nowhere.jpg"):
         render_frame(dataset, broken)
 
 
 def test_cli_viz_writes_a_png(dataset: Dataset, tmp_path: Path) -> None:
     out = tmp_path / "frame.png"
-    result = CliRunner().invoke(app, ["viz", str(dataset.root), "--index", "0", "--out", str(out), "--pred", str(dataset.root / "run")])
+    result = CliRunner().invoke(
+        app, ["viz", str(dataset.root), "--index", "0", "--out", str(out), "--pred", str(dataset.root / "run")]
+    )
     assert result.exit_code == 0, result.output
     img = decode_image(out.read_bytes())
     assert img.shape[1] == 512 + 4 + 512
@@ -213,9 +269,20 @@ def risk_run(dataset: Dataset) -> Path:
     config = _risk_config()
     run = dataset.root / "risk_run"
     base = _prediction()
-    prediction = Prediction(base.token, base.trajectory, base.candidates, base.candidate_scores, base.boxes, "bev_seg/tok0.npy")
-    write_run(run, RunInfo(model="cmmi", steps=3, dataset=str(dataset.root), options={"config": config.to_json()}, bev_seg=bev_seg_info(config)),
-              [prediction])  # fmt: skip
+    prediction = Prediction(
+        base.token, base.trajectory, base.candidates, base.candidate_scores, base.boxes, "bev_seg/tok0.npy"
+    )
+    write_run(
+        run,
+        RunInfo(
+            model="cmmi",
+            steps=3,
+            dataset=str(dataset.root),
+            options={"config": config.to_json()},
+            bev_seg=bev_seg_info(config),
+        ),
+        [prediction],
+    )
     (run / "bev_seg").mkdir(exist_ok=True)
     np.save(run / "bev_seg" / "tok0.npy", _segmentation(config))
     return run
@@ -228,7 +295,9 @@ def test_heat_layer_is_drawn_where_its_cells_are() -> None:
     plain = render_bev(_sample(), [], extent_m=16.0, px_per_m=8.0)
     heated = render_bev(_sample(), [], extent_m=16.0, px_per_m=8.0, heat=layer)
     hot, cold = _pixel(heated, (6.0, -10.0), 16.0, 8.0).astype(int), _pixel(heated, (-10.0, 10.0), 16.0, 8.0)
-    assert (np.abs(hot - _pixel(plain, (6.0, -10.0), 16.0, 8.0).astype(int)).max() > 60) and hot[0] > hot[2] + 60  # red over grey
+    assert (np.abs(hot - _pixel(plain, (6.0, -10.0), 16.0, 8.0).astype(int)).max() > 60) and hot[0] > hot[
+        2
+    ] + 60  # red over grey
     assert np.array_equal(cold, _pixel(plain, (-10.0, 10.0), 16.0, 8.0))  # zero risk is transparent
 
 
@@ -248,7 +317,11 @@ def test_risk_cost_map_is_the_weighted_segmentation_plus_the_box_risk() -> None:
     distance = np.hypot(np.maximum(ax, 0.0), np.maximum(ay, 0.0)) + np.minimum(np.maximum(ax, ay), 0.0)
     # SRCM: the class-weighted probabilities plus the off-road risk omega_off (1 - P(drivable))
     off_road = refine.offroad_weight * (1.0 - seg[list(config.seg_classes).index(refine.drivable_class)])
-    expected = np.tensordot(np.asarray(config.seg_class_weights), seg, axes=1) + off_road + refine.drcm_weight * np.exp(-distance / refine.drcm_decay)
+    expected = (
+        np.tensordot(np.asarray(config.seg_class_weights), seg, axes=1)
+        + off_road
+        + refine.drcm_weight * np.exp(-distance / refine.drcm_decay)
+    )
     np.testing.assert_allclose(risk.values, expected, rtol=1e-6, atol=1e-9)
     assert risk.terms == ("srcm", "drcm")
 
@@ -256,11 +329,15 @@ def test_risk_cost_map_is_the_weighted_segmentation_plus_the_box_risk() -> None:
 def test_cli_viz_of_a_run_draws_every_layer(risk_run: Path, tmp_path: Path) -> None:
     with_risk, without = tmp_path / "risk.png", tmp_path / "plain.png"
     for out, extra in ((with_risk, []), (without, ["--no-risk"])):
-        result = CliRunner().invoke(app, ["viz", str(risk_run), "--token", "tok0", "--extent", "16", "--out", str(out), *extra])
+        result = CliRunner().invoke(
+            app, ["viz", str(risk_run), "--token", "tok0", "--extent", "16", "--out", str(out), *extra]
+        )
         assert result.exit_code == 0, result.output
     img, plain = decode_image(with_risk.read_bytes()), decode_image(without.read_bytes())
     bev, plain_bev = img[:256, :256].astype(int), plain[:256, :256].astype(int)
-    assert _has(img[:256, :256], BEV_PREDICTION_RGB) and _has(img[:256, :256], BEV_EGO_FUTURE_RGB)  # refined plan and GT future
+    assert _has(img[:256, :256], BEV_PREDICTION_RGB) and _has(
+        img[:256, :256], BEV_EGO_FUTURE_RGB
+    )  # refined plan and GT future
     # every candidate (thin anti-aliased lines, so the colour within a tolerance) at y = -1 and 3 m, beside the plan at y = 1 m
     for y in (-1.0, 3.0):
         u, v = int(128 - y * 8.0), int(128 - 9.0 * 8.0)
@@ -268,8 +345,12 @@ def test_cli_viz_of_a_run_draws_every_layer(risk_run: Path, tmp_path: Path) -> N
         assert (np.abs(near - np.array(BEV_CANDIDATE_RGB)).max(-1) <= 40).any(), y
     hot = _pixel(bev, (6.0, -10.0), 16.0, 8.0)  # the walkway cells (SRCM 1.0)
     assert np.abs(hot - _pixel(plain_bev, (6.0, -10.0), 16.0, 8.0)).max() > 40 and hot[0] > hot[2] + 40
-    assert np.abs(_pixel(bev, (-14.0, 14.0), 16.0, 8.0) - _pixel(plain_bev, (-14.0, 14.0), 16.0, 8.0)).max() <= 3  # far from both risks
-    assert img.shape[1] == 256 + 4 + 256 and img.shape[0] > plain.shape[0] - 1  # the camera panel and the caption with its key
+    assert (
+        np.abs(_pixel(bev, (-14.0, 14.0), 16.0, 8.0) - _pixel(plain_bev, (-14.0, 14.0), 16.0, 8.0)).max() <= 3
+    )  # far from both risks
+    assert (
+        img.shape[1] == 256 + 4 + 256 and img.shape[0] > plain.shape[0] - 1
+    )  # the camera panel and the caption with its key
 
 
 def test_cli_viz_of_a_run_needs_its_dataset(risk_run: Path, tmp_path: Path) -> None:

@@ -11,13 +11,17 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.sensors.point_cloud import PointCloudFormat, decode_point_cloud, encode_pcd_bin
 
 AV2_SWEEP = "argoverse2/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede/sensors/lidar/315966265259836000.feather"
-POINTS = np.array([[1.5, -2.25, 0.5, 17.0, 3.0], [10.0, 4.0, -1.0, 200.0, 31.0], [-3.0, 0.0, 2.0, 0.0, 0.0]], dtype=np.float32)
+POINTS = np.array(
+    [[1.5, -2.25, 0.5, 17.0, 3.0], [10.0, 4.0, -1.0, 200.0, 31.0], [-3.0, 0.0, 2.0, 0.0, 0.0]], dtype=np.float32
+)
 
 
 def pcd_header(fields: str, size: str, type_: str, count: str, points: int, data: str) -> bytes:
     """A PCD v0.7 header as the PCL documentation spells it, with a comment line."""
-    return (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\n"
-            f"WIDTH {points}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n").encode()  # fmt: skip
+    return (
+        f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {fields}\nSIZE {size}\nTYPE {type_}\nCOUNT {count}\n"
+        f"WIDTH {points}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {points}\nDATA {data}\n"
+    ).encode()
 
 
 def test_pcd_bin_round_trip_and_truncation(tmp_path):
@@ -34,13 +38,26 @@ def test_openscene_pcd_binary_with_its_fields():
     # OpenScene's merged cloud: x y z intensity ring lidar_info, float32 each; a NaN point is dropped
     rows = np.column_stack([POINTS, np.arange(3)]).astype("<f4")
     rows = np.vstack([rows, [np.nan, 0, 0, 0, 0, 0]]).astype("<f4")
-    data = pcd_header("x y z intensity ring lidar_info", "4 4 4 4 4 4", "F F F F F F", "1 1 1 1 1 1", 4, "binary") + rows.tobytes()
+    data = (
+        pcd_header("x y z intensity ring lidar_info", "4 4 4 4 4 4", "F F F F F F", "1 1 1 1 1 1", 4, "binary")
+        + rows.tobytes()
+    )
     np.testing.assert_array_equal(decode_point_cloud(data, PointCloudFormat.pcd), POINTS)
 
 
 def test_pcd_binary_mixed_types_padding_and_counts():
     # x y z float32, intensity uint8, a 3-byte pad field "_", ring uint16, normal with COUNT 3 (float64)
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "u1"), ("_", "V3"), ("ring", "<u2"), ("normal", "<f8", 3)])
+    dt = np.dtype(
+        [
+            ("x", "<f4"),
+            ("y", "<f4"),
+            ("z", "<f4"),
+            ("intensity", "u1"),
+            ("_", "V3"),
+            ("ring", "<u2"),
+            ("normal", "<f8", 3),
+        ]
+    )
     rec = np.zeros(3, dtype=dt)
     for name, col in (("x", 0), ("y", 1), ("z", 2), ("intensity", 3), ("ring", 4)):
         rec[name] = POINTS[:, col]
@@ -77,11 +94,16 @@ def test_bad_pcd_names_the_header_field(tmp_path, data, field):
 
 def test_av2_sweep_written_with_polars(tmp_path):
     # the AV2 sweep schema: float16 coordinates, uint8 intensity and laser_number, uint32 offsets
-    table = pl.DataFrame({
-        "x": pl.Series(POINTS[:, 0], dtype=pl.Float16), "y": pl.Series(POINTS[:, 1], dtype=pl.Float16), "z": pl.Series(POINTS[:, 2], dtype=pl.Float16),
-        "intensity": pl.Series(POINTS[:, 3].astype(np.uint8)), "laser_number": pl.Series(POINTS[:, 4].astype(np.uint8)),
-        "offset_ns": pl.Series(np.arange(3, dtype=np.uint32)),
-    })  # fmt: skip
+    table = pl.DataFrame(
+        {
+            "x": pl.Series(POINTS[:, 0], dtype=pl.Float16),
+            "y": pl.Series(POINTS[:, 1], dtype=pl.Float16),
+            "z": pl.Series(POINTS[:, 2], dtype=pl.Float16),
+            "intensity": pl.Series(POINTS[:, 3].astype(np.uint8)),
+            "laser_number": pl.Series(POINTS[:, 4].astype(np.uint8)),
+            "offset_ns": pl.Series(np.arange(3, dtype=np.uint32)),
+        }
+    )
     path = tmp_path / "315966265259836000.feather"
     table.write_ipc(path)
     np.testing.assert_array_equal(decode_point_cloud(path, "feather"), POINTS)

@@ -15,7 +15,9 @@ from cmmi_bench.synth.camera import PinholeCamera, default_front_camera, project
 
 
 def _box(category: Category, center: tuple[float, float], size: tuple[float, float, float], yaw: float = 0.0) -> Box3D:
-    return Box3D(f"b-{center}", "t", category, category.value, (center[0], center[1], size[2] / 2), size, yaw, (0.0, 0.0))
+    return Box3D(
+        f"b-{center}", "t", category, category.value, (center[0], center[1], size[2] / 2), size, yaw, (0.0, 0.0)
+    )
 
 
 def _road() -> list[MapElement]:
@@ -49,7 +51,9 @@ def test_default_camera_intrinsics_come_from_the_field_of_view() -> None:
 def test_camera_axes_in_the_ego_frame() -> None:
     pitch = np.radians(3.0)
     rot = quaternion_to_matrix(default_front_camera(pitch_down_deg=3.0).sensor_to_ego.rotation)
-    np.testing.assert_allclose(rot @ [0, 0, 1], [np.cos(pitch), 0, -np.sin(pitch)], atol=1e-12)  # optical axis: forward, down
+    np.testing.assert_allclose(
+        rot @ [0, 0, 1], [np.cos(pitch), 0, -np.sin(pitch)], atol=1e-12
+    )  # optical axis: forward, down
     np.testing.assert_allclose(rot @ [1, 0, 0], [0, -1, 0], atol=1e-12)  # image right = ego right (-y)
     np.testing.assert_allclose(rot @ [0, 1, 0], [-np.sin(pitch), 0, -np.cos(pitch)], atol=1e-12)  # image down
 
@@ -149,7 +153,10 @@ def test_box_in_front_shows_its_colour_at_its_projected_centre(
 
 def test_painters_order_puts_the_nearer_box_in_front() -> None:
     cam = default_front_camera(128, 128)
-    near, far = _box(Category.pedestrian, (8.0, 0.0), (0.8, 0.8, 1.8)), _box(Category.bus, (20.0, 0.0), (12.0, 2.6, 3.2))
+    near, far = (
+        _box(Category.pedestrian, (8.0, 0.0), (0.8, 0.8, 1.8)),
+        _box(Category.bus, (20.0, 0.0), (12.0, 2.6, 3.2)),
+    )
     uv, _, _ = project_points(cam, [near.center])
     u, v = np.round(uv[0]).astype(int)
     for boxes in ([near, far], [far, near]):
@@ -168,7 +175,9 @@ def test_box_crossing_the_camera_plane_is_clipped() -> None:
 
 def test_boxes_behind_the_camera_are_not_drawn() -> None:
     cam = default_front_camera(64, 64)
-    assert np.array_equal(render_camera(cam, [], [_box(Category.car, (-10.0, 0.0), (4.5, 1.9, 1.6))]), render_camera(cam, [], []))
+    assert np.array_equal(
+        render_camera(cam, [], [_box(Category.car, (-10.0, 0.0), (4.5, 1.9, 1.6))]), render_camera(cam, [], [])
+    )
 
 
 def test_large_image_renders() -> None:

@@ -30,7 +30,10 @@ SCENES, SEED = 3, 5
 
 
 def _digests(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.glob("*/part-*.parquet"))}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.glob("*/part-*.parquet"))
+    }
 
 
 @pytest.fixture(scope="module")
@@ -50,15 +53,31 @@ def test_the_rule_drops_trivial_scenes_then_scenes_the_expert_fails():
     expert = np.array([1.00, 1.00, 0.20, 0.80, 0.79, 0.99, 0.5])
     pdm = np.linspace(0.5, 1.0, 7)
     tokens = tuple("abcdefg")
-    split_of = {t: "val" if t in "ef" else "train" for t in tokens} | {"x": "train"}  # x: no NAVSIM scene (a first frame)
-    splits, record = apply_rule([SceneScores(tokens[:4], cv[:4], expert[:4], pdm[:4]), SceneScores(tokens[4:], cv[4:], expert[4:], pdm[4:])], split_of)
+    split_of = {t: "val" if t in "ef" else "train" for t in tokens} | {
+        "x": "train"
+    }  # x: no NAVSIM scene (a first frame)
+    splits, record = apply_rule(
+        [SceneScores(tokens[:4], cv[:4], expert[:4], pdm[:4]), SceneScores(tokens[4:], cv[4:], expert[4:], pdm[4:])],
+        split_of,
+    )
     kept = {t for t, c, e in zip(tokens, cv, expert) if c < 0.8 and e >= 0.8}  # computed here: d and f
     assert kept == {"d", "f"}
-    assert splits == {t: ("navtest" if split_of[t] == "val" else "navtrain") + ("" if t in kept else "-context") for t in split_of}
-    assert record["counts"]["all"] == {"scenes": 7, "dropped_trivial": 3, "dropped_expert_fails": 2, "kept": 2}  # a b c; e g; d f
+    assert splits == {
+        t: ("navtest" if split_of[t] == "val" else "navtrain") + ("" if t in kept else "-context") for t in split_of
+    }
+    assert record["counts"]["all"] == {
+        "scenes": 7,
+        "dropped_trivial": 3,
+        "dropped_expert_fails": 2,
+        "kept": 2,
+    }  # a b c; e g; d f
     assert record["counts"]["navtrain"] == {"scenes": 5, "dropped_trivial": 3, "dropped_expert_fails": 1, "kept": 1}
     assert record["counts"]["navtest"] == {"scenes": 2, "dropped_trivial": 0, "dropped_expert_fails": 1, "kept": 1}
-    assert record["pdms_on_kept"] == {"constant_velocity": pytest.approx(39.5), "expert": pytest.approx(89.5), "pdm_closed": pytest.approx(100 * (pdm[3] + pdm[5]) / 2)}
+    assert record["pdms_on_kept"] == {
+        "constant_velocity": pytest.approx(39.5),
+        "expert": pytest.approx(89.5),
+        "pdm_closed": pytest.approx(100 * (pdm[3] + pdm[5]) / 2),
+    }
     assert record["threshold"] == 0.8 and "constant velocity" in record["rule"]
 
 
@@ -74,23 +93,40 @@ def test_curation_keeps_what_eval_navsim_scores_token_by_token(curated):
     root = curated[0]
     dataset = Dataset(root)
     samples = list(dataset.iter_samples())
-    scenes = [s for s in samples if s.frame_index >= 3]  # 1.5 s of history and a 4 s future: every NAVSIM scene of the world
+    scenes = [
+        s for s in samples if s.frame_index >= 3
+    ]  # 1.5 s of history and a 4 s future: every NAVSIM scene of the world
     # reference: the constant-velocity model's trajectories and the logged ones, scored with the `eval navsim --data` library call
     cv = {s.token: constant_velocity(torch.from_numpy(ego_status(s))[None])[0].double().numpy() for s in scenes}
     expert = {s.token: s.ego_future.poses for s in scenes}
-    score = {name: dict(navsim_dataset(root, name, plans, NavsimVersion.V1).per_sample.select("token", "score").iter_rows()) for name, plans in (("cv", cv), ("expert", expert))}
+    score = {
+        name: dict(navsim_dataset(root, name, plans, NavsimVersion.V1).per_sample.select("token", "score").iter_rows())
+        for name, plans in (("cv", cv), ("expert", expert))
+    }
     kept = {s.token for s in scenes if score["cv"][s.token] < 0.8 and score["expert"][s.token] >= 0.8}
     trivial = {s.token for s in scenes if score["cv"][s.token] >= 0.8}
     assert kept and trivial  # both kinds of scene in this world
     for s in samples:
-        assert s.split == ("navtest" if s.split.startswith("navtest") else "navtrain") + ("" if s.token in kept else "-context"), s.token
+        assert s.split == ("navtest" if s.split.startswith("navtest") else "navtrain") + (
+            "" if s.token in kept else "-context"
+        ), s.token
     counts = dataset.manifest.curation["counts"]["all"]
-    assert counts == {"scenes": len(scenes), "dropped_trivial": len(trivial), "dropped_expert_fails": len(scenes) - len(trivial) - len(kept), "kept": len(kept)}
+    assert counts == {
+        "scenes": len(scenes),
+        "dropped_trivial": len(trivial),
+        "dropped_expert_fails": len(scenes) - len(trivial) - len(kept),
+        "kept": len(kept),
+    }
     # `eval navsim --data --pred expert` on the curated dataset scores exactly the kept scenes, with the same scores
     evaluated = navsim_dataset(root, "expert", None, NavsimVersion.V1).per_sample
     assert set(evaluated["token"]) == kept
-    assert all(row["score"] == pytest.approx(score["expert"][row["token"]], abs=1e-12) for row in evaluated.iter_rows(named=True))
-    assert dataset.manifest.curation["pdms_on_kept"]["expert"] == pytest.approx(100.0 * float(evaluated["score"].mean()), abs=1e-3)
+    assert all(
+        row["score"] == pytest.approx(score["expert"][row["token"]], abs=1e-12)
+        for row in evaluated.iter_rows(named=True)
+    )
+    assert dataset.manifest.curation["pdms_on_kept"]["expert"] == pytest.approx(
+        100.0 * float(evaluated["score"].mean()), abs=1e-3
+    )
     assert dataset.manifest.source["version"] == "1.2.0"
 
 
@@ -110,11 +146,32 @@ def test_curated_tables_are_byte_identical_for_any_workers(curated):
 def test_cli_curates_and_reports(tmp_path):
     out = tmp_path / "cli"
     run = subprocess.run(
-        [sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--scenes", "1", "--duration", "3", "--no-sensors", "--curate", "navsim"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "cmmi_bench",
+            "convert",
+            "synthetic",
+            str(out),
+            "--scenes",
+            "1",
+            "--duration",
+            "3",
+            "--no-sensors",
+            "--curate",
+            "navsim",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert run.returncode == 0, run.stderr
     assert "curated 3 NAVSIM scenes" in run.stdout
     assert json.loads((out / "manifest.json").read_text())["curation"]["counts"]["all"]["scenes"] == 3
-    bad = subprocess.run([sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--curate", "navtest"], capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--curate", "navtest"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "navsim" in bad.stderr

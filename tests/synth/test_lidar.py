@@ -28,11 +28,15 @@ EXACT = LidarConfig(dropout_prob=0.0, range_noise_std_m=0.0)
 
 
 def _box(category: Category, center: tuple[float, float], size: tuple[float, float, float], yaw: float = 0.0) -> Box3D:
-    return Box3D(f"b-{center}", "t", category, category.value, (center[0], center[1], size[2] / 2), size, yaw, (0.0, 0.0))
+    return Box3D(
+        f"b-{center}", "t", category, category.value, (center[0], center[1], size[2] / 2), size, yaw, (0.0, 0.0)
+    )
 
 
 def _to_ego(config: LidarConfig, points: np.ndarray) -> np.ndarray:
-    return points_from_frame(points[:, :3].astype(np.float64), config.sensor_to_ego.translation, config.sensor_to_ego.rotation)
+    return points_from_frame(
+        points[:, :3].astype(np.float64), config.sensor_to_ego.translation, config.sensor_to_ego.rotation
+    )
 
 
 def _dense_reference_ranges(config: LidarConfig, boxes: Sequence[Box3D]) -> np.ndarray:
@@ -75,7 +79,9 @@ def test_ground_hits_at_the_analytic_range_of_each_beam() -> None:
     assert np.bincount(ring, minlength=32)[reaching].tolist() == [EXACT.azimuth_steps] * len(reaching)
     np.testing.assert_allclose(np.linalg.norm(points[:, :3], axis=1), analytic[ring], rtol=1e-5)
     np.testing.assert_allclose(points[:, 2], -height, atol=1e-4)  # on the ground, in the LiDAR frame
-    np.testing.assert_allclose(points[:, 3], GROUND_REFLECTIVITY * np.sin(-np.radians(EXACT.elevations_deg))[ring], rtol=1e-5)
+    np.testing.assert_allclose(
+        points[:, 3], GROUND_REFLECTIVITY * np.sin(-np.radians(EXACT.elevations_deg))[ring], rtol=1e-5
+    )
     assert points.dtype == np.float32
 
 
@@ -116,12 +122,18 @@ def test_culled_ray_cast_matches_a_dense_reference() -> None:
         boxes.append(Box3D(f"b{i}", "t", Category.car, "car", center, size, rng.uniform(-np.pi, np.pi), (0, 0)))
     boxes.append(_box(Category.truck, (1.0, 3.5), (10.0, 2.5, 3.5)))  # right beside the sensor: spans half the azimuths
     quaternion = np.array([0.999, 0.02, -0.03, 0.01])
-    tilted = LidarConfig(dropout_prob=0.0, range_noise_std_m=0.0, sensor_to_ego=Pose([0.5, 0.2, 1.9], quaternion / np.linalg.norm(quaternion)))
+    tilted = LidarConfig(
+        dropout_prob=0.0,
+        range_noise_std_m=0.0,
+        sensor_to_ego=Pose([0.5, 0.2, 1.9], quaternion / np.linalg.norm(quaternion)),
+    )
     for cfg in (EXACT, tilted):
         expected = _dense_reference_ranges(cfg, boxes)
         points = raycast_lidar(cfg, boxes, np.random.default_rng(0))
         assert len(points) == np.isfinite(expected).sum()
-        np.testing.assert_allclose(np.linalg.norm(points[:, :3], axis=1), expected[np.isfinite(expected)], rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(
+            np.linalg.norm(points[:, :3], axis=1), expected[np.isfinite(expected)], rtol=1e-5, atol=1e-4
+        )
 
 
 def test_dropout_rate_and_range_noise() -> None:
@@ -147,7 +159,9 @@ def test_same_rng_state_same_points_and_fixed_rng_use() -> None:
 
 
 def test_pcd_bin_round_trip_and_layout() -> None:
-    points = raycast_lidar(default_lidar(), [_box(Category.car, (12.0, 2.0), (4.5, 1.9, 1.6))], np.random.default_rng(0))
+    points = raycast_lidar(
+        default_lidar(), [_box(Category.car, (12.0, 2.0), (4.5, 1.9, 1.6))], np.random.default_rng(0)
+    )
     data = encode_pcd_bin(points)
     assert len(data) == 20 * len(points)
     assert np.array_equal(np.frombuffer(data, dtype="<f4").reshape(-1, 5), points)  # row-major x, y, z, intensity, ring
@@ -161,7 +175,9 @@ def test_pcd_bin_round_trip_and_layout() -> None:
 def test_points_in_box() -> None:
     box = _box(Category.car, (10.0, -2.0), (4.0, 2.0, 1.5), np.pi / 6)
     c, s = np.cos(np.pi / 6), np.sin(np.pi / 6)
-    local = np.array([[1.9, 0.9, 0.7], [2.1, 0.0, 0.7], [0.0, 1.1, 0.7], [0.0, 0.0, 0.9], [-1.9, -0.9, -0.7]])  # from the centre
+    local = np.array(
+        [[1.9, 0.9, 0.7], [2.1, 0.0, 0.7], [0.0, 1.1, 0.7], [0.0, 0.0, 0.9], [-1.9, -0.9, -0.7]]
+    )  # from the centre
     ego = local @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + box.center
     assert points_in_box(ego, box).tolist() == [True, False, False, False, True]
     assert points_in_box(ego, box, margin_m=0.2).tolist() == [True, True, True, True, True]
@@ -171,7 +187,10 @@ def test_sweep_against_fifty_boxes_is_fast() -> None:
     rng = np.random.default_rng(3)
     xy = rng.uniform(-60, 60, (200, 2))
     xy = xy[np.hypot(xy[:, 0], xy[:, 1]) > 6][:50]
-    boxes = [Box3D(f"b{i}", "t", "car", "car", (x, y, 0.8), (4.5, 1.9, 1.6), rng.uniform(-3, 3), (0, 0)) for i, (x, y) in enumerate(xy)]
+    boxes = [
+        Box3D(f"b{i}", "t", "car", "car", (x, y, 0.8), (4.5, 1.9, 1.6), rng.uniform(-3, 3), (0, 0))
+        for i, (x, y) in enumerate(xy)
+    ]
     cfg, gen = default_lidar(), np.random.default_rng(0)
     raycast_lidar(cfg, boxes, gen)
     best = np.inf

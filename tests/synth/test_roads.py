@@ -56,7 +56,9 @@ def test_consecutive_roadblocks_meet_without_a_sliver(seed):
         for nxt in lane.successors:
             a, b = blocks[lane.roadblock_id], blocks[net.lanes[nxt].roadblock_id]
             seam = shapely.intersection(a.boundary, b.boundary)
-            points = shapely.line_interpolate_point(shapely.line_merge(seam), np.linspace(0.02, 0.98, 25), normalized=True)
+            points = shapely.line_interpolate_point(
+                shapely.line_merge(seam), np.linspace(0.02, 0.98, 25), normalized=True
+            )
             assert shapely.contains(union, points).all(), (lane.lane_id, nxt)
             seams += 1
     assert seams > 0

@@ -65,7 +65,10 @@ def to_global(sample: Sample, xy_yaw):
 
 
 def part_digests(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.glob("*/part-*.parquet"))}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.glob("*/part-*.parquet"))
+    }
 
 
 @pytest.fixture(scope="module")
@@ -147,9 +150,14 @@ def test_expert_never_collides_at_10hz(runs):
     for run in runs:
         ego = ego_box(run.ego_pose)  # (T,)
         pose = run.actor_pose
-        others = rectangle(pose[..., 0], pose[..., 1], pose[..., 2], run.sizes[None, :, 0], run.sizes[None, :, 1])  # (T, N)
+        others = rectangle(
+            pose[..., 0], pose[..., 1], pose[..., 2], run.sizes[None, :, 0], run.sizes[None, :, 1]
+        )  # (T, N)
         hits = shapely.intersects(ego[:, None], others) & run.actor_active
-        assert not hits.any(), (run.scene_id, [(run.times_s[t], run.track_ids[n]) for t, n in zip(*np.nonzero(hits))][:3])
+        assert not hits.any(), (
+            run.scene_id,
+            [(run.times_s[t], run.track_ids[n]) for t, n in zip(*np.nonzero(hits))][:3],
+        )
 
 
 def test_expert_stays_on_the_drivable_area(runs, full, scenes):
@@ -211,7 +219,9 @@ def test_event_scenes_contain_their_event(full, scenes):
         kind = EventKind(samples[0].log_name.rsplit(".", 1)[1])
         kinds[kind] = scene_id
         lanes = _on_lanes(full, samples[0])
-        crossings = shapely.union_all([e.geometry for e in full.map_elements(samples[0].map_id, layers=[MapLayer.ped_crossing])])
+        crossings = shapely.union_all(
+            [e.geometry for e in full.map_elements(samples[0].map_id, layers=[MapLayer.ped_crossing])]
+        )
 
         def located(category, s):
             boxes = [b for b in s.boxes if b.category.value == category]
@@ -219,7 +229,12 @@ def test_event_scenes_contain_their_event(full, scenes):
             return boxes, shapely.points(xy[:, :2])
 
         if kind is EventKind.stopped_vehicle:
-            stopped = [b for s in samples for b in s.boxes if b.attribute == "vehicle.stopped" and b.track_id.startswith("event")]
+            stopped = [
+                b
+                for s in samples
+                for b in s.boxes
+                if b.attribute == "vehicle.stopped" and b.track_id.startswith("event")
+            ]
             assert stopped and all(np.hypot(*b.velocity) == 0.0 for b in stopped)
             s = next(s for s in samples if any(b.track_id == stopped[0].track_id for b in s.boxes))
             box = next(b for b in s.boxes if b.track_id == stopped[0].track_id)
@@ -229,7 +244,10 @@ def test_event_scenes_contain_their_event(full, scenes):
             assert best >= 5
         elif kind is EventKind.pedestrian_step_out:
             on_road = [
-                bool((shapely.contains(lanes, pts) & ~shapely.contains(crossings, pts)).any()) for s in samples for pts in [located("pedestrian", s)[1]] if len(pts)
+                bool((shapely.contains(lanes, pts) & ~shapely.contains(crossings, pts)).any())
+                for s in samples
+                for pts in [located("pedestrian", s)[1]]
+                if len(pts)
             ]
             assert any(on_road)
         elif kind is EventKind.cut_in:
@@ -240,13 +258,27 @@ def test_event_scenes_contain_their_event(full, scenes):
                         lateral.setdefault(b.track_id, []).append(abs(b.center[1]))
             assert any(max(v) > 2.5 and min(v) < 1.0 for v in lateral.values())
         elif kind is EventKind.lead_stops:
-            ahead = [b for s in samples for b in s.boxes if b.track_id.startswith("event") and b.center[0] > 0 and abs(b.center[1]) < 1.0]
+            ahead = [
+                b
+                for s in samples
+                for b in s.boxes
+                if b.track_id.startswith("event") and b.center[0] > 0 and abs(b.center[1]) < 1.0
+            ]
             assert ahead and min(np.hypot(*b.velocity) for b in ahead) < 0.05  # in the ego's lane ahead, and it stops
         elif kind is EventKind.red_light:
-            junction = shapely.union_all([e.geometry for e in full.map_elements(samples[0].map_id, layers=[MapLayer.intersection])])
+            junction = shapely.union_all(
+                [e.geometry for e in full.map_elements(samples[0].map_id, layers=[MapLayer.intersection])]
+            )
             connector = next(lane for lane in samples[0].route_lane_ids if lane.startswith("conn-"))
-            assert next(t.state for t in samples[0].traffic_lights if t.lane_connector_id == connector) is TrafficLightState.red
-            crossing = [bool(shapely.contains(junction, located("car", s)[1]).any()) for s in samples if any(b.track_id.startswith("event") for b in s.boxes)]
+            assert (
+                next(t.state for t in samples[0].traffic_lights if t.lane_connector_id == connector)
+                is TrafficLightState.red
+            )
+            crossing = [
+                bool(shapely.contains(junction, located("car", s)[1]).any())
+                for s in samples
+                if any(b.track_id.startswith("event") for b in s.boxes)
+            ]
             assert any(crossing)  # cross traffic in the junction ahead
     assert set(kinds) == set(EventKind)
 
@@ -272,12 +304,16 @@ def test_lead_stops_scenes_stop_the_lead_and_the_ego_behind_it(runs):
     stopped = speed < 0.05
     starts = np.flatnonzero(stopped[1:] & ~stopped[:-1])  # comes to a stand
     assert len(starts) >= 1 and (speed[starts[0] :] > 1.0).any(), "the lead does not stop and drive on"
-    assert run.ego_speed[starts[0] :].min() < 0.3 * run.ego_speed[: starts[0]].max(), "the ego does not slow behind the stopped lead"
+    assert run.ego_speed[starts[0] :].min() < 0.3 * run.ego_speed[: starts[0]].max(), (
+        "the ego does not slow behind the stopped lead"
+    )
 
 
 def test_winding_roads_and_bent_arms_are_rarely_straight(runs):
     for run in runs:
-        driven = (np.arange(len(run.route.curvature)) * run.route.step >= run.ego_s[0]) & (np.arange(len(run.route.curvature)) * run.route.step <= run.ego_s[-1])
+        driven = (np.arange(len(run.route.curvature)) * run.route.step >= run.ego_s[0]) & (
+            np.arange(len(run.route.curvature)) * run.route.step <= run.ego_s[-1]
+        )
         curved = float((np.abs(run.route.curvature[driven]) > 1.0 / 300.0).mean())
         if run.network.topology is Topology.curve:
             assert curved > 0.4, (run.scene_id, curved)
@@ -292,7 +328,9 @@ def test_same_seed_same_bytes_any_workers_and_resume(tmp_path, monkeypatch):
     assert part_digests(a) == part_digests(b)
 
     generate_dataset(c, 3, seed=6, config=TABLES_ONLY, progress=False)
-    with_content = {k: v for k, v in part_digests(a).items() if not k.startswith("sensors/")}  # sensor tables are empty here
+    with_content = {
+        k: v for k, v in part_digests(a).items() if not k.startswith("sensors/")
+    }  # sensor tables are empty here
     assert set(with_content.values()).isdisjoint(part_digests(c).values())
 
     real = world.generate_scene
@@ -316,7 +354,11 @@ def test_cli_defaults_match_the_config():
 
     from cmmi_bench.cli.convert import synthetic
 
-    defaults = {name: p.default.default for name, p in inspect.signature(synthetic).parameters.items() if hasattr(p.default, "default")}
+    defaults = {
+        name: p.default.default
+        for name, p in inspect.signature(synthetic).parameters.items()
+        if hasattr(p.default, "default")
+    }
     config = SynthConfig()
     assert defaults["duration"] == config.duration_s and defaults["event_share"] == config.event_share
     assert defaults["image_size"] == f"{config.image_width}x{config.image_height}"
@@ -328,13 +370,35 @@ def test_cli_generates_a_valid_dataset(tmp_path):
 
     out = tmp_path / "cli"
     run = subprocess.run(
-        [sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--scenes", "2", "--duration", "1", "--image-size", "32x24", "--seed", "3"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "cmmi_bench",
+            "convert",
+            "synthetic",
+            str(out),
+            "--scenes",
+            "2",
+            "--duration",
+            "1",
+            "--image-size",
+            "32x24",
+            "--seed",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert run.returncode == 0, run.stderr
     assert "2 scenes" in run.stdout
     assert validate_dataset(out).ok
     ref = next(Dataset(out).iter_samples()).sensors[0]
     assert (ref.width, ref.height) == (32, 24)
-    bad = subprocess.run([sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--image-size", "big"], capture_output=True, text=True, timeout=300)
+    bad = subprocess.run(
+        [sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--image-size", "big"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert bad.returncode == 2 and "WIDTHxHEIGHT" in bad.stderr

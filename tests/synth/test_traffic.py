@@ -78,7 +78,16 @@ def test_a_slower_car_cuts_in_only_once_the_ego_has_closed_to_the_gap():
     ego_route, beside = _chain(net, ego_lane.lane_id), _chain(net, ego_lane.left_id)
     path, _, starts = route_path(net, ego_route)
     gap_m = 12.0
-    car = Vehicle("event-car", Category.car, CAR, tuple(beside), 60.0, 5.0, 5.0, cut_in=CutIn(tuple(ego_route), gap_m, 25.0, closing=True))
+    car = Vehicle(
+        "event-car",
+        Category.car,
+        CAR,
+        tuple(beside),
+        60.0,
+        5.0,
+        5.0,
+        cut_in=CutIn(tuple(ego_route), gap_m, 25.0, closing=True),
+    )
     traffic = Traffic(net, SignalPlan(0), [car], [], [], starts, path)
     heading = polyline.headings(path)
     ego_front, ego_speed = 10.0, 10.0

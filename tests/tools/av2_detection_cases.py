@@ -50,10 +50,18 @@ def perturbed_detections(gts: pl.DataFrame, seed: int, tied_scores: bool = True)
         pl.Series("qz", np.sin(yaw / 2) * np.cos(tilt / 2)),
     )
     # Some categories confused with a neighbour.
-    confusion = {"BICYCLE": "MOTORCYCLE", "PEDESTRIAN": "STROLLER", "BOX_TRUCK": "TRUCK", "BOLLARD": "CONSTRUCTION_CONE"}
+    confusion = {
+        "BICYCLE": "MOTORCYCLE",
+        "PEDESTRIAN": "STROLLER",
+        "BOX_TRUCK": "TRUCK",
+        "BOLLARD": "CONSTRUCTION_CONE",
+    }
     confused = rng.random(m) < 0.05
     moved = moved.with_columns(
-        pl.when(pl.Series(confused)).then(pl.col("category").replace(confusion)).otherwise(pl.col("category")).alias("category")
+        pl.when(pl.Series(confused))
+        .then(pl.col("category").replace(confusion))
+        .otherwise(pl.col("category"))
+        .alias("category")
     )
     # Duplicates near a true box: they must become false positives (no fallback to another box).
     duplicates = moved.filter(pl.Series(rng.random(m) < 0.1))
@@ -81,7 +89,13 @@ def perturbed_detections(gts: pl.DataFrame, seed: int, tied_scores: bool = True)
         }
     )
     columns = [c for c in av2.DTS_COLUMNS if c != "score"]
-    dts = pl.concat([moved.select(columns), duplicates.select(columns), fps.with_columns(pl.lit(LOG_ID).alias("log_id")).select(columns)])
+    dts = pl.concat(
+        [
+            moved.select(columns),
+            duplicates.select(columns),
+            fps.with_columns(pl.lit(LOG_ID).alias("log_id")).select(columns),
+        ]
+    )
     # Scores: better for smaller noise.
     noise = np.concatenate([sigma, np.full(duplicates.height, 1.0), np.full(num_fp, 2.0)])
     score = np.clip(rng.normal(0.9 - 0.2 * noise, 0.15), 0.01, 1.0)
@@ -107,4 +121,6 @@ def perturbed_detections(gts: pl.DataFrame, seed: int, tied_scores: bool = True)
             "score": rng.permutation(np.linspace(0.2, 0.99, k)),
         }
     )
-    return pl.concat([dts.select(av2.DTS_COLUMNS), cones.select(av2.DTS_COLUMNS)]).sample(fraction=1.0, shuffle=True, seed=seed)
+    return pl.concat([dts.select(av2.DTS_COLUMNS), cones.select(av2.DTS_COLUMNS)]).sample(
+        fraction=1.0, shuffle=True, seed=seed
+    )

@@ -47,4 +47,8 @@ def main(case: Path, n_jobs: int, dataset_dir: Path | None) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) > 2 else 2, Path(sys.argv[3]) if len(sys.argv) > 3 else None)
+    main(
+        Path(sys.argv[1]),
+        int(sys.argv[2]) if len(sys.argv) > 2 else 2,
+        Path(sys.argv[3]) if len(sys.argv) > 3 else None,
+    )

@@ -108,6 +108,7 @@ AV2_API = VenvSpec(
     import_check="import av2.evaluation.detection.eval, av2.evaluation.detection.utils",
 )
 
+
 def venv_python(spec: VenvSpec) -> Path:
     """The interpreter of the venv (which may not exist yet)."""
     return spec.path / "bin" / "python"

@@ -48,7 +48,15 @@ def command(tool: str) -> list[str]:
     if tool == "lint-imports":
         return [binary, config]
     if tool == "mypy":
-        return [binary, "--config-file", config, "--strict", "--cache-dir", os.devnull, *(a for p in STRICT_PACKAGES for a in ("-p", p))]
+        return [
+            binary,
+            "--config-file",
+            config,
+            "--strict",
+            "--cache-dir",
+            os.devnull,
+            *(a for p in STRICT_PACKAGES for a in ("-p", p)),
+        ]
     raise SystemExit(f"unknown checker {tool!r}: lint-imports or mypy")
 
 

@@ -125,8 +125,15 @@ def make_case(
         gts: list[dict[str, Any]] = []
         preds: list[dict[str, Any]] = []
 
-        def add_gt(name: str, centre: list[float], size: list[float], rotation: list[float], velocity: list[float],
-                   attribute: str, num_pts: int) -> None:
+        def add_gt(
+            name: str,
+            centre: list[float],
+            size: list[float],
+            rotation: list[float],
+            velocity: list[float],
+            attribute: str,
+            num_pts: int,
+        ) -> None:
             gts.append(
                 {
                     "sample_token": token,
@@ -142,8 +149,16 @@ def make_case(
                 }
             )
 
-        def add_pred(name: str, centre: list[float], size: list[float], rotation: list[float], velocity: list[float],
-                     attribute: str, score: float, **extra: Any) -> None:
+        def add_pred(
+            name: str,
+            centre: list[float],
+            size: list[float],
+            rotation: list[float],
+            velocity: list[float],
+            attribute: str,
+            score: float,
+            **extra: Any,
+        ) -> None:
             preds.append(
                 {
                     "sample_token": token,
@@ -178,18 +193,30 @@ def make_case(
                 }
                 racks.append(rack)
                 for _ in range(int(rng.integers(1, 4))):
-                    local = np.array([rng.uniform(-0.45, 0.45) * rack["size"][1], rng.uniform(-0.45, 0.45) * rack["size"][0]])
+                    local = np.array(
+                        [rng.uniform(-0.45, 0.45) * rack["size"][1], rng.uniform(-0.45, 0.45) * rack["size"][0]]
+                    )
                     c, s = math.cos(yaw), math.sin(yaw)
-                    centre = [rack["translation"][0] + c * local[0] - s * local[1],
-                              rack["translation"][1] + s * local[0] + c * local[1], 0.6]
+                    centre = [
+                        rack["translation"][0] + c * local[0] - s * local[1],
+                        rack["translation"][1] + s * local[0] + c * local[1],
+                        0.6,
+                    ]
                     name = "bicycle" if rng.random() < 0.7 else "motorcycle"
                     size = [float(v) for v in np.array(CLASS_SIZES[name]) * rng.uniform(0.9, 1.1, 3)]
                     rotation = _quaternion(rng, yaw + math.pi / 2)
                     add_gt(name, centre, size, rotation, [0.0, 0.0], "cycle.without_rider", int(rng.integers(1, 50)))
                     if rng.random() < 0.8:
                         jitter = rng.normal(0, 0.2, 2)
-                        add_pred(name, [centre[0] + float(jitter[0]), centre[1] + float(jitter[1]), 0.6], size, rotation,
-                                 [0.0, 0.0], "cycle.without_rider", score_for(0.6))
+                        add_pred(
+                            name,
+                            [centre[0] + float(jitter[0]), centre[1] + float(jitter[1]), 0.6],
+                            size,
+                            rotation,
+                            [0.0, 0.0],
+                            "cycle.without_rider",
+                            score_for(0.6),
+                        )
             bike_racks[token] = racks
 
         num_gt = int(rng.poisson(gt_per_sample))
@@ -222,16 +249,21 @@ def make_case(
                 else:
                     radius = abs(float(rng.normal(0, 0.3 + 1.5 * (1 - quality))))
                 angle = float(rng.uniform(-math.pi, math.pi))
-                p_centre = [centre[0] + radius * math.cos(angle), centre[1] + radius * math.sin(angle),
-                            centre[2] + float(rng.normal(0, 0.2))]
+                p_centre = [
+                    centre[0] + radius * math.cos(angle),
+                    centre[1] + radius * math.sin(angle),
+                    centre[2] + float(rng.normal(0, 0.2)),
+                ]
                 p_size = [float(v) for v in np.array(size) * np.exp(rng.normal(0, 0.15, 3))]
                 p_yaw = _yaw(rotation) + float(rng.normal(0, 0.3))
                 if name == "barrier" and rng.random() < 0.3:
                     p_yaw += math.pi
                 elif rng.random() < 0.05:
                     p_yaw += math.pi
-                p_velocity = [float(v) for v in np.array(velocity if not math.isnan(velocity[0]) else [0.0, 0.0])
-                              + rng.normal(0, 1, 2)]
+                p_velocity = [
+                    float(v)
+                    for v in np.array(velocity if not math.isnan(velocity[0]) else [0.0, 0.0]) + rng.normal(0, 1, 2)
+                ]
                 if rng.random() < 0.03:
                     p_velocity = [math.nan, math.nan]
                 p_name = name if rng.random() < 0.93 else CLASSES[int(rng.integers(0, len(CLASSES)))]
@@ -251,9 +283,16 @@ def make_case(
             size = [float(v) for v in np.array(CLASS_SIZES[name]) * rng.uniform(0.8, 1.2, 3)]
             choices = CLASS_ATTRIBUTES[name]
             extra = {"num_pts": 0} if rng.random() < 0.01 else {}
-            add_pred(name, centre, size, _quaternion(rng, float(rng.uniform(-math.pi, math.pi))),
-                     [float(v) for v in rng.normal(0, 2, 2)], str(rng.choice(choices)) if choices else "",
-                     float(rng.beta(1.2, 5)), **extra)
+            add_pred(
+                name,
+                centre,
+                size,
+                _quaternion(rng, float(rng.uniform(-math.pi, math.pi))),
+                [float(v) for v in rng.normal(0, 2, 2)],
+                str(rng.choice(choices)) if choices else "",
+                float(rng.beta(1.2, 5)),
+                **extra,
+            )
 
         order = rng.permutation(len(preds))
         gt_results[token] = gts

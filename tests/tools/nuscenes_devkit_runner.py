@@ -60,8 +60,9 @@ def run_case(case_dir: Path) -> dict[str, Any]:
     gt = json.loads((case_dir / "gt.json").read_text())
     pred_boxes, meta = load_prediction(str(case_dir / "pred.json"), cfg.max_boxes_per_sample, DetectionBox)
     gt_boxes = EvalBoxes.deserialize(gt["results"], DetectionBox)
-    assert set(pred_boxes.sample_tokens) == set(gt_boxes.sample_tokens), \
+    assert set(pred_boxes.sample_tokens) == set(gt_boxes.sample_tokens), (
         "Samples in split doesn't match samples in predictions."
+    )
     nusc = TableStub(gt)
     pred_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, pred_boxes), cfg.class_range)
     gt_boxes = filter_eval_boxes(nusc, add_center_dist(nusc, gt_boxes), cfg.class_range)

@@ -69,15 +69,33 @@ class StateVector2D:
 
 # nuplan/common/actor_state/vehicle_parameters.py
 class VehicleParameters:
-    def __init__(self, width, front_length, rear_length, cog_position_from_rear_axle, wheel_base, vehicle_name, vehicle_type, height=None):
+    def __init__(
+        self,
+        width,
+        front_length,
+        rear_length,
+        cog_position_from_rear_axle,
+        wheel_base,
+        vehicle_name,
+        vehicle_type,
+        height=None,
+    ):
         self.width, self.front_length, self.rear_length = width, front_length, rear_length
         self.wheel_base, self.length = wheel_base, front_length + rear_length
         self.cog_position_from_rear_axle, self.height = cog_position_from_rear_axle, height
         self.vehicle_name, self.vehicle_type = vehicle_name, vehicle_type
 
     def __reduce__(self):
-        return self.__class__, (self.width, self.front_length, self.rear_length, self.cog_position_from_rear_axle,
-                                self.wheel_base, self.vehicle_name, self.vehicle_type, self.height)  # fmt: skip
+        return self.__class__, (
+            self.width,
+            self.front_length,
+            self.rear_length,
+            self.cog_position_from_rear_axle,
+            self.wheel_base,
+            self.vehicle_name,
+            self.vehicle_type,
+            self.height,
+        )
 
     @property
     def rear_axle_to_center(self) -> float:
@@ -86,8 +104,11 @@ class VehicleParameters:
 
 def _translate(pose: StateSE2, lon: float, lat: float = 0.0) -> StateSE2:
     half_pi = np.pi / 2.0  # translate_longitudinally_and_laterally
-    return StateSE2(pose.x + lat * np.cos(pose.heading + half_pi) + lon * np.cos(pose.heading),
-                    pose.y + lat * np.sin(pose.heading + half_pi) + lon * np.sin(pose.heading), pose.heading)  # fmt: skip
+    return StateSE2(
+        pose.x + lat * np.cos(pose.heading + half_pi) + lon * np.cos(pose.heading),
+        pose.y + lat * np.sin(pose.heading + half_pi) + lon * np.sin(pose.heading),
+        pose.heading,
+    )
 
 
 # nuplan/common/actor_state/oriented_box.py
@@ -98,7 +119,9 @@ class OrientedBox:
     @cached_property
     def geometry(self) -> shapely.Polygon:
         hl, hw = self._length / 2.0, self._width / 2.0
-        corners = [_translate(self._center, lon, lat) for lon, lat in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]  # FL, RL, RR, FR
+        corners = [
+            _translate(self._center, lon, lat) for lon, lat in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
+        ]  # FL, RL, RR, FR
         return shapely.Polygon([(c.x, c.y) for c in corners])
 
 
@@ -115,8 +138,15 @@ class CarFootprint(OrientedBox):
 
 # nuplan/common/actor_state/dynamic_car_state.py
 class DynamicCarState:
-    def __init__(self, rear_axle_to_center_dist, rear_axle_velocity_2d, rear_axle_acceleration_2d, angular_velocity=0.0,
-                 angular_acceleration=0.0, tire_steering_rate=0.0):  # fmt: skip
+    def __init__(
+        self,
+        rear_axle_to_center_dist,
+        rear_axle_velocity_2d,
+        rear_axle_acceleration_2d,
+        angular_velocity=0.0,
+        angular_acceleration=0.0,
+        tire_steering_rate=0.0,
+    ):
         self._rear_axle_to_center_dist = rear_axle_to_center_dist
         self._angular_velocity, self._angular_acceleration = angular_velocity, angular_acceleration
         self._rear_axle_velocity_2d, self._rear_axle_acceleration_2d = rear_axle_velocity_2d, rear_axle_acceleration_2d
@@ -127,7 +157,11 @@ class DynamicCarState:
 class EgoState:
     def __init__(self, car_footprint, dynamic_car_state, tire_steering_angle, is_in_auto_mode, time_point):
         self._car_footprint, self._tire_steering_angle = car_footprint, tire_steering_angle
-        self._is_in_auto_mode, self._time_point, self._dynamic_car_state = is_in_auto_mode, time_point, dynamic_car_state
+        self._is_in_auto_mode, self._time_point, self._dynamic_car_state = (
+            is_in_auto_mode,
+            time_point,
+            dynamic_car_state,
+        )
 
     @classmethod
     def build_from_rear_axle(cls, state: np.ndarray, time_us: int, touch_rear_axle: bool) -> EgoState:
@@ -136,8 +170,14 @@ class EgoState:
         footprint = CarFootprint(_translate(StateSE2(*state[:3]), vehicle.rear_axle_to_center), vehicle)
         if touch_rear_axle:
             footprint.rear_axle  # noqa: B018 -- fills the cached_property, as PDM-Closed does
-        dynamic = DynamicCarState(float(vehicle.rear_axle_to_center), StateVector2D(*state[3:5]), StateVector2D(*state[5:7]),
-                                  angular_velocity=state[9], angular_acceleration=state[10], tire_steering_rate=state[8])  # fmt: skip
+        dynamic = DynamicCarState(
+            float(vehicle.rear_axle_to_center),
+            StateVector2D(*state[3:5]),
+            StateVector2D(*state[5:7]),
+            angular_velocity=state[9],
+            angular_acceleration=state[10],
+            tire_steering_rate=state[8],
+        )
         return cls(footprint, dynamic, state[7], True, TimePoint(int(time_us)))
 
 
@@ -174,7 +214,12 @@ class SceneObjectMetadata:
 
 class SceneObject:
     def __init__(self, tracked_object_type, oriented_box, metadata) -> None:
-        self._metadata, self.instance_token, self._tracked_object_type, self._box = metadata, None, tracked_object_type, oriented_box
+        self._metadata, self.instance_token, self._tracked_object_type, self._box = (
+            metadata,
+            None,
+            tracked_object_type,
+            oriented_box,
+        )
 
 
 class StaticObject(SceneObject):
@@ -378,7 +423,9 @@ _register("navsim.planning.metric_caching.metric_cache", MapParameters)
 
 
 def _ego_trajectory(times_us: np.ndarray, states: np.ndarray) -> InterpolatedTrajectory:
-    return InterpolatedTrajectory([EgoState.build_from_rear_axle(s, t, touch_rear_axle=False) for t, s in zip(times_us, states)])
+    return InterpolatedTrajectory(
+        [EgoState.build_from_rear_axle(s, t, touch_rear_axle=False) for t, s in zip(times_us, states)]
+    )
 
 
 def _frames(scene: dict[str, Any]) -> list[DetectionsTracks]:
@@ -403,20 +450,36 @@ def build_cache(scene: dict[str, Any], path: Path) -> Any:
     frames = _frames(scene)
     observation = PDMObservation(frames, scene["red"] if v2 else None)
     ego = EgoState.build_from_rear_axle(scene["initial"], scene["timestamp_us"], touch_rear_axle=True)
-    drivable = PDMDrivableMap([t for t, _, _ in scene["drivable"]], [SemanticMapLayer(SEMANTIC_LAYER[k]) for _, k, _ in scene["drivable"]],
-                              [g for _, _, g in scene["drivable"]])  # fmt: skip
+    drivable = PDMDrivableMap(
+        [t for t, _, _ in scene["drivable"]],
+        [SemanticMapLayer(SEMANTIC_LAYER[k]) for _, k, _ in scene["drivable"]],
+        [g for _, _, g in scene["drivable"]],
+    )
     centerline = PDMPath([StateSE2(*p) for p in scene["centerline"]])
-    common = dict(file_path=path, trajectory=_ego_trajectory(scene["reference_times_us"], scene["reference_states"]), ego_state=ego,
-                  observation=observation, centerline=centerline, route_lane_ids=list(scene["route_lane_ids"]), drivable_area_map=drivable)  # fmt: skip
+    common = dict(
+        file_path=path,
+        trajectory=_ego_trajectory(scene["reference_times_us"], scene["reference_states"]),
+        ego_state=ego,
+        observation=observation,
+        centerline=centerline,
+        route_lane_ids=list(scene["route_lane_ids"]),
+        drivable_area_map=drivable,
+    )
     if not v2:
         return MetricCacheV1(**common)
     human = None if scene["human"] is None else Trajectory(np.asarray(scene["human"], dtype=np.float64))
     return MetricCacheV2(
-        log_name=scene["log_name"], timepoint=TimePoint(scene["timestamp_us"]), scene_type=SceneFrameType(scene["scene_type"]),
-        human_trajectory=human, past_human_trajectory=_ego_trajectory(scene["history_times_us"], scene["history_states"]),
-        past_detections_tracks=[], current_tracked_objects=frames[:1], future_tracked_objects=frames[1:],
-        map_parameters=MapParameters("/maps", "nuplan-maps-v1.0", "us-nv-las-vegas-strip"), **common,
-    )  # fmt: skip
+        log_name=scene["log_name"],
+        timepoint=TimePoint(scene["timestamp_us"]),
+        scene_type=SceneFrameType(scene["scene_type"]),
+        human_trajectory=human,
+        past_human_trajectory=_ego_trajectory(scene["history_times_us"], scene["history_states"]),
+        past_detections_tracks=[],
+        current_tracked_objects=frames[:1],
+        future_tracked_objects=frames[1:],
+        map_parameters=MapParameters("/maps", "nuplan-maps-v1.0", "us-nv-las-vegas-strip"),
+        **common,
+    )
 
 
 def write(spec: dict[str, Any], out: Path) -> None:
@@ -431,9 +494,21 @@ def write(spec: dict[str, Any], out: Path) -> None:
     (out / "metadata").mkdir(parents=True, exist_ok=True)
     (out / "metadata" / "metric_cache.csv").write_text("file_name\n" + "\n".join(rows) + "\n")
     if spec.get("submission"):
-        output = {token: Trajectory(np.asarray(poses, dtype=np.float32), TrajectorySampling(num_poses=8, time_horizon=4.0, interval_length=0.5))
-                  for token, poses in spec["submission"].items()}  # fmt: skip
-        submission = {"team_name": "t", "authors": ["a"], "email": "e", "institution": "i", "country / region": "c", "predictions": [output]}
+        output = {
+            token: Trajectory(
+                np.asarray(poses, dtype=np.float32),
+                TrajectorySampling(num_poses=8, time_horizon=4.0, interval_length=0.5),
+            )
+            for token, poses in spec["submission"].items()
+        }
+        submission = {
+            "team_name": "t",
+            "authors": ["a"],
+            "email": "e",
+            "institution": "i",
+            "country / region": "c",
+            "predictions": [output],
+        }
         with open(out / "submission.pkl", "wb") as file:
             pickle.dump(submission, file)
 

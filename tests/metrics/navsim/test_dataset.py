@@ -26,10 +26,25 @@ SPEED = 5.0
 def _road(map_id: str = "m") -> list[MapElement]:
     lanes = []
     for i, (x0, x1) in enumerate([(-100, 0), (0, 100), (100, 200)]):
-        lanes.append(MapElement(map_id, f"lane-{i}", "lane", shapely.box(x0, -2, x1, 2), centerline=shapely.LineString([(x0, 0), (x1, 0)]),
-                                successors=(f"lane-{i + 1}",) if i < 2 else (), parent_id="rb"))  # fmt: skip
-    lanes.append(MapElement(map_id, "left", "lane", shapely.box(-100, 2, 200, 6), centerline=shapely.LineString([(-100, 4), (200, 4)])))
-    connector = MapElement(map_id, "conn", "lane_connector", shapely.box(30, -2, 35, 2), centerline=shapely.LineString([(30, 0), (35, 0)]))
+        lanes.append(
+            MapElement(
+                map_id,
+                f"lane-{i}",
+                "lane",
+                shapely.box(x0, -2, x1, 2),
+                centerline=shapely.LineString([(x0, 0), (x1, 0)]),
+                successors=(f"lane-{i + 1}",) if i < 2 else (),
+                parent_id="rb",
+            )
+        )
+    lanes.append(
+        MapElement(
+            map_id, "left", "lane", shapely.box(-100, 2, 200, 6), centerline=shapely.LineString([(-100, 4), (200, 4)])
+        )
+    )
+    connector = MapElement(
+        map_id, "conn", "lane_connector", shapely.box(30, -2, 35, 2), centerline=shapely.LineString([(30, 0), (35, 0)])
+    )
     far = MapElement(map_id, "far", "roadblock", shapely.box(900, 0, 950, 10))
     return [MapElement(map_id, "rb", "roadblock", shapely.box(-100, -6, 200, 6)), *lanes, connector, far]
 
@@ -42,15 +57,31 @@ def _scene(n: int = 14, car_at: float | None = None, red: bool = False) -> list[
         future = np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
         boxes = ()
         if car_at is not None:  # a parked car, in the ego frame of each sample
-            boxes = (Box3D(f"{token}-car", "car-1", "car", "vehicle", [car_at - x, 0.0, 0.8], [4.5, 2.0, 1.6], 0.0, [0.0, 0.0]),)
-        samples.append(Sample(
-            token=token, dataset="synthetic", split="test", scene_token="scene", log_name="log", map_location="town",
-            timestamp_us=1_630_000_000_700_000 + 500_000 * i, frame_index=i,
-            ego=EgoState(Pose([x, 0.0, 0.0], quaternion_from_yaw(0.0)), [SPEED, 0.0], [0.0, 0.0], 0.0),
-            prev_token=tokens[i - 1] if i else None, next_token=tokens[i + 1] if i + 1 < n else None, map_id="m",
-            ego_future=Trajectory(future, np.ones(8, bool)), route_lane_ids=("lane-0", "lane-1", "lane-2", "conn"), boxes=boxes,
-            traffic_lights=(TrafficLight("conn", "red" if red else "green"),),
-        ))  # fmt: skip
+            boxes = (
+                Box3D(
+                    f"{token}-car", "car-1", "car", "vehicle", [car_at - x, 0.0, 0.8], [4.5, 2.0, 1.6], 0.0, [0.0, 0.0]
+                ),
+            )
+        samples.append(
+            Sample(
+                token=token,
+                dataset="synthetic",
+                split="test",
+                scene_token="scene",
+                log_name="log",
+                map_location="town",
+                timestamp_us=1_630_000_000_700_000 + 500_000 * i,
+                frame_index=i,
+                ego=EgoState(Pose([x, 0.0, 0.0], quaternion_from_yaw(0.0)), [SPEED, 0.0], [0.0, 0.0], 0.0),
+                prev_token=tokens[i - 1] if i else None,
+                next_token=tokens[i + 1] if i + 1 < n else None,
+                map_id="m",
+                ego_future=Trajectory(future, np.ones(8, bool)),
+                route_lane_ids=("lane-0", "lane-1", "lane-2", "conn"),
+                boxes=boxes,
+                traffic_lights=(TrafficLight("conn", "red" if red else "green"),),
+            )
+        )
     return samples
 
 
@@ -78,7 +109,9 @@ def test_inputs_from_the_store(tmp_path):
 def test_expert_scores_on_the_store(tmp_path):
     inputs = load_inputs(_dataset(tmp_path, car_at=60.0), ["s0", "s2"], NavsimVersion.V1)
     reference = reference_poses(inputs.initial_states[:, :3], inputs.expert[:, None], inputs.timestamp_us)[:, 0]
-    out = score_trajectories(inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V1)
+    out = score_trajectories(
+        inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V1
+    )
     # s0: the car's rear (57.75 m) stays ahead of the front at 4 s (24.05 m): all 1
     assert out.score[0] == 1.0
     # s2 starts at x = 5: the front reaches 29.05 m, no collision; TTC stays clear (gap > 9 m * ...)
@@ -106,7 +139,9 @@ def test_v2_inputs_history_and_red_lights(tmp_path):
     assert inputs.scenes.observation.boxes.shape[1] == 41
     assert inputs.previous_tokens == ("s3",)
     reference = reference_poses(inputs.initial_states[:, :3], inputs.expert[:, None], inputs.timestamp_us)[:, 0]
-    out = score_trajectories(inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V2)
+    out = score_trajectories(
+        inputs.initial_states, inputs.timestamp_us, inputs.expert, reference, inputs.scenes, NavsimVersion.V2
+    )
     # the ego's front reaches the red connector at x = 30 after 3.2 s; the human does too, but the
     # human filter is not applied here
     assert out.sub_scores["traffic_light_compliance"][0] == 0.0
@@ -120,7 +155,18 @@ def test_cli_eval_navsim(tmp_path):
     reference = Prediction("s2", np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1))
     write_run(tmp_path / "ref", RunInfo(model="pdm-closed"), [reference])
     runner = CliRunner()
-    args = ["eval", "navsim", "--data", str(ds.root), "--pred", str(tmp_path / "run"), "--version", "v1", "--out", str(tmp_path / "out")]
+    args = [
+        "eval",
+        "navsim",
+        "--data",
+        str(ds.root),
+        "--pred",
+        str(tmp_path / "run"),
+        "--version",
+        "v1",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     planned = runner.invoke(app, args)
     # without --reference, EP is normalised by the PDM-Closed planner run on the same data
     assert planned.exit_code == 0, planned.output
@@ -130,7 +176,11 @@ def test_cli_eval_navsim(tmp_path):
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert report["protocol"] == "navsim" and report["protocol_version"] == "v1.1"
     rules = report["extra"]["official_rules"]
-    assert rules["navsim"].startswith("v1.1") and "not NAVSIM's PDM-Closed" in rules["ep_reference"] and "ec_pairing" not in rules
+    assert (
+        rules["navsim"].startswith("v1.1")
+        and "not NAVSIM's PDM-Closed" in rules["ep_reference"]
+        and "ec_pairing" not in rules
+    )
     # told to stand still at 5 m/s, the tracked ego brakes over a few metres; the reference drives 20 m
     assert 0.0 < report["summary"]["ep"] < 40.0
     assert report["summary"]["nc"] == 100.0
@@ -148,14 +198,30 @@ def test_cli_eval_navsim_v2_with_extended_comfort(tmp_path):
     straight = np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
     write_run(tmp_path / "run", RunInfo(model="cv"), [Prediction(t, straight) for t in ("s3", "s4", "s5")])
     write_run(tmp_path / "ref", RunInfo(model="pdm-closed"), [Prediction(t, straight) for t in ("s3", "s4", "s5")])
-    args = ["eval", "navsim", "--data", str(ds.root), "--pred", str(tmp_path / "run"), "--reference", str(tmp_path / "ref"),
-            "--version", "v2", "--out", str(tmp_path / "out")]  # fmt: skip
+    args = [
+        "eval",
+        "navsim",
+        "--data",
+        str(ds.root),
+        "--pred",
+        str(tmp_path / "run"),
+        "--reference",
+        str(tmp_path / "ref"),
+        "--version",
+        "v2",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
     assert report["protocol_version"] == "v2" and report["summary"]["epdms"] == 100.0
     rules = report["extra"]["official_rules"]
-    assert rules["navsim"].startswith("v2") and "LogReplayTrafficAgents" in rules["traffic"] and "prev_token" in rules["ec_pairing"]
+    assert (
+        rules["navsim"].startswith("v2")
+        and "LogReplayTrafficAgents" in rules["traffic"]
+        and "prev_token" in rules["ec_pairing"]
+    )
     table = pl.read_parquet(tmp_path / "out" / "per_sample.parquet")
     # s3's predecessor s2 has no prediction: EC NaN and its weight dropped; s4, s5 compare with s3, s4
     assert table["two_frame_extended_comfort"].to_list()[1:] == [1.0, 1.0]
@@ -171,7 +237,9 @@ def test_navtest_tokens_need_three_previous_samples_and_a_full_future(tmp_path, 
 
     scene = scene_factory("scene-n", n=7)
     # frame 5 lacks its last future pose; frames 0-2 lack history
-    scene[5] = dataclasses.replace(scene[5], ego_future=Trajectory(scene[5].ego_future.poses, np.arange(FUTURE_STEPS) < 7))
+    scene[5] = dataclasses.replace(
+        scene[5], ego_future=Trajectory(scene[5].ego_future.poses, np.arange(FUTURE_STEPS) < 7)
+    )
     with DatasetWriter(tmp_path, SourceInfo("synthetic", "t")) as w:
         w.write_scene("scene-n", scene)
     assert navtest_tokens(Dataset(tmp_path)) == ["scene-n-t3", "scene-n-t4", "scene-n-t6"]
@@ -188,7 +256,17 @@ def test_keyframes_after_the_last_sample_come_from_its_box_futures(tmp_path):
     samples = []
     for sample in _scene(n=4):
         future = Trajectory(np.stack([gap + SPEED * k, np.zeros(8), np.zeros(8)], axis=-1), np.ones(8, bool))
-        car = Box3D(f"{sample.token}-lead", "lead", "car", "vehicle", [gap, 0.0, 0.8], [4.5, 2.0, 1.6], 0.0, [SPEED, 0.0], future=future)
+        car = Box3D(
+            f"{sample.token}-lead",
+            "lead",
+            "car",
+            "vehicle",
+            [gap, 0.0, 0.8],
+            [4.5, 2.0, 1.6],
+            0.0,
+            [SPEED, 0.0],
+            future=future,
+        )
         samples.append(dataclasses.replace(sample, boxes=(car,)))
     root = tmp_path / "ds"
     with DatasetWriter(root, SourceInfo("synthetic", "navsim-test")) as writer:
@@ -204,7 +282,11 @@ def test_keyframes_after_the_last_sample_come_from_its_box_futures(tmp_path):
 
     from cmmi_bench.metrics.navsim.dataset import evaluate
 
-    row = evaluate(Dataset(root), None, {last.token: last.ego_future.poses}, NavsimVersion.V1).per_scene().row(0, named=True)
+    row = (
+        evaluate(Dataset(root), None, {last.token: last.ego_future.poses}, NavsimVersion.V1)
+        .per_scene()
+        .row(0, named=True)
+    )
     assert row["no_at_fault_collisions"] == 1.0 and row["time_to_collision_within_bound"] == 1.0
 
 
@@ -219,5 +301,7 @@ def test_scores_and_their_order_do_not_depend_on_chunks_or_executor_order():
     whole = evaluate(data, None, None, NavsimVersion.V2, progress=False).per_scene()
     tokens = whole["token"].to_list()
     assert tokens == sorted(tokens)
-    small = evaluate(data, None, None, NavsimVersion.V2, chunk_scenes=7, executor=LocalExecutor(workers=2), progress=False).per_scene()
+    small = evaluate(
+        data, None, None, NavsimVersion.V2, chunk_scenes=7, executor=LocalExecutor(workers=2), progress=False
+    ).per_scene()
     assert small.equals(whole)

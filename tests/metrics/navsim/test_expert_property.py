@@ -56,7 +56,9 @@ def _check(tmp_path: Path, scenes: int, expected_tokens: int) -> None:
     for version in NavsimVersion:
         scored, faults = _expert_faults(dataset, version)
         assert scored == expected_tokens  # every frame with history and a 4 s future is a NAVSIM scene
-        assert not faults, f"{version.value}: the expert is at fault in {sum(map(len, faults.values()))} scenes: {faults}"
+        assert not faults, (
+            f"{version.value}: the expert is at fault in {sum(map(len, faults.values()))} scenes: {faults}"
+        )
 
 
 def test_expert_is_never_at_fault(tmp_path):

@@ -25,7 +25,13 @@ def test_corners_rotate_with_heading_about_the_rear_axle():
     state = np.zeros((1, 11))
     state[0, :3] = [10.0, 20.0, np.pi / 2]
     corners = ego_corners(state)[0]
-    expected = [[10 - 1.1485, 20 + 4.049], [10 - 1.1485, 20 - 1.127], [10 + 1.1485, 20 - 1.127], [10 + 1.1485, 20 + 4.049], [10, 21.461]]
+    expected = [
+        [10 - 1.1485, 20 + 4.049],
+        [10 - 1.1485, 20 - 1.127],
+        [10 + 1.1485, 20 - 1.127],
+        [10 + 1.1485, 20 + 4.049],
+        [10, 21.461],
+    ]
     np.testing.assert_allclose(corners, expected, atol=1e-12)
 
 

@@ -44,11 +44,26 @@ TOKENS = {NavsimVersion.V1: ["s2", "s3", "s4", "s5", "s6"], NavsimVersion.V2: ["
 
 
 def _road() -> list[MapElement]:
-    lanes = [MapElement("m", f"lane-{i}", "lane", shapely.box(x0, -2, x1, 2), centerline=shapely.LineString([(x0, 0), (x1, 0)]),
-                        successors=(f"lane-{i + 1}",) if i < 2 else (), parent_id="rb")
-             for i, (x0, x1) in enumerate([(-100, 0), (0, 100), (100, 200)])]  # fmt: skip
-    lanes.append(MapElement("m", "left", "lane", shapely.box(-100, 2, 200, 6), centerline=shapely.LineString([(-100, 4), (200, 4)])))
-    connector = MapElement("m", "conn", "lane_connector", shapely.box(45, -2, 50, 2), centerline=shapely.LineString([(45, 0), (50, 0)]))
+    lanes = [
+        MapElement(
+            "m",
+            f"lane-{i}",
+            "lane",
+            shapely.box(x0, -2, x1, 2),
+            centerline=shapely.LineString([(x0, 0), (x1, 0)]),
+            successors=(f"lane-{i + 1}",) if i < 2 else (),
+            parent_id="rb",
+        )
+        for i, (x0, x1) in enumerate([(-100, 0), (0, 100), (100, 200)])
+    ]
+    lanes.append(
+        MapElement(
+            "m", "left", "lane", shapely.box(-100, 2, 200, 6), centerline=shapely.LineString([(-100, 4), (200, 4)])
+        )
+    )
+    connector = MapElement(
+        "m", "conn", "lane_connector", shapely.box(45, -2, 50, 2), centerline=shapely.LineString([(45, 0), (50, 0)])
+    )
     crossing = MapElement("m", "x", "intersection", shapely.box(40, -6, 55, 6))
     return [MapElement("m", "rb", "roadblock", shapely.box(-100, -6, 200, 6)), *lanes, connector, crossing]
 
@@ -59,19 +74,51 @@ def _samples() -> list[Sample]:
     for i, token in enumerate(tokens):
         x = SPEED * 0.5 * i
         boxes = (
-            Box3D(f"{token}-car", "car-1", "car", "vehicle", [40.0 - x, 4.0, 0.8], [4.5, 2.0, 1.6], 0.0, [0.0, 0.0]),  # parked, left lane
-            Box3D(f"{token}-van", "van-1", "car", "vehicle", [8.0 + 1.0 * 0.5 * i - x, 4.0, 0.8], [4.8, 2.0, 1.8], 0.05, [6.0, 0.0]),
-            Box3D(f"{token}-cone", "cone-1", "traffic_cone", "traffic_cone", [30.0 - x, -3.0, 0.3], [0.4, 0.4, 0.6], 0.3, [0.0, 0.0]),
+            Box3D(
+                f"{token}-car", "car-1", "car", "vehicle", [40.0 - x, 4.0, 0.8], [4.5, 2.0, 1.6], 0.0, [0.0, 0.0]
+            ),  # parked, left lane
+            Box3D(
+                f"{token}-van",
+                "van-1",
+                "car",
+                "vehicle",
+                [8.0 + 1.0 * 0.5 * i - x, 4.0, 0.8],
+                [4.8, 2.0, 1.8],
+                0.05,
+                [6.0, 0.0],
+            ),
+            Box3D(
+                f"{token}-cone",
+                "cone-1",
+                "traffic_cone",
+                "traffic_cone",
+                [30.0 - x, -3.0, 0.3],
+                [0.4, 0.4, 0.6],
+                0.3,
+                [0.0, 0.0],
+            ),
         )
         future = np.stack([SPEED * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
-        out.append(Sample(
-            token=token, dataset="synthetic", split="test", scene_token="scene", log_name="log-a", map_location="town",
-            timestamp_us=1_630_000_000_700_000 + 500_000 * i, frame_index=i,
-            ego=EgoState(Pose([x, 0.0, 0.0], quaternion_from_yaw(0.0)), [SPEED, 0.0], [0.2, 0.0], 0.0),
-            prev_token=tokens[i - 1] if i else None, next_token=tokens[i + 1] if i + 1 < N_SAMPLES else None, map_id="m",
-            ego_future=Trajectory(future, np.ones(8, bool)), route_lane_ids=("lane-0", "lane-1", "lane-2", "conn"), boxes=boxes,
-            traffic_lights=(TrafficLight("conn", "red" if i >= 6 else "green"),),
-        ))  # fmt: skip
+        out.append(
+            Sample(
+                token=token,
+                dataset="synthetic",
+                split="test",
+                scene_token="scene",
+                log_name="log-a",
+                map_location="town",
+                timestamp_us=1_630_000_000_700_000 + 500_000 * i,
+                frame_index=i,
+                ego=EgoState(Pose([x, 0.0, 0.0], quaternion_from_yaw(0.0)), [SPEED, 0.0], [0.2, 0.0], 0.0),
+                prev_token=tokens[i - 1] if i else None,
+                next_token=tokens[i + 1] if i + 1 < N_SAMPLES else None,
+                map_id="m",
+                ego_future=Trajectory(future, np.ones(8, bool)),
+                route_lane_ids=("lane-0", "lane-1", "lane-2", "conn"),
+                boxes=boxes,
+                traffic_lights=(TrafficLight("conn", "red" if i >= 6 else "green"),),
+            )
+        )
     return out
 
 
@@ -100,7 +147,9 @@ def _trajectories(tokens: list[str]) -> dict[str, np.ndarray]:
 def _scene_spec(ds: Dataset, tokens: list[str], version: NavsimVersion) -> list[dict]:
     """What the metric cache stores, from the same converted data the `--data` path scores."""
     inputs = navsim_dataset.load_inputs(ds, tokens, version)
-    planner = PlannerInputs(inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights)
+    planner = PlannerInputs(
+        inputs.initial_states, inputs.scenes, inputs.object_velocity, inputs.speed_limit_mps, inputs.red_lights
+    )
     plan = plan_pdm_closed(planner, version).poses  # what `--data` normalises EP by
     obs, drivable = inputs.scenes.observation, inputs.scenes.drivable
     layer_names = [layer.value for layer in DrivableLayer]
@@ -117,8 +166,14 @@ def _scene_spec(ds: Dataset, tokens: list[str], version: NavsimVersion) -> list[
             objects = []
             for n in np.flatnonzero(obs.present[b, t]):
                 speed, heading = obs.first_speed[b, n], obs.first_heading[b, n]
-                objects.append((f"obj-{n}", obs.boxes[b, t, n].tolist(), VEHICLE if obs.is_agent[b, n] else TRAFFIC_CONE,
-                                (speed * np.cos(heading), speed * np.sin(heading))))  # fmt: skip
+                objects.append(
+                    (
+                        f"obj-{n}",
+                        obs.boxes[b, t, n].tolist(),
+                        VEHICLE if obs.is_agent[b, n] else TRAFFIC_CONE,
+                        (speed * np.cos(heading), speed * np.sin(heading)),
+                    )
+                )
             frames.append(objects)
         red = [[] for _ in range(obs.num_frames)]
         if version is NavsimVersion.V2:
@@ -132,9 +187,22 @@ def _scene_spec(ds: Dataset, tokens: list[str], version: NavsimVersion) -> list[
         line = shapely.get_coordinates(inputs.scenes.centerlines[b])
         heading = np.arctan2(*np.diff(line, axis=0)[:, ::-1].T)
         centerline = np.column_stack([line, np.append(heading, heading[-1])])
-        scene = dict(token=token, version=version.value, log_name="log-a", timestamp_us=t0, initial=inputs.initial_states[b],
-                     reference_times_us=times, reference_states=states, frames=frames, red=red, drivable=elements,
-                     route_lane_ids=route, centerline=centerline, scene_type=0, human=inputs.expert[b])  # fmt: skip
+        scene = dict(
+            token=token,
+            version=version.value,
+            log_name="log-a",
+            timestamp_us=t0,
+            initial=inputs.initial_states[b],
+            reference_times_us=times,
+            reference_states=states,
+            frames=frames,
+            red=red,
+            drivable=elements,
+            route_lane_ids=route,
+            centerline=centerline,
+            scene_type=0,
+            human=inputs.expert[b],
+        )
         if version is NavsimVersion.V2:  # the logged 2 Hz ego states of -1.5 ... 0 s
             past = [by_token[f"s{int(token[1:]) - j}"] for j in (3, 2, 1, 0)]
             history = np.zeros((4, 11))
@@ -150,7 +218,9 @@ def _write_caches(tmp: Path, scenes: list[dict], submission: dict | None = None)
     spec.write_bytes(pickle.dumps({"scenes": scenes, "submission": submission}))
     out = tmp / "cache"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    done = subprocess.run([sys.executable, str(WRITER), str(spec), str(out)], capture_output=True, text=True, env=env, timeout=120)
+    done = subprocess.run(
+        [sys.executable, str(WRITER), str(spec), str(out)], capture_output=True, text=True, env=env, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     return out
 
@@ -160,7 +230,9 @@ def caches(dataset, tmp_path_factory) -> dict[NavsimVersion, Path]:
     out = {}
     for version in NavsimVersion:
         tmp = tmp_path_factory.mktemp(f"cache-{version.value}")
-        out[version] = _write_caches(tmp, _scene_spec(dataset, TOKENS[version], version), _trajectories(TOKENS[version]))
+        out[version] = _write_caches(
+            tmp, _scene_spec(dataset, TOKENS[version], version), _trajectories(TOKENS[version])
+        )
     return out
 
 
@@ -175,7 +247,9 @@ def test_cache_scores_equal_the_converted_dataset(dataset, caches, version):
     got = evaluate_metric_cache(caches[version], trajectories, version).per_scene()
     assert got["token"].to_list() == expected["token"].to_list() == TOKENS[version]
     for column in expected.columns[1:]:
-        np.testing.assert_allclose(got[column].to_numpy(), expected[column].to_numpy(), rtol=0, atol=1e-9, err_msg=column)
+        np.testing.assert_allclose(
+            got[column].to_numpy(), expected[column].to_numpy(), rtol=0, atol=1e-9, err_msg=column
+        )
     # the scenes are not trivial: scores differ between plans, and some sub-scores fail
     assert expected["score"].n_unique() > 1 and (expected.select(expected.columns[1:]).to_numpy() < 1).any()
     if version is NavsimVersion.V2:  # s4, s5 compare with the frame 0.5 s earlier; s3's predecessor is not scored
@@ -269,8 +343,18 @@ def test_cli_eval_navsim_metric_cache(caches, tmp_path):
     trajectories = _trajectories(TOKENS[NavsimVersion.V2])
     (tmp_path / "preds.json").write_text(json.dumps({t: p.tolist() for t, p in trajectories.items()}))
     runner = CliRunner()
-    args = ["eval", "navsim", "--metric-cache", str(caches[NavsimVersion.V2]), "--pred", str(tmp_path / "preds.json"),
-            "--version", "v2", "--out", str(tmp_path / "out")]  # fmt: skip
+    args = [
+        "eval",
+        "navsim",
+        "--metric-cache",
+        str(caches[NavsimVersion.V2]),
+        "--pred",
+        str(tmp_path / "preds.json"),
+        "--version",
+        "v2",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     done = runner.invoke(app, args)
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())
@@ -294,7 +378,9 @@ def test_moved_cache_and_cache_without_metadata(caches, tmp_path):
     moved = tmp_path / "moved"
     shutil.copytree(original, moved)
     csv = moved / "metadata" / "metric_cache.csv"
-    csv.write_text(csv.read_text().replace(str(original), "/data/where/it/was/written"))  # absolute paths of another machine
+    csv.write_text(
+        csv.read_text().replace(str(original), "/data/where/it/was/written")
+    )  # absolute paths of another machine
     index = metric_cache_index(moved)
     assert sorted(index) == TOKENS[NavsimVersion.V1] and all(moved in p.parents for p in index.values())
     shutil.rmtree(moved / "metadata")
@@ -343,6 +429,9 @@ def test_cache_writer_uses_the_official_pickle_layout(caches, navsim_fixture, ve
     assert ours, "no records read"
     unknown = sorted(set(ours) - set(official))
     assert not unknown, f"not in navsim's {version.value} caches: {unknown}"
-    differ = {name: (sorted(attributes ^ official[name][0]), sorted(counts - official[name][1]))
-              for name, (attributes, counts) in ours.items() if attributes != official[name][0] or not counts <= official[name][1]}  # fmt: skip
+    differ = {
+        name: (sorted(attributes ^ official[name][0]), sorted(counts - official[name][1]))
+        for name, (attributes, counts) in ours.items()
+        if attributes != official[name][0] or not counts <= official[name][1]
+    }
     assert not differ, f"(attributes in one layout only, argument counts navsim never pickles) per class: {differ}"

@@ -52,7 +52,9 @@ def test_heading_interpolates_across_pi_and_first_seen_state():
     headings = np.array([3.0, -3.0] + [-3.0] * 9)  # +0.283 rad turn through pi
     present = np.zeros(11, bool)
     present[:2] = True
-    obs = interpolate_keyframes(*_track(np.zeros(11), present, heading=headings, speed=np.arange(11.0)), np.ones((1, 1), bool), 5.0)
+    obs = interpolate_keyframes(
+        *_track(np.zeros(11), present, heading=headings, speed=np.arange(11.0)), np.ones((1, 1), bool), 5.0
+    )
     # unwrapped knots 3.0 and 2 pi - 3.0; linear in between, then wrapped with atan2
     for frame in (2, 4):
         unwrapped = 3.0 + frame / 5 * (2 * np.pi - 6.0)

@@ -41,8 +41,15 @@ def _same(ours: float, official: float) -> bool:
 @pytest.mark.parametrize("version", [NavsimVersion.V1, NavsimVersion.V2])
 def test_every_token_equals_the_official_scorer(navsim_fixture: Path, version: NavsimVersion) -> None:
     root = navsim_fixture
-    predictions = {token: np.asarray(poses, dtype=np.float64) for token, poses in json.loads((root / "predictions.json").read_text()).items()}
-    official = [json.loads(line) for line in (root / f"official_scores_{version.value}.jsonl").read_text().splitlines() if line.strip()]
+    predictions = {
+        token: np.asarray(poses, dtype=np.float64)
+        for token, poses in json.loads((root / "predictions.json").read_text()).items()
+    }
+    official = [
+        json.loads(line)
+        for line in (root / f"official_scores_{version.value}.jsonl").read_text().splitlines()
+        if line.strip()
+    ]
     accumulator = evaluate_metric_cache(root / f"metric_cache_{version.value}", predictions, version)
     ours = {row["token"]: row for row in accumulator.per_scene().to_dicts()}
 
@@ -53,7 +60,9 @@ def test_every_token_equals_the_official_scorer(navsim_fixture: Path, version: N
         for key, value in row.items()
         if key != "token" and not _same(ours[row["token"]][COLUMNS[key]], value)
     ]
-    assert not differences, f"{len(differences)} values differ from the official scorer, e.g. (token, column, official, ours): {differences[:5]}"
+    assert not differences, (
+        f"{len(differences)} values differ from the official scorer, e.g. (token, column, official, ours): {differences[:5]}"
+    )
     # every official column was compared, and the fixture exercises each rule at least once
     keys = set(official[0]) - {"token"}
     assert {COLUMNS[key] for key in keys} | {"token"} <= set(accumulator.per_scene().columns)

@@ -69,9 +69,18 @@ def _straight_scene(n_objects: int = 0, road=(-20.0, -6.0, 150.0, 6.0), yaw: flo
     x0, y0, x1, y1 = road
     polygon = shapely.affinity.affine_transform(shapely.box(x0, y0, x1, y1), [c, -s, s, c, 0.0, 0.0])
     line = shapely.affinity.affine_transform(shapely.LineString([(-20.0, 0.0), (150.0, 0.0)]), [c, -s, s, c, 0.0, 0.0])
-    observation = Observation(np.zeros((1, 51, n_objects, 5)), np.zeros((1, 51, n_objects), bool), np.zeros((1, n_objects), bool),
-                              np.zeros((1, n_objects)), np.zeros((1, n_objects)))  # fmt: skip
-    return SceneBatch(observation, DrivableMap.from_polygons([polygon, polygon], ["roadblock", "lane"], [0, 0], [False, True]), np.array([line]))
+    observation = Observation(
+        np.zeros((1, 51, n_objects, 5)),
+        np.zeros((1, 51, n_objects), bool),
+        np.zeros((1, n_objects), bool),
+        np.zeros((1, n_objects)),
+        np.zeros((1, n_objects)),
+    )
+    return SceneBatch(
+        observation,
+        DrivableMap.from_polygons([polygon, polygon], ["roadblock", "lane"], [0, 0], [False, True]),
+        np.array([line]),
+    )
 
 
 def test_lateral_offsets_are_one_metre_off_the_centreline():
@@ -128,7 +137,9 @@ def test_argmax_picks_the_only_proposals_on_the_road():
     # box (half width 1.15 m) off the road (DAC = 0, score 0); on the left path the fastest policy has
     # the most progress, so EP, and the score, are highest for proposal 2 * 5 + 4 = 14
     init = initial_state_array(np.array([[0.0, 1.0, 0.0]]), np.array([[5.0, 0.0]]), np.zeros((1, 2)))
-    inputs = PlannerInputs(init, _straight_scene(road=(-20.0, -0.2, 150.0, 2.2)), np.zeros((1, 0, 2)), np.array([np.nan]))
+    inputs = PlannerInputs(
+        init, _straight_scene(road=(-20.0, -0.2, 150.0, 2.2)), np.zeros((1, 0, 2)), np.array([np.nan])
+    )
     plan = plan_pdm_closed(inputs, NavsimVersion.V1)
     assert plan.scores.shape == (1, 15)
     assert np.all(plan.scores[0, :10] == 0.0) and np.all(plan.scores[0, 10:] > 0.0)
@@ -139,20 +150,40 @@ def test_argmax_picks_the_only_proposals_on_the_road():
 def _dataset(root):
     elements = [MapElement("m", "rb", "roadblock", shapely.box(-100, -6, 200, 6))]
     for i, (x0, x1) in enumerate([(-100, 0), (0, 100), (100, 200)]):
-        elements.append(MapElement("m", f"lane-{i}", "lane", shapely.box(x0, -2, x1, 2), centerline=shapely.LineString([(x0, 0), (x1, 0)]),
-                                   successors=(f"lane-{i + 1}",) if i < 2 else (), parent_id="rb"))  # fmt: skip
+        elements.append(
+            MapElement(
+                "m",
+                f"lane-{i}",
+                "lane",
+                shapely.box(x0, -2, x1, 2),
+                centerline=shapely.LineString([(x0, 0), (x1, 0)]),
+                successors=(f"lane-{i + 1}",) if i < 2 else (),
+                parent_id="rb",
+            )
+        )
     tokens = [f"s{i}" for i in range(14)]
     samples = []
     for i, token in enumerate(tokens):
         future = np.stack([5.0 * np.arange(1, 9) * 0.5, np.zeros(8), np.zeros(8)], axis=-1)
-        samples.append(Sample(
-            token=token, dataset="synthetic", split="test", scene_token="scene", log_name="log", map_location="town",
-            timestamp_us=1_630_000_000_700_000 + 500_000 * i, frame_index=i,
-            ego=EgoState(Pose([2.5 * i, 0.0, 0.0], quaternion_from_yaw(0.0)), [5.0, 0.0], [0.0, 0.0], 0.0),
-            prev_token=tokens[i - 1] if i else None, next_token=tokens[i + 1] if i + 1 < len(tokens) else None, map_id="m",
-            ego_future=Trajectory(future, np.ones(8, bool)), route_lane_ids=("lane-0", "lane-1", "lane-2"),
-            traffic_lights=(TrafficLight("lane-1", "green"),),
-        ))  # fmt: skip
+        samples.append(
+            Sample(
+                token=token,
+                dataset="synthetic",
+                split="test",
+                scene_token="scene",
+                log_name="log",
+                map_location="town",
+                timestamp_us=1_630_000_000_700_000 + 500_000 * i,
+                frame_index=i,
+                ego=EgoState(Pose([2.5 * i, 0.0, 0.0], quaternion_from_yaw(0.0)), [5.0, 0.0], [0.0, 0.0], 0.0),
+                prev_token=tokens[i - 1] if i else None,
+                next_token=tokens[i + 1] if i + 1 < len(tokens) else None,
+                map_id="m",
+                ego_future=Trajectory(future, np.ones(8, bool)),
+                route_lane_ids=("lane-0", "lane-1", "lane-2"),
+                traffic_lights=(TrafficLight("lane-1", "green"),),
+            )
+        )
     with DatasetWriter(root, SourceInfo("synthetic", "pdm-closed-test")) as writer:
         writer.write_map("m", elements)
         writer.write_scene("scene", samples)
@@ -163,7 +194,18 @@ def test_cli_eval_navsim_plans_pdm_closed_without_reference(tmp_path):
     root = _dataset(tmp_path / "ds")
     stop = np.zeros((8, 3))
     write_run(tmp_path / "run", RunInfo(model="stop"), [Prediction("s4", stop), Prediction("s6", stop)])
-    args = ["eval", "navsim", "--data", str(root), "--pred", str(tmp_path / "run"), "--version", "v1", "--out", str(tmp_path / "out")]
+    args = [
+        "eval",
+        "navsim",
+        "--data",
+        str(root),
+        "--pred",
+        str(tmp_path / "run"),
+        "--version",
+        "v1",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     done = CliRunner().invoke(app, args)
     assert done.exit_code == 0, done.output
     report = json.loads((tmp_path / "out" / "metrics.json").read_text())

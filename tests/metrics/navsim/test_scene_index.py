@@ -29,12 +29,14 @@ def test_boxes_and_points_match_brute_force(seed):
     index_bounds = _boxes(rng, 300, 60.0)
     index_scene = rng.integers(0, scenes, 300)
     # boxes of every size, points, points exactly on index box edges, and boxes far outside
-    queries = np.concatenate([
-        _boxes(rng, 200, 30.0),
-        np.repeat(rng.uniform(-250, 250, (200, 2)), 2, axis=0).reshape(200, 4)[:, [0, 1, 0, 1]],
-        index_bounds[:50][:, [2, 3, 2, 3]],
-        _boxes(rng, 10, 5.0) + 1e4,
-    ])
+    queries = np.concatenate(
+        [
+            _boxes(rng, 200, 30.0),
+            np.repeat(rng.uniform(-250, 250, (200, 2)), 2, axis=0).reshape(200, 4)[:, [0, 1, 0, 1]],
+            index_bounds[:50][:, [2, 3, 2, 3]],
+            _boxes(rng, 10, 5.0) + 1e4,
+        ]
+    )
     query_scene = rng.integers(0, scenes, len(queries))
     got = SceneIndex.build(index_bounds, index_scene).query(queries, query_scene)
     want = _brute_force(index_bounds, index_scene, queries, query_scene)

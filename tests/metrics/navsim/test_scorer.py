@@ -59,8 +59,15 @@ def scene(objects=(), frames=51, extra_polygons=(), red_lights=None) -> SceneBat
     boxes = np.zeros((1, frames, n, 5))
     t = np.arange(frames) * 0.1
     for i, o in enumerate(objects):
-        boxes[0, :, i] = np.column_stack([o["x"] + o["vx"] * t, o["y"] + o["vy"] * t, np.full(frames, o["heading"]),
-                                          np.full(frames, o["length"]), np.full(frames, o["width"])])  # fmt: skip
+        boxes[0, :, i] = np.column_stack(
+            [
+                o["x"] + o["vx"] * t,
+                o["y"] + o["vy"] * t,
+                np.full(frames, o["heading"]),
+                np.full(frames, o["length"]),
+                np.full(frames, o["width"]),
+            ]
+        )
     observation = Observation(
         boxes,
         np.ones((1, frames, n), bool),
@@ -68,7 +75,12 @@ def scene(objects=(), frames=51, extra_polygons=(), red_lights=None) -> SceneBat
         np.array([[o["heading"] for o in objects]], float).reshape(1, n),
         np.array([[np.hypot(o["vx"], o["vy"]) for o in objects]], float).reshape(1, n),
     )
-    polygons = [shapely.box(-100, -6, 300, 6), shapely.box(-100, -2, 300, 2), shapely.box(-100, 2, 300, 6), shapely.box(-100, -6, 300, -2)]
+    polygons = [
+        shapely.box(-100, -6, 300, 6),
+        shapely.box(-100, -2, 300, 2),
+        shapely.box(-100, 2, 300, 6),
+        shapely.box(-100, -6, 300, -2),
+    ]
     layers = [L.roadblock, L.lane, L.lane, L.lane]
     route = [False, True, False, False]
     for polygon, layer in extra_polygons:
@@ -295,7 +307,14 @@ def test_v2_history_comfort_uses_the_history():
 
 
 def test_v1_aggregate_formula():
-    subs = {NC: np.array([0.5]), DAC: np.array([1.0]), DDC: np.array([0.0]), EP: np.array([0.8]), TTC: np.array([1.0]), COMFORT: np.array([0.0])}
+    subs = {
+        NC: np.array([0.5]),
+        DAC: np.array([1.0]),
+        DDC: np.array([0.0]),
+        EP: np.array([0.8]),
+        TTC: np.array([1.0]),
+        COMFORT: np.array([0.0]),
+    }
     assert aggregate(subs, V1)[0] == pytest.approx(0.5 * (5 * 0.8 + 5 * 1 + 2 * 0) / 12, abs=1e-15)
 
 

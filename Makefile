@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench-quick install data-samples clean
+.PHONY: demo test lint bench-quick results install data-samples clean
 
 demo: $(STAMP)
 	$(BIN)/cmmi-bench demo
@@ -26,6 +26,11 @@ lint: $(STAMP)
 # outputs disagree with its anchor.
 bench-quick: $(STAMP)
 	$(BIN)/cmmi-bench bench --quick
+
+# Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds and the trained ablations of the
+# paper's ablation tables, on a curated synthetic world, scored on another; hours of CPU (resumable).
+results: $(STAMP)
+	$(BIN)/cmmi-bench results --out runs/results --doc docs/results.md
 
 install: $(STAMP)
 

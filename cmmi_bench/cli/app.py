@@ -14,6 +14,7 @@ from cmmi_bench.cli import eval as eval_cli
 from cmmi_bench.cli import mcap as mcap_cli
 from cmmi_bench.cli import model as model_cli
 from cmmi_bench.cli import plot as plot_cli
+from cmmi_bench.cli import results as results_cli
 from cmmi_bench.cli import table as table_cli
 from cmmi_bench.cli import viz as viz_cli
 from cmmi_bench.core.console import stderr
@@ -31,6 +32,7 @@ app.command("validate")(dataset_cli.validate)
 app.command("info")(dataset_cli.info)
 app.add_typer(eval_cli.app, name="eval")
 app.command("demo")(demo_cli.demo)
+app.command("results")(results_cli.results)
 app.command("viz")(viz_cli.viz)
 app.command("bench")(bench_cli.bench)
 app.command("train")(model_cli.train)

@@ -1,0 +1,406 @@
+"""The job of ``cmmi-bench results``: measured learning on a curated synthetic benchmark.
+
+Two synthetic worlds are generated and curated the way NAVSIM curates navtrain and navtest
+(:mod:`cmmi_bench.synth.curation`): a training world (every kept scene in ``navtrain``) and a
+test world of another seed (every kept scene in ``navtest``), so that no scene, road or road user
+of the test world was seen in training. On it the job trains the planners of the paper's main
+table (``cmmi``, the WAM-Flow-style ``dfm`` and the ``ego-mlp`` baseline) for several seeds and
+the ablation variants of the paper's ablation tables for as many seeds as asked, runs every
+model (and POTR's run-time ablations on each ``cmmi`` checkpoint) on the curated test scenes,
+scores every run with NAVSIM v1.1 PDMS and v2 EPDMS, and writes ``results.md`` and
+``results.json``: the mean and spread over seeds, the paper's targets met or not, and each
+ablation's change against the full model beside the paper's change, with every sign that
+disagrees with the paper shown as it is.
+
+Every stage skips work already on disk (a checkpoint, a run, a metric report), so an
+interrupted job resumes; the plan is recorded in ``OUT/plan.json`` and another plan in the
+same folder is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import statistics
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cmmi_bench import evaluation
+from cmmi_bench.core import atomic
+from cmmi_bench.core.console import stderr, stdout
+from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.predictions import read_predictions
+from cmmi_bench.core.store import MANIFEST_FILE, Dataset
+from cmmi_bench.metrics.protocols import NavsimVersion
+from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY
+from cmmi_bench.paper.published import load_published
+
+#: The planners of the main comparison that are trained, in the order they are reported.
+LEARNED = ("cmmi", "dfm", "ego-mlp")
+#: Ablation tables whose variants are trained (``abl-refine``'s are run-time switches).
+TRAINED_ABLATION_TABLES = ("abl-manner", "abl-interaction", "abl-plan-loss")
+#: POTR's run-time ablations, run on every ``cmmi`` checkpoint (``no-refine``: the figure's
+#: "w/o optimization" point, reported beside the table).
+REFINE_TABLE = "abl-refine"
+PLAN_FILE = "plan.json"
+
+
+@dataclass(frozen=True)
+class ResultsPlan:
+    """What the job measures. The defaults are the sizes ``make results`` runs (about an hour
+    of CPU on 2 cores); ``docs/results.md`` says which plan its numbers came from.
+
+    Attributes
+    ----------
+    train_scenes, train_seed, test_scenes, test_seed : the two synthetic worlds (20 s scenes).
+    image_size : the front camera's square size in pixels (the ``tiny`` preset's input size).
+    seeds : training (and sampling) seeds of ``cmmi``, ``dfm`` and ``ego-mlp``.
+    ablation_seeds : how many of ``seeds`` (the first ones) train each trained ablation.
+    epochs : epochs per stage, by model (``cmmi`` and its ablations train two stages).
+    ablations : the trained ablations (default: every variant of the trained ablation tables).
+    """
+
+    train_scenes: int = 40
+    train_seed: int = 1001
+    test_scenes: int = 16
+    test_seed: int = 2002
+    image_size: int = 64
+    seeds: tuple[int, ...] = (0, 1, 2)
+    ablation_seeds: int = 1
+    epochs: dict[str, int] = field(default_factory=lambda: {"cmmi": 8, "dfm": 16, "ego-mlp": 30})
+    ablations: tuple[str, ...] = tuple(
+        name for name, a in ABLATIONS.items() if any(r.table in TRAINED_ABLATION_TABLES for r in a.rows)
+    )
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise InputError(None, "--seeds", "at least one seed")
+        if not 0 <= self.ablation_seeds <= len(self.seeds):
+            raise InputError(None, "--ablation-seeds", f"0 ... {len(self.seeds)} (the number of seeds)")
+        unknown = [a for a in self.ablations if a not in ABLATIONS or a in INFERENCE_ONLY]
+        if unknown:
+            raise InputError(None, "--ablation", "trained ablations of cmmi", got=", ".join(unknown))
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "seeds": list(self.seeds), "ablations": list(self.ablations)}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One trained model: its run folders are named ``<name>-s<seed>``."""
+
+    model: str
+    ablation: str | None
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.model if self.ablation is None else f'cmmi-{self.ablation}'}-s{self.seed}"
+
+
+def jobs(plan: ResultsPlan) -> list[Job]:
+    """The models to train, main models first (every seed), then the ablations.
+
+    Examples
+    --------
+    >>> [j.name for j in jobs(ResultsPlan(seeds=(0, 1), ablations=("no-reg",)))]
+    ['cmmi-s0', 'cmmi-s1', 'dfm-s0', 'dfm-s1', 'ego-mlp-s0', 'ego-mlp-s1', 'cmmi-no-reg-s0']
+    """
+    main = [Job(m, None, s) for m in LEARNED for s in plan.seeds]
+    return main + [Job("cmmi", a, s) for a in plan.ablations for s in plan.seeds[: plan.ablation_seeds]]
+
+
+def _world(root: Path, scenes: int, seed: int, image_size: int, val_fraction: float) -> dict[str, Any]:
+    """Generate and curate one world (kept if already there); its manifest's curation record."""
+    from cmmi_bench.core.conversion import convert
+    from cmmi_bench.synth.adapter import SyntheticAdapter
+    from cmmi_bench.synth.curation import curate_navsim, curation_summary
+    from cmmi_bench.synth.world import SynthConfig
+
+    if (root / MANIFEST_FILE).exists() and Dataset(root).manifest.curation is not None:
+        return dict(Dataset(root).manifest.curation)
+    config = SynthConfig(image_width=image_size, image_height=image_size, val_fraction=val_fraction)
+    convert(SyntheticAdapter(scenes, seed, config), root)
+    record = curate_navsim(root, progress=True)
+    stderr.print(f"{root}: {curation_summary(record)}", highlight=False)
+    return record
+
+
+def _check_plan(out: Path, plan: ResultsPlan) -> None:
+    path = out / PLAN_FILE
+    if path.exists():
+        saved = json.loads(path.read_text(encoding="utf-8"))
+        if saved != plan.to_json():
+            raise InputError(path, None, "the same plan to resume this job (use another --out)", got=json.dumps(saved))
+    else:
+        atomic.write_json(path, plan.to_json())
+
+
+def _train(job: Job, plan: ResultsPlan, data: Path, out: Path, cache: Path) -> Path:
+    from cmmi_bench.cli import model as model_cli
+
+    folder = out / "train" / job.name
+    checkpoint = folder / "checkpoints" / "last.pt"
+    epochs = plan.epochs[job.model]
+    done = folder / "train.json"
+    if not done.exists():
+        stderr.print(f"[bold]train[/] {job.name}: {epochs} epoch(s) per stage", highlight=False)
+        model_cli.train(
+            data=data,
+            out=folder,
+            model=job.model,
+            ablation=job.ablation,
+            epochs=epochs,
+            seed=job.seed,
+            split="all",
+            cache_dir=cache,
+        )
+    return checkpoint
+
+
+def _run(
+    name: str, model: str, ablation: str | None, seed: int, checkpoint: Path | None, data: Path, out: Path, cache: Path
+) -> Path:
+    from cmmi_bench.cli import model as model_cli
+
+    folder = out / "runs" / name
+    if not (folder / "run.json").exists():
+        model_cli.run(
+            data=data,
+            out=folder,
+            model=model,
+            ablation=ablation,
+            checkpoint=checkpoint,
+            seed=seed,
+            split="navtest",
+            navtest=True,
+            cache_dir=cache,
+        )
+    return folder
+
+
+def _score(name: str, pred: str, plans: Any, data: Path, out: Path) -> dict[str, float]:
+    """PDMS (v1.1) and EPDMS (v2) of one run, in percent (from its reports, written once)."""
+    scores: dict[str, float] = {}
+    for version in NavsimVersion:
+        folder = out / "eval" / f"{name}-navsim-{version.value}"
+        if not (folder / "metrics.json").exists():
+            evaluation.navsim_dataset(data, pred, plans, version).write(folder)
+        report = json.loads((folder / "metrics.json").read_text(encoding="utf-8"))
+        key = "pdms" if version is NavsimVersion.V1 else "epdms"
+        scores[key] = float(report["summary"][key])
+    return scores
+
+
+def _plans(run: Path) -> dict[str, Any]:
+    frame = read_predictions(run)
+    poses = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
+    return dict(zip(frame["token"].to_list(), poses))
+
+
+def _spread(values: Sequence[float]) -> dict[str, Any]:
+    """Mean, sample standard deviation (None for one value), min and max, in the values' units.
+
+    Examples
+    --------
+    >>> _spread([1.0, 2.0, 3.0])
+    {'n': 3, 'mean': 2.0, 'sd': 1.0, 'min': 1.0, 'max': 3.0, 'values': [1.0, 2.0, 3.0]}
+    """
+    return {
+        "n": len(values),
+        "mean": statistics.fmean(values),
+        "sd": statistics.stdev(values) if len(values) > 1 else None,
+        "min": min(values),
+        "max": max(values),
+        "values": list(values),
+    }
+
+
+def run_results(plan: ResultsPlan, out: Path, doc: Path | None = None) -> dict[str, Any]:
+    """Train, run and score everything ``plan`` names under ``out``; write ``results.md`` and
+    ``results.json`` there (and ``results.md`` to ``doc``). Returns the results document."""
+    started = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    _check_plan(out, plan)
+    train_data, test_data, cache = out / "data" / "train", out / "data" / "test", out / "cache"
+    worlds = {
+        "train": _world(train_data, plan.train_scenes, plan.train_seed, plan.image_size, val_fraction=0.0),
+        "test": _world(test_data, plan.test_scenes, plan.test_seed, plan.image_size, val_fraction=1.0),
+    }
+    scores: dict[str, dict[str, float]] = {}  # run name -> {"pdms", "epdms"}
+    baseline = _run("constant-velocity", "constant-velocity", None, 0, None, test_data, out, cache)
+    scores["constant-velocity"] = _score("constant-velocity", str(baseline), _plans(baseline), test_data, out)
+    tokens = list(_plans(baseline))
+    expert = Dataset(test_data)
+    scores["expert"] = _score(
+        "expert", "expert", {t: expert.sample(t).ego_future.poses for t in tokens}, test_data, out
+    )
+    for job in jobs(plan):
+        checkpoint = _train(job, plan, train_data, out, cache)
+        run = _run(job.name, job.model, job.ablation, job.seed, checkpoint, test_data, out, cache)
+        scores[job.name] = _score(job.name, str(run), _plans(run), test_data, out)
+        if job.model == "cmmi" and job.ablation is None:
+            for ablation in INFERENCE_ONLY:
+                name = f"cmmi-{ablation}-s{job.seed}"
+                run = _run(name, "cmmi", ablation, job.seed, checkpoint, test_data, out, cache)
+                scores[name] = _score(name, str(run), _plans(run), test_data, out)
+    results = _summarise(plan, worlds, scores, len(tokens), time.perf_counter() - started)
+    atomic.write_json(out / "results.json", results)
+    text = results_markdown(results)
+    atomic.write_text(out / "results.md", text)
+    if doc is not None:
+        atomic.write_text(doc, text)
+    stdout.print(text, highlight=False, markup=False, soft_wrap=True)
+    return results
+
+
+def _summarise(
+    plan: ResultsPlan, worlds: dict[str, Any], scores: dict[str, dict[str, float]], scenes: int, seconds: float
+) -> dict[str, Any]:
+    def over_seeds(variant: str, seeds: Sequence[int]) -> dict[str, Any]:
+        return {metric: _spread([scores[f"{variant}-s{s}"][metric] for s in seeds]) for metric in ("pdms", "epdms")}
+
+    models = {m: over_seeds(m, plan.seeds) for m in LEARNED}
+    ablation_seeds = plan.seeds[: plan.ablation_seeds]
+    pdm_closed = worlds["test"]["pdms_on_kept"]["pdm_closed"]
+    main = {
+        "constant-velocity": {k: _spread([v]) for k, v in scores["constant-velocity"].items()},
+        "pdm-closed": {"pdms": _spread([pdm_closed]), "epdms": None},
+        "expert": {k: _spread([v]) for k, v in scores["expert"].items()},
+        **models,
+    }
+    cmmi = models["cmmi"]["pdms"]["mean"]
+    targets = [
+        _target("cmmi >= ego-mlp + 5 PDMS", cmmi - models["ego-mlp"]["pdms"]["mean"], 5.0),
+        _target("cmmi >= constant velocity + 5 PDMS", cmmi - main["constant-velocity"]["pdms"]["mean"], 5.0),
+        _target("cmmi > dfm", cmmi - models["dfm"]["pdms"]["mean"], 0.0, strict=True),
+    ]
+    ablations = []
+    for table in (*TRAINED_ABLATION_TABLES, REFINE_TABLE):
+        published = load_published(table)
+        full = next(r for r in published if r.variant == "full")
+        seeds = plan.seeds if table == REFINE_TABLE else ablation_seeds
+        for row in published:
+            if row.variant in (None, "full") or (table != REFINE_TABLE and row.variant not in plan.ablations):
+                continue
+            if not seeds:
+                continue
+            ours, base = over_seeds(f"cmmi-{row.variant}", seeds), over_seeds("cmmi", seeds)
+            for metric in ("pdms", "epdms"):
+                paper, paper_full = row.values.get(metric), full.values.get(metric)
+                if paper is None or paper_full is None:
+                    continue
+                delta = ours[metric]["mean"] - base[metric]["mean"]
+                paper_delta = float(paper) - float(paper_full)
+                ablations.append(
+                    {
+                        "table": table,
+                        "variant": row.variant,
+                        "row": row.method,
+                        "metric": metric,
+                        "seeds": list(seeds),
+                        "ours": ours[metric]["mean"],
+                        "ours_full": base[metric]["mean"],
+                        "delta": delta,
+                        "paper": float(paper),
+                        "paper_delta": paper_delta,
+                        "sign_agrees": math.copysign(1.0, delta) == math.copysign(1.0, paper_delta)
+                        if delta != 0 and paper_delta != 0
+                        else delta == paper_delta,
+                    }
+                )
+    no_refine = [scores[f"cmmi-no-refine-s{s}"]["pdms"] for s in plan.seeds]
+    return {
+        "plan": plan.to_json(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
+        "seconds": seconds,
+        "worlds": {k: {"counts": v["counts"]["all"], "pdms_on_kept": v["pdms_on_kept"]} for k, v in worlds.items()},
+        "test_scenes": scenes,
+        "main": main,
+        "targets": targets,
+        "ablations": ablations,
+        "no_refine": _spread(no_refine),
+        "runs": scores,
+    }
+
+
+def _target(name: str, margin: float, needed: float, *, strict: bool = False) -> dict[str, Any]:
+    return {"target": name, "margin": margin, "met": margin > needed if strict else margin >= needed}
+
+
+def _fmt(s: dict[str, Any] | None) -> str:
+    if s is None:
+        return "–"
+    if s["n"] == 1:
+        return f"{s['mean']:.2f}"
+    return f"{s['mean']:.2f} ± {s['sd']:.2f} ({s['min']:.2f} … {s['max']:.2f})"
+
+
+def results_markdown(results: dict[str, Any]) -> str:
+    """``results.md``: the setup, the main comparison, the targets and the ablations against the paper."""
+    plan, worlds = results["plan"], results["worlds"]
+    train, test = worlds["train"], worlds["test"]
+    lines = [
+        "# Measured learning on the curated synthetic benchmark",
+        "",
+        f"Written by `cmmi-bench results` in {results['seconds'] / 60:.0f} min on {results['machine']['processor']} "
+        f"({results['machine']['platform']}); every number below was measured in that run.",
+        "",
+        "## Setup",
+        "",
+        f"- Training world: `convert synthetic --scenes {plan['train_scenes']} --seed {plan['train_seed']}` "
+        f"({plan['image_size']} px camera), curated as NAVSIM curates navtrain: {train['counts']['kept']} of "
+        f"{train['counts']['scenes']} NAVSIM scenes kept; the models train on every sample of it (the kept scenes "
+        "and their context frames).",
+        f"- Test world: `--scenes {plan['test_scenes']} --seed {plan['test_seed']}`, never seen in training: "
+        f"{test['counts']['kept']} of {test['counts']['scenes']} NAVSIM scenes kept ({test['counts']['dropped_trivial']} "
+        f"trivial for constant velocity, {test['counts']['dropped_expert_fails']} where the logged expert scores "
+        f"below 0.8); {results['test_scenes']} scored.",
+        f"- Epochs per stage: {', '.join(f'{m} {e}' for m, e in plan['epochs'].items())} (`tiny` preset, CPU); "
+        f"seeds {', '.join(map(str, plan['seeds']))} for the main models, the first {plan['ablation_seeds']} for "
+        "each trained ablation; POTR's ablations run on every `cmmi` checkpoint.",
+        "- NAVSIM v1.1 PDMS and v2 EPDMS from this toolkit's scorer (equal to navsim's own, token by token, on its "
+        "official metric caches); mean ± sample standard deviation over seeds (min … max).",
+        "",
+        "## Main comparison",
+        "",
+        "| planner | seeds | PDMS (v1.1) | EPDMS (v2) |",
+        "|---|---|---|---|",
+    ]
+    names = {
+        "constant-velocity": "constant velocity",
+        "pdm-closed": "PDM-Closed (privileged)",
+        "expert": "logged expert",
+        "ego-mlp": "ego-mlp",
+        "dfm": "dfm (WAM-Flow-style)",
+        "cmmi": "cmmi",
+    }
+    for key, label in names.items():
+        row = results["main"][key]
+        lines.append(f"| {label} | {row['pdms']['n']} | {_fmt(row['pdms'])} | {_fmt(row['epdms'])} |")
+    lines += ["", "Targets:", ""]
+    for t in results["targets"]:
+        lines.append(f"- {t['target']}: margin {t['margin']:+.2f} PDMS, **{'met' if t['met'] else 'not met'}**")
+    lines += [
+        "",
+        f"`cmmi` without POTR (`no-refine`, the last denoising state): {_fmt(results['no_refine'])} PDMS.",
+        "",
+        "## Ablations against the paper",
+        "",
+        "Our change is the variant's mean minus the full `cmmi`'s mean over the same seeds; the paper's is its "
+        "row minus its full model's row. A sign that disagrees with the paper is marked **disagrees**.",
+        "",
+        "| table | variant | metric | seeds | ours | ours − full | paper | paper − full | sign |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for a in results["ablations"]:
+        lines.append(
+            f"| {a['table']} | {a['variant']} | {a['metric'].upper()} | {len(a['seeds'])} | {a['ours']:.2f} | "
+            f"{a['delta']:+.2f} | {a['paper']:.1f} | {a['paper_delta']:+.1f} | "
+            f"{'agrees' if a['sign_agrees'] else '**disagrees**'} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -14,7 +14,13 @@ nuScenes evaluates in the global frame. Centres go back through the full ego pos
 the ego *yaw* only, the inverse of how the adapters bring them into the ego frame: nuScenes
 annotations rotate about +z only, so a global box quaternion is rebuilt as
 ``quaternion_from_yaw(ego_yaw + box_yaw)`` exactly, and a global (vx, vy) as the ego-frame
-one turned by ``ego_yaw``. AV2 boxes are natively in the ego frame and are passed through.
+one turned by ``ego_yaw``. AV2 evaluates in the ego frame of each sweep: av2's egovehicle
+frame (x forward, y left, z up, origin at the rear axle), which is the dataset's ego frame of a
+converted AV2 log (:mod:`cmmi_bench.adapters.av2` passes the cuboids through). Boxes, ground truth
+and detections alike, are passed through: centre, size ``(l, w, h)``, and the quaternion of a
+rotation about +z by the box yaw (av2 cuboids rotate about +z only). A sweep is
+``(log_id, timestamp_ns)``: the sample's log name and ``timestamp_us * 1000``, exact for AV2,
+whose sweep timestamps are whole microseconds (the adapter keeps the nanoseconds in the token).
 
 Classes
 -------
@@ -22,6 +28,13 @@ nuScenes ground truth takes its detection class from the source label as the dev
 ``category_to_detection_name`` does (:data:`cmmi_bench.core.taxonomy.NUSCENES_DETECTION_CLASSES`);
 for other sources and for predictions, whose labels are unified categories, the ten
 detection classes are the unified categories of the same name.
+
+AV2 ground truth keeps the source label, the AV2 category (``REGULAR_VEHICLE``, ``BOX_TRUCK``,
+...). A run predicts unified categories, each of which merges one or more AV2 categories
+(:data:`cmmi_bench.core.taxonomy.AV2`); a detection is scored as the one AV2 competition category
+of :data:`AV2_SCORED_AS` (car as ``REGULAR_VEHICLE``, truck as ``TRUCK``, ...). The other members
+(``BOX_TRUCK``, ``LARGE_VEHICLE``, ``TRUCK_CAB``, the riders ``BICYCLIST`` / ``MOTORCYCLIST``, ...)
+then find no detection and score AP 0: a model with the unified classes cannot name them.
 
 Examples
 --------
@@ -33,7 +46,7 @@ Examples
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -43,7 +56,8 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import quaternion_from_yaw, quaternion_to_matrix, rotate_2d, yaw_from_quaternion
 from cmmi_bench.core.schema import SourceDataset
 from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.taxonomy import NUSCENES_DETECTION_CLASSES
+from cmmi_bench.core.taxonomy import NUSCENES_DETECTION_CLASSES, Category
+from cmmi_bench.metrics.av2_detection import DTS_COLUMNS, AV2Category
 from cmmi_bench.metrics.nuscenes_detection import DetectionClass
 
 _UNIFIED_DETECTION_CLASSES = {c.value: c.value for c in DetectionClass}
@@ -51,9 +65,33 @@ _UNIFIED_DETECTION_CLASSES = {c.value: c.value for c in DetectionClass}
 BIKE_RACK_LABEL = "static_object.bicycle_rack"
 _NUSCENES_SOURCES = (SourceDataset.nuscenes.value,)
 
+A = AV2Category
+#: The AV2 competition category a detection of each unified category is scored as: the member of
+#: the unified category (:data:`cmmi_bench.core.taxonomy.AV2`) that carries its general sense;
+#: barrier as ``BOLLARD``, the one of its two members (with ``CONSTRUCTION_BARREL``) annotated in
+#: the real AV2 log of the tests' samples (676 bollards, no barrels). Unified categories without a
+#: competition member (construction_vehicle, emergency_vehicle, other_vehicle, static_object) are
+#: not scored.
+AV2_SCORED_AS: Mapping[Category, AV2Category] = {
+    Category.car: A.REGULAR_VEHICLE,
+    Category.truck: A.TRUCK,
+    Category.bus: A.BUS,
+    Category.trailer: A.VEHICULAR_TRAILER,
+    Category.motorcycle: A.MOTORCYCLE,
+    Category.bicycle: A.BICYCLE,
+    Category.pedestrian: A.PEDESTRIAN,
+    Category.animal: A.DOG,
+    Category.traffic_cone: A.CONSTRUCTION_CONE,
+    Category.barrier: A.BOLLARD,
+    Category.sign: A.SIGN,
+    Category.other: A.WHEELED_DEVICE,
+}
+_AV2_NAME_OF = {unified.value: av2.value for unified, av2 in AV2_SCORED_AS.items()}
 
-def _ego_poses(dataset: Dataset, tokens: Sequence[str] | None) -> pl.DataFrame:
-    samples = dataset.scan("samples").select("token", "dataset", "ego_translation", "ego_rotation")
+
+def _samples(dataset: Dataset, tokens: Sequence[str] | None, columns: Sequence[str]) -> pl.DataFrame:
+    """``token`` and ``columns`` of the samples ``tokens`` (all by default); an unknown token is an error."""
+    samples = dataset.scan("samples").select("token", *columns)
     if tokens is not None:
         samples = samples.filter(pl.col("token").is_in(pl.Series(list(tokens)).implode()))
     frame = samples.collect()
@@ -67,6 +105,17 @@ def _ego_poses(dataset: Dataset, tokens: Sequence[str] | None) -> pl.DataFrame:
             got=f"{len(missing)} unknown tokens",
         )
     return frame
+
+
+def _ego_poses(dataset: Dataset, tokens: Sequence[str] | None) -> pl.DataFrame:
+    return _samples(dataset, tokens, ("dataset", "ego_translation", "ego_rotation"))
+
+
+def _score(box: dict[str, Any], token: str, source: str) -> float:
+    """A predicted box's detection score; a non-finite one is refused, naming the sample."""
+    if not np.isfinite(box["score"]):
+        raise InputError(source, "boxes.score", "a finite detection score", record=token, got=repr(box["score"]))
+    return float(box["score"])
 
 
 def _to_global(
@@ -221,11 +270,7 @@ def nuscenes_results(
             [b["category"] for b in boxes],
         )
         for row, box in zip(rows, boxes):
-            if not np.isfinite(box["score"]):
-                raise InputError(
-                    source, "boxes.score", "a finite detection score", record=token, got=repr(box["score"])
-                )
-            row["detection_score"] = float(box["score"])
+            row["detection_score"] = _score(box, token, source)
             row["attribute_name"] = ""
         results[token] = rows
     return {
@@ -234,29 +279,32 @@ def nuscenes_results(
     }
 
 
-def av2_ground_truth(dataset: Dataset) -> pl.DataFrame:
-    """The dataset's boxes as an av2 ground-truth cuboid table (ego frame, av2 columns).
-
-    ``log_id`` is the sample's log name, ``timestamp_ns`` its keyframe time, ``category`` the
-    source label (the AV2 category for converted AV2 logs), the quaternion rebuilt from the
-    yaw (AV2 cuboids rotate about +z only).
-    """
-    frame = (
-        dataset.scan("boxes")
-        .select("sample_token", "source_label", "center", "size", "yaw", "num_lidar_points")
-        .join(
-            dataset.scan("samples").select(pl.col("token").alias("sample_token"), "log_name", "timestamp_us"),
-            on="sample_token",
-        )
-        .collect()
+def _av2_sweeps(dataset: Dataset, tokens: Sequence[str] | None) -> pl.DataFrame:
+    """``token``, ``log_id`` and ``timestamp_ns`` (keyframe µs * 1000) of the samples ``tokens`` (all by default)."""
+    frame = _samples(dataset, tokens, ("log_name", "timestamp_us"))
+    return frame.select(
+        "token",
+        pl.col("log_name").alias("log_id"),
+        (pl.col("timestamp_us").cast(pl.Int64) * 1000).alias("timestamp_ns"),
     )
-    centre, size = frame["center"].to_numpy().reshape(-1, 3), frame["size"].to_numpy().reshape(-1, 3)
-    q = quaternion_from_yaw(frame["yaw"].to_numpy())
+
+
+def _av2_boxes(
+    log_id: pl.Series,
+    timestamp_ns: pl.Series,
+    category: pl.Series,
+    centre: np.ndarray,
+    size: np.ndarray,
+    yaw: np.ndarray,
+) -> pl.DataFrame:
+    """av2's sweep, category and box columns of N boxes: ``log_id``, ``timestamp_ns`` and
+    ``category`` (N,), ``centre`` and ``size`` (N, 3) metres (size l, w, h), ``yaw`` (N,) radians."""
+    q = quaternion_from_yaw(yaw).reshape(-1, 4)
     return pl.DataFrame(
         {
-            "log_id": frame["log_name"],
-            "timestamp_ns": frame["timestamp_us"] * 1000,
-            "category": frame["source_label"],
+            "log_id": log_id.cast(pl.String),
+            "timestamp_ns": timestamp_ns.cast(pl.Int64),
+            "category": category.cast(pl.String),
             "tx_m": centre[:, 0],
             "ty_m": centre[:, 1],
             "tz_m": centre[:, 2],
@@ -267,9 +315,113 @@ def av2_ground_truth(dataset: Dataset) -> pl.DataFrame:
             "qx": q[:, 1],
             "qy": q[:, 2],
             "qz": q[:, 3],
-            "num_interior_pts": frame["num_lidar_points"].cast(pl.Int64),
         }
     )
 
 
-__all__ = ["BIKE_RACK_LABEL", "av2_ground_truth", "nuscenes_ground_truth", "nuscenes_results"]
+def av2_ground_truth(dataset: Dataset, tokens: Sequence[str] | None = None) -> pl.DataFrame:
+    """The dataset's boxes as an av2 ground-truth cuboid table (ego frame, av2 columns).
+
+    Parameters
+    ----------
+    dataset
+        A converted dataset.
+    tokens
+        The samples to evaluate (all by default); a token the dataset lacks is an error.
+
+    Returns
+    -------
+    polars.DataFrame
+        av2's ``GTS_COLUMNS``, one row per box: ``log_id`` the sample's log name,
+        ``timestamp_ns`` its keyframe time, ``category`` the source label (the AV2 category for
+        converted AV2 logs), centre and size passed through, the quaternion rebuilt from the yaw,
+        ``num_interior_pts`` the box's lidar point count.
+    """
+    sweeps = _av2_sweeps(dataset, tokens)
+    frame = (
+        dataset.scan("boxes")
+        .select("sample_token", "box_index", "source_label", "center", "size", "yaw", "num_lidar_points")
+        .join(sweeps.lazy().rename({"token": "sample_token"}), on="sample_token", how="inner")
+        .sort("sample_token", "box_index")
+        .collect()
+    )
+    table = _av2_boxes(
+        frame["log_id"],
+        frame["timestamp_ns"],
+        frame["source_label"],
+        frame["center"].to_numpy().reshape(-1, 3),
+        frame["size"].to_numpy().reshape(-1, 3),
+        frame["yaw"].to_numpy(),
+    )
+    return table.with_columns(num_interior_pts=frame["num_lidar_points"].cast(pl.Int64))
+
+
+def av2_detections(dataset: Dataset, predictions: pl.DataFrame, *, source: str = "predictions.parquet") -> pl.DataFrame:
+    """A run's predicted boxes as an av2 detection table (``DTS_COLUMNS``), ego frame of each sweep.
+
+    Parameters
+    ----------
+    dataset
+        The converted dataset the run predicted (its samples name the sweeps).
+    predictions
+        The run's ``predictions.parquet`` table (``token``, ``boxes``); a token the dataset lacks
+        is an error.
+    source
+        The file named in errors.
+
+    Returns
+    -------
+    polars.DataFrame
+        One row per box of a unified category in :data:`AV2_SCORED_AS`, named by its AV2
+        category, with the box's centre, size and yaw passed through and its detection
+        ``score``; the others are dropped. Empty (with av2's columns and dtypes) when no box
+        is left.
+
+    Examples
+    --------
+    A car and a construction vehicle (which no AV2 competition category stands for):
+
+    >>> from pathlib import Path
+    >>> import cmmi_bench
+    >>> data = Dataset(Path(cmmi_bench.__file__).resolve().parents[1] / "data_samples" / "synthetic")
+    >>> token = data.scan("samples").select("token").first().collect().item()
+    >>> car = dict(center=[10.0, 2.0, 0.8], size=[4.5, 1.9, 1.6], yaw=0.0, velocity=[0.0, 0.0], category="car", score=0.9)
+    >>> run = pl.DataFrame({"token": [token], "boxes": [[car, car | {"category": "construction_vehicle"}]]})
+    >>> dts = av2_detections(data, run)
+    >>> dts["category"].to_list(), dts["tx_m"].to_list(), dts["qw"].to_list()
+    (['REGULAR_VEHICLE'], [10.0], [1.0])
+    """
+    sweeps = _av2_sweeps(dataset, predictions["token"].to_list())
+    sweep_of = dict(zip(sweeps["token"].to_list(), zip(sweeps["log_id"].to_list(), sweeps["timestamp_ns"].to_list())))
+    columns: dict[str, list[Any]] = {k: [] for k in ("log_id", "timestamp_ns", "category", "center", "size", "yaw")}
+    score: list[float] = []
+    for token, boxes in zip(predictions["token"].to_list(), predictions["boxes"].to_list()):
+        log_id, timestamp_ns = sweep_of[token]
+        for box in boxes or []:
+            scored_as = _AV2_NAME_OF.get(box["category"])
+            if scored_as is None:
+                continue
+            for key, value in (("log_id", log_id), ("timestamp_ns", timestamp_ns), ("category", scored_as)):
+                columns[key].append(value)
+            for key in ("center", "size", "yaw"):
+                columns[key].append(box[key])
+            score.append(_score(box, token, source))
+    table = _av2_boxes(
+        pl.Series(columns["log_id"], dtype=pl.String),
+        pl.Series(columns["timestamp_ns"], dtype=pl.Int64),
+        pl.Series(columns["category"], dtype=pl.String),
+        np.asarray(columns["center"], np.float64).reshape(-1, 3),
+        np.asarray(columns["size"], np.float64).reshape(-1, 3),
+        np.asarray(columns["yaw"], np.float64),
+    )
+    return table.with_columns(score=pl.Series(score, dtype=pl.Float64)).select(DTS_COLUMNS)
+
+
+__all__ = [
+    "AV2_SCORED_AS",
+    "BIKE_RACK_LABEL",
+    "av2_detections",
+    "av2_ground_truth",
+    "nuscenes_ground_truth",
+    "nuscenes_results",
+]

@@ -261,9 +261,9 @@ def nuscenes_det_command(
 ) -> None:
     """nuScenes detection mAP / NDS, exactly as nuscenes-devkit computes them."""
     from cmmi_bench.evaluation import nuscenes_detection
-    from cmmi_bench.evaluation.nuscenes import run_predictions_path
+    from cmmi_bench.evaluation.run_input import run_predictions_file
 
-    if not gt.is_dir() and run_predictions_path(pred) is not None:
+    if not gt.is_dir() and run_predictions_file(pred) is not None:
         raise typer.BadParameter("a run's predictions.parquet needs --gt DATASET (its ego poses place the boxes).")
     result = nuscenes_detection(gt, pred, config)
     show_nuscenes_detection(result, result.write(out))
@@ -291,9 +291,21 @@ def av2_det_command(
             "dataset folder (its boxes, source labels as categories).",
         ),
     ],
-    pred: Annotated[Path, typer.Option("--pred", help="Detections (feather or parquet, av2 columns with score).")],
+    pred: Annotated[
+        Path,
+        typer.Option(
+            "--pred",
+            help="Detections (feather or parquet, av2 columns with score), or a run folder / its "
+            "predictions.parquet (with --gt DATASET; unified categories scored as AV2 ones, e.g. car as REGULAR_VEHICLE).",
+        ),
+    ],
     out: Annotated[
-        Path, typer.Option("--out", help="Folder for metrics.json and per_sample.parquet (one row per sweep).")
+        Path,
+        typer.Option(
+            "--out",
+            help="Folder for metrics.json and per_sample.parquet (one row per sweep); with --gt DATASET also "
+            "gts.feather and dts.feather, the tables scored, for av2-api's own evaluate.",
+        ),
     ],
     no_roi: Annotated[
         bool,
@@ -314,6 +326,10 @@ def av2_det_command(
     if (dataset_dir is None) == (not no_roi):
         raise typer.BadParameter("pass --dataset-dir (av2's default ROI filter) or --no-roi, exactly one of them.")
     from cmmi_bench.evaluation import av2_detection
+    from cmmi_bench.evaluation.run_input import run_predictions_file
+
+    if not gt.is_dir() and run_predictions_file(pred) is not None:
+        raise typer.BadParameter("a run's predictions.parquet needs --gt DATASET (its samples name the sweeps).")
     from cmmi_bench.metrics.av2_detection import AV2Metric
 
     result = av2_detection(gt, pred, dataset_dir=dataset_dir)

@@ -101,11 +101,11 @@ def write_report(
     out_dir: str | Path,
     report: MetricReport,
     per_sample: pl.DataFrame | None = None,
-    sidecars: Mapping[str, str] | None = None,
+    sidecars: Mapping[str, str | bytes] | None = None,
 ) -> Path:
     """Write ``metrics.json`` (and ``per_sample.parquet`` when given) into ``out_dir``.
 
-    ``sidecars`` are further text files of the evaluation (name -> content, e.g. the devkit's
+    ``sidecars`` are further files of the evaluation (name -> text or bytes, e.g. the devkit's
     ``metrics_summary.json``), written before ``metrics.json`` like the table.
     Returns the path of ``metrics.json``.
     """
@@ -120,8 +120,11 @@ def write_report(
         files[PER_SAMPLE_FILE] = sha256_file(out_dir / PER_SAMPLE_FILE)
     else:
         (out_dir / PER_SAMPLE_FILE).unlink(missing_ok=True)  # a table of an earlier evaluation is not this one's
-    for name, text in (sidecars or {}).items():
-        atomic.write_text(out_dir / name, text)
+    for name, content in (sidecars or {}).items():
+        if isinstance(content, bytes):
+            atomic.write_bytes(out_dir / name, content)
+        else:
+            atomic.write_text(out_dir / name, content)
         files[name] = sha256_file(out_dir / name)
     atomic.write_json(target, report.to_json() | {"files": files})
     return target

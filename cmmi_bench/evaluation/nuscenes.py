@@ -14,16 +14,8 @@ import polars as pl
 
 from cmmi_bench.core.metric_report import MetricReport
 from cmmi_bench.evaluation.result import Evaluation
+from cmmi_bench.evaluation.run_input import run_predictions_file
 from cmmi_bench.metrics import nuscenes_detection as nd
-
-
-def run_predictions_path(pred: Path) -> Path | None:
-    """The ``predictions.parquet`` of a run folder or file, or ``None`` for a results JSON."""
-    if pred.is_dir():
-        from cmmi_bench.core.predictions import PREDICTIONS_FILE  # a run: its readers are needed next anyway
-
-        return pred / PREDICTIONS_FILE
-    return pred if pred.suffix == ".parquet" else None
 
 
 def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019") -> Evaluation[nd.DetectionResult]:
@@ -101,7 +93,7 @@ def _nuscenes_detection_inputs(
 ) -> tuple[nd.GroundTruth, nd.Predictions]:
     """Ground truth from an EvalBoxes JSON or a converted dataset; predictions from a results
     JSON or a run's predictions.parquet (boxes brought into the dataset's global frame)."""
-    run_predictions = run_predictions_path(pred)
+    run_predictions = run_predictions_file(pred)
     if not gt.is_dir():
         if run_predictions is not None:
             raise ValueError(

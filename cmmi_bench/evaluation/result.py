@@ -30,14 +30,15 @@ class Evaluation(Generic[R]):
         The metric's own result object (e.g. a ``DetectionResult``), for callers that want more
         than the report; its type is named by each protocol function.
     sidecars
-        Further files of the evaluation, name -> text (nuScenes detection: the devkit's
-        ``metrics_summary.json`` and ``metrics_details.json``).
+        Further files of the evaluation, name -> text or bytes (nuScenes detection: the devkit's
+        ``metrics_summary.json`` and ``metrics_details.json``; AV2 detection from a dataset: the
+        scored tables as feather).
     """
 
     report: MetricReport
     per_sample: pl.DataFrame
     result: R
-    sidecars: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
+    sidecars: Mapping[str, str | bytes] = field(default_factory=lambda: MappingProxyType({}))
 
     def write(self, out: str | Path) -> Path:
         """Write ``metrics.json``, ``per_sample.parquet`` and the sidecars into ``out``; returns the ``metrics.json`` path.

@@ -23,8 +23,11 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
+from cmmi_bench.cli.convert import app as convert_app
 from cmmi_bench.cli.eval import app as eval_app
 from cmmi_bench.core.metric_report import read_report
+from cmmi_bench.core.predictions import PredictedBox, Prediction, RunInfo, write_run
+from cmmi_bench.core.store import Dataset
 from cmmi_bench.metrics import av2_detection as av2
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
@@ -294,3 +297,103 @@ def test_cli_writes_report(tmp_path: Path) -> None:
 def test_cli_requires_either_a_dataset_dir_or_no_roi(tmp_path: Path) -> None:
     res = CliRunner().invoke(eval_app, ["av2-det", "--gt", "x.feather", "--pred", "y.feather", "--out", str(tmp_path)])
     assert res.exit_code != 0 and "--no-roi" in res.output
+
+
+#: The av2 category a run of unified categories names each category of the real log by
+#: (car is REGULAR_VEHICLE, a stroller a pedestrian, a box truck and a truck cab trucks), written out here.
+RUN_NAMES = {
+    "REGULAR_VEHICLE": "REGULAR_VEHICLE",
+    "PEDESTRIAN": "PEDESTRIAN",
+    "STROLLER": "PEDESTRIAN",
+    "BICYCLE": "BICYCLE",
+    "MOTORCYCLE": "MOTORCYCLE",
+    "BOLLARD": "BOLLARD",
+    "CONSTRUCTION_CONE": "CONSTRUCTION_CONE",
+    "BOX_TRUCK": "TRUCK",
+    "TRUCK_CAB": "TRUCK",
+    "VEHICULAR_TRAILER": "VEHICULAR_TRAILER",
+}
+
+
+def _shift(i: np.ndarray) -> np.ndarray:
+    """Metres the run moves the i-th box of a sweep along x: 0, 0.4, 0.8, 1.2, 1.6, 0, ..."""
+    return 0.4 * (i % 5)
+
+
+def _score(i: np.ndarray) -> np.ndarray:
+    return 0.3 + 0.07 * (i % 9)
+
+
+def test_a_run_on_the_converted_log_is_scored_as_av2_scores_the_tables_eval_wrote(
+    real_data: Path, tmp_path: Path
+) -> None:
+    """convert av2 -> a run of the dataset's own boxes (unified categories, moved along x, yaw
+    turned) -> eval av2-det RUN. The detection table eval writes is the raw annotations renamed
+    by :data:`RUN_NAMES` and moved as the run moved them, and av2-api's evaluate scores the two
+    tables eval wrote to eval's numbers."""
+    split = real_data / "argoverse2" / "sensor" / "val"
+    data = tmp_path / "ds"
+    converted = CliRunner().invoke(convert_app, ["av2", str(split), str(data)])
+    assert converted.exit_code == 0, converted.output
+    predictions = []
+    for sample in Dataset(data).iter_samples():
+        index = np.arange(len(sample.boxes))
+        predictions.append(
+            Prediction(
+                sample.token,
+                sample.ego_future.poses,
+                boxes=tuple(
+                    PredictedBox(
+                        (float(b.center[0] + _shift(i)), float(b.center[1]), float(b.center[2])),
+                        tuple(b.size),
+                        b.yaw + 0.1 * (i % 2),
+                        (0.0, 0.0),
+                        b.category,
+                        float(_score(i)),
+                    )
+                    for i, b in zip(index, sample.boxes)
+                ),
+            )
+        )
+    write_run(tmp_path / "run", RunInfo(model="moved-ground-truth"), predictions)
+    out = tmp_path / "out"
+    res = CliRunner().invoke(
+        eval_app,
+        ["av2-det", "--gt", str(data), "--pred", str(tmp_path / "run"), "--dataset-dir", str(split), "--out", str(out)],
+    )
+    assert res.exit_code == 0, res.output
+
+    raw = real_ground_truth(real_data).with_columns(i=pl.int_range(pl.len()).over("timestamp_ns"))
+    expected = raw.filter(pl.col("category").is_in(list(RUN_NAMES))).with_columns(
+        pl.col("category").replace_strict(RUN_NAMES),
+        pl.col("tx_m") + _shift(pl.col("i")),
+        score=_score(pl.col("i")),
+        yaw=pl.Series(av2.yaw_from_quaternion(raw.select("qw", "qx", "qy", "qz").to_numpy())).gather(
+            raw["category"].is_in(list(RUN_NAMES)).arg_true()
+        ),
+    )
+    expected = expected.with_columns(pl.col("yaw") + 0.1 * (pl.col("i") % 2))
+    key = ["timestamp_ns", "category", "tx_m", "ty_m"]
+    written = pl.read_ipc(out / "dts.feather")
+    dts = written.sort(key)
+    expected = expected.sort(key)
+    assert dts.height == expected.height == raw.height - raw.filter(~pl.col("category").is_in(list(RUN_NAMES))).height
+    assert dts["log_id"].unique().to_list() == [LOG_ID]
+    assert dts["timestamp_ns"].to_list() == expected["timestamp_ns"].to_list()  # the nanoseconds of the sweeps
+    assert dts["category"].to_list() == expected["category"].to_list()
+    columns = ["tx_m", "ty_m", "tz_m", "length_m", "width_m", "height_m", "score"]
+    np.testing.assert_allclose(dts.select(columns).to_numpy(), expected.select(columns).to_numpy(), atol=1e-9)
+    yaw = av2.yaw_from_quaternion(dts.select("qw", "qx", "qy", "qz").to_numpy())
+    np.testing.assert_allclose(np.cos(yaw - expected["yaw"].to_numpy()), 1.0, atol=1e-9)
+
+    runner = [str(ensure_venv(AV2_API)), str(TOOLS / "av2_detection_runner.py"), str(out), "2", str(split)]
+    proc = subprocess.run(runner, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    official_numbers = json.loads((out / "official.json").read_text())
+    assert read_report(out).extra["av2_table"] == official_numbers["rounded"]
+    gts = pl.read_ipc(out / "gts.feather")
+    # in the file's order: equal scores keep their input order (the module docstring says how)
+    assert_same_numbers(av2.evaluate(written, gts, rois=av2.load_rois(split, [LOG_ID])), official_numbers)
+    table = official_numbers["rounded"]
+    # near boxes are found; the box trucks and truck cabs, detected as trucks, are not
+    assert table["REGULAR_VEHICLE"]["AP"] > 0.3 and table["BOX_TRUCK"]["AP"] == table["TRUCK_CAB"]["AP"] == 0.0

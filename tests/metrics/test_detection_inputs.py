@@ -14,6 +14,7 @@ from cmmi_bench.cli.eval import app as eval_app
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.predictions import PredictedBox, Prediction, RunInfo, write_run
 from cmmi_bench.core.store import Dataset
+from cmmi_bench.core.taxonomy import Category, unify
 from cmmi_bench.metrics import av2_detection, detection_inputs
 from cmmi_bench.metrics import nuscenes_detection as nd
 
@@ -203,3 +204,60 @@ def test_a_run_of_some_samples_is_scored_against_those_samples(dataset: Dataset,
         len(b) for b in detection_inputs.nuscenes_ground_truth(dataset, subset["token"].to_list())["results"].values()
     )
     assert metrics["inputs"]["gt_boxes_evaluated"] <= gt_boxes
+
+
+def test_each_unified_category_is_scored_as_one_of_its_own_av2_categories() -> None:
+    """Every unified category that some AV2 competition category unifies to is scored as one of
+    those, and no other is scored (the taxonomy's AV2 label map decides membership)."""
+    members: dict[Category, set[str]] = {}
+    for category in av2_detection.AV2Category:
+        members.setdefault(unify("av2", category.value), set()).add(category.value)
+    assert set(detection_inputs.AV2_SCORED_AS) == set(members)
+    for unified, scored_as in detection_inputs.AV2_SCORED_AS.items():
+        assert scored_as.value in members[unified], unified
+
+
+def test_a_run_becomes_an_av2_detection_table_of_its_samples(dataset: Dataset, tmp_path: Path) -> None:
+    run = _run_from_boxes(dataset, tmp_path / "run", shift=0.5)
+    frame = pl.read_parquet(run / "predictions.parquet").head(5)
+    dts = detection_inputs.av2_detections(dataset, frame)
+    assert dts.columns == list(av2_detection.DTS_COLUMNS)
+    samples = [dataset.sample(t) for t in frame["token"].to_list()]
+    boxes = [(s, b) for s in samples for b in s.boxes if b.category in detection_inputs.AV2_SCORED_AS]
+    assert dts.height == len(boxes) > 0
+    for row, (sample, box) in zip(dts.iter_rows(named=True), boxes):
+        assert (row["log_id"], row["timestamp_ns"]) == (sample.log_name, sample.timestamp_us * 1000)
+        assert row["category"] == detection_inputs.AV2_SCORED_AS[box.category].value
+        assert [row["tx_m"], row["ty_m"], row["tz_m"]] == pytest.approx(box.center + [0.5, 0.0, 0.0], abs=1e-12)
+        assert [row["length_m"], row["width_m"], row["height_m"]] == pytest.approx(box.size, abs=1e-12)
+        assert 2 * np.arctan2(row["qz"], row["qw"]) == pytest.approx(box.yaw, abs=1e-12)
+    # the ground truth of the same samples only
+    gts = detection_inputs.av2_ground_truth(dataset, frame["token"].to_list())
+    assert gts.height == sum(len(s.boxes) for s in samples)
+    empty = detection_inputs.av2_detections(dataset, frame.head(0))
+    assert empty.height == 0 and empty.schema == dts.schema
+
+
+def test_cli_scores_a_run_against_a_dataset_and_writes_the_tables_scored(dataset: Dataset, tmp_path: Path) -> None:
+    run = _run_from_boxes(dataset, tmp_path / "run")
+    out = tmp_path / "out"
+    invoked = CliRunner().invoke(
+        eval_app, ["av2-det", "--gt", str(DATA), "--pred", str(run), "--no-roi", "--out", str(out)]
+    )
+    assert invoked.exit_code == 0, invoked.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert {"gts.feather", "dts.feather"} <= set(metrics["files"])
+    dts = av2_detection.read_boxes(out / "dts.feather", detections=True)
+    gts = av2_detection.read_boxes(out / "gts.feather", detections=False)
+    assert metrics["inputs"]["sweeps"] == gts.select("log_id", "timestamp_ns").unique().height
+    # the files are the tables scored: scoring them again gives the report's table
+    assert av2_detection.evaluate(dts, gts).table() == metrics["extra"]["av2_table"]
+    assert dts.height == sum(
+        b.category in detection_inputs.AV2_SCORED_AS for s in dataset.iter_samples() for b in s.boxes
+    )
+    # a run needs the dataset its samples come from
+    gts.write_ipc(tmp_path / "gts.feather")
+    refused = CliRunner().invoke(
+        eval_app, ["av2-det", "--gt", str(tmp_path / "gts.feather"), "--pred", str(run), "--no-roi", "--out", str(out)]
+    )
+    assert refused.exit_code == 2 and "--gt DATASET" in refused.output

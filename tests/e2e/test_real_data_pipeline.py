@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,10 +20,16 @@ from typer.testing import CliRunner
 from cmmi_bench.cli.app import app
 from cmmi_bench.core.conversion import NothingConverted
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.core.metric_report import read_report
 from cmmi_bench.core.predictions import read_predictions
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+sys.path.insert(0, str(TOOLS))
+from devkit_venvs import AV2_API, ensure_venv  # noqa: E402
 
 KEYFRAME_INFO = Path("nuscenes_keyframe") / "n015-2018-07-24-11-22-45+0800.pkl"
 AV2_ROOT = Path("argoverse2")
+AV2_SPLIT = AV2_ROOT / "sensor" / "val"
 STEPS = ["--max-steps", "2", "--split", "all", "--seed", "0"]
 
 pytestmark = pytest.mark.slow
@@ -101,6 +109,21 @@ def test_av2_log_without_camera_refuses_full_cmmi_and_trains_lidar_only(real_dat
         "2",
     )
     _finite_run(run)
+    det = tmp_path / "det"
+    _ok("eval", "av2-det", "--gt", data, "--pred", run, "--dataset-dir", real_data / AV2_SPLIT, "--out", det)
+    _finite_summary(det, ("map", "mate", "mase", "maoe", "cds"))
+    # the tables scored, as eval wrote them, load in av2-api's own evaluate, which scores them alike
+    runner = [
+        str(ensure_venv(AV2_API)),
+        str(TOOLS / "av2_detection_runner.py"),
+        str(det),
+        "2",
+        str(real_data / AV2_SPLIT),
+    ]
+    proc = subprocess.run(runner, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    official = json.loads((det / "official.json").read_text())
+    assert official["rounded"] == read_report(det).extra["av2_table"]
 
 
 @pytest.mark.parametrize("name", ["talker.mcap", "only_topics.mcap"])

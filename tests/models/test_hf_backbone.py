@@ -1,5 +1,6 @@
-"""Hugging Face planner backbones: tiny random-weight Janus, Qwen2 and LLaVA models are built here
-with transformers, saved with save_pretrained, and loaded back through our model and CLI code.
+"""Hugging Face planner backbones: tiny random-weight Janus, Qwen2 and LLaVA models are built with
+transformers (``tests/tools/tiny_hf_backbones.py``), saved with save_pretrained, and loaded back
+through our model and CLI code.
 
 What is compared: the loaded decoder's weights against the in-memory model that was saved (not
 against our loader); bidirectional attention and padding against changed inputs; gradients
@@ -30,76 +31,11 @@ from cmmi_bench.models.config import preset  # noqa: E402
 from cmmi_bench.models.hf_backbone import HFBackbone  # noqa: E402
 from cmmi_bench.models.planner import DFMPlanner  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+from tiny_hf_backbones import BUILDERS, HIDDEN  # noqa: E402
+
 SAMPLES = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
-HIDDEN = 48  # != the tiny preset's dim (32): the projections are exercised both ways
-_TEXT = dict(
-    hidden_size=HIDDEN,
-    intermediate_size=64,
-    num_hidden_layers=2,
-    num_attention_heads=2,
-    num_key_value_heads=1,
-    vocab_size=96,
-    max_position_embeddings=256,
-)
 CFG = replace(preset("tiny"), steps=2, refine_iterations=2)
-
-
-def _janus():
-    config = transformers.JanusConfig(
-        text_config=dict(model_type="llama", **_TEXT),
-        vision_config=dict(
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            image_size=32,
-            patch_size=16,
-            num_image_tokens=4,
-            projection_dim=HIDDEN,
-        ),
-        vq_config=dict(
-            embed_dim=8,
-            num_embeddings=16,
-            base_channels=32,
-            channel_multiplier=[1, 1],
-            num_res_blocks=1,
-            latent_channels=32,
-            projection_dim=HIDDEN,
-            num_patches=4,
-            image_token_embed_dim=HIDDEN,
-            num_hidden_layers=1,
-            hidden_size=HIDDEN,
-        ),
-    )
-    model = transformers.JanusForConditionalGeneration(config)
-    return model, model.model.language_model, "LlamaModel"
-
-
-def _qwen2():
-    model = transformers.Qwen2ForCausalLM(transformers.Qwen2Config(**_TEXT))
-    return model, model.model, "Qwen2Model"
-
-
-def _llava():
-    config = transformers.LlavaConfig(
-        text_config=dict(model_type="llama", **_TEXT),
-        vision_config=dict(
-            model_type="clip_vision_model",
-            hidden_size=32,
-            intermediate_size=64,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            image_size=32,
-            patch_size=16,
-            projection_dim=32,
-        ),
-        image_seq_length=4,
-    )
-    model = transformers.LlavaForConditionalGeneration(config)
-    return model, model.model.language_model, "LlamaModel"
-
-
-BUILDERS = {"janus-1.5b": _janus, "qwen2.5-3b": _qwen2, "llava-7b": _llava}
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ CASE_MODULES: dict[str, str] = {
     "model-run": "model_run",
     "large-dataset": "large_dataset",
     "train-loader": "train_loader",
+    "gpu-train": "gpu_train",
     "cli-startup": "cli_startup",
 }
 

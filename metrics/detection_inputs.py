@@ -65,7 +65,6 @@ _UNIFIED_DETECTION_CLASSES = {c.value: c.value for c in DetectionClass}
 BIKE_RACK_LABEL = "static_object.bicycle_rack"
 _NUSCENES_SOURCES = (SourceDataset.nuscenes.value,)
 
-A = AV2Category
 #: The AV2 competition category a detection of each unified category is scored as: the member of
 #: the unified category (:data:`cmmi_bench.core.taxonomy.AV2`) that carries its general sense;
 #: barrier as ``BOLLARD``, the one of its two members (with ``CONSTRUCTION_BARREL``) annotated in
@@ -73,18 +72,18 @@ A = AV2Category
 #: competition member (construction_vehicle, emergency_vehicle, other_vehicle, static_object) are
 #: not scored.
 AV2_SCORED_AS: Mapping[Category, AV2Category] = {
-    Category.car: A.REGULAR_VEHICLE,
-    Category.truck: A.TRUCK,
-    Category.bus: A.BUS,
-    Category.trailer: A.VEHICULAR_TRAILER,
-    Category.motorcycle: A.MOTORCYCLE,
-    Category.bicycle: A.BICYCLE,
-    Category.pedestrian: A.PEDESTRIAN,
-    Category.animal: A.DOG,
-    Category.traffic_cone: A.CONSTRUCTION_CONE,
-    Category.barrier: A.BOLLARD,
-    Category.sign: A.SIGN,
-    Category.other: A.WHEELED_DEVICE,
+    Category.car: AV2Category.REGULAR_VEHICLE,
+    Category.truck: AV2Category.TRUCK,
+    Category.bus: AV2Category.BUS,
+    Category.trailer: AV2Category.VEHICULAR_TRAILER,
+    Category.motorcycle: AV2Category.MOTORCYCLE,
+    Category.bicycle: AV2Category.BICYCLE,
+    Category.pedestrian: AV2Category.PEDESTRIAN,
+    Category.animal: AV2Category.DOG,
+    Category.traffic_cone: AV2Category.CONSTRUCTION_CONE,
+    Category.barrier: AV2Category.BOLLARD,
+    Category.sign: AV2Category.SIGN,
+    Category.other: AV2Category.WHEELED_DEVICE,
 }
 _AV2_NAME_OF = {unified.value: av2.value for unified, av2 in AV2_SCORED_AS.items()}
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 import statistics
 import time
@@ -34,6 +35,7 @@ from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr, stdout
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.predictions import read_predictions
+from cmmi_bench.core.provenance import cpu_model
 from cmmi_bench.core.store import MANIFEST_FILE, Dataset
 from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY
@@ -202,6 +204,14 @@ def _plans(run: Path) -> dict[str, Any]:
     return dict(zip(frame["token"].to_list(), poses))
 
 
+def _compute_seconds(out: Path) -> dict[str, float]:
+    """Wall seconds of every training and run of the job, from their ``train.json`` / ``run.json``
+    (so a resumed job still reports the work of earlier invocations)."""
+    train = sum(json.loads(p.read_text(encoding="utf-8"))["seconds"] for p in out.glob("train/*/train.json"))
+    runs = sum(json.loads(p.read_text(encoding="utf-8"))["timings"]["seconds"] for p in out.glob("runs/*/run.json"))
+    return {"train_s": train, "run_s": runs}
+
+
 def _spread(values: Sequence[float]) -> dict[str, Any]:
     """Mean, sample standard deviation (None for one value), min and max, in the values' units.
 
@@ -249,6 +259,7 @@ def run_results(plan: ResultsPlan, out: Path, doc: Path | None = None) -> dict[s
                 run = _run(name, "cmmi", ablation, job.seed, checkpoint, test_data, out, cache)
                 scores[name] = _score(name, str(run), _plans(run), test_data, out)
     results = _summarise(plan, worlds, scores, len(tokens), time.perf_counter() - started)
+    results["compute"] = _compute_seconds(out)
     atomic.write_json(out / "results.json", results)
     text = results_markdown(results)
     atomic.write_text(out / "results.md", text)
@@ -316,7 +327,7 @@ def _summarise(
     no_refine = [scores[f"cmmi-no-refine-s{s}"]["pdms"] for s in plan.seeds]
     return {
         "plan": plan.to_json(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine()},
+        "machine": {"platform": platform.platform(), "processor": cpu_model(), "cores": os.cpu_count()},
         "seconds": seconds,
         "worlds": {k: {"counts": v["counts"]["all"], "pdms_on_kept": v["pdms_on_kept"]} for k, v in worlds.items()},
         "test_scenes": scenes,
@@ -347,8 +358,10 @@ def results_markdown(results: dict[str, Any]) -> str:
     lines = [
         "# Measured learning on the curated synthetic benchmark",
         "",
-        f"Written by `cmmi-bench results` in {results['seconds'] / 60:.0f} min on {results['machine']['processor']} "
-        f"({results['machine']['platform']}); every number below was measured in that run.",
+        f"Written by `cmmi-bench results` on {results['machine']['processor']} ({results['machine']['cores']} cores, "
+        f"{results['machine']['platform']}): its trainings took {results['compute']['train_s'] / 60:.0f} min and "
+        f"its runs {results['compute']['run_s'] / 60:.0f} min of wall time in all (their train.json / run.json), "
+        f"the last invocation {results['seconds'] / 60:.0f} min. Every number below was measured by the job.",
         "",
         "## Setup",
         "",

@@ -80,7 +80,7 @@ def test_summary_means_targets_and_ablation_signs() -> None:
         "train": WORLD,
         "test": WORLD,
     }
-    results = _summarise(plan, worlds, scores, 4, 1.0)
+    results = {**_summarise(plan, worlds, scores, 4, 1.0), "compute": {"train_s": 600.0, "run_s": 60.0}}
     cmmi = results["main"]["cmmi"]["pdms"]
     assert cmmi["mean"] == 65.0 and cmmi["sd"] == pytest.approx(50.0**0.5) and (cmmi["min"], cmmi["max"]) == (60, 70)
     assert [(t["margin"], t["met"]) for t in results["targets"]] == [(3.0, False), (45.0, True), (13.0, True)]
@@ -93,6 +93,18 @@ def test_summary_means_targets_and_ablation_signs() -> None:
     assert {a["variant"] for a in refine} == {"no-prior", "no-drcm", "no-srcm", "no-smooth"}
     assert all(a["delta"] == 1.5 and not a["sign_agrees"] for a in refine)
     text = results_markdown(json.loads(json.dumps(results)))
+    assert "its trainings took 10 min and its runs 1 min of wall time in all" in text
     assert "cmmi >= ego-mlp + 5 PDMS: margin +3.00 PDMS, **not met**" in text
     assert text.count("| **disagrees** |") == 4
     assert "| cmmi | 2 | 65.00 ± 7.07 (60.00 … 70.00) |" in text
+
+
+def test_compute_seconds_add_up_every_training_and_run_on_disk(tmp_path) -> None:
+    from cmmi_bench.cli.results_job import _compute_seconds
+
+    for name, seconds in (("cmmi-s0", 100.0), ("dfm-s0", 20.5)):
+        (tmp_path / "train" / name).mkdir(parents=True)
+        (tmp_path / "train" / name / "train.json").write_text(json.dumps({"seconds": seconds}))
+    (tmp_path / "runs" / "cmmi-s0").mkdir(parents=True)
+    (tmp_path / "runs" / "cmmi-s0" / "run.json").write_text(json.dumps({"timings": {"seconds": 3.0}}))
+    assert _compute_seconds(tmp_path) == {"train_s": 120.5, "run_s": 3.0}

@@ -53,8 +53,8 @@ What is mapped, and how
   is not kept) and its ``egovehicle_SE3_sensor`` pose (camera axes: x right, y down, z forward).
   A sensor file that is absent is left out of the sample and counted in the manifest
   (:class:`~cmmi_bench.core.adapter.SensorFiles`), unless ``require_sensors``, which turns a
-  keyframe without its lidar sweep, or a camera without an image in tolerance, into an error. A present but truncated file (a feather without its footer, a JPEG without its end
-  marker) is always an error.
+  keyframe without its lidar sweep, or a camera without an image in tolerance, into an error. A present but truncated
+  file (a feather without its footer, a JPEG without its end marker) is always an error.
 * **Map**: the log's vector map, once per log, as ``map_id`` :func:`~cmmi_bench.adapters.av2_map.map_id_of`.
 
 Examples
@@ -595,7 +595,8 @@ class AV2Adapter(Adapter):
         return self.base
 
     def scenes(self) -> list[str]:
-        """Log folders relative to the sensor root (``sensor/val/<log id>``, ``val/<log id>`` or ``<log id>``), sorted."""
+        """Log folders relative to the sensor root (``sensor/val/<log id>``, ``val/<log id>`` or ``<log id>``),
+        sorted."""
         if _is_log_dir(self.root):
             return [self.root.name]
         if not self.root.is_dir():

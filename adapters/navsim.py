@@ -462,7 +462,8 @@ class RoadblockGraph:
 
 
 def _lane_errors(lane: MapElement, pose: NDArray[np.float64]) -> tuple[float, float]:
-    """Displacement and heading error of the baseline-path point closest to ``pose`` (``get_current_roadblock_candidates``)."""
+    """Displacement and heading error of the baseline-path point closest to ``pose``
+    (``get_current_roadblock_candidates``)."""
     coords = np.asarray(lane.centerline.coords)[:, :2]
     heading = np.arctan2(*np.diff(coords, axis=0)[:, ::-1].T)
     heading = np.append(heading, heading[-1])  # nuPlan's compute_linestring_heading pads the last point
@@ -504,7 +505,8 @@ def _current_block(graph: RoadblockGraph, pose: NDArray[np.float64], route: Sequ
 def _bfs(
     graph: RoadblockGraph, start: str, targets: Sequence[str], max_depth: int, forward: bool
 ) -> tuple[list[str], bool]:
-    """NAVSIM's ``BreadthFirstSearchRoadBlock``: the block path from ``start`` to one of ``targets`` (start first when forward)."""
+    """NAVSIM's ``BreadthFirstSearchRoadBlock``: the block path from ``start`` to one of ``targets`` (start first when
+    forward)."""
     level, depth, parent = [start], 1, {(start, 1): None}
     end, end_depth = start, 1
     found = False

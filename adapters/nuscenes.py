@@ -141,7 +141,8 @@ class Tables:
             ) from None
 
     def pose(self, table: str, record: Mapping[str, Any]) -> Pose:
-        """``record``'s ``translation`` and ``rotation`` as a :class:`Pose`; NaN/inf or a non-unit quaternion is an :class:`InputError`."""
+        """``record``'s ``translation`` and ``rotation`` as a :class:`Pose`; NaN/inf or a non-unit quaternion is an
+        :class:`InputError`."""
         translation, rotation = self.field(table, record, "translation"), self.field(table, record, "rotation")
         try:
             pose = Pose(translation, rotation)
@@ -219,7 +220,8 @@ def iter_json_list(path: Path, chunk_chars: int = JSON_CHUNK_CHARS) -> Iterator[
             buf, i, offset, eof = "", 0, 0, False
 
             def more(grow: bool = False) -> None:
-                """Read the next chunk; ``grow`` (an element did not fit) reads as much as is buffered, so copying stays linear."""
+                """Read the next chunk; ``grow`` (an element did not fit) reads as much as is buffered, so copying stays
+                linear."""
                 nonlocal buf, i, offset, eof
                 chunk = fh.read(max(chunk_chars, len(buf) - i) if grow else chunk_chars)
                 eof = not chunk
@@ -321,7 +323,8 @@ def _read_table(
 
 
 def load_tables(folder: Path) -> Tables:
-    """Read and index the tables of ``folder`` (cached per process while the files are unchanged: a worker reads them once).
+    """Read and index the tables of ``folder`` (cached per process while the files are unchanged: a worker reads them
+    once).
 
     Only what a conversion can use is kept: ``sample_data`` records that are keyframes or
     belong to a LiDAR (the ego track and the ``sweeps`` follow LiDAR records between keyframes;
@@ -401,7 +404,8 @@ def sensor_format(filename: str, declared: object = None) -> str:
 
     Examples
     --------
-    >>> sensor_format("samples/LIDAR_TOP/x.pcd.bin", "pcd"), sensor_format("samples/RADAR_FRONT/x.pcd", "pcd"), sensor_format("a/b.jpg")
+    >>> lidar, radar = "samples/LIDAR_TOP/x.pcd.bin", "samples/RADAR_FRONT/x.pcd"
+    >>> sensor_format(lidar, "pcd"), sensor_format(radar, "pcd"), sensor_format("a/b.jpg")
     ('pcd.bin', 'pcd', 'jpg')
     """
     if filename.endswith(".pcd.bin"):

@@ -121,7 +121,8 @@ class CameraInfo:
 
 @dataclass(frozen=True, slots=True)
 class SweepInfo:
-    """An earlier LiDAR sweep of an info entry: file as stored, (4, 4) sweep LiDAR to the keyframe's ego frame, time (us)."""
+    """An earlier LiDAR sweep of an info entry: file as stored, (4, 4) sweep LiDAR to the keyframe's ego frame, time
+    (us)."""
 
     path: str
     lidar2keyframe_ego: np.ndarray
@@ -242,7 +243,8 @@ def _track_ids(entry: Mapping[str, Any], n: int) -> tuple[str, ...]:
 def _cam_instance_attributes(
     path: Path, token: str, entry: Mapping[str, Any], centres: np.ndarray, labels: np.ndarray
 ) -> tuple[str, ...]:
-    """Per instance ((N, 3) LiDAR-frame centres, (N,) class indices), the attribute its ``cam_instances`` records give ("" for none)."""
+    """Per instance ((N, 3) LiDAR-frame centres, (N,) class indices), the attribute its ``cam_instances`` records give
+    ("" for none)."""
     attributes: list[str | None] = [None] * len(centres)
     images = dict(entry.get("images") or {})
     for channel, records in sorted(dict(entry.get("cam_instances") or {}).items()):
@@ -505,7 +507,8 @@ def _parse_infos(path: Path, legacy_boxes: str) -> InfoFile:
 
 
 def log_name_of(lidar_path: str) -> str:
-    """The log a LiDAR file belongs to, from its name (``n015-...+0800__LIDAR_TOP__t.pcd.bin``, ``host-a017_lidar1_t.bin``)."""
+    """The log a LiDAR file belongs to, from its name (``n015-...+0800__LIDAR_TOP__t.pcd.bin``,
+    ``host-a017_lidar1_t.bin``)."""
     name = PurePosixPath(lidar_path).name
     if "__" in name:
         return name.split("__", 1)[0]

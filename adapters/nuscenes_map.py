@@ -82,7 +82,8 @@ def arcline_points(
 
 
 def load_expansion(path: Path, map_id: str) -> tuple[MapElement, ...]:
-    """Every element of the expansion file ``path`` kept by this adapter, global frame (cached per process while unchanged)."""
+    """Every element of the expansion file ``path`` kept by this adapter, global frame (cached per process while
+    unchanged)."""
     return _load_expansion(path, map_id, file_signature(path))
 
 

@@ -107,7 +107,8 @@ class Timing:
         return Timing(tuple(w - seconds for w in self.wall_s), self.cpu_s, self.peak_mb)
 
     def summary(self) -> dict[str, float | int]:
-        """Median, min and max wall seconds (and the median CPU seconds, where measured), rounded to ms, and the number of runs."""
+        """Median, min and max wall seconds (and the median CPU seconds, where measured), rounded to ms, and the number
+        of runs."""
         out: dict[str, float | int] = {
             "median_s": round(self.median_s, 3),
             "min_s": round(self.min_s, 3),
@@ -332,7 +333,8 @@ class CommandRun:
 def measure_command(
     cmd: list[str], what: str, env: dict[str, str] | None = None, cwd: Path | None = None
 ) -> CommandRun:
-    """Run ``cmd`` once to its end, measured as :func:`time_command` describes; a failure names ``what`` and shows its stderr."""
+    """Run ``cmd`` once to its end, measured as :func:`time_command` describes; a failure names ``what`` and shows its
+    stderr."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
         start = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env, cwd=cwd)
@@ -348,7 +350,8 @@ def measure_command(
         if proc.returncode != 0:
             err.seek(0)
             raise RuntimeError(
-                f"{what} failed (exit {proc.returncode}): {' '.join(cmd)}\n{err.read().decode(errors='replace')[-4000:]}"
+                f"{what} failed (exit {proc.returncode}): "
+                f"{' '.join(cmd)}\n{err.read().decode(errors='replace')[-4000:]}"
             )
         out.seek(0)
         return CommandRun(
@@ -427,8 +430,8 @@ def machine() -> dict[str, Any]:
 def run_isolated(name: str, quick: bool, threads: int, timeout_s: float | None = None) -> CaseResult:
     """Run one case in a fresh interpreter (``python -m cmmi_bench.bench.run_case NAME``) and read its result.
 
-    ``threads`` pins the case process and its children (:func:`pin_threads`). The interpreter starts with the thread variables already set, so even libraries loaded before
-    ``run_case`` pins them see the count.
+    ``threads`` pins the case process and its children (:func:`pin_threads`). The interpreter starts with the thread
+    variables already set, so even libraries loaded before ``run_case`` pins them see the count.
     """
     cmd = [sys.executable, "-m", "cmmi_bench.bench.run_case", name, "--threads", str(threads)] + (
         ["--quick"] if quick else []

@@ -1,4 +1,5 @@
-"""``python -m cmmi_bench.bench.run_case NAME --threads N [--quick]``: run one case and print its result as one JSON line."""
+"""``python -m cmmi_bench.bench.run_case NAME --threads N [--quick]``: run one case and print its result as one JSON
+line."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from cmmi_bench.bench.harness import peak_mb, pin_threads
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("name")
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, required=True)

@@ -116,7 +116,8 @@ def _class_order(info: Mapping[str, Any], classes: Sequence[str], path: Path) ->
 def iter_run_batches(
     dataset: Dataset, run: str | Path, grid: BevGrid = BevGrid(), batch: int = 32, classes: ClassSet = ClassSet.nuscenes
 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """``(probs, gt)`` batches, each (B, 6, H, W) in ``CLASS_NAMES[classes]`` order, for every predicted sample with a BEV array."""
+    """``(probs, gt)`` batches, each (B, 6, H, W) in ``CLASS_NAMES[classes]`` order, for every predicted sample with a
+    BEV array."""
     run_dir = Path(run)
     run_dir = run_dir.parent if run_dir.is_file() else run_dir
     info = read_run(run_dir).get("bev_seg")

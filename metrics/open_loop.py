@@ -461,8 +461,8 @@ def _check_trajectories(pred: np.ndarray, gt: np.ndarray) -> None:
         bad = np.flatnonzero(~(np.abs(xy) <= MAX_WAYPOINT_M).all(axis=(1, 2)))
         if bad.size:
             raise ValueError(
-                f"{name} must be finite and within {MAX_WAYPOINT_M:g} m (invalid gt steps too: mask them with gt_valid), "
-                f"sample {int(bad[0])} is not"
+                f"{name} must be finite and within {MAX_WAYPOINT_M:g} m (invalid gt steps too: mask them with "
+                f"gt_valid), sample {int(bad[0])} is not"
             )
 
 

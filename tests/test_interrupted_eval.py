@@ -35,7 +35,8 @@ def _assert_consistent(out: Path) -> None:
     """No visible half-written file; a metrics.json vouches, by sha256, for every file it names."""
     metrics = out / "metrics.json"
     if not metrics.exists():
-        return  # nothing a reader takes for a result (a per_sample.parquet alone is not one: metrics.json is the commit point)
+        # nothing a reader takes for a result (a per_sample.parquet alone is not one: metrics.json is the commit point)
+        return
     report = json.loads(metrics.read_text())  # parses: it was renamed into place whole
     assert set(report["files"]) >= {"per_sample.parquet"}
     for name, digest in report["files"].items():
@@ -96,7 +97,8 @@ def test_eval_killed_at_random_points_leaves_complete_or_no_results(tmp_path: Pa
     ours, theirs = _outputs(killed), _outputs(reference)
     assert ours.keys() == theirs.keys() == set(OUTPUTS) and ours["per_sample.parquet"] == theirs["per_sample.parquet"]
     assert ours["metrics_details.json"] == theirs["metrics_details.json"]
-    # metrics_summary.json keeps the devkit's eval_time (a timing), so it and its sha256 in metrics.json differ; nothing else does
+    # metrics_summary.json keeps the devkit's eval_time (a timing), so it and its sha256 in metrics.json differ; nothing
+    # else does
     summary_ours, summary_theirs = (
         json.loads(ours.pop("metrics_summary.json")),
         json.loads(theirs.pop("metrics_summary.json")),

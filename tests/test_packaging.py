@@ -66,7 +66,10 @@ def test_wheel_has_no_top_level_adapters_or_metrics(tmp_path):
         timeout=300,
     )
     assert not any((target / top).exists() for top in ("adapters", "metrics", "bench"))
-    probe = "import sys; sys.path.insert(0, sys.argv[1]); import cmmi_bench.metrics, cmmi_bench.adapters; print(cmmi_bench.metrics.__file__)"
+    probe = (
+        "import sys; sys.path.insert(0, sys.argv[1]); import cmmi_bench.metrics, cmmi_bench.adapters; "
+        "print(cmmi_bench.metrics.__file__)"
+    )
     out = subprocess.run(
         [sys.executable, "-c", probe, str(target)], check=True, capture_output=True, text=True, cwd=tmp_path
     ).stdout

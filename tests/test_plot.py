@@ -46,7 +46,8 @@ def test_published_points_are_the_numbers_the_paper_text_states(paper_text: str)
     assert re.search(r"\\includegraphics\[[^]]*\]\{\s*\}", figure)
     one = re.search(r"With (\d+)-step denoising, our method achieves ([\d.]+) PDMS at ([\d.]+) samples/s", paper_text)
     five = re.search(
-        r"reaching ([\d.]+) PDMS at (\d+) steps, while still maintaining a higher inference speed \(([\d.]+) v\.s\. ([\d.]+) samples/s\)",
+        r"reaching ([\d.]+) PDMS at (\d+) steps, while still maintaining a higher inference speed \(([\d.]+) v\.s\. "
+        r"([\d.]+) samples/s\)",
         paper_text,
     )
     assert one and five

@@ -53,8 +53,8 @@ def discover_recordings(src: str | Path) -> list[tuple[str, tuple[Path, ...]]]:
 
 
 def _exported_scenes(path: Path) -> dict[str, LogTimeWindow]:
-    """Scene token -> log-time window (:func:`~cmmi_bench.adapters.mcap.recording.padded_scene_window`) of each scene of a file written by
-    ``export-mcap`` (empty for any other file)."""
+    """Scene token -> log-time window (:func:`~cmmi_bench.adapters.mcap.recording.padded_scene_window`) of each scene of
+    a file written by ``export-mcap`` (empty for any other file)."""
     try:
         topics = [c.topic for c in read_channels(path) if normalise_schema_name(c.schema_name) == SAMPLE_INFO_SCHEMA]
         times: dict[str, list[int]] = defaultdict(list)

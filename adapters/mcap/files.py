@@ -76,7 +76,8 @@ def iter_messages(
 
 
 def map_attachments(path: Path) -> dict[str, list[MapElement]]:
-    """The map elements of ``path``'s map attachments (Parquet map tables, as ``export-mcap`` writes them), by map id."""
+    """The map elements of ``path``'s map attachments (Parquet map tables, as ``export-mcap`` writes them), by map
+    id."""
     maps: dict[str, list[MapElement]] = {}
     try:
         with open(path, "rb") as fh:

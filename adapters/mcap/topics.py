@@ -162,7 +162,8 @@ def parse_topic_mapping(pairs: Sequence[str]) -> tuple[tuple[str, str], ...]:
             raise ValueError(f"expected ROLE=TOPIC, got {pair!r}")
         if role not in _MAPPING_ROLES and not re.fullmatch(r"(cam|calib)_[0-9A-Za-z_]+", role):
             raise ValueError(
-                f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, calib_<name>"
+                f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, "
+                "calib_<name>"
             )
         if role != "tf" and any(r == role for r, _ in out):
             raise ValueError(f"role {role!r} mapped twice")

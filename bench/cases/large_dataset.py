@@ -84,11 +84,13 @@ def run(quick: bool) -> CaseResult:
     ceilings = {step: NAVSIM_RSS_CEILING_MB if step.startswith("eval_navsim") else RSS_CEILING_MB for step in steps}
     return CaseResult(
         name="large-dataset",
-        description="convert synthetic (no sensors, 2 workers), eval nuscenes-plan (expert, uniad) and eval navsim v2 (expert, PDM-Closed, "
-        "2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
-        size=f"{scenes} scenes x {DURATION_S:g} s = {samples:,} samples ({scored:,} open-loop, {navsim_scenes:,} NAVSIM scenes)",
+        description="convert synthetic (no sensors, 2 workers), eval nuscenes-plan (expert, uniad) and eval navsim v2 "
+        "(expert, PDM-Closed, 2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
+        size=f"{scenes} scenes x {DURATION_S:g} s = {samples:,} samples ({scored:,} open-loop, {navsim_scenes:,} "
+        "NAVSIM scenes)",
         ours=Timing((sum(t.median_s for t in timings.values()),)),
-        target=f"peak RSS <= {RSS_CEILING_MB:g} MB (convert, nuscenes-plan) and <= {NAVSIM_RSS_CEILING_MB:g} MB (navsim) at 20,000 samples",
+        target=f"peak RSS <= {RSS_CEILING_MB:g} MB (convert, nuscenes-plan) and <= {NAVSIM_RSS_CEILING_MB:g} MB "
+        "(navsim) at 20,000 samples",
         met=all(peaks[step] <= ceilings[step] for step in steps),
         details={
             **{f"{step}_s": round(t.median_s, 1) for step, t in timings.items()},

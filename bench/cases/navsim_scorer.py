@@ -139,7 +139,8 @@ def run(quick: bool) -> CaseResult:
     peak = max(timings[name].peak_max_mb or 0.0 for name in data_runs)
     return CaseResult(
         name="navsim",
-        description=f"eval navsim --pred expert, whole command: --data (PDM-Closed planned here, {WORKERS} workers) and --metric-cache, v1.1 and v2",
+        description=f"eval navsim --pred expert, whole command: --data (PDM-Closed planned here, {WORKERS} workers) "
+        "and --metric-cache, v1.1 and v2",
         size=f"{scenes['data_v1']:,} NAVSIM scenes of a synthetic dataset; metric caches: "
         + (
             f"{scenes.get('metric_cache_v1', 0):,} official fixture scenes"
@@ -147,7 +148,8 @@ def run(quick: bool) -> CaseResult:
             else "fixture missing, not run"
         ),
         ours=timings["data_v1"],
-        target=f">= {TARGET_SCENES_PER_S:g} scenes/s and peak RSS <= {RSS_CEILING_MB:g} MB with --data, v1.1 and v2, on 2 cores",
+        target=f">= {TARGET_SCENES_PER_S:g} scenes/s and peak RSS <= {RSS_CEILING_MB:g} MB with --data, v1.1 and v2, "
+        "on 2 cores",
         met=min(rates[name] for name in data_runs) >= TARGET_SCENES_PER_S and peak <= RSS_CEILING_MB,
         details={
             **{f"{name}_scenes_per_s": round(rate, 1) for name, rate in rates.items()},

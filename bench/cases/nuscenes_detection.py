@@ -4,8 +4,8 @@ Both sides are timed whole, as a user runs them (:func:`~cmmi_bench.bench.harnes
 ``cmmi-bench eval nuscenes-det --gt gt.json --pred pred.json --out DIR`` against the devkit's own
 process (``tests/tools/nuscenes_devkit_runner.py``: start-up, ``load_prediction``, the ground
 truth, ``add_center_dist``, ``filter_eval_boxes``, ``DetectionEval.evaluate``), the median of
-:func:`~cmmi_bench.bench.harness.repeats` runs each (about a minute a devkit run at full size). The input is a randomised split from
-the parity tests' generator (ties, empty classes, NaN velocities, attributes), 6,019 samples as
+:func:`~cmmi_bench.bench.harness.repeats` runs each (about a minute a devkit run at full size). The input is a
+randomised split from the parity tests' generator (ties, empty classes, NaN velocities, attributes), 6,019 samples as
 nuScenes val (600 with ``--quick``). The scoring alone (``evaluate``'s scope, the devkit's
 ``eval_time``) is reported in the details.
 """

@@ -131,7 +131,8 @@ def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCon
         [alpha * cos - beta * sin, alpha * sin + beta * cos], -1
     )
     drcm = np.einsum("is,ijc->ijsc", eye, d_drcm).reshape(t * j, 2 * t)
-    # smoothness: kappa_i = unit_{i+1} - unit_i, unit_s = seg_s / n_s, d unit_s / d seg_s = I / n_s - seg_s seg_s^T / n_s^3
+    # smoothness: kappa_i = unit_{i+1} - unit_i, unit_s = seg_s / n_s, d unit_s / d seg_s = I / n_s - seg_s seg_s^T /
+    # n_s^3
     seg = np.diff(np.vstack([np.zeros((1, 2)), traj]), axis=0)
     norm = np.sqrt((seg**2).sum(-1) + c.tangent_epsilon**2)[:, None, None]
     m = np.eye(2) / norm - seg[:, :, None] * seg[:, None, :] / norm**3

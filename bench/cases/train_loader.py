@@ -166,10 +166,12 @@ def run(quick: bool) -> CaseResult:
     )
     return CaseResult(
         name="train-loader",
-        description=f"training loader ({WORKERS} workers) at the tiny and paper input sizes: samples/s and peak RSS, and a tiny training step's rate",
+        description=f"training loader ({WORKERS} workers) at the tiny and paper input sizes: samples/s and peak RSS, "
+        "and a tiny training step's rate",
         size=f"{small:,} and {large:,} synthetic samples ({DURATION_S:g} s scenes, camera and LiDAR)",
         ours=Timing((details[f"tiny_{large}"]["seconds"],)),  # one pass per size: the case measures memory and rates
-        target=f"peak RSS growth < {RSS_GROWTH_LIMIT}x from {small:,} to {large:,} samples; tiny loader >= {SPEED_MARGIN:g}x a training step's samples/s",
+        target=f"peak RSS growth < {RSS_GROWTH_LIMIT}x from {small:,} to {large:,} samples; tiny loader >= "
+        f"{SPEED_MARGIN:g}x a training step's samples/s",
         met=all(g < RSS_GROWTH_LIMIT for g in growth.values()) and margin >= SPEED_MARGIN,
         details=details,
     )

@@ -102,7 +102,10 @@ def bench(
             results.append(harness.run_isolated(name, quick, threads))
             progress.advance(task)
     machine = harness.machine()
-    title = f"benchmarks ({'quick' if quick else 'full'}) on {machine['cpu']}, {machine['affinity']} cores, {threads} thread(s) per case"
+    title = (
+        f"benchmarks ({'quick' if quick else 'full'}) on {machine['cpu']}, {machine['affinity']} cores, {threads} "
+        "thread(s) per case"
+    )
     render_table(title, _COLUMNS, _rows(results), fmt)
     if out is not None:
         harness.write_json(out, results, quick)
@@ -164,10 +167,12 @@ def _markdown(results: list, machine: dict, quick: bool, thread_variables: tuple
         "# Benchmarks",
         "",
         f"Measured with `cmmi-bench bench{' --quick' if quick else ''}` on {machine['date_utc']}: {machine['cpu']}, "
-        f"{machine['affinity']} of {machine['cores']} cores usable, Python {machine['python']}, torch {machine['torch']}"
-        f"{', GPU ' + machine['gpu'] if machine['gpu'] else ', no GPU'}; {machine['platform']}.",
-        "Each case ran in its own process; ours and its anchors ran on the same input in that run, and `agree` says whether",
-        "their outputs matched. Times are wall seconds of the timed scope each case's docstring names (`bench/cases/`):",
+        f"{machine['affinity']} of {machine['cores']} cores usable, Python {machine['python']}, torch "
+        f"{machine['torch']}{', GPU ' + machine['gpu'] if machine['gpu'] else ', no GPU'}; {machine['platform']}.",
+        "Each case ran in its own process; ours and its anchors ran on the same input in that run, and `agree` says "
+        "whether",
+        "their outputs matched. Times are wall seconds of the timed scope each case's docstring names "
+        "(`bench/cases/`):",
         "`median [min, max] xN` of N timed runs. The speed-up is the fastest anchor's median over ours",
         f"(below 1: ours is slower). `threads` is what {', '.join(thread_variables)} and `torch.set_num_threads` were",
         "set to in the case process and its children.",

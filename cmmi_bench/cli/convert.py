@@ -47,7 +47,8 @@ def _converted(out: Path, manifest: Manifest) -> None:
         notes.append(f"[yellow]{counts['absent_sensors']} sensor files absent[/] (keyframes kept without them)")
     noted = f", {', '.join(notes)} (see manifest.json)" if notes else ""
     stdout.print(
-        f"[green]ok[/]: {out}: {counts['scenes']} scenes, {counts['samples']} samples, {counts['boxes']} boxes, {counts['sensors']} sensor refs{noted}"
+        f"[green]ok[/]: {out}: {counts['scenes']} scenes, {counts['samples']} samples, {counts['boxes']} boxes, "
+        f"{counts['sensors']} sensor refs{noted}"
     )
 
 
@@ -83,7 +84,8 @@ def nuscenes(
     require_sensors: bool = typer.Option(
         False,
         "--require-sensors",
-        help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the manifest).",
+        help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the "
+        "manifest).",
     ),
     workers: WorkersOption = 1,
     executor: ExecutorOption = ExecutorKind.local,
@@ -151,7 +153,8 @@ def nuscenes_infos(
     require_sensors: bool = typer.Option(
         False,
         "--require-sensors",
-        help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the manifest).",
+        help="A keyframe without one of its sensor files is bad input (default: kept without it, counted in the "
+        "manifest).",
     ),
     workers: WorkersOption = 1,
     executor: ExecutorOption = ExecutorKind.local,
@@ -222,7 +225,8 @@ def navsim(
     require_sensors: bool = typer.Option(
         False,
         "--require-sensors",
-        help="With --sensor-blobs: a frame without one of its sensor files is bad input (default: kept without it, counted in the manifest).",
+        help="With --sensor-blobs: a frame without one of its sensor files is bad input (default: kept without it, "
+        "counted in the manifest).",
     ),
     split: str | None = typer.Option(
         None, "--split", help="Split name of the scene frames (default: the LOGS folder's name)."
@@ -281,7 +285,8 @@ def av2(
     require_sensors: bool = typer.Option(
         False,
         "--require-sensors",
-        help="A keyframe without its lidar sweep or a camera image is bad input (default: kept without it, counted in the manifest).",
+        help="A keyframe without its lidar sweep or a camera image is bad input (default: kept without it, counted in "
+        "the manifest).",
     ),
     workers: WorkersOption = 1,
     executor: ExecutorOption = ExecutorKind.local,
@@ -315,7 +320,8 @@ def bench2drive(
     require_sensors: bool = typer.Option(
         False,
         "--require-sensors",
-        help="Clips: a keyframe without its six images and LiDAR is bad input (default: kept without them, counted in the manifest).",
+        help="Clips: a keyframe without its six images and LiDAR is bad input (default: kept without them, counted in "
+        "the manifest).",
     ),
     workers: int = typer.Option(1, "--workers", min=1, help="Clips: worker processes."),
     executor: ExecutorOption = ExecutorKind.local,
@@ -367,8 +373,9 @@ def synthetic(
         None,
         "--curate",
         help="navsim: then curate the NAVSIM scenes as NAVSIM curates navtrain/navtest: keep those where constant "
-        "velocity scores PDMS < 0.8 and the logged expert >= 0.8 (v1.1, this toolkit's scorer) as splits navtrain (from train) and "
-        "navtest (from val), the others become <split>-context; the rule and its counts go into the manifest's curation.",
+        "velocity scores PDMS < 0.8 and the logged expert >= 0.8 (v1.1, this toolkit's scorer) as splits navtrain "
+        "(from train) and navtest (from val), the others become <split>-context; the rule and its counts go into the "
+        "manifest's curation.",
     ),
 ) -> None:
     """Generate a synthetic driving world straight into the schema: roads, junctions, traffic,

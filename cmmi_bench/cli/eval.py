@@ -174,8 +174,8 @@ def navsim_command(
         typer.Option(
             "--metric-cache",
             help="An official NAVSIM metric cache folder (metadata/*.csv, <log>/<type>/<token>/metric_cache.pkl; "
-            "v1.1 caches for --version v1, v2 caches for v2), read without navsim or nuplan-devkit; scored on this machine "
-            "(--executor, --workers and --chunk-scenes are for --data).",
+            "v1.1 caches for --version v1, v2 caches for v2), read without navsim or nuplan-devkit; scored on this "
+            "machine (--executor, --workers and --chunk-scenes are for --data).",
         ),
     ] = None,
     reference: Annotated[
@@ -199,7 +199,8 @@ def navsim_command(
         ),
     ] = NAVSIM_BATCH_SCENES,
 ) -> None:
-    """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset or official metric caches: LQR + bicycle roll-out and the PDM scorer."""
+    # the docstring's first line is the command's line in the group's --help, where typer keeps line breaks
+    """NAVSIM PDMS (v1.1) / EPDMS (v2) from a converted dataset or official metric caches: LQR + bicycle roll-out and the PDM scorer."""  # noqa: E501
     if (data is None) == (metric_cache is None):
         raise typer.BadParameter("pass --data DATASET or --metric-cache ROOT, exactly one of them.")
     from cmmi_bench.evaluation import navsim_dataset, navsim_metric_cache
@@ -342,7 +343,8 @@ def bev_seg_command(
         typer.Option(
             "--gt",
             help="GT.npz holding `gt` (N, C, H, W) bool, classes in the same order; or a converted dataset, "
-            "rasterised as BEVFusion does (--classes av2: drivable area and AV2 cuboid footprints; metrics/bev_seg_inputs.py).",
+            "rasterised as BEVFusion does (--classes av2: drivable area and AV2 cuboid footprints; "
+            "metrics/bev_seg_inputs.py).",
         ),
     ],
     out: Annotated[

@@ -20,7 +20,8 @@ def convert_mcap(
     topic: list[str] = typer.Option(
         [],
         "--topic",
-        help="ROLE=TOPIC: lidar, odom, tf (repeatable), boxes, cam_<name>, calib_<name>; unmapped roles are found by schema name.",
+        help="ROLE=TOPIC: lidar, odom, tf (repeatable), boxes, cam_<name>, calib_<name>; unmapped roles are found by "
+        "schema name.",
     ),
     rate: float = typer.Option(2.0, "--rate", min=0.001, help="Keyframe rate, Hz."),
     map_frame: str = typer.Option(
@@ -69,7 +70,8 @@ def convert_mcap(
     manifest = require_samples(out, convert(adapter, out, strict=strict, executor=runner))
     c = manifest.counts
     stdout.print(
-        f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} sensor files, {c['skipped']} skipped"
+        f"[green]ok[/]: {out}: {c['scenes']} scenes, {c['samples']} samples, {c['boxes']} boxes, {c['sensors']} "
+        f"sensor files, {c['skipped']} skipped"
     )
 
 
@@ -88,8 +90,10 @@ def export_mcap(
     summary = write(dataset, out, predictions=pred, scenes=scene or None)
     if summary.skipped_sensors:
         stderr.print(
-            f"[yellow]{len(summary.skipped_sensors)} sensor files have no Foxglove form here and were left out[/], e.g. {summary.skipped_sensors[0]}"
+            f"[yellow]{len(summary.skipped_sensors)} sensor files have no Foxglove form here and were left out[/], "
+            f"e.g. {summary.skipped_sensors[0]}"
         )
     stdout.print(
-        f"[green]ok[/]: {out}: {summary.scenes} scenes, {summary.samples} samples, {summary.predictions} predictions, {summary.messages} messages"
+        f"[green]ok[/]: {out}: {summary.scenes} scenes, {summary.samples} samples, {summary.predictions} predictions, "
+        f"{summary.messages} messages"
     )

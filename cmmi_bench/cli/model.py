@@ -16,14 +16,14 @@ from cmmi_bench.models.options import LRSchedule, Precision
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
 _ABLATION_HELP = (
-    "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, match-only, "
-    "match-diversity, no-prior, no-drcm, no-srcm, no-smooth, no-refine)."
+    "An ablation of cmmi (bevfusion, lidar-only, no-dcmt, no-prompts, no-reg, no-ot-loss, no-unf, no-consist, "
+    "match-only, match-diversity, no-prior, no-drcm, no-srcm, no-smooth, no-refine)."
 )
 
 
 _MISSING_HELP = (
-    "Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting them in "
-    "the run's JSON (default: such a sample is an error naming it and the channel)."
+    "Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting "
+    "them in the run's JSON (default: such a sample is an error naming it and the channel)."
 )
 
 

@@ -60,12 +60,13 @@ def viz(
     extent_m: Annotated[float, typer.Option("--extent", help="Half the side of the BEV view, metres.", min=1.0)] = 32.0,
     px_per_m: Annotated[float, typer.Option("--px-per-m", help="BEV resolution, pixels per metre.", min=0.5)] = 8.0,
 ) -> None:
+    # the docstring's first line is the command's line in the group's --help, where typer keeps line breaks
     """Render a BEV frame (map, boxes, ego past/future; a run's candidates, plan, boxes, risk map) and the camera image to PNG.
 
     The BEV is centred on the ego with its heading up; the front camera image sits to its
     right with the expert's future (and the prediction) drawn on the road; a caption gives
     the token, command, speed and navigation prompt, and a key of the trajectory colours.
-    """
+    """  # noqa: E501
     import polars as pl
 
     from cmmi_bench.core import atomic
@@ -167,7 +168,8 @@ def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None
     layer = HeatLayer(risk.values, grid.x_min, grid.y_min, grid.resolution, grid.pixel_centre, label="risk")
     return (
         layer,
-        f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max {float(risk.values.max()):.3g}",
+        f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max "
+        f"{float(risk.values.max()):.3g}",
     )
 
 

@@ -46,7 +46,10 @@ class NothingConverted(CmmiBenchError):
         if counts["scenes"] + counts["skipped"] == 0:
             why = f"no scenes found in {source} (expected the {manifest.source.get('dataset')} layout there)"
         else:
-            why = f"{counts['scenes'] + counts['skipped']} scenes found in {source}: {counts['skipped']} skipped as bad input, {counts['scenes']} without keyframes"
+            why = (
+                f"{counts['scenes'] + counts['skipped']} scenes found in {source}: {counts['skipped']} skipped as "
+                f"bad input, {counts['scenes']} without keyframes"
+            )
         reasons = [f"  {s['scene']}: {s['reason']}" for s in manifest.skipped[:QUOTED_REASONS]]
         more = len(manifest.skipped) - len(reasons)
         if more:
@@ -125,7 +128,8 @@ def convert(
                 bad(scene_id, result, result.record)
                 continue
             try:
-                # every value checked against its column, and by validate's record checks, before anything of the scene is written
+                # every value checked against its column, and by validate's record checks, before anything of the scene
+                # is written
                 frames = samples_to_frames([with_prompt(s) for s in result.samples])
             except ValueOutOfRange as exc:
                 bad(
@@ -139,7 +143,10 @@ def convert(
             problems = check_scene_frames(frames)
             if problems:
                 first = problems[0]
-                got = f"{first.check} ({first.count} record(s){f'; {len(problems) - 1} other check(s) failed' if len(problems) > 1 else ''})"
+                got = (
+                    f"{first.check} ({first.count} "
+                    f"record(s){f'; {len(problems) - 1} other check(s) failed' if len(problems) > 1 else ''})"
+                )
                 bad(
                     scene_id,
                     InputError(

@@ -137,7 +137,8 @@ class RayClusterUnreachable(CmmiBenchError, ConnectionError):
 
     def __init__(self, address: str, reason: str) -> None:
         super().__init__(
-            f"no Ray cluster answers at {address!r} ({reason}): start one there (ray start --head) or fix --address / RAY_ADDRESS"
+            f"no Ray cluster answers at {address!r} ({reason}): start one there (ray start --head) or fix --address / "
+            "RAY_ADDRESS"
         )
         self.address = address
         self.reason = reason

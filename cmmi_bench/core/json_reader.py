@@ -60,7 +60,8 @@ def collector_paused() -> Iterator[None]:
 
 
 def load_json(path: str | PathLike[str]) -> Any:
-    """What ``json.load(open(path))`` returns, or the exception it raises (the module docstring says how it is faster)."""
+    """What ``json.load(open(path))`` returns, or the exception it raises (the module docstring says how it is
+    faster)."""
     path = Path(path)
     raw = path.read_bytes()
     with collector_paused():

@@ -211,7 +211,8 @@ def check_predictions(frame: pl.DataFrame, path: str | Path) -> None:
             path, "trajectory", "finite (8, 3) poses", record=frame["token"][int(np.argmax(bad))], got="NaN or inf"
         )
     far = (np.abs(traj.reshape(len(traj), -1)) > MAX_TRAJECTORY_VALUE).any(axis=1) if len(traj) else np.zeros(0, bool)
-    if far.any():  # no vehicle covers a kilometre in 4 s: such numbers are a corrupted file, and they break the roll-out's geometry
+    # no vehicle covers a kilometre in 4 s: such numbers are a corrupted file, and they break the roll-out's geometry
+    if far.any():
         raise InputError(
             path,
             "trajectory",

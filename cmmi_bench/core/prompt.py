@@ -19,9 +19,12 @@ offset at +3 s decides (>= 2 m left, <= -2 m right, else straight). Their manife
 Examples
 --------
 >>> from cmmi_bench.core.schema import EgoState, Pose
->>> s = Sample("t", "synthetic", "val", "sc", "log", "town", 0, 0, EgoState(Pose.identity(), (8.314, 0.0), (-0.5, 0.012), 0.0))
->>> navigation_prompt(s, "turn left at the next intersection")
-'The navigation information is: turn left at the next intersection. The current position is (0.00,0.00). Current velocity is: (8.31,0.00) and current accelerate is: (-0.50,0.01). Predict the optimal driving action for the next 4 seconds with 8 new waypoints.'
+>>> ego = EgoState(Pose.identity(), (8.314, 0.0), (-0.5, 0.012), 0.0)
+>>> s = Sample("t", "synthetic", "val", "sc", "log", "town", 0, 0, ego)
+>>> print(navigation_prompt(s, "turn left at the next intersection"))
+The navigation information is: turn left at the next intersection. The current position is (0.00,0.00).
+Current velocity is: (8.31,0.00) and current accelerate is: (-0.50,0.01).
+Predict the optimal driving action for the next 4 seconds with 8 new waypoints.
 """
 
 from __future__ import annotations
@@ -37,7 +40,10 @@ COMMAND_HORIZON_S = 3.0
 #: ... at least this far left (m, ego frame y) is ``left``, this far right ``right``, else ``straight``.
 COMMAND_LATERAL_M = 2.0
 #: Name of the rule, recorded in the manifest of every source that derives commands with it.
-COMMAND_RULE = f"vad-lateral-offset: y of the ego future at +{COMMAND_HORIZON_S:g} s, >= {COMMAND_LATERAL_M:g} m left, <= -{COMMAND_LATERAL_M:g} m right, else straight"
+COMMAND_RULE = (
+    f"vad-lateral-offset: y of the ego future at +{COMMAND_HORIZON_S:g} s, >= {COMMAND_LATERAL_M:g} m "
+    f"left, <= -{COMMAND_LATERAL_M:g} m right, else straight"
+)
 
 
 def command_from_future(future: Trajectory) -> DrivingCommand:

@@ -155,8 +155,10 @@ def default_sensor_role(dataset: SourceDataset | str, channel: str, modality: Se
 
     Examples
     --------
-    >>> default_sensor_role("navsim", "CAM_F0", "camera").value, default_sensor_role("nuscenes", "LIDAR_TOP_sweep_1", "lidar").value
-    ('front_camera', 'other')
+    >>> default_sensor_role("navsim", "CAM_F0", "camera").value
+    'front_camera'
+    >>> default_sensor_role("nuscenes", "LIDAR_TOP_sweep_1", "lidar").value
+    'other'
     """
     for role, name in ROLE_CHANNELS[SourceDataset(dataset)].items():
         if channel == name and SensorModality(modality) is _MODALITY_OF_ROLE[role]:
@@ -376,7 +378,8 @@ class SensorRef(_Record):
             _set(self, "role", SensorRole(self.role))
             if self.role is not SensorRole.other and self.modality is not _MODALITY_OF_ROLE[self.role]:
                 raise ValueError(
-                    f"sensor {self.channel}: role {self.role.value} needs modality {_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}"
+                    f"sensor {self.channel}: role {self.role.value} needs modality "
+                    f"{_MODALITY_OF_ROLE[self.role].value}, got {self.modality.value}"
                 )
 
 
@@ -428,7 +431,8 @@ class Sample(_Record):
         roles = [s.role for s in self.sensors if s.role is not None and s.role is not SensorRole.other]
         if len(roles) != len(set(roles)):
             raise ValueError(
-                f"sample {self.token}: more than one sensor with role {next(r for r in roles if roles.count(r) > 1).value}"
+                f"sample {self.token}: more than one sensor with role "
+                f"{next(r for r in roles if roles.count(r) > 1).value}"
             )
         if self.ego_past.poses.shape[0] != PAST_STEPS:
             raise ValueError(f"ego_past: expected {PAST_STEPS} poses, got {self.ego_past.poses.shape[0]}")
@@ -481,7 +485,8 @@ class MapElement(_Record):
 # on-disk polars schemas
 # --------------------------------------------------------------------------------------
 
-#: A column's polars type as a schema literal holds it: a class (``pl.String``) or an instance (``pl.Array(pl.Float64, 3)``).
+#: A column's polars type as a schema literal holds it: a class (``pl.String``) or an instance
+#: (``pl.Array(pl.Float64, 3)``).
 ColumnType = DataType | DataTypeClass
 
 

@@ -412,7 +412,8 @@ def resplit(root: str | Path, splits: Mapping[str, str], curation: Mapping[str, 
     >>> import tempfile
     >>> from cmmi_bench.core.schema import EgoState, Pose, Sample
     >>> root = tempfile.mkdtemp()
-    >>> s = Sample("t0", "synthetic", "train", "scene0", "log0", "town", 0, 0, EgoState(Pose.identity(), (1.0, 0.0), (0.0, 0.0), 0.0))
+    >>> ego = EgoState(Pose.identity(), (1.0, 0.0), (0.0, 0.0), 0.0)
+    >>> s = Sample("t0", "synthetic", "train", "scene0", "log0", "town", 0, 0, ego)
     >>> with DatasetWriter(root, SourceInfo("synthetic", "1")) as w:
     ...     w.write_scene("scene0", [s])
     >>> manifest = resplit(root, {"t0": "navtrain"}, {"rule": "example"})
@@ -464,7 +465,10 @@ class Dataset:
 
     def __repr__(self) -> str:
         c = self.manifest.counts
-        return f"Dataset({str(self.root)!r}, {self.manifest.source.get('dataset')}, samples={c['samples']}, scenes={c['scenes']})"
+        return (
+            f"Dataset({str(self.root)!r}, {self.manifest.source.get('dataset')}, samples={c['samples']}, "
+            f"scenes={c['scenes']})"
+        )
 
     def __len__(self) -> int:
         return self.manifest.counts["samples"]

@@ -43,7 +43,8 @@ def av2_detection(gt: Path, pred: Path, *, dataset_dir: Path | None) -> Evaluati
     >>> pl.DataFrame([box | {"num_interior_pts": 50}]).write_ipc(folder / "gts.feather")
     >>> pl.DataFrame([box | {"tx_m": 10.3, "score": 0.9}]).write_ipc(folder / "dts.feather")
     >>> evaluation = av2_detection(folder / "gts.feather", folder / "dts.feather", dataset_dir=None)
-    >>> evaluation.report.protocol_version.endswith("roi off"), evaluation.report.extra["av2_table"]["REGULAR_VEHICLE"]["AP"]
+    >>> report = evaluation.report
+    >>> report.protocol_version.endswith("roi off"), report.extra["av2_table"]["REGULAR_VEHICLE"]["AP"]
     (True, 1.0)
     """
     if gt.is_dir():  # the store (and shapely) only for a dataset: feather files start without them

@@ -39,7 +39,8 @@ def bench2drive(
 
     >>> import json, tempfile, pathlib
     >>> from cmmi_bench.core.leaderboard import InfractionKind
-    >>> record = {"route_id": "RouteScenario_1711_rep0", "status": "Perfect", "infractions": {k.value: [] for k in InfractionKind},
+    >>> record = {"route_id": "RouteScenario_1711_rep0", "status": "Perfect",
+    ...           "infractions": {k.value: [] for k in InfractionKind},
     ...           "scores": {"score_route": 100.0, "score_penalty": 1.0, "score_composed": 100.0},
     ...           "meta": {"route_length": 250.0, "duration_game": 30.0, "duration_system": 60.0}}
     >>> path = pathlib.Path(tempfile.mkdtemp()) / "checkpoint.json"

@@ -1,4 +1,5 @@
-"""NAVSIM protocols: PDMS (v1.1) and EPDMS (v2) from a converted dataset or official metric caches (score CSVs: :mod:`.navsim_csv`)."""
+"""NAVSIM protocols: PDMS (v1.1) and EPDMS (v2) from a converted dataset or official metric caches (score CSVs:
+:mod:`.navsim_csv`)."""
 
 from __future__ import annotations
 

@@ -61,7 +61,8 @@ def nuscenes_detection(gt: Path, pred: Path, config: str = "detection_cvpr_2019"
     >>> folder = pathlib.Path(tempfile.mkdtemp())
     >>> car = dict(sample_token="s1", translation=[10.0, 0.0, 1.0], size=[2.0, 4.5, 1.6], rotation=[1.0, 0.0, 0.0, 0.0],
     ...            velocity=[0.0, 0.0], detection_name="car", attribute_name="vehicle.parked")
-    >>> _ = (folder / "gt.json").write_text(json.dumps({"s1": [car | dict(ego_translation=[10.0, 0.0, 1.0], num_pts=12)]}))
+    >>> gt = car | dict(ego_translation=[10.0, 0.0, 1.0], num_pts=12)
+    >>> _ = (folder / "gt.json").write_text(json.dumps({"s1": [gt]}))
     >>> pred = car | dict(translation=[10.3, 0.0, 1.0], detection_score=0.9)
     >>> _ = (folder / "pred.json").write_text(json.dumps({"meta": {}, "results": {"s1": [pred]}}))
     >>> evaluation = nuscenes_detection(folder / "gt.json", folder / "pred.json")

@@ -40,7 +40,8 @@ class Evaluation(Generic[R]):
     sidecars: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
 
     def write(self, out: str | Path) -> Path:
-        """Write ``metrics.json``, ``per_sample.parquet`` and the sidecars into ``out``; returns the ``metrics.json`` path.
+        """Write ``metrics.json``, ``per_sample.parquet`` and the sidecars into ``out``; returns the ``metrics.json``
+        path.
 
         ``metrics.json`` is written last, with the sha256 of every other file, so a crash never
         leaves a report vouching for files of another evaluation.

@@ -30,7 +30,8 @@ class CameraLidarFusion(str, Enum):
     """How camera and LiDAR tokens interact (the first stage of the multi-modality interaction)."""
 
     agot = "agot"  # Affinity-Guided OT two-way fusion (the paper)
-    bevfusion = "bevfusion"  # BEVFusion: LSS camera-to-BEV lift at the token grid's resolution, then its ConvFuser with the LiDAR BEV map
+    # BEVFusion: LSS camera-to-BEV lift at the token grid's resolution, then its ConvFuser with the LiDAR BEV map
+    bevfusion = "bevfusion"
     none = "none"  # no camera: LiDAR-only counterpart
 
 
@@ -46,7 +47,8 @@ class PlanLossForm(str, Enum):
     """How training makes the paper's ``L_plan`` (match - diversity + consistency) differentiable."""
 
     posterior = "posterior"  # match and consistency on each candidate posterior's expected distance to the target
-    public = "public"  # the CMMI code: match = the smallest posterior cross-entropy, consistency on soft-decoded L2 distances
+    # the CMMI code: match = the smallest posterior cross-entropy, consistency on soft-decoded L2 distances
+    public = "public"
 
 
 class PriorSource(str, Enum):

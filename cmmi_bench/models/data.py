@@ -541,7 +541,8 @@ class DrivingDataset(TorchDataset):
         )
 
     def _points(self, sample: Sample) -> np.ndarray:
-        """(n, 4) float32 x, y, z (ego frame, inside the grid), intensity; n <= ``max_points`` (none without a LiDAR)."""
+        """(n, 4) float32 x, y, z (ego frame, inside the grid), intensity; n <= ``max_points`` (none without a
+        LiDAR)."""
         cfg = self.config
         ref = self.check_sensor(sample, SensorRole.reference_lidar)
         if ref is None:

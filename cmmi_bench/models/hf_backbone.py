@@ -200,7 +200,8 @@ def bidirectional_mask(keep: Tensor, dtype: torch.dtype) -> Tensor:
 
     Examples
     --------
-    >>> bidirectional_mask(torch.tensor([[True, False]]), torch.float32)[0, 0, :, 1].tolist() == [torch.finfo(torch.float32).min] * 2
+    >>> mask = bidirectional_mask(torch.tensor([[True, False]]), torch.float32)
+    >>> mask[0, 0, :, 1].tolist() == [torch.finfo(torch.float32).min] * 2
     True
     """
     blocked = torch.zeros(keep.shape, dtype=dtype, device=keep.device).masked_fill(~keep, torch.finfo(dtype).min)
@@ -232,7 +233,8 @@ class HFBackbone(nn.Module):
         (transformers' ``activation_checkpointing_enable``, non-reentrant): the decoder's activation
         memory drops from every layer's to about one layer's, for a second forward pass of it in
         the backward. It acts in train mode only; gradients are those without it."""
-        # quiet: transformers warns that the decoder has no token embeddings to pass gradients to, which is by design here
+        # quiet: transformers warns that the decoder has no token embeddings to pass gradients to, which is by design
+        # here
         with _quiet(import_transformers("gradient checkpointing")):
             self.decoder.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
 

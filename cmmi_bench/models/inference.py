@@ -47,7 +47,8 @@ def bev_seg_info(config: ModelConfig) -> dict[str, Any]:
         "y_max": r,
         "resolution": config.bev_resolution,
         "shape": [len(config.seg_classes), config.seg_cells, config.seg_cells],
-        "layout": "(C, H, W): row i along +x (forward), column j along +y (left), cell i covers [x_min + i res, x_min + (i + 1) res); ego rear-axle frame",
+        "layout": "(C, H, W): row i along +x (forward), column j along +y (left), cell i covers [x_min + i res, x_min "
+        "+ (i + 1) res); ego rear-axle frame",
         "dtype": "float16",
     }
 

@@ -179,7 +179,8 @@ def levenberg_marquardt(
     --------
     >>> def rosenbrock(x):  # minimum 0 at (1, 1)
     ...     return torch.stack([10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]], dim=-1)
-    >>> out = levenberg_marquardt(rosenbrock, torch.tensor([[-1.2, 1.0], [0.5, 0.5]], dtype=torch.float64), max_iterations=200)
+    >>> x0 = torch.tensor([[-1.2, 1.0], [0.5, 0.5]], dtype=torch.float64)
+    >>> out = levenberg_marquardt(rosenbrock, x0, max_iterations=200)
     >>> out.x.round(decimals=6).tolist(), out.converged.tolist()
     ([[1.0, 1.0], [1.0, 1.0]], [True, True])
     """

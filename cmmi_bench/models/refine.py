@@ -171,7 +171,8 @@ def sample_bev(
     [[[4.0]]]
     >>> sample_bev(maps, torch.tensor([[[1.0, 2.5]], [[9.0, 2.5]]]), grid, map_index=torch.tensor([0, 0])).tolist()
     [[[4.0]], [[14.0]]]
-    >>> sample_bev(torch.cat([maps, 10 * maps, maps]), torch.tensor([[[1.0, 2.5]]]), grid, weights=torch.tensor([0.5, 0.0, 2.0])).tolist()
+    >>> stacked, weights = torch.cat([maps, 10 * maps, maps]), torch.tensor([0.5, 0.0, 2.0])
+    >>> sample_bev(stacked, torch.tensor([[[1.0, 2.5]]]), grid, weights=weights).tolist()
     [[[10.0]]]
     """
     return _bilinear_corners(maps, xy, bev, padding, map_index, weights).values()
@@ -207,7 +208,8 @@ def sample_bev_gradient(
 class _BilinearCorners:
     """The four pixel values around each point and the point's place between them."""
 
-    corner: Tensor  # (4, A, N, C): (row0, col0), (row0, col0 + 1), (row0 + 1, col0), (row0 + 1, col0 + 1); 0 outside the grid
+    # (4, A, N, C): (row0, col0), (row0, col0 + 1), (row0 + 1, col0), (row0 + 1, col0 + 1); 0 outside the grid
+    corner: Tensor
     row_frac: Tensor  # (A, N, 1)
     col_frac: Tensor  # (A, N, 1)
     row_free: Tensor  # (A, N, 1) 1.0 where the row coordinate was not clamped, else 0.0
@@ -302,7 +304,8 @@ def box_distance_gradient(
     --------
     >>> box = torch.tensor([[[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]]])
     >>> _, gradient = box_distance_gradient(torch.tensor([[[5.0, 0.0], [0.0, 0.5], [5.0, 5.0]]]), box)
-    >>> (gradient.squeeze(2).double().round(decimals=6) + 0.0).tolist()  # away from the box ahead, towards the left side inside, diagonal
+    >>> # away from the box ahead, towards the left side inside, diagonal
+    >>> (gradient.squeeze(2).double().round(decimals=6) + 0.0).tolist()
     [[[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]]]
     """
     distance, gradient = _box_distance(points, boxes, BoxDistance(kind), gradient=True)
@@ -451,7 +454,8 @@ class RefinementConfig:
             )
         if self.offroad_weight != 0 and self.drivable_class not in self.seg_classes:
             raise ValueError(
-                f"an off-road weight needs the drivable class {self.drivable_class!r} among the segmentation classes {self.seg_classes}"
+                f"an off-road weight needs the drivable class {self.drivable_class!r} among the segmentation classes "
+                f"{self.seg_classes}"
             )
         # accept the enums' string values too ("heatmap", "given", ...)
         object.__setattr__(self, "drcm_source", DetectionSource(self.drcm_source))
@@ -583,7 +587,8 @@ def _precision_factor(covariance: Tensor | None, batch: int, candidates: int, li
         cov = cov.unsqueeze(1)
     if cov.dim() != 5 or cov.shape[0] != batch or cov.shape[1] not in (1, candidates) or cov.shape[2:] != (t, 2, 2):
         raise ValueError(
-            f"a prior covariance must be (T, 2, 2), (B, T, 2, 2) or (B, K, T, 2, 2) with B={batch}, K={candidates}, T={t}, got {tuple(covariance.shape)}"
+            f"a prior covariance must be (T, 2, 2), (B, T, 2, 2) or (B, K, T, 2, 2) with B={batch}, K={candidates}, "
+            f"T={t}, got {tuple(covariance.shape)}"
         )
     return torch.linalg.cholesky(torch.linalg.inv(cov))
 

@@ -5,9 +5,9 @@ exactly the fields its name says; :data:`ABLATIONS` lists those fields, and the 
 that each variant's config differs from the full model in those fields and no others.
 
 Paper tables are named by their LaTeX label without ``table_`` (``navsim-v1``,
-``abl-manner``, ...) as ``cmmi-bench table`` names them, figures by their LaTeX label (``fig-abl-opt``, ``fig-abl-speed``); rows by the label
-the paper prints. The VLA-backbone table (``abl-backbone``) is claimed by no variant: its rows are
-runs of the full ``cmmi`` trained with ``--backbone janus-1.5b`` / ``qwen2.5-3b`` / ``llava-7b``,
+``abl-manner``, ...) as ``cmmi-bench table`` names them, figures by their LaTeX label (``fig-abl-opt``,
+``fig-abl-speed``); rows by the label the paper prints. The VLA-backbone table (``abl-backbone``) is claimed by no
+variant: its rows are runs of the full ``cmmi`` trained with ``--backbone janus-1.5b`` / ``qwen2.5-3b`` / ``llava-7b``,
 matched on the backbone ``run.json`` records (``options.config.backbone``). Baselines the paper does not list
 (constant velocity, the ego-status MLP) produce no paper row; their measured rows are
 extra rows of the NAVSIM tables.
@@ -55,7 +55,8 @@ ABLATIONS: dict[str, Ablation] = {
             "bevfusion",
             {"fusion": CameraLidarFusion.bevfusion},
             (TableRow("abl-manner", "BEVFusion"),),
-            "BEVFusion's fusion instead of AGOT: LSS camera-to-BEV lift splatted on the LiDAR BEV grid, then its ConvFuser",
+            "BEVFusion's fusion instead of AGOT: LSS camera-to-BEV lift splatted on the LiDAR BEV grid, then its "
+            "ConvFuser",
         ),
         Ablation(
             "lidar-only",

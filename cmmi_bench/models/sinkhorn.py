@@ -36,10 +36,10 @@ twice and takes no exponential per entry (several times faster on CPU). The firs
 brings the scalings to their scale: from ``log_u = 0`` it is ``v = b / K^T 1``, ``u = a / K v``
 with ``K = exp(-cost / epsilon)``, taken with one exponential per entry where ``K``'s sums are
 in floating-point range (:func:`_scaled_first_iteration`) and in the log domain otherwise or
-with padding. After it ``u`` and ``v`` stay near 1. Whenever one of them leaves ``[1 / SCALED_PLAN_RANGE, SCALED_PLAN_RANGE]`` (an
-underflowed sum, say) they are folded into ``(f, g)`` and that iteration is taken in the log
-domain, which also recomputes ``S``; so entries that underflowed in ``S`` never matter, the
-iterates are those of the log-domain solver to working precision, and the returned plan is
+with padding. After it ``u`` and ``v`` stay near 1. Whenever one of them leaves
+``[1 / SCALED_PLAN_RANGE, SCALED_PLAN_RANGE]`` (an underflowed sum, say) they are folded into ``(f, g)`` and that
+iteration is taken in the log domain, which also recomputes ``S``; so entries that underflowed in ``S`` never matter,
+the iterates are those of the log-domain solver to working precision, and the returned plan is
 always ``exp(-cost / epsilon + log_u + log_v)`` to working precision. Outside autograd (no
 input requires a gradient, or ``torch.no_grad``) on CPU, the batch is taken in cache-sized
 slices (:data:`CACHE_SLICE_BYTES`) that stop where the whole batch would, the products run in
@@ -277,7 +277,8 @@ def _times_vector(matrix: Tensor, v: Tensor) -> Tensor:
 
 
 def _transposed_times_vector(matrix: Tensor, u: Tensor) -> Tensor:
-    """``(B, M)`` ``matrix^T u`` for ``(B, N, M)`` matrices and ``(B, N)`` vectors (a row vector times the matrix, as above)."""
+    """``(B, M)`` ``matrix^T u`` for ``(B, N, M)`` matrices and ``(B, N)`` vectors (a row vector times the matrix, as
+    above)."""
     return (u[:, None, :] @ matrix).squeeze(1)
 
 

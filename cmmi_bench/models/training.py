@@ -477,8 +477,8 @@ def _train(
             raise InputError(
                 source,
                 "config",
-                f"a checkpoint of the same model, variant, config and seed to resume ({spec.model}/{spec.variant}, seed {seed}); "
-                "use another --out",
+                f"a checkpoint of the same model, variant, config and seed to resume ({spec.model}/{spec.variant}, "
+                f"seed {seed}); use another --out",
                 got=f"{saved['model']}/{saved['ablation'] or 'full'}, seed {saved['seed']}",
             )
         if saved["training"] != options.trajectory():

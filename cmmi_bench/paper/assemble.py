@@ -64,7 +64,8 @@ class PaperTable:
             lines.append(spec.note)
         if self.measured:
             lines.append(
-                f"Rows marked {MEASURED_MARK} were measured with cmmi-bench, not taken from the paper, and are not ranked:"
+                f"Rows marked {MEASURED_MARK} were measured with cmmi-bench, not taken from the paper, and are not "
+                "ranked:"
             )
             for row in self.measured:
                 measured_on = "; ".join(p.describe() for p in row.sources)
@@ -73,12 +74,13 @@ class PaperTable:
                 lines.append("Measured on a SYNTHETIC split: not comparable with the published numbers.")
             if any(r.small for r in self.measured):
                 lines.append(
-                    "Measured on a SMALL split (fewer items than the paper's): not comparable with the published numbers."
+                    "Measured on a SMALL split (fewer items than the paper's): not comparable with the published "
+                    "numbers."
                 )
             if any(r.other_rules for r in self.measured):
                 lines.append(
-                    "Rows labelled [other rules: ...] were scored under other rules than this table's (--allow-other-rules): "
-                    "not comparable with the published numbers or with the other rows."
+                    "Rows labelled [other rules: ...] were scored under other rules than this table's "
+                    "(--allow-other-rules): not comparable with the published numbers or with the other rows."
                 )
             untouched = [m.header for m in spec.metrics if m.source is None]
             if untouched:

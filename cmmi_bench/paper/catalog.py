@@ -46,8 +46,9 @@ class Protocol:
 
     ``inputs`` are ``metrics.json`` ``inputs`` entries a report must have (e.g. the BEV
     segmentation class set); ``size_fields`` are the dotted places (``inputs.scenes``,
-    ``extra.denominator``; the first present one counts) that hold how much was scored, in ``size_unit``; ``benchmark_size`` is
-    that count on the split the paper reports (``None`` where the paper's split size is not known here).
+    ``extra.denominator``; the first present one counts) that hold how much was scored, in ``size_unit``;
+    ``benchmark_size`` is that count on the split the paper reports (``None`` where the paper's split size is not known
+    here).
     """
 
     name: str

@@ -19,7 +19,8 @@ with the rules it was scored under: rows of different protocol versions then sha
 only when the user asked for it, and say so.
 Ablation tables match each row to a published row by ``run.json`` (``model`` and ``variant``,
 or the backbone for ``abl-backbone``: ``backbone``, ``options.backbone`` or
-``options.config.backbone``, the ``paper`` preset meaning Janus-1.5B); runs of other variants found in a folder are left out with a note.
+``options.config.backbone``, the ``paper`` preset meaning Janus-1.5B); runs of other variants found in a folder are left
+out with a note.
 
 Each row records what it was measured on (:class:`Provenance`, :class:`RunIdentity`).
 """
@@ -69,7 +70,8 @@ class Provenance:
         return bench is not None and self.size is not None and self.size < bench
 
     def describe(self) -> str:
-        """One line: ``navsim v1.1 on synthetic (data_samples/synthetic, split(s) val), 45 scenes (the paper: ...) [file]``."""
+        """One line:
+        ``navsim v1.1 on synthetic (data_samples/synthetic, split(s) val), 45 scenes (the paper: ...) [file]``."""
         where = ", ".join(x for x in (self.data, None if self.split is None else f"split(s) {self.split}") if x)
         size = "size unknown" if self.size is None else f"{self.size:,} {self.protocol.size_unit}"
         bench = self.protocol.benchmark_size
@@ -299,7 +301,8 @@ def _assign(
             p in used for p in same_name
         ):  # e.g. the run's NAVSIM v2 report beside the v1.1 report a v1.1 table uses
             notes.append(
-                f"left out {report_path}: {got}, the row has its {' / '.join(p.title for p in same_name if p in used)} report already"
+                f"left out {report_path}: {got}, the row has its "
+                f"{' / '.join(p.title for p in same_name if p in used)} report already"
             )
             continue
         if allow_other_rules:
@@ -390,7 +393,8 @@ def measured_rows(
             notes += refused
             if not used:
                 notes.append(
-                    f"left out {candidate.run.path or candidate.reports[0][0]}: no {' / '.join(p.title for p in spec.protocols)} report"
+                    f"left out {candidate.run.path or candidate.reports[0][0]}: no "
+                    f"{' / '.join(p.title for p in spec.protocols)} report"
                 )
                 continue
             matches = None
@@ -404,7 +408,8 @@ def measured_rows(
                         raise InputError(
                             candidate.run.path or used[next(iter(used))][0],
                             RUN_FILE,
-                            f"a run of model {spec.model} whose {spec.variant_key.value} is one of {sorted(variants or ())}",
+                            f"a run of model {spec.model} whose {spec.variant_key.value} is one of "
+                            f"{sorted(variants or ())}",
                             got=what,
                         )
                     notes.append(f"left out {what}: not a row of {spec.name}")

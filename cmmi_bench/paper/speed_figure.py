@@ -293,9 +293,9 @@ def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Seq
         scenes = sorted({m.scenes for m in measured if m.scenes is not None})
         where = "a SYNTHETIC split" if any(m.synthetic for m in measured) else "the split of each report"
         notes.append(
-            f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the run's "
-            "samples/s (prediction loop incl. data loading, on the machine named in the legend): "
-            "not comparable with the paper's."
+            f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the "
+            "run's samples/s (prediction loop incl. data loading, on the machine named in the legend): not comparable "
+            "with the paper's."
         )
     return Chart(
         "PDMS vs. inference speed (denoising steps K)",

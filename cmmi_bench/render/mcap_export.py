@@ -597,7 +597,8 @@ def export_mcap(
                 raise InputError(
                     ds.root,
                     "scene",
-                    "scenes whose time ranges do not overlap, to share one MCAP file (export them one at a time with --scene)",
+                    "scenes whose time ranges do not overlap, to share one MCAP file (export them one at a time with "
+                    "--scene)",
                     record=scene,
                     got=f"overlaps scene {clash}",
                 )

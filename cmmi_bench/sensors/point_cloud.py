@@ -145,7 +145,8 @@ def decode_packed_points(
     Examples
     --------
     >>> rec = np.array([(1.0, 2.0, 3.0, 7)], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "u1")])
-    >>> decode_packed_points(rec.tobytes(), {"x": (0, "f4"), "y": (4, "f4"), "z": (8, "f4"), "intensity": (12, "u1")}, 13, 1).tolist()
+    >>> fields = {"x": (0, "f4"), "y": (4, "f4"), "z": (8, "f4"), "intensity": (12, "u1")}
+    >>> decode_packed_points(rec.tobytes(), fields, 13, 1).tolist()
     [[1.0, 2.0, 3.0, 7.0, 0.0]]
     """
     if any(axis not in fields for axis in "xyz"):

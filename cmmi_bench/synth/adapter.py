@@ -56,7 +56,8 @@ def generate_dataset(
     Examples
     --------
     >>> import tempfile
-    >>> manifest = generate_dataset(tempfile.mkdtemp(), 2, seed=1, config=SynthConfig(duration_s=1.0, sensors=False), progress=False)
+    >>> config = SynthConfig(duration_s=1.0, sensors=False)
+    >>> manifest = generate_dataset(tempfile.mkdtemp(), 2, seed=1, config=config, progress=False)
     >>> manifest.counts["scenes"], manifest.counts["samples"]
     (2, 4)
     """

@@ -71,7 +71,8 @@ _POSE_STRIDE = (NUM_STATES - 1) // len(FUTURE_TIMES_S)
 
 @dataclass(frozen=True, slots=True)
 class CurationRule:
-    """NAVSIM's rule: keep a scene where constant velocity scores below ``threshold`` and the logged expert at or above it.
+    """NAVSIM's rule: keep a scene where constant velocity scores below ``threshold`` and the logged expert at or above
+    it.
 
     Attributes
     ----------
@@ -93,13 +94,15 @@ class CurationRule:
             raise ValueError(f"threshold is a PDMS fraction in [0, 1], got {self.threshold}")
 
     def curated_split(self, split: str, *, kept: bool = True) -> str:
-        """The split of a sample of ``split``: its curated name, plus ``-context`` when the sample is not a kept scene."""
+        """The split of a sample of ``split``: its curated name, plus ``-context`` when the sample is not a kept
+        scene."""
         name = dict(self.splits).get(split, split)
         return name if kept else name + CONTEXT_SPLIT_SUFFIX
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "rule": f"keep a NAVSIM scene where constant velocity scores PDMS < {self.threshold} and the logged expert PDMS >= {self.threshold}",
+            "rule": f"keep a NAVSIM scene where constant velocity scores PDMS < {self.threshold} and the logged "
+            f"expert PDMS >= {self.threshold}",
             "threshold": self.threshold,
             "scorer": "cmmi-bench NAVSIM v1.1 PDMS (eval navsim --data), EP against PDM-Closed planned per scene",
             "splits": dict(self.splits),
@@ -256,12 +259,15 @@ def apply_rule(
 
     Examples
     --------
-    >>> scores = SceneScores(("a", "b", "c"), np.array([0.9, 0.1, 0.2]), np.array([1.0, 0.95, 0.5]), np.array([1.0, 0.9, 0.9]))
+    >>> cv, expert, pdm_closed = np.array([0.9, 0.1, 0.2]), np.array([1.0, 0.95, 0.5]), np.array([1.0, 0.9, 0.9])
+    >>> scores = SceneScores(("a", "b", "c"), cv, expert, pdm_closed)
     >>> splits, record = apply_rule([scores], {"a": "train", "b": "train", "c": "val", "d": "val"})
     >>> splits
     {'a': 'navtrain-context', 'b': 'navtrain', 'c': 'navtest-context', 'd': 'navtest-context'}
-    >>> record["counts"]["all"], record["pdms_on_kept"]
-    ({'scenes': 3, 'dropped_trivial': 1, 'dropped_expert_fails': 1, 'kept': 1}, {'constant_velocity': 10.0, 'expert': 95.0, 'pdm_closed': 90.0})
+    >>> record["counts"]["all"]
+    {'scenes': 3, 'dropped_trivial': 1, 'dropped_expert_fails': 1, 'kept': 1}
+    >>> record["pdms_on_kept"]
+    {'constant_velocity': 10.0, 'expert': 95.0, 'pdm_closed': 90.0}
     """
     scored = _scores_frame(scores, rule)
     kept = set(scored.filter("kept")["token"].to_list())
@@ -319,8 +325,10 @@ def curation_summary(record: Mapping[str, Any]) -> str:
     Examples
     --------
     >>> counts = {"scenes": 10, "dropped_trivial": 6, "dropped_expert_fails": 1, "kept": 3}
-    >>> curation_summary({"threshold": 0.8, "counts": {"all": counts}, "pdms_on_kept": {"constant_velocity": 12.5, "expert": 97.0, "pdm_closed": 90.0}})
-    'curated 10 NAVSIM scenes: 6 trivial for constant velocity (PDMS >= 0.8), 1 where the expert scores < 0.8, 3 kept (30.0%); PDMS on them: constant velocity 12.5, expert 97.0, PDM-Closed 90.0'
+    >>> pdms = {"constant_velocity": 12.5, "expert": 97.0, "pdm_closed": 90.0}
+    >>> print(curation_summary({"threshold": 0.8, "counts": {"all": counts}, "pdms_on_kept": pdms}))
+    curated 10 NAVSIM scenes: 6 trivial for constant velocity (PDMS >= 0.8), 1 where the expert scores < 0.8,
+    3 kept (30.0%); PDMS on them: constant velocity 12.5, expert 97.0, PDM-Closed 90.0
     """
     c = record["counts"]["all"]
     share = 100.0 * c["kept"] / c["scenes"] if c["scenes"] else 0.0
@@ -332,4 +340,7 @@ def curation_summary(record: Mapping[str, Any]) -> str:
     p = record["pdms_on_kept"]
     if p["expert"] is None:
         return head
-    return f"{head}; PDMS on them: constant velocity {p['constant_velocity']:.1f}, expert {p['expert']:.1f}, PDM-Closed {p['pdm_closed']:.1f}"
+    return (
+        f"{head}; PDMS on them: constant velocity {p['constant_velocity']:.1f}, expert {p['expert']:.1f}, "
+        f"PDM-Closed {p['pdm_closed']:.1f}"
+    )

@@ -190,7 +190,8 @@ def plan_event(
 
 
 def _neighbours(network: RoadNetwork, route: Sequence[str], side: str, until_s: float) -> list[str]:
-    """The lanes beside the route's lanes on ``side`` ("left"/"right"), while they exist and start before ``until_s``."""
+    """The lanes beside the route's lanes on ``side`` ("left"/"right"), while they exist and start before
+    ``until_s``."""
     out = []
     _, _, starts = route_path(network, route)
     for lane_id in route:

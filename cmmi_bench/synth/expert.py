@@ -290,8 +290,9 @@ class EgoExpert:
     >>> from cmmi_bench.synth.roads import Topology, build_road_network
     >>> net = build_road_network("m", Topology.straight, np.random.default_rng(0), min_arm_length_m=80.0)
     >>> expert = EgoExpert(build_ego_route(net, [next(iter(net.lanes))]), 5.0, 0.0)
+    >>> no_agents = (np.zeros(0, np.int8), np.zeros((0, 3)), np.zeros((0, 6, 3)), np.zeros((0, 2)), np.zeros((0, 2)))
     >>> for _ in range(20):
-    ...     expert.advance(expert.control(np.zeros(0, np.int8), np.zeros((0, 3)), np.zeros((0, 6, 3)), np.zeros((0, 2)), np.zeros((0, 2))))
+    ...     expert.advance(expert.control(*no_agents))
     >>> round(expert.state().speed, 1), expert.state().accel <= MAX_ACCEL_MPS2  # jerk-limited start from standstill
     (2.5, True)
     """

@@ -238,7 +238,8 @@ class _Builder:
     def element(
         self, element_id: str, layer: MapLayer, geometry: shapely.Geometry, *, simplify: bool = True, **links: object
     ) -> None:
-        """Add a map element; its geometry freed of collinear vertices unless ``simplify`` is off (built from simplified lines)."""
+        """Add a map element; its geometry freed of collinear vertices unless ``simplify`` is off (built from simplified
+        lines)."""
         if simplify:
             geometry = _simple(geometry)
         self.elements.append(MapElement(self.map_id, element_id, layer, geometry, **links))  # type: ignore[arg-type]
@@ -408,13 +409,15 @@ def _winding_curvature(
 
     Curves follow each other with 10-60 m of straight between them: each a circular arc of a
     radius drawn from ``radius_m`` (metres), entered and left along clothoids (``_CLOTHOID_M``,
-    shorter for a slight curve), turning through an angle drawn from ``angle_deg`` in all. A curve turns the way that keeps the road's heading
-    within ``max_heading_deg`` of its start (alternating when both ways do), so that the road
+    shorter for a slight curve), turning through an angle drawn from ``angle_deg`` in all. A curve turns the way that
+    keeps the road's heading within ``max_heading_deg`` of its start (alternating when both ways do), so that the road
     never winds back on itself and a junction's arms never bend into each other.
 
     Examples
     --------
-    >>> kappa = _winding_curvature(np.random.default_rng(0), 2000, straight_m=60.0, radius_m=(40.0, 120.0), angle_deg=(30.0, 60.0), max_heading_deg=70.0)
+    >>> kappa = _winding_curvature(
+    ...     np.random.default_rng(0), 2000, straight_m=60.0, radius_m=(40.0, 120.0), angle_deg=(30.0, 60.0),
+    ...     max_heading_deg=70.0)
     >>> bool(np.all(kappa[: int(60.0 / STEP_M)] == 0.0)), bool(np.abs(kappa).max() <= 1 / 40.0 + 1e-12)
     (True, True)
     >>> heading = np.degrees(np.cumsum(kappa) * STEP_M)

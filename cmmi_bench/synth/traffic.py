@@ -303,8 +303,9 @@ def acc_acceleration(
 
     Examples
     --------
-    >>> free = acc_acceleration(np.array([10.0]), np.array([10.0]), np.array([np.inf]), np.array([0.0]), a_max=1.5, b=2.0, headway_s=1.5, s0=2.0)
-    >>> cut_in = acc_acceleration(np.array([10.0]), np.array([12.0]), np.array([6.0]), np.array([12.0]), a_max=1.5, b=2.0, headway_s=1.5, s0=2.0)
+    >>> acc = dict(a_max=1.5, b=2.0, headway_s=1.5, s0=2.0)
+    >>> free = acc_acceleration(np.array([10.0]), np.array([10.0]), np.array([np.inf]), np.array([0.0]), **acc)
+    >>> cut_in = acc_acceleration(np.array([10.0]), np.array([12.0]), np.array([6.0]), np.array([12.0]), **acc)
     >>> float(free[0]), bool(-2.0 < cut_in[0] < 0.0)  # a faster car 6 m ahead: ease off, no hard braking
     (0.0, True)
     """
@@ -1057,7 +1058,9 @@ def populate_traffic(
     --------
     >>> from cmmi_bench.synth.roads import Topology, build_road_network
     >>> net = build_road_network("m", Topology.four_way, np.random.default_rng(0), min_arm_length_m=150.0)
-    >>> vehicles, pedestrians, statics = populate_traffic(net, np.random.default_rng(0), TrafficDensity(), region=shapely.box(-150, -150, 150, 150), keep_clear=[], signals=SignalPlan(4), t0=0.0, reach_m=200.0)
+    >>> vehicles, pedestrians, statics = populate_traffic(
+    ...     net, np.random.default_rng(0), TrafficDensity(), region=shapely.box(-150, -150, 150, 150), keep_clear=[],
+    ...     signals=SignalPlan(4), t0=0.0, reach_m=200.0)
     >>> len(vehicles) > 5 and len(pedestrians) > 5
     True
     """

@@ -186,7 +186,8 @@ class SynthConfig:
     def __post_init__(self) -> None:
         if not 1.0 / TRAJECTORY_HZ <= self.duration_s < math.inf:  # written so that NaN fails too
             raise ValueError(
-                f"duration_s must be at least one keyframe interval ({1.0 / TRAJECTORY_HZ} s) and finite, got {self.duration_s}"
+                f"duration_s must be at least one keyframe interval ({1.0 / TRAJECTORY_HZ} s) and finite, got "
+                f"{self.duration_s}"
             )
         if not 0.0 <= self.event_share <= 1.0 or not 0.0 <= self.val_fraction <= 1.0:
             raise ValueError("event_share and val_fraction must lie in [0, 1]")
@@ -204,7 +205,8 @@ class SynthConfig:
             and not set(self.topologies) & _JUNCTIONS
         ):
             raise ValueError(
-                f"events {[e.value for e in self.events if e.needs_junction]} need a junction topology ({', '.join(sorted(t.value for t in _JUNCTIONS))})"
+                f"events {[e.value for e in self.events if e.needs_junction]} need a junction topology "
+                f"({', '.join(sorted(t.value for t in _JUNCTIONS))})"
             )
 
     @property
@@ -320,8 +322,9 @@ def simulate_scene(seed: int, index: int, config: SynthConfig) -> SceneRun:
 
     Examples
     --------
-    >>> run = simulate_scene(0, 1, SynthConfig(duration_s=2.0, sensors=False))
-    >>> run.ego_pose.shape, bool(np.isclose(run.times_s[0], -HISTORY_S)), replay_faults(run, SynthConfig(duration_s=2.0).keyframes)
+    >>> config = SynthConfig(duration_s=2.0, sensors=False)
+    >>> run = simulate_scene(0, 1, config)
+    >>> run.ego_pose.shape, bool(np.isclose(run.times_s[0], -HISTORY_S)), replay_faults(run, config.keyframes)
     ((76, 3), True, ())
     """
     for draw in range(MAX_DRAWS):
@@ -492,7 +495,8 @@ def _ego_route(network: RoadNetwork, rng: np.random.Generator, event: EventKind)
     lanes = network.lanes
     if network.signal_groups:
         connectors = [lane for lane in lanes.values() if lane.is_connector]
-        # a red light's cross traffic is the group served just before the ego's: the first group's is the pedestrian phase
+        # a red light's cross traffic is the group served just before the ego's: the first group's is the pedestrian
+        # phase
         arm = int(rng.integers(1 if event is EventKind.red_light else 0, network.signal_groups))
         mine = [c for c in connectors if c.signal_group == arm]
         turns = sorted({c.turn for c in mine if c.turn is not None}, key=lambda t: list(Turn).index(t))

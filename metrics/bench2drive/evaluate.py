@@ -123,7 +123,8 @@ def evaluate_bench2drive(
 
     Examples
     --------
-    >>> from cmmi_bench.core.leaderboard import InfractionKind, LeaderboardResults, ResultLayout, route_records_from_dicts
+    >>> from cmmi_bench.core.leaderboard import (
+    ...     InfractionKind, LeaderboardResults, ResultLayout, route_records_from_dicts)
     >>> rec = {"route_id": "RouteScenario_3_rep0", "status": "Perfect",
     ...        "infractions": {k.value: [] for k in InfractionKind},
     ...        "scores": {"score_route": 100.0, "score_penalty": 1.0, "score_composed": 100.0},

@@ -12,7 +12,8 @@ Examples
 >>> acc = NavsimAccumulator(NavsimVersion.V1)
 >>> cols = ("no_at_fault_collisions", "drivable_area_compliance", "driving_direction_compliance",
 ...         "ego_progress", "time_to_collision_within_bound", "comfort")
->>> acc.update(["a", "b"], TrajectoryScores(NavsimVersion.V1, {c: np.array([1.0, 0.0]) for c in cols}, np.array([1.0, 0.0])))
+>>> scores = TrajectoryScores(NavsimVersion.V1, {c: np.array([1.0, 0.0]) for c in cols}, np.array([1.0, 0.0]))
+>>> acc.update(["a", "b"], scores)
 >>> acc.summary()["pdms"], len(acc.per_scene())
 (50.0, 2)
 """

@@ -128,7 +128,8 @@ def _ego_pose(sample: Sample) -> NDArray[np.float64]:
 
 
 def _chains(dataset: Dataset, tokens: Sequence[str], steps: int, link: str) -> list[list[str | None]]:
-    """For each token, itself and the ``steps`` tokens along ``link`` (``next_token`` / ``prev_token``), ``None`` past the end."""
+    """For each token, itself and the ``steps`` tokens along ``link`` (``next_token`` / ``prev_token``), ``None`` past
+    the end."""
     links = dataset.scan("samples").select("token", link).collect()
     following = dict(zip(links["token"].to_list(), links[link].to_list()))
     missing = [t for t in tokens if t not in following]
@@ -318,7 +319,8 @@ def route_centerline(
 def _maps(
     dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
 ) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]], NDArray[np.float64]]:
-    """Drivable polygons within 100 m of each ego centre, each sample's route centreline, nearby elements by id and starting-lane speed limit."""
+    """Drivable polygons within 100 m of each ego centre, each sample's route centreline, nearby elements by id and
+    starting-lane speed limit."""
     centre = pose[:, :2] + PACIFICA.rear_axle_to_center * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
     polygons: list[shapely.Geometry] = []
     layers: list[DrivableLayer] = []

@@ -42,7 +42,8 @@ Examples
 >>> metric_cache_index(Path("no-such-folder"))
 Traceback (most recent call last):
 ...
-cmmi_bench.core.errors.InputError: no-such-folder: expected a NAVSIM metric cache folder (metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl), got no such folder
+cmmi_bench.core.errors.InputError: no-such-folder: expected a NAVSIM metric cache folder
+(metadata/*.csv or <log>/<type>/<token>/metric_cache.pkl), got no such folder
 """
 
 from __future__ import annotations
@@ -344,7 +345,8 @@ def _observation(
     NDArray[np.object_],
     NDArray[np.bool_],
 ]:
-    """Boxes (T, N, 5), presence (T, N), agent flags, first speed and heading (N,), red-light polygons (K,) and red (K, T)."""
+    """Boxes (T, N, 5), presence (T, N), agent flags, first speed and heading (N,), red-light polygons (K,)
+    and red (K, T)."""
     field = "observation"
     maps = f.get(observation, field, "_occupancy_maps", "PDMObservation")
     unique = f.get(observation, field, "_unique_objects", "PDMObservation")
@@ -425,7 +427,8 @@ def _drivable(
         if value not in SEMANTIC_LAYERS:
             raise f.fail(
                 f"{field}.map_types[{i}]",
-                f"a SemanticMapLayer of {sorted(SEMANTIC_LAYERS)} (roadblock, lane, lane connector, intersection, carpark)",
+                f"a SemanticMapLayer of {sorted(SEMANTIC_LAYERS)} (roadblock, lane, lane connector, intersection, "
+                "carpark)",
                 got=str(value),
             )
         layers.append(SEMANTIC_LAYERS[value])

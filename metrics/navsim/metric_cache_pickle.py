@@ -4,9 +4,9 @@ A metric cache (``navsim/planning/metric_caching/metric_cache.py``, ``MetricCach
 ``lzma.compress(pickle.dumps(cache, HIGHEST_PROTOCOL), preset=0)``; a submission
 (``navsim/planning/script/run_create_submission_pickle.py``) is a plain ``pickle.dump`` of a
 dict. Both name navsim and nuPlan classes. :class:`NavsimUnpickler` resolves exactly the
-globals in :data:`NAVSIM_CLASSES` (:data:`SUBMISSION_CLASSES` for submissions) (plus :data:`cmmi_bench.core.safe_pickle.ALLOWED_GLOBALS`, the
-builtin containers and NumPy arrays) to inert :class:`PickledObject` records that keep what
-the pickle stored, and refuses every other global with an
+globals in :data:`NAVSIM_CLASSES` (:data:`SUBMISSION_CLASSES` for submissions) (plus
+:data:`cmmi_bench.core.safe_pickle.ALLOWED_GLOBALS`, the builtin containers and NumPy arrays) to inert
+:class:`PickledObject` records that keep what the pickle stored, and refuses every other global with an
 :class:`~cmmi_bench.core.errors.InputError` before anything is imported or called.
 
 How each class pickles, and so what its record holds

@@ -54,7 +54,8 @@ Examples
 >>> init = initial_state_array(np.zeros((1, 3)), np.array([[5.0, 0.0]]), np.zeros((1, 2)))
 >>> road = [shapely.box(-20, -6, 150, 6)] * 2
 >>> scenes = SceneBatch(
-...     Observation(np.zeros((1, 51, 0, 5)), np.zeros((1, 51, 0), bool), np.zeros((1, 0), bool), np.zeros((1, 0)), np.zeros((1, 0))),
+...     Observation(np.zeros((1, 51, 0, 5)), np.zeros((1, 51, 0), bool), np.zeros((1, 0), bool),
+...                 np.zeros((1, 0)), np.zeros((1, 0))),
 ...     DrivableMap.from_polygons(road, ["roadblock", "lane"], [0, 0], [False, True]),
 ...     np.array([shapely.LineString([(-20, 0), (150, 0)])]))
 >>> plan = plan_pdm_closed(PlannerInputs(init, scenes, np.zeros((1, 0, 2)), np.array([np.nan])), NavsimVersion.V1)
@@ -359,7 +360,8 @@ def _red_light_obstacles(
 def _corridors(
     paths: ProposalPaths, start: NDArray[np.float64], reach: NDArray[np.float64], vehicle: VehicleParameters
 ) -> NDArray[np.object_]:
-    """(B, L) driving corridors: each path from ``start`` (B, L) over ``reach`` (B,) m, buffered by half the ego width, square caps."""
+    """(B, L) driving corridors: each path from ``start`` (B, L) over ``reach`` (B,) m, buffered by half the ego width,
+    square caps."""
     length = paths.length
     lo = np.clip(start, 0.0, length)
     hi = np.clip(start + reach[:, None], 0.0, length)

@@ -15,7 +15,8 @@ Examples
 >>> init = initial_state_array(np.zeros((1, 3)), np.array([[5.0, 0.0]]), np.zeros((1, 2)))
 >>> straight = np.stack([np.arange(1, 9) * 2.5, np.zeros(8), np.zeros(8)], axis=-1)[None]
 >>> scenes = SceneBatch(
-...     Observation(np.zeros((1, 51, 0, 5)), np.zeros((1, 51, 0), bool), np.zeros((1, 0), bool), np.zeros((1, 0)), np.zeros((1, 0))),
+...     Observation(np.zeros((1, 51, 0, 5)), np.zeros((1, 51, 0), bool), np.zeros((1, 0), bool),
+...                 np.zeros((1, 0)), np.zeros((1, 0))),
 ...     DrivableMap.from_polygons([shapely.box(-20, -5, 100, 5)] * 2, ["roadblock", "lane"], [0, 0], [False, True]),
 ...     np.array([shapely.LineString([(-20, 0), (100, 0)])]))
 >>> ref = reference_poses(init[:, :3], straight[:, None], np.array([0]))[:, 0]

@@ -8,8 +8,10 @@ names, and says what the scorer was checked against.
 Examples
 --------
 >>> rules = official_rules(NavsimVersion.V2, InputPath.METRIC_CACHE)
->>> rules["navsim"], rules["traffic"]
-('v2 (autonomousvision/navsim 0a380a9, with the human-penalty-filter fix 359c7f7)', 'log replay (LogReplayTrafficAgents): one stage, no reactive agents')
+>>> rules["navsim"]
+'v2 (autonomousvision/navsim 0a380a9, with the human-penalty-filter fix 359c7f7)'
+>>> rules["traffic"]
+'log replay (LogReplayTrafficAgents): one stage, no reactive agents'
 """
 
 from __future__ import annotations
@@ -51,8 +53,8 @@ def official_rules(version: NavsimVersion, inputs: InputPath, *, reference: str 
     if version is NavsimVersion.V1:
         rules: dict[str, Any] = {
             "navsim": NAVSIM_V1,
-            "pipeline": "navsim/evaluate/pdm_score.py pdm_score: PDMSimulator (LQR + kinematic bicycle, 40 x 0.1 s) and "
-            "PDMScorer(PDMScorerConfig()) on the batch [PDM-Closed, agent], the agent's row reported",
+            "pipeline": "navsim/evaluate/pdm_score.py pdm_score: PDMSimulator (LQR + kinematic bicycle, 40 x 0.1 s) "
+            "and PDMScorer(PDMScorerConfig()) on the batch [PDM-Closed, agent], the agent's row reported",
             "score": "NC * DAC * (5 EP + 5 TTC + 2 C) / 12 per scene (DDC reported, weight 0), the mean over scenes",
             "observation": "51 frames at 10 Hz (0 ... 5 s); TTC at t = 0 ... 4 s",
         }
@@ -63,16 +65,19 @@ def official_rules(version: NavsimVersion, inputs: InputPath, *, reference: str 
             "infer_start_adjacent_mapping, create_scene_aggregators and compute_final_scores",
             "traffic": "log replay (LogReplayTrafficAgents): one stage, no reactive agents",
             "log_replay": "objects whose box meets the ego's at t0 are removed from every frame",
-            "human_filter": "the logged human trajectory scored alone; each of NC, DAC, DDC, TLC, EP, TTC, LK, HC the human "
-            "scores exactly 0 is set to 1 for the agent, and the score recomputed (original scenes)",
+            "human_filter": "the logged human trajectory scored alone; each of NC, DAC, DDC, TLC, EP, TTC, LK, HC the "
+            "human scores exactly 0 is set to 1 for the agent, and the score recomputed (original scenes)",
             "ec_pairing": (
-                "the previous ORIGINAL frame of the same log if its start is at most 0.55 s earlier (infer_start_adjacent_mapping); "
+                "the previous ORIGINAL frame of the same log if its start is at most 0.55 s earlier "
+                "(infer_start_adjacent_mapping); "
                 if inputs is InputPath.METRIC_CACHE
-                else "the prev_token frame if at most 0.55 s earlier and its trajectory is known (predicted, or the logged expert's); "
+                else "the prev_token frame if at most 0.55 s earlier and its trajectory is known (predicted, or the "
+                "logged expert's); "
             )
-            + "its agent trajectory is simulated from its own start and compared over the 0.5 s overlap; without one EC is NaN and its weight dropped",
-            "score": "NC * DAC * DDC * TLC * (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16 per scene (/ 14 where EC is NaN), "
-            "the mean over scenes",
+            + "its agent trajectory is simulated from its own start and compared over the 0.5 s overlap; without one "
+            "EC is NaN and its weight dropped",
+            "score": "NC * DAC * DDC * TLC * (5 EP + 5 TTC + 2 LK + 2 HC + 2 EC) / 16 per scene (/ 14 where EC is "
+            "NaN), the mean over scenes",
             "observation": "41 frames at 10 Hz (0 ... 4 s); TTC at t = 0 ... 3.1 s",
         }
     rules["nuplan_devkit"] = NUPLAN_DEVKIT
@@ -83,7 +88,8 @@ def official_rules(version: NavsimVersion, inputs: InputPath, *, reference: str 
         rules["ep_reference"] = (
             "PDM-Closed planned here per scene (10 Hz poses)"
             if reference == "pdm-closed"
-            else f"the 8-pose reference trajectories of {reference}, interpolated like the agent's (not NAVSIM's PDM-Closed)"
+            else f"the 8-pose reference trajectories of {reference}, interpolated like the agent's (not NAVSIM's "
+            "PDM-Closed)"
         )
         rules["checked_against"] = (
             "the same scorer as --metric-cache ("

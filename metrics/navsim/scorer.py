@@ -52,7 +52,8 @@ Examples
 ...     centerlines=np.array([shapely.LineString([(-20, 0), (100, 0)])]))
 >>> result = score_proposals(states, scenes, NavsimVersion.V1)
 >>> {k: float(v[0, 0]) for k, v in result.sub_scores.items() if k != "driving_direction_compliance"}
-{'no_at_fault_collisions': 1.0, 'drivable_area_compliance': 1.0, 'ego_progress': 1.0, 'time_to_collision_within_bound': 1.0, 'comfort': 1.0}
+{'no_at_fault_collisions': 1.0, 'drivable_area_compliance': 1.0, 'ego_progress': 1.0,
+ 'time_to_collision_within_bound': 1.0, 'comfort': 1.0}
 >>> float(result.score[0, 0])
 1.0
 """

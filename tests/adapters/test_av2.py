@@ -152,11 +152,8 @@ def test_pose_interpolation_agrees_with_scipy_slerp_and_lerp(log_dir):
 def test_ego_future_is_the_hand_interpolated_pose_in_the_ego_frame(converted, log_dir):
     raw = pl.read_ipc(log_dir / "city_SE3_egovehicle.feather").sort("timestamp_ns")
     ts = raw["timestamp_ns"].to_numpy()
-    sample = converted.samples(
-        [
-            f"{LOG_ID}_{converted.scan('samples').filter(pl.col('frame_index') == 40).collect()['timestamp_us'][0] * 1000}"
-        ]
-    )[0]
+    timestamp_us = converted.scan("samples").filter(pl.col("frame_index") == 40).collect()["timestamp_us"][0]
+    sample = converted.samples([f"{LOG_ID}_{timestamp_us * 1000}"])[0]
     t0 = sample.timestamp_us * 1000
     target = t0 + 2_000_000_000  # the 4th future pose, +2.0 s
     i = int(np.searchsorted(ts, target))

@@ -44,13 +44,15 @@ POINTCLOUD2 = SEP.join(
         "uint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
         HEADER,
         TIME,
-        "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 INT32=5\nuint8 UINT32=6\n"
+        "MSG: sensor_msgs/PointField\nuint8 INT8=1\nuint8 UINT8=2\nuint8 INT16=3\nuint8 UINT16=4\nuint8 "
+        "INT32=5\nuint8 UINT32=6\n"
         "uint8 FLOAT32=7\nuint8 FLOAT64=8\nstring name\nuint32 offset\nuint8 datatype\nuint32 count",
     ]
 )
 ODOMETRY = SEP.join(
     [
-        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist",
+        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance "
+        "pose\ngeometry_msgs/TwistWithCovariance twist",
         HEADER,
         TIME,
         "MSG: geometry_msgs/PoseWithCovariance\ngeometry_msgs/Pose pose\nfloat64[36] covariance",
@@ -65,17 +67,19 @@ ODOMETRY = SEP.join(
 COMPRESSED_IMAGE = SEP.join(["std_msgs/Header header\nstring format\nuint8[] data", HEADER, TIME])
 CAMERA_INFO = SEP.join(
     [
-        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\n"
-        "float64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] "
+        "k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi",
         HEADER,
         TIME,
-        "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify",
+        "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool "
+        "do_rectify",
     ]
 )
 TF_MESSAGE = SEP.join(
     [
         "geometry_msgs/TransformStamped[] transforms",
-        "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform",
+        "MSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform "
+        "transform",
         HEADER,
         TIME,
         "MSG: geometry_msgs/Transform\ngeometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
@@ -638,7 +642,8 @@ def test_a_rosbag2_folder_of_split_files_is_one_recording(real_data, tmp_path):
 
 IMAGE = SEP.join(
     [
-        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data",
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 "
+        "step\nuint8[] data",
         HEADER,
         TIME,
     ]

@@ -186,7 +186,8 @@ def _samples(path: Path) -> dict[int, Any]:
 
 def test_scene_windows_match_navsim_filter() -> None:
     frames = [make_frame(i) for i in range(FRAMES)]
-    # 30 frames, windows of 14: navtest starts every frame (0..16); the default interval is 14 (starts 0, 14; 28 is short)
+    # 30 frames, windows of 14: navtest starts every frame (0..16); the default interval is 14 (starts 0, 14; 28 is
+    # short)
     assert [w.start for w in scene_windows(frames, NAVTEST)] == list(range(17))
     assert [(w.start, w.stop) for w in scene_windows(frames, SceneFilter())] == [(0, 14), (14, 28)]
     frames[3]["roadblock_ids"] = []  # the current frame of window 0 has no route
@@ -446,13 +447,15 @@ def test_expert_scores_on_converted_navtest(world: dict[str, Path], tmp_path: Pa
     # the expert keeps its lane: on-road, no collision, no TTC or comfort violation (map, boxes and ego share one frame)
     for column in ("no_at_fault_collisions", "drivable_area_compliance", "time_to_collision_within_bound", "comfort"):
         assert per_scene[column].min() == 1.0, column
-    # PDM-Closed (IDM towards the 15 m/s limit) drives farther than the 8 m/s expert: EP < 1 once it has had time to speed up
+    # PDM-Closed (IDM towards the 15 m/s limit) drives farther than the 8 m/s expert: EP < 1 once it has had time to
+    # speed up
     assert 0.0 < per_scene["ego_progress"].min() < 1.0
 
     ds = Dataset(out)
     tokens = sorted(s.token for s in ds.iter_samples() if s.split == "navtest")
     expert = {t: ds.sample(t).ego_future.poses for t in tokens}
-    # red lights as the scorer reads them: connector 21 is red in frames 0..9, so from frame 3 the 2 Hz hold gives 35 red steps
+    # red lights as the scorer reads them: connector 21 is red in frames 0..9, so from frame 3 the 2 Hz hold gives 35
+    # red steps
     lights = load_inputs(ds, [make_frame(3)["token"]], NavsimVersion.V2).red_lights
     connector_21 = road_tables()["gen_lane_connectors_scaled_width_polygons"][0]["geometry"]
     row = next(k for k, polygon in enumerate(lights.polygons) if polygon.equals(connector_21))

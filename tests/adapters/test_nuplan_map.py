@@ -68,12 +68,13 @@ def gpkg_blob(
 def write_gpkg(
     path: Path, tables: dict[str, list[dict[str, Any]]], *, srs_id: int = 32611, projection: str | None = UTM11
 ) -> Path:
-    """A GeoPackage with one feature table per entry (rows: ``fid``, ``geometry``, other columns) and a ``meta`` table."""
+    """A GeoPackage with one feature table per entry (rows: ``fid``, ``geometry``, other columns) and a ``meta``
+    table."""
     path.parent.mkdir(parents=True, exist_ok=True)
     conn = sqlite3.connect(path)
     conn.execute(
-        "CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER PRIMARY KEY, organization TEXT NOT NULL, "
-        "organization_coordsys_id INTEGER NOT NULL, definition TEXT NOT NULL, description TEXT)"
+        "CREATE TABLE gpkg_spatial_ref_sys (srs_name TEXT NOT NULL, srs_id INTEGER PRIMARY KEY, organization TEXT NOT "
+        "NULL, organization_coordsys_id INTEGER NOT NULL, definition TEXT NOT NULL, description TEXT)"
     )
     zone = srs_id % 100
     conn.executemany(
@@ -88,12 +89,13 @@ def write_gpkg(
         else [("WGS 84 geodetic", 4326, "EPSG", 4326, 'GEOGCS["WGS 84",DATUM["WGS_1984"]]', None)],
     )
     conn.execute(
-        "CREATE TABLE gpkg_contents (table_name TEXT PRIMARY KEY, data_type TEXT NOT NULL, identifier TEXT, description TEXT, "
+        "CREATE TABLE gpkg_contents (table_name TEXT PRIMARY KEY, data_type TEXT NOT NULL, identifier TEXT, "
+        "description TEXT, "
         "last_change DATETIME, min_x DOUBLE, min_y DOUBLE, max_x DOUBLE, max_y DOUBLE, srs_id INTEGER)"
     )
     conn.execute(
-        "CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT NULL, geometry_type_name TEXT NOT NULL, "
-        "srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT NOT NULL)"
+        "CREATE TABLE gpkg_geometry_columns (table_name TEXT NOT NULL, column_name TEXT NOT NULL, geometry_type_name "
+        "TEXT NOT NULL, srs_id INTEGER NOT NULL, z TINYINT NOT NULL, m TINYINT NOT NULL)"
     )
     for table, rows in tables.items():
         columns = sorted({k for row in rows for k in row} - {"fid", "geometry"})

@@ -155,7 +155,8 @@ def test_camera_poses_carry_the_ego_motion_since_each_exposure(real_data: Path) 
 
 
 def test_boxes_hold_their_annotated_lidar_points(real_data: Path) -> None:
-    """Counting the sweep's points inside each converted box reproduces ``num_lidar_pts`` (box frame, size order and z centre)."""
+    """Counting the sweep's points inside each converted box reproduces ``num_lidar_pts`` (box frame, size order and z
+    centre)."""
     sample = _one_sample(NuScenesInfosAdapter(real_data / INFO))
     points = _lidar_points_in_ego(real_data / KEYFRAME, sample)
     counts, annotated = [], []
@@ -294,7 +295,8 @@ def test_real_lyft_info_pickles(real_data: Path) -> None:
         assert x.source_label == y.source_label
     tables_cams = {s.channel: s for s in from_tables.sensors}
     for cam in (s for s in from_infos.sensors if s.modality.value == "camera"):
-        # mmdetection3d's sensor2lidar (through the global frame) = the tables' calibration with the ego motion folded in
+        # mmdetection3d's sensor2lidar (through the global frame) = the tables' calibration with the ego motion folded
+        # in
         np.testing.assert_allclose(cam.sensor_to_ego.matrix, tables_cams[cam.channel].sensor_to_ego.matrix, atol=1e-9)
         np.testing.assert_allclose(cam.intrinsics, tables_cams[cam.channel].intrinsics)
 
@@ -432,7 +434,8 @@ def test_bad_pickles_give_clear_errors(real_data: Path, tmp_path: Path) -> None:
 
 
 def test_scenes_ego_trajectories_and_agent_futures_from_keyframes(real_data: Path, tmp_path: Path) -> None:
-    """Three copies of the keyframe: +0.5 s with the ego 2 m further along its x axis (same log), then +5 s (a new scene)."""
+    """Three copies of the keyframe: +0.5 s with the ego 2 m further along its x axis (same log), then +5 s (a new
+    scene)."""
     legacy = _legacy_from_v11(real_data / INFO, "v1")
     first = legacy["infos"][0]
     n = len(first["gt_names"])
@@ -467,7 +470,8 @@ def test_scenes_ego_trajectories_and_agent_futures_from_keyframes(real_data: Pat
     )
     assert s0.scene_token == s1.scene_token == first["token"] and s0.log_name == "n015-2018-07-24-11-22-45+0800"
     np.testing.assert_array_equal(s0.ego_future.valid, [True] + [False] * 7)
-    # headings are those of horizontal directions seen from the tilted ego frame: 0 to within pitch x roll (~2e-4 rad here)
+    # headings are those of horizontal directions seen from the tilted ego frame: 0 to within pitch x roll (~2e-4 rad
+    # here)
     np.testing.assert_allclose(s0.ego_future.poses[0], [2.0, 0.0, 0.0], atol=1e-3)
     np.testing.assert_allclose(s0.ego_future.poses[0, :2], [2.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(s1.ego_past.poses[-1, :2], [-2.0, 0.0], atol=1e-6)

@@ -72,7 +72,8 @@ tmp = Path({str(tmp_path)!r})
 case = write_case(tmp / "det", *make_case(0, 4, 3.0, 4.0))
 for args in (["info", {str(DATA)!r}], ["validate", {str(DATA)!r}], ["table", "navsim-v1"],
              ["eval", "navsim-scores", str(tmp / "scores.csv"), "--out", str(tmp / "navsim")],
-             ["eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"), "--out", str(tmp / "nd")]):
+             ["eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"),
+              "--out", str(tmp / "nd")]):
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, (args, result.output)
 """

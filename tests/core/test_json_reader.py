@@ -1,4 +1,5 @@
-"""load_json gives exactly what json.load gives: the same values (floats bit for bit, NaN included), types, key order and errors."""
+"""load_json gives exactly what json.load gives: the same values (floats bit for bit, NaN included), types, key order
+and errors."""
 
 from __future__ import annotations
 
@@ -61,7 +62,8 @@ def test_real_files_read_identically(real_data: Path) -> None:
 @pytest.mark.parametrize(
     "text",
     [
-        '{"v": [NaN, 1.5, -0.0, 0.0, 5e-324, 1e-400, -1e-400, 2.2250738585072014e-308, 1.7976931348623157e308, 0.1, 1e22]}',
+        '{"v": [NaN, 1.5, -0.0, 0.0, 5e-324, 1e-400, -1e-400, 2.2250738585072014e-308, 1.7976931348623157e308, 0.1, '
+        "1e22]}",
         "[18446744073709551616, -0, 1E5, 1.0, 3]",  # an integer beyond 64 bits, "-0" (an int), exponents
         '{"a": 1, "a": 2, "b": {"c": [NaN, {"d": NaN}], "e": NaN}}',  # duplicate keys; NaN at every depth
         "NaN",

@@ -172,7 +172,8 @@ def scene(i):
                             float(rng.uniform(-3, 3)), rng.normal(size=2)) for j in range(4))
         out.append(Sample(f"s{i}-{k}", "synthetic", "train", f"scene-{i:03d}", "log", "town", 10**15 + k * 500000, k,
                           EgoState(Pose(rng.normal(size=3), (1, 0, 0, 0)), (1.0, 0.0), (0.0, 0.0), 0.0),
-                          prev_token=f"s{i}-{k-1}" if k else None, next_token=f"s{i}-{k+1}" if k < 2 else None, boxes=boxes))
+                          prev_token=f"s{i}-{k-1}" if k else None, next_token=f"s{i}-{k+1}" if k < 2 else None,
+                          boxes=boxes))
     return out
 with DatasetWriter(root, SourceInfo("synthetic", version)) as w:
     done = w.done()

@@ -168,8 +168,8 @@ def test_a_real_process_exits_2_with_one_line(real_data: Path, tmp_path: Path) -
 
 
 def test_a_bad_scene_is_skipped_counted_and_reported(real_data: Path, tmp_path: Path) -> None:
-    """``convert`` without --strict: the broken log is skipped, the manifest counts it, stdout says so; --strict exits 2;
-    with no good log left, the command exits 2 quoting the reason."""
+    """``convert`` without --strict: the broken log is skipped, the manifest counts it, stdout says so; --strict exits
+    2; with no good log left, the command exits 2 quoting the reason."""
     import test_fuzz_adapters as ad
 
     src = real_data / "argoverse2" / "sensor" / "val" / ad.AV2_LOG

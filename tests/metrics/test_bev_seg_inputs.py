@@ -129,7 +129,8 @@ def _cell_centres() -> tuple[np.ndarray, np.ndarray]:
 
 
 def _assert_decided_cells_agree(mask: np.ndarray, area: shapely.Geometry, x: np.ndarray, y: np.ndarray) -> int:
-    """Cells farther than DECIDED_M from the area's boundary are set exactly when inside; returns how many were checked."""
+    """Cells farther than DECIDED_M from the area's boundary are set exactly when inside; returns how many were
+    checked."""
     inside = shapely.contains_xy(area, x, y)
     far = shapely.distance(area.boundary, shapely.points(x, y)) > DECIDED_M
     np.testing.assert_array_equal(mask[far], inside[far])

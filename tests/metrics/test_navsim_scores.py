@@ -20,7 +20,10 @@ from cmmi_bench.metrics.navsim_scores import check_score_csv
 from cmmi_bench.metrics.protocols import NavsimVersion
 
 REAL_CSVS = ["human_replay_stock_reactive.csv", "pdm_closed_stock_reactive.csv"]
-V1_HEADER = ",token,valid,score,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,time_to_collision_within_bound,comfort"
+V1_HEADER = (
+    ",token,valid,score,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,"
+    "time_to_collision_within_bound,comfort"
+)
 V2_COLUMNS = [
     "token",
     "valid",

@@ -141,7 +141,8 @@ def test_plan_loss_public_is_the_cmmi_code_form() -> None:
         planner = DFMPlanner(replace(CONFIG, plan_loss=form, steps=3))
         out[form] = planner.losses(context, mask, target, valid, generator=torch.Generator().manual_seed(3))
     assert torch.equal(out["posterior"].dfm, out["public"].dfm)  # same weights, same corruptions
-    # the public match is a cross-entropy: at least the smallest of the K mean posterior CEs, which the DFM term averages
+    # the public match is a cross-entropy: at least the smallest of the K mean posterior CEs, which the DFM term
+    # averages
     assert float(out["public"].match.detach()) <= float(out["public"].dfm.detach()) + 1e-6
     assert float(out["posterior"].match.detach()) > 1.0  # metres: an untrained posterior is spread over +-100 m
     torch.manual_seed(0)

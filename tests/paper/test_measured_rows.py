@@ -253,7 +253,8 @@ def test_av2_detection_columns_and_roi_rule(real_data, tmp_path):
 
 
 def test_backbone_ablation_matched_by_the_run_config(runs, tmp_path):
-    """abl-backbone rows are matched on the backbone in run.json (``options.config.backbone``, as ``cmmi-bench run`` writes it)."""
+    """abl-backbone rows are matched on the backbone in run.json (``options.config.backbone``, as ``cmmi-bench run``
+    writes it)."""
     report = (runs / "cmmi-full" / "navsim-v1" / "metrics.json").read_text()
     for name, backbone in (("qwen", "qwen2.5-3b"), ("tiny", "tiny")):
         write_run(

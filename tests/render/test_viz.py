@@ -338,7 +338,8 @@ def test_cli_viz_of_a_run_draws_every_layer(risk_run: Path, tmp_path: Path) -> N
     assert _has(img[:256, :256], BEV_PREDICTION_RGB) and _has(
         img[:256, :256], BEV_EGO_FUTURE_RGB
     )  # refined plan and GT future
-    # every candidate (thin anti-aliased lines, so the colour within a tolerance) at y = -1 and 3 m, beside the plan at y = 1 m
+    # every candidate (thin anti-aliased lines, so the colour within a tolerance) at y = -1 and 3 m, beside the plan at
+    # y = 1 m
     for y in (-1.0, 3.0):
         u, v = int(128 - y * 8.0), int(128 - 9.0 * 8.0)
         near = bev[v - 2 : v + 3, u - 2 : u + 3]

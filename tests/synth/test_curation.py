@@ -96,7 +96,8 @@ def test_curation_keeps_what_eval_navsim_scores_token_by_token(curated):
     scenes = [
         s for s in samples if s.frame_index >= 3
     ]  # 1.5 s of history and a 4 s future: every NAVSIM scene of the world
-    # reference: the constant-velocity model's trajectories and the logged ones, scored with the `eval navsim --data` library call
+    # reference: the constant-velocity model's trajectories and the logged ones, scored with the `eval navsim --data`
+    # library call
     cv = {s.token: constant_velocity(torch.from_numpy(ego_status(s))[None])[0].double().numpy() for s in scenes}
     expert = {s.token: s.ego_future.poses for s in scenes}
     score = {

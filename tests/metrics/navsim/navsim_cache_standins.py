@@ -165,7 +165,8 @@ class EgoState:
 
     @classmethod
     def build_from_rear_axle(cls, state: np.ndarray, time_us: int, touch_rear_axle: bool) -> EgoState:
-        """From an 11-column state array (``StateIndex``); ``touch_rear_axle`` caches ``rear_axle`` as code reading it does."""
+        """From an 11-column state array (``StateIndex``); ``touch_rear_axle`` caches ``rear_axle`` as code reading it
+        does."""
         vehicle = PACIFICA
         footprint = CarFootprint(_translate(StateSE2(*state[:3]), vehicle.rear_axle_to_center), vehicle)
         if touch_rear_axle:

@@ -61,7 +61,8 @@ def test_every_token_equals_the_official_scorer(navsim_fixture: Path, version: N
         if key != "token" and not _same(ours[row["token"]][COLUMNS[key]], value)
     ]
     assert not differences, (
-        f"{len(differences)} values differ from the official scorer, e.g. (token, column, official, ours): {differences[:5]}"
+        f"{len(differences)} values differ from the official scorer, e.g. (token, column, official, ours): "
+        f"{differences[:5]}"
     )
     # every official column was compared, and the fixture exercises each rule at least once
     keys = set(official[0]) - {"token"}

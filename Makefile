@@ -15,10 +15,11 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest
 
-# Lint (ruff), the package's import contracts (pyproject.toml [tool.importlinter]) and mypy --strict
-# on the layers held to it.
+# Lint and formatting (ruff), the package's import contracts (pyproject.toml [tool.importlinter]) and
+# mypy --strict on the layers held to it.
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 	$(BIN)/python tests/tools/installed_tree.py lint-imports
 	$(BIN)/python tests/tools/installed_tree.py mypy
 

@@ -678,14 +678,14 @@ class NuScenesAdapter(Adapter):
                     record=category["token"],
                     got=repr(label),
                 )
-            w, l, h = (float(v) for v in tables.field(table, record, "size"))
-            if not np.isfinite([w, l, h, *centre, yaw]).all():
+            width, length, height = (float(v) for v in tables.field(table, record, "size"))
+            if not np.isfinite([width, length, height, *centre, yaw]).all():
                 raise InputError(
                     tables.path(table),
                     "translation, size, rotation",
                     "finite numbers",
                     record=record["token"],
-                    got=f"centre {list(centre)}, size {[w, l, h]}, yaw {yaw}",
+                    got=f"centre {list(centre)}, size {[width, length, height]}, yaw {yaw}",
                 )
             velocity = rotate_2d(box_velocity(tables, record)[:2], -ego_yaw)
             attributes = [tables.rows["attribute"].get(a) for a in record.get("attribute_tokens", ())]
@@ -709,7 +709,7 @@ class NuScenesAdapter(Adapter):
                     category=unified,
                     source_label=label,
                     center=centre,
-                    size=(l, w, h),
+                    size=(length, width, height),
                     yaw=float(yaw),
                     velocity=velocity,
                     num_lidar_points=int(record.get("num_lidar_pts", -1)),

@@ -423,7 +423,7 @@ def machine() -> dict[str, Any]:
         "platform": platform.platform(),
         "torch": torch_version,
         "gpu": cuda,
-        "date_utc": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+        "date_utc": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
     }
 
 

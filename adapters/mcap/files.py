@@ -67,8 +67,7 @@ def iter_messages(
             messages = reader.iter_messages(
                 topics=None if topics is None else list(topics), starting_at=start, ending_at=end, log_time_order=False
             )
-            for schema, channel, message in messages:
-                yield schema, channel, message
+            yield from messages
     except InputError:
         raise
     except READ_ERRORS as exc:

@@ -16,8 +16,8 @@ True
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from types import MappingProxyType
-from typing import Mapping
 
 from cmmi_bench.core.schema import MapLayer, TrafficLightState
 from cmmi_bench.core.taxonomy import Category

@@ -130,9 +130,7 @@ class RunInfo:
     package_version: str = __version__
     prediction_format_version: str = PREDICTION_FORMAT_VERSION
     environment: dict[str, Any] = field(default_factory=environment)  # versions, git commit, interpreter
-    created_utc: str = field(
-        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
-    )
+    created_utc: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat())
 
 
 def predictions_frame(predictions: Sequence[Prediction]) -> pl.DataFrame:

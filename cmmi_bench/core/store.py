@@ -370,7 +370,7 @@ class DatasetWriter:
             schema_version=SCHEMA_VERSION,
             source=self.source.to_json(),
             converter={"name": "cmmi-bench", "version": __version__},
-            created_utc=_dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+            created_utc=_dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
             generation=self.generation,
             sensor_root=self.sensor_root,
             tables=tables,

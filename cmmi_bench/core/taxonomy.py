@@ -8,8 +8,8 @@ unification never loses information.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from enum import Enum
-from typing import Mapping
 
 
 class Category(str, Enum):

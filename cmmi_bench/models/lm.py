@@ -212,9 +212,9 @@ def levenberg_marquardt(
             jacobian_of = running(jacobian)
         else:
             method = JacobianMethod(jacobian)
-            jacobian_of = lambda z, index: batched_jacobian(
+            jacobian_of = lambda z, index: batched_jacobian(  # noqa: E731
                 lambda w: residuals_of(w, index), z, method, fd_step=fd_step
-            )  # noqa: E731
+            )
 
         def normal_of(z: Tensor, index: Tensor, r: Tensor) -> tuple[Tensor, Tensor]:
             jac = jacobian_of(z, index)

@@ -303,8 +303,8 @@ def test_route_lights_map_and_validation(world: dict[str, Path]) -> None:
     samples = _samples(world["full"])
     # roadblock 100 -> lanes 11, 12; roadblock connector 200 -> lane connectors 21, 22; roadblock 400 -> lanes 31, 32
     assert all(s.route_lane_ids == ("11", "12", "21", "22", "31", "32") for s in samples.values())
-    assert {(l.lane_connector_id, l.state.value) for l in samples[0].traffic_lights} == {("21", "red"), ("22", "green")}
-    assert {(l.lane_connector_id, l.state.value) for l in samples[15].traffic_lights} == {
+    assert {(t.lane_connector_id, t.state.value) for t in samples[0].traffic_lights} == {("21", "red"), ("22", "green")}
+    assert {(t.lane_connector_id, t.state.value) for t in samples[15].traffic_lights} == {
         ("21", "green"),
         ("22", "green"),
     }

@@ -175,9 +175,9 @@ def _navsim_like_dataset(
     (root / "sensors" / "left.png").write_bytes(encode_png(np.full((64, 64, 3), 10, np.uint8)))
     rows = np.array([[5.0, 1.0, 0.5, 30.0, 2.0, 0.0], [-4.0, 2.0, 0.0, 60.0, 5.0, 1.0]], dtype="<f4")
     header = (
-        "VERSION 0.7\nFIELDS x y z intensity ring lidar_info\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
-        "WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA binary\n"
-    ).encode()
+        b"VERSION 0.7\nFIELDS x y z intensity ring lidar_info\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\n"
+        b"WIDTH 2\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 2\nDATA binary\n"
+    )
     (root / "sensors" / "merged.pcd").write_bytes(header + rows.tobytes())
     samples = []
     for i, s in enumerate(samples_factory(n=3, map_id=None)):

@@ -20,10 +20,7 @@ from typer.testing import CliRunner
 transformers = pytest.importorskip("transformers")
 
 from cmmi_bench.cli.app import app  # noqa: E402
-from cmmi_bench.core.errors import (
-    InputError,  # noqa: E402
-    MissingExtra,  # noqa: E402
-)
+from cmmi_bench.core.errors import InputError, MissingExtra  # noqa: E402
 from cmmi_bench.core.predictions import read_predictions, read_run  # noqa: E402
 from cmmi_bench.models.backbone import build_backbone  # noqa: E402
 from cmmi_bench.models.config import preset  # noqa: E402

@@ -106,7 +106,7 @@ def make_case(
     the official results object (``meta``, ``results``).
     """
     rng = np.random.default_rng(seed)
-    tokens = [f"{seed:02d}{i:06d}" + "%024x" % int(rng.integers(0, 2**63)) for i in range(num_samples)]
+    tokens = [f"{seed:02d}{i:06d}{int(rng.integers(0, 2**63)):024x}" for i in range(num_samples)]
     target_preds = preds_per_sample if preds_per_sample is not None else 1.4 * gt_per_sample
     weights = CLASS_WEIGHTS.copy()
     if empty_class is not None:

@@ -101,20 +101,20 @@ def _validated(root: Path) -> None:
 
 def _train_and_run(root: Path, out: Path) -> dict[str, Path]:
     """Train tiny cmmi and dfm; make every run of :func:`demo_runs`. Returns run name -> folder."""
-    from cmmi_bench.cli import model as model_cli
+    from cmmi_bench.cli.model import show_training
+    from cmmi_bench.models.jobs import RunJob, TrainJob, run_job, train_job
 
     for model in ("cmmi", "dfm"):
         stderr.print(
             f"[bold]train[/] tiny {model}, {DEMO_EPOCHS} epoch per stage (a pipeline check, not a trained model)"
         )
-        model_cli.train(data=root, out=out / "train" / model, model=model, epochs=DEMO_EPOCHS, seed=0)
+        show_training(train_job(TrainJob(root, out / "train" / model, model=model, epochs=DEMO_EPOCHS, seed=0)))
     runs: dict[str, Path] = {}
     for run in demo_runs():
-        runs[run.name] = out / "runs" / run.name
         checkpoint = None if run.model == "constant-velocity" else out / "train" / run.model / "checkpoints" / "last.pt"
-        model_cli.run(
-            data=root,
-            out=runs[run.name],
+        job = RunJob(
+            root,
+            out / "runs" / run.name,
             model=run.model,
             ablation=run.ablation,
             checkpoint=checkpoint,
@@ -122,6 +122,8 @@ def _train_and_run(root: Path, out: Path) -> dict[str, Path]:
             split=DEMO_SPLIT,
             navtest=True,
         )
+        runs[run.name] = run_job(job)
+        stderr.print(f"wrote {runs[run.name]}", highlight=False)
     return runs
 
 

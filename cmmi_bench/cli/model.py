@@ -3,16 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr
-from cmmi_bench.core.errors import InputError
 from cmmi_bench.models.config import PlanLossForm, PriorSource
-from cmmi_bench.models.options import LRSchedule, Precision
+from cmmi_bench.models.options import LRSchedule, Precision, TrainOptions
+
+if TYPE_CHECKING:  # torch: imported when a command runs
+    from cmmi_bench.models.jobs import TrainedModel
 
 _MODEL_HELP = "cmmi, dfm, ego-mlp or constant-velocity (`cmmi-bench models` lists them)."
 _ABLATION_HELP = (
@@ -25,43 +27,6 @@ _MISSING_HELP = (
     "Feed zeros for a sample's front camera or reference LiDAR that the model reads but the sample lacks, counting "
     "them in the run's JSON (default: such a sample is an error naming it and the channel)."
 )
-
-
-def _device(device: str) -> str:
-    import torch
-
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(None, "--device", "a device torch can use (no CUDA device is visible here)", got=device)
-    if not (device == "cpu" or device.startswith("cuda")):
-        raise InputError(None, "--device", "cpu or cuda[:N]", got=device)
-    return device
-
-
-def _backbone(name: str | None) -> str | None:
-    from cmmi_bench.models.backbone import BACKBONES
-
-    if name is not None and name not in BACKBONES:
-        raise InputError(None, "--backbone", f"one of {', '.join(BACKBONES)}", got=repr(name))
-    return name
-
-
-def _local_path(path: Path | None) -> str | None:
-    """An absolute path (a checkpoint records it; `run` may start in another folder)."""
-    return None if path is None else str(path.expanduser().resolve())
-
-
-def _spec(model: str, ablation: str | None):  # noqa: ANN202 - ModelSpec, imported lazily (torch)
-    from cmmi_bench.models.registry import resolve
-
-    try:
-        return resolve(model, ablation)
-    except ValueError as exc:
-        raise InputError(
-            None,
-            "--ablation" if ablation and "ablation" in str(exc) else "--model",
-            "a known model and ablation",
-            got=str(exc),
-        ) from None
 
 
 _WORKERS_HELP = (
@@ -195,63 +160,57 @@ def train(
     ] = 0,
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
-    from dataclasses import replace
+    from cmmi_bench.models.jobs import TrainJob, train_job
 
-    from cmmi_bench.core.store import Dataset
-    from cmmi_bench.models.config import detection_classes_for
-    from cmmi_bench.models.distributed import DistributedRun
-    from cmmi_bench.models.training import TrainOptions, stage_order
-    from cmmi_bench.models.training import train as train_model
-
-    spec = _spec(model, ablation)
-    hf = {"backbone": _backbone(backbone), "backbone_path": _local_path(backbone_path)}
-    try:
-        stage_order(stage)
-        config = spec.config(
-            preset,
-            steps=steps,
-            batch_size=batch_size,
-            lr=lr,
-            plan_loss=None if plan_loss is None else plan_loss.value,
-            **hf,
-        )
-    except ValueError as exc:
-        raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None
-    # the detection head learns the classes of the dataset it is trained on (AV2's on AV2, else the nuScenes ten)
-    config = replace(config, detection_classes=detection_classes_for(Dataset(data).manifest.source["dataset"]))
     options = TrainOptions(
-        precision=precision.value,
+        precision=precision,
         accumulate=accumulate,
         workers=workers,
-        cache_dir=_local_path(cache_dir),
+        cache_dir=None if cache_dir is None else str(cache_dir),
         grad_checkpointing=grad_checkpointing,
         checkpoint_every=checkpoint_every,
-        lr_schedule=lr_schedule.value,
+        lr_schedule=lr_schedule,
         warmup_steps=warmup_steps,
     )
-    result = train_model(
-        spec,
-        config,
+    job = TrainJob(
         data,
         out,
-        planning_data=planning_data,
+        model=model,
+        ablation=ablation,
+        preset=preset,
         stage=stage,
         epochs=epochs,
         seed=seed,
-        device=_device(device),
+        device=device,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
         split=None if split == "all" else split,
         max_steps=max_steps,
         limit=limit,
-        init=init,
+        planning_data=planning_data,
         resume=resume,
+        init=init,
+        backbone=backbone,
+        backbone_path=backbone_path,
+        plan_loss=plan_loss,
         options=options,
         allow_missing_sensors=allow_missing_sensors,
     )
+    show_training(train_job(job))
+
+
+def show_training(trained: TrainedModel) -> None:
+    """Print a finished training: its epochs' mean losses (stdout) and its checkpoint (stderr); under
+    torchrun only rank 0 reports, for all."""
+    from cmmi_bench.models.distributed import DistributedRun
+
     if not DistributedRun.from_env().is_main:
-        return  # under torchrun rank 0 reports for all
+        return
+    spec, config, result = trained.spec, trained.config, trained.result
     rows = [[h["stage"], h["epoch"] + 1, h["steps"], h.get("total")] for h in result.history]
     render_table(
-        f"trained {spec.model}/{spec.variant} ({config.name}, seed {seed}) in {result.seconds:.1f} s",
+        f"trained {spec.model}/{spec.variant} ({config.name}, seed {trained.job.seed}) in {result.seconds:.1f} s",
         ["stage", "epoch", "steps", "mean loss"],
         rows,
         OutputFormat.rich,
@@ -323,71 +282,30 @@ def run(
     cache_dir: Annotated[Path | None, typer.Option("--cache-dir", help=_CACHE_HELP)] = None,
 ) -> None:
     """Run a trained model on a dataset and write RUN/predictions.parquet."""
-    from cmmi_bench.models.cmmi import CMMIModel
-    from cmmi_bench.models.inference import run_model
-    from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY, resolve
-    from cmmi_bench.models.training import load_model, read_checkpoint
+    from cmmi_bench.models.jobs import RunJob, run_job
 
-    spec = _spec(model, ablation)
-    dev = _device(device)
-    if checkpoint is None:
-        if spec.model != "constant-velocity":
-            raise InputError(None, "--checkpoint", f"a checkpoint of {spec.model} (from `cmmi-bench train`)")
-        config = spec.config(preset, steps=steps)
-        net = CMMIModel(config)
-    else:
-        payload = read_checkpoint(checkpoint)  # the variant only: building the model here would load a backbone twice
-        trained = resolve(payload["model"], payload["ablation"])
-        if trained.model != spec.model:
-            raise InputError(checkpoint, "model", f"a checkpoint of {spec.model}", got=trained.model)
-        if trained.ablation != spec.ablation and not (trained.ablation is None and spec.ablation in INFERENCE_ONLY):
-            raise InputError(
-                checkpoint,
-                "ablation",
-                f"a checkpoint of variant {spec.variant} (or of the full model for {', '.join(INFERENCE_ONLY)})",
-                got=trained.variant,
-            )
-        inference_changes = dict(ABLATIONS[spec.ablation].changes) if spec.ablation in INFERENCE_ONLY else {}
-        if score_prior is not None:
-            inference_changes["refine_score_prior"] = score_prior.value
-        if temperature is not None:
-            inference_changes["sample_temperature"] = temperature
-        _, config, net, _ = load_model(
-            checkpoint, dev, steps=steps, backbone_path=_local_path(backbone_path), **inference_changes
-        )
-    path = run_model(
-        spec,
-        config,
-        net,
+    job = RunJob(
         data,
         out,
+        model=model,
+        ablation=ablation,
         checkpoint=checkpoint,
+        steps=steps,
         seed=seed,
-        device=dev,
+        device=device,
         split=None if split == "all" else split,
         batch_size=batch_size,
+        preset=preset,
         limit=limit,
-        navtest=navtest,
-        options={
-            "steps": steps,
-            "split": split,
-            "paper_rows": _paper_rows(spec, config.steps),
-            "sample_temperature": config.sample_temperature,
-            "refine_score_prior": config.refine_score_prior,
-        },
         allow_missing_sensors=allow_missing_sensors,
+        navtest=navtest,
+        backbone_path=backbone_path,
+        temperature=temperature,
+        score_prior=score_prior,
         workers=workers,
-        cache_dir=_local_path(cache_dir),
+        cache_dir=cache_dir,
     )
-    stderr.print(f"wrote {path}", highlight=False)
-
-
-def _paper_rows(spec, steps: int) -> list[dict[str, str]]:  # noqa: ANN001 - ModelSpec (lazy import)
-    """The paper rows a run produces (its variant's, plus the speed figure's row for ``--steps K``)."""
-    from cmmi_bench.models.registry import steps_row
-
-    rows = [*spec.rows, *([r] if (r := steps_row(spec.model, steps)) is not None and spec.ablation is None else [])]
-    return [{"table": r.table, "row": r.row} for r in rows]
+    stderr.print(f"wrote {run_job(job)}", highlight=False)
 
 
 def models(

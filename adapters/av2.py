@@ -182,7 +182,8 @@ def slerp(q0: ArrayLike, q1: ArrayLike, alpha: ArrayLike) -> NDArray[np.float64]
     w0 = np.where(near, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
     w1 = np.where(near, alpha, np.sin(alpha * theta) / safe)
     q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    unit: NDArray[np.float64] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return unit
 
 
 def interpolate_poses(
@@ -410,7 +411,10 @@ def read_cameras(log_dir: Path) -> dict[str, CameraCalibration]:
             k,
             int(row["width_px"]),
             int(row["height_px"]),
-            Pose([pose["tx_m"], pose["ty_m"], pose["tz_m"]], rotation / np.linalg.norm(rotation)),
+            Pose(
+                np.array([pose["tx_m"], pose["ty_m"], pose["tz_m"]], dtype=np.float64),
+                rotation / np.linalg.norm(rotation),
+            ),
         )
     return cameras
 

@@ -166,10 +166,11 @@ _STATIC_VEHICLE_KINDS = (
 
 def carla_to_right_handed(points: NDArray[np.float64]) -> NDArray[np.float64]:
     """``(..., 3)`` CARLA (left-handed) coordinates as right-handed ones: y negated."""
-    return np.asarray(points, dtype=np.float64) * np.array([1.0, -1.0, 1.0])
+    flipped: NDArray[np.float64] = np.asarray(points, dtype=np.float64) * np.array([1.0, -1.0, 1.0])
+    return flipped
 
 
-def carla_transform_to_pose(parent_from_child: NDArray[np.float64]) -> Pose:
+def carla_transform_to_pose(parent_from_child: NDArray[np.floating[Any]]) -> Pose:
     """A CARLA 4x4 parent-from-child transform (left-handed frames) as a right-handed :class:`Pose`.
 
     Examples
@@ -384,7 +385,7 @@ class Bench2DriveAdapter(Adapter):
         prefix = scene_id.replace("/", "__")
         tokens = [f"{prefix}_{i:05d}" for i in keyframes]
         samples = []
-        files = SensorFiles(self.require_sensors)
+        sensor_files = SensorFiles(self.require_sensors)
         for k, i in enumerate(keyframes):
             frame = frames[i]
             samples.append(
@@ -409,10 +410,10 @@ class Bench2DriveAdapter(Adapter):
                         if a.entry.get("class") == "traffic_light"
                     ),
                     boxes=self._boxes(frames, i, tokens[k]),
-                    sensors=self._sensors(clip, scene_id, frame, tokens[k], files),
+                    sensors=self._sensors(clip, scene_id, frame, tokens[k], sensor_files),
                 )
             )
-        return SceneData(samples, absent_sensors=tuple(files.absent))
+        return SceneData(samples, absent_sensors=tuple(sensor_files.absent))
 
     def _ego_state(self, frame: _Frame, record: str) -> EgoState:
         speed = frame.ego_entry.get("speed")
@@ -421,7 +422,12 @@ class Bench2DriveAdapter(Adapter):
         speed = _number(speed, frame.path, "bounding_boxes.ego_vehicle.speed", record)
         acceleration = _vector(frame.data.get("acceleration"), 3, frame.path, "acceleration", record)
         angular = _vector(frame.data.get("angular_velocity"), 3, frame.path, "angular_velocity", record)
-        return EgoState(frame.ego, (speed, 0.0), (acceleration[0], -acceleration[1]), -angular[2])
+        return EgoState(
+            frame.ego,
+            np.array((speed, 0.0), dtype=np.float64),
+            np.array((acceleration[0], -acceleration[1]), dtype=np.float64),
+            -angular[2],
+        )
 
     @staticmethod
     def _ego_trajectory(frames: Mapping[int, _Frame], i: int, offsets: Sequence[int]) -> Trajectory:
@@ -489,7 +495,8 @@ class Bench2DriveAdapter(Adapter):
             return np.zeros(3)
         if kind == "vehicle":
             speed = _number(actor.entry.get("speed", 0.0), path, "speed", record)
-            return speed * np.array([math.cos(actor.yaw), math.sin(actor.yaw), 0.0])
+            heading: NDArray[np.float64] = np.array([math.cos(actor.yaw), math.sin(actor.yaw), 0.0])
+            return speed * heading
         neighbours = [j for j in (i - 1, i + 1) if j in frames and actor_id in frames[j].actors]
         if not neighbours:
             return np.full(3, np.nan)

@@ -66,7 +66,7 @@ Examples
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping, Sequence, Sized
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -294,7 +294,8 @@ class _Reader:
                 token,
                 {k: type(anns.get(k)).__name__ for k in anns},
             ) from None
-        for name, values in {**fields, "gt_velocity_3d": velocity}.items():
+        per_box: dict[str, Sized] = {**fields, "gt_velocity_3d": velocity}
+        for name, values in per_box.items():
             if len(values) != n:
                 raise self.fail(f"anns.{name}", f"{n} entries, one per gt_box", token, f"{len(values)}")
         return _Frame(
@@ -464,6 +465,7 @@ class RoadblockGraph:
 def _lane_errors(lane: MapElement, pose: NDArray[np.float64]) -> tuple[float, float]:
     """Displacement and heading error of the baseline-path point closest to ``pose``
     (``get_current_roadblock_candidates``)."""
+    assert lane.centerline is not None  # the callers skip lanes without one
     coords = np.asarray(lane.centerline.coords)[:, :2]
     heading = np.arctan2(*np.diff(coords, axis=0)[:, ::-1].T)
     heading = np.append(heading, heading[-1])  # nuPlan's compute_linestring_heading pads the last point
@@ -483,7 +485,11 @@ def _current_block(graph: RoadblockGraph, pose: NDArray[np.float64], route: Sequ
             ids = [b for b in graph.order if graph.blocks[b].layer is layer]
             if ids:
                 candidates.append(min(ids, key=lambda b: graph.blocks[b].geometry.distance(point)))
-    on_route, on_route_err, others, others_err, block_err = [], [], [], [], []
+    on_route: list[str] = []
+    others: list[str] = []
+    on_route_err: list[float] = []
+    others_err: list[float] = []
+    block_err: list[float] = []
     for block in candidates:
         best = np.inf
         for lane in graph.interior.get(block, ()):
@@ -507,7 +513,8 @@ def _bfs(
 ) -> tuple[list[str], bool]:
     """NAVSIM's ``BreadthFirstSearchRoadBlock``: the block path from ``start`` to one of ``targets`` (start first when
     forward)."""
-    level, depth, parent = [start], 1, {(start, 1): None}
+    level, depth = [start], 1
+    parent: dict[tuple[str, int], str | None] = {(start, 1): None}
     end, end_depth = start, 1
     found = False
     while level and depth <= max_depth:

@@ -48,7 +48,7 @@ from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -231,7 +231,7 @@ def iter_json_list(path: Path, chunk_chars: int = JSON_CHUNK_CHARS) -> Iterator[
             def skip_space() -> None:
                 nonlocal i
                 while True:
-                    i = _JSON_SPACE.match(buf, i).end()
+                    i = cast(re.Match[str], _JSON_SPACE.match(buf, i)).end()  # [ \t\n\r]* matches everywhere
                     if i < len(buf) or eof:
                         return
                     more()
@@ -343,7 +343,7 @@ def _load_tables(folder: Path, signature: tuple[tuple[int, int], ...]) -> Tables
     lidar_calibrations = {
         token
         for token, record in rows["calibrated_sensor"].items()
-        if rows["sensor"].get(record.get("sensor_token"), {}).get("modality") == SensorModality.lidar.value
+        if rows["sensor"].get(record.get("sensor_token", ""), {}).get("modality") == SensorModality.lidar.value
     }
 
     def needed_data(record: Mapping[str, Any]) -> bool:
@@ -477,7 +477,7 @@ class NuScenesAdapter(Adapter):
         return self.root
 
     def source_info(self) -> SourceInfo:
-        options = {
+        options: dict[str, Any] = {
             "flavour": self.flavour.value,
             "split": self.split,
             "tables": str(self.tables_dir),
@@ -666,6 +666,7 @@ class NuScenesAdapter(Adapter):
         track_futures_here = futures_in_ego(futures, [r["instance_token"] for r in records], t0, pose)
         boxes = []
         for record, centre, yaw, future in zip(records, centres, yaws, track_futures_here):
+            assert future is not None  # every annotation names its instance
             instance = tables.ref(table, record, "instance_token", "instance")
             category = tables.ref("instance", instance, "category_token", "category")
             label = str(tables.field("category", category, "name"))
@@ -709,7 +710,7 @@ class NuScenesAdapter(Adapter):
                     category=unified,
                     source_label=label,
                     center=centre,
-                    size=(length, width, height),
+                    size=np.array((length, width, height), dtype=np.float64),
                     yaw=float(yaw),
                     velocity=velocity,
                     num_lidar_points=int(record.get("num_lidar_pts", -1)),
@@ -732,27 +733,27 @@ class NuScenesAdapter(Adapter):
         """The keyframe ``sample_data`` of the sample, then ``sweeps`` earlier sweeps of the reference LiDAR
         (those whose files are absent left out, in ``files``)."""
         global_to_keyframe = np.linalg.inv(tables.pose("ego_pose", keyframe_ego).matrix)
-        refs = []
+        found: list[SensorRef | None] = []
         for data_token in tables.data_by_sample.get(sample_token, ()):
             data = tables.rows["sample_data"][data_token]
             if data.get("is_key_frame"):
                 channel, modality = self._channel(tables, data)
-                refs.append(
+                found.append(
                     self._sensor_ref(
                         tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"], sample_token, files
                     )
                 )
-        refs = [r for r in refs if r is not None]
+        refs = [r for r in found if r is not None]
         refs.sort(key=lambda r: r.channel)
         channel, modality = self._channel(tables, reference)
-        data = reference
+        later = reference
         for k in range(1, self.sweeps + 1):
-            data = tables.link("sample_data", str(data.get("prev", "")))
-            if data is None:
+            earlier = tables.link("sample_data", str(later.get("prev", "")))
+            if earlier is None:
                 break
             sweep = self._sensor_ref(
                 tables,
-                data,
+                earlier,
                 f"{channel}{SWEEP_SUFFIX}{k}",
                 modality,
                 global_to_keyframe,
@@ -762,6 +763,7 @@ class NuScenesAdapter(Adapter):
             )
             if sweep is not None:
                 refs.append(sweep)
+            later = earlier
         return tuple(refs)
 
     def _sensor_ref(

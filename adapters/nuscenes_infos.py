@@ -77,7 +77,6 @@ from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.safe_pickle import load_pickle
 from cmmi_bench.core.schema import (
     Box3D,
-    Category,
     EgoState,
     Sample,
     SensorModality,
@@ -87,6 +86,7 @@ from cmmi_bench.core.schema import (
     default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
+from cmmi_bench.core.taxonomy import Category
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 #: mmdetection3d's ``nus_attributes`` (``mmdet3d/datasets/convert_utils.py``): what ``attr_label`` indexes.
@@ -817,6 +817,7 @@ class NuScenesInfosAdapter(Adapter):
                     got=repr(name),
                 )
             future = futures[i]
+            future_field: dict[str, Any] = {} if future is None else {"future": future}  # None: the default, no future
             boxes.append(
                 Box3D(
                     token=f"{info.token}-{i}",
@@ -830,7 +831,7 @@ class NuScenesInfosAdapter(Adapter):
                     num_lidar_points=int(info.num_lidar[i]),
                     num_radar_points=int(info.num_radar[i]),
                     attribute=info.attributes[i] if info.attributes else "",
-                    **({"future": future} if future is not None else {}),
+                    **future_field,
                 )
             )
         return tuple(boxes)

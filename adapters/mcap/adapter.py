@@ -91,9 +91,9 @@ class McapAdapter(Adapter):
             index: dict[str, tuple[str, str | None, LogTimeWindow]] = {}
             for rid, files in self._recordings.items():
                 exported = _exported_scenes(files[0]) if len(files) == 1 else {}
-                entries = [(scene, (rid, scene, w)) for scene, w in exported.items()] or [
-                    (rid.replace("/", "__"), (rid, None, None))
-                ]
+                entries: list[tuple[str, tuple[str, str | None, LogTimeWindow]]] = [
+                    (scene, (rid, scene, w)) for scene, w in exported.items()
+                ] or [(rid.replace("/", "__"), (rid, None, None))]
                 for scene, entry in entries:
                     if scene in index:
                         raise InputError(

@@ -199,7 +199,9 @@ def read_recording(
 
     infos = [(t, i) for t, i in got.infos if scene_token is None or i.get("scene_token") == scene_token]
     if infos:
-        keyframes = [(stamp_ns(i["timestamp"]) if "timestamp" in i else t, t, i) for t, i in infos]
+        keyframes: list[tuple[int, int, dict[str, Any] | None]] = [
+            (stamp_ns(i["timestamp"]) if "timestamp" in i else t, t, i) for t, i in infos
+        ]
     else:
         reference = next((by_role[r][0].topic for r in (TopicRole.lidar, TopicRole.camera) if by_role.get(r)), None)
         if reference is not None:

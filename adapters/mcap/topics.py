@@ -381,7 +381,8 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
             reasons[ch.topic] = "not a mapped TF topic"
     listing = []
     for ch in channels:
-        role, channel = chosen.get(ch.topic, (None, ""))
+        picked: tuple[TopicRole | None, str] = chosen.get(ch.topic, (None, ""))
+        listed_role, channel = picked
         listing.append(
             TopicListing(
                 ch.topic,
@@ -389,7 +390,7 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
                 ch.schema_encoding,
                 ch.message_encoding,
                 ch.message_count,
-                role,
+                listed_role,
                 channel,
                 reasons.get(ch.topic, ""),
             )

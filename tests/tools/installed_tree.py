@@ -23,8 +23,14 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-#: The packages held to ``mypy --strict`` (the rest are brought to it package by package).
-STRICT_PACKAGES = ("cmmi_bench.core", "cmmi_bench.sensors", "cmmi_bench.metrics", "cmmi_bench.evaluation")
+#: The packages held to ``mypy --strict`` (models is not yet: it is brought to it module by module).
+STRICT_PACKAGES = (
+    "cmmi_bench.core",
+    "cmmi_bench.sensors",
+    "cmmi_bench.adapters",
+    "cmmi_bench.metrics",
+    "cmmi_bench.evaluation",
+)
 
 
 def installed_layout(root: Path) -> Path:

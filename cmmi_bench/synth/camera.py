@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -408,8 +409,9 @@ def _paint_shapes(img: NDArray[np.uint8], camera: PinholeCamera, shapes: Sequenc
     side = cam @ planes[:, :3].T + planes[:, 3]  # (N, 5): >= 0 inside
     lowest = np.minimum.reduceat(side, starts, axis=0)
     highest = np.maximum.reduceat(side, starts, axis=0)
-    dropped = (highest < 0.0).any(axis=1)
-    whole = (lowest >= 0.0).all(axis=1)
+    # (R,) each: a row reduction of a 2-D array, which numpy's stubs type as scalar-or-array
+    dropped = cast(NDArray[np.bool_], (highest < 0.0).any(axis=1))
+    whole = cast(NDArray[np.bool_], (lowest >= 0.0).all(axis=1))
     projected = _to_fixed_point(cam, camera.intrinsics)  # valid only where the vertex is in front
     pixel_rings: list[NDArray[np.int32] | None] = []
     for i, (start, size) in enumerate(zip(starts.tolist(), sizes.tolist())):

@@ -41,7 +41,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import polars as pl
@@ -309,7 +309,10 @@ def _record(scored: pl.DataFrame, rule: CurationRule) -> dict[str, Any]:
         split: counts(scored.filter(pl.col("split").str.strip_suffix(CONTEXT_SPLIT_SUFFIX) == split))
         for split in sorted(scored["split"].str.strip_suffix(CONTEXT_SPLIT_SUFFIX).unique().to_list())
     }
-    pdms = {name: None if kept.is_empty() else round(100.0 * float(kept[name].mean()), 4) for name in PLANNERS}
+    # (cast: polars types a column's mean as any literal; these float columns' are floats)
+    pdms = {
+        name: None if kept.is_empty() else round(100.0 * float(cast(float, kept[name].mean())), 4) for name in PLANNERS
+    }
     return {
         "name": "navsim",
         "version": CURATION_VERSION,

@@ -69,7 +69,7 @@ _CURVE_DECEL_MPS2 = 1.0
 _STOP_FADE_PER_S = 1.0
 _STOP_FADE_FLOOR_MPS2 = 0.3
 #: Horizons (seconds) at which road users are predicted to enter the ego's corridor.
-PREDICTION_S = np.arange(1, 7) * 0.5
+PREDICTION_S: NDArray[np.float64] = np.arange(1, 7, dtype=np.float64) * 0.5
 #: How far ahead of the front bumper (metres) the corridor is watched.
 _WATCH_M = 70.0
 #: A connector starting within this many metres of the front bumper sets the command.
@@ -200,7 +200,7 @@ def build_ego_route(network: RoadNetwork, lanes: Sequence[str], lane_change: Lan
                 driven.append(lane_id)
                 enter.append(to_path[parallel])
     for lane_id in lanes:
-        start = to_path[lane_id]
+        start: float = to_path[lane_id]
         if lane_change is not None and start < change_mid:
             # the route lane of the section where the change happens is entered mid-change
             nxt = lanes[lanes.index(lane_id) + 1] if lanes.index(lane_id) + 1 < len(lanes) else None

@@ -246,7 +246,8 @@ def points_in_box(points_ego: ArrayLike, box: Box3D, margin_m: float = 0.0) -> N
     p = np.asarray(points_ego, dtype=np.float64).reshape(-1, 3) - box.center
     c, s = np.cos(box.yaw), np.sin(box.yaw)
     local = np.stack([c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1], p[:, 2]], axis=1)
-    return np.all(np.abs(local) <= 0.5 * box.size + margin_m, axis=1)
+    inside: NDArray[np.bool_] = np.all(np.abs(local) <= 0.5 * box.size + margin_m, axis=1)
+    return inside
 
 
 def _nearest_box_hits(

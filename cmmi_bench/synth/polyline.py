@@ -184,4 +184,7 @@ def from_curvature(start: ArrayLike, heading: float, kappa: ArrayLike, step: flo
     theta = heading + np.concatenate([[0.0], np.cumsum(k * step)])
     mid = 0.5 * (theta[:-1] + theta[1:])
     steps = np.column_stack([np.cos(mid), np.sin(mid)]) * step
-    return np.asarray(start, dtype=np.float64) + np.concatenate([[[0.0, 0.0]], np.cumsum(steps, axis=0)])
+    points: NDArray[np.float64] = np.asarray(start, dtype=np.float64) + np.concatenate(
+        [[[0.0, 0.0]], np.cumsum(steps, axis=0)]
+    )
+    return points

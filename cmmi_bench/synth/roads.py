@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 import shapely
@@ -74,8 +75,8 @@ _CONNECTOR_TANGENT = 1.0
 #: (:func:`_winding_curvature`): radius and turning angle ranges, and how far the heading
 #: may stray from the road's start. Tight enough that the expert slows for them (a 35 m
 #: radius at 2 m/s^2 is 30 km/h), gentle enough for a 50 km/h arm.
-_WINDING_ROAD = {"radius_m": (40.0, 100.0), "angle_deg": (30.0, 90.0), "max_heading_deg": 60.0}
-_WINDING_ARM = {"radius_m": (60.0, 200.0), "angle_deg": (10.0, 25.0), "max_heading_deg": 25.0}
+_WINDING_ROAD: dict[str, Any] = {"radius_m": (40.0, 100.0), "angle_deg": (30.0, 90.0), "max_heading_deg": 60.0}
+_WINDING_ARM: dict[str, Any] = {"radius_m": (60.0, 200.0), "angle_deg": (10.0, 25.0), "max_heading_deg": 25.0}
 #: Length of the clothoid into and out of a curve, metres: long enough that NAVSIM's LQR
 #: tracker, replaying the expert, lags the change of curvature by centimetres only.
 _CLOTHOID_M = 30.0
@@ -232,7 +233,7 @@ class _Builder:
     """Accumulates lanes and map elements while a network is being built."""
 
     map_id: str
-    lanes: dict[str, dict] = field(default_factory=dict)
+    lanes: dict[str, dict[str, Any]] = field(default_factory=dict)
     elements: list[MapElement] = field(default_factory=list)
 
     def element(
@@ -780,7 +781,10 @@ def _simple_line(points: FloatArray) -> FloatArray:
     exactly: simplifying each polygon instead could keep different vertices of it, and GEOS
     repairs a simplified polygon by re-noding it, which moves vertices by a few 1e-14 m.
     """
-    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), _SIMPLIFY_M, preserve_topology=False))
+    kept: FloatArray = shapely.get_coordinates(
+        shapely.simplify(shapely.LineString(points), _SIMPLIFY_M, preserve_topology=False)
+    )
+    return kept
 
 
 def _simple(geometry: shapely.Geometry) -> shapely.Geometry:

@@ -336,14 +336,16 @@ def anticipated_speed(v_cap: FloatArray, step: float, decel: float, horizon_m: f
     every = max(int(round(2.0 / step)), 1)
     offsets = np.arange(0, int(horizon_m / step), every)
     idx = np.minimum(np.arange(len(v_cap))[:, None] + offsets[None, :], len(v_cap) - 1)
-    return np.sqrt(v_cap[idx] ** 2 + 2.0 * decel * step * offsets[None, :]).min(axis=1)
+    anticipated: FloatArray = np.sqrt(v_cap[idx] ** 2 + 2.0 * decel * step * offsets[None, :]).min(axis=1)
+    return anticipated
 
 
 def curve_speed_cap(path: FloatArray, speed_limit: FloatArray, lat_accel: float) -> FloatArray:
     """(P,) speed cap along a path: ``speed_limit`` (P,) and ``sqrt(lat_accel / |curvature|)``."""
     kappa = np.abs(polyline.curvature(path))
     kappa = np.convolve(kappa, np.ones(5) / 5.0, mode="same")  # a 2 m window against noise
-    return np.minimum(speed_limit, np.sqrt(lat_accel / np.maximum(kappa, 1e-6)))
+    cap: FloatArray = np.minimum(speed_limit, np.sqrt(lat_accel / np.maximum(kappa, 1e-6)))
+    return cap
 
 
 def route_path(network: RoadNetwork, route: Sequence[str]) -> tuple[FloatArray, FloatArray, dict[str, float]]:
@@ -419,15 +421,14 @@ class Traffic:
         self.vehicles = tuple(vehicles)
         self.pedestrians = tuple(pedestrians)
         self.statics = tuple(statics)
-        self.track_ids = tuple(a.track_id for a in (*self.vehicles, *self.pedestrians, *self.statics))
+        actors: tuple[Vehicle | Pedestrian | StaticObject, ...] = (*self.vehicles, *self.pedestrians, *self.statics)
+        self.track_ids = tuple(a.track_id for a in actors)
         self.categories = tuple(
             [v.category for v in self.vehicles]
             + [Category.pedestrian] * len(self.pedestrians)
             + [s.category for s in self.statics]
         )
-        self.sizes = np.array(
-            [a.size for a in (*self.vehicles, *self.pedestrians, *self.statics)], dtype=np.float64
-        ).reshape(-1, 3)
+        self.sizes = np.array([a.size for a in actors], dtype=np.float64).reshape(-1, 3)
         self._lane_ids = list(network.lanes)
         self._lane_index = {lane_id: i for i, lane_id in enumerate(self._lane_ids)}
         lanes = list(network.lanes.values())
@@ -626,10 +627,11 @@ class Traffic:
             [bool(np.isfinite(tree.query(t, distance_upper_bound=r)[0]).any()) for t, r in zip(tracks, reach)],
             dtype=bool,
         )
-        return near | np.array(
+        involved: NDArray[np.bool_] = near | np.array(
             [v.cut_in is not None for v in self.vehicles] + [False] * (len(self.pedestrians) + len(self.statics)),
             dtype=bool,
         )
+        return involved
 
     def _current_pose(self) -> FloatArray:
         """(N, 3) poses now (computed once per step)."""
@@ -727,7 +729,7 @@ class Traffic:
         reachable = shapely.dwithin(lines, near, _PIECE_REACH_M)
         q = _PIECE_POINTS
         for index in np.flatnonzero(reachable):
-            lane = lanes[index]
+            lane = lanes[int(index)]
             line = lane.centerline
             spacing = lane.length_m / max(len(line) - 1, 1)
             half = 0.5 * lane.width_m - LANE_OCCUPANCY_MARGIN_M
@@ -907,6 +909,7 @@ class Traffic:
                 go = ego.s_front >= spec.release_ego_s
             else:
                 if spec.release is Release.signal:
+                    assert spec.crossing_id is not None  # a signal-released pedestrian waits at a crossing
                     crossing_time = self._crossing_length[spec.crossing_id] / max(spec.speed, 0.1)
                     go = walk_left > 0.0 and crossing_time <= walk_left + self.signals.walk_clearance_s
                 else:
@@ -1201,15 +1204,15 @@ def _place_pedestrians(
         if not shapely.intersects(region, crossing.polygon):
             continue
         for _ in range(min(int(rng.poisson(density.crossers)), 3)):
-            walk, hold = _crossing_walk(network, crossing.ends, rng)
-            if walk is None:
+            crossing_path, hold = _crossing_walk(network, crossing.ends, rng)
+            if crossing_path is None:
                 continue
             release = Release.signal if crossing.signalised else Release.gap
             out.append(
                 Pedestrian(
                     next_id(Category.pedestrian),
                     _person(rng),
-                    walk,
+                    crossing_path,
                     _uniform(rng, (1.1, 1.5)),
                     hold,
                     release,

@@ -665,8 +665,8 @@ def _keyframes(
             frame_index=k,
             ego=EgoState(
                 Pose(np.array([origin[0], origin[1], 0.0]), quaternion_from_yaw(origin[2])),
-                (speed, 0.0),
-                (accel, lat),
+                np.array((speed, 0.0), dtype=np.float64),
+                np.array((accel, lat), dtype=np.float64),
                 run.ego_yaw_rate[i],
             ),
             prev_token=tokens[k - 1] if k > 0 else None,
@@ -723,7 +723,7 @@ def _boxes(run: SceneRun, i: int, token: str, origin: NDArray[np.float64], box_r
                 track_id=run.track_ids[j],
                 category=category,
                 source_label=category.value,
-                center=(local[j, 0], local[j, 1], 0.5 * size[2]),
+                center=np.array((local[j, 0], local[j, 1], 0.5 * size[2]), dtype=np.float64),
                 size=size,
                 yaw=float(local[j, 2]),
                 velocity=velocity[j],
@@ -759,7 +759,8 @@ def _points_per_box(points: NDArray[np.float64], boxes: Sequence[Box3D]) -> list
         np.abs(-s * rel[..., 0] + c * rel[..., 1]) <= half[:, 1:2]
     )
     inside &= np.abs(rel[..., 2]) <= half[:, 2:3]
-    return inside.sum(axis=1).tolist()
+    counts: list[int] = inside.sum(axis=1).tolist()
+    return counts
 
 
 def _with_points(box: Box3D, count: int) -> Box3D:

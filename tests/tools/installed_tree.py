@@ -29,6 +29,7 @@ STRICT_PACKAGES = (
     "cmmi_bench.sensors",
     "cmmi_bench.adapters",
     "cmmi_bench.metrics",
+    "cmmi_bench.synth",
     "cmmi_bench.evaluation",
 )
 

@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -198,11 +199,15 @@ def _time(ns: int) -> dict[str, int]:
     return {"sec": ns // _NS, "nsec": ns % _NS}
 
 
-def _xyz(v: Sequence[float]) -> dict[str, float]:
+#: A 3-vector or quaternion as a sequence or a NumPy array.
+Vector = Sequence[float] | NDArray[np.floating[Any]]
+
+
+def _xyz(v: Vector) -> dict[str, float]:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
 
-def _xyzw(q: Sequence[float]) -> dict[str, float]:
+def _xyzw(q: Vector) -> dict[str, float]:
     """A (w, x, y, z) quaternion as Foxglove's (x, y, z, w) object."""
     return {"x": float(q[1]), "y": float(q[2]), "z": float(q[3]), "w": float(q[0])}
 
@@ -257,9 +262,7 @@ def _line(points: np.ndarray, rgb: Sequence[int], thickness: float, alpha: float
     }
 
 
-def _cube(
-    center: Sequence[float], size: Sequence[float], yaw: float, rgb: Sequence[int], alpha: float
-) -> dict[str, Any]:
+def _cube(center: Vector, size: Vector, yaw: float, rgb: Sequence[int], alpha: float) -> dict[str, Any]:
     return {
         "pose": {"position": _xyz(center), "orientation": _xyzw(quaternion_from_yaw(yaw))},
         "size": _xyz(size),
@@ -618,7 +621,7 @@ def export_mcap(
             buf = io.BytesIO()
             map_to_frame(elements).write_parquet(buf)
             writer.add_attachment(0, 0, f"map/{map_id}.parquet", MAP_ATTACHMENT_MEDIA_TYPE, buf.getvalue())
-        writer.finish()
+        writer.finish()  # type: ignore[no-untyped-call]  # mcap's Writer.finish has no annotations
     return ExportSummary(str(out), n_scenes, n_samples, n_messages, n_preds, tuple(skipped))
 
 

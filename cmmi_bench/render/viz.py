@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -349,7 +350,8 @@ def _draw_traffic_lights(canvas: _BevCanvas, sample: Sample, connectors: Sequenc
 
 
 def _box_outline(center_xy: ArrayLike, length: float, width: float, yaw: float) -> NDArray[np.float64]:
-    return box_corners_2d(center_xy, length, width, yaw)[0]
+    corners: NDArray[np.float64] = box_corners_2d(center_xy, length, width, yaw)[0]
+    return corners
 
 
 def _heading_tick(center_xy: NDArray[np.float64], length: float, yaw: float) -> NDArray[np.float64]:
@@ -431,7 +433,7 @@ def _draw_scale_bar(canvas: _BevCanvas) -> None:
 def _front_camera(sample: Sample) -> SensorRef | None:
     """The sample's front camera by role, else its first camera (a picture of some view beats none)."""
     cameras = [s for s in sample.sensors if s.modality is SensorModality.camera]
-    return sample.front_camera or (cameras or [None])[0]
+    return sample.front_camera or (cameras[0] if cameras else None)
 
 
 def _camera_panel(
@@ -446,7 +448,8 @@ def _camera_panel(
             _draw_ground_path(img, camera, np.asarray(prediction.trajectory)[:, :2], BEV_PREDICTION_RGB)
     width = max(1, int(round(img.shape[1] * size / img.shape[0])))
     interpolation = cv2.INTER_AREA if size < img.shape[0] else cv2.INTER_LINEAR
-    return cv2.resize(img, (width, size), interpolation=interpolation)
+    # OpenCV's stubs type every image as integer-or-float; resizing keeps the uint8 of the decoded image
+    return cast("NDArray[np.uint8]", cv2.resize(img, (width, size), interpolation=interpolation))
 
 
 def _draw_ground_path(img: NDArray[np.uint8], camera: PinholeCamera, path_xy: NDArray[np.float64], rgb: RGB) -> None:

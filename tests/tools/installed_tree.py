@@ -30,6 +30,7 @@ STRICT_PACKAGES = (
     "cmmi_bench.adapters",
     "cmmi_bench.metrics",
     "cmmi_bench.synth",
+    "cmmi_bench.render",
     "cmmi_bench.evaluation",
 )
 

@@ -113,7 +113,8 @@ def assemble_table(
     spec = table_spec(name)
     published = load_published(name)
     variants = {r.variant for r in published if r.variant is not None}
-    measured, notes = ((), ())
+    measured: tuple[MeasuredRow, ...] = ()
+    notes: tuple[str, ...] = ()
     if results:  # the reports are read with polars and the store: a table of published rows alone starts without them
         from cmmi_bench.paper.measured import measured_rows
 

@@ -30,7 +30,7 @@ class Direction(str, Enum):
     """Which way a metric is better."""
 
     higher = "higher"
-    lower = "lower"
+    lower = "lower"  # type: ignore[assignment]  # shadows str.lower, which nothing calls on a Direction
 
 
 class AttributeKind(str, Enum):

@@ -153,7 +153,8 @@ class _Candidate:
 def _run_identity(run_dir: Path) -> RunIdentity:
     info = read_run(run_dir)
     options = info.get("options") or {}
-    config = options.get("config") if isinstance(options.get("config"), dict) else {}
+    stored = options.get("config")
+    config = stored if isinstance(stored, dict) else {}
     backbone = info.get("backbone") or options.get("backbone") or config.get("backbone")
     if backbone is None and info.get("preset") == "paper":
         backbone = PAPER_PRESET_BACKBONE

@@ -63,7 +63,8 @@ def read_data_file(path: Path, what: str) -> dict[str, Any]:
     """The JSON document of a package data file (published rows or figure points), or an
     :class:`InputError` saying it is missing (``what`` names it) or not valid JSON."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        document: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+        return document
     except FileNotFoundError:
         raise InputError(path, None, what) from None
     except json.JSONDecodeError as exc:

@@ -271,14 +271,14 @@ def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Seq
     by_run: dict[tuple[str, str, str], list[MeasuredSpeedPoint]] = {}
     for m in measured:
         by_run.setdefault((m.model, m.variant, m.machine), []).append(m)
-    for (model, variant, machine), pts in by_run.items():
-        pts = sorted(pts, key=lambda p: p.steps)
+    for (model, variant, machine), run_points in by_run.items():
+        run_points = sorted(run_points, key=lambda p: p.steps)
         colour = _colour(model if variant == "full" else f"{model}/{variant}", others)  # a variant gets its own colour
         series.append(
             Series(
                 f"measured: {model}/{variant}, {machine}",
-                tuple((p.samples_per_s, p.pdms) for p in pts),
-                tuple(f"K={p.steps}" for p in pts),
+                tuple((p.samples_per_s, p.pdms) for p in run_points),
+                tuple(f"K={p.steps}" for p in run_points),
                 colour,
                 Marker.circle,
             )

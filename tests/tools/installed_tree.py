@@ -31,6 +31,7 @@ STRICT_PACKAGES = (
     "cmmi_bench.metrics",
     "cmmi_bench.synth",
     "cmmi_bench.render",
+    "cmmi_bench.paper",
     "cmmi_bench.evaluation",
 )
 

@@ -28,4 +28,5 @@ def load_case(name: str) -> Case:
     """The :class:`Case` called ``name``; an unknown name lists the known ones."""
     if name not in CASE_MODULES:
         raise KeyError(f"unknown benchmark case {name!r}; known: {', '.join(CASE_MODULES)}")
-    return importlib.import_module(f"cmmi_bench.bench.cases.{CASE_MODULES[name]}").CASE
+    case: Case = importlib.import_module(f"cmmi_bench.bench.cases.{CASE_MODULES[name]}").CASE
+    return case

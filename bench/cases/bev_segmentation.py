@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import tempfile
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -49,10 +51,15 @@ def reference_ious(pred_path: Path, gt_path: Path) -> np.ndarray:
         fp = (hit & ~gt).sum(axis=(0, 2, 3))
         fn = (~hit & gt).sum(axis=(0, 2, 3))
         ious.append(tp / (tp + fp + fn + bev.IOU_EPSILON))
-    return np.max(np.stack(ious, axis=1), axis=1)
+    best: np.ndarray = np.max(np.stack(ious, axis=1), axis=1)
+    return best
 
 
-def _traced(fn):  # type: ignore[no-untyped-def]
+T = TypeVar("T")
+
+
+def _traced(fn: Callable[[], T]) -> tuple[T, float]:
+    """``fn()`` and the peak of the memory Python allocated while it ran, MB."""
     tracemalloc.start()
     try:
         result = fn()

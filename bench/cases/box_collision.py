@@ -47,7 +47,8 @@ def ours(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:
 def _polygons(b: np.ndarray) -> np.ndarray:
     flat = b.reshape(-1, 5)
     corners = box_corners_2d(flat[:, :2], flat[:, 3], flat[:, 4], flat[:, 2])  # (N, 4, 2)
-    return shapely.polygons(corners).reshape(b.shape[:-1])
+    polygons: np.ndarray = shapely.polygons(corners).reshape(b.shape[:-1])
+    return polygons
 
 
 def shapely_strtree(ego: np.ndarray, agents: np.ndarray) -> np.ndarray:

@@ -13,6 +13,7 @@ steps for CMMI on its GPU setup.
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import torch
 
@@ -24,7 +25,7 @@ from cmmi_bench.models.registry import resolve
 BATCH = 8
 
 
-def _predict_all(model: CMMIModel, batches: list[dict], steps: int) -> None:
+def _predict_all(model: CMMIModel, batches: list[dict[str, Any]], steps: int) -> None:
     """Predict every batch at ``steps`` denoising steps (the same seeded generator each call)."""
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():

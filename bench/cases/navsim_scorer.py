@@ -82,7 +82,9 @@ def _dataset(scenes: int) -> Path:
 def _scenes(out: Path) -> int:
     from cmmi_bench.core.metric_report import read_report
 
-    return int(read_report(out).summary["scenes"])
+    scenes = read_report(out).summary["scenes"]
+    assert scenes is not None  # a NAVSIM report always counts its scenes
+    return int(scenes)
 
 
 def run(quick: bool) -> CaseResult:

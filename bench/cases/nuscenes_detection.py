@@ -78,7 +78,8 @@ def run(quick: bool) -> CaseResult:
         ),
     )
     ratio = speedup(ours_times, anchors)
-    assert ratio is not None
+    devkit_cpu_s, ours_cpu_s = devkit_times.cpu_median_s, ours_times.cpu_median_s
+    assert ratio is not None and devkit_cpu_s is not None and ours_cpu_s is not None  # time_command measures CPU too
     gt_boxes = sum(len(boxes) for boxes in json.loads((case / "gt.json").read_text())["results"].values())
     return CaseResult(
         name="nuscenes-det",
@@ -93,7 +94,7 @@ def run(quick: bool) -> CaseResult:
         details={
             "mean_ap": ours["mean_ap"],
             "nd_score": ours["nd_score"],
-            "cpu_speedup": round(devkit_times.cpu_median_s / ours_times.cpu_median_s, 2),
+            "cpu_speedup": round(devkit_cpu_s / ours_cpu_s, 2),
             "scoring_only_s": {
                 "ours": round(ours_eval_s, 3),
                 "devkit": round(devkit["eval_time"], 3),

@@ -33,7 +33,9 @@ CANDIDATES, BOXES = 5, 20
 COST_TOLERANCE = 1e-5
 
 
-def make_scene(samples: int, candidates: int, boxes: int, seed: int, bev: BevGridSpec):
+def make_scene(
+    samples: int, candidates: int, boxes: int, seed: int, bev: BevGridSpec
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Smooth random class probabilities, boxes ahead of the ego, noisy forward candidates (float64)."""
     rng = np.random.default_rng(seed)
     x, y = bev.pixel_centres()
@@ -53,7 +55,9 @@ def make_scene(samples: int, candidates: int, boxes: int, seed: int, bev: BevGri
     return seg, box, cands
 
 
-def numpy_residuals(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementConfig) -> np.ndarray:
+def numpy_residuals(
+    z: np.ndarray, prior: np.ndarray, risk_map: np.ndarray, boxes: np.ndarray, bev: BevGridSpec, c: RefinementConfig
+) -> np.ndarray:
     """The POTR residual vector of one candidate (16,) in NumPy: prior, SRCM, DRCM, smooth."""
     traj = z.reshape(-1, 2)
     r_prior = np.sqrt(c.prior_weight) * (traj - prior).ravel()
@@ -76,7 +80,9 @@ def numpy_residuals(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCo
     return np.concatenate([r_prior, r_srcm, r_drcm, r_smooth])
 
 
-def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementConfig) -> np.ndarray:
+def numpy_jacobian(
+    z: np.ndarray, prior: np.ndarray, risk_map: np.ndarray, boxes: np.ndarray, bev: BevGridSpec, c: RefinementConfig
+) -> np.ndarray:
     """The closed-form Jacobian (m, 2T) of :func:`numpy_residuals` at ``z``: the derivatives POTR's
     LM uses (``refine._potr_blocks``), in NumPy.
 

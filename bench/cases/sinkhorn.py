@@ -22,6 +22,7 @@ plan must equal ours to :data:`PLAN_TOLERANCE`; the speed-up is against the fast
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import ot
@@ -59,7 +60,7 @@ def run(quick: bool) -> CaseResult:
     ours_timing, result = time_call(ours, repeat)
     plan = result.plan.numpy()
 
-    def per_item(solve: Callable[..., tuple[np.ndarray, dict]]) -> Callable[[], tuple[np.ndarray, list[int]]]:
+    def per_item(solve: Callable[..., tuple[np.ndarray, dict[str, Any]]]) -> Callable[[], tuple[np.ndarray, list[int]]]:
         """POT's single-problem ``solve`` over the batch: the stacked plans and each item's iteration count."""
 
         def solved() -> tuple[np.ndarray, list[int]]:

@@ -33,6 +33,7 @@ STRICT_PACKAGES = (
     "cmmi_bench.render",
     "cmmi_bench.paper",
     "cmmi_bench.evaluation",
+    "cmmi_bench.bench",
 )
 
 

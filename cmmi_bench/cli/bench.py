@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 from pathlib import Path
+from types import ModuleType
 from typing import Annotated
 
 import typer
@@ -22,7 +23,7 @@ class BenchSuiteMissing(CmmiBenchError):
     exit_code = 2
 
 
-def _suite():  # type: ignore[no-untyped-def]
+def _suite() -> tuple[ModuleType, ModuleType]:
     # The suite generates inputs with the parity tests' tooling (tests/tools) and builds the
     # official devkits' venvs, which only a source checkout has, not an installed wheel.
     from cmmi_bench.bench import cases, harness

@@ -135,8 +135,8 @@ def _evaluate(root: Path, out: Path, runs: dict[str, Path]) -> dict[tuple[str, N
     # (name, what `inputs.pred` records: a run folder, whose run.json the tables read, or "expert")
     trajectories = {("expert", "expert"): {t: dataset.sample(t).ego_future.poses for t in tokens}}
     for name, frame in predictions.items():
-        plans = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
-        trajectories[(name, str(runs[name]))] = dict(zip(frame["token"].to_list(), plans))
+        poses = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
+        trajectories[(name, str(runs[name]))] = dict(zip(frame["token"].to_list(), poses))
     jobs = [
         (key, plans, version)
         for key, plans in trajectories.items()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -31,7 +32,7 @@ app = typer.Typer(
 )
 
 
-def _print_summary(title: str, summary: dict[str, float | int | None]) -> None:
+def _print_summary(title: str, summary: Mapping[str, float | int | None]) -> None:
     render_table(title, ["metric", "value"], list(summary.items()), OutputFormat.rich)
 
 

@@ -91,9 +91,11 @@ def latex_escape(text: str) -> str:
 
 def _latex(value: Any) -> str:
     body = value.latex if isinstance(value, Cell) and value.latex is not None else latex_escape(_cell(value))
-    return {Emphasis.bold: rf"\textbf{{{body}}}", Emphasis.underline: rf"\underline{{{body}}}"}.get(
-        _emphasis(value), body
-    )  # type: ignore[arg-type]
+    emphasised: dict[Emphasis | None, str] = {
+        Emphasis.bold: rf"\textbf{{{body}}}",
+        Emphasis.underline: rf"\underline{{{body}}}",
+    }
+    return emphasised.get(_emphasis(value), body)
 
 
 def _markdown(value: Any) -> str:

@@ -64,7 +64,7 @@ def _method_cell(row: PublishedRow) -> Cell:
 
 
 def _metric_cell(value: float | int | None, metric: Metric, rank: Rank | None) -> Cell:
-    return Cell(value, _EMPHASIS.get(rank) if rank else None, format_value(value, metric))  # type: ignore[arg-type]
+    return Cell(value, _EMPHASIS.get(rank) if rank else None, format_value(value, metric))
 
 
 def _header(metric: Metric) -> Cell:

@@ -83,8 +83,9 @@ def viz(
     if run_dir is None and data is not None:
         raise typer.BadParameter("--data is for a RUN argument")
     info = read_run(run_dir) if run_dir is not None else None
-    ds = Dataset(target if run_dir is None else _run_dataset(run_dir, info, data))
-    frame = None if run_dir is None and pred is None else read_predictions(run_dir or pred)
+    ds = Dataset(target if run_dir is None or info is None else _run_dataset(run_dir, info, data))
+    predicted = run_dir or pred
+    frame = None if predicted is None else read_predictions(predicted)
     if token is None and index is None and frame is not None and len(frame):
         token = frame["token"][0]
     sample = _pick(ds, token, 0 if index is None else index)
@@ -99,8 +100,8 @@ def viz(
     heat, notes = None, []
     if info is not None:
         notes.append(f"run {run_dir}: model {info.get('model')}/{info.get('variant')}, K={info.get('steps')} steps")
-    if risk and prediction is not None:
-        source = run_dir if run_dir is not None else (pred.parent if pred.is_file() else pred)  # type: ignore[union-attr]
+    if risk and prediction is not None and predicted is not None:
+        source = predicted.parent if run_dir is None and predicted.is_file() else predicted
         heat, note = _risk_layer(source, prediction)
         notes.append(note)
     img = render_frame(ds, sample, predictions=prediction, extent_m=extent_m, px_per_m=px_per_m, heat=heat, notes=notes)

@@ -34,6 +34,7 @@ STRICT_PACKAGES = (
     "cmmi_bench.paper",
     "cmmi_bench.evaluation",
     "cmmi_bench.bench",
+    "cmmi_bench.cli",
 )
 
 

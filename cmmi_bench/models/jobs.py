@@ -174,7 +174,7 @@ def train_job(job: TrainJob) -> TrainedModel:
     [('planning', 1)]
     """
     spec = model_spec(job.model, job.ablation)
-    hf = {"backbone": _backbone(job.backbone), "backbone_path": _absolute(job.backbone_path)}
+    backbone, backbone_path = _backbone(job.backbone), _absolute(job.backbone_path)
     try:
         stage_order(job.stage)
         config = spec.config(
@@ -183,7 +183,8 @@ def train_job(job: TrainJob) -> TrainedModel:
             batch_size=job.batch_size,
             lr=job.lr,
             plan_loss=None if job.plan_loss is None else job.plan_loss.value,
-            **hf,
+            backbone=backbone,
+            backbone_path=backbone_path,
         )
     except ValueError as exc:
         raise InputError(None, "--stage/--preset", "a known stage and preset", got=str(exc)) from None

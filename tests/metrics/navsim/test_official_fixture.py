@@ -21,7 +21,7 @@ from cmmi_bench.metrics.navsim.metric_cache import evaluate_metric_cache
 from cmmi_bench.metrics.navsim_scores import FORMULAS
 from cmmi_bench.metrics.protocols import NavsimVersion
 
-#: |ours - official| allowed per value (the issue's bound). Sub-scores are float64 fractions
+#: |ours - official| allowed per value (the bound the parity is held to). Sub-scores are float64 fractions
 #: computed from coordinates of ~1e3 m, so rounding differences are ~1e-13 (largest measured:
 #: 2.8e-14, in EP); any rule difference (a 0/1 flip, a shifted normaliser) is far above 1e-6.
 TOLERANCE = 1e-6

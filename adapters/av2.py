@@ -53,8 +53,8 @@ What is mapped, and how
   is not kept) and its ``egovehicle_SE3_sensor`` pose (camera axes: x right, y down, z forward).
   A sensor file that is absent is left out of the sample and counted in the manifest
   (:class:`~cmmi_bench.core.adapter.SensorFiles`), unless ``require_sensors``, which turns a
-  keyframe without its lidar sweep, or a camera without an image in tolerance, into an error. A present but truncated file (a feather without its footer, a JPEG without its end
-  marker) is always an error.
+  keyframe without its lidar sweep, or a camera without an image in tolerance, into an error. A present but truncated
+  file (a feather without its footer, a JPEG without its end marker) is always an error.
 * **Map**: the log's vector map, once per log, as ``map_id`` :func:`~cmmi_bench.adapters.av2_map.map_id_of`.
 
 Examples
@@ -182,7 +182,8 @@ def slerp(q0: ArrayLike, q1: ArrayLike, alpha: ArrayLike) -> NDArray[np.float64]
     w0 = np.where(near, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
     w1 = np.where(near, alpha, np.sin(alpha * theta) / safe)
     q = w0 * q0 + w1 * q1
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    unit: NDArray[np.float64] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return unit
 
 
 def interpolate_poses(
@@ -410,7 +411,10 @@ def read_cameras(log_dir: Path) -> dict[str, CameraCalibration]:
             k,
             int(row["width_px"]),
             int(row["height_px"]),
-            Pose([pose["tx_m"], pose["ty_m"], pose["tz_m"]], rotation / np.linalg.norm(rotation)),
+            Pose(
+                np.array([pose["tx_m"], pose["ty_m"], pose["tz_m"]], dtype=np.float64),
+                rotation / np.linalg.norm(rotation),
+            ),
         )
     return cameras
 
@@ -595,7 +599,8 @@ class AV2Adapter(Adapter):
         return self.base
 
     def scenes(self) -> list[str]:
-        """Log folders relative to the sensor root (``sensor/val/<log id>``, ``val/<log id>`` or ``<log id>``), sorted."""
+        """Log folders relative to the sensor root (``sensor/val/<log id>``, ``val/<log id>`` or ``<log id>``),
+        sorted."""
         if _is_log_dir(self.root):
             return [self.root.name]
         if not self.root.is_dir():

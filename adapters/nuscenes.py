@@ -48,7 +48,7 @@ from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -141,7 +141,8 @@ class Tables:
             ) from None
 
     def pose(self, table: str, record: Mapping[str, Any]) -> Pose:
-        """``record``'s ``translation`` and ``rotation`` as a :class:`Pose`; NaN/inf or a non-unit quaternion is an :class:`InputError`."""
+        """``record``'s ``translation`` and ``rotation`` as a :class:`Pose`; NaN/inf or a non-unit quaternion is an
+        :class:`InputError`."""
         translation, rotation = self.field(table, record, "translation"), self.field(table, record, "rotation")
         try:
             pose = Pose(translation, rotation)
@@ -219,7 +220,8 @@ def iter_json_list(path: Path, chunk_chars: int = JSON_CHUNK_CHARS) -> Iterator[
             buf, i, offset, eof = "", 0, 0, False
 
             def more(grow: bool = False) -> None:
-                """Read the next chunk; ``grow`` (an element did not fit) reads as much as is buffered, so copying stays linear."""
+                """Read the next chunk; ``grow`` (an element did not fit) reads as much as is buffered, so copying stays
+                linear."""
                 nonlocal buf, i, offset, eof
                 chunk = fh.read(max(chunk_chars, len(buf) - i) if grow else chunk_chars)
                 eof = not chunk
@@ -229,7 +231,7 @@ def iter_json_list(path: Path, chunk_chars: int = JSON_CHUNK_CHARS) -> Iterator[
             def skip_space() -> None:
                 nonlocal i
                 while True:
-                    i = _JSON_SPACE.match(buf, i).end()
+                    i = cast(re.Match[str], _JSON_SPACE.match(buf, i)).end()  # [ \t\n\r]* matches everywhere
                     if i < len(buf) or eof:
                         return
                     more()
@@ -321,7 +323,8 @@ def _read_table(
 
 
 def load_tables(folder: Path) -> Tables:
-    """Read and index the tables of ``folder`` (cached per process while the files are unchanged: a worker reads them once).
+    """Read and index the tables of ``folder`` (cached per process while the files are unchanged: a worker reads them
+    once).
 
     Only what a conversion can use is kept: ``sample_data`` records that are keyframes or
     belong to a LiDAR (the ego track and the ``sweeps`` follow LiDAR records between keyframes;
@@ -340,7 +343,7 @@ def _load_tables(folder: Path, signature: tuple[tuple[int, int], ...]) -> Tables
     lidar_calibrations = {
         token
         for token, record in rows["calibrated_sensor"].items()
-        if rows["sensor"].get(record.get("sensor_token"), {}).get("modality") == SensorModality.lidar.value
+        if rows["sensor"].get(record.get("sensor_token", ""), {}).get("modality") == SensorModality.lidar.value
     }
 
     def needed_data(record: Mapping[str, Any]) -> bool:
@@ -401,7 +404,8 @@ def sensor_format(filename: str, declared: object = None) -> str:
 
     Examples
     --------
-    >>> sensor_format("samples/LIDAR_TOP/x.pcd.bin", "pcd"), sensor_format("samples/RADAR_FRONT/x.pcd", "pcd"), sensor_format("a/b.jpg")
+    >>> lidar, radar = "samples/LIDAR_TOP/x.pcd.bin", "samples/RADAR_FRONT/x.pcd"
+    >>> sensor_format(lidar, "pcd"), sensor_format(radar, "pcd"), sensor_format("a/b.jpg")
     ('pcd.bin', 'pcd', 'jpg')
     """
     if filename.endswith(".pcd.bin"):
@@ -473,7 +477,7 @@ class NuScenesAdapter(Adapter):
         return self.root
 
     def source_info(self) -> SourceInfo:
-        options = {
+        options: dict[str, Any] = {
             "flavour": self.flavour.value,
             "split": self.split,
             "tables": str(self.tables_dir),
@@ -662,6 +666,7 @@ class NuScenesAdapter(Adapter):
         track_futures_here = futures_in_ego(futures, [r["instance_token"] for r in records], t0, pose)
         boxes = []
         for record, centre, yaw, future in zip(records, centres, yaws, track_futures_here):
+            assert future is not None  # every annotation names its instance
             instance = tables.ref(table, record, "instance_token", "instance")
             category = tables.ref("instance", instance, "category_token", "category")
             label = str(tables.field("category", category, "name"))
@@ -674,14 +679,14 @@ class NuScenesAdapter(Adapter):
                     record=category["token"],
                     got=repr(label),
                 )
-            w, l, h = (float(v) for v in tables.field(table, record, "size"))
-            if not np.isfinite([w, l, h, *centre, yaw]).all():
+            width, length, height = (float(v) for v in tables.field(table, record, "size"))
+            if not np.isfinite([width, length, height, *centre, yaw]).all():
                 raise InputError(
                     tables.path(table),
                     "translation, size, rotation",
                     "finite numbers",
                     record=record["token"],
-                    got=f"centre {list(centre)}, size {[w, l, h]}, yaw {yaw}",
+                    got=f"centre {list(centre)}, size {[width, length, height]}, yaw {yaw}",
                 )
             velocity = rotate_2d(box_velocity(tables, record)[:2], -ego_yaw)
             attributes = [tables.rows["attribute"].get(a) for a in record.get("attribute_tokens", ())]
@@ -705,7 +710,7 @@ class NuScenesAdapter(Adapter):
                     category=unified,
                     source_label=label,
                     center=centre,
-                    size=(l, w, h),
+                    size=np.array((length, width, height), dtype=np.float64),
                     yaw=float(yaw),
                     velocity=velocity,
                     num_lidar_points=int(record.get("num_lidar_pts", -1)),
@@ -728,27 +733,27 @@ class NuScenesAdapter(Adapter):
         """The keyframe ``sample_data`` of the sample, then ``sweeps`` earlier sweeps of the reference LiDAR
         (those whose files are absent left out, in ``files``)."""
         global_to_keyframe = np.linalg.inv(tables.pose("ego_pose", keyframe_ego).matrix)
-        refs = []
+        found: list[SensorRef | None] = []
         for data_token in tables.data_by_sample.get(sample_token, ()):
             data = tables.rows["sample_data"][data_token]
             if data.get("is_key_frame"):
                 channel, modality = self._channel(tables, data)
-                refs.append(
+                found.append(
                     self._sensor_ref(
                         tables, data, channel, modality, global_to_keyframe, keyframe_ego["token"], sample_token, files
                     )
                 )
-        refs = [r for r in refs if r is not None]
+        refs = [r for r in found if r is not None]
         refs.sort(key=lambda r: r.channel)
         channel, modality = self._channel(tables, reference)
-        data = reference
+        later = reference
         for k in range(1, self.sweeps + 1):
-            data = tables.link("sample_data", str(data.get("prev", "")))
-            if data is None:
+            earlier = tables.link("sample_data", str(later.get("prev", "")))
+            if earlier is None:
                 break
             sweep = self._sensor_ref(
                 tables,
-                data,
+                earlier,
                 f"{channel}{SWEEP_SUFFIX}{k}",
                 modality,
                 global_to_keyframe,
@@ -758,6 +763,7 @@ class NuScenesAdapter(Adapter):
             )
             if sweep is not None:
                 refs.append(sweep)
+            later = earlier
         return tuple(refs)
 
     def _sensor_ref(

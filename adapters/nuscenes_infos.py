@@ -77,7 +77,6 @@ from cmmi_bench.core.prompt import COMMAND_RULE, command_from_future
 from cmmi_bench.core.safe_pickle import load_pickle
 from cmmi_bench.core.schema import (
     Box3D,
-    Category,
     EgoState,
     Sample,
     SensorModality,
@@ -87,6 +86,7 @@ from cmmi_bench.core.schema import (
     default_sensor_role,
 )
 from cmmi_bench.core.store import SourceInfo
+from cmmi_bench.core.taxonomy import Category
 
 LIDAR_CHANNEL = "LIDAR_TOP"
 #: mmdetection3d's ``nus_attributes`` (``mmdet3d/datasets/convert_utils.py``): what ``attr_label`` indexes.
@@ -121,7 +121,8 @@ class CameraInfo:
 
 @dataclass(frozen=True, slots=True)
 class SweepInfo:
-    """An earlier LiDAR sweep of an info entry: file as stored, (4, 4) sweep LiDAR to the keyframe's ego frame, time (us)."""
+    """An earlier LiDAR sweep of an info entry: file as stored, (4, 4) sweep LiDAR to the keyframe's ego frame, time
+    (us)."""
 
     path: str
     lidar2keyframe_ego: np.ndarray
@@ -242,7 +243,8 @@ def _track_ids(entry: Mapping[str, Any], n: int) -> tuple[str, ...]:
 def _cam_instance_attributes(
     path: Path, token: str, entry: Mapping[str, Any], centres: np.ndarray, labels: np.ndarray
 ) -> tuple[str, ...]:
-    """Per instance ((N, 3) LiDAR-frame centres, (N,) class indices), the attribute its ``cam_instances`` records give ("" for none)."""
+    """Per instance ((N, 3) LiDAR-frame centres, (N,) class indices), the attribute its ``cam_instances`` records give
+    ("" for none)."""
     attributes: list[str | None] = [None] * len(centres)
     images = dict(entry.get("images") or {})
     for channel, records in sorted(dict(entry.get("cam_instances") or {}).items()):
@@ -505,7 +507,8 @@ def _parse_infos(path: Path, legacy_boxes: str) -> InfoFile:
 
 
 def log_name_of(lidar_path: str) -> str:
-    """The log a LiDAR file belongs to, from its name (``n015-...+0800__LIDAR_TOP__t.pcd.bin``, ``host-a017_lidar1_t.bin``)."""
+    """The log a LiDAR file belongs to, from its name (``n015-...+0800__LIDAR_TOP__t.pcd.bin``,
+    ``host-a017_lidar1_t.bin``)."""
     name = PurePosixPath(lidar_path).name
     if "__" in name:
         return name.split("__", 1)[0]
@@ -814,6 +817,7 @@ class NuScenesInfosAdapter(Adapter):
                     got=repr(name),
                 )
             future = futures[i]
+            future_field: dict[str, Any] = {} if future is None else {"future": future}  # None: the default, no future
             boxes.append(
                 Box3D(
                     token=f"{info.token}-{i}",
@@ -827,7 +831,7 @@ class NuScenesInfosAdapter(Adapter):
                     num_lidar_points=int(info.num_lidar[i]),
                     num_radar_points=int(info.num_radar[i]),
                     attribute=info.attributes[i] if info.attributes else "",
-                    **({"future": future} if future is not None else {}),
+                    **future_field,
                 )
             )
         return tuple(boxes)

@@ -53,8 +53,8 @@ def discover_recordings(src: str | Path) -> list[tuple[str, tuple[Path, ...]]]:
 
 
 def _exported_scenes(path: Path) -> dict[str, LogTimeWindow]:
-    """Scene token -> log-time window (:func:`~cmmi_bench.adapters.mcap.recording.padded_scene_window`) of each scene of a file written by
-    ``export-mcap`` (empty for any other file)."""
+    """Scene token -> log-time window (:func:`~cmmi_bench.adapters.mcap.recording.padded_scene_window`) of each scene of
+    a file written by ``export-mcap`` (empty for any other file)."""
     try:
         topics = [c.topic for c in read_channels(path) if normalise_schema_name(c.schema_name) == SAMPLE_INFO_SCHEMA]
         times: dict[str, list[int]] = defaultdict(list)
@@ -91,9 +91,9 @@ class McapAdapter(Adapter):
             index: dict[str, tuple[str, str | None, LogTimeWindow]] = {}
             for rid, files in self._recordings.items():
                 exported = _exported_scenes(files[0]) if len(files) == 1 else {}
-                entries = [(scene, (rid, scene, w)) for scene, w in exported.items()] or [
-                    (rid.replace("/", "__"), (rid, None, None))
-                ]
+                entries: list[tuple[str, tuple[str, str | None, LogTimeWindow]]] = [
+                    (scene, (rid, scene, w)) for scene, w in exported.items()
+                ] or [(rid.replace("/", "__"), (rid, None, None))]
                 for scene, entry in entries:
                     if scene in index:
                         raise InputError(

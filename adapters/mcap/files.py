@@ -67,8 +67,7 @@ def iter_messages(
             messages = reader.iter_messages(
                 topics=None if topics is None else list(topics), starting_at=start, ending_at=end, log_time_order=False
             )
-            for schema, channel, message in messages:
-                yield schema, channel, message
+            yield from messages
     except InputError:
         raise
     except READ_ERRORS as exc:
@@ -76,7 +75,8 @@ def iter_messages(
 
 
 def map_attachments(path: Path) -> dict[str, list[MapElement]]:
-    """The map elements of ``path``'s map attachments (Parquet map tables, as ``export-mcap`` writes them), by map id."""
+    """The map elements of ``path``'s map attachments (Parquet map tables, as ``export-mcap`` writes them), by map
+    id."""
     maps: dict[str, list[MapElement]] = {}
     try:
         with open(path, "rb") as fh:

@@ -162,7 +162,8 @@ def parse_topic_mapping(pairs: Sequence[str]) -> tuple[tuple[str, str], ...]:
             raise ValueError(f"expected ROLE=TOPIC, got {pair!r}")
         if role not in _MAPPING_ROLES and not re.fullmatch(r"(cam|calib)_[0-9A-Za-z_]+", role):
             raise ValueError(
-                f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, calib_<name>"
+                f"unknown role {role!r} in {pair!r}: expected one of {', '.join(_MAPPING_ROLES)}, cam_<name>, "
+                "calib_<name>"
             )
         if role != "tf" and any(r == role for r, _ in out):
             raise ValueError(f"role {role!r} mapped twice")
@@ -380,7 +381,8 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
             reasons[ch.topic] = "not a mapped TF topic"
     listing = []
     for ch in channels:
-        role, channel = chosen.get(ch.topic, (None, ""))
+        picked: tuple[TopicRole | None, str] = chosen.get(ch.topic, (None, ""))
+        listed_role, channel = picked
         listing.append(
             TopicListing(
                 ch.topic,
@@ -388,7 +390,7 @@ def assign_topics(channels: Sequence[_Channel], mapping: Sequence[tuple[str, str
                 ch.schema_encoding,
                 ch.message_encoding,
                 ch.message_count,
-                role,
+                listed_role,
                 channel,
                 reasons.get(ch.topic, ""),
             )

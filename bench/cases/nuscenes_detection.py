@@ -4,8 +4,8 @@ Both sides are timed whole, as a user runs them (:func:`~cmmi_bench.bench.harnes
 ``cmmi-bench eval nuscenes-det --gt gt.json --pred pred.json --out DIR`` against the devkit's own
 process (``tests/tools/nuscenes_devkit_runner.py``: start-up, ``load_prediction``, the ground
 truth, ``add_center_dist``, ``filter_eval_boxes``, ``DetectionEval.evaluate``), the median of
-:func:`~cmmi_bench.bench.harness.repeats` runs each (about a minute a devkit run at full size). The input is a randomised split from
-the parity tests' generator (ties, empty classes, NaN velocities, attributes), 6,019 samples as
+:func:`~cmmi_bench.bench.harness.repeats` runs each (about a minute a devkit run at full size). The input is a
+randomised split from the parity tests' generator (ties, empty classes, NaN velocities, attributes), 6,019 samples as
 nuScenes val (600 with ``--quick``). The scoring alone (``evaluate``'s scope, the devkit's
 ``eval_time``) is reported in the details.
 """
@@ -78,7 +78,8 @@ def run(quick: bool) -> CaseResult:
         ),
     )
     ratio = speedup(ours_times, anchors)
-    assert ratio is not None
+    devkit_cpu_s, ours_cpu_s = devkit_times.cpu_median_s, ours_times.cpu_median_s
+    assert ratio is not None and devkit_cpu_s is not None and ours_cpu_s is not None  # time_command measures CPU too
     gt_boxes = sum(len(boxes) for boxes in json.loads((case / "gt.json").read_text())["results"].values())
     return CaseResult(
         name="nuscenes-det",
@@ -93,7 +94,7 @@ def run(quick: bool) -> CaseResult:
         details={
             "mean_ap": ours["mean_ap"],
             "nd_score": ours["nd_score"],
-            "cpu_speedup": round(devkit_times.cpu_median_s / ours_times.cpu_median_s, 2),
+            "cpu_speedup": round(devkit_cpu_s / ours_cpu_s, 2),
             "scoring_only_s": {
                 "ours": round(ours_eval_s, 3),
                 "devkit": round(devkit["eval_time"], 3),

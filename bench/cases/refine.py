@@ -33,7 +33,9 @@ CANDIDATES, BOXES = 5, 20
 COST_TOLERANCE = 1e-5
 
 
-def make_scene(samples: int, candidates: int, boxes: int, seed: int, bev: BevGridSpec):
+def make_scene(
+    samples: int, candidates: int, boxes: int, seed: int, bev: BevGridSpec
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Smooth random class probabilities, boxes ahead of the ego, noisy forward candidates (float64)."""
     rng = np.random.default_rng(seed)
     x, y = bev.pixel_centres()
@@ -53,7 +55,9 @@ def make_scene(samples: int, candidates: int, boxes: int, seed: int, bev: BevGri
     return seg, box, cands
 
 
-def numpy_residuals(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementConfig) -> np.ndarray:
+def numpy_residuals(
+    z: np.ndarray, prior: np.ndarray, risk_map: np.ndarray, boxes: np.ndarray, bev: BevGridSpec, c: RefinementConfig
+) -> np.ndarray:
     """The POTR residual vector of one candidate (16,) in NumPy: prior, SRCM, DRCM, smooth."""
     traj = z.reshape(-1, 2)
     r_prior = np.sqrt(c.prior_weight) * (traj - prior).ravel()
@@ -76,7 +80,9 @@ def numpy_residuals(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCo
     return np.concatenate([r_prior, r_srcm, r_drcm, r_smooth])
 
 
-def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementConfig) -> np.ndarray:
+def numpy_jacobian(
+    z: np.ndarray, prior: np.ndarray, risk_map: np.ndarray, boxes: np.ndarray, bev: BevGridSpec, c: RefinementConfig
+) -> np.ndarray:
     """The closed-form Jacobian (m, 2T) of :func:`numpy_residuals` at ``z``: the derivatives POTR's
     LM uses (``refine._potr_blocks``), in NumPy.
 
@@ -131,7 +137,8 @@ def numpy_jacobian(z, prior, risk_map, boxes, bev: BevGridSpec, c: RefinementCon
         [alpha * cos - beta * sin, alpha * sin + beta * cos], -1
     )
     drcm = np.einsum("is,ijc->ijsc", eye, d_drcm).reshape(t * j, 2 * t)
-    # smoothness: kappa_i = unit_{i+1} - unit_i, unit_s = seg_s / n_s, d unit_s / d seg_s = I / n_s - seg_s seg_s^T / n_s^3
+    # smoothness: kappa_i = unit_{i+1} - unit_i, unit_s = seg_s / n_s, d unit_s / d seg_s = I / n_s - seg_s seg_s^T /
+    # n_s^3
     seg = np.diff(np.vstack([np.zeros((1, 2)), traj]), axis=0)
     norm = np.sqrt((seg**2).sum(-1) + c.tangent_epsilon**2)[:, None, None]
     m = np.eye(2) / norm - seg[:, :, None] * seg[:, None, :] / norm**3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 from pathlib import Path
+from types import ModuleType
 from typing import Annotated
 
 import typer
@@ -22,7 +23,7 @@ class BenchSuiteMissing(CmmiBenchError):
     exit_code = 2
 
 
-def _suite():  # type: ignore[no-untyped-def]
+def _suite() -> tuple[ModuleType, ModuleType]:
     # The suite generates inputs with the parity tests' tooling (tests/tools) and builds the
     # official devkits' venvs, which only a source checkout has, not an installed wheel.
     from cmmi_bench.bench import cases, harness
@@ -102,7 +103,10 @@ def bench(
             results.append(harness.run_isolated(name, quick, threads))
             progress.advance(task)
     machine = harness.machine()
-    title = f"benchmarks ({'quick' if quick else 'full'}) on {machine['cpu']}, {machine['affinity']} cores, {threads} thread(s) per case"
+    title = (
+        f"benchmarks ({'quick' if quick else 'full'}) on {machine['cpu']}, {machine['affinity']} cores, {threads} "
+        "thread(s) per case"
+    )
     render_table(title, _COLUMNS, _rows(results), fmt)
     if out is not None:
         harness.write_json(out, results, quick)
@@ -164,10 +168,12 @@ def _markdown(results: list, machine: dict, quick: bool, thread_variables: tuple
         "# Benchmarks",
         "",
         f"Measured with `cmmi-bench bench{' --quick' if quick else ''}` on {machine['date_utc']}: {machine['cpu']}, "
-        f"{machine['affinity']} of {machine['cores']} cores usable, Python {machine['python']}, torch {machine['torch']}"
-        f"{', GPU ' + machine['gpu'] if machine['gpu'] else ', no GPU'}; {machine['platform']}.",
-        "Each case ran in its own process; ours and its anchors ran on the same input in that run, and `agree` says whether",
-        "their outputs matched. Times are wall seconds of the timed scope each case's docstring names (`bench/cases/`):",
+        f"{machine['affinity']} of {machine['cores']} cores usable, Python {machine['python']}, torch "
+        f"{machine['torch']}{', GPU ' + machine['gpu'] if machine['gpu'] else ', no GPU'}; {machine['platform']}.",
+        "Each case ran in its own process; ours and its anchors ran on the same input in that run, and `agree` says "
+        "whether",
+        "their outputs matched. Times are wall seconds of the timed scope each case's docstring names "
+        "(`bench/cases/`):",
         "`median [min, max] xN` of N timed runs. The speed-up is the fastest anchor's median over ours",
         f"(below 1: ours is slower). `threads` is what {', '.join(thread_variables)} and `torch.set_num_threads` were",
         "set to in the case process and its children.",

@@ -60,12 +60,13 @@ def viz(
     extent_m: Annotated[float, typer.Option("--extent", help="Half the side of the BEV view, metres.", min=1.0)] = 32.0,
     px_per_m: Annotated[float, typer.Option("--px-per-m", help="BEV resolution, pixels per metre.", min=0.5)] = 8.0,
 ) -> None:
+    # the docstring's first line is the command's line in the group's --help, where typer keeps line breaks
     """Render a BEV frame (map, boxes, ego past/future; a run's candidates, plan, boxes, risk map) and the camera image to PNG.
 
     The BEV is centred on the ego with its heading up; the front camera image sits to its
     right with the expert's future (and the prediction) drawn on the road; a caption gives
     the token, command, speed and navigation prompt, and a key of the trajectory colours.
-    """
+    """  # noqa: E501
     import polars as pl
 
     from cmmi_bench.core import atomic
@@ -82,8 +83,9 @@ def viz(
     if run_dir is None and data is not None:
         raise typer.BadParameter("--data is for a RUN argument")
     info = read_run(run_dir) if run_dir is not None else None
-    ds = Dataset(target if run_dir is None else _run_dataset(run_dir, info, data))
-    frame = None if run_dir is None and pred is None else read_predictions(run_dir or pred)
+    ds = Dataset(target if run_dir is None or info is None else _run_dataset(run_dir, info, data))
+    predicted = run_dir or pred
+    frame = None if predicted is None else read_predictions(predicted)
     if token is None and index is None and frame is not None and len(frame):
         token = frame["token"][0]
     sample = _pick(ds, token, 0 if index is None else index)
@@ -98,8 +100,8 @@ def viz(
     heat, notes = None, []
     if info is not None:
         notes.append(f"run {run_dir}: model {info.get('model')}/{info.get('variant')}, K={info.get('steps')} steps")
-    if risk and prediction is not None:
-        source = run_dir if run_dir is not None else (pred.parent if pred.is_file() else pred)  # type: ignore[union-attr]
+    if risk and prediction is not None and predicted is not None:
+        source = predicted.parent if run_dir is None and predicted.is_file() else predicted
         heat, note = _risk_layer(source, prediction)
         notes.append(note)
     img = render_frame(ds, sample, predictions=prediction, extent_m=extent_m, px_per_m=px_per_m, heat=heat, notes=notes)
@@ -167,7 +169,8 @@ def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None
     layer = HeatLayer(risk.values, grid.x_min, grid.y_min, grid.resolution, grid.pixel_centre, label="risk")
     return (
         layer,
-        f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max {float(risk.values.max()):.3g}",
+        f"heat: POTR risk cost map ({label}) from the run's BEV segmentation and boxes, max "
+        f"{float(risk.values.max()):.3g}",
     )
 
 

@@ -130,9 +130,7 @@ class RunInfo:
     package_version: str = __version__
     prediction_format_version: str = PREDICTION_FORMAT_VERSION
     environment: dict[str, Any] = field(default_factory=environment)  # versions, git commit, interpreter
-    created_utc: str = field(
-        default_factory=lambda: _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
-    )
+    created_utc: str = field(default_factory=lambda: _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat())
 
 
 def predictions_frame(predictions: Sequence[Prediction]) -> pl.DataFrame:
@@ -211,7 +209,8 @@ def check_predictions(frame: pl.DataFrame, path: str | Path) -> None:
             path, "trajectory", "finite (8, 3) poses", record=frame["token"][int(np.argmax(bad))], got="NaN or inf"
         )
     far = (np.abs(traj.reshape(len(traj), -1)) > MAX_TRAJECTORY_VALUE).any(axis=1) if len(traj) else np.zeros(0, bool)
-    if far.any():  # no vehicle covers a kilometre in 4 s: such numbers are a corrupted file, and they break the roll-out's geometry
+    # no vehicle covers a kilometre in 4 s: such numbers are a corrupted file, and they break the roll-out's geometry
+    if far.any():
         raise InputError(
             path,
             "trajectory",

@@ -271,14 +271,14 @@ def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Seq
     by_run: dict[tuple[str, str, str], list[MeasuredSpeedPoint]] = {}
     for m in measured:
         by_run.setdefault((m.model, m.variant, m.machine), []).append(m)
-    for (model, variant, machine), pts in by_run.items():
-        pts = sorted(pts, key=lambda p: p.steps)
+    for (model, variant, machine), run_points in by_run.items():
+        run_points = sorted(run_points, key=lambda p: p.steps)
         colour = _colour(model if variant == "full" else f"{model}/{variant}", others)  # a variant gets its own colour
         series.append(
             Series(
                 f"measured: {model}/{variant}, {machine}",
-                tuple((p.samples_per_s, p.pdms) for p in pts),
-                tuple(f"K={p.steps}" for p in pts),
+                tuple((p.samples_per_s, p.pdms) for p in run_points),
+                tuple(f"K={p.steps}" for p in run_points),
                 colour,
                 Marker.circle,
             )
@@ -293,9 +293,9 @@ def speed_tradeoff_chart(published: Sequence[PublishedSpeedPoint], measured: Seq
         scenes = sorted({m.scenes for m in measured if m.scenes is not None})
         where = "a SYNTHETIC split" if any(m.synthetic for m in measured) else "the split of each report"
         notes.append(
-            f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the run's "
-            "samples/s (prediction loop incl. data loading, on the machine named in the legend): "
-            "not comparable with the paper's."
+            f"Measured points: NAVSIM v1.1 PDMS on {where} ({', '.join(map(str, scenes)) or 'unknown'} scenes) at the "
+            "run's samples/s (prediction loop incl. data loading, on the machine named in the legend): not comparable "
+            "with the paper's."
         )
     return Chart(
         "PDMS vs. inference speed (denoising steps K)",

@@ -34,6 +34,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import Any
 
 import numpy as np
 import shapely
@@ -74,8 +75,8 @@ _CONNECTOR_TANGENT = 1.0
 #: (:func:`_winding_curvature`): radius and turning angle ranges, and how far the heading
 #: may stray from the road's start. Tight enough that the expert slows for them (a 35 m
 #: radius at 2 m/s^2 is 30 km/h), gentle enough for a 50 km/h arm.
-_WINDING_ROAD = {"radius_m": (40.0, 100.0), "angle_deg": (30.0, 90.0), "max_heading_deg": 60.0}
-_WINDING_ARM = {"radius_m": (60.0, 200.0), "angle_deg": (10.0, 25.0), "max_heading_deg": 25.0}
+_WINDING_ROAD: dict[str, Any] = {"radius_m": (40.0, 100.0), "angle_deg": (30.0, 90.0), "max_heading_deg": 60.0}
+_WINDING_ARM: dict[str, Any] = {"radius_m": (60.0, 200.0), "angle_deg": (10.0, 25.0), "max_heading_deg": 25.0}
 #: Length of the clothoid into and out of a curve, metres: long enough that NAVSIM's LQR
 #: tracker, replaying the expert, lags the change of curvature by centimetres only.
 _CLOTHOID_M = 30.0
@@ -232,13 +233,14 @@ class _Builder:
     """Accumulates lanes and map elements while a network is being built."""
 
     map_id: str
-    lanes: dict[str, dict] = field(default_factory=dict)
+    lanes: dict[str, dict[str, Any]] = field(default_factory=dict)
     elements: list[MapElement] = field(default_factory=list)
 
     def element(
         self, element_id: str, layer: MapLayer, geometry: shapely.Geometry, *, simplify: bool = True, **links: object
     ) -> None:
-        """Add a map element; its geometry freed of collinear vertices unless ``simplify`` is off (built from simplified lines)."""
+        """Add a map element; its geometry freed of collinear vertices unless ``simplify`` is off (built from simplified
+        lines)."""
         if simplify:
             geometry = _simple(geometry)
         self.elements.append(MapElement(self.map_id, element_id, layer, geometry, **links))  # type: ignore[arg-type]
@@ -408,13 +410,15 @@ def _winding_curvature(
 
     Curves follow each other with 10-60 m of straight between them: each a circular arc of a
     radius drawn from ``radius_m`` (metres), entered and left along clothoids (``_CLOTHOID_M``,
-    shorter for a slight curve), turning through an angle drawn from ``angle_deg`` in all. A curve turns the way that keeps the road's heading
-    within ``max_heading_deg`` of its start (alternating when both ways do), so that the road
+    shorter for a slight curve), turning through an angle drawn from ``angle_deg`` in all. A curve turns the way that
+    keeps the road's heading within ``max_heading_deg`` of its start (alternating when both ways do), so that the road
     never winds back on itself and a junction's arms never bend into each other.
 
     Examples
     --------
-    >>> kappa = _winding_curvature(np.random.default_rng(0), 2000, straight_m=60.0, radius_m=(40.0, 120.0), angle_deg=(30.0, 60.0), max_heading_deg=70.0)
+    >>> kappa = _winding_curvature(
+    ...     np.random.default_rng(0), 2000, straight_m=60.0, radius_m=(40.0, 120.0), angle_deg=(30.0, 60.0),
+    ...     max_heading_deg=70.0)
     >>> bool(np.all(kappa[: int(60.0 / STEP_M)] == 0.0)), bool(np.abs(kappa).max() <= 1 / 40.0 + 1e-12)
     (True, True)
     >>> heading = np.degrees(np.cumsum(kappa) * STEP_M)
@@ -777,7 +781,10 @@ def _simple_line(points: FloatArray) -> FloatArray:
     exactly: simplifying each polygon instead could keep different vertices of it, and GEOS
     repairs a simplified polygon by re-noding it, which moves vertices by a few 1e-14 m.
     """
-    return shapely.get_coordinates(shapely.simplify(shapely.LineString(points), _SIMPLIFY_M, preserve_topology=False))
+    kept: FloatArray = shapely.get_coordinates(
+        shapely.simplify(shapely.LineString(points), _SIMPLIFY_M, preserve_topology=False)
+    )
+    return kept
 
 
 def _simple(geometry: shapely.Geometry) -> shapely.Geometry:

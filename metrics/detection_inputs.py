@@ -384,7 +384,8 @@ def av2_detections(dataset: Dataset, predictions: pl.DataFrame, *, source: str =
     >>> import cmmi_bench
     >>> data = Dataset(Path(cmmi_bench.__file__).resolve().parents[1] / "data_samples" / "synthetic")
     >>> token = data.scan("samples").select("token").first().collect().item()
-    >>> car = dict(center=[10.0, 2.0, 0.8], size=[4.5, 1.9, 1.6], yaw=0.0, velocity=[0.0, 0.0], category="car", score=0.9)
+    >>> car = dict(center=[10.0, 2.0, 0.8], size=[4.5, 1.9, 1.6], yaw=0.0, velocity=[0.0, 0.0])
+    >>> car.update(category="car", score=0.9)
     >>> run = pl.DataFrame({"token": [token], "boxes": [[car, car | {"category": "construction_vehicle"}]]})
     >>> dts = av2_detections(data, run)
     >>> dts["category"].to_list(), dts["tx_m"].to_list(), dts["qw"].to_list()

@@ -113,7 +113,8 @@ def measure_training(
 def _timed_stage(
     model: Any, batches: list[dict[str, Any]], stage: str, mode: Any, dev: Any, warmup: int, seed: int
 ) -> StageMeasurement:
-    """``batches[:warmup]`` untimed, then the others timed, one optimiser step each (AdamW on ``stage``'s parameters)."""
+    """``batches[:warmup]`` untimed, then the others timed, one optimiser step each (AdamW on
+    ``stage``'s parameters)."""
     import torch
 
     from cmmi_bench.models.options import Precision
@@ -181,8 +182,10 @@ def run(quick: bool) -> CaseResult:
     }
     return CaseResult(
         name="gpu-train",
-        description=f"CMMI training steps ({preset_name} preset, {precision}, tiny random-weight {BACKBONE} backbone) on {device}",
-        size=f"{steps} timed steps per stage after {warmup}, batches of {planning.batch_size} from data_samples/synthetic",
+        description=f"CMMI training steps ({preset_name} preset, {precision}, "
+        f"tiny random-weight {BACKBONE} backbone) on {device}",
+        size=f"{steps} timed steps per stage after {warmup}, "
+        f"batches of {planning.batch_size} from data_samples/synthetic",
         ours=Timing((planning.seconds,)),
         target="samples/s and peak memory reported (paper preset on CUDA; tiny on CPU)",
         met=None,

@@ -298,7 +298,8 @@ def av2_det_command(
         typer.Option(
             "--pred",
             help="Detections (feather or parquet, av2 columns with score), or a run folder / its "
-            "predictions.parquet (with --gt DATASET; unified categories scored as AV2 ones, e.g. car as REGULAR_VEHICLE).",
+            "predictions.parquet (with --gt DATASET; unified categories scored as AV2 ones, "
+            "e.g. car as REGULAR_VEHICLE).",
         ),
     ],
     out: Annotated[

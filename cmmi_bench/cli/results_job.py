@@ -38,6 +38,8 @@ from cmmi_bench.core.predictions import read_predictions
 from cmmi_bench.core.provenance import cpu_model
 from cmmi_bench.core.store import MANIFEST_FILE, Dataset
 from cmmi_bench.metrics.protocols import NavsimVersion
+from cmmi_bench.models.jobs import RunJob, TrainJob, run_job, train_job
+from cmmi_bench.models.options import TrainOptions
 from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY
 from cmmi_bench.paper.published import load_published
 
@@ -123,8 +125,10 @@ def _world(root: Path, scenes: int, seed: int, image_size: int, val_fraction: fl
     from cmmi_bench.synth.curation import curate_navsim, curation_summary
     from cmmi_bench.synth.world import SynthConfig
 
-    if (root / MANIFEST_FILE).exists() and Dataset(root).manifest.curation is not None:
-        return dict(Dataset(root).manifest.curation)
+    if (root / MANIFEST_FILE).exists():
+        curated = Dataset(root).manifest.curation
+        if curated is not None:
+            return dict(curated)
     config = SynthConfig(image_width=image_size, image_height=image_size, val_fraction=val_fraction)
     convert(SyntheticAdapter(scenes, seed, config), root)
     record = curate_navsim(root, progress=True)
@@ -143,37 +147,39 @@ def _check_plan(out: Path, plan: ResultsPlan) -> None:
 
 
 def _train(job: Job, plan: ResultsPlan, data: Path, out: Path, cache: Path) -> Path:
-    from cmmi_bench.cli import model as model_cli
+    """Train ``job`` on every sample of ``data`` unless its ``train.json`` is there; its last checkpoint."""
+    from cmmi_bench.cli.model import show_training
 
     folder = out / "train" / job.name
-    checkpoint = folder / "checkpoints" / "last.pt"
     epochs = plan.epochs[job.model]
-    done = folder / "train.json"
-    if not done.exists():
+    if not (folder / "train.json").exists():
         stderr.print(f"[bold]train[/] {job.name}: {epochs} epoch(s) per stage", highlight=False)
-        model_cli.train(
-            data=data,
-            out=folder,
-            model=job.model,
-            ablation=job.ablation,
-            epochs=epochs,
-            seed=job.seed,
-            split="all",
-            cache_dir=cache,
+        options = TrainOptions(cache_dir=str(cache))
+        trained = train_job(
+            TrainJob(
+                data,
+                folder,
+                model=job.model,
+                ablation=job.ablation,
+                epochs=epochs,
+                seed=job.seed,
+                split=None,
+                options=options,
+            )
         )
-    return checkpoint
+        show_training(trained)
+    return folder / "checkpoints" / "last.pt"
 
 
 def _run(
     name: str, model: str, ablation: str | None, seed: int, checkpoint: Path | None, data: Path, out: Path, cache: Path
 ) -> Path:
-    from cmmi_bench.cli import model as model_cli
-
+    """Predict the curated test scenes (``navtest``) unless the run's ``run.json`` is there; the run folder."""
     folder = out / "runs" / name
     if not (folder / "run.json").exists():
-        model_cli.run(
-            data=data,
-            out=folder,
+        job = RunJob(
+            data,
+            folder,
             model=model,
             ablation=ablation,
             checkpoint=checkpoint,
@@ -182,6 +188,7 @@ def _run(
             navtest=True,
             cache_dir=cache,
         )
+        run_job(job)
     return folder
 
 
@@ -278,7 +285,7 @@ def _summarise(
     models = {m: over_seeds(m, plan.seeds) for m in LEARNED}
     ablation_seeds = plan.seeds[: plan.ablation_seeds]
     pdm_closed = worlds["test"]["pdms_on_kept"]["pdm_closed"]
-    main = {
+    main: dict[str, dict[str, Any]] = {
         "constant-velocity": {k: _spread([v]) for k, v in scores["constant-velocity"].items()},
         "pdm-closed": {"pdms": _spread([pdm_closed]), "epdms": None},
         "expert": {k: _spread([v]) for k, v in scores["expert"].items()},
@@ -370,8 +377,9 @@ def results_markdown(results: dict[str, Any]) -> str:
         f"{train['counts']['scenes']} NAVSIM scenes kept; the models train on every sample of it (the kept scenes "
         "and their context frames).",
         f"- Test world: `--scenes {plan['test_scenes']} --seed {plan['test_seed']}`, never seen in training: "
-        f"{test['counts']['kept']} of {test['counts']['scenes']} NAVSIM scenes kept ({test['counts']['dropped_trivial']} "
-        f"trivial for constant velocity, {test['counts']['dropped_expert_fails']} where the logged expert scores "
+        f"{test['counts']['kept']} of {test['counts']['scenes']} NAVSIM scenes kept "
+        f"({test['counts']['dropped_trivial']} trivial for constant velocity, "
+        f"{test['counts']['dropped_expert_fails']} where the logged expert scores "
         f"below 0.8); {results['test_scenes']} scored.",
         f"- Epochs per stage: {', '.join(f'{m} {e}' for m, e in plan['epochs'].items())} (`tiny` preset, CPU); "
         f"seeds {', '.join(map(str, plan['seeds']))} for the main models, the first {plan['ablation_seeds']} for "

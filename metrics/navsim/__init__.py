@@ -8,6 +8,8 @@ One concept per module:
 * :mod:`.simulation` -- the batched LQR tracker and kinematic bicycle model;
 * :mod:`.observation` -- object boxes at 10 Hz from 2 Hz keyframes;
 * :mod:`.drivable` -- drivable-area polygons and the ego-area flags;
+* :mod:`.polygon_grid` -- strict point-in-polygon tests of many points, decided per grid cell where it can;
+* :mod:`.scene_index` -- a bounding-box index that never pairs two scenes;
 * :mod:`.geometry` -- vectorised box predicates with shapely's semantics;
 * :mod:`.comfort` -- C, HC and EC;
 * :mod:`.scorer` -- every sub-metric and the per-proposal aggregate;

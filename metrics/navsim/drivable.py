@@ -13,9 +13,9 @@ then flags, per simulated state (``pdm_scorer.py``):
 * ``oncoming``: the box centre is in no on-route LANE / LANE_CONNECTOR polygon.
 
 Point tests are ``shapely.vectorized.contains`` there, so a point *on* a boundary is not in
-the polygon; here one bounding-box query over all scenes' polygons at once that pairs points
-and polygons of the same scene only (:class:`~.scene_index.SceneIndex`), then
-``shapely.contains_xy`` (same semantics) on prepared polygons.
+the polygon; here :class:`~.polygon_grid.PolygonGrid` answers them for all scenes at once
+with the same semantics (``shapely.contains_xy`` wherever a grid cell does not decide them),
+one grid per set of layers asked for.
 
 Examples
 --------
@@ -39,7 +39,7 @@ import shapely
 from numpy.typing import NDArray
 
 from cmmi_bench.metrics.navsim.footprint import Corner
-from cmmi_bench.metrics.navsim.scene_index import SceneIndex
+from cmmi_bench.metrics.navsim.polygon_grid import PolygonGrid
 
 
 class DrivableLayer(str, Enum):
@@ -74,11 +74,7 @@ class DrivableMap:
     layer: NDArray[np.int64]
     scene: NDArray[np.int64]
     on_route: NDArray[np.bool_]
-    _index: SceneIndex = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        shapely.prepare(self.polygons)
-        object.__setattr__(self, "_index", SceneIndex.build(shapely.bounds(self.polygons), self.scene))
+    _grids: dict[tuple[int, ...], PolygonGrid] = field(init=False, repr=False, compare=False, default_factory=dict)
 
     @classmethod
     def from_polygons(
@@ -96,23 +92,22 @@ class DrivableMap:
         )
 
     def _pairs(
-        self, points: NDArray[np.float64], mask: NDArray[np.bool_]
+        self, points: NDArray[np.float64], layers: Sequence[DrivableLayer]
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """(point, polygon) index pairs with the point strictly inside, same scene, polygon in ``mask``."""
+        """(point, polygon) index pairs with the point strictly inside, same scene, polygon of ``layers``.
+
+        ``points`` (B, ..., 2): row b holds points of scene b; point indices are into the flattened points.
+        """
+        codes = tuple(sorted({_LAYER_CODE[DrivableLayer(v)] for v in layers}))
+        grid = self._grids.get(codes)
+        selected = np.flatnonzero(np.isin(self.layer, codes))
+        if grid is None:
+            grid = self._grids[codes] = PolygonGrid.build(self.polygons[selected], self.scene[selected])
         b = points.shape[0]
         flat = points.reshape(-1, 2)
         per_scene = flat.shape[0] // b if b else 0
-        point_scene = np.arange(len(flat)) // max(per_scene, 1)
-        point_idx, poly_idx = self._index.query(
-            np.concatenate([flat, flat], axis=1), point_scene
-        )  # bounding boxes only
-        keep = mask[poly_idx]
-        point_idx, poly_idx = point_idx[keep], poly_idx[keep]
-        inside = shapely.contains_xy(self.polygons[poly_idx], flat[point_idx, 0], flat[point_idx, 1])
-        return point_idx[inside], poly_idx[inside]
-
-    def _layer_mask(self, layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
-        return np.isin(self.layer, [_LAYER_CODE[DrivableLayer(v)] for v in layers])
+        point_idx, poly_idx = grid.inside_pairs(flat, np.arange(len(flat)) // max(per_scene, 1))
+        return point_idx, selected[poly_idx]
 
     def contains(self, points: NDArray[np.float64], layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
         """Whether each point lies strictly inside some polygon of ``layers`` of its scene.
@@ -121,7 +116,7 @@ class DrivableMap:
         """
         points = np.asarray(points, dtype=np.float64)
         inside = np.zeros(int(np.prod(points.shape[:-1])), dtype=bool)
-        point_idx, _ = self._pairs(points, self._layer_mask(layers))
+        point_idx, _ = self._pairs(points, layers)
         inside[point_idx] = True
         return inside.reshape(points.shape[:-1])
 
@@ -145,7 +140,7 @@ def ego_areas(corners: NDArray[np.float64], drivable: DrivableMap) -> EgoAreas:
     """
     shape = corners.shape[:-2]
     n_boxes = int(np.prod(shape))
-    point_idx, poly_idx = drivable._pairs(corners, np.ones(len(drivable.layer), dtype=bool))
+    point_idx, poly_idx = drivable._pairs(corners, list(DrivableLayer))
     box, corner = point_idx // 5, point_idx % 5
     layer = drivable.layer[poly_idx]
     is_corner = corner != Corner.CENTER

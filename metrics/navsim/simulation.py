@@ -182,20 +182,24 @@ def _lateral_steering_rate(
     sums as the matrix products without their terms that are exact zeros.
     """
     n = lateral_state.shape[0]
-    transition = np.zeros((n, 3, 3))
-    transition[:] = np.eye(3)
-    control = np.zeros((n, 3))
-    affine = np.zeros((n, 3))
+    # columns 0-2: the transition matrix, 3: the control vector, 4: the affine term; the
+    # rows of all five are updated alike, so they are stacked (row, column, trajectory) and
+    # updated at once
+    stacked = np.zeros((3, 5, n))
+    for i in range(3):
+        stacked[i, i] = 1.0
     for h in range(params.tracking_horizon):
-        alpha = (velocity_profile[:, h] * dt)[:, None]
+        alpha = velocity_profile[:, h] * dt
         beta = alpha / wheel_base
         # rows 0 and 1 of step @ M: M0 + alpha M1 and M1 + beta M2; row 2 is unchanged
-        for m in (transition, control[..., None], affine[..., None]):
-            m[:, 0] += alpha * m[:, 1]
-            m[:, 1] += beta * m[:, 2]
-        control[:, 2] += dt
-        affine[:, 1] += -velocity_profile[:, h] * curvature_profile[:, h] * dt
-    control = control[..., None]
+        stacked[0] += alpha * stacked[1]
+        stacked[1] += beta * stacked[2]
+        stacked[2, 3] += dt
+        stacked[1, 4] += -velocity_profile[:, h] * curvature_profile[:, h] * dt
+    by_trajectory = np.moveaxis(stacked, -1, 0)  # (N, 3, 5)
+    transition = np.ascontiguousarray(by_trajectory[:, :, :3])
+    control = np.ascontiguousarray(by_trajectory[:, :, 3:4])
+    affine = by_trajectory[:, :, 4]
     error = np.einsum("bij,bj->bi", transition, lateral_state) + affine
     error[:, 1:] = normalize_angle(error[:, 1:])
     bt_q = np.swapaxes(control, 1, 2) * np.asarray(params.q_lateral)[None, None, :]  # (N, 1, 3), Q diagonal

@@ -526,15 +526,29 @@ class Dataset:
 
     def sample_parts(self) -> pl.DataFrame:
         """One row per sample in stored order: ``token``, ``split`` and ``part``, the key (scene id)
-        of the per-scene part files that hold it, for :meth:`samples_in_parts`."""
+        of the per-scene part files that hold it, for :meth:`samples_in_parts` and :meth:`scan_parts`."""
         parts = self.manifest.tables["samples"]
         if not parts:
             return pl.DataFrame(schema={"token": pl.String, "split": pl.String, "part": pl.String})
-        frames = [
-            self._read(self.root / p.path, "samples").select("token", "split", pl.lit(p.key).alias("part"))
-            for p in parts
-        ]
-        return pl.concat(frames).collect()
+        frame = self._read([self.root / p.path for p in parts], "samples").select("token", "split").collect()
+        rows = [p.rows for p in parts]
+        if sum(rows) != frame.height:
+            raise InputError(
+                self.root / MANIFEST_FILE,
+                "tables.samples.rows",
+                f"{frame.height} rows in the part files",
+                got=str(sum(rows)),
+            )
+        # the part files are read in manifest order, each whole
+        keys = pl.Series("part", [p.key for p in parts], dtype=pl.String)
+        return frame.with_columns(keys.gather(np.repeat(np.arange(len(parts)), rows)))
+
+    def scan_parts(self, table: str, keys: Sequence[str]) -> pl.LazyFrame:
+        """Lazy frame over the part files of ``table`` that hold the scenes ``keys`` (:meth:`sample_parts`)."""
+        paths = [path for key in dict.fromkeys(keys) for path in self._parts_of.get((table, key), [])]
+        if not paths:
+            return pl.LazyFrame(schema=TABLE_SCHEMAS[table])
+        return self._read(paths, table)
 
     def samples_in_parts(self, keys: Sequence[str], tokens: Sequence[str], *, boxes: bool = True) -> list[Sample]:
         """:meth:`samples` for tokens held by the scene parts ``keys`` (:meth:`sample_parts`), in the
@@ -544,10 +558,9 @@ class Dataset:
         wanted = pl.Series("token", list(tokens), dtype=pl.String).implode()
         frames = []
         for table in PER_SCENE_TABLES:
-            paths = [path for key in dict.fromkeys(keys) for path in self._parts_of.get((table, key), [])]
             column = "token" if table == "samples" else "sample_token"
-            if paths and (boxes or table != "boxes"):
-                frames.append(self._read(paths, table).filter(pl.col(column).is_in(wanted)).collect())
+            if boxes or table != "boxes":
+                frames.append(self.scan_parts(table, keys).filter(pl.col(column).is_in(wanted)).collect())
             else:
                 frames.append(pl.DataFrame(schema=TABLE_SCHEMAS[table]))
         found = {s.token: s for s in frames_to_samples(*frames)}

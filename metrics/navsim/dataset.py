@@ -45,6 +45,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import polars as pl
@@ -54,15 +55,14 @@ from numpy.typing import NDArray
 from cmmi_bench.core.console import progress_bar
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.executors import Executor, LocalExecutor
-from cmmi_bench.core.geometry import se2_from_frame
 from cmmi_bench.core.scenes import HISTORY_KEYFRAMES, navtest_tokens
-from cmmi_bench.core.schema import FUTURE_STEPS, MapElement, MapLayer, Sample, TrafficLightState
+from cmmi_bench.core.schema import FUTURE_STEPS, MapElement, MapLayer, TrafficLightState
 from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, reference_poses
+from cmmi_bench.metrics.navsim.keyframes import Keyframes, is_agent_category, read_keyframes
 from cmmi_bench.metrics.navsim.observation import HORIZON_V1_S, HORIZON_V2_S, KEYFRAME_INTERVAL_S, interpolate_keyframes
 from cmmi_bench.metrics.navsim.pdm_closed import PlannerInputs, plan_pdm_closed
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
@@ -81,13 +81,7 @@ _LAYERS = {
     MapLayer.intersection: DrivableLayer.intersection,
     MapLayer.carpark: DrivableLayer.carpark,
 }
-_AGENT_CATEGORIES = frozenset({Category.pedestrian, Category.bicycle, Category.motorcycle})
-
-
-def is_agent_category(category: Category | str) -> bool:
-    """Whether a unified category is one of nuPlan's ``AGENT_TYPES`` (vehicle, pedestrian, bicycle)."""
-    category = Category(category)
-    return category.is_vehicle or category in _AGENT_CATEGORIES
+__all__ = ["NavsimInputs", "evaluate", "is_agent_category", "load_inputs", "route_centerline", "starting_lane"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,140 +117,83 @@ class NavsimInputs:
     red_lights: RedLights
 
 
-def _ego_pose(sample: Sample) -> NDArray[np.float64]:
-    return np.array([*sample.ego.pose.translation[:2], sample.ego.pose.yaw])
-
-
-def _chains(dataset: Dataset, tokens: Sequence[str], steps: int, link: str) -> list[list[str | None]]:
-    """For each token, itself and the ``steps`` tokens along ``link`` (``next_token`` / ``prev_token``), ``None`` past the end."""
-    links = dataset.scan("samples").select("token", link).collect()
-    following = dict(zip(links["token"].to_list(), links[link].to_list()))
-    missing = [t for t in tokens if t not in following]
-    if missing:
-        raise InputError(
-            dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown"
-        )
-    out = []
-    for token in tokens:
-        chain: list[str | None] = [token]
-        for _ in range(steps):
-            chain.append(following.get(chain[-1]) if chain[-1] is not None else None)
-        out.append(chain)
-    return out
-
-
-@dataclass(frozen=True, slots=True)
-class _GlobalBoxes:
-    """One sample's annotated boxes in the global frame.
-
-    ``boxes`` (n, 5) centre x, y, heading, length, width; ``velocity`` (n, 2) vx, vy (m/s, NaN as 0);
-    ``is_agent`` (n,) nuPlan agent types; ``future`` (n, 8, 5) the boxes at 0.5 ... 4.0 s and
-    ``future_valid`` (n, 8) (:attr:`Box3D.future`, moved to the global frame).
-    """
-
-    track_ids: tuple[str, ...]
-    boxes: NDArray[np.float64]
-    velocity: NDArray[np.float64]
-    is_agent: NDArray[np.bool_]
-    future: NDArray[np.float64]
-    future_valid: NDArray[np.bool_]
-
-    @classmethod
-    def of(cls, sample: Sample) -> _GlobalBoxes:
-        n = len(sample.boxes)
-        x, y, yaw = _ego_pose(sample)
-        c, s = np.cos(yaw), np.sin(yaw)
-        centre = np.array([box.center[:2] for box in sample.boxes]).reshape(n, 2)
-        vel = np.nan_to_num(np.array([box.velocity for box in sample.boxes])).reshape(n, 2)
-        size = np.array([box.size[:2] for box in sample.boxes]).reshape(n, 2)
-        boxes = np.column_stack(
-            [
-                x + c * centre[:, 0] - s * centre[:, 1],
-                y + s * centre[:, 0] + c * centre[:, 1],
-                yaw + np.array([box.yaw for box in sample.boxes]).reshape(n),
-                size,
-            ]
-        )
-        velocity = np.column_stack([c * vel[:, 0] - s * vel[:, 1], s * vel[:, 0] + c * vel[:, 1]])
-        future = np.zeros((n, FUTURE_STEPS, 5))
-        future_valid = np.array([box.future.valid for box in sample.boxes], dtype=bool).reshape(n, FUTURE_STEPS)
-        if n:
-            future[..., :3] = se2_from_frame(np.array([box.future.poses for box in sample.boxes]), (x, y, yaw))
-            future[..., 3:] = size[:, None]
-        # one enum conversion per distinct category, not per box
-        agent = {category: is_agent_category(category) for category in {box.category for box in sample.boxes}}
-        is_agent = np.array([agent[box.category] for box in sample.boxes], dtype=bool)
-        return cls(tuple(box.track_id for box in sample.boxes), boxes, velocity, is_agent, future, future_valid)
-
-
 def _keyframe_boxes(
-    chains: list[list[Sample | None]],
+    frames: Keyframes,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.bool_]]:
     """(B, K, N, 5) boxes, (B, K, N, 2) velocities, (B, K, N) presence and (B, N) agent flags, global frame.
 
     Keyframe k of a chain is its k-th sample; past the chain's last sample (a dataset that
     ends before the observation horizon) it is completed from that sample's box futures
-    (:func:`_completed_keyframes`). A track's agent flag is its category at its first keyframe.
+    (see :func:`_completed_keyframes`). Each chain numbers its tracks in the order they
+    first appear (keyframe, then box order); a track's agent flag is its category at its
+    first keyframe; a track listed twice in one sample keeps its last box.
     """
-    # each sample is a keyframe of up to K chains: move its boxes to the global frame once
-    moved = {sample.token: _GlobalBoxes.of(sample) for chain in chains for sample in chain if sample is not None}
-    tracks: list[dict[str, int]] = []
-    for chain in chains:
-        ids: dict[str, int] = {}
-        for sample in chain:
-            for track_id in moved[sample.token].track_ids if sample is not None else ():
-                ids.setdefault(track_id, len(ids))
-        tracks.append(ids)
-    b, k, n = len(chains), len(chains[0]), max((len(t) for t in tracks), default=0)
+    chains, known = frames.forward, frames.forward >= 0
+    b, k = chains.shape
+    start = frames.boxes.start
+    chain, keyframe = np.nonzero(known)  # chain by chain, keyframes in order
+    row = chains[chain, keyframe]
+    count = start[row + 1] - start[row]
+    entry_chain, entry_keyframe = np.repeat(chain, count), np.repeat(keyframe, count)
+    entry_box = np.arange(int(count.sum())) + np.repeat(start[row] - (np.cumsum(count) - count), count)
+
+    # each chain's tracks in order of first appearance
+    tracks = int(frames.boxes.track.max()) + 1 if len(frames.boxes.track) else 1
+    key, first, entry_pair = np.unique(
+        entry_chain * tracks + frames.boxes.track[entry_box], return_index=True, return_inverse=True
+    )
+    pair_chain = key // tracks
+    per_chain = np.bincount(pair_chain, minlength=b)
+    by_appearance = np.lexsort((first, pair_chain))
+    rank = np.empty(len(key), dtype=np.int64)
+    rank[by_appearance] = np.arange(len(key)) - np.repeat(np.cumsum(per_chain) - per_chain, per_chain)
+    slot = rank[entry_pair]
+    n = int(per_chain.max()) if b else 0
+
     boxes = np.zeros((b, k, n, 5))
     velocity = np.zeros((b, k, n, 2))
     present = np.zeros((b, k, n), dtype=bool)
     is_agent = np.zeros((b, n), dtype=bool)
-    for i, (chain, ids) in enumerate(zip(chains, tracks)):
-        seen = np.zeros(n, dtype=bool)
-        for j, sample in enumerate(chain):
-            if sample is None or not sample.boxes:
-                continue
-            frame = moved[sample.token]
-            index = np.array([ids[track_id] for track_id in frame.track_ids])
-            boxes[i, j, index] = frame.boxes
-            velocity[i, j, index] = frame.velocity
-            present[i, j, index] = True
-            new = ~seen[index]
-            is_agent[i, index[new]] = frame.is_agent[new]
-            seen[index] = True
-        _completed_keyframes(chain, ids, moved, boxes[i], present[i])
+    boxes[entry_chain, entry_keyframe, slot] = frames.boxes.boxes[entry_box]
+    velocity[entry_chain, entry_keyframe, slot] = frames.boxes.velocity[entry_box]
+    present[entry_chain, entry_keyframe, slot] = True
+    at_first = entry_keyframe == entry_keyframe[first][entry_pair]
+    is_agent[entry_chain[at_first], slot[at_first]] = frames.boxes.is_agent[entry_box[at_first]]
+    _completed_keyframes(known, entry_chain, entry_keyframe, entry_box, slot, frames, boxes, present)
     return boxes, velocity, present, is_agent
 
 
 def _completed_keyframes(
-    chain: list[Sample | None],
-    ids: dict[str, int],
-    moved: dict[str, _GlobalBoxes],
+    known: NDArray[np.bool_],
+    entry_chain: NDArray[np.int64],
+    entry_keyframe: NDArray[np.int64],
+    entry_box: NDArray[np.int64],
+    slot: NDArray[np.int64],
+    frames: Keyframes,
     boxes: NDArray[np.float64],
     present: NDArray[np.bool_],
 ) -> None:
-    """Fill the keyframes after a chain's last sample from that sample's box futures, in place.
+    """Fill the keyframes after each chain's last sample from that sample's box futures, in place.
 
-    ``boxes`` (K, N, 5) and ``present`` (K, N) of one chain. NAVSIM never scores a frame
-    without its logged future frames (the navtest filter asks for 10), but a converted
-    dataset's last frames have valid ego futures and no later samples. Left empty, every
-    track of such a frame would be seen in a single keyframe, and the metric cache's rule
-    for those (the box inserted, unchanged, into all 10 Hz frames) would freeze moving
-    vehicles in the ego's path. The boxes' own futures (``Box3D.future``, 0.5 ... 4.0 s,
-    ego frame of their keyframe) are the logged positions of those keyframes; objects that
-    only come into range later stay unseen. Velocities are left 0: the observation reads an
-    object's speed at its first keyframe only, which is never a completed one.
+    ``boxes`` (B, K, N, 5) and ``present`` (B, K, N); the entries list every (chain,
+    keyframe, box) with its track slot. NAVSIM never scores a frame without its logged
+    future frames (the navtest filter asks for 10), but a converted dataset's last frames
+    have valid ego futures and no later samples. Left empty, every track of such a frame
+    would be seen in a single keyframe, and the metric cache's rule for those (the box
+    inserted, unchanged, into all 10 Hz frames) would freeze moving vehicles in the ego's
+    path. The boxes' own futures (``Box3D.future``, 0.5 ... 4.0 s, ego frame of their
+    keyframe) are the logged positions of those keyframes; objects that only come into
+    range later stay unseen. Velocities are left 0: the observation reads an object's speed
+    at its first keyframe only, which is never a completed one.
     """
-    last = max(j for j, sample in enumerate(chain) if sample is not None)
-    sample = chain[last]
-    assert sample is not None  # the chain starts with the scored sample
-    frame = moved[sample.token]
-    index = np.array([ids[track_id] for track_id in frame.track_ids], dtype=np.int64)
-    for offset in range(1, min(len(chain) - 1 - last, FUTURE_STEPS) + 1):
-        valid = frame.future_valid[:, offset - 1]
-        boxes[last + offset, index[valid]] = frame.future[valid, offset - 1]
-        present[last + offset, index[valid]] = True
+    k = known.shape[1]
+    last = k - 1 - np.argmax(known[:, ::-1], axis=1)  # the chain starts with the scored sample
+    on_last = np.flatnonzero(entry_keyframe == last[entry_chain])
+    chain, box, where = entry_chain[on_last], entry_box[on_last], slot[on_last]
+    for offset in range(1, FUTURE_STEPS + 1):
+        fill = (last[chain] + offset < k) & frames.boxes.future_valid[box, offset - 1]
+        boxes[chain[fill], last[chain[fill]] + offset, where[fill]] = frames.boxes.future[box[fill], offset - 1]
+        present[chain[fill], last[chain[fill]] + offset, where[fill]] = True
 
 
 def _heading_at(line: shapely.LineString, point: shapely.Point) -> float:
@@ -316,27 +253,29 @@ def route_centerline(
 
 
 def _maps(
-    dataset: Dataset, samples: Sequence[Sample], pose: NDArray[np.float64]
+    dataset: Dataset, frames: Keyframes, scored: NDArray[np.int64], pose: NDArray[np.float64]
 ) -> tuple[DrivableMap, NDArray[np.object_], list[dict[str, MapElement]], NDArray[np.float64]]:
-    """Drivable polygons within 100 m of each ego centre, each sample's route centreline, nearby elements by id and starting-lane speed limit."""
+    """Drivable polygons within 100 m of each ego centre, each scored sample's route centreline,
+    nearby elements by id and starting-lane speed limit; ``scored`` (B,) rows of ``frames``."""
     centre = pose[:, :2] + PACIFICA.rear_axle_to_center * np.column_stack([np.cos(pose[:, 2]), np.sin(pose[:, 2])])
     polygons: list[shapely.Geometry] = []
     layers: list[DrivableLayer] = []
     scenes: list[int] = []
     on_route: list[bool] = []
-    centerlines = np.empty(len(samples), dtype=object)
-    nearby: list[dict[str, MapElement]] = [{} for _ in samples]
-    speed_limit = np.full(len(samples), np.nan)
+    centerlines = np.empty(len(scored), dtype=object)
+    nearby: list[dict[str, MapElement]] = [{} for _ in scored]
+    speed_limit = np.full(len(scored), np.nan)
     by_map: dict[str, list[int]] = {}
-    for i, sample in enumerate(samples):
-        if sample.map_id is None:
+    for i, sample in enumerate(scored):
+        map_id = frames.map_id[sample]
+        if map_id is None:
             raise InputError(
                 dataset.root,
                 "map_id",
                 "samples with a map (NAVSIM scores against the drivable area)",
-                record=sample.token,
+                record=frames.tokens[sample],
             )
-        by_map.setdefault(sample.map_id, []).append(i)
+        by_map.setdefault(map_id, []).append(i)
     # only the elements whose bounds come within the radius (and 1 m, against rounding) of some
     # ego centre of the batch: a superset of those within the radius, read in one scan
     reach = MAP_RADIUS_M + 1.0
@@ -363,28 +302,29 @@ def _maps(
         for row in rows:
             local = [elements[j] for j in element_idx[near_idx == rows.index(row)]]
             nearby[row] = {e.element_id: e for e in local}
-            route = set(samples[row].route_lane_ids)
+            route_ids = frames.route_lane_ids[scored[row]]
+            route = set(route_ids)
             for e in local:
                 polygons.append(e.geometry)
                 layers.append(_LAYERS[e.layer])
                 scenes.append(row)
                 on_route.append(e.layer in (MapLayer.lane, MapLayer.lane_connector) and e.element_id in route)
-            line = route_centerline(local, samples[row].route_lane_ids, pose[row])
+            line = route_centerline(local, route_ids, pose[row])
             if line is None:
                 raise InputError(
                     dataset.root,
                     "route_lane_ids",
                     "route lanes with centrelines in the map near the ego",
-                    record=samples[row].token,
+                    record=frames.tokens[scored[row]],
                 )
             centerlines[row] = line
-            start = starting_lane(local, samples[row].route_lane_ids, pose[row])
+            start = starting_lane(local, route_ids, pose[row])
             assert start is not None  # route_centerline found a line, so there is a starting lane
             speed_limit[row] = start.speed_limit_mps
     return DrivableMap.from_polygons(polygons, layers, scenes, on_route), centerlines, nearby, speed_limit
 
 
-def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapElement]]) -> RedLights:
+def _red_lights(frames: Keyframes, nearby: list[dict[str, MapElement]]) -> RedLights:
     """v2 red-light polygons: on-route lane connectors whose light is red, per 10 Hz frame.
 
     The 2 Hz statuses are held until the next keyframe (``_interpolate_traffic_light_status``).
@@ -392,27 +332,21 @@ def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapEle
     fail a logged ego that drives on once the light (unrecorded) turns green.
     """
     polygons, scenes, red = [], [], []
-    frames = np.arange(NUM_STATES)
-    for row, chain in enumerate(chains):
-        scored = chain[0]
-        assert scored is not None  # the chain starts with the scored sample
-        route = set(scored.route_lane_ids)
+    frame_times = np.arange(NUM_STATES)
+    for row, chain in enumerate(frames.forward):
+        route = set(frames.route_lane_ids[chain[0]])
         status: dict[str, NDArray[np.bool_]] = {}
-        for k, sample in enumerate(chain[: len(frames) // 5 + 1]):
-            for light in sample.traffic_lights if sample is not None else ():
-                element = nearby[row].get(light.lane_connector_id)
-                if (
-                    light.lane_connector_id in route
-                    and element is not None
-                    and element.layer is MapLayer.lane_connector
-                ):
-                    status.setdefault(light.lane_connector_id, np.zeros(len(chain), dtype=bool))[k] = (
-                        light.state is TrafficLightState.red
+        for k, sample in enumerate(chain[: len(frame_times) // 5 + 1]):
+            for connector, state in frames.traffic_lights[sample] if sample >= 0 else ():
+                element = nearby[row].get(connector)
+                if connector in route and element is not None and element.layer is MapLayer.lane_connector:
+                    status.setdefault(connector, np.zeros(len(chain), dtype=bool))[k] = (
+                        TrafficLightState(state) is TrafficLightState.red
                     )
         for connector, keyframes in status.items():
             polygons.append(nearby[row][connector].geometry)
             scenes.append(row)
-            red.append(keyframes[frames // 5])
+            red.append(keyframes[frame_times // 5])
     return RedLights(
         np.array(polygons, dtype=object),
         np.array(scenes, dtype=np.int64),
@@ -420,7 +354,7 @@ def _red_lights(chains: list[list[Sample | None]], nearby: list[dict[str, MapEle
     )
 
 
-def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
+def _history(frames: Keyframes) -> NDArray[np.float64]:
     """v2 history: the logged ego states of the last 1.5 s at 10 Hz before t0, (B, H, 11), right-aligned.
 
     As ``get_ego_past_trajectory(0, 1.5)`` -> ``InterpolatedTrajectory`` sampled at
@@ -429,14 +363,14 @@ def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
     acceleration 0 (nuPlan's ``EgoState`` split state does not carry them).
     """
     histories = []
-    for chain in chains:
-        past = [sample for sample in chain[::-1] if sample is not None]  # oldest first
+    for chain in frames.backward:
+        past = [row for row in chain[::-1] if row >= 0]  # oldest first
         if len(past) < len(chain):  # past[-1] is chain[0], the scored sample
             expected = f"{HISTORY_KEYFRAMES} previous samples (1.5 s of logged history) for v2 history comfort"
-            raise InputError(None, "prev_token", expected, record=past[-1].token)
-        knots = np.array([s.timestamp_us for s in past], dtype=np.float64)
+            raise InputError(None, "prev_token", expected, record=frames.tokens[past[-1]])
+        knots = frames.timestamp_us[past].astype(np.float64)
         times = np.arange(int(knots[0]), int(knots[-1]), 100_000, dtype=np.int64)[:-1].astype(np.float64)
-        values = np.array([[*_ego_pose(s), *s.ego.velocity, *s.ego.acceleration] for s in past]).T  # (7, K)
+        values = np.concatenate([frames.pose[past], frames.velocity[past], frames.acceleration[past]], axis=1).T
         values[2] = np.unwrap(values[2])
         sampled = interp1d_linear(knots[None], values[None], times[None])[0]  # (7, H)
         states = np.zeros((len(times), 11))
@@ -450,65 +384,57 @@ def _history(chains: list[list[Sample | None]]) -> NDArray[np.float64]:
     return out
 
 
-def load_inputs(dataset: Dataset | str | Path, tokens: Sequence[str], version: NavsimVersion) -> NavsimInputs:
+def load_inputs(
+    dataset: Dataset | str | Path, tokens: Sequence[str], version: NavsimVersion, *, parts: Sequence[str] | None = None
+) -> NavsimInputs:
     """Build the scorer inputs of ``tokens`` from a converted dataset.
 
-    Raises :class:`~cmmi_bench.core.errors.InputError` for unknown tokens, samples without a map or
+    ``parts``: the scene parts (:meth:`~cmmi_bench.core.store.Dataset.sample_parts`) that hold
+    ``tokens``; their files are read first (``None``: the whole dataset's). Raises
+    :class:`~cmmi_bench.core.errors.InputError` for unknown tokens, samples without a map or
     route, and (v2) samples without 1.5 s of logged history.
     """
     dataset = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
     version = NavsimVersion(version)
     horizon = HORIZON_V1_S if version is NavsimVersion.V1 else HORIZON_V2_S
-    forward = _chains(dataset, tokens, int(round(horizon / KEYFRAME_INTERVAL_S)), "next_token")
-    backward = _chains(dataset, tokens, HISTORY_KEYFRAMES, "prev_token")
-    needed = sorted({t for chain in forward + backward for t in chain if t is not None})
-    loaded = dict(zip(needed, dataset.samples(needed)))
-    chains = [[loaded[t] if t is not None else None for t in chain] for chain in forward]
-    past = [[loaded[t] if t is not None else None for t in chain] for chain in backward]
-    samples = [loaded[t] for t in tokens]  # each chain's first sample (_chains starts it with its token)
-
-    pose = np.array([_ego_pose(s) for s in samples]).reshape(-1, 3)
-    boxes, velocity, present, is_agent = _keyframe_boxes(chains)
+    steps = int(round(horizon / KEYFRAME_INTERVAL_S))
+    frames = read_keyframes(dataset, tokens, forward=steps, backward=HISTORY_KEYFRAMES, parts=parts)
+    scored = frames.forward[:, 0]
+    pose = frames.pose[scored]
+    boxes, velocity, present, is_agent = _keyframe_boxes(frames)
     observation = interpolate_keyframes(boxes, velocity, present, is_agent, horizon_s=horizon)
-    drivable, centerlines, nearby, speed_limit = _maps(dataset, samples, pose)
-    red_lights = _red_lights(chains, nearby)
+    drivable, centerlines, nearby, speed_limit = _maps(dataset, frames, scored, pose)
+    red_lights = _red_lights(frames, nearby)
     scenes = SceneBatch(observation, drivable, centerlines)
     if version is NavsimVersion.V2:
-        scenes = SceneBatch(observation, drivable, centerlines, red_lights, _history(past))
-    previous = [chain[1] for chain in past]
+        scenes = SceneBatch(observation, drivable, centerlines, red_lights, _history(frames))
+    previous = frames.backward[:, 1]
+    has_previous = previous >= 0
+    previous_states = _initial_states(frames, previous)
+    previous_states[~has_previous] = np.nan
+    previous_expert = frames.future[previous].copy()
+    # the stubs type a reduction over one axis as "scalar or array"; over axis 1 of (S, 8) it is (S,)
+    expert_valid = cast(NDArray[np.bool_], frames.future_valid.all(axis=1))
+    previous_expert[~(has_previous & expert_valid[previous])] = np.nan
     return NavsimInputs(
         tokens=tuple(tokens),
-        initial_states=_initial_states(samples),
-        timestamp_us=np.array([s.timestamp_us for s in samples], dtype=np.int64),
-        expert=_expert(samples),
-        expert_valid=np.array([bool(s.ego_future.valid.all()) for s in samples], dtype=bool),
+        initial_states=_initial_states(frames, scored),
+        timestamp_us=frames.timestamp_us[scored],
+        expert=frames.future[scored],
+        expert_valid=expert_valid[scored],
         scenes=scenes,
-        previous_tokens=tuple(None if s is None else s.token for s in previous),
-        previous_initial_states=np.array(
-            [np.full(11, np.nan) if s is None else _initial_states([s])[0] for s in previous]
-        ).reshape(-1, 11),
-        previous_timestamp_us=np.array([-1 if s is None else s.timestamp_us for s in previous], dtype=np.int64),
-        previous_expert=np.array(
-            [
-                np.full((8, 3), np.nan) if s is None or not s.ego_future.valid.all() else s.ego_future.poses
-                for s in previous
-            ]
-        ).reshape(-1, 8, 3),
+        previous_tokens=tuple(frames.tokens[row] if row >= 0 else None for row in previous),
+        previous_initial_states=previous_states,
+        previous_timestamp_us=np.where(has_previous, frames.timestamp_us[previous], -1),
+        previous_expert=previous_expert,
         object_velocity=velocity[:, 0],
         speed_limit_mps=speed_limit,
         red_lights=red_lights,
     )
 
 
-def _initial_states(samples: Sequence[Sample]) -> NDArray[np.float64]:
-    pose = np.array([_ego_pose(s) for s in samples]).reshape(-1, 3)
-    velocity = np.array([s.ego.velocity for s in samples]).reshape(-1, 2)
-    acceleration = np.array([s.ego.acceleration for s in samples]).reshape(-1, 2)
-    return initial_state_array(pose, velocity, acceleration)
-
-
-def _expert(samples: Sequence[Sample]) -> NDArray[np.float64]:
-    return np.array([s.ego_future.poses for s in samples]).reshape(-1, 8, 3)
+def _initial_states(frames: Keyframes, rows: NDArray[np.int64]) -> NDArray[np.float64]:
+    return initial_state_array(frames.pose[rows], frames.velocity[rows], frames.acceleration[rows])
 
 
 def evaluate(
@@ -569,7 +495,7 @@ def evaluate(
             record=missing[0],
             got=f"{len(missing)} missing",
         )
-    ordered = _by_place_and_time(dataset, tokens)
+    ordered, part_of = _by_place_and_time(dataset, tokens)
     executor = executor or LocalExecutor()
     if isinstance(executor, LocalExecutor) and executor.workers > 1:
         # at least one chunk per worker, so that a small evaluation still uses them all
@@ -577,8 +503,9 @@ def evaluate(
     chunks = [ordered[start : start + chunk_scenes] for start in range(0, len(ordered), chunk_scenes)]
     job = _ScoringJob(dataset, trajectories, reference, NavsimVersion(version))
     scored: dict[int, TrajectoryScores] = {}
+    items = [(index, chunk, sorted({part_of[t] for t in chunk})) for index, chunk in enumerate(chunks)]
     with progress_bar("score NAVSIM scenes", len(tokens), enabled=progress) as advance:
-        for index, scores in executor.imap_unordered(_score_numbered_chunk, job, list(enumerate(chunks))):
+        for index, scores in executor.imap_unordered(_score_numbered_chunk, job, items):
             scored[index] = scores
             advance(len(chunks[index]))
     # back to the order of ``tokens``: the summary is a mean, and its last digits follow the order
@@ -597,24 +524,27 @@ def evaluate(
     return accumulator
 
 
-def _by_place_and_time(dataset: Dataset, tokens: Sequence[str]) -> list[str]:
+def _by_place_and_time(dataset: Dataset, tokens: Sequence[str]) -> tuple[list[str], dict[str, str]]:
     """``tokens`` grouped by map and log, in time order: a chunk's scenes then share their map
-    regions and their keyframe samples, whatever order the tokens came in (NAVSIM's are hashes)."""
-    wanted = (
+    regions and their keyframe samples, whatever order the tokens came in (NAVSIM's are hashes);
+    and the scene part (:meth:`~cmmi_bench.core.store.Dataset.sample_parts`) of each."""
+    wanted = pl.Series(list(tokens), dtype=pl.String).implode()
+    rows = (
         dataset.scan("samples")
         .select("token", "map_id", "scene_token", "timestamp_us")
-        .filter(pl.col("token").is_in(list(tokens)))
+        .filter(pl.col("token").is_in(wanted))
+        .collect()
+        .sort("map_id", "scene_token", "timestamp_us", "token", nulls_last=True)
     )
-    ordered = (
-        wanted.collect().sort("map_id", "scene_token", "timestamp_us", "token", nulls_last=True)["token"].to_list()
-    )
+    ordered = rows["token"].to_list()
     if len(ordered) < len(tokens):
         known = set(ordered)
         missing = [t for t in tokens if t not in known]
         raise InputError(
             dataset.root, "token", "tokens of samples in the dataset", record=missing[0], got=f"{len(missing)} unknown"
         )
-    return ordered
+    parts = dataset.sample_parts().filter(pl.col("token").is_in(wanted))
+    return ordered, dict(zip(parts["token"].to_list(), parts["part"].to_list()))
 
 
 @dataclass(frozen=True, slots=True)
@@ -627,16 +557,19 @@ class _ScoringJob:
     version: NavsimVersion
 
 
-def _score_numbered_chunk(job: _ScoringJob, numbered: tuple[int, Sequence[str]]) -> tuple[int, TrajectoryScores]:
-    """``(index, scores)`` of the index-th chunk: chunks finish in any order, the accumulator takes them in order."""
-    index, batch = numbered
-    return index, _score_chunk(job, batch)
+def _score_numbered_chunk(
+    job: _ScoringJob, numbered: tuple[int, Sequence[str], Sequence[str]]
+) -> tuple[int, TrajectoryScores]:
+    """``(index, scores)`` of the index-th chunk (its tokens and the scene parts holding them):
+    chunks finish in any order, the accumulator takes them in order."""
+    index, batch, parts = numbered
+    return index, _score_chunk(job, batch, parts)
 
 
-def _score_chunk(job: _ScoringJob, batch: Sequence[str]) -> TrajectoryScores:
+def _score_chunk(job: _ScoringJob, batch: Sequence[str], parts: Sequence[str] | None = None) -> TrajectoryScores:
     """The agent rows of one chunk of scenes (a module-level function: executors' workers import it)."""
     dataset, trajectories, reference, version = job.dataset, job.trajectories, job.reference, job.version
-    inputs = load_inputs(dataset, batch, version)
+    inputs = load_inputs(dataset, batch, version, parts=parts)
     if trajectories is None:
         invalid = [t for t, ok in zip(batch, inputs.expert_valid) if not ok]
         if invalid:

@@ -7,7 +7,10 @@ object store; ``item`` is the task's own argument (a scene id, a chunk of tokens
 
 * :class:`LocalExecutor` -- ``workers=1`` runs the tasks here, in order; more workers run
   them in a ``spawn`` process pool (not ``fork``: polars and torch start thread pools, and
-  a forked child can deadlock on their locks).
+  a forked child can deadlock on their locks). The workers are the parallelism: each one's
+  math libraries start with one thread (:data:`WORKER_THREAD_VARIABLES`, unless the
+  environment sets them), as BLAS threads on top of the workers only contend for the same
+  cores (OpenBLAS threads spin while they wait).
 * :class:`RayExecutor` -- one Ray task per item, on the cluster at ``address`` (``None``:
   the cluster ``RAY_ADDRESS`` names, else a local instance started for the call and shut
   down after it). An instance this process has already started (``ray.init``) is reused and
@@ -32,6 +35,7 @@ LocalExecutor(workers=2)
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import logging
 import multiprocessing
@@ -50,6 +54,8 @@ R = TypeVar("R")
 
 #: Tasks kept in flight per worker (per Ray CPU): enough to hide scheduling gaps, few enough for memory.
 IN_FLIGHT_PER_WORKER = 2
+#: Thread-count variables of the math libraries, set to 1 for local worker processes unless already set.
+WORKER_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 #: Seconds a Ray cluster's address may take to accept a TCP connection before it counts as unreachable.
 CONNECT_TIMEOUT_S = 5.0
 _END = object()  # the end of a queue of items (an item may be None)
@@ -104,10 +110,11 @@ class LocalExecutor:
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             pending: set[Future[R]] = set()
             queue = iter(items)
-            for item in queue:
-                pending.add(pool.submit(fn, shared, item))
-                if len(pending) >= IN_FLIGHT_PER_WORKER * self.workers:
-                    break
+            with _single_threaded_children():  # the pool spawns its workers as the first tasks go in
+                for item in queue:
+                    pending.add(pool.submit(fn, shared, item))
+                    if len(pending) >= IN_FLIGHT_PER_WORKER * self.workers:
+                        break
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for future in finished:
@@ -120,6 +127,18 @@ class LocalExecutor:
         if self.workers <= 1:
             return [fn(shared, item) for item in items]
         return _in_order(self, fn, shared, items)
+
+
+@contextlib.contextmanager
+def _single_threaded_children() -> Iterator[None]:
+    """:data:`WORKER_THREAD_VARIABLES` not set in the environment are 1 for the processes started inside."""
+    unset = [name for name in WORKER_THREAD_VARIABLES if name not in os.environ]
+    os.environ.update(dict.fromkeys(unset, "1"))
+    try:
+        yield
+    finally:
+        for name in unset:
+            os.environ.pop(name, None)
 
 
 def _ray() -> Any:

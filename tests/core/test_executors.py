@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import operator
+import os
 import sys
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from typer.testing import CliRunner
 from cmmi_bench.cli.app import app
 from cmmi_bench.core.conversion import convert
 from cmmi_bench.core.errors import MissingExtra
-from cmmi_bench.core.executors import LocalExecutor, RayExecutor
+from cmmi_bench.core.executors import WORKER_THREAD_VARIABLES, LocalExecutor, RayExecutor
 from cmmi_bench.core.store import MANIFEST_FILE, DatasetWriter
 from cmmi_bench.metrics.navsim.dataset import evaluate
 from cmmi_bench.metrics.protocols import NavsimVersion
@@ -149,3 +150,13 @@ def test_ray_missing_is_reported_before_anything_is_written(tmp_path, monkeypatc
     done = CliRunner().invoke(app, ["convert", "synthetic", str(tmp_path / "x"), "--scenes", "1", "--executor", "ray"])
     assert isinstance(done.exception, MissingExtra)  # main() turns it into exit code 2
     assert not (tmp_path / "x").exists()
+
+
+def test_local_workers_start_with_one_math_thread_unless_the_environment_says(monkeypatch):
+    for name in WORKER_THREAD_VARIABLES:
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    seen = LocalExecutor(2).map(os.getenv, "OPENBLAS_NUM_THREADS", ["unset", "unset"])
+    assert seen == ["1", "1"]
+    assert LocalExecutor(2).map(os.getenv, "MKL_NUM_THREADS", ["unset"]) == ["3"]  # the user's choice stays
+    assert "OPENBLAS_NUM_THREADS" not in os.environ  # this process's environment is left as it was

@@ -121,6 +121,13 @@ class DrivableMap:
         return inside.reshape(points.shape[:-1])
 
 
+def _codes(layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
+    """Lookup table: which layer codes are among ``layers``."""
+    table = np.zeros(len(DrivableLayer), dtype=bool)
+    table[[_LAYER_CODE[v] for v in layers]] = True
+    return table
+
+
 @dataclass(frozen=True, slots=True)
 class EgoAreas:
     """Per-state ego-area flags, each (B, P, T) bool (``EgoAreaIndex``)."""
@@ -141,28 +148,26 @@ def ego_areas(corners: NDArray[np.float64], drivable: DrivableMap) -> EgoAreas:
     shape = corners.shape[:-2]
     n_boxes = int(np.prod(shape))
     point_idx, poly_idx = drivable._pairs(corners, list(DrivableLayer))
-    box, corner = point_idx // 5, point_idx % 5
+    is_corner = point_idx % 5 != Corner.CENTER  # points are (box, corner) in row-major order
     layer = drivable.layer[poly_idx]
-    is_corner = corner != Corner.CENTER
 
-    area = is_corner & np.isin(layer, [_LAYER_CODE[v] for v in DRIVABLE_AREA_LAYERS])
-    covered = np.zeros((n_boxes, 4), dtype=bool)
-    covered[box[area], corner[area]] = True
+    area = is_corner & _codes(DRIVABLE_AREA_LAYERS)[layer]
+    covered = np.zeros(n_boxes * 5, dtype=bool)
+    covered[point_idx[area]] = True
     # The stubs type a reduction over one axis as "scalar or array"; over axis 1 of (n_boxes, 4) it is (n_boxes,).
-    non_drivable = ~cast(NDArray[np.bool_], covered.all(axis=1))
+    non_drivable = ~cast(NDArray[np.bool_], covered.reshape(n_boxes, 5)[:, : Corner.CENTER].all(axis=1))
 
-    lane = is_corner & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS])
+    is_lane = _codes(LANE_LAYERS)[layer]
+    lane = is_corner & is_lane
     # corners per (box, lane polygon) pair
-    key, corners_in_lane = np.unique(box[lane] * len(drivable.layer) + poly_idx[lane], return_counts=True)
+    key, corners_in_lane = np.unique(point_idx[lane] // 5 * len(drivable.layer) + poly_idx[lane], return_counts=True)
     key_box = key // max(len(drivable.layer), 1)
     lanes_touched = np.bincount(key_box, minlength=n_boxes)
     one_lane_holds_all = np.zeros(n_boxes, dtype=bool)
     one_lane_holds_all[key_box[corners_in_lane == 4]] = True
     multiple_lanes = (lanes_touched > 1) & ~one_lane_holds_all
 
-    route = (
-        (corner == Corner.CENTER) & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS]) & drivable.on_route[poly_idx]
-    )
+    route = ~is_corner & is_lane & drivable.on_route[poly_idx]
     on_route = np.zeros(n_boxes, dtype=bool)
-    on_route[box[route]] = True
+    on_route[point_idx[route] // 5] = True
     return EgoAreas(multiple_lanes.reshape(shape), non_drivable.reshape(shape), (~on_route).reshape(shape))

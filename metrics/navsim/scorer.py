@@ -61,6 +61,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import shapely
@@ -108,6 +109,7 @@ PROGRESS_THRESHOLD_M = 5.0  # progress_distance_threshold (v1.1 and v2)
 LK_DEVIATION_M = 0.5
 LK_STEPS = int(np.ceil(2.0 / STEP_S))
 _CANDIDATES_PER_TEST = 50_000  # box pairs per vectorised separating-axis test (memory bound)
+_NEAR_MARGIN_M = 1.0  # slack of the pre-test that picks the (scene, proposal, object) triples worth testing
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,9 +186,13 @@ def _contacts(
     """All (scene, proposal, object) contacts of ego boxes (B, P, 5), the i-th tested against ``frames[i]``.
 
     A bounding-circle test picks the candidates; the exact rectangle test decides them in
-    batches (shapely ``intersects``: touching counts).
+    batches (shapely ``intersects``: touching counts). Only the (scene, proposal, object)
+    triples that come near at all are tested: those whose ego centres (over every test) and
+    object centres (over the frames tested) have bounding boxes within the largest reach of
+    each other, and a metre more against rounding.
     """
     half_diagonal = np.hypot(observation.boxes[..., 3], observation.boxes[..., 4]) / 2
+    bi, pi, ni = _near_triples(ego_boxes, frames, observation, half_diagonal)
     found: list[tuple[NDArray[np.int64], ...]] = [tuple(np.zeros(0, dtype=np.int64) for _ in range(5))]
     pending: list[tuple[NDArray[np.int64], ...]] = []
     pending_boxes: list[NDArray[np.float64]] = []
@@ -200,18 +206,62 @@ def _contacts(
         pending.clear()
         pending_boxes.clear()
 
+    # flat row indices of the triples' ego boxes and, at frame 0, their objects' boxes
+    num_frames, n = observation.boxes.shape[1:3]
+    ego_row = bi * (ego_boxes[0].shape[1] if ego_boxes else 0) + pi
+    object_row = bi * (num_frames * n) + ni
+    object_boxes = observation.boxes.reshape(-1, 5)
+    object_half_diagonal, object_present = half_diagonal.reshape(-1), observation.present.reshape(-1)
     for order, (ego, frame) in enumerate(zip(ego_boxes, frames)):
-        boxes = observation.boxes[:, frame]
-        reach = np.hypot(ego[:, :, None, 3], ego[:, :, None, 4]) / 2 + half_diagonal[:, frame, None, :] + 1e-6
-        gap2 = (ego[:, :, None, 0] - boxes[:, None, :, 0]) ** 2 + (ego[:, :, None, 1] - boxes[:, None, :, 1]) ** 2
-        bi, pi, ni = np.nonzero((gap2 <= reach**2) & observation.present[:, frame, None, :])
-        pending.append((bi, pi, ni, np.full(len(bi), frame), np.full(len(bi), order)))
-        pending_boxes.append(ego[bi, pi])
+        near = ego.reshape(-1, 5)[ego_row]
+        row = object_row + frame * n
+        boxes = object_boxes[row]
+        reach = np.hypot(near[:, 3], near[:, 4]) / 2 + object_half_diagonal[row] + 1e-6
+        gap2 = (near[:, 0] - boxes[:, 0]) ** 2 + (near[:, 1] - boxes[:, 1]) ** 2
+        hit = np.flatnonzero((gap2 <= reach**2) & object_present[row])
+        pending.append((bi[hit], pi[hit], ni[hit], np.full(len(hit), frame), np.full(len(hit), order)))
+        pending_boxes.append(near[hit])
         if sum(len(part[0]) for part in pending) >= _CANDIDATES_PER_TEST:
             decide()
     decide()
-    bi, pi, ni, fi, oi = (np.concatenate(column) for column in zip(*found))
-    return _Events(bi, pi, ni, np.asarray(steps, dtype=np.int64)[oi], fi, oi)
+    scene, proposal, obj, frame_of, order_of = (np.concatenate(column) for column in zip(*found))
+    return _Events(scene, proposal, obj, np.asarray(steps, dtype=np.int64)[order_of], frame_of, order_of)
+
+
+def _near_triples(
+    ego_boxes: list[NDArray[np.float64]],
+    frames: list[int],
+    observation: Observation,
+    half_diagonal: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at some test."""
+    b, p = ego_boxes[0].shape[:2] if ego_boxes else (0, 0)
+    n = observation.boxes.shape[2]
+    if not ego_boxes or n == 0:
+        return tuple(np.zeros(0, dtype=np.int64) for _ in range(3))  # type: ignore[return-value]
+    ego_lo = np.full((b, p, 2), np.inf)
+    ego_hi = np.full((b, p, 2), -np.inf)
+    ego_reach = np.zeros((b, p))
+    for ego in ego_boxes:
+        ego_lo = np.fmin(ego_lo, ego[..., :2])
+        ego_hi = np.fmax(ego_hi, ego[..., :2])
+        ego_reach = np.fmax(ego_reach, np.hypot(ego[..., 3], ego[..., 4]) / 2)
+    tested = np.unique(np.asarray(frames, dtype=np.int64))
+    present = observation.present[:, tested]  # (B, F, N)
+    centres = observation.boxes[:, tested, :, :2]
+    object_lo = np.where(present[..., None], centres, np.inf).min(axis=1)  # (B, N, 2)
+    object_hi = np.where(present[..., None], centres, -np.inf).max(axis=1)
+    object_reach = np.where(present, half_diagonal[:, tested], 0.0).max(axis=1)  # (B, N)
+    gap = np.maximum(
+        np.maximum(object_lo[:, None] - ego_hi[:, :, None], ego_lo[:, :, None] - object_hi[:, None]), 0.0
+    )  # (B, P, N, 2); NaN where the object is never present or an ego coordinate is NaN
+    limit = ego_reach[:, :, None] + object_reach[:, None, :] + _NEAR_MARGIN_M
+    # the stubs type a reduction over one axis as "scalar or array"; over frames of (B, F, N) it is (B, N)
+    ever_present = cast(NDArray[np.bool_], present.any(axis=1))
+    with np.errstate(invalid="ignore"):
+        near = ~((gap[..., 0] ** 2 + gap[..., 1] ** 2) > limit**2) & ever_present[:, None, :]
+    bi, pi, ni = np.nonzero(near)
+    return bi, pi, ni
 
 
 def _ego_boxes(

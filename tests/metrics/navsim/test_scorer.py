@@ -351,3 +351,38 @@ def test_history_comfort_with_histories_of_different_lengths():
     history[0, 0] = np.nan  # scene 0 has 14 history states, scene 1 has 15
     history[1, :, 5] = -6.0  # scene 1's logged ego braked hard
     assert history_comfort(sim, history).tolist() == [[1.0], [0.0]]
+
+
+def test_contacts_are_every_box_pair_that_meets():
+    # egos drifting a few metres among objects scattered over 60 m, 3 scenes: every
+    # (scene, proposal, object, test) combination checked with the exact rectangle test
+    from cmmi_bench.metrics.navsim.geometry import rectangles_intersect
+    from cmmi_bench.metrics.navsim.scorer import _contacts
+
+    rng = np.random.default_rng(5)
+    b, p, n, frames, orders = 3, 4, 40, 12, 30
+    centres = rng.uniform(-30, 30, (b, 1, n, 2)) + rng.normal(0, 0.3, (b, frames, n, 2))
+    sizes = np.broadcast_to(rng.uniform(0.5, 6, (b, 1, n, 2)), (b, frames, n, 2))
+    boxes = np.concatenate([centres, rng.uniform(-3, 3, (b, frames, n, 1)), sizes], axis=-1)
+    boxes[0, :, 0, :2] = np.nan  # an object without a position
+    present = rng.uniform(size=(b, frames, n)) < 0.8
+    observation = Observation(boxes, present, np.ones((b, n), bool), np.zeros((b, n)), np.zeros((b, n)))
+    start, drift = rng.uniform(-25, 25, (b, p, 2)), rng.uniform(-0.2, 0.2, (b, p, 2))
+    tests = [(int(rng.integers(0, frames)), order // 2) for order in range(orders)]
+    ego = [
+        np.concatenate([start + order * drift, rng.uniform(-3, 3, (b, p, 1)), np.full((b, p, 2), [5.0, 2.0])], axis=-1)
+        for order in range(orders)
+    ]
+    ego[3][1, 2, :2] = np.nan
+    events = _contacts(ego, [f for f, _ in tests], [s for _, s in tests], observation)
+    found = set(zip(events.scene.tolist(), events.proposal.tolist(), events.obj.tolist(), events.order.tolist()))
+    expected = set()
+    for order, (frame, _) in enumerate(tests):
+        for i in range(b):
+            for j in range(p):
+                for k in range(n):
+                    meets = rectangles_intersect(ego[order][i, j][None], boxes[i, frame, k][None])[0]
+                    finite = np.isfinite(ego[order][i, j, :2]).all() and np.isfinite(boxes[i, frame, k, :2]).all()
+                    if present[i, frame, k] and meets and finite:  # positions unknown meet nothing
+                        expected.add((i, j, k, order))
+    assert found == expected and len(expected) > 10

@@ -4,6 +4,8 @@
   (oriented boxes) are shapely/GEOS ``intersects``: touching counts as intersecting. Both
   are the separating-axis test: two convex sets are disjoint exactly when their projections
   onto some edge normal of either are disjoint.
+* :func:`farther_than` is ``shapely.distance(line, point) > limit``, decided in NumPy where
+  the distance is clearly on one side of the limit and by GEOS where it is not.
 * :func:`relative_angle` is nuPlan ``get_agent_relative_angle``
   (``nuplan/planning/simulation/observation/idm/utils.py``): ``arccos`` of the dot product of
   the ego heading and the unit vector to the agent, *unclipped*, so a coincident point gives
@@ -17,12 +19,22 @@ Examples
 [True, False]
 >>> round(float(np.degrees(relative_angle(np.array([0.0, 0.0, 0.0]), np.array([0.0, 1.0])))), 6)
 90.0
+>>> import shapely
+>>> line = np.array([shapely.LineString([(0, 0), (10, 0)])])
+>>> farther_than(line, np.array([[[5.0, 0.4], [5.0, 0.5], [5.0, 0.6], [10.5, 0.0]]]), 0.5).tolist()
+[[False, False, True, False]]
 """
 
 from __future__ import annotations
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
+
+#: Where NumPy's point-to-line distance is this close to the limit (m, at least; more for
+#: coordinates far from the origin, :data:`_UNSURE_PER_M` of the largest), GEOS decides.
+_UNSURE_M = 1e-6
+_UNSURE_PER_M = 1e-9
 
 
 def _edge_normals(polygon: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -76,3 +88,39 @@ def relative_angle(pose: NDArray[np.float64], point: NDArray[np.float64]) -> NDA
         dot = np.cos(pose[..., 2]) * unit[..., 0] + np.sin(pose[..., 2]) * unit[..., 1]
         angle: NDArray[np.float64] = np.arccos(dot)
         return angle
+
+
+def farther_than(lines: NDArray[np.object_], points: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
+    """Whether each point is farther than ``limit`` from its scene's line: ``shapely.distance(line, point) > limit``.
+
+    ``lines`` (B,) LineStrings, ``points`` (B, ..., 2); returns (B, ...) bool. The distance to
+    each segment is computed here for all points at once; where it is within rounding of
+    ``limit`` (or not a number: NaN points, missing lines) GEOS answers, so the result is
+    GEOS's whatever the rounding here.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    b = len(lines)
+    flat = points.reshape(b, -1, 2)
+    coords, owner = shapely.get_coordinates(lines, return_index=True)
+    same = owner[1:] == owner[:-1]
+    start, end, segment_line = coords[:-1][same], coords[1:][same], owner[:-1][same]
+    count = np.bincount(segment_line, minlength=b)
+    first = np.cumsum(count) - count
+    nearest = np.full(flat.shape[:2], np.nan)
+    for k in range(int(count.max()) if len(count) else 0):  # the k-th segment of every line that has one
+        rows = np.flatnonzero(count > k)
+        a, edge = start[first[rows] + k], end[first[rows] + k] - start[first[rows] + k]
+        offset = flat[rows] - a[:, None]
+        length2 = (edge * edge).sum(axis=-1)[:, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            along = np.clip((offset * edge[:, None]).sum(axis=-1) / length2, 0.0, 1.0)
+        along = np.where(length2 > 0, along, 0.0)
+        gap = offset - along[..., None] * edge[:, None]
+        nearest[rows] = np.fmin(nearest[rows], np.hypot(gap[..., 0], gap[..., 1]))
+    scale = max(1.0, float(np.abs(coords).max()) if len(coords) else 1.0, float(np.nanmax(np.abs(flat), initial=1.0)))
+    unsure = ~(np.abs(nearest - limit) > max(_UNSURE_M, _UNSURE_PER_M * scale))
+    out = nearest > limit
+    scene, point = np.nonzero(unsure)
+    if len(scene):
+        out[scene, point] = shapely.distance(lines[scene], shapely.points(flat[scene, point])) > limit
+    return out.reshape(points.shape[:-1])

@@ -70,7 +70,7 @@ from numpy.typing import NDArray
 from cmmi_bench.metrics.navsim.comfort import ComfortRules, comfortable, extended_comfort
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap, EgoAreas, ego_areas
 from cmmi_bench.metrics.navsim.footprint import PACIFICA, Corner, VehicleParameters, box_corners, ego_corners
-from cmmi_bench.metrics.navsim.geometry import convex_intersects, rectangles_intersect, relative_angle
+from cmmi_bench.metrics.navsim.geometry import convex_intersects, farther_than, rectangles_intersect, relative_angle
 from cmmi_bench.metrics.navsim.observation import Observation, overlapping_at_start
 from cmmi_bench.metrics.navsim.scene_index import SceneIndex
 from cmmi_bench.metrics.navsim.state import NUM_STATES, STEP_S, StateIndex
@@ -429,8 +429,7 @@ def lane_keeping(
     centres: NDArray[np.float64], centerlines: NDArray[np.object_], in_intersection: NDArray[np.bool_]
 ) -> NDArray[np.float64]:
     """LK (B, P) from centres (B, P, 41, 2) and whether each centre is inside an intersection."""
-    deviation = shapely.distance(centerlines[:, None, None], shapely.points(centres))
-    exceeds = deviation > LK_DEVIATION_M
+    exceeds = farther_than(centerlines, centres, LK_DEVIATION_M)
     count = np.zeros(centres.shape[:2], dtype=np.int64)
     failed = np.zeros(centres.shape[:2], dtype=bool)
     for step in range(centres.shape[2]):

@@ -462,12 +462,19 @@ def _leaders(
     b, num_paths, num_policies = ego_progress.shape
     object_boxes = observation.boxes[:, step].reshape(-1, 5)
     present = np.flatnonzero(observation.present[:, step].reshape(-1))
-    objects = np.full(len(object_boxes), None, dtype=object)
-    objects[present] = _polygons(object_boxes[present])
-    obstacles = np.concatenate([objects, light_polygons])
-    valid = np.flatnonzero(~shapely.is_missing(obstacles))
-    hit_obstacle, hit_corridor = corridor_index.query(shapely.bounds(obstacles[valid]), obstacle_scene[valid])
+    # the objects' bounds from their corners (a box polygon's bounds are its corners' extremes;
+    # GEOS's where a corner is not finite), polygons only for those some corridor's bounds meet
+    corners = box_corners(object_boxes[present])
+    object_bounds = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
+    odd = ~np.isfinite(corners).all(axis=(1, 2))
+    object_bounds[odd] = shapely.bounds(_polygons(object_boxes[present[odd]]))
+    valid = np.concatenate([present, len(object_boxes) + np.arange(len(light_polygons))])
+    bounds = np.concatenate([object_bounds, shapely.bounds(light_polygons).reshape(-1, 4)])
+    hit_obstacle, hit_corridor = corridor_index.query(bounds, obstacle_scene[valid])
     hit_obstacle = valid[hit_obstacle]
+    obstacles = np.concatenate([np.full(len(object_boxes), None, dtype=object), light_polygons])
+    wanted = np.unique(hit_obstacle[hit_obstacle < len(object_boxes)])
+    obstacles[wanted] = _polygons(object_boxes[wanted])
     meets = shapely.intersects(corridors[hit_corridor], obstacles[hit_obstacle])
     hit_obstacle, hit_corridor = hit_obstacle[meets], hit_corridor[meets]
     scene, path = np.divmod(hit_corridor, num_paths)

@@ -100,6 +100,8 @@ def farther_than(lines: NDArray[np.object_], points: NDArray[np.float64], limit:
     """
     points = np.asarray(points, dtype=np.float64)
     b = len(lines)
+    if points.size == 0:
+        return np.zeros(points.shape[:-1], dtype=bool)
     flat = points.reshape(b, -1, 2)
     coords, owner = shapely.get_coordinates(lines, return_index=True)
     same = owner[1:] == owner[:-1]

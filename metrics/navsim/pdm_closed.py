@@ -32,7 +32,8 @@ A vectorised re-implementation of ``PDMClosedPlanner`` as NAVSIM's metric cache 
    [-decel_max, accel_max], speed not clipped.
 5. The 15 proposals are simulated and scored with the same scorer and version as the
    agent (:func:`~cmmi_bench.metrics.navsim.scorer.score_proposals`) against the forecast
-   observation; the first best-scored proposal is the reference (``np.argmax``).
+   observation; the first best-scored proposal is the reference (``np.argmax``). Proposals
+   that cannot be it (bounded by their score with TTC and LK at 1) are not scored to the end.
 
 Known differences from the official planner
     * The corridor starts and ends exactly at the ego's progress and ``+ reach``
@@ -145,7 +146,8 @@ class PDMClosedPlan:
     poses : (B, 41, 3) the chosen proposal's x, y, heading at 0.0 ... 4.0 s, global frame
         (rear axle), the ``reference`` of :func:`~cmmi_bench.metrics.navsim.pipeline.score_trajectories`.
     proposals : (B, P, 41, 3) every proposal, same frame.
-    scores : (B, P) the proposals' scores.
+    scores : (B, P) the proposals' scores; NaN for those that cannot be the best, which are not
+        scored to the end (``score_proposals(..., contenders_only=True)``).
     best : (B,) index of the chosen proposal.
     """
 
@@ -564,7 +566,7 @@ def plan_pdm_closed(
         red_lights,
         scenes.history if version is NavsimVersion.V2 else None,
     )
-    scores = score_proposals(simulate(inputs.initial_states, proposals), planner_scenes, version).score
-    best = np.argmax(scores, axis=1)
+    scored = score_proposals(simulate(inputs.initial_states, proposals), planner_scenes, version, contenders_only=True)
+    scores, best = scored.score, scored.best()
     poses = np.take_along_axis(proposals, best[:, None, None, None], axis=1)[:, 0]
     return PDMClosedPlan(poses, proposals, scores, best)

@@ -153,11 +153,22 @@ class SceneBatch:
 
 @dataclass(frozen=True, slots=True)
 class ProposalScores:
-    """Scores of every proposal: ``sub_scores[column]`` and ``score``, each (B, P) fractions."""
+    """Scores of every proposal: ``sub_scores[column]`` and ``score``, each (B, P) fractions.
+
+    ``contender`` (B, P): the proposals scored to the end (all, unless :func:`score_proposals`
+    was asked for contenders only; the others have NaN scores).
+    """
 
     version: NavsimVersion
     sub_scores: Mapping[str, NDArray[np.float64]]
     score: NDArray[np.float64]
+    contender: NDArray[np.bool_]
+
+    def best(self) -> NDArray[np.int64]:
+        """(B,) each scene's best proposal: the first of the highest scores (``np.argmax``), among
+        the proposals scored to the end (all but those :func:`score_proposals` left out as no contenders)."""
+        best: NDArray[np.int64] = np.argmax(np.where(self.contender, self.score, -np.inf), axis=1)
+        return best
 
     def proposal(self, index: int) -> dict[str, NDArray[np.float64]]:
         """(B,) arrays of one proposal, the sub-scores plus ``score``."""
@@ -181,9 +192,14 @@ class _Events:
 
 
 def _contacts(
-    ego_boxes: list[NDArray[np.float64]], frames: list[int], steps: list[int], observation: Observation
+    ego_boxes: list[NDArray[np.float64]],
+    frames: list[int],
+    steps: list[int],
+    observation: Observation,
+    proposals: NDArray[np.bool_] | None = None,
 ) -> _Events:
-    """All (scene, proposal, object) contacts of ego boxes (B, P, 5), the i-th tested against ``frames[i]``.
+    """All (scene, proposal, object) contacts of ego boxes (B, P, 5), the i-th tested against
+    ``frames[i]``; of the proposals flagged in ``proposals`` (B, P) only, if given.
 
     A bounding-circle test picks the candidates; the exact rectangle test decides them in
     batches (shapely ``intersects``: touching counts). Only the (scene, proposal, object)
@@ -192,7 +208,7 @@ def _contacts(
     each other, and a metre more against rounding.
     """
     half_diagonal = np.hypot(observation.boxes[..., 3], observation.boxes[..., 4]) / 2
-    bi, pi, ni = _near_triples(ego_boxes, frames, observation, half_diagonal)
+    bi, pi, ni = _near_triples(ego_boxes, frames, observation, half_diagonal, proposals)
     found: list[tuple[NDArray[np.int64], ...]] = [tuple(np.zeros(0, dtype=np.int64) for _ in range(5))]
     pending: list[tuple[NDArray[np.int64], ...]] = []
     pending_boxes: list[NDArray[np.float64]] = []
@@ -233,8 +249,10 @@ def _near_triples(
     frames: list[int],
     observation: Observation,
     half_diagonal: NDArray[np.float64],
+    proposals: NDArray[np.bool_] | None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-    """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at some test."""
+    """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at
+    some test, of the proposals flagged in ``proposals`` (B, P) only if given."""
     b, p = ego_boxes[0].shape[:2] if ego_boxes else (0, 0)
     n = observation.boxes.shape[2]
     if not ego_boxes or n == 0:
@@ -260,6 +278,8 @@ def _near_triples(
     ever_present = cast(NDArray[np.bool_], present.any(axis=1))
     with np.errstate(invalid="ignore"):
         near = ~((gap[..., 0] ** 2 + gap[..., 1] ** 2) > limit**2) & ever_present[:, None, :]
+    if proposals is not None:
+        near &= proposals[:, :, None]
     bi, pi, ni = np.nonzero(near)
     return bi, pi, ni
 
@@ -370,8 +390,12 @@ def time_to_collision(
     observation: Observation,
     last_step: int,
     vehicle: VehicleParameters = PACIFICA,
+    proposals: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float64]:
-    """TTC (B, P) in {0, 1}, evaluated for t = 0 .. ``last_step``; arguments as :func:`no_at_fault_collision`."""
+    """TTC (B, P) in {0, 1}, evaluated for t = 0 .. ``last_step``; arguments as :func:`no_at_fault_collision`.
+
+    ``proposals`` (B, P): evaluate these only (the others are NaN).
+    """
     b, p = states.shape[:2]
     speed = np.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])
     heading = states[..., StateIndex.HEADING]
@@ -385,7 +409,7 @@ def time_to_collision(
             boxes.append(_ego_boxes(shifted, heading[:, :, t], vehicle))
             frames.append(t + int(offset))
             steps.append(t)
-    events = _contacts(boxes, frames, steps, observation)
+    events = _contacts(boxes, frames, steps, observation, proposals)
     moving = (
         speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED
     )  # slow steps are skipped, not ignored
@@ -401,6 +425,8 @@ def time_to_collision(
     violation = (angle < AHEAD_ANGLE) | (risky & ~(angle > BEHIND_ANGLE))
     score = np.ones((b, p))
     score[scene[violation], proposal[violation]] = 0.0
+    if proposals is not None:
+        score[~proposals] = np.nan
     return score
 
 
@@ -426,17 +452,28 @@ def traffic_light_compliance(corners: NDArray[np.float64], red_lights: RedLights
 
 
 def lane_keeping(
-    centres: NDArray[np.float64], centerlines: NDArray[np.object_], in_intersection: NDArray[np.bool_]
+    centres: NDArray[np.float64],
+    centerlines: NDArray[np.object_],
+    in_intersection: NDArray[np.bool_],
+    proposals: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.float64]:
-    """LK (B, P) from centres (B, P, 41, 2) and whether each centre is inside an intersection."""
-    exceeds = farther_than(centerlines, centres, LK_DEVIATION_M)
+    """LK (B, P) from centres (B, P, 41, 2) and whether each centre is inside an intersection.
+
+    ``proposals`` (B, P): evaluate these only (the others are NaN).
+    """
+    if proposals is None:
+        exceeds = farther_than(centerlines, centres, LK_DEVIATION_M)
+    else:
+        scene, proposal = np.nonzero(proposals)
+        exceeds = np.zeros(centres.shape[:3], dtype=bool)
+        exceeds[scene, proposal] = farther_than(centerlines[scene], centres[scene, proposal], LK_DEVIATION_M)
     count = np.zeros(centres.shape[:2], dtype=np.int64)
     failed = np.zeros(centres.shape[:2], dtype=bool)
     for step in range(centres.shape[2]):
         counted = ~in_intersection[..., step]
         count = np.where(counted, np.where(exceeds[..., step], count + 1, 0), count)
         failed |= count >= LK_STEPS
-    return np.where(failed, 0.0, 1.0)
+    return np.where(failed, 0.0, 1.0) if proposals is None else np.where(proposals, np.where(failed, 0.0, 1.0), np.nan)
 
 
 def history_comfort(
@@ -468,6 +505,8 @@ def score_proposals(
     version: NavsimVersion,
     previous_states: NDArray[np.float64] | None = None,
     vehicle: VehicleParameters = PACIFICA,
+    *,
+    contenders_only: bool = False,
 ) -> ProposalScores:
     """Score simulated proposals.
 
@@ -480,6 +519,12 @@ def score_proposals(
     previous_states : (B, P, 41, 11) the same proposals' simulated states of the frame 0.5 s
         earlier (v2 EC), NaN rows where a scene has none; ``None``: EC is NaN everywhere and
         its weight is dropped.
+    contenders_only : score to the end only the proposals that may be their scene's best
+        (:meth:`ProposalScores.best`), for a planner that needs no more. The multipliers, EP
+        and the comfort terms are scored for all; TTC and LK (the costly rest) first for the
+        proposal whose score would be highest with TTC = LK = 1, then for the proposals whose
+        score, so bounded, still reaches that proposal's (before it, or above it). The others
+        cannot be the best: their TTC, LK and score are NaN and ``contender`` is False.
 
     Returns
     -------
@@ -520,16 +565,49 @@ def score_proposals(
         subs[TLC] = traffic_light_compliance(corners, scenes.red_lights)
         multiplier = subs[NC] * subs[DAC] * subs[DDC] * subs[TLC]
     subs[EP] = ego_progress(raw_progress(centres, scenes.centerlines), multiplier, version)
-    subs[TTC] = time_to_collision(states, corners, areas, rear_in_intersection, observation, ttc_last, vehicle)
     if version is NavsimVersion.V1:
         subs[COMFORT] = (
             comfortable(states.reshape(b * p, t, -1), ComfortRules.v1, vehicle).reshape(b, p).astype(np.float64)
         )
     else:
-        subs[LK] = lane_keeping(centres, scenes.centerlines, centre_in_intersection)
         subs[HC] = history_comfort(states, scenes.history, vehicle)
         subs[EC] = two_frame_extended_comfort(states, previous_states)
-    return ProposalScores(version, subs, aggregate(subs, version))
+
+    def costly(proposals: NDArray[np.bool_] | None) -> dict[str, NDArray[np.float64]]:
+        terms = {
+            TTC: time_to_collision(
+                states, corners, areas, rear_in_intersection, observation, ttc_last, vehicle, proposals
+            )
+        }
+        if version is NavsimVersion.V2:
+            terms[LK] = lane_keeping(centres, scenes.centerlines, centre_in_intersection, proposals)
+        return terms
+
+    if not contenders_only:
+        subs |= costly(None)
+        return ProposalScores(version, _in_column_order(subs, version), aggregate(subs, version), np.ones((b, p), bool))
+    # the score is non-decreasing in TTC and LK (products and sums of non-negative terms, rounded
+    # monotonically), so the score with both at 1 bounds it from above
+    bound = aggregate(
+        subs | dict.fromkeys((TTC, LK) if version is NavsimVersion.V2 else (TTC,), np.ones((b, p))), version
+    )
+    lead = np.argmax(bound, axis=1)  # a NaN bound comes first, as it would for the score
+    first = np.zeros((b, p), dtype=bool)
+    first[np.arange(b), lead] = True
+    subs |= costly(first)
+    lead_score = aggregate(subs, version)[np.arange(b), lead][:, None]
+    index = np.arange(p)[None, :]
+    contender = (bound > lead_score) | ((bound == lead_score) & (index < lead[:, None])) | first
+    contender |= np.isnan(bound).any(axis=1, keepdims=True) | np.isnan(lead_score)
+    rest = costly(contender & ~first)
+    for name, values in rest.items():
+        subs[name] = np.where(first, subs[name], values)
+    return ProposalScores(version, _in_column_order(subs, version), aggregate(subs, version), contender)
+
+
+def _in_column_order(subs: Mapping[str, NDArray[np.float64]], version: NavsimVersion) -> dict[str, NDArray[np.float64]]:
+    """The sub-scores in the official CSV order (:data:`SUB_SCORES`)."""
+    return {name: subs[name] for name in SUB_SCORES[version]}
 
 
 def two_frame_extended_comfort(

@@ -7,17 +7,29 @@ Expected values are worked by hand from the official rules (``batch_idm_policy.p
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
+import pytest
 import shapely
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
 from cmmi_bench.core.geometry import quaternion_from_yaw
 from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.scenes import navtest_tokens
 from cmmi_bench.core.schema import EgoState, MapElement, Pose, Sample, TrafficLight, Trajectory
-from cmmi_bench.core.store import DatasetWriter, SourceInfo
-from cmmi_bench.metrics.navsim import DrivableMap, Observation, RedLights, SceneBatch, initial_state_array
+from cmmi_bench.core.store import Dataset, DatasetWriter, SourceInfo
+from cmmi_bench.metrics.navsim import (
+    DrivableMap,
+    Observation,
+    RedLights,
+    SceneBatch,
+    initial_state_array,
+    score_proposals,
+    simulate,
+)
+from cmmi_bench.metrics.navsim.dataset import load_inputs
 from cmmi_bench.metrics.navsim.footprint import PACIFICA
 from cmmi_bench.metrics.navsim.pdm_closed import (
     IDMParameters,
@@ -141,9 +153,12 @@ def test_argmax_picks_the_only_proposals_on_the_road():
         init, _straight_scene(road=(-20.0, -0.2, 150.0, 2.2)), np.zeros((1, 0, 2)), np.array([np.nan])
     )
     plan = plan_pdm_closed(inputs, NavsimVersion.V1)
-    assert plan.scores.shape == (1, 15)
-    assert np.all(plan.scores[0, :10] == 0.0) and np.all(plan.scores[0, 10:] > 0.0)
-    assert int(plan.best[0]) == 14 and plan.scores[0, 14] == plan.scores[0].max()
+    scenes = SceneBatch(forecast_observation(inputs), inputs.scenes.drivable, inputs.scenes.centerlines)
+    every = score_proposals(simulate(init, plan.proposals), scenes, NavsimVersion.V1).score  # all 15 to the end
+    assert np.all(every[0, :10] == 0.0) and np.all(every[0, 10:] > 0.0)
+    assert int(plan.best[0]) == 14 and every[0, 14] == every[0].max()
+    # the planner scored only the proposals that could be the best: here the best alone
+    assert plan.scores.shape == (1, 15) and plan.scores[0, 14] == every[0, 14] and np.isnan(plan.scores[0, :14]).all()
     np.testing.assert_array_equal(plan.poses[0], plan.proposals[0, 14])
 
 
@@ -221,3 +236,39 @@ def test_cli_eval_navsim_plans_pdm_closed_without_reference(tmp_path):
     assert expert.exit_code == 0, expert.output
     summary = json.loads((tmp_path / "out" / "metrics.json").read_text())["summary"]
     assert summary["scenes"] == 11 and np.isfinite(summary["pdms"])
+
+
+@pytest.mark.parametrize("version", [NavsimVersion.V1, NavsimVersion.V2])
+def test_scoring_contenders_only_picks_the_best_of_all(version):
+    # the embedded synthetic dataset's NAVSIM scenes: PDM-Closed's 15 proposals scored to the end
+    # and scored as the planner does, contenders only
+    dataset = Dataset(Path(__file__).resolve().parents[3] / "data_samples" / "synthetic")
+    tokens = navtest_tokens(dataset)
+    data = load_inputs(dataset, tokens, version)
+    inputs = PlannerInputs(
+        data.initial_states, data.scenes, data.object_velocity, data.speed_limit_mps, data.red_lights
+    )
+    observation = forecast_observation(inputs)
+    history = data.scenes.history if version is NavsimVersion.V2 else None
+    scenes = SceneBatch(observation, data.scenes.drivable, data.scenes.centerlines, None, history)
+    states = simulate(inputs.initial_states, generate_proposals(inputs, observation))
+    every = score_proposals(states, scenes, version)
+    some = score_proposals(states, scenes, version, contenders_only=True)
+    np.testing.assert_array_equal(some.best(), np.argmax(every.score, axis=1))
+    np.testing.assert_array_equal(some.score[some.contender], every.score[some.contender])
+    assert np.isnan(some.score[~some.contender]).all() and (~some.contender).any()
+    best = every.score[np.arange(len(tokens)), some.best()]
+    assert (every.score[~some.contender] <= np.repeat(best[:, None], 15, axis=1)[~some.contender]).all()
+    for name in every.sub_scores:  # the terms scored for all are those of the full scoring
+        np.testing.assert_array_equal(some.sub_scores[name][some.contender], every.sub_scores[name][some.contender])
+
+
+def test_equal_proposals_leave_the_first_as_the_only_contender():
+    init = initial_state_array(np.zeros((1, 3)), np.array([[5.0, 0.0]]), np.zeros((1, 2)))
+    inputs = PlannerInputs(init, _straight_scene(), np.zeros((1, 0, 2)), np.array([np.nan]))
+    observation = forecast_observation(inputs)
+    one = generate_proposals(inputs, observation)[:, 4:5]
+    states = simulate(init, np.repeat(one, 15, axis=1))
+    scenes = SceneBatch(observation, inputs.scenes.drivable, inputs.scenes.centerlines)
+    some = score_proposals(states, scenes, NavsimVersion.V1, contenders_only=True)
+    assert some.contender[0].tolist() == [True] + [False] * 14 and int(some.best()[0]) == 0

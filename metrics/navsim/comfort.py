@@ -31,7 +31,6 @@ from typing import cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import savgol_filter
 
 from cmmi_bench.metrics.navsim.footprint import PACIFICA, VehicleParameters
 from cmmi_bench.metrics.navsim.state import STEP_S, StateIndex
@@ -69,9 +68,19 @@ def _times(n: int) -> NDArray[np.float64]:
     return np.arange(0, n).astype(np.float64) * STEP_S
 
 
+def _savgol_filter(signal: NDArray[np.float64], **options: float) -> NDArray[np.float64]:
+    """``scipy.signal.savgol_filter`` along the last axis, imported on first use: importing
+    ``scipy.signal`` takes about a second, which a process that never scores (the main
+    process of a multi-worker evaluation, ``eval navsim-scores``) need not spend."""
+    from scipy.signal import savgol_filter
+
+    filtered: NDArray[np.float64] = savgol_filter(signal, axis=-1, **options)
+    return filtered
+
+
 def _smooth(signal: NDArray[np.float64], window: int, poly: int = 2) -> NDArray[np.float64]:
     smooth: NDArray[np.float64] = np.round(
-        savgol_filter(signal, window_length=min(window, signal.shape[-1]), polyorder=poly, axis=-1), DECIMALS
+        _savgol_filter(signal, window_length=min(window, signal.shape[-1]), polyorder=poly), DECIMALS
     )
     return smooth
 
@@ -80,7 +89,7 @@ def _derivative(signal: NDArray[np.float64], window: int, poly: int, order: int)
     n = signal.shape[-1]
     delta = np.diff(_times(n)).mean()
     derivative: NDArray[np.float64] = np.round(
-        savgol_filter(signal, window_length=min(window, n), polyorder=poly, deriv=order, delta=delta, axis=-1), DECIMALS
+        _savgol_filter(signal, window_length=min(window, n), polyorder=poly, deriv=order, delta=delta), DECIMALS
     )
     return derivative
 

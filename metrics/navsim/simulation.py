@@ -150,16 +150,18 @@ def fit_velocity_curvature(
     direction = np.empty((n, 2 * m))
     direction[:, 0::2] = np.cos(poses[:, :-1, 2])
     direction[:, 1::2] = np.sin(poses[:, :-1, 2])
-    a = np.repeat(direction[..., None] * dt**2, m, axis=2)
+    later = np.repeat(np.triu(np.ones((m, m), dtype=bool), k=1), 2, axis=0)  # a_j for j >= i: no part of displacement i
+    a = np.where(later, 0.0, (direction * dt**2)[..., None])
     a[..., 0] = direction * dt
-    a[:, np.repeat(np.triu(np.ones((m, m), dtype=bool), k=1), 2, axis=0)] = 0.0
     x = _regularised_least_squares(a, params.jerk_penalty * np.broadcast_to(_jerk_penalty_matrix(m), (n, m, m)), xy)
     velocity = _integrate_profile(x[:, 0], x[:, 1:], dt)  # (N, m)
 
     # dheading_i = v_i dt (k0 + sum_{j<i} kr_j dt); unknowns [k0, kr_0 .. kr_{m-2}]
-    c = np.repeat(np.tri(m)[None], n, axis=0)
+    tri = np.tri(m)
+    c = np.empty((n, m, m))
+    c[:, 0, 1:] = tri[0, 1:]
+    c[:, 1:, 1:] = tri[1:, 1:] * (velocity * dt**2)[:, 1:, None]
     c[:, :, 0] = velocity * dt
-    c[:, 1:, 1:] *= (velocity * dt**2)[:, 1:, None]
     penalty = params.curvature_rate_penalty * np.eye(m)
     penalty[0, 0] = params.initial_curvature_penalty
     k = _regularised_least_squares(c, np.broadcast_to(penalty, (n, m, m)), dheading)

@@ -24,6 +24,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -41,6 +42,8 @@ RESULTS_SCHEMA = 2
 FULL_REPEATS, QUICK_REPEATS = 5, 3
 #: The thread pools a case process and its children are pinned by (OpenMP also sizes torch's intra-op pool;
 #: polars runs our evaluators' table work), set before any of those libraries loads.
+#: How often a measured command's process tree memory is sampled (s).
+MEMORY_SAMPLE_S = 0.1
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "POLARS_MAX_THREADS")
 
 T = TypeVar("T")
@@ -309,8 +312,9 @@ def time_command(cmd: list[str], what: str, repeat: int, warmup: int = 1, cwd: P
     ``warmup`` untimed runs come first, with Python's bytecode caches allowed (``PYTHONDONTWRITEBYTECODE``
     removed), so that every timed run finds them, as the second run of an installed tool does. CPU
     seconds are the run's own (``wait4``): on a loaded machine they show what the wall time would be
-    on an idle one. Peak memory is the largest summed resident memory of the command's process tree
-    (its worker processes included), sampled every 0.1 s, or the main process's own peak if larger.
+    on an idle one. Wall seconds end when the process does. Peak memory is the largest summed
+    resident memory of the command's process tree (its worker processes included), sampled every
+    :data:`MEMORY_SAMPLE_S`, or the main process's own peak if larger.
     The command inherits this process's environment, thread pins included. A failing run names
     ``what`` and shows its stderr.
     """
@@ -334,16 +338,23 @@ def measure_command(
 ) -> CommandRun:
     """Run ``cmd`` once to its end, measured as :func:`time_command` describes; a failure names ``what`` and shows its stderr."""
     with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        ended: dict[str, Any] = {}
+        finished = threading.Event()
         start = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env, cwd=cwd)
+
+        def reap() -> None:  # the end is taken when the process ends, not at the next memory sample
+            ended["wait"] = os.wait4(proc.pid, 0)
+            ended["at"] = time.perf_counter()
+            finished.set()
+
+        threading.Thread(target=reap, daemon=True).start()
         tree_peak = 0.0
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
+        while not finished.is_set():
             tree_peak = max(tree_peak, tree_rss_mb(proc.pid))
-            time.sleep(0.1)
-        elapsed = time.perf_counter() - start
+            finished.wait(MEMORY_SAMPLE_S)
+        _, status, usage = ended["wait"]
+        elapsed = ended["at"] - start
         proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here: Popen must not wait for it again
         if proc.returncode != 0:
             err.seek(0)

@@ -13,9 +13,9 @@ then flags, per simulated state (``pdm_scorer.py``):
 * ``oncoming``: the box centre is in no on-route LANE / LANE_CONNECTOR polygon.
 
 Point tests are ``shapely.vectorized.contains`` there, so a point *on* a boundary is not in
-the polygon; here one bounding-box query over all scenes' polygons at once that pairs points
-and polygons of the same scene only (:class:`~.scene_index.SceneIndex`), then
-``shapely.contains_xy`` (same semantics) on prepared polygons.
+the polygon; here :class:`~.polygon_grid.PolygonGrid` answers them for all scenes at once
+with the same semantics (``shapely.contains_xy`` wherever a grid cell does not decide them),
+one grid per set of layers asked for.
 
 Examples
 --------
@@ -39,7 +39,7 @@ import shapely
 from numpy.typing import NDArray
 
 from cmmi_bench.metrics.navsim.footprint import Corner
-from cmmi_bench.metrics.navsim.scene_index import SceneIndex
+from cmmi_bench.metrics.navsim.polygon_grid import PolygonGrid
 
 
 class DrivableLayer(str, Enum):
@@ -74,11 +74,7 @@ class DrivableMap:
     layer: NDArray[np.int64]
     scene: NDArray[np.int64]
     on_route: NDArray[np.bool_]
-    _index: SceneIndex = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        shapely.prepare(self.polygons)
-        object.__setattr__(self, "_index", SceneIndex.build(shapely.bounds(self.polygons), self.scene))
+    _grids: dict[tuple[int, ...], PolygonGrid] = field(init=False, repr=False, compare=False, default_factory=dict)
 
     @classmethod
     def from_polygons(
@@ -96,23 +92,22 @@ class DrivableMap:
         )
 
     def _pairs(
-        self, points: NDArray[np.float64], mask: NDArray[np.bool_]
+        self, points: NDArray[np.float64], layers: Sequence[DrivableLayer]
     ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """(point, polygon) index pairs with the point strictly inside, same scene, polygon in ``mask``."""
+        """(point, polygon) index pairs with the point strictly inside, same scene, polygon of ``layers``.
+
+        ``points`` (B, ..., 2): row b holds points of scene b; point indices are into the flattened points.
+        """
+        codes = tuple(sorted({_LAYER_CODE[DrivableLayer(v)] for v in layers}))
+        grid = self._grids.get(codes)
+        selected = np.flatnonzero(np.isin(self.layer, codes))
+        if grid is None:
+            grid = self._grids[codes] = PolygonGrid.build(self.polygons[selected], self.scene[selected])
         b = points.shape[0]
         flat = points.reshape(-1, 2)
         per_scene = flat.shape[0] // b if b else 0
-        point_scene = np.arange(len(flat)) // max(per_scene, 1)
-        point_idx, poly_idx = self._index.query(
-            np.concatenate([flat, flat], axis=1), point_scene
-        )  # bounding boxes only
-        keep = mask[poly_idx]
-        point_idx, poly_idx = point_idx[keep], poly_idx[keep]
-        inside = shapely.contains_xy(self.polygons[poly_idx], flat[point_idx, 0], flat[point_idx, 1])
-        return point_idx[inside], poly_idx[inside]
-
-    def _layer_mask(self, layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
-        return np.isin(self.layer, [_LAYER_CODE[DrivableLayer(v)] for v in layers])
+        point_idx, poly_idx = grid.inside_pairs(flat, np.arange(len(flat)) // max(per_scene, 1))
+        return point_idx, selected[poly_idx]
 
     def contains(self, points: NDArray[np.float64], layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
         """Whether each point lies strictly inside some polygon of ``layers`` of its scene.
@@ -121,9 +116,16 @@ class DrivableMap:
         """
         points = np.asarray(points, dtype=np.float64)
         inside = np.zeros(int(np.prod(points.shape[:-1])), dtype=bool)
-        point_idx, _ = self._pairs(points, self._layer_mask(layers))
+        point_idx, _ = self._pairs(points, layers)
         inside[point_idx] = True
         return inside.reshape(points.shape[:-1])
+
+
+def _codes(layers: Sequence[DrivableLayer]) -> NDArray[np.bool_]:
+    """Lookup table: which layer codes are among ``layers``."""
+    table = np.zeros(len(DrivableLayer), dtype=bool)
+    table[[_LAYER_CODE[v] for v in layers]] = True
+    return table
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,29 +147,27 @@ def ego_areas(corners: NDArray[np.float64], drivable: DrivableMap) -> EgoAreas:
     """
     shape = corners.shape[:-2]
     n_boxes = int(np.prod(shape))
-    point_idx, poly_idx = drivable._pairs(corners, np.ones(len(drivable.layer), dtype=bool))
-    box, corner = point_idx // 5, point_idx % 5
+    point_idx, poly_idx = drivable._pairs(corners, list(DrivableLayer))
+    is_corner = point_idx % 5 != Corner.CENTER  # points are (box, corner) in row-major order
     layer = drivable.layer[poly_idx]
-    is_corner = corner != Corner.CENTER
 
-    area = is_corner & np.isin(layer, [_LAYER_CODE[v] for v in DRIVABLE_AREA_LAYERS])
-    covered = np.zeros((n_boxes, 4), dtype=bool)
-    covered[box[area], corner[area]] = True
+    area = is_corner & _codes(DRIVABLE_AREA_LAYERS)[layer]
+    covered = np.zeros(n_boxes * 5, dtype=bool)
+    covered[point_idx[area]] = True
     # The stubs type a reduction over one axis as "scalar or array"; over axis 1 of (n_boxes, 4) it is (n_boxes,).
-    non_drivable = ~cast(NDArray[np.bool_], covered.all(axis=1))
+    non_drivable = ~cast(NDArray[np.bool_], covered.reshape(n_boxes, 5)[:, : Corner.CENTER].all(axis=1))
 
-    lane = is_corner & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS])
+    is_lane = _codes(LANE_LAYERS)[layer]
+    lane = is_corner & is_lane
     # corners per (box, lane polygon) pair
-    key, corners_in_lane = np.unique(box[lane] * len(drivable.layer) + poly_idx[lane], return_counts=True)
+    key, corners_in_lane = np.unique(point_idx[lane] // 5 * len(drivable.layer) + poly_idx[lane], return_counts=True)
     key_box = key // max(len(drivable.layer), 1)
     lanes_touched = np.bincount(key_box, minlength=n_boxes)
     one_lane_holds_all = np.zeros(n_boxes, dtype=bool)
     one_lane_holds_all[key_box[corners_in_lane == 4]] = True
     multiple_lanes = (lanes_touched > 1) & ~one_lane_holds_all
 
-    route = (
-        (corner == Corner.CENTER) & np.isin(layer, [_LAYER_CODE[v] for v in LANE_LAYERS]) & drivable.on_route[poly_idx]
-    )
+    route = ~is_corner & is_lane & drivable.on_route[poly_idx]
     on_route = np.zeros(n_boxes, dtype=bool)
-    on_route[box[route]] = True
+    on_route[point_idx[route] // 5] = True
     return EgoAreas(multiple_lanes.reshape(shape), non_drivable.reshape(shape), (~on_route).reshape(shape))

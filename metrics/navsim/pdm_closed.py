@@ -32,7 +32,8 @@ A vectorised re-implementation of ``PDMClosedPlanner`` as NAVSIM's metric cache 
    [-decel_max, accel_max], speed not clipped.
 5. The 15 proposals are simulated and scored with the same scorer and version as the
    agent (:func:`~cmmi_bench.metrics.navsim.scorer.score_proposals`) against the forecast
-   observation; the first best-scored proposal is the reference (``np.argmax``).
+   observation; the first best-scored proposal is the reference (``np.argmax``). Proposals
+   that cannot be it (bounded by their score with TTC and LK at 1) are not scored to the end.
 
 Known differences from the official planner
     * The corridor starts and ends exactly at the ego's progress and ``+ reach``
@@ -146,7 +147,8 @@ class PDMClosedPlan:
     poses : (B, 41, 3) the chosen proposal's x, y, heading at 0.0 ... 4.0 s, global frame
         (rear axle), the ``reference`` of :func:`~cmmi_bench.metrics.navsim.pipeline.score_trajectories`.
     proposals : (B, P, 41, 3) every proposal, same frame.
-    scores : (B, P) the proposals' scores.
+    scores : (B, P) the proposals' scores; NaN for those that cannot be the best, which are not
+        scored to the end (``score_proposals(..., contenders_only=True)``).
     best : (B,) index of the chosen proposal.
     """
 
@@ -464,12 +466,19 @@ def _leaders(
     b, num_paths, num_policies = ego_progress.shape
     object_boxes = observation.boxes[:, step].reshape(-1, 5)
     present = np.flatnonzero(observation.present[:, step].reshape(-1))
-    objects = np.full(len(object_boxes), None, dtype=object)
-    objects[present] = _polygons(object_boxes[present])
-    obstacles = np.concatenate([objects, light_polygons])
-    valid = np.flatnonzero(~shapely.is_missing(obstacles))
-    hit_obstacle, hit_corridor = corridor_index.query(shapely.bounds(obstacles[valid]), obstacle_scene[valid])
+    # the objects' bounds from their corners (a box polygon's bounds are its corners' extremes;
+    # GEOS's where a corner is not finite), polygons only for those some corridor's bounds meet
+    corners = box_corners(object_boxes[present])
+    object_bounds = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
+    odd = ~np.isfinite(corners).all(axis=(1, 2))
+    object_bounds[odd] = shapely.bounds(_polygons(object_boxes[present[odd]]))
+    valid = np.concatenate([present, len(object_boxes) + np.arange(len(light_polygons))])
+    bounds = np.concatenate([object_bounds, shapely.bounds(light_polygons).reshape(-1, 4)])
+    hit_obstacle, hit_corridor = corridor_index.query(bounds, obstacle_scene[valid])
     hit_obstacle = valid[hit_obstacle]
+    obstacles = np.concatenate([np.full(len(object_boxes), None, dtype=object), light_polygons])
+    wanted = np.unique(hit_obstacle[hit_obstacle < len(object_boxes)])
+    obstacles[wanted] = _polygons(object_boxes[wanted])
     meets = shapely.intersects(corridors[hit_corridor], obstacles[hit_obstacle])
     hit_obstacle, hit_corridor = hit_obstacle[meets], hit_corridor[meets]
     scene, path = np.divmod(hit_corridor, num_paths)
@@ -559,7 +568,7 @@ def plan_pdm_closed(
         red_lights,
         scenes.history if version is NavsimVersion.V2 else None,
     )
-    scores = score_proposals(simulate(inputs.initial_states, proposals), planner_scenes, version).score
-    best = np.argmax(scores, axis=1)
+    scored = score_proposals(simulate(inputs.initial_states, proposals), planner_scenes, version, contenders_only=True)
+    scores, best = scored.score, scored.best()
     poses = np.take_along_axis(proposals, best[:, None, None, None], axis=1)[:, 0]
     return PDMClosedPlan(poses, proposals, scores, best)

@@ -46,6 +46,8 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from cmmi_bench.metrics.navsim.scene_index import query_in_blocks
+
 #: Side of a grid cell (m): a quarter of a lane's width or so, so that most points of a
 #: lane are a cell away from its edges.
 CELL_M = 1.0
@@ -158,13 +160,7 @@ class PolygonGrid:
         """
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         point_scene = np.asarray(point_scene, dtype=np.int64)
-        parts = [
-            self._block(points[start : start + QUERY_BLOCK], point_scene[start : start + QUERY_BLOCK], start)
-            for start in range(0, len(points), QUERY_BLOCK)
-        ]
-        if not parts:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        return np.concatenate([p for p, _ in parts]), np.concatenate([g for _, g in parts])
+        return query_in_blocks(self._block, points, point_scene, QUERY_BLOCK)
 
     def _block(
         self, points: NDArray[np.float64], point_scene: NDArray[np.int64], first: int

@@ -33,6 +33,7 @@ Two scenes whose squares coincide: each point meets only its own scene's square.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +43,23 @@ from numpy.typing import NDArray
 MIN_CELL_M = 1.0
 #: Queries looked up at once: bounds the candidate arrays (about 20 candidates per query).
 QUERY_BLOCK = 65_536
+
+#: One block of a query: ``(rows, scene, first)`` -> (query, geometry) index pairs, where the
+#: query indices count from ``first`` (the block's first row in the whole query).
+QueryBlock = Callable[[NDArray[np.float64], NDArray[np.int64], int], tuple[NDArray[np.int64], NDArray[np.int64]]]
+
+
+def query_in_blocks(
+    block: QueryBlock, rows: NDArray[np.float64], scene: NDArray[np.int64], size: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``block`` over ``size`` rows at a time, its index pairs concatenated in row order, so that
+    a query's candidate arrays are bounded by the block and not by the query."""
+    parts = [
+        block(rows[start : start + size], scene[start : start + size], start) for start in range(0, len(rows), size)
+    ]
+    if not parts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    return np.concatenate([q for q, _ in parts]), np.concatenate([g for _, g in parts])
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,13 +117,7 @@ class SceneIndex:
         """
         bounds = np.asarray(bounds, dtype=np.float64).reshape(-1, 4)
         scene = np.asarray(scene, dtype=np.int64)
-        parts = [
-            self._query_block(bounds[start : start + QUERY_BLOCK], scene[start : start + QUERY_BLOCK], start)
-            for start in range(0, len(bounds), QUERY_BLOCK)
-        ]
-        if not parts:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        return np.concatenate([q for q, _ in parts]), np.concatenate([g for _, g in parts])
+        return query_in_blocks(self._query_block, bounds, scene, QUERY_BLOCK)
 
     def _query_block(
         self, bounds: NDArray[np.float64], scene: NDArray[np.int64], first: int

@@ -32,7 +32,10 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
-from collections.abc import Sequence
+import shutil
+import tempfile
+import weakref
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,6 +195,87 @@ def write_run(run_dir: str | Path, info: RunInfo, predictions: Sequence[Predicti
         frame.write_parquet(tmp)
     atomic.write_json(run_dir / RUN_FILE, asdict(info))
     return run_dir
+
+
+class PredictionWriter:
+    """A run folder written as its predictions come, in memory set by :data:`PART_ROWS`, not by the run.
+
+    :meth:`add` collects predictions; every :data:`PART_ROWS` of them are checked
+    (:func:`check_predictions`, tokens unique across the run) and written to a temporary part
+    file beside the run; :meth:`finish` joins the parts into ``predictions.parquet`` (streamed,
+    in order) and writes ``run.json``, as :func:`write_run` does for a list. The part files of a
+    run that fails are removed when the writer is (or on leaving its ``with`` block).
+
+    Examples
+    --------
+    >>> import tempfile, numpy as np
+    >>> run = tempfile.mkdtemp()
+    >>> with PredictionWriter(run) as writer:
+    ...     writer.add([Prediction(f"t{i}", np.zeros((8, 3))) for i in range(3)])
+    ...     _ = writer.finish(RunInfo(model="constant-velocity"))
+    >>> read_predictions(run)["token"].to_list(), writer.rows
+    (['t0', 't1', 't2'], 3)
+    """
+
+    #: Predictions per part file.
+    PART_ROWS = 2048
+
+    def __init__(self, run_dir: str | Path) -> None:
+        self.run_dir = Path(run_dir)
+        self.rows = 0
+        self._pending: list[Prediction] = []
+        self._parts: list[Path] = []
+        self._tokens: set[str] = set()
+        self._folder: Path | None = None
+        self._cleanup: Callable[[], object] | None = None  # a weakref.finalize
+
+    def __enter__(self) -> PredictionWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._discard()
+
+    def add(self, predictions: Sequence[Prediction]) -> None:
+        """Collect predictions; a full part is checked and written at once."""
+        self._pending.extend(predictions)
+        while len(self._pending) >= self.PART_ROWS:
+            self._flush(self._pending[: self.PART_ROWS])
+            self._pending = self._pending[self.PART_ROWS :]
+
+    def finish(self, info: RunInfo) -> Path:
+        """Write ``predictions.parquet`` (every prediction added, in order) then ``run.json``; returns the run folder."""
+        if self._pending or not self._parts:
+            self._flush(self._pending)
+            self._pending = []
+        with atomic.atomic_path(self.run_dir / PREDICTIONS_FILE) as tmp:
+            pl.scan_parquet(self._parts).sink_parquet(tmp)
+        atomic.write_json(self.run_dir / RUN_FILE, asdict(info))
+        self._discard()
+        return self.run_dir
+
+    def _flush(self, predictions: Sequence[Prediction]) -> None:
+        frame = predictions_frame(predictions)
+        check_predictions(frame, self.run_dir / PREDICTIONS_FILE)
+        tokens = frame["token"].to_list()
+        repeated = next((t for t in tokens if t in self._tokens), None)
+        if repeated is not None:
+            raise InputError(
+                self.run_dir / PREDICTIONS_FILE, "token", "unique tokens", record=repeated, got="a duplicate"
+            )
+        self._tokens.update(tokens)
+        if self._folder is None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            self._folder = Path(tempfile.mkdtemp(prefix=".predictions-", dir=self.run_dir))
+            self._cleanup = weakref.finalize(self, shutil.rmtree, self._folder, ignore_errors=True)
+        part = self._folder / f"part-{len(self._parts):06d}.parquet"
+        frame.write_parquet(part)
+        self._parts.append(part)
+        self.rows += frame.height
+
+    def _discard(self) -> None:
+        if self._cleanup is not None:
+            self._cleanup()  # removes the part files, once
+        self._folder, self._cleanup, self._parts = None, None, []
 
 
 def check_predictions(frame: pl.DataFrame, path: str | Path) -> None:

@@ -1,6 +1,7 @@
 """Inference: run a (trained) model over a dataset and write ``RUN/`` in the run format.
 
-``RUN/predictions.parquet`` (through :func:`cmmi_bench.core.predictions.write_run`): per sample the
+``RUN/predictions.parquet`` (through :class:`cmmi_bench.core.predictions.PredictionWriter`, batch
+by batch, in memory bounded whatever the number of samples): per sample the
 trajectory (8, 3), all K candidates (K, 8, 3) with their scores (POTR's exp(-Gamma), or 1 for
 the last denoising state when POTR is off), the detected boxes, and the path of a float16
 (C, H, W) ``.npy`` of BEV segmentation probabilities under ``RUN/bev_seg/``; ``run.json``
@@ -24,7 +25,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr
-from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
+from cmmi_bench.core.predictions import Prediction, PredictionWriter, RunInfo
 from cmmi_bench.core.scenes import navtest_tokens
 from cmmi_bench.models.cmmi import CMMIModel
 from cmmi_bench.models.config import ModelConfig
@@ -95,13 +96,14 @@ def run_model(
         dataset, plan, workers=workers, seed=derived_seed(seed, "loader"), pin_memory=dev.type == "cuda"
     )
     generator = torch.Generator(device=dev).manual_seed(derived_seed(seed, "run"))
-    predictions: list[Prediction] = []
+    writer = PredictionWriter(out)
     started = time.perf_counter()
     has_seg = False
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=stderr, disable=not progress) as bar:
         task = bar.add_task(f"run {spec.model}/{spec.variant}", total=len(dataset))
         for batch in loader:
+            predictions: list[Prediction] = []
             result = model.predict(to_device(batch, dev), generator=generator)
             traj = result.trajectory.double().cpu().numpy()
             cands = result.candidates.double().cpu().numpy()
@@ -117,6 +119,7 @@ def run_model(
                     atomic.write_bytes(out / seg_path, buffer.getvalue())
                 boxes = () if result.boxes is None else to_predicted_boxes(result.boxes, i, config)
                 predictions.append(Prediction(token, traj[i], cands[i], scores[i], boxes, seg_path))
+            writer.add(predictions)
             bar.update(task, advance=len(batch["token"]))
     seconds = time.perf_counter() - started
     info = RunInfo(
@@ -141,10 +144,10 @@ def run_model(
         },
         timings={
             "seconds": seconds,
-            "samples": len(predictions),
-            "samples_per_s": len(predictions) / seconds if seconds > 0 else 0.0,
+            "samples": writer.rows,
+            "samples_per_s": writer.rows / seconds if seconds > 0 else 0.0,
             "torch_threads": torch.get_num_threads(),
         },
         bev_seg=bev_seg_info(config) if has_seg else None,
     )
-    return write_run(out, info, predictions)
+    return writer.finish(info)

@@ -10,6 +10,7 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.predictions import (
     PredictedBox,
     Prediction,
+    PredictionWriter,
     RunInfo,
     frame_to_predictions,
     predictions_frame,
@@ -76,3 +77,46 @@ def test_run_json_records_the_environment(tmp_path):
         ["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=Path(__file__).parent
     ).stdout.strip()
     assert env["git_commit"] == head and isinstance(env["git_dirty"], bool)
+
+
+def _many(n):
+    rng = np.random.default_rng(1)
+    box = PredictedBox((1.0, 2.0, 0.5), (4.0, 2.0, 1.5), 0.3, (1.0, 0.0), "car", 0.9)
+    return [
+        Prediction(f"t{i:03d}", rng.normal(size=(8, 3)), rng.normal(size=(3, 8, 3)), rng.random(3), (box,) * (i % 3))
+        for i in range(n)
+    ]
+
+
+def test_the_streamed_run_equals_the_written_one(tmp_path, monkeypatch):
+    monkeypatch.setattr(PredictionWriter, "PART_ROWS", 7)  # 50 predictions: 8 part files
+    preds = _many(50)
+    write_run(tmp_path / "whole", RunInfo(model="cmmi"), preds)
+    writer = PredictionWriter(tmp_path / "streamed")
+    for start in range(0, 50, 4):
+        writer.add(preds[start : start + 4])
+    writer.finish(RunInfo(model="cmmi"))
+    assert writer.rows == 50
+    assert read_predictions(tmp_path / "streamed").equals(read_predictions(tmp_path / "whole"))
+    assert sorted(p.name for p in (tmp_path / "streamed").iterdir()) == ["predictions.parquet", "run.json"]
+
+
+def test_the_streamed_run_checks_every_part_and_leaves_nothing_when_it_fails(tmp_path, monkeypatch):
+    monkeypatch.setattr(PredictionWriter, "PART_ROWS", 4)
+    preds = _many(10)
+    with pytest.raises(InputError, match="unique tokens"):
+        with PredictionWriter(tmp_path) as writer:
+            writer.add(preds)
+            writer.add(preds[:1])  # a token of the first part again
+            writer.finish(RunInfo(model="cmmi"))
+    assert list(tmp_path.iterdir()) == []
+    writer = PredictionWriter(tmp_path)  # without a with block: the parts go with the writer
+    writer.add(preds)
+    assert len(list(tmp_path.iterdir())) == 1
+    del writer
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_streamed_run_without_predictions(tmp_path):
+    PredictionWriter(tmp_path).finish(RunInfo(model="cmmi"))
+    assert read_predictions(tmp_path).height == 0

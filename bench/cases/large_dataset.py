@@ -1,12 +1,13 @@
-"""Bounded memory on a large input: convert a 20,000-sample synthetic dataset and
-evaluate it (nuScenes open-loop and NAVSIM), each step in its own process, and report each
-step's peak resident memory.
+"""Bounded memory on a large input: convert a 20,000-sample synthetic dataset, run a model on
+every sample and evaluate it (nuScenes open-loop and NAVSIM), each step in its own process, and
+report each step's peak resident memory.
 
-Conversion streams one scene at a time (per-scene part files), the nuScenes open-loop
-evaluator reads the dataset in chunks and the NAVSIM scorer holds one chunk of scenes per
-worker, so none should hold the dataset: the target is a stated ceiling on each step's peak
-RSS, and the quick run (1,000 samples) shows how little it moves with 20 times the data. No
-anchor: this case measures memory, not agreement.
+Conversion streams one scene at a time (per-scene part files), ``run`` (the constant-velocity
+baseline: no checkpoint, and the dataset has no sensors) streams its predictions to part files,
+the nuScenes open-loop evaluator reads the dataset in chunks and the NAVSIM scorer holds one
+chunk of scenes per worker, so none should hold the dataset: the target is a stated ceiling on
+each step's peak RSS, and the quick run (1,000 samples) shows how little it moves with 20 times
+the data. No anchor: this case measures memory, not agreement.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def run(quick: bool) -> CaseResult:
             "--workers",
             "2",
         ],
+        "run": [*cli, "run", "--model", "constant-velocity", "--data", data, "--out", str(root / "run")],
         "eval_nuscenes_plan": [
             *cli,
             "eval",
@@ -84,11 +86,11 @@ def run(quick: bool) -> CaseResult:
     ceilings = {step: NAVSIM_RSS_CEILING_MB if step.startswith("eval_navsim") else RSS_CEILING_MB for step in steps}
     return CaseResult(
         name="large-dataset",
-        description="convert synthetic (no sensors, 2 workers), eval nuscenes-plan (expert, uniad) and eval navsim v2 (expert, PDM-Closed, "
-        "2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
+        description="convert synthetic (no sensors, 2 workers), run constant-velocity on every sample, eval nuscenes-plan (expert, uniad) and "
+        "eval navsim v2 (expert, PDM-Closed, 2 workers) on it: wall seconds and peak RSS of each step's process tree, one run each",
         size=f"{scenes} scenes x {DURATION_S:g} s = {samples:,} samples ({scored:,} open-loop, {navsim_scenes:,} NAVSIM scenes)",
         ours=Timing((sum(t.median_s for t in timings.values()),)),
-        target=f"peak RSS <= {RSS_CEILING_MB:g} MB (convert, nuscenes-plan) and <= {NAVSIM_RSS_CEILING_MB:g} MB (navsim) at 20,000 samples",
+        target=f"peak RSS <= {RSS_CEILING_MB:g} MB (convert, run, nuscenes-plan) and <= {NAVSIM_RSS_CEILING_MB:g} MB (navsim) at 20,000 samples",
         met=all(peaks[step] <= ceilings[step] for step in steps),
         details={
             **{f"{step}_s": round(t.median_s, 1) for step, t in timings.items()},

@@ -95,10 +95,11 @@ MISSING_INPUT = [
 
 
 def test_every_command_taking_an_input_path_is_in_the_missing_input_cases():
-    # every leaf but those without an input path: `convert synthetic` generates its data, `models`
-    # and `bench` take none, and `table` is listed with its --results
+    # every leaf but those without an input path: `convert synthetic` and `results` generate their
+    # data, `models` and `bench` take none, and `table` is listed with its --results
     covered = {tuple(a[: 2 if a[0] in ("convert", "eval", "plot") else 1]) for a in MISSING_INPUT}
-    assert {path for path, _ in LEAVES} - covered == {("convert", "synthetic"), ("models",), ("bench",)}
+    exempt = {("convert", "synthetic"), ("results",), ("models",), ("bench",)}
+    assert {path for path, _ in LEAVES} - covered == exempt
 
 
 @pytest.mark.parametrize("args", MISSING_INPUT, ids=[" ".join(a[:2]) for a in MISSING_INPUT])

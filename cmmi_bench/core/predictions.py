@@ -236,6 +236,7 @@ class PredictionWriter:
     def add(self, predictions: Sequence[Prediction]) -> None:
         """Collect predictions; a full part is checked and written at once."""
         self._pending.extend(predictions)
+        self.rows += len(predictions)  # counted when added: the run's timings read it before finish
         while len(self._pending) >= self.PART_ROWS:
             self._flush(self._pending[: self.PART_ROWS])
             self._pending = self._pending[self.PART_ROWS :]
@@ -269,7 +270,6 @@ class PredictionWriter:
         part = self._folder / f"part-{len(self._parts):06d}.parquet"
         frame.write_parquet(part)
         self._parts.append(part)
-        self.rows += frame.height
 
     def _discard(self) -> None:
         if self._cleanup is not None:

@@ -120,3 +120,14 @@ def test_the_streamed_run_checks_every_part_and_leaves_nothing_when_it_fails(tmp
 def test_a_streamed_run_without_predictions(tmp_path):
     PredictionWriter(tmp_path).finish(RunInfo(model="cmmi"))
     assert read_predictions(tmp_path).height == 0
+
+
+def test_the_writer_counts_every_prediction_added_before_it_finishes(tmp_path):
+    # the run's timings read the count before finish: predictions short of a part count too
+    writer = PredictionWriter(tmp_path / "run")
+    writer.add([Prediction(f"t{i}", np.zeros((8, 3))) for i in range(3)])
+    assert writer.rows == 3
+    writer.add([Prediction("t3", np.zeros((8, 3)))])
+    assert writer.rows == 4
+    writer.finish(RunInfo(model="constant-velocity"))
+    assert writer.rows == 4 and read_predictions(tmp_path / "run").height == 4

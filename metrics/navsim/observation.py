@@ -30,7 +30,7 @@ Examples
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,10 +64,29 @@ class Observation:
     is_agent: NDArray[np.bool_]
     first_heading: NDArray[np.float64]
     first_speed: NDArray[np.float64]
+    _extent: list[NDArray[np.float64]] = field(default_factory=list, init=False, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:
         return int(self.boxes.shape[1])
+
+    def extent(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Where each object is over the frames it is present in, computed once: the (B, N, 2)
+        smallest and largest centre x, y (+inf and -inf if never present, NaN if a present
+        centre is) and the (B, N) largest half diagonal (m)."""
+        if not self._extent:
+            mask = self.present[..., None]
+            centres = self.boxes[..., :2]
+            half_diagonal = np.hypot(self.boxes[..., 3], self.boxes[..., 4]) / 2
+            self._extent.extend(
+                [
+                    np.min(centres, axis=1, where=mask, initial=np.inf),
+                    np.max(centres, axis=1, where=mask, initial=-np.inf),
+                    np.max(half_diagonal, axis=1, where=self.present, initial=0.0),
+                ]
+            )
+        lo, hi, reach = self._extent
+        return lo, hi, reach
 
     def without(self, removed: NDArray[np.bool_]) -> Observation:
         """The observation with the objects flagged in ``removed`` (B, N) absent from all frames."""

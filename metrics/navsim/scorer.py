@@ -61,7 +61,6 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
 import shapely
@@ -208,7 +207,7 @@ def _contacts(
     each other, and a metre more against rounding.
     """
     half_diagonal = np.hypot(observation.boxes[..., 3], observation.boxes[..., 4]) / 2
-    bi, pi, ni = _near_triples(ego_boxes, frames, observation, half_diagonal, proposals)
+    bi, pi, ni = _near_triples(ego_boxes, observation, proposals)
     found: list[tuple[NDArray[np.int64], ...]] = [tuple(np.zeros(0, dtype=np.int64) for _ in range(5))]
     pending: list[tuple[NDArray[np.int64], ...]] = []
     pending_boxes: list[NDArray[np.float64]] = []
@@ -245,11 +244,7 @@ def _contacts(
 
 
 def _near_triples(
-    ego_boxes: list[NDArray[np.float64]],
-    frames: list[int],
-    observation: Observation,
-    half_diagonal: NDArray[np.float64],
-    proposals: NDArray[np.bool_] | None,
+    ego_boxes: list[NDArray[np.float64]], observation: Observation, proposals: NDArray[np.bool_] | None
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at
     some test, of the proposals flagged in ``proposals`` (B, P) only if given."""
@@ -264,18 +259,12 @@ def _near_triples(
         ego_lo = np.fmin(ego_lo, ego[..., :2])
         ego_hi = np.fmax(ego_hi, ego[..., :2])
         ego_reach = np.fmax(ego_reach, np.hypot(ego[..., 3], ego[..., 4]) / 2)
-    tested = np.unique(np.asarray(frames, dtype=np.int64))
-    present = observation.present[:, tested]  # (B, F, N)
-    centres = observation.boxes[:, tested, :, :2]
-    object_lo = np.where(present[..., None], centres, np.inf).min(axis=1)  # (B, N, 2)
-    object_hi = np.where(present[..., None], centres, -np.inf).max(axis=1)
-    object_reach = np.where(present, half_diagonal[:, tested], 0.0).max(axis=1)  # (B, N)
+    object_lo, object_hi, object_reach = observation.extent()  # over all frames: a superset of those tested
     gap = np.maximum(
         np.maximum(object_lo[:, None] - ego_hi[:, :, None], ego_lo[:, :, None] - object_hi[:, None]), 0.0
     )  # (B, P, N, 2); NaN where the object is never present or an ego coordinate is NaN
     limit = ego_reach[:, :, None] + object_reach[:, None, :] + _NEAR_MARGIN_M
-    # the stubs type a reduction over one axis as "scalar or array"; over frames of (B, F, N) it is (B, N)
-    ever_present = cast(NDArray[np.bool_], present.any(axis=1))
+    ever_present = ~(object_hi[..., 0] < object_lo[..., 0])  # (B, N); a NaN centre counts, as its gap is NaN
     with np.errstate(invalid="ignore"):
         near = ~((gap[..., 0] ** 2 + gap[..., 1] ** 2) > limit**2) & ever_present[:, None, :]
     if proposals is not None:

@@ -365,6 +365,7 @@ def test_contacts_are_every_box_pair_that_meets():
     sizes = np.broadcast_to(rng.uniform(0.5, 6, (b, 1, n, 2)), (b, frames, n, 2))
     boxes = np.concatenate([centres, rng.uniform(-3, 3, (b, frames, n, 1)), sizes], axis=-1)
     boxes[0, :, 0, :2] = np.nan  # an object without a position
+    boxes[1, 3, :, 1] = np.nan  # objects without a position in one frame only
     present = rng.uniform(size=(b, frames, n)) < 0.8
     observation = Observation(boxes, present, np.ones((b, n), bool), np.zeros((b, n)), np.zeros((b, n)))
     start, drift = rng.uniform(-25, 25, (b, p, 2)), rng.uniform(-0.2, 0.2, (b, p, 2))

@@ -232,10 +232,12 @@ def route_centerline(
     elements: Sequence[MapElement], route_lane_ids: Sequence[str], pose: NDArray[np.float64]
 ) -> shapely.LineString | None:
     """The route's centreline from :func:`starting_lane` (see the module notes); ``None`` without route lanes."""
-    lanes = _route_lanes(elements, route_lane_ids)
     start = starting_lane(elements, route_lane_ids, pose)
-    if start is None:
-        return None
+    return None if start is None else _chained_centerline(start, _route_lanes(elements, route_lane_ids))
+
+
+def _chained_centerline(start: MapElement, lanes: dict[str, MapElement]) -> shapely.LineString:
+    """``start``'s centreline followed by its successors' among the route ``lanes``, up to :data:`MAX_ROUTE_LANES`."""
     assert start.centerline is not None  # _route_lanes keeps only lanes with a centreline
     coords = [np.asarray(start.centerline.coords)]
     visited = {start.element_id}
@@ -299,8 +301,11 @@ def _maps(
         # each scene's elements in map-table order, whatever part of the map was read
         order = np.lexsort((element_idx, near_idx))
         near_idx, element_idx = near_idx[order], element_idx[order]
-        for row in rows:
-            local = [elements[j] for j in element_idx[near_idx == rows.index(row)]]
+        bounds = np.searchsorted(
+            near_idx, np.arange(len(rows) + 1)
+        )  # the k-th scene's pairs: bounds[k] .. bounds[k + 1]
+        for k, row in enumerate(rows):
+            local = [elements[j] for j in element_idx[bounds[k] : bounds[k + 1]]]
             nearby[row] = {e.element_id: e for e in local}
             route_ids = frames.route_lane_ids[scored[row]]
             route = set(route_ids)
@@ -309,17 +314,15 @@ def _maps(
                 layers.append(_LAYERS[e.layer])
                 scenes.append(row)
                 on_route.append(e.layer in (MapLayer.lane, MapLayer.lane_connector) and e.element_id in route)
-            line = route_centerline(local, route_ids, pose[row])
-            if line is None:
+            start = starting_lane(local, route_ids, pose[row])
+            if start is None:
                 raise InputError(
                     dataset.root,
                     "route_lane_ids",
                     "route lanes with centrelines in the map near the ego",
                     record=frames.tokens[scored[row]],
                 )
-            centerlines[row] = line
-            start = starting_lane(local, route_ids, pose[row])
-            assert start is not None  # route_centerline found a line, so there is a starting lane
+            centerlines[row] = _chained_centerline(start, _route_lanes(local, route_ids))
             speed_limit[row] = start.speed_limit_mps
     return DrivableMap.from_polygons(polygons, layers, scenes, on_route), centerlines, nearby, speed_limit
 

@@ -43,6 +43,8 @@ FRAME_INTERVAL_S = 0.1
 #: The observation horizon per version: 51 frames (0-5 s) in v1.1, 41 frames (0-4 s) in v2.
 HORIZON_V1_S = 5.0
 HORIZON_V2_S = 4.0
+#: 10 Hz frames interpolated at once (bounds the temporary arrays).
+_FRAMES_AT_ONCE = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,20 +141,26 @@ def interpolate_keyframes(
     out_present = np.zeros((b, len(frame_times), n), dtype=bool)
     out_speed = np.zeros((b, len(frame_times), n))
     last = np.maximum(count - 1, 1)[:, None, :]
-    for j, t in enumerate(frame_times):
-        before = ((times < t) & (np.arange(k)[None, :, None] < count[:, None, :])).sum(axis=1, keepdims=True)
+    known = np.arange(k)[None, :, None] < count[:, None, :]  # (B, K, N) the compacted keyframes of each track
+    scene, track = np.arange(b)[:, None, None], np.arange(n)[None, None, :]
+    for first_frame in range(0, len(frame_times), _FRAMES_AT_ONCE):
+        t = frame_times[first_frame : first_frame + _FRAMES_AT_ONCE][None, :, None]  # (1, F, 1)
+        frames = slice(first_frame, first_frame + t.shape[1])
+        # per frame: the number of known keyframes strictly before it, the upper knot's index
+        before = ((times[:, None] < t[..., None, :]) & known[:, None]).sum(axis=2)  # (B, F, N)
         hi = np.clip(before, 1, last)
-        x_lo, x_hi = np.take_along_axis(times, hi - 1, axis=1)[:, 0], np.take_along_axis(times, hi, axis=1)[:, 0]
-        y_lo = np.take_along_axis(state, (hi - 1)[..., None], axis=1)[:, 0]
-        y_hi = np.take_along_axis(state, hi[..., None], axis=1)[:, 0]
+        x_lo, x_hi = times[scene, hi - 1, track], times[scene, hi, track]
+        y_lo, y_hi = state[scene, hi - 1, track], state[scene, hi, track]  # (B, F, N, 5)
         with np.errstate(invalid="ignore", divide="ignore"):
             value = (y_hi - y_lo) / (x_hi - x_lo)[..., None] * (t - x_lo)[..., None] + y_lo
         value[..., 2] = normalize_angle(value[..., 2])
-        value = np.where(single[..., None], first, value)
-        out[:, j, :, :3] = value[..., :3]
-        out[:, j, :, 3:] = size
-        out_speed[:, j] = np.hypot(value[..., 3], value[..., 4])
-        out_present[:, j] = (count > 0) & (single | ((start <= t) & (t <= end)))
+        value = np.where(single[:, None, :, None], first[:, None], value)
+        out[:, frames, :, :3] = value[..., :3]
+        out[:, frames, :, 3:] = size[:, None]
+        out_speed[:, frames] = np.hypot(value[..., 3], value[..., 4])
+        out_present[:, frames] = (count > 0)[:, None] & (
+            single[:, None] | ((start[:, None] <= t) & (t <= end[:, None]))
+        )
 
     first_frame = np.argmax(out_present, axis=1)[:, None]  # (B, 1, N)
     first_heading = np.take_along_axis(out[..., 2], first_frame, axis=1)[:, 0]

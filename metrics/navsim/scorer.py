@@ -252,13 +252,10 @@ def _near_triples(
     n = observation.boxes.shape[2]
     if not ego_boxes or n == 0:
         return tuple(np.zeros(0, dtype=np.int64) for _ in range(3))  # type: ignore[return-value]
-    ego_lo = np.full((b, p, 2), np.inf)
-    ego_hi = np.full((b, p, 2), -np.inf)
-    ego_reach = np.zeros((b, p))
-    for ego in ego_boxes:
-        ego_lo = np.fmin(ego_lo, ego[..., :2])
-        ego_hi = np.fmax(ego_hi, ego[..., :2])
-        ego_reach = np.fmax(ego_reach, np.hypot(ego[..., 3], ego[..., 4]) / 2)
+    stacked = np.stack(ego_boxes)  # (tests, B, P, 5); NaN coordinates are skipped (fmin, fmax)
+    ego_lo = np.fmin.reduce(stacked[..., :2], axis=0, initial=np.inf)
+    ego_hi = np.fmax.reduce(stacked[..., :2], axis=0, initial=-np.inf)
+    ego_reach = np.fmax.reduce(np.hypot(stacked[..., 3], stacked[..., 4]), axis=0, initial=0.0) / 2
     object_lo, object_hi, object_reach = observation.extent()  # over all frames: a superset of those tested
     gap = np.maximum(
         np.maximum(object_lo[:, None] - ego_hi[:, :, None], ego_lo[:, :, None] - object_hi[:, None]), 0.0

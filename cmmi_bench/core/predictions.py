@@ -203,8 +203,9 @@ class PredictionWriter:
     :meth:`add` collects predictions; every :data:`PART_ROWS` of them are checked
     (:func:`check_predictions`, tokens unique across the run) and written to a temporary part
     file beside the run; :meth:`finish` joins the parts into ``predictions.parquet`` (streamed,
-    in order) and writes ``run.json``, as :func:`write_run` does for a list. The part files of a
-    run that fails are removed when the writer is (or on leaving its ``with`` block).
+    in order) and writes ``run.json``, as :func:`write_run` does for a list. :attr:`rows` counts
+    the predictions added. The part files of a run that fails are removed when the writer is (or
+    on leaving its ``with`` block).
 
     Examples
     --------
@@ -236,8 +237,9 @@ class PredictionWriter:
         self._discard()
 
     def add(self, predictions: Sequence[Prediction]) -> None:
-        """Collect predictions; a full part is checked and written at once."""
+        """Collect predictions (counted in :attr:`rows`); a full part is checked and written at once."""
         self._pending.extend(predictions)
+        self.rows += len(predictions)
         while len(self._pending) >= self.PART_ROWS:
             self._flush(self._pending[: self.PART_ROWS])
             self._pending = self._pending[self.PART_ROWS :]
@@ -270,7 +272,6 @@ class PredictionWriter:
         part = self._folder / f"part-{len(self._parts):06d}.parquet"
         frame.write_parquet(part)
         self._parts.append(part)
-        self.rows += frame.height
 
     def _discard(self) -> None:
         if self._cleanup is not None:

@@ -95,8 +95,8 @@ def test_the_streamed_run_equals_the_written_one(tmp_path, monkeypatch):
     writer = PredictionWriter(tmp_path / "streamed")
     for start in range(0, 50, 4):
         writer.add(preds[start : start + 4])
+    assert writer.rows == 50  # counted as they come, written or not
     writer.finish(RunInfo(model="cmmi"))
-    assert writer.rows == 50
     assert read_predictions(tmp_path / "streamed").equals(read_predictions(tmp_path / "whole"))
     assert sorted(p.name for p in (tmp_path / "streamed").iterdir()) == ["predictions.parquet", "run.json"]
 

@@ -16,6 +16,7 @@ One concept per module:
 * :mod:`.pipeline` -- trajectories in, per-scene scores out;
 * :mod:`.pdm_closed` -- the PDM-Closed reference planner that normalises EP;
 * :mod:`.accumulator` -- per-scene collection and the summary;
+* :mod:`.keyframes` -- a batch's keyframe samples and boxes read from a converted dataset as columns;
 * :mod:`.dataset` -- scorer inputs from a converted dataset;
 * :mod:`.metric_cache_pickle` -- the restricted unpickler of NAVSIM metric caches and submissions;
 * :mod:`.metric_cache` -- scorer inputs from official NAVSIM metric caches;

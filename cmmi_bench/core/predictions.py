@@ -201,8 +201,9 @@ class PredictionWriter:
     :meth:`add` collects predictions; every :data:`PART_ROWS` of them are checked
     (:func:`check_predictions`, tokens unique across the run) and written to a temporary part
     file beside the run; :meth:`finish` joins the parts into ``predictions.parquet`` (streamed,
-    in order) and writes ``run.json``, as :func:`write_run` does for a list. The part files of a
-    run that fails are removed when the writer is (or on leaving its ``with`` block).
+    in order) and writes ``run.json``, as :func:`write_run` does for a list. :attr:`rows` counts
+    the predictions added. The part files of a run that fails are removed when the writer is (or
+    on leaving its ``with`` block).
 
     Examples
     --------
@@ -234,7 +235,7 @@ class PredictionWriter:
         self._discard()
 
     def add(self, predictions: Sequence[Prediction]) -> None:
-        """Collect predictions; a full part is checked and written at once."""
+        """Collect predictions (counted in :attr:`rows`); a full part is checked and written at once."""
         self._pending.extend(predictions)
         self.rows += len(predictions)  # counted when added: the run's timings read it before finish
         while len(self._pending) >= self.PART_ROWS:

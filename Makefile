@@ -29,11 +29,11 @@ bench-quick: $(STAMP)
 	$(BIN)/cmmi-bench bench --quick
 
 # Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds and four trained ablations on a
-# curated synthetic world, scored on a curated world of another seed; about an hour of CPU (resumable).
-# `cmmi-bench results` with its defaults is the complete plan (every trained ablation; hours of CPU). One
-# thread: the numbers do not depend on the core count.
-RESULTS_PLAN := --train-scenes 20 --test-scenes 6 --seeds 3 --cmmi-epochs 4 --dfm-epochs 8 --ego-epochs 30 \
-	--ablation-seeds 1 --ablation bevfusion --ablation lidar-only --ablation no-dcmt --ablation no-prompts
+# curated synthetic world, scored on a curated world of another seed; about two hours of CPU (resumable).
+# `cmmi-bench results` with its defaults is the complete plan (every trained ablation, 8 + 16 epochs of
+# cmmi; hours of CPU). One thread: the numbers do not depend on the core count.
+RESULTS_PLAN = --train-scenes 20 --test-scenes 6 --seeds 3 --cmmi-epochs 4 --cmmi-planning-epochs 12 --dfm-epochs 16 \
+	--ego-epochs 30 --ablation-seeds 1 --ablation bevfusion --ablation lidar-only --ablation no-dcmt --ablation no-prompts
 results: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/results --doc docs/results.md $(RESULTS_PLAN)
 

@@ -73,6 +73,9 @@ def train(
         str, typer.Option("--stage", help="perception, planning or all (perception pretraining, then planning).")
     ] = "all",
     epochs: Annotated[int, typer.Option("--epochs", min=1, help="Epochs per stage.")] = 1,
+    planning_epochs: Annotated[
+        int | None, typer.Option("--planning-epochs", min=1, help="Epochs of the planning stage (default: --epochs).")
+    ] = None,
     seed: Annotated[int, typer.Option("--seed", help="Seed of weights, batch order and DFM noise.")] = 0,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda[:N].")] = "cpu",
     steps: Annotated[
@@ -180,6 +183,7 @@ def train(
         preset=preset,
         stage=stage,
         epochs=epochs,
+        planning_epochs=planning_epochs,
         seed=seed,
         device=device,
         steps=steps,

@@ -30,10 +30,17 @@ def results(
         typer.Option("--ablation-seeds", min=0, help="How many of those seeds train each trained ablation (0: none)."),
     ] = 1,
     cmmi_epochs: Annotated[
-        int, typer.Option("--cmmi-epochs", min=1, help="Epochs per stage of cmmi and its ablations.")
+        int, typer.Option("--cmmi-epochs", min=1, help="Epochs of the perception stage of cmmi and its ablations.")
     ] = 8,
+    cmmi_planning_epochs: Annotated[
+        int,
+        typer.Option("--cmmi-planning-epochs", min=1, help="Epochs of the planning stage of cmmi and its ablations."),
+    ] = 16,
     dfm_epochs: Annotated[int, typer.Option("--dfm-epochs", min=1, help="Epochs of dfm.")] = 16,
     ego_epochs: Annotated[int, typer.Option("--ego-epochs", min=1, help="Epochs of ego-mlp.")] = 30,
+    lr_schedule: Annotated[
+        str, typer.Option("--lr-schedule", help="Learning rate over each stage of every training: constant or cosine.")
+    ] = "cosine",
     ablation: Annotated[
         list[str] | None,
         typer.Option(
@@ -55,7 +62,13 @@ def results(
         test_seed=test_seed,
         seeds=tuple(range(seeds)),
         ablation_seeds=min(ablation_seeds, seeds),
-        epochs={"cmmi": cmmi_epochs, "dfm": dfm_epochs, "ego-mlp": ego_epochs},
+        epochs={
+            "cmmi perception": cmmi_epochs,
+            "cmmi planning": cmmi_planning_epochs,
+            "dfm": dfm_epochs,
+            "ego-mlp": ego_epochs,
+        },
+        lr_schedule=lr_schedule,
         ablations=defaults.ablations if ablation is None else tuple(ablation),
     )
     run_results(plan, out, doc)

@@ -39,7 +39,7 @@ from cmmi_bench.core.provenance import cpu_model
 from cmmi_bench.core.store import MANIFEST_FILE, Dataset
 from cmmi_bench.metrics.protocols import NavsimVersion
 from cmmi_bench.models.jobs import RunJob, TrainJob, run_job, train_job
-from cmmi_bench.models.options import TrainOptions
+from cmmi_bench.models.options import LRSchedule, TrainOptions
 from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY
 from cmmi_bench.paper.published import load_published
 
@@ -64,7 +64,9 @@ class ResultsPlan:
     image_size : the front camera's square size in pixels (the ``tiny`` preset's input size).
     seeds : training (and sampling) seeds of ``cmmi``, ``dfm`` and ``ego-mlp``.
     ablation_seeds : how many of ``seeds`` (the first ones) train each trained ablation.
-    epochs : epochs per stage, by model (``cmmi`` and its ablations train two stages).
+    epochs : epochs by model and stage: ``cmmi perception`` and ``cmmi planning`` (the two stages
+        of ``cmmi`` and its ablations), ``dfm`` and ``ego-mlp`` (one planning stage each).
+    lr_schedule : the learning rate over each stage, for every training (``constant`` or ``cosine``).
     ablations : the trained ablations (default: every variant of the trained ablation tables).
     """
 
@@ -75,7 +77,10 @@ class ResultsPlan:
     image_size: int = 64
     seeds: tuple[int, ...] = (0, 1, 2)
     ablation_seeds: int = 1
-    epochs: dict[str, int] = field(default_factory=lambda: {"cmmi": 8, "dfm": 16, "ego-mlp": 30})
+    epochs: dict[str, int] = field(
+        default_factory=lambda: {"cmmi perception": 8, "cmmi planning": 16, "dfm": 16, "ego-mlp": 30}
+    )
+    lr_schedule: str = LRSchedule.cosine.value
     ablations: tuple[str, ...] = tuple(
         name for name, a in ABLATIONS.items() if any(r.table in TRAINED_ABLATION_TABLES for r in a.rows)
     )
@@ -88,6 +93,8 @@ class ResultsPlan:
         unknown = [a for a in self.ablations if a not in ABLATIONS or a in INFERENCE_ONLY]
         if unknown:
             raise InputError(None, "--ablation", "trained ablations of cmmi", got=", ".join(unknown))
+        if self.lr_schedule not in {s.value for s in LRSchedule}:
+            raise InputError(None, "--lr-schedule", "constant or cosine", got=self.lr_schedule)
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "seeds": list(self.seeds), "ablations": list(self.ablations)}
@@ -151,10 +158,15 @@ def _train(job: Job, plan: ResultsPlan, data: Path, out: Path, cache: Path) -> P
     from cmmi_bench.cli.model import show_training
 
     folder = out / "train" / job.name
-    epochs = plan.epochs[job.model]
+    if job.model == "cmmi":
+        epochs, planning_epochs = plan.epochs["cmmi perception"], plan.epochs["cmmi planning"]
+        what = f"{epochs} perception and {planning_epochs} planning epoch(s)"
+    else:
+        epochs = planning_epochs = plan.epochs[job.model]
+        what = f"{epochs} epoch(s)"
     if not (folder / "train.json").exists():
-        stderr.print(f"[bold]train[/] {job.name}: {epochs} epoch(s) per stage", highlight=False)
-        options = TrainOptions(cache_dir=str(cache))
+        stderr.print(f"[bold]train[/] {job.name}: {what}", highlight=False)
+        options = TrainOptions(cache_dir=str(cache), lr_schedule=LRSchedule(plan.lr_schedule))
         trained = train_job(
             TrainJob(
                 data,
@@ -162,6 +174,7 @@ def _train(job: Job, plan: ResultsPlan, data: Path, out: Path, cache: Path) -> P
                 model=job.model,
                 ablation=job.ablation,
                 epochs=epochs,
+                planning_epochs=planning_epochs,
                 seed=job.seed,
                 split=None,
                 options=options,
@@ -381,7 +394,8 @@ def results_markdown(results: dict[str, Any]) -> str:
         f"({test['counts']['dropped_trivial']} trivial for constant velocity, "
         f"{test['counts']['dropped_expert_fails']} where the logged expert scores "
         f"below 0.8); {results['test_scenes']} scored.",
-        f"- Epochs per stage: {', '.join(f'{m} {e}' for m, e in plan['epochs'].items())} (`tiny` preset, CPU); "
+        f"- Epochs: {', '.join(f'{m} {e}' for m, e in plan['epochs'].items())}, {plan['lr_schedule']} learning "
+        "rate over each stage (`tiny` preset, CPU); "
         f"seeds {', '.join(map(str, plan['seeds']))} for the main models, the first {plan['ablation_seeds']} for "
         "each trained ablation; POTR's ablations run on every `cmmi` checkpoint.",
         "- NAVSIM v1.1 PDMS and v2 EPDMS from this toolkit's scorer (equal to navsim's own, token by token, on its "

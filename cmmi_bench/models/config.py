@@ -200,6 +200,16 @@ class ModelConfig:
     #: scored PDMS 0, where the paper reports 91.5.
     refine_score_prior: str = PriorSource.given.value
     refine_iterations: int = 50
+    #: POTR's term weights: the prior's, and the smoothness term's second differences and
+    #: curvature. The public code's are 1, 0.1 and 0.1 (the ``paper`` preset's); the paper gives
+    #: none. ``tiny``'s were chosen on a validation world of its own seed (``convert synthetic
+    #: --scenes 4 --seed 3003``, curated, 49 scenes; not the results' test world), on a checkpoint
+    #: trained as ``cmmi-bench results`` trains: 0.3 / 5 / 1 scored 46.6 PDMS there against 38.0
+    #: with the public weights, whose comfort (EC 27%) failed on the jitter of independently
+    #: sampled waypoint tokens (96-100% with these).
+    refine_prior_weight: float = 0.3
+    refine_second_difference_weight: float = 5.0
+    refine_curvature_weight: float = 1.0
     #: :class:`PriorCovariance` of POTR's prior: the DFM posterior's spread (``"posterior"``) or
     #: the public code's identity.
     refine_prior_covariance: str = PriorCovariance.posterior.value
@@ -338,6 +348,9 @@ def preset(name: str) -> ModelConfig:
             token_resolution=0.01,
             lr=1e-4,
             batch_size=4,
+            refine_prior_weight=1.0,
+            refine_second_difference_weight=0.1,
+            refine_curvature_weight=0.1,
         )
     raise ValueError(f"unknown preset {name!r} (tiny, paper)")
 

@@ -41,6 +41,7 @@ class TrainJob:
     preset : ``tiny`` (CPU) or ``paper`` (the paper's sizes).
     stage : ``perception``, ``planning`` or ``all`` (both, in order).
     epochs : epochs per stage.
+    planning_epochs : epochs of the planning stage (None: ``epochs``).
     seed : seed of the weights, the batch order and the DFM noise.
     device : ``cpu`` or ``cuda[:N]``.
     steps, batch_size, lr : K (DFM steps = candidates), batch size and AdamW learning rate (None: the preset's).
@@ -63,6 +64,7 @@ class TrainJob:
     preset: str = "tiny"
     stage: str = "all"
     epochs: int = 1
+    planning_epochs: int | None = None
     seed: int = 0
     device: str = "cpu"
     steps: int | None = None
@@ -197,6 +199,7 @@ def train_job(job: TrainJob) -> TrainedModel:
         planning_data=job.planning_data,
         stage=job.stage,
         epochs=job.epochs,
+        planning_epochs=job.planning_epochs,
         seed=job.seed,
         device=checked_device(job.device),
         split=job.split,

@@ -475,8 +475,8 @@ class RefinementConfig:
 
 def model_refinement_config(config: ModelConfig) -> RefinementConfig:
     """POTR's settings from a model config: its term switches (the refinement ablations), class
-    weights and channels, scoring prior, iteration budget and the tokenizer's waypoint range;
-    the rest at the defaults."""
+    weights and channels, scoring prior, iteration budget, term weights and the tokenizer's
+    waypoint range; the rest at the defaults."""
     return RefinementConfig(
         prior=config.refine_prior,
         drcm=config.refine_drcm,
@@ -487,6 +487,9 @@ def model_refinement_config(config: ModelConfig) -> RefinementConfig:
         offroad_weight=config.seg_offroad_weight,
         score_prior=config.refine_score_prior,
         iterations=config.refine_iterations,
+        prior_weight=config.refine_prior_weight,
+        second_difference_weight=config.refine_second_difference_weight,
+        curvature_weight=config.refine_curvature_weight,
         waypoint_range=(config.token_low, config.token_high),
     )
 

@@ -358,6 +358,7 @@ def train(
     planning_data: str | Path | None = None,
     stage: str = "all",
     epochs: int = 1,
+    planning_epochs: int | None = None,
     seed: int = 0,
     device: str = "cpu",
     split: str | None = "train",
@@ -372,14 +373,15 @@ def train(
     """Train ``spec`` into ``out``: perception on ``data``, planning on ``planning_data`` (default ``data``).
 
     Resumes from ``out/checkpoints/last.pt`` if present, or from ``resume/checkpoints/last.pt``
-    (another run's folder; ``out`` must then hold no run of its own). ``epochs`` is per stage;
-    ``max_steps`` caps the optimiser steps per epoch and ``limit`` the samples (the first
-    ``limit`` of ``split`` of each dataset), for smoke runs and tests. ``init``: start from the
-    weights of another checkpoint of the same architecture (e.g. ``stage="planning"`` from a
-    ``perception.pt``); ignored when resuming. Under ``torchrun``, ``device`` cuda means
-    ``cuda:LOCAL_RANK``, ``max_steps`` caps the steps of each rank and ``limit`` the samples
-    of all ranks together. A sample without a sensor the model reads is bad input unless
-    ``allow_missing_sensors`` (zeros, counted in ``train.json``'s ``missing_sensors``).
+    (another run's folder; ``out`` must then hold no run of its own). ``epochs`` is per stage,
+    the planning stage's ``planning_epochs`` where given; ``max_steps`` caps the optimiser steps
+    per epoch and ``limit`` the samples (the first ``limit`` of ``split`` of each dataset), for
+    smoke runs and tests. ``init``: start from the weights of another checkpoint of the same
+    architecture (e.g. ``stage="planning"`` from a ``perception.pt``); ignored when resuming.
+    Under ``torchrun``, ``device`` cuda means ``cuda:LOCAL_RANK``, ``max_steps`` caps the steps of
+    each rank and ``limit`` the samples of all ranks together. A sample without a sensor the model
+    reads is bad input unless ``allow_missing_sensors`` (zeros, counted in ``train.json``'s
+    ``missing_sensors``).
     """
     if planning_data is not None and PLANNING not in stage_order(stage):
         raise InputError(
@@ -400,7 +402,7 @@ def train(
             {PERCEPTION: Path(data), PLANNING: Path(planning_data if planning_data is not None else data)},
             Path(out),
             stage=stage,
-            epochs=epochs,
+            epochs={PERCEPTION: epochs, PLANNING: epochs if planning_epochs is None else planning_epochs},
             seed=seed,
             device=device,
             split=split,
@@ -445,7 +447,7 @@ def _train(
     out: Path,
     *,
     stage: str,
-    epochs: int,
+    epochs: dict[str, int],
     seed: int,
     device: str,
     split: str | None,
@@ -541,7 +543,7 @@ def _train(
             spec=spec,
             config=config,
             seed=seed,
-            epochs=epochs,
+            epochs=epochs[current],
             max_steps=max_steps,
             options=options,
             saved=None if saved is None else saved["optimisation"],
@@ -577,7 +579,8 @@ def _train(
                     }
                     for s in stages
                 ],
-                "epochs": epochs,
+                "epochs": epochs[PERCEPTION],
+                "planning_epochs": epochs[PLANNING],
                 "history": state.history,
                 "seconds": seconds,
                 "config": config.to_json(),

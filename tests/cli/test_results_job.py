@@ -51,6 +51,7 @@ def test_default_plan_trains_every_variant_of_the_trained_ablation_tables() -> N
         ({"seeds": ()}, "--seeds"),
         ({"ablation_seeds": 4}, "--ablation-seeds"),
         ({"ablations": ("no-prior",)}, "--ablation"),
+        ({"lr_schedule": "linear"}, "--lr-schedule"),
     ],
 )
 def test_bad_plans_are_refused(kwargs: dict, field: str) -> None:

@@ -14,6 +14,7 @@ from cmmi_bench.core.rasterize import BevGrid
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.lm import batched_jacobian
 from cmmi_bench.models.refine import (
+    CMMI_SEG_CLASSES,
     BevGridSpec,
     RefinementConfig,
     _normal_equations,
@@ -441,3 +442,29 @@ def test_srcm_charges_leaving_the_drivable_area() -> None:
     assert (
         model_refinement_config(tiny).offroad_weight == 1.5 and "drivable_area" in tiny.seg_classes
     )  # the model's POTR has the term
+
+
+def test_the_model_config_sets_potr_term_weights():
+    # the tiny preset's weights (chosen on a validation world) reach POTR; the paper preset keeps the public code's
+    tiny = model_refinement_config(preset("tiny"))
+    assert (tiny.prior_weight, tiny.second_difference_weight, tiny.curvature_weight) == (0.3, 5.0, 1.0)
+    paper = model_refinement_config(preset("paper"))
+    public = RefinementConfig()
+    assert (paper.prior_weight, paper.second_difference_weight, paper.curvature_weight) == (
+        public.prior_weight,
+        public.second_difference_weight,
+        public.curvature_weight,
+    )
+    # a stronger second-difference weight leaves a zig-zag candidate smoother after refinement
+    t = torch.arange(1, 9, dtype=torch.float64)
+    zigzag = torch.stack([3.5 * t, 0.4 * (-1.0) ** t], -1)[None, None]
+    road = torch.ones(1, len(CMMI_SEG_CLASSES), *BEV.shape, dtype=torch.float64)
+    road[:, 1:] = 0.0
+
+    def roughness(weight: float) -> float:
+        config = RefinementConfig(drcm=False, second_difference_weight=weight)
+        refined = refine_candidates(zigzag, None, road, None, None, BEV, config).refined
+        padded = torch.cat([torch.zeros_like(refined[..., :1, :]), refined], -2)
+        return float((padded[..., 2:, :] - 2 * padded[..., 1:-1, :] + padded[..., :-2, :]).norm(dim=-1).sum())
+
+    assert roughness(5.0) < 0.5 * roughness(0.1)

@@ -83,3 +83,11 @@ def test_planning_data_needs_the_planning_stage(planning_set, tmp_path):
         ],
     )
     assert isinstance(result.exception, InputError) and result.exception.field == "--planning-data"
+
+
+def test_each_stage_trains_its_own_number_of_epochs(tmp_path):
+    run = tmp_path / "run"
+    _ok("train", "--data", SAMPLES, "--out", run, "--epochs", "1", "--planning-epochs", "2", *SMALL)
+    log = json.loads((run / "train.json").read_text())
+    assert [(h["stage"], h["epoch"]) for h in log["history"]] == [("perception", 0), ("planning", 0), ("planning", 1)]
+    assert (log["epochs"], log["planning_epochs"]) == (1, 2)

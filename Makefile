@@ -7,7 +7,7 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench-quick results install data-samples clean
+.PHONY: demo test lint bench-quick results checkpoints install data-samples clean
 
 demo: $(STAMP)
 	$(BIN)/cmmi-bench demo
@@ -32,10 +32,17 @@ bench-quick: $(STAMP)
 # curated synthetic world, scored on a curated world of another seed; about two hours of CPU (resumable).
 # `cmmi-bench results` with its defaults is the complete plan (every trained ablation, 8 + 16 epochs of
 # cmmi; hours of CPU). One thread: the numbers do not depend on the core count.
-RESULTS_PLAN = --train-scenes 20 --test-scenes 6 --seeds 3 --cmmi-epochs 4 --cmmi-planning-epochs 12 --dfm-epochs 16 \
-	--ego-epochs 30 --ablation-seeds 1 --ablation bevfusion --ablation lidar-only --ablation no-dcmt --ablation no-prompts
+RESULTS_TRAINING = --train-scenes 20 --test-scenes 6 --cmmi-epochs 4 --cmmi-planning-epochs 12 --dfm-epochs 16 --ego-epochs 30
+RESULTS_PLAN = $(RESULTS_TRAINING) --seeds 3 --ablation-seeds 1 \
+	--ablation bevfusion --ablation lidar-only --ablation no-dcmt --ablation no-prompts
 results: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/results --doc docs/results.md $(RESULTS_PLAN)
+
+# The trained checkpoints data_samples/ ships (the demo scores them): seed 0 of cmmi, dfm and ego-mlp,
+# trained exactly as `make results` trains its seed 0 (about 30 min of CPU, deterministic on CPU).
+checkpoints: $(STAMP)
+	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/checkpoints $(RESULTS_TRAINING) --seeds 1 \
+		--ablation-seeds 0 --export-checkpoints data_samples/trained/checkpoints
 
 install: $(STAMP)
 
@@ -50,6 +57,10 @@ data-samples: $(STAMP)
 	rm -rf data_samples/synthetic
 	$(BIN)/cmmi-bench convert synthetic data_samples/synthetic --scenes 5 --seed 0 --duration 6 --event-share 0.8
 	$(BIN)/cmmi-bench validate data_samples/synthetic
+	rm -rf data_samples/trained/navtest-mini
+	$(BIN)/cmmi-bench convert synthetic data_samples/trained/navtest-mini --scenes 2 --seed 2002 --image-size 64 \
+		--val-fraction 1 --curate navsim
+	$(BIN)/cmmi-bench validate data_samples/trained/navtest-mini
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -67,6 +67,24 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
         assert data.startswith(PNG_SIGNATURE) and decode_image(data).ndim == 3
         assert str(png) in proc.stdout
     assert "not available yet" not in proc.stderr
+    # the shipped trained checkpoints, scored on the curated scenes they never saw
+    trained = tmp_path / "trained"
+    pdms = {}
+    for name in ("expert", "cmmi", "dfm", "ego-mlp", "constant-velocity"):
+        for version, key in (("v1", "pdms"), ("v2", "epdms")):
+            report = json.loads((trained / "eval" / f"{name}-navsim-{version}" / "metrics.json").read_text())
+            assert report["inputs"]["data"] == str(DATA / "trained" / "navtest-mini")
+            pdms[(name, key)] = report["summary"][key]
+    for model in ("cmmi", "dfm", "ego-mlp"):
+        run = json.loads((trained / "runs" / model / "run.json").read_text())
+        assert run["checkpoint"] == str(DATA / "trained" / "checkpoints" / f"{model}.pt")
+    assert "CMMI tiny (trained, shipped) †" in proc.stdout
+    assert pdms[("cmmi", "pdms")] > pdms[("constant-velocity", "pdms")] + 5.0  # a trained CMMI, not a pipeline check
+
+
+def test_the_shipped_checkpoints_fit_the_budget():
+    sizes = {p.name: p.stat().st_size for p in (DATA / "trained" / "checkpoints").iterdir()}
+    assert sorted(sizes) == ["cmmi.pt", "dfm.pt", "ego-mlp.pt"] and sum(sizes.values()) <= 20 * 2**20
 
 
 def test_demo_without_data_is_a_clear_error(tmp_path):

@@ -363,6 +363,13 @@ def synthetic(
     image_size: str = typer.Option(
         "256x256", "--image-size", help="Front camera image size, WIDTHxHEIGHT pixels (or one number)."
     ),
+    val_fraction: float = typer.Option(
+        0.2,
+        "--val-fraction",
+        min=0.0,
+        max=1.0,
+        help="Share of scenes in the val split (spread evenly), the rest train.",
+    ),
     workers: int = typer.Option(
         1, "--workers", min=1, help="Worker processes (generation, and scoring with --curate)."
     ),
@@ -388,7 +395,12 @@ def synthetic(
         raise typer.BadParameter(f"expected navsim, got {curate!r}", param_hint="--curate")
     width, height = _image_size(image_size)
     config = SynthConfig(
-        duration_s=duration, event_share=event_share, image_width=width, image_height=height, sensors=not no_sensors
+        duration_s=duration,
+        event_share=event_share,
+        image_width=width,
+        image_height=height,
+        val_fraction=val_fraction,
+        sensors=not no_sensors,
     )
     chosen = executor_option(executor, address, workers)
     _converted(out, convert(SyntheticAdapter(scenes, seed, config), out, executor=chosen))

@@ -32,7 +32,10 @@ def demo(
     open-loop protocol, CMMI's boxes and BEV maps with the nuScenes detection and BEVFusion
     segmentation protocols; print the paper's navsim-v1, abl-refine and navsim-v2 tables with
     these measured rows; draw the speed-tradeoff figure and one sample's picture. Everything goes
-    to OUT/<dataset>/ (train/, runs/, eval/, figures/).
+    to OUT/<dataset>/ (train/, runs/, eval/, figures/). Then, where DATA holds trained/ (as
+    data_samples/ does), run its trained checkpoints of cmmi, dfm and ego-mlp and constant velocity
+    on its curated scenes (trained/navtest-mini/, never trained on), score them and the expert
+    with NAVSIM v1.1 and v2 and print both tables with these rows (OUT/trained/).
     """
     from cmmi_bench.cli.demo_job import run_demo
 

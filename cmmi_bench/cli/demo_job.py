@@ -7,7 +7,9 @@ constant-velocity baseline; score every run with NAVSIM v1.1 (and the main runs 
 nuScenes open-loop protocol, and CMMI's boxes and BEV maps with the detection and segmentation
 protocols); print the paper's ``navsim-v1``, ``abl-refine`` and ``navsim-v2`` tables with these
 rows marked as measured; draw the speed figure and one sample's picture; summarise where
-everything went. Every number it prints was measured in this run.
+everything went. Then score the trained checkpoints that ``data_samples/trained/`` ships (``make
+checkpoints``) beside constant velocity and the expert on its curated scenes, which they never
+saw in training. Every number it prints was measured in this run.
 """
 
 from __future__ import annotations
@@ -47,6 +49,19 @@ REFINE_ABLATIONS = ("no-prior", "no-drcm", "no-srcm", "no-smooth")
 MAIN_ROWS = {
     "cmmi": "CMMI tiny (demo)",
     "dfm": "WAM-Flow-style DFM tiny (demo)",
+    "constant-velocity": "constant velocity",
+}
+#: ``data_samples/trained/``: trained checkpoints (``checkpoints/<model>.pt``, written by ``make
+#: checkpoints``) and the curated scenes they are scored on (``navtest-mini/``, scenes of the
+#: results' test world, never trained on).
+TRAINED_DIR = "trained"
+TRAINED_DATASET = "navtest-mini"
+TRAINED_SPLIT = "navtest"
+#: The trained runs the demo makes and scores, with their row labels.
+TRAINED_ROWS = {
+    "cmmi": "CMMI tiny (trained, shipped)",
+    "dfm": "WAM-Flow-style DFM tiny (trained, shipped)",
+    "ego-mlp": "ego-status MLP tiny (trained, shipped)",
     "constant-velocity": "constant velocity",
 }
 
@@ -171,6 +186,42 @@ def _other_protocols(root: Path, out: Path, runs: dict[str, Path]) -> None:
     show_bev_segmentation(segmentation, segmentation.write(out / "eval" / "cmmi-bev-seg"))
 
 
+def _trained_models(trained: Path, out: Path) -> list[tuple[str, str]]:
+    """Run the shipped checkpoints and constant velocity on the curated scenes of ``trained``,
+    score them and the expert (NAVSIM v1.1 and v2) and print both tables; what was written."""
+    from cmmi_bench.models.jobs import RunJob, run_job
+
+    root = trained / TRAINED_DATASET
+    _validated(root)
+    runs: dict[str, Path] = {}
+    for model in TRAINED_ROWS:
+        checkpoint = None if model == "constant-velocity" else trained / "checkpoints" / f"{model}.pt"
+        job = RunJob(root, out / "runs" / model, model=model, checkpoint=checkpoint, split=TRAINED_SPLIT, navtest=True)
+        runs[model] = run_job(job)
+        stderr.print(f"wrote {runs[model]}", highlight=False)
+    tokens = read_predictions(runs["cmmi"])["token"].to_list()
+    dataset = Dataset(root)
+    trajectories = {("expert", "expert"): {t: dataset.sample(t).ego_future.poses for t in tokens}}
+    for name, run in runs.items():
+        frame = read_predictions(run)
+        poses = frame["trajectory"].to_numpy().reshape(len(frame), -1, 3)
+        trajectories[(name, str(run))] = dict(zip(frame["token"].to_list(), poses))
+    rows = [("expert", "logged expert"), *TRAINED_ROWS.items()]
+    for version, table in ((NavsimVersion.V1, "navsim-v1"), (NavsimVersion.V2, "navsim-v2")):
+        reports = [
+            evaluation.navsim_dataset(root, pred, trajectories[(name, pred)], version).write(
+                out / "eval" / f"{name}-navsim-{version.value}"
+            )
+            for name, pred in trajectories
+        ]
+        print_table(assemble_table(table, reports, [label for _, label in rows]), OutputFormat.rich)
+    return [
+        ("trained models: dataset (validated)", str(root)),
+        ("trained models: runs", f"{out / 'runs'}/ ({', '.join(runs)})"),
+        ("trained models: metric reports", f"{out / 'eval'}/ ({2 * len(trajectories)} NAVSIM)"),
+    ]
+
+
 def _tables(reports: dict[tuple[str, NavsimVersion], Path]) -> None:
     for version, name in ((NavsimVersion.V1, "navsim-v1"), (NavsimVersion.V2, "navsim-v2")):
         rows = [("expert", "logged expert"), *MAIN_ROWS.items()]
@@ -235,6 +286,17 @@ def run_demo(data: Path, out: Path) -> None:
         ]
         stdout.print(
             f"[bold]demo on {root.name}[/] done in {time.perf_counter() - started:.0f} s; written:", highlight=False
+        )
+        for what, path in where:
+            stdout.print(f"  {what}: {path}", highlight=False, soft_wrap=True)
+    trained = data / TRAINED_DIR
+    if (trained / TRAINED_DATASET / MANIFEST_FILE).exists():
+        started = time.perf_counter()
+        stderr.print(f"[bold]trained models[/]: the checkpoints of {trained / 'checkpoints'} on {TRAINED_DATASET}")
+        where = _trained_models(trained, out / TRAINED_DIR)
+        stdout.print(
+            f"[bold]demo of the trained models[/] done in {time.perf_counter() - started:.0f} s; written:",
+            highlight=False,
         )
         for what, path in where:
             stdout.print(f"  {what}: {path}", highlight=False, soft_wrap=True)

@@ -18,6 +18,14 @@ def results(
     doc: Annotated[
         Path | None, typer.Option("--doc", help="Also write results.md here (make results: docs/results.md).")
     ] = None,
+    export_checkpoints: Annotated[
+        Path | None,
+        typer.Option(
+            "--export-checkpoints",
+            help="Also copy the first seed's cmmi, dfm and ego-mlp checkpoints here as <model>.pt "
+            "(make checkpoints: data_samples/trained/checkpoints).",
+        ),
+    ] = None,
     train_scenes: Annotated[int, typer.Option("--train-scenes", min=1, help="Scenes of the training world.")] = 40,
     train_seed: Annotated[int, typer.Option("--train-seed", help="Seed of the training world.")] = 1001,
     test_scenes: Annotated[int, typer.Option("--test-scenes", min=1, help="Scenes of the test world.")] = 16,
@@ -71,4 +79,4 @@ def results(
         lr_schedule=lr_schedule,
         ablations=defaults.ablations if ablation is None else tuple(ablation),
     )
-    run_results(plan, out, doc)
+    run_results(plan, out, doc, export_checkpoints)

@@ -250,9 +250,13 @@ def _spread(values: Sequence[float]) -> dict[str, Any]:
     }
 
 
-def run_results(plan: ResultsPlan, out: Path, doc: Path | None = None) -> dict[str, Any]:
+def run_results(
+    plan: ResultsPlan, out: Path, doc: Path | None = None, export_checkpoints: Path | None = None
+) -> dict[str, Any]:
     """Train, run and score everything ``plan`` names under ``out``; write ``results.md`` and
-    ``results.json`` there (and ``results.md`` to ``doc``). Returns the results document."""
+    ``results.json`` there (and ``results.md`` to ``doc``); copy the first seed's last checkpoint
+    of ``cmmi``, ``dfm`` and ``ego-mlp`` to ``export_checkpoints/<model>.pt`` (the checkpoints
+    ``data_samples/`` ships). Returns the results document."""
     started = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     _check_plan(out, plan)
@@ -285,8 +289,22 @@ def run_results(plan: ResultsPlan, out: Path, doc: Path | None = None) -> dict[s
     atomic.write_text(out / "results.md", text)
     if doc is not None:
         atomic.write_text(doc, text)
+    if export_checkpoints is not None:
+        for path in export_first_seed(plan, out, export_checkpoints):
+            stderr.print(f"wrote {path}", highlight=False)
     stdout.print(text, highlight=False, markup=False, soft_wrap=True)
     return results
+
+
+def export_first_seed(plan: ResultsPlan, out: Path, target: Path) -> list[Path]:
+    """Copy the last checkpoint of the first seed of ``cmmi``, ``dfm`` and ``ego-mlp`` under
+    ``out`` to ``target/<model>.pt`` (atomically); the files written."""
+    written = []
+    for model in LEARNED:
+        source = out / "train" / Job(model, None, plan.seeds[0]).name / "checkpoints" / "last.pt"
+        atomic.write_bytes(target / f"{model}.pt", source.read_bytes())
+        written.append(target / f"{model}.pt")
+    return written
 
 
 def _summarise(

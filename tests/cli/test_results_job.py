@@ -8,7 +8,14 @@ import json
 
 import pytest
 
-from cmmi_bench.cli.results_job import ResultsPlan, _check_plan, _summarise, jobs, results_markdown
+from cmmi_bench.cli.results_job import (
+    ResultsPlan,
+    _check_plan,
+    _summarise,
+    export_first_seed,
+    jobs,
+    results_markdown,
+)
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.models.registry import INFERENCE_ONLY
 
@@ -109,3 +116,13 @@ def test_compute_seconds_add_up_every_training_and_run_on_disk(tmp_path) -> None
     (tmp_path / "runs" / "cmmi-s0").mkdir(parents=True)
     (tmp_path / "runs" / "cmmi-s0" / "run.json").write_text(json.dumps({"timings": {"seconds": 3.0}}))
     assert _compute_seconds(tmp_path) == {"train_s": 120.5, "run_s": 3.0}
+
+
+def test_the_first_seeds_checkpoints_are_exported_by_model(tmp_path) -> None:
+    plan = ResultsPlan(seeds=(3, 4))
+    for name in ("cmmi-s3", "cmmi-s4", "dfm-s3", "ego-mlp-s3"):
+        (tmp_path / "train" / name / "checkpoints").mkdir(parents=True)
+        (tmp_path / "train" / name / "checkpoints" / "last.pt").write_bytes(name.encode())
+    written = export_first_seed(plan, tmp_path, tmp_path / "shipped")
+    assert [p.name for p in written] == ["cmmi.pt", "dfm.pt", "ego-mlp.pt"]
+    assert [p.read_bytes() for p in written] == [b"cmmi-s3", b"dfm-s3", b"ego-mlp-s3"]

@@ -159,6 +159,8 @@ def test_cli_curates_and_reports(tmp_path):
             "--duration",
             "3",
             "--no-sensors",
+            "--val-fraction",
+            "1",
             "--curate",
             "navsim",
         ],
@@ -169,6 +171,8 @@ def test_cli_curates_and_reports(tmp_path):
     assert run.returncode == 0, run.stderr
     assert "curated 3 NAVSIM scenes" in run.stdout
     assert json.loads((out / "manifest.json").read_text())["curation"]["counts"]["all"]["scenes"] == 3
+    # --val-fraction 1: the one scene is in val, so its NAVSIM scenes are navtest's (kept or context)
+    assert pl.read_parquet(out / "samples" / "*.parquet")["split"].str.starts_with("navtest").all()
     bad = subprocess.run(
         [sys.executable, "-m", "cmmi_bench", "convert", "synthetic", str(out), "--curate", "navtest"],
         capture_output=True,

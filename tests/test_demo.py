@@ -79,6 +79,8 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
         run = json.loads((trained / "runs" / model / "run.json").read_text())
         assert run["checkpoint"] == str(DATA / "trained" / "checkpoints" / f"{model}.pt")
     assert "CMMI tiny (trained, shipped) †" in proc.stdout
+    picture = trained / "figures" / "viz-cmmi.png"
+    assert decode_image(picture.read_bytes()).ndim == 3 and str(picture) in proc.stdout
     assert pdms[("cmmi", "pdms")] > pdms[("constant-velocity", "pdms")] + 5.0  # a trained CMMI, not a pipeline check
 
 

@@ -219,6 +219,7 @@ def _trained_models(trained: Path, out: Path) -> list[tuple[str, str]]:
         ("trained models: dataset (validated)", str(root)),
         ("trained models: runs", f"{out / 'runs'}/ ({', '.join(runs)})"),
         ("trained models: metric reports", f"{out / 'eval'}/ ({2 * len(trajectories)} NAVSIM)"),
+        ("picture of one sample (trained cmmi)", str(_picture(root, out, runs["cmmi"]))),
     ]
 
 

@@ -294,12 +294,14 @@ class ModelConfig:
                 out[key] = value.value
         out["detection_classes"] = [c.value for c in self.detection_classes]
         out["seg_classes"] = list(self.seg_classes)
-        return json.loads(json.dumps(out))
+        plain: dict[str, Any] = json.loads(json.dumps(out))
+        return plain
 
     @classmethod
     def from_json(cls, obj: dict[str, Any]) -> ModelConfig:
         known = {f.name for f in fields(cls)}
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in obj.items() if k in known})
+        values: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in obj.items() if k in known}
+        return cls(**values)
 
 
 def preset(name: str) -> ModelConfig:

@@ -49,12 +49,13 @@ from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import cv2
 import numpy as np
 import shapely
 import torch
+from numpy.typing import NDArray
 from torch.utils.data import DataLoader, Sampler
 from torch.utils.data import Dataset as TorchDataset
 
@@ -116,7 +117,8 @@ def resized_intrinsics(
     """
     sx, sy = target_size[0] / source_size[0], target_size[1] / source_size[1]
     scale = np.array([[sx, 0.0, (sx - 1.0) / 2.0], [0.0, sy, (sy - 1.0) / 2.0], [0.0, 0.0, 1.0]])
-    return (scale @ np.asarray(intrinsics, dtype=np.float64)).astype(np.float32)
+    resized: np.ndarray = (scale @ np.asarray(intrinsics, dtype=np.float64)).astype(np.float32)
+    return resized
 
 
 def hash_words(text: str, vocab: int, length: int) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +295,7 @@ class ItemCache:
 
     def store(self, token: str, arrays: dict[str, np.ndarray]) -> None:
         with atomic.atomic_path(self.path(token)) as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy's stub matches **arrays to allow_pickle too
 
 
 class _MapLayers:
@@ -329,7 +331,7 @@ class _MapLayers:
         return [MapElement(self.map_id, "", self.layers[i], g) for i, g in zip(keep, moved)]
 
 
-class DrivingDataset(TorchDataset):
+class DrivingDataset(TorchDataset[dict[str, Any]]):
     """The samples of a converted dataset as model inputs and targets, read lazily per index.
 
     Building the dataset reads one small index (token, split and scene part of every sample);
@@ -521,7 +523,7 @@ class DrivingDataset(TorchDataset):
             return np.zeros((3, size, size), dtype=np.uint8), None
         rgb = read_image(self.dataset.sensor_root / ref.path, record=sample.token)
         source_size = (int(rgb.shape[1]), int(rgb.shape[0]))
-        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+        rgb = cast("NDArray[np.uint8]", cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA))  # dtype kept
         return np.ascontiguousarray(rgb.transpose(2, 0, 1)), source_size
 
     def _camera_calibration(

@@ -287,7 +287,7 @@ def ctmc_euler_sample(
 
 def sequence_to_waypoints(sequence: Tensor) -> Tensor:
     """(..., 2T) interleaved ``x1, y1, x2, y2, ...`` (the answer token order) to (..., T, 2)."""
-    return sequence.unflatten(-1, (-1, 2))
+    return sequence.unflatten(-1, (-1, 2))  # type: ignore[no-untyped-call,no-any-return]  # unannotated in torch
 
 
 def waypoints_to_sequence(waypoints: Tensor) -> Tensor:

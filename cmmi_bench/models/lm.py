@@ -98,11 +98,14 @@ def batched_jacobian(
     """
     method = JacobianMethod(method)
     n = x.shape[-1]
+    # torch.func types the transformed functions' results as Any; here they are Tensors.
     if method is JacobianMethod.autograd:
-        return jacrev(lambda z: residuals(z).sum(0))(x).permute(1, 0, 2)
+        per_output: Tensor = jacrev(lambda z: residuals(z).sum(0))(x)  # (m, P, n)
+        return per_output.permute(1, 0, 2)
     if method is JacobianMethod.forward:
         tangents = torch.eye(n, dtype=x.dtype, device=x.device).unsqueeze(1).expand(n, *x.shape)
-        return vmap(lambda e: jvp(residuals, (x,), (e,))[1])(tangents).permute(1, 2, 0)
+        per_tangent: Tensor = vmap(lambda e: jvp(residuals, (x,), (e,))[1])(tangents)  # (n, P, m)
+        return per_tangent.permute(1, 2, 0)
     columns = []
     for i in range(n):
         step = torch.zeros_like(x)

@@ -199,7 +199,8 @@ class TokenFusion(nn.Module):
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
         if self.project is None:
             return x + y
-        return self.project(torch.cat([x, y], dim=-1))
+        fused: Tensor = self.project(torch.cat([x, y], dim=-1))
+        return fused
 
 
 class CrossAttention(nn.Module):
@@ -229,7 +230,8 @@ class CrossAttention(nn.Module):
         mask = None if key_mask is None else key_mask[:, None, None, :]
         q, k, v = self._split(self.to_query(query)), self._split(self.to_key(key)), self._split(self.to_value(key))
         attended = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.to_out(attended.transpose(1, 2).reshape(query.shape))
+        out: Tensor = self.to_out(attended.transpose(1, 2).reshape(query.shape))
+        return out
 
 
 def _masked(tokens: Tensor, mask: Tensor | None) -> Tensor:
@@ -321,9 +323,9 @@ class AffinityGuidedOT(nn.Module):
 
     def affinity(self, query: Tensor, key: Tensor, key_mask: Tensor | None = None) -> Tensor:
         """``(B, N, M)`` affinity ``S_ij = MLP(CrossAttn(V, B))_i^T W LN(b_j) / sqrt(D)``."""
-        q = self.query_norm(query)
-        k = self.key_norm(key)
-        features = self.affinity_mlp(q + self.cross_attention(q, k, key_mask))
+        q: Tensor = self.query_norm(query)
+        k: Tensor = self.key_norm(key)
+        features: Tensor = self.affinity_mlp(q + self.cross_attention(q, k, key_mask))
         return features @ self.kernel_matrix() @ k.transpose(1, 2) / math.sqrt(self.dim)
 
     def forward(

@@ -43,7 +43,8 @@ class TinyTransformer(nn.Module):
         x = torch.cat([context, queries], 1)
         keep = torch.cat([context_mask, torch.ones(queries.shape[:2], dtype=torch.bool, device=queries.device)], 1)
         out = self.encoder(x, src_key_padding_mask=~keep)
-        return self.norm(out[:, context.shape[1] :])
+        planned: Tensor = self.norm(out[:, context.shape[1] :])
+        return planned
 
 
 def build_backbone(config: ModelConfig) -> nn.Module:

@@ -49,7 +49,8 @@ class EgoMLP(nn.Module):
     def forward(self, ego: Tensor) -> Tensor:
         """(B, 8) -> (B, 8, 2) waypoints, metres, ego frame (scaled by 10 m so outputs start O(1))."""
         features = torch.cat([ego[:, :2] / 10.0, ego[:, 2:4] / 3.0, ego[:, 4:]], -1)
-        return 10.0 * self.net(features).view(-1, FUTURE_STEPS, 2)
+        flat: Tensor = self.net(features)  # (B, 2 * 8)
+        return 10.0 * flat.view(-1, FUTURE_STEPS, 2)
 
     def loss(self, ego: Tensor, target_xy: Tensor, valid: Tensor) -> Tensor:
         """Mean L1 over the valid waypoints."""

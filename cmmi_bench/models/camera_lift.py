@@ -177,6 +177,8 @@ class LiftSplat(nn.Module):
     torch.Size([1, 16, 32, 32])
     """
 
+    depths: Tensor  # (D,) depth bin centres, m (a buffer)
+
     def __init__(self, config: ModelConfig, in_channels: int) -> None:
         super().__init__()
         self.bins = config.depth_bins
@@ -215,7 +217,8 @@ class LiftSplat(nn.Module):
         """
         depth, context = self.depth_and_context(feature_map)
         features = depth[:, None] * context[:, :, None]  # (B, C, D, H, W): the outer product
-        frustum = frustum_pixels(tuple(feature_map.shape[-2:]), self.image_size, self.depths).to(feature_map.device)
+        feature_size = (feature_map.shape[-2], feature_map.shape[-1])
+        frustum = frustum_pixels(feature_size, self.image_size, self.depths).to(feature_map.device)
         points = unproject(frustum, intrinsics.to(torch.float32), camera_to_ego.to(torch.float32))
         bev = splat(
             features,

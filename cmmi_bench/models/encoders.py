@@ -32,6 +32,9 @@ class CameraEncoder(nn.Module):
     lifts the map to BEV while the tokens go on to DCMT and the planner).
     """
 
+    mean: Tensor  # (1, 3, 1, 1) ImageNet RGB mean (a buffer)
+    std: Tensor  # (1, 3, 1, 1) ImageNet RGB standard deviation (a buffer)
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         d, p = config.dim, config.patch_size
@@ -44,7 +47,7 @@ class CameraEncoder(nn.Module):
 
     def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
         """Returns ``(feature_map (B, D, S/p, S/p), tokens (B, (S/p)^2, D))``."""
-        fmap = self.patch(self.stem((image - self.mean) / self.std))
+        fmap: Tensor = self.patch(self.stem((image - self.mean) / self.std))
         return fmap, fmap.flatten(2).transpose(1, 2) + self.pos
 
 
@@ -123,11 +126,13 @@ class LidarEncoder(nn.Module):
 
     def feature_map(self, points: Tensor, mask: Tensor) -> Tensor:
         """(B, P, 4) ego-frame points and (B, P) mask -> (B, C, F, F) BEV feature map."""
-        return self.backbone(self.scatter(points, mask))
+        fmap: Tensor = self.backbone(self.scatter(points, mask))
+        return fmap
 
     def tokens(self, fmap: Tensor) -> Tensor:
         """(B, C, F, F) BEV feature map -> (B, bev_pool^2, D) pooled BEV tokens."""
-        return self.project(self.pool(fmap).flatten(2).transpose(1, 2)) + self.pos
+        projected: Tensor = self.project(self.pool(fmap).flatten(2).transpose(1, 2))
+        return projected + self.pos
 
     def forward(self, points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
         """Returns ``(feature_map (B, C, F, F), tokens (B, M, D))``."""
@@ -145,7 +150,8 @@ class TextEncoder(nn.Module):
         nn.init.normal_(self.pos, std=0.02)
 
     def forward(self, ids: Tensor) -> Tensor:
-        return self.embed(ids) + self.pos[:, : ids.shape[1]]
+        embedded: Tensor = self.embed(ids)
+        return embedded + self.pos[:, : ids.shape[1]]
 
 
 class EgoEncoder(nn.Module):

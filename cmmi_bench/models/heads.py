@@ -69,6 +69,7 @@ class DetectionHead(nn.Module):
         self.heatmap = nn.Conv2d(c, len(config.detection_classes), 1)
         self.regression = nn.Conv2d(c, BOX_REGRESSION, 1)
         self.velocity = nn.Conv2d(c, 2, 1)
+        assert self.heatmap.bias is not None  # a Conv2d built with its default bias=True
         nn.init.constant_(self.heatmap.bias, -2.19)  # sigmoid prior 0.1 (CenterNet)
 
     def forward(self, bev: Tensor) -> DetectionOutput:
@@ -92,7 +93,7 @@ class SegmentationHead(nn.Module):
         )
 
     def forward(self, bev: Tensor) -> Tensor:
-        logits = self.net(bev)
+        logits: Tensor = self.net(bev)
         if logits.shape[-1] != self.cells:
             logits = F.interpolate(logits, size=(self.cells, self.cells), mode="bilinear", align_corners=False)
         return logits

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TypedDict
 
 import torch
 from torch import Tensor, nn
@@ -82,6 +83,8 @@ class ValueEmbedding(nn.Module):
     """Metres -> (..., D): Fourier features of v / 100 at 16 octaves (down to the 0.01 m
     resolution), through an MLP."""
 
+    freq: Tensor  # (16,) angular frequencies pi 2^i, i = 0 .. 15 (a buffer)
+
     def __init__(self, dim: int, scale: float = 100.0) -> None:
         super().__init__()
         self.scale = scale
@@ -90,7 +93,17 @@ class ValueEmbedding(nn.Module):
 
     def forward(self, value: Tensor) -> Tensor:
         v = (value / self.scale)[..., None]
-        return self.mlp(torch.cat([v, torch.sin(v * self.freq), torch.cos(v * self.freq)], -1))
+        embedded: Tensor = self.mlp(torch.cat([v, torch.sin(v * self.freq), torch.cos(v * self.freq)], -1))
+        return embedded
+
+
+class _PlanTerms(TypedDict):
+    """The L_plan options from the model config, the same for either loss form."""
+
+    diversity_weight: float
+    consistency_weight: float
+    diversity: str
+    diversity_cap: float | None
 
 
 @dataclass(frozen=True)
@@ -133,9 +146,9 @@ class DFMPlanner(nn.Module):
     def logits(self, context: Tensor, context_mask: Tensor, x_t: Tensor, t: Tensor) -> Tensor:
         """Posterior logits (B, 16, V) given x_t (B, 16) long token ids and t (B,)."""
         values = self.tokenizer.values(device=context.device)
-        table = self.value(values)  # (V, D)
+        table: Tensor = self.value(values)  # (V, D)
         queries = table[x_t] + self.slot + self.time(t[:, None, None].expand(-1, 1, 1))
-        h = self.out(self.backbone(context, context_mask, queries))
+        h: Tensor = self.out(self.backbone(context, context_mask, queries))
         return h @ table.T
 
     def losses(
@@ -163,7 +176,7 @@ class DFMPlanner(nn.Module):
             t = times[:, i]
             logits.append(self.logits(context, context_mask, self.path.sample_xt(x1, t, generator=generator), t))
             ce.append(dfm_loss(logits[-1], x1, token_mask))
-        terms = {
+        terms: _PlanTerms = {
             "diversity_weight": cfg.diversity_weight,
             "consistency_weight": cfg.consistency_weight,
             "diversity": cfg.diversity_reduction,

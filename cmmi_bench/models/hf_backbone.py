@@ -53,7 +53,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, cast
 
 import torch
 from torch import Tensor, nn
@@ -84,6 +84,28 @@ ARCHITECTURES: dict[str, HFArchitecture] = {
         HFArchitecture("llava-7b", "llava", "LlavaForConditionalGeneration", "model.language_model"),
     )
 }
+
+
+class _HiddenSize(Protocol):
+    hidden_size: int
+
+
+class _DecoderOutput(Protocol):
+    last_hidden_state: Tensor
+
+
+class PretrainedDecoder(Protocol):
+    """What :class:`HFBackbone` uses of a transformers decoder, typed here because transformers is
+    imported at run time (mypy sees none of its types) and ``nn.Module`` types every attribute it
+    does not know as a submodule or a tensor."""
+
+    config: _HiddenSize
+
+    def parameters(self, recurse: bool = True) -> Iterator[nn.Parameter]: ...
+
+    def activation_checkpointing_enable(self, activation_checkpointing_kwargs: dict[str, Any]) -> None: ...
+
+    def __call__(self, *, inputs_embeds: Tensor, attention_mask: Tensor, use_cache: bool) -> _DecoderOutput: ...
 
 
 def import_transformers(what: str) -> Any:
@@ -190,7 +212,7 @@ def load_decoder(name: str, path: str | Path | None, dtype: str = "float32") -> 
     # Every input is an embedding we compute, so the vocabulary table is dead weight (100-300 M
     # parameters for these models) in memory, the optimiser and every checkpoint.
     decoder.embed_tokens = None
-    return decoder
+    return cast(nn.Module, decoder)  # a transformers model (Any to mypy): LlamaModel / Qwen2Model
 
 
 def bidirectional_mask(keep: Tensor, dtype: torch.dtype) -> Tensor:
@@ -216,9 +238,12 @@ class HFBackbone(nn.Module):
     The projections run in float32; the decoder in ``config.backbone_dtype``.
     """
 
+    decoder: PretrainedDecoder
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
-        self.decoder = load_decoder(config.backbone, config.backbone_path, config.backbone_dtype)
+        decoder = load_decoder(config.backbone, config.backbone_path, config.backbone_dtype)
+        self.decoder = cast(PretrainedDecoder, decoder)
         hidden = int(self.decoder.config.hidden_size)
         self.project_in = nn.Linear(config.dim, hidden)
         self.project_out = nn.Linear(hidden, config.dim)
@@ -245,4 +270,5 @@ class HFBackbone(nn.Module):
         out = self.decoder(
             inputs_embeds=x, attention_mask=bidirectional_mask(keep, dtype), use_cache=False
         ).last_hidden_state
-        return self.norm(self.project_out(out[:, context.shape[1] :].to(queries.dtype)))
+        planned: Tensor = self.norm(self.project_out(out[:, context.shape[1] :].to(queries.dtype)))
+        return planned

@@ -35,7 +35,7 @@ axle, x forward, y left, metres).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -123,6 +123,11 @@ def _onto_feature_map(grid: Tensor, fmap: Tensor) -> Tensor:
 class CMMIModel(nn.Module):
     """CMMI and every variant of it (see the module docstring)."""
 
+    # built with the LiDAR encoder (None without LiDAR)
+    lift: nn.Conv2d | None
+    detection: DetectionHead | None
+    segmentation: SegmentationHead | None
+
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
@@ -198,6 +203,7 @@ class CMMIModel(nn.Module):
         if self.lidar is not None:
             fmap = self.lidar.feature_map(batch["points"], batch["point_mask"])
             if self.fuser is not None:  # BEVFusion fuses the BEV maps; B~ is then pooled from the fused map
+                assert self.camera_bev is not None  # built with the fuser
                 camera_bev = self.camera_bev(
                     image_map, batch["intrinsics"], batch["camera_to_ego"], batch["has_calibration"]
                 )
@@ -213,6 +219,7 @@ class CMMIModel(nn.Module):
         if self.dcmt is not None or self.prompt_visual is not None or self.prompt_bev is not None:
             visual, bev = self._prompt_interaction(visual, bev, text, text_mask, losses)
         if fmap is not None:
+            assert bev is not None and self.lift is not None  # both come with the LiDAR feature map
             g = cfg.bev_pool
             grid = bev.transpose(1, 2).reshape(bev.shape[0], -1, g, g)
             fmap = fmap + _onto_feature_map(self.lift(grid), fmap)
@@ -240,9 +247,10 @@ class CMMIModel(nn.Module):
                 text_mask[keep],
                 losses,
             )
+            # the sub-batch's tokens are None exactly where these are
             return (
-                None if visual is None else visual.index_put((keep,), sub_visual),
-                None if bev is None else bev.index_put((keep,), sub_bev),
+                None if visual is None else visual.index_put((keep,), cast(Tensor, sub_visual)),
+                None if bev is None else bev.index_put((keep,), cast(Tensor, sub_bev)),
             )
         if self.dcmt is not None:
             from cmmi_bench.models.dcmt import DCMT_LOSSES
@@ -309,6 +317,7 @@ class CMMIModel(nn.Module):
         if cfg.planner is Planner.ego_mlp:
             if stage != PLANNING:
                 return {}
+            assert self.ego_mlp is not None  # built for this planner
             return {"ego_mlp": self.ego_mlp.loss(batch["ego"], batch["target"][..., :2], batch["target_valid"])}
         if cfg.planner is Planner.constant_velocity:
             return {}
@@ -317,12 +326,14 @@ class CMMIModel(nn.Module):
         if stage == PERCEPTION and enc.bev_map is None:
             return {}
         if enc.bev_map is not None:
+            assert self.segmentation is not None  # built with the LiDAR encoder that gives the map
             prefix = "" if stage == PERCEPTION else "aux_"
             self._add(losses, prefix + "det", lambda: self._detection_loss(enc.bev_map, batch))
             self._add(losses, prefix + "seg", lambda: segmentation_loss(self.segmentation(enc.bev_map), batch["seg"]))
         if stage == PERCEPTION:
             return losses
         context, mask = self.context(enc)
+        assert self.planner is not None  # the DFM planner: the other planners returned above
         plan = self.planner.losses(context, mask, batch["target"][..., :2], batch["target_valid"], generator=generator)
         self._add(losses, "dfm", lambda: plan.dfm)
         self._add(losses, "plan", lambda: plan.plan)
@@ -331,6 +342,7 @@ class CMMIModel(nn.Module):
     def _detection_loss(self, bev_map: Tensor, batch: dict[str, Any]) -> Tensor:
         """Centre-heatmap focal loss + box-regression L1 of the detection head on ``bev_map``, plus
         the velocity L1 where the batch carries ``box_velocity`` (B, 2, F, F) m/s targets."""
+        assert self.detection is not None  # built with the LiDAR encoder that gives the map
         det = self.detection(bev_map)
         loss = focal_heatmap_loss(det.heatmap, batch["heatmap"]) + box_regression_loss(
             det.regression, batch["box_regression"], batch["box_mask"]
@@ -369,20 +381,24 @@ class CMMIModel(nn.Module):
                 traj, traj[:, None], torch.ones(len(ego), 1, device=ego.device), None, None, traj[:, None, :, :2]
             )
         if cfg.planner is Planner.ego_mlp:
+            assert self.ego_mlp is not None  # built for this planner
             xy = self.ego_mlp(ego)
             traj = torch.cat([xy, headings_from_waypoints(xy)[..., None]], -1)
             return ModelOutput(traj, traj[:, None], torch.ones(len(ego), 1, device=ego.device), None, None, xy[:, None])
         enc = self.encode(batch)
         seg_probs = boxes = None
         if enc.bev_map is not None:
+            assert self.segmentation is not None and self.detection is not None  # built with the LiDAR encoder
             seg_probs = torch.sigmoid(self.segmentation(enc.bev_map))
             boxes = decode_boxes(self.detection(enc.bev_map), cfg)
         context, mask = self.context(enc)
+        assert self.planner is not None  # the DFM planner: the other planners returned above
         samples = self.planner.sample_with_covariance(context, mask, k, generator=generator)
         raw = samples.candidates  # (B, K, 8, 2)
         if cfg.refine and seg_probs is not None:
             from cmmi_bench.models.refine import refine_candidates
 
+            assert boxes is not None  # decoded with seg_probs
             # the Mahalanobis prior's Sigma_i: each candidate's posterior spread, and the final
             # state's for the common scoring prior (the final state itself)
             cov = (

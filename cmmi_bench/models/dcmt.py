@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection
 from dataclasses import dataclass
+from typing import Any, TypedDict, cast
 
 import torch
 from torch import Tensor, nn
@@ -54,6 +55,13 @@ _LOG_SCALE_LIMIT = 3.0  # |log s| of a coupling stays below this (soft clamp), f
 #: The loss terms :meth:`ModalityTransfer.forward` can compute (the names of
 #: :data:`cmmi_bench.models.cmmi.LOSS_WEIGHTS`): L_unf, L_consist, L_ot and L_reg.
 DCMT_LOSSES = ("unf", "consist", "ot", "reg")
+
+
+class _SinkhornOptions(TypedDict):
+    """The options of :func:`sinkhorn_distance` that every ``L_consist`` pair shares."""
+
+    epsilon: float
+    iterations: int
 
 
 def _soft_clamp(log_scale: Tensor) -> Tensor:
@@ -97,8 +105,10 @@ class _AffineCoupling(nn.Module):
         self.conditioner = nn.Sequential(
             nn.Linear(self.split, hidden), nn.GELU(), nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 2 * out)
         )
-        nn.init.zeros_(self.conditioner[-1].weight)
-        nn.init.zeros_(self.conditioner[-1].bias)
+        last = self.conditioner[-1]
+        assert isinstance(last, nn.Linear)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
 
     def _scale_shift(self, x1: Tensor) -> tuple[Tensor, Tensor]:
         raw_log_scale, shift = self.conditioner(x1).chunk(2, dim=-1)
@@ -180,8 +190,9 @@ class TokenFlow(nn.Module):
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``x`` ``(..., D)`` to latents ``z`` ``(..., D)`` and ``log|det dz/dx|`` ``(...)``."""
         logdet = torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device)
+        # nn.ModuleList is not generic: torch types its items as plain Modules, hence the casts below
         for block in self.blocks:
-            for layer in block:
+            for layer in cast(nn.ModuleList, block):
                 x, step = layer(x)
                 logdet = logdet + step
         return x, logdet
@@ -189,8 +200,8 @@ class TokenFlow(nn.Module):
     def inverse(self, z: Tensor) -> Tensor:
         """Latents ``z`` ``(..., D)`` back to tokens ``x`` ``(..., D)``."""
         for block in reversed(self.blocks):
-            for layer in reversed(block):
-                z = layer.inverse(z)
+            for layer in reversed(cast(nn.ModuleList, block)):
+                z = cast("_ActNorm | _AffineCoupling", layer).inverse(z)
         return z
 
     def nll(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
@@ -201,7 +212,8 @@ class TokenFlow(nn.Module):
     def nll_lower_bound(self) -> float:
         """The least NLL per token any input can have: ``D / 2 log(2 pi) - max log|det J|``, with
         every ActNorm (D) and coupling (``D - floor(D / 2)``) log-scale below 3 in magnitude."""
-        dim = self.blocks[0][0].shift.shape[0]
+        first_norm = cast(_ActNorm, cast(nn.ModuleList, self.blocks[0])[0])
+        dim = first_norm.shift.shape[0]
         max_logdet = len(self.blocks) * _LOG_SCALE_LIMIT * (dim + dim - dim // 2)
         return 0.5 * dim * math.log(2.0 * math.pi) - max_logdet
 
@@ -292,7 +304,9 @@ class ModalityTransfer(nn.Module):
         self.epsilon = epsilon
         self.iterations = iterations
         self.flow = TokenFlow(dim, layers=flow_layers, hidden=flow_hidden)
-        options: dict = dict(heads=heads, epsilon=epsilon, iterations=iterations, fuse_key=False, **agot_options)
+        options: dict[str, Any] = dict(
+            heads=heads, epsilon=epsilon, iterations=iterations, fuse_key=False, **agot_options
+        )
         self.visual_text = AffinityGuidedOT(dim, **options) if with_visual else None
         self.bev_text = AffinityGuidedOT(dim, **options)
 
@@ -342,7 +356,7 @@ class ModalityTransfer(nn.Module):
                 nll.insert(0, self.flow.nll(visual.detach()))
             unf = _sum(nll)
         if "consist" in wanted:
-            distance = dict(epsilon=self.epsilon, iterations=self.iterations)
+            distance: _SinkhornOptions = dict(epsilon=self.epsilon, iterations=self.iterations)
             pairs = [sinkhorn_distance(z_text, z_bev, x_mask=text_mask, **distance)]
             if z_visual is not None:
                 text_visual = sinkhorn_distance(z_text, z_visual, x_mask=text_mask, **distance)
@@ -351,6 +365,7 @@ class ModalityTransfer(nn.Module):
         stages: list[tuple[AffinityGuidedOT, AGOTOutput]] = []
         visual_text = None
         if z_visual is not None:
+            assert self.visual_text is not None  # visual tokens come exactly when built with_visual (checked above)
             visual_text = self.visual_text(z_visual, z_text, key_mask=text_mask, query_values=visual, key_values=text)
             stages.append((self.visual_text, visual_text))
         bev_text = self.bev_text(z_bev, z_text, key_mask=text_mask, query_values=bev, key_values=text)

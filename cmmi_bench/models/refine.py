@@ -49,9 +49,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 import torch
@@ -126,15 +127,25 @@ class BevGridSpec:
         origin = like.new_tensor(offset) if isinstance(like, Tensor) else np.asarray(offset)
         return origin, self.resolution
 
+    @overload
+    def metres_to_pixels(self, xy: Tensor) -> Tensor: ...
+    @overload
+    def metres_to_pixels(self, xy: np.ndarray) -> np.ndarray: ...
     def metres_to_pixels(self, xy: Tensor | np.ndarray) -> Tensor | np.ndarray:
         """(..., 2) ego ``(x, y)`` metres to continuous ``(row, col)`` pixel coordinates (pixel centres at integers)."""
         origin, res = self._origin_and_scale(xy)
-        return (xy - origin) / res
+        rc: Tensor | np.ndarray = (xy - origin) / res
+        return rc
 
+    @overload
+    def pixels_to_metres(self, rc: Tensor) -> Tensor: ...
+    @overload
+    def pixels_to_metres(self, rc: np.ndarray) -> np.ndarray: ...
     def pixels_to_metres(self, rc: Tensor | np.ndarray) -> Tensor | np.ndarray:
         """(..., 2) ``(row, col)`` pixel coordinates to ego ``(x, y)`` metres."""
         origin, res = self._origin_and_scale(rc)
-        return rc * res + origin
+        xy: Tensor | np.ndarray = rc * res + origin
+        return xy
 
     def pixel_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """``(x (H,), y (W,))`` metres of the row and column centres, for rasterising in this convention."""
@@ -217,9 +228,10 @@ class _BilinearCorners:
     resolution: float
 
     def values(self) -> Tensor:
-        v00, v01, v10, v11 = self.corner
+        v00, v01, v10, v11 = self.corner  # Tensor.__iter__ is unannotated in torch: these are Any
         rf, cf = self.row_frac, self.col_frac
-        return (1 - rf) * ((1 - cf) * v00 + cf * v01) + rf * ((1 - cf) * v10 + cf * v11)
+        value: Tensor = (1 - rf) * ((1 - cf) * v00 + cf * v01) + rf * ((1 - cf) * v10 + cf * v11)
+        return value
 
     def gradient(self) -> Tensor:
         v00, v01, v10, v11 = self.corner
@@ -485,7 +497,7 @@ def model_refinement_config(config: ModelConfig) -> RefinementConfig:
         class_weights=config.seg_class_weights,
         seg_classes=config.seg_classes,
         offroad_weight=config.seg_offroad_weight,
-        score_prior=config.refine_score_prior,
+        score_prior=PriorSource(config.refine_score_prior),
         iterations=config.refine_iterations,
         waypoint_range=(config.token_low, config.token_high),
     )
@@ -590,7 +602,8 @@ def _precision_factor(covariance: Tensor | None, batch: int, candidates: int, li
             f"a prior covariance must be (T, 2, 2), (B, T, 2, 2) or (B, K, T, 2, 2) with B={batch}, K={candidates}, "
             f"T={t}, got {tuple(covariance.shape)}"
         )
-    return torch.linalg.cholesky(torch.linalg.inv(cov))
+    factor: Tensor = torch.linalg.cholesky(torch.linalg.inv(cov))  # torch.linalg's functions return Any
+    return factor
 
 
 def _prepare_scene(
@@ -705,11 +718,11 @@ def _potr_blocks(
             jacobians[name] = slope.unsqueeze(-1) * gradient
     if config.drcm and config.drcm_source is DetectionSource.boxes:
         assert scene.boxes is not None and scene.box_sigma is not None
-        dist, gradient = _box_distance(traj, scene.boxes, config.box_distance, gradient=jacobian)  # (A, T, J)
+        dist, box_gradient = _box_distance(traj, scene.boxes, config.box_distance, gradient=jacobian)  # (A, T, J)
         r = scene.box_sigma.sqrt().unsqueeze(1) * torch.exp(-dist / (2.0 * config.drcm_decay))
         blocks["drcm"] = r.flatten(1)
-        if gradient is not None:
-            jacobians["drcm"] = (-r / (2.0 * config.drcm_decay)).unsqueeze(-1) * gradient
+        if box_gradient is not None:
+            jacobians["drcm"] = (-r / (2.0 * config.drcm_decay)).unsqueeze(-1) * box_gradient
     if config.smooth:
         path = torch.cat([traj.new_zeros(a, 1, 2), traj], dim=1)  # the ego origin as tau_0
         second = path[:, 2:] - 2.0 * path[:, 1:-1] + path[:, :-2]
@@ -737,7 +750,9 @@ def _normal_equations(blocks: dict[str, Tensor], derivatives: dict[str, Tensor],
             derivatives["curvature"].flatten(2),
             derivatives["second"].flatten(1),
         )  # (A, 2(T-1), 2T), (2(T-1), 2T)
-        r_curvature, r_second = blocks["smooth"].split([curvature.shape[1], second.shape[0]], dim=-1)
+        r_curvature, r_second = blocks["smooth"].split(  # type: ignore[no-untyped-call]  # unannotated in torch
+            [curvature.shape[1], second.shape[0]], dim=-1
+        )
         jtj = torch.baddbmm(second.T @ second, curvature.transpose(1, 2), curvature)
         jtr = (curvature.transpose(1, 2) @ r_curvature.unsqueeze(-1)).squeeze(-1) + r_second @ second
     else:
@@ -831,7 +846,9 @@ def _banded_fd_jacobian(local: Any, smooth: Any, owner: Tensor | None, t: int, s
     """
     colour = torch.arange(t) % 3
 
-    def central_differences(fn: Any, x: Tensor, index: Tensor, directions: Tensor) -> Tensor:
+    def central_differences(
+        fn: Callable[[Tensor, Tensor], Tensor], x: Tensor, index: Tensor, directions: Tensor
+    ) -> Tensor:
         """(D, A, m) ``(fn(x + e_d) - fn(x - e_d)) / 2 step`` for the (D, 2T) directions ``e_d``."""
         d, a = directions.shape[0], x.shape[0]
         shifted = torch.cat([x[None] + directions[:, None], x[None] - directions[:, None]]).reshape(2 * d * a, -1)
@@ -1046,7 +1063,8 @@ def refine_candidates(
         the residuals several times on it, so the scene is taken once per index set."""
         if taken.get("index") is not index:
             taken["index"], taken["scene"] = index, scene.for_problems(index // k, index % k)
-        return taken["scene"]
+        taken_scene: _Scene = taken["scene"]
+        return taken_scene
 
     def residuals_for(part: RefinementConfig) -> Any:
         """``(x (A, 2T), index (A,)) -> (A, m)``: the residuals of problems ``index`` with ``part``'s terms."""

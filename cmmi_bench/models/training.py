@@ -171,7 +171,7 @@ def optimiser_step(
         with no_sync() if no_sync is not None and i < n - 1 else nullcontext():
             with autocast(precision, device):
                 total, terms = loss(batch)
-            scaler.scale(total / n).backward()
+            scaler.scale(total / n).backward()  # type: ignore[no-untyped-call]  # unannotated in torch
         for name, value in {"total": total, **terms}.items():
             sums[name] = sums.get(name, torch.zeros((), device=value.device)) + value.detach().float()
     scaler.unscale_(optimizer)
@@ -636,8 +636,13 @@ def _epoch_batches(n: int, batch_size: int, seed: int, stage: str, epoch: int, r
     """The batches of one epoch of this process: a permutation seeded by ``(seed, stage, epoch)``,
     or under torchrun this rank's :class:`DistributedSampler` share (padded to equal steps on every rank)."""
     if run.distributed:
-        sampler = DistributedSampler(
-            range(n), num_replicas=run.world_size, rank=run.rank, shuffle=True, seed=derived_seed(seed, stage, "order")
+        # the sampler reads only len() of its dataset, which torch's stub types as a Dataset
+        sampler: DistributedSampler[int] = DistributedSampler(
+            range(n),  # type: ignore[arg-type]
+            num_replicas=run.world_size,
+            rank=run.rank,
+            shuffle=True,
+            seed=derived_seed(seed, stage, "order"),
         )
         sampler.set_epoch(epoch)
         order = list(sampler)
@@ -675,13 +680,11 @@ def _run_stage(
     per_epoch = math.ceil(math.ceil(math.ceil(len(dataset) / run.world_size) / config.batch_size) / options.accumulate)
     steps = per_epoch if max_steps is None else min(max_steps, per_epoch)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    opt = _Optimisation(
-        optimizer,
-        torch.amp.GradScaler(dev.type, enabled=options.precision is Precision.fp16),
-        torch.optim.lr_scheduler.LambdaLR(
-            optimizer, lr_factor(options.lr_schedule, options.warmup_steps, epochs * steps)
-        ),
+    scaler = torch.amp.GradScaler(dev.type, enabled=options.precision is Precision.fp16)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lr_factor(options.lr_schedule, options.warmup_steps, epochs * steps)
     )
+    opt = _Optimisation(optimizer, scaler, scheduler)
     if saved is not None:
         opt.load_state_dict(saved)
     plan = BatchPlan()
@@ -710,10 +713,10 @@ def _run_stage(
                     terms = stage_losses(batch, stage, generator=noise)
                     return model.total_loss(terms), terms
 
-                result = optimiser_step(micro, loss, params, optimizer, opt.scaler, options.precision, dev, no_sync)
+                result = optimiser_step(micro, loss, params, optimizer, scaler, options.precision, dev, no_sync)
                 values = mean_over_ranks(result.losses, run, dev)
                 if result.applied:  # a skipped fp16 step does not advance the schedule
-                    opt.scheduler.step()
+                    scheduler.step()
                 state.step += 1
                 for k, v in values.items():
                     state.sums[k] = state.sums.get(k, 0.0) + v

@@ -16,7 +16,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest
 
 # Lint and formatting (ruff), the package's import contracts (pyproject.toml [tool.importlinter]) and
-# mypy --strict on the layers held to it.
+# mypy --strict on every layer of the package.
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .

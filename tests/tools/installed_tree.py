@@ -23,13 +23,14 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-#: The packages held to ``mypy --strict`` (models is not yet: it is brought to it module by module).
+#: The packages held to ``mypy --strict``: every layer of the package.
 STRICT_PACKAGES = (
     "cmmi_bench.core",
     "cmmi_bench.sensors",
     "cmmi_bench.adapters",
     "cmmi_bench.metrics",
     "cmmi_bench.synth",
+    "cmmi_bench.models",
     "cmmi_bench.render",
     "cmmi_bench.paper",
     "cmmi_bench.evaluation",

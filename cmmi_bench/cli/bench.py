@@ -12,7 +12,6 @@ import typer
 
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
-from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr
 from cmmi_bench.core.errors import CmmiBenchError
 
@@ -112,6 +111,8 @@ def bench(
         harness.write_json(out, results, quick)
         stderr.print(f"wrote {out}", highlight=False)
     if markdown is not None:
+        from cmmi_bench.core import atomic  # hashlib and secrets: not at start-up
+
         atomic.write_text(markdown, _markdown(results, machine, quick, harness.THREAD_VARIABLES))
         stderr.print(f"wrote {markdown}", highlight=False)
     disagreeing = [r.name for r in results if r.agree is False]

@@ -6,7 +6,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 #: Tables and results go to stdout; progress, warnings and errors to stderr. Messages are
 #: not hard-wrapped (soft_wrap), so a long path stays on one line for scripts that grep it.
@@ -27,6 +26,16 @@ def progress_bar(description: str, total: int, *, enabled: bool = True) -> Itera
     ...     for _ in range(3):
     ...         advance(1)
     """
+    # here, not at module level: every command prints through this module, few show a bar
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
     columns = (TextColumn(description), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn())
     with Progress(*columns, console=stderr, disable=not enabled or not stderr.is_terminal, transient=True) as bar:
         task = bar.add_task(description, total=total)

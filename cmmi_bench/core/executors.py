@@ -37,16 +37,15 @@ from __future__ import annotations
 
 import contextlib
 import enum
-import logging
-import multiprocessing
 import os
-import socket
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar, cast
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar, cast
 
 from cmmi_bench.core.errors import CmmiBenchError, MissingExtra
+
+if TYPE_CHECKING:
+    from concurrent.futures import Future
 
 S = TypeVar("S")
 T = TypeVar("T")
@@ -107,6 +106,10 @@ class LocalExecutor:
             for item in items:
                 yield fn(shared, item)
             return
+        # here, not at module level: every command declares --executor, few start a pool
+        import multiprocessing
+        from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
         with ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             pending: set[Future[R]] = set()
             queue = iter(items)
@@ -185,6 +188,8 @@ def check_reachable(address: str | None) -> None:
     host, sep, port = (address or "").removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit():
         return
+    import socket
+
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
     except OSError as exc:
@@ -205,6 +210,8 @@ class RayExecutor:
     def imap_unordered(self, fn: Callable[[S, T], R], shared: S, items: Sequence[T]) -> Iterator[R]:
         if not items:
             return  # nothing to do (a resumed conversion with every scene done): no cluster started
+        import logging
+
         ray = _ray()
         started = not ray.is_initialized()
         if started:

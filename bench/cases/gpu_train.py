@@ -85,11 +85,11 @@ def measure_training(
     the Hugging Face backbone saved in ``backbone_path``, on ``device`` in ``precision``."""
     import torch
 
+    from cmmi_bench.models.choices import Precision
     from cmmi_bench.models.cmmi import CMMIModel
     from cmmi_bench.models.config import preset
     from cmmi_bench.models.data import DrivingDataset, collate, to_device
     from cmmi_bench.models.hf_backbone import HFBackbone
-    from cmmi_bench.models.options import Precision
     from cmmi_bench.models.training import check_precision
 
     dev, mode = torch.device(device), Precision(precision)
@@ -117,7 +117,7 @@ def _timed_stage(
     ``stage``'s parameters)."""
     import torch
 
-    from cmmi_bench.models.options import Precision
+    from cmmi_bench.models.choices import Precision
     from cmmi_bench.models.training import derived_seed, optimiser_step
 
     params = model.trainable(stage)

@@ -105,9 +105,9 @@ def _consumption(data: Path, steps: int) -> dict[str, float]:
     """Samples/s a tiny cmmi optimiser step consumes, per stage, on in-memory batches."""
     import torch
 
+    from cmmi_bench.models.choices import Precision
     from cmmi_bench.models.cmmi import CMMIModel
     from cmmi_bench.models.data import DrivingDataset, collate
-    from cmmi_bench.models.options import Precision
     from cmmi_bench.models.registry import resolve
     from cmmi_bench.models.training import derived_seed, optimiser_step
 

@@ -10,8 +10,7 @@ import typer
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr
-from cmmi_bench.models.config import PlanLossForm, PriorSource
-from cmmi_bench.models.options import LRSchedule, Precision, TrainOptions
+from cmmi_bench.models.choices import LRSchedule, PlanLossForm, Precision, PriorSource
 
 if TYPE_CHECKING:  # torch: imported when a command runs
     from cmmi_bench.models.jobs import TrainedModel
@@ -161,6 +160,7 @@ def train(
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
     from cmmi_bench.models.jobs import TrainJob, train_job
+    from cmmi_bench.models.options import TrainOptions
 
     options = TrainOptions(
         precision=precision,

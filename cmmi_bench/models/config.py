@@ -24,6 +24,7 @@ from enum import Enum
 from typing import Any
 
 from cmmi_bench.core.taxonomy import AV2, Category
+from cmmi_bench.models.choices import PlanLossForm, PriorSource
 
 
 class CameraLidarFusion(str, Enum):
@@ -41,21 +42,6 @@ class PromptInteraction(str, Enum):
     dcmt = "dcmt"  # shared normalizing flow + latent AGOT (the paper)
     direct = "direct"  # AGOT between the un-transformed tokens and the text tokens (w/o DCMT)
     none = "none"  # no prompt interaction (text tokens only reach the planner)
-
-
-class PlanLossForm(str, Enum):
-    """How training makes the paper's ``L_plan`` (match - diversity + consistency) differentiable."""
-
-    posterior = "posterior"  # match and consistency on each candidate posterior's expected distance to the target
-    # the CMMI code: match = the smallest posterior cross-entropy, consistency on soft-decoded L2 distances
-    public = "public"
-
-
-class PriorSource(str, Enum):
-    """Which trajectory ``tau~`` POTR's prior term pulls a candidate towards (:mod:`cmmi_bench.models.refine`)."""
-
-    candidate = "candidate"  # the candidate itself, before refinement
-    given = "given"  # one given trajectory for every candidate (the public code scores against the final DFM state)
 
 
 class PriorCovariance(str, Enum):

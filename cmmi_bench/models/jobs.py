@@ -21,8 +21,9 @@ import torch
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.models.backbone import BACKBONES
+from cmmi_bench.models.choices import PlanLossForm, PriorSource
 from cmmi_bench.models.cmmi import CMMIModel
-from cmmi_bench.models.config import ModelConfig, PlanLossForm, PriorSource, detection_classes_for
+from cmmi_bench.models.config import ModelConfig, detection_classes_for
 from cmmi_bench.models.inference import run_model
 from cmmi_bench.models.options import TrainOptions
 from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY, ModelSpec, resolve, steps_row

@@ -1,7 +1,7 @@
 """How training runs, as opposed to what it trains: precision, accumulation, loading, schedule.
 
-Torch-free (like :mod:`cmmi_bench.models.config`), so that the command line declares its
-options without loading torch; :mod:`cmmi_bench.models.training` applies them.
+Torch-free (like :mod:`cmmi_bench.models.config`); :mod:`cmmi_bench.models.training` applies
+them. The choices the command line offers are in :mod:`cmmi_bench.models.choices`.
 
 Examples
 --------
@@ -12,23 +12,9 @@ Examples
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
 from typing import Any
 
-
-class Precision(str, Enum):
-    """The dtype of the forward pass; the weights and the optimiser are float32 in every case."""
-
-    fp32 = "fp32"
-    bf16 = "bf16"  # torch.autocast to bfloat16 (float32's range: no loss scaling)
-    fp16 = "fp16"  # torch.autocast to float16 with a GradScaler (dynamic loss scaling)
-
-
-class LRSchedule(str, Enum):
-    """The learning rate over a stage's optimiser steps, after ``warmup_steps`` of linear warm-up."""
-
-    constant = "constant"  # the preset's lr throughout (the paper states no schedule)
-    cosine = "cosine"  # half a cosine from lr to 0 over the stage's remaining steps
+from cmmi_bench.models.choices import LRSchedule, Precision
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,8 @@ from torch import Tensor, nn
 
 from cmmi_bench.core.schema import FUTURE_STEPS
 from cmmi_bench.models.backbone import build_backbone
-from cmmi_bench.models.config import ModelConfig, PlanLossForm
+from cmmi_bench.models.choices import PlanLossForm
+from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.dfm import (
     MetricPath,
     ctmc_euler_sample,

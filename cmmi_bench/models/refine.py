@@ -57,7 +57,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from cmmi_bench.models.config import ModelConfig, PriorSource
+from cmmi_bench.models.choices import PriorSource
+from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.lm import DampingMode, JacobianMethod, levenberg_marquardt
 
 #: The public CMMI code's BEV segmentation classes, in channel order.

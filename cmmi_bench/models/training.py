@@ -62,12 +62,13 @@ from torch.utils.data import DistributedSampler
 from cmmi_bench.core import atomic
 from cmmi_bench.core.console import stderr
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.models.choices import LRSchedule, Precision
 from cmmi_bench.models.cmmi import PERCEPTION, PLANNING, CMMIModel
 from cmmi_bench.models.config import ModelConfig
 from cmmi_bench.models.data import BatchPlan, DrivingDataset, collate, make_loader, to_device
 from cmmi_bench.models.distributed import DistributedRun, barrier, broadcast_buffers, mean_over_ranks, process_group
 from cmmi_bench.models.hf_backbone import HFBackbone
-from cmmi_bench.models.options import LRSchedule, Precision, TrainOptions
+from cmmi_bench.models.options import TrainOptions
 from cmmi_bench.models.registry import ModelSpec, resolve
 
 CHECKPOINT_FORMAT = "cmmi-bench-checkpoint"

@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from cmmi_bench.models.options import Precision
+from cmmi_bench.models.choices import Precision
 from cmmi_bench.models.training import optimiser_step
 
 

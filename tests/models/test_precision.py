@@ -14,8 +14,8 @@ from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
 from cmmi_bench.core.errors import InputError
+from cmmi_bench.models.choices import Precision
 from cmmi_bench.models.config import preset
-from cmmi_bench.models.options import Precision
 from cmmi_bench.models.registry import resolve
 from cmmi_bench.models.training import autocast, check_precision, train
 

@@ -34,16 +34,18 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
 from enum import Enum
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
-import shapely
 from numpy.typing import ArrayLike, NDArray
 from polars.datatypes import DataType, DataTypeClass
 
 from cmmi_bench.core.geometry import quaternion_to_matrix, yaw_from_quaternion
 from cmmi_bench.core.taxonomy import Category
+
+if TYPE_CHECKING:  # shapely loads where map geometry is read or compared, not with the schema
+    import shapely
 
 #: Version of the on-disk tables and of this module's dataclasses. Bump the major part
 #: for changes a reader of the previous version cannot read.
@@ -191,6 +193,8 @@ def _values_equal(a: Any, b: Any) -> bool:
             and a.shape == b.shape
             and bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
         )
+    import shapely
+
     if isinstance(a, shapely.Geometry) or isinstance(b, shapely.Geometry):
         return (
             isinstance(a, shapely.Geometry)

@@ -47,11 +47,10 @@ import shutil
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
-import shapely
 
 from cmmi_bench import __version__
 from cmmi_bench.core import atomic
@@ -60,6 +59,9 @@ from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import se2_to_frame
 from cmmi_bench.core.schema import SCHEMA_VERSION, TABLE_SCHEMAS, MapElement, Sample, table_schema
 from cmmi_bench.core.tables import frame_to_map, frames_to_samples, map_to_frame, samples_to_frames
+
+if TYPE_CHECKING:  # shapely loads with the map (cmmi_bench.core.tables), not with the store
+    import shapely
 
 MANIFEST_FILE = "manifest.json"
 JOURNAL_FILE = ".journal.json"
@@ -631,6 +633,8 @@ class Dataset:
 
 
 def _to_ego(element: MapElement, origin: np.ndarray) -> MapElement:
+    import shapely
+
     def move(geom: shapely.Geometry) -> shapely.Geometry:
         def tf(xy: np.ndarray) -> np.ndarray:
             poses = np.column_stack([xy, np.zeros(len(xy))])

@@ -24,7 +24,6 @@ from typing import Any
 
 import numpy as np
 import polars as pl
-import shapely
 
 from cmmi_bench.core.schema import (
     BOXES_SCHEMA,
@@ -288,6 +287,8 @@ def frames_to_samples(samples: pl.DataFrame, boxes: pl.DataFrame, sensors: pl.Da
 
 def map_to_frame(elements: Iterable[MapElement]) -> pl.DataFrame:
     """Flatten map elements into the ``map`` table (geometry as WKB, with bounding boxes)."""
+    import shapely  # not at module level: reading the other tables needs no geometry
+
     elements = list(elements)
     geoms = np.array([e.geometry for e in elements], dtype=object)
     bounds = shapely.bounds(geoms) if len(geoms) else np.zeros((0, 4))
@@ -311,6 +312,8 @@ def map_to_frame(elements: Iterable[MapElement]) -> pl.DataFrame:
 
 def frame_to_map(frame: pl.DataFrame) -> list[MapElement]:
     """Rebuild :class:`MapElement` objects from (a subset of) the ``map`` table."""
+    import shapely
+
     geometry = shapely.from_wkb(frame["geometry"].to_numpy()) if frame.height else []
     return [
         MapElement(

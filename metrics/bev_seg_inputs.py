@@ -39,10 +39,10 @@ import polars as pl
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import yaw_from_quaternion
 from cmmi_bench.core.predictions import read_predictions, read_run
-from cmmi_bench.core.rasterize import CLASS_NAMES, BevGrid, rasterize_av2, rasterize_map
+from cmmi_bench.core.rasterize import BevGrid, rasterize_av2, rasterize_map
 from cmmi_bench.core.schema import Sample, SourceDataset
 from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.core.taxonomy import CLASS_NAMES, ClassSet
 
 
 def grid_pose(sample: Sample) -> tuple[float, float, float]:

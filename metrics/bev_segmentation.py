@@ -27,7 +27,7 @@ Examples
 >>> probs = np.where(gt, 0.7, 0.2).astype(np.float32)
 >>> acc = BevIouAccumulator(num_classes=6)
 >>> _ = acc.update(probs[:2], gt[:2]); _ = acc.update(probs[2:], gt[2:])
->>> from cmmi_bench.core.rasterize import NUSCENES_MAP_CLASSES
+>>> from cmmi_bench.core.taxonomy import NUSCENES_MAP_CLASSES
 >>> result = BevSegmentationResult.from_counts(acc.counts(), NUSCENES_MAP_CLASSES)
 >>> result.summary()["miou"], result.summary()["iou_divider"]
 (1.0, 1.0)
@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmmi_bench.core.errors import InputError
-from cmmi_bench.core.rasterize import NUSCENES_MAP_CLASSES
+from cmmi_bench.core.taxonomy import NUSCENES_MAP_CLASSES
 
 #: BEVFusion's thresholds (``torch.tensor([0.35, ..., 0.65])``, float32).
 BEVFUSION_THRESHOLDS = np.array([0.35, 0.40, 0.45, 0.50, 0.55, 0.60, 0.65], dtype=np.float32)

@@ -116,7 +116,6 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import TypedDict, cast
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -552,6 +551,8 @@ def omnidrive_off_drivable(pred: np.ndarray, drivable: np.ndarray) -> NDArray[np
     ``cv2.fillPoly`` in a canvas cropped to its bounding box inside the grid (an integer shift, so
     the same pixels as the reference's full 1000 x 1000 canvas, clipped at its edges).
     """
+    import cv2  # here, not at module level: only OmniDrive's road test draws
+
     corners = omnidrive_footprint_corners(pred)
     size = drivable.shape[-1]
     lo = np.clip(corners.min(axis=2), 0, size - 1)

@@ -19,7 +19,7 @@ from typing import TypeVar
 import numpy as np
 
 from cmmi_bench.bench.harness import Anchor, Case, CaseResult, repeats, time_call
-from cmmi_bench.core.rasterize import NUSCENES_MAP_CLASSES
+from cmmi_bench.core.taxonomy import NUSCENES_MAP_CLASSES
 from cmmi_bench.metrics import bev_segmentation as bev
 
 CLASSES = NUSCENES_MAP_CLASSES

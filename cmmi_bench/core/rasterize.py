@@ -50,18 +50,10 @@ import shapely
 
 from cmmi_bench.core.geometry import box_corners_2d
 from cmmi_bench.core.schema import Box3D, MapElement, MapLayer
-from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.core.taxonomy import AV2_CLASSES, NUSCENES_MAP_CLASSES
 
 #: ``cv2.polylines`` thickness (px) of divider lines in the devkit's rasteriser.
 DIVIDER_THICKNESS_PX = 2
-
-
-#: BEVFusion's nuScenes ``map_classes`` (configs/nuscenes/default.yaml).
-NUSCENES_MAP_CLASSES = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
-
-
-#: The paper's Argoverse 2 BEV segmentation classes (after CMGFA).
-AV2_CLASSES = ("drivable", "bicycle", "vehicle", "stop_sign", "pedestrian", "bollard")
 
 
 #: AV2 annotation categories whose cuboid footprints make each AV2 object class (see the module docstring).
@@ -82,9 +74,6 @@ AV2_CLASS_CATEGORIES: dict[str, tuple[str, ...]] = {
     "pedestrian": ("PEDESTRIAN",),
     "bollard": ("BOLLARD",),
 }
-
-
-CLASS_NAMES = {ClassSet.nuscenes: NUSCENES_MAP_CLASSES, ClassSet.av2: AV2_CLASSES}
 
 
 #: Map layers each nuScenes class is the union of (BEVFusion's ``mappings``).

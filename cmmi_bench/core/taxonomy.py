@@ -49,11 +49,22 @@ class Category(str, Enum):
 
 
 class ClassSet(str, Enum):
-    """Which six BEV map-segmentation classes a (N, C, H, W) array holds, in this order
-    (:mod:`cmmi_bench.core.rasterize` names them; kept here, free of OpenCV and shapely, for the CLI's options)."""
+    """Which six BEV map-segmentation classes a (N, C, H, W) array holds, in the order of
+    :data:`CLASS_NAMES` (the order :mod:`cmmi_bench.core.rasterize` draws them in; kept here,
+    free of OpenCV and shapely, for the CLI's options and the evaluators of given arrays)."""
 
     nuscenes = "nuscenes"
     av2 = "av2"
+
+
+#: BEVFusion's nuScenes ``map_classes`` (configs/nuscenes/default.yaml).
+NUSCENES_MAP_CLASSES = ("drivable_area", "ped_crossing", "walkway", "stop_line", "carpark_area", "divider")
+
+#: The paper's Argoverse 2 BEV segmentation classes (after CMGFA).
+AV2_CLASSES = ("drivable", "bicycle", "vehicle", "stop_sign", "pedestrian", "bollard")
+
+#: The class names of each :class:`ClassSet`, in the arrays' channel order.
+CLASS_NAMES = {ClassSet.nuscenes: NUSCENES_MAP_CLASSES, ClassSet.av2: AV2_CLASSES}
 
 
 _VEHICLES = frozenset(

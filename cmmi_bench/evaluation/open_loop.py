@@ -14,7 +14,7 @@ from cmmi_bench.core.metric_report import MetricReport
 from cmmi_bench.core.predictions import PREDICTIONS_FILE, read_predictions
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.evaluation.result import Evaluation
-from cmmi_bench.metrics import open_loop, open_loop_inputs
+from cmmi_bench.metrics import open_loop
 from cmmi_bench.metrics.protocols import Convention
 
 #: The ``.npz`` member (and ``inputs.road_mask`` value) of each convention's road test.
@@ -141,6 +141,8 @@ def _open_loop_from_arrays(
 def _open_loop_from_dataset(
     data: Path, pred: Path | None, convention: Convention
 ) -> tuple[open_loop.OpenLoopResult, dict[str, Any]]:
+    from cmmi_bench.metrics import open_loop_inputs  # the rasteriser and the map (shapely): only for a dataset
+
     dataset = Dataset(data)
     predictions_path = None if pred is None else (pred / PREDICTIONS_FILE if pred.is_dir() else pred)
     predictions = None if predictions_path is None else read_predictions(predictions_path)

@@ -8,11 +8,9 @@ import numpy as np
 import polars as pl
 
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.rasterize import CLASS_NAMES
 from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.core.taxonomy import CLASS_NAMES, ClassSet
 from cmmi_bench.evaluation.result import Evaluation
-from cmmi_bench.metrics import bev_seg_inputs
 from cmmi_bench.metrics import bev_segmentation as bev
 
 
@@ -53,6 +51,8 @@ def bev_segmentation(
     """
     names = CLASS_NAMES[classes]
     if gt.is_dir():
+        from cmmi_bench.metrics import bev_seg_inputs  # the rasteriser (OpenCV, shapely): only for a dataset
+
         batches = bev_seg_inputs.iter_run_batches(Dataset(gt), pred, classes=classes)
         result, per_sample_counts = bev.evaluate_batches(batches, names, pred)
     else:

@@ -37,8 +37,8 @@ from fuzzlib import (
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cmmi_bench.core import leaderboard, rasterize
-from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.core import leaderboard
+from cmmi_bench.core.taxonomy import CLASS_NAMES, ClassSet
 from cmmi_bench.metrics import (
     av2_detection,
     bench2drive,
@@ -599,7 +599,7 @@ def test_fuzz_av2_det(real_data: Path, tmp_path: Path) -> None:
 # BEV segmentation and nuScenes open-loop planning: generated arrays in .npz files
 # ----------------------------------------------------------------------------------------------
 
-NAMES = rasterize.CLASS_NAMES[ClassSet.nuscenes]
+NAMES = CLASS_NAMES[ClassSet.nuscenes]
 
 
 def _bev_seg(folder: Path) -> dict[str, Any]:

@@ -16,10 +16,10 @@ from cmmi_bench.cli.app import app
 from cmmi_bench.cli.eval import app as eval_app
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.predictions import Prediction, RunInfo, write_run
-from cmmi_bench.core.rasterize import AV2_CLASSES, NUSCENES_MAP_CLASSES, BevGrid, rasterize_av2
+from cmmi_bench.core.rasterize import BevGrid, rasterize_av2
 from cmmi_bench.core.schema import Box3D
 from cmmi_bench.core.store import Dataset
-from cmmi_bench.core.taxonomy import ClassSet
+from cmmi_bench.core.taxonomy import AV2_CLASSES, NUSCENES_MAP_CLASSES, ClassSet
 from cmmi_bench.metrics.bev_seg_inputs import grid_pose, ground_truth, resample
 
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"

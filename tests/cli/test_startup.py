@@ -3,7 +3,9 @@
 The speed target lives in the benchmark (``cmmi-bench bench cli-startup``); these tests check the
 imports it rests on, which a change can break without any behaviour test noticing: a command
 module that imports a heavy module at its top makes every command pay for it. Each check runs
-in a fresh interpreter, since this test process has long imported everything.
+in a fresh interpreter, since this test process has long imported everything: the commands run
+as a user runs them (``python -X importtime -m cmmi_bench ...``), and the modules they imported
+are read from the interpreter's import log.
 """
 
 from __future__ import annotations
@@ -13,10 +15,22 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import polars as pl
+import pytest
+
+from cmmi_bench.core.leaderboard import InfractionKind
+from cmmi_bench.metrics.av2_detection import BOX_COLUMNS
+
 DATA = Path(__file__).resolve().parents[2] / "data_samples" / "synthetic"
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 #: What no command may load before it runs (the models, the metrics' numerics, the maps).
 HEAVY = ("torch", "polars", "numpy", "shapely", "cv2", "scipy")
+#: The libraries the start-up benchmark keeps out of the commands that do not use them.
+LIBRARIES = ("torch", "polars", "numpy", "shapely", "cv2", "scipy", "pyarrow")
+#: The only modules of the models that a command needing no torch may load: the choices its options
+#: declare (``--precision``, ``--plan-loss`` ...), which the models package's layer forces to live there.
+MODEL_CHOICES = {"cmmi_bench.models", "cmmi_bench.models.choices"}
 
 _REPORT = "\nimport json, sys\nprint(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))\n"
 
@@ -28,6 +42,22 @@ def _loaded(code: str, heavy: tuple[str, ...] = HEAVY) -> list[str]:
     )
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def _imported_by_command(args: list[str]) -> set[str]:
+    """Every module that ``cmmi-bench ARGS`` imported, run whole in a fresh interpreter (``-X importtime``)."""
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "cmmi_bench", *args], capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, (args, proc.stdout[-2000:], proc.stderr[-4000:])
+    modules = {line.rsplit("|", 1)[1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    assert "cmmi_bench.cli.app" in modules, proc.stderr[-2000:]  # the log was read: the app is in it
+    return modules
+
+
+def _packages(modules: set[str], names: tuple[str, ...]) -> set[str]:
+    """The names of ``names`` of which ``modules`` holds the package or a submodule."""
+    return {name for name in names for m in modules if m == name or m.startswith(name + ".")}
 
 
 def test_importing_the_app_loads_no_heavy_module() -> None:
@@ -54,30 +84,116 @@ for args in [["--help"], *([*p, "--help"] for p in paths)]:
     assert _loaded(code) == []
 
 
-def test_the_commands_that_need_no_torch_run_without_it(tmp_path: Path) -> None:
-    csv = tmp_path / "scores.csv"  # a NAVSIM v1 score CSV of one token (its columns as run_pdm_score.py writes them)
-    csv.write_text(
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Small inputs of every evaluator that needs no torch, written by this process."""
+    tmp = tmp_path_factory.mktemp("startup-inputs")
+    # a NAVSIM v1 score CSV of one token (its columns as run_pdm_score.py writes them)
+    (tmp / "scores.csv").write_text(
         ",token,valid,no_at_fault_collisions,drivable_area_compliance,driving_direction_compliance,ego_progress,"
         "time_to_collision_within_bound,comfort,score\n0,t0,True,1.0,1.0,1.0,0.5,1.0,1.0,0.7142857142857143\n"
     )
-    code = f"""
-import sys
-sys.path.insert(0, {str(TOOLS)!r})
-from pathlib import Path
-from typer.testing import CliRunner
-from nuscenes_detection_cases import make_case, write_case
-from cmmi_bench.cli.app import app
+    sys.path.insert(0, str(TOOLS))
+    try:
+        from nuscenes_detection_cases import make_case, write_case
+    finally:
+        sys.path.remove(str(TOOLS))
+    write_case(tmp / "nuscenes-det", *make_case(0, 4, 3.0, 4.0))
+    route = {  # one completed Bench2Drive route, as the leaderboard's checkpoint records it
+        "route_id": "RouteScenario_1_rep0",
+        "scenario_name": "Accident_1",
+        "weather_id": "3",
+        "town_name": "Town12",
+        "status": "Completed",
+        "num_infractions": 0,
+        "infractions": {kind.value: [] for kind in InfractionKind},
+        "scores": {"score_route": 100.0, "score_penalty": 1.0, "score_composed": 100.0},
+        "meta": {"route_length": 1000.0, "duration_game": 10.0, "duration_system": 20.0},
+    }
+    (tmp / "checkpoint.json").write_text(json.dumps({"_checkpoint": {"records": [route]}}))
+    boxes = {  # two AV2 cuboids of one sweep; the detections are the same boxes, scored
+        "log_id": ["log", "log"],
+        "timestamp_ns": [1, 1],
+        "category": ["REGULAR_VEHICLE", "PEDESTRIAN"],
+        "tx_m": [5.0, -3.0],
+        "ty_m": [1.0, 2.0],
+        "tz_m": [0.5, 0.8],
+        "length_m": [4.5, 0.6],
+        "width_m": [1.9, 0.6],
+        "height_m": [1.6, 1.7],
+        "qw": [1.0, 1.0],
+        "qx": [0.0, 0.0],
+        "qy": [0.0, 0.0],
+        "qz": [0.0, 0.0],
+    }
+    assert set(BOX_COLUMNS) <= set(boxes)
+    pl.DataFrame({**boxes, "num_interior_pts": [40, 12]}).write_ipc(tmp / "gts.feather")
+    pl.DataFrame({**boxes, "score": [0.9, 0.8]}).write_ipc(tmp / "dts.feather")
+    rng = np.random.default_rng(0)
+    gt = rng.random((2, 6, 20, 20)) < 0.3
+    np.savez(tmp / "seg-gt.npz", gt=gt)
+    np.savez(tmp / "seg-pred.npz", pred=np.where(gt, 0.7, 0.2).astype(np.float32))
+    np.savez(tmp / "plan.npz", pred=rng.random((3, 6, 2)), gt=rng.random((3, 6, 2)))
+    return tmp
 
-tmp = Path({str(tmp_path)!r})
-case = write_case(tmp / "det", *make_case(0, 4, 3.0, 4.0))
-for args in (["info", {str(DATA)!r}], ["validate", {str(DATA)!r}], ["table", "navsim-v1"],
-             ["eval", "navsim-scores", str(tmp / "scores.csv"), "--out", str(tmp / "navsim")],
-             ["eval", "nuscenes-det", "--gt", str(case / "gt.json"), "--pred", str(case / "pred.json"),
-              "--out", str(tmp / "nd")]):
-    result = CliRunner().invoke(app, args, catch_exceptions=False)
-    assert result.exit_code == 0, (args, result.output)
-"""
-    assert _loaded(code, heavy=("torch", "cmmi_bench.models.cmmi", "scipy.signal")) == []
+
+#: The commands that need no torch: their arguments ({inputs}: the inputs, {out}: a fresh folder) and the
+#: libraries of :data:`LIBRARIES` their work uses, which they alone may load.
+TORCH_FREE: dict[str, tuple[list[str], tuple[str, ...]]] = {
+    "--help": (["--help"], ()),
+    "info": (["info", str(DATA)], ("polars", "numpy")),
+    "validate --help": (["validate", "--help"], ()),
+    "validate": (["validate", str(DATA)], ("polars", "numpy", "shapely")),
+    "table --help": (["table", "--help"], ()),
+    "table navsim-v1": (["table", "navsim-v1"], ()),
+    "eval --help": (["eval", "--help"], ()),
+    "eval navsim-scores": (["eval", "navsim-scores", "{inputs}/scores.csv", "--out", "{out}"], ("polars", "numpy")),
+    "eval nuscenes-det": (
+        ["eval", "nuscenes-det", "--gt", "{inputs}/nuscenes-det/gt.json", "--pred", "{inputs}/nuscenes-det/pred.json"]
+        + ["--out", "{out}"],
+        ("polars", "numpy"),
+    ),
+    "eval bench2drive": (["eval", "bench2drive", "{inputs}/checkpoint.json", "--out", "{out}"], ("polars", "numpy")),
+    "eval av2-det": (
+        [
+            "eval",
+            "av2-det",
+            "--gt",
+            "{inputs}/gts.feather",
+            "--pred",
+            "{inputs}/dts.feather",
+            "--no-roi",
+            "--out",
+            "{out}",
+        ],
+        ("polars", "numpy"),
+    ),
+    "eval bev-seg": (
+        ["eval", "bev-seg", "--pred", "{inputs}/seg-pred.npz", "--gt", "{inputs}/seg-gt.npz", "--out", "{out}"],
+        ("polars", "numpy"),
+    ),
+    "eval nuscenes-plan --arrays": (
+        ["eval", "nuscenes-plan", "--convention", "omnidrive", "--arrays", "{inputs}/plan.npz", "--out", "{out}"],
+        ("polars", "numpy"),
+    ),
+    # PDM-Closed and the map: scipy and shapely are its work
+    "eval navsim --data": (
+        ["eval", "navsim", "--pred", "expert", "--data", str(DATA), "--out", "{out}"],
+        ("polars", "numpy", "shapely", "scipy"),
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(TORCH_FREE))
+def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_does_not_use(
+    name: str, inputs: Path, tmp_path: Path
+) -> None:
+    args, uses = TORCH_FREE[name]
+    modules = _imported_by_command([a.format(inputs=inputs, out=tmp_path / "out") for a in args])
+    unused = _packages(modules, LIBRARIES) - set(uses)
+    models = {m for m in modules if m == "cmmi_bench.models" or m.startswith("cmmi_bench.models.")} - MODEL_CHOICES
+    assert not unused, f"cmmi-bench {name} loads {sorted(unused)}, which its work does not use"
+    assert not models, f"cmmi-bench {name} loads {sorted(models)}"
 
 
 def test_the_navsim_chunk_default_is_the_scorers() -> None:

@@ -1,7 +1,5 @@
 """``cmmi-bench bench``: the benchmark suite, ours next to the official tools, case by case."""
 
-from __future__ import annotations
-
 import contextlib
 import io
 from pathlib import Path

@@ -1,7 +1,5 @@
 """``cmmi-bench convert SOURCE ...``: one subcommand per source dataset adapter."""
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -36,7 +34,7 @@ def _image_size(text: str) -> tuple[int, int]:
     return width, height
 
 
-def _converted(out: Path, manifest: Manifest) -> None:
+def _converted(out: Path, manifest: "Manifest") -> None:
     """One result line for a finished conversion (skipped scenes and absent sensors are in the manifest);
     exit 2 with the reasons on stderr when it wrote no samples."""
     from cmmi_bench.core.conversion import require_samples

@@ -1,7 +1,5 @@
 """``cmmi-bench validate`` and ``cmmi-bench info``: inspect a converted dataset."""
 
-from __future__ import annotations
-
 import json
 from pathlib import Path
 

@@ -4,8 +4,6 @@ The command's options only; the job is :mod:`cmmi_bench.cli.demo_job`, imported 
 (it loads torch, the models and every metric, which the rest of the CLI must start without).
 """
 
-from __future__ import annotations
-
 from pathlib import Path
 
 import typer

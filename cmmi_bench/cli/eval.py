@@ -1,7 +1,5 @@
 """``cmmi-bench eval ...``: one subcommand per evaluation protocol."""
 
-from __future__ import annotations
-
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -85,7 +83,7 @@ def nuscenes_plan_command(
     show_open_loop(result, result.write(out))
 
 
-def show_open_loop(result: Evaluation[OpenLoopResult], target: Path) -> None:
+def show_open_loop(result: "Evaluation[OpenLoopResult]", target: Path) -> None:
     """Print a written nuScenes open-loop evaluation: the summary table, then where it went."""
     report = result.report
     _print_summary(
@@ -271,7 +269,7 @@ def nuscenes_det_command(
     show_nuscenes_detection(result, result.write(out))
 
 
-def show_nuscenes_detection(result: Evaluation[DetectionResult], target: Path) -> None:
+def show_nuscenes_detection(result: "Evaluation[DetectionResult]", target: Path) -> None:
     """Print a written nuScenes detection evaluation: summary, per-class table, eval time and where it went."""
     report = result.report
     _print_summary(
@@ -384,7 +382,7 @@ def bev_seg_command(
     show_bev_segmentation(result, result.write(out))
 
 
-def show_bev_segmentation(result: Evaluation[BevSegmentationResult], target: Path) -> None:
+def show_bev_segmentation(result: "Evaluation[BevSegmentationResult]", target: Path) -> None:
     """Print a written BEV segmentation evaluation: the summary table, then where it went."""
     classes = result.report.inputs["classes"]
     _print_summary(

@@ -1,7 +1,5 @@
 """The ``--executor`` and ``--address`` options shared by ``convert`` and ``eval navsim``."""
 
-from __future__ import annotations
-
 from typing import Annotated
 
 import typer

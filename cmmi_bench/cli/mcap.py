@@ -1,7 +1,5 @@
 """``cmmi-bench convert mcap SRC OUT`` and ``cmmi-bench export-mcap DATASET OUT.mcap``."""
 
-from __future__ import annotations
-
 from pathlib import Path
 
 import typer

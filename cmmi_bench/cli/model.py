@@ -1,7 +1,5 @@
 """``cmmi-bench train``, ``run`` and ``models``: train CMMI / a variant / a baseline, run it, list them."""
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -200,7 +198,7 @@ def train(
     show_training(train_job(job))
 
 
-def show_training(trained: TrainedModel) -> None:
+def show_training(trained: "TrainedModel") -> None:
     """Print a finished training: its epochs' mean losses (stdout) and its checkpoint (stderr); under
     torchrun only rank 0 reports, for all."""
     from cmmi_bench.models.distributed import DistributedRun

@@ -1,7 +1,5 @@
 """``cmmi-bench plot``: the paper's figures as PNG files, measured runs beside the published points."""
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import Annotated
 

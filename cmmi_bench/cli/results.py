@@ -3,8 +3,6 @@
 The command's options only; the job is :mod:`cmmi_bench.cli.results_job`, imported when it runs.
 """
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import Annotated
 

@@ -5,8 +5,6 @@ second-best, methods as columns for the segmentation tables); CSV and JSON are t
 per method, one column per metric, plus where each measured row comes from.
 """
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -53,7 +51,7 @@ def _attribute_cell(attribute: Attribute, value: str | bool | None) -> Cell:
     return Cell(value, text="-" if value is None else str(value))
 
 
-def _method_cell(row: PublishedRow) -> Cell:
+def _method_cell(row: "PublishedRow") -> Cell:
     venue = f" [{row.venue}]" if row.venue else ""
     latex = latex_escape(row.method)
     if row.citation:
@@ -71,7 +69,7 @@ def _header(metric: Metric) -> Cell:
     return Cell(metric.key, text=metric.header, latex=metric.latex)
 
 
-def _display_rows(table: PaperTable) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
+def _display_rows(table: "PaperTable") -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
     """Method-per-row layout: columns, rows and the group sections."""
     from cmmi_bench.paper.assemble import MEASURED_MARK
 
@@ -110,7 +108,7 @@ def _display_rows(table: PaperTable) -> tuple[list[Cell], list[list[Cell]], dict
 
 
 def _transposed(
-    columns: list[Cell], rows: list[list[Cell]], table: PaperTable
+    columns: list[Cell], rows: list[list[Cell]], table: "PaperTable"
 ) -> tuple[list[Cell], list[list[Cell]], dict[int, str | None]]:
     """Methods as columns (the paper's segmentation tables): one row per attribute and metric."""
     methods = [r[0] for r in rows]
@@ -127,7 +125,7 @@ def _transposed(
     return new_columns, new_rows, groups
 
 
-def _tidy(table: PaperTable) -> tuple[list[str], list[list[Any]]]:
+def _tidy(table: "PaperTable") -> tuple[list[str], list[list[Any]]]:
     """One row per method (published, then measured), one column per attribute and metric."""
     spec = table.spec
     keys = [
@@ -177,7 +175,7 @@ def _tidy(table: PaperTable) -> tuple[list[str], list[list[Any]]]:
     return keys, rows
 
 
-def print_table(table: PaperTable, fmt: OutputFormat) -> None:
+def print_table(table: "PaperTable", fmt: OutputFormat) -> None:
     """Print ``table`` on stdout in ``fmt`` (the layout the module docstring describes)."""
     title = f"{table.spec.title} ({table.spec.name})"
     if fmt in (OutputFormat.csv, OutputFormat.json):

@@ -7,8 +7,6 @@ predicted boxes, and POTR's risk cost map as a heat layer, computed from the run
 segmentation and boxes by :func:`cmmi_bench.models.risk_map.risk_cost_map`.
 """
 
-from __future__ import annotations
-
 from itertools import islice
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -122,7 +120,7 @@ def _run_dataset(run_dir: Path, info: dict[str, Any], data: Path | None) -> Path
     return Path(named)
 
 
-def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None, str]:
+def _risk_layer(run_dir: Path, prediction: "Prediction") -> "tuple[HeatLayer | None, str]":
     """POTR's risk cost map of ``prediction`` from the run's stored BEV segmentation and boxes, and a caption line."""
     import numpy as np
 
@@ -174,7 +172,7 @@ def _risk_layer(run_dir: Path, prediction: Prediction) -> tuple[HeatLayer | None
     )
 
 
-def _pick(ds: Dataset, token: str | None, index: int) -> Sample:
+def _pick(ds: "Dataset", token: str | None, index: int) -> "Sample":
     if token is not None:
         try:
             return ds.sample(token)

@@ -13,7 +13,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -82,6 +84,29 @@ for args in [["--help"], *([*p, "--help"] for p in paths)]:
     assert result.exit_code == 0, (args, result.output)
 """
     assert _loaded(code) == []
+
+
+def test_the_commands_annotations_are_evaluated_at_import() -> None:
+    """String annotations (``from __future__ import annotations``) cost typer a ``compile`` each at every start-up."""
+    import typer
+
+    from cmmi_bench.cli.app import app
+
+    def callbacks(command: Any) -> list[Callable[..., Any]]:
+        """The functions of ``command`` and its subcommands (typer's wrappers keep their annotations)."""
+        found = [command.callback] if command.callback is not None else []
+        for sub in getattr(command, "commands", {}).values():
+            found += callbacks(sub)
+        return found
+
+    declared = callbacks(typer.main.get_command(app))
+    assert len(declared) > 20
+    quoted = {
+        f"{f.__module__}.{f.__qualname__}"
+        for f in declared
+        if any(isinstance(a, str) for a in f.__annotations__.values())
+    }
+    assert not quoted
 
 
 @pytest.fixture(scope="module")

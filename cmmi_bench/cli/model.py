@@ -1,7 +1,5 @@
 """``cmmi-bench train``, ``run`` and ``models``: train CMMI / a variant / a baseline, run it, list them."""
 
-from __future__ import annotations
-
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -10,8 +8,7 @@ import typer
 from cmmi_bench.cli.common import OutputFormat
 from cmmi_bench.cli.render import render_table
 from cmmi_bench.core.console import stderr
-from cmmi_bench.models.config import PlanLossForm, PriorSource
-from cmmi_bench.models.options import LRSchedule, Precision, TrainOptions
+from cmmi_bench.models.choices import LRSchedule, PlanLossForm, Precision, PriorSource
 
 if TYPE_CHECKING:  # torch: imported when a command runs
     from cmmi_bench.models.jobs import TrainedModel
@@ -164,6 +161,7 @@ def train(
 ) -> None:
     """Train CMMI, an ablation variant or a baseline (perception pretraining, planning fine-tuning)."""
     from cmmi_bench.models.jobs import TrainJob, train_job
+    from cmmi_bench.models.options import TrainOptions
 
     options = TrainOptions(
         precision=precision,
@@ -204,7 +202,7 @@ def train(
     show_training(train_job(job))
 
 
-def show_training(trained: TrainedModel) -> None:
+def show_training(trained: "TrainedModel") -> None:
     """Print a finished training: its epochs' mean losses (stdout) and its checkpoint (stderr); under
     torchrun only rank 0 reports, for all."""
     from cmmi_bench.models.distributed import DistributedRun

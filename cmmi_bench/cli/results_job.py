@@ -38,8 +38,9 @@ from cmmi_bench.core.predictions import read_predictions
 from cmmi_bench.core.provenance import cpu_model
 from cmmi_bench.core.store import MANIFEST_FILE, Dataset
 from cmmi_bench.metrics.protocols import NavsimVersion
+from cmmi_bench.models.choices import LRSchedule
 from cmmi_bench.models.jobs import RunJob, TrainJob, run_job, train_job
-from cmmi_bench.models.options import LRSchedule, TrainOptions
+from cmmi_bench.models.options import TrainOptions
 from cmmi_bench.models.registry import ABLATIONS, INFERENCE_ONLY
 from cmmi_bench.paper.published import load_published
 

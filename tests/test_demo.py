@@ -1,6 +1,7 @@
 """`cmmi-bench demo`, the README's main job, on the embedded data_samples/."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,6 +18,7 @@ def test_demo_trains_runs_scores_tabulates_and_plots_on_the_embedded_dataset(tmp
         capture_output=True,
         text=True,
         timeout=900,
+        env={**os.environ, "COLUMNS": "250"},  # wide enough that no row label wraps
     )
     assert proc.returncode == 0, proc.stderr
     out = tmp_path / "synthetic"

@@ -6,11 +6,14 @@ import importlib
 
 from cmmi_bench.bench.harness import Case
 
-#: case name -> module under ``cmmi_bench.bench.cases`` (each defines ``CASE``), in the report's order.
+#: case name -> module under ``cmmi_bench.bench.cases`` that defines ``CASE`` (``module:NAME``: the module's
+#: ``NAME``, for a module of several cases), in the report's order.
 CASE_MODULES: dict[str, str] = {
     "nuscenes-det": "nuscenes_detection",
     "av2-det": "av2_detection",
     "navsim": "navsim_scorer",
+    "navsim-cache-v1": "navsim_metric_cache:CASE_V1",
+    "navsim-cache-v2": "navsim_metric_cache:CASE_V2",
     "box-collision": "box_collision",
     "sinkhorn": "sinkhorn",
     "refine": "refine",
@@ -29,5 +32,6 @@ def load_case(name: str) -> Case:
     """The :class:`Case` called ``name``; an unknown name lists the known ones."""
     if name not in CASE_MODULES:
         raise KeyError(f"unknown benchmark case {name!r}; known: {', '.join(CASE_MODULES)}")
-    case: Case = importlib.import_module(f"cmmi_bench.bench.cases.{CASE_MODULES[name]}").CASE
+    module, _, attribute = CASE_MODULES[name].partition(":")
+    case: Case = getattr(importlib.import_module(f"cmmi_bench.bench.cases.{module}"), attribute or "CASE")
     return case

@@ -9,12 +9,9 @@ previous frame's trajectory for EC). Every run loads the dataset, crops the maps
 simulates and scores: the command's start-up, reading and writing included. Peak memory is
 the command's process tree (main process and workers).
 
-From metric caches: the official v1.1 and v2 caches of the parity fixture
-(``../shared/reference/navsim_official_fixture``, 200 scenes each) with its predictions.
-
-No anchor is run: the official scorer needs nuplan-devkit and navsim installed beside a
-metric cache built from nuPlan logs, which this suite does not build. Scores are checked
-against the official scorer token by token by ``tests/metrics/navsim/test_official_fixture.py``.
+No anchor is run: the official scorer reads metric caches built from nuPlan logs, not this
+dataset. ``eval navsim --metric-cache`` is timed against navsim's own scorer by the
+``navsim-cache-v1`` and ``navsim-cache-v2`` cases (``navsim_metric_cache.py``).
 """
 
 from __future__ import annotations
@@ -25,7 +22,6 @@ import tempfile
 from pathlib import Path
 
 from cmmi_bench.bench.harness import (
-    REPO,
     Case,
     CaseResult,
     Timing,
@@ -39,7 +35,6 @@ TARGET_SCENES_PER_S = 200.0
 RSS_CEILING_MB = 2048.0
 FULL_SCENES, QUICK_SCENES, SEED = 330, 10, 7
 WORKERS = 2
-FIXTURE = REPO.parent / "shared" / "reference" / "navsim_official_fixture"
 
 
 def _cache_root() -> Path:
@@ -115,50 +110,24 @@ def run(quick: bool) -> CaseResult:
                 cmd, f"eval navsim --data --version {version}", repeat=repeats(quick), warmup=0
             )
             scenes[f"data_{version}"] = _scenes(out)
-            if FIXTURE.is_dir():
-                out = work / f"cache-{version}"
-                cmd = [
-                    *cli,
-                    "eval",
-                    "navsim",
-                    "--metric-cache",
-                    str(FIXTURE / f"metric_cache_{version}"),
-                    "--pred",
-                    str(FIXTURE / "predictions.json"),
-                    "--version",
-                    version,
-                    "--out",
-                    str(out),
-                ]
-                timings[f"metric_cache_{version}"] = time_command(
-                    cmd, f"eval navsim --metric-cache --version {version}", repeat=repeats(quick)
-                )
-                scenes[f"metric_cache_{version}"] = _scenes(out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     rates = {name: scenes[name] / t.median_s for name, t in timings.items()}
-    data_runs = [name for name in timings if name.startswith("data_")]
-    peak = max(timings[name].peak_max_mb or 0.0 for name in data_runs)
+    peak = max(t.peak_max_mb or 0.0 for t in timings.values())
     return CaseResult(
         name="navsim",
-        description=f"eval navsim --pred expert, whole command: --data (PDM-Closed planned here, {WORKERS} workers) "
-        "and --metric-cache, v1.1 and v2",
-        size=f"{scenes['data_v1']:,} NAVSIM scenes of a synthetic dataset; metric caches: "
-        + (
-            f"{scenes.get('metric_cache_v1', 0):,} official fixture scenes"
-            if FIXTURE.is_dir()
-            else "fixture missing, not run"
-        ),
+        description=f"eval navsim --data --pred expert, whole command (PDM-Closed planned here, {WORKERS} workers), "
+        "v1.1 and v2",
+        size=f"{scenes['data_v1']:,} NAVSIM scenes of a synthetic dataset",
         ours=timings["data_v1"],
         target=f">= {TARGET_SCENES_PER_S:g} scenes/s and peak RSS <= {RSS_CEILING_MB:g} MB with --data, v1.1 and v2, "
         "on 2 cores",
-        met=min(rates[name] for name in data_runs) >= TARGET_SCENES_PER_S and peak <= RSS_CEILING_MB,
+        met=min(rates.values()) >= TARGET_SCENES_PER_S and peak <= RSS_CEILING_MB,
         details={
             **{f"{name}_scenes_per_s": round(rate, 1) for name, rate in rates.items()},
             **{f"{name}_timing": t.summary() for name, t in timings.items()},
             **{f"{name}_scenes": n for name, n in scenes.items()},
             "workers": WORKERS,
-            "official_scorer": "not run (needs nuplan-devkit, navsim and nuPlan metric caches)",
         },
     )
 

@@ -63,7 +63,7 @@ from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.dataset import EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
-from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, unpickle
+from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, record_type, unpickle
 from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES, RedLights, SceneBatch
@@ -85,6 +85,7 @@ SEMANTIC_LAYERS = {
 AGENT_TYPE_VALUES = frozenset({0, 1, 2, 7})
 RED_LIGHT_TOKEN = "red_light"
 HISTORY_STEP_US = 100_000
+_NUPLAN_ACTOR = "nuplan.common.actor_state"
 
 
 @dataclass(frozen=True, slots=True)
@@ -269,6 +270,68 @@ def _ego_state(f: _Fields, ego: Any, field: str) -> tuple[NDArray[np.float64], i
     return state, int(time_us)
 
 
+_EGO_STATE = record_type(f"{_NUPLAN_ACTOR}.ego_state", "EgoState")
+_CAR_FOOTPRINT = record_type(f"{_NUPLAN_ACTOR}.car_footprint", "CarFootprint")
+_DYNAMIC_CAR_STATE = record_type(f"{_NUPLAN_ACTOR}.dynamic_car_state", "DynamicCarState")
+_STATE_SE2 = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateSE2")
+_STATE_VECTOR_2D = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateVector2D")
+_TIME_POINT = record_type(f"{_NUPLAN_ACTOR}.state_representation", "TimePoint")
+
+
+def _plain_ego_states(points: list[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """:func:`_ego_state` of every EgoState at once, for states as navsim pickles them: every field a
+    record of its nuPlan class, the footprint's ``rear_axle`` cached, every number a finite ``float``
+    and every time an ``int`` >= 0. Returns the (K,) times in µs (float) and (K, 11) states, equal
+    to :func:`_ego_state`'s; ``None`` for anything else, which :func:`_ego_state` then reads field
+    by field (it accepts other number types, and names the field it refuses)."""
+    rows, times = [], []
+    try:
+        for point in points:
+            ego = point.state
+            footprint, dynamic = ego["_car_footprint"], ego["_dynamic_car_state"]
+            time_point = ego["_time_point"]
+            rear_axle = footprint.state["rear_axle"]
+            velocity, acceleration = (
+                dynamic.state["_rear_axle_velocity_2d"],
+                dynamic.state["_rear_axle_acceleration_2d"],
+            )
+            if not (
+                type(point) is _EGO_STATE
+                and type(footprint) is _CAR_FOOTPRINT
+                and type(dynamic) is _DYNAMIC_CAR_STATE
+                and type(rear_axle) is _STATE_SE2
+                and type(velocity) is _STATE_VECTOR_2D
+                and type(acceleration) is _STATE_VECTOR_2D
+                and type(time_point) is _TIME_POINT
+            ):
+                return None
+            pose, motion, rates = rear_axle.state, dynamic.state, (velocity.state, acceleration.state)
+            rows.append(
+                (  # in StateIndex order
+                    pose["x"],
+                    pose["y"],
+                    pose["heading"],
+                    rates[0]["_x"],
+                    rates[0]["_y"],
+                    rates[1]["_x"],
+                    rates[1]["_y"],
+                    ego["_tire_steering_angle"],
+                    motion.get("_tire_steering_rate", 0.0),
+                    motion.get("_angular_velocity", 0.0),
+                    motion.get("_angular_acceleration", 0.0),
+                )
+            )
+            times.append(time_point.state["time_us"])
+    except (AttributeError, KeyError):  # not a record, or a field missing
+        return None
+    if not all(isinstance(v, float) for row in rows for v in row) or not all(type(t) is int and t >= 0 for t in times):
+        return None
+    states = np.array(rows, dtype=np.float64).reshape(-1, STATE_SIZE)
+    if not np.isfinite(states).all():
+        return None
+    return np.array(times, dtype=np.float64), states
+
+
 def _trajectory_states(f: _Fields, trajectory: Any, field: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Knot times (K,) as float µs and states (K, 11) of a pickled InterpolatedTrajectory of EgoStates."""
     points = f.arg(trajectory, field, 0, "InterpolatedTrajectory")
@@ -278,11 +341,15 @@ def _trajectory_states(f: _Fields, trajectory: Any, field: str) -> tuple[NDArray
             "an InterpolatedTrajectory of at least 2 EgoStates",
             got=f"{type(points).__name__} of {len(points) if isinstance(points, list) else '?'}",
         )
-    parsed = [_ego_state(f, point, f"{field}[{i}]") for i, point in enumerate(points)]
-    times = np.array([t for _, t in parsed], dtype=np.float64)
+    plain = _plain_ego_states(points)
+    if plain is not None:
+        times, states = plain
+    else:
+        parsed = [_ego_state(f, point, f"{field}[{i}]") for i, point in enumerate(points)]
+        times, states = np.array([t for _, t in parsed], dtype=np.float64), np.stack([s for s, _ in parsed])
     if not (np.diff(times) > 0).all():
         raise f.fail(field, "states with increasing time points", got="a repeated or decreasing time point")
-    return times, np.stack([s for s, _ in parsed])
+    return times, states
 
 
 def _sample(
@@ -448,7 +515,17 @@ def _centerline(f: _Fields, path: Any) -> shapely.LineString:
     poses = f.arg(path, "centerline", 0, "PDMPath")
     if not isinstance(poses, list) or len(poses) < 2:
         raise f.fail("centerline", "a PDMPath of at least 2 poses")
-    return shapely.LineString([f.pose(p, f"centerline[{i}]")[:2] for i, p in enumerate(poses)])
+    try:  # as navsim pickles them: StateSE2 records of finite floats, read at once
+        plain = [(p.state["x"], p.state["y"], p.state["heading"]) for p in poses if type(p) is _STATE_SE2]
+    except KeyError:
+        plain = []
+    if len(plain) == len(poses) and all(isinstance(v, float) for pose in plain for v in pose):
+        values = np.array(plain, dtype=np.float64)
+    else:
+        values = np.full((0, 3), np.nan)
+    if not (len(values) == len(poses) and np.isfinite(values).all()):  # checked pose by pose, naming what fails
+        values = np.array([f.pose(p, f"centerline[{i}]") for i, p in enumerate(poses)])
+    return shapely.LineString(values[:, :2])
 
 
 def _relative_poses(f: _Fields, trajectory: Any, field: str) -> NDArray[np.float64]:

@@ -85,6 +85,7 @@ Examples
 
 from __future__ import annotations
 
+import gc
 import io
 import pickle
 from collections.abc import Callable, Mapping
@@ -153,25 +154,29 @@ class PickledObject:
     args : the constructor arguments of classes that pickle through ``__reduce__``
         (``()`` for the others).
     state : the ``__dict__`` (and ``__slots__`` values) of classes pickled by state.
+
+    The record has no ``__setstate__``: the unpickler's own BUILD fills the record's ``__dict__``
+    from the pickled state (a dict, or a (dict | None, slots dict) pair, whose slot values it sets
+    as attributes, which land in the same ``__dict__``), without a Python call per object, and
+    refuses any other state. So ``state`` is the record's ``__dict__``.
     """
 
+    __slots__ = ("__dict__", "_args")
     type_name: str = ""
-    # class-level defaults, never mutated: NEWOBJ creates records without calling __init__
-    args: tuple[Any, ...] = ()
-    state: dict[str, Any] = {}  # noqa: RUF012
 
     def __init__(self, *args: Any) -> None:  # REDUCE: cls(*args)
-        self.args = args
+        self._args = args
 
-    def __setstate__(self, state: Any) -> None:
-        # BUILD: a dict, or (dict | None, slots dict) for classes with __slots__
-        if isinstance(state, tuple) and len(state) == 2:
-            merged = dict(state[0] or {})
-            merged.update(state[1] or {})
-            state = merged
-        if not isinstance(state, dict):
-            raise pickle.UnpicklingError(f"{self.type_name}: state of type {type(state).__name__}")
-        self.state = state
+    @property
+    def args(self) -> tuple[Any, ...]:
+        try:
+            return self._args
+        except AttributeError:  # created by NEWOBJ (cls.__new__), not called
+            return ()
+
+    @property
+    def state(self) -> dict[str, Any]:
+        return self.__dict__
 
     def __repr__(self) -> str:
         return f"<pickled {self.type_name}>"
@@ -182,6 +187,11 @@ def _record_class(module: str, name: str) -> type[PickledObject]:
 
 
 _RECORD_CLASSES: dict[tuple[str, str], type[PickledObject]] = {key: _record_class(*key) for key in NAVSIM_CLASSES}
+
+
+def record_type(module: str, name: str) -> type[PickledObject]:
+    """The record class that :class:`NavsimUnpickler` makes for the navsim / nuPlan class ``module.name``."""
+    return _RECORD_CLASSES[(module, name)]
 
 
 def _geometry_from_wkb(data: bytes, *_: Any) -> shapely.Geometry:
@@ -248,12 +258,20 @@ def unpickle(data: bytes, path: str, allowed: frozenset[tuple[str, str]] = NAVSI
     InputError
         When the bytes are not a complete pickle or reference a global outside ``allowed``.
     """
+    # Every object the load creates stays alive until it ends (tens of thousands for a metric cache),
+    # so the cyclic collector would run many full collections that free nothing; whatever the load
+    # leaves unreachable is collected once it is enabled again.
+    collecting = gc.isenabled()
+    gc.disable()
     try:
         return NavsimUnpickler(io.BytesIO(data), path, allowed).load()
     except InputError:
         raise
     except Exception as exc:  # truncated or malformed opcodes, bad constructor arguments, bad WKB
         raise InputError(path, None, "a complete, valid pickle", got=f"{type(exc).__name__}: {exc}"[:300]) from None
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def is_record(value: Any, *names: str) -> TypeGuard[PickledObject]:

@@ -435,3 +435,45 @@ def test_cache_writer_uses_the_official_pickle_layout(caches, navsim_fixture, ve
         if attributes != official[name][0] or not counts <= official[name][1]
     }
     assert not differ, f"(attributes in one layout only, argument counts navsim never pickles) per class: {differ}"
+
+
+def _checked_states(points: list) -> tuple[np.ndarray, np.ndarray]:
+    from cmmi_bench.metrics.navsim.metric_cache import _ego_state, _Fields
+
+    parsed = [_ego_state(_Fields("x", "t"), point, f"trajectory[{i}]") for i, point in enumerate(points)]
+    return np.array([t for _, t in parsed], dtype=np.float64), np.stack([s for s, _ in parsed])
+
+
+@pytest.mark.parametrize("version", list(NavsimVersion))
+def test_states_read_at_once_equal_the_field_by_field_reads(caches, navsim_fixture, version):
+    """The one-pass reading of navsim-pickled ego states and centreline poses gives the very bits of the
+    field-by-field reading, on caches navsim wrote and on ours; a field it does not take (an int where
+    navsim pickles a float) leaves the reading to the field-by-field path, with its result or error."""
+    from cmmi_bench.metrics.navsim.metric_cache import _centerline, _Fields, _plain_ego_states
+    from cmmi_bench.metrics.navsim.metric_cache_pickle import unpickle
+
+    official = sorted(metric_cache_index(navsim_fixture / f"metric_cache_{version.value}").values())[:30]
+    for path in [*official, *metric_cache_index(caches[version]).values()]:
+        cache = unpickle(lzma.decompress(path.read_bytes()), str(path)).state
+        histories = [cache["past_human_trajectory"]] if "past_human_trajectory" in cache else []
+        for trajectory in [cache["trajectory"], *histories]:
+            plain = _plain_ego_states(trajectory.args[0])
+            if plain is None:  # ours may pickle what navsim never does (no cached rear axle): read field by field
+                assert path not in official, f"{path}: navsim's ego states not read at once"
+                continue
+            for fast, checked in zip(plain, _checked_states(trajectory.args[0])):
+                assert fast.dtype == checked.dtype and np.array_equal(fast, checked), path
+        poses = cache["centerline"].args[0]
+        checked = [[p.state["x"], p.state["y"]] for p in poses]
+        assert shapely.get_coordinates(_centerline(_Fields("x", "t"), cache["centerline"])).tolist() == checked
+
+    points = cache["trajectory"].args[0]
+    points[3].state["_tire_steering_angle"] = 1  # an int: the checked path takes it as 1.0
+    assert _plain_ego_states(points) is None
+    times, states = _checked_states(points)
+    assert states[3, 7] == 1.0 and states.dtype == np.float64
+    poses[1].state["x"] = 7
+    assert shapely.get_coordinates(_centerline(_Fields("x", "t"), cache["centerline"]))[1, 0] == 7.0
+    poses[1].state["x"] = float("nan")
+    with pytest.raises(InputError, match=r"centerline\[1\]\.x"):
+        _centerline(_Fields("x", "t"), cache["centerline"])

@@ -9,7 +9,8 @@ each polygon, so here every distinct polygon is rasterised once on a grid of
 * **boundary**: some edge of the polygon may pass through the cell; its points are decided
   by GEOS (``shapely.contains_xy`` on the prepared polygon), as before;
 * **inside**: no edge meets the cell, and its centre is strictly inside, so every point of
-  the cell is (the cell lies in one connected piece of the plane minus the boundary);
+  the cell is (the cell lies in one connected piece of the plane minus the boundary); a run of
+  such cells side by side in a row is one such piece too, so only its first cell's centre is tested;
 * cells that are neither are outside and not listed.
 
 A point then meets only the polygons listed under its own cell, and only those of its own
@@ -289,10 +290,17 @@ def _rasterise(
     cell = _key(span_element, col, span_row, shape)
     at = np.minimum(np.searchsorted(boundary, cell), len(boundary) - 1)
     free = boundary[at] != cell
-    span_element, col, span_row = span_element[free], col[free], span_row[free]
-    centre_x = origin[0] + (col + 0.5) * CELL_M
-    centre_y = origin[1] + (span_row + 0.5) * CELL_M
-    held = shapely.contains_xy(elements[span_element], centre_x, centre_y)
+    span, span_element, col, span_row = span[free], span_element[free], col[free], span_row[free]
+    # a run of free cells side by side in a row is one piece of the plane minus the boundary:
+    # all inside or all outside, as its first cell's centre is
+    run_start = np.ones(len(col), dtype=bool)
+    run_start[1:] = (span[1:] != span[:-1]) | (col[1:] != col[:-1] + 1)
+    first = np.flatnonzero(run_start)
+    centre_x = origin[0] + (col[first] + 0.5) * CELL_M
+    centre_y = origin[1] + (span_row[first] + 0.5) * CELL_M
+    held = np.repeat(
+        shapely.contains_xy(elements[span_element[first]], centre_x, centre_y), np.diff(np.append(first, len(col)))
+    )
 
     boundary_element, boundary_col, boundary_row = _unkey(boundary, shape)
     cell_element = np.concatenate([boundary_element, span_element[held]])

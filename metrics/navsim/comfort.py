@@ -1,8 +1,9 @@
 """Comfort sub-metrics: v1.1 comfort (C), v2 history comfort (HC) and two-frame extended comfort (EC).
 
 All follow ``pdm_planner/scoring/pdm_comfort_metrics.py``: ``scipy.signal.savgol_filter``
-(``mode='interp'``) along time, every signal rounded to 8 decimals, strict bounds
-``lo < value < hi`` at every step (nuPlan's thresholds, below). Quirks kept on purpose:
+(``mode='interp'``; computed here by :mod:`.savitzky_golay`, without scipy) along time, every
+signal rounded to 8 decimals, strict bounds ``lo < value < hi`` at every step (nuPlan's
+thresholds, below). Quirks kept on purpose:
 
 * v1.1 longitudinal / lateral acceleration are smoothed over the whole series
   (window = number of states, poly 2); the acceleration inside the jerk signals uses the
@@ -33,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cmmi_bench.metrics.navsim.footprint import PACIFICA, VehicleParameters
+from cmmi_bench.metrics.navsim.savitzky_golay import savgol_filter
 from cmmi_bench.metrics.navsim.state import STEP_S, StateIndex
 
 #: nuPlan comfort bounds (``pdm_comfort_metrics.py``): (lower, upper), both strict.
@@ -68,20 +70,8 @@ def _times(n: int) -> NDArray[np.float64]:
     return np.arange(0, n).astype(np.float64) * STEP_S
 
 
-def _savgol_filter(signal: NDArray[np.float64], **options: float) -> NDArray[np.float64]:
-    """``scipy.signal.savgol_filter`` along the last axis, imported on first use: importing
-    ``scipy.signal`` takes about a second, which a process that never scores (the main
-    process of a multi-worker evaluation, ``eval navsim-scores``) need not spend."""
-    from scipy.signal import savgol_filter
-
-    filtered: NDArray[np.float64] = savgol_filter(signal, axis=-1, **options)
-    return filtered
-
-
 def _smooth(signal: NDArray[np.float64], window: int, poly: int = 2) -> NDArray[np.float64]:
-    smooth: NDArray[np.float64] = np.round(
-        _savgol_filter(signal, window_length=min(window, signal.shape[-1]), polyorder=poly), DECIMALS
-    )
+    smooth: NDArray[np.float64] = np.round(savgol_filter(signal, min(window, signal.shape[-1]), poly), DECIMALS)
     return smooth
 
 
@@ -89,7 +79,7 @@ def _derivative(signal: NDArray[np.float64], window: int, poly: int, order: int)
     n = signal.shape[-1]
     delta = np.diff(_times(n)).mean()
     derivative: NDArray[np.float64] = np.round(
-        _savgol_filter(signal, window_length=min(window, n), polyorder=poly, deriv=order, delta=delta), DECIMALS
+        savgol_filter(signal, min(window, n), poly, deriv=order, delta=delta), DECIMALS
     )
     return derivative
 

@@ -73,6 +73,7 @@ import shapely
 import shapely.ops
 from numpy.typing import NDArray
 
+from cmmi_bench.core.arrays import unique_integers
 from cmmi_bench.metrics.navsim.footprint import PACIFICA, VehicleParameters, box_corners
 from cmmi_bench.metrics.navsim.geometry import rectangles_intersect
 from cmmi_bench.metrics.navsim.observation import Observation
@@ -477,7 +478,7 @@ def _leaders(
     hit_obstacle, hit_corridor = corridor_index.query(bounds, obstacle_scene[valid])
     hit_obstacle = valid[hit_obstacle]
     obstacles = np.concatenate([np.full(len(object_boxes), None, dtype=object), light_polygons])
-    wanted = np.unique(hit_obstacle[hit_obstacle < len(object_boxes)])
+    wanted = unique_integers(hit_obstacle[hit_obstacle < len(object_boxes)])
     obstacles[wanted] = _polygons(object_boxes[wanted])
     meets = shapely.intersects(corridors[hit_corridor], obstacles[hit_obstacle])
     hit_obstacle, hit_corridor = hit_obstacle[meets], hit_corridor[meets]

@@ -47,6 +47,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
+from cmmi_bench.core.arrays import unique_integers
 from cmmi_bench.metrics.navsim.scene_index import query_in_blocks
 
 #: Side of a grid cell (m): a quarter of a lane's width or so, so that most points of a
@@ -276,7 +277,7 @@ def _rasterise(
     # boundary cells, as distinct (element, column, row) keys
     piece, col = _expand(np.arange(len(edge)), col_lo, col_hi + 1)
     piece_element, piece_row = edge_element[edge[piece]], row[piece]
-    boundary = np.unique(_key(piece_element, col, piece_row, shape))
+    boundary = unique_integers(_key(piece_element, col, piece_row, shape))
 
     # the other cells between a row's leftmost and rightmost boundary cells: inside or outside
     row_key = edge_element[edge] * shape[1] + row

@@ -39,6 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cmmi_bench.core.arrays import unique_integers
+
 #: Smallest grid cell (m): cells follow the geometries' typical size, but not below this.
 MIN_CELL_M = 1.0
 #: Queries looked up at once: bounds the candidate arrays (about 20 candidates per query).
@@ -144,7 +146,7 @@ class SceneIndex:
         query, geometry = query[meets], geometry[meets]
         if len(owner) > len(inside):
             # a box over several cells meets a geometry once; single cells come out sorted already
-            pair = np.unique(query * len(self.bounds) + geometry)
+            pair = unique_integers(query * len(self.bounds) + geometry)
             query, geometry = pair // len(self.bounds), pair % len(self.bounds)
         return query + first, geometry
 

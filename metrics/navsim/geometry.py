@@ -35,6 +35,8 @@ from numpy.typing import NDArray
 #: coordinates far from the origin, :data:`_UNSURE_PER_M` of the largest), GEOS decides.
 _UNSURE_M = 1e-6
 _UNSURE_PER_M = 1e-9
+#: Segments farther than the limit plus this (m) from the box of a scene's points are not measured.
+_PRUNE_REACH_M = 1.0
 
 
 def _edge_normals(polygon: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -93,10 +95,10 @@ def relative_angle(pose: NDArray[np.float64], point: NDArray[np.float64]) -> NDA
 def farther_than(lines: NDArray[np.object_], points: NDArray[np.float64], limit: float) -> NDArray[np.bool_]:
     """Whether each point is farther than ``limit`` from its scene's line: ``shapely.distance(line, point) > limit``.
 
-    ``lines`` (B,) LineStrings, ``points`` (B, ..., 2); returns (B, ...) bool. The distance to
-    each segment is computed here for all points at once; where it is within rounding of
-    ``limit`` (or not a number: NaN points, missing lines) GEOS answers, so the result is
-    GEOS's whatever the rounding here.
+    ``lines`` (B,) LineStrings, ``points`` (B, ..., 2); returns (B, ...) bool. The distance to each
+    segment near the scene's points is computed here for all points at once; where it is within
+    rounding of ``limit`` (or not a number: points that are not finite, missing lines) GEOS
+    answers, so the result is GEOS's whatever the rounding here.
     """
     points = np.asarray(points, dtype=np.float64)
     b = len(lines)
@@ -106,9 +108,21 @@ def farther_than(lines: NDArray[np.object_], points: NDArray[np.float64], limit:
     coords, owner = shapely.get_coordinates(lines, return_index=True)
     same = owner[1:] == owner[:-1]
     start, end, segment_line = coords[:-1][same], coords[1:][same], owner[:-1][same]
+    # A segment outside the box of its scene's points widened by limit + _PRUNE_REACH_M is that far from
+    # every point along x or y: it cannot be the one within the limit, nor near enough to make a point
+    # unsure, so only the others are measured; a point no segment is left for is farther than the limit.
+    finite = np.isfinite(flat[..., 0]) & np.isfinite(flat[..., 1])
+    reach = limit + _PRUNE_REACH_M
+    low = np.where(finite[..., None], flat, np.inf).min(axis=1) - reach
+    high = np.where(finite[..., None], flat, -np.inf).max(axis=1) + reach
+    near = (np.minimum(start, end) <= high[segment_line]).all(axis=-1) & (
+        np.maximum(start, end) >= low[segment_line]
+    ).all(axis=-1)
+    has_segment = np.bincount(segment_line, minlength=b) > 0
+    start, end, segment_line = start[near], end[near], segment_line[near]
     count = np.bincount(segment_line, minlength=b)
     first = np.cumsum(count) - count
-    nearest = np.full(flat.shape[:2], np.nan)
+    nearest = np.where(has_segment[:, None] & finite, np.inf, np.nan)
     for k in range(int(count.max()) if len(count) else 0):  # the k-th segment of every line that has one
         rows = np.flatnonzero(count > k)
         a, edge = start[first[rows] + k], end[first[rows] + k] - start[first[rows] + k]

@@ -43,3 +43,22 @@ def test_farther_than_is_shapely_distance_above_the_limit(offset):
     with np.errstate(invalid="ignore"):  # GEOS's distance to a NaN point is NaN
         expected = shapely.distance(lines[:, None], shapely.points(points)) > limit
         np.testing.assert_array_equal(farther_than(lines, points, limit), expected)
+
+
+def test_farther_than_far_from_every_segment_and_points_that_are_not_finite():
+    """Scenes whose points are all far from the line (no segment measured), next to one with a
+    point on it, a point at infinity and a NaN point: still shapely's answers."""
+    lines = np.array(
+        [shapely.LineString([(0, 0), (10, 0), (10, 10)]), shapely.LineString([(0, 0), (10, 0)]), None], dtype=object
+    )
+    points = np.array(
+        [
+            [[100.0, 100.0], [-50.0, 3.0], [10.4, 5.0]],
+            [[5.0, 0.0], [np.inf, 0.0], [np.nan, 1.0]],
+            [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]],
+        ]
+    )
+    with np.errstate(invalid="ignore"):  # GEOS's distance to a NaN point is NaN
+        expected = shapely.distance(lines[:, None], shapely.points(points)) > 0.5
+        np.testing.assert_array_equal(farther_than(lines, points, 0.5), expected)
+    assert expected[0].tolist() == [True, True, False]

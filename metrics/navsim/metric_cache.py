@@ -63,7 +63,14 @@ from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.dataset import EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
-from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, record_type, unpickle
+from cmmi_bench.metrics.navsim.metric_cache_pickle import (
+    PickledObject,
+    is_record,
+    parse_geometries,
+    polygon_rings,
+    record_type,
+    unpickle,
+)
 from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES, RedLights, SceneBatch
@@ -377,22 +384,33 @@ def _sample(
     return out
 
 
-def _boxes_from_polygons(f: _Fields, polygons: NDArray[np.object_], field: str) -> NDArray[np.float64]:
-    """(M, 5) centre x, y, heading, length, width of ``OrientedBox`` polygons (rings FL, RL, RR, FR)."""
-    if len(polygons) == 0:
+def _geometries(f: _Fields, values: Sequence[Any], field: str) -> NDArray[np.object_]:
+    """Shapely geometries of the pickled ones in ``values`` (:func:`.metric_cache_pickle.parse_geometries`)."""
+    try:
+        return parse_geometries(values)
+    except ValueError as exc:
+        raise f.fail(field, "shapely geometries", got=str(exc)) from None
+
+
+def _boxes(f: _Fields, values: Sequence[Any], field: str) -> NDArray[np.float64]:
+    """(M, 5) centre x, y, heading, length, width of pickled ``OrientedBox`` polygons (rings FL, RL, RR, FR)."""
+    if len(values) == 0:
         return np.zeros((0, 5))
-    ok = shapely.is_geometry(polygons)
-    ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (
-        shapely.get_num_interior_rings(polygons[ok]) == 0
-    )
-    ok[ok] = shapely.get_num_coordinates(polygons[ok]) == 5
-    if not ok.all():
-        raise f.fail(
-            field,
-            "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)",
-            got=f"{int((~ok).sum())} other geometries",
+    ring = polygon_rings(values)  # the corners straight from the WKB, as navsim pickles boxes
+    if ring is None:
+        polygons = _geometries(f, values, field)
+        ok = shapely.is_geometry(polygons)
+        ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (
+            shapely.get_num_interior_rings(polygons[ok]) == 0
         )
-    ring = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(-1, 5, 2)
+        ok[ok] = shapely.get_num_coordinates(polygons[ok]) == 5
+        if not ok.all():
+            raise f.fail(
+                field,
+                "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)",
+                got=f"{int((~ok).sum())} other geometries",
+            )
+        ring = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(-1, 5, 2)
     front_left, rear_left, front_right = ring[:, 0], ring[:, 1], ring[:, 3]
     along = front_left - rear_left
     centre = ring[:, :4].mean(axis=1)
@@ -425,10 +443,12 @@ def _observation(
         )
     if not isinstance(unique, dict):
         raise f.fail(f"{field}._unique_objects", "a dict of tracked objects by token", got=type(unique).__name__)
-    objects: dict[str, int] = {}
+    objects: dict[str, int] = {}  # token -> slot, in order of first sight
     lights: dict[str, int] = {}
-    rows: list[tuple[int, int, bool]] = []  # (frame, slot, is_light)
-    geometries: list[Any] = []
+    object_at: list[tuple[int, int]] = []  # (frame, slot) of each object polygon
+    object_polygons: list[Any] = []
+    light_at: list[tuple[int, int]] = []
+    light_polygons: list[Any] = []  # each light's polygon as first seen, by slot
     for t, occupancy in enumerate(maps[:frames]):
         where = f"{field}._occupancy_maps[{t}]"
         tokens = f.arg(occupancy, where, 0, "PDMOccupancyMap")
@@ -436,27 +456,24 @@ def _observation(
         if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(isinstance(k, str) for k in tokens):
             raise f.fail(where, "equally long lists of string tokens and polygons")
         for token, geometry in zip(tokens, geoms):
-            light = RED_LIGHT_TOKEN in token
-            slots = lights if light else objects
-            rows.append((t, slots.setdefault(token, len(slots)), light))
-            geometries.append(geometry)
+            if RED_LIGHT_TOKEN in token:
+                slot = lights.setdefault(token, len(lights))
+                if slot == len(light_polygons):
+                    light_polygons.append(geometry)
+                light_at.append((t, slot))
+            else:
+                object_at.append((t, objects.setdefault(token, len(objects))))
+                object_polygons.append(geometry)
     n, k = len(objects), len(lights)
-    index = np.array(rows, dtype=np.int64).reshape(-1, 3)
-    is_light = index[:, 2].astype(bool)
-    geometry_array = np.empty(len(geometries), dtype=object)
-    geometry_array[:] = geometries
+    object_frame, object_slot = np.array(object_at, dtype=np.int64).reshape(-1, 2).T
     boxes = np.zeros((frames, n, 5))
     present = np.zeros((frames, n), dtype=bool)
-    boxes[index[~is_light, 0], index[~is_light, 1]] = _boxes_from_polygons(
-        f, geometry_array[~is_light], f"{field}._occupancy_maps"
-    )
-    present[index[~is_light, 0], index[~is_light, 1]] = True
+    boxes[object_frame, object_slot] = _boxes(f, object_polygons, f"{field}._occupancy_maps")
+    present[object_frame, object_slot] = True
+    light_frame, light_slot = np.array(light_at, dtype=np.int64).reshape(-1, 2).T
     red = np.zeros((k, frames), dtype=bool)
-    red[index[is_light, 1], index[is_light, 0]] = True
-    red_polygons = np.empty(k, dtype=object)
-    first = {slot: i for i, slot in reversed(list(enumerate(index[is_light, 1])))}
-    for slot, i in first.items():
-        red_polygons[slot] = geometry_array[np.flatnonzero(is_light)[i]]
+    red[light_slot, light_frame] = True
+    red_polygons = _geometries(f, light_polygons, f"{field}._occupancy_maps")
     is_agent, speed, heading = np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n)
     for token, slot in objects.items():
         where = f"{field}._unique_objects[{token!r}]"
@@ -483,8 +500,8 @@ def _drivable(
     field = "drivable_area_map"
     tokens = f.arg(drivable, field, 0, "PDMDrivableMap")
     types = f.arg(drivable, field, 1, "PDMDrivableMap")
-    geometries = f.arg(drivable, field, 2, "PDMDrivableMap")
-    if not (len(tokens) == len(types) == len(geometries)):
+    pickled_polygons = f.arg(drivable, field, 2, "PDMDrivableMap")
+    if not (len(tokens) == len(types) == len(pickled_polygons)):
         raise f.fail(field, "equally long tokens, map types and polygons")
     if not isinstance(route_lane_ids, list) or not all(isinstance(t, str) for t in route_lane_ids):
         raise f.fail("route_lane_ids", "a list of lane ids")
@@ -499,8 +516,7 @@ def _drivable(
                 got=str(value),
             )
         layers.append(SEMANTIC_LAYERS[value])
-    polygons = np.empty(len(geometries), dtype=object)
-    polygons[:] = list(geometries)
+    polygons = _geometries(f, list(pickled_polygons), f"{field}.geometries")
     if len(polygons) and not (
         shapely.is_geometry(polygons).all() and np.isin(shapely.get_type_id(polygons), [3, 6]).all()
     ):

@@ -71,8 +71,12 @@ were computed before pickling appear too, e.g. ``rear_axle`` of a ``CarFootprint
 
 Functions the pickles call:
 
-* ``shapely.io.from_wkb`` (shapely 2 geometries reduce to their WKB): parsed by shapely,
-  which reads bytes and runs nothing;
+* ``shapely.io.from_wkb`` (shapely 2 geometries reduce to ``(from_wkb, (wkb,))``): resolved to
+  ``memoryview``, so that a geometry is kept as a view of its WKB bytes -- a builtin type
+  (no Python call per geometry; a metric cache holds hundreds) that takes nothing but a
+  bytes-like object. The reader parses the geometries it needs in bulk: :func:`polygon_rings`
+  reads box polygons' corners straight from their bytes, :func:`parse_geometries` calls
+  ``shapely.from_wkb`` once for many;
 * ``pathlib.PosixPath`` / ``WindowsPath`` (``MetricCache.file_path``): joined to a ``str``.
 
 Examples
@@ -88,10 +92,12 @@ from __future__ import annotations
 import gc
 import io
 import pickle
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeGuard
 
+import numpy as np
 import shapely
+from numpy.typing import NDArray
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.safe_pickle import ALLOWED_GLOBALS
@@ -194,10 +200,48 @@ def record_type(module: str, name: str) -> type[PickledObject]:
     return _RECORD_CLASSES[(module, name)]
 
 
-def _geometry_from_wkb(data: bytes, *_: Any) -> shapely.Geometry:
-    if not isinstance(data, (bytes, bytearray, str)):
-        raise pickle.UnpicklingError(f"shapely.io.from_wkb with a {type(data).__name__}")
-    return shapely.from_wkb(data)
+#: The WKB of a polygon with one ring of 5 2-D points, little-endian, without SRID (as GEOS writes a
+#: nuPlan ``OrientedBox.geometry``): byte order 1, type 3 (polygon), 1 ring, 5 points, then 10 float64.
+_BOX_WKB_HEADER = np.array([1, 3, 0, 0, 0, 1, 0, 0, 0, 5, 0, 0, 0], dtype=np.uint8)
+_BOX_WKB_SIZE = len(_BOX_WKB_HEADER) + 5 * 2 * 8
+
+
+def parse_geometries(values: Sequence[Any]) -> NDArray[np.object_]:
+    """(M,) shapely geometries of pickled ones (views of their WKB), parsed in one ``shapely.from_wkb`` call.
+
+    Raises
+    ------
+    ValueError
+        For a value that is not a pickled geometry, or WKB that GEOS cannot read.
+    """
+    if not all(type(value) is memoryview for value in values):
+        raise ValueError("a value that is not a pickled shapely geometry")
+    wkb = np.empty(len(values), dtype=object)
+    wkb[:] = [value.tobytes() for value in values]
+    try:
+        parsed: NDArray[np.object_] = shapely.from_wkb(wkb)
+    except shapely.errors.ShapelyError as exc:
+        raise ValueError(f"WKB that GEOS cannot read: {exc}"[:200]) from None
+    return parsed
+
+
+def polygon_rings(values: Sequence[Any]) -> NDArray[np.float64] | None:
+    """(M, 5, 2) exterior rings of pickled polygons read straight from their WKB, or ``None``.
+
+    Where every value is the WKB of a closed 5-point ring without holes (little-endian, 2-D, no
+    SRID: an ``OrientedBox.geometry`` as shapely pickles it), the coordinates are the WKB's own
+    doubles, as ``shapely.get_coordinates`` would return them; for anything else (another
+    encoding, another shape, a value that is no geometry) ``None``: parse with :func:`parse_geometries`.
+    """
+    if not values or not all(type(value) is memoryview and len(value) == _BOX_WKB_SIZE for value in values):
+        return None
+    table = np.frombuffer(b"".join(values), dtype=np.uint8).reshape(len(values), _BOX_WKB_SIZE)
+    if not (table[:, : len(_BOX_WKB_HEADER)] == _BOX_WKB_HEADER).all():
+        return None
+    rings = table[:, len(_BOX_WKB_HEADER) :].copy().view("<f8").astype(np.float64).reshape(-1, 5, 2)
+    if not (rings[:, 0] == rings[:, 4]).all():  # not closed (or NaN): GEOS decides
+        return None
+    return rings
 
 
 def _path_from_parts(*parts: Any) -> str:
@@ -208,7 +252,7 @@ def _path_from_parts(*parts: Any) -> str:
 
 #: Functions a pickle may call, resolved to safe replacements.
 _FUNCTIONS: Mapping[tuple[str, str], Callable[..., Any]] = {
-    ("shapely.io", "from_wkb"): _geometry_from_wkb,
+    ("shapely.io", "from_wkb"): memoryview,
     **{
         (module, name): _path_from_parts
         for module in ("pathlib", "pathlib._local")
@@ -267,7 +311,7 @@ def unpickle(data: bytes, path: str, allowed: frozenset[tuple[str, str]] = NAVSI
         return NavsimUnpickler(io.BytesIO(data), path, allowed).load()
     except InputError:
         raise
-    except Exception as exc:  # truncated or malformed opcodes, bad constructor arguments, bad WKB
+    except Exception as exc:  # truncated or malformed opcodes, bad constructor arguments
         raise InputError(path, None, "a complete, valid pickle", got=f"{type(exc).__name__}: {exc}"[:300]) from None
     finally:
         if collecting:

@@ -65,6 +65,7 @@ from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
 from cmmi_bench.metrics.navsim.metric_cache_pickle import (
     PickledObject,
+    collection_paused,
     is_record,
     parse_geometries,
     polygon_rings,
@@ -576,8 +577,12 @@ def read_metric_cache(path: str | Path, version: NavsimVersion, token: str | Non
         of the wrong shape; a v1.1 cache scored as v2 (no history) or a v2 cache as v1.1 (41 frames).
     """
     path = Path(path)
-    version = NavsimVersion(version)
-    token = token if token is not None else path.parent.name
+    # the collector paused until the records are converted and gone (they would be its young objects)
+    with collection_paused():
+        return _read_metric_cache(path, NavsimVersion(version), token if token is not None else path.parent.name)
+
+
+def _read_metric_cache(path: Path, version: NavsimVersion, token: str) -> CachedScene:
     try:
         data = lzma.decompress(path.read_bytes())
     except FileNotFoundError:

@@ -89,10 +89,11 @@ Examples
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import io
 import pickle
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, TypeGuard
 
 import numpy as np
@@ -302,17 +303,28 @@ def unpickle(data: bytes, path: str, allowed: frozenset[tuple[str, str]] = NAVSI
     InputError
         When the bytes are not a complete pickle or reference a global outside ``allowed``.
     """
-    # Every object the load creates stays alive until it ends (tens of thousands for a metric cache),
-    # so the cyclic collector would run many full collections that free nothing; whatever the load
-    # leaves unreachable is collected once it is enabled again.
+    with collection_paused():
+        try:
+            return NavsimUnpickler(io.BytesIO(data), path, allowed).load()
+        except InputError:
+            raise
+        except Exception as exc:  # truncated or malformed opcodes, bad constructor arguments
+            raise InputError(path, None, "a complete, valid pickle", got=f"{type(exc).__name__}: {exc}"[:300]) from None
+
+
+@contextlib.contextmanager
+def collection_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector paused for the block (left paused if it already was).
+
+    Every object a load creates stays alive until the load ends (tens of thousands for a metric
+    cache), and the records read from it until they are converted, so the collector would run
+    many collections, some of them full, that free nothing; what the block leaves unreachable is
+    collected once the collector runs again.
+    """
     collecting = gc.isenabled()
     gc.disable()
     try:
-        return NavsimUnpickler(io.BytesIO(data), path, allowed).load()
-    except InputError:
-        raise
-    except Exception as exc:  # truncated or malformed opcodes, bad constructor arguments
-        raise InputError(path, None, "a complete, valid pickle", got=f"{type(exc).__name__}: {exc}"[:300]) from None
+        yield
     finally:
         if collecting:
             gc.enable()

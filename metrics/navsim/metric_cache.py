@@ -51,6 +51,7 @@ from __future__ import annotations
 import lzma
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from itertools import chain, repeat
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +95,7 @@ AGENT_TYPE_VALUES = frozenset({0, 1, 2, 7})
 RED_LIGHT_TOKEN = "red_light"
 HISTORY_STEP_US = 100_000
 _NUPLAN_ACTOR = "nuplan.common.actor_state"
+_PDM = "navsim.planning.simulation.planner.pdm_planner"
 
 
 @dataclass(frozen=True, slots=True)
@@ -284,6 +286,7 @@ _DYNAMIC_CAR_STATE = record_type(f"{_NUPLAN_ACTOR}.dynamic_car_state", "DynamicC
 _STATE_SE2 = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateSE2")
 _STATE_VECTOR_2D = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateVector2D")
 _TIME_POINT = record_type(f"{_NUPLAN_ACTOR}.state_representation", "TimePoint")
+_OCCUPANCY_MAP = record_type(f"{_PDM}.observation.pdm_occupancy_map", "PDMOccupancyMap")
 
 
 def _plain_ego_states(points: list[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -332,7 +335,10 @@ def _plain_ego_states(points: list[Any]) -> tuple[NDArray[np.float64], NDArray[n
             times.append(time_point.state["time_us"])
     except (AttributeError, KeyError):  # not a record, or a field missing
         return None
-    if not all(isinstance(v, float) for row in rows for v in row) or not all(type(t) is int and t >= 0 for t in times):
+    # isinstance over the values without a Python frame per value (numpy float64 is a float, as navsim pickles
+    # the footprint's rear axle); the times plain ints (not bools, not numpy integers)
+    floats = all(map(isinstance, chain.from_iterable(rows), repeat(float)))
+    if not floats or set(map(type, times)) != {int} or min(times, default=0) < 0:
         return None
     states = np.array(rows, dtype=np.float64).reshape(-1, STATE_SIZE)
     if not np.isfinite(states).all():
@@ -378,10 +384,11 @@ def _sample(
         StateIndex.ACCELERATION_Y,
         StateIndex.STEERING_ANGLE,
     ]
+    values = np.concatenate([states[:, linear], np.unwrap(states[:, StateIndex.HEADING])[:, None]], axis=1)
+    sampled = interp1d_linear(knots_us[None], values.T[None], times_us[None])[0].T  # one call: column by column alike
     out = np.zeros((len(times_us), STATE_SIZE))
-    out[:, linear] = interp1d_linear(knots_us[None], states[:, linear].T[None], times_us[None])[0].T
-    heading = interp1d_linear(knots_us[None], np.unwrap(states[:, StateIndex.HEADING])[None], times_us[None])[0]
-    out[:, StateIndex.HEADING] = principal_value(heading)
+    out[:, linear] = sampled[:, :-1]
+    out[:, StateIndex.HEADING] = principal_value(sampled[:, -1])
     return out
 
 
@@ -451,11 +458,11 @@ def _observation(
     light_at: list[tuple[int, int]] = []
     light_polygons: list[Any] = []  # each light's polygon as first seen, by slot
     for t, occupancy in enumerate(maps[:frames]):
-        where = f"{field}._occupancy_maps[{t}]"
-        tokens = f.arg(occupancy, where, 0, "PDMOccupancyMap")
-        geoms = f.arg(occupancy, where, 1, "PDMOccupancyMap")
-        if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(isinstance(k, str) for k in tokens):
-            raise f.fail(where, "equally long lists of string tokens and polygons")
+        if type(occupancy) is not _OCCUPANCY_MAP or len(occupancy.args) < 2:  # f.arg names what it refuses
+            f.arg(occupancy, f"{field}._occupancy_maps[{t}]", 1, "PDMOccupancyMap")
+        tokens, geoms = occupancy.args[:2]
+        if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(map(isinstance, tokens, repeat(str))):
+            raise f.fail(f"{field}._occupancy_maps[{t}]", "equally long lists of string tokens and polygons")
         for token, geometry in zip(tokens, geoms):
             if RED_LIGHT_TOKEN in token:
                 slot = lights.setdefault(token, len(lights))
@@ -536,7 +543,7 @@ def _centerline(f: _Fields, path: Any) -> shapely.LineString:
         plain = [(p.state["x"], p.state["y"], p.state["heading"]) for p in poses if type(p) is _STATE_SE2]
     except KeyError:
         plain = []
-    if len(plain) == len(poses) and all(isinstance(v, float) for pose in plain for v in pose):
+    if len(plain) == len(poses) and all(map(isinstance, chain.from_iterable(plain), repeat(float))):
         values = np.array(plain, dtype=np.float64)
     else:
         values = np.full((0, 3), np.nan)

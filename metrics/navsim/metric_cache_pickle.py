@@ -92,6 +92,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import io
+import operator
 import pickle
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any, TypeGuard
@@ -181,9 +182,8 @@ class PickledObject:
         except AttributeError:  # created by NEWOBJ (cls.__new__), not called
             return ()
 
-    @property
-    def state(self) -> dict[str, Any]:
-        return self.__dict__
+    #: The record's ``__dict__``, read by a C getter (no Python frame: it is read thousands of times per cache).
+    state: dict[str, Any] = property(operator.attrgetter("__dict__"))  # type: ignore[assignment]
 
     def __repr__(self) -> str:
         return f"<pickled {self.type_name}>"

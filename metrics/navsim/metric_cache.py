@@ -458,9 +458,10 @@ def _observation(
     light_at: list[tuple[int, int]] = []
     light_polygons: list[Any] = []  # each light's polygon as first seen, by slot
     for t, occupancy in enumerate(maps[:frames]):
-        if type(occupancy) is not _OCCUPANCY_MAP or len(occupancy.args) < 2:  # f.arg names what it refuses
+        args = occupancy.args if type(occupancy) is _OCCUPANCY_MAP else ()
+        if len(args) < 2:  # f.arg names what it refuses
             f.arg(occupancy, f"{field}._occupancy_maps[{t}]", 1, "PDMOccupancyMap")
-        tokens, geoms = occupancy.args[:2]
+        tokens, geoms = args[0], args[1]
         if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(map(isinstance, tokens, repeat(str))):
             raise f.fail(f"{field}._occupancy_maps[{t}]", "equally long lists of string tokens and polygons")
         for token, geometry in zip(tokens, geoms):

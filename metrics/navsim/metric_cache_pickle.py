@@ -234,7 +234,7 @@ def polygon_rings(values: Sequence[Any]) -> NDArray[np.float64] | None:
     doubles, as ``shapely.get_coordinates`` would return them; for anything else (another
     encoding, another shape, a value that is no geometry) ``None``: parse with :func:`parse_geometries`.
     """
-    if not values or not all(type(value) is memoryview and len(value) == _BOX_WKB_SIZE for value in values):
+    if set(map(type, values)) != {memoryview} or set(map(len, values)) != {_BOX_WKB_SIZE}:  # or no values
         return None
     table = np.frombuffer(b"".join(values), dtype=np.uint8).reshape(len(values), _BOX_WKB_SIZE)
     if not (table[:, : len(_BOX_WKB_HEADER)] == _BOX_WKB_HEADER).all():

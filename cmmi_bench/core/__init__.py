@@ -6,5 +6,6 @@ taxonomy, geometry, vehicle parameters, BEV rasterisation and scene selection. R
 predictions and runs (:mod:`~cmmi_bench.core.predictions`) and metric reports
 (:mod:`~cmmi_bench.core.metric_report`). Conversion: the adapter interface
 (:mod:`~cmmi_bench.core.adapter`) and the driver that runs one (:mod:`~cmmi_bench.core.conversion`).
-Infrastructure: errors, atomic writes, restricted unpickling, provenance, executors, consoles.
+Infrastructure: errors, atomic writes, restricted unpickling, provenance, executors, consoles,
+array helpers (:mod:`~cmmi_bench.core.arrays`).
 """

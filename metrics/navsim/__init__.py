@@ -11,6 +11,7 @@ One concept per module:
 * :mod:`.polygon_grid` -- strict point-in-polygon tests of many points, decided per grid cell where it can;
 * :mod:`.scene_index` -- a bounding-box index that never pairs two scenes;
 * :mod:`.geometry` -- vectorised box predicates with shapely's semantics;
+* :mod:`.savitzky_golay` -- scipy's Savitzky-Golay filter (``mode='interp'``) in NumPy, for the comfort signals;
 * :mod:`.comfort` -- C, HC and EC;
 * :mod:`.scorer` -- every sub-metric and the per-proposal aggregate;
 * :mod:`.pipeline` -- trajectories in, per-scene scores out;

@@ -82,6 +82,11 @@ def savgol_filter(
     ValueError
         If the window, the order or the derivative is out of range.
 
+    Notes
+    -----
+    NumPy alone, so that scoring does not import ``scipy.signal`` (1.2 to 1.5 s of CPU per process,
+    most of scipy); the results equal scipy's to float64 rounding, not bit for bit.
+
     Examples
     --------
     >>> import numpy as np

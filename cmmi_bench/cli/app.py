@@ -1,46 +1,50 @@
-"""The ``cmmi-bench`` command line: every command of the toolkit, one module per group."""
+"""The ``cmmi-bench`` command line: every command of the toolkit, one module per group.
 
-from __future__ import annotations
+The app names its commands and where each is defined; a command's module is imported when the
+command runs or when ``--help`` lists it (:mod:`cmmi_bench.cli.lazy`), so that a command starts
+without the modules, and typer without the parameters, of all the others.
+"""
 
 import sys
 
 import typer
 
-from cmmi_bench.cli import bench as bench_cli
-from cmmi_bench.cli import convert as convert_cli
-from cmmi_bench.cli import dataset as dataset_cli
-from cmmi_bench.cli import demo as demo_cli
-from cmmi_bench.cli import eval as eval_cli
-from cmmi_bench.cli import mcap as mcap_cli
-from cmmi_bench.cli import model as model_cli
-from cmmi_bench.cli import plot as plot_cli
-from cmmi_bench.cli import results as results_cli
-from cmmi_bench.cli import table as table_cli
-from cmmi_bench.cli import viz as viz_cli
+from cmmi_bench.cli.lazy import lazy_group
 from cmmi_bench.core.console import stderr
 from cmmi_bench.core.errors import CmmiBenchError
 
+#: Every command, in the order ``--help`` lists them: ``module:attribute``, a command function or a Typer group.
+COMMANDS = {
+    "validate": "cmmi_bench.cli.dataset:validate",
+    "info": "cmmi_bench.cli.dataset:info",
+    "demo": "cmmi_bench.cli.demo:demo",
+    "results": "cmmi_bench.cli.results:results",
+    "viz": "cmmi_bench.cli.viz:viz",
+    "bench": "cmmi_bench.cli.bench:bench",
+    "train": "cmmi_bench.cli.model:train",
+    "run": "cmmi_bench.cli.model:run",
+    "models": "cmmi_bench.cli.model:models",
+    "table": "cmmi_bench.cli.table:table",
+    "export-mcap": "cmmi_bench.cli.mcap:export_mcap",
+    "convert": "cmmi_bench.cli.convert:app",
+    "eval": "cmmi_bench.cli.eval:app",
+    "plot": "cmmi_bench.cli.plot:app",
+}
+
 app = typer.Typer(
     name="",
+    cls=lazy_group(COMMANDS),
     help="Run, measure and compare VLA-based end-to-end driving systems (the CMMI paper, reproduced).",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-app.add_typer(convert_cli.app, name="convert")
-app.command("validate")(dataset_cli.validate)
-app.command("info")(dataset_cli.info)
-app.add_typer(eval_cli.app, name="eval")
-app.command("demo")(demo_cli.demo)
-app.command("results")(results_cli.results)
-app.command("viz")(viz_cli.viz)
-app.command("bench")(bench_cli.bench)
-app.command("train")(model_cli.train)
-app.command("run")(model_cli.run)
-app.command("models")(model_cli.models)
-app.command("table")(table_cli.table)
-app.add_typer(plot_cli.app, name="plot")
-app.command("export-mcap")(mcap_cli.export_mcap)
+
+
+@app.callback()
+def _group() -> None:
+    # nothing to do before a command: typer makes a group of an app with a callback (this one registers no command)
+    pass
 
 
 def main() -> None:

@@ -7,7 +7,7 @@ import typer
 
 from cmmi_bench.core.console import stderr, stdout
 
-app = typer.Typer(help="Plot the paper's figures from measured runs (PNG).", no_args_is_help=True)
+app = typer.Typer(name="plot", help="Plot the paper's figures from measured runs (PNG).", no_args_is_help=True)
 
 
 @app.command("speed-tradeoff")

@@ -21,6 +21,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from cmmi_bench.cli.app import COMMANDS
 from cmmi_bench.core.leaderboard import InfractionKind
 from cmmi_bench.metrics.av2_detection import BOX_COLUMNS
 
@@ -33,6 +34,8 @@ LIBRARIES = ("torch", "polars", "numpy", "shapely", "cv2", "scipy", "pyarrow")
 #: The only modules of the models that a command needing no torch may load: the choices its options
 #: declare (``--precision``, ``--plan-loss`` ...), which the models package's layer forces to live there.
 MODEL_CHOICES = {"cmmi_bench.models", "cmmi_bench.models.choices"}
+#: The modules that define the app's commands (a command imports its own alone).
+COMMAND_MODULES = tuple(sorted({where.partition(":")[0] for where in COMMANDS.values()}))
 
 _REPORT = "\nimport json, sys\nprint(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))\n"
 
@@ -64,6 +67,11 @@ def _packages(modules: set[str], names: tuple[str, ...]) -> set[str]:
 
 def test_importing_the_app_loads_no_heavy_module() -> None:
     assert _loaded("import cmmi_bench.cli.app") == []
+
+
+def test_importing_the_app_loads_no_command_module() -> None:
+    assert len(COMMAND_MODULES) >= 10
+    assert _loaded("import cmmi_bench.cli.app", COMMAND_MODULES) == []
 
 
 def test_the_help_of_every_command_loads_no_heavy_module() -> None:
@@ -219,6 +227,9 @@ def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_doe
     models = {m for m in modules if m == "cmmi_bench.models" or m.startswith("cmmi_bench.models.")} - MODEL_CHOICES
     assert not unused, f"cmmi-bench {name} loads {sorted(unused)}, which its work does not use"
     assert not models, f"cmmi-bench {name} loads {sorted(models)}"
+    if args != ["--help"]:  # the app's --help lists every command; a command imports its own module alone
+        others = modules & set(COMMAND_MODULES) - {COMMANDS[args[0]].partition(":")[0]}
+        assert not others, f"cmmi-bench {name} loads the command modules {sorted(others)}"
 
 
 def test_the_navsim_chunk_default_is_the_scorers() -> None:

@@ -5,6 +5,8 @@ command runs or when ``--help`` lists it (:mod:`cmmi_bench.cli.lazy`), so that a
 without the modules, and typer without the parameters, of all the others.
 """
 
+import atexit
+import gc
 import sys
 
 import typer
@@ -49,6 +51,9 @@ def _group() -> None:
 
 def main() -> None:
     """Console-script entry point: runs the app and turns toolkit errors into exit codes."""
+    # The interpreter's garbage collections at exit walk every object the libraries made (a tenth of a second with
+    # numpy, polars and pydantic loaded) to free memory the operating system takes back anyway: frozen, they skip them.
+    atexit.register(gc.freeze)
     try:
         app()  # standalone: usage errors exit 2 with the usage text, typer.Exit keeps its code
     except CmmiBenchError as exc:

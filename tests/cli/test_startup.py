@@ -74,6 +74,22 @@ def test_importing_the_app_loads_no_command_module() -> None:
     assert _loaded("import cmmi_bench.cli.app", COMMAND_MODULES) == []
 
 
+def test_the_command_line_leaves_its_objects_out_of_the_collections_at_exit() -> None:
+    """``main`` freezes the objects at exit: the interpreter's last garbage collections skip what the libraries made."""
+    code = """
+import atexit, gc, sys
+# registered first, so it runs last: after main's own exit handlers
+atexit.register(lambda: print(gc.get_freeze_count(), len(gc.get_objects()), file=sys.stderr))
+sys.argv = ["cmmi-bench", "table", "navsim-v1", "--format", "csv"]
+from cmmi_bench.cli.app import main
+main()
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    frozen, collectable = map(int, proc.stderr.split()[-2:])  # get_objects: the objects left to the collections
+    assert frozen > 10_000 and collectable < 0.01 * frozen, (frozen, collectable)
+
+
 def test_the_help_of_every_command_loads_no_heavy_module() -> None:
     code = """
 import typer

@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import polars as pl
+from polars.datatypes import DataType, DataTypeClass
 
 from cmmi_bench.core.errors import InputError
-from cmmi_bench.core.schema import polars_schema
 
 #: Route statuses that count as reaching the end of the route.
 SUCCESS_STATUSES = ("Completed", "Perfect")
@@ -55,31 +55,30 @@ def infraction_count_column(kind: InfractionKind) -> str:
     return f"n_{kind.value}"
 
 
+_ROUTE_RECORD_COLUMNS: dict[str, DataType | DataTypeClass] = {
+    "source_file": pl.String,
+    "route_id": pl.String,  # "RouteScenario_<route>_rep<repetition>"
+    "route": pl.Int64,
+    "repetition": pl.Int64,
+    "scenario_name": pl.String,
+    "town": pl.String,
+    "weather_id": pl.String,
+    "save_name": pl.String,
+    "status": pl.String,
+    "num_infractions": pl.Int64,
+    **{kind.value: pl.List(pl.String) for kind in InfractionKind},
+    **{infraction_count_column(kind): pl.Int64 for kind in InfractionKind},
+    "outside_route_lanes_m": pl.Float64,  # metres in the first outside-lanes message, else 0
+    "score_route": pl.Float64,  # route completion, percent
+    "score_penalty": pl.Float64,  # product of the penalty factors, fraction
+    "score_composed": pl.Float64,  # route driving score, 0-100
+    "route_length_m": pl.Float64,
+    "duration_game_s": pl.Float64,
+    "duration_system_s": pl.Float64,
+    "success": pl.Boolean,
+}
 #: Columns of the route-records table, one row per route record.
-ROUTE_RECORDS_SCHEMA = polars_schema(
-    {
-        "source_file": pl.String,
-        "route_id": pl.String,  # "RouteScenario_<route>_rep<repetition>"
-        "route": pl.Int64,
-        "repetition": pl.Int64,
-        "scenario_name": pl.String,
-        "town": pl.String,
-        "weather_id": pl.String,
-        "save_name": pl.String,
-        "status": pl.String,
-        "num_infractions": pl.Int64,
-        **{kind.value: pl.List(pl.String) for kind in InfractionKind},
-        **{infraction_count_column(kind): pl.Int64 for kind in InfractionKind},
-        "outside_route_lanes_m": pl.Float64,  # metres in the first outside-lanes message, else 0
-        "score_route": pl.Float64,  # route completion, percent
-        "score_penalty": pl.Float64,  # product of the penalty factors, fraction
-        "score_composed": pl.Float64,  # route driving score, 0-100
-        "route_length_m": pl.Float64,
-        "duration_game_s": pl.Float64,
-        "duration_system_s": pl.Float64,
-        "success": pl.Boolean,
-    }
-)
+ROUTE_RECORDS_SCHEMA = pl.Schema(_ROUTE_RECORD_COLUMNS)
 
 
 class ResultLayout(str, Enum):

@@ -11,8 +11,6 @@ import polars as pl
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.predictions import PREDICTIONS_FILE, read_predictions
-from cmmi_bench.core.store import Dataset
 from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import open_loop
 from cmmi_bench.metrics.protocols import Convention
@@ -141,7 +139,10 @@ def _open_loop_from_arrays(
 def _open_loop_from_dataset(
     data: Path, pred: Path | None, convention: Convention
 ) -> tuple[open_loop.OpenLoopResult, dict[str, Any]]:
-    from cmmi_bench.metrics import open_loop_inputs  # the rasteriser and the map (shapely): only for a dataset
+    # the store, the predictions, the rasteriser and the map (shapely): for a dataset only
+    from cmmi_bench.core.predictions import PREDICTIONS_FILE, read_predictions
+    from cmmi_bench.core.store import Dataset
+    from cmmi_bench.metrics import open_loop_inputs
 
     dataset = Dataset(data)
     predictions_path = None if pred is None else (pred / PREDICTIONS_FILE if pred.is_dir() else pred)

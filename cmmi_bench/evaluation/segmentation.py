@@ -8,7 +8,6 @@ import numpy as np
 import polars as pl
 
 from cmmi_bench.core.metric_report import MetricReport
-from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.taxonomy import CLASS_NAMES, ClassSet
 from cmmi_bench.evaluation.result import Evaluation
 from cmmi_bench.metrics import bev_segmentation as bev
@@ -51,7 +50,8 @@ def bev_segmentation(
     """
     names = CLASS_NAMES[classes]
     if gt.is_dir():
-        from cmmi_bench.metrics import bev_seg_inputs  # the rasteriser (OpenCV, shapely): only for a dataset
+        from cmmi_bench.core.store import Dataset  # the store and the rasteriser (OpenCV, shapely): for a dataset only
+        from cmmi_bench.metrics import bev_seg_inputs
 
         batches = bev_seg_inputs.iter_run_batches(Dataset(gt), pred, classes=classes)
         result, per_sample_counts = bev.evaluate_batches(batches, names, pred)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from collections.abc import Mapping
 from dataclasses import dataclass
 from enum import Enum
@@ -133,6 +132,8 @@ def read_route_definitions(xml_path: str | Path) -> pl.DataFrame:
     >>> read_route_definitions(f).row(0)
     (7, 'Town12', 'Accident')
     """
+    import xml.etree.ElementTree as ET  # here: the XML parser loads with --routes-xml only
+
     xml_path = Path(xml_path)
     try:
         root = ET.parse(xml_path).getroot()

@@ -233,6 +233,19 @@ TORCH_FREE: dict[str, tuple[list[str], tuple[str, ...]]] = {
 }
 
 
+#: Modules beside :data:`LIBRARIES` that a command's work does not use on the inputs it is given here: the store and
+#: the predictions table for arrays, the dataset schema and the XML parser for Bench2Drive records without routes.
+UNUSED_MODULES: dict[str, tuple[str, ...]] = {
+    "table navsim-v1": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval navsim-scores": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval nuscenes-det": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval bench2drive": ("cmmi_bench.core.store", "cmmi_bench.core.schema", "xml.etree.ElementTree"),
+    "eval av2-det": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval bev-seg": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval nuscenes-plan --arrays": ("cmmi_bench.core.store", "cmmi_bench.core.schema", "cmmi_bench.core.predictions"),
+}
+
+
 @pytest.mark.parametrize("name", list(TORCH_FREE))
 def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_does_not_use(
     name: str, inputs: Path, tmp_path: Path
@@ -243,6 +256,8 @@ def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_doe
     models = {m for m in modules if m == "cmmi_bench.models" or m.startswith("cmmi_bench.models.")} - MODEL_CHOICES
     assert not unused, f"cmmi-bench {name} loads {sorted(unused)}, which its work does not use"
     assert not models, f"cmmi-bench {name} loads {sorted(models)}"
+    unused_ours = modules & set(UNUSED_MODULES.get(name, ()))
+    assert not unused_ours, f"cmmi-bench {name} loads {sorted(unused_ours)}, which its work does not use"
     if args != ["--help"]:  # the app's --help lists every command; a command imports its own module alone
         others = modules & set(COMMAND_MODULES) - {COMMANDS[args[0]].partition(":")[0]}
         assert not others, f"cmmi-bench {name} loads the command modules {sorted(others)}"

@@ -28,18 +28,18 @@ lint: $(STAMP)
 bench-quick: $(STAMP)
 	$(BIN)/cmmi-bench bench --quick
 
-# Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds and four trained ablations on a
-# curated synthetic world, scored on a curated world of another seed; about two hours of CPU (resumable).
+# Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds on a curated synthetic world,
+# POTR's run-time ablations on every cmmi checkpoint, scored on a curated world of another seed; about two
+# and a half hours of CPU (resumable). cmmi (4 + 28 epochs) and dfm (32) train for the same number of epochs.
 # `cmmi-bench results` with its defaults is the complete plan (every trained ablation, 8 + 16 epochs of
 # cmmi; hours of CPU). One thread: the numbers do not depend on the core count.
-RESULTS_TRAINING = --train-scenes 20 --test-scenes 6 --cmmi-epochs 4 --cmmi-planning-epochs 12 --dfm-epochs 16 --ego-epochs 30
-RESULTS_PLAN = $(RESULTS_TRAINING) --seeds 3 --ablation-seeds 1 \
-	--ablation bevfusion --ablation lidar-only --ablation no-dcmt --ablation no-prompts
+RESULTS_TRAINING = --train-scenes 20 --test-scenes 6 --cmmi-epochs 4 --cmmi-planning-epochs 28 --dfm-epochs 32 --ego-epochs 30
+RESULTS_PLAN = $(RESULTS_TRAINING) --seeds 3 --ablation-seeds 0
 results: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/results --doc docs/results.md $(RESULTS_PLAN)
 
 # The trained checkpoints data_samples/ ships (the demo scores them): seed 0 of cmmi, dfm and ego-mlp,
-# trained exactly as `make results` trains its seed 0 (about 30 min of CPU, deterministic on CPU).
+# trained exactly as `make results` trains its seed 0 (about 45 min of CPU, deterministic on CPU).
 checkpoints: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/checkpoints $(RESULTS_TRAINING) --seeds 1 \
 		--ablation-seeds 0 --export-checkpoints data_samples/trained/checkpoints

@@ -415,8 +415,13 @@ def results_markdown(results: dict[str, Any]) -> str:
         f"below 0.8); {results['test_scenes']} scored.",
         f"- Epochs: {', '.join(f'{m} {e}' for m, e in plan['epochs'].items())}, {plan['lr_schedule']} learning "
         "rate over each stage (`tiny` preset, CPU); "
-        f"seeds {', '.join(map(str, plan['seeds']))} for the main models, the first {plan['ablation_seeds']} for "
-        "each trained ablation; POTR's ablations run on every `cmmi` checkpoint.",
+        f"seeds {', '.join(map(str, plan['seeds']))} for the main models, "
+        + (
+            f"the first {plan['ablation_seeds']} for each trained ablation"
+            if plan["ablation_seeds"]
+            else "no trained ablation"
+        )
+        + "; POTR's ablations run on every `cmmi` checkpoint.",
         "- NAVSIM v1.1 PDMS and v2 EPDMS from this toolkit's scorer (equal to navsim's own, token by token, on its "
         "official metric caches); mean ± sample standard deviation over seeds (min … max).",
         "",

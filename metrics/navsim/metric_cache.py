@@ -51,6 +51,7 @@ from __future__ import annotations
 import lzma
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from itertools import chain, repeat
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +64,15 @@ from cmmi_bench.metrics.navsim.accumulator import NavsimAccumulator
 from cmmi_bench.metrics.navsim.dataset import EC_MAX_GAP_US
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer, DrivableMap
 from cmmi_bench.metrics.navsim.interpolation import interp1d_linear, principal_value, sample_times_us
-from cmmi_bench.metrics.navsim.metric_cache_pickle import PickledObject, is_record, record_type, unpickle
+from cmmi_bench.metrics.navsim.metric_cache_pickle import (
+    PickledObject,
+    collection_paused,
+    is_record,
+    parse_geometries,
+    polygon_rings,
+    record_type,
+    unpickle,
+)
 from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.pipeline import TrajectoryScores, previous_frame_states, score_trajectories
 from cmmi_bench.metrics.navsim.scorer import SUB_SCORES, RedLights, SceneBatch
@@ -86,6 +95,7 @@ AGENT_TYPE_VALUES = frozenset({0, 1, 2, 7})
 RED_LIGHT_TOKEN = "red_light"
 HISTORY_STEP_US = 100_000
 _NUPLAN_ACTOR = "nuplan.common.actor_state"
+_PDM = "navsim.planning.simulation.planner.pdm_planner"
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +286,7 @@ _DYNAMIC_CAR_STATE = record_type(f"{_NUPLAN_ACTOR}.dynamic_car_state", "DynamicC
 _STATE_SE2 = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateSE2")
 _STATE_VECTOR_2D = record_type(f"{_NUPLAN_ACTOR}.state_representation", "StateVector2D")
 _TIME_POINT = record_type(f"{_NUPLAN_ACTOR}.state_representation", "TimePoint")
+_OCCUPANCY_MAP = record_type(f"{_PDM}.observation.pdm_occupancy_map", "PDMOccupancyMap")
 
 
 def _plain_ego_states(points: list[Any]) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
@@ -324,7 +335,10 @@ def _plain_ego_states(points: list[Any]) -> tuple[NDArray[np.float64], NDArray[n
             times.append(time_point.state["time_us"])
     except (AttributeError, KeyError):  # not a record, or a field missing
         return None
-    if not all(isinstance(v, float) for row in rows for v in row) or not all(type(t) is int and t >= 0 for t in times):
+    # isinstance over the values without a Python frame per value (numpy float64 is a float, as navsim pickles
+    # the footprint's rear axle); the times plain ints (not bools, not numpy integers)
+    floats = all(map(isinstance, chain.from_iterable(rows), repeat(float)))
+    if not floats or set(map(type, times)) != {int} or min(times, default=0) < 0:
         return None
     states = np.array(rows, dtype=np.float64).reshape(-1, STATE_SIZE)
     if not np.isfinite(states).all():
@@ -370,29 +384,41 @@ def _sample(
         StateIndex.ACCELERATION_Y,
         StateIndex.STEERING_ANGLE,
     ]
+    values = np.concatenate([states[:, linear], np.unwrap(states[:, StateIndex.HEADING])[:, None]], axis=1)
+    sampled = interp1d_linear(knots_us[None], values.T[None], times_us[None])[0].T  # one call: column by column alike
     out = np.zeros((len(times_us), STATE_SIZE))
-    out[:, linear] = interp1d_linear(knots_us[None], states[:, linear].T[None], times_us[None])[0].T
-    heading = interp1d_linear(knots_us[None], np.unwrap(states[:, StateIndex.HEADING])[None], times_us[None])[0]
-    out[:, StateIndex.HEADING] = principal_value(heading)
+    out[:, linear] = sampled[:, :-1]
+    out[:, StateIndex.HEADING] = principal_value(sampled[:, -1])
     return out
 
 
-def _boxes_from_polygons(f: _Fields, polygons: NDArray[np.object_], field: str) -> NDArray[np.float64]:
-    """(M, 5) centre x, y, heading, length, width of ``OrientedBox`` polygons (rings FL, RL, RR, FR)."""
-    if len(polygons) == 0:
+def _geometries(f: _Fields, values: Sequence[Any], field: str) -> NDArray[np.object_]:
+    """Shapely geometries of the pickled ones in ``values`` (:func:`.metric_cache_pickle.parse_geometries`)."""
+    try:
+        return parse_geometries(values)
+    except ValueError as exc:
+        raise f.fail(field, "shapely geometries", got=str(exc)) from None
+
+
+def _boxes(f: _Fields, values: Sequence[Any], field: str) -> NDArray[np.float64]:
+    """(M, 5) centre x, y, heading, length, width of pickled ``OrientedBox`` polygons (rings FL, RL, RR, FR)."""
+    if len(values) == 0:
         return np.zeros((0, 5))
-    ok = shapely.is_geometry(polygons)
-    ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (
-        shapely.get_num_interior_rings(polygons[ok]) == 0
-    )
-    ok[ok] = shapely.get_num_coordinates(polygons[ok]) == 5
-    if not ok.all():
-        raise f.fail(
-            field,
-            "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)",
-            got=f"{int((~ok).sum())} other geometries",
+    ring = polygon_rings(values)  # the corners straight from the WKB, as navsim pickles boxes
+    if ring is None:
+        polygons = _geometries(f, values, field)
+        ok = shapely.is_geometry(polygons)
+        ok[ok] = (shapely.get_type_id(polygons[ok]) == shapely.GeometryType.POLYGON) & (
+            shapely.get_num_interior_rings(polygons[ok]) == 0
         )
-    ring = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(-1, 5, 2)
+        ok[ok] = shapely.get_num_coordinates(polygons[ok]) == 5
+        if not ok.all():
+            raise f.fail(
+                field,
+                "object boxes as 4-corner polygons (nuPlan OrientedBox.geometry)",
+                got=f"{int((~ok).sum())} other geometries",
+            )
+        ring = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(-1, 5, 2)
     front_left, rear_left, front_right = ring[:, 0], ring[:, 1], ring[:, 3]
     along = front_left - rear_left
     centre = ring[:, :4].mean(axis=1)
@@ -425,38 +451,38 @@ def _observation(
         )
     if not isinstance(unique, dict):
         raise f.fail(f"{field}._unique_objects", "a dict of tracked objects by token", got=type(unique).__name__)
-    objects: dict[str, int] = {}
+    objects: dict[str, int] = {}  # token -> slot, in order of first sight
     lights: dict[str, int] = {}
-    rows: list[tuple[int, int, bool]] = []  # (frame, slot, is_light)
-    geometries: list[Any] = []
+    object_at: list[tuple[int, int]] = []  # (frame, slot) of each object polygon
+    object_polygons: list[Any] = []
+    light_at: list[tuple[int, int]] = []
+    light_polygons: list[Any] = []  # each light's polygon as first seen, by slot
     for t, occupancy in enumerate(maps[:frames]):
-        where = f"{field}._occupancy_maps[{t}]"
-        tokens = f.arg(occupancy, where, 0, "PDMOccupancyMap")
-        geoms = f.arg(occupancy, where, 1, "PDMOccupancyMap")
-        if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(isinstance(k, str) for k in tokens):
-            raise f.fail(where, "equally long lists of string tokens and polygons")
+        args = occupancy.args if type(occupancy) is _OCCUPANCY_MAP else ()
+        if len(args) < 2:  # f.arg names what it refuses
+            f.arg(occupancy, f"{field}._occupancy_maps[{t}]", 1, "PDMOccupancyMap")
+        tokens, geoms = args[0], args[1]
+        if not isinstance(tokens, list) or len(tokens) != len(geoms) or not all(map(isinstance, tokens, repeat(str))):
+            raise f.fail(f"{field}._occupancy_maps[{t}]", "equally long lists of string tokens and polygons")
         for token, geometry in zip(tokens, geoms):
-            light = RED_LIGHT_TOKEN in token
-            slots = lights if light else objects
-            rows.append((t, slots.setdefault(token, len(slots)), light))
-            geometries.append(geometry)
+            if RED_LIGHT_TOKEN in token:
+                slot = lights.setdefault(token, len(lights))
+                if slot == len(light_polygons):
+                    light_polygons.append(geometry)
+                light_at.append((t, slot))
+            else:
+                object_at.append((t, objects.setdefault(token, len(objects))))
+                object_polygons.append(geometry)
     n, k = len(objects), len(lights)
-    index = np.array(rows, dtype=np.int64).reshape(-1, 3)
-    is_light = index[:, 2].astype(bool)
-    geometry_array = np.empty(len(geometries), dtype=object)
-    geometry_array[:] = geometries
+    object_frame, object_slot = np.array(object_at, dtype=np.int64).reshape(-1, 2).T
     boxes = np.zeros((frames, n, 5))
     present = np.zeros((frames, n), dtype=bool)
-    boxes[index[~is_light, 0], index[~is_light, 1]] = _boxes_from_polygons(
-        f, geometry_array[~is_light], f"{field}._occupancy_maps"
-    )
-    present[index[~is_light, 0], index[~is_light, 1]] = True
+    boxes[object_frame, object_slot] = _boxes(f, object_polygons, f"{field}._occupancy_maps")
+    present[object_frame, object_slot] = True
+    light_frame, light_slot = np.array(light_at, dtype=np.int64).reshape(-1, 2).T
     red = np.zeros((k, frames), dtype=bool)
-    red[index[is_light, 1], index[is_light, 0]] = True
-    red_polygons = np.empty(k, dtype=object)
-    first = {slot: i for i, slot in reversed(list(enumerate(index[is_light, 1])))}
-    for slot, i in first.items():
-        red_polygons[slot] = geometry_array[np.flatnonzero(is_light)[i]]
+    red[light_slot, light_frame] = True
+    red_polygons = _geometries(f, light_polygons, f"{field}._occupancy_maps")
     is_agent, speed, heading = np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n)
     for token, slot in objects.items():
         where = f"{field}._unique_objects[{token!r}]"
@@ -483,8 +509,8 @@ def _drivable(
     field = "drivable_area_map"
     tokens = f.arg(drivable, field, 0, "PDMDrivableMap")
     types = f.arg(drivable, field, 1, "PDMDrivableMap")
-    geometries = f.arg(drivable, field, 2, "PDMDrivableMap")
-    if not (len(tokens) == len(types) == len(geometries)):
+    pickled_polygons = f.arg(drivable, field, 2, "PDMDrivableMap")
+    if not (len(tokens) == len(types) == len(pickled_polygons)):
         raise f.fail(field, "equally long tokens, map types and polygons")
     if not isinstance(route_lane_ids, list) or not all(isinstance(t, str) for t in route_lane_ids):
         raise f.fail("route_lane_ids", "a list of lane ids")
@@ -499,8 +525,7 @@ def _drivable(
                 got=str(value),
             )
         layers.append(SEMANTIC_LAYERS[value])
-    polygons = np.empty(len(geometries), dtype=object)
-    polygons[:] = list(geometries)
+    polygons = _geometries(f, list(pickled_polygons), f"{field}.geometries")
     if len(polygons) and not (
         shapely.is_geometry(polygons).all() and np.isin(shapely.get_type_id(polygons), [3, 6]).all()
     ):
@@ -519,7 +544,7 @@ def _centerline(f: _Fields, path: Any) -> shapely.LineString:
         plain = [(p.state["x"], p.state["y"], p.state["heading"]) for p in poses if type(p) is _STATE_SE2]
     except KeyError:
         plain = []
-    if len(plain) == len(poses) and all(isinstance(v, float) for pose in plain for v in pose):
+    if len(plain) == len(poses) and all(map(isinstance, chain.from_iterable(plain), repeat(float))):
         values = np.array(plain, dtype=np.float64)
     else:
         values = np.full((0, 3), np.nan)
@@ -560,8 +585,12 @@ def read_metric_cache(path: str | Path, version: NavsimVersion, token: str | Non
         of the wrong shape; a v1.1 cache scored as v2 (no history) or a v2 cache as v1.1 (41 frames).
     """
     path = Path(path)
-    version = NavsimVersion(version)
-    token = token if token is not None else path.parent.name
+    # the collector paused until the records are converted and gone (they would be its young objects)
+    with collection_paused():
+        return _read_metric_cache(path, NavsimVersion(version), token if token is not None else path.parent.name)
+
+
+def _read_metric_cache(path: Path, version: NavsimVersion, token: str) -> CachedScene:
     try:
         data = lzma.decompress(path.read_bytes())
     except FileNotFoundError:

@@ -21,6 +21,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from cmmi_bench.cli.app import COMMANDS
 from cmmi_bench.core.leaderboard import InfractionKind
 from cmmi_bench.metrics.av2_detection import BOX_COLUMNS
 
@@ -33,6 +34,8 @@ LIBRARIES = ("torch", "polars", "numpy", "shapely", "cv2", "scipy", "pyarrow")
 #: The only modules of the models that a command needing no torch may load: the choices its options
 #: declare (``--precision``, ``--plan-loss`` ...), which the models package's layer forces to live there.
 MODEL_CHOICES = {"cmmi_bench.models", "cmmi_bench.models.choices"}
+#: The modules that define the app's commands (a command imports its own alone).
+COMMAND_MODULES = tuple(sorted({where.partition(":")[0] for where in COMMANDS.values()}))
 
 _REPORT = "\nimport json, sys\nprint(json.dumps(sorted(m for m in {heavy!r} if m in sys.modules)))\n"
 
@@ -64,6 +67,27 @@ def _packages(modules: set[str], names: tuple[str, ...]) -> set[str]:
 
 def test_importing_the_app_loads_no_heavy_module() -> None:
     assert _loaded("import cmmi_bench.cli.app") == []
+
+
+def test_importing_the_app_loads_no_command_module() -> None:
+    assert len(COMMAND_MODULES) >= 10
+    assert _loaded("import cmmi_bench.cli.app", COMMAND_MODULES) == []
+
+
+def test_the_command_line_leaves_its_objects_out_of_the_collections_at_exit() -> None:
+    """``main`` freezes the objects at exit: the interpreter's last garbage collections skip what the libraries made."""
+    code = """
+import atexit, gc, sys
+# registered first, so it runs last: after main's own exit handlers
+atexit.register(lambda: print(gc.get_freeze_count(), len(gc.get_objects()), file=sys.stderr))
+sys.argv = ["cmmi-bench", "table", "navsim-v1", "--format", "csv"]
+from cmmi_bench.cli.app import main
+main()
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    frozen, collectable = map(int, proc.stderr.split()[-2:])  # get_objects: the objects left to the collections
+    assert frozen > 10_000 and collectable < 0.01 * frozen, (frozen, collectable)
 
 
 def test_the_help_of_every_command_loads_no_heavy_module() -> None:
@@ -209,6 +233,19 @@ TORCH_FREE: dict[str, tuple[list[str], tuple[str, ...]]] = {
 }
 
 
+#: Modules beside :data:`LIBRARIES` that a command's work does not use on the inputs it is given here: the store and
+#: the predictions table for arrays, the dataset schema and the XML parser for Bench2Drive records without routes.
+UNUSED_MODULES: dict[str, tuple[str, ...]] = {
+    "table navsim-v1": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval navsim-scores": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval nuscenes-det": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval bench2drive": ("cmmi_bench.core.store", "cmmi_bench.core.schema", "xml.etree.ElementTree"),
+    "eval av2-det": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval bev-seg": ("cmmi_bench.core.store", "cmmi_bench.core.schema"),
+    "eval nuscenes-plan --arrays": ("cmmi_bench.core.store", "cmmi_bench.core.schema", "cmmi_bench.core.predictions"),
+}
+
+
 @pytest.mark.parametrize("name", list(TORCH_FREE))
 def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_does_not_use(
     name: str, inputs: Path, tmp_path: Path
@@ -219,6 +256,11 @@ def test_a_command_that_needs_no_torch_loads_neither_torch_nor_what_its_work_doe
     models = {m for m in modules if m == "cmmi_bench.models" or m.startswith("cmmi_bench.models.")} - MODEL_CHOICES
     assert not unused, f"cmmi-bench {name} loads {sorted(unused)}, which its work does not use"
     assert not models, f"cmmi-bench {name} loads {sorted(models)}"
+    unused_ours = modules & set(UNUSED_MODULES.get(name, ()))
+    assert not unused_ours, f"cmmi-bench {name} loads {sorted(unused_ours)}, which its work does not use"
+    if args != ["--help"]:  # the app's --help lists every command; a command imports its own module alone
+        others = modules & set(COMMAND_MODULES) - {COMMANDS[args[0]].partition(":")[0]}
+        assert not others, f"cmmi-bench {name} loads the command modules {sorted(others)}"
 
 
 def test_the_navsim_chunk_default_is_the_scorers() -> None:

@@ -35,6 +35,7 @@ A parabola is its own quadratic fit: smoothing returns it, the first derivative 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -57,6 +58,26 @@ def _fit_weights(window_length: int, polyorder: int, deriv: int, positions: NDAr
     derivative = falling * at[:, None] ** np.maximum(powers - deriv, 0)  # (P, polyorder + 1)
     weights: NDArray[np.float64] = (derivative @ coefficients) / scale**deriv
     return weights
+
+
+@functools.lru_cache(maxsize=64)
+def _filter_weights(
+    window_length: int, polyorder: int, deriv: int, delta: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The filter's (half, window_length) first-edge weights, (window_length,) interior weights and (half,
+    window_length) last-edge weights, per ``delta ** deriv``; read-only.
+
+    Cached: the comfort metrics filter with a few fixed settings, and solving the fit again on
+    every call would repeat the same work (the weights, hence the outputs, are the same bits)."""
+    half = window_length // 2
+    scale = 1.0 / delta**deriv
+    edge = np.arange(half, dtype=np.float64)
+    first = _fit_weights(window_length, polyorder, deriv, edge) * scale
+    centre = _fit_weights(window_length, polyorder, deriv, np.array([(window_length - 1) / 2.0]))[0] * scale
+    last = _fit_weights(window_length, polyorder, deriv, edge + (window_length - half)) * scale
+    for weights in (first, centre, last):
+        weights.flags.writeable = False
+    return first, centre, last
 
 
 def savgol_filter(
@@ -105,11 +126,7 @@ def savgol_filter(
     if not polyorder < window_length <= n:
         raise ValueError(f"need polyorder < window_length <= the signal's length: {polyorder}, {window_length}, {n}")
     half = window_length // 2
-    scale = 1.0 / delta**deriv
-    edge = np.arange(half, dtype=np.float64)
-    first = _fit_weights(window_length, polyorder, deriv, edge) * scale
-    last = _fit_weights(window_length, polyorder, deriv, edge + (window_length - half)) * scale
-    centre = _fit_weights(window_length, polyorder, deriv, np.array([(window_length - 1) / 2.0]))[0] * scale
+    first, centre, last = _filter_weights(window_length, polyorder, deriv, float(delta))
     windows = np.lib.stride_tricks.sliding_window_view(values, window_length, axis=-1)
     start = half - (window_length - 1) // 2  # 1 for an even window, 0 for an odd one
     out = np.empty_like(values)

@@ -27,7 +27,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -200,6 +200,8 @@ class CaseResult:
     peak_mb : peak resident memory of the case process (inputs included), MB; set by ``run_case``.
     threads : the thread count the case process and its children were pinned to; set by ``run_case``.
     details : case-specific numbers (throughputs, per-step times, counts).
+    measured_utc : when the case finished (ISO 8601, UTC); set by :func:`run_isolated`. A suite
+        resumed with ``bench --resume`` holds cases measured at different times.
     """
 
     name: str
@@ -214,6 +216,7 @@ class CaseResult:
     peak_mb: float = 0.0
     threads: int | None = None
     details: dict[str, Any] = field(default_factory=dict)
+    measured_utc: str | None = None
 
     @property
     def fastest_anchor(self) -> Anchor | None:
@@ -241,6 +244,7 @@ class CaseResult:
             "peak_mb": self.peak_mb,
             "threads": self.threads,
             "details": self.details,
+            "measured_utc": self.measured_utc,
         }
 
     @classmethod
@@ -259,6 +263,7 @@ class CaseResult:
             data["peak_mb"],
             data["threads"],
             data["details"],
+            data.get("measured_utc"),
         )
 
 
@@ -434,8 +439,20 @@ def machine() -> dict[str, Any]:
         "platform": platform.platform(),
         "torch": torch_version,
         "gpu": cuda,
-        "date_utc": _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat(),
+        "date_utc": _utc_now(),
     }
+
+
+class CaseFailed(RuntimeError):
+    """A case process that exited with an error (or printed no result): its name and the tail of its stderr."""
+
+    def __init__(self, name: str, returncode: int, stderr: str) -> None:
+        super().__init__(f"benchmark case {name!r} failed (exit {returncode}):\n{stderr}")
+        self.name, self.returncode, self.stderr = name, returncode, stderr
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).replace(microsecond=0).isoformat()
 
 
 def run_isolated(name: str, quick: bool, threads: int, timeout_s: float | None = None) -> CaseResult:
@@ -449,22 +466,51 @@ def run_isolated(name: str, quick: bool, threads: int, timeout_s: float | None =
     )
     env = os.environ | thread_environment(threads)
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=timeout_s, env=env)
-    if proc.returncode != 0:
-        raise RuntimeError(f"benchmark case {name!r} failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
-    return CaseResult.from_json(json.loads(proc.stdout.strip().splitlines()[-1]))
+    lines = proc.stdout.strip().splitlines()
+    if proc.returncode != 0 or not lines:
+        raise CaseFailed(name, proc.returncode, proc.stderr[-4000:])
+    return replace(CaseResult.from_json(json.loads(lines[-1])), measured_utc=_utc_now())
 
 
-def write_json(path: Path, results: list[CaseResult], quick: bool) -> None:
-    """``{"schema": RESULTS_SCHEMA, "machine": ..., "quick": ..., "cases": [...]}``, written atomically."""
+def write_json(path: Path, results: Sequence[CaseResult], quick: bool, failed: Sequence[CaseFailed] = ()) -> None:
+    """``{"schema": RESULTS_SCHEMA, "machine": ..., "quick": ..., "cases": [...], "failed": [...]}``, written
+    atomically (``bench`` rewrites it after every case, so a suite that stops keeps the cases it finished)."""
     from cmmi_bench.core import atomic
 
-    atomic.write_text(
-        path,
-        json.dumps(
-            {"schema": RESULTS_SCHEMA, "machine": machine(), "quick": quick, "cases": [r.to_json() for r in results]},
-            indent=2,
-        ),
-    )
+    document = {
+        "schema": RESULTS_SCHEMA,
+        "machine": machine(),
+        "quick": quick,
+        "cases": [r.to_json() for r in results],
+        "failed": [{"name": f.name, "exit": f.returncode, "stderr": f.stderr} for f in failed],
+    }
+    atomic.write_text(path, json.dumps(document, indent=2))
+
+
+def read_json(path: Path, quick: bool) -> list[CaseResult]:
+    """The finished cases of a :func:`write_json` file, to resume a suite on the machine that wrote it.
+
+    Raises :class:`~cmmi_bench.core.errors.InputError` naming the file and the field when the file is
+    not a results file of this schema, was written with the other ``quick`` setting, or on another
+    machine (CPU model and usable cores): a suite's cases are compared with each other only when
+    they ran on one machine.
+    """
+    from cmmi_bench.core.errors import InputError
+
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as error:
+        raise InputError(path, None, "a benchmark results file (bench --out)", got=str(error)) from None
+    if not isinstance(document, dict) or document.get("schema") != RESULTS_SCHEMA:
+        got = document.get("schema") if isinstance(document, dict) else type(document).__name__
+        raise InputError(path, "schema", f"results schema {RESULTS_SCHEMA}", got=repr(got))
+    if document.get("quick") is not quick:
+        raise InputError(path, "quick", f"{quick} (the run being resumed)", got=repr(document.get("quick")))
+    here, there = machine(), document.get("machine") or {}
+    for key in ("cpu", "affinity"):
+        if there.get(key) != here[key]:
+            raise InputError(path, f"machine.{key}", f"{here[key]!r} (this machine)", got=repr(there.get(key)))
+    return [CaseResult.from_json(case) for case in document.get("cases", [])]
 
 
 def use_test_tools() -> Path:

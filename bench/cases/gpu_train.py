@@ -10,15 +10,16 @@ bf16 autocast (fp16 with a gradient scaler on a GPU without bf16), the weights a
 float32, as ``train --precision bf16`` does. Without CUDA the same code runs the ``tiny`` preset
 in float32 on the CPU (what CI exercises).
 
-Each stage (perception, planning) builds its batches from ``data_samples/synthetic`` first and
-moves them to the device, so the timed steps measure the model, not the loader (the
-``train-loader`` case measures that); then :data:`WARMUP` untimed and :data:`STEPS` timed calls of
-:func:`cmmi_bench.models.training.optimiser_step`, each with its own DFM noise. CUDA runs
-kernels asynchronously: ``torch.cuda.synchronize()`` runs before the clock starts and before it
-stops. Samples/s is ``steps * batch_size / seconds``; the peak is
-``torch.cuda.max_memory_allocated`` (and ``max_memory_reserved``) since the statistics were
-reset with the model, the optimiser and the batches on the device, or on the CPU the process's
-peak resident memory. No anchor, no target: the case records what a machine does.
+Each stage (perception, planning) builds its batches from ``data_samples/synthetic`` first (going
+round its 60 samples again when the steps need more) and moves them to the device, so the timed
+steps measure the model, not the loader (the ``train-loader`` case measures that); then
+:data:`WARMUP` untimed and :data:`STEPS` timed calls of
+:func:`cmmi_bench.models.training.optimiser_step`, each with its own DFM noise. CUDA runs kernels
+asynchronously: ``torch.cuda.synchronize()`` runs before the clock starts and before it stops.
+Samples/s is ``steps * batch_size / seconds``; the peak is ``torch.cuda.max_memory_allocated`` (and
+``max_memory_reserved``) since the statistics were reset with the model, the optimiser and the
+batches on the device, or on the CPU the process's peak resident memory. No anchor, no target: the
+case records what a machine does.
 """
 
 from __future__ import annotations
@@ -78,6 +79,21 @@ def default_setup(device: str) -> tuple[str, str]:
     return "tiny", "fp32"
 
 
+def batch_indices(samples: int, batch_size: int, count: int) -> list[list[int]]:
+    """The sample indices of ``count`` consecutive batches of ``batch_size`` out of ``samples``, going round
+    again from 0 when they need more (a full run's 12 batches of 8 take 96 of ``data_samples``' 60: each batch
+    is its own optimiser step, and the timing measures the model, whatever the samples).
+
+    Examples
+    --------
+    >>> batch_indices(5, 2, 3)
+    [[0, 1], [2, 3], [4, 0]]
+    """
+    if batch_size > samples:
+        raise ValueError(f"a batch of {batch_size} needs more than the {samples} samples of {DATA}")
+    return [[i % samples for i in range(b * batch_size, (b + 1) * batch_size)] for b in range(count)]
+
+
 def measure_training(
     device: str, preset_name: str, precision: str, backbone_path: Path, *, steps: int, warmup: int, seed: int = 0
 ) -> list[StageMeasurement]:
@@ -97,15 +113,13 @@ def measure_training(
     config = replace(preset(preset_name), backbone=BACKBONE, backbone_path=str(backbone_path))
     dataset = DrivingDataset(DATA, config)
     count = warmup + steps
-    if count * config.batch_size > len(dataset):
-        raise ValueError(f"{count} batches of {config.batch_size} need more than the {len(dataset)} samples of {DATA}")
     torch.manual_seed(seed)
     model = CMMIModel(config).to(dev).train()
     if not isinstance(getattr(model.planner, "backbone", None), HFBackbone):
         raise RuntimeError(f"the planner of {preset_name} with backbone {BACKBONE} has no Hugging Face backbone")
     batches = [
-        to_device(collate([dataset[i] for i in range(b * config.batch_size, (b + 1) * config.batch_size)]), dev)
-        for b in range(count)
+        to_device(collate([dataset[i] for i in indices]), dev)
+        for indices in batch_indices(len(dataset), config.batch_size, count)
     ]
     return [_timed_stage(model, batches, stage, mode, dev, warmup, seed) for stage in STAGES]
 

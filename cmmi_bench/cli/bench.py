@@ -2,9 +2,10 @@
 
 import contextlib
 import io
+from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -63,6 +64,13 @@ def bench(
             "polars, torch), stated in the results.",
         ),
     ] = 1,
+    resume: Annotated[
+        bool,
+        typer.Option(
+            "--resume",
+            help="Keep the cases already in --out (a suite that stopped, on this machine) and run the others.",
+        ),
+    ] = False,
     list_cases: Annotated[bool, typer.Option("--list", help="List the cases and their targets, run nothing.")] = False,
     fmt: Annotated[OutputFormat, typer.Option("--format", help="Table format on stdout.")] = OutputFormat.rich,
 ) -> None:
@@ -71,7 +79,9 @@ def bench(
     Each case runs ours and its anchors on the same input in the same run, checks that their
     outputs agree, and reports the median, min and max of repeated runs of each, the speed-up
     against the fastest anchor and peak memory, with the thread pools pinned to --threads.
-    CI runs `bench --quick`.
+    --out and --markdown are rewritten after every case, so a suite that stops keeps what it
+    finished; a case that fails is reported and the others still run (exit 1). CI runs
+    `bench --quick`.
     """
     cases, harness = _suite()
     if list_cases:
@@ -84,9 +94,12 @@ def bench(
     unknown = [n for n in selected if n not in cases.CASE_MODULES]
     if unknown:
         raise typer.BadParameter(f"unknown case {unknown[0]!r}; known: {', '.join(cases.CASE_MODULES)}")
+    if resume and out is None:
+        raise typer.BadParameter("--resume needs --out, the results file to resume")
+    kept = {r.name: r for r in harness.read_json(out, quick)} if resume and out is not None and out.exists() else {}
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn  # not at start-up: only a run shows it
 
-    results = []
+    results, failed = [], []
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
@@ -97,34 +110,63 @@ def bench(
         task = progress.add_task("benchmarks", total=len(selected))
         for name in selected:
             progress.update(task, description=f"bench {name}")
-            results.append(harness.run_isolated(name, quick, threads))
+            if name in kept:
+                results.append(kept[name])
+            else:
+                try:
+                    results.append(harness.run_isolated(name, quick, threads))
+                except harness.CaseFailed as error:  # the other cases still run; the command exits 1
+                    failed.append(error)
+                    stderr.print(f"[bold red]error:[/] {error}", highlight=False, markup=False)
+                _write(out, markdown, results, failed, quick, harness)
             progress.advance(task)
+    _write(out, markdown, results, failed, quick, harness)
+    if kept:
+        stderr.print(f"kept {len(kept)} case(s) from {out}: {', '.join(kept)}", highlight=False)
     machine = harness.machine()
     title = (
         f"benchmarks ({'quick' if quick else 'full'}) on {machine['cpu']}, {machine['affinity']} cores, {threads} "
         "thread(s) per case"
     )
     render_table(title, _COLUMNS, _rows(results), fmt)
-    if out is not None:
-        harness.write_json(out, results, quick)
-        stderr.print(f"wrote {out}", highlight=False)
-    if markdown is not None:
-        from cmmi_bench.core import atomic  # hashlib and secrets: not at start-up
-
-        atomic.write_text(markdown, _markdown(results, machine, quick, harness.THREAD_VARIABLES))
-        stderr.print(f"wrote {markdown}", highlight=False)
+    for path in (out, markdown):
+        if path is not None:
+            stderr.print(f"wrote {path}", highlight=False)
+    if failed:
+        stderr.print(f"[bold red]error:[/] failed: {', '.join(f.name for f in failed)}", highlight=False)
     disagreeing = [r.name for r in results if r.agree is False]
     if disagreeing:  # a speed-up means nothing when the outputs differ: fail, as CI's `bench --quick` relies on
         stderr.print(
             f"[bold red]error:[/] outputs disagree with the anchor in: {', '.join(disagreeing)}", highlight=False
         )
+    if failed or disagreeing:
         raise typer.Exit(1)
+    if kept and all(name in kept for name in selected):
+        stderr.print(f"nothing to run: every selected case is already in {out}", highlight=False)
+        raise typer.Exit(2)
+
+
+def _write(
+    out: Path | None,
+    markdown: Path | None,
+    results: Sequence[Any],
+    failed: Sequence[Any],
+    quick: bool,
+    harness: ModuleType,
+) -> None:
+    """The results so far to --out and --markdown, each atomically."""
+    if out is not None:
+        harness.write_json(out, results, quick, failed)
+    if markdown is not None:
+        from cmmi_bench.core import atomic  # hashlib and secrets: not at start-up
+
+        atomic.write_text(markdown, _markdown(results, harness.machine(), quick, harness.THREAD_VARIABLES, failed))
 
 
 _COLUMNS = ["case", "input", "threads", "ours s", "fastest anchor s", "speed-up", "agree", "peak MB", "target", "met"]
 
 
-def _rows(results: list) -> list[tuple[str, ...]]:  # type: ignore[type-arg]
+def _rows(results: Sequence[Any]) -> list[tuple[str, ...]]:
     return [
         (
             r.name,
@@ -159,14 +201,29 @@ def _timing_lines(r) -> list[str]:  # type: ignore[no-untyped-def]  # a harness.
     ]
 
 
-def _markdown(results: list, machine: dict, quick: bool, thread_variables: tuple[str, ...]) -> str:  # type: ignore[type-arg]
+def _measured(results: Sequence[Any], machine: dict[str, Any]) -> str:
+    """When the cases ran: one time, or the first and the last (a resumed suite)."""
+    times = sorted(r.measured_utc for r in results if r.measured_utc is not None) or [machine["date_utc"]]
+    return times[0] if times[0] == times[-1] else f"{times[0]} ... {times[-1]} (each case's time under Details)"
+
+
+def _markdown(
+    results: Sequence[Any],
+    machine: dict[str, Any],
+    quick: bool,
+    thread_variables: tuple[str, ...],
+    failed: Sequence[Any] = (),
+) -> str:
+    """docs/benchmarks.md: the machine, the table, each case's details, then the failed cases (harness.CaseResult and
+    harness.CaseFailed; the harness loads lazily)."""
     captured = io.StringIO()
     with contextlib.redirect_stdout(captured):  # render_table prints to sys.stdout
         render_table("results", _COLUMNS, _rows(results), OutputFormat.markdown)
     lines = [
         "# Benchmarks",
         "",
-        f"Measured with `cmmi-bench bench{' --quick' if quick else ''}` on {machine['date_utc']}: {machine['cpu']}, "
+        f"Measured with `cmmi-bench bench{' --quick' if quick else ''}` on {_measured(results, machine)}: "
+        f"{machine['cpu']}, "
         f"{machine['affinity']} of {machine['cores']} cores usable, Python {machine['python']}, torch "
         f"{machine['torch']}{', GPU ' + machine['gpu'] if machine['gpu'] else ', no GPU'}; {machine['platform']}.",
         "Each case ran in its own process; ours and its anchors ran on the same input in that run, and `agree` says "
@@ -184,7 +241,21 @@ def _markdown(results: list, machine: dict, quick: bool, thread_variables: tuple
     ]
     for r in results:
         lines += [f"### {r.name}", "", r.description + ("" if r.anchors else "; no anchor (throughput)"), ""]
+        lines += [] if r.measured_utc is None else [f"- measured: {r.measured_utc}"]
         lines += _timing_lines(r)
         lines += [f"- {key}: {value}" for key, value in r.details.items()]
         lines.append("")
+    if failed:
+        lines += ["## Failed", ""]
+        for f in failed:
+            lines += [
+                f"### {f.name}",
+                "",
+                f"exit {f.returncode}; the end of its stderr:",
+                "",
+                "```",
+                f.stderr.strip(),
+                "```",
+                "",
+            ]
     return "\n".join(lines)

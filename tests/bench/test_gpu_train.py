@@ -51,6 +51,11 @@ def test_each_stage_is_timed_with_the_hugging_face_backbone(janus: Path, one_thr
         assert s.peak_memory_mb > 0 and "resident" in s.memory
 
 
-def test_more_batches_than_the_samples_is_refused(janus: Path) -> None:
+def test_a_full_run_goes_round_the_samples_again() -> None:
+    # the full suite's 2 + 10 batches of 8 need 96 of data_samples' 60 samples; they were refused,
+    # and `bench` lost the whole suite's results at its last case
+    full = gpu_train.batch_indices(60, 8, sum(gpu_train.WARMUP[:1] + gpu_train.STEPS[:1]))
+    assert len(full) == 12 and all(len(b) == 8 for b in full)
+    assert full[7] == [56, 57, 58, 59, 0, 1, 2, 3] and full[-1] == list(range(28, 36))
     with pytest.raises(ValueError, match="samples"):
-        gpu_train.measure_training("cpu", "tiny", "fp32", janus, steps=10, warmup=0)
+        gpu_train.batch_indices(6, 8, 1)

@@ -112,3 +112,73 @@ def test_a_case_whose_outputs_disagree_fails_the_run(monkeypatch: pytest.MonkeyP
     run = CliRunner().invoke(app, ["bench", "sinkhorn", "--quick", "--threads", "2", "--format", "csv"])
     assert run.exit_code == 0, run.output
     assert seen_threads == [1, 1, 2]  # the default is one thread, --threads passes on
+
+
+def test_a_failing_case_is_reported_and_the_others_still_run_and_are_written(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    # a full suite once lost 80 minutes of results when its last case failed: every finished case
+    # is on disk before the next one starts, and a failure is one more entry, not the end
+    out, doc = tmp_path / "bench.json", tmp_path / "bench.md"
+    written_before: list[list[str]] = []
+
+    def fake_run(name: str, quick: bool, threads: int):  # noqa: ANN202 - CaseResult
+        written_before.append([c["name"] for c in json.loads(out.read_text())["cases"]] if out.exists() else [])
+        if name == "refine":
+            raise harness.CaseFailed(name, 1, "ValueError: 12 batches of 8 need more than 60 samples")
+        return harness.CaseResult.from_json(result(name).to_json() | {"measured_utc": "2026-12-24T23:00:00+00:00"})
+
+    monkeypatch.setattr(harness, "run_isolated", fake_run)
+    args = [
+        "bench",
+        "sinkhorn",
+        "refine",
+        "box-collision",
+        "--out",
+        str(out),
+        "--markdown",
+        str(doc),
+        "--format",
+        "csv",
+    ]
+    run = CliRunner().invoke(app, args)
+    assert run.exit_code == 1 and "refine" in run.output and "12 batches" in run.output
+    assert written_before == [[], ["sinkhorn"], ["sinkhorn"]]
+    content = json.loads(out.read_text())
+    assert [c["name"] for c in content["cases"]] == ["sinkhorn", "box-collision"]
+    assert content["failed"] == [
+        {"name": "refine", "exit": 1, "stderr": "ValueError: 12 batches of 8 need more than 60 samples"}
+    ]
+    text = doc.read_text()
+    assert "## Failed" in text and "12 batches of 8" in text and "- measured: 2026-12-24T23:00:00+00:00" in text
+
+
+def test_resume_keeps_the_finished_cases_and_runs_the_others(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    ran: list[str] = []
+
+    def fake_run(name: str, quick: bool, threads: int):  # noqa: ANN202 - CaseResult
+        ran.append(name)
+        return result(name)
+
+    monkeypatch.setattr(harness, "run_isolated", fake_run)
+    harness.write_json(out, [result("sinkhorn")], quick=True)
+    run = CliRunner().invoke(app, ["bench", "sinkhorn", "refine", "--quick", "--out", str(out), "--resume"])
+    assert run.exit_code == 0, run.output
+    assert ran == ["refine"] and "kept 1 case(s)" in run.output
+    assert [c["name"] for c in json.loads(out.read_text())["cases"]] == ["sinkhorn", "refine"]
+    # nothing left to run: said, exit 2
+    run = CliRunner().invoke(app, ["bench", "sinkhorn", "refine", "--quick", "--out", str(out), "--resume"])
+    assert run.exit_code == 2 and "nothing to run" in run.output and ran == ["refine"]
+    # a file of the other --quick setting, another machine or another schema is refused by name
+    run = CliRunner().invoke(app, ["bench", "refine", "--out", str(out), "--resume"])
+    assert isinstance(run.exception, ValueError) and "field 'quick'" in str(run.exception) and ran == ["refine"]
+    other = json.loads(out.read_text())
+    other["machine"]["cpu"] = "another CPU"
+    out.write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="machine.cpu"):
+        harness.read_json(out, quick=True)
+    out.write_text(json.dumps({"schema": 1}))
+    with pytest.raises(ValueError, match="schema"):
+        harness.read_json(out, quick=True)
+    assert CliRunner().invoke(app, ["bench", "refine", "--resume"]).exit_code == 2  # --resume needs --out

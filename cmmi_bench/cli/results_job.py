@@ -346,6 +346,9 @@ def _summarise(
                     continue
                 delta = ours[metric]["mean"] - base[metric]["mean"]
                 paper_delta = float(paper) - float(paper_full)
+                # the full model's range over every seed: a variant's mean inside it differs from the
+                # full model by no more than the full model differs from itself across seeds
+                full_range = models["cmmi"][metric]
                 ablations.append(
                     {
                         "table": table,
@@ -361,6 +364,8 @@ def _summarise(
                         "sign_agrees": math.copysign(1.0, delta) == math.copysign(1.0, paper_delta)
                         if delta != 0 and paper_delta != 0
                         else delta == paper_delta,
+                        "full_seed_range": [full_range["min"], full_range["max"]],
+                        "beyond_full_seed_range": not full_range["min"] <= ours[metric]["mean"] <= full_range["max"],
                     }
                 )
     no_refine = [scores[f"cmmi-no-refine-s{s}"]["pdms"] for s in plan.seeds]
@@ -451,15 +456,21 @@ def results_markdown(results: dict[str, Any]) -> str:
         "## Ablations against the paper",
         "",
         "Our change is the variant's mean minus the full `cmmi`'s mean over the same seeds; the paper's is its "
-        "row minus its full model's row. A sign that disagrees with the paper is marked **disagrees**.",
+        "row minus its full model's row. A sign that disagrees with the paper is marked **disagrees**. "
+        "`beyond seeds` says whether the variant's mean lies outside the full `cmmi`'s range over all its seeds "
+        "(min … max, the last column): inside it, the variant differs from the full model by no more than the full "
+        "model differs from itself from one seed to another, whatever the sign.",
         "",
-        "| table | variant | metric | seeds | ours | ours − full | paper | paper − full | sign |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| table | variant | metric | seeds | ours | ours − full | paper | paper − full | sign | beyond seeds "
+        "| full's seed range |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for a in results["ablations"]:
+        low, high = a["full_seed_range"]
         lines.append(
             f"| {a['table']} | {a['variant']} | {a['metric'].upper()} | {len(a['seeds'])} | {a['ours']:.2f} | "
             f"{a['delta']:+.2f} | {a['paper']:.1f} | {a['paper_delta']:+.1f} | "
-            f"{'agrees' if a['sign_agrees'] else '**disagrees**'} |"
+            f"{'agrees' if a['sign_agrees'] else '**disagrees**'} | "
+            f"{'yes' if a['beyond_full_seed_range'] else 'no'} | {low:.2f} … {high:.2f} |"
         )
     return "\n".join(lines) + "\n"

@@ -100,10 +100,16 @@ def test_summary_means_targets_and_ablation_signs() -> None:
     refine = [a for a in results["ablations"] if a["table"] == "abl-refine"]
     assert {a["variant"] for a in refine} == {"no-prior", "no-drcm", "no-srcm", "no-smooth"}
     assert all(a["delta"] == 1.5 and not a["sign_agrees"] for a in refine)
+    # no-reg's 58 lies below every full seed (60, 70); the refine variants' 66.5 inside them
+    assert reg["beyond_full_seed_range"] and reg["full_seed_range"] == [60.0, 70.0]
+    assert not any(a["beyond_full_seed_range"] for a in refine if a["metric"] == "pdms")
     text = results_markdown(json.loads(json.dumps(results)))
     assert "its trainings took 10 min and its runs 1 min of wall time in all" in text
     assert "cmmi >= ego-mlp + 5 PDMS: margin +3.00 PDMS, **not met**" in text
     assert text.count("| **disagrees** |") == 4
+    assert (
+        "| abl-interaction | no-reg | PDMS | 1 | 58.00 | -2.00 | 91.1 | -1.1 | agrees | yes | 60.00 … 70.00 |" in text
+    )
     assert "| cmmi | 2 | 65.00 ± 7.07 (60.00 … 70.00) |" in text
 
 

@@ -510,7 +510,12 @@ def read_json(path: Path, quick: bool) -> list[CaseResult]:
     for key in ("cpu", "affinity"):
         if there.get(key) != here[key]:
             raise InputError(path, f"machine.{key}", f"{here[key]!r} (this machine)", got=repr(there.get(key)))
-    return [CaseResult.from_json(case) for case in document.get("cases", [])]
+    try:
+        return [CaseResult.from_json(case) for case in document["cases"]]  # not a list of dicts: TypeError
+    except (KeyError, TypeError, ValueError) as error:
+        raise InputError(
+            path, "cases", "a list of bench case results", got=f"{type(error).__name__}: {error}"
+        ) from None
 
 
 def use_test_tools() -> Path:

@@ -178,6 +178,10 @@ def test_resume_keeps_the_finished_cases_and_runs_the_others(monkeypatch: pytest
     out.write_text(json.dumps(other))
     with pytest.raises(ValueError, match="machine.cpu"):
         harness.read_json(out, quick=True)
+    other["machine"]["cpu"], other["cases"] = harness.machine()["cpu"], [{"name": "refine"}]
+    out.write_text(json.dumps(other))
+    with pytest.raises(ValueError, match="field 'cases'.*KeyError"):
+        harness.read_json(out, quick=True)
     out.write_text(json.dumps({"schema": 1}))
     with pytest.raises(ValueError, match="schema"):
         harness.read_json(out, quick=True)

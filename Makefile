@@ -30,7 +30,8 @@ bench-quick: $(STAMP)
 
 # Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds on a curated synthetic world,
 # POTR's run-time ablations on every cmmi checkpoint, five trained ablations at seed 0 (one or two of each
-# trained ablation table), scored on a curated world of another seed; about four hours of CPU (resumable).
+# trained ablation table), scored on a curated world of another seed; its trainings took 271 min of wall time
+# summed (one thread each; resumable).
 # cmmi (4 + 28 epochs) and dfm (32) train for the same number of epochs.
 # `cmmi-bench results` with its defaults is the complete plan (every trained ablation, 8 + 16 epochs of
 # cmmi; hours of CPU). One thread: the numbers do not depend on the core count.

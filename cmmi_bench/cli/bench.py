@@ -120,7 +120,8 @@ def bench(
                     stderr.print(f"[bold red]error:[/] {error}", highlight=False, markup=False)
                 _write(out, markdown, results, failed, quick, harness)
             progress.advance(task)
-    _write(out, markdown, results, failed, quick, harness)
+    if len(kept) == len(results) and not failed:  # every case was kept: the loop wrote nothing (--markdown may be new)
+        _write(out, markdown, results, failed, quick, harness)
     if kept:
         stderr.print(f"kept {len(kept)} case(s) from {out}: {', '.join(kept)}", highlight=False)
     machine = harness.machine()

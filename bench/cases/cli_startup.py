@@ -13,8 +13,8 @@ a real merged result file, ``bev-seg`` and ``nuscenes-plan`` of generated arrays
 case times it. There is no anchor: the target is absolute (<= 0.5 s each, the median), and the case
 states whether the slowest command met it and which did not. Measured in the same run and reported
 beside them: the interpreter's own start-up (``python -c pass``) and the floor of the commands that
-read data, importing the libraries they cannot start without (numpy, polars, typer, whose
-parameter coercion imports pydantic) and ending as ``cmmi-bench`` does (its objects frozen at exit,
+read data, importing the libraries they cannot start without (numpy, polars, typer) and ending as
+``cmmi-bench`` does (its objects frozen at exit,
 out of the interpreter's last garbage collections).
 """
 
@@ -42,7 +42,7 @@ REAL = REPO.parent / "shared" / "real"
 SCORE_CSV = REAL / "navsim" / "pdm_closed_stock_reactive.csv"
 BENCH2DRIVE_RESULTS = REAL / "bench2drive" / "merged" / "VAD.json"
 #: What every command that reads data imports before any code of ours runs, and its exit (cmmi_bench.cli.app.main).
-LIBRARIES = "import atexit, gc, numpy, polars, typer, typer._adapters; atexit.register(gc.freeze)"
+LIBRARIES = "import atexit, gc, numpy, polars, typer; atexit.register(gc.freeze)"
 
 
 def write_inputs(folder: Path) -> None:

@@ -52,7 +52,8 @@ def _group() -> None:
 def main() -> None:
     """Console-script entry point: runs the app and turns toolkit errors into exit codes."""
     # The interpreter's garbage collections at exit walk every object the libraries made (a tenth of a second with
-    # numpy, polars and pydantic loaded) to free memory the operating system takes back anyway: frozen, they skip them.
+    # numpy, polars and the pydantic of typer >= 0.29 loaded) to free memory the operating system takes back anyway:
+    # frozen, they skip them.
     atexit.register(gc.freeze)
     try:
         app()  # standalone: usage errors exit 2 with the usage text, typer.Exit keeps its code

@@ -177,12 +177,18 @@ def _rows(results: Sequence[Any]) -> list[tuple[str, ...]]:
             _timing(None if r.fastest_anchor is None else r.fastest_anchor.timing),
             _fmt(r.speedup, 2),
             "-" if r.agree is None else str(r.agree),
-            f"{r.peak_mb:.0f}",
+            f"{_peak_mb(r):.0f}",
             r.target,
             "-" if r.met is None else ("yes" if r.met else "NO"),
         )
         for r in results
     ]
+
+
+def _peak_mb(r) -> float:  # type: ignore[no-untyped-def]  # a harness.CaseResult
+    """The case process's peak memory, or that of ours' whole-command runs (process trees) if larger: a case that
+    times commands holds little itself."""
+    return max(r.peak_mb, r.ours.peak_max_mb or 0.0)
 
 
 def _timing_line(timing) -> str:  # type: ignore[no-untyped-def]  # a harness.Timing
@@ -233,7 +239,8 @@ def _markdown(
         "(`bench/cases/`):",
         "`median [min, max] xN` of N timed runs. The speed-up is the fastest anchor's median over ours",
         f"(below 1: ours is slower). `threads` is what {', '.join(thread_variables)} and `torch.set_num_threads` were",
-        "set to in the case process and its children.",
+        "set to in the case process and its children. `peak MB` is the case process's peak resident memory, or the",
+        "largest of ours' whole-command runs (each command's process tree) where that is larger.",
         "",
         captured.getvalue().strip(),
         "",

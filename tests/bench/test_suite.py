@@ -99,6 +99,19 @@ def test_markdown_document_holds_the_table_the_runs_the_threads_and_every_anchor
     )  # one anchor: nothing to rank
 
 
+def test_the_peak_column_is_the_commands_peak_when_a_case_times_whole_commands() -> None:
+    import dataclasses
+
+    in_process = dataclasses.replace(result(), peak_mb=300.0)
+    commands = dataclasses.replace(
+        result(name="navsim"), peak_mb=230.0, ours=harness.Timing((1.0, 1.2), (2.0, 2.4), (900.0, 1017.4))
+    )
+    text = _markdown([in_process, commands], harness.machine(), quick=False, thread_variables=harness.THREAD_VARIABLES)
+    cells = [line.split(" | ") for line in text.splitlines() if line.startswith("| ")]
+    rows = {row[0].strip("| "): row[7] for row in cells}  # case -> peak MB
+    assert rows["box-collision"] == "300" and rows["navsim"] == "1017"
+
+
 def test_a_case_whose_outputs_disagree_fails_the_run(monkeypatch: pytest.MonkeyPatch) -> None:
     seen_threads = []
 

@@ -29,15 +29,14 @@ bench-quick: $(STAMP)
 	$(BIN)/cmmi-bench bench --quick
 
 # Measured learning (docs/results.md): cmmi, dfm and ego-mlp over 3 seeds on a curated synthetic world,
-# POTR's run-time ablations on every cmmi checkpoint, five trained ablations at seed 0 (one or two of each
-# trained ablation table), scored on a curated world of another seed; its trainings took 271 min of wall time
-# summed (one thread each; resumable).
+# POTR's run-time ablations on every cmmi checkpoint, all ten trained ablations at seed 0, scored on a
+# curated world of another seed; its trainings took 394 min of wall time summed (one thread each;
+# resumable).
 # cmmi (4 + 28 epochs) and dfm (32) train for the same number of epochs.
 # `cmmi-bench results` with its defaults is the complete plan (every trained ablation, 8 + 16 epochs of
 # cmmi; hours of CPU). One thread: the numbers do not depend on the core count.
 RESULTS_TRAINING = --train-scenes 20 --test-scenes 6 --cmmi-epochs 4 --cmmi-planning-epochs 28 --dfm-epochs 32 --ego-epochs 30
-RESULTS_ABLATIONS = --ablation bevfusion --ablation no-dcmt --ablation no-ot-loss --ablation no-unf --ablation match-only
-RESULTS_PLAN = $(RESULTS_TRAINING) --seeds 3 --ablation-seeds 1 $(RESULTS_ABLATIONS)
+RESULTS_PLAN = $(RESULTS_TRAINING) --seeds 3 --ablation-seeds 1
 results: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/cmmi-bench results --out runs/results --doc docs/results.md $(RESULTS_PLAN)
 

@@ -14,8 +14,7 @@ case times it. There is no anchor: the target is absolute (<= 0.5 s each, the me
 states whether the slowest command met it and which did not. Measured in the same run and reported
 beside them: the interpreter's own start-up (``python -c pass``) and the floor of the commands that
 read data, importing the libraries they cannot start without (numpy, polars, typer) and ending as
-``cmmi-bench`` does (its objects frozen at exit,
-out of the interpreter's last garbage collections).
+``cmmi-bench`` does (its objects frozen at exit, out of the interpreter's last garbage collections).
 """
 
 from __future__ import annotations

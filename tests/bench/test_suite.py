@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -100,8 +101,6 @@ def test_markdown_document_holds_the_table_the_runs_the_threads_and_every_anchor
 
 
 def test_the_peak_column_is_the_commands_peak_when_a_case_times_whole_commands() -> None:
-    import dataclasses
-
     in_process = dataclasses.replace(result(), peak_mb=300.0)
     commands = dataclasses.replace(
         result(name="navsim"), peak_mb=230.0, ours=harness.Timing((1.0, 1.2), (2.0, 2.4), (900.0, 1017.4))

@@ -19,8 +19,9 @@ Frames and conventions
 Model: each ray hits the nearest of the ground plane and the boxes (oriented boxes,
 yaw only, slab test); returns beyond ``max_range_m`` are lost, each ray drops out with
 probability ``dropout_prob``, ranges get Gaussian noise of ``range_noise_std_m`` along
-the ray. Intensity is the surface's reflectivity (per category, asphalt for the ground)
-times the cosine of the incidence angle (Lambertian). The ego vehicle's own body is not
+the ray. Intensity is the surface's reflectivity (per category for boxes; for the ground the
+map surface's, :mod:`cmmi_bench.synth.ground`, or asphalt everywhere without a map) times the
+cosine of the incidence angle (Lambertian). The ego vehicle's own body is not
 modelled. Deterministic given the state of the ``rng`` passed in.
 
 Examples
@@ -46,10 +47,12 @@ from numpy.typing import ArrayLike, NDArray
 from cmmi_bench.core.schema import Box3D, Pose, SensorModality, SensorRef, SourceDataset, default_sensor_role
 from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.sensors.point_cloud import PCD_BIN_FORMAT
+from cmmi_bench.synth.ground import GroundRaster
 
 #: The channel name of the roof LiDAR (nuScenes naming).
 LIDAR_CHANNEL = "LIDAR_TOP"
-#: Reflectivity (0..255 intensity at normal incidence) of the ground and of each category.
+#: Reflectivity (0..255 intensity at normal incidence) of the ground where no map is given
+#: (asphalt), and of each category.
 GROUND_REFLECTIVITY = 12.0
 CATEGORY_REFLECTIVITY: Mapping[Category, float] = MappingProxyType(
     {
@@ -174,7 +177,9 @@ def default_lidar() -> LidarConfig:
     return LidarConfig()
 
 
-def raycast_lidar(config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Generator) -> NDArray[np.float32]:
+def raycast_lidar(
+    config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Generator, ground: GroundRaster | None = None
+) -> NDArray[np.float32]:
     """One LiDAR sweep of a flat world with boxes.
 
     Parameters
@@ -187,6 +192,10 @@ def raycast_lidar(config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Ge
         Source of dropout and range noise. Exactly ``2 * azimuth_steps * beams`` values are
         drawn (uniforms for dropout, then normals for noise) whatever the scene, so the
         rng's state afterwards does not depend on what was hit.
+    ground
+        The reflectivity of the ground's surfaces around the ego
+        (:func:`cmmi_bench.synth.ground.rasterize_ground`), read where each ray meets the
+        ground plane (before range noise); ``None``: :data:`GROUND_REFLECTIVITY` everywhere.
 
     Returns
     -------
@@ -218,6 +227,9 @@ def raycast_lidar(config: LidarConfig, boxes: Sequence[Box3D], rng: np.random.Ge
     hits_box = t_box < t_ground
     t = np.where(hits_box, t_box, t_ground)
     reflectivity = np.full(n_rays, GROUND_REFLECTIVITY)
+    if ground is not None:
+        on_ground = ~hits_box & np.isfinite(t) & (t <= config.max_range_m)
+        reflectivity[on_ground] = ground.at(origin[:2] + t[on_ground, None] * dirs[on_ground, :2])
     cosine = np.abs(dirs[:, 2])
     if boxes:
         box_reflectivity = np.array([CATEGORY_REFLECTIVITY[b.category] for b in boxes])

@@ -78,13 +78,14 @@ from cmmi_bench.synth.expert import (
     driving_command,
     navigation_instruction,
 )
+from cmmi_bench.synth.ground import rasterize_ground
 from cmmi_bench.synth.lidar import LIDAR_CHANNEL, LidarConfig, raycast_lidar
 from cmmi_bench.synth.roads import SPEED_LIMITS_MPS, RoadNetwork, Topology, Turn, build_road_network
 from cmmi_bench.synth.traffic import SIM_DT_S, SignalPlan, Traffic, TrafficDensity, plan_signals, populate_traffic
 
 #: Version of the generator: part of every dataset's ``SourceInfo``; bump it when the same
 #: seed and config would give different scenes.
-GENERATOR_VERSION = "1.2.0"
+GENERATOR_VERSION = "1.3.0"
 #: Seconds of simulated history before the first keyframe, and of future after the last.
 HISTORY_S = PAST_STEPS / TRAJECTORY_HZ
 FUTURE_S = FUTURE_STEPS / TRAJECTORY_HZ
@@ -98,9 +99,12 @@ _LIGHTS = (TrafficLightState.green, TrafficLightState.yellow, TrafficLightState.
 #: what the 70 deg front camera can see, out to where markings shrink below a pixel or two.
 _CAMERA_VIEW_M = (-2.0, -55.0, 80.0, 55.0)
 _MARKINGS_VIEW_M = 55.0
-#: Painted lines are cut into pieces this long (four 9 m dash periods) for the camera.
+#: Half the side of the square of ground (ego frame, metres) whose reflectivity the LiDAR
+#: reads: its range (:attr:`LidarConfig.max_range_m`).
+_LIDAR_GROUND_HALF_M = 70.0
+#: Painted lines are cut into pieces this long (four 9 m dash periods) for the sensors.
 _LINE_PIECE_M = 36.0
-_CAMERA_LAYERS = frozenset(
+_GROUND_LAYERS = frozenset(
     {
         MapLayer.walkway,
         MapLayer.carpark,
@@ -626,7 +630,7 @@ def _keyframes(
     tokens = [f"{run.scene_id}-{k:03d}" for k in range(len(steps))]
     connectors = [lane for lane in run.network.lanes.values() if lane.is_connector]
     camera = default_front_camera(config.image_width, config.image_height)
-    camera_map = _CameraMap(run.network) if config.sensors else None
+    ground_map = _GroundMap(run.network) if config.sensors else None
     lidar = (
         LidarConfig(azimuth_resolution_deg=config.lidar_azimuth_resolution_deg)
         if config.sensors and config.lidar
@@ -637,13 +641,15 @@ def _keyframes(
         origin = run.ego_pose[i]
         boxes = _boxes(run, i, token, origin, config.box_range_m)
         sensors: list[SensorRef] = []
-        if camera_map is not None:
+        if ground_map is not None:
             rel = f"{run.scene_id}/{FRONT_CAMERA_CHANNEL}/{token}.jpg"
-            image = render_camera(camera, camera_map.around(origin), boxes)
+            image = render_camera(camera, ground_map.around(origin, _CAMERA_VIEW_M, _MARKINGS_VIEW_M), boxes)
             payloads.append((rel, encode_jpeg(image, config.jpeg_quality)))
             sensors.append(camera.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
-        if lidar is not None:
-            points = raycast_lidar(lidar, boxes, rng)
+        if lidar is not None and ground_map is not None:
+            half = _LIDAR_GROUND_HALF_M
+            ground = rasterize_ground(ground_map.around(origin, (-half, -half, half, half), half), half_extent_m=half)
+            points = raycast_lidar(lidar, boxes, rng, ground)
             ego_points = (
                 points[:, :3].astype(np.float64) @ lidar.sensor_to_ego.matrix[:3, :3].T
                 + lidar.sensor_to_ego.translation
@@ -781,8 +787,8 @@ def _with_points(box: Box3D, count: int) -> Box3D:
     )
 
 
-class _CameraMap:
-    """The map layers the camera draws, selected around the ego and moved into its frame.
+class _GroundMap:
+    """The map layers the sensors see on the ground, selected around the ego and moved into its frame.
 
     Painted lines are cut once into pieces of ``_LINE_PIECE_M`` (a whole number of dash
     periods) at fixed places along each line, and handed over whole: a dashed line's pattern
@@ -793,7 +799,7 @@ class _CameraMap:
     def __init__(self, network: RoadNetwork) -> None:
         self.elements: list[MapElement] = []
         for e in network.elements:
-            if e.layer not in _CAMERA_LAYERS:
+            if e.layer not in _GROUND_LAYERS:
                 continue
             if e.layer in LINE_LAYERS:
                 for k, piece in enumerate(_line_pieces(e.geometry, _LINE_PIECE_M)):
@@ -810,20 +816,23 @@ class _CameraMap:
         )
         self.tree = shapely.STRtree(self.geometries)
 
-    def around(self, origin: NDArray[np.float64]) -> list[MapElement]:
-        """Elements within the camera's view of a keyframe at ``origin`` (x, y, yaw), in its ego frame.
+    def around(
+        self, origin: NDArray[np.float64], view_m: tuple[float, float, float, float], markings_depth_m: float
+    ) -> list[MapElement]:
+        """Elements within ``view_m`` (x0, y0, x1, y1, ego frame, metres) of a keyframe at ``origin``
+        (x, y, yaw), in its ego frame.
 
-        Areas are taken out to ``_CAMERA_VIEW_M``; markings (lines, crossings, stop lines)
-        only out to ``_MARKINGS_VIEW_M`` ahead, beyond which they shrink below a pixel or two.
+        Areas are taken out to the whole view; markings (lines, crossings, stop lines) only out
+        to ``x = markings_depth_m`` (for the camera: beyond it they shrink below a pixel or two).
         """
-        x0, y0, x1, y1 = _CAMERA_VIEW_M
+        x0, y0, x1, y1 = view_m
 
         def view(depth: float) -> shapely.Polygon:
             corners = np.array([[x0, y0, 0.0], [depth, y0, 0.0], [depth, y1, 0.0], [x0, y1, 0.0]])
             return shapely.Polygon(se2_from_frame(corners, origin)[:, :2])
 
         far = self.tree.query(view(x1), predicate="intersects")
-        near = self.tree.query(view(_MARKINGS_VIEW_M), predicate="intersects")
+        near = self.tree.query(view(markings_depth_m), predicate="intersects")
         idx = np.union1d(far[self.is_area[far]], near)
 
         def to_ego(xy: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -128,7 +128,7 @@ def test_curation_keeps_what_eval_navsim_scores_token_by_token(curated):
     assert dataset.manifest.curation["pdms_on_kept"]["expert"] == pytest.approx(
         100.0 * float(evaluated["score"].mean()), abs=1e-3
     )
-    assert dataset.manifest.source["version"] == "1.2.0"
+    assert dataset.manifest.source["version"] == "1.3.0"
 
 
 def test_a_curated_dataset_is_not_curated_again(curated):

@@ -11,10 +11,11 @@ import shapely
 
 from cmmi_bench.core.geometry import points_from_frame
 from cmmi_bench.core.palette import CATEGORY_RGB
-from cmmi_bench.core.schema import Box3D, Pose
+from cmmi_bench.core.schema import Box3D, MapElement, MapLayer, Pose
 from cmmi_bench.core.taxonomy import Category
 from cmmi_bench.sensors.point_cloud import decode_pcd_bin, encode_pcd_bin
 from cmmi_bench.synth.camera import default_front_camera, project_points, render_camera
+from cmmi_bench.synth.ground import rasterize_ground
 from cmmi_bench.synth.lidar import (
     CATEGORY_REFLECTIVITY,
     GROUND_REFLECTIVITY,
@@ -83,6 +84,30 @@ def test_ground_hits_at_the_analytic_range_of_each_beam() -> None:
         points[:, 3], GROUND_REFLECTIVITY * np.sin(-np.radians(EXACT.elevations_deg))[ring], rtol=1e-5
     )
     assert points.dtype == np.float32
+
+
+def test_ground_returns_carry_the_reflectivity_of_the_surface_they_hit() -> None:
+    # A 8 m road along x with a walkway on its left; a car on the road hides some of it.
+    road = MapElement("m", "road", MapLayer.drivable_area, shapely.box(-80, -4, 80, 4))
+    walk = MapElement("m", "walk", MapLayer.walkway, shapely.box(-80, 4, 80, 7))
+    ground = rasterize_ground([road, walk], half_extent_m=EXACT.max_range_m)
+    car = _box(Category.car, (12.0, 0.0), (4.5, 1.9, 1.6))
+    points = raycast_lidar(EXACT, [car], np.random.default_rng(0), ground)
+    ego = _to_ego(EXACT, points)
+    on_ground = np.abs(ego[:, 2]) < 1e-3
+    y = ego[on_ground, 1]
+    # Reference: the surface under each return from its ego-frame y, and Lambert's cosine from
+    # the ray's direction (the mount has no rotation); returns within a pixel of an edge left out.
+    surface = np.where(np.abs(y) < 4, 12.0, np.where((y > 4) & (y < 7), 28.0, 45.0))
+    cosine = -points[on_ground, 2] / np.linalg.norm(points[on_ground, :3], axis=1)
+    clear = (np.abs(np.abs(y) - 4) > 0.2) & (np.abs(y - 7) > 0.2)
+    np.testing.assert_allclose(points[on_ground, 3][clear], (surface * cosine)[clear], rtol=1e-5)
+    assert {12.0, 28.0, 45.0} <= set(surface[clear].tolist())
+    # Returns from the car keep its category's reflectivity, and the sweep is the one without a map
+    # but for the ground's intensities.
+    plain = raycast_lidar(EXACT, [car], np.random.default_rng(0))
+    np.testing.assert_array_equal(plain[:, [0, 1, 2, 4]], points[:, [0, 1, 2, 4]])
+    np.testing.assert_array_equal(plain[~on_ground, 3], points[~on_ground, 3])
 
 
 def test_ray_hits_a_box_at_the_known_distance() -> None:

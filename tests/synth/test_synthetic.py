@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import shapely
 
+from cmmi_bench.core.geometry import points_from_frame
 from cmmi_bench.core.schema import FUTURE_STEPS, DrivingCommand, MapLayer, Sample, TrafficLightState
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.core.validate import validate_dataset
@@ -23,6 +24,7 @@ from cmmi_bench.synth import adapter as synthetic_adapter
 from cmmi_bench.synth import world
 from cmmi_bench.synth.adapter import generate_dataset
 from cmmi_bench.synth.events import EventKind
+from cmmi_bench.synth.ground import AREA_REFLECTIVITY, OFF_ROAD_REFLECTIVITY
 from cmmi_bench.synth.roads import Topology
 from cmmi_bench.synth.world import SynthConfig, simulate_scene
 
@@ -106,6 +108,59 @@ def test_sensor_payloads_are_stored_and_readable(full, scenes):
     points = decode_pcd_bin((full.sensor_root / by_channel["LIDAR_TOP"].path).read_bytes())
     assert image.shape == (64, 64, 3) and points.shape[1] == 5 and len(points) > 100
     assert any(box.num_lidar_points > 0 for box in sample.boxes)
+
+
+def test_the_lidar_sees_the_road_where_the_map_has_it(full, scenes):
+    """Ground returns read asphalt on the drivable area and the verge's reflectivity off every
+    mapped surface, placed with shapely on the stored map, away from edges, paint and boxes."""
+    asphalt = verge = 0
+    for samples in scenes.values():
+        sample = samples[len(samples) // 2]
+        by_layer = {
+            layer: shapely.union_all([e.geometry for e in full.map_elements(sample.map_id, layers=[layer])])
+            for layer in (MapLayer.drivable_area, MapLayer.walkway, MapLayer.carpark)
+        }
+        paint = shapely.union_all(
+            [
+                e.geometry
+                for e in full.map_elements(
+                    sample.map_id,
+                    layers=[
+                        MapLayer.lane_divider,
+                        MapLayer.road_divider,
+                        MapLayer.road_boundary,
+                        MapLayer.ped_crossing,
+                        MapLayer.stop_line,
+                    ],
+                )
+            ]
+        )
+        ref = next(r for r in sample.sensors if r.channel == "LIDAR_TOP")
+        points = decode_pcd_bin((full.sensor_root / ref.path).read_bytes())
+        ego = points_from_frame(
+            points[:, :3].astype(np.float64), ref.sensor_to_ego.translation, ref.sensor_to_ego.rotation
+        )
+        ground = np.abs(ego[:, 2]) < 0.05  # on the ground plane, and not on the foot of a box standing on it
+        if sample.boxes:
+            feet = rectangle(
+                *np.array([(*b.center[:2], b.yaw, b.size[0] + 0.5, b.size[1] + 0.5) for b in sample.boxes]).T
+            )
+            ground &= ~shapely.intersects(shapely.union_all(feet), shapely.points(ego[:, :2]))
+        xy = to_global(sample, np.column_stack([ego[ground, :2], np.zeros(ground.sum())]))[:, :2]
+        where = shapely.points(xy)
+        cosine = -points[ground, 2] / np.linalg.norm(points[ground, :3], axis=1)  # the mount has no rotation
+        reflectivity = points[ground, 3] / cosine
+        far_from_paint = shapely.distance(paint, where) > 0.5
+        road = shapely.contains(by_layer[MapLayer.drivable_area], where) & far_from_paint
+        road &= shapely.distance(by_layer[MapLayer.drivable_area].boundary, where) > 0.5
+        off = np.ones(len(xy), dtype=bool)
+        for geometry in by_layer.values():
+            off &= shapely.distance(geometry, where) > 0.5
+        off &= far_from_paint
+        np.testing.assert_allclose(reflectivity[road], AREA_REFLECTIVITY[MapLayer.drivable_area], rtol=1e-4)
+        np.testing.assert_allclose(reflectivity[off], OFF_ROAD_REFLECTIVITY, rtol=1e-4)
+        asphalt, verge = asphalt + road.sum(), verge + off.sum()
+    assert asphalt > 1000 and verge > 1000
 
 
 def test_samples_are_linked_and_trajectories_consistent(scenes):

@@ -137,6 +137,22 @@ class LidarConfig:
         """(beams,) elevation of each ring, degrees, ring 0 (lowest) first."""
         return np.linspace(self.elevation_min_deg, self.elevation_max_deg, self.beams)
 
+    def ground_reach_m(self) -> float:
+        """Horizontal distance (metres) from the sensor to its farthest possible ground return: the
+        ray that meets the ground plane z = 0 (ego frame) farthest out within ``max_range_m``; 0 when
+        none does.
+
+        Examples
+        --------
+        >>> round(LidarConfig().ground_reach_m(), 2)  # the -2.67 deg beam; the -1.33 deg one meets the ground 79 m out
+        39.52
+        """
+        dirs = self.ray_directions() @ self.sensor_to_ego.matrix[:3, :3].T  # ego frame
+        down = dirs[:, 2] < 0.0
+        t = -self.sensor_to_ego.translation[2] / dirs[down, 2]
+        horizontal = t * np.hypot(dirs[down, 0], dirs[down, 1])
+        return float(horizontal[t <= self.max_range_m].max(initial=0.0))
+
     def ray_directions(self) -> NDArray[np.float64]:
         """(azimuth_steps * beams, 3) unit ray directions in the LiDAR frame, firing order."""
         az = np.radians(np.arange(self.azimuth_steps) * self.azimuth_resolution_deg)[:, None]

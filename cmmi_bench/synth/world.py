@@ -99,9 +99,10 @@ _LIGHTS = (TrafficLightState.green, TrafficLightState.yellow, TrafficLightState.
 #: what the 70 deg front camera can see, out to where markings shrink below a pixel or two.
 _CAMERA_VIEW_M = (-2.0, -55.0, 80.0, 55.0)
 _MARKINGS_VIEW_M = 55.0
-#: Half the side of the square of ground (ego frame, metres) whose reflectivity the LiDAR
-#: reads: its range (:attr:`LidarConfig.max_range_m`).
-_LIDAR_GROUND_HALF_M = 70.0
+#: Pixel side (metres) of the ground reflectivity raster the LiDAR reads, and how far beyond
+#: the raster its map is taken (areas are cut to that view: the cuts fall outside the raster).
+_LIDAR_GROUND_RESOLUTION_M = 0.2
+_LIDAR_GROUND_VIEW_MARGIN_M = 1.0
 #: Painted lines are cut into pieces this long (four 9 m dash periods) for the sensors.
 _LINE_PIECE_M = 36.0
 _GROUND_LAYERS = frozenset(
@@ -636,6 +637,10 @@ def _keyframes(
         if config.sensors and config.lidar
         else None
     )
+    if lidar is not None:
+        # The ground raster covers every ground return: the sensor's reach around its mount, in whole pixels.
+        reach = lidar.ground_reach_m() + float(np.hypot(*lidar.sensor_to_ego.translation[:2]))
+        half = _LIDAR_GROUND_RESOLUTION_M * math.ceil(reach / _LIDAR_GROUND_RESOLUTION_M)
     samples, payloads = [], []
     for k, (i, token, timestamp) in enumerate(zip(steps, tokens, _timestamps_us(run, np.array(steps)).tolist())):
         origin = run.ego_pose[i]
@@ -647,8 +652,9 @@ def _keyframes(
             payloads.append((rel, encode_jpeg(image, config.jpeg_quality)))
             sensors.append(camera.to_sensor_ref(f"{PAYLOAD_DIR}/{rel}", timestamp))
         if lidar is not None and ground_map is not None:
-            half = _LIDAR_GROUND_HALF_M
-            ground = rasterize_ground(ground_map.around(origin, (-half, -half, half, half), half), half_extent_m=half)
+            view = half + _LIDAR_GROUND_VIEW_MARGIN_M
+            local = ground_map.around(origin, (-view, -view, view, view), view)
+            ground = rasterize_ground(local, half_extent_m=half, resolution_m=_LIDAR_GROUND_RESOLUTION_M)
             points = raycast_lidar(lidar, boxes, rng, ground)
             ego_points = (
                 points[:, :3].astype(np.float64) @ lidar.sensor_to_ego.matrix[:3, :3].T

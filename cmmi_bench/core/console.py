@@ -8,9 +8,10 @@ from contextlib import contextmanager
 from rich.console import Console
 
 #: Tables and results go to stdout; progress, warnings and errors to stderr. Messages are
-#: not hard-wrapped (soft_wrap), so a long path stays on one line for scripts that grep it.
-stdout = Console(soft_wrap=True)
-stderr = Console(stderr=True, soft_wrap=True)
+#: not hard-wrapped (soft_wrap), so a long path stays on one line for scripts that grep it,
+#: and ``:name:`` is not an emoji code (a path or a token may hold one).
+stdout = Console(soft_wrap=True, emoji=False)
+stderr = Console(stderr=True, soft_wrap=True, emoji=False)
 
 
 @contextmanager

@@ -91,9 +91,7 @@ class GroundRaster:
         return out
 
 
-def rasterize_ground(
-    elements: Sequence[MapElement], *, half_extent_m: float = 70.0, resolution_m: float = 0.2
-) -> GroundRaster:
+def rasterize_ground(elements: Sequence[MapElement], *, half_extent_m: float, resolution_m: float) -> GroundRaster:
     """Paint the ground surfaces of ``elements`` (geometry in the **ego frame**, metres) into a :class:`GroundRaster`.
 
     Parameters
@@ -122,9 +120,6 @@ def rasterize_ground(
         # OpenCV points are (column, row) = (y, x) in fixed point; pixel centres sit at (xy + half) / res - 1/2.
         return np.round((xy[..., ::-1] + half_extent_m) * scale - (1 << (_SHIFT - 1))).astype(np.int32)
 
-    def fill(rings: Sequence[NDArray[np.float64]], value: int) -> None:
-        cv2.fillPoly(raster, [to_pixels(ring) for ring in rings], value, cv2.LINE_8, _SHIFT)
-
     by_layer: dict[MapLayer, list[shapely.Geometry]] = {}
     for element in elements:
         by_layer.setdefault(element.layer, []).append(element.geometry)
@@ -139,7 +134,8 @@ def rasterize_ground(
 
     def fill_polygons(items: Sequence[shapely.Polygon], value: int) -> None:
         for poly in items:  # one call per polygon: its holes are even-odd holes of its own rings only
-            fill([shapely.get_coordinates(r)[:-1] for r in (poly.exterior, *poly.interiors)], value)
+            rings = [to_pixels(shapely.get_coordinates(r)[:-1]) for r in (poly.exterior, *poly.interiors)]
+            cv2.fillPoly(raster, rings, value, cv2.LINE_8, _SHIFT)
 
     for layer in GROUND_AREA_LAYERS:
         fill_polygons(polygons(layer), AREA_REFLECTIVITY[layer])

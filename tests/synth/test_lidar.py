@@ -90,7 +90,7 @@ def test_ground_returns_carry_the_reflectivity_of_the_surface_they_hit() -> None
     # A 8 m road along x with a walkway on its left; a car on the road hides some of it.
     road = MapElement("m", "road", MapLayer.drivable_area, shapely.box(-80, -4, 80, 4))
     walk = MapElement("m", "walk", MapLayer.walkway, shapely.box(-80, 4, 80, 7))
-    ground = rasterize_ground([road, walk], half_extent_m=EXACT.max_range_m)
+    ground = rasterize_ground([road, walk], half_extent_m=EXACT.max_range_m, resolution_m=0.2)
     car = _box(Category.car, (12.0, 0.0), (4.5, 1.9, 1.6))
     points = raycast_lidar(EXACT, [car], np.random.default_rng(0), ground)
     ego = _to_ego(EXACT, points)

@@ -127,21 +127,22 @@ def jobs(plan: ResultsPlan) -> list[Job]:
 
 
 def _world(root: Path, scenes: int, seed: int, image_size: int, val_fraction: float) -> dict[str, Any]:
-    """Generate and curate one world (kept if already there); its manifest's curation record."""
+    """Generate and curate one world (kept if already there); its manifest's curation record and the generator's
+    version (``"generator"``)."""
     from cmmi_bench.core.conversion import convert
     from cmmi_bench.synth.adapter import SyntheticAdapter
     from cmmi_bench.synth.curation import curate_navsim, curation_summary
     from cmmi_bench.synth.world import SynthConfig
 
     if (root / MANIFEST_FILE).exists():
-        curated = Dataset(root).manifest.curation
-        if curated is not None:
-            return dict(curated)
+        manifest = Dataset(root).manifest
+        if manifest.curation is not None:
+            return dict(manifest.curation) | {"generator": manifest.source["version"]}
     config = SynthConfig(image_width=image_size, image_height=image_size, val_fraction=val_fraction)
     convert(SyntheticAdapter(scenes, seed, config), root)
     record = curate_navsim(root, progress=True)
     stderr.print(f"{root}: {curation_summary(record)}", highlight=False)
-    return record
+    return record | {"generator": Dataset(root).manifest.source["version"]}
 
 
 def _check_plan(out: Path, plan: ResultsPlan) -> None:
@@ -373,7 +374,10 @@ def _summarise(
         "plan": plan.to_json(),
         "machine": {"platform": platform.platform(), "processor": cpu_model(), "cores": os.cpu_count()},
         "seconds": seconds,
-        "worlds": {k: {"counts": v["counts"]["all"], "pdms_on_kept": v["pdms_on_kept"]} for k, v in worlds.items()},
+        "worlds": {
+            k: {"counts": v["counts"]["all"], "pdms_on_kept": v["pdms_on_kept"], "generator": v["generator"]}
+            for k, v in worlds.items()
+        },
         "test_scenes": scenes,
         "main": main,
         "targets": targets,
@@ -410,9 +414,9 @@ def results_markdown(results: dict[str, Any]) -> str:
         "## Setup",
         "",
         f"- Training world: `convert synthetic --scenes {plan['train_scenes']} --seed {plan['train_seed']}` "
-        f"({plan['image_size']} px camera), curated as NAVSIM curates navtrain: {train['counts']['kept']} of "
-        f"{train['counts']['scenes']} NAVSIM scenes kept; the models train on every sample of it (the kept scenes "
-        "and their context frames).",
+        f"(generator {train['generator']}, {plan['image_size']} px camera), curated as NAVSIM curates navtrain: "
+        f"{train['counts']['kept']} of {train['counts']['scenes']} NAVSIM scenes kept; the models train on every "
+        "sample of it (the kept scenes and their context frames).",
         f"- Test world: `--scenes {plan['test_scenes']} --seed {plan['test_seed']}`, never seen in training: "
         f"{test['counts']['kept']} of {test['counts']['scenes']} NAVSIM scenes kept "
         f"({test['counts']['dropped_trivial']} trivial for constant velocity, "

@@ -22,6 +22,7 @@ from cmmi_bench.models.registry import INFERENCE_ONLY
 WORLD = {
     "counts": {"all": {"scenes": 10, "dropped_trivial": 5, "dropped_expert_fails": 1, "kept": 4}},
     "pdms_on_kept": {"constant_velocity": 20.0, "expert": 97.0, "pdm_closed": 90.0},
+    "generator": "9.9.9",
 }
 
 
@@ -105,6 +106,7 @@ def test_summary_means_targets_and_ablation_signs() -> None:
     assert not any(a["beyond_full_seed_range"] for a in refine if a["metric"] == "pdms")
     text = results_markdown(json.loads(json.dumps(results)))
     assert "its trainings took 10 min and its runs 1 min of wall time in all" in text
+    assert "(generator 9.9.9, " in text
     assert "cmmi >= ego-mlp + 5 PDMS: margin +3.00 PDMS, **not met**" in text
     assert text.count("| **disagrees** |") == 4
     assert (

@@ -86,6 +86,9 @@ from cmmi_bench.metrics.protocols import NavsimVersion
 #: Observation frames the planner's scorer gets: 0 ... 5 s (``PDMObservation``: proposal
 #: horizon + 1 s, or the 50-pose trajectory horizon if longer).
 OBSERVATION_FRAMES = 51
+#: A path vertex this close to a corridor's end (relative to the largest distance along the
+#: paths) may fall on either side of it as substring sums the distances: substring decides.
+_SUBSTRING_UNSURE_PER_M = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -368,11 +371,44 @@ def _corridors(
     length = paths.length
     lo = np.clip(start, 0.0, length)
     hi = np.clip(start + reach[:, None], 0.0, length)
-    corridors = np.empty(start.shape, dtype=object)
-    for (row, path), line in np.ndenumerate(paths.lines):
-        corridors[row, path] = shapely.ops.substring(line, lo[row, path], hi[row, path])
-    buffered: NDArray[np.object_] = shapely.buffer(corridors, vehicle.width / 2, cap_style="square")
+    buffered: NDArray[np.object_] = shapely.buffer(_substrings(paths, lo, hi), vehicle.width / 2, cap_style="square")
     return buffered
+
+
+def _substrings(paths: ProposalPaths, lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.object_]:
+    """(B, L) ``shapely.ops.substring(line, lo, hi)`` of the paths' lines, for distances (B, L) in [0, length].
+
+    Where ``0 <= lo < hi`` and ``lo`` is short of the line's end, the substring is the point at
+    ``lo``, the vertices whose distance along the line lies strictly between ``lo`` and ``hi``
+    (the first and last vertex never), and the point at ``hi``; those are built here at once.
+    The distances are summed as substring sums them, up to rounding of the square root: where a
+    vertex lies within rounding of ``lo`` or ``hi``, and for the other cases (points), substring answers.
+    """
+    b, num_paths, v = paths.vertices.shape[:3]
+    lines = paths.lines.reshape(-1)
+    lo, hi = lo.reshape(-1), hi.reshape(-1)
+    xy = paths.vertices[..., :2].reshape(-1, v, 2)
+    delta = np.diff(xy, axis=1)
+    along = np.zeros((len(xy), v))
+    np.cumsum(np.sqrt(delta[..., 0] * delta[..., 0] + delta[..., 1] * delta[..., 1]), axis=-1, out=along[:, 1:])
+    index = np.arange(v)
+    interior = (index >= 1) & (index < np.repeat(paths.count, num_paths)[:, None] - 1)  # (B * L, V)
+    margin = _SUBSTRING_UNSURE_PER_M * max(1.0, float(np.abs(along).max(initial=0.0)))
+    unsure = interior & ((np.abs(along - lo[:, None]) <= margin) | (np.abs(along - hi[:, None]) <= margin))
+    built = np.flatnonzero((lo < hi) & (lo < shapely.length(lines)) & ~unsure.any(axis=1))
+    # per built line: the point at lo, the vertices between, the point at hi
+    keep = np.ones((len(built), v + 2), dtype=bool)
+    keep[:, 1:-1] = interior[built] & (along[built] > lo[built, None]) & (along[built] < hi[built, None])
+    coords = np.empty((len(built), v + 2, 2))
+    coords[:, 0] = shapely.get_coordinates(shapely.line_interpolate_point(lines[built], lo[built]))
+    coords[:, 1:-1] = xy[built]
+    coords[:, -1] = shapely.get_coordinates(shapely.line_interpolate_point(lines[built], hi[built]))
+    out = np.empty(len(lines), dtype=object)
+    if len(built):
+        out[built] = shapely.linestrings(coords[keep], indices=np.repeat(np.arange(len(built)), keep.sum(axis=1)))
+    for row in np.setdiff1d(np.arange(len(lines)), built):
+        out[row] = shapely.ops.substring(lines[row], lo[row], hi[row])
+    return out.reshape(b, num_paths)
 
 
 def generate_proposals(

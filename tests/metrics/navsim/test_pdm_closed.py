@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+import shapely.ops
 from typer.testing import CliRunner
 
 from cmmi_bench.cli.app import app
@@ -112,6 +113,28 @@ def test_lateral_offsets_are_one_metre_off_the_centreline():
     np.testing.assert_allclose(lateral[:5], 0.0, atol=1e-9)
     np.testing.assert_allclose(lateral[5:10], -1.0, atol=1e-9)
     np.testing.assert_allclose(lateral[10:], 1.0, atol=1e-9)
+
+
+def test_corridor_pieces_are_shapely_substrings():
+    """The corridors' centre lines, built at once, are ``shapely.ops.substring``'s: pieces between
+    vertices, ends on a vertex (within rounding), empty and past-the-end ranges (points)."""
+    from cmmi_bench.metrics.navsim.pdm_closed import _substrings
+
+    rng = np.random.default_rng(3)
+    bends = np.cumsum(rng.normal(0.0, 0.3, (6, 12)), axis=1)
+    steps = rng.uniform(0.5, 8.0, (6, 12))
+    xy = np.cumsum(np.stack([steps * np.cos(bends), steps * np.sin(bends)], axis=-1), axis=1) + [4.0e5, 3.0e6]
+    lines = np.array([shapely.LineString(c[: 6 + row]) for row, c in enumerate(xy)])
+    paths = proposal_paths(lines, (0.0, -1.0, 1.0))
+    length = paths.length
+    vertex = paths.progress[:, :, 3]  # a vertex's own distance: substring's sum, within rounding
+    lo = np.stack([0.3 * length[:, 0], vertex[:, 1], length[:, 2]], axis=1)
+    hi = np.stack([0.8 * length[:, 0], length[:, 1], length[:, 2]], axis=1)
+    lo[0, 0] = hi[0, 0]  # an empty range
+    hi[1, 2] = lo[1, 2] = 0.0
+    got = _substrings(paths, lo, hi)
+    want = [[shapely.ops.substring(paths.lines[b, k], lo[b, k], hi[b, k]) for k in range(3)] for b in range(6)]
+    assert shapely.to_wkb(got).tolist() == shapely.to_wkb(np.array(want, dtype=object)).tolist()
 
 
 def test_first_step_brakes_against_the_zero_leader_row():

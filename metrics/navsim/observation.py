@@ -67,6 +67,7 @@ class Observation:
     first_heading: NDArray[np.float64]
     first_speed: NDArray[np.float64]
     _extent: list[NDArray[np.float64]] = field(default_factory=list, init=False, repr=False, compare=False)
+    _half_diagonal: list[NDArray[np.float64]] = field(default_factory=list, init=False, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:
@@ -79,22 +80,33 @@ class Observation:
         if not self._extent:
             mask = self.present[..., None]
             centres = self.boxes[..., :2]
-            half_diagonal = np.hypot(self.boxes[..., 3], self.boxes[..., 4]) / 2
             self._extent.extend(
                 [
                     np.min(centres, axis=1, where=mask, initial=np.inf),
                     np.max(centres, axis=1, where=mask, initial=-np.inf),
-                    np.max(half_diagonal, axis=1, where=self.present, initial=0.0),
+                    np.max(self.half_diagonal(), axis=1, where=self.present, initial=0.0),
                 ]
             )
         lo, hi, reach = self._extent
         return lo, hi, reach
 
+    def half_diagonal(self) -> NDArray[np.float64]:
+        """(B, T, N) half the diagonal of each box (m), computed once (and shared by :meth:`without`)."""
+        if not self._half_diagonal:
+            self._half_diagonal.append(np.hypot(self.boxes[..., 3], self.boxes[..., 4]) / 2)
+        half_diagonal: NDArray[np.float64] = self._half_diagonal[0]
+        return half_diagonal
+
     def without(self, removed: NDArray[np.bool_]) -> Observation:
-        """The observation with the objects flagged in ``removed`` (B, N) absent from all frames."""
-        return Observation(
+        """The observation with the objects flagged in ``removed`` (B, N) absent from all frames
+        (itself, with what it has computed, if none is)."""
+        if not removed.any():
+            return self
+        out = Observation(
             self.boxes, self.present & ~removed[:, None, :], self.is_agent, self.first_heading, self.first_speed
         )
+        out._half_diagonal.extend(self._half_diagonal)  # the same boxes
+        return out
 
 
 def interpolate_keyframes(

@@ -192,14 +192,15 @@ class _Events:
 
 
 def _contacts(
-    ego_boxes: list[NDArray[np.float64]],
-    frames: list[int],
-    steps: list[int],
+    ego_boxes: NDArray[np.float64],
+    frames: NDArray[np.int64],
+    steps: NDArray[np.int64],
     observation: Observation,
     proposals: NDArray[np.bool_] | None = None,
 ) -> _Events:
-    """All (scene, proposal, object) contacts of ego boxes (B, P, 5), the i-th tested against
-    ``frames[i]``; of the proposals flagged in ``proposals`` (B, P) only, if given.
+    """All (scene, proposal, object) contacts of ego boxes (tests, B, P, 5), test i against
+    ``frames[i]`` (tests,) for the ego state ``steps[i]``; of the proposals flagged in
+    ``proposals`` (B, P) only, if given.
 
     A bounding-circle test picks the candidates; the exact rectangle test decides them in
     batches (shapely ``intersects``: touching counts). Only the (scene, proposal, object)
@@ -207,8 +208,18 @@ def _contacts(
     object centres (over the frames tested) have bounding boxes within the largest reach of
     each other, and a metre more against rounding.
     """
-    half_diagonal = np.hypot(observation.boxes[..., 3], observation.boxes[..., 4]) / 2
-    bi, pi, ni = _near_triples(ego_boxes, observation, proposals)
+    tests, b, p = ego_boxes.shape[:3]
+    # the circle tests read the ego centres and reaches as flat columns, (tests, B * P) each
+    ego_flat = ego_boxes.reshape(tests, b * p, 5)
+    ego_x, ego_y = ego_flat[..., 0].copy(), ego_flat[..., 1].copy()
+    ego_half_diagonal = np.hypot(ego_flat[..., 3], ego_flat[..., 4]) / 2
+    bi, pi, ni = _near_triples(
+        ego_x.reshape(tests, b, p),
+        ego_y.reshape(tests, b, p),
+        ego_half_diagonal.reshape(tests, b, p),
+        observation,
+        proposals,
+    )
     found: list[tuple[NDArray[np.int64], ...]] = [tuple(np.zeros(0, dtype=np.int64) for _ in range(5))]
     pending: list[tuple[NDArray[np.int64], ...]] = []
     pending_boxes: list[NDArray[np.float64]] = []
@@ -222,41 +233,47 @@ def _contacts(
         pending.clear()
         pending_boxes.clear()
 
-    # flat row indices of the triples' ego boxes and, at frame 0, their objects' boxes
+    # the triples' flat rows: ego boxes of a test, objects at frame 0
     num_frames, n = observation.boxes.shape[1:3]
-    ego_row = bi * (ego_boxes[0].shape[1] if ego_boxes else 0) + pi
+    ego_row = bi * p + pi
     object_row = bi * (num_frames * n) + ni
-    object_boxes = observation.boxes.reshape(-1, 5)
-    object_half_diagonal, object_present = half_diagonal.reshape(-1), observation.present.reshape(-1)
-    for order, (ego, frame) in enumerate(zip(ego_boxes, frames)):
-        near = ego.reshape(-1, 5)[ego_row]
+    object_x, object_y = observation.boxes[..., 0].reshape(-1), observation.boxes[..., 1].reshape(-1)
+    object_half_diagonal, object_present = observation.half_diagonal().reshape(-1), observation.present.reshape(-1)
+    waiting = 0
+    for order, frame in enumerate(frames.tolist()):
         row = object_row + frame * n
-        boxes = object_boxes[row]
-        reach = np.hypot(near[:, 3], near[:, 4]) / 2 + object_half_diagonal[row] + 1e-6
-        gap2 = (near[:, 0] - boxes[:, 0]) ** 2 + (near[:, 1] - boxes[:, 1]) ** 2
+        ego_at = ego_x[order][ego_row], ego_y[order][ego_row]
+        reach = ego_half_diagonal[order][ego_row] + object_half_diagonal[row] + 1e-6
+        gap2 = (ego_at[0] - object_x[row]) ** 2 + (ego_at[1] - object_y[row]) ** 2
         hit = np.flatnonzero((gap2 <= reach**2) & object_present[row])
         pending.append((bi[hit], pi[hit], ni[hit], np.full(len(hit), frame), np.full(len(hit), order)))
-        pending_boxes.append(near[hit])
-        if sum(len(part[0]) for part in pending) >= _CANDIDATES_PER_TEST:
+        pending_boxes.append(ego_flat[order, ego_row[hit]])
+        waiting += len(hit)
+        if waiting >= _CANDIDATES_PER_TEST:
             decide()
+            waiting = 0
     decide()
     scene, proposal, obj, frame_of, order_of = (np.concatenate(column) for column in zip(*found))
     return _Events(scene, proposal, obj, np.asarray(steps, dtype=np.int64)[order_of], frame_of, order_of)
 
 
 def _near_triples(
-    ego_boxes: list[NDArray[np.float64]], observation: Observation, proposals: NDArray[np.bool_] | None
+    ego_x: NDArray[np.float64],
+    ego_y: NDArray[np.float64],
+    ego_half_diagonal: NDArray[np.float64],
+    observation: Observation,
+    proposals: NDArray[np.bool_] | None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at
-    some test, of the proposals flagged in ``proposals`` (B, P) only if given."""
-    b, p = ego_boxes[0].shape[:2] if ego_boxes else (0, 0)
+    some test of ego boxes with centres ``ego_x``, ``ego_y`` and half diagonals (tests, B, P) each,
+    of the proposals flagged in ``proposals`` (B, P) only if given."""
     n = observation.boxes.shape[2]
-    if not ego_boxes or n == 0:
+    if len(ego_x) == 0 or n == 0:
         return tuple(np.zeros(0, dtype=np.int64) for _ in range(3))  # type: ignore[return-value]
-    stacked = np.stack(ego_boxes)  # (tests, B, P, 5); NaN coordinates are skipped (fmin, fmax)
-    ego_lo = np.fmin.reduce(stacked[..., :2], axis=0, initial=np.inf)
-    ego_hi = np.fmax.reduce(stacked[..., :2], axis=0, initial=-np.inf)
-    ego_reach = np.fmax.reduce(np.hypot(stacked[..., 3], stacked[..., 4]), axis=0, initial=0.0) / 2
+    # NaN coordinates are skipped (fmin, fmax)
+    ego_lo = np.stack([np.fmin.reduce(c, axis=0, initial=np.inf) for c in (ego_x, ego_y)], axis=-1)
+    ego_hi = np.stack([np.fmax.reduce(c, axis=0, initial=-np.inf) for c in (ego_x, ego_y)], axis=-1)
+    ego_reach = np.fmax.reduce(ego_half_diagonal, axis=0, initial=0.0)
     object_lo, object_hi, object_reach = observation.extent()  # over all frames: a superset of those tested
     gap = np.maximum(
         np.maximum(object_lo[:, None] - ego_hi[:, :, None], ego_lo[:, :, None] - object_hi[:, None]), 0.0
@@ -302,9 +319,9 @@ def no_at_fault_collision(
 ) -> NDArray[np.float64]:
     """NC (B, P) in {0, 0.5, 1}; ``states`` (B, P, 41, 11), ``corners`` (B, P, 41, 5, 2) ego corners."""
     b, p, t = states.shape[:3]
-    steps = list(range(t))
+    steps = np.arange(t)
     boxes = _ego_boxes(corners[..., Corner.CENTER, :], states[..., StateIndex.HEADING], vehicle)
-    events = _contacts([boxes[:, :, step] for step in steps], steps, steps, observation)
+    events = _contacts(np.moveaxis(boxes, 2, 0), steps, steps, observation)
     first = _first_per_pair(events, np.ones(len(events.scene), dtype=bool), (b, p, observation.boxes.shape[2]))
     scene, proposal, obj, step = events.scene[first], events.proposal[first], events.obj[first], events.step[first]
     ego = corners[scene, proposal, step]
@@ -387,15 +404,16 @@ def time_to_collision(
     speed = np.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])
     heading = states[..., StateIndex.HEADING]
     velocity = np.stack([np.cos(heading) * speed, np.sin(heading) * speed], axis=-1)  # (B, P, T, 2)
-    centres = corners[..., Corner.CENTER, :]
-    boxes, frames, steps = [], [], []
-    for t in range(last_step + 1):
-        for offset in TTC_OFFSETS:
-            # the whole polygon moves by speed * (cos, sin) * dt, so its centre does
-            shifted = centres[:, :, t] + velocity[:, :, t] * (float(offset) * STEP_S)
-            boxes.append(_ego_boxes(shifted, heading[:, :, t], vehicle))
-            frames.append(t + int(offset))
-            steps.append(t)
+    # the tests in the official order, step after step and offset after offset: (T, offsets, B, P, 5);
+    # the whole polygon moves by speed * (cos, sin) * dt, so its centre does
+    reached = slice(0, last_step + 1)
+    shifted = (
+        corners[:, :, reached, None, Corner.CENTER, :] + velocity[:, :, reached, None] * (TTC_OFFSETS * STEP_S)[:, None]
+    )
+    boxes = _ego_boxes(shifted, np.broadcast_to(heading[:, :, reached, None], shifted.shape[:-1]), vehicle)
+    boxes = np.moveaxis(boxes, (2, 3), (0, 1)).reshape(-1, b, p, 5)
+    steps = np.repeat(np.arange(last_step + 1), len(TTC_OFFSETS))
+    frames = steps + np.tile(TTC_OFFSETS, last_step + 1)
     events = _contacts(boxes, frames, steps, observation, proposals)
     moving = (
         speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED

@@ -375,7 +375,7 @@ def test_contacts_are_every_box_pair_that_meets():
         for order in range(orders)
     ]
     ego[3][1, 2, :2] = np.nan
-    events = _contacts(ego, [f for f, _ in tests], [s for _, s in tests], observation)
+    events = _contacts(np.stack(ego), np.array([f for f, _ in tests]), np.array([s for _, s in tests]), observation)
     found = set(zip(events.scene.tolist(), events.proposal.tolist(), events.obj.tolist(), events.order.tolist()))
     expected = set()
     for order, (frame, _) in enumerate(tests):

@@ -224,18 +224,39 @@ class ProposalPaths:
 
     def interpolate(self, distance: NDArray[np.float64]) -> NDArray[np.float64]:
         """(B, L, K) distances -> (B, L, K, 3) poses; heading wrapped to [-pi, pi] (``PDMPath.interpolate``)."""
+        b, num_paths, v = self.progress.shape
         distance = np.clip(distance, 1e-5, self.length[..., None])
-        segment = (self.progress[..., None, :] <= distance[..., None]).sum(axis=-1) - 1
+        segment = _count_at_most(self.progress, distance) - 1
         segment = np.clip(segment, 0, np.maximum(self.count - 2, 0)[:, None, None])
-        start = np.take_along_axis(self.progress, segment, axis=-1)
-        end = np.take_along_axis(self.progress, segment + 1, axis=-1)
+        # flat rows of the segments' first vertices
+        row = segment + (np.arange(b * num_paths) * v).reshape(b, num_paths, 1)
+        progress, vertices = self.progress.reshape(-1), self.vertices.reshape(-1, 3)
+        start, end = progress[row], progress[row + 1]
         with np.errstate(invalid="ignore", divide="ignore"):
             fraction = (distance - start) / (end - start)
-        lo = np.take_along_axis(self.vertices, segment[..., None], axis=2)
-        hi = np.take_along_axis(self.vertices, (segment + 1)[..., None], axis=2)
+        lo, hi = vertices[row], vertices[row + 1]
         poses = lo + fraction[..., None] * (hi - lo)
         poses[..., 2] = normalize_angle(poses[..., 2])
-        return np.nan_to_num(poses, nan=0.0)
+        filled: NDArray[np.float64] = np.nan_to_num(poses, nan=0.0)
+        return filled
+
+
+def _count_at_most(rows: NDArray[np.float64], values: NDArray[np.float64]) -> NDArray[np.int64]:
+    """(..., K) how many entries of each row (..., V), non-decreasing, are <= each of its values (..., K).
+
+    A binary search, all values at once: the count of ``rows[..., None, :] <= values[..., None]``
+    without comparing every entry (none for NaN values).
+    """
+    v = rows.shape[-1]
+    flat = rows.reshape(-1)
+    base = (np.arange(flat.size // max(v, 1)) * v).reshape(rows.shape[:-1] + (1,))
+    count = np.zeros(values.shape, dtype=np.int64)
+    step = 1 << (v.bit_length() - 1) if v else 0  # the largest power of two <= V
+    while step:
+        probe = count + step
+        count = np.where((probe <= v) & (flat[base + np.minimum(probe, v) - 1] <= values), probe, count)
+        step >>= 1
+    return count
 
 
 def proposal_paths(centerlines: NDArray[np.object_], lateral_offsets: tuple[float, ...]) -> ProposalPaths:
@@ -291,12 +312,25 @@ def _polygons(boxes: NDArray[np.float64]) -> NDArray[np.object_]:
 
 
 def _points_to_segments(points: NDArray[np.float64], rings: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(K,) smallest distance from points (K, 4, 2) to the edges of closed rings (K, 4, 2)."""
-    start, edge = rings, np.roll(rings, -1, axis=-2) - rings
-    offset = points[:, :, None, :] - start[:, None, :, :]  # (K, point, edge, 2)
-    along = np.clip((offset * edge[:, None]).sum(-1) / (edge * edge).sum(-1)[:, None], 0.0, 1.0)
-    distance: NDArray[np.float64] = np.linalg.norm(offset - along[..., None] * edge[:, None], axis=-1).min(axis=(1, 2))
+    """(K,) smallest distance from points (K, 4, 2) to the edges of closed rings (K, 4, 2).
+
+    x and y are kept apart, (K, point, edge) each: the products and sums are those of the
+    2-vectors' dot products and norms, in the same order.
+    """
+    start_x, start_y = rings[:, None, :, 0], rings[:, None, :, 1]  # (K, 1, edge)
+    edge_x, edge_y = np.roll(start_x, -1, axis=-1) - start_x, np.roll(start_y, -1, axis=-1) - start_y
+    offset_x, offset_y = points[:, :, None, 0] - start_x, points[:, :, None, 1] - start_y  # (K, point, edge)
+    along = np.clip((offset_x * edge_x + offset_y * edge_y) / (edge_x * edge_x + edge_y * edge_y), 0.0, 1.0)
+    gap_x, gap_y = offset_x - along * edge_x, offset_y - along * edge_y
+    distance: NDArray[np.float64] = np.sqrt(gap_x * gap_x + gap_y * gap_y).min(axis=(1, 2))
     return distance
+
+
+def _corner_extreme(extreme: np.ufunc, corners: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(K, 2) ``extreme`` (``np.minimum`` or ``np.maximum``: NaN wins) of the 4 corners (K, 4, 2) of each box."""
+    pairs = extreme(corners[:, :2], corners[:, 2:])
+    result: NDArray[np.float64] = extreme(pairs[:, 0], pairs[:, 1])
+    return result
 
 
 def box_distance(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -506,7 +540,7 @@ def _leaders(
     # the objects' bounds from their corners (a box polygon's bounds are its corners' extremes;
     # GEOS's where a corner is not finite), polygons only for those some corridor's bounds meet
     corners = box_corners(object_boxes[present])
-    object_bounds = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
+    object_bounds = np.concatenate([_corner_extreme(np.minimum, corners), _corner_extreme(np.maximum, corners)], axis=1)
     odd = ~np.isfinite(corners).all(axis=(1, 2))
     object_bounds[odd] = shapely.bounds(_polygons(object_boxes[present[odd]]))
     valid = np.concatenate([present, len(object_boxes) + np.arange(len(light_polygons))])

@@ -137,6 +137,18 @@ def test_corridor_pieces_are_shapely_substrings():
     assert shapely.to_wkb(got).tolist() == shapely.to_wkb(np.array(want, dtype=object)).tolist()
 
 
+@pytest.mark.parametrize("v", [1, 2, 7, 8, 9, 124])
+def test_count_at_most_counts_what_a_comparison_with_every_entry_counts(v):
+    from cmmi_bench.metrics.navsim.pdm_closed import _count_at_most
+
+    rng = np.random.default_rng(v)
+    rows = np.sort(rng.integers(0, 6, (4, 3, v)).astype(float), axis=-1)  # ties, and rows of equal entries
+    values = np.concatenate([rng.integers(-1, 7, (4, 3, 5)).astype(float), rng.uniform(-1, 7, (4, 3, 5))], axis=-1)
+    values[0, 0, 0] = np.nan
+    want = (rows[..., None, :] <= values[..., None]).sum(axis=-1)
+    assert _count_at_most(rows, values).tolist() == want.tolist()
+
+
 def test_first_step_brakes_against_the_zero_leader_row():
     # pdm_generator: at t = 1 the leader row is the all-zero t0 row (updates on even steps),
     # so the gap clamps to 1 m and the acceleration to -decel_max; at t = 2 the road is free

@@ -192,15 +192,19 @@ class _Events:
 
 
 def _contacts(
-    ego_boxes: NDArray[np.float64],
+    ego_x: NDArray[np.float64],
+    ego_y: NDArray[np.float64],
+    ego_heading: NDArray[np.float64],
     frames: NDArray[np.int64],
     steps: NDArray[np.int64],
     observation: Observation,
+    vehicle: VehicleParameters = PACIFICA,
     proposals: NDArray[np.bool_] | None = None,
 ) -> _Events:
-    """All (scene, proposal, object) contacts of ego boxes (tests, B, P, 5), test i against
-    ``frames[i]`` (tests,) for the ego state ``steps[i]``; of the proposals flagged in
-    ``proposals`` (B, P) only, if given.
+    """All (scene, proposal, object) contacts of ego boxes of ``vehicle``'s size centred at
+    ``ego_x``, ``ego_y`` (tests, B, P): test i against ``frames[i]`` (tests,) for the ego state
+    ``steps[i]``, whose heading is ``ego_heading[steps[i]]`` (states, B, P); of the proposals
+    flagged in ``proposals`` (B, P) only, if given.
 
     A bounding-circle test picks the candidates; the exact rectangle test decides them in
     batches (shapely ``intersects``: touching counts). Only the (scene, proposal, object)
@@ -208,18 +212,10 @@ def _contacts(
     object centres (over the frames tested) have bounding boxes within the largest reach of
     each other, and a metre more against rounding.
     """
-    tests, b, p = ego_boxes.shape[:3]
-    # the circle tests read the ego centres and reaches as flat columns, (tests, B * P) each
-    ego_flat = ego_boxes.reshape(tests, b * p, 5)
-    ego_x, ego_y = ego_flat[..., 0].copy(), ego_flat[..., 1].copy()
-    ego_half_diagonal = np.hypot(ego_flat[..., 3], ego_flat[..., 4]) / 2
-    bi, pi, ni = _near_triples(
-        ego_x.reshape(tests, b, p),
-        ego_y.reshape(tests, b, p),
-        ego_half_diagonal.reshape(tests, b, p),
-        observation,
-        proposals,
-    )
+    tests, b, p = ego_x.shape
+    ego_x, ego_y = np.ascontiguousarray(ego_x), np.ascontiguousarray(ego_y)  # read a test at a time
+    ego_half_diagonal = np.hypot(vehicle.length, vehicle.width) / 2
+    bi, pi, ni = _near_triples(ego_x, ego_y, ego_half_diagonal, observation, proposals)
     found: list[tuple[NDArray[np.int64], ...]] = [tuple(np.zeros(0, dtype=np.int64) for _ in range(5))]
     pending: list[tuple[NDArray[np.int64], ...]] = []
     pending_boxes: list[NDArray[np.float64]] = []
@@ -233,21 +229,25 @@ def _contacts(
         pending.clear()
         pending_boxes.clear()
 
-    # the triples' flat rows: ego boxes of a test, objects at frame 0
+    # the triples' flat rows: ego centres and headings of a test (flat columns, one gather each
+    # per test), objects at frame 0
     num_frames, n = observation.boxes.shape[1:3]
     ego_row = bi * p + pi
     object_row = bi * (num_frames * n) + ni
+    ego_x, ego_y = ego_x.reshape(tests, -1), ego_y.reshape(tests, -1)
+    ego_heading = np.ascontiguousarray(ego_heading).reshape(len(ego_heading), -1)
     object_x, object_y = observation.boxes[..., 0].reshape(-1), observation.boxes[..., 1].reshape(-1)
     object_half_diagonal, object_present = observation.half_diagonal().reshape(-1), observation.present.reshape(-1)
     waiting = 0
-    for order, frame in enumerate(frames.tolist()):
+    for order, (frame, step) in enumerate(zip(frames.tolist(), steps.tolist())):
         row = object_row + frame * n
         ego_at = ego_x[order][ego_row], ego_y[order][ego_row]
-        reach = ego_half_diagonal[order][ego_row] + object_half_diagonal[row] + 1e-6
+        reach = ego_half_diagonal + object_half_diagonal[row] + 1e-6
         gap2 = (ego_at[0] - object_x[row]) ** 2 + (ego_at[1] - object_y[row]) ** 2
         hit = np.flatnonzero((gap2 <= reach**2) & object_present[row])
         pending.append((bi[hit], pi[hit], ni[hit], np.full(len(hit), frame), np.full(len(hit), order)))
-        pending_boxes.append(ego_flat[order, ego_row[hit]])
+        size = np.broadcast_to([vehicle.length, vehicle.width], (len(hit), 2))
+        pending_boxes.append(np.column_stack([ego_at[0][hit], ego_at[1][hit], ego_heading[step][ego_row[hit]], size]))
         waiting += len(hit)
         if waiting >= _CANDIDATES_PER_TEST:
             decide()
@@ -260,25 +260,24 @@ def _contacts(
 def _near_triples(
     ego_x: NDArray[np.float64],
     ego_y: NDArray[np.float64],
-    ego_half_diagonal: NDArray[np.float64],
+    ego_half_diagonal: float,
     observation: Observation,
     proposals: NDArray[np.bool_] | None,
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
     """(scene, proposal, object) index arrays of the triples whose bounding-circle test can pass at
-    some test of ego boxes with centres ``ego_x``, ``ego_y`` and half diagonals (tests, B, P) each,
-    of the proposals flagged in ``proposals`` (B, P) only if given."""
+    some test of ego boxes with centres ``ego_x``, ``ego_y`` (tests, B, P) and half diagonal
+    ``ego_half_diagonal`` (m), of the proposals flagged in ``proposals`` (B, P) only if given."""
     n = observation.boxes.shape[2]
     if len(ego_x) == 0 or n == 0:
         return tuple(np.zeros(0, dtype=np.int64) for _ in range(3))  # type: ignore[return-value]
     # NaN coordinates are skipped (fmin, fmax)
     ego_lo = np.stack([np.fmin.reduce(c, axis=0, initial=np.inf) for c in (ego_x, ego_y)], axis=-1)
     ego_hi = np.stack([np.fmax.reduce(c, axis=0, initial=-np.inf) for c in (ego_x, ego_y)], axis=-1)
-    ego_reach = np.fmax.reduce(ego_half_diagonal, axis=0, initial=0.0)
     object_lo, object_hi, object_reach = observation.extent()  # over all frames: a superset of those tested
     gap = np.maximum(
         np.maximum(object_lo[:, None] - ego_hi[:, :, None], ego_lo[:, :, None] - object_hi[:, None]), 0.0
     )  # (B, P, N, 2); NaN where the object is never present or an ego coordinate is NaN
-    limit = ego_reach[:, :, None] + object_reach[:, None, :] + _NEAR_MARGIN_M
+    limit = ego_half_diagonal + object_reach[:, None, :] + _NEAR_MARGIN_M  # (B, 1, N)
     ever_present = ~(object_hi[..., 0] < object_lo[..., 0])  # (B, N); a NaN centre counts, as its gap is NaN
     with np.errstate(invalid="ignore"):
         near = ~((gap[..., 0] ** 2 + gap[..., 1] ** 2) > limit**2) & ever_present[:, None, :]
@@ -320,8 +319,11 @@ def no_at_fault_collision(
     """NC (B, P) in {0, 0.5, 1}; ``states`` (B, P, 41, 11), ``corners`` (B, P, 41, 5, 2) ego corners."""
     b, p, t = states.shape[:3]
     steps = np.arange(t)
-    boxes = _ego_boxes(corners[..., Corner.CENTER, :], states[..., StateIndex.HEADING], vehicle)
-    events = _contacts(np.moveaxis(boxes, 2, 0), steps, steps, observation)
+    centre_x, centre_y, heading = (
+        np.moveaxis(a, 2, 0)
+        for a in (corners[..., Corner.CENTER, 0], corners[..., Corner.CENTER, 1], states[..., StateIndex.HEADING])
+    )
+    events = _contacts(centre_x, centre_y, heading, steps, steps, observation, vehicle)
     first = _first_per_pair(events, np.ones(len(events.scene), dtype=bool), (b, p, observation.boxes.shape[2]))
     scene, proposal, obj, step = events.scene[first], events.proposal[first], events.obj[first], events.step[first]
     ego = corners[scene, proposal, step]
@@ -403,18 +405,21 @@ def time_to_collision(
     b, p = states.shape[:2]
     speed = np.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])
     heading = states[..., StateIndex.HEADING]
-    velocity = np.stack([np.cos(heading) * speed, np.sin(heading) * speed], axis=-1)  # (B, P, T, 2)
-    # the tests in the official order, step after step and offset after offset: (T, offsets, B, P, 5);
+    # the tests in the official order, step after step and offset after offset: centres (T, offsets, B, P);
     # the whole polygon moves by speed * (cos, sin) * dt, so its centre does
-    reached = slice(0, last_step + 1)
-    shifted = (
-        corners[:, :, reached, None, Corner.CENTER, :] + velocity[:, :, reached, None] * (TTC_OFFSETS * STEP_S)[:, None]
-    )
-    boxes = _ego_boxes(shifted, np.broadcast_to(heading[:, :, reached, None], shifted.shape[:-1]), vehicle)
-    boxes = np.moveaxis(boxes, (2, 3), (0, 1)).reshape(-1, b, p, 5)
+    by_step = [np.moveaxis(a[:, :, : last_step + 1], 2, 0)[:, None] for a in (heading, speed)]  # (T, 1, B, P)
+    dt = (TTC_OFFSETS * STEP_S)[None, :, None, None]
+    shifted = [
+        (
+            np.moveaxis(corners[:, :, : last_step + 1, Corner.CENTER, axis], 2, 0)[:, None]
+            + unit(by_step[0]) * by_step[1] * dt
+        )
+        for axis, unit in ((0, np.cos), (1, np.sin))
+    ]
     steps = np.repeat(np.arange(last_step + 1), len(TTC_OFFSETS))
     frames = steps + np.tile(TTC_OFFSETS, last_step + 1)
-    events = _contacts(boxes, frames, steps, observation, proposals)
+    shifted_x, shifted_y = (c.reshape(-1, b, p) for c in shifted)
+    events = _contacts(shifted_x, shifted_y, by_step[0][:, 0], frames, steps, observation, vehicle, proposals)
     moving = (
         speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED
     )  # slow steps are skipped, not ignored

@@ -7,12 +7,15 @@ beside it that are not on the route), the centreline y = 0. States are written d
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import shapely
 
 from cmmi_bench.metrics.navsim.drivable import DrivableLayer as L
 from cmmi_bench.metrics.navsim.drivable import DrivableMap
+from cmmi_bench.metrics.navsim.footprint import PACIFICA
 from cmmi_bench.metrics.navsim.observation import Observation
 from cmmi_bench.metrics.navsim.scorer import (
     COMFORT,
@@ -370,12 +373,16 @@ def test_contacts_are_every_box_pair_that_meets():
     observation = Observation(boxes, present, np.ones((b, n), bool), np.zeros((b, n)), np.zeros((b, n)))
     start, drift = rng.uniform(-25, 25, (b, p, 2)), rng.uniform(-0.2, 0.2, (b, p, 2))
     tests = [(int(rng.integers(0, frames)), order // 2) for order in range(orders)]
+    heading = rng.uniform(-3, 3, (orders // 2, b, p))  # per ego state; two tests per state
     ego = [
-        np.concatenate([start + order * drift, rng.uniform(-3, 3, (b, p, 1)), np.full((b, p, 2), [5.0, 2.0])], axis=-1)
-        for order in range(orders)
+        np.concatenate([start + order * drift, heading[step, ..., None], np.full((b, p, 2), [5.0, 2.0])], axis=-1)
+        for order, (_, step) in enumerate(tests)
     ]
     ego[3][1, 2, :2] = np.nan
-    events = _contacts(np.stack(ego), np.array([f for f, _ in tests]), np.array([s for _, s in tests]), observation)
+    vehicle = dataclasses.replace(PACIFICA, front_length=4.0, rear_length=1.0, width=2.0)  # a 5 m x 2 m box
+    centres = np.stack(ego)[..., :2]
+    frames_of, steps_of = np.array([f for f, _ in tests]), np.array([s for _, s in tests])
+    events = _contacts(centres[..., 0], centres[..., 1], heading, frames_of, steps_of, observation, vehicle)
     found = set(zip(events.scene.tolist(), events.proposal.tolist(), events.obj.tolist(), events.order.tolist()))
     expected = set()
     for order, (frame, _) in enumerate(tests):

@@ -42,6 +42,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -223,6 +224,8 @@ def starting_lane(
         return None
     point = shapely.Point(pose[0], pose[1])
     under = [e for e in lanes.values() if e.geometry.intersects(point)]
+    if len(under) == 1:
+        return under[0]
     if under:
         return min(under, key=lambda e: abs(np.angle(np.exp(1j * (_heading_at(e.centerline, point) - pose[2])))))
     return min(lanes.values(), key=lambda e: e.geometry.distance(point))
@@ -234,6 +237,14 @@ def route_centerline(
     """The route's centreline from :func:`starting_lane` (see the module notes); ``None`` without route lanes."""
     start = starting_lane(elements, route_lane_ids, pose)
     return None if start is None else _chained_centerline(start, _route_lanes(elements, route_lane_ids))
+
+
+def _allclose(a: NDArray[np.float64], b: NDArray[np.float64]) -> bool:
+    """``np.allclose(a, b)`` of two points, on Python floats (a point's few coordinates: no array calls)."""
+    return all(
+        abs(x - y) <= 1e-8 + 1e-5 * abs(y) if math.isfinite(x) and math.isfinite(y) else x == y
+        for x, y in zip(a.tolist(), b.tolist())
+    )
 
 
 def _chained_centerline(start: MapElement, lanes: dict[str, MapElement]) -> shapely.LineString:
@@ -249,7 +260,7 @@ def _chained_centerline(start: MapElement, lanes: dict[str, MapElement]) -> shap
         visited.add(nxt.element_id)
         assert nxt.centerline is not None  # _route_lanes keeps only lanes with a centreline
         part = np.asarray(nxt.centerline.coords)
-        coords.append(part[1:] if np.allclose(part[0], coords[-1][-1]) else part)
+        coords.append(part[1:] if _allclose(part[0], coords[-1][-1]) else part)
         current = nxt
     return shapely.LineString(np.concatenate(coords)[:, :2])
 
@@ -365,25 +376,25 @@ def _history(frames: Keyframes) -> NDArray[np.float64]:
     linearly (heading through unwrap), steering angle, steering rate, yaw rate and yaw
     acceleration 0 (nuPlan's ``EgoState`` split state does not carry them).
     """
-    histories = []
-    for chain in frames.backward:
-        past = [row for row in chain[::-1] if row >= 0]  # oldest first
-        if len(past) < len(chain):  # past[-1] is chain[0], the scored sample
-            expected = f"{HISTORY_KEYFRAMES} previous samples (1.5 s of logged history) for v2 history comfort"
-            raise InputError(None, "prev_token", expected, record=frames.tokens[past[-1]])
-        knots = frames.timestamp_us[past].astype(np.float64)
-        times = np.arange(int(knots[0]), int(knots[-1]), 100_000, dtype=np.int64)[:-1].astype(np.float64)
-        values = np.concatenate([frames.pose[past], frames.velocity[past], frames.acceleration[past]], axis=1).T
-        values[2] = np.unwrap(values[2])
-        sampled = interp1d_linear(knots[None], values[None], times[None])[0]  # (7, H)
-        states = np.zeros((len(times), 11))
-        states[:, :7] = sampled.T
-        states[:, 2] = principal_value(states[:, 2])
-        histories.append(states)
-    length = max(len(h) for h in histories)
-    out = np.full((len(histories), length, 11), np.nan)
-    for row, states in enumerate(histories):
-        out[row, length - len(states) :] = states
+    missing = (frames.backward < 0).any(axis=1)
+    if missing.any():  # the scored sample (row 0 of its chain) lacks some of its previous samples
+        expected = f"{HISTORY_KEYFRAMES} previous samples (1.5 s of logged history) for v2 history comfort"
+        raise InputError(None, "prev_token", expected, record=frames.tokens[frames.backward[np.argmax(missing), 0]])
+    past = frames.backward[:, ::-1]  # (B, K) oldest first
+    knots_us = frames.timestamp_us[past]
+    # arange(first knot, last knot, 0.1 s)[:-1] per scene, right-aligned in H slots; the slots
+    # before a shorter one sample its first knot and are NaN in the end
+    count = np.maximum(-(-(knots_us[:, -1] - knots_us[:, 0]) // 100_000) - 1, 0)
+    length = int(count.max()) if len(count) else 0
+    step = np.arange(length) - (length - count)[:, None]  # (B, H), negative: no sample
+    times = (knots_us[:, :1] + np.maximum(step, 0) * 100_000).astype(np.float64)
+    values = np.concatenate([frames.pose[past], frames.velocity[past], frames.acceleration[past]], axis=2)
+    values = np.moveaxis(values, 2, 1).copy()  # (B, 7, K)
+    values[:, 2] = np.unwrap(values[:, 2], axis=-1)
+    out = np.zeros((len(past), length, 11))
+    out[..., :7] = np.moveaxis(interp1d_linear(knots_us.astype(np.float64), values, times), 1, 2)
+    out[..., 2] = principal_value(out[..., 2])
+    out[step < 0] = np.nan
     return out
 
 

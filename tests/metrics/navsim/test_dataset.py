@@ -305,3 +305,23 @@ def test_scores_and_their_order_do_not_depend_on_chunks_or_executor_order():
         data, None, None, NavsimVersion.V2, chunk_scenes=7, executor=LocalExecutor(workers=2), progress=False
     ).per_scene()
     assert small.equals(whole)
+
+
+@pytest.mark.parametrize(
+    ("a", "b"),
+    [
+        ((1.0, 2.0), (1.0, 2.0)),
+        ((1e5 + 0.5, 2.0), (1e5, 2.0)),  # within 1e-5 relative
+        ((1e5 + 2.0, 2.0), (1e5, 2.0)),
+        ((1e-9, 0.0), (0.0, 0.0)),  # within 1e-8 absolute
+        ((1e-7, 0.0), (0.0, 0.0)),
+        ((np.inf, 0.0), (np.inf, 0.0)),
+        ((1e300, 0.0), (-np.inf, 0.0)),
+        ((np.nan, 0.0), (np.nan, 0.0)),
+        ((3.0, 4.0, 5.0), (3.0, 4.0, 5.0 + 1e-4)),
+    ],
+)
+def test_chained_lanes_join_where_numpy_calls_the_points_close(a, b):
+    from cmmi_bench.metrics.navsim.dataset import _allclose
+
+    assert _allclose(np.array(a), np.array(b)) == bool(np.allclose(a, b))

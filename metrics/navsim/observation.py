@@ -154,21 +154,24 @@ def interpolate_keyframes(
     out_speed = np.zeros((b, len(frame_times), n))
     last = np.maximum(count - 1, 1)[:, None, :]
     known = np.arange(k)[None, :, None] < count[:, None, :]  # (B, K, N) the compacted keyframes of each track
-    scene, track = np.arange(b)[:, None, None], np.arange(n)[None, None, :]
+    # flat rows of (scene, compacted keyframe, track), read a frame block at a time
+    scene_row, track = (np.arange(b) * (k * n))[:, None, None], np.arange(n)[None, None, :]
+    flat_times, flat_state = times.reshape(-1), state.reshape(-1, 5)
+    out[..., 3:] = size[:, None]
     for first_frame in range(0, len(frame_times), _FRAMES_AT_ONCE):
         t = frame_times[first_frame : first_frame + _FRAMES_AT_ONCE][None, :, None]  # (1, F, 1)
         frames = slice(first_frame, first_frame + t.shape[1])
         # per frame: the number of known keyframes strictly before it, the upper knot's index
         before = ((times[:, None] < t[..., None, :]) & known[:, None]).sum(axis=2)  # (B, F, N)
         hi = np.clip(before, 1, last)
-        x_lo, x_hi = times[scene, hi - 1, track], times[scene, hi, track]
-        y_lo, y_hi = state[scene, hi - 1, track], state[scene, hi, track]  # (B, F, N, 5)
+        upper = scene_row + hi * n + track
+        x_lo, x_hi = flat_times[upper - n], flat_times[upper]
+        y_lo, y_hi = flat_state[upper - n], flat_state[upper]  # (B, F, N, 5)
         with np.errstate(invalid="ignore", divide="ignore"):
             value = (y_hi - y_lo) / (x_hi - x_lo)[..., None] * (t - x_lo)[..., None] + y_lo
         value[..., 2] = normalize_angle(value[..., 2])
         value = np.where(single[:, None, :, None], first[:, None], value)
         out[:, frames, :, :3] = value[..., :3]
-        out[:, frames, :, 3:] = size[:, None]
         out_speed[:, frames] = np.hypot(value[..., 3], value[..., 4])
         out_present[:, frames] = (count > 0)[:, None] & (
             single[:, None] | ((start[:, None] <= t) & (t <= end[:, None]))

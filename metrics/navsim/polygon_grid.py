@@ -104,10 +104,15 @@ class PolygonGrid:
         polygons = np.asarray(polygons, dtype=object)
         scene = np.asarray(scene, dtype=np.int64)
         listed = np.flatnonzero(~shapely.is_missing(polygons) & ~shapely.is_empty(polygons))
+        # scenes of one map list the same geometry objects: equal WKB is looked up once per object
+        same: dict[int, int] = {}
+        object_of = np.array([same.setdefault(id(g), len(same)) for g in polygons[listed]], dtype=np.int64)
+        shown = np.zeros(len(same), dtype=np.int64)
+        shown[object_of[::-1]] = listed[::-1]  # each object's first listing
         distinct: dict[bytes, int] = {}
         element_of = np.array(
-            [distinct.setdefault(wkb, len(distinct)) for wkb in shapely.to_wkb(polygons[listed])], dtype=np.int64
-        )
+            [distinct.setdefault(wkb, len(distinct)) for wkb in shapely.to_wkb(polygons[shown])], dtype=np.int64
+        )[object_of]
         first = np.zeros(len(distinct), dtype=np.int64)
         first[element_of[::-1]] = listed[::-1]
         elements = polygons[first]

@@ -49,12 +49,10 @@ def ego_corners(states: NDArray[np.float64], vehicle: VehicleParameters = PACIFI
     (..., 5, 2) x, y in metres, rows in :class:`Corner` order.
     """
     heading = states[..., StateIndex.HEADING]
-    cos, sin = np.cos(heading), np.sin(heading)
-    center = states[..., : StateIndex.Y + 1] + np.stack(
-        [vehicle.rear_axle_to_center * cos, vehicle.rear_axle_to_center * sin], axis=-1
-    )
-    lon_unit = np.stack([cos, sin], axis=-1)
-    lat_unit = np.stack([np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)], axis=-1)
+    # x and y apart: the same products and sums as on (x, y) pairs
+    lon_unit = np.cos(heading), np.sin(heading)
+    lat_unit = np.cos(heading + np.pi / 2), np.sin(heading + np.pi / 2)
+    center = [states[..., axis] + vehicle.rear_axle_to_center * lon_unit[axis] for axis in (StateIndex.X, StateIndex.Y)]
     out = np.empty(states.shape[:-1] + (5, 2), dtype=np.float64)
     for corner, lon, lat in (
         (Corner.FRONT_LEFT, vehicle.half_length, vehicle.half_width),
@@ -62,9 +60,11 @@ def ego_corners(states: NDArray[np.float64], vehicle: VehicleParameters = PACIFI
         (Corner.REAR_RIGHT, -vehicle.half_length, -vehicle.half_width),
         (Corner.FRONT_RIGHT, vehicle.half_length, -vehicle.half_width),
     ):
-        # the translation is summed first, lateral term first, as translate_lon_and_lat does
-        out[..., corner, :] = center + (lat * lat_unit + lon * lon_unit)
-    out[..., Corner.CENTER, :] = center
+        for axis in (0, 1):
+            # the translation is summed first, lateral term first, as translate_lon_and_lat does
+            out[..., corner, axis] = center[axis] + (lat * lat_unit[axis] + lon * lon_unit[axis])
+    for axis in (0, 1):
+        out[..., Corner.CENTER, axis] = center[axis]
     return out
 
 

@@ -405,21 +405,22 @@ def time_to_collision(
     b, p = states.shape[:2]
     speed = np.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])
     heading = states[..., StateIndex.HEADING]
+
     # the tests in the official order, step after step and offset after offset: centres (T, offsets, B, P);
     # the whole polygon moves by speed * (cos, sin) * dt, so its centre does
-    by_step = [np.moveaxis(a[:, :, : last_step + 1], 2, 0)[:, None] for a in (heading, speed)]  # (T, 1, B, P)
+    def by_step(values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(B, P, T) -> (T', 1, B, P) of the steps tested, contiguous."""
+        return np.ascontiguousarray(np.moveaxis(values[:, :, : last_step + 1], 2, 0))[:, None]
+
     dt = (TTC_OFFSETS * STEP_S)[None, :, None, None]
     shifted = [
-        (
-            np.moveaxis(corners[:, :, : last_step + 1, Corner.CENTER, axis], 2, 0)[:, None]
-            + unit(by_step[0]) * by_step[1] * dt
-        )
+        by_step(corners[..., Corner.CENTER, axis]) + by_step(unit(heading) * speed) * dt
         for axis, unit in ((0, np.cos), (1, np.sin))
     ]
     steps = np.repeat(np.arange(last_step + 1), len(TTC_OFFSETS))
     frames = steps + np.tile(TTC_OFFSETS, last_step + 1)
     shifted_x, shifted_y = (c.reshape(-1, b, p) for c in shifted)
-    events = _contacts(shifted_x, shifted_y, by_step[0][:, 0], frames, steps, observation, vehicle, proposals)
+    events = _contacts(shifted_x, shifted_y, by_step(heading)[:, 0], frames, steps, observation, vehicle, proposals)
     moving = (
         speed[events.scene, events.proposal, events.step] >= TTC_STOPPED_SPEED
     )  # slow steps are skipped, not ignored

@@ -92,10 +92,11 @@ def _versions(names: tuple[str, ...]) -> dict[str, str | None]:
             continue
         with listing:
             for item in listing:
-                stem, dot, suffix = item.name.rpartition(".")
-                name, dash, version = stem.rpartition("-")
+                if not item.name.endswith(".dist-info"):
+                    continue  # most entries of a site-packages folder: no name to normalise
+                name, dash, version = item.name.removesuffix(".dist-info").rpartition("-")
                 key = _normalised(name)
-                if suffix == "dist-info" and dash and key in wanted and wanted[key] not in found:
+                if dash and key in wanted and wanted[key] not in found:
                     found[wanted[key]] = version
     for name in names:
         if name not in found:

@@ -82,11 +82,91 @@ def test_tolerance_mode_iterates_equal_pot_whether_or_not_it_falls_back_to_the_l
     cost, a, b = random_problem(8)
     cost = cost * 20.0  # cost / epsilon up to 200: the first scalings are far from their limit
     for iterations in (2, 7, 40):
-        result = sinkhorn_log(cost, EPSILON, a, b, tol=0.0, max_iterations=iterations)  # tol 0: runs every iteration
+        # tol 0: runs every iteration; Sinkhorn's iterations, not over-relaxed ones
+        result = sinkhorn_log(cost, EPSILON, a, b, tol=0.0, max_iterations=iterations, overrelax=False)
         assert result.iterations == iterations
         for i in range(cost.shape[0]):
             expected = pot_plan(cost[i], a[i], b[i], numItermax=iterations, stopThr=0.0, warn=False)
             np.testing.assert_allclose(result.plan[i].numpy(), expected, rtol=1e-9, atol=1e-15)
+
+
+def test_over_relaxed_iterations_are_the_same_whether_or_not_they_fall_back_to_the_log_domain(monkeypatch):
+    cost, a, b = random_problem(8)
+    cost = cost * 20.0
+    tol = 1e-12
+    plain = sinkhorn_log(cost, EPSILON, a, b, tol=tol, max_iterations=10_000, overrelax=False)
+    results = []
+    for scaling_range in (1.0 + 1e-12, float("inf")):  # every iteration in the log domain, or none
+        monkeypatch.setattr(sinkhorn_module, "SCALED_PLAN_RANGE", scaling_range)
+        results.append(sinkhorn_log(cost, EPSILON, a, b, tol=tol, max_iterations=10_000))
+    # the same relaxations, so the same iteration count (fewer than Sinkhorn's: they were over-relaxed);
+    # over-relaxed transients amplify the two forms' different rounding, so the plans agree to the tolerance
+    assert results[0].iterations == results[1].iterations < plain.iterations
+    np.testing.assert_allclose(results[0].plan.numpy(), results[1].plan.numpy(), rtol=0, atol=10 * tol)
+    np.testing.assert_allclose(results[1].plan.numpy(), plain.plan.numpy(), rtol=0, atol=10 * tol)
+
+
+def test_over_relaxation_gives_pot_plan_in_fewer_iterations():
+    cost, a, b = random_problem(12, batch=4, rows=30, cols=20)
+    cost = cost * 3.0  # cost / epsilon up to 30: Sinkhorn's iteration needs hundreds of iterations here
+    over = sinkhorn_log(cost, EPSILON, a, b, tol=1e-12, max_iterations=100_000)
+    plain = sinkhorn_log(cost, EPSILON, a, b, tol=1e-12, max_iterations=100_000, overrelax=False)
+    assert 2 * over.iterations < plain.iterations
+    assert (over.marginal_error < 1e-12).all()
+    for i in range(cost.shape[0]):
+        expected = pot_plan(cost[i], a[i], b[i], numItermax=100_000, stopThr=1e-15)
+        np.testing.assert_allclose(over.plan[i].numpy(), expected, rtol=1e-6, atol=1e-12)
+
+
+def test_each_item_stops_at_its_own_iteration():
+    cost, a, b = random_problem(13, batch=3)
+    cost[1] *= 8.0  # item 1 needs many more iterations than the others
+    together = sinkhorn_log(cost, EPSILON, a, b, tol=1e-12, max_iterations=10_000)
+    alone = [
+        sinkhorn_log(cost[i : i + 1], EPSILON, a[i : i + 1], b[i : i + 1], tol=1e-12, max_iterations=10_000)
+        for i in range(3)
+    ]
+    assert together.iterations == max(r.iterations for r in alone) > min(r.iterations for r in alone)
+    for i, result in enumerate(alone):
+        np.testing.assert_allclose(together.plan[i].numpy(), result.plan[0].numpy(), rtol=1e-12, atol=1e-18)
+
+
+def settled_control(rate: float):
+    """A controller fed Sinkhorn errors decaying at ``rate`` until it over-relaxes; its omegas and last error."""
+    control = sinkhorn_module._Overrelaxation()
+    omegas = [control.next(rate**k) for k in range(control.SETTLE_RATIOS + 1)]
+    return control, omegas, rate**control.SETTLE_RATIOS
+
+
+def test_over_relaxation_starts_at_the_optimum_for_the_settled_rate():
+    rate = 0.5
+    control, omegas, _ = settled_control(rate)
+    assert omegas[:-1] == [1.0] * control.SETTLE_RATIOS  # Sinkhorn's iterations until the ratios settle
+    assert omegas[-1] == pytest.approx(2.0 / (1.0 + np.sqrt(1.0 - rate)))
+
+
+def test_over_relaxation_returns_to_sinkhorn_when_its_errors_fall_behind():
+    rate = 0.5
+    control, omegas, start = settled_control(rate)
+    envelope = control.OVERSHOOT * start
+    assert control.next(0.99 * envelope * rate) == omegas[-1]  # under Sinkhorn's decay with the allowance
+    assert control.next(1.01 * envelope * rate**2) == 1.0  # above it: back to Sinkhorn's iteration
+    assert control.failures == 1
+    control.failures = control.ATTEMPTS  # after the last failure: Sinkhorn's iteration whatever the errors
+    assert all(control.next(rate**k) == 1.0 for k in range(20))
+    control, _, _ = settled_control(rate)
+    assert control.next(float("nan")) == 1.0 and control.failures == 1
+
+
+def test_tolerance_mode_converges_when_every_over_relaxed_stretch_fails(monkeypatch):
+    monkeypatch.setattr(sinkhorn_module._Overrelaxation, "OVERSHOOT", 0.0)  # the first check of each stretch fails
+    cost, a, b = random_problem(12, batch=4, rows=30, cols=20)
+    cost = cost * 3.0
+    result = sinkhorn_log(cost, EPSILON, a, b, tol=1e-12, max_iterations=100_000)
+    assert (result.marginal_error < 1e-12).all()
+    for i in range(cost.shape[0]):
+        expected = pot_plan(cost[i], a[i], b[i], numItermax=100_000, stopThr=1e-15)
+        np.testing.assert_allclose(result.plan[i].numpy(), expected, rtol=1e-6, atol=1e-12)
 
 
 @pytest.mark.parametrize("slice_bytes", [1, sinkhorn_module.CACHE_SLICE_BYTES])

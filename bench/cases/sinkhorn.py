@@ -2,10 +2,12 @@
 
 B = 32 problems (4 with ``--quick``) of 576 x 196 tokens of width d = 256 (the paper preset's
 visual x BEV token sets), squared Euclidean cost divided by d, uniform marginals, epsilon
-0.05, tolerance 1e-9, float64, outside autograd (inference). Ours solves all B problems at
-once (:func:`cmmi_bench.models.sinkhorn.sinkhorn_log`, whose tolerance mode iterates by
+0.05, tolerance 1e-9, float64, outside autograd (inference). Ours solves all B problems in
+one call (:func:`cmmi_bench.models.sinkhorn.sinkhorn_log`, whose tolerance mode iterates by
 matrix-vector products with a stored plan, falling back to log-sum-exp where a scaling leaves
-its safe range). The anchors, each POT's fastest call of its kind for these problems:
+its safe range, and over-relaxes each item's iterations once its rate of convergence has
+settled, returning to Sinkhorn's iteration where that falls behind). The anchors, each POT's
+fastest call of its kind for these problems:
 
 * ``ot.sinkhorn`` (``method="sinkhorn"``, Sinkhorn-Knopp in the scaling domain, numpy) once
   per batch item: the plain solver, valid here since cost / epsilon stays near 40, far from
@@ -14,9 +16,10 @@ its safe range). The anchors, each POT's fastest call of its kind for these prob
 * ``ot.batch.solve_batch`` with ``method="log_sinkhorn"`` (torch, all items at once), where
   the installed POT has it.
 
-The stopping rules differ in detail (ours: the max absolute marginal violation, checked every
-iteration; POT: the L2 norm, every 10 iterations), so the iteration counts are reported. Every
-plan must equal ours to :data:`PLAN_TOLERANCE`; the speed-up is against the fastest anchor.
+The stopping rules differ in detail (ours: the max absolute violation of both marginals,
+checked every iteration, each item stopping on its own; POT: the L2 norm, every 10
+iterations), so the iteration counts are reported (ours: the most any item took). Every plan
+must equal ours to :data:`PLAN_TOLERANCE`; the speed-up is against the fastest anchor.
 """
 
 from __future__ import annotations

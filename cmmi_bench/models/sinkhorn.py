@@ -640,9 +640,11 @@ class _ScaledIterate:
 #: Outside autograd on CPU the tolerance mode takes the batch in slices of about this many
 #: bytes of plan, each on its own until it converges, so that a slice's matrix stays in cache
 #: across its iterations: batch-wide passes run from memory once the batch outgrows the cache
-#: (3-4x slower per iteration for 32 x 576 x 196 in float64 on a 1 MiB L2, 32 MiB L3; slices of
-#: 2 to 8 MiB measured alike, smaller ones pay more per-iteration overhead).
-CACHE_SLICE_BYTES = 2**22
+#: (3-4x slower per iteration for 32 x 576 x 196 in float64 on a 1 MiB L2, 32 MiB L3). There,
+#: 8 MiB slices (8 items) took 0.89x the time of 4 MiB ones, 2 MiB 1.06x and 16 MiB 1.18x:
+#: smaller slices pay their per-iteration vector operations more often, larger ones leave the
+#: cache that the machine's other processes share.
+CACHE_SLICE_BYTES = 2**23
 
 
 def _scaled_plan_iterations(

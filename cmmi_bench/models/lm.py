@@ -264,18 +264,20 @@ def _solve(
     ``evaluate`` gives the residuals at a point, with ``J^T J`` and ``J^T r`` there or Nones;
     then ``normal_of(x, index, r)`` forms them at the current point of each iteration.
     """
-    problems, n = x.shape
+    problems = x.shape[0]
     # the running problems' state lives in a compact working set (rows aligned with ``index``);
     # a problem's row is written back to the full arrays when it stops
     index = torch.arange(problems, device=x.device)
     x_a = x.clone()
+    r_a: Tensor | None
     r_a, jtj_a, grad_a = evaluate(x_a.clone(), index)
     cost_a = 0.5 * (r_a * r_a).sum(-1)
+    if normal_of is None:
+        r_a = None  # every evaluation brings J^T J and J^T r along: the residuals only give the cost
     lam_a = torch.full((problems,), damping, dtype=x.dtype, device=x.device)
     iterations_a = torch.zeros(problems, dtype=torch.long, device=x.device)
     cost, lam, iterations = cost_a.clone(), lam_a.clone(), iterations_a.clone()
     converged = torch.zeros(problems, dtype=torch.bool, device=x.device)
-    eye = torch.eye(n, dtype=x.dtype, device=x.device)
 
     def write_back(rows: Tensor, done: bool) -> None:
         where = index[rows]
@@ -287,13 +289,16 @@ def _solve(
             assert jtj_a is not None and grad_a is not None
             jtj, grad = jtj_a, grad_a
         else:
+            assert r_a is not None
             jtj, grad = normal_of(x_a, index, r_a)
         flat = grad.abs().amax(-1) <= gtol
         going = ~flat
-        scale = (
-            eye if mode is DampingMode.identity else torch.diag_embed(jtj.diagonal(dim1=-2, dim2=-1).clamp_min(1e-12))
+        damped = jtj.clone()  # J^T J + lambda D, D diagonal: one copy of J^T J with lambda D added in place
+        diagonal = damped.diagonal(dim1=-2, dim2=-1)
+        diagonal.add_(
+            lam_a.unsqueeze(-1) if mode is DampingMode.identity else lam_a.unsqueeze(-1) * diagonal.clamp_min(1e-12)
         )
-        delta, info = torch.linalg.solve_ex(jtj + lam_a.view(-1, 1, 1) * scale, -grad)
+        delta, info = torch.linalg.solve_ex(damped, -grad)
         solved = (info == 0) & torch.isfinite(delta).all(-1)
         delta = torch.where((going & solved).unsqueeze(-1), delta, torch.zeros_like(delta))
         x_trial = x_a + delta
@@ -305,7 +310,9 @@ def _solve(
         accept = going & solved & torch.isfinite(cost_trial) & (cost_trial < cost_a)
         # MINPACK's rule: the actual and the predicted (linear model) reductions are both small,
         # so a step that gained little only because the model was poor does not end the problem
-        predicted = -((grad * delta).sum(-1) + 0.5 * (delta.unsqueeze(-2) @ jtj @ delta.unsqueeze(-1)).view(-1))
+        # delta^T J^T J delta elementwise: a batched matmul of P tiny matrices costs more per matrix than the sums
+        curvature = ((jtj * delta.unsqueeze(-2)).sum(-1) * delta).sum(-1)
+        predicted = -((grad * delta).sum(-1) + 0.5 * curvature)
         small = accept & (cost_a - cost_trial <= ftol * cost_a) & (predicted <= ftol * cost_a)
         lam_a = torch.where(
             accept,
@@ -313,7 +320,8 @@ def _solve(
             torch.where(going, lam_a * damping_increase, lam_a),
         )
         x_a = torch.where(accept.unsqueeze(-1), x_trial, x_a)
-        r_a = torch.where(accept.unsqueeze(-1), r_trial, r_a)
+        if r_a is not None:
+            r_a = torch.where(accept.unsqueeze(-1), r_trial, r_a)
         cost_a = torch.where(accept, cost_trial, cost_a)
         if jtj_trial is not None and grad_trial is not None:
             jtj_a = torch.where(accept.view(-1, 1, 1), jtj_trial, jtj)
@@ -323,14 +331,15 @@ def _solve(
         if bool(done.any()):
             write_back(done, True)
             keep = ~done
-            index, x_a, r_a, cost_a, lam_a, iterations_a = (
+            index, x_a, cost_a, lam_a, iterations_a = (
                 index[keep],
                 x_a[keep],
-                r_a[keep],
                 cost_a[keep],
                 lam_a[keep],
                 iterations_a[keep],
             )
+            if r_a is not None:
+                r_a = r_a[keep]
             if jtj_a is not None and grad_a is not None:
                 jtj_a, grad_a = jtj_a[keep], grad_a[keep]
             if index.numel() == 0:

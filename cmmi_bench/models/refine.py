@@ -187,7 +187,8 @@ def sample_bev(
     >>> sample_bev(stacked, torch.tensor([[[1.0, 2.5]]]), grid, weights=weights).tolist()
     [[[10.0]]]
     """
-    return _bilinear_corners(maps, xy, bev, padding, map_index, weights).values()
+    channels = None if weights is None else _Channels.of(weights, maps.dtype)
+    return _bilinear_corners(maps, xy, bev, padding, map_index, channels).interpolate(gradient=False)[0]
 
 
 def sample_bev_gradient(
@@ -212,72 +213,97 @@ def sample_bev_gradient(
     >>> value.tolist(), (gradient + 0.0).tolist()  # x of the second point is clamped
     ([[[4.0], [14.0]]], [[[[4.0, 1.0]], [[0.0, 1.0]]]])
     """
-    corners = _bilinear_corners(maps, xy, bev, padding, map_index, weights)
-    return corners.values(), corners.gradient()
+    channels = None if weights is None else _Channels.of(weights, maps.dtype)
+    value, gradient = _bilinear_corners(maps, xy, bev, padding, map_index, channels).interpolate(gradient=True)
+    assert gradient is not None
+    return value, gradient
+
+
+@dataclass(frozen=True)
+class _Channels:
+    """The channels of a map to read, those of non-zero weight, and their weights."""
+
+    index: Tensor  # (C',) long
+    weights: Tensor  # (C', 1)
+
+    @classmethod
+    def of(cls, weights: Tensor, dtype: torch.dtype) -> _Channels:
+        """The channels of (C,) ``weights`` (as ``dtype``) to read."""
+        read = weights.nonzero().squeeze(1)
+        return cls(read, weights[read].to(dtype).unsqueeze(-1))
 
 
 @dataclass(frozen=True)
 class _BilinearCorners:
     """The four pixel values around each point and the point's place between them."""
 
-    # (4, A, N, C): (row0, col0), (row0, col0 + 1), (row0 + 1, col0), (row0 + 1, col0 + 1); 0 outside the grid
+    # (A, N, 4, C): (row0, col0), (row0, col0 + 1), (row0 + 1, col0), (row0 + 1, col0 + 1); 0 outside the grid
     corner: Tensor
-    row_frac: Tensor  # (A, N, 1)
-    col_frac: Tensor  # (A, N, 1)
-    row_free: Tensor  # (A, N, 1) 1.0 where the row coordinate was not clamped, else 0.0
-    col_free: Tensor  # (A, N, 1)
+    frac: Tensor  # (A, N, 2) (row, col) past (row0, col0), in [0, 1)
+    free: Tensor  # (A, N, 2) 1.0 where the (row, col) coordinate was not clamped, else 0.0
     resolution: float
 
-    def values(self) -> Tensor:
-        v00, v01, v10, v11 = self.corner  # Tensor.__iter__ is unannotated in torch: these are Any
-        rf, cf = self.row_frac, self.col_frac
-        value: Tensor = (1 - rf) * ((1 - cf) * v00 + cf * v01) + rf * ((1 - cf) * v10 + cf * v11)
-        return value
-
-    def gradient(self) -> Tensor:
-        v00, v01, v10, v11 = self.corner
-        rf, cf = self.row_frac, self.col_frac
-        d_row = ((1 - cf) * (v10 - v00) + cf * (v11 - v01)) * self.row_free
-        d_col = ((1 - rf) * (v01 - v00) + rf * (v11 - v10)) * self.col_free
-        return torch.stack([d_row, d_col], dim=-1) / self.resolution  # rows run along x, columns along y
+    def interpolate(self, gradient: bool) -> tuple[Tensor, Tensor | None]:
+        """The (A, N, C) values and, with ``gradient``, their (A, N, C, 2) gradient per metre:
+        along each row between the columns first, then between the rows."""
+        v00, v01, v10, v11 = self.corner.unbind(-2)
+        rf, cf = self.frac[..., :1], self.frac[..., 1:]
+        step0, step1 = v01 - v00, v11 - v10  # along the columns, in row0 and row0 + 1
+        top, bottom = v00 + cf * step0, v10 + cf * step1
+        across = bottom - top
+        value: Tensor = top + rf * across
+        if not gradient:
+            return value, None
+        d_col = step0 + rf * (step1 - step0)
+        scale = (self.free / self.resolution).unsqueeze(-2)  # rows run along x, columns along y
+        return value, torch.stack([across, d_col], dim=-1) * scale
 
 
 def _bilinear_corners(
-    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str, map_index: Tensor | None, weights: Tensor | None = None
+    maps: Tensor, xy: Tensor, bev: BevGridSpec, padding: str, map_index: Tensor | None, channels: _Channels | None
 ) -> _BilinearCorners:
-    _, channels, rows, cols = maps.shape
+    """The corners around (A, N, 2) points in the (B, C, H, W) maps, ``channels`` weighted.
+
+    The corners are gathered point by point (all four, then the next point's), which reads the
+    two rows of a cell and the candidates of one sample close together in time.
+    """
+    _, count, rows, cols = maps.shape
     if map_index is None:
         map_index = torch.arange(xy.shape[0], device=xy.device)
-    rc = bev.metres_to_pixels(xy.to(maps.dtype))
-    row, col = rc[..., 0], rc[..., 1]
+    rc = bev.metres_to_pixels(xy.to(maps.dtype))  # (A, N, 2)
+    upper, corner_rows, corner_cols = _grid_constants(rows, cols, rc.dtype, rc.device)
     if padding == "border":
-        row_free = ((row >= 0) & (row <= rows - 1)).to(maps.dtype)
-        col_free = ((col >= 0) & (col <= cols - 1)).to(maps.dtype)
-        row, col = row.clamp(0.0, rows - 1.0), col.clamp(0.0, cols - 1.0)
+        free = ((rc >= 0) & (rc <= upper)).to(maps.dtype)
+        rc = torch.minimum(rc.clamp_min(0.0), upper)
     elif padding == "zeros":
-        row_free = col_free = torch.ones_like(row)
+        free = torch.ones_like(rc)
     else:
         raise ValueError(f'padding must be "border" or "zeros", got {padding!r}')
-    row0, col0 = torch.floor(row), torch.floor(col)
-    r = torch.stack([row0, row0, row0 + 1, row0 + 1])
-    c = torch.stack([col0, col0 + 1, col0, col0 + 1])
-    inside = (r >= 0) & (r <= rows - 1) & (c >= 0) & (c <= cols - 1)
-    read = torch.arange(channels, device=maps.device) if weights is None else weights.nonzero().squeeze(1)
-    # flat indices into the (B, C, H, W) layout as it is: no copy of the maps
+    base = torch.floor(rc)
+    row, col = base[..., :1] + corner_rows, base[..., 1:] + corner_cols  # (A, N, 4)
+    inside = (row >= 0) & (row <= rows - 1) & (col >= 0) & (col <= cols - 1)
+    # flat indices into the (B, C, H, W) layout as it is, no copy of the maps
     pixel = (
-        map_index[:, None] * (channels * rows * cols) + r.clamp(0, rows - 1).long() * cols + c.clamp(0, cols - 1).long()
-    )  # (4, A, N)
-    index = pixel.unsqueeze(-1) + read * (rows * cols)  # (4, A, N, C_read)
-    corner = maps.reshape(-1).index_select(0, index.flatten()).view(index.shape) * inside.unsqueeze(-1)
-    if weights is not None:
-        corner = corner @ weights[read].to(corner.dtype).unsqueeze(-1)  # (4, A, N, 1)
-    return _BilinearCorners(
-        corner,
-        (row - row0).unsqueeze(-1),
-        (col - col0).unsqueeze(-1),
-        row_free.unsqueeze(-1),
-        col_free.unsqueeze(-1),
-        bev.resolution,
+        row.clamp(0, rows - 1).long() * cols
+        + col.clamp(0, cols - 1).long()
+        + map_index.view(-1, 1, 1) * (count * rows * cols)
+    )
+    read = torch.arange(count, device=maps.device) if channels is None else channels.index
+    index = pixel.unsqueeze(-1) + read * (rows * cols)  # (A, N, 4, C')
+    corner = maps.reshape(-1).index_select(0, index.flatten()).view(index.shape)
+    if channels is not None:
+        corner = corner @ channels.weights  # (A, N, 4, 1)
+    return _BilinearCorners(corner * inside.unsqueeze(-1), rc - base, free, bev.resolution)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_constants(rows: int, cols: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """For an H x W grid: the (2,) last row and column, and the (4,) row and column offsets of a
+    cell's corners from its first, in :class:`_BilinearCorners`' order."""
+    return (
+        torch.tensor([rows - 1.0, cols - 1.0], dtype=dtype, device=device),
+        torch.tensor([0.0, 0.0, 1.0, 1.0], dtype=dtype, device=device),
+        torch.tensor([0.0, 1.0, 0.0, 1.0], dtype=dtype, device=device),
     )
 
 
@@ -301,7 +327,8 @@ def box_distance(points: Tensor, boxes: Tensor, kind: BoxDistance | str = BoxDis
     >>> box_distance(torch.tensor([[[5.0, 0.0], [0.0, 0.5], [5.0, 5.0]]]), box).squeeze(-1).tolist()
     [[3.0, -0.5, 5.0]]
     """
-    return _box_distance(points, boxes, BoxDistance(kind), gradient=False)[0]
+    distance, _ = _box_distance(_problem_last(points), _BoxFrames.of(boxes), BoxDistance(kind), gradient=False)
+    return distance.permute(2, 0, 1)
 
 
 def box_distance_gradient(
@@ -321,36 +348,86 @@ def box_distance_gradient(
     >>> (gradient.squeeze(2).double().round(decimals=6) + 0.0).tolist()
     [[[1.0, 0.0], [0.0, 1.0], [0.6, 0.8]]]
     """
-    distance, gradient = _box_distance(points, boxes, BoxDistance(kind), gradient=True)
+    distance, gradient = _box_distance(_problem_last(points), _BoxFrames.of(boxes), BoxDistance(kind), gradient=True)
     assert gradient is not None
-    return distance, gradient
+    return distance.permute(2, 0, 1), gradient.permute(3, 0, 2, 1)
 
 
-def _box_distance(points: Tensor, boxes: Tensor, kind: BoxDistance, gradient: bool) -> tuple[Tensor, Tensor | None]:
-    cos, sin = torch.cos(boxes[..., 6]).unsqueeze(1), torch.sin(boxes[..., 6]).unsqueeze(1)  # (B, 1, J)
-    dx = points[..., 0:1] - boxes[..., 0].unsqueeze(1)  # (B, N, J)
-    dy = points[..., 1:2] - boxes[..., 1].unsqueeze(1)
-    along_signed, across_signed = cos * dx + sin * dy, -sin * dx + cos * dy  # coordinates in the box frame
-    along = along_signed.abs() - 0.5 * boxes[..., 3].unsqueeze(1)
-    across = across_signed.abs() - 0.5 * boxes[..., 4].unsqueeze(1)
+def _problem_last(points: Tensor) -> Tensor:
+    """(A, N, 2) as (N, 2, A), contiguous: the problem axis last, as :func:`_box_distance` and
+    :class:`_Share` take it."""
+    return points.permute(1, 2, 0).contiguous()
+
+
+@dataclass(frozen=True)
+class _BoxFrames:
+    """Box footprints with the problem (or sample) axis last, (J, B) per parameter.
+
+    Measured against (N, 2, B) points the distances are (N, J, B), and every operand of the
+    elementwise arithmetic runs along the same contiguous innermost axis B, which torch's
+    kernels go through several times faster than a broadcast one (a box axis last would be
+    broadcast against the points, a point axis last against the boxes).
+    """
+
+    params: Tensor  # (6, J, B): centre x, centre y, cos yaw, sin yaw, half length, half width (metres)
+
+    @classmethod
+    def of(cls, boxes: Tensor) -> _BoxFrames:
+        """The frames of (B, J, 7) boxes ``(x, y, z, length, width, height, yaw)``."""
+        yaw = boxes[..., 6]
+        columns = (
+            boxes[..., 0],
+            boxes[..., 1],
+            torch.cos(yaw),
+            torch.sin(yaw),
+            0.5 * boxes[..., 3],
+            0.5 * boxes[..., 4],
+        )
+        return cls(torch.stack(columns).transpose(1, 2).contiguous())
+
+    def take(self, index: Tensor) -> _BoxFrames:
+        """The frames of samples ``index`` (A,) long."""
+        return _BoxFrames(self.params[:, :, index])
+
+    @property
+    def boxes(self) -> int:
+        """J."""
+        return int(self.params.shape[1])
+
+
+def _box_distance(
+    points: Tensor, frames: _BoxFrames, kind: BoxDistance, gradient: bool
+) -> tuple[Tensor, Tensor | None]:
+    """:func:`box_distance` with the problem axis last: (N, J, A) from (N, 2, A) points to the
+    (J, A) boxes of ``frames`` and, with ``gradient``, its (N, 2, J, A) gradient in ``(x, y)``.
+
+    Indicators are 0/1 tensors of the dtype (a ``sign``, multiplied in) rather than ``where``
+    on booleans: several times fewer nanoseconds a pair in torch's kernels, the same numbers.
+    """
+    x, y, cos, sin, half_length, half_width = frames.params
+    dx, dy = points[:, :1] - x, points[:, 1:] - y  # (N, J, A)
+    along_signed, across_signed = cos * dx + sin * dy, cos * dy - sin * dx  # coordinates in the box frame
+    along = along_signed.abs() - half_length
+    across = across_signed.abs() - half_width
     along_out, across_out = along.clamp_min(0.0), across.clamp_min(0.0)
     outside_sq = along_out**2 + across_out**2
-    outside = torch.sqrt(outside_sq.clamp_min(1e-18))  # finite gradient on the boundary
-    outside = torch.where(outside_sq > 0, outside, torch.zeros_like(outside))
+    beyond = torch.sign(outside_sq)  # 1 outside the box, 0 inside
+    root = torch.sqrt(outside_sq.clamp_min(1e-18))  # finite gradient on the boundary
+    outside = root * beyond
     distance = outside if kind is BoxDistance.unsigned else outside + torch.maximum(along, across).clamp_max(0.0)
     if not gradient:
         return distance, None
     # the gradient is alpha (cos, sin) + beta (-sin, cos): d along / d p = sign(along_signed) (cos, sin),
-    # d across / d p = sign(across_signed) (-sin, cos)
+    # d across / d p = sign(across_signed) (-sin, cos); outside weighted by each side's share of the distance
     along_sign, across_sign = torch.sign(along_signed), torch.sign(across_signed)
-    inverse = torch.where(outside_sq > 0, 1.0 / outside, torch.zeros_like(outside))
+    inverse = root.reciprocal() * beyond
     alpha, beta = along_out * along_sign * inverse, across_out * across_sign * inverse
-    if kind is BoxDistance.signed:
-        inside = outside_sq == 0
-        nearer_end = inside & (along >= across)
-        alpha = torch.where(nearer_end, along_sign, alpha)
-        beta = torch.where(inside & ~nearer_end, across_sign, beta)
-    return distance, torch.stack([alpha * cos - beta * sin, alpha * sin + beta * cos], dim=-1)
+    if kind is BoxDistance.signed:  # inside (alpha = beta = 0 so far) the nearer pair of sides, the ends on a tie
+        inside = 1.0 - beyond
+        nearer_end = inside * (torch.sign(along - across) + 1.0).clamp_max(1.0)
+        alpha = torch.addcmul(alpha, nearer_end, along_sign)  # exact: the product is 0 or +-1
+        beta = torch.addcmul(beta, inside - nearer_end, across_sign)
+    return distance, torch.stack([alpha * cos - beta * sin, alpha * sin + beta * cos], dim=1)
 
 
 class DetectionSource(str, Enum):
@@ -561,11 +638,11 @@ class _Scene:
 
     bev: BevGridSpec
     seg_probs: Tensor | None  # (B, C, H, W) class probabilities; the risk is sum_c omega_c P_c
-    class_weights: Tensor | None  # (C,) omega_c, the drivable channel's less omega_off
+    channels: _Channels | None  # omega_c of the channels to read, the drivable channel's less omega_off
     risk_offset: float  # omega_off: the off-road risk is omega_off (1 - P(drivable))
     det_map: Tensor | None  # (B, 1, H, W) heatmap (drcm_source="heatmap")
-    boxes: Tensor | None  # (B | A, J, 7)
-    box_sigma: Tensor | None  # (B | A, J) sigma_j, 0 for masked boxes
+    box_frames: _BoxFrames | None  # of J boxes per sample (B) or problem (A)
+    box_scale: Tensor | None  # (J, B | A) sqrt(sigma_j), the scale of the DRCM residuals; 0 for masked boxes
     precision_factor: (
         Tensor | None
     )  # (B, K | 1, T, 2, 2) or, per problem, (A, T, 2, 2): L with Sigma^-1 = L L^T; None for I
@@ -576,17 +653,14 @@ class _Scene:
         ``sample`` (A,) long; ``candidate`` may be None when the prior covariance is shared by
         the candidates (or absent)."""
 
-        def take(t: Tensor | None) -> Tensor | None:
-            return None if t is None else t[sample]
-
         factor = self.precision_factor
         if factor is not None:
             if factor.shape[1] > 1 and candidate is None:
                 raise ValueError("a per-candidate prior covariance needs the candidate of each problem")
             factor = factor[sample, 0 if factor.shape[1] == 1 else candidate]
-        return dataclasses.replace(
-            self, boxes=take(self.boxes), box_sigma=take(self.box_sigma), precision_factor=factor, map_index=sample
-        )
+        frames = None if self.box_frames is None else self.box_frames.take(sample)
+        scale = None if self.box_scale is None else self.box_scale[:, sample]
+        return dataclasses.replace(self, box_frames=frames, box_scale=scale, precision_factor=factor, map_index=sample)
 
 
 def _precision_factor(covariance: Tensor | None, batch: int, candidates: int, like: Tensor) -> Tensor | None:
@@ -622,7 +696,7 @@ def _prepare_scene(
     det_heatmap: Tensor | None,
     box_weights: Tensor | None,
 ) -> _Scene:
-    class_weights = det_map = sigma = factor = None
+    channels = det_map = frames = scale = factor = None
     if config.srcm:
         if seg_probs is None:
             raise ValueError("RefinementConfig.srcm needs seg_probs (B, C, H, W)")
@@ -636,7 +710,7 @@ def _prepare_scene(
         weights = list(config.class_weights)
         if config.offroad_weight != 0:  # omega_off (1 - P_drivable) = omega_off - omega_off P_drivable
             weights[config.seg_classes.index(config.drivable_class)] -= config.offroad_weight
-        class_weights = torch.tensor(weights, dtype=like.dtype, device=like.device)
+        channels = _Channels.of(torch.tensor(weights, dtype=like.dtype, device=like.device), like.dtype)
     if config.drcm and config.drcm_source is DetectionSource.heatmap:
         if det_heatmap is None or det_heatmap.dim() != 4 or det_heatmap.shape[:2] != (batch, 1):
             raise ValueError(f'drcm_source="heatmap" needs det_heatmap ({batch}, 1, H, W)')
@@ -647,22 +721,24 @@ def _prepare_scene(
         if boxes is None or boxes.dim() != 3 or boxes.shape[0] != batch or boxes.shape[-1] != 7:
             raise ValueError(f"RefinementConfig.drcm needs boxes ({batch}, J, 7)")
         boxes = boxes.to(like.dtype)
+        frames = _BoxFrames.of(boxes)
         sigma = torch.full(boxes.shape[:2], config.drcm_weight, dtype=like.dtype, device=like.device)
         if box_weights is not None:
             sigma = sigma * box_weights.to(like.dtype)
         if box_mask is not None:
             sigma = sigma * box_mask.to(like.dtype)
+        scale = sigma.sqrt().T.contiguous()
     if config.prior:
         factor = _precision_factor(prior_covariance, batch, like.shape[1], like)
     offset = config.offroad_weight if config.srcm else 0.0
     return _Scene(
         bev,
         seg_probs if config.srcm else None,
-        class_weights,
+        channels,
         offset,
         det_map,
-        boxes if config.drcm else None,
-        sigma,
+        frames,
+        scale,
         factor,
     )
 
@@ -673,137 +749,241 @@ def _residual_blocks(traj: Tensor, prior: Tensor, scene: _Scene, config: Refinem
     return _potr_blocks(traj, prior, scene, config, jacobian=False)[0]
 
 
+@dataclass(frozen=True)
+class _Share:
+    """A term's share of the normal equations of (A, T, 2) trajectories, ``J^T J`` and ``J^T r``
+    of its rows of ``J``, with the problem axis last (as :func:`_box_distance`: the
+    elementwise arithmetic on 2 x 2 blocks then runs along A rather than along axes of 2).
+
+    ``diagonals[k]`` (T - k, 2, 2, A) holds the 2 x 2 blocks ``(p, p + k)`` of ``J^T J`` at
+    ``[p]`` (those below the diagonal are their transposes); ``gradient`` (T, 2, A) is ``J^T r``
+    per waypoint. A term whose residuals each see one waypoint has the main diagonal only.
+    """
+
+    diagonals: tuple[Tensor, ...]
+    gradient: Tensor
+
+
 def _potr_blocks(
     traj: Tensor, prior: Tensor, scene: _Scene, config: RefinementConfig, jacobian: bool
-) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
-    """:func:`_residual_blocks` and, with ``jacobian``, each block's closed-form derivatives in
-    the waypoints' ``(x, y)`` (else an empty dict).
-
-    Every term but the smoothness has q residuals per waypoint that depend on that waypoint
-    only: its entry is their (A, T, q, 2) derivative in it. The smoothness block has two
-    entries: ``"curvature"``, the (A, 2 (T - 1), T, 2) Jacobian of its first half, and
-    ``"second"``, the constant (2 (T - 1), T, 2) matrix of the second differences (its second
-    half is linear in the waypoints). :func:`_normal_equations` turns them into ``J^T J`` and
-    ``J^T r``.
-    """
+) -> tuple[dict[str, Tensor], dict[str, _Share]]:
+    """:func:`_residual_blocks` and, with ``jacobian``, each term's :class:`_Share` of the normal
+    equations from its closed-form derivatives in the waypoints' ``(x, y)`` (else an empty
+    dict); :func:`_normal_equations` adds them up."""
     blocks: dict[str, Tensor] = {}
-    jacobians: dict[str, Tensor] = {}
-    a, t = traj.shape[:2]
+    shares: dict[str, _Share] = {}
+
+    def add(name: str, term: tuple[Tensor, _Share | None]) -> None:
+        blocks[name], share = term
+        if share is not None:
+            shares[name] = share
+
     if config.prior:
-        delta = traj - prior
-        factor = (
-            None if scene.precision_factor is None else scene.precision_factor.transpose(-1, -2)
-        )  # ||L^T delta||^2 = delta^T Sigma^-1 delta
-        if factor is not None:
-            delta = (factor @ delta.unsqueeze(-1)).squeeze(-1)
-        blocks["prior"] = (config.prior_weight**0.5) * delta.flatten(1)
-        if jacobian:
-            eye = torch.eye(2, dtype=traj.dtype, device=traj.device).expand(a, t, 2, 2)
-            jacobians["prior"] = (config.prior_weight**0.5) * (eye if factor is None else factor)
-    maps = []
+        add("prior", _prior_term(traj, prior, scene.precision_factor, config.prior_weight, jacobian))
     if config.srcm:
         assert scene.seg_probs is not None
-        maps.append(("srcm", scene.seg_probs, scene.class_weights, config.srcm_weight, scene.risk_offset))
+        weights = (scene.channels, config.srcm_weight, scene.risk_offset)
+        add("srcm", _map_term(traj, scene.seg_probs, weights, scene, config, jacobian))
     if config.drcm and config.drcm_source is DetectionSource.heatmap:
         assert scene.det_map is not None
-        maps.append(("drcm", scene.det_map, None, config.drcm_weight, 0.0))
-    for name, risk_map, channel_weights, weight, offset in maps:  # r = sqrt(w max(risk, 0) + eps)
-        if jacobian:
-            risk, gradient = sample_bev_gradient(
-                risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights
-            )
-        else:
-            risk = sample_bev(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channel_weights)
-        risk = risk + offset
-        r = torch.sqrt((weight * risk).clamp_min(0.0) + config.srcm_epsilon)  # (A, T, 1)
-        blocks[name] = r.squeeze(-1)
-        if jacobian:
-            slope = torch.where(risk > 0, weight / (2.0 * r), torch.zeros_like(r))
-            jacobians[name] = slope.unsqueeze(-1) * gradient
+        add("drcm", _map_term(traj, scene.det_map, (None, config.drcm_weight, 0.0), scene, config, jacobian))
     if config.drcm and config.drcm_source is DetectionSource.boxes:
-        assert scene.boxes is not None and scene.box_sigma is not None
-        dist, box_gradient = _box_distance(traj, scene.boxes, config.box_distance, gradient=jacobian)  # (A, T, J)
-        r = scene.box_sigma.sqrt().unsqueeze(1) * torch.exp(-dist / (2.0 * config.drcm_decay))
-        blocks["drcm"] = r.flatten(1)
-        if box_gradient is not None:
-            jacobians["drcm"] = (-r / (2.0 * config.drcm_decay)).unsqueeze(-1) * box_gradient
+        assert scene.box_frames is not None and scene.box_scale is not None
+        add("drcm", _box_term(traj, scene.box_frames, scene.box_scale, config, jacobian))
     if config.smooth:
-        path = torch.cat([traj.new_zeros(a, 1, 2), traj], dim=1)  # the ego origin as tau_0
-        second = path[:, 2:] - 2.0 * path[:, 1:-1] + path[:, :-2]
-        seg = path[:, 1:] - path[:, :-1]  # seg[s] = traj[s] - traj[s - 1]
-        norm = torch.sqrt((seg * seg).sum(-1, keepdim=True) + config.tangent_epsilon**2)
-        unit = seg / norm
-        kappa = unit[:, 1:] - unit[:, :-1]
-        curvature_scale, second_scale = config.curvature_weight**0.5, config.second_difference_weight**0.5
-        blocks["smooth"] = torch.cat([curvature_scale * kappa.flatten(1), second_scale * second.flatten(1)], dim=-1)
-        if jacobian:
-            jacobians["curvature"] = curvature_scale * _curvature_jacobian(seg, norm)
-            jacobians["second"] = second_scale * _second_difference_matrix(t, traj.dtype, traj.device)
-    return blocks, jacobians
+        add("smooth", _smooth_term(traj, config, jacobian))
+    return blocks, shares
 
 
-def _normal_equations(blocks: dict[str, Tensor], derivatives: dict[str, Tensor], like: Tensor) -> tuple[Tensor, Tensor]:
-    """``J^T J`` (A, 2T, 2T) and ``J^T r`` (A, 2T) at (A, T, 2) trajectories ``like`` from
-    :func:`_potr_blocks`' residuals and derivatives there, without forming ``J``: the
-    waypoint-local rows add a 2 x 2 block per waypoint on the diagonal, the smoothness rows
-    their products (the second differences' ``S^T S`` is a constant)."""
-    a, t = like.shape[:2]
-    n = 2 * t
-    if "curvature" in derivatives:
-        curvature, second = (
-            derivatives["curvature"].flatten(2),
-            derivatives["second"].flatten(1),
-        )  # (A, 2(T-1), 2T), (2(T-1), 2T)
-        r_curvature, r_second = blocks["smooth"].split(  # type: ignore[no-untyped-call]  # unannotated in torch
-            [curvature.shape[1], second.shape[0]], dim=-1
+def _prior_term(
+    traj: Tensor, prior: Tensor, factor: Tensor | None, weight: float, jacobian: bool
+) -> tuple[Tensor, _Share | None]:
+    """The Mahalanobis prior's (A, 2T) residuals ``sqrt(w) L^T (tau_i - tau~_i)`` per waypoint
+    (``Sigma_i^-1 = L L^T``, ``factor`` (A, T, 2, 2), None for ``L = I``) and, with ``jacobian``,
+    their share: ``J_i = sqrt(w) L^T`` gives the blocks ``w L L^T`` and ``sqrt(w) L r_i``."""
+    delta = traj - prior
+    if factor is not None:
+        delta = (factor.transpose(-1, -2) @ delta.unsqueeze(-1)).squeeze(-1)
+    r = (weight**0.5) * delta  # (A, T, 2)
+    if not jacobian:
+        return r.flatten(1), None
+    if factor is None:
+        a, t = traj.shape[:2]
+        eye = torch.eye(2, dtype=traj.dtype, device=traj.device)
+        return r.flatten(1), _Share(
+            ((weight * eye).view(1, 2, 2, 1).expand(t, 2, 2, a),), _problem_last(weight**0.5 * r)
         )
-        jtj = torch.baddbmm(second.T @ second, curvature.transpose(1, 2), curvature)
-        jtr = (curvature.transpose(1, 2) @ r_curvature.unsqueeze(-1)).squeeze(-1) + r_second @ second
-    else:
-        jtj, jtr = like.new_zeros(a, n, n), like.new_zeros(a, n)
-    local = [name for name in derivatives if name not in ("curvature", "second")]
-    if local:
-        d = torch.cat([derivatives[name] for name in local], dim=2)  # (A, T, Q, 2)
-        r = torch.cat([blocks[name].view(a, t, -1) for name in local], dim=2)  # (A, T, Q), waypoint-major in each block
-        jtj.view(a, t, 2, t, 2).diagonal(dim1=1, dim2=3).add_(torch.einsum("atqc,atqd->acdt", d, d))
-        jtr = jtr + torch.einsum("atqc,atq->atc", d, r).reshape(a, n)
-    return jtj, jtr
+    blocks = (weight * (factor @ factor.transpose(-1, -2))).permute(1, 2, 3, 0)
+    return r.flatten(1), _Share((blocks,), _problem_last(weight**0.5 * (factor @ r.unsqueeze(-1)).squeeze(-1)))
 
 
-def _curvature_jacobian(seg: Tensor, norm: Tensor) -> Tensor:
-    """(A, 2 (T - 1), T, 2) Jacobian of the curvature residuals ``kappa`` from their (A, T, 2)
-    segments and (A, T, 1) softened lengths.
+def _map_term(
+    traj: Tensor,
+    risk_map: Tensor,
+    weights: tuple[_Channels | None, float, float],
+    scene: _Scene,
+    config: RefinementConfig,
+    jacobian: bool,
+) -> tuple[Tensor, _Share | None]:
+    """A risk read from a map: (A, T) residuals ``sqrt(w max(risk, 0) + eps)`` with ``risk`` the
+    bilinear value of the (B, C, H, W) map's ``channels`` weighted (None: its one channel) plus
+    ``offset``, and, with ``jacobian``, their share (``weights = (channels, w, offset)``)."""
+    channels, weight, offset = weights
+    corners = _bilinear_corners(risk_map, traj, scene.bev, config.seg_padding, scene.map_index, channels)
+    risk, gradient = corners.interpolate(jacobian)  # (A, T, 1), (A, T, 1, 2)
+    weighted = (weight * (risk + offset)).clamp_min(0.0)
+    r = torch.sqrt(weighted + config.srcm_epsilon)
+    if gradient is None:
+        return r.squeeze(-1), None
+    slope = torch.sign(weighted) * (0.5 * weight) / r  # d r / d risk, 0 where the clamp holds the risk at 0
+    d = _problem_last(slope * gradient.squeeze(-2))  # (T, 2, A): the derivative of each waypoint's residual
+    return r.squeeze(-1), _Share((d.unsqueeze(2) * d.unsqueeze(1),), d * r.squeeze(-1).T.unsqueeze(1))
 
-    ``unit_s = seg_s / n_s`` with ``n_s = sqrt(|seg_s|^2 + eps^2)`` has ``d unit_s / d seg_s =
-    M_s = I / n_s - seg_s seg_s^T / n_s^3``, and ``seg_s = tau_s - tau_{s-1}``, so
-    ``kappa_i = unit_{i+1} - unit_i`` moves with ``tau_{i+1}`` by ``M_{i+1}``, with ``tau_i``
-    by ``-(M_{i+1} + M_i)`` and with ``tau_{i-1}`` by ``M_i``.
+
+#: (waypoint, box) pairs whose box distances are evaluated at once (:func:`_box_term`).
+_CHUNK_PAIRS = 20480
+
+
+def _box_term(
+    traj: Tensor, frames: _BoxFrames, scale: Tensor, config: RefinementConfig, jacobian: bool
+) -> tuple[Tensor, _Share | None]:
+    """DRCM over boxes: the (A, T J) residuals ``sqrt(sigma_j) exp(-D_j / (2 sigma))``,
+    waypoint-major, of (A, T, 2) waypoints against the (J, A) boxes of ``frames`` with scales
+    ``sqrt(sigma_j)`` (J, A), and, with ``jacobian``, their share (sums over the J boxes).
+
+    The (T, J, A) temporaries of the distances are formed for :data:`_CHUNK_PAIRS` pairs at a
+    time (160 kB each): in a core's L2 cache, and small enough for malloc to reuse their
+    memory. At the bench case's 1280 problems x 8 waypoints x 20 boxes at once (1.6 MB each)
+    the page faults of freshly mapped memory cost more than the arithmetic on it.
     """
-    a, t, _ = seg.shape
-    m = (
-        torch.eye(2, dtype=seg.dtype, device=seg.device) / norm.unsqueeze(-1)
-        - seg.unsqueeze(-1) * seg.unsqueeze(-2) / norm.unsqueeze(-1) ** 3
-    )
-    m = m.transpose(0, 1)  # (T, A, 2, 2): indexing below puts the waypoint axis first
-    jac = seg.new_zeros(a, t - 1, 2, t, 2)
-    i = torch.arange(t - 1, device=seg.device)
-    jac[:, i, :, i + 1] = m[1:]
-    jac[:, i, :, i] = -(m[1:] + m[:-1])
-    jac[:, i[1:], :, i[1:] - 1] = m[1:-1]
-    return jac.view(a, 2 * (t - 1), t, 2)
+    a, t = traj.shape[:2]
+    points = _problem_last(traj)  # (T, 2, A)
+    step = max(1, _CHUNK_PAIRS // (t * max(frames.boxes, 1)))
+    parts = [
+        _box_chunk(points[..., rows], _BoxFrames(frames.params[..., rows]), scale[:, rows], config, jacobian)
+        for rows in (slice(start, start + step) for start in range(0, max(a, 1), step))
+    ]
+    if len(parts) == 1:
+        residuals, blocks, jtr = parts[0]
+    else:
+        residuals, blocks, jtr = (torch.cat(outputs, dim=dim) for outputs, dim in zip(zip(*parts), (0, -1, -1)))
+    return residuals, _Share((blocks,), jtr) if jacobian else None
+
+
+def _box_chunk(
+    points: Tensor, frames: _BoxFrames, scale: Tensor, config: RefinementConfig, jacobian: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`_box_term` of (T, 2, A) points: the (A, T J) residuals and, with ``jacobian``, the
+    (T, 2, 2, A) blocks and the (T, 2, A) ``J^T r`` of its share (else empty tensors)."""
+    dist, gradient = _box_distance(points, frames, config.box_distance, gradient=jacobian)  # (T, J, A)
+    r = scale * torch.exp(dist / (-2.0 * config.drcm_decay))  # (-a) / b = a / (-b) in floating point
+    residuals = r.permute(2, 0, 1).reshape(r.shape[-1], -1)
+    if gradient is None:
+        empty = r.new_empty(0)
+        return residuals, empty, empty
+    d = (r / (-2.0 * config.drcm_decay)).unsqueeze(1) * gradient  # (T, 2, J, A) d r / d (x, y)
+    blocks = (d.unsqueeze(2) * d.unsqueeze(1)).sum(-2)  # (T, 2, 2, A): sum over the boxes of d d^T
+    return residuals, blocks, (d * r.unsqueeze(1)).sum(-2)
+
+
+def _smooth_term(traj: Tensor, config: RefinementConfig, jacobian: bool) -> tuple[Tensor, _Share | None]:
+    """The smoothness residuals (A, 4 (T - 1)) of (A, T, 2) trajectories: curvature ``kappa_i``,
+    then the second differences, with the origin prepended as ``tau_0``; with ``jacobian``
+    their share, three block diagonals.
+
+    With ``seg = E tau`` (``seg_s = tau_s - tau_{s-1}``), the unit tangents ``u_s = seg_s / n_s``,
+    ``n_s = sqrt(|seg_s|^2 + eps^2)``, and the forward difference ``Delta``, the residuals are
+    ``r_k = c_k Delta u`` and ``r_s = c_s Delta seg`` (``c = sqrt(weight)``). ``d u_s / d seg_s
+    = M_s = (I - u_s u_s^T) / n_s`` (symmetric), so ``J = [c_k Delta M; c_s Delta] E``, ``J^T J
+    = E^T Y E`` with ``Y = c_k^2 M G M + c_s^2 G`` block tridiagonal (``G = Delta^T Delta``), and
+    ``J^T r = E^T (c_k M Delta^T r_k + c_s Delta^T r_s)``. Computed with the problem axis last.
+    """
+    a, t = traj.shape[:2]
+    path = _problem_last(traj)  # (T, 2, A)
+    seg = torch.diff(path, dim=0, prepend=path.new_zeros(1, 2, a))  # the ego origin before tau_0
+    norm = torch.sqrt((seg * seg).sum(1, keepdim=True) + config.tangent_epsilon**2)  # (T, 1, A)
+    unit = seg / norm
+    curvature_scale, second_scale = config.curvature_weight**0.5, config.second_difference_weight**0.5
+    r_curvature = curvature_scale * (unit[1:] - unit[:-1])  # (T - 1, 2, A)
+    r_second = second_scale * (seg[1:] - seg[:-1])
+    residuals = torch.cat([r_curvature.permute(2, 0, 1).flatten(1), r_second.permute(2, 0, 1).flatten(1)], dim=-1)
+    if not jacobian:
+        return residuals, None
+    eye = torch.eye(2, dtype=traj.dtype, device=traj.device).view(2, 2, 1)
+    # c_k M_s; Y's blocks G_ss (c_k^2 M_s M_s + c_s^2 I) on the diagonal and -(c_k^2 M_s M_{s+1} + c_s^2 I)
+    # right of it, the latter padded by a zero block to T
+    m = (eye - unit.unsqueeze(2) * unit.unsqueeze(1)) * (curvature_scale / norm).unsqueeze(1)  # (T, 2, 2, A)
+    second_eye = config.second_difference_weight * eye
+    same = _difference_gram_diagonal(t, traj.dtype, traj.device) * (_block_products(m, m) + second_eye)
+    right = _next(-(_block_products(m[:-1], m[1:]) + second_eye), drop=0)
+    # (E^T Y E)_{p,q} = Y_{p,q} - Y_{p+1,q} - Y_{p,q+1} + Y_{p+1,q+1}
+    same_next, right_next = _next(same), _next(right)
+    main = same + same_next - right - right.transpose(1, 2)
+    first = (right - same_next + right_next)[: t - 1]
+    second = -right_next[: max(t - 2, 0)]
+    back = _times_delta_transpose(torch.stack([r_curvature, second_scale * r_second]))  # (2, T, 2, A)
+    y_back = (m * back[0].unsqueeze(1)).sum(2) + back[1]  # c_k M Delta^T r_k + c_s Delta^T r_s
+    return residuals, _Share((main, first, second), y_back - _next(y_back))
+
+
+def _block_products(left: Tensor, right: Tensor) -> Tensor:
+    """(T, 2, 2, A) products ``left @ right`` of the 2 x 2 blocks of (T, 2, 2, A) tensors."""
+    return (left.unsqueeze(3) * right.unsqueeze(1)).sum(2)
+
+
+def _next(x: Tensor, drop: int = 1) -> Tensor:
+    """``x_{p+1}`` along the waypoint axis 0 of (T', ...) ``x``, a zero block after the last;
+    ``drop=0`` pads (T - 1, ...) to (T, ...) as it is."""
+    pad = [0, 0] * (x.dim() - 1) + [0, 1]
+    return torch.nn.functional.pad(x[drop:], pad)
+
+
+def _times_delta_transpose(r: Tensor) -> Tensor:
+    """``Delta^T r`` of (..., T - 1, 2, A) differences: (..., T, 2, A), ``r_{s-1} - r_s`` (0 outside)."""
+    return torch.nn.functional.pad(r, (0, 0, 0, 0, 1, 0)) - torch.nn.functional.pad(r, (0, 0, 0, 0, 0, 1))
 
 
 @functools.lru_cache(maxsize=8)
-def _second_difference_matrix(t: int, dtype: torch.dtype, device: torch.device) -> Tensor:
-    """(2 (T - 1), T, 2) the linear map from T waypoints to the second differences
-    ``tau_{i+1} - 2 tau_i + tau_{i-1}`` (``tau_0`` the fixed origin), per coordinate."""
-    ones = torch.ones(t - 1, dtype=dtype, device=device)
-    band = (
-        torch.diag(ones, 1)[: t - 1]
-        - 2.0 * torch.eye(t, dtype=dtype, device=device)[: t - 1]
-        + torch.diag(ones, -1)[: t - 1]
-    )
-    return torch.einsum("is,cd->icsd", band, torch.eye(2, dtype=dtype, device=device)).reshape(2 * (t - 1), t, 2)
+def _difference_gram_diagonal(t: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """(T, 1, 1, 1) the diagonal of ``G = Delta^T Delta`` for T waypoints: how many of the T - 1
+    differences each waypoint takes part in."""
+    count = torch.arange(t, device=device)
+    return ((count > 0).to(dtype) + (count < t - 1).to(dtype)).view(t, 1, 1, 1)
+
+
+def _normal_equations(blocks: dict[str, Tensor], shares: dict[str, _Share], like: Tensor) -> tuple[Tensor, Tensor]:
+    """``J^T J`` (A, 2T, 2T) and ``J^T r`` (A, 2T) at (A, T, 2) trajectories ``like``: the sum
+    of :func:`_potr_blocks`' shares, without forming ``J`` (``blocks``, the residuals, are in
+    the shares already). The block diagonals are written with one ``index_copy_`` (2 x 2 blocks
+    copied one by one into strided diagonal views cost twice as much)."""
+    a, t = like.shape[:2]
+    width = max((len(share.diagonals) for share in shares.values()), default=0)
+    diagonals = []
+    for k in range(width):
+        parts = [share.diagonals[k] for share in shares.values() if len(share.diagonals) > k]
+        diagonals.append(torch.stack(parts).sum(0).flatten(0, 2))  # (4 (T - k), A)
+    jtj = like.new_zeros(4 * t * t, a)
+    if diagonals:
+        jtj.index_copy_(0, _band_positions(t, width, like.device), torch.cat(diagonals + diagonals[1:]))
+    jtr = torch.stack([share.gradient for share in shares.values()]).sum(0) if shares else like.new_zeros(t, 2, a)
+    return jtj.T.reshape(a, 2 * t, 2 * t).contiguous(), jtr.permute(2, 0, 1).reshape(a, 2 * t)
+
+
+@functools.lru_cache(maxsize=8)
+def _band_positions(t: int, width: int, device: torch.device) -> Tensor:
+    """Flat positions in a (2T, 2T) matrix of 2 x 2 blocks: those of the block diagonals
+    ``k = 0 .. width - 1`` (blocks ``(p, p + k)``, entries ``(p, c, d)`` in row-major order), then
+    the transposed places below the diagonal of the same entries for ``k = 1 .. width - 1``."""
+    n = 2 * t
+    upper, lower = [], []
+    for k in range(width):
+        for p in range(t - k):
+            for c in range(2):
+                for d in range(2):
+                    upper.append((2 * p + c) * n + 2 * (p + k) + d)
+                    if k:
+                        lower.append((2 * (p + k) + d) * n + 2 * p + c)
+    return torch.tensor(upper + lower, device=device)
 
 
 def _candidate_blocks(
@@ -1085,8 +1265,8 @@ def refine_candidates(
 
         def normal_equations(x: Tensor, index: Tensor) -> tuple[Tensor, Tensor, Tensor]:
             traj = x.view(-1, t, 2)
-            blocks, derivatives = _potr_blocks(traj, anchors[index], scene_of(index), config, jacobian=True)
-            return (torch.cat(list(blocks.values()), dim=-1), *_normal_equations(blocks, derivatives, traj))
+            blocks, shares = _potr_blocks(traj, anchors[index], scene_of(index), config, jacobian=True)
+            return (torch.cat(list(blocks.values()), dim=-1), *_normal_equations(blocks, shares, traj))
 
     elif config.jacobian is RefinementJacobian.banded_finite_difference:
         local_config = dataclasses.replace(config, smooth=False)

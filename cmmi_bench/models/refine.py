@@ -297,6 +297,7 @@ def _bilinear_corners(
 
 
 @functools.lru_cache(maxsize=8)
+@torch.inference_mode(False)  # cached for good: an inference tensor (made in LM) could not join autograd
 def _grid_constants(rows: int, cols: int, dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
     """For an H x W grid: the (2,) last row and column, and the (4,) row and column offsets of a
     cell's corners from its first, in :class:`_BilinearCorners`' order."""
@@ -369,20 +370,15 @@ class _BoxFrames:
     broadcast against the points, a point axis last against the boxes).
     """
 
-    params: Tensor  # (6, J, B): centre x, centre y, cos yaw, sin yaw, half length, half width (metres)
+    # (8, J, B): centre (x, y); the rotation R[c, k] from box axis k (along, across) to ego axis c,
+    # row-major; half length, half width (metres)
+    params: Tensor
 
     @classmethod
     def of(cls, boxes: Tensor) -> _BoxFrames:
         """The frames of (B, J, 7) boxes ``(x, y, z, length, width, height, yaw)``."""
-        yaw = boxes[..., 6]
-        columns = (
-            boxes[..., 0],
-            boxes[..., 1],
-            torch.cos(yaw),
-            torch.sin(yaw),
-            0.5 * boxes[..., 3],
-            0.5 * boxes[..., 4],
-        )
+        cos, sin = torch.cos(boxes[..., 6]), torch.sin(boxes[..., 6])
+        columns = (boxes[..., 0], boxes[..., 1], cos, -sin, sin, cos, 0.5 * boxes[..., 3], 0.5 * boxes[..., 4])
         return cls(torch.stack(columns).transpose(1, 2).contiguous())
 
     def take(self, index: Tensor) -> _BoxFrames:
@@ -394,6 +390,21 @@ class _BoxFrames:
         """J."""
         return int(self.params.shape[1])
 
+    @property
+    def centre(self) -> Tensor:
+        """(2, J, B)."""
+        return self.params[:2]
+
+    @property
+    def rotation(self) -> Tensor:
+        """(2, 2, J, B), ``R[c, k]``."""
+        return self.params[2:6].unflatten(0, (2, 2))
+
+    @property
+    def half(self) -> Tensor:
+        """(2, J, B)."""
+        return self.params[6:]
+
 
 def _box_distance(
     points: Tensor, frames: _BoxFrames, kind: BoxDistance, gradient: bool
@@ -401,33 +412,31 @@ def _box_distance(
     """:func:`box_distance` with the problem axis last: (N, J, A) from (N, 2, A) points to the
     (J, A) boxes of ``frames`` and, with ``gradient``, its (N, 2, J, A) gradient in ``(x, y)``.
 
-    Indicators are 0/1 tensors of the dtype (a ``sign``, multiplied in) rather than ``where``
-    on booleans: several times fewer nanoseconds a pair in torch's kernels, the same numbers.
+    The box-frame coordinates along and across each box are one (N, 2, J, A) tensor, and
+    indicators are 0/1 tensors of the dtype (a ``sign``, multiplied in) rather than ``where``
+    on booleans: fewer and cheaper passes over the pairs in torch's kernels, the same numbers.
     """
-    x, y, cos, sin, half_length, half_width = frames.params
-    dx, dy = points[:, :1] - x, points[:, 1:] - y  # (N, J, A)
-    along_signed, across_signed = cos * dx + sin * dy, cos * dy - sin * dx  # coordinates in the box frame
-    along = along_signed.abs() - half_length
-    across = across_signed.abs() - half_width
-    along_out, across_out = along.clamp_min(0.0), across.clamp_min(0.0)
-    outside_sq = along_out**2 + across_out**2
+    rotation = frames.rotation
+    offset = points.unsqueeze(2) - frames.centre  # (N, 2, J, A): exactly 0 at a centre, on both medial axes
+    local = offset[:, :1] * rotation[0] + offset[:, 1:] * rotation[1]  # (N, 2, J, A): along, across each box
+    excess = local.abs() - frames.half  # > 0 beyond that pair of sides
+    out = excess.clamp_min(0.0)
+    outside_sq = (out * out).sum(1)
     beyond = torch.sign(outside_sq)  # 1 outside the box, 0 inside
     root = torch.sqrt(outside_sq.clamp_min(1e-18))  # finite gradient on the boundary
     outside = root * beyond
-    distance = outside if kind is BoxDistance.unsigned else outside + torch.maximum(along, across).clamp_max(0.0)
+    distance = outside if kind is BoxDistance.unsigned else outside + excess.amax(1).clamp_max(0.0)
     if not gradient:
         return distance, None
-    # the gradient is alpha (cos, sin) + beta (-sin, cos): d along / d p = sign(along_signed) (cos, sin),
-    # d across / d p = sign(across_signed) (-sin, cos); outside weighted by each side's share of the distance
-    along_sign, across_sign = torch.sign(along_signed), torch.sign(across_signed)
-    inverse = root.reciprocal() * beyond
-    alpha, beta = along_out * along_sign * inverse, across_out * across_sign * inverse
-    if kind is BoxDistance.signed:  # inside (alpha = beta = 0 so far) the nearer pair of sides, the ends on a tie
+    # in the box frame d along / d p = sign(along) and d across / d p = sign(across), outside weighted by
+    # each side's share of the distance
+    sign = torch.sign(local)
+    unit = out * sign * (root.reciprocal() * beyond).unsqueeze(1)
+    if kind is BoxDistance.signed:  # inside (unit = 0 so far) the nearer pair of sides, the ends on a tie
         inside = 1.0 - beyond
-        nearer_end = inside * (torch.sign(along - across) + 1.0).clamp_max(1.0)
-        alpha = torch.addcmul(alpha, nearer_end, along_sign)  # exact: the product is 0 or +-1
-        beta = torch.addcmul(beta, inside - nearer_end, across_sign)
-    return distance, torch.stack([alpha * cos - beta * sin, alpha * sin + beta * cos], dim=1)
+        nearer_end = inside * (torch.sign(excess[:, 0] - excess[:, 1]) + 1.0).clamp_max(1.0)
+        unit = torch.addcmul(unit, torch.stack([nearer_end, inside - nearer_end], dim=1), sign)  # exact: 0 or +-1
+    return distance, unit[:, :1] * rotation[:, 0] + unit[:, 1:] * rotation[:, 1]  # R unit, back to (x, y)
 
 
 class DetectionSource(str, Enum):
@@ -944,6 +953,7 @@ def _times_delta_transpose(r: Tensor) -> Tensor:
 
 
 @functools.lru_cache(maxsize=8)
+@torch.inference_mode(False)  # cached for good: an inference tensor (made in LM) could not join autograd
 def _difference_gram_diagonal(t: int, dtype: torch.dtype, device: torch.device) -> Tensor:
     """(T, 1, 1, 1) the diagonal of ``G = Delta^T Delta`` for T waypoints: how many of the T - 1
     differences each waypoint takes part in."""
@@ -961,15 +971,17 @@ def _normal_equations(blocks: dict[str, Tensor], shares: dict[str, _Share], like
     diagonals = []
     for k in range(width):
         parts = [share.diagonals[k] for share in shares.values() if len(share.diagonals) > k]
-        diagonals.append(torch.stack(parts).sum(0).flatten(0, 2))  # (4 (T - k), A)
+        diagonals.append(sum(parts[1:], parts[0]).flatten(0, 2))  # (4 (T - k), A)
     jtj = like.new_zeros(4 * t * t, a)
     if diagonals:
         jtj.index_copy_(0, _band_positions(t, width, like.device), torch.cat(diagonals + diagonals[1:]))
-    jtr = torch.stack([share.gradient for share in shares.values()]).sum(0) if shares else like.new_zeros(t, 2, a)
+    gradients = [share.gradient for share in shares.values()]
+    jtr = sum(gradients[1:], gradients[0]) if gradients else like.new_zeros(t, 2, a)
     return jtj.T.reshape(a, 2 * t, 2 * t).contiguous(), jtr.permute(2, 0, 1).reshape(a, 2 * t)
 
 
 @functools.lru_cache(maxsize=8)
+@torch.inference_mode(False)  # cached for good: an inference tensor (made in LM) could not join autograd
 def _band_positions(t: int, width: int, device: torch.device) -> Tensor:
     """Flat positions in a (2T, 2T) matrix of 2 x 2 blocks: those of the block diagonals
     ``k = 0 .. width - 1`` (blocks ``(p, p + k)``, entries ``(p, c, d)`` in row-major order), then

@@ -183,3 +183,12 @@ def test_potr_on_a_kinked_risk_field_is_no_worse_than_scipy() -> None:
     reference = _scipy_costs(residuals, x0.numpy(), "lm")
     assert bool((ours.cost.numpy() <= reference * (1 + 1e-6)).all())
     np.testing.assert_allclose(ours.cost.numpy(), reference, rtol=1e-4)  # the same minima, up to the kinks
+
+
+def test_the_solution_takes_part_in_autograd() -> None:
+    """The loop runs in inference mode; what it hands back is ordinary tensors all the same."""
+    x0 = torch.tensor([[-1.2, 1.0]], dtype=torch.float64)
+    out = levenberg_marquardt(lambda x: torch.stack([10 * (x[:, 1] - x[:, 0] ** 2), 1 - x[:, 0]], dim=-1), x0)
+    weight = torch.ones(2, dtype=torch.float64, requires_grad=True)
+    (out.x * weight).sum().backward()  # an inference tensor cannot be saved for backward
+    assert weight.grad is not None and not any(t.is_inference() for t in (out.x, out.cost, out.iterations))

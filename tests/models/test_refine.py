@@ -17,6 +17,9 @@ from cmmi_bench.models.refine import (
     CMMI_SEG_CLASSES,
     BevGridSpec,
     RefinementConfig,
+    _band_positions,
+    _difference_gram_diagonal,
+    _grid_constants,
     _normal_equations,
     _potr_blocks,
     _prepare_scene,
@@ -468,3 +471,16 @@ def test_the_model_config_sets_potr_term_weights():
         return float((padded[..., 2:, :] - 2 * padded[..., 1:-1, :] + padded[..., :-2, :]).norm(dim=-1).sum())
 
     assert roughness(5.0) < 0.5 * roughness(0.1)
+
+
+def test_costs_are_differentiable_after_a_refinement() -> None:
+    """LM evaluates POTR in inference mode: the constant tensors cached meanwhile must still take
+    part in autograd afterwards (an inference tensor cannot be saved for backward)."""
+    for cached in (_grid_constants, _difference_gram_diagonal, _band_positions):
+        cached.cache_clear()  # made afresh inside the refinement below
+    seg, boxes, mask, cands = _scene(seed=3)
+    config = RefinementConfig()
+    refine_candidates(cands, None, seg, boxes, mask, BEV, config)
+    traj = cands.clone().requires_grad_(True)
+    potr_cost(traj, cands + 0.2, seg, boxes, mask, BEV, config).total.sum().backward()
+    assert traj.grad is not None and bool(torch.isfinite(traj.grad).all()) and float(traj.grad.abs().sum()) > 0

@@ -398,7 +398,7 @@ class _BoxFrames:
     @property
     def rotation(self) -> Tensor:
         """(2, 2, J, B), ``R[c, k]``."""
-        return self.params[2:6].unflatten(0, (2, 2))
+        return self.params[2:6].view(2, 2, *self.params.shape[1:])
 
     @property
     def half(self) -> Tensor:
@@ -861,9 +861,10 @@ def _box_term(
     ``sqrt(sigma_j)`` (J, A), and, with ``jacobian``, their share (sums over the J boxes).
 
     The (T, J, A) temporaries of the distances are formed for :data:`_CHUNK_PAIRS` pairs at a
-    time (160 kB each): in a core's L2 cache, and small enough for malloc to reuse their
-    memory. At the bench case's 1280 problems x 8 waypoints x 20 boxes at once (1.6 MB each)
-    the page faults of freshly mapped memory cost more than the arithmetic on it.
+    time (160 kB each, twice that with the coordinate axis): in a core's L2 cache, and small
+    enough for malloc to reuse their memory. The bench case's 1280 problems x 8 waypoints x 20
+    boxes at once (1.6 MB a temporary) take freshly mapped pages instead: 47 000 page faults a
+    refinement rather than 4 000, and 1.7 times the time.
     """
     a, t = traj.shape[:2]
     points = _problem_last(traj)  # (T, 2, A)

@@ -315,9 +315,7 @@ def _solve(
         accept = going & solved & torch.isfinite(cost_trial) & (cost_trial < cost_a)
         # MINPACK's rule: the actual and the predicted (linear model) reductions are both small,
         # so a step that gained little only because the model was poor does not end the problem
-        # delta^T J^T J delta elementwise: a batched matmul of P tiny matrices costs more per matrix than the sums
-        curvature = ((jtj * delta.unsqueeze(-2)).sum(-1) * delta).sum(-1)
-        predicted = -((grad * delta).sum(-1) + 0.5 * curvature)
+        predicted = -((grad * delta).sum(-1) + 0.5 * (delta.unsqueeze(-2) @ jtj @ delta.unsqueeze(-1)).view(-1))
         small = accept & (cost_a - cost_trial <= ftol * cost_a) & (predicted <= ftol * cost_a)
         lam_a = torch.where(
             accept,

@@ -11,14 +11,13 @@ Rules reproduced (av2-api 0.3.x, ``DetectionCfg`` defaults)
 * Detections of a group are ranked by descending score. Ties inside a group follow the order
   av2's ``np.argsort(-scores)`` gives them under numpy 1.26 (av2-api 0.3.x's numpy); everywhere
   else ties keep the input order after a stable sort by (log_id, timestamp_ns, category). That
-  default sort is not stable and its order of equal keys depends on the CPU: without AVX-512,
-  numpy 1.26 runs its scalar introsort, which :func:`numpy_introsort_argsort` reproduces
-  exactly (numpy 2.x would take an AVX2 path that orders ties otherwise: AP off in the 3rd
-  decimal, measured on an AMD EPYC); with AVX-512 both numpy versions use x86-simd-sort, and
-  numpy's own default sort is taken, which orders ties alike in groups of up to 64 detections
-  but not always in larger ones, so tied scores inside a group that large can make a true
-  positive change places with an equally scored detection (same AP, an ATE/ASE/AOE off in the
-  6th decimal, measured).
+  default sort is not stable and its order of equal keys depends on the CPU. numpy 2.x orders
+  ties otherwise (without AVX-512 its AVX2 sort: AP off in the 3rd decimal; with AVX-512 in
+  groups of more than 64: ATE/ASE/AOE off in the 6th; measured on an AMD EPYC), so both of
+  numpy 1.26's paths are reproduced exactly, for groups of any size: without AVX-512 its scalar
+  introsort (:func:`numpy_introsort_argsort`), with it (numpy's ``AVX512_SKX`` feature group,
+  outside Windows) the x86-simd-sort argsort it vendors
+  (:func:`~cmmi_bench.metrics.x86_simd_argsort.numpy126_avx512_argsort`).
 * A box is evaluated when its centre's 3-D norm in the ego frame is strictly below
   ``max_range_m``; detections also only while at most ``max_dts_per_category`` in-range
   detections of the group rank at or above them; ground truth also needs
@@ -67,6 +66,7 @@ Examples
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
@@ -79,6 +79,7 @@ from numpy.typing import NDArray
 
 from cmmi_bench.core.errors import InputError
 from cmmi_bench.core.geometry import quaternion_to_matrix
+from cmmi_bench.metrics.x86_simd_argsort import numpy126_avx512_argsort
 
 #: The decimals av2 rounds its summary table to.
 NUM_DECIMALS = 3
@@ -380,8 +381,14 @@ def _group_bounds(group: np.ndarray, num_groups: int) -> tuple[np.ndarray, np.nd
 
 #: numpy's ``SMALL_QUICKSORT``: partitions this short or shorter are insertion-sorted.
 _SMALL_QUICKSORT = 15
-#: Whether numpy's sorts take their AVX-512 (x86-simd-sort) path on this CPU, as numpy 1.26's argsort does there.
-_HAS_AVX512_SKX = bool((getattr(np, "_core", None) or np.core)._multiarray_umath.__cpu_features__.get("AVX512_SKX"))
+#: Whether numpy 1.26's float64 argsort takes its x86-simd-sort path here: its dispatch needs the
+#: ``AVX512_SKX`` feature group, 64-bit indices, and a build by neither MSVC nor Cygwin (Windows
+#: wheels sort without it).
+_NUMPY126_ARGSORT_IS_SIMD = (
+    bool((getattr(np, "_core", None) or np.core)._multiarray_umath.__cpu_features__.get("AVX512_SKX"))
+    and np.dtype(np.intp).itemsize == 8
+    and sys.platform not in ("win32", "cygwin")
+)
 
 
 def numpy_introsort_argsort(keys: np.ndarray) -> np.ndarray:
@@ -472,8 +479,8 @@ def _numpy_heapsort(v: list[float], order: list[int], start: int, n: int) -> Non
 
 def _reference_tie_order(keys: np.ndarray) -> np.ndarray:
     """``np.argsort(keys)`` as av2's numpy 1.26 computes it on this CPU (see the module notes)."""
-    if _HAS_AVX512_SKX:
-        return np.argsort(keys)
+    if _NUMPY126_ARGSORT_IS_SIMD:
+        return numpy126_avx512_argsort(keys)
     return numpy_introsort_argsort(keys)
 
 

@@ -29,6 +29,7 @@ from cmmi_bench.core.metric_report import read_report
 from cmmi_bench.core.predictions import PredictedBox, Prediction, RunInfo, write_run
 from cmmi_bench.core.store import Dataset
 from cmmi_bench.metrics import av2_detection as av2
+from cmmi_bench.metrics import x86_simd_argsort as x86
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 sys.path.insert(0, str(TOOLS))
@@ -172,20 +173,121 @@ def test_tied_scores_in_groups_of_up_to_64_are_ordered_as_av2s_numpy_orders_them
         assert order == expected
 
 
+def _large_tie_cases() -> list[list[float]]:
+    """Groups of 65 to 5,000 scores where the AVX-512 argsort's every path decides the order of ties.
+
+    Few levels, quantised scores (sorted, reversed and not), all equal, and nearly all equal to
+    the lowest or highest key (the pivot is then that key again and again, so the quicksort's
+    recursion budget runs out and ``std::sort`` finishes); sizes around the network (64) and
+    unrolled-partition (256) thresholds and up to 5,000.
+    """
+    rng = np.random.default_rng(1)
+    sizes = [65, 72, 255, 256, 257, 288, 289, 1024, 5000, *rng.integers(65, 5001, 12).tolist()]
+    cases = []
+    for n in sizes:
+        quantised = np.round(rng.random(n) / 0.2) * 0.2
+        rare = rng.random(n) < 0.08
+        for keys in (
+            rng.integers(0, 3, n),
+            quantised,
+            np.sort(quantised),
+            np.sort(quantised)[::-1],
+            np.zeros(n),
+            rare.astype(float),
+            (~rare).astype(float),
+        ):
+            cases.append((-np.asarray(keys, dtype=float)).tolist())
+    return cases
+
+
 @pytest.mark.parity
-@pytest.mark.xfail(
-    av2._HAS_AVX512_SKX,
-    reason="known gap (metrics/av2_detection.py notes): with AVX-512, numpy 2.x's x86-simd-sort orders ties in arrays "
-    "of more than 64 unlike av2's numpy 1.26 (same AP; ATE/ASE/AOE can move in the 6th decimal)",
-    strict=True,
-)
 def test_tied_scores_in_larger_groups_are_ordered_as_av2s_numpy_orders_them_on_this_cpu(tmp_path: Path) -> None:
-    """As above for groups of 65 to 699: exact without AVX-512; on AVX-512 CPUs a strict expected
-    failure, so that closing the gap shows."""
-    cases = _tied_cases(range(65, 700), 15)
+    """As above for groups of 65 to 5,000: with AVX-512 the x86-simd-sort port, without the introsort."""
+    cases = _tied_cases(range(65, 700), 15) + _large_tie_cases()
     theirs = _av2_orders(tmp_path, cases)
-    assert sum(len(set(c)) < len(c) for c in cases) > 40
+    assert sum(len(set(c)) < len(c) for c in cases) > 150
     assert [av2._reference_tie_order(np.array(c)).tolist() for c in cases] == theirs["quicksort"]
+
+
+def _std_sort_killer(n: int) -> list[float]:
+    """Keys (n,) on which libstdc++'s ``std::sort`` falls back to its heapsort, the last one NaN.
+
+    McIlroy's adversary ("A killer adversary for quicksort", 1999) run against our port of
+    ``std::sort``: keys stay undecided ("gas", above every decided one) until a comparison of
+    two undecided ones decides the one that is not the pivot candidate, as the next key above
+    those decided before. Replaying the decided keys repeats every comparison, so they drive the
+    sort as deep as the adversary did. The last key is fixed above all others: numpy 1.26 on
+    AVX-512 hands an array with a NaN to ``std::sort`` with NaN ordered last.
+    """
+    gas = float(n)
+    key = [gas] * (n - 1) + [float("inf")]
+    state = {"decided": 0, "candidate": -1}
+
+    class Lazy:
+        def __init__(self, i: int) -> None:
+            self.i = i
+
+        def __lt__(self, other: Lazy) -> bool:
+            a, b = self.i, other.i
+            if key[a] == gas and key[b] == gas:
+                key[a if a == state["candidate"] else b] = float(state["decided"])
+                state["decided"] += 1
+            if key[a] == gas:
+                state["candidate"] = a
+            elif key[b] == gas:
+                state["candidate"] = b
+            return key[a] < key[b]
+
+    x86._std_sort([Lazy(i) for i in range(n)], list(range(n)), 0, n)
+    return key[:-1] + [float("nan")]
+
+
+@pytest.mark.parity
+@pytest.mark.skipif(
+    not av2._NUMPY126_ARGSORT_IS_SIMD,
+    reason="numpy 1.26 sorts with x86-simd-sort only on AVX-512 CPUs (AVX512_SKX): no reference for the port here",
+)
+def test_avx512_argsort_port_gives_numpy_126s_order_on_every_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``numpy126_avx512_argsort`` against numpy 1.26's own ``np.argsort`` on this AVX-512 CPU,
+    on the tied cases above and on arrays with NaN (all of which numpy hands to ``std::sort``),
+    some built to drive that ``std::sort`` into its heapsort; every path of the port is taken."""
+    rng = np.random.default_rng(2)
+    with_nan = [_std_sort_killer(n) for n in (40, 257, 3001)]
+    for n in (2, 9, 300, 2000):
+        keys = np.round(rng.standard_normal(n), 1)
+        keys[rng.random(n) < 0.1] = np.nan
+        with_nan.append(keys.tolist())
+    cases = _tied_cases(range(1, 700), 8) + _large_tie_cases() + with_nan
+    theirs = _av2_orders(tmp_path, cases)["quicksort"]
+
+    calls: dict[str, list[int]] = {}
+    for name in ("_network_sort", "_partition", "_std_sort", "_heap_sort"):
+
+        def counted(*args, _name=name, _original=getattr(x86, name)):  # records its last argument
+            calls.setdefault(_name, []).append(args[-1])
+            return _original(*args)
+
+        monkeypatch.setattr(x86, name, counted)
+    ours = [x86.numpy126_avx512_argsort(np.array(c)).tolist() for c in cases]
+    assert ours == theirs
+    assert {min(r for r in (1, 2, 4, 8) if 8 * r >= size) for size in calls["_network_sort"]} == {1, 2, 4, 8}
+    assert set(calls["_partition"]) == {1, x86._UNROLL}  # 8 and 32 lanes a step
+    assert len(calls["_std_sort"]) > len(with_nan)  # also where the quicksort's budget ran out
+    assert len(calls["_heap_sort"]) >= 3  # std::sort's own fallback
+
+
+def test_avx512_argsort_port_sorts() -> None:
+    """On any CPU: the port's indices are a permutation that sorts the keys, NaN last."""
+    rng = np.random.default_rng(3)
+    for keys in [np.array(c) for c in _large_tie_cases()[::5]] + [
+        np.where(rng.random(500) < 0.1, np.nan, rng.random(500))
+    ]:
+        order = x86.numpy126_avx512_argsort(keys)
+        assert sorted(order.tolist()) == list(range(len(keys)))
+        finite = keys[order][~np.isnan(keys[order])]
+        assert np.all(np.diff(finite) >= 0) and np.isnan(keys[order][len(finite) :]).all()
 
 
 def test_pillow_fill_and_roi_raster_match_av2(real_data: Path, tmp_path: Path) -> None:

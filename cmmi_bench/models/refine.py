@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
@@ -410,33 +411,64 @@ def _box_distance(
     points: Tensor, frames: _BoxFrames, kind: BoxDistance, gradient: bool
 ) -> tuple[Tensor, Tensor | None]:
     """:func:`box_distance` with the problem axis last: (N, J, A) from (N, 2, A) points to the
-    (J, A) boxes of ``frames`` and, with ``gradient``, its (N, 2, J, A) gradient in ``(x, y)``.
+    (J, A) boxes of ``frames`` and, with ``gradient``, its (N, 2, J, A) gradient in ``(x, y)``."""
+    pairs = _BoxPairs.of(points, frames, kind)
+    return pairs.distance, pairs.gradient(frames, kind) if gradient else None
 
-    The box-frame coordinates along and across each box are one (N, 2, J, A) tensor, and
-    indicators are 0/1 tensors of the dtype (a ``sign``, multiplied in) rather than ``where``
-    on booleans: fewer and cheaper passes over the pairs in torch's kernels, the same numbers.
+
+@dataclass(frozen=True)
+class _BoxPairs:
+    """(N, 2, A) points against the (J, A) boxes of :class:`_BoxFrames`, in each box's frame:
+    the distances and what their gradients are made of, (N, [2,] J, A).
+
+    Every step is one elementwise pass over the pairs, so the passes are few: the rotation as a
+    product and a fused multiply-add, the outside distance and its inverse from one ``rsqrt``
+    (torch's float64 ``sqrt`` costs twice as much), indicators as 0/1 tensors of the dtype
+    multiplied in rather than ``where`` on booleans. No operation is in place, so that autograd
+    can differentiate the residuals (``RefinementJacobian.autograd``).
     """
-    rotation = frames.rotation
-    offset = points.unsqueeze(2) - frames.centre  # (N, 2, J, A): exactly 0 at a centre, on both medial axes
-    local = offset[:, :1] * rotation[0] + offset[:, 1:] * rotation[1]  # (N, 2, J, A): along, across each box
-    excess = local.abs() - frames.half  # > 0 beyond that pair of sides
-    out = excess.clamp_min(0.0)
-    outside_sq = (out * out).sum(1)
-    beyond = torch.sign(outside_sq)  # 1 outside the box, 0 inside
-    root = torch.sqrt(outside_sq.clamp_min(1e-18))  # finite gradient on the boundary
-    outside = root * beyond
-    distance = outside if kind is BoxDistance.unsigned else outside + excess.amax(1).clamp_max(0.0)
-    if not gradient:
-        return distance, None
-    # in the box frame d along / d p = sign(along) and d across / d p = sign(across), outside weighted by
-    # each side's share of the distance
-    sign = torch.sign(local)
-    unit = out * sign * (root.reciprocal() * beyond).unsqueeze(1)
-    if kind is BoxDistance.signed:  # inside (unit = 0 so far) the nearer pair of sides, the ends on a tie
-        inside = 1.0 - beyond
-        nearer_end = inside * (torch.sign(excess[:, 0] - excess[:, 1]) + 1.0).clamp_max(1.0)
-        unit = torch.addcmul(unit, torch.stack([nearer_end, inside - nearer_end], dim=1), sign)  # exact: 0 or +-1
-    return distance, unit[:, :1] * rotation[:, 0] + unit[:, 1:] * rotation[:, 1]  # R unit, back to (x, y)
+
+    local: Tensor  # (N, 2, J, A) along and across each box: exactly 0 at a centre, on both medial axes
+    excess: Tensor  # (N, 2, J, A) |local| - half: > 0 beyond that pair of sides
+    beyond: Tensor  # (N, J, A) 1 outside the box, 0 inside
+    inverse: Tensor  # (N, J, A) 1 / the outside distance outside, 0 inside
+    distance: Tensor  # (N, J, A) metres
+
+    @classmethod
+    def of(cls, points: Tensor, frames: _BoxFrames, kind: BoxDistance) -> _BoxPairs:
+        """The pairs of (N, 2, A) ``points`` and ``frames``, distances measured as ``kind``."""
+        rotation = frames.rotation
+        offset = points.unsqueeze(2) - frames.centre  # (N, 2, J, A)
+        local = torch.addcmul(offset[:, :1] * rotation[0], offset[:, 1:], rotation[1])
+        excess = local.abs() - frames.half
+        along, across = excess.clamp_min(0.0).unbind(1)
+        outside_sq = torch.addcmul(along * along, across, across)
+        beyond = torch.sign(outside_sq)
+        # 1e-18: a finite gradient on the boundary (an outside distance below 1e-9 m reads 1e-9 m)
+        clamped = outside_sq.clamp_min(1e-18)
+        inverse = torch.rsqrt(clamped) * beyond
+        distance = clamped * inverse  # sqrt(outside_sq) outside, 0 inside
+        if kind is BoxDistance.signed:  # minus the depth inside (the larger excess, <= 0 there)
+            distance = distance + torch.maximum(excess[:, 0], excess[:, 1]).clamp_max(0.0)
+        return cls(local, excess, beyond, inverse, distance)
+
+    def gradient(self, frames: _BoxFrames, kind: BoxDistance, factor: Tensor | None = None) -> Tensor:
+        """(N, 2, J, A) the gradient of the distances in ``(x, y)``, times (N, J, A) ``factor`` if given.
+
+        In the box frame ``d along / d p = sign(along)`` and ``d across / d p = sign(across)``;
+        outside each is weighted by its side's share of the distance, inside a signed distance
+        moves with the nearer pair of sides (the length's on a tie) and an unsigned one not at
+        all. Rotated back to ``(x, y)`` by ``R``.
+        """
+        weight = self.inverse if factor is None else self.inverse * factor
+        unit = self.excess.clamp_min(0.0) * weight.unsqueeze(1)  # outside: out / distance; 0 inside
+        if kind is BoxDistance.signed:
+            inside = 1.0 - self.beyond if factor is None else factor - factor * self.beyond  # exact: beyond is 0 or 1
+            nearer_end = inside * (self.excess[:, 0] >= self.excess[:, 1])
+            unit = unit + torch.stack([nearer_end, inside - nearer_end], dim=1)
+        unit = unit * torch.sign(self.local)
+        rotation = frames.rotation
+        return torch.addcmul(unit[:, :1] * rotation[:, 0], unit[:, 1:], rotation[:, 1])  # R unit, back to (x, y)
 
 
 class DetectionSource(str, Enum):
@@ -884,16 +916,24 @@ def _box_chunk(
     points: Tensor, frames: _BoxFrames, scale: Tensor, config: RefinementConfig, jacobian: bool
 ) -> tuple[Tensor, Tensor, Tensor]:
     """:func:`_box_term` of (T, 2, A) points: the (A, T J) residuals and, with ``jacobian``, the
-    (T, 2, 2, A) blocks and the (T, 2, A) ``J^T r`` of its share (else empty tensors)."""
-    dist, gradient = _box_distance(points, frames, config.box_distance, gradient=jacobian)  # (T, J, A)
-    r = scale * torch.exp(dist / (-2.0 * config.drcm_decay))  # (-a) / b = a / (-b) in floating point
+    (T, 2, 2, A) blocks and the (T, 2, A) ``J^T r`` of its share (else empty tensors).
+
+    ``exp(-D / (2 sigma))`` is taken as ``exp2(-D log2(e) / (2 sigma))``: torch's float64 ``exp2``
+    costs a third of its ``exp``, for a few units in the last place. The derivative
+    ``d r / d (x, y) = -r / (2 sigma) grad D`` is formed with the factor folded into the
+    gradient, and the blocks ``sum_j d d^T`` from their three distinct entries.
+    """
+    pairs = _BoxPairs.of(points, frames, config.box_distance)  # (T, J, A)
+    r = scale * torch.exp2(pairs.distance * (-0.5 / (config.drcm_decay * math.log(2.0))))
     residuals = r.permute(2, 0, 1).reshape(r.shape[-1], -1)
-    if gradient is None:
+    if not jacobian:
         empty = r.new_empty(0)
         return residuals, empty, empty
-    d = (r / (-2.0 * config.drcm_decay)).unsqueeze(1) * gradient  # (T, 2, J, A) d r / d (x, y)
-    blocks = (d.unsqueeze(2) * d.unsqueeze(1)).sum(-2)  # (T, 2, 2, A): sum over the boxes of d d^T
-    return residuals, blocks, (d * r.unsqueeze(1)).sum(-2)
+    d = pairs.gradient(frames, config.box_distance, r * (-0.5 / config.drcm_decay))  # (T, 2, J, A) d r / d (x, y)
+    squares = (d * d).sum(2)  # (T, 2, A): the diagonal entries of sum_j d d^T
+    cross = (d[:, 0] * d[:, 1]).sum(1)
+    blocks = torch.stack([squares[:, 0], cross, cross, squares[:, 1]], dim=1).view(-1, 2, 2, r.shape[-1])
+    return residuals, blocks, (d * r.unsqueeze(1)).sum(2)
 
 
 def _smooth_term(traj: Tensor, config: RefinementConfig, jacobian: bool) -> tuple[Tensor, _Share | None]:
@@ -966,19 +1006,21 @@ def _normal_equations(blocks: dict[str, Tensor], shares: dict[str, _Share], like
     """``J^T J`` (A, 2T, 2T) and ``J^T r`` (A, 2T) at (A, T, 2) trajectories ``like``: the sum
     of :func:`_potr_blocks`' shares, without forming ``J`` (``blocks``, the residuals, are in
     the shares already). The block diagonals are written with one ``index_copy_`` (2 x 2 blocks
-    copied one by one into strided diagonal views cost twice as much)."""
+    copied one by one into strided diagonal views cost twice as much), into a problem-first
+    ``J^T J`` (a problem-last one, transposed at the end, cost 8 times as much at 1280 problems)."""
     a, t = like.shape[:2]
     width = max((len(share.diagonals) for share in shares.values()), default=0)
     diagonals = []
     for k in range(width):
         parts = [share.diagonals[k] for share in shares.values() if len(share.diagonals) > k]
         diagonals.append(sum(parts[1:], parts[0]).flatten(0, 2))  # (4 (T - k), A)
-    jtj = like.new_zeros(4 * t * t, a)
+    jtj = like.new_zeros(a, 4 * t * t)
     if diagonals:
-        jtj.index_copy_(0, _band_positions(t, width, like.device), torch.cat(diagonals + diagonals[1:]))
+        entries = torch.cat(diagonals + diagonals[1:]).T.contiguous()
+        jtj.index_copy_(1, _band_positions(t, width, like.device), entries)
     gradients = [share.gradient for share in shares.values()]
     jtr = sum(gradients[1:], gradients[0]) if gradients else like.new_zeros(t, 2, a)
-    return jtj.T.reshape(a, 2 * t, 2 * t).contiguous(), jtr.permute(2, 0, 1).reshape(a, 2 * t)
+    return jtj.view(a, 2 * t, 2 * t), jtr.permute(2, 0, 1).reshape(a, 2 * t)
 
 
 @functools.lru_cache(maxsize=8)

@@ -14,10 +14,13 @@ from cmmi_bench.core.rasterize import BevGrid
 from cmmi_bench.models.config import preset
 from cmmi_bench.models.lm import batched_jacobian
 from cmmi_bench.models.refine import (
+    _CHUNK_PAIRS,
     CMMI_SEG_CLASSES,
     BevGridSpec,
     RefinementConfig,
     _band_positions,
+    _box_term,
+    _BoxFrames,
     _difference_gram_diagonal,
     _grid_constants,
     _normal_equations,
@@ -275,6 +278,38 @@ def test_box_distance_gradient_equals_central_differences(kind: str) -> None:
         e[axis] = step
         central = (box_distance(points + e, boxes, kind) - box_distance(points - e, boxes, kind)) / (2 * step)
         _close(gradient[..., axis], central, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["signed", "unsigned"])
+def test_drcm_share_equals_its_definition_to_rounding(kind: str) -> None:
+    """The DRCM residuals, ``sum_j d d^T`` and ``J^T r`` of :func:`_box_term` (``exp2``, the
+    factor folded into the gradient, three distinct block entries, several chunks) against
+    ``sqrt(sigma_j) exp(-D / (2 sigma))`` and explicit outer products of ``d = -r / (2 sigma) grad D``."""
+    gen = torch.Generator().manual_seed(8)
+    t, j = 8, 5
+    a = 3 * _CHUNK_PAIRS // (t * j) + 7  # four chunks, the last one short
+    boxes = torch.zeros(a, j, 7, dtype=torch.float64)
+    boxes[..., :2] = torch.rand(a, j, 2, generator=gen, dtype=torch.float64) * 30 - 10
+    boxes[..., 3:6] = torch.tensor([4.5, 1.9, 1.6], dtype=torch.float64)
+    boxes[..., 6] = torch.rand(a, j, generator=gen, dtype=torch.float64) * 6 - 3
+    traj = torch.rand(a, t, 2, generator=gen, dtype=torch.float64) * 30 - 10
+    traj[0, 0] = boxes[0, 0, :2]  # on a centre
+    traj[1, 0] = boxes[1, 0, :2] + 2.25 * torch.stack([boxes[1, 0, 6].cos(), boxes[1, 0, 6].sin()])  # on an end
+    sigma = torch.rand(a, j, generator=gen, dtype=torch.float64) * 2
+    sigma[2, :2] = 0.0  # masked boxes
+    config = RefinementConfig(box_distance=kind, drcm_decay=1.7)
+    residuals, share = _box_term(traj, _BoxFrames.of(boxes), sigma.sqrt().T.contiguous(), config, jacobian=True)
+    assert share is not None
+    distance, gradient = box_distance_gradient(traj, boxes, kind)  # (A, T, J), (A, T, J, 2)
+    r = sigma.sqrt()[:, None] * torch.exp(-distance / (2 * config.drcm_decay))
+    d = (-r / (2 * config.drcm_decay))[..., None] * gradient
+    blocks = torch.einsum("atjc,atjd->tcda", d, d)
+    jtr = torch.einsum("atjc,atj->tca", d, r)
+    # exp2 of a rounded exponent is off by |exponent| ulps (|D| / (2 sigma ln 2) < 30 here), the rest by a few
+    rtol = 64 * torch.finfo(torch.float64).eps * float((distance.abs() / (2 * config.drcm_decay * np.log(2))).max())
+    _close(residuals, r.flatten(1), rtol=rtol, atol=0)
+    _close(share.diagonals[0], blocks, rtol=rtol, atol=rtol * float(blocks.abs().max()))
+    _close(share.gradient, jtr, rtol=rtol, atol=rtol * float(jtr.abs().max()))
 
 
 @pytest.mark.parametrize(
